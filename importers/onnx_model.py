@@ -1,0 +1,230 @@
+"""ModelProto -> IR: read and check a model, then bind concrete input shapes.
+
+`load_model` reads the file and checks what can be checked without shapes:
+every value defined, no cycle, every op supported. `OnnxModel.bind` fixes the
+input shapes, runs onnx's shape inference, converts each node through its
+registered handler and folds every node whose inputs are all constant with
+the NumPy interpreter (so Shape -> Gather -> Concat -> Reshape chains vanish).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+from google.protobuf.message import DecodeError
+from onnx import numpy_helper
+
+from runtime.errors import ModelLoadError, ShapeError, UndefinedValueError, UnsupportedOpError
+from runtime.executors.numpy_ref import run_node
+from runtime.ir import Graph, Node, Value, toposort
+from runtime.passes import fold_batchnorm
+
+from . import ops  # noqa: F401  (registers the handlers)
+from .context import Alias, ImportContext
+from .registry import MAX_OPSET, lookup, supported_ops
+
+
+@dataclass
+class InputSpec:
+    name: str
+    shape: tuple  # ints, or str for a symbolic dim, or None for an unnamed unknown dim
+    dtype: np.dtype
+
+    @property
+    def symbolic(self) -> list:
+        return [d for d in self.shape if not isinstance(d, int)]
+
+
+def _elem_dtype(type_proto) -> np.dtype:
+    return np.dtype(onnx.helper.tensor_dtype_to_np_dtype(type_proto.tensor_type.elem_type))
+
+
+def _dims(type_proto) -> tuple | None:
+    if not type_proto.tensor_type.HasField("shape"):
+        return None
+    return tuple(d.dim_value if d.HasField("dim_value") else (d.dim_param or None)
+                 for d in type_proto.tensor_type.shape.dim)
+
+
+class OnnxModel:
+    """A checked ONNX model, not yet bound to input shapes."""
+
+    def __init__(self, proto: onnx.ModelProto, source: str = "<model>"):
+        self.proto, self.source = proto, source
+        self.opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), 1)
+        initializers = {init.name for init in proto.graph.initializer}
+        self.inputs = [InputSpec(i.name, _dims(i.type) or (), _elem_dtype(i.type))
+                       for i in proto.graph.input if i.name not in initializers]
+        self.outputs = [o.name for o in proto.graph.output]
+
+    def unsupported(self) -> list[dict]:
+        """Nodes without a handler: name, op, domain, opset."""
+        return [dict(node=n.name, op=n.op_type, domain=n.domain or "ai.onnx", opset=self.opset)
+                for n in self.proto.graph.node if lookup(n.op_type, n.domain, self.opset) is None]
+
+    def input_shapes(self, given: dict | None = None) -> dict[str, tuple[int, ...]]:
+        """Concrete shape per input: the model's where static, else `given` (symbolic dims must be given)."""
+        given = dict(given or {})
+        unknown = set(given) - {i.name for i in self.inputs}
+        if unknown:
+            raise ShapeError(f"shape given for unknown input(s) {sorted(unknown)}; inputs: {[i.name for i in self.inputs]}")
+        shapes = {}
+        for spec in self.inputs:
+            shape = tuple(given.get(spec.name, spec.shape))
+            if len(shape) != len(spec.shape) or any(isinstance(s, int) and s != g for s, g in zip(spec.shape, shape)):
+                raise ShapeError(f"input '{spec.name}' expects shape {_fmt(spec.shape)}, got {_fmt(shape)}")
+            if not all(isinstance(d, int) and d > 0 for d in shape):
+                raise ShapeError(f"input '{spec.name}' has symbolic dims {_fmt(spec.shape)}: give a concrete shape, "
+                                 f"e.g. --shape {spec.name}={'x'.join(str(d) if isinstance(d, int) else '?' for d in spec.shape)}")
+            shapes[spec.name] = shape
+        return shapes
+
+    def bind(self, shapes: dict | None = None) -> Graph:
+        shapes = self.input_shapes(shapes)
+        proto = copy.deepcopy(self.proto)
+        graph = proto.graph
+        for inp in graph.input:
+            if inp.name in shapes:
+                _set_dims(inp, shapes[inp.name])
+        del graph.value_info[:]  # stale symbolic annotations would shadow the concrete ones
+        for out in graph.output:
+            out.type.tensor_type.ClearField("shape")
+        try:
+            inferred = onnx.shape_inference.infer_shapes(proto, strict_mode=True, data_prop=True)
+        except (onnx.shape_inference.InferenceError, onnx.checker.ValidationError) as exc:
+            raise ShapeError(f"onnx shape inference failed with inputs {shapes}: {_first_line(exc)}") from None
+        types = {vi.name: (_dims(vi.type), _elem_dtype(vi.type)) for vi in
+                 list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)
+                 if vi.type.HasField("tensor_type")}
+        constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+        return _convert(self, graph, types, constants, shapes)
+
+
+def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
+    ctx = ImportContext(model.opset, types, constants)
+    aliases: dict[str, str] = {}
+    nodes: list[Node] = []
+    for index, proto_node in enumerate(graph.node):
+        proto_node.name = proto_node.name or f"{proto_node.op_type}_{index}"
+        for i, name in enumerate(proto_node.input):
+            proto_node.input[i] = aliases.get(name, name)
+        handler = lookup(proto_node.op_type, proto_node.domain, model.opset)
+        result = handler(proto_node, ctx)
+        for item in result if isinstance(result, list) else [result]:
+            if isinstance(item, Alias):
+                aliases[proto_node.output[0]] = item.source
+            elif isinstance(item, dict):
+                constants.update(item)
+            elif all(not name or name in constants for name in item.inputs):
+                outs = run_node(item, [constants.get(name) for name in item.inputs])
+                constants.update(zip(item.outputs, outs))
+            else:
+                nodes.append(item)
+    outputs = []
+    for name in model.outputs:
+        source = aliases.get(name)
+        if source is None:
+            outputs.append(name)
+            continue
+        producer = next((n for n in nodes if source in n.outputs), None)
+        if producer is not None and source not in model.outputs:
+            _rename(nodes, source, name)  # the value takes the graph output's name
+        else:
+            nodes.append(Node("Identity", f"{name}__identity", [source], [name]))
+        outputs.append(name)
+    used = {name for node in nodes for name in node.inputs} | set(outputs)
+    constants = {k: v for k, v in constants.items() if k in used}
+    values = {}
+    for name in list(shapes) + [out for node in nodes for out in node.outputs]:
+        shape, dtype = shapes.get(name), types.get(name, (None, np.dtype(np.float32)))[1]
+        values[name] = Value(name, shape if shape is not None else ctx.shape(name), dtype)
+    for name, array in constants.items():
+        values[name] = Value(name, array.shape, array.dtype)
+    ir = Graph(nodes, values, constants, list(shapes), outputs, model.opset, graph.name or "graph")
+    fold_batchnorm(ir)
+    ir.verify()
+    return ir
+
+
+def _rename(nodes, old, new):
+    for node in nodes:
+        node.inputs = [new if n == old else n for n in node.inputs]
+        node.outputs = [new if n == old else n for n in node.outputs]
+
+
+def _set_dims(value_info, shape):
+    dims = value_info.type.tensor_type.shape.dim
+    del dims[:]
+    for d in shape:
+        dims.add().dim_value = d
+
+
+def _fmt(shape) -> str:
+    return "[" + ", ".join(str(d) for d in shape) + "]"
+
+
+def _first_line(exc) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def load_model(source, strict: bool = True) -> OnnxModel:
+    """Read and check an ONNX model (a path, bytes or a ModelProto).
+
+    strict: raise UnsupportedOpError on the first unsupported node; else the
+    caller asks `unsupported()`.
+    """
+    if isinstance(source, onnx.ModelProto):
+        proto, name = source, "<ModelProto>"
+    else:
+        name = "<bytes>" if isinstance(source, bytes) else str(source)
+        proto = _read(source, name)
+    _check_structure(proto, name)
+    model = OnnxModel(proto, name)
+    if model.opset > MAX_OPSET:
+        raise ModelLoadError(f"{name}: opset {model.opset} is newer than the newest supported ({MAX_OPSET})")
+    if strict:
+        for node in proto.graph.node:
+            if lookup(node.op_type, node.domain, model.opset) is None:
+                raise UnsupportedOpError(node.name, node.op_type, node.domain, model.opset, supported_ops())
+    try:
+        onnx.checker.check_model(proto)
+    except onnx.checker.ValidationError as exc:
+        raise ModelLoadError(f"{name}: onnx's checker rejects the model: {_first_line(exc)}") from None
+    return model
+
+
+def _read(source, name) -> onnx.ModelProto:
+    if not isinstance(source, bytes):
+        path = Path(source)
+        if not path.is_file():
+            raise ModelLoadError(f"{name}: no such file")
+    try:
+        proto = onnx.load_model_from_string(source) if isinstance(source, bytes) else onnx.load(str(source))
+    except (DecodeError, RuntimeError, ValueError, OSError) as exc:
+        raise ModelLoadError(f"{name}: not a readable ONNX model (truncated or another format): {_first_line(exc)}") from None
+    if not proto.HasField("graph") or not proto.graph.node:
+        raise ModelLoadError(f"{name}: not an ONNX model, or truncated: it has no graph nodes")
+    return proto
+
+
+def _check_structure(proto: onnx.ModelProto, name: str) -> None:
+    """Every read defined somewhere; nodes orderable (sorted in place if they were not)."""
+    graph = proto.graph
+    available = {i.name for i in graph.input} | {i.name for i in graph.initializer}
+    produced = {out for node in graph.node for out in node.output}
+    for index, node in enumerate(graph.node):
+        for inp in node.input:
+            if inp and inp not in available and inp not in produced:
+                label = node.name or f"{node.op_type}_{index}"
+                raise UndefinedValueError(f"{name}: node '{label}' ({node.op_type}) reads '{inp}', which is not "
+                                          "defined: no initializer, graph input or node output has that name")
+    shells = [Node(n.op_type, n.name or f"{n.op_type}_{i}", list(n.input), list(n.output), {"index": i})
+              for i, n in enumerate(graph.node)]
+    order = [s.attrs["index"] for s in toposort(shells, available)]
+    if order != list(range(len(order))):
+        sorted_nodes = [copy.deepcopy(graph.node[i]) for i in order]
+        del graph.node[:]
+        graph.node.extend(sorted_nodes)

@@ -1,0 +1,63 @@
+"""Conv, ConvTranspose, Gemm, MatMul."""
+from __future__ import annotations
+
+from ..registry import handler
+from .common import spatial_pads
+
+
+@handler("Conv")
+def conv(node, ctx):
+    a = ctx.attrs(node)
+    w = ctx.need_const(node, 1, "weights")
+    kernel = tuple(a.get("kernel_shape", w.shape[2:]))
+    nd = len(kernel)
+    strides = tuple(a.get("strides", [1] * nd))
+    dilations = tuple(a.get("dilations", [1] * nd))
+    pads = spatial_pads(node, ctx, a, kernel, strides, dilations, ctx.shape(node.input[0])[2:])
+    return ctx.ir(node, "Conv", attrs=dict(strides=strides, pads=pads, dilations=dilations, group=a.get("group", 1)))
+
+
+@handler("ConvTranspose")
+def conv_transpose(node, ctx):
+    a = ctx.attrs(node)
+    w = ctx.need_const(node, 1, "weights")
+    kernel = tuple(a.get("kernel_shape", w.shape[2:]))
+    nd = len(kernel)
+    strides = tuple(a.get("strides", [1] * nd))
+    dilations = tuple(a.get("dilations", [1] * nd))
+    out_pad = tuple(a.get("output_padding", [0] * nd))
+    in_sizes = ctx.shape(node.input[0])[2:]
+    auto = a.get("auto_pad", "NOTSET")
+    if "output_shape" in a or auto in ("SAME_UPPER", "SAME_LOWER"):
+        # the spec derives pads from the requested output size; inference already computed that size
+        out_sizes = ctx.shape(node.output[0])[2:]
+        begins, ends = [], []
+        for i in range(nd):
+            total = strides[i] * (in_sizes[i] - 1) + out_pad[i] + dilations[i] * (kernel[i] - 1) + 1 - out_sizes[i]
+            small, large = total // 2, total - total // 2
+            begins.append(small if auto == "SAME_UPPER" else large)
+            ends.append(large if auto == "SAME_UPPER" else small)
+        pads = tuple(begins + ends)
+    elif auto == "VALID":
+        pads = (0,) * 2 * nd
+    else:
+        pads = tuple(a.get("pads", [0] * 2 * nd))
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=a.get("group", 1), output_padding=out_pad)
+    return ctx.ir(node, "ConvTranspose", attrs=attrs)
+
+
+@handler("Gemm")
+def gemm(node, ctx):
+    a = ctx.attrs(node)
+    ctx.need_const(node, 1, "B, the weights")
+    attrs = dict(
+        alpha=a.get("alpha", 1.0), beta=a.get("beta", 1.0), transA=a.get("transA", 0), transB=a.get("transB", 0)
+    )
+    return ctx.ir(node, "Gemm", attrs=attrs)
+
+
+@handler("MatMul")
+def matmul(node, ctx):
+    if ctx.const(node.input[0]) is None and ctx.const(node.input[1]) is None:
+        ctx.fail(node, "MatMul of two variables is not supported: one operand must be constant")
+    return ctx.ir(node, "MatMul")

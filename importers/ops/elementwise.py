@@ -1,0 +1,91 @@
+"""Elementwise ops: arithmetic on two or more operands, and unary activations."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+
+from ..registry import handler
+
+
+def _legacy_broadcast(node, ctx):
+    """Opsets < 7 align B to A at `axis`; numpy aligns at the end. Reshape B to match."""
+    a = ctx.attrs(node)
+    if not a.get("broadcast") or "axis" not in a:
+        return [ctx.ir(node, node.op_type)]
+    rank_a, b = len(ctx.shape(node.input[0])), node.input[1]
+    b_shape = ctx.shape(b)
+    aligned = tuple(b_shape) + (1,) * (rank_a - a["axis"] - len(b_shape))
+    name = f"{b}__aligned_{node.name}"
+    if ctx.const(b) is not None:
+        return [{name: ctx.const(b).reshape(aligned)}, ctx.ir(node, node.op_type, [node.input[0], name])]
+    reshape = ctx.ir(node, "Reshape", [b], dict(shape=aligned), [name])
+    reshape.name = name
+    return [reshape, ctx.ir(node, node.op_type, [node.input[0], name])]
+
+
+@handler("Add", "Sub", "Mul", "Div")
+def binary_legacy(node, ctx):
+    return _legacy_broadcast(node, ctx)
+
+
+@handler("Add", "Sub", "Mul", "Div", since=7)
+def binary(node, ctx):
+    return ctx.ir(node, node.op_type)
+
+
+@handler("Sum", "Max", "Min", "Neg", "Relu", "Sigmoid", "Tanh", "Softsign", "Softplus", "HardSwish", "Exp", "Abs", "Sqrt")
+def plain(node, ctx):
+    return ctx.ir(node, node.op_type)
+
+
+UNARY_DEFAULTS = {
+    "LeakyRelu": {"alpha": 0.01},
+    "Elu": {"alpha": 1.0},
+    "Selu": {"alpha": 1.67326319217681884765625, "gamma": 1.05070102214813232421875},
+    "HardSigmoid": {"alpha": 0.2, "beta": 0.5},
+}
+
+
+@handler(*UNARY_DEFAULTS)
+def with_attributes(node, ctx):
+    given = ctx.attrs(node)
+    attrs = {k: float(given.get(k, v)) for k, v in UNARY_DEFAULTS[node.op_type].items()}
+    return ctx.ir(node, node.op_type, attrs=attrs)
+
+
+@handler("PRelu")
+def prelu(node, ctx):
+    slope = ctx.need_const(node, 1, "slope")
+    rank = len(ctx.shape(node.input[0]))
+    if ctx.opset < 7 and slope.ndim == 1 and rank > 2:
+        # before opset 7 a 1-D slope is per channel
+        name = f"{node.input[1]}__per_channel"
+        return [{name: slope.reshape((-1,) + (1,) * (rank - 2))}, ctx.ir(node, "PRelu", [node.input[0], name])]
+    return ctx.ir(node, "PRelu")
+
+
+@handler("Pow")
+def pow_(node, ctx):
+    ctx.need_const(node, 1, "exponent")
+    return ctx.ir(node, "Pow")
+
+
+
+@handler("Clip")
+def clip_attrs(node, ctx):
+    a = ctx.attrs(node)
+    return ctx.ir(node, "Clip", attrs=dict(min=a.get("min", -np.inf), max=a.get("max", np.inf)))
+
+
+@handler("Clip", since=11)
+def clip(node, ctx):
+    lo = ctx.optional_const(node, 1, "min")
+    hi = ctx.optional_const(node, 2, "max")
+    attrs = dict(min=-np.inf if lo is None else lo.item(), max=np.inf if hi is None else hi.item())
+    return ctx.ir(node, "Clip", [node.input[0]], attrs)
+
+
+@handler("Cast")
+def cast(node, ctx):
+    to = onnx.helper.tensor_dtype_to_np_dtype(ctx.attrs(node)["to"])
+    return ctx.ir(node, "Cast", attrs=dict(to=np.dtype(to)))

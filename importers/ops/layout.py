@@ -1,0 +1,179 @@
+"""Data movement and resampling: reshapes, Concat, Split, Slice, Pad, Resize, Gather..."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..registry import handler
+from .common import axis_of
+
+
+@handler("Reshape", "Flatten", "Squeeze", "Unsqueeze")
+def reshape(node, ctx):
+    """All four only change the shape; onnx's inference already resolved the target."""
+    return ctx.ir(node, "Reshape", [node.input[0]], dict(shape=ctx.shape(node.output[0])))
+
+
+@handler("Expand")
+def expand(node, ctx):
+    return ctx.ir(node, "Expand", [node.input[0]], dict(shape=ctx.shape(node.output[0])))
+
+
+@handler("Transpose")
+def transpose(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    perm = tuple(ctx.attrs(node).get("perm", range(rank - 1, -1, -1)))
+    return ctx.ir(node, "Transpose", attrs=dict(perm=perm))
+
+
+@handler("Concat")
+def concat(node, ctx):
+    rank = len(ctx.shape(node.output[0]))
+    return ctx.ir(node, "Concat", attrs=dict(axis=axis_of(ctx.attrs(node)["axis"], rank)))
+
+
+@handler("Split")
+def split(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    axis = axis_of(ctx.attrs(node).get("axis", 0), rank)
+    # every version's split sizes (attribute, input, num_outputs) end up in the inferred output shapes
+    sizes = tuple(ctx.shape(out)[axis] for out in node.output)
+    return ctx.ir(node, "Split", [node.input[0]], dict(axis=axis, split=sizes))
+
+
+def _slices(shape, starts, ends, axes, steps):
+    rank = len(shape)
+    axes = range(len(starts)) if axes is None else [axis_of(int(a), rank) for a in axes]
+    steps = [1] * len(starts) if steps is None else steps
+    out = [(None, None, None)] * rank
+    for axis, start, end, step in zip(axes, starts, ends, steps):
+        start, end, step = int(start), int(end), int(step)
+        lo, hi, st = slice(start, end, step).indices(shape[axis])
+        out[axis] = (lo, None if hi < 0 else hi, st)  # a negative stop after clamping means "through index 0"
+    return tuple(out)
+
+
+@handler("Slice")
+def slice_attrs(node, ctx):
+    a = ctx.attrs(node)
+    slices = _slices(ctx.shape(node.input[0]), a["starts"], a["ends"], a.get("axes"), None)
+    return ctx.ir(node, "Slice", attrs=dict(slices=slices))
+
+
+@handler("Slice", since=10)
+def slice_(node, ctx):
+    starts = ctx.need_const(node, 1, "starts")
+    ends = ctx.need_const(node, 2, "ends")
+    axes = ctx.optional_const(node, 3, "axes")
+    steps = ctx.optional_const(node, 4, "steps")
+    slices = _slices(ctx.shape(node.input[0]), starts, ends, axes, steps)
+    return ctx.ir(node, "Slice", [node.input[0]], dict(slices=slices))
+
+
+PAD_MODES = ("constant", "reflect", "edge", "wrap")
+
+
+def _pad(node, ctx, pads, value, axes=None):
+    mode = ctx.attrs(node).get("mode", "constant")
+    if mode not in PAD_MODES:
+        ctx.fail(node, f"mode '{mode}' is not one of {', '.join(PAD_MODES)}")
+    rank = len(ctx.shape(node.input[0]))
+    pads = [int(p) for p in pads]
+    if axes is not None:  # opset 18: pads only for the listed axes
+        full = [0] * 2 * rank
+        axes = [axis_of(int(x), rank) for x in axes]
+        for i, axis in enumerate(axes):
+            full[axis], full[rank + axis] = pads[i], pads[len(axes) + i]
+        pads = full
+    return ctx.ir(node, "Pad", [node.input[0]], dict(pads=tuple(pads), mode=mode, value=float(value)))
+
+
+@handler("Pad")
+def pad_attrs(node, ctx):
+    a = ctx.attrs(node)
+    return _pad(node, ctx, a.get("pads", a.get("paddings")), a.get("value", 0.0))
+
+
+@handler("Pad", since=11)
+def pad(node, ctx):
+    value = ctx.optional_const(node, 2, "constant_value")
+    axes = ctx.optional_const(node, 3, "axes")
+    return _pad(node, ctx, ctx.need_const(node, 1, "pads"), 0.0 if value is None else value.item(), axes)
+
+
+RESIZE_MODES = ("nearest", "linear")
+COORDINATE_MODES = (
+    "half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "tf_half_pixel_for_nearest",
+    "half_pixel_symmetric",
+)
+NEAREST_MODES = ("round_prefer_floor", "round_prefer_ceil", "floor", "ceil")
+
+
+def _resize(node, ctx, mode, scales, coordinate_mode, nearest_mode):
+    mode = {"bilinear": "linear", "trilinear": "linear"}.get(mode, mode)
+    for value, allowed, what in [(mode, RESIZE_MODES, "mode"), (coordinate_mode, COORDINATE_MODES,
+                                 "coordinate_transformation_mode"), (nearest_mode, NEAREST_MODES, "nearest_mode")]:
+        if value not in allowed:
+            ctx.fail(node, f"{what} '{value}' is not supported; supported: {', '.join(allowed)}")
+    in_shape, out_shape = ctx.shape(node.input[0]), ctx.shape(node.output[0])
+    if scales is None or len(scales) == 0:
+        scales = [o / i for o, i in zip(out_shape, in_shape)]
+    attrs = dict(mode=mode, coordinate_transformation_mode=coordinate_mode, nearest_mode=nearest_mode,
+                 sizes=tuple(out_shape), scales=tuple(float(s) for s in scales))
+    return ctx.ir(node, "Resize", [node.input[0]], attrs)
+
+
+@handler("Upsample")
+def upsample_attr_scales(node, ctx):
+    a = ctx.attrs(node)
+    return _resize(node, ctx, a.get("mode", "nearest"), a["scales"], "asymmetric", "floor")
+
+
+@handler("Upsample", since=9)
+def upsample(node, ctx):
+    scales = ctx.need_const(node, 1, "scales")
+    return _resize(node, ctx, ctx.attrs(node).get("mode", "nearest"), scales, "asymmetric", "floor")
+
+
+@handler("Resize", since=10)
+def resize_10(node, ctx):
+    scales = ctx.need_const(node, 1, "scales")
+    return _resize(node, ctx, ctx.attrs(node).get("mode", "nearest"), scales, "asymmetric", "round_prefer_floor")
+
+
+@handler("Resize", since=11)
+def resize(node, ctx):
+    a = ctx.attrs(node)
+    if a.get("antialias", 0):
+        ctx.fail(node, "antialias=1 is not supported")
+    if a.get("keep_aspect_ratio_policy", "stretch") != "stretch":
+        ctx.fail(node, "keep_aspect_ratio_policy other than 'stretch' is not supported")
+    scales = ctx.optional_const(node, 2, "scales")
+    if len(node.input) > 3 and node.input[3]:
+        ctx.need_const(node, 3, "sizes")
+        scales = None  # sizes win; the scale per axis is then out/in
+    elif scales is not None and "axes" in a:
+        rank = len(ctx.shape(node.input[0]))
+        full = [1.0] * rank
+        for axis, s in zip(a["axes"], scales):
+            full[axis_of(axis, rank)] = float(s)
+        scales = full
+    return _resize(node, ctx, a.get("mode", "nearest"), scales,
+                   a.get("coordinate_transformation_mode", "half_pixel"), a.get("nearest_mode", "round_prefer_floor"))
+
+
+@handler("Gather")
+def gather(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    return ctx.ir(node, "Gather", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank)))
+
+
+@handler("Tile", since=6)
+def tile(node, ctx):
+    repeats = ctx.need_const(node, 1, "repeats")
+    return ctx.ir(node, "Tile", [node.input[0]], dict(repeats=tuple(int(r) for r in repeats)))
+
+
+@handler("DepthToSpace")
+def depth_to_space(node, ctx):
+    a = ctx.attrs(node)
+    return ctx.ir(node, "DepthToSpace", attrs=dict(blocksize=a["blocksize"], mode=a.get("mode", "DCR")))

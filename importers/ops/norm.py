@@ -1,0 +1,77 @@
+"""Normalisations and reductions: BatchNormalization, InstanceNormalization, LRN, Softmax, Reduce*."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..registry import handler
+from .common import axis_of
+
+
+@handler("BatchNormalization")
+def batch_normalization(node, ctx):
+    a = ctx.attrs(node)
+    if a.get("training_mode", 0):
+        ctx.fail(node, "training_mode=1 is not supported (inference only)")
+    if a.get("spatial", 1) != 1:
+        ctx.fail(node, "spatial=0 is not supported")
+    gamma, beta, mean, var = (ctx.need_const(node, i, w).astype(np.float64) for i, w in
+                              [(1, "scale"), (2, "bias"), (3, "mean"), (4, "var")])
+    scale = gamma / np.sqrt(var + a.get("epsilon", 1e-5))
+    shift = beta - mean * scale
+    sname, bname = f"{node.output[0]}__bn_scale", f"{node.output[0]}__bn_shift"
+    consts = {sname: scale.astype(np.float32), bname: shift.astype(np.float32)}
+    return [consts, ctx.ir(node, "BatchNormalization", [node.input[0], sname, bname], outputs=node.output[:1])]
+
+
+@handler("InstanceNormalization")
+def instance_normalization(node, ctx):
+    ctx.need_const(node, 1, "scale")
+    ctx.need_const(node, 2, "bias")
+    return ctx.ir(node, "InstanceNormalization", attrs=dict(epsilon=ctx.attrs(node).get("epsilon", 1e-5)))
+
+
+@handler("LRN")
+def lrn(node, ctx):
+    a = ctx.attrs(node)
+    attrs = dict(size=a["size"], alpha=a.get("alpha", 1e-4), beta=a.get("beta", 0.75), bias=a.get("bias", 1.0))
+    return ctx.ir(node, "LRN", attrs=attrs)
+
+
+@handler("Softmax", "LogSoftmax")
+def softmax_2d(node, ctx):
+    """Before opset 13 the input is coerced to 2-D at `axis`: normalise over all trailing axes."""
+    rank = len(ctx.shape(node.input[0]))
+    axis = axis_of(ctx.attrs(node).get("axis", 1), rank)
+    return ctx.ir(node, node.op_type, attrs=dict(axes=tuple(range(axis, rank))))
+
+
+@handler("Softmax", "LogSoftmax", since=13)
+def softmax(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    return ctx.ir(node, node.op_type, attrs=dict(axes=(axis_of(ctx.attrs(node).get("axis", -1), rank),)))
+
+
+def _reduce(node, ctx, axes):
+    a = ctx.attrs(node)
+    rank = len(ctx.shape(node.input[0]))
+    if axes is None or len(axes) == 0:
+        if a.get("noop_with_empty_axes", 0):
+            return ctx.ir(node, "Identity", [node.input[0]])
+        axes = range(rank)
+    attrs = dict(axes=tuple(sorted(axis_of(int(x), rank) for x in axes)), keepdims=a.get("keepdims", 1))
+    return ctx.ir(node, node.op_type, [node.input[0]], attrs)
+
+
+@handler("ReduceSum", "ReduceMean")
+def reduce_attr_axes(node, ctx):
+    return _reduce(node, ctx, ctx.attrs(node).get("axes"))
+
+
+@handler("ReduceSum", since=13)
+def reduce_sum_input_axes(node, ctx):
+    return _reduce(node, ctx, ctx.optional_const(node, 1, "axes"))
+
+
+@handler("ReduceMean", since=18)
+def reduce_mean_input_axes(node, ctx):
+    return _reduce(node, ctx, ctx.optional_const(node, 1, "axes"))

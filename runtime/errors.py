@@ -1,0 +1,58 @@
+"""Exceptions with one-line messages that say what was expected.
+
+Every error a user can cause (a bad file, an unsupported op, a wrong feed)
+raises a subclass of EvconvError; the CLI prints its message and exits 2.
+"""
+
+
+class EvconvError(Exception):
+    """Base class of every error evconv raises on bad input."""
+
+
+class ModelLoadError(EvconvError):
+    """The file is missing, not ONNX, truncated or fails onnx's checker."""
+
+
+class UnsupportedOpError(EvconvError):
+    """A node's op (or one of its attribute values) has no handler."""
+
+    def __init__(self, node_name, op_type, domain, opset, supported, detail=""):
+        self.node_name, self.op_type, self.opset = node_name, op_type, opset
+        where = f"node '{node_name}' ({domain or 'ai.onnx'}::{op_type}, opset {opset})"
+        if detail:
+            msg = f"{where}: {detail}"
+        else:
+            msg = f"{where} is not supported; supported ops: {', '.join(supported)}"
+        super().__init__(msg)
+
+
+class GraphError(EvconvError):
+    """The graph is malformed: an undefined value, a value defined twice, a cycle."""
+
+
+class UndefinedValueError(GraphError):
+    """A node reads a value that nothing defines (e.g. a missing initializer)."""
+
+
+class GraphCycleError(GraphError):
+    """The nodes cannot be ordered: some depend on each other."""
+
+
+class ShapeError(EvconvError):
+    """A shape is unknown after binding, or dims are left symbolic."""
+
+
+class FeedError(EvconvError):
+    """A feed passed to run() does not match the model's inputs."""
+
+
+class FeedNameError(FeedError):
+    pass
+
+
+class FeedShapeError(FeedError):
+    pass
+
+
+class FeedDtypeError(FeedError):
+    pass

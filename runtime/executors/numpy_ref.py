@@ -1,0 +1,454 @@
+"""The NumPy dense interpreter: the living specification of every IR op.
+
+One function per op, registered by name; each takes the node (for its
+attributes) and its input arrays, and returns one array or a tuple of them.
+Faster executors are tested against these functions.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from ..errors import EvconvError
+from ..ir import Graph, Node
+
+OPS = {}
+
+
+def op(*names):
+    def register(fn):
+        for name in names:
+            if name in OPS:
+                raise RuntimeError(f"op {name} registered twice")
+            OPS[name] = fn
+        return fn
+
+    return register
+
+
+def run_node(node: Node, inputs: list) -> tuple:
+    try:
+        out = OPS[node.op](node, *inputs)
+    except EvconvError:
+        raise
+    except Exception as exc:  # a bug or an input the importer let through: say which node
+        raise RuntimeError(f"node '{node.name}' ({node.op}) failed: {exc}") from exc
+    return out if isinstance(out, tuple) else (out,)
+
+
+def run(graph: Graph, feeds: dict[str, np.ndarray], keep: set[str] = frozenset()) -> dict[str, np.ndarray]:
+    """Run the graph densely; return the graph outputs plus the values named in `keep`.
+
+    Temporaries are dropped after their last use.
+    """
+    env = dict(graph.constants)
+    env.update(feeds)
+    wanted = set(graph.outputs) | set(keep)
+    last = graph.last_use()
+    for i, node in enumerate(graph.nodes):
+        args = [env[name] if name else None for name in node.inputs]
+        for name, value in zip(node.outputs, run_node(node, args)):
+            env[name] = value
+        for name in set(node.inputs):
+            if name and last.get(name) == i and name not in wanted and name not in graph.constants:
+                env.pop(name, None)
+    return {name: env[name] for name in wanted}
+
+
+# ---------------------------------------------------------------- helpers
+def _pad_spatial(x, pads, value=0.0):
+    """pads in ONNX order: all begins, then all ends, for the spatial axes."""
+    n = len(pads) // 2
+    widths = [(0, 0), (0, 0)] + list(zip(pads[:n], pads[n:]))
+    return np.pad(x, widths, constant_values=value)
+
+
+def _windows(x, kernel, strides, dilations):
+    """View (N, C, *out, *kernel) of every window of the (already padded) x."""
+    reach = [d * (k - 1) + 1 for k, d in zip(kernel, dilations)]
+    view = sliding_window_view(x, reach, axis=tuple(range(2, x.ndim)))
+    every = (slice(None),) * 2
+    return view[every + tuple(slice(None, None, s) for s in strides) + tuple(slice(None, None, d) for d in dilations)]
+
+
+def pool_output_size(size, kernel, stride, dilation, pad_begin, pad_end, ceil_mode):
+    span = size + pad_begin + pad_end - dilation * (kernel - 1) - 1
+    if not ceil_mode:
+        return span // stride + 1
+    out = -(-span // stride) + 1
+    if (out - 1) * stride >= size + pad_begin:  # the last window must start inside the input or its begin pad
+        out -= 1
+    return out
+
+
+def _pool_pads(x, node):
+    """Begin/end pads, with the extra end pad ceil_mode needs for its last window."""
+    a = node.attrs
+    k, s, d, pads = a["kernel_shape"], a["strides"], a["dilations"], a["pads"]
+    n = len(k)
+    ends = []
+    for i in range(n):
+        out = pool_output_size(x.shape[2 + i], k[i], s[i], d[i], pads[i], pads[n + i], a.get("ceil_mode", 0))
+        ends.append(max((out - 1) * s[i] + d[i] * (k[i] - 1) + 1 - x.shape[2 + i] - pads[i], 0))
+    return list(pads[:n]) + ends
+
+
+# ---------------------------------------------------------------- linear
+@op("Conv")
+def conv(node, x, w, b=None):
+    a = node.attrs
+    g = a["group"]
+    n, c = x.shape[:2]
+    m, cg = w.shape[:2]
+    kernel = w.shape[2:]
+    win = _windows(_pad_spatial(x, a["pads"]), kernel, a["strides"], a["dilations"])
+    out_sp = win.shape[2 : 2 + len(kernel)]
+    p, kp = math.prod(out_sp), math.prod(kernel)
+    win = win.reshape(n, g, cg, p, kp).transpose(0, 1, 3, 2, 4).reshape(n, g, p, cg * kp)
+    wmat = w.reshape(g, m // g, cg * kp).transpose(0, 2, 1)
+    y = np.matmul(win, wmat).transpose(0, 1, 3, 2).reshape(n, m, *out_sp)
+    if b is not None:
+        y = y + b.reshape((1, m) + (1,) * len(kernel))
+    return y.astype(np.float32, copy=False)
+
+
+def conv_transpose_output_size(size, kernel, stride, dilation, pad_begin, pad_end, output_padding):
+    return stride * (size - 1) + output_padding + dilation * (kernel - 1) + 1 - pad_begin - pad_end
+
+
+@op("ConvTranspose")
+def conv_transpose(node, x, w, b=None):
+    a = node.attrs
+    g, strides, dil, pads, opad = a["group"], a["strides"], a["dilations"], a["pads"], a["output_padding"]
+    n, c = x.shape[:2]
+    cg, mg = w.shape[:2]
+    kernel, in_sp = w.shape[2:], x.shape[2:]
+    nd = len(kernel)
+    cols = np.matmul(
+        x.reshape(n, g, cg, -1).transpose(0, 1, 3, 2), w.reshape(g, cg, mg * math.prod(kernel))
+    ).reshape(n, g, *in_sp, mg, *kernel)
+    full = [s * (i - 1) + d * (k - 1) + 1 + op_ for i, k, s, d, op_ in zip(in_sp, kernel, strides, dil, opad)]
+    y = np.zeros((n, g, mg, *full), np.float32)
+    cols = np.moveaxis(cols, 2 + nd, 2)  # (n, g, mg, *in_sp, *kernel)
+    for pos in itertools.product(*(range(k) for k in kernel)):
+        where = tuple(slice(p * d, p * d + s * (i - 1) + 1, s) for p, d, s, i in zip(pos, dil, strides, in_sp))
+        y[(slice(None),) * 3 + where] += cols[(Ellipsis,) + pos]
+    crop = tuple(slice(pads[i], full[i] - pads[nd + i]) for i in range(nd))
+    y = y[(slice(None),) * 3 + crop].reshape(n, g * mg, *[cr.stop - cr.start for cr in crop])
+    if b is not None:
+        y = y + b.reshape((1, -1) + (1,) * nd)
+    return np.ascontiguousarray(y, dtype=np.float32)
+
+
+@op("Gemm")
+def gemm(node, a_, b, c=None):
+    at = node.attrs
+    a_ = a_.T if at["transA"] else a_
+    b = b.T if at["transB"] else b
+    y = at["alpha"] * (a_ @ b)
+    if c is not None:
+        y = y + at["beta"] * c
+    return y.astype(np.float32, copy=False)
+
+
+@op("MatMul")
+def matmul(node, a, b):
+    return np.matmul(a, b)
+
+
+@op("Add")
+def add(node, a, b):
+    return a + b
+
+
+@op("Sub")
+def sub(node, a, b):
+    return a - b
+
+
+@op("Mul")
+def mul(node, a, b):
+    return a * b
+
+
+@op("Div")
+def div(node, a, b):
+    return a / b if np.issubdtype(np.result_type(a, b), np.floating) else np.trunc(a / b).astype(a.dtype)
+
+
+@op("Sum")
+def sum_(node, *xs):
+    return sum(xs[1:], xs[0])
+
+
+@op("Max")
+def max_(node, *xs):
+    return np.maximum.reduce(np.broadcast_arrays(*xs))
+
+
+@op("Min")
+def min_(node, *xs):
+    return np.minimum.reduce(np.broadcast_arrays(*xs))
+
+
+@op("Neg")
+def neg(node, x):
+    return -x
+
+
+@op("AveragePool")
+def average_pool(node, x):
+    a = node.attrs
+    pads = _pool_pads(x, node)
+    n = len(a["kernel_shape"])
+    total = _windows(_pad_spatial(x, pads), a["kernel_shape"], a["strides"], a["dilations"])
+    axes = tuple(range(-n, 0))
+    sums = total.sum(axis=axes)
+    # the divisor counts the input, plus the explicit pads when count_include_pad; never ceil_mode's extra
+    ones = np.ones((1, 1) + x.shape[2:], np.float32)
+    if a["count_include_pad"]:
+        ones = _pad_spatial(ones, a["pads"], 1.0)
+        extra = [p - q for p, q in zip(pads, a["pads"])]
+        counted = _pad_spatial(ones, extra)
+    else:
+        counted = _pad_spatial(ones, pads)
+    counts = _windows(counted, a["kernel_shape"], a["strides"], a["dilations"]).sum(axis=axes)
+    return (sums / counts).astype(np.float32)
+
+
+@op("GlobalAveragePool")
+def global_average_pool(node, x):
+    return x.mean(axis=tuple(range(2, x.ndim)), keepdims=True)
+
+
+@op("BatchNormalization")
+def batch_normalization(node, x, scale, shift):
+    """The inference-time affine form: the importer folds mean, var and eps into scale and shift."""
+    shape = (1, -1) + (1,) * (x.ndim - 2)
+    return (x * scale.reshape(shape) + shift.reshape(shape)).astype(np.float32, copy=False)
+
+
+@op("ReduceSum")
+def reduce_sum(node, x):
+    return np.sum(x, axis=node.attrs["axes"], keepdims=bool(node.attrs["keepdims"])).astype(x.dtype)
+
+
+@op("ReduceMean")
+def reduce_mean(node, x):
+    return np.mean(x, axis=node.attrs["axes"], keepdims=bool(node.attrs["keepdims"])).astype(x.dtype)
+
+
+@op("Pad")
+def pad(node, x):
+    a = node.attrs
+    n = x.ndim
+    widths = list(zip(a["pads"][:n], a["pads"][n:]))
+    # negative pads crop
+    crop = tuple(slice(-min(b, 0), x.shape[i] + min(e, 0)) for i, (b, e) in enumerate(widths))
+    x = x[crop]
+    widths = [(max(b, 0), max(e, 0)) for b, e in widths]
+    if a["mode"] == "constant":
+        return np.pad(x, widths, constant_values=np.array(a["value"], x.dtype))
+    return np.pad(x, widths, mode={"reflect": "reflect", "edge": "edge", "wrap": "wrap"}[a["mode"]])
+
+
+def resize_source_coords(mode, out_len, in_len, scale):
+    """Input coordinate of each output index along one axis (ONNX Resize)."""
+    x = np.arange(out_len, dtype=np.float64)
+    if mode == "half_pixel":
+        return (x + 0.5) / scale - 0.5
+    if mode == "pytorch_half_pixel":
+        return (x + 0.5) / scale - 0.5 if out_len > 1 else np.zeros_like(x)
+    if mode == "align_corners":
+        return x * (in_len - 1) / (out_len - 1) if out_len > 1 else np.zeros_like(x)
+    if mode == "asymmetric":
+        return x / scale
+    if mode == "tf_half_pixel_for_nearest":
+        return (x + 0.5) / scale
+    if mode == "half_pixel_symmetric":
+        adjustment = out_len / (scale * in_len)
+        offset = in_len / 2 * (1 - adjustment)
+        return offset + (x + 0.5) / scale - 0.5
+    raise ValueError(f"coordinate_transformation_mode {mode}")
+
+
+def _nearest_index(coords, rounding):
+    return {
+        "round_prefer_floor": np.ceil(coords - 0.5),
+        "round_prefer_ceil": np.floor(coords + 0.5),
+        "floor": np.floor(coords),
+        "ceil": np.ceil(coords),
+    }[rounding]
+
+
+@op("Resize")
+def resize(node, x):
+    a = node.attrs
+    y = x
+    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
+        if in_len == out_len and scale == 1.0:
+            continue
+        coords = resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
+        if a["mode"] == "nearest":
+            idx = np.clip(_nearest_index(coords, a["nearest_mode"]), 0, in_len - 1).astype(np.int64)
+            y = np.take(y, idx, axis=axis)
+            continue
+        coords = np.clip(coords, 0, in_len - 1)
+        lo = np.floor(coords).astype(np.int64)
+        hi = np.minimum(lo + 1, in_len - 1)
+        w = (coords - lo).astype(np.float32).reshape((-1,) + (1,) * (x.ndim - axis - 1))
+        y = np.take(y, lo, axis=axis) * (1 - w) + np.take(y, hi, axis=axis) * w
+    return y.astype(x.dtype, copy=False)
+
+
+# ---------------------------------------------------------------- layout
+@op("Identity")
+def identity(node, x):
+    return x
+
+
+@op("Reshape")
+def reshape(node, x):
+    return x.reshape(node.attrs["shape"])
+
+
+@op("Transpose")
+def transpose(node, x):
+    return np.ascontiguousarray(x.transpose(node.attrs["perm"]))
+
+
+@op("Concat")
+def concat(node, *xs):
+    return np.concatenate(xs, axis=node.attrs["axis"])
+
+
+@op("Split")
+def split(node, x):
+    bounds = np.cumsum(node.attrs["split"])[:-1]
+    return tuple(np.split(x, bounds, axis=node.attrs["axis"]))
+
+
+@op("Slice")
+def slice_(node, x):
+    return x[tuple(slice(*s) for s in node.attrs["slices"])]
+
+
+@op("Expand")
+def expand(node, x):
+    return np.broadcast_to(x, node.attrs["shape"]).copy()
+
+
+@op("Tile")
+def tile(node, x):
+    return np.tile(x, node.attrs["repeats"])
+
+
+@op("Gather")
+def gather(node, data, indices):
+    axis = node.attrs["axis"]
+    indices = np.where(indices < 0, indices + data.shape[axis], indices)
+    return np.take(data, indices, axis=axis)
+
+
+@op("DepthToSpace")
+def depth_to_space(node, x):
+    b, (n, c, h, w) = node.attrs["blocksize"], x.shape
+    if node.attrs["mode"] == "DCR":
+        y = x.reshape(n, b, b, c // (b * b), h, w).transpose(0, 3, 4, 1, 5, 2)
+    else:
+        y = x.reshape(n, c // (b * b), b, b, h, w).transpose(0, 1, 4, 2, 5, 3)
+    return np.ascontiguousarray(y.reshape(n, c // (b * b), h * b, w * b))
+
+
+# ---------------------------------------------------------------- unary
+def _sigmoid(x):
+    return (0.5 * (1.0 + np.tanh(0.5 * x))).astype(x.dtype, copy=False)
+
+
+UNARY = {
+    "Relu": lambda x, a: np.maximum(x, 0),
+    "LeakyRelu": lambda x, a: np.where(x >= 0, x, x * np.float32(a["alpha"])),
+    "Sigmoid": lambda x, a: _sigmoid(x),
+    "Tanh": lambda x, a: np.tanh(x),
+    "Clip": lambda x, a: np.clip(x, a["min"], a["max"]).astype(x.dtype, copy=False),
+    "Elu": lambda x, a: np.where(x > 0, x, np.float32(a["alpha"]) * np.expm1(np.minimum(x, 0))),
+    "Selu": lambda x, a: np.float32(a["gamma"])
+    * np.where(x > 0, x, np.float32(a["alpha"]) * np.expm1(np.minimum(x, 0))),
+    "HardSigmoid": lambda x, a: np.clip(np.float32(a["alpha"]) * x + np.float32(a["beta"]), 0, 1),
+    "HardSwish": lambda x, a: x * np.clip(x / np.float32(6) + np.float32(0.5), 0, 1),
+    "Softplus": lambda x, a: np.logaddexp(x, np.float32(0)),
+    "Softsign": lambda x, a: x / (1 + np.abs(x)),
+    "Exp": lambda x, a: np.exp(x),
+    "Abs": lambda x, a: np.abs(x),
+    "Sqrt": lambda x, a: np.sqrt(x),
+    "Cast": lambda x, a: x.astype(a["to"]),
+}
+
+
+def unary(node, x):
+    return UNARY[node.op](x, node.attrs).astype(x.dtype if node.op != "Cast" else node.attrs["to"], copy=False)
+
+
+for _name in UNARY:
+    op(_name)(unary)
+
+
+@op("PRelu")
+def prelu(node, x, slope):
+    return np.where(x >= 0, x, x * slope).astype(x.dtype, copy=False)
+
+
+@op("Pow")
+def pow_(node, x, exponent):
+    return np.power(x, exponent).astype(x.dtype, copy=False)
+
+
+# ---------------------------------------------------------------- pooling
+@op("MaxPool")
+def max_pool(node, x):
+    a = node.attrs
+    xp = _pad_spatial(x, _pool_pads(x, node), -np.inf)
+    win = _windows(xp, a["kernel_shape"], a["strides"], a["dilations"])
+    return win.max(axis=tuple(range(-len(a["kernel_shape"]), 0))).astype(x.dtype, copy=False)
+
+
+@op("GlobalMaxPool")
+def global_max_pool(node, x):
+    return x.max(axis=tuple(range(2, x.ndim)), keepdims=True)
+
+
+# ---------------------------------------------------------------- dense
+@op("Softmax")
+def softmax(node, x):
+    axes = node.attrs["axes"]
+    e = np.exp(x - x.max(axis=axes, keepdims=True))
+    return (e / e.sum(axis=axes, keepdims=True)).astype(x.dtype, copy=False)
+
+
+@op("LogSoftmax")
+def log_softmax(node, x):
+    axes = node.attrs["axes"]
+    shifted = x - x.max(axis=axes, keepdims=True)
+    return (shifted - np.log(np.exp(shifted).sum(axis=axes, keepdims=True))).astype(x.dtype, copy=False)
+
+
+@op("LRN")
+def lrn(node, x):
+    a = node.attrs
+    size = a["size"]
+    sq = np.pad(np.square(x), [(0, 0), ((size - 1) // 2, size // 2)] + [(0, 0)] * (x.ndim - 2))
+    window_sum = sliding_window_view(sq, size, axis=1).sum(axis=-1)
+    return (x / (a["bias"] + a["alpha"] / size * window_sum) ** a["beta"]).astype(x.dtype, copy=False)
+
+
+@op("InstanceNormalization")
+def instance_normalization(node, x, scale, bias):
+    axes = tuple(range(2, x.ndim))
+    mean = x.mean(axis=axes, keepdims=True)
+    var = x.var(axis=axes, keepdims=True)
+    shape = (1, -1) + (1,) * (x.ndim - 2)
+    y = (x - mean) / np.sqrt(var + np.float32(node.attrs["epsilon"])) * scale.reshape(shape) + bias.reshape(shape)
+    return y.astype(x.dtype, copy=False)

@@ -1,0 +1,114 @@
+"""The public API: load a model, run it densely, compare with onnxruntime."""
+from __future__ import annotations
+
+import numpy as np
+
+from importers import OnnxModel, load_model
+
+from .errors import FeedDtypeError, FeedNameError, FeedShapeError, ModelLoadError
+from .executors import numpy_ref
+from .ir import Graph
+
+
+def _as_model(model) -> OnnxModel:
+    return model if isinstance(model, OnnxModel) else load_model(model)
+
+
+class InferenceSession:
+    """Modelled on onnxruntime.InferenceSession; runs the NumPy interpreter.
+
+    input_shapes fixes symbolic dims up front; otherwise each run binds the
+    shapes of its feeds (bound graphs are cached per shape).
+    """
+
+    def __init__(self, model, input_shapes: dict | None = None):
+        self.model = _as_model(model)
+        self._graphs: dict[tuple, Graph] = {}
+        if input_shapes is not None or not any(spec.symbolic for spec in self.model.inputs):
+            self.graph_for(self.model.input_shapes(input_shapes))
+
+    def get_inputs(self):
+        return self.model.inputs
+
+    def get_outputs(self) -> list[str]:
+        return list(self.model.outputs)
+
+    def graph_for(self, shapes: dict) -> Graph:
+        key = tuple(sorted((k, tuple(v)) for k, v in shapes.items()))
+        if key not in self._graphs:
+            self._graphs[key] = self.model.bind(shapes)
+        return self._graphs[key]
+
+    def check_feeds(self, feeds: dict) -> dict[str, np.ndarray]:
+        """Names, dtypes and shapes of the feeds against the model's inputs."""
+        expected = {spec.name: spec for spec in self.model.inputs}
+        unknown, missing = set(feeds) - set(expected), set(expected) - set(feeds)
+        if unknown or missing:
+            raise FeedNameError(f"feeds {sorted(feeds)} do not match the model's inputs {sorted(expected)}"
+                                + (f"; unknown: {sorted(unknown)}" if unknown else "")
+                                + (f"; missing: {sorted(missing)}" if missing else ""))
+        checked = {}
+        for name, value in feeds.items():
+            value, spec = np.asarray(value), expected[name]
+            if value.dtype != spec.dtype:
+                raise FeedDtypeError(f"input '{name}' expects dtype {spec.dtype}, got {value.dtype}")
+            if value.ndim != len(spec.shape) or any(isinstance(d, int) and d != s for d, s in zip(spec.shape, value.shape)):
+                raise FeedShapeError(f"input '{name}' expects shape [{', '.join(str(d) for d in spec.shape)}], "
+                                     f"got {list(value.shape)}")
+            checked[name] = value
+        return checked
+
+    def run(self, output_names: list[str] | None, feeds: dict) -> list[np.ndarray]:
+        feeds = self.check_feeds(feeds)
+        graph = self.graph_for({k: v.shape for k, v in feeds.items()})
+        names = output_names or graph.outputs
+        bad = [n for n in names if n not in graph.outputs]
+        if bad:
+            raise FeedNameError(f"unknown output(s) {bad}; the model's outputs: {graph.outputs}")
+        result = numpy_ref.run(graph, feeds)
+        return [result[n] for n in names]
+
+
+def onnxruntime_session(model):
+    import onnxruntime as ort
+
+    model = _as_model(model)
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(model.proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise ModelLoadError(f"{model.source}: onnxruntime cannot load the model: {exc}") from None
+
+
+def error_stats(actual: np.ndarray, reference: np.ndarray) -> dict:
+    actual, reference = np.asarray(actual, np.float64), np.asarray(reference, np.float64)
+    diff = actual - reference
+    norm = np.linalg.norm(reference)
+    return dict(max_abs=float(np.max(np.abs(diff))) if diff.size else 0.0,
+                rel_l2=float(np.linalg.norm(diff) / norm) if norm > 0 else float(np.linalg.norm(diff)))
+
+
+def compare_with_onnxruntime(model, feeds: dict, session: InferenceSession | None = None) -> dict:
+    """Run both and report {outputs: {name: {max_abs, rel_l2}}, worst_rel_l2}."""
+    session = session or InferenceSession(model)
+    ours = dict(zip(session.get_outputs(), session.run(None, feeds)))
+    theirs = dict(zip(session.get_outputs(), onnxruntime_session(session.model).run(None, feeds)))
+    outputs = {name: error_stats(ours[name], theirs[name]) for name in ours}
+    return dict(outputs=outputs, worst_rel_l2=max((o["rel_l2"] for o in outputs.values()), default=0.0))
+
+
+def random_feeds(model, shapes: dict | None = None, seed: int = 0) -> dict[str, np.ndarray]:
+    """Seeded random inputs: normal floats, small non-negative integers."""
+    model = _as_model(model)
+    rng = np.random.default_rng(seed)
+    feeds = {}
+    for name, shape in model.input_shapes(shapes).items():
+        dtype = next(s.dtype for s in model.inputs if s.name == name)
+        if np.issubdtype(dtype, np.floating):
+            feeds[name] = rng.standard_normal(shape).astype(dtype)
+        elif dtype == np.bool_:
+            feeds[name] = rng.random(shape) < 0.5
+        else:
+            feeds[name] = rng.integers(0, 4, shape).astype(dtype)
+    return feeds
