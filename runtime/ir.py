@@ -21,20 +21,22 @@ class OpGroup(enum.Enum):
     LINEAR = "linear"  # y = L(x) + constant: increments go through L, constants only at dense steps
     LAYOUT = "layout"  # data movement only: a linear map that copies values
     UNARY = "unary"  # elementwise nonlinear f(x): needs x_acc
-    PRODUCT = "product"  # Mul/Div: linear when one operand is constant, else a product of variables
+    # Mul, Gemm, MatMul (bilinear) and Div: linear when the other operand is constant, else
+    # the product rule with two accumulators (a variable divisor: dense)
+    PRODUCT = "product"
     POOLING = "pooling"  # max over windows: needs x_acc
     DENSE = "dense"  # no cheap increment: recomputed densely from accumulated inputs
 
 
 OP_GROUPS: dict[str, OpGroup] = {}
 for _group, _ops in {
-    OpGroup.LINEAR: "Conv ConvTranspose Gemm MatMul Add Sub Sum Neg AveragePool GlobalAveragePool "
+    OpGroup.LINEAR: "Conv ConvTranspose Add Sub Sum Neg AveragePool GlobalAveragePool "
     "Resize Pad BatchNormalization ReduceSum ReduceMean",
     # Flatten, Squeeze and Unsqueeze import as Reshape
     OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather DepthToSpace",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
     "Softsign Exp Abs Sqrt Pow Cast",
-    OpGroup.PRODUCT: "Mul Div",
+    OpGroup.PRODUCT: "Mul Div Gemm MatMul",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization Max Min",
 }.items():

@@ -83,7 +83,8 @@ def onnxruntime_session(model):
 
 def error_stats(actual: np.ndarray, reference: np.ndarray) -> dict:
     actual, reference = np.asarray(actual, np.float64), np.asarray(reference, np.float64)
-    diff = actual - reference
+    diff = np.where(np.isnan(actual) & np.isnan(reference), 0.0, actual - reference)  # NaN where both are NaN agrees
+    reference = np.nan_to_num(reference)
     norm = np.linalg.norm(reference)
     return dict(max_abs=float(np.max(np.abs(diff))) if diff.size else 0.0,
                 rel_l2=float(np.linalg.norm(diff) / norm) if norm > 0 else float(np.linalg.norm(diff)))

@@ -1,4 +1,8 @@
-"""Conv, ConvTranspose, Gemm, MatMul."""
+"""Conv, ConvTranspose, Gemm, MatMul.
+
+Conv weights must be constant; Gemm and MatMul may multiply two variables
+(the incremental engine treats that as a product of variables).
+"""
 from __future__ import annotations
 
 from ..registry import handler
@@ -49,7 +53,6 @@ def conv_transpose(node, ctx):
 @handler("Gemm")
 def gemm(node, ctx):
     a = ctx.attrs(node)
-    ctx.need_const(node, 1, "B, the weights")
     attrs = dict(
         alpha=a.get("alpha", 1.0), beta=a.get("beta", 1.0), transA=a.get("transA", 0), transB=a.get("transB", 0)
     )
@@ -58,6 +61,4 @@ def gemm(node, ctx):
 
 @handler("MatMul")
 def matmul(node, ctx):
-    if ctx.const(node.input[0]) is None and ctx.const(node.input[1]) is None:
-        ctx.fail(node, "MatMul of two variables is not supported: one operand must be constant")
     return ctx.ir(node, "MatMul")

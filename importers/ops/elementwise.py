@@ -18,6 +18,7 @@ def _legacy_broadcast(node, ctx):
     name = f"{b}__aligned_{node.name}"
     if ctx.const(b) is not None:
         return [{name: ctx.const(b).reshape(aligned)}, ctx.ir(node, node.op_type, [node.input[0], name])]
+    ctx.types[name] = (aligned, ctx.dtype(b))
     reshape = ctx.ir(node, "Reshape", [b], dict(shape=aligned), [name])
     reshape.name = name
     return [reshape, ctx.ir(node, node.op_type, [node.input[0], name])]
@@ -66,7 +67,6 @@ def prelu(node, ctx):
 
 @handler("Pow")
 def pow_(node, ctx):
-    ctx.need_const(node, 1, "exponent")
     return ctx.ir(node, "Pow")
 
 

@@ -1,0 +1,57 @@
+"""Event encodings: events in a time window -> a (1, C, H, W) float32 tensor.
+
+Each encoding is a sum of per-event contributions, so the tensor of a
+sliding window changes by the contributions of the events that enter and
+leave it: the increments are built from those events alone (see windows.py).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .stream import Events
+
+
+def _scatter(channels: int, ev: Events, channel: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    flat = (channel.astype(np.int64) * ev.height + ev.y) * ev.width + ev.x
+    grid = np.bincount(flat, weights=weight, minlength=channels * ev.height * ev.width)
+    return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
+
+
+def event_count(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:
+    """Two channels: ON counts, then OFF counts."""
+    return _scatter(2, ev, 1 - ev.p.astype(np.int64), np.ones(len(ev)))
+
+
+def signed_frame(ev: Events, t_start: int, t_end: int, bins: int = 1) -> np.ndarray:
+    """One channel: ON minus OFF counts."""
+    return _scatter(1, ev, np.zeros(len(ev), np.int64), ev.p.astype(np.float64) * 2 - 1)
+
+
+def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarray:
+    """B bins over [t_start, t_end), each event split bilinearly between its two nearest bins, polarity-signed."""
+    tn = (bins - 1) * (ev.t - t_start) / max(t_end - t_start, 1)
+    lower = np.floor(tn).astype(np.int64)
+    frac = tn - lower
+    polarity = ev.p.astype(np.float64) * 2 - 1
+    grid = np.zeros((1, bins, ev.height, ev.width), np.float32)
+    for keep, bin_index, weight in ((lower < bins, lower, 1 - frac), (lower + 1 < bins, lower + 1, frac)):
+        grid += _scatter(bins, ev.take(keep), bin_index[keep], (polarity * weight)[keep])
+    return grid
+
+
+def timestamp_image(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:
+    """Two channels (ON, OFF): the most recent event time in the window, in (0, 1]; 0 where none."""
+    out = np.zeros((2, ev.height, ev.width), np.float32)
+    channel = 1 - ev.p.astype(np.int64)
+    # t is sorted, so the last write per pixel is the most recent
+    out[channel, ev.y, ev.x] = (ev.t - t_start + 1) / max(t_end - t_start, 1)
+    return out[None]
+
+
+ENCODINGS = {"voxel": voxel_grid, "count": event_count, "timestamp": timestamp_image, "frame": signed_frame}
+
+
+def encode(name: str, ev: Events, t_start: int, t_end: int, bins: int | None = None) -> np.ndarray:
+    if name not in ENCODINGS:
+        raise ValueError(f"unknown encoding '{name}'; known: {', '.join(ENCODINGS)}")
+    return ENCODINGS[name](ev, t_start, t_end, **({} if bins is None else {"bins": bins}))
