@@ -122,16 +122,19 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
                 outs = run_node(item, [constants.get(name) for name in item.inputs])
                 constants.update(zip(item.outputs, outs))
             else:
+                _learn_missing_shapes(item, ctx)
                 nodes.append(item)
-    outputs = []
+    outputs, renamed = [], {}
     for name in model.outputs:
         source = aliases.get(name)
         if source is None:
             outputs.append(name)
             continue
+        source = renamed.get(source, source)
         producer = next((n for n in nodes if source in n.outputs), None)
         if producer is not None and source not in model.outputs:
             _rename(nodes, source, name)  # the value takes the graph output's name
+            renamed[source] = name
         else:
             nodes.append(Node("Identity", f"{name}__identity", [source], [name]))
         outputs.append(name)
@@ -147,6 +150,17 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
     fold_batchnorm(ir)
     ir.verify()
     return ir
+
+
+def _learn_missing_shapes(node: Node, ctx: ImportContext) -> None:
+    """Where onnx's inference left an output shape unknown, run the node once on zeros to learn it."""
+    shapes = [ctx.types.get(out, (None,))[0] for out in node.outputs]
+    if all(shape is not None and all(isinstance(d, int) for d in shape) for shape in shapes):
+        return
+    args = [ctx.constants[n] if n in ctx.constants else np.zeros(ctx.shape(n), ctx.dtype(n)) if n else None
+            for n in node.inputs]
+    for out, value in zip(node.outputs, run_node(node, args)):
+        ctx.types[out] = (value.shape, value.dtype)
 
 
 def _rename(nodes, old, new):

@@ -39,7 +39,12 @@ def one_node_model(op, inputs, attrs=None, opset=13, n_outputs=1, seed=0, domain
     node = helper.make_node(op, names, outs, name=f"the_{op.lower()}", domain=domain, **(attrs or {}))
     graph = helper.make_graph([node], "one", graph_inputs,
                               [helper.make_tensor_value_info(o, onnx.TensorProto.FLOAT, None) for o in outs], inits)
-    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], ir_version=8)
+    return with_output_shapes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], ir_version=8))
+
+
+def with_output_shapes(model):
+    """onnx's checker wants every graph output typed with a shape: take them from shape inference."""
+    return onnx.shape_inference.infer_shapes(model)
 
 
 def assert_matches_ort(model, feeds=None, tol=1e-4, shapes=None):

@@ -7,10 +7,25 @@ from ..registry import handler
 from .common import axis_of
 
 
-@handler("Reshape", "Flatten", "Squeeze", "Unsqueeze")
-def reshape(node, ctx):
-    """All four only change the shape; onnx's inference already resolved the target."""
+@handler("Flatten", "Squeeze", "Unsqueeze")
+def reshape_by_axes(node, ctx):
+    """These only change the shape; onnx's inference already resolved the target."""
     return ctx.ir(node, "Reshape", [node.input[0]], dict(shape=ctx.shape(node.output[0])))
+
+
+@handler("Reshape", since=5)
+def reshape(node, ctx):
+    """The target from the (folded) shape operand: 0 copies the input dim unless allowzero, -1 is inferred."""
+    wanted = [int(d) for d in ctx.need_const(node, 1, "shape")]
+    in_shape = ctx.shape(node.input[0])
+    if not ctx.attrs(node).get("allowzero", 0):
+        wanted = [in_shape[i] if d == 0 else d for i, d in enumerate(wanted)]
+    if -1 in wanted:
+        known = int(np.prod([d for d in wanted if d != -1]))
+        wanted[wanted.index(-1)] = int(np.prod(in_shape)) // max(known, 1)
+    if int(np.prod(wanted)) != int(np.prod(in_shape)):
+        ctx.fail(node, f"cannot reshape {list(in_shape)} to {wanted}")
+    return ctx.ir(node, "Reshape", [node.input[0]], dict(shape=tuple(wanted)))
 
 
 @handler("Expand")
@@ -102,8 +117,7 @@ def pad(node, ctx):
 
 RESIZE_MODES = ("nearest", "linear")
 COORDINATE_MODES = (
-    "half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "tf_half_pixel_for_nearest",
-    "half_pixel_symmetric",
+    "half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "half_pixel_symmetric",
 )
 NEAREST_MODES = ("round_prefer_floor", "round_prefer_ceil", "floor", "ceil")
 

@@ -124,7 +124,7 @@ def conv_transpose(node, x, w, b=None):
     a = node.attrs
     g, strides, dil, pads, opad = a["group"], a["strides"], a["dilations"], a["pads"], a["output_padding"]
     n, c = x.shape[:2]
-    cg, mg = w.shape[:2]
+    cg, mg = c // g, w.shape[1]
     kernel, in_sp = w.shape[2:], x.shape[2:]
     nd = len(kernel)
     cols = np.matmul(
@@ -256,21 +256,19 @@ def pad(node, x):
 
 
 def resize_source_coords(mode, out_len, in_len, scale):
-    """Input coordinate of each output index along one axis (ONNX Resize)."""
-    x = np.arange(out_len, dtype=np.float64)
+    """Input coordinate of each output index along one axis (ONNX Resize), in float32 as onnxruntime computes it."""
+    x, scale = np.arange(out_len, dtype=np.float32), np.float32(scale)
     if mode == "half_pixel":
         return (x + 0.5) / scale - 0.5
     if mode == "pytorch_half_pixel":
         return (x + 0.5) / scale - 0.5 if out_len > 1 else np.zeros_like(x)
     if mode == "align_corners":
-        return x * (in_len - 1) / (out_len - 1) if out_len > 1 else np.zeros_like(x)
+        return x * np.float32(in_len - 1) / np.float32(out_len - 1) if out_len > 1 else np.zeros_like(x)
     if mode == "asymmetric":
         return x / scale
-    if mode == "tf_half_pixel_for_nearest":
-        return (x + 0.5) / scale
     if mode == "half_pixel_symmetric":
-        adjustment = out_len / (scale * in_len)
-        offset = in_len / 2 * (1 - adjustment)
+        adjustment = np.float32(out_len) / (scale * np.float32(in_len))
+        offset = np.float32(in_len) / 2 * (1 - adjustment)
         return offset + (x + 0.5) / scale - 0.5
     raise ValueError(f"coordinate_transformation_mode {mode}")
 

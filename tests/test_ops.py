@@ -1,0 +1,233 @@
+"""One-node models per op family against onnxruntime: random inputs, awkward shapes, every attribute variant."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+from onnx import helper, numpy_helper
+
+import runtime as ev
+
+from .helpers import assert_matches_ort, one_node_model, with_output_shapes
+
+R = np.random.default_rng(7)
+
+
+def w(*shape, scale=0.3):
+    return (R.standard_normal(shape) * scale).astype(np.float32)
+
+
+def i64(*values):
+    return np.array(values, np.int64)
+
+
+X = (2, 3, 9, 11)  # odd spatial sizes, 3 channels
+CASES = {
+    # Conv: pads, strides, dilations, groups, depthwise, auto_pad, 1x1 spatial, channels 31/33, no bias
+    "conv_3x3": ("Conv", [X, w(31, 3, 3, 3), w(31)], dict(pads=[1, 1, 1, 1])),
+    "conv_asym_pads_stride": ("Conv", [X, w(33, 3, 3, 2)], dict(pads=[0, 1, 2, 0], strides=[2, 3])),
+    "conv_dilated": ("Conv", [X, w(5, 3, 3, 3), w(5)], dict(dilations=[2, 2], pads=[2, 2, 2, 2])),
+    "conv_groups": ("Conv", [(1, 6, 8, 7), w(9, 2, 3, 3), w(9)], dict(group=3)),
+    "conv_depthwise": ("Conv", [(1, 33, 7, 5), w(33, 1, 3, 3), w(33)], dict(group=33, pads=[1, 1, 1, 1])),
+    "conv_same_upper": ("Conv", [X, w(4, 3, 4, 4)], dict(auto_pad="SAME_UPPER", strides=[2, 2])),
+    "conv_same_lower": ("Conv", [X, w(4, 3, 4, 4)], dict(auto_pad="SAME_LOWER")),
+    "conv_valid": ("Conv", [X, w(4, 3, 3, 3)], dict(auto_pad="VALID")),
+    "conv_1x1_spatial": ("Conv", [(1, 31, 1, 1), w(33, 31, 1, 1), w(33)], {}),
+    "conv_1d": ("Conv", [(1, 3, 17), w(4, 3, 5), w(4)], dict(pads=[2, 2])),
+    "convT_stride": ("ConvTranspose", [(1, 3, 5, 7), w(3, 4, 3, 3), w(4)], dict(strides=[2, 2])),
+    "convT_pads_outpad": ("ConvTranspose", [(1, 3, 5, 7), w(3, 4, 3, 3)],
+                          dict(strides=[2, 2], pads=[1, 1, 1, 1], output_padding=[1, 1])),
+    "convT_groups_dilated": ("ConvTranspose", [(1, 4, 5, 6), w(4, 3, 3, 3)], dict(group=2, dilations=[2, 1])),
+    "convT_output_shape": ("ConvTranspose", [(1, 3, 5, 5), w(3, 2, 3, 3)], dict(strides=[2, 2], output_shape=[10, 10])),
+    "gemm": ("Gemm", [(3, 31), w(33, 31), w(33)], dict(transB=1, alpha=0.5, beta=2.0)),
+    "gemm_transA_no_bias": ("Gemm", [(31, 3), w(31, 5)], dict(transA=1)),
+    "gemm_two_variables": ("Gemm", [(3, 4), (4, 5)], {}),
+    "matmul_const_right": ("MatMul", [(2, 3, 7), w(7, 5)], {}),
+    "matmul_const_left": ("MatMul", [w(5, 3), (2, 3, 7)], {}),
+    # arithmetic with broadcasting and constants
+    "add_broadcast": ("Add", [X, (1, 3, 1, 1)], {}),
+    "sub_const": ("Sub", [w(1, 3, 1, 1), X], {}),
+    "mul": ("Mul", [X, X], {}),
+    "div_const": ("Div", [X, np.float32(1.5) + np.abs(w(11))], {}),
+    "sum3": ("Sum", [X, X, (1, 1, 1, 11)], {}),
+    "max": ("Max", [X, X], {}),
+    "min": ("Min", [X, (11,)], {}),
+    "neg": ("Neg", [X], {}),
+    # unary activations
+    "relu": ("Relu", [X], {}),
+    "leaky_relu": ("LeakyRelu", [X], dict(alpha=0.2)),
+    "leaky_relu_default": ("LeakyRelu", [X], {}),
+    "prelu_channel": ("PRelu", [X, w(3, 1, 1)], {}),
+    "prelu_scalar": ("PRelu", [X, np.array([0.25], np.float32)], {}),
+    "sigmoid": ("Sigmoid", [X], {}),
+    "tanh": ("Tanh", [X], {}),
+    "clip_inputs": ("Clip", [X, np.float32(-0.5), np.float32(0.7)], {}),
+    "clip_min_only": ("Clip", [X, np.float32(-0.1)], {}),
+    "clip_attrs_opset9": ("Clip", [X], dict(min=-0.3, max=0.4), 9),
+    "elu": ("Elu", [X], dict(alpha=0.7)),
+    "selu": ("Selu", [X], {}),
+    "hard_sigmoid": ("HardSigmoid", [X], dict(alpha=0.3, beta=0.4)),
+    "hard_swish": ("HardSwish", [X], {}, 14),
+    "softplus": ("Softplus", [X], {}),
+    "softsign": ("Softsign", [X], {}),
+    "exp": ("Exp", [X], {}),
+    "abs": ("Abs", [X], {}),
+    "pow_const": ("Pow", [X, np.float32(2.0)], {}),
+    # pooling
+    "maxpool": ("MaxPool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1])),
+    "maxpool_ceil": ("MaxPool", [X], dict(kernel_shape=[2, 2], strides=[2, 2], ceil_mode=1)),
+    "maxpool_dilated": ("MaxPool", [X], dict(kernel_shape=[2, 2], dilations=[2, 2])),
+    "maxpool_same": ("MaxPool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], auto_pad="SAME_UPPER")),
+    "avgpool": ("AveragePool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1])),
+    "avgpool_include_pad": ("AveragePool", [X], dict(kernel_shape=[3, 3], pads=[1, 1, 1, 1], count_include_pad=1)),
+    "avgpool_ceil": ("AveragePool", [X], dict(kernel_shape=[2, 2], strides=[2, 2], ceil_mode=1)),
+    "avgpool_ceil_include_pad": ("AveragePool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1],
+                                                             ceil_mode=1, count_include_pad=1)),
+    "global_avgpool": ("GlobalAveragePool", [X], {}),
+    "global_maxpool": ("GlobalMaxPool", [(1, 31, 1, 1)], {}),
+    # normalisation and reductions
+    "batchnorm": ("BatchNormalization", [X, w(3), w(3), w(3), np.float32(0.5) + np.abs(w(3))], dict(epsilon=1e-3)),
+    "instancenorm": ("InstanceNormalization", [X, w(3), w(3)], {}),
+    "lrn": ("LRN", [(1, 33, 5, 5)], dict(size=5, alpha=1e-3, beta=0.7, bias=2.0)),
+    "lrn_defaults": ("LRN", [(1, 8, 3, 3)], dict(size=3)),
+    "softmax": ("Softmax", [X], dict(axis=1)),
+    "softmax_last": ("Softmax", [X], {}),
+    "softmax_opset11": ("Softmax", [X], dict(axis=2), 11),
+    "log_softmax": ("LogSoftmax", [X], dict(axis=-2)),
+    "log_softmax_opset9": ("LogSoftmax", [X], {}, 9),
+    "reduce_mean": ("ReduceMean", [X], dict(axes=[2, 3]), 13),
+    "reduce_sum": ("ReduceSum", [X, i64(1)], dict(keepdims=0)),
+    # layout
+    "concat": ("Concat", [X, (2, 5, 9, 11)], dict(axis=1)),
+    "concat_neg_axis": ("Concat", [X, (2, 3, 9, 2)], dict(axis=-1)),
+    "split_equal": ("Split", [(2, 6, 4, 5)], dict(axis=1), 13, 3),
+    "split_sizes_input": ("Split", [(2, 6, 4, 5), i64(1, 5)], dict(axis=1), 13, 2),
+    "split_attr_opset11": ("Split", [(2, 6, 4, 5)], dict(axis=-1, split=[2, 3]), 11, 2),
+    "split_num_outputs": ("Split", [(2, 7, 4, 5)], dict(axis=1, num_outputs=3), 18, 3),
+    "slice": ("Slice", [X, i64(1, 2), i64(8, 100), i64(2, 3)], {}),
+    "slice_steps_negative": ("Slice", [X, i64(-1, 0), i64(-100, 11), i64(2, 3), i64(-2, 3)], {}),
+    "slice_attrs_opset9": ("Slice", [X], dict(starts=[0, 1], ends=[2, -1], axes=[1, 2]), 9),
+    "pad_constant": ("Pad", [X, i64(0, 0, 1, 2, 0, 0, 3, 0), np.float32(0.5)], {}),
+    "pad_reflect": ("Pad", [X, i64(0, 0, 2, 1, 0, 0, 1, 2)], dict(mode="reflect")),
+    "pad_edge": ("Pad", [X, i64(0, 0, 2, 1, 0, 0, 1, 2)], dict(mode="edge")),
+    "pad_axes_opset18": ("Pad", [X, i64(1, 2, 3, 0), None, i64(2, 3)], {}, 18),
+    "pad_attrs_opset9": ("Pad", [X], dict(pads=[0, 0, 1, 1, 0, 0, 1, 1], mode="edge"), 9),
+    "reshape": ("Reshape", [X, i64(0, -1, 11)], {}),
+    "flatten": ("Flatten", [X], dict(axis=2)),
+    "transpose": ("Transpose", [X], dict(perm=[0, 2, 3, 1])),
+    "squeeze": ("Squeeze", [(2, 1, 9, 1), i64(1, 3)], {}),
+    "squeeze_attr_opset11": ("Squeeze", [(2, 1, 9, 1)], dict(axes=[-1]), 11),
+    "unsqueeze": ("Unsqueeze", [X, i64(0, -1)], {}),
+    "expand": ("Expand", [(3, 1, 1), i64(2, 3, 4, 5)], {}),
+    "tile": ("Tile", [X, i64(1, 2, 1, 3)], {}),
+    "gather_const_indices": ("Gather", [X, i64(2, 0, 2)], dict(axis=1)),
+    "gather_negative_indices": ("Gather", [X, np.array([[-1, 0]], np.int64)], dict(axis=-1)),
+    "depth_to_space_dcr": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2)),
+    "depth_to_space_crd": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2, mode="CRD")),
+    "identity": ("Identity", [X], {}),
+    "dropout": ("Dropout", [X], {}),
+    # resampling: every mode torch exports, scales and sizes
+    "resize_nearest_asym_floor": ("Resize", [X, None, np.array([1, 1, 2, 2], np.float32)],
+                                  dict(mode="nearest", coordinate_transformation_mode="asymmetric", nearest_mode="floor")),
+    "resize_nearest_half_pixel": ("Resize", [X, None, np.array([1, 1, 1.5, 2.5], np.float32)], dict(mode="nearest")),
+    "resize_nearest_prefer_ceil": ("Resize", [X, None, np.array([1, 1, 1.7, 0.6], np.float32)],
+                                   dict(mode="nearest", nearest_mode="round_prefer_ceil")),
+    "resize_nearest_ceil": ("Resize", [X, None, np.array([1, 1, 2, 3], np.float32)],
+                            dict(mode="nearest", nearest_mode="ceil")),
+    "resize_linear_half_pixel": ("Resize", [X, None, np.array([1, 1, 2, 2], np.float32)], dict(mode="linear")),
+    "resize_linear_pytorch": ("Resize", [X, None, None, i64(2, 3, 5, 23)],
+                              dict(mode="linear", coordinate_transformation_mode="pytorch_half_pixel")),
+    "resize_linear_align_corners": ("Resize", [X, None, None, i64(2, 3, 17, 4)],
+                                    dict(mode="linear", coordinate_transformation_mode="align_corners")),
+    "resize_linear_asymmetric_down": ("Resize", [X, None, np.array([1, 1, 0.5, 0.6], np.float32)],
+                                      dict(mode="linear", coordinate_transformation_mode="asymmetric")),
+    "resize_half_pixel_symmetric": ("Resize", [X, None, np.array([1, 1, 1.3, 2], np.float32)],
+                                    dict(mode="linear", coordinate_transformation_mode="half_pixel_symmetric"), 19),
+    "resize_opset10": ("Resize", [X, np.array([1, 1, 2, 2], np.float32)], dict(mode="nearest"), 10),
+    "upsample_nearest_opset9": ("Upsample", [X, np.array([1, 1, 2, 3], np.float32)], dict(mode="nearest"), 9),
+    "upsample_linear_opset9": ("Upsample", [X, np.array([1, 1, 2, 2], np.float32)], dict(mode="linear"), 9),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_op_matches_onnxruntime(name):
+    op, inputs, attrs, *rest = CASES[name]
+    opset = rest[0] if rest else 13
+    n_outputs = rest[1] if len(rest) > 1 else 1
+    model = one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs,
+                           opset=opset, n_outputs=n_outputs)
+    assert_matches_ort(model, tol=1e-5)
+
+
+def _chain(nodes, inputs, outputs, inits=(), opset=13, output_shapes=None):
+    shapes = output_shapes or [None] * len(outputs)
+    graph = helper.make_graph(nodes, "chain", [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, s)
+                                                for n, s in inputs],
+                              [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, s) for n, s in zip(outputs, shapes)],
+                              [numpy_helper.from_array(v, k) for k, v in inits])
+    return with_output_shapes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], ir_version=8))
+
+
+def test_shape_chain_folds_into_reshape():
+    """torch's Shape -> Gather -> Unsqueeze -> Concat -> Reshape export of x.view(x.size(0), -1)."""
+    nodes = [
+        helper.make_node("Shape", ["x"], ["s"]),
+        helper.make_node("Gather", ["s", "zero"], ["n"], axis=0),
+        helper.make_node("Unsqueeze", ["n", "axes"], ["n1"]),
+        helper.make_node("Concat", ["n1", "minus_one"], ["shape"], axis=0),
+        helper.make_node("Reshape", ["x", "shape"], ["y"]),
+        helper.make_node("ConstantOfShape", ["shape_const"], ["ones"], value=numpy_helper.from_array(np.ones(1, np.float32))),
+        helper.make_node("Add", ["y", "ones"], ["z"]),
+        helper.make_node("Constant", [], ["k"], value_float=2.0),
+        helper.make_node("Mul", ["z", "k"], ["out"]),
+    ]
+    inits = [("zero", np.array(0, np.int64)), ("axes", i64(0)), ("minus_one", i64(-1)), ("shape_const", i64(1, 99))]
+    model = _chain(nodes, [("x", ["N", 3, 3, 11])], ["out"], inits, output_shapes=[["N", 99]])
+    graph = ev.load_model(model).bind({"x": (2, 3, 3, 11)})
+    assert [n.op for n in graph.nodes] == ["Reshape", "Add", "Mul"]
+    assert_matches_ort(model, shapes={"x": (2, 3, 3, 11)})
+
+
+def test_batchnorm_folds_into_conv():
+    nodes = [helper.make_node("Conv", ["x", "w", "b"], ["c"], pads=[1, 1, 1, 1]),
+             helper.make_node("BatchNormalization", ["c", "g", "beta", "m", "v"], ["bn"]),
+             helper.make_node("Relu", ["bn"], ["out"])]
+    inits = [("w", w(5, 3, 3, 3)), ("b", w(5)), ("g", w(5)), ("beta", w(5)), ("m", w(5)), ("v", 1 + np.abs(w(5)))]
+    model = _chain(nodes, [("x", [1, 3, 7, 9])], ["out"], inits)
+    assert [n.op for n in ev.load_model(model).bind().nodes] == ["Conv", "Relu"]
+    assert_matches_ort(model, tol=1e-5)
+
+
+def test_batchnorm_feeding_two_consumers_stays_affine():
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"]),
+             helper.make_node("BatchNormalization", ["c", "g", "beta", "m", "v"], ["bn"]),
+             helper.make_node("Add", ["bn", "c"], ["out"])]
+    inits = [("w", w(4, 3, 1, 1)), ("g", w(4)), ("beta", w(4)), ("m", w(4)), ("v", 1 + np.abs(w(4)))]
+    model = _chain(nodes, [("x", [1, 3, 5, 5])], ["out"], inits)
+    assert [n.op for n in ev.load_model(model).bind().nodes] == ["Conv", "BatchNormalization", "Add"]
+    assert_matches_ort(model, tol=1e-5)
+
+
+def test_identity_on_graph_output_keeps_its_name():
+    nodes = [helper.make_node("Relu", ["x"], ["r"]), helper.make_node("Identity", ["r"], ["out"]),
+             helper.make_node("Dropout", ["out"], ["out2"])]
+    model = _chain(nodes, [("x", [1, 2, 3, 3])], ["out", "out2"])
+    sess = ev.InferenceSession(model)
+    assert sess.get_outputs() == ["out", "out2"]
+    assert_matches_ort(model)
+
+
+def test_cast_round_trip():
+    nodes = [helper.make_node("Cast", ["x"], ["i"], to=onnx.TensorProto.INT64),
+             helper.make_node("Cast", ["i"], ["out"], to=onnx.TensorProto.FLOAT)]
+    model = _chain(nodes, [("x", [2, 3, 4, 5])], ["out"])
+    feeds = {"x": (np.random.default_rng(3).standard_normal((2, 3, 4, 5)) * 5).astype(np.float32)}
+    assert_matches_ort(model, feeds)
+
+
+def test_symbolic_dims_bind_per_feed_shape():
+    model = one_node_model("Relu", [("N", 3, "H", "W")])
+    sess = ev.InferenceSession(model)
+    for shape in [(1, 3, 5, 7), (2, 3, 1, 1)]:
+        x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+        np.testing.assert_array_equal(sess.run(None, {"in0": x})[0], np.maximum(x, 0))
