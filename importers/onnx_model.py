@@ -184,16 +184,16 @@ def _first_line(exc) -> str:
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
-def load_model(source, strict: bool = True) -> OnnxModel:
-    """Read and check an ONNX model (a path, bytes or a ModelProto).
+def load_model(source, strict: bool = True, name: str | None = None) -> OnnxModel:
+    """Read and check an ONNX model (a path, bytes or a ModelProto); `name` labels it in messages.
 
     strict: raise UnsupportedOpError on the first unsupported node; else the
     caller asks `unsupported()`.
     """
     if isinstance(source, onnx.ModelProto):
-        proto, name = source, "<ModelProto>"
+        proto, name = source, name or "<ModelProto>"
     else:
-        name = "<bytes>" if isinstance(source, bytes) else str(source)
+        name = name or ("<bytes>" if isinstance(source, bytes) else str(source))
         proto = _read(source, name)
     _check_structure(proto, name)
     model = OnnxModel(proto, name)

@@ -1,0 +1,123 @@
+"""Every bad input gets its own exception class and a one-line message that says what was expected."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+from onnx import helper
+
+import runtime as ev
+from runtime import errors
+
+from .helpers import one_node_model
+
+
+def _one_line(exc):
+    assert "\n" not in str(exc)
+    return str(exc)
+
+
+def test_unsupported_op_names_node_op_opset_and_supported_list():
+    model = one_node_model("Einsum", [(2, 3), (3, 4)], dict(equation="ij,jk->ik"), opset=13)
+    with pytest.raises(errors.UnsupportedOpError) as info:
+        ev.load_model(model)
+    msg = _one_line(info.value)
+    assert "'the_einsum'" in msg and "Einsum" in msg and "opset 13" in msg and "Conv" in msg and "Relu" in msg
+
+
+def test_unsupported_attribute_value_names_the_node():
+    model = one_node_model("Resize", [(1, 1, 4, 4), None, np.array([1, 1, 2, 2], np.float32)], dict(mode="cubic"))
+    with pytest.raises(errors.UnsupportedOpError, match="the_resize.*mode 'cubic'.*nearest, linear"):
+        ev.InferenceSession(model)
+
+
+def test_not_onnx(tmp_path):
+    path = tmp_path / "notes.onnx"
+    path.write_text("this is not a model\n" * 20)
+    with pytest.raises(errors.ModelLoadError, match="not a readable ONNX model|no graph nodes"):
+        ev.load_model(path)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(errors.ModelLoadError, match="no such file"):
+        ev.load_model(tmp_path / "absent.onnx")
+
+
+def test_truncated_file(tmp_path):
+    data = one_node_model("Conv", [(1, 3, 8, 8), np.ones((4, 3, 3, 3), np.float32)]).SerializeToString()
+    path = tmp_path / "cut.onnx"
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(errors.ModelLoadError):
+        ev.load_model(path)
+
+
+def test_missing_initializer_names_node_and_value():
+    node = helper.make_node("Conv", ["x", "weights"], ["y"], name="conv1")
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 3, 5, 5])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 4, 3, 3])])
+    with pytest.raises(errors.UndefinedValueError) as info:
+        ev.load_model(helper.make_model(graph))
+    assert "'conv1'" in _one_line(info.value) and "'weights'" in str(info.value)
+
+
+def test_cycle_names_the_nodes():
+    nodes = [helper.make_node("Relu", ["b"], ["a"], name="first"), helper.make_node("Relu", ["a"], ["b"], name="second")]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("b", onnx.TensorProto.FLOAT, [1])])
+    with pytest.raises(errors.GraphCycleError, match="cycle.*'first'.*'second'"):
+        ev.load_model(helper.make_model(graph))
+
+
+def test_unsorted_nodes_are_ordered():
+    nodes = [helper.make_node("Relu", ["a"], ["b"], name="second"), helper.make_node("Neg", ["x"], ["a"], name="first")]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2])],
+                              [helper.make_tensor_value_info("b", onnx.TensorProto.FLOAT, [2])])
+    sess = ev.InferenceSession(helper.make_model(graph, opset_imports=[helper.make_opsetid('', 13)]))
+    np.testing.assert_array_equal(sess.run(None, {"x": np.array([1.0, -2.0], np.float32)})[0], [0.0, 2.0])
+
+
+@pytest.fixture
+def relu_session():
+    return ev.InferenceSession(one_node_model("Relu", [(1, 3, 4, 4)]))
+
+
+def test_feed_with_wrong_name(relu_session):
+    with pytest.raises(errors.FeedNameError, match="unknown: \\['x'\\].*missing: \\['in0'\\]"):
+        relu_session.run(None, {"x": np.zeros((1, 3, 4, 4), np.float32)})
+
+
+def test_feed_with_wrong_shape(relu_session):
+    with pytest.raises(errors.FeedShapeError, match="'in0' expects shape \\[1, 3, 4, 4\\], got \\[1, 3, 4, 5\\]"):
+        relu_session.run(None, {"in0": np.zeros((1, 3, 4, 5), np.float32)})
+
+
+def test_feed_with_wrong_dtype(relu_session):
+    with pytest.raises(errors.FeedDtypeError, match="'in0' expects dtype float32, got float64"):
+        relu_session.run(None, {"in0": np.zeros((1, 3, 4, 4))})
+
+
+def test_unknown_output_name(relu_session):
+    with pytest.raises(errors.FeedNameError, match="unknown output"):
+        relu_session.run(["nope"], {"in0": np.zeros((1, 3, 4, 4), np.float32)})
+
+
+def test_symbolic_dims_without_a_shape():
+    model = ev.load_model(one_node_model("Relu", [(1, 3, "H", "W")]))
+    with pytest.raises(errors.ShapeError, match="symbolic dims.*--shape in0="):
+        model.bind()
+
+
+def test_bound_shape_contradicting_a_static_dim():
+    model = ev.load_model(one_node_model("Relu", [(1, 3, "H", "W")]))
+    with pytest.raises(errors.ShapeError, match="expects shape \\[1, 3, H, W\\], got \\[1, 4, 5, 5\\]"):
+        model.bind({"in0": (1, 4, 5, 5)})
+
+
+def test_opset_newer_than_supported():
+    with pytest.raises(errors.ModelLoadError, match="opset 22 is newer than the newest supported \\(21\\)"):
+        ev.load_model(one_node_model("Relu", [(2, 2)], opset=22))
+
+
+def test_all_errors_share_the_base_class():
+    for cls in (errors.ModelLoadError, errors.UnsupportedOpError, errors.GraphError, errors.ShapeError, errors.FeedError):
+        assert issubclass(cls, errors.EvconvError)
