@@ -24,7 +24,7 @@ def node_flops(graph: Graph, node: Node) -> int:
     if node.op in ("GlobalAveragePool", "GlobalMaxPool", "ReduceSum", "ReduceMean", "Softmax", "LogSoftmax",
                    "InstanceNormalization", "LRN"):
         return math.prod(shape(node.inputs[0])) * (node.attrs.get("size", 1) if node.op == "LRN" else 1)
-    if node.group is OpGroup.LAYOUT:
+    if node.group is OpGroup.LAYOUT or node.op == "Sparsify":
         return 0
     return out  # elementwise: one op per output element
 

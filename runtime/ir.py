@@ -26,6 +26,7 @@ class OpGroup(enum.Enum):
     PRODUCT = "product"
     POOLING = "pooling"  # max over windows: needs x_acc
     DENSE = "dense"  # no cheap increment: recomputed densely from accumulated inputs
+    SPARSIFY = "sparsify"  # rounds increments to multiples of k, carrying the residual (identity when dense)
 
 
 OP_GROUPS: dict[str, OpGroup] = {}
@@ -39,6 +40,7 @@ for _group, _ops in {
     OpGroup.PRODUCT: "Mul Div Gemm MatMul",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization Max Min",
+    OpGroup.SPARSIFY: "Sparsify",
 }.items():
     for _op in _ops.split():
         OP_GROUPS[_op] = _group

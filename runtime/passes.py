@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ir import Graph, Value
+from .errors import GraphError
+from .ir import Graph, Node, Value
 
 
 def fold_batchnorm(graph: Graph) -> None:
@@ -32,3 +33,39 @@ def fold_batchnorm(graph: Graph) -> None:
     for name in [k for k in graph.constants if k not in used]:
         del graph.constants[name]
         graph.values.pop(name, None)
+
+
+SPARSIFIED_OPS = ("Conv", "ConvTranspose", "Gemm")
+
+
+def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None) -> list[str]:
+    """Put a Sparsify node before the activation input of chosen layers; return their names.
+
+    policy: "default" (every Conv, ConvTranspose and Gemm), "none", or a list of node names.
+    overrides: {layer name: threshold} for per-layer t_p.
+    """
+    overrides = overrides or {}
+    if policy == "none":
+        chosen = set()
+    elif policy == "default":
+        chosen = {n.name for n in graph.nodes if n.op in SPARSIFIED_OPS}
+    else:
+        chosen = set(policy)
+        unknown = chosen - {n.name for n in graph.nodes}
+        if unknown:
+            raise GraphError(f"sparsifier policy names unknown node(s) {sorted(unknown)}")
+    unknown = set(overrides) - {n.name for n in graph.nodes}
+    if unknown:
+        raise GraphError(f"threshold overrides name unknown node(s) {sorted(unknown)}")
+    nodes, inserted = [], []
+    for node in graph.nodes:
+        source = node.inputs[0] if node.inputs else ""
+        if node.name in chosen and source and source not in graph.constants:
+            name = f"{node.name}__sparsify"
+            nodes.append(Node("Sparsify", name, [source], [name], dict(threshold=overrides.get(node.name, threshold))))
+            graph.values[name] = Value(name, graph.values[source].shape, graph.values[source].dtype)
+            node.inputs = [name] + node.inputs[1:]
+            inserted.append(name)
+        nodes.append(node)
+    graph.nodes = nodes
+    return inserted

@@ -303,8 +303,9 @@ def resize(node, x):
 
 
 # ---------------------------------------------------------------- layout
-@op("Identity")
+@op("Identity", "Sparsify")
 def identity(node, x):
+    """Sparsify only rounds increments: on dense values it is the identity."""
     return x
 
 

@@ -1,0 +1,224 @@
+"""The incremental executor on NumPy: the reference for the GPU executor.
+
+Each step maps the increments of the graph inputs to the increments of every
+value, node by node, with the rule of the node's op group (DESIGN.md section 2):
+
+- LINEAR, LAYOUT, PRODUCT with one variable: y↑ = L(x↑), constant offsets
+  (biases, added constants, pad values, BatchNorm shifts) left out;
+- UNARY, POOLING: y↑ = f(x_acc + x↑) - f(x_acc);
+- PRODUCT of two variables (bilinear f): y↑ = f(a_acc + a↑, b↑) + f(a↑, b_acc);
+- DENSE (and division by a variable): y = f(accumulated inputs), y↑ = y - y_prev;
+- SPARSIFY: rounding to multiples of k with the residual carried forward.
+
+Every increment carries a tile mask (runtime.tiles). Convolutions compute only
+the output tiles whose receptive field holds a non-zero input pixel, from the
+im2col rows of those pixels only, and count the work per (output tile, input
+channel block) the way the Triton kernel executes it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import tiles
+from ..cost import node_flops
+from ..ir import Graph, Node, OpGroup
+from ..planner import Plan, is_dense_fallback, needs_accumulators
+from . import numpy_ref
+from .numpy_ref import _pad_spatial, _windows
+
+
+@dataclass
+class LayerStats:
+    node: str
+    op: str
+    active_tiles: int
+    total_tiles: int
+    dense_flops: int
+    executed_flops: int
+    dense_fallback: bool
+
+
+# inputs that only add a constant offset: left out of increments (they enter at dense steps)
+OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
+
+
+def linear_increment(graph: Graph, node: Node, args: list) -> tuple:
+    """L(x↑): the op with its constant offsets removed."""
+    args = list(args)
+    for i in OFFSET_INPUTS.get(node.op, ()):
+        if i < len(args) and args[i] is not None:
+            args[i] = None if node.op != "BatchNormalization" else np.zeros_like(args[i])
+    if node.op in ("Add", "Sub", "Sum"):
+        args = [np.zeros_like(a) if name in graph.constants else a for name, a in zip(node.inputs, args)]
+    if node.op == "Pad" and node.attrs["mode"] == "constant":
+        node = Node(node.op, node.name, node.inputs, node.outputs, {**node.attrs, "value": 0.0})
+    return numpy_ref.run_node(node, args)
+
+
+def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec, in_mask: np.ndarray):
+    """Conv of an increment (no bias), computing only output tiles that can be non-zero.
+
+    Returns (y↑, output mask, executed FLOPs). The input mask gives the
+    (channel block, tile) pairs the kernel loads; the work counted is, per
+    active output tile, its pixels x the channels of every input block with an
+    active tile in the tile's receptive field x (outputs per group) x kernel size.
+    """
+    a = node.attrs
+    n, c, h, wd = x.shape
+    m, cg, kh, kw = w.shape
+    g, ho, wo = a["group"], out_shape[2], out_shape[3]
+    geometry = ((kh, kw), a["strides"], a["pads"], a["dilations"], (ho, wo))
+    out_tiles = tiles.spatial_tiles(tiles.reach(tiles.pixel_activity(x), *geometry), spec)
+    n_i, h_i, w_i = np.nonzero(tiles.tiles_to_pixels(out_tiles, spec, ho, wo))
+    y = np.zeros(out_shape, np.float32)
+    if len(n_i):
+        win = _windows(_pad_spatial(x, a["pads"]), (kh, kw), a["strides"], a["dilations"])
+        cols = win[n_i, :, h_i, w_i].reshape(len(n_i), g, cg * kh * kw).transpose(1, 0, 2)
+        wmat = w.reshape(g, m // g, cg * kh * kw).transpose(0, 2, 1)
+        y[n_i, :, h_i, w_i] = np.matmul(cols, wmat).transpose(1, 0, 2).reshape(len(n_i), m)
+    rf = tiles.reach(tiles.tiles_to_pixels(in_mask, spec, h, wd), *geometry)  # (N, CB, Ho, Wo): block has an active pixel in the window
+    rf_tiles = tiles.spatial_tiles(rf.reshape((-1,) + rf.shape[2:]), spec).reshape(rf.shape[:2] + out_tiles.shape[1:])
+    pairs = out_tiles[:, None] & rf_tiles
+    macs = np.einsum("nbij,ij,b->", pairs.astype(np.int64), tiles.tile_pixels(spec, ho, wo),
+                     tiles.block_channels(spec, c)) * (m // g) * kh * kw
+    out_mask = np.broadcast_to(out_tiles[:, None], (n, spec.grid(out_shape)[1]) + out_tiles.shape[1:]).copy()
+    return y, out_mask, int(2 * macs)
+
+
+class IncrementalExecutor:
+    """Runs steps of increments through a graph with planned state."""
+
+    def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec):
+        self.graph, self.plan, self.spec = graph, plan, spec
+        self.state = plan.allocate()
+        self.dense_flops = {n.name: node_flops(graph, n) for n in graph.nodes}
+        self.accumulated = sorted({k[1] for k in self.state if k[0] == "accumulator"})
+        self.last_use = graph.last_use()
+
+    # ---------------------------------------------------------------- dense (re)initialisation
+    def needed_dense_values(self) -> set[str]:
+        """Values a refresh must supply: accumulators, dense-fallback outputs, sparsifier inputs, outputs."""
+        names = set(self.accumulated) | set(self.graph.outputs)
+        names |= {k[1] for k in self.state if k[0] == "dense_output"}
+        names |= {n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
+        return names
+
+    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+        for (kind, name), buf in self.state.items():
+            if kind in ("accumulator", "dense_output", "output_sum"):
+                buf[...] = dense[name]
+            elif kind == "previous_input":
+                buf[...] = feeds[name]
+            elif kind == "residual":
+                buf[...] = 0.0
+        for node in self.graph.nodes:
+            if node.op == "Sparsify":  # a size-independent scale: the RMS of the layer's dense input
+                self.state[("scale", node.outputs[0])][...] = np.sqrt(np.mean(np.square(dense[node.inputs[0]], dtype=np.float64)))
+
+    # ---------------------------------------------------------------- one incremental step
+    def step(self, increments: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[LayerStats]]:
+        """Input increments -> output increments (output sums updated in place) and per-layer stats."""
+        graph, spec = self.graph, self.spec
+        incs = dict(increments)
+        masks = {name: tiles.tile_mask(x, spec) for name, x in incs.items()}
+        keep = set(graph.outputs) | set(self.accumulated)
+        stats = []
+        for index, node in enumerate(graph.nodes):
+            outs, out_masks, executed = self._node_increment(node, incs, masks)
+            for name, value, mask in zip(node.outputs, outs, out_masks):
+                incs[name], masks[name] = value, mask
+            first = masks[node.outputs[0]]
+            stats.append(LayerStats(node.name, node.op, tiles.count(first), first.size, self.dense_flops[node.name],
+                                    executed, is_dense_fallback(graph, node)))
+            for name in set(node.inputs):  # temporaries die at their last use
+                if name and self.last_use.get(name) == index and name not in keep:
+                    incs.pop(name, None)
+                    masks.pop(name, None)
+        for name in self.accumulated:
+            self.state[("accumulator", name)] += incs[name]
+        for name in graph.outputs:
+            self.state[("output_sum", name)] += incs[name]
+        return {name: incs[name] for name in graph.outputs}, stats
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}
+
+    def _zero(self, node):
+        shapes = [self.graph.values[o].shape for o in node.outputs]
+        return ([np.zeros(s, self.graph.values[o].dtype) for s, o in zip(shapes, node.outputs)],
+                [np.zeros(self.spec.grid(s), bool) for s in shapes], 0)
+
+    def _node_increment(self, node: Node, incs, masks):
+        graph = self.graph
+        variables = graph.variable_inputs(node)
+        if all(not masks[v].any() for v in variables):
+            return self._zero(node)  # nothing changed upstream: skip the node entirely
+        args = [graph.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
+        dense = self.dense_flops[node.name]
+        if node.op == "Sparsify":
+            return self._sparsify(node, args[0])
+        if is_dense_fallback(graph, node) or (node.group is OpGroup.PRODUCT and len(variables) > 1) \
+                or node.group in (OpGroup.UNARY, OpGroup.POOLING):
+            outs = self._accumulator_rule(node, incs, variables)
+            executed = dense if is_dense_fallback(graph, node) else None
+        elif node.op == "Conv" and args[0].ndim == 4 and masks[node.inputs[0]].ndim == 4:
+            y, mask, executed = masked_conv(node, args[0], args[1], graph.values[node.outputs[0]].shape, self.spec,
+                                            masks[node.inputs[0]])
+            return [y], [mask], executed
+        else:
+            outs = linear_increment(graph, node, args)
+            executed = None
+        out_masks = [self._propagated_mask(node, out, masks, variables) for out in outs]
+        if executed is None:  # elementwise work only where the output tiles are active
+            frac = tiles.active_fraction(out_masks[0]) if node.group is not OpGroup.LAYOUT else 0.0
+            executed = int(round(dense * frac)) if node.group in (OpGroup.UNARY, OpGroup.POOLING) or \
+                node.op in ("Add", "Sub", "Sum", "Neg", "Mul", "BatchNormalization") else dense
+        return list(outs), out_masks, executed
+
+    def _propagated_mask(self, node, out, masks, variables):
+        """Unary ops keep the mask, elementwise ops of equal shapes OR it; anything else takes it from the data."""
+        shape = out.shape
+        same = [masks[v] for v in variables if masks[v].shape == self.spec.grid(shape) and out.ndim == 4
+                and self.graph.values[v].shape == shape]
+        if len(same) == len(variables) and node.group in (OpGroup.UNARY, OpGroup.PRODUCT) or \
+                (len(same) == len(variables) and node.op in ("Add", "Sub", "Sum", "Neg")):
+            return np.logical_or.reduce(same)
+        return tiles.tile_mask(out, self.spec)
+
+    def _accumulator_rule(self, node, incs, variables):
+        graph, state = self.graph, self.state
+        acc = {v: state[("accumulator", v)] for v in variables}
+        if is_dense_fallback(graph, node):
+            full = [graph.constants.get(n, acc[n] + incs[n] if n in acc else None) if n else None for n in node.inputs]
+            new = numpy_ref.run_node(node, full)
+            outs = []
+            for name, value in zip(node.outputs, new):
+                previous = state[("dense_output", name)]
+                outs.append(value - previous)
+                previous[...] = value
+            return outs
+        if len(variables) > 1:  # a product of two variables (bilinear): f(a + a↑, b↑) + f(a↑, b)
+            a, b = variables[:2]
+            first = [acc[a] + incs[a] if n == a else incs[b] if n == b else graph.constants.get(n) if n else None
+                     for n in node.inputs]
+            second = [incs[a] if n == a else acc[b] if n == b else graph.constants.get(n) if n else None
+                      for n in node.inputs]
+            for i in OFFSET_INPUTS.get(node.op, ()):
+                if i < len(first):
+                    first[i] = second[i] = None
+            return [f + s for f, s in zip(numpy_ref.run_node(node, first), numpy_ref.run_node(node, second))]
+        (x,) = variables
+        new = [graph.constants.get(n, acc[x] + incs[x] if n == x else None) if n else None for n in node.inputs]
+        old = [graph.constants.get(n, acc[x] if n == x else None) if n else None for n in node.inputs]
+        return [y1 - y0 for y1, y0 in zip(numpy_ref.run_node(node, new), numpy_ref.run_node(node, old))]
+
+    def _sparsify(self, node, x):
+        name = node.outputs[0]
+        residual = self.state[("residual", name)]
+        k = np.float32(node.attrs["threshold"] * float(self.state[("scale", name)]))
+        carried = residual + x
+        emitted = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried.copy()
+        np.subtract(carried, emitted, out=residual)
+        return [emitted], [tiles.tile_mask(emitted, self.spec)], x.size  # fused: the mask is written in the same pass

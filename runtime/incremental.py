@@ -1,0 +1,173 @@
+"""IncrementalSession: a model run step by step on increments, refreshed densely every N steps."""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+import onnx
+
+from importers import OnnxModel, load_model
+
+from .errors import FeedNameError, GraphError
+from .executors import numpy_ref
+from .executors.numpy_incremental import IncrementalExecutor, LayerStats
+from .passes import insert_sparsifiers
+from .planner import plan
+from .session import InferenceSession, onnxruntime_session
+from .tiles import TileSpec
+
+_STATE_WORDS = {"prev", "previous", "new", "next", "in", "out", "input", "output", "old"}
+
+
+def _stem(name: str) -> str:
+    return "_".join(t for t in re.split(r"[_\W]+", name.lower()) if t and t not in _STATE_WORDS)
+
+
+def find_state_pairs(graph) -> dict[str, str]:
+    """Recurrent state: graph input -> graph output with the same shape and the same name stem
+    (prev_state_1 -> new_state_1, h0 -> h0_out)."""
+    pairs = {}
+    for inp in graph.inputs:
+        stem = _stem(inp)
+        matches = [o for o in graph.outputs if stem and _stem(o) == stem
+                   and graph.values[o].shape == graph.values[inp].shape]
+        if len(matches) == 1:
+            pairs[inp] = matches[0]
+    return pairs
+
+
+@dataclass
+class StepStats:
+    step: int
+    refreshed: bool
+    layers: list[LayerStats] = field(default_factory=list)
+
+    @property
+    def dense_flops(self) -> int:
+        return sum(l.dense_flops for l in self.layers)
+
+    @property
+    def executed_flops(self) -> int:
+        return sum(l.executed_flops for l in self.layers)
+
+    @property
+    def skipped_fraction(self) -> float:
+        return 1.0 - self.executed_flops / self.dense_flops if self.dense_flops else 0.0
+
+
+class IncrementalSession:
+    """Runs a model on increments (DESIGN.md sections 2-5) with the NumPy reference executor.
+
+    threshold: t_p of every sparsifier (k = t_p x RMS of the layer's dense input at the last refresh);
+    thresholds: per-layer overrides {layer name: t_p}; sparsify: "default" (before every Conv,
+    ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
+    tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
+    refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or "numpy".
+    """
+
+    def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
+                 sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime"):
+        self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
+        self.graph = self.model.bind(self.model.input_shapes(input_shapes))
+        self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds)
+        self.state_map = dict(find_state_pairs(self.graph) if state_map is None else state_map)
+        for s_in, s_out in self.state_map.items():
+            if s_in not in self.graph.inputs or s_out not in self.graph.outputs:
+                raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input and a graph output")
+        self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
+        self.refresh_every, self.tile = refresh_every, tile
+        self.plan = plan(self.graph)
+        self.executor = IncrementalExecutor(self.graph, self.plan, tile)
+        self.refresh_with = refresh_with
+        self._dense_session = None
+        self._checker = InferenceSession(self.model, self.model.input_shapes(input_shapes))
+        self.reset()
+
+    def reset(self) -> None:
+        for buffer in self.executor.state.values():
+            buffer[...] = 0
+        self.steps = 0
+        self.history: list[StepStats] = []
+
+    # ---------------------------------------------------------------- stepping
+    def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Next input values (not the state inputs) -> full outputs (running sums)."""
+        feeds = self._check(feeds)
+        if self.refresh_every and self.steps % self.refresh_every == 0 or not self.steps:
+            return self.refresh(feeds)
+        state = self.executor.state
+        increments = {name: feeds[name] - state[("previous_input", name)] for name in self.inputs}
+        return self._advance(increments)
+
+    def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Like step, given the input increments x(n) - x(n-1) directly (as built from events)."""
+        if not self.steps or self.refresh_every and self.steps % self.refresh_every == 0:
+            state = self.executor.state
+            return self.refresh({n: state[("previous_input", n)] + increments[n] for n in self.inputs})
+        return self._advance(dict(increments))
+
+    def _advance(self, increments):
+        state = self.executor.state
+        for s_in, s_out in self.state_map.items():  # the state input takes the last state output
+            increments[s_in] = state[("output_sum", s_out)] - state[("previous_input", s_in)]
+        for name, inc in increments.items():
+            state[("previous_input", name)] += inc
+        _, layers = self.executor.step(increments)
+        self.history.append(StepStats(self.steps, False, layers))
+        self.steps += 1
+        return self.executor.outputs()
+
+    def refresh(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A dense pass on the true inputs re-initialises every accumulator, output sum, residual and scale."""
+        state = self.executor.state
+        full = dict(feeds)
+        for s_in, s_out in self.state_map.items():
+            full[s_in] = state[("output_sum", s_out)].copy()
+        dense = self.dense_values(full)
+        self.executor.load_dense(dense, full)
+        layers = [LayerStats(n.name, n.op, int(np.prod(self.tile.grid(self.graph.values[n.outputs[0]].shape))),
+                             int(np.prod(self.tile.grid(self.graph.values[n.outputs[0]].shape))),
+                             self.executor.dense_flops[n.name], self.executor.dense_flops[n.name], True)
+                  for n in self.graph.nodes]
+        self.history.append(StepStats(self.steps, True, layers))
+        self.steps += 1
+        return self.executor.outputs()
+
+    # ---------------------------------------------------------------- dense values
+    def dense_values(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every value a refresh needs, from one dense run."""
+        needed = self.executor.needed_dense_values()
+        if self.refresh_with == "numpy":
+            return numpy_ref.run(self.graph, feeds, keep=needed)
+        session, names = self._onnxruntime_with_intermediates(needed)
+        return dict(zip(names, session.run(names, feeds)))
+
+    def _onnxruntime_with_intermediates(self, needed):
+        if self._dense_session is None:
+            proto = onnx.ModelProto()
+            proto.CopyFrom(self.model.proto)
+            present = {o.name for o in proto.graph.output}
+            known = {v for n in proto.graph.node for v in n.output} | {i.name for i in proto.graph.input}
+            missing = sorted(set(needed) - known)
+            if missing:
+                raise GraphError(f"values {missing[:5]} exist only in evconv's IR; use refresh_with='numpy'")
+            for name in sorted(set(needed) - present):
+                value = self.graph.values[name]
+                elem = onnx.helper.np_dtype_to_tensor_dtype(value.dtype)
+                proto.graph.output.append(onnx.helper.make_tensor_value_info(name, elem, list(value.shape)))
+            self._dense_session = onnxruntime_session(load_model(proto, strict=False, name=self.model.source))
+        return self._dense_session, sorted(needed)
+
+    def _check(self, feeds):
+        unknown, missing = set(feeds) - set(self.inputs), set(self.inputs) - set(feeds)
+        if unknown or missing:
+            raise FeedNameError(f"step() takes the inputs {self.inputs} (state inputs {sorted(self.state_map)} come "
+                                f"from the session); got {sorted(feeds)}")
+        zeros = {s: np.zeros(self.graph.values[s].shape, self.graph.values[s].dtype) for s in self.state_map}
+        return {k: v for k, v in self._checker.check_feeds({**feeds, **zeros}).items() if k in self.inputs}
+
+    # ---------------------------------------------------------------- reports
+    def memory_report(self) -> dict:
+        return dict(total_bytes=self.plan.total_bytes, by_node=self.plan.bytes_by_node(),
+                    buffers=[dict(kind=b.kind, value=b.value, node=b.node, bytes=b.nbytes) for b in self.plan.buffers])

@@ -1,0 +1,40 @@
+"""Incremental vs dense: run a stream through both, per-step errors."""
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+
+from .incremental import IncrementalSession
+from .session import error_stats, onnxruntime_session
+
+
+def random_walk(shapes: dict[str, tuple], steps: int, density: float = 0.02, seed: int = 0) -> Iterable[dict]:
+    """Tensors that change at a `density` fraction of their elements each step (until events feed them)."""
+    rng = np.random.default_rng(seed)
+    current = {n: rng.standard_normal(s).astype(np.float32) for n, s in shapes.items()}
+    for _ in range(steps):
+        yield {n: v.copy() for n, v in current.items()}
+        for v in current.values():
+            where = rng.random(v.shape) < density
+            v[where] += rng.standard_normal(np.count_nonzero(where)).astype(np.float32) * 0.5
+
+
+def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> list[dict]:
+    """Each frame through the session and through onnxruntime dense (its own recurrence); per-step errors."""
+    reference = onnxruntime_session(session.model)
+    names = [o.name for o in reference.get_outputs()]
+    state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
+    rows = []
+    for frame in frames:
+        ours = session.step(frame)
+        theirs = dict(zip(names, reference.run(None, {**frame, **state})))
+        state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
+        errors = {n: error_stats(ours[n], theirs[n]) for n in ours}
+        last = session.history[-1]
+        rows.append(dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
+                         rel_l2=max(e["rel_l2"] for e in errors.values()),
+                         max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors))
+        if on_step:
+            on_step(rows[-1])
+    return rows
