@@ -140,24 +140,28 @@ class IncrementalSession:
         needed = self.executor.needed_dense_values()
         if self.refresh_with == "numpy":
             return numpy_ref.run(self.graph, feeds, keep=needed)
-        session, names = self._onnxruntime_with_intermediates(needed)
-        return dict(zip(names, session.run(names, feeds)))
+        # a sparsifier's output is its input when dense: ask onnxruntime for the input
+        source = {n.outputs[0]: n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
+        wanted = sorted({source.get(name, name) for name in needed})
+        values = dict(zip(wanted, self._onnxruntime_with(wanted).run(wanted, feeds)))
+        return {name: values[source.get(name, name)] for name in needed}
 
-    def _onnxruntime_with_intermediates(self, needed):
+    def _onnxruntime_with(self, wanted):
+        """onnxruntime with the wanted intermediates exposed as extra graph outputs (built once)."""
         if self._dense_session is None:
             proto = onnx.ModelProto()
             proto.CopyFrom(self.model.proto)
             present = {o.name for o in proto.graph.output}
             known = {v for n in proto.graph.node for v in n.output} | {i.name for i in proto.graph.input}
-            missing = sorted(set(needed) - known)
+            missing = sorted(set(wanted) - known)
             if missing:
                 raise GraphError(f"values {missing[:5]} exist only in evconv's IR; use refresh_with='numpy'")
-            for name in sorted(set(needed) - present):
+            for name in sorted(set(wanted) - present):
                 value = self.graph.values[name]
                 elem = onnx.helper.np_dtype_to_tensor_dtype(value.dtype)
                 proto.graph.output.append(onnx.helper.make_tensor_value_info(name, elem, list(value.shape)))
             self._dense_session = onnxruntime_session(load_model(proto, strict=False, name=self.model.source))
-        return self._dense_session, sorted(needed)
+        return self._dense_session
 
     def _check(self, feeds):
         unknown, missing = set(feeds) - set(self.inputs), set(self.inputs) - set(feeds)

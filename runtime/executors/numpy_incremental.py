@@ -73,7 +73,9 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
     out_tiles = tiles.spatial_tiles(tiles.reach(tiles.pixel_activity(x), *geometry), spec)
     n_i, h_i, w_i = np.nonzero(tiles.tiles_to_pixels(out_tiles, spec, ho, wo))
     y = np.zeros(out_shape, np.float32)
-    if len(n_i):
+    if out_tiles.all():  # every tile computes: the dense im2col is the same work, without the gather
+        y = numpy_ref.conv(node, x, w)
+    elif len(n_i):
         win = _windows(_pad_spatial(x, a["pads"]), (kh, kw), a["strides"], a["dilations"])
         cols = win[n_i, :, h_i, w_i].reshape(len(n_i), g, cg * kh * kw).transpose(1, 0, 2)
         wmat = w.reshape(g, m // g, cg * kh * kw).transpose(0, 2, 1)
@@ -114,7 +116,7 @@ class IncrementalExecutor:
             elif kind == "residual":
                 buf[...] = 0.0
         for node in self.graph.nodes:
-            if node.op == "Sparsify":  # a size-independent scale: the RMS of the layer's dense input
+            if node.op == "Sparsify":  # a size-independent scale: the RMS of the layer's dense input at refresh
                 self.state[("scale", node.outputs[0])][...] = np.sqrt(np.mean(np.square(dense[node.inputs[0]], dtype=np.float64)))
 
     # ---------------------------------------------------------------- one incremental step

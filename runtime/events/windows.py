@@ -1,0 +1,45 @@
+"""Sliding windows over an event stream: x(n) and its increment x↑(n) = x(n) - x(n-1).
+
+For additive encodings (count, frame) the increment is built from the events
+that enter and leave the window, never by re-encoding the window. A voxel
+grid's bins are relative to the window start, so sliding it moves every
+event's weights: its increment is the difference of two encodings (dense).
+The timestamp image is not additive either.
+"""
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+
+from .encodings import ENCODINGS, encode
+from .stream import Events
+
+ADDITIVE = {"count", "frame"}
+
+
+def sliding_windows(events: Events, encoding: str = "count", window_us: int = 50_000, step_us: int = 1_000,
+                    bins: int | None = None, start_us: int | None = None, steps: int | None = None
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yield (x(n), x↑(n)) for windows [t0 + n*step, t0 + n*step + window); x↑(0) is x(0)."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown encoding '{encoding}'; known: {', '.join(ENCODINGS)}")
+    if window_us <= 0 or step_us <= 0:
+        raise ValueError(f"window ({window_us} us) and step ({step_us} us) must be positive")
+    t0 = int(events.t[0]) if start_us is None and len(events) else int(start_us or 0)
+    last = int(events.t[-1]) if len(events) else t0
+    total = max((last - t0 - window_us) // step_us + 1, 1)
+    total = total if steps is None else min(steps, total)
+    current = encode(encoding, events.window(t0, t0 + window_us), t0, t0 + window_us, bins)
+    yield current, current.copy()
+    for n in range(1, total):
+        lo, hi = t0 + n * step_us, t0 + n * step_us + window_us
+        if encoding in ADDITIVE:
+            entering = encode(encoding, events.window(hi - step_us, hi), lo, hi, bins)
+            leaving = encode(encoding, events.window(lo - step_us, lo), lo, hi, bins)
+            increment = entering - leaving
+            current = current + increment
+        else:
+            new = encode(encoding, events.window(lo, hi), lo, hi, bins)
+            increment, current = new - current, new
+        yield current, increment

@@ -1,0 +1,167 @@
+"""The incremental engine against the dense references (onnxruntime, the NumPy interpreter)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import runtime as ev
+from runtime import tiles
+from runtime.events import sliding_windows
+from runtime.executors import numpy_ref
+from runtime.executors.numpy_incremental import masked_conv
+from runtime.incremental import IncrementalSession, find_state_pairs
+from runtime.ir import Node
+from runtime.validation import random_walk, validate
+from tools.default_model import build_default_model
+
+from .helpers import FIXTURES, assert_matches_ort, load_events, need_fixtures, one_node_model
+from .test_ops import CASES
+
+SMALL = dict(height=20, width=28)
+
+
+def _default(**kw):
+    return ev.load_model(build_default_model(**SMALL), name="default")
+
+
+def test_zero_threshold_equals_dense_every_step():
+    session = IncrementalSession(_default(), threshold=0.0, refresh_every=1000)
+    rows = validate(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 5, 20, 28)}, 200, 0.05)))
+    assert len(rows) == 200 and not any(r["refreshed"] for r in rows[1:])
+    assert max(r["rel_l2"] for r in rows) <= 1e-5
+
+
+def test_threshold_rounds_and_refresh_restores():
+    """Feed-forward (the state is an ordinary input here): a refresh makes the output exact again."""
+    session = IncrementalSession(_default(), threshold=0.3, refresh_every=10, state_map={})
+    frames = random_walk({"voxel": (1, 5, 20, 28), "state": (1, 16, 20, 28)}, 21, 0.05)
+    rows = validate(session, frames)
+    assert any(r["rel_l2"] > 1e-4 for r in rows)  # rounding does change the output...
+    assert rows[10]["refreshed"] and rows[10]["rel_l2"] <= 1e-5 and rows[20]["rel_l2"] <= 1e-5  # ...refresh resets it
+
+
+def test_state_pairs_found_by_name_and_shape():
+    graph = ev.load_model(build_default_model(**SMALL)).bind()
+    assert find_state_pairs(graph) == {"state": "state_out"}
+    need_fixtures()
+    fire = ev.load_model(FIXTURES / "models/firenet/firenet_1000.onnx").bind()
+    assert find_state_pairs(fire) == {"prev_state_1": "new_state_1", "prev_state_2": "new_state_2"}
+
+
+def test_refresh_by_numpy_and_onnxruntime_agree():
+    feeds = {"voxel": np.random.default_rng(1).standard_normal((1, 5, 20, 28)).astype(np.float32), "state": None}
+    a = IncrementalSession(_default(), refresh_with="onnxruntime")
+    b = IncrementalSession(_default(), refresh_with="numpy")
+    feeds["state"] = np.random.default_rng(2).standard_normal((1, 16, 20, 28)).astype(np.float32)
+    da, db = a.dense_values(feeds), b.dense_values(feeds)
+    assert set(da) == set(db) and len(da) > 5
+    for name in da:
+        np.testing.assert_allclose(da[name], db[name], rtol=1e-4, atol=1e-5)
+
+
+def test_planner_allocates_once_and_reports_bytes():
+    session = IncrementalSession(_default(), threshold=0.1)
+    before = {k: id(v) for k, v in session.executor.state.items()}
+    for f in random_walk({"voxel": (1, 5, 20, 28)}, 4, 0.05):
+        session.step({"voxel": f["voxel"]})
+    assert {k: id(v) for k, v in session.executor.state.items()} == before
+    report = session.memory_report()
+    assert report["total_bytes"] == sum(b["bytes"] for b in report["buffers"]) > 0
+    kinds = {b["kind"] for b in report["buffers"]}
+    assert {"accumulator", "residual", "scale", "output_sum", "previous_input"} <= kinds
+
+
+def test_stats_count_skipped_work_on_sparse_input():
+    session = IncrementalSession(_default(), threshold=0.0, refresh_every=100)
+    x = np.zeros((1, 5, 20, 28), np.float32)
+    session.step({"voxel": x})
+    x = x.copy()
+    x[0, 2, 5, 6] = 1.0  # one event-like change
+    session.step({"voxel": x})
+    head = next(l for l in session.history[-1].layers if l.node == "head")
+    assert 0 < head.executed_flops < head.dense_flops / 10 and head.active_tiles < head.total_tiles
+    unchanged = session.step({"voxel": x})  # no change at all: nothing upstream of the state runs
+    head = next(l for l in session.history[-1].layers if l.node == "head")
+    assert head.executed_flops == 0 and head.active_tiles == 0
+    assert np.isfinite(unchanged["image"]).all()
+
+
+@pytest.mark.parametrize("name", sorted(n for n, c in CASES.items() if c[0] not in ("Gather",)))
+def test_every_op_increment_matches_dense(name):
+    """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""
+    op, inputs, attrs, *rest = CASES[name]
+    opset = rest[0] if rest else 13
+    n_outputs = rest[1] if len(rest) > 1 else 1
+    model = ev.load_model(one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs],
+                                         attrs, opset=opset, n_outputs=n_outputs))
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000)
+    shapes = {s.name: s.shape for s in model.inputs}
+    rows = validate(session, random_walk(shapes, 6, 0.2, seed=3))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
+# ---------------------------------------------------------------- properties
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.01, 1.0), st.integers(1, 12))
+def test_sparsifier_invariant(seed, threshold, steps):
+    """Sum of emitted increments + residual == sum of input increments; |residual| <= k/2."""
+    model = ev.load_model(one_node_model("Conv", [(1, 3, 7, 9), np.ones((2, 3, 3, 3), np.float32)]))
+    session = IncrementalSession(model, threshold=threshold)
+    executor, name = session.executor, session.sparsifiers[0]
+    rng = np.random.default_rng(seed)
+    x0 = rng.standard_normal((1, 3, 7, 9)).astype(np.float32)
+    executor.load_dense({"out0": np.zeros((1, 2, 5, 7), np.float32), "in0": x0}, {"in0": x0})
+    executor.state[("scale", name)][...] = 1.0
+    node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
+    total_in, total_out = np.zeros((1, 3, 7, 9)), np.zeros((1, 3, 7, 9))
+    for _ in range(steps):
+        x = (rng.standard_normal((1, 3, 7, 9)) * rng.choice([0.01, 1, 10])).astype(np.float32)
+        x[rng.random(x.shape) < 0.5] = 0
+        (y,), (mask,), _ = executor._sparsify(node, x)
+        total_in += x
+        total_out += y
+        residual = executor.state[("residual", name)]
+        assert np.all(np.abs(residual) <= threshold / 2 * (1 + 1e-5) + 1e-6)
+        np.testing.assert_array_equal(mask, tiles.tile_mask(y, executor.spec))
+    np.testing.assert_allclose(total_out + residual, total_in, rtol=1e-4, atol=1e-4)
+
+
+conv_cases = st.fixed_dictionaries(dict(
+    seed=st.integers(0, 2**31 - 1), c=st.sampled_from([1, 3, 33]), h=st.integers(1, 13), w=st.integers(1, 13),
+    k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2]), dil=st.sampled_from([1, 2]),
+    density=st.sampled_from([0.0, 0.01, 0.1, 1.0]), tile=st.sampled_from([(4, 4, 32), (2, 3, 8), (8, 8, 16)])))
+
+
+@settings(max_examples=80, deadline=None)
+@given(conv_cases)
+def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
+    rng = np.random.default_rng(case["seed"])
+    c, k, d = case["c"], case["k"], case["dil"]
+    groups = 3 if c == 33 and case["seed"] % 2 else 1
+    x = rng.standard_normal((1, c, case["h"], case["w"])).astype(np.float32)
+    x[rng.random(x.shape) >= case["density"]] = 0  # none, one, some or all tiles active
+    pad = d * (k - 1) // 2
+    node = Node("Conv", "c", [], [], dict(strides=(case["stride"],) * 2, pads=(pad,) * 4, dilations=(d, d), group=groups))
+    w = rng.standard_normal((6, c // groups, k, k)).astype(np.float32)
+    dense = numpy_ref.conv(node, x, w)
+    spec = tiles.TileSpec(*case["tile"])
+    y, out_mask, flops = masked_conv(node, x, w, dense.shape, spec, tiles.tile_mask(x, spec))
+    np.testing.assert_allclose(y, dense, rtol=1e-5, atol=1e-5)
+    exact = tiles.tile_mask(dense, spec)
+    assert not np.any(exact & ~out_mask), "an output tile marked inactive holds a non-zero"
+    dense_flops = 2 * dense.size * (c // groups) * k * k
+    assert 0 <= flops <= dense_flops and (flops == 0) == (not out_mask.any())
+
+
+def test_counts_and_encodings_drive_firenet_exactly():
+    """t_p = 0 over 200 real 1 ms steps of a DVS128 recording: equal to onnxruntime at every step."""
+    need_fixtures()
+    events = load_events("dvs128_lifetime/stripes.npz")
+    shapes = {"event_cnt": (1, 2, 128, 128), "h_G1": (1, 32, 128, 128), "h_G2": (1, 32, 128, 128)}
+    model = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
+    session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
+    steps = 200 if pytest.importorskip("os").environ.get("EVCONV_LONG") else 25
+    rows = validate(session, ({"event_cnt": x} for x, _ in sliding_windows(events, "count", steps=steps)))
+    assert len(rows) == steps and max(r["rel_l2"] for r in rows) <= 1e-5
