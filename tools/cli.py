@@ -1,4 +1,4 @@
-"""The evconv command line: inspect and compare (JSON outputs are a contract: extend, never break)."""
+"""The evconv command line: inspect and compare, dense or incremental (JSON outputs are a contract: extend, never break)."""
 from __future__ import annotations
 
 import argparse
@@ -13,7 +13,12 @@ import runtime as ev
 from runtime.cost import node_flops, node_params
 from runtime.errors import EvconvError, FeedError, ShapeError
 
+from runtime.events import read_events, sliding_windows, synthetic_events
+from runtime.incremental import IncrementalSession
+from runtime.validation import random_walk, validate
+
 from .default_model import build_default_model
+from .stream_report import parse_encoding, stream_shapes
 
 DEFAULT_MODEL = "default"
 
@@ -91,14 +96,48 @@ def _feeds(args, model, shapes):
         raise FeedError(f"--inputs {args.inputs}: not a readable .npz file of arrays named by input ({exc})") from None
 
 
+def _stream(args, model, shapes):
+    """Frames for the incremental comparison: events through an encoding, or a random walk."""
+    if args.events is None:
+        return model.input_shapes(shapes or None), (
+            {k: v for k, v in f.items()} for f in random_walk(model.input_shapes(shapes or None), args.steps,
+                                                                 seed=args.seed))
+    events = synthetic_events() if args.events == "synthetic" else read_events(args.events)
+    encoding, bins = parse_encoding(args.encoding)
+    window, step = int(args.window * 1000), int(args.step * 1000)
+    first, _ = next(sliding_windows(events, encoding, window, step, bins, steps=1))
+    name = model.inputs[0].name
+    shapes = {**stream_shapes(model, name, first.shape), **shapes}
+    return shapes, ({name: x} for x, _ in sliding_windows(events, encoding, window, step, bins, steps=args.steps))
+
+
+def _incremental_report(args, model, shapes) -> dict:
+    shapes, frames = _stream(args, model, shapes)
+    session = IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh)
+    if args.events is None:  # the random walk also drives state inputs; keep only the session's inputs
+        frames = ({k: v for k, v in f.items() if k in session.inputs} for f in frames)
+    rows = validate(session, frames)
+    outputs = {name: {key: max(r["outputs"][name][key] for r in rows) for key in ("max_abs", "rel_l2")}
+               for name in rows[0]["outputs"]}
+    return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),
+                threshold=args.threshold, refresh=args.refresh, events=args.events,
+                rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
+                refreshed=[r["refreshed"] for r in rows])
+
+
 def cmd_compare(args, console) -> int:
     model = _load(args)
     if model.unsupported():
         u = model.unsupported()[0]
         raise ev.errors.UnsupportedOpError(u["node"], u["op"], u["domain"], u["opset"], ev.importers_supported_ops())
     shapes = _parse_shapes(args.shape)
-    feeds = _feeds(args, model, shapes)
-    report = dict(model=model.source, inputs=args.inputs, **ev.compare_with_onnxruntime(model, feeds))
+    if args.steps or args.events:
+        args.steps = args.steps or 100
+        report = dict(model=model.source, inputs="events" if args.events else "random-walk",
+                      **_incremental_report(args, model, shapes))
+    else:
+        feeds = _feeds(args, model, shapes)
+        report = dict(model=model.source, inputs=args.inputs, **ev.compare_with_onnxruntime(model, feeds))
     failed = args.tol is not None and report["worst_rel_l2"] > args.tol
     if args.json:
         print(json.dumps(report))
@@ -107,6 +146,10 @@ def cmd_compare(args, console) -> int:
     for name, stats in report["outputs"].items():
         table.add_row(name, f"{stats['max_abs']:.3e}", f"{stats['rel_l2']:.3e}")
     console.print(table)
+    if "steps" in report:
+        incremental = [f for f, r in zip(report["skipped_fraction"], report["refreshed"]) if not r]
+        console.print(f"{report['steps']} steps, t_p={report['threshold']}, refresh every {report['refresh']}: "
+                      f"mean skipped FLOPs {np.mean(incremental) if incremental else 0:.1%} (incremental steps)")
     console.print(f"worst relative L2 error: {report['worst_rel_l2']:.3e}"
                   + (f" [red]> --tol {args.tol}[/]" if failed else ""))
     return 1 if failed else 0
@@ -131,6 +174,15 @@ def build_parser() -> argparse.ArgumentParser:
                          help="seeded random inputs (default) or an .npz with one array per input name")
     compare.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
     compare.add_argument("--tol", type=float, help="exit 1 when the worst relative L2 error exceeds this")
+    compare.add_argument("--steps", type=int, help="run this many steps incrementally vs dense (default 100 with --events)")
+    compare.add_argument("--threshold", type=float, default=0.1, help="t_p of the sparsifiers (0: exact)")
+    compare.add_argument("--refresh", type=int, default=100, help="dense refresh every N steps")
+    compare.add_argument("--events", metavar="FILE|synthetic",
+                         help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)")
+    compare.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
+                         help="voxel[:B], count, timestamp or frame (default voxel:5)")
+    compare.add_argument("--window", type=float, default=50.0, help="window length in ms (default 50)")
+    compare.add_argument("--step", type=float, default=1.0, help="window step in ms (default 1)")
     return parser
 
 

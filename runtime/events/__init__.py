@@ -1,6 +1,8 @@
 """Event streams: the event array, readers, encodings, sliding windows."""
 from .encodings import ENCODINGS, encode
+from .readers import EventFileError, read_events
 from .stream import Events
+from .synthetic import synthetic_events
 from .windows import sliding_windows
 
-__all__ = ["ENCODINGS", "Events", "encode", "sliding_windows"]
+__all__ = ["ENCODINGS", "EventFileError", "Events", "read_events", "synthetic_events", "encode", "sliding_windows"]
