@@ -65,3 +65,21 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
         assert out.returncode == 2, (args, out.stderr)
         assert out.stderr.startswith("evconv: error: ") and out.stderr.count("\n") == 1, out.stderr
         assert "Traceback" not in out.stderr
+
+
+def test_compare_incremental_on_synthetic_events_json():
+    out = evconv("compare", "--events", "synthetic", "--steps", "4", "--threshold", "0", "--refresh", "100", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["steps"] == 4 and len(report["rel_l2"]) == 4 and len(report["skipped_fraction"]) == 4
+    assert report["refreshed"] == [True, False, False, False]
+    assert report["worst_rel_l2"] <= 1e-5 and set(report["outputs"]) == {"image", "state_out"}
+
+
+def test_compare_incremental_on_a_fixture_recording():
+    need_fixtures()
+    model = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
+    out = evconv("compare", str(model), "--events", str(FIXTURES / "events/dvs128_lifetime/flip.npz"),
+                 "--encoding", "count", "--steps", "3", "--threshold", "0", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["worst_rel_l2"] <= 1e-5

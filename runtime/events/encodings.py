@@ -17,14 +17,35 @@ def _scatter(channels: int, ev: Events, channel: np.ndarray, weight: np.ndarray)
     return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
 
 
+def count_contributions(ev: Events) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index and weight of each event in the count encoding: ON counts, then OFF counts."""
+    return ((1 - ev.p.astype(np.int64)) * ev.height + ev.y) * ev.width + ev.x, np.ones(len(ev), np.float32)
+
+
+def frame_contributions(ev: Events) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index and weight of each event in the signed frame: +1 ON, -1 OFF."""
+    return ev.y.astype(np.int64) * ev.width + ev.x, ev.p.astype(np.float32) * 2 - 1
+
+
+# additive encodings: name -> (channels, contributions of events)
+ADDITIVE = {"count": (2, count_contributions), "frame": (1, frame_contributions)}
+
+
+def _additive(name: str, ev: Events) -> np.ndarray:
+    channels, contributions = ADDITIVE[name]
+    flat, weight = contributions(ev)
+    grid = np.bincount(flat, weights=weight, minlength=channels * ev.height * ev.width)
+    return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
+
+
 def event_count(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:
     """Two channels: ON counts, then OFF counts."""
-    return _scatter(2, ev, 1 - ev.p.astype(np.int64), np.ones(len(ev)))
+    return _additive("count", ev)
 
 
 def signed_frame(ev: Events, t_start: int, t_end: int, bins: int = 1) -> np.ndarray:
     """One channel: ON minus OFF counts."""
-    return _scatter(1, ev, np.zeros(len(ev), np.int64), ev.p.astype(np.float64) * 2 - 1)
+    return _additive("frame", ev)
 
 
 def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarray:

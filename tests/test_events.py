@@ -1,0 +1,114 @@
+"""Event input: readers against the fixtures' decoded references, encodings, windows, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.events import EventFileError, Events, encode, read_events, sliding_windows, synthetic_events
+from runtime.events.readers import validate
+
+from .helpers import FIXTURES, need_fixtures
+
+PAIRS = [("ecd_slider_depth/events_chunk.txt", "ecd_slider_depth/events_chunk.npz"),
+         ("dvxplorer_aedat4/sample.aedat4", "dvxplorer_aedat4/sample_aedat4_events.npz"),
+         ("prophesee_gen4_evt3/evt3_sample.raw", "prophesee_gen4_evt3/evt3_sample.npy")]
+
+
+@pytest.mark.parametrize("original,reference", PAIRS)
+def test_decoded_events_equal_references(original, reference):
+    need_fixtures()
+    ours, ref = read_events(FIXTURES / "events" / original), read_events(FIXTURES / "events" / reference)
+    for field in "txyp":
+        np.testing.assert_array_equal(getattr(ours, field), getattr(ref, field))
+    assert (ours.width, ours.height) == (ref.width, ref.height)
+
+
+@pytest.mark.parametrize("name", ["cup-drop-400.h5", "cup-drop-1k.h5", "cup-drop-5k.h5"])
+def test_hdf5_reads_with_sensor_resolution(name):
+    need_fixtures()
+    ev = read_events(FIXTURES / "events/evk4_h5" / name)
+    assert len(ev) == int(name.split("-")[-1].replace("k", "000").replace(".h5", ""))
+    assert (ev.width, ev.height) == (48, 24) and ev.t[-1] <= 16_000 and np.all(np.diff(ev.t) >= 0)
+
+
+def test_every_dvs128_fixture_reads():
+    need_fixtures()
+    for path in sorted((FIXTURES / "events/dvs128_lifetime").glob("*.npz")):
+        ev = read_events(path)
+        assert (ev.width, ev.height) == (128, 128) and len(ev) > 100_000
+
+
+@pytest.mark.parametrize("stream", ["stripes", "garfield", "flip", "building"])
+@pytest.mark.parametrize("encoding", ["count", "frame"])
+def test_enter_leave_increments_equal_full_encodings(stream, encoding):
+    """Every step of the DVS128 streams: x(n-1) + increment == encoding of window n, exactly."""
+    need_fixtures()
+    ev = read_events(FIXTURES / f"events/dvs128_lifetime/{stream}.npz")
+    t0, previous, steps = int(ev.t[0]), None, 0
+    for n, (x, inc) in enumerate(sliding_windows(ev, encoding)):
+        lo = t0 + n * 1000
+        np.testing.assert_array_equal(x, encode(encoding, ev.window(lo, lo + 50_000), lo, lo + 50_000))
+        if previous is not None:
+            np.testing.assert_array_equal(previous + inc, x)
+        previous, steps = x.copy(), steps + 1
+    assert steps >= 650
+
+
+def test_voxel_grid_bilinear_in_time_and_signed():
+    ev = Events(np.array([0, 50, 100]), np.array([0, 1, 1], np.uint16), np.array([0, 0, 1], np.uint16),
+                np.array([1, 0, 1], np.uint8), 2, 2)
+    grid = encode("voxel", ev, 0, 100, bins=3)[0]
+    assert grid[0, 0, 0] == 1 and grid[1, 0, 1] == -1  # t=0 -> bin 0; t=50 -> exactly bin 1
+    # t=100 lies at the window's end (bin 2 of 3): all weight to the last bin
+    assert grid[2, 1, 1] == 1 and grid.sum() == 1
+    assert encode("count", ev, 0, 101)[0, :, :, :].sum() == 3
+    ts = encode("timestamp", ev, 0, 100)[0]
+    assert ts[0, 1, 1] == pytest.approx(1.01) and ts[1, 0, 1] == pytest.approx(0.51) and ts[1, 0, 0] == 0
+
+
+def test_synthetic_scene_is_deterministic_and_sparse():
+    a, b = synthetic_events(duration_us=60_000, seed=3), synthetic_events(duration_us=60_000, seed=3)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert len(a) > 1000 and set(np.unique(a.p)) == {0, 1} and np.all(np.diff(a.t) >= 0)
+    increments = [inc for _, inc in sliding_windows(a, "count", steps=5)][1:]
+    assert 0 < np.mean([np.mean(i != 0) for i in increments]) < 0.05
+
+
+def test_empty_window_gives_zero_increment():
+    ev = Events(np.array([0, 200_000]), np.zeros(2, np.uint16), np.zeros(2, np.uint16), np.ones(2, np.uint8), 4, 4)
+    frames = [(x.copy(), inc.copy()) for x, inc in sliding_windows(ev, "count", 50_000, 1_000, steps=120)]
+    assert frames[0][0].sum() == 1 and frames[60][0].sum() == 0 and not frames[100][1].any()
+
+
+@pytest.mark.parametrize("t,x,y,p,match", [
+    ([0, 5, 3], [0, 0, 0], [0, 0, 0], [1, 1, 1], "not sorted.*index 2"),
+    ([-1, 5], [0, 0], [0, 0], [1, 1], "negative timestamps"),
+    ([0.0, np.nan], [0, 0], [0, 0], [1, 1], "NaN"),
+    ([0, 1], [0, 9], [0, 0], [1, 1], "outside the 4x4 sensor"),
+    ([0, 1], [0, 0], [0, 0], [2, 3], "polarity values \\[2, 3\\]"),
+])
+def test_bad_events_are_named(t, x, y, p, match):
+    with pytest.raises(EventFileError, match=match):
+        validate(np.array(t), np.array(x), np.array(y), np.array(p), 4, 4)
+
+
+def test_minus_one_plus_one_polarity_is_mapped():
+    ev = validate(np.array([0, 1]), np.array([0, 1]), np.array([0, 0]), np.array([-1, 1]))
+    np.testing.assert_array_equal(ev.p, [0, 1])
+
+
+def test_unreadable_files(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    for path, match in [(bad, "cannot read as .h5"), (tmp_path / "x.csv", "no such event file")]:
+        with pytest.raises(EventFileError, match=match):
+            read_events(path)
+    unknown = tmp_path / "x.csv"
+    unknown.write_text("1 2 3 4\n")
+    with pytest.raises(EventFileError, match="unknown event format '.csv'"):
+        read_events(unknown)
+    text = tmp_path / "three.txt"
+    text.write_text("0.1 1 2\n")
+    with pytest.raises(EventFileError, match="4 columns"):
+        read_events(text)
