@@ -9,26 +9,26 @@ from ..registry import handler
 from .common import spatial_pads
 
 
-@handler("Conv")
-def conv(node, ctx):
+def _geometry(node, ctx):
+    """Attributes, kernel, strides and dilations of a Conv or ConvTranspose (constant weights required)."""
     a = ctx.attrs(node)
     w = ctx.need_const(node, 1, "weights")
     kernel = tuple(a.get("kernel_shape", w.shape[2:]))
     nd = len(kernel)
-    strides = tuple(a.get("strides", [1] * nd))
-    dilations = tuple(a.get("dilations", [1] * nd))
+    return a, kernel, tuple(a.get("strides", [1] * nd)), tuple(a.get("dilations", [1] * nd))
+
+
+@handler("Conv")
+def conv(node, ctx):
+    a, kernel, strides, dilations = _geometry(node, ctx)
     pads = spatial_pads(node, ctx, a, kernel, strides, dilations, ctx.shape(node.input[0])[2:])
     return ctx.ir(node, "Conv", attrs=dict(strides=strides, pads=pads, dilations=dilations, group=a.get("group", 1)))
 
 
 @handler("ConvTranspose")
 def conv_transpose(node, ctx):
-    a = ctx.attrs(node)
-    w = ctx.need_const(node, 1, "weights")
-    kernel = tuple(a.get("kernel_shape", w.shape[2:]))
+    a, kernel, strides, dilations = _geometry(node, ctx)
     nd = len(kernel)
-    strides = tuple(a.get("strides", [1] * nd))
-    dilations = tuple(a.get("dilations", [1] * nd))
     out_pad = tuple(a.get("output_padding", [0] * nd))
     in_sizes = ctx.shape(node.input[0])[2:]
     auto = a.get("auto_pad", "NOTSET")
