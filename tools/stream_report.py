@@ -74,6 +74,7 @@ def main(argv=None):
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    path = lambda suffix: out.parent / (out.name + suffix)  # noqa: E731 (names like "tp0.1" keep their dot)
     layers = layer_table(session)
     incremental = [r for r in rows if not r["refreshed"]]
     summary = dict(model=str(args.model), events=str(args.events), encoding=args.encoding, window_ms=args.window,
@@ -82,7 +83,7 @@ def main(argv=None):
                    mean_skipped_fraction=float(np.mean([r["skipped_fraction"] for r in incremental])) if incremental else 0.0,
                    rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
                    layers=layers)
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    path(".json").write_text(json.dumps(summary, indent=1))
     lines = [f"# {Path(args.model).name} on {Path(args.events).name}: {args.encoding}, {args.window} ms window, "
              f"{args.step} ms step, t_p={args.threshold}, refresh every {args.refresh}, {len(rows)} steps", "",
              f"worst relative L2 error {summary['worst_rel_l2']:.4f}, mean {summary['mean_rel_l2']:.4f}; "
@@ -93,7 +94,7 @@ def main(argv=None):
         lines.append(f"| {r['node']} | {r['op']} | {r['active_tile_fraction']:.1%} | {r['active_tile_fraction_p95']:.1%} "
                      f"| {r['skipped_flops_fraction']:.1%} | {r['dense_mflops']:.2f} | {r['executed_mflops']:.2f} "
                      f"| {'yes' if r['dense_fallback'] else 'no'} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    path(".md").write_text("\n".join(lines) + "\n")
 
     import matplotlib
 
@@ -108,7 +109,7 @@ def main(argv=None):
     ax2.set_ylabel("skipped FLOPs")
     ax2.set_xlabel("step (1 ms)")
     fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=100)
+    fig.savefig(path(".png"), dpi=100)
     print("\n".join(lines[:3]))
 
 
