@@ -1,6 +1,8 @@
 """The incremental engine against the dense references (onnxruntime, the NumPy interpreter)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -162,6 +164,6 @@ def test_counts_and_encodings_drive_firenet_exactly():
     shapes = {"event_cnt": (1, 2, 128, 128), "h_G1": (1, 32, 128, 128), "h_G2": (1, 32, 128, 128)}
     model = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
     session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
-    steps = 200 if pytest.importorskip("os").environ.get("EVCONV_LONG") else 25
+    steps = 200 if os.environ.get("EVCONV_LONG") else 25  # the full 200 steps take ~3 min here
     rows = validate(session, ({"event_cnt": x} for x, _ in sliding_windows(events, "count", steps=steps)))
     assert len(rows) == steps and max(r["rel_l2"] for r in rows) <= 1e-5
