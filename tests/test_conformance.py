@@ -100,8 +100,7 @@ def _frames(events, encoding, bins, count=3, window_us=50_000, step_us=1_000):
 def test_firenet_fixed_on_real_events():
     need_fixtures()
     events = load_events("dvxplorer_aedat4/sample_aedat4_events.npz")
-    assert (events.width, events.height) == (320, 240) or (events.x.max() < 320 and events.y.max() < 240)
-    events.width, events.height = 320, 240
+    assert (events.width, events.height) == (320, 240)
     shapes = {"input": (1, 5, 240, 320), "prev_state_1": (1, 16, 240, 320), "prev_state_2": (1, 16, 240, 320)}
     _recurrent_steps(FIXTURES / "models/firenet/firenet_1000.onnx", shapes, _frames(events, "voxel", 5))
 
