@@ -59,7 +59,7 @@ class StepStats:
 class IncrementalSession:
     """Runs a model on increments (DESIGN.md sections 2-5) with the NumPy reference executor.
 
-    threshold: t_p of every sparsifier (k = t_p x RMS of the layer's dense input at the last refresh);
+    threshold: t_p of every sparsifier (k = t_p x RMS of the rolling average of its input increments);
     thresholds: per-layer overrides {layer name: t_p}; sparsify: "default" (before every Conv,
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;

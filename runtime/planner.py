@@ -1,8 +1,8 @@
 """Allocate, once, every buffer the incremental executor keeps between steps.
 
 Per-value accumulators (x_acc) for every variable input of a nonlinear node,
-the previous output of each dense-fallback node, the residual and scale of
-each sparsifier, the running sum of each graph output and the previous value
+the previous output of each dense-fallback node, the residual, rolling input
+average and scale of each sparsifier, the running sum of each graph output and the previous value
 of each graph input. Step temporaries (the increments) live from their
 producer to their last use, as in the dense interpreter.
 """
@@ -17,7 +17,7 @@ from .ir import Graph, Node, OpGroup
 
 @dataclass
 class Buffer:
-    kind: str  # accumulator, dense_output, residual, scale, output_sum, previous_input
+    kind: str  # accumulator, dense_output, residual, rolling_input, scale, output_sum, previous_input
     value: str  # the value it belongs to
     node: str  # the node that owns it ("" for graph inputs and outputs)
     shape: tuple
@@ -85,6 +85,7 @@ def plan(graph: Graph) -> Plan:
                 buffers.append(Buffer("dense_output", name, node.name, v.shape, v.dtype))
         if node.op == "Sparsify":
             buffers.append(Buffer("residual", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
+            buffers.append(Buffer("rolling_input", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
             buffers.append(Buffer("scale", node.outputs[0], node.name, (), np.dtype(np.float32)))
     for name in graph.outputs:
         v = graph.values[name]

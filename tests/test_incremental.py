@@ -108,26 +108,51 @@ def test_every_op_increment_matches_dense(name):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(0.01, 1.0), st.integers(1, 12))
 def test_sparsifier_invariant(seed, threshold, steps):
-    """Sum of emitted increments + residual == sum of input increments; |residual| <= k/2."""
+    """Sum of emitted increments + residual == sum of input increments; |residual| <= k/2 with the step's k."""
     model = ev.load_model(one_node_model("Conv", [(1, 3, 7, 9), np.ones((2, 3, 3, 3), np.float32)]))
     session = IncrementalSession(model, threshold=threshold)
     executor, name = session.executor, session.sparsifiers[0]
     rng = np.random.default_rng(seed)
     x0 = rng.standard_normal((1, 3, 7, 9)).astype(np.float32)
     executor.load_dense({"out0": np.zeros((1, 2, 5, 7), np.float32), "in0": x0}, {"in0": x0})
-    executor.state[("scale", name)][...] = 1.0
     node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
     total_in, total_out = np.zeros((1, 3, 7, 9)), np.zeros((1, 3, 7, 9))
     for _ in range(steps):
         x = (rng.standard_normal((1, 3, 7, 9)) * rng.choice([0.01, 1, 10])).astype(np.float32)
         x[rng.random(x.shape) < 0.5] = 0
+        k = threshold * float(executor.state[("scale", name)])
         (y,), (mask,), _ = executor._sparsify(node, x)
         total_in += x
         total_out += y
         residual = executor.state[("residual", name)]
-        assert np.all(np.abs(residual) <= threshold / 2 * (1 + 1e-5) + 1e-6)
+        assert np.all(np.abs(residual) <= k / 2 * (1 + 1e-5) + 1e-6)
+        if k:
+            np.testing.assert_allclose(y / k, np.round(y / k), atol=1e-3)  # emitted values are multiples of k
         np.testing.assert_array_equal(mask, tiles.tile_mask(y, executor.spec))
     np.testing.assert_allclose(total_out + residual, total_in, rtol=1e-4, atol=1e-4)
+
+
+def test_sparsifier_scale_is_rms_of_rolling_input_average():
+    """k = t_p x RMS(a), a <- a + 0.1 (x - a), read before the update: the first step rounds nothing."""
+    model = ev.load_model(one_node_model("Conv", [(1, 3, 7, 9), np.ones((2, 3, 3, 3), np.float32)]))
+    session = IncrementalSession(model, threshold=0.5)
+    executor, name = session.executor, session.sparsifiers[0]
+    node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
+    rng = np.random.default_rng(7)
+    average = np.zeros((1, 3, 7, 9))
+    for step in range(5):
+        x = rng.standard_normal((1, 3, 7, 9)).astype(np.float32)
+        k = 0.5 * np.sqrt(np.mean(average ** 2))
+        (y,), _, _ = executor._sparsify(node, x)
+        if step == 0:
+            np.testing.assert_array_equal(y, x)
+        else:
+            np.testing.assert_allclose(executor.state[("residual", name)] + y,
+                                       x + previous_residual, rtol=1e-5, atol=1e-6)
+            assert np.abs(executor.state[("residual", name)]).max() <= k / 2 * (1 + 1e-5)
+        previous_residual = executor.state[("residual", name)].copy()
+        average += 0.1 * (x - average)
+        np.testing.assert_allclose(float(executor.state[("scale", name)]), np.sqrt(np.mean(average ** 2)), rtol=1e-5)
 
 
 conv_cases = st.fixed_dictionaries(dict(

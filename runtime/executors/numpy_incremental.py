@@ -40,6 +40,12 @@ class LayerStats:
     dense_fallback: bool
 
 
+# The sparsifier scale is the paper's "norm of the rolling average of the input to the sparsification
+# layer", made size independent: the RMS of an exponential moving average of the layer's input
+# increments, weight 0.1 (about the last 10 steps). It is read before the step's update, so the first
+# step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
+ROLLING_WEIGHT = 0.1
+
 # inputs that only add a constant offset: left out of increments (they enter at dense steps)
 OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
 
@@ -115,9 +121,7 @@ class IncrementalExecutor:
                 buf[...] = feeds[name]
             elif kind == "residual":
                 buf[...] = 0.0
-        for node in self.graph.nodes:
-            if node.op == "Sparsify":  # a size-independent scale: the RMS of the layer's dense input at refresh
-                self.state[("scale", node.outputs[0])][...] = np.sqrt(np.mean(np.square(dense[node.inputs[0]], dtype=np.float64)))
+        # the rolling input average and the scale describe the stream, not the state: a refresh keeps them
 
     # ---------------------------------------------------------------- one incremental step
     def step(self, increments: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[LayerStats]]:
@@ -217,10 +221,13 @@ class IncrementalExecutor:
         return [y1 - y0 for y1, y0 in zip(numpy_ref.run_node(node, new), numpy_ref.run_node(node, old))]
 
     def _sparsify(self, node, x):
+        """Round to multiples of k = t_p x scale, carrying the residual; then update the scale for the next step."""
         name = node.outputs[0]
-        residual = self.state[("residual", name)]
-        k = np.float32(node.attrs["threshold"] * float(self.state[("scale", name)]))
+        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+        k = np.float32(node.attrs["threshold"] * float(scale))
         carried = residual + x
         emitted = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried.copy()
         np.subtract(carried, emitted, out=residual)
+        rolling += np.float32(ROLLING_WEIGHT) * (x - rolling)
+        scale[...] = np.sqrt(np.mean(np.square(rolling, dtype=np.float64)))
         return [emitted], [tiles.tile_mask(emitted, self.spec)], x.size  # fused: the mask is written in the same pass
