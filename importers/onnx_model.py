@@ -66,14 +66,17 @@ class OnnxModel:
                 for n in self.proto.graph.node if lookup(n.op_type, n.domain, self.opset) is None]
 
     def input_shapes(self, given: dict | None = None) -> dict[str, tuple[int, ...]]:
-        """Concrete shape per input: the model's where static, else `given` (symbolic dims must be given)."""
+        """Concrete shape per input: the model's where static, else `given`. A symbolic dim given for one
+        input binds the same symbol in every other input (voxel 1x5xHxW binds the state's H and W)."""
         given = dict(given or {})
         unknown = set(given) - {i.name for i in self.inputs}
         if unknown:
             raise ShapeError(f"shape given for unknown input(s) {sorted(unknown)}; inputs: {[i.name for i in self.inputs]}")
+        symbols = {d: g for spec in self.inputs if spec.name in given
+                   for d, g in zip(spec.shape, given[spec.name]) if isinstance(d, str)}
         shapes = {}
         for spec in self.inputs:
-            shape = tuple(given.get(spec.name, spec.shape))
+            shape = tuple(given.get(spec.name, [symbols.get(d, d) for d in spec.shape]))
             if len(shape) != len(spec.shape) or any(isinstance(s, int) and s != g for s, g in zip(spec.shape, shape)):
                 raise ShapeError(f"input '{spec.name}' expects shape {_fmt(spec.shape)}, got {_fmt(shape)}")
             if not all(isinstance(d, int) and d > 0 for d in shape):

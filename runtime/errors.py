@@ -56,3 +56,7 @@ class FeedShapeError(FeedError):
 
 class FeedDtypeError(FeedError):
     pass
+
+
+class StreamError(EvconvError, ValueError):
+    """An event stream cannot be encoded as asked (unknown encoding, bad window or step)."""

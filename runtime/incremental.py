@@ -42,6 +42,7 @@ class StepStats:
     step: int
     refreshed: bool
     layers: list[LayerStats] = field(default_factory=list)
+    inputs: dict[str, float] = field(default_factory=dict)  # active tile fraction of each input increment
 
     @property
     def dense_flops(self) -> int:
@@ -114,7 +115,7 @@ class IncrementalSession:
         for name, inc in increments.items():
             state[("previous_input", name)] += inc
         _, layers = self.executor.step(increments)
-        self.history.append(StepStats(self.steps, False, layers))
+        self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
         self.steps += 1
         return self.executor.outputs()
 

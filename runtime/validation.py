@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from typing import Iterable
 
+import time
+
 import numpy as np
 
 from .incremental import IncrementalSession
@@ -21,20 +23,25 @@ def random_walk(shapes: dict[str, tuple], steps: int, density: float = 0.02, see
 
 
 def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> list[dict]:
-    """Each frame through the session and through onnxruntime dense (its own recurrence); per-step errors."""
+    """Each frame through the session and through onnxruntime dense (its own recurrence); per-step errors
+    and wall times (`seconds` ours, `reference_seconds` onnxruntime's). on_step(row, frame) sees each step."""
     reference = onnxruntime_session(session.model)
     names = [o.name for o in reference.get_outputs()]
     state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
     rows = []
     for frame in frames:
+        start = time.perf_counter()
         ours = session.step(frame)
+        middle = time.perf_counter()
         theirs = dict(zip(names, reference.run(None, {**frame, **state})))
+        seconds, reference_seconds = middle - start, time.perf_counter() - middle
         state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
         errors = {n: error_stats(ours[n], theirs[n]) for n in ours}
         last = session.history[-1]
         rows.append(dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
                          rel_l2=max(e["rel_l2"] for e in errors.values()),
-                         max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors))
+                         max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
+                         seconds=seconds, reference_seconds=reference_seconds))
         if on_step:
-            on_step(rows[-1])
+            on_step(rows[-1], frame)
     return rows

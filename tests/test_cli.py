@@ -83,3 +83,119 @@ def test_compare_incremental_on_a_fixture_recording():
                  "--encoding", "count", "--steps", "3", "--threshold", "0", "--json")
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["worst_rel_l2"] <= 1e-5
+
+
+# ---------------------------------------------------------------- profile, run, demo
+FLOW_MODEL = "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
+STRIPES = "events/dvs128_lifetime/stripes.npz"
+
+
+def assert_picture(path, size=None):
+    """A real picture: the size asked for, and not one flat colour."""
+    from matplotlib.image import imread
+
+    image = imread(path)
+    assert image.ndim == 3 and image.shape[2] in (3, 4), image.shape
+    if size:
+        assert image.shape[:2] == size, (path, image.shape)
+    assert image[..., :3].std() > 0.01, f"{path} is a constant picture"
+
+
+def test_profile_json_and_plots_on_a_recording(tmp_path):
+    need_fixtures()
+    out = evconv("profile", str(FIXTURES / FLOW_MODEL), "--events", str(FIXTURES / STRIPES), "--encoding", "count",
+                 "--steps", "7", "--refresh", "5", "--json", "--plots", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert {"model", "events", "encoding", "window_ms", "step_ms", "threshold", "refresh", "device", "steps", "tile",
+            "layers", "totals", "error", "rel_l2", "skipped_fraction", "refreshed", "plots"} <= set(report)
+    assert report["steps"] == 7 and report["refreshed"] == [True, False, False, False, False, True, False]
+    layer = next(l for l in report["layers"] if l["op"] == "Conv")
+    assert {"node", "op", "output_shape", "active_tiles_mean", "active_tiles_p95", "total_tiles", "skipped_fraction",
+            "dense_mflops", "executed_mflops", "ms_per_step", "dense_fallback", "state_bytes", "sparsity_lost"} <= set(layer)
+    totals = report["totals"]
+    assert abs(totals["executed_mflops"] - sum(l["executed_mflops"] for l in report["layers"])) < 1e-6
+    assert 0 < totals["executed_mflops"] <= totals["dense_mflops"] * 1.01
+    assert totals["most_sparsity_lost"] in {l["node"] for l in report["layers"]}
+    assert totals["onnxruntime_ms_per_step"] > 0 and totals["state_bytes"] > 0
+    assert 0 <= report["error"]["worst_rel_l2"] < 0.5
+    names = sorted(p.rsplit("/", 1)[1] for p in report["plots"])
+    assert names == ["error.png", "heatmaps.png", "skipped_per_layer.png"]
+    for path in report["plots"]:
+        assert_picture(path)
+    assert json.loads((tmp_path / "profile.json").read_text())["layers"] == report["layers"]
+    assert "most sparsity lost" in (tmp_path / "profile.md").read_text()
+
+
+def test_profile_table_marks_the_layer_that_loses_most_sparsity():
+    need_fixtures()
+    out = evconv("profile", str(FIXTURES / FLOW_MODEL), "--events", str(FIXTURES / STRIPES), "--encoding", "count",
+                 "--steps", "3", "--layers", "/head/conv2d/Conv,/G1/update_gate/Conv")
+    assert out.returncode == 0, out.stderr
+    assert "◀ most sparsity lost" in out.stdout and "total" in out.stdout and "onnxruntime" in out.stdout
+
+
+def test_run_writes_outputs_per_step_and_flow_frames(tmp_path):
+    need_fixtures()
+    out = evconv("run", str(FIXTURES / FLOW_MODEL), "--events", str(FIXTURES / STRIPES), "--encoding", "count",
+                 "--steps", "4", "--out", str(tmp_path / "out.npz"), "--images", str(tmp_path / "frames"), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["steps"] == 4 and report["arrays"]["flow"] == [4, 1, 2, 128, 128] and len(report["images"]) == 4
+    with np.load(tmp_path / "out.npz") as data:
+        flows = [n for n in data.files if data[n].shape[2:3] == (2,)]
+        assert flows and data[flows[0]].shape == (4, 1, 2, 128, 128)
+        assert np.all(np.diff(data["window_end_us"]) == 1000) and len(data["skipped_fraction"]) == 4
+        assert np.abs(data[flows[0]][1:]).max() > 0
+    frames = sorted((tmp_path / "frames").glob("*.png"))
+    assert len(frames) == 4
+    assert_picture(frames[-1], (128, 128))
+
+
+def test_run_voxel_reconstruction_frames(tmp_path):
+    need_fixtures()
+    model = FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx"
+    out = evconv("run", str(model), "--events", str(FIXTURES / "events/ecd_slider_depth/events_chunk.txt"),
+                 "--steps", "3", "--out", str(tmp_path / "out.npz"), "--images", str(tmp_path / "frames"))
+    assert out.returncode == 0, out.stderr
+    frames = sorted((tmp_path / "frames").glob("*.png"))
+    assert len(frames) == 3  # the image only: the state outputs are not pictures
+    assert_picture(frames[-1], (180, 240))
+
+
+def test_demo_prints_the_table_and_writes_pictures(tmp_path):
+    out = evconv("demo", "--steps", "4", "--plots", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert "most sparsity lost" in out.stdout and "pictures:" in out.stdout
+    assert_picture(tmp_path / "heatmaps.png")
+    assert_picture(tmp_path / "error.png")
+
+
+def test_help_describes_every_option():
+    from tools.cli import build_parser
+
+    top = evconv("--help")
+    assert top.returncode == 0 and all(c in top.stdout for c in ("inspect", "compare", "profile", "run", "demo"))
+    subcommands = next(a for a in build_parser()._actions if a.dest == "command").choices
+    assert {"inspect", "compare", "profile", "run", "demo"} <= set(subcommands)
+    for name, parser in subcommands.items():
+        assert parser.description, name
+        for action in parser._actions:
+            assert action.help, f"evconv {name}: {action.option_strings or action.dest} has no help text"
+    assert "--plots" in evconv("profile", "--help").stdout
+
+
+def test_profile_and_run_errors_are_one_line(tmp_path):
+    cases = [["profile", "--events", str(tmp_path / "missing.h5")],
+             ["profile", "--device", "cuda", "--steps", "2"],
+             ["profile", "--layers", "no_such_layer", "--steps", "2", "--plots", str(tmp_path)],
+             ["profile", "--encoding", "voxel:x"],
+             ["profile", "--encoding", "histogram"],
+             ["profile", "--steps", "many"],
+             ["run", "--steps", "2"],
+             ["run", "--steps", "2", "--out", str(tmp_path / "no_dir" / "out.npz")],
+             ["demo", "--bogus"]]
+    for args in cases:
+        out = evconv(*args)
+        assert out.returncode == 2, (args, out.stdout, out.stderr)
+        assert out.stderr.startswith("evconv: error: ") and out.stderr.count("\n") == 1, (args, out.stderr)

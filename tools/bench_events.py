@@ -8,7 +8,7 @@ import argparse
 import time
 
 from runtime.events import read_events, sliding_windows
-from tools.stream_report import parse_encoding
+from tools.streams import parse_encoding
 
 
 def main(argv=None):

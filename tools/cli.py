@@ -4,21 +4,26 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 import runtime as ev
 from runtime.cost import node_flops, node_params
 from runtime.errors import EvconvError, FeedError, ShapeError
 
-from runtime.events import read_events, sliding_windows, synthetic_events
+from runtime.errors import GraphError
 from runtime.incremental import IncrementalSession
 from runtime.validation import random_walk, validate
 
 from .default_model import build_default_model
-from .stream_report import parse_encoding, stream_shapes
+from .images import image_like, write_frames
+from .profile import (Probes, default_probe_layers, default_probe_steps, markdown_table, profile_stream,
+                      render_table, write_plots)
+from .streams import SYNTHETIC, EventStream
 
 DEFAULT_MODEL = "default"
 
@@ -96,26 +101,25 @@ def _feeds(args, model, shapes):
         raise FeedError(f"--inputs {args.inputs}: not a readable .npz file of arrays named by input ({exc})") from None
 
 
-def _stream(args, model, shapes):
-    """Frames for the incremental comparison: events through an encoding, or a random walk."""
-    if args.events is None:
-        return model.input_shapes(shapes or None), (
-            {k: v for k, v in f.items()} for f in random_walk(model.input_shapes(shapes or None), args.steps,
-                                                                 seed=args.seed))
-    events = synthetic_events() if args.events == "synthetic" else read_events(args.events)
-    encoding, bins = parse_encoding(args.encoding)
-    window, step = int(args.window * 1000), int(args.step * 1000)
-    first, _ = next(sliding_windows(events, encoding, window, step, bins, steps=1))
-    name = model.inputs[0].name
-    shapes = {**stream_shapes(model, name, first.shape), **shapes}
-    return shapes, ({name: x} for x, _ in sliding_windows(events, encoding, window, step, bins, steps=args.steps))
+def _stream(args) -> EventStream:
+    return EventStream(args.events, args.encoding, args.window, args.step, args.steps)
+
+
+def _session(args, model, shapes) -> IncrementalSession:
+    return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh)
 
 
 def _incremental_report(args, model, shapes) -> dict:
-    shapes, frames = _stream(args, model, shapes)
-    session = IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh)
-    if args.events is None:  # the random walk also drives state inputs; keep only the session's inputs
-        frames = ({k: v for k, v in f.items() if k in session.inputs} for f in frames)
+    """Incremental vs dense over an event stream, or over a random walk of every input."""
+    if args.events is None:
+        walk_shapes = model.input_shapes(shapes or None)
+        session = _session(args, model, walk_shapes)
+        frames = ({k: v for k, v in f.items() if k in session.inputs}  # the session feeds the state inputs
+                  for f in random_walk(walk_shapes, args.steps, seed=args.seed))
+    else:
+        stream = _stream(args)
+        session = _session(args, model, {**stream.shapes_for(model), **shapes})
+        frames = ({session.inputs[0]: x} for x in stream.frames())
     rows = validate(session, frames)
     outputs = {name: {key: max(r["outputs"][name][key] for r in rows) for key in ("max_abs", "rel_l2")}
                for name in rows[0]["outputs"]}
@@ -125,11 +129,116 @@ def _incremental_report(args, model, shapes) -> dict:
                 refreshed=[r["refreshed"] for r in rows])
 
 
-def cmd_compare(args, console) -> int:
-    model = _load(args)
+def _supported(model):
     if model.unsupported():
         u = model.unsupported()[0]
         raise ev.errors.UnsupportedOpError(u["node"], u["op"], u["domain"], u["opset"], ev.importers_supported_ops())
+    return model
+
+
+def _progress(total: int):
+    """A progress bar on stderr when it is a terminal (stdout stays clean for --json); advance() per step."""
+    console = Console(stderr=True)
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                        console=console, transient=True, disable=not console.is_terminal)
+    task = progress.add_task("steps", total=total)
+    return progress, lambda *_: progress.advance(task)
+
+
+def _stream_session(args):
+    model = _supported(_load(args))
+    stream = _stream(args)
+    session = _session(args, model, {**stream.shapes_for(model), **_parse_shapes(args.shape)})
+    return model, stream, session
+
+
+def cmd_profile(args, console) -> int:
+    if args.device != "cpu":
+        raise EvconvError(f"--device {args.device}: the GPU executor is not built yet; only the NumPy reference "
+                          "executor runs (--device cpu)")
+    model, stream, session = _stream_session(args)
+    layers = args.layers.split(",") if args.layers else default_probe_layers(session)
+    unknown = set(layers) - {n.name for n in session.graph.nodes}
+    if unknown:
+        raise GraphError(f"--layers: no layer named {sorted(unknown)} in the model; `evconv inspect` lists them")
+    probes = Probes(layers, default_probe_steps(args.steps, args.refresh)) if args.plots else None
+    progress, advance = _progress(args.steps)
+    with progress:
+        report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
+    report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
+                  device=args.device, **report)
+    if args.plots:
+        report["plots"] = write_plots(report, probes, args.plots)
+        summary = _profile_summary(report)
+        Path(args.plots, "profile.md").write_text(f"# {model.source}\n\n{summary}\n\n{markdown_table(report)}")
+        Path(args.plots, "profile.json").write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    console.print(render_table(report, f"{model.source}: {report['steps']} steps"))
+    console.print(_profile_summary(report))
+    if args.plots:
+        console.print(f"pictures: {', '.join(report['plots'])} (report: {args.plots}/profile.json, profile.md)")
+    return 0
+
+
+def _profile_summary(report: dict) -> str:
+    t, e = report["totals"], report["error"]
+    return (f"{report['steps']} steps of {report['step_ms']} ms ({report['events']}, {report['encoding']}, "
+            f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}: "
+            f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
+            f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step (NumPy reference) vs "
+            f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
+            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}")
+
+
+def cmd_demo(args, console) -> int:
+    args.model, args.events, args.shape = DEFAULT_MODEL, SYNTHETIC, None
+    console.print("evconv demo: the bundled FireNet-like model on the bundled synthetic event scene, "
+                  "incremental (NumPy) vs onnxruntime dense")
+    return cmd_profile(args, console)
+
+
+def cmd_run(args, console) -> int:
+    if not Path(args.out).resolve().parent.is_dir():  # fail before the run, not after it
+        raise EvconvError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    model, stream, session = _stream_session(args)
+    names = session.graph.outputs
+    collected: dict[str, list] = {name: [] for name in names}
+    progress, advance = _progress(args.steps)
+    with progress:
+        for x in stream.frames():
+            for name, value in session.step({session.inputs[0]: x}).items():
+                collected[name].append(value)
+            advance()
+    arrays = {name: np.stack(values) for name, values in collected.items()}
+    steps = len(next(iter(arrays.values())))
+    arrays["window_end_us"] = np.array([stream.window_end_us(n) for n in range(steps)], np.int64)
+    arrays["skipped_fraction"] = np.array([s.skipped_fraction for s in session.history])
+    try:
+        np.savez(args.out, **arrays)
+    except OSError as exc:
+        raise EvconvError(f"--out {args.out}: cannot write ({exc.strerror})") from None
+    report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh, steps=steps,
+                  out=args.out, arrays={n: list(a.shape) for n, a in arrays.items()}, images=[])
+    if args.images:
+        states = set(session.state_map.values())
+        shown = [n for n in names if n not in states and image_like(session.graph.values[n].shape)]
+        if not shown:
+            raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W): {names}")
+        report["images"] = [p for n in shown for p in write_frames(n, arrays[n], Path(args.images))]
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    console.print(f"{steps} steps of {model.source} written to {args.out}: "
+                  + ", ".join(f"{n} {shape}" for n, shape in report["arrays"].items()))
+    if args.images:
+        console.print(f"{len(report['images'])} PNG frames of {', '.join(shown)} written to {args.images}")
+    return 0
+
+
+def cmd_compare(args, console) -> int:
+    model = _supported(_load(args))
     shapes = _parse_shapes(args.shape)
     if args.steps or args.events:
         args.steps = args.steps or 100
@@ -155,43 +264,88 @@ def cmd_compare(args, console) -> int:
     return 1 if failed else 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="evconv", description="Incremental CNN inference on event-camera streams.")
-    sub = parser.add_subparsers(dest="command", required=True)
+class _Parser(argparse.ArgumentParser):
+    """Bad options are one line on stderr and exit 2, like every other evconv error."""
 
-    def model_command(name, help_text):
+    def error(self, message):
+        self.exit(2, f"evconv: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _stream_options(p, steps_default, events_default=SYNTHETIC):
+    p.add_argument("--events", default=events_default, metavar="FILE|synthetic",
+                   help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)"
+                        + (f"; default {events_default}" if events_default else ""))
+    p.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
+                   help="voxel[:B] (B time bins), count, timestamp or frame (default voxel:5)")
+    p.add_argument("--window", type=float, default=50.0, metavar="MS", help="window length in ms (default 50)")
+    p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
+    p.add_argument("--steps", type=int, default=steps_default, metavar="N",
+                   help=f"number of steps (default {steps_default or '100 with --events'}; fewer if the recording ends)")
+    p.add_argument("--threshold", type=float, default=0.1, metavar="T",
+                   help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
+                        "increments (0: exact; default 0.1)")
+    p.add_argument("--refresh", type=int, default=100, metavar="N", help="dense refresh every N steps (default 100)")
+
+
+def _profile_options(p):
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                   help="executor: cpu (the NumPy reference, default) or cuda (the Triton executor, once built)")
+    p.add_argument("--plots", metavar="DIR", help="write heatmaps.png, skipped_per_layer.png, error.png and the report "
+                        "(profile.json, profile.md) into DIR")
+    p.add_argument("--layers", metavar="A,B,..", help="layers shown in the heatmaps (default: 4 evenly spaced convs)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="evconv", description="Incremental CNN inference on event-camera streams: import an ONNX "
+                     "CNN, run it on increments of an event stream, see what was skipped and how close it stays to "
+                     "onnxruntime.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def model_command(name, help_text, model=True):
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.add_argument("model", nargs="?", default=DEFAULT_MODEL,
-                       help=f"an ONNX file, or '{DEFAULT_MODEL}' (the bundled FireNet-like model; the default)")
-        p.add_argument("--shape", action="append", metavar="NAME=D1xD2x..",
-                       help="concrete shape of an input with symbolic dims (repeatable)")
+        if model:
+            p.add_argument("model", nargs="?", default=DEFAULT_MODEL,
+                           help=f"an ONNX file, or '{DEFAULT_MODEL}' (the bundled FireNet-like model; the default)")
+            p.add_argument("--shape", action="append", metavar="NAME=D1xD2x..",
+                           help="concrete shape of an input with symbolic dims (repeatable)")
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of tables")
         return p
 
     model_command("inspect", "List ops, shapes, parameters and FLOPs per layer, and any unsupported op.")
-    compare = model_command("compare", "Run the NumPy interpreter and onnxruntime on the same inputs; print errors.")
+    compare = model_command("compare", "Run the NumPy interpreter (dense, or incremental with --steps/--events) and "
+                                       "onnxruntime on the same inputs; print errors.")
     compare.add_argument("--inputs", default="random", metavar="random|FILE.npz",
                          help="seeded random inputs (default) or an .npz with one array per input name")
     compare.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
     compare.add_argument("--tol", type=float, help="exit 1 when the worst relative L2 error exceeds this")
-    compare.add_argument("--steps", type=int, help="run this many steps incrementally vs dense (default 100 with --events)")
-    compare.add_argument("--threshold", type=float, default=0.1, help="t_p of the sparsifiers (0: exact)")
-    compare.add_argument("--refresh", type=int, default=100, help="dense refresh every N steps")
-    compare.add_argument("--events", metavar="FILE|synthetic",
-                         help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)")
-    compare.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
-                         help="voxel[:B], count, timestamp or frame (default voxel:5)")
-    compare.add_argument("--window", type=float, default=50.0, help="window length in ms (default 50)")
-    compare.add_argument("--step", type=float, default=1.0, help="window step in ms (default 1)")
+    _stream_options(compare, None, events_default=None)
+    profile = model_command("profile", "Run an event stream incrementally and densely; per layer: active tiles, "
+                                       "skipped FLOPs, time, state bytes; the layer that loses most sparsity marked.")
+    _stream_options(profile, 100)
+    _profile_options(profile)
+    run = model_command("run", "Run an event stream incrementally; write every step's outputs to an .npz "
+                               "(and image-like outputs as PNG frames).")
+    _stream_options(run, 100)
+    run.add_argument("--out", required=True, metavar="OUT.npz",
+                     help="one array per output, (steps, ...), plus window_end_us and skipped_fraction")
+    run.add_argument("--images", metavar="DIR", help="write image-like outputs as PNG frames (flow as a colour wheel)")
+    demo = model_command("demo", "The bundled model on the bundled synthetic scene: profile table, error, pictures.",
+                         model=False)
+    _stream_options(demo, 100)
+    _profile_options(demo)
+    demo.set_defaults(plots="evconv-demo")
     return parser
 
 
-COMMANDS = {"inspect": cmd_inspect, "compare": cmd_compare}
+COMMANDS = {"inspect": cmd_inspect, "compare": cmd_compare, "profile": cmd_profile, "run": cmd_run,
+            "demo": cmd_demo}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    console = Console(stderr=False)
+    console = Console()
+    if not console.is_terminal:  # piped or captured: wide enough for the profile table
+        console = Console(width=180)
     try:
         return COMMANDS[args.command](args, console)
     except EvconvError as exc:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import StreamError
 from .stream import Events
 
 
@@ -74,5 +75,5 @@ ENCODINGS = {"voxel": voxel_grid, "count": event_count, "timestamp": timestamp_i
 
 def encode(name: str, ev: Events, t_start: int, t_end: int, bins: int | None = None) -> np.ndarray:
     if name not in ENCODINGS:
-        raise ValueError(f"unknown encoding '{name}'; known: {', '.join(ENCODINGS)}")
+        raise StreamError(f"unknown encoding '{name}'; known: {', '.join(ENCODINGS)}")
     return ENCODINGS[name](ev, t_start, t_end, **({} if bins is None else {"bins": bins}))

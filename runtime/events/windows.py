@@ -12,6 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
+from ..errors import StreamError
 from .encodings import ADDITIVE, ENCODINGS, encode
 from .stream import Events
 
@@ -26,9 +27,9 @@ def sliding_windows(events: Events, encoding: str = "count", window_us: int = 50
     copy them to keep them past the next iteration.
     """
     if encoding not in ENCODINGS:
-        raise ValueError(f"unknown encoding '{encoding}'; known: {', '.join(ENCODINGS)}")
+        raise StreamError(f"unknown encoding '{encoding}'; known: {', '.join(ENCODINGS)}")
     if window_us <= 0 or step_us <= 0:
-        raise ValueError(f"window ({window_us} us) and step ({step_us} us) must be positive")
+        raise StreamError(f"window ({window_us} us) and step ({step_us} us) must be positive")
     t0 = int(events.t[0]) if start_us is None and len(events) else int(start_us or 0)
     last = int(events.t[-1]) if len(events) else t0
     total = max((last - t0 - window_us) // step_us + 1, 1)

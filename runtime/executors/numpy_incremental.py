@@ -17,6 +17,7 @@ channel block) the way the Triton kernel executes it.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,7 @@ class LayerStats:
     dense_flops: int
     executed_flops: int
     dense_fallback: bool
+    seconds: float = 0.0  # wall time of the node's increment this step
 
 
 # The sparsifier scale is the paper's "norm of the rolling average of the input to the sparsification
@@ -104,6 +106,9 @@ class IncrementalExecutor:
         self.dense_flops = {n.name: node_flops(graph, n) for n in graph.nodes}
         self.accumulated = sorted({k[1] for k in self.state if k[0] == "accumulator"})
         self.last_use = graph.last_use()
+        self.probes: set[str] = set()  # nodes whose output tile mask each step keeps in `probed` (profiler heatmaps)
+        self.probed: dict[str, np.ndarray] = {}
+        self.input_activity: dict[str, float] = {}  # active tile fraction of each graph input's increment, last step
 
     # ---------------------------------------------------------------- dense (re)initialisation
     def needed_dense_values(self) -> set[str]:
@@ -129,15 +134,21 @@ class IncrementalExecutor:
         graph, spec = self.graph, self.spec
         incs = dict(increments)
         masks = {name: tiles.tile_mask(x, spec) for name, x in incs.items()}
+        self.input_activity = {name: tiles.active_fraction(m) for name, m in masks.items()}
         keep = set(graph.outputs) | set(self.accumulated)
         stats = []
+        self.probed = {}
         for index, node in enumerate(graph.nodes):
+            start = time.perf_counter()
             outs, out_masks, executed = self._node_increment(node, incs, masks)
+            seconds = time.perf_counter() - start
             for name, value, mask in zip(node.outputs, outs, out_masks):
                 incs[name], masks[name] = value, mask
             first = masks[node.outputs[0]]
             stats.append(LayerStats(node.name, node.op, tiles.count(first), first.size, self.dense_flops[node.name],
-                                    executed, is_dense_fallback(graph, node)))
+                                    executed, is_dense_fallback(graph, node), seconds))
+            if node.name in self.probes:
+                self.probed[node.name] = first.copy()
             for name in set(node.inputs):  # temporaries die at their last use
                 if name and self.last_use.get(name) == index and name not in keep:
                     incs.pop(name, None)

@@ -1,0 +1,218 @@
+"""What an incremental run skipped, where, and what it saved: per-layer numbers, a rich table, pictures.
+
+`profile_stream` drives a session over a stream against onnxruntime dense and
+returns one JSON-ready report (the contract of `evconv profile --json`);
+`render_table` prints it; `write_plots` draws the active-tile heatmaps, the
+skipped fraction per layer and the error curve.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.table import Table
+
+from runtime.incremental import IncrementalSession
+from runtime.passes import SPARSIFIED_OPS
+from runtime.planner import is_dense_fallback
+from runtime.validation import validate
+
+PROBE_COUNT = 4  # heatmap layers and steps shown by default
+
+
+@dataclass
+class Probes:
+    """Active-tile masks of chosen layers at chosen steps, with the input increment they came from."""
+    layers: list[str]
+    steps: list[int]
+    masks: dict[tuple[int, str], np.ndarray] = field(default_factory=dict)  # (step, layer) -> (C blocks, th, tw)
+    inputs: dict[int, np.ndarray] = field(default_factory=dict)  # step -> |x↑| summed over channels, (H, W)
+
+
+def default_probe_layers(session: IncrementalSession, count: int = PROBE_COUNT) -> list[str]:
+    """Evenly spaced convolution-like layers with 4-D outputs (the ones the heatmaps can draw)."""
+    graph = session.graph
+    spatial = [n.name for n in graph.nodes if n.op in SPARSIFIED_OPS and len(graph.values[n.outputs[0]].shape) == 4]
+    if len(spatial) <= count:
+        return spatial
+    return [spatial[round(i * (len(spatial) - 1) / (count - 1))] for i in range(count)]
+
+
+def default_probe_steps(steps: int, refresh: int, count: int = PROBE_COUNT) -> list[int]:
+    """Evenly spaced incremental (not refresh) steps."""
+    candidates = [s for s in range(1, steps) if not refresh or s % refresh]
+    if len(candidates) <= count:
+        return candidates
+    return [candidates[round((i + 1) * (len(candidates) - 1) / count)] for i in range(count)]
+
+
+def layer_rows(session: IncrementalSession) -> list[dict]:
+    """Per layer over the incremental steps: tiles, skipped FLOPs, time, state bytes, sparsity lost."""
+    graph = session.graph
+    steps = [s for s in session.history if not s.refreshed]
+    state_bytes = session.plan.bytes_by_node()
+    activity: dict[str, np.ndarray] = {name: np.array([s.inputs.get(name, 0.0) for s in steps]) for name in graph.inputs}
+    rows = []
+    for i, node in enumerate(graph.nodes):
+        layers = [s.layers[i] for s in steps]
+        total_tiles = int(np.prod(session.tile.grid(graph.values[node.outputs[0]].shape)))
+        active = np.array([l.active_tiles for l in layers], float) if layers else np.zeros(1)
+        fraction = active / max(total_tiles, 1)
+        activity[node.outputs[0]] = fraction
+        upstream = [activity[v] for v in graph.variable_inputs(node) if v in activity]
+        lost = float(np.mean(fraction - np.max(upstream, axis=0))) if upstream and layers else 0.0
+        dense = sum(l.dense_flops for l in layers)
+        executed = sum(l.executed_flops for l in layers)
+        per_step = max(len(layers), 1)
+        rows.append(dict(node=node.name, op=node.op, output_shape=list(graph.values[node.outputs[0]].shape),
+                         total_tiles=total_tiles, active_tiles_mean=float(active.mean()),
+                         active_tiles_p95=float(np.percentile(active, 95)), active_tile_fraction=float(fraction.mean()),
+                         skipped_fraction=1 - executed / dense if dense else 0.0,
+                         dense_mflops=dense / per_step / 1e6, executed_mflops=executed / per_step / 1e6,
+                         ms_per_step=1e3 * sum(l.seconds for l in layers) / per_step,
+                         dense_fallback=is_dense_fallback(graph, node), state_bytes=state_bytes.get(node.name, 0),
+                         sparsity_lost=lost))
+    return rows
+
+
+def profile_stream(session: IncrementalSession, frames, probes: Probes | None = None, on_step=None) -> dict:
+    """Run frames through the session and onnxruntime; return the report (layers, totals, error, per step)."""
+    first_input = session.inputs[0]
+    previous = {}
+
+    def collect(row, frame):
+        x = frame[first_input]
+        if probes and row["step"] in probes.steps and not row["refreshed"] and x.ndim == 4:
+            probes.inputs[row["step"]] = np.abs(x[0] - previous["x"][0]).sum(axis=0)
+            for layer, mask in session.executor.probed.items():
+                probes.masks[(row["step"], layer)] = mask[0]
+        previous["x"] = x.copy()  # event windows update their buffers in place
+        if on_step:
+            on_step(row, frame)
+
+    if probes:
+        session.executor.probes = set(probes.layers)
+    rows = validate(session, frames, on_step=collect)
+    session.executor.probes = set()
+    layers = layer_rows(session)
+    incremental = [r for r in rows if not r["refreshed"]] or rows
+    dense = sum(l["dense_mflops"] for l in layers)
+    executed = sum(l["executed_mflops"] for l in layers)
+    worst = max(layers, key=lambda l: l["sparsity_lost"])
+    totals = dict(dense_mflops=dense, executed_mflops=executed, skipped_fraction=1 - executed / dense if dense else 0.0,
+                  ms_per_step=1e3 * float(np.mean([r["seconds"] for r in incremental])),
+                  onnxruntime_ms_per_step=1e3 * float(np.mean([r["reference_seconds"] for r in rows])),
+                  state_bytes=session.plan.total_bytes, most_sparsity_lost=worst["node"])
+    return dict(steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
+                tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
+                layers=layers, totals=totals,
+                error=dict(worst_rel_l2=max(r["rel_l2"] for r in rows), mean_rel_l2=float(np.mean([r["rel_l2"] for r in rows])),
+                           worst_max_abs=max(r["max_abs"] for r in rows)),
+                rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
+                refreshed=[r["refreshed"] for r in rows])
+
+
+def _count(value: float) -> str:
+    return f"{value:,.0f}" if value >= 10 else f"{value:.1f}"
+
+
+def render_table(report: dict, title: str) -> Table:
+    """The per-layer table; the layer that loses the most sparsity is marked."""
+    table = Table("layer", "op", "output", "active tiles", "p95", "of", "skipped", "dense MFLOPs", "executed MFLOPs",
+                  "ms/step", "fallback", "state KiB", title=title)
+    worst = report["totals"]["most_sparsity_lost"]
+    for l in report["layers"]:
+        marked = l["node"] == worst
+        table.add_row(l["node"] + (" ◀ most sparsity lost" if marked else ""), l["op"],
+                      "x".join(str(d) for d in l["output_shape"]),
+                      _count(l["active_tiles_mean"]), _count(l["active_tiles_p95"]), f"{l['total_tiles']:,}",
+                      f"{l['skipped_fraction']:.1%}", f"{l['dense_mflops']:.2f}", f"{l['executed_mflops']:.2f}",
+                      f"{l['ms_per_step']:.2f}", "yes" if l["dense_fallback"] else "", f"{l['state_bytes'] / 1024:.0f}",
+                      style="bold red" if marked else None)
+    t = report["totals"]
+    table.add_row("total", "", "", "", "", "", f"{t['skipped_fraction']:.1%}", f"{t['dense_mflops']:.2f}",
+                  f"{t['executed_mflops']:.2f}", f"{t['ms_per_step']:.2f}", "", f"{t['state_bytes'] / 1024:.0f}",
+                  style="bold")
+    return table
+
+
+def markdown_table(report: dict) -> str:
+    lines = ["| layer | op | output | active tiles (mean / p95 / total) | skipped FLOPs | dense MFLOPs | executed MFLOPs "
+             "| ms/step | dense fallback | state KiB |", "| --- " * 10 + "|"]
+    for l in report["layers"]:
+        mark = " (most sparsity lost)" if l["node"] == report["totals"]["most_sparsity_lost"] else ""
+        lines.append(f"| {l['node']}{mark} | {l['op']} | {'x'.join(map(str, l['output_shape']))} "
+                     f"| {_count(l['active_tiles_mean'])} / {_count(l['active_tiles_p95'])} / {l['total_tiles']} "
+                     f"| {l['skipped_fraction']:.1%} | {l['dense_mflops']:.2f} | {l['executed_mflops']:.2f} "
+                     f"| {l['ms_per_step']:.2f} | {'yes' if l['dense_fallback'] else 'no'} | {l['state_bytes'] / 1024:.0f} |")
+    t = report["totals"]
+    lines.append(f"| total | | | | {t['skipped_fraction']:.1%} | {t['dense_mflops']:.2f} | {t['executed_mflops']:.2f} "
+                 f"| {t['ms_per_step']:.2f} | | {t['state_bytes'] / 1024:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_plots(report: dict, probes: Probes | None, directory: str | Path) -> list[str]:
+    """heatmaps.png (active tiles over the input increment), skipped_per_layer.png, error.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(directory / name, dpi=100)
+        plt.close(fig)
+        written.append(str(directory / name))
+
+    if probes and probes.inputs:
+        steps = sorted(probes.inputs)
+        fig, axes = plt.subplots(len(probes.layers), len(steps), squeeze=False,
+                                 figsize=(3 * len(steps), 2.6 * len(probes.layers)))
+        for col, step in enumerate(steps):
+            events = probes.inputs[step]
+            h, w = events.shape
+            for row, layer in enumerate(probes.layers):
+                ax = axes[row][col]
+                mask = probes.masks.get((step, layer))
+                if mask is not None:  # fraction of channel blocks active per tile, stretched over the input
+                    active = np.ma.masked_equal(mask.mean(axis=0), 0)
+                    ax.imshow(active, cmap="autumn_r", vmin=0, vmax=1, extent=(0, w, h, 0), interpolation="nearest")
+                ax.imshow(np.ma.masked_equal(events > 0, False), cmap="Blues", vmin=0, vmax=1, extent=(0, w, h, 0),
+                          interpolation="nearest")
+                ax.set_facecolor("white")
+                if mask is not None:
+                    ax.set_title(f"{layer} step {step}: {mask.mean():.0%} active", fontsize=8)
+                ax.set_xticks([])
+                ax.set_yticks([])
+        fig.suptitle("active tiles (yellow: few channel blocks, red: all) and the pixels the input increment "
+                     "touched (blue)", fontsize=9)
+        save(fig, "heatmaps.png")
+
+    layers = [l for l in report["layers"] if l["op"] in SPARSIFIED_OPS] or report["layers"]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.25 * len(layers)), 3.5))
+    x = np.arange(len(layers))
+    ax.bar(x, [100 * l["skipped_fraction"] for l in layers], label="skipped FLOPs")
+    ax.plot(x, [100 * l["active_tile_fraction"] for l in layers], "o-", color="C3", label="active tiles")
+    ax.set_xticks(x, [l["node"] for l in layers], rotation=90, fontsize=6)
+    ax.set_ylabel("%")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8)
+    ax.set_title("along the network (incremental steps)")
+    save(fig, "skipped_per_layer.png")
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    steps = np.arange(len(report["rel_l2"]))
+    top.semilogy(steps, np.maximum(report["rel_l2"], 1e-9))
+    for s in steps[np.array(report["refreshed"], bool)]:
+        top.axvline(s, color="0.8", lw=0.5)
+    top.set_ylabel("relative L2 vs onnxruntime")
+    bottom.plot(steps, report["skipped_fraction"])
+    bottom.set_ylabel("skipped FLOPs")
+    bottom.set_xlabel("step (grey lines: dense refresh)")
+    save(fig, "error.png")
+    return written
