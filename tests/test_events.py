@@ -4,7 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from runtime.errors import StreamError
 from runtime.events import EventFileError, Events, encode, read_events, sliding_windows, synthetic_events
+from runtime.events.windows import StreamWindows
 from runtime.events.readers import validate
 
 from .helpers import FIXTURES, need_fixtures
@@ -52,6 +54,40 @@ def test_enter_leave_increments_equal_full_encodings(stream, encoding):
             np.testing.assert_array_equal(previous + inc, x)
         previous, steps = x.copy(), steps + 1
     assert steps >= 650
+
+
+def chunks_of(ev, sizes):
+    edges = np.cumsum([0] + list(sizes))
+    return [ev.take(slice(a, b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+@pytest.mark.parametrize("encoding,bins", [("count", None), ("frame", None), ("voxel", 3), ("timestamp", None)])
+def test_streaming_chunks_equal_the_in_memory_windows_with_bounded_memory(encoding, bins):
+    """Chunks of random sizes (some empty) give the same x(n) and x↑(n) at every step as the whole recording,
+    holding no more than one window (plus a step) and one chunk of events."""
+    ev = synthetic_events(duration_us=150_000, seed=5)
+    rng = np.random.default_rng(1)
+    sizes = rng.integers(0, 3000, 400)
+    sizes = sizes[np.cumsum(sizes) < len(ev)].tolist()
+    sizes.append(len(ev) - sum(sizes))
+    stream = StreamWindows(chunks_of(ev, sizes), encoding, 20_000, 1_000, bins)
+    whole = [(x.copy(), inc.copy()) for x, inc in sliding_windows(ev, encoding, 20_000, 1_000, bins)]
+    streamed = [(x.copy(), inc.copy()) for x, inc in stream]
+    assert len(streamed) == len(whole) > 100
+    for (x, inc), (x_ref, inc_ref) in zip(streamed, whole):
+        np.testing.assert_array_equal(x, x_ref)
+        np.testing.assert_array_equal(inc, inc_ref)
+    window_events = max(len(ev.window(t, t + 21_000)) for t in range(int(ev.t[0]), int(ev.t[-1]), 1000))
+    assert stream.peak_buffered <= window_events + max(sizes) + 1, (stream.peak_buffered, window_events)
+
+
+def test_streaming_rejects_chunks_out_of_time_order():
+    ev = synthetic_events(duration_us=80_000, seed=5)
+    half = len(ev) // 2
+    with pytest.raises(StreamError, match="out of time order"):
+        list(StreamWindows([ev.take(slice(half, None)), ev.take(slice(0, half))], "count"))
+    with pytest.raises(StreamError, match="no chunk"):
+        list(StreamWindows([], "count"))
 
 
 def test_voxel_grid_bilinear_in_time_and_signed():
@@ -112,3 +148,31 @@ def test_unreadable_files(tmp_path):
     text.write_text("0.1 1 2\n")
     with pytest.raises(EventFileError, match="4 columns"):
         read_events(text)
+
+
+def _tonic_events(ev):
+    structured = np.zeros(len(ev), dtype=[("x", np.int64), ("y", np.int64), ("t", np.int64), ("p", np.int64)])
+    structured["x"], structured["y"], structured["t"], structured["p"] = ev.x, ev.y, ev.t, ev.p
+    return structured, (ev.width, ev.height, 2)
+
+
+def test_count_encoding_agrees_with_tonic():
+    """tonic's frame of one time window holds the counts per polarity (OFF first); ours puts ON first."""
+    functional = pytest.importorskip("tonic.functional")
+    ev = synthetic_events(duration_us=40_000, seed=2)
+    events, sensor = _tonic_events(ev)
+    frames = functional.to_frame_numpy(events, sensor, time_window=40_001, start_time=int(ev.t[0]))
+    np.testing.assert_array_equal(frames[0][::-1], encode("count", ev, int(ev.t[0]), int(ev.t[-1]) + 1)[0])
+
+
+@pytest.mark.parametrize("bins", [2, 5])
+def test_voxel_grid_agrees_with_tonic(bins):
+    """tonic normalises time as B (t - t_first) / (t_last - t_first) and keeps bins 0..B-1; ours as
+    (B' - 1)(t - t_start) / (t_end - t_start) (E2VID's): with B' = B + 1 over [t_first, t_last] they share
+    weights, and tonic's grid is our first B bins."""
+    functional = pytest.importorskip("tonic.functional")
+    ev = synthetic_events(duration_us=30_000, seed=4)
+    events, sensor = _tonic_events(ev)
+    theirs = functional.to_voxel_grid_numpy(events, sensor, bins)[:, 0]
+    ours = encode("voxel", ev, int(ev.t[0]), int(ev.t[-1]), bins=bins + 1)[0][:bins]
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)

@@ -3,6 +3,6 @@ from .encodings import ENCODINGS, encode
 from .readers import EventFileError, read_events
 from .stream import Events
 from .synthetic import synthetic_events
-from .windows import sliding_windows
+from .windows import StreamWindows, sliding_windows
 
-__all__ = ["ENCODINGS", "EventFileError", "Events", "read_events", "synthetic_events", "encode", "sliding_windows"]
+__all__ = ["ENCODINGS", "EventFileError", "Events", "read_events", "synthetic_events", "encode", "sliding_windows", "StreamWindows"]
