@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import onnx
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,16 +13,18 @@ import runtime as ev
 from runtime import tiles
 from runtime.events import sliding_windows
 from runtime.executors import numpy_ref
-from runtime.executors.numpy_incremental import masked_conv
+from runtime.executors.numpy_incremental import ROLLING_WEIGHT, masked_conv
 from runtime.incremental import IncrementalSession, find_state_pairs
 from runtime.ir import Node
 from runtime.validation import random_walk, validate
 from tools.default_model import build_default_model
 
-from .helpers import FIXTURES, assert_matches_ort, load_events, need_fixtures, one_node_model
+from .helpers import (FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures, one_node_model,
+                      randomize_constant_of_shape_weights)
 from .test_ops import CASES
 
 SMALL = dict(height=20, width=28)
+LONG = bool(os.environ.get("EVCONV_LONG"))  # the long stream cases
 
 
 def _default(**kw):
@@ -125,15 +128,17 @@ def test_sparsifier_invariant(seed, threshold, steps):
         total_in += x
         total_out += y
         residual = executor.state[("residual", name)]
-        assert np.all(np.abs(residual) <= k / 2 * (1 + 1e-5) + 1e-6)
-        if k:
-            np.testing.assert_allclose(y / k, np.round(y / k), atol=1e-3)  # emitted values are multiples of k
+        ulps = 4 * np.spacing(np.abs(x) + np.abs(y))  # float32 rounding of x_c - y where k << |x|
+        assert np.all(np.abs(residual) <= k / 2 * (1 + 1e-5) + 1e-6 + ulps)
+        if k:  # emitted values are multiples of k
+            quotient = y.astype(np.float64) / np.float32(k)
+            assert np.all(np.abs(quotient - np.round(quotient)) <= 1e-3 + 1e-6 * np.abs(quotient))
         np.testing.assert_array_equal(mask, tiles.tile_mask(y, executor.spec))
     np.testing.assert_allclose(total_out + residual, total_in, rtol=1e-4, atol=1e-4)
 
 
 def test_sparsifier_scale_is_rms_of_rolling_input_average():
-    """k = t_p x RMS(a), a <- a + 0.1 (x - a), read before the update: the first step rounds nothing."""
+    """k = t_p x RMS(a), a <- a + w (x - a), read before the update: the first step rounds nothing."""
     model = ev.load_model(one_node_model("Conv", [(1, 3, 7, 9), np.ones((2, 3, 3, 3), np.float32)]))
     session = IncrementalSession(model, threshold=0.5)
     executor, name = session.executor, session.sparsifiers[0]
@@ -151,7 +156,7 @@ def test_sparsifier_scale_is_rms_of_rolling_input_average():
                                        x + previous_residual, rtol=1e-5, atol=1e-6)
             assert np.abs(executor.state[("residual", name)]).max() <= k / 2 * (1 + 1e-5)
         previous_residual = executor.state[("residual", name)].copy()
-        average += 0.1 * (x - average)
+        average += ROLLING_WEIGHT * (x - average)
         np.testing.assert_allclose(float(executor.state[("scale", name)]), np.sqrt(np.mean(average ** 2)), rtol=1e-5)
 
 
@@ -189,6 +194,22 @@ def test_counts_and_encodings_drive_firenet_exactly():
     shapes = {"event_cnt": (1, 2, 128, 128), "h_G1": (1, 32, 128, 128), "h_G2": (1, 32, 128, 128)}
     model = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
     session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
-    steps = 200 if os.environ.get("EVCONV_LONG") else 25  # the full 200 steps take ~3 min here
+    steps = 200 if LONG else 25  # the full 200 steps take ~3 min here
     rows = validate(session, ({"event_cnt": x} for x, _ in sliding_windows(events, "count", steps=steps)))
     assert len(rows) == steps and max(r["rel_l2"] for r in rows) <= 1e-5
+
+
+LIGHT_MODELS = sorted(p.name for p in (ONNX_DATA / "light").glob("*.onnx"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not LONG, reason="200 steps of each conformance model take ~1 h here: EVCONV_LONG=1")
+@pytest.mark.parametrize("name", LIGHT_MODELS)
+def test_conformance_models_incremental_equals_dense_for_200_steps(name):
+    """t_p = 0: every model of the conformance set (random He-scaled weights), a 2%-density random walk
+    of its input, equal to onnxruntime at every one of 200 steps (the first a refresh)."""
+    proto = randomize_constant_of_shape_weights(onnx.load(str(ONNX_DATA / "light" / name)), seed=1)
+    model = ev.load_model(proto)
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000)
+    rows = validate(session, random_walk({s.name: s.shape for s in model.inputs}, 200, seed=2))
+    assert len(rows) == 200 and max(r["rel_l2"] for r in rows) <= 1e-5, max(r["rel_l2"] for r in rows)

@@ -12,10 +12,14 @@ from ..errors import StreamError
 from .stream import Events
 
 
-def _scatter(channels: int, ev: Events, channel: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    flat = (channel.astype(np.int64) * ev.height + ev.y) * ev.width + ev.x
+def _grid(channels: int, ev: Events, flat: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Sum of weights at flat (channel, y, x) indices -> a (1, C, H, W) float32 tensor."""
     grid = np.bincount(flat, weights=weight, minlength=channels * ev.height * ev.width)
     return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
+
+
+def _scatter(channels: int, ev: Events, channel: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    return _grid(channels, ev, (channel.astype(np.int64) * ev.height + ev.y) * ev.width + ev.x, weight)
 
 
 def count_contributions(ev: Events) -> tuple[np.ndarray, np.ndarray]:
@@ -34,9 +38,7 @@ ADDITIVE = {"count": (2, count_contributions), "frame": (1, frame_contributions)
 
 def _additive(name: str, ev: Events) -> np.ndarray:
     channels, contributions = ADDITIVE[name]
-    flat, weight = contributions(ev)
-    grid = np.bincount(flat, weights=weight, minlength=channels * ev.height * ev.width)
-    return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
+    return _grid(channels, ev, *contributions(ev))
 
 
 def event_count(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:

@@ -44,9 +44,11 @@ class LayerStats:
 
 # The sparsifier scale is the paper's "norm of the rolling average of the input to the sparsification
 # layer", made size independent: the RMS of an exponential moving average of the layer's input
-# increments, weight 0.1 (about the last 10 steps). It is read before the step's update, so the first
+# increments over about 50 steps (one 50 ms window at 1 ms steps: the mean change per step over the
+# window). A 10-step average kept more of the noise in the scale: 1.8% worst error on FireNet over
+# 1000 steps at t_p = 0.1, against 0.5% (README). It is read before the step's update, so the first
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
-ROLLING_WEIGHT = 0.1
+ROLLING_WEIGHT = 0.02
 
 # inputs that only add a constant offset: left out of increments (they enter at dense steps)
 OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
