@@ -123,6 +123,8 @@ def test_profile_json_and_plots_on_a_recording(tmp_path):
     assert names == ["error.png", "heatmaps.png", "skipped_per_layer.png"]
     for path in report["plots"]:
         assert_picture(path)
+    # 4 incremental steps (of 1-4 and 6; 0 and 5 refresh) x 4 convs, 300 x 260 pixels a panel
+    assert_picture(tmp_path / "heatmaps.png", (4 * 260, 4 * 300))
     assert json.loads((tmp_path / "profile.json").read_text())["layers"] == report["layers"]
     assert "most sparsity lost" in (tmp_path / "profile.md").read_text()
 

@@ -1,6 +1,8 @@
 """Encode + increment throughput on event files, against real time (events/s and x real time).
 
-    python -m tools.bench_events FILE [FILE ...] [--encoding count] [--window 50] [--step 1]
+    python -m tools.bench_events FILE [FILE ...] [--encoding count] [--window 50] [--step 1] [--repeat 5]
+
+Each file is run --repeat times: the first run (cold: fresh memory is page-faulted in) and the best.
 """
 from __future__ import annotations
 
@@ -17,20 +19,26 @@ def main(argv=None):
     parser.add_argument("--encoding", default="count")
     parser.add_argument("--window", type=float, default=50.0)
     parser.add_argument("--step", type=float, default=1.0)
+    parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args(argv)
     encoding, bins = parse_encoding(args.encoding)
-    print("| file | sensor | events | span (ms) | steps | encode+increment (s) | events/s | x real time |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| file | sensor | events | span (ms) | steps | first run (ms) | best (ms) | events/s (best) "
+          "| x real time (first) | x real time (best) |")
+    print("| --- " * 10 + "|")
     for path in args.files:
         ev = read_events(path)
-        start = time.perf_counter()
-        steps = sum(1 for _ in sliding_windows(ev, encoding, int(args.window * 1000), int(args.step * 1000), bins))
-        seconds = time.perf_counter() - start
+        times = []
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            steps = sum(1 for _ in sliding_windows(ev, encoding, int(args.window * 1000), int(args.step * 1000), bins))
+            times.append(time.perf_counter() - start)
         span = (ev.t[-1] - ev.t[0]) / 1e6
-        # real time of the stream processed: the slid span (steps x step), at least the first window
-        covered = max(steps * args.step / 1000, args.window / 1000)
+        # real time of the stream processed: the first window plus the slid steps
+        covered = (args.window + (steps - 1) * args.step) / 1000
+        first, best = times[0], min(times)
         print(f"| {path.split('/')[-1]} | {ev.width}x{ev.height} | {len(ev)} | {span * 1e3:.0f} | {steps} "
-              f"| {seconds:.3f} | {len(ev) / seconds:,.0f} | {covered / seconds:.1f} |")
+              f"| {first * 1e3:.1f} | {best * 1e3:.1f} | {len(ev) / best:,.0f} | {covered / first:.1f} "
+              f"| {covered / best:.1f} |")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,8 @@ class StreamWindows:
     chunks: time-sorted Events chunks, each starting at or after the previous one's last event.
     A window is yielded once an event at or after its end has arrived (or, for the first window,
     when the stream ends). For additive encodings both arrays are buffers updated in place each
-    step (work proportional to the events that enter and leave): copy them to keep them.
+    step (work proportional to the events that enter and leave; x↑(0) is x(0)'s own buffer): copy
+    them to keep them.
     `peak_buffered` is the most events held at once.
     """
 
@@ -66,12 +67,11 @@ class StreamWindows:
         arrived(t0 + window)
         current = encode(name, held.window(t0, t0 + window), t0, t0 + window, bins)
         additive = name in ADDITIVE
-        increment = current.copy()
-        yield current, increment
+        yield current, (current if additive else current.copy())  # x↑(0) is x(0)
         if additive:
             contributions = ADDITIVE[name][1]
+            increment = np.zeros(current.shape, current.dtype)  # calloc: pages are touched where events land
             flat_current, flat_increment = current.reshape(-1), increment.reshape(-1)
-            flat_increment[...] = 0
             touched = np.zeros(0, np.int64)
         n = 1
         while self.steps is None or n < self.steps:
