@@ -13,7 +13,9 @@ import runtime as ev
 from runtime.errors import ModelLoadError
 from runtime.events import encode
 
-from .helpers import FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures, randomize_constant_of_shape_weights
+from tools.conformance_stream import randomize_constant_of_shape_weights
+
+from .helpers import FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures
 
 CASES = sorted(os.path.basename(os.path.dirname(p)) + "@" + os.path.basename(os.path.dirname(os.path.dirname(p)))
                for p in glob.glob(str(ONNX_DATA / "pytorch-*" / "*" / "model.onnx")))

@@ -19,8 +19,9 @@ from runtime.ir import Node
 from runtime.validation import random_walk, validate
 from tools.default_model import build_default_model
 
-from .helpers import (FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures, one_node_model,
-                      randomize_constant_of_shape_weights)
+from tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
+
+from .helpers import FIXTURES, load_events, need_fixtures, one_node_model
 from .test_ops import CASES
 
 SMALL = dict(height=20, width=28)
@@ -144,7 +145,7 @@ def test_sparsifier_scale_is_rms_of_rolling_input_average():
     executor, name = session.executor, session.sparsifiers[0]
     node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
     rng = np.random.default_rng(7)
-    average = np.zeros((1, 3, 7, 9))
+    average, previous_residual = np.zeros((1, 3, 7, 9)), np.zeros((1, 3, 7, 9))
     for step in range(5):
         x = rng.standard_normal((1, 3, 7, 9)).astype(np.float32)
         k = 0.5 * np.sqrt(np.mean(average ** 2))
@@ -199,17 +200,11 @@ def test_counts_and_encodings_drive_firenet_exactly():
     assert len(rows) == steps and max(r["rel_l2"] for r in rows) <= 1e-5
 
 
-LIGHT_MODELS = sorted(p.name for p in (ONNX_DATA / "light").glob("*.onnx"))
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not LONG, reason="200 steps of each conformance model take ~1 h here: EVCONV_LONG=1")
-@pytest.mark.parametrize("name", LIGHT_MODELS)
-def test_conformance_models_incremental_equals_dense_for_200_steps(name):
+@pytest.mark.parametrize("path", light_models(), ids=lambda p: p.name)
+def test_conformance_models_incremental_equals_dense_for_200_steps(path):
     """t_p = 0: every model of the conformance set (random He-scaled weights), a 2%-density random walk
     of its input, equal to onnxruntime at every one of 200 steps (the first a refresh)."""
-    proto = randomize_constant_of_shape_weights(onnx.load(str(ONNX_DATA / "light" / name)), seed=1)
-    model = ev.load_model(proto)
-    session = IncrementalSession(model, threshold=0.0, refresh_every=1000)
-    rows = validate(session, random_walk({s.name: s.shape for s in model.inputs}, 200, seed=2))
-    assert len(rows) == 200 and max(r["rel_l2"] for r in rows) <= 1e-5, max(r["rel_l2"] for r in rows)
+    result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), 200)
+    assert result["steps"] == 200 and result["worst_rel_l2"] <= 1e-5, result

@@ -25,7 +25,7 @@ import numpy as np
 from .. import tiles
 from ..cost import node_flops
 from ..ir import Graph, Node, OpGroup
-from ..planner import Plan, is_dense_fallback, needs_accumulators
+from ..planner import Plan, is_dense_fallback
 from . import numpy_ref
 from .numpy_ref import _pad_spatial, _windows
 
