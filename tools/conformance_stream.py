@@ -1,6 +1,6 @@
 """t_p = 0 over long random walks: every model of the conformance set, incremental vs onnxruntime dense.
 
-    python -m tools.conformance_stream [--steps 200] [--out results/conformance_stream.md] [MODEL.onnx ...]
+    python -m tools.conformance_stream [--steps 200] [--refresh 100] [--out results/conformance_stream.md] [MODEL.onnx ...]
 
 Models default to onnx's light models (the conformance set of tests/test_conformance.py) with
 seeded He-scaled random weights; the input is a random walk changing 2% of its elements a step.
@@ -63,10 +63,10 @@ def light_models() -> list[Path]:
     return sorted(LIGHT.glob("*.onnx"))
 
 
-def stream_model(proto: onnx.ModelProto, steps: int, seed: int = 2) -> dict:
-    """Incremental (t_p = 0, one refresh at step 0) vs onnxruntime over a random walk: errors and time."""
+def stream_model(proto: onnx.ModelProto, steps: int, refresh_every: int = 100, seed: int = 2) -> dict:
+    """Incremental (t_p = 0, dense refresh every N steps) vs onnxruntime over a random walk: errors and time."""
     model = ev.load_model(proto)
-    session = IncrementalSession(model, threshold=0.0, refresh_every=10 * steps)
+    session = IncrementalSession(model, threshold=0.0, refresh_every=refresh_every)
     start = time.perf_counter()
     rows = validate(session, random_walk({s.name: s.shape for s in model.inputs}, steps, seed=seed))
     return dict(steps=len(rows), worst_rel_l2=max(r["rel_l2"] for r in rows), last_rel_l2=rows[-1]["rel_l2"],
@@ -77,12 +77,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="*", type=Path)
     parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--refresh", type=int, default=100, help="dense refresh every N steps (0: only the first)")
     parser.add_argument("--out", type=Path, default=Path("results/conformance_stream.md"))
     args = parser.parse_args(argv)
-    lines = [f"# t_p = 0, {args.steps} random-walk steps: incremental (NumPy) vs onnxruntime dense", "",
+    lines = [f"# t_p = 0, {args.steps} random-walk steps, refresh every {args.refresh or 'never'}: incremental (NumPy) "
+             "vs onnxruntime dense", "",
              "| model | steps | worst relative L2 | last | s/step (this machine) |", "| --- | --- | --- | --- | --- |"]
     for path in args.models or light_models():
-        result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), args.steps)
+        result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), args.steps, args.refresh)
         lines.append(f"| {path.name} | {result['steps']} | {result['worst_rel_l2']:.2e} | {result['last_rel_l2']:.2e} "
                      f"| {result['seconds_per_step']:.2f} |")
         print(lines[-1], flush=True)

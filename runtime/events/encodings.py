@@ -18,8 +18,6 @@ def _grid(channels: int, ev: Events, flat: np.ndarray, weight: np.ndarray) -> np
     return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
 
 
-def _scatter(channels: int, ev: Events, channel: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    return _grid(channels, ev, (channel.astype(np.int64) * ev.height + ev.y) * ev.width + ev.x, weight)
 
 
 def count_contributions(ev: Events) -> tuple[np.ndarray, np.ndarray]:
@@ -55,12 +53,14 @@ def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarra
     """B bins over [t_start, t_end), each event split bilinearly between its two nearest bins, polarity-signed."""
     tn = (bins - 1) * (ev.t - t_start) / max(t_end - t_start, 1)
     lower = np.floor(tn).astype(np.int64)
-    frac = tn - lower
+    upper_weight = tn - lower
     polarity = ev.p.astype(np.float64) * 2 - 1
-    grid = np.zeros((1, bins, ev.height, ev.width), np.float32)
-    for keep, bin_index, weight in ((lower < bins, lower, 1 - frac), (lower + 1 < bins, lower + 1, frac)):
-        grid += _scatter(bins, ev.take(keep), bin_index[keep], (polarity * weight)[keep])
-    return grid
+    pixel = ev.y.astype(np.int64) * ev.width + ev.x
+    bin_index = np.concatenate([lower, lower + 1])
+    keep = bin_index < bins  # an event on the last bin's centre has no upper neighbour
+    flat = (bin_index * (ev.height * ev.width) + np.concatenate([pixel, pixel]))[keep]
+    weight = np.concatenate([polarity * (1 - upper_weight), polarity * upper_weight])[keep]
+    return _grid(bins, ev, flat, weight)
 
 
 def timestamp_image(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:
