@@ -188,16 +188,20 @@ def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
     assert 0 <= flops <= dense_flops and (flops == 0) == (not out_mask.any())
 
 
-def test_counts_and_encodings_drive_firenet_exactly():
-    """t_p = 0 over 200 real 1 ms steps of a DVS128 recording: equal to onnxruntime at every step."""
+@pytest.mark.parametrize("model,encoding,bins", [
+    ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count", None),
+    ("firenet/firenet_1000_dynamicHW.onnx", "voxel", 5)])
+def test_real_events_drive_both_firenets_exactly(model, encoding, bins):
+    """t_p = 0 over 200 real 1 ms steps of a DVS128 recording (25 without EVCONV_LONG): equal to onnxruntime
+    at every step, the recurrent state fed back by both."""
     need_fixtures()
     events = load_events("dvs128_lifetime/stripes.npz")
-    shapes = {"event_cnt": (1, 2, 128, 128), "h_G1": (1, 32, 128, 128), "h_G2": (1, 32, 128, 128)}
-    model = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
-    session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
-    steps = 200 if LONG else 25  # the full 200 steps take ~3 min here
-    rows = validate(session, ({"event_cnt": x} for x, _ in sliding_windows(events, "count", steps=steps)))
-    assert len(rows) == steps and max(r["rel_l2"] for r in rows) <= 1e-5
+    frames = sliding_windows(events, encoding, bins=bins, steps=200 if LONG else 25)
+    first, _ = next(sliding_windows(events, encoding, bins=bins, steps=1))
+    model = ev.load_model(FIXTURES / "models" / model)
+    session = IncrementalSession(model, {model.inputs[0].name: first.shape}, threshold=0.0, refresh_every=1000)
+    rows = validate(session, ({session.inputs[0]: x} for x, _ in frames))
+    assert len(rows) == (200 if LONG else 25) and max(r["rel_l2"] for r in rows) <= 1e-5
 
 
 @pytest.mark.slow
