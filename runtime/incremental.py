@@ -9,7 +9,7 @@ import onnx
 
 from importers import OnnxModel, load_model
 
-from .errors import FeedNameError, GraphError
+from .errors import FeedNameError, FeedShapeError, GraphError
 from .executors import numpy_ref
 from .executors.numpy_incremental import IncrementalExecutor, LayerStats
 from .passes import insert_sparsifiers
@@ -95,7 +95,7 @@ class IncrementalSession:
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Next input values (not the state inputs) -> full outputs (running sums)."""
         feeds = self._check(feeds)
-        if self.refresh_every and self.steps % self.refresh_every == 0 or not self.steps:
+        if self._refresh_due():
             return self.refresh(feeds)
         state = self.executor.state
         increments = {name: feeds[name] - state[("previous_input", name)] for name in self.inputs}
@@ -103,10 +103,27 @@ class IncrementalSession:
 
     def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Like step, given the input increments x(n) - x(n-1) directly (as built from events)."""
-        if not self.steps or self.refresh_every and self.steps % self.refresh_every == 0:
+        if self._refresh_due():
             state = self.executor.state
             return self.refresh({n: state[("previous_input", n)] + increments[n] for n in self.inputs})
         return self._advance(dict(increments))
+
+    def run_events(self, windows):
+        """Feed (x(n), x↑(n)) pairs, as sliding_windows / StreamWindows yield them, to the model's one
+        non-state input; yield the outputs of each step. The increments are used as they are (for
+        counts, built from the events that entered and left the window); refreshes take x(n)."""
+        if len(self.inputs) != 1:
+            raise FeedNameError(f"run_events feeds one input; the model has {self.inputs} besides its state "
+                                f"{sorted(self.state_map)}: use step() with every input")
+        (name,) = self.inputs
+        expected = self.graph.values[name].shape
+        for x, increment in windows:
+            if increment.shape != expected:
+                raise FeedShapeError(f"input '{name}' expects {expected}; the event windows give {increment.shape}")
+            yield self.refresh({name: x}) if self._refresh_due() else self._advance({name: increment})
+
+    def _refresh_due(self) -> bool:
+        return not self.steps or bool(self.refresh_every) and self.steps % self.refresh_every == 0
 
     def _advance(self, increments):
         state = self.executor.state

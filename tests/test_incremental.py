@@ -212,3 +212,21 @@ def test_conformance_models_incremental_equals_dense_for_200_steps(path):
     of its input, equal to onnxruntime at every one of 200 steps (the first a refresh)."""
     result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), 200)
     assert result["steps"] == 200 and result["worst_rel_l2"] <= 1e-5, result
+
+
+def test_run_events_feeds_event_increments_like_stepping_on_frames():
+    """The session consumes (x, x↑) windows directly: the same outputs as step(x) at every step, refreshes included."""
+    from runtime.events import synthetic_events
+
+    model = ev.load_model(build_default_model(**SMALL))
+    events = synthetic_events(width=SMALL["width"], height=SMALL["height"], duration_us=80_000)
+    session = IncrementalSession(model, threshold=0.0, refresh_every=7)
+    reference = IncrementalSession(model, threshold=0.0, refresh_every=7)
+    windows = [(x.copy(), inc.copy()) for x, inc in sliding_windows(events, "voxel", 20_000, 1_000, 5, steps=20)]
+    for (x, _), outputs in zip(windows, session.run_events(iter(windows))):
+        expected = reference.step({"voxel": x})
+        for name in outputs:
+            np.testing.assert_allclose(outputs[name], expected[name], rtol=1e-5, atol=1e-6)
+    assert session.steps == 20 and sum(s.refreshed for s in session.history) == 3
+    with pytest.raises(ev.errors.FeedShapeError, match="expects"):
+        next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))

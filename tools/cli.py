@@ -207,8 +207,8 @@ def cmd_run(args, console) -> int:
     collected: dict[str, list] = {name: [] for name in names}
     progress, advance = _progress(args.steps)
     with progress:
-        for x in stream.frames():
-            for name, value in session.step({session.inputs[0]: x}).items():
+        for outputs in session.run_events(stream.windows()):
+            for name, value in outputs.items():
                 collected[name].append(value)
             advance()
     arrays = {name: np.stack(values) for name, values in collected.items()}

@@ -36,10 +36,13 @@ class EventStream:
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
         self.start_us = int(self.events.t[0]) if len(self.events) else 0
 
+    def windows(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(x(n), x↑(n)) per step (buffers the next step may overwrite)."""
+        return sliding_windows(self.events, self.name, self.window_us, self.step_us, self.bins, steps=self.steps)
+
     def frames(self) -> Iterator[np.ndarray]:
-        """x(n) per step (a buffer the next step may overwrite)."""
-        for x, _ in sliding_windows(self.events, self.name, self.window_us, self.step_us, self.bins, steps=self.steps):
-            yield x
+        """x(n) per step."""
+        return (x for x, _ in self.windows())
 
     def frame_shape(self) -> tuple:
         first, _ = next(sliding_windows(self.events, self.name, self.window_us, self.step_us, self.bins, steps=1))
