@@ -206,8 +206,12 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
         for node in proto.graph.node:
             if lookup(node.op_type, node.domain, model.opset) is None:
                 raise UnsupportedOpError(node.name, node.op_type, node.domain, model.opset, supported_ops())
+    checked = proto
+    if any(not out.type.tensor_type.HasField("shape") for out in proto.graph.output):
+        # onnx's checker wants shapes on graph outputs (onnxruntime does not): check with inferred ones
+        checked = onnx.shape_inference.infer_shapes(proto)
     try:
-        onnx.checker.check_model(proto)
+        onnx.checker.check_model(checked)
     except onnx.checker.ValidationError as exc:
         raise ModelLoadError(f"{name}: onnx's checker rejects the model: {_first_line(exc)}") from None
     return model

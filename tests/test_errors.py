@@ -113,6 +113,28 @@ def test_bound_shape_contradicting_a_static_dim():
         model.bind({"in0": (1, 4, 5, 5)})
 
 
+def test_graph_outputs_without_shapes_load_as_onnxruntime_loads_them():
+    """Exporters may leave graph outputs untyped in shape; onnx's checker alone would reject them."""
+    graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, ["N", 3, 4, 4])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None)])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]))
+    x = np.random.default_rng(0).standard_normal((2, 3, 4, 4)).astype(np.float32)
+    np.testing.assert_array_equal(ev.InferenceSession(model).run(None, {"x": x})[0], np.maximum(x, 0))
+    assert ev.compare_with_onnxruntime(model, {"x": x})["worst_rel_l2"] == 0
+
+
+def test_shared_symbolic_dims_bind_across_inputs():
+    """Giving one input's shape binds its symbols in every other input (a recurrent state follows the frame)."""
+    graph = helper.make_graph([helper.make_node("Add", ["a", "b"], ["c"])], "g",
+                              [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, [1, 2, "H", "W"]) for n in "ab"],
+                              [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [1, 2, "H", "W"])])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]))
+    assert model.input_shapes({"a": (1, 2, 5, 7)}) == {"a": (1, 2, 5, 7), "b": (1, 2, 5, 7)}
+    with pytest.raises(errors.ShapeError, match="expects shape"):
+        model.input_shapes({"a": (1, 3, 5, 7)})
+
+
 def test_opset_newer_than_supported():
     with pytest.raises(errors.ModelLoadError, match="opset 22 is newer than the newest supported \\(21\\)"):
         ev.load_model(one_node_model("Relu", [(2, 2)], opset=22))
