@@ -162,6 +162,8 @@ def test_run_voxel_reconstruction_frames(tmp_path):
     assert out.returncode == 0, out.stderr
     frames = sorted((tmp_path / "frames").glob("*.png"))
     assert len(frames) == 3  # the image only: the state outputs are not pictures
+    with np.load(tmp_path / "out.npz") as data:
+        assert set(data.files) == {"image", "window_end_us", "skipped_fraction"}  # states only with --states
     assert_picture(frames[-1], (180, 240))
 
 

@@ -203,13 +203,14 @@ def cmd_run(args, console) -> int:
     if not Path(args.out).resolve().parent.is_dir():  # fail before the run, not after it
         raise EvconvError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
     model, stream, session = _stream_session(args)
-    names = session.graph.outputs
+    states = set(session.state_map.values())
+    names = [n for n in session.graph.outputs if args.states or n not in states]
     collected: dict[str, list] = {name: [] for name in names}
     progress, advance = _progress(args.steps)
     with progress:
         for outputs in session.run_events(stream.windows()):
-            for name, value in outputs.items():
-                collected[name].append(value)
+            for name in names:
+                collected[name].append(outputs[name])
             advance()
     arrays = {name: np.stack(values) for name, values in collected.items()}
     steps = len(next(iter(arrays.values())))
@@ -222,7 +223,6 @@ def cmd_run(args, console) -> int:
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh, steps=steps,
                   out=args.out, arrays={n: list(a.shape) for n, a in arrays.items()}, images=[])
     if args.images:
-        states = set(session.state_map.values())
         shown = [n for n in names if n not in states and image_like(session.graph.values[n].shape)]
         if not shown:
             raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W): {names}")
@@ -327,8 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
                                "(and image-like outputs as PNG frames).")
     _stream_options(run, 100)
     run.add_argument("--out", required=True, metavar="OUT.npz",
-                     help="one array per output, (steps, ...), plus window_end_us and skipped_fraction")
+                     help="one array per output (recurrent states only with --states), (steps, ...), plus "
+                          "window_end_us and skipped_fraction")
     run.add_argument("--images", metavar="DIR", help="write image-like outputs as PNG frames (flow as a colour wheel)")
+    run.add_argument("--states", action="store_true", help="also keep the recurrent state outputs in OUT.npz")
     demo = model_command("demo", "The bundled model on the bundled synthetic scene: profile table, error, pictures.",
                          model=False)
     _stream_options(demo, 100)
