@@ -78,7 +78,7 @@ class IncrementalSession:
                 raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input and a graph output")
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
         self.refresh_every, self.tile = refresh_every, tile
-        self.plan = plan(self.graph)
+        self.plan = plan(self.graph, tile)
         self.executor = IncrementalExecutor(self.graph, self.plan, tile)
         self.refresh_with = refresh_with
         self._dense_session = None
@@ -131,7 +131,7 @@ class IncrementalSession:
             increments[s_in] = state[("output_sum", s_out)] - state[("previous_input", s_in)]
         for name, inc in increments.items():
             state[("previous_input", name)] += inc
-        _, layers = self.executor.step(increments)
+        layers = self.executor.step(increments)
         self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
         self.steps += 1
         return self.executor.outputs()
@@ -191,5 +191,6 @@ class IncrementalSession:
 
     # ---------------------------------------------------------------- reports
     def memory_report(self) -> dict:
-        return dict(total_bytes=self.plan.total_bytes, by_node=self.plan.bytes_by_node(),
+        return dict(total_bytes=self.plan.total_bytes, temporary_bytes=self.plan.temporaries.total_bytes,
+                    by_node=self.plan.bytes_by_node(),
                     buffers=[dict(kind=b.kind, value=b.value, node=b.node, bytes=b.nbytes) for b in self.plan.buffers])

@@ -76,7 +76,36 @@ def test_planner_allocates_once_and_reports_bytes():
     report = session.memory_report()
     assert report["total_bytes"] == sum(b["bytes"] for b in report["buffers"]) > 0
     kinds = {b["kind"] for b in report["buffers"]}
-    assert {"accumulator", "residual", "scale", "output_sum", "previous_input"} <= kinds
+    assert {"accumulator", "residual", "rolling_input", "scale", "output_sum", "previous_input"} <= kinds
+
+
+@pytest.mark.parametrize("build", [lambda: _default(), lambda: ev.load_model(one_node_model(
+    "Conv", [(1, 3, 9, 9), np.ones((4, 3, 3, 3), np.float32)]))], ids=["default_model", "one_conv"])
+def test_step_temporaries_share_slots_only_with_disjoint_lifetimes(build):
+    """Every increment and mask of a step lives in a planned slot; values whose lifetimes overlap never share
+    one; the slots are allocated once and hold less than one buffer per value."""
+    session = IncrementalSession(build(), threshold=0.1)
+    graph, temps = session.graph, session.plan.temporaries
+    last = graph.last_use()
+    start = {name: -1 for name in graph.inputs} | {o: i for i, n in enumerate(graph.nodes) for o in n.outputs}
+    span = {name: (s, last.get(name, s)) for name, s in start.items()}
+    by_slot = {}
+    for (kind, name), slot in temps.slot_of.items():
+        by_slot.setdefault(slot, []).append(name)
+    for names in by_slot.values():
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                (a0, a1), (b0, b1) = span[a], span[b]
+                assert a1 < b0 or b1 < a0, f"{a} {span[a]} and {b} {span[b]} share a slot"
+    views = {k: id(v) for k, v in session.executor.temporaries.items()}
+    shapes = {s.name: s.shape for s in session.model.inputs}
+    for frame in random_walk(shapes, 4, 0.05):
+        session.step({k: v for k, v in frame.items() if k in session.inputs})
+    assert {k: id(v) for k, v in session.executor.temporaries.items()} == views
+    naive = sum(int(np.prod(shape)) * dtype.itemsize for shape, dtype in temps.layout.values())
+    assert 0 < temps.total_bytes <= naive and session.memory_report()["temporary_bytes"] == temps.total_bytes
+    if len(graph.nodes) > 3:
+        assert temps.total_bytes < naive / 2
 
 
 def test_stats_count_skipped_work_on_sparse_input():

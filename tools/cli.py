@@ -189,7 +189,8 @@ def _profile_summary(report: dict) -> str:
             f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
             f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step (NumPy reference) vs "
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
-            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}")
+            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}; planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
+            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
 
 
 def cmd_demo(args, console) -> int:

@@ -103,7 +103,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
     totals = dict(dense_mflops=dense, executed_mflops=executed, skipped_fraction=1 - executed / dense if dense else 0.0,
                   ms_per_step=1e3 * float(np.mean([r["seconds"] for r in incremental])),
                   onnxruntime_ms_per_step=1e3 * float(np.mean([r["reference_seconds"] for r in incremental])),
-                  state_bytes=session.plan.total_bytes, most_sparsity_lost=worst["node"])
+                  state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
+                  most_sparsity_lost=worst["node"])
     return dict(steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
                 tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
                 layers=layers, totals=totals,

@@ -105,8 +105,10 @@ class IncrementalExecutor:
     def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec):
         self.graph, self.plan, self.spec = graph, plan, spec
         self.state = plan.allocate()
+        self.temporaries = plan.temporaries.allocate()  # each step's increments and masks live here
         self.dense_flops = {n.name: node_flops(graph, n) for n in graph.nodes}
-        self.accumulated = sorted({k[1] for k in self.state if k[0] == "accumulator"})
+        self.accumulated = {k[1] for k in self.state if k[0] == "accumulator"}
+        self.output_names = set(graph.outputs)
         self.last_use = graph.last_use()
         self.probes: set[str] = set()  # nodes whose output tile mask each step keeps in `probed` (profiler heatmaps)
         self.probed: dict[str, np.ndarray] = {}
@@ -131,13 +133,14 @@ class IncrementalExecutor:
         # the rolling input average and the scale describe the stream, not the state: a refresh keeps them
 
     # ---------------------------------------------------------------- one incremental step
-    def step(self, increments: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], list[LayerStats]]:
-        """Input increments -> output increments (output sums updated in place) and per-layer stats."""
+    def step(self, increments: dict[str, np.ndarray]) -> list[LayerStats]:
+        """Input increments -> every value's increment, node by node; output sums and accumulators updated
+        in place (an accumulator once the value's last reader has run); per-layer stats."""
         graph, spec = self.graph, self.spec
-        incs = dict(increments)
-        masks = {name: tiles.tile_mask(x, spec) for name, x in incs.items()}
-        self.input_activity = {name: tiles.active_fraction(m) for name, m in masks.items()}
-        keep = set(graph.outputs) | set(self.accumulated)
+        incs, masks = {}, {}
+        for name, x in increments.items():
+            self._produced(name, x, tiles.tile_mask(x, spec), incs, masks)
+        self.input_activity = {name: tiles.active_fraction(masks[name]) for name in increments}
         stats = []
         self.probed = {}
         for index, node in enumerate(graph.nodes):
@@ -145,21 +148,31 @@ class IncrementalExecutor:
             outs, out_masks, executed = self._node_increment(node, incs, masks)
             seconds = time.perf_counter() - start
             for name, value, mask in zip(node.outputs, outs, out_masks):
-                incs[name], masks[name] = value, mask
+                self._produced(name, value, mask, incs, masks)
             first = masks[node.outputs[0]]
             stats.append(LayerStats(node.name, node.op, tiles.count(first), first.size, self.dense_flops[node.name],
                                     executed, is_dense_fallback(graph, node), seconds))
             if node.name in self.probes:
                 self.probed[node.name] = first.copy()
-            for name in set(node.inputs):  # temporaries die at their last use
-                if name and self.last_use.get(name) == index and name not in keep:
+            for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
+                if name and self.last_use.get(name) == index:
+                    if name in self.accumulated:
+                        self.state[("accumulator", name)] += incs[name]
                     incs.pop(name, None)
                     masks.pop(name, None)
-        for name in self.accumulated:
-            self.state[("accumulator", name)] += incs[name]
-        for name in graph.outputs:
+        return stats
+
+    def _produced(self, name, value, mask, incs, masks):
+        incs[name], masks[name] = self._place("increment", name, value), self._place("mask", name, mask)
+        if name in self.output_names:
             self.state[("output_sum", name)] += incs[name]
-        return {name: incs[name] for name in graph.outputs}, stats
+
+    def _place(self, kind: str, name: str, value: np.ndarray) -> np.ndarray:
+        """Move a step temporary into its planned slot (NumPy ops allocate their results; the plan bounds
+        what a step keeps, and is the allocation plan of a GPU executor)."""
+        slot = self.temporaries[(kind, name)]
+        np.copyto(slot, value)
+        return slot
 
     def outputs(self) -> dict[str, np.ndarray]:
         return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}
