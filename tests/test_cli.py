@@ -190,12 +190,19 @@ def test_help_describes_every_option():
 
 
 def test_profile_and_run_errors_are_one_line(tmp_path):
+    four_channels = tmp_path / "conv4.onnx"  # a model with no image-like output, fed by 2-channel counts
+    four_channels.write_bytes(one_node_model("Conv", [(1, 2, "H", "W"), np.ones((4, 2, 3, 3), np.float32)],
+                                             dict(pads=[1, 1, 1, 1])).SerializeToString())
     cases = [["profile", "--events", str(tmp_path / "missing.h5")],
              ["profile", "--device", "cuda", "--steps", "2"],
              ["profile", "--layers", "no_such_layer", "--steps", "2", "--plots", str(tmp_path)],
              ["profile", "--encoding", "voxel:x"],
              ["profile", "--encoding", "histogram"],
              ["profile", "--steps", "many"],
+             ["profile", "--steps", "0"],
+             ["run", str(four_channels), "--encoding", "count", "--steps", "2", "--out", str(tmp_path / "o.npz"),
+              "--images", str(tmp_path)],
+             ["run", str(four_channels), "--encoding", "voxel:5", "--steps", "2", "--out", str(tmp_path / "o.npz")],
              ["run", "--steps", "2"],
              ["run", "--steps", "2", "--out", str(tmp_path / "no_dir" / "out.npz")],
              ["demo", "--bogus"]]

@@ -206,6 +206,9 @@ def cmd_run(args, console) -> int:
     model, stream, session = _stream_session(args)
     states = set(session.state_map.values())
     names = [n for n in session.graph.outputs if args.states or n not in states]
+    shown = [n for n in names if n not in states and image_like(session.graph.values[n].shape)]
+    if args.images and not shown:
+        raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W): {session.graph.outputs}")
     collected: dict[str, list] = {name: [] for name in names}
     progress, advance = _progress(args.steps)
     with progress:
@@ -214,7 +217,7 @@ def cmd_run(args, console) -> int:
                 collected[name].append(outputs[name])
             advance()
     arrays = {name: np.stack(values) for name, values in collected.items()}
-    steps = len(next(iter(arrays.values())))
+    steps = len(session.history)
     arrays["window_end_us"] = np.array([stream.window_end_us(n) for n in range(steps)], np.int64)
     arrays["skipped_fraction"] = np.array([s.skipped_fraction for s in session.history])
     try:
@@ -224,9 +227,6 @@ def cmd_run(args, console) -> int:
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh, steps=steps,
                   out=args.out, arrays={n: list(a.shape) for n, a in arrays.items()}, images=[])
     if args.images:
-        shown = [n for n in names if n not in states and image_like(session.graph.values[n].shape)]
-        if not shown:
-            raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W): {names}")
         report["images"] = [p for n in shown for p in write_frames(n, arrays[n], Path(args.images))]
     if args.json:
         print(json.dumps(report))
@@ -272,6 +272,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"evconv: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
+def _positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a positive whole number")
+    return int(text)
+
+
 def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--events", default=events_default, metavar="FILE|synthetic",
                    help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)"
@@ -280,7 +286,7 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                    help="voxel[:B] (B time bins), count, timestamp or frame (default voxel:5)")
     p.add_argument("--window", type=float, default=50.0, metavar="MS", help="window length in ms (default 50)")
     p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
-    p.add_argument("--steps", type=int, default=steps_default, metavar="N",
+    p.add_argument("--steps", type=_positive, default=steps_default, metavar="N",
                    help=f"number of steps (default {steps_default or '100 with --events'}; fewer if the recording ends)")
     p.add_argument("--threshold", type=float, default=0.1, metavar="T",
                    help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
