@@ -305,7 +305,8 @@ def _profile_options(p):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="evconv", description="Incremental CNN inference on event-camera streams: import an ONNX "
                      "CNN, run it on increments of an event stream, see what was skipped and how close it stays to "
-                     "onnxruntime.")
+                     "onnxruntime.", epilog="Start with `evconv demo`; then `evconv profile MODEL.onnx --events "
+                     "RECORDING --plots DIR` on your own model and recording. `evconv COMMAND --help` for options.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def model_command(name, help_text, model=True):
