@@ -13,7 +13,7 @@ import runtime as ev
 from runtime.errors import ModelLoadError
 from runtime.events import encode
 
-from tools.conformance_stream import randomize_constant_of_shape_weights
+from tools.conformance_stream import logits_model, randomize_constant_of_shape_weights
 
 from .helpers import FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures
 
@@ -22,9 +22,6 @@ CASES = sorted(os.path.basename(os.path.dirname(p)) + "@" + os.path.basename(os.
 # Each excluded case with its reason. Every other case whose ops evconv supports runs.
 EXCLUDE: dict[str, str] = {}
 LIGHT = sorted(os.path.basename(p) for p in glob.glob(str(ONNX_DATA / "light" / "*.onnx")))
-# With every weight 0.02, squeezenet's logits are all ~6.8e9 and equal up to float rounding: its softmax
-# turns ulp-level differences of summation order into O(1) differences. Compare the logits there instead.
-COMPARE_INPUT_OF_FINAL_SOFTMAX = {"light_squeezenet.onnx"}
 
 
 def _read_tensor(path):
@@ -53,28 +50,13 @@ def test_pytorch_backend_case(case):
     assert report["worst_rel_l2"] <= 1e-4, report
 
 
-def _logits_model(proto):
-    """The model with the final Softmax's input as its output."""
-    model = onnx.ModelProto()
-    model.CopyFrom(proto)
-    last = model.graph.node[-1]
-    assert last.op_type == "Softmax"
-    model.graph.node.pop()
-    del model.graph.output[:]
-    shape = [d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]  # softmax keeps the shape
-    model.graph.output.append(onnx.helper.make_tensor_value_info(last.input[0], onnx.TensorProto.FLOAT, shape))
-    return model
-
-
 @pytest.mark.parametrize("weights", ["as_shipped", "random"])
 @pytest.mark.parametrize("name", LIGHT)
 def test_light_model(name, weights):
     proto = onnx.load(str(ONNX_DATA / "light" / name))
     if weights == "random":
         proto = randomize_constant_of_shape_weights(proto, seed=1)
-    elif name in COMPARE_INPUT_OF_FINAL_SOFTMAX:
-        proto = _logits_model(proto)
-    assert_matches_ort(proto, tol=1e-4)
+    assert_matches_ort(logits_model(proto), tol=1e-4)
 
 
 def _recurrent_steps(path, shapes, frames, steps=3):

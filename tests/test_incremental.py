@@ -19,7 +19,7 @@ from runtime.ir import Node
 from runtime.validation import random_walk, validate
 from tools.default_model import build_default_model
 
-from tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
+from tools.conformance_stream import light_models, logits_model, randomize_constant_of_shape_weights, stream_model
 
 from .helpers import FIXTURES, load_events, need_fixtures, one_node_model
 from .test_ops import CASES
@@ -239,7 +239,7 @@ def test_real_events_drive_both_firenets_exactly(model, encoding, bins):
 def test_conformance_models_incremental_equals_dense_for_200_steps(path):
     """t_p = 0: every model of the conformance set (random He-scaled weights), a 2%-density random walk
     of its input, equal to onnxruntime at every one of 200 steps (the first a refresh)."""
-    result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), 200)
+    result = stream_model(logits_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1)), 200)
     assert result["steps"] == 200 and result["worst_rel_l2"] <= 1e-5, result
 
 

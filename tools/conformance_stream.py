@@ -3,7 +3,8 @@
     python -m tools.conformance_stream [--steps 200] [--refresh 100] [--out results/conformance_stream.md] [MODEL.onnx ...]
 
 Models default to onnx's light models (the conformance set of tests/test_conformance.py) with
-seeded He-scaled random weights; the input is a random walk changing 2% of its elements a step.
+seeded He-scaled random weights, compared on their logits (the final Softmax left out: see
+logits_model); the input is a random walk changing 2% of its elements a step.
 """
 from __future__ import annotations
 
@@ -59,6 +60,24 @@ def randomize_constant_of_shape_weights(proto: onnx.ModelProto, seed=0) -> onnx.
     return model
 
 
+def logits_model(proto: onnx.ModelProto) -> onnx.ModelProto:
+    """The model with its final Softmax's input (the logits) as its output; others as they are.
+
+    Softmax hides errors: with random weights ResNet-50's and ShuffleNet's probabilities saturate to one-hot
+    (any small error gives exactly the same output), and with the shipped 0.02 weights SqueezeNet's logits
+    are all ~6.8e9, equal up to rounding, so its softmax turns ulp-level differences into O(1) ones."""
+    if proto.graph.node[-1].op_type != "Softmax":
+        return proto
+    model = onnx.ModelProto()
+    model.CopyFrom(proto)
+    last = model.graph.node[-1]
+    model.graph.node.pop()
+    del model.graph.output[:]
+    shape = [d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]  # softmax keeps the shape
+    model.graph.output.append(onnx.helper.make_tensor_value_info(last.input[0], onnx.TensorProto.FLOAT, shape))
+    return model
+
+
 def light_models() -> list[Path]:
     return sorted(LIGHT.glob("*.onnx"))
 
@@ -81,10 +100,11 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("results/conformance_stream.md"))
     args = parser.parse_args(argv)
     lines = [f"# t_p = 0, {args.steps} random-walk steps, refresh every {args.refresh or 'never'}: incremental (NumPy) "
-             "vs onnxruntime dense", "",
+             "vs onnxruntime dense, on the logits", "",
              "| model | steps | worst relative L2 | last | s/step (this machine) |", "| --- | --- | --- | --- | --- |"]
     for path in args.models or light_models():
-        result = stream_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1), args.steps, args.refresh)
+        proto = logits_model(randomize_constant_of_shape_weights(onnx.load(str(path)), seed=1))
+        result = stream_model(proto, args.steps, args.refresh)
         lines.append(f"| {path.name} | {result['steps']} | {result['worst_rel_l2']:.2e} | {result['last_rel_l2']:.2e} "
                      f"| {result['seconds_per_step']:.2f} |")
         print(lines[-1], flush=True)
