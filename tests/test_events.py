@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import StreamError
-from runtime.events import EventFileError, Events, encode, read_events, sliding_windows, synthetic_events
+from runtime.events import EventFileError, Events, encode, iter_events, read_events, sliding_windows, synthetic_events
 from runtime.events.windows import StreamWindows
 from runtime.events.readers import validate
 
@@ -88,6 +88,39 @@ def test_streaming_rejects_chunks_out_of_time_order():
         list(StreamWindows([ev.take(slice(half, None)), ev.take(slice(0, half))], "count"))
     with pytest.raises(StreamError, match="no chunk"):
         list(StreamWindows([], "count"))
+
+
+CHUNKED = ["ecd_slider_depth/events_chunk.txt", "dvxplorer_aedat4/sample.aedat4", "prophesee_gen4_evt3/evt3_sample.raw",
+           "evk4_h5/cup-drop-5k.h5", "dvs128_lifetime/garfield.npz", "prophesee_gen4_evt3/evt3_sample.npy"]
+
+
+@pytest.mark.parametrize("name", CHUNKED)
+def test_chunked_reading_equals_whole_reading(name):
+    """iter_events: validated chunks of about chunk_events that join into exactly what read_events gives,
+    and feed StreamWindows to the same windows."""
+    need_fixtures()
+    path = FIXTURES / "events" / name
+    whole = read_events(path)
+    size = dict(width=whole.width, height=whole.height) if path.suffix in (".txt", ".npy") else {}
+    chunk_events = max(len(whole) // 7, 1)
+    chunks = list(iter_events(path, chunk_events, **size))
+    assert len(chunks) >= 3 and all((c.width, c.height) == (whole.width, whole.height) for c in chunks)
+    assert max(len(c) for c in chunks) <= 2 * chunk_events  # AEDAT 4 packets make chunks "about" the size
+    for field in "txyp":
+        np.testing.assert_array_equal(np.concatenate([getattr(c, field) for c in chunks]), getattr(whole, field))
+    streamed = StreamWindows(iter_events(path, chunk_events, **size), "count", 20_000, 1_000, steps=30)
+    for (x, inc), (x_ref, inc_ref) in zip(streamed, sliding_windows(whole, "count", 20_000, 1_000, steps=30)):
+        np.testing.assert_array_equal(x, x_ref)
+        np.testing.assert_array_equal(inc, inc_ref)
+
+
+def test_chunked_reading_needs_a_sensor_size_and_sorted_chunks(tmp_path):
+    text = tmp_path / "events.txt"
+    text.write_text("0.001 1 1 1\n0.002 2 1 0\n0.0005 3 2 1\n0.003 1 2 1\n")
+    with pytest.raises(EventFileError, match="sensor size"):
+        next(iter_events(text, 2))
+    with pytest.raises(EventFileError, match="chunk 1 starts at t=500 us, before the previous chunk"):
+        list(iter_events(text, 2, width=4, height=4))
 
 
 def test_voxel_grid_bilinear_in_time_and_signed():

@@ -8,9 +8,11 @@ from typing import Iterator
 import numpy as np
 
 from runtime.errors import StreamError
-from runtime.events import Events, read_events, sliding_windows, synthetic_events
+from runtime.events import (EventFileError, Events, StreamWindows, encode, iter_events, read_events,
+                            synthetic_events)
 
 SYNTHETIC = "synthetic"
+CHUNK_EVENTS = 1_000_000  # events read at a time from a file
 
 
 def parse_encoding(text: str) -> tuple[str, int | None]:
@@ -23,7 +25,9 @@ def parse_encoding(text: str) -> tuple[str, int | None]:
 
 @dataclass
 class EventStream:
-    """Encoded sliding windows of an event recording (or of the bundled synthetic scene)."""
+    """Encoded sliding windows of an event recording (or of the bundled synthetic scene). A file whose
+    sensor size is known is read in chunks as the windows advance, so a recording longer than memory
+    streams; a text file (no size in it) is read whole and sized by its coordinates."""
     source: str
     encoding: str = "voxel:5"
     window_ms: float = 50.0
@@ -31,22 +35,38 @@ class EventStream:
     steps: int | None = None
 
     def __post_init__(self):
-        self.events: Events = synthetic_events() if self.source == SYNTHETIC else read_events(self.source)
         self.name, self.bins = parse_encoding(self.encoding)
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
-        self.start_us = int(self.events.t[0]) if len(self.events) else 0
+        self._whole: Events | None = None
+        if self.source == SYNTHETIC:
+            self._whole = synthetic_events()
+        else:
+            try:
+                first = next(iter_events(self.source, CHUNK_EVENTS), None)
+            except EventFileError as exc:
+                if "sensor size" not in str(exc):
+                    raise
+                self._whole = read_events(self.source)
+            else:
+                self.width, self.height = (first.width, first.height) if first is not None else (1, 1)
+                self.start_us = int(first.t[0]) if first is not None and len(first) else 0
+        if self._whole is not None:
+            self.width, self.height = self._whole.width, self._whole.height
+            self.start_us = int(self._whole.t[0]) if len(self._whole) else 0
 
     def windows(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """(x(n), x↑(n)) per step (buffers the next step may overwrite)."""
-        return sliding_windows(self.events, self.name, self.window_us, self.step_us, self.bins, steps=self.steps)
+        chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
+        return iter(StreamWindows(chunks, self.name, self.window_us, self.step_us, self.bins, steps=self.steps))
 
     def frames(self) -> Iterator[np.ndarray]:
         """x(n) per step."""
         return (x for x, _ in self.windows())
 
     def frame_shape(self) -> tuple:
-        first, _ = next(sliding_windows(self.events, self.name, self.window_us, self.step_us, self.bins, steps=1))
-        return first.shape
+        nothing = Events(np.zeros(0, np.int64), *(np.zeros(0, dt) for dt in (np.uint16, np.uint16, np.uint8)),
+                         self.width, self.height)
+        return encode(self.name, nothing, 0, self.window_us, self.bins).shape
 
     def window_end_us(self, step: int) -> int:
         return self.start_us + self.window_us + step * self.step_us

@@ -4,11 +4,14 @@ Text (Event Camera Dataset: `t x y p`, seconds), NumPy (.npz arrays or a
 structured .npy), HDF5 (events/{x,y,t,p} or events/{xs,ys,ts,ps}; DSEC's
 t_offset), AEDAT 4 (through the `aedat` package) and Prophesee EVT 3.0 raw
 (through `expelliarmus`). Every reader ends in `validate`, which rejects
-what would silently give wrong tensors.
+what would silently give wrong tensors. `iter_events` reads the same files
+in chunks, for streams longer than memory.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -49,22 +52,26 @@ def validate(t, x, y, p, width=None, height=None, source="events") -> Events:
     return Events(t, x.astype(np.uint16), y.astype(np.uint16), p, width, height)
 
 
-def read_text(path, width=None, height=None, chunk_rows=1_000_000) -> Events:
-    """`t x y p` per line, t in seconds; read in chunks of rows."""
-    parts = []
-    with open(path) as f:
-        while True:
-            block = np.loadtxt(f, max_rows=chunk_rows, ndmin=2)
-            if block.size == 0:
-                break
-            parts.append(block)
-            if len(block) < chunk_rows:
-                break
-    rows = np.concatenate(parts) if parts else np.zeros((0, 4))
-    if rows.shape[1] != 4:
-        raise EventFileError(f"{path}: expected 4 columns 't x y p', found {rows.shape[1]}")
-    return validate(np.round(rows[:, 0] * 1e6), rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64),
-                    rows[:, 3].astype(np.int64), width, height, str(path))
+# Each format is one decoder: (path, chunk events, options) -> (sensor (width, height) or None, an
+# iterator of raw (t in us, x, y, p) chunks). read_events joins the chunks; iter_events validates each.
+
+def _text(path, chunk, **_):
+    """`t x y p` per line, t in seconds; no sensor size in the file."""
+    rows_per_read = min(chunk, 1_000_000)  # loadtxt allocates max_rows up front
+
+    def chunks():
+        with open(path) as f:
+            while True:
+                rows = np.loadtxt(f, max_rows=rows_per_read, ndmin=2)
+                if rows.size == 0:
+                    return
+                if rows.shape[1] != 4:
+                    raise EventFileError(f"{path}: expected 4 columns 't x y p', found {rows.shape[1]}")
+                yield (np.round(rows[:, 0] * 1e6), rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64),
+                       rows[:, 3].astype(np.int64))
+                if len(rows) < rows_per_read:
+                    return
+    return None, chunks()
 
 
 def _fields(get, names, source):
@@ -74,75 +81,148 @@ def _fields(get, names, source):
     raise EventFileError(f"{source}: no t/x/y/p (or ts/xs/ys/ps) arrays; found {sorted(names)[:8]}")
 
 
-def read_numpy(path, width=None, height=None) -> Events:
-    data = np.load(path, allow_pickle=False)
-    if isinstance(data, np.ndarray):  # structured .npy
+def _slices(arrays, chunk):
+    total = len(arrays[0])
+    for lo in range(0, max(total, 1), chunk):
+        yield tuple(a[lo:lo + chunk] for a in arrays)
+
+
+def _numpy(path, chunk, **_):
+    """.npz arrays (with optional width/height) or a structured .npy (memory-mapped)."""
+    if Path(path).suffix.lower() == ".npy":
+        data = np.load(path, mmap_mode="r", allow_pickle=False)
         if data.dtype.names is None:
             raise EventFileError(f"{path}: a plain array; expected a structured array with fields t, x, y, p")
-        t, x, y, p = _fields(lambda k: data[k], data.dtype.names, path)
-        return validate(t, x, y, p, width, height, str(path))
-    with data:
-        t, x, y, p = _fields(lambda k: data[k], data.files, path)
-        width = width if width is not None else (int(data["width"]) if "width" in data.files else None)
-        height = height if height is not None else (int(data["height"]) if "height" in data.files else None)
-        return validate(t, x, y, p, width, height, str(path))
+        return None, _slices(_fields(lambda k: data[k], data.dtype.names, path), chunk)
+    with np.load(path, allow_pickle=False) as data:
+        arrays = _fields(lambda k: data[k], data.files, path)
+        sensor = (int(data["width"]), int(data["height"])) if {"width", "height"} <= set(data.files) else None
+    return sensor, _slices(arrays, chunk)
 
 
-def read_hdf5(path, width=None, height=None, time_unit=None) -> Events:
-    """time_unit: "s" or "us"; by default float timestamps with fractions are seconds, integral ones microseconds."""
+def _hdf5(path, chunk, time_unit=None, **_):
+    """events/{x,y,t,p} or events/{xs,ys,ts,ps}; DSEC's t_offset; sensor_resolution (height, width).
+    time_unit "s" or "us"; by default float timestamps with fractions are seconds, integral ones microseconds."""
     import h5py
 
-    with h5py.File(path, "r") as f:
-        if "events" not in f:
-            raise EventFileError(f"{path}: no 'events' group; found {sorted(f.keys())}")
-        group = f["events"]
-        t, x, y, p = (a[()] for a in _fields(lambda k: group[k], group.keys(), path))
-        if "t_offset" in f:  # DSEC: t is relative to t_offset
-            t = t + f["t_offset"][()]
-        if time_unit == "s" or (time_unit is None and np.issubdtype(t.dtype, np.floating) and np.any(t % 1)):
-            t = np.round(t * 1e6)
-        resolution = f.attrs.get("sensor_resolution")
-        if resolution is not None and height is None and width is None:
-            height, width = (int(v) for v in resolution)
-        return validate(t, x, y, p, width, height, str(path))
+    f = h5py.File(path, "r")
+    if "events" not in f:
+        keys = sorted(f.keys())
+        f.close()
+        raise EventFileError(f"{path}: no 'events' group; found {keys}")
+    resolution = f.attrs.get("sensor_resolution")
+    sensor = (int(resolution[1]), int(resolution[0])) if resolution is not None else None
+
+    def chunks():
+        with f:
+            group = f["events"]
+            t_ds, x_ds, y_ds, p_ds = _fields(lambda k: group[k], group.keys(), path)
+            offset = f["t_offset"][()] if "t_offset" in f else 0  # DSEC: t is relative to t_offset
+            seconds = time_unit == "s"
+            for lo in range(0, max(len(t_ds), 1), chunk):
+                t = t_ds[lo:lo + chunk] + offset
+                if lo == 0 and time_unit is None:  # decided once, from the first chunk
+                    seconds = np.issubdtype(t.dtype, np.floating) and bool(np.any(t % 1))
+                yield (np.round(t * 1e6) if seconds else t), x_ds[lo:lo + chunk], y_ds[lo:lo + chunk], p_ds[lo:lo + chunk]
+    return sensor, chunks()
 
 
-def read_aedat4(path, width=None, height=None) -> Events:
+def _aedat4(path, chunk, **_):
     import aedat
 
     decoder = aedat.Decoder(str(path))
     streams = [s for s in decoder.id_to_stream().values() if s["type"] == "events"]
     if not streams:
         raise EventFileError(f"{path}: no event stream in this AEDAT 4 file")
-    packets = [packet["events"] for packet in decoder if "events" in packet]
-    events = np.concatenate(packets) if packets else np.zeros(0, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("on", "?")])
+
+    def chunks():
+        pending, count, start = [], 0, None
+        for packet in decoder:
+            if "events" not in packet:
+                continue
+            pending.append(packet["events"])
+            count += len(packet["events"])
+            if count >= chunk:
+                events, pending, count = np.concatenate(pending), [], 0
+                start = int(events["t"][0]) if start is None and len(events) else start
+                yield _aedat_fields(events, start)
+        if pending or start is None:
+            events = np.concatenate(pending) if pending else np.zeros(0, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"),
+                                                                          ("on", "?")])
+            start = int(events["t"][0]) if start is None and len(events) else start
+            yield _aedat_fields(events, start)
+    return (streams[0]["width"], streams[0]["height"]), chunks()
+
+
+def _aedat_fields(events, start):
     t = events["t"].astype(np.int64)
-    return validate(t - t[0] if len(t) else t, events["x"], events["y"], events[events.dtype.names[3]],
-                    width or streams[0]["width"], height or streams[0]["height"], str(path))
+    return t - (start or 0), events["x"], events["y"], events[events.dtype.names[3]]  # times from the first event
 
 
-def read_evt3(path, width=1280, height=720) -> Events:
+def _evt3(path, chunk, **_):
     from expelliarmus import Wizard
 
-    events = Wizard(encoding="evt3").read(str(path))
-    return validate(events["t"], events["x"], events["y"], events["p"], width, height, str(path))
+    def chunks():
+        wizard = Wizard(encoding="evt3", fpath=str(path), chunk_size=min(chunk, 1 << 22))  # it allocates a chunk
+        for events in wizard.read_chunk():
+            yield events["t"], events["x"], events["y"], events["p"]
+    return (1280, 720), chunks()  # Prophesee Gen4 EVT 3.0: the file header carries no size the reader exposes
 
 
-READERS = {".txt": read_text, ".npz": read_numpy, ".npy": read_numpy, ".h5": read_hdf5, ".hdf5": read_hdf5,
-           ".aedat4": read_aedat4, ".raw": read_evt3}
+DECODERS = {".txt": _text, ".npz": _numpy, ".npy": _numpy, ".h5": _hdf5, ".hdf5": _hdf5, ".aedat4": _aedat4,
+            ".raw": _evt3}
+WHOLE = 1 << 62  # a chunk larger than any file: one chunk
 
 
-def read_events(path, **options) -> Events:
-    """Read any supported event file, chosen by its suffix."""
+def _open(path, chunk, options):
     path = Path(path)
     if not path.is_file():
         raise EventFileError(f"{path}: no such event file")
-    reader = READERS.get(path.suffix.lower())
-    if reader is None:
-        raise EventFileError(f"{path}: unknown event format '{path.suffix}'; known: {', '.join(READERS)}")
+    decoder = DECODERS.get(path.suffix.lower())
+    if decoder is None:
+        raise EventFileError(f"{path}: unknown event format '{path.suffix}'; known: {', '.join(DECODERS)}")
+    with _reading(path):
+        sensor, chunks = decoder(path, chunk, **options)
+    return path, sensor, chunks
+
+
+@contextmanager
+def _reading(path):
+    """A reader library's own error names the file and format."""
     try:
-        return reader(path, **options)
+        yield
     except EventFileError:
         raise
-    except Exception as exc:  # a reader library's own error: say which file and format
+    except Exception as exc:
         raise EventFileError(f"{path}: cannot read as {path.suffix} events: {exc}") from None
+
+
+def read_events(path, width=None, height=None, **options) -> Events:
+    """Read any supported event file (chosen by its suffix) into one Events array. The sensor size is the
+    one given, else the file's, else the largest coordinates + 1. options: time_unit for HDF5."""
+    path, sensor, chunks = _open(path, WHOLE, options)
+    with _reading(path):
+        parts = list(chunks)
+    t, x, y, p = (np.concatenate([part[i] for part in parts]) for i in range(4))
+    width, height = (width, height) if width is not None or sensor is None else sensor
+    return validate(t, x, y, p, width, height, str(path))
+
+
+def iter_events(path, chunk_events: int = 1_000_000, width=None, height=None, **options) -> Iterator[Events]:
+    """The file's events in time-sorted chunks of about chunk_events, each validated, for StreamWindows:
+    memory stays bounded by a chunk (an .npz is loaded whole first). The sensor size is the one given or
+    the file's; text files carry none, so it must be given."""
+    path, sensor, chunks = _open(path, chunk_events, options)
+    if width is None and sensor is None:
+        raise EventFileError(f"{path}: the file does not say the sensor size; give width and height to read it "
+                             "in chunks")
+    width, height = (width, height) if width is not None else sensor
+    last = None
+    with _reading(path):
+        for n, (t, x, y, p) in enumerate(chunks):
+            events = validate(t, x, y, p, width, height, f"{path} (chunk {n})")
+            if len(events) and last is not None and events.t[0] < last:
+                raise EventFileError(f"{path}: chunk {n} starts at t={int(events.t[0])} us, before the previous "
+                                     f"chunk's last event (t={last} us): timestamps are not sorted")
+            last = int(events.t[-1]) if len(events) else last
+            yield events
