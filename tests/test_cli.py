@@ -167,6 +167,17 @@ def test_run_voxel_reconstruction_frames(tmp_path):
     assert_picture(frames[-1], (180, 240))
 
 
+def test_layer_threshold_overrides_one_sparsifier():
+    """A larger t_p before one layer rounds more there: that layer skips more, the rest is unchanged."""
+    base = json.loads(evconv("profile", "--steps", "4", "--json").stdout)
+    out = evconv("profile", "--steps", "4", "--json", "--layer-threshold", "res1=50")
+    assert out.returncode == 0, out.stderr
+    tuned = json.loads(out.stdout)
+    layer = lambda report, name: next(l for l in report["layers"] if l["node"] == name)  # noqa: E731
+    assert layer(tuned, "res1")["executed_mflops"] < layer(base, "res1")["executed_mflops"]
+    assert layer(tuned, "head")["executed_mflops"] == layer(base, "head")["executed_mflops"]
+
+
 def test_demo_prints_the_table_and_writes_pictures(tmp_path):
     out = evconv("demo", "--steps", "4", "--plots", str(tmp_path))
     assert out.returncode == 0, out.stderr
@@ -205,7 +216,9 @@ def test_profile_and_run_errors_are_one_line(tmp_path):
              ["run", str(four_channels), "--encoding", "voxel:5", "--steps", "2", "--out", str(tmp_path / "o.npz")],
              ["run", "--steps", "2"],
              ["run", "--steps", "2", "--out", str(tmp_path / "no_dir" / "out.npz")],
-             ["demo", "--bogus"]]
+             ["demo", "--bogus"],
+             ["profile", "--steps", "2", "--layer-threshold", "head"],
+             ["profile", "--steps", "2", "--layer-threshold", "no_such_layer=0.2"]]
     for args in cases:
         out = evconv(*args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)

@@ -105,8 +105,22 @@ def _stream(args) -> EventStream:
     return EventStream(args.events, args.encoding, args.window, args.step, args.steps)
 
 
+def _layer_thresholds(items: list[str] | None) -> dict[str, float]:
+    thresholds = {}
+    for item in items or []:
+        name, sep, value = item.rpartition("=")
+        try:
+            thresholds[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise GraphError(f"--layer-threshold '{item}' is not LAYER=T; e.g. --layer-threshold /G1/update_gate/Conv=0.3")
+    return thresholds
+
+
 def _session(args, model, shapes) -> IncrementalSession:
-    return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh)
+    return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh,
+                              thresholds=_layer_thresholds(args.layer_threshold))
 
 
 def _incremental_report(args, model, shapes) -> dict:
@@ -292,6 +306,9 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                    help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
                         "increments (0: exact; default 0.1)")
     p.add_argument("--refresh", type=int, default=100, metavar="N", help="dense refresh every N steps (default 100)")
+    p.add_argument("--layer-threshold", action="append", metavar="LAYER=T",
+                   help="t_p of the sparsifier before one layer (a Conv, ConvTranspose or Gemm named as "
+                        "`evconv inspect` lists it), overriding --threshold (repeatable)")
 
 
 def _profile_options(p):
