@@ -87,7 +87,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
             probes.inputs[row["step"]] = np.abs(x[0] - previous["x"][0]).sum(axis=0)
             for layer, mask in session.executor.probed.items():
                 probes.masks[(row["step"], layer)] = mask[0]
-        previous["x"] = x.copy()  # event windows update their buffers in place
+        if probes and row["step"] + 1 in probes.steps:
+            previous["x"] = x.copy()  # event windows update their buffers in place
         if on_step:
             on_step(row, frame)
 
