@@ -50,6 +50,9 @@ class LayerStats:
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
 ROLLING_WEIGHT = 0.02
 
+MASK_OR_OPS = ("Add", "Sub", "Sum", "Neg")  # an output tile is active where any input tile is
+TILE_LOCAL_OPS = MASK_OR_OPS + ("Mul", "BatchNormalization")  # elementwise: work only on active tiles
+
 # inputs that only add a constant offset: left out of increments (they enter at dense steps)
 OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
 
@@ -187,36 +190,35 @@ class IncrementalExecutor:
         variables = graph.variable_inputs(node)
         if all(not masks[v].any() for v in variables):
             return self._zero(node)  # nothing changed upstream: skip the node entirely
-        args = [graph.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
-        dense = self.dense_flops[node.name]
         if node.op == "Sparsify":
-            return self._sparsify(node, args[0])
-        if is_dense_fallback(graph, node) or (node.group is OpGroup.PRODUCT and len(variables) > 1) \
-                or node.group in (OpGroup.UNARY, OpGroup.POOLING):
-            outs = self._accumulator_rule(node, incs, variables)
-            executed = dense if is_dense_fallback(graph, node) else None
-        elif node.op == "Conv" and args[0].ndim == 4 and masks[node.inputs[0]].ndim == 4:
+            return self._sparsify(node, incs[node.inputs[0]])
+        args = [graph.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
+        if node.op == "Conv" and args[0].ndim == 4:
             y, mask, executed = masked_conv(node, args[0], args[1], graph.values[node.outputs[0]].shape, self.spec,
                                             masks[node.inputs[0]])
             return [y], [mask], executed
+        if is_dense_fallback(graph, node) or node.group in (OpGroup.UNARY, OpGroup.POOLING) or \
+                (node.group is OpGroup.PRODUCT and len(variables) > 1):
+            outs = self._accumulator_rule(node, incs, variables)
         else:
             outs = linear_increment(graph, node, args)
-            executed = None
         out_masks = [self._propagated_mask(node, out, masks, variables) for out in outs]
-        if executed is None:  # elementwise work only where the output tiles are active
-            frac = tiles.active_fraction(out_masks[0]) if node.group is not OpGroup.LAYOUT else 0.0
-            executed = int(round(dense * frac)) if node.group in (OpGroup.UNARY, OpGroup.POOLING) or \
-                node.op in ("Add", "Sub", "Sum", "Neg", "Mul", "BatchNormalization") else dense
-        return list(outs), out_masks, executed
+        return list(outs), out_masks, self._executed_flops(node, out_masks[0])
+
+    def _executed_flops(self, node: Node, mask: np.ndarray) -> int:
+        """Elementwise ops work on active output tiles only; dense fallbacks and the rest do all their work."""
+        dense = self.dense_flops[node.name]
+        tile_local = node.group in (OpGroup.UNARY, OpGroup.POOLING) or node.op in TILE_LOCAL_OPS
+        if tile_local and not is_dense_fallback(self.graph, node):
+            return int(round(dense * tiles.active_fraction(mask)))
+        return dense
 
     def _propagated_mask(self, node, out, masks, variables):
-        """Unary ops keep the mask, elementwise ops of equal shapes OR it; anything else takes it from the data."""
-        shape = out.shape
-        same = [masks[v] for v in variables if masks[v].shape == self.spec.grid(shape) and out.ndim == 4
-                and self.graph.values[v].shape == shape]
-        if len(same) == len(variables) and node.group in (OpGroup.UNARY, OpGroup.PRODUCT) or \
-                (len(same) == len(variables) and node.op in ("Add", "Sub", "Sum", "Neg")):
-            return np.logical_or.reduce(same)
+        """Unary and product ops keep the (ORed) mask of same-shaped inputs, as Add/Sub/Sum/Neg do; anything
+        else takes it from the data."""
+        same_shape = out.ndim == 4 and all(self.graph.values[v].shape == out.shape for v in variables)
+        if same_shape and (node.group in (OpGroup.UNARY, OpGroup.PRODUCT) or node.op in MASK_OR_OPS):
+            return np.logical_or.reduce([masks[v] for v in variables])
         return tiles.tile_mask(out, self.spec)
 
     def _accumulator_rule(self, node, incs, variables):
