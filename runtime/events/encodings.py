@@ -18,8 +18,6 @@ def _grid(channels: int, ev: Events, flat: np.ndarray, weight: np.ndarray) -> np
     return grid.astype(np.float32).reshape(1, channels, ev.height, ev.width)
 
 
-
-
 def count_contributions(ev: Events) -> tuple[np.ndarray, np.ndarray]:
     """Flat index and weight of each event in the count encoding: ON counts, then OFF counts."""
     return ((1 - ev.p.astype(np.int64)) * ev.height + ev.y) * ev.width + ev.x, np.ones(len(ev), np.float32)

@@ -46,7 +46,7 @@ class LayerStats:
 # layer", made size independent: the RMS of an exponential moving average of the layer's input
 # increments over about 50 steps (one 50 ms window at 1 ms steps: the mean change per step over the
 # window). A 10-step average kept more of the noise in the scale: 1.8% worst error on FireNet over
-# 1000 steps at t_p = 0.1, against 0.5% (README). It is read before the step's update, so the first
+# 1000 steps at t_p = 0.1, against 0.46-0.57% (README). It is read before the step's update, so the first
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
 ROLLING_WEIGHT = 0.02
 
