@@ -6,8 +6,8 @@ from dataclasses import dataclass
 import numpy as np
 import onnx
 
-from runtime.errors import ShapeError, UnsupportedOpError
-from runtime.ir import Node
+from ..errors import ShapeError, UnsupportedOpError
+from ..ir import Node
 
 from .registry import supported_ops
 

@@ -17,10 +17,9 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import numpy_helper
 
-from runtime.errors import ModelLoadError, ShapeError, UndefinedValueError, UnsupportedOpError
-from runtime.executors.numpy_ref import run_node
-from runtime.ir import Graph, Node, Value, toposort
-from runtime.passes import fold_batchnorm
+from ..errors import ModelLoadError, ShapeError, UndefinedValueError, UnsupportedOpError
+from ..ir import Graph, Node, Value, toposort
+from ..passes import fold_batchnorm, fold_constant, probe_shapes
 
 from . import ops  # noqa: F401  (registers the handlers)
 from .context import Alias, ImportContext
@@ -121,10 +120,7 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
                 aliases[proto_node.output[0]] = item.source
             elif isinstance(item, dict):
                 constants.update(item)
-            elif all(not name or name in constants for name in item.inputs):
-                outs = run_node(item, [constants.get(name) for name in item.inputs])
-                constants.update(zip(item.outputs, outs))
-            else:
+            elif not fold_constant(item, constants):
                 _learn_missing_shapes(item, ctx)
                 nodes.append(item)
     outputs, renamed = [], {}
@@ -162,8 +158,7 @@ def _learn_missing_shapes(node: Node, ctx: ImportContext) -> None:
         return
     args = [ctx.constants[n] if n in ctx.constants else np.zeros(ctx.shape(n), ctx.dtype(n)) if n else None
             for n in node.inputs]
-    for out, value in zip(node.outputs, run_node(node, args)):
-        ctx.types[out] = (value.shape, value.dtype)
+    ctx.types.update(zip(node.outputs, probe_shapes(node, args)))
 
 
 def _rename(nodes, old, new):

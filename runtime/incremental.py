@@ -7,11 +7,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import onnx
 
-from importers import OnnxModel, load_model
+from .importers import OnnxModel, load_model
 
 from .errors import FeedNameError, FeedShapeError, GraphError
-from .executors import numpy_ref
-from .executors.numpy_incremental import IncrementalExecutor, LayerStats
+from .executors import dense_executor, incremental_executor_class
+from .executors.base import IncrementalExecutor, LayerStats
 from .passes import insert_sparsifiers
 from .planner import plan
 from .session import InferenceSession, onnxruntime_session
@@ -58,17 +58,19 @@ class StepStats:
 
 
 class IncrementalSession:
-    """Runs a model on increments (DESIGN.md sections 2-5) with the NumPy reference executor.
+    """Runs a model on increments (DESIGN.md sections 2-5).
 
     threshold: t_p of every sparsifier (k = t_p x RMS of the rolling average of its input increments);
     thresholds: per-layer overrides {layer name: t_p}; sparsify: "default" (before every Conv,
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
-    refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or "numpy".
+    refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
+    ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`.
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
-                 sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime"):
+                 sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
+                 executor: str | None = None, device: str = "cpu"):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds)
@@ -79,15 +81,16 @@ class IncrementalSession:
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
         self.refresh_every, self.tile = refresh_every, tile
         self.plan = plan(self.graph, tile)
-        self.executor = IncrementalExecutor(self.graph, self.plan, tile)
+        self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(
+            self.graph, self.plan, tile, self.state_map)
         self.refresh_with = refresh_with
+        self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with)
         self._dense_session = None
         self._checker = InferenceSession(self.model, self.model.input_shapes(input_shapes))
         self.reset()
 
     def reset(self) -> None:
-        for buffer in self.executor.state.values():
-            buffer[...] = 0
+        self.executor.reset()
         self.steps = 0
         self.history: list[StepStats] = []
 
@@ -97,16 +100,13 @@ class IncrementalSession:
         feeds = self._check(feeds)
         if self._refresh_due():
             return self.refresh(feeds)
-        state = self.executor.state
-        increments = {name: feeds[name] - state[("previous_input", name)] for name in self.inputs}
-        return self._advance(increments)
+        return self._advance(self.executor.increments_from(feeds))
 
     def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Like step, given the input increments x(n) - x(n-1) directly (as built from events)."""
         if self._refresh_due():
-            state = self.executor.state
-            return self.refresh({n: state[("previous_input", n)] + increments[n] for n in self.inputs})
-        return self._advance(dict(increments))
+            return self.refresh(self.executor.inputs_after(increments))
+        return self._advance(increments)
 
     def run_events(self, windows):
         """Feed (x(n), x↑(n)) pairs, as sliding_windows / StreamWindows yield them, to the model's one
@@ -126,11 +126,6 @@ class IncrementalSession:
         return not self.steps or bool(self.refresh_every) and self.steps % self.refresh_every == 0
 
     def _advance(self, increments):
-        state = self.executor.state
-        for s_in, s_out in self.state_map.items():  # the state input takes the last state output
-            increments[s_in] = state[("output_sum", s_out)] - state[("previous_input", s_in)]
-        for name, inc in increments.items():
-            state[("previous_input", name)] += inc
         layers = self.executor.step(increments)
         self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
         self.steps += 1
@@ -138,17 +133,9 @@ class IncrementalSession:
 
     def refresh(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A dense pass on the true inputs re-initialises every accumulator, output sum, residual and scale."""
-        state = self.executor.state
-        full = dict(feeds)
-        for s_in, s_out in self.state_map.items():
-            full[s_in] = state[("output_sum", s_out)].copy()
-        dense = self.dense_values(full)
-        self.executor.load_dense(dense, full)
-        layers = [LayerStats(n.name, n.op, int(np.prod(self.tile.grid(self.graph.values[n.outputs[0]].shape))),
-                             int(np.prod(self.tile.grid(self.graph.values[n.outputs[0]].shape))),
-                             self.executor.dense_flops[n.name], self.executor.dense_flops[n.name], True)
-                  for n in self.graph.nodes]
-        self.history.append(StepStats(self.steps, True, layers))
+        full = self.executor.dense_feeds(feeds)
+        self.executor.load_dense(self.dense_values(full), full)
+        self.history.append(StepStats(self.steps, True, self.executor.refresh_stats()))
         self.steps += 1
         return self.executor.outputs()
 
@@ -156,8 +143,8 @@ class IncrementalSession:
     def dense_values(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Every value a refresh needs, from one dense run."""
         needed = self.executor.needed_dense_values()
-        if self.refresh_with == "numpy":
-            return numpy_ref.run(self.graph, feeds, keep=needed)
+        if self._dense_executor is not None:
+            return self._dense_executor.run(self.graph, feeds, keep=needed)
         # a sparsifier's output is its input when dense: ask onnxruntime for the input
         source = {n.outputs[0]: n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
         wanted = sorted({source.get(name, name) for name in needed})

@@ -1,10 +1,27 @@
-"""Graph passes over the IR."""
+"""Graph passes over the IR: constant folding (the importer folds as it converts, since later handlers
+read the folded values), BatchNorm folding, sparsifier insertion."""
 from __future__ import annotations
 
 import numpy as np
 
 from .errors import GraphError
+from .executors.numpy_ref import run_node
 from .ir import Graph, Node, Value
+from .rules import rule_for
+
+
+def fold_constant(node: Node, constants: dict[str, np.ndarray]) -> bool:
+    """Evaluate a node whose inputs are all constant with the interpreter; its outputs join `constants`."""
+    if not all(not name or name in constants for name in node.inputs):
+        return False
+    constants.update(zip(node.outputs, run_node(node, [constants.get(name) for name in node.inputs])))
+    return True
+
+
+def probe_shapes(node: Node, args: list) -> list[tuple]:
+    """Output shapes and dtypes of a node, from one run of the interpreter on the given (e.g. zero) inputs:
+    for outputs onnx's shape inference leaves unknown."""
+    return [(value.shape, value.dtype) for value in run_node(node, args)]
 
 
 def fold_batchnorm(graph: Graph) -> None:
@@ -35,20 +52,18 @@ def fold_batchnorm(graph: Graph) -> None:
         graph.values.pop(name, None)
 
 
-SPARSIFIED_OPS = ("Conv", "ConvTranspose", "Gemm")
-
-
 def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None) -> list[str]:
     """Put a Sparsify node before the activation input of chosen layers; return their names.
 
-    policy: "default" (every Conv, ConvTranspose and Gemm), "none", or a list of node names.
+    policy: "default" (every op the rules mark sparsified: Conv, ConvTranspose, Gemm), "none", or a list of
+    node names.
     overrides: {layer name: threshold} for per-layer t_p.
     """
     overrides = overrides or {}
     if policy == "none":
         chosen = set()
     elif policy == "default":
-        chosen = {n.name for n in graph.nodes if n.op in SPARSIFIED_OPS}
+        chosen = {n.name for n in graph.nodes if rule_for(graph, n).sparsified}
     else:
         chosen = set(policy)
         unknown = chosen - {n.name for n in graph.nodes}

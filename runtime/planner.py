@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .ir import Graph, Node, OpGroup
+from .ir import Graph
+from .rules import Kind, rule_for
 from .tiles import TileSpec
 
 
@@ -28,29 +29,6 @@ class Buffer:
     @property
     def nbytes(self) -> int:
         return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
-
-
-def needs_accumulators(graph: Graph, node: Node) -> bool:
-    """Nodes whose increment needs the accumulated value of their variable inputs."""
-    variables = graph.variable_inputs(node)
-    if node.group in (OpGroup.UNARY, OpGroup.POOLING, OpGroup.DENSE):
-        return True
-    if node.group is OpGroup.PRODUCT:
-        return len(variables) > 1 or (node.op == "Div" and node.inputs[1] not in graph.constants)
-    if node.op == "Gather":
-        return node.inputs[0] in graph.constants  # variable indices into constant data
-    return False
-
-
-def is_dense_fallback(graph: Graph, node: Node) -> bool:
-    """Recomputed densely from accumulated inputs: no cheap increment."""
-    if node.group is OpGroup.DENSE:
-        return True
-    if node.op == "Div" and node.inputs[1] not in graph.constants:
-        return True
-    if node.op == "Pow" and node.inputs[1] not in graph.constants:
-        return True
-    return node.op == "Gather" and node.inputs[0] in graph.constants
 
 
 @dataclass
@@ -90,7 +68,7 @@ def plan_temporaries(graph: Graph, spec: TileSpec) -> Temporaries:
             live.remove((slot, until))
             free.append(slot)
         for kind, shape, dtype in (("increment", value.shape, value.dtype),
-                                   ("mask", spec.grid(value.shape), np.dtype(bool))):
+                                   ("mask", spec.grid(value.shape), np.dtype(np.int32))):
             need = _nbytes(shape, dtype)
             fitting = [s for s in free if slot_bytes[s] >= need]
             if fitting:
@@ -131,18 +109,18 @@ class Plan:
 def plan(graph: Graph, spec: TileSpec = TileSpec()) -> Plan:
     buffers, accumulated = [], set()
     for node in graph.nodes:
-        value = graph.values[node.outputs[0]]
-        if needs_accumulators(graph, node):
+        value, rule = graph.values[node.outputs[0]], rule_for(graph, node)
+        if rule.accumulates:
             for name in graph.variable_inputs(node):
                 if name not in accumulated:
                     accumulated.add(name)
                     v = graph.values[name]
                     buffers.append(Buffer("accumulator", name, node.name, v.shape, v.dtype))
-        if is_dense_fallback(graph, node):
+        if rule.dense_fallback:
             for name in node.outputs:
                 v = graph.values[name]
                 buffers.append(Buffer("dense_output", name, node.name, v.shape, v.dtype))
-        if node.op == "Sparsify":
+        if rule.kind is Kind.SPARSIFY:
             buffers.append(Buffer("residual", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
             buffers.append(Buffer("rolling_input", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
             buffers.append(Buffer("scale", node.outputs[0], node.name, (), np.dtype(np.float32)))

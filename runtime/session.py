@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from importers import OnnxModel, load_model
+from .importers import OnnxModel, load_model
 
 from .errors import FeedDtypeError, FeedNameError, FeedShapeError, ModelLoadError
-from .executors import numpy_ref
+from .executors import dense_executor
 from .ir import Graph
 
 
@@ -15,14 +15,17 @@ def _as_model(model) -> OnnxModel:
 
 
 class InferenceSession:
-    """Modelled on onnxruntime.InferenceSession; runs the NumPy interpreter.
+    """Modelled on onnxruntime.InferenceSession.
 
     input_shapes fixes symbolic dims up front; otherwise each run binds the
-    shapes of its feeds (bound graphs are cached per shape).
+    shapes of its feeds (bound graphs are cached per shape). executor: a dense
+    executor's name (runtime.executors), else the default on `device` (the
+    NumPy interpreter on the CPU).
     """
 
-    def __init__(self, model, input_shapes: dict | None = None):
+    def __init__(self, model, input_shapes: dict | None = None, executor: str | None = None, device: str = "cpu"):
         self.model = _as_model(model)
+        self.executor = dense_executor(executor, device)
         self._graphs: dict[tuple, Graph] = {}
         if input_shapes is not None or not any(spec.symbolic for spec in self.model.inputs):
             self.graph_for(self.model.input_shapes(input_shapes))
@@ -65,7 +68,7 @@ class InferenceSession:
         bad = [n for n in names if n not in graph.outputs]
         if bad:
             raise FeedNameError(f"unknown output(s) {bad}; the model's outputs: {graph.outputs}")
-        result = numpy_ref.run(graph, feeds)
+        result = self.executor.run(graph, feeds)
         return [result[n] for n in names]
 
 

@@ -1,8 +1,14 @@
-"""Tile masks: one bool per (batch, channel block, tile row, tile column) of an NCHW tensor.
+"""Tile masks: one int32 per (batch, channel block, tile row, tile column) of an NCHW tensor.
 
-A mask element is True when any value in its tile of its channel block may
-be non-zero; an inactive tile is exactly zero. Tensors of other ranks carry
-a single element (active or not): they are computed densely.
+A mask element is 0 when its tile of its channel block is exactly zero. Else
+it carries the tile's edge information, what a pixel-precise halo needs: bit
+r (0-15) is set when tile row r holds a non-zero in some column, bit 16 + c
+when tile column c holds one in some row. A convolution decides from these
+bits alone which output tiles its receptive fields can reach (a pixel counts
+as possibly active when both its row bit and its column bit are set), so the
+mask format is what a kernel sees, and the union of two masks is their OR.
+Tensors of other ranks carry a single element (active or not): they are
+computed densely.
 """
 from __future__ import annotations
 
@@ -11,12 +17,21 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+EDGE_BITS = 16  # rows in bits 0-15, columns in bits 16-31: tiles up to 16 x 16
+COLUMN_SHIFT = EDGE_BITS
+DENSE_ACTIVE = np.int32(1)  # the one mask element of a tensor that is not 4-D, when active
+
 
 @dataclass(frozen=True)
 class TileSpec:
     height: int = 4
     width: int = 4
     channels: int = 32  # channel-block size
+
+    def __post_init__(self):
+        if not (1 <= self.height <= EDGE_BITS and 1 <= self.width <= EDGE_BITS and self.channels >= 1):
+            raise ValueError(f"tile {self.height}x{self.width}x{self.channels}: height and width must be 1-{EDGE_BITS}, "
+                             "channels at least 1")
 
     def grid(self, shape) -> tuple[int, ...]:
         if len(shape) != 4:
@@ -25,43 +40,59 @@ class TileSpec:
         return (n, -(-c // self.channels), -(-h // self.height), -(-w // self.width))
 
 
-def _padded_blocks(x: np.ndarray, spec: TileSpec) -> np.ndarray:
+def _blocks(x: np.ndarray, spec: TileSpec) -> np.ndarray:
+    """(N, CB, TH, tile h, TW, tile w): any channel of the block non-zero at the pixel."""
     n, c, h, w = x.shape
     gn, gc, gh, gw = spec.grid(x.shape)
     pad = ((0, 0), (0, gc * spec.channels - c), (0, gh * spec.height - h), (0, gw * spec.width - w))
-    return np.pad(x, pad).reshape(n, gc, spec.channels, gh, spec.height, gw, spec.width)
+    return np.pad(x != 0, pad).reshape(n, gc, spec.channels, gh, spec.height, gw, spec.width).any(axis=2)
+
+
+def _edge_bits(pixels: np.ndarray, spec: TileSpec) -> np.ndarray:
+    """(..., TH, tile h, TW, tile w) bool -> (..., TH, TW) int32 row and column bits."""
+    rows = pixels.any(axis=-1)  # (..., TH, tile h, TW)
+    cols = pixels.any(axis=-3)  # (..., TH, TW, tile w)
+    row_bits = np.einsum("...ahb,h->...ab", rows.astype(np.int64), np.int64(1) << np.arange(spec.height))
+    col_bits = cols.astype(np.int64) @ (np.int64(1) << (COLUMN_SHIFT + np.arange(spec.width)))
+    return (row_bits | col_bits).astype(np.uint32).view(np.int32)
 
 
 def tile_mask(x: np.ndarray, spec: TileSpec) -> np.ndarray:
-    """The exact mask of x: which tiles hold a non-zero."""
+    """The exact mask of x: which tiles hold a non-zero, with their row and column bits."""
     if x.ndim != 4:
-        return np.array([bool(np.any(x))])
-    return _padded_blocks(x != 0, spec).any(axis=(2, 4, 6))
+        return np.array([DENSE_ACTIVE if np.any(x) else 0], np.int32)
+    return _edge_bits(_blocks(x, spec), spec)
 
 
-def pixel_activity(x: np.ndarray) -> np.ndarray:
-    """(N, H, W): pixels where any channel is non-zero."""
-    return np.any(x != 0, axis=1)
-
-
-def spatial_tiles(pixels: np.ndarray, spec: TileSpec) -> np.ndarray:
-    """(N, H, W) pixel map -> (N, TH, TW) tile map (any)."""
+def pixels_mask(pixels: np.ndarray, spec: TileSpec) -> np.ndarray:
+    """(N, H, W) bool pixel map -> (N, TH, TW) mask of one channel block."""
     n, h, w = pixels.shape
     th, tw = -(-h // spec.height), -(-w // spec.width)
     padded = np.pad(pixels, ((0, 0), (0, th * spec.height - h), (0, tw * spec.width - w)))
-    return padded.reshape(n, th, spec.height, tw, spec.width).any(axis=(2, 4))
+    return _edge_bits(padded.reshape(n, th, spec.height, tw, spec.width), spec)
 
 
-def tiles_to_pixels(tiles: np.ndarray, spec: TileSpec, height: int, width: int) -> np.ndarray:
-    """(..., TH, TW) tile map -> (..., H, W) pixel map."""
-    return np.repeat(np.repeat(tiles, spec.height, axis=-2), spec.width, axis=-1)[..., :height, :width]
+def mask_pixels(mask: np.ndarray, spec: TileSpec, height: int, width: int) -> np.ndarray:
+    """(..., TH, TW) mask -> (..., H, W) pixels that may be non-zero: row bit and column bit both set."""
+    bits = mask.view(np.uint32)[..., None]
+    rows = (bits >> np.arange(spec.height, dtype=np.uint32)) & 1  # (..., TH, TW, tile h)
+    cols = (bits >> (COLUMN_SHIFT + np.arange(spec.width, dtype=np.uint32))) & 1
+    pix = (rows[..., :, None] & cols[..., None, :]).astype(bool)  # (..., TH, TW, tile h, tile w)
+    lead = mask.shape[:-2]
+    th, tw = mask.shape[-2:]
+    pix = np.moveaxis(pix, -2, -3).reshape(lead + (th * spec.height, tw * spec.width))
+    return pix[..., :height, :width]
+
+
+def active(mask: np.ndarray) -> np.ndarray:
+    return mask != 0
 
 
 def reach(pixels: np.ndarray, kernel, strides, pads, dilations, out_hw) -> np.ndarray:
     """Output pixels whose window (kernel, stride, padding, dilation) holds an active input pixel.
 
     pixels: (..., H, W) bool. This is the pixel-precise halo: an output tile
-    becomes active only if its receptive field meets a non-zero input pixel.
+    becomes active only if its receptive field meets a possibly non-zero input pixel.
     """
     lead = pixels.shape[:-2]
     flat = pixels.reshape((-1,) + pixels.shape[-2:])
@@ -73,8 +104,23 @@ def reach(pixels: np.ndarray, kernel, strides, pads, dilations, out_hw) -> np.nd
     return win[:, : out_hw[0], : out_hw[1]].any(axis=(-2, -1)).reshape(lead + tuple(out_hw))
 
 
+def transposed_reach(pixels: np.ndarray, kernel, strides, pads, dilations, out_hw) -> np.ndarray:
+    """Output pixels of a transposed convolution that an active input pixel scatters into:
+    o = i * stride - pad_begin + k * dilation for every kernel position k."""
+    lead, (h, w) = pixels.shape[:-2], pixels.shape[-2:]
+    flat = pixels.reshape((-1, h, w))
+    out = np.zeros((flat.shape[0],) + tuple(out_hw), bool)
+    for ky in range(kernel[0]):
+        for kx in range(kernel[1]):
+            oy = np.arange(h) * strides[0] - pads[0] + ky * dilations[0]
+            ox = np.arange(w) * strides[1] - pads[1] + kx * dilations[1]
+            iy, ix = (oy >= 0) & (oy < out_hw[0]), (ox >= 0) & (ox < out_hw[1])
+            out[:, oy[iy][:, None], ox[ix][None, :]] |= flat[:, iy][:, :, ix]
+    return out.reshape(lead + tuple(out_hw))
+
+
 def active_fraction(mask: np.ndarray) -> float:
-    return float(mask.mean()) if mask.size else 0.0
+    return float(np.mean(mask != 0)) if mask.size else 0.0
 
 
 def count(mask: np.ndarray) -> int:
@@ -93,5 +139,5 @@ def block_channels(spec: TileSpec, channels: int) -> np.ndarray:
     return np.minimum(spec.channels, channels - np.arange(0, channels, spec.channels))
 
 
-__all__ = ["TileSpec", "tile_mask", "pixel_activity", "spatial_tiles", "tiles_to_pixels", "reach",
+__all__ = ["TileSpec", "tile_mask", "pixels_mask", "mask_pixels", "active", "reach", "transposed_reach",
            "active_fraction", "count", "tile_pixels", "block_channels"]

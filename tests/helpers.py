@@ -8,8 +8,8 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-import runtime as ev
-from runtime.events import Events
+import evconv as ev
+from evconv.events import Events
 
 ONNX_DATA = Path(onnx.__file__).parent / "backend" / "test" / "data"
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"

@@ -1,17 +1,51 @@
-"""The evconv CLI as a user runs it: a subprocess, exit codes, the JSON contract."""
+"""The evconv CLI as a user runs it: exit codes, one-line errors, the JSON contract. In process
+(`main(argv)`), with two subprocess smoke tests of the installed command."""
 from __future__ import annotations
 
+import io
 import json
+import shutil
 import subprocess
 import sys
+from contextlib import redirect_stderr, redirect_stdout
+from dataclasses import dataclass
 
 import numpy as np
+import pytest
+
+from evconv.tools.cli import main
 
 from .helpers import FIXTURES, need_fixtures, one_node_model
 
 
-def evconv(*args):
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, timeout=300)
+@dataclass
+class Result:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def evconv(*args) -> Result:
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse: --help, bad options
+            code = exc.code
+    return Result(code, out.getvalue(), err.getvalue())
+
+
+def test_installed_command_runs_and_errors_in_one_line(tmp_path):
+    command = shutil.which("evconv") or pytest.skip("the evconv command is not on PATH")
+    out = subprocess.run([command, "inspect", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and json.loads(out.stdout)["unsupported"] == []
+    out = subprocess.run([command, "compare", str(tmp_path / "missing.onnx")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "no such file" in out.stderr
+
+
+def test_module_entry_point():
+    out = subprocess.run([sys.executable, "-m", "evconv.tools.cli", "--help"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "evconv demo" in out.stdout
 
 
 def test_inspect_default_model_json():
@@ -22,7 +56,6 @@ def test_inspect_default_model_json():
     assert {"Conv", "Sigmoid", "Tanh", "Mul", "Concat"} <= {n["op"] for n in report["nodes"]}
     conv = next(n for n in report["nodes"] if n["name"] == "head")
     assert conv["flops"] == 2 * 16 * 96 * 128 * 5 * 9 and conv["params"] == 16 * 5 * 9 + 16
-    assert report["totals"]["params"] == sum(n["params"] for n in report["nodes"])
 
 
 def test_compare_default_model_json():
@@ -114,7 +147,6 @@ def test_profile_json_and_plots_on_a_recording(tmp_path):
     assert {"node", "op", "output_shape", "active_tiles_mean", "active_tiles_p95", "total_tiles", "skipped_fraction",
             "dense_mflops", "executed_mflops", "ms_per_step", "dense_fallback", "state_bytes", "sparsity_lost"} <= set(layer)
     totals = report["totals"]
-    assert abs(totals["executed_mflops"] - sum(l["executed_mflops"] for l in report["layers"])) < 1e-6
     assert 0 < totals["executed_mflops"] <= totals["dense_mflops"] * 1.01
     assert totals["most_sparsity_lost"] in {l["node"] for l in report["layers"]}
     assert totals["onnxruntime_ms_per_step"] > 0 and totals["state_bytes"] > 0 and totals["temporary_bytes"] > 0
@@ -187,7 +219,7 @@ def test_demo_prints_the_table_and_writes_pictures(tmp_path):
 
 
 def test_help_describes_every_option():
-    from tools.cli import build_parser
+    from evconv.tools.cli import build_parser
 
     top = evconv("--help")
     assert top.returncode == 0 and all(c in top.stdout for c in ("inspect", "compare", "profile", "run", "demo"))

@@ -9,11 +9,11 @@ import onnx
 import pytest
 from onnx import numpy_helper
 
-import runtime as ev
-from runtime.errors import ModelLoadError
-from runtime.events import encode
+import evconv as ev
+from evconv.errors import ModelLoadError
+from evconv.events import encode
 
-from tools.conformance_stream import logits_model, randomize_constant_of_shape_weights
+from evconv.tools.conformance_stream import logits_model, randomize_constant_of_shape_weights
 
 from .helpers import FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures
 

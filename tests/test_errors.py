@@ -6,8 +6,8 @@ import onnx
 import pytest
 from onnx import helper
 
-import runtime as ev
-from runtime import errors
+import evconv as ev
+from evconv import errors
 
 from .helpers import one_node_model
 

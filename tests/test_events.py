@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.errors import StreamError
-from runtime.events import EventFileError, Events, encode, iter_events, read_events, sliding_windows, synthetic_events
-from runtime.events.windows import StreamWindows
-from runtime.events.readers import validate
+from evconv.errors import StreamError
+from evconv.events import EventFileError, Events, encode, iter_events, read_events, sliding_windows, synthetic_events
+from evconv.events.windows import StreamWindows
+from evconv.events.readers import validate
 
 from .helpers import FIXTURES, need_fixtures
 

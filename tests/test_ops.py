@@ -6,7 +6,7 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-import runtime as ev
+import evconv as ev
 
 from .helpers import assert_matches_ort, one_node_model, with_output_shapes
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from runtime.events import read_events, sliding_windows
-from tools.streams import parse_encoding
+from ..events import read_events, sliding_windows
+from .streams import parse_encoding
 
 
 def main(argv=None):

@@ -11,13 +11,13 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-import runtime as ev
-from runtime.cost import node_flops, node_params
-from runtime.errors import EvconvError, FeedError, ShapeError
+import evconv as ev
+from ..cost import node_flops, node_params
+from ..errors import EvconvError, FeedError, ShapeError
 
-from runtime.errors import GraphError
-from runtime.incremental import IncrementalSession
-from runtime.validation import random_walk, validate
+from ..errors import GraphError
+from ..incremental import IncrementalSession
+from ..validation import random_walk, validate
 
 from .default_model import build_default_model
 from .images import image_like, write_frames
@@ -79,7 +79,7 @@ def cmd_inspect(args, console) -> int:
         for u in report["unsupported"]:
             table.add_row(u["node"], u["op"], u["domain"])
         console.print(table)
-        console.print(f"supported ops: {', '.join(ev.importers_supported_ops())}")
+        console.print(f"supported ops: {', '.join(ev.supported_ops())}")
         return 1
     table = Table("node", "op", "group", "output shape", "params", "MFLOPs", title="layers")
     for n in report["nodes"]:
@@ -146,7 +146,7 @@ def _incremental_report(args, model, shapes) -> dict:
 def _supported(model):
     if model.unsupported():
         u = model.unsupported()[0]
-        raise ev.errors.UnsupportedOpError(u["node"], u["op"], u["domain"], u["opset"], ev.importers_supported_ops())
+        raise ev.errors.UnsupportedOpError(u["node"], u["op"], u["domain"], u["opset"], ev.supported_ops())
     return model
 
 

@@ -18,9 +18,9 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-import runtime as ev
-from runtime.incremental import IncrementalSession
-from runtime.validation import random_walk, validate
+import evconv as ev
+from ..incremental import IncrementalSession
+from ..validation import random_walk, validate
 
 LIGHT = Path(onnx.__file__).parent / "backend" / "test" / "data" / "light"
 

@@ -13,10 +13,9 @@ from pathlib import Path
 import numpy as np
 from rich.table import Table
 
-from runtime.incremental import IncrementalSession
-from runtime.passes import SPARSIFIED_OPS
-from runtime.planner import is_dense_fallback
-from runtime.validation import validate
+from ..incremental import IncrementalSession
+from ..rules import SPARSIFIED_OPS
+from ..validation import validate
 
 PROBE_COUNT = 4  # heatmap layers and steps shown by default
 
@@ -71,7 +70,7 @@ def layer_rows(session: IncrementalSession) -> list[dict]:
                          skipped_fraction=1 - executed / dense if dense else 0.0,
                          dense_mflops=dense / per_step / 1e6, executed_mflops=executed / per_step / 1e6,
                          ms_per_step=1e3 * sum(l.seconds for l in layers) / per_step,
-                         dense_fallback=is_dense_fallback(graph, node), state_bytes=state_bytes.get(node.name, 0),
+                         dense_fallback=session.executor.rules[node.name].dense_fallback, state_bytes=state_bytes.get(node.name, 0),
                          sparsity_lost=lost))
     return rows
 

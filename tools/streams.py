@@ -7,8 +7,8 @@ from typing import Iterator
 
 import numpy as np
 
-from runtime.errors import StreamError
-from runtime.events import (EventFileError, Events, StreamWindows, encode, iter_events, read_events,
+from ..errors import StreamError
+from ..events import (EventFileError, Events, StreamWindows, encode, iter_events, read_events,
                             synthetic_events)
 
 SYNTHETIC = "synthetic"

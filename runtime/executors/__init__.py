@@ -1,1 +1,33 @@
-"""Executors run an IR graph: numpy_ref is the specification the others are tested against."""
+"""Executors by name: dense ones run a bound graph on full tensors, incremental ones advance the planned
+state of a stream by increments (runtime.executors.base says what each implements). The NumPy ones are
+the specification; a new executor is one module with a class, named here."""
+from __future__ import annotations
+
+from importlib import import_module
+
+from ..errors import EvconvError
+
+# name -> (module, class): loaded on first use, so a CPU-only install never imports torch
+DENSE = {"numpy": ("numpy_ref", "NumpyDenseExecutor")}
+INCREMENTAL = {"numpy": ("numpy_incremental", "NumpyIncrementalExecutor")}
+DEVICE_DEFAULTS = {"cpu": "numpy"}
+
+
+def _load(table: dict, kind: str, name: str | None, device: str):
+    if name is None:
+        if device not in DEVICE_DEFAULTS:
+            raise EvconvError(f"device '{device}': no {kind} executor runs there; devices: {sorted(DEVICE_DEFAULTS)}")
+        name = DEVICE_DEFAULTS[device]
+    if name not in table:
+        raise EvconvError(f"no {kind} executor named '{name}'; executors: {sorted(table)}")
+    module, cls = table[name]
+    return getattr(import_module(f".{module}", __name__), cls)
+
+
+def dense_executor(name: str | None = None, device: str = "cpu"):
+    """An instance of the dense executor `name`, or the default one on `device`."""
+    return _load(DENSE, "dense", name, device)()
+
+
+def incremental_executor_class(name: str | None = None, device: str = "cpu"):
+    return _load(INCREMENTAL, "incremental", name, device)

@@ -1,46 +1,34 @@
-"""The incremental executor on NumPy: the reference for the GPU executor.
+"""The incremental executor on NumPy: the specification of every other incremental executor.
 
 Each step maps the increments of the graph inputs to the increments of every
-value, node by node, with the rule of the node's op group (DESIGN.md section 2):
+value, node by node, with the node's rule (runtime.rules, DESIGN.md section 2):
 
-- LINEAR, LAYOUT, PRODUCT with one variable: y↑ = L(x↑), constant offsets
-  (biases, added constants, pad values, BatchNorm shifts) left out;
-- UNARY, POOLING: y↑ = f(x_acc + x↑) - f(x_acc);
+- LINEAR: y↑ = L(x↑), constant offsets (biases, added constants, pad values,
+  BatchNorm shifts) left out;
+- ACCUMULATOR (unary, pooling): y↑ = f(x_acc + x↑) - f(x_acc);
 - PRODUCT of two variables (bilinear f): y↑ = f(a_acc + a↑, b↑) + f(a↑, b_acc);
-- DENSE (and division by a variable): y = f(accumulated inputs), y↑ = y - y_prev;
+- DENSE: y = f(accumulated inputs), y↑ = y - y_prev;
 - SPARSIFY: rounding to multiples of k with the residual carried forward.
 
-Every increment carries a tile mask (runtime.tiles). Convolutions compute only
-the output tiles whose receptive field holds a non-zero input pixel, from the
-im2col rows of those pixels only, and count the work per (output tile, input
-channel block) the way the Triton kernel executes it.
+Every increment carries a tile mask (runtime.tiles). Convolutions decide from
+the input mask alone which output tiles can change (the pixel-precise halo of
+its row and column bits), compute only those, from the im2col rows of their
+pixels, and count the work per (output tile, input channel block) the way
+the Triton kernel executes it.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 from .. import tiles
-from ..cost import node_flops
-from ..ir import Graph, Node, OpGroup
-from ..planner import Plan, is_dense_fallback
+from ..ir import Graph, Node
+from ..planner import Plan
+from ..rules import Kind, MaskRule
 from . import numpy_ref
+from .base import IncrementalExecutor, LayerStats
 from .numpy_ref import _pad_spatial, _windows
-
-
-@dataclass
-class LayerStats:
-    node: str
-    op: str
-    active_tiles: int
-    total_tiles: int
-    dense_flops: int
-    executed_flops: int
-    dense_fallback: bool
-    seconds: float = 0.0  # wall time of the node's increment this step
-
 
 # The sparsifier scale is the paper's "norm of the rolling average of the input to the sparsification
 # layer", made size independent: the RMS of an exponential moving average of the layer's input
@@ -50,17 +38,11 @@ class LayerStats:
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
 ROLLING_WEIGHT = 0.02
 
-MASK_OR_OPS = ("Add", "Sub", "Sum", "Neg")  # an output tile is active where any input tile is
-TILE_LOCAL_OPS = MASK_OR_OPS + ("Mul", "BatchNormalization")  # elementwise: work only on active tiles
 
-# inputs that only add a constant offset: left out of increments (they enter at dense steps)
-OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
-
-
-def linear_increment(graph: Graph, node: Node, args: list) -> tuple:
+def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...]) -> tuple:
     """L(x↑): the op with its constant offsets removed."""
     args = list(args)
-    for i in OFFSET_INPUTS.get(node.op, ()):
+    for i in offsets:
         if i < len(args) and args[i] is not None:
             args[i] = None if node.op != "BatchNormalization" else np.zeros_like(args[i])
     if node.op in ("Add", "Sub", "Sum"):
@@ -70,21 +52,49 @@ def linear_increment(graph: Graph, node: Node, args: list) -> tuple:
     return numpy_ref.run_node(node, args)
 
 
-def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec, in_mask: np.ndarray):
-    """Conv of an increment (no bias), computing only output tiles that can be non-zero.
+def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int) -> np.ndarray:
+    """(..., TH, TW) bool tiles -> (..., H, W) bool: every pixel of the active tiles."""
+    return np.repeat(np.repeat(active, spec.height, axis=-2), spec.width, axis=-1)[..., :height, :width]
 
-    Returns (y↑, output mask, executed FLOPs). The input mask gives the
-    (channel block, tile) pairs the kernel loads; the work counted is, per
-    active output tile, its pixels x the channels of every input block with an
-    active tile in the tile's receptive field x (outputs per group) x kernel size.
+
+def _marked_only(x: np.ndarray, marked: np.ndarray, spec: tiles.TileSpec) -> np.ndarray:
+    """x where its channel block's mask marks the pixel, else 0: a kernel loads nothing else."""
+    return np.where(marked.repeat(spec.channels, axis=1)[:, : x.shape[1]], x, np.float32(0))
+
+
+def _conv_work(pairs: np.ndarray, spec, out_hw, in_channels: int, per_pixel: int) -> int:
+    """FLOPs of the (output tile, input channel block) pairs computed: pixels x block channels x MACs each."""
+    macs = np.einsum("nbij,ij,b->", pairs.astype(np.int64), tiles.tile_pixels(spec, *out_hw),
+                     tiles.block_channels(spec, in_channels))
+    return int(2 * macs * per_pixel)
+
+
+def _conv_output_mask(out_pixels: np.ndarray, spec, out_shape) -> np.ndarray:
+    """The reached pixels' mask, the same for every output channel block (a conv mixes all channels)."""
+    per_tile = tiles.pixels_mask(out_pixels, spec)
+    return np.broadcast_to(per_tile[:, None], (out_shape[0], spec.grid(out_shape)[1]) + per_tile.shape[1:]).copy()
+
+
+def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec, in_mask: np.ndarray):
+    """Conv of an increment (no bias), computing only the output tiles the input mask can reach.
+
+    Returns (y↑, output mask, executed FLOPs). An output tile is computed when
+    its receptive field meets a pixel the input mask marks (row and column bit
+    set) in some channel block; the work counted is, per computed output tile,
+    its pixels x the channels of every input block with a marked pixel in the
+    tile's receptive field x (outputs per group) x kernel size.
     """
     a = node.attrs
     n, c, h, wd = x.shape
     m, cg, kh, kw = w.shape
     g, ho, wo = a["group"], out_shape[2], out_shape[3]
-    geometry = ((kh, kw), a["strides"], a["pads"], a["dilations"], (ho, wo))
-    out_tiles = tiles.spatial_tiles(tiles.reach(tiles.pixel_activity(x), *geometry), spec)
-    n_i, h_i, w_i = np.nonzero(tiles.tiles_to_pixels(out_tiles, spec, ho, wo))
+    marked = tiles.mask_pixels(in_mask, spec, h, wd)
+    x = _marked_only(x, marked, spec)
+    rf = tiles.reach(marked, (kh, kw), a["strides"], a["pads"], a["dilations"],
+                     (ho, wo))  # (N, CB, Ho, Wo): the block has a marked pixel in the window
+    out_mask = _conv_output_mask(rf.any(axis=1), spec, out_shape)
+    out_tiles = out_mask[:, 0] != 0
+    n_i, h_i, w_i = np.nonzero(_tile_area(out_tiles, spec, ho, wo))
     y = np.zeros(out_shape, np.float32)
     if out_tiles.all():  # every tile computes: the dense im2col is the same work, without the gather
         y = numpy_ref.conv(node, x, w)
@@ -93,37 +103,46 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
         cols = win[n_i, :, h_i, w_i].reshape(len(n_i), g, cg * kh * kw).transpose(1, 0, 2)
         wmat = w.reshape(g, m // g, cg * kh * kw).transpose(0, 2, 1)
         y[n_i, :, h_i, w_i] = np.matmul(cols, wmat).transpose(1, 0, 2).reshape(len(n_i), m)
-    rf = tiles.reach(tiles.tiles_to_pixels(in_mask, spec, h, wd), *geometry)  # (N, CB, Ho, Wo): block has an active pixel in the window
-    rf_tiles = tiles.spatial_tiles(rf.reshape((-1,) + rf.shape[2:]), spec).reshape(rf.shape[:2] + out_tiles.shape[1:])
-    pairs = out_tiles[:, None] & rf_tiles
-    macs = np.einsum("nbij,ij,b->", pairs.astype(np.int64), tiles.tile_pixels(spec, ho, wo),
-                     tiles.block_channels(spec, c)) * (m // g) * kh * kw
-    out_mask = np.broadcast_to(out_tiles[:, None], (n, spec.grid(out_shape)[1]) + out_tiles.shape[1:]).copy()
-    return y, out_mask, int(2 * macs)
+    rf_tiles = tiles.pixels_mask(rf.reshape((-1, ho, wo)), spec).reshape(rf.shape[:2] + out_tiles.shape[1:]) != 0
+    flops = _conv_work(out_tiles[:, None] & rf_tiles, spec, (ho, wo), c, (m // g) * kh * kw)
+    return y, out_mask, flops
 
 
-class IncrementalExecutor:
-    """Runs steps of increments through a graph with planned state."""
+def masked_conv_transpose(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec,
+                          in_mask: np.ndarray):
+    """ConvTranspose of an increment (no bias), input-stationary: each marked input (channel block, tile)
+    scatters into the output pixels its kernel positions reach, and only those tiles are active.
+    Returns (y↑, output mask, executed FLOPs: marked input tiles' pixels x block channels x outputs per
+    group x kernel size)."""
+    a = node.attrs
+    n, c, h, wd = x.shape
+    ho, wo = out_shape[2:]
+    marked = tiles.mask_pixels(in_mask, spec, h, wd)
+    kernel = w.shape[2:]
+    out_pixels = tiles.transposed_reach(marked.any(axis=1), kernel, a["strides"], a["pads"], a["dilations"], (ho, wo))
+    out_mask = _conv_output_mask(out_pixels, spec, out_shape)
+    area = _tile_area(out_mask[:, 0] != 0, spec, ho, wo)
+    y = numpy_ref.conv_transpose(node, _marked_only(x, marked, spec), w) * area[:, None]
+    flops = _conv_work(in_mask != 0, spec, (h, wd), c, int(np.prod(w.shape[1:])))
+    return y.astype(np.float32, copy=False), out_mask, flops
 
-    def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec):
-        self.graph, self.plan, self.spec = graph, plan, spec
+
+class NumpyIncrementalExecutor(IncrementalExecutor):
+    """Runs steps of increments through a graph with planned state, on NumPy."""
+
+    name = "numpy"
+
+    def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec, state_map: dict[str, str]):
+        super().__init__(graph, plan, spec, state_map)
         self.state = plan.allocate()
         self.temporaries = plan.temporaries.allocate()  # each step's increments and masks live here
-        self.dense_flops = {n.name: node_flops(graph, n) for n in graph.nodes}
         self.accumulated = {k[1] for k in self.state if k[0] == "accumulator"}
         self.output_names = set(graph.outputs)
         self.last_use = graph.last_use()
-        self.probes: set[str] = set()  # nodes whose output tile mask each step keeps in `probed` (profiler heatmaps)
-        self.probed: dict[str, np.ndarray] = {}
-        self.input_activity: dict[str, float] = {}  # active tile fraction of each graph input's increment, last step
 
-    # ---------------------------------------------------------------- dense (re)initialisation
-    def needed_dense_values(self) -> set[str]:
-        """Values a refresh must supply: accumulators, dense-fallback outputs, sparsifier inputs, outputs."""
-        names = set(self.accumulated) | set(self.graph.outputs)
-        names |= {k[1] for k in self.state if k[0] == "dense_output"}
-        names |= {n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
-        return names
+    def reset(self) -> None:
+        for buffer in self.state.values():
+            buffer[...] = 0
 
     def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
         for (kind, name), buf in self.state.items():
@@ -133,20 +152,30 @@ class IncrementalExecutor:
                 buf[...] = feeds[name]
             elif kind == "residual":
                 buf[...] = 0.0
-        # the rolling input average and the scale describe the stream, not the state: a refresh keeps them
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}
+
+    def previous_inputs(self) -> dict[str, np.ndarray]:
+        return {name: self.state[("previous_input", name)].copy() for name in self.graph.inputs}
 
     # ---------------------------------------------------------------- one incremental step
     def step(self, increments: dict[str, np.ndarray]) -> list[LayerStats]:
         """Input increments -> every value's increment, node by node; output sums and accumulators updated
         in place (an accumulator once the value's last reader has run); per-layer stats."""
-        graph, spec = self.graph, self.spec
+        state = self.state
+        increments = dict(increments)
+        for s_in, s_out in self.state_map.items():  # the state input takes the last state output
+            increments[s_in] = state[("output_sum", s_out)] - state[("previous_input", s_in)]
+        for name, inc in increments.items():
+            state[("previous_input", name)] += inc
         incs, masks = {}, {}
         for name, x in increments.items():
-            self._produced(name, x, tiles.tile_mask(x, spec), incs, masks)
+            self._produced(name, x, tiles.tile_mask(x, self.spec), incs, masks)
         self.input_activity = {name: tiles.active_fraction(masks[name]) for name in increments}
         stats = []
         self.probed = {}
-        for index, node in enumerate(graph.nodes):
+        for index, node in enumerate(self.graph.nodes):
             start = time.perf_counter()
             outs, out_masks, executed = self._node_increment(node, incs, masks)
             seconds = time.perf_counter() - start
@@ -154,9 +183,9 @@ class IncrementalExecutor:
                 self._produced(name, value, mask, incs, masks)
             first = masks[node.outputs[0]]
             stats.append(LayerStats(node.name, node.op, tiles.count(first), first.size, self.dense_flops[node.name],
-                                    executed, is_dense_fallback(graph, node), seconds))
+                                    executed, self.rules[node.name].dense_fallback, seconds))
             if node.name in self.probes:
-                self.probed[node.name] = first.copy()
+                self.probed[node.name] = tiles.active(first)
             for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
                 if name and self.last_use.get(name) == index:
                     if name in self.accumulated:
@@ -177,54 +206,43 @@ class IncrementalExecutor:
         np.copyto(slot, value)
         return slot
 
-    def outputs(self) -> dict[str, np.ndarray]:
-        return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}
-
     def _zero(self, node):
         shapes = [self.graph.values[o].shape for o in node.outputs]
         return ([np.zeros(s, self.graph.values[o].dtype) for s, o in zip(shapes, node.outputs)],
-                [np.zeros(self.spec.grid(s), bool) for s in shapes], 0)
+                [np.zeros(self.spec.grid(s), np.int32) for s in shapes], 0)
 
     def _node_increment(self, node: Node, incs, masks):
-        graph = self.graph
+        graph, rule = self.graph, self.rules[node.name]
         variables = graph.variable_inputs(node)
         if all(not masks[v].any() for v in variables):
             return self._zero(node)  # nothing changed upstream: skip the node entirely
-        if node.op == "Sparsify":
+        if rule.kind is Kind.SPARSIFY:
             return self._sparsify(node, incs[node.inputs[0]])
         args = [graph.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
-        if node.op == "Conv" and args[0].ndim == 4:
-            y, mask, executed = masked_conv(node, args[0], args[1], graph.values[node.outputs[0]].shape, self.spec,
-                                            masks[node.inputs[0]])
+        if rule.mask is MaskRule.CONV:
+            conv = masked_conv if node.op == "Conv" else masked_conv_transpose
+            y, mask, executed = conv(node, args[0], args[1], graph.values[node.outputs[0]].shape, self.spec,
+                                     masks[node.inputs[0]])
             return [y], [mask], executed
-        if is_dense_fallback(graph, node) or node.group in (OpGroup.UNARY, OpGroup.POOLING) or \
-                (node.group is OpGroup.PRODUCT and len(variables) > 1):
-            outs = self._accumulator_rule(node, incs, variables)
+        if rule.kind is Kind.LINEAR:
+            outs = linear_increment(graph, node, args, rule.offsets)
         else:
-            outs = linear_increment(graph, node, args)
-        out_masks = [self._propagated_mask(node, out, masks, variables) for out in outs]
+            outs = self._accumulator_rule(node, incs, variables, rule)
+        if rule.mask is MaskRule.OR:
+            out_masks = [np.bitwise_or.reduce([masks[v] for v in variables])] * len(outs)
+        else:
+            out_masks = [tiles.tile_mask(out, self.spec) for out in outs]
         return list(outs), out_masks, self._executed_flops(node, out_masks[0])
 
     def _executed_flops(self, node: Node, mask: np.ndarray) -> int:
         """Elementwise ops work on active output tiles only; dense fallbacks and the rest do all their work."""
         dense = self.dense_flops[node.name]
-        tile_local = node.group in (OpGroup.UNARY, OpGroup.POOLING) or node.op in TILE_LOCAL_OPS
-        if tile_local and not is_dense_fallback(self.graph, node):
-            return int(round(dense * tiles.active_fraction(mask)))
-        return dense
+        return int(round(dense * tiles.active_fraction(mask))) if self.rules[node.name].tile_local else dense
 
-    def _propagated_mask(self, node, out, masks, variables):
-        """Unary and product ops keep the (ORed) mask of same-shaped inputs, as Add/Sub/Sum/Neg do; anything
-        else takes it from the data."""
-        same_shape = out.ndim == 4 and all(self.graph.values[v].shape == out.shape for v in variables)
-        if same_shape and (node.group in (OpGroup.UNARY, OpGroup.PRODUCT) or node.op in MASK_OR_OPS):
-            return np.logical_or.reduce([masks[v] for v in variables])
-        return tiles.tile_mask(out, self.spec)
-
-    def _accumulator_rule(self, node, incs, variables):
+    def _accumulator_rule(self, node, incs, variables, rule):
         graph, state = self.graph, self.state
         acc = {v: state[("accumulator", v)] for v in variables}
-        if is_dense_fallback(graph, node):
+        if rule.kind is Kind.DENSE:
             full = [graph.constants.get(n, acc[n] + incs[n] if n in acc else None) if n else None for n in node.inputs]
             new = numpy_ref.run_node(node, full)
             outs = []
@@ -233,13 +251,13 @@ class IncrementalExecutor:
                 outs.append(value - previous)
                 previous[...] = value
             return outs
-        if len(variables) > 1:  # a product of two variables (bilinear): f(a + a↑, b↑) + f(a↑, b)
+        if rule.kind is Kind.PRODUCT:  # bilinear: f(a + a↑, b↑) + f(a↑, b)
             a, b = variables[:2]
             first = [acc[a] + incs[a] if n == a else incs[b] if n == b else graph.constants.get(n) if n else None
                      for n in node.inputs]
             second = [incs[a] if n == a else acc[b] if n == b else graph.constants.get(n) if n else None
                       for n in node.inputs]
-            for i in OFFSET_INPUTS.get(node.op, ()):
+            for i in rule.offsets:
                 if i < len(first):
                     first[i] = second[i] = None
             return [f + s for f, s in zip(numpy_ref.run_node(node, first), numpy_ref.run_node(node, second))]

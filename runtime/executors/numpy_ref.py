@@ -14,6 +14,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from ..errors import EvconvError
 from ..ir import Graph, Node
+from .base import DenseExecutor
 
 OPS = {}
 
@@ -451,3 +452,12 @@ def instance_normalization(node, x, scale, bias):
     shape = (1, -1) + (1,) * (x.ndim - 2)
     y = (x - mean) / np.sqrt(var + np.float32(node.attrs["epsilon"])) * scale.reshape(shape) + bias.reshape(shape)
     return y.astype(x.dtype, copy=False)
+
+
+class NumpyDenseExecutor(DenseExecutor):
+    """The interpreter above as a dense executor."""
+
+    name = "numpy"
+
+    def run(self, graph: Graph, feeds: dict[str, np.ndarray], keep=frozenset()) -> dict[str, np.ndarray]:
+        return run(graph, feeds, keep)
