@@ -13,6 +13,7 @@ from evconv.events import Events
 
 ONNX_DATA = Path(onnx.__file__).parent / "backend" / "test" / "data"
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+INCREMENTAL_EXECUTORS = ["numpy"]  # every incremental executor runs the semantics tests (tests/conftest.py)
 
 
 def need_fixtures():

@@ -22,7 +22,7 @@ from evconv.tools.default_model import build_default_model
 from evconv.tools.conformance_stream import light_models, logits_model, randomize_constant_of_shape_weights, stream_model
 
 from .helpers import FIXTURES, load_events, need_fixtures, one_node_model
-from .test_ops import CASES
+from .test_ops import CASES, case_model
 
 SMALL = dict(height=20, width=28)
 LONG = bool(os.environ.get("EVCONV_LONG"))  # the long stream cases
@@ -32,16 +32,16 @@ def _default(**kw):
     return ev.load_model(build_default_model(**SMALL), name="default")
 
 
-def test_zero_threshold_equals_dense_every_step():
-    session = IncrementalSession(_default(), threshold=0.0, refresh_every=1000)
+def test_zero_threshold_equals_dense_every_step(executor):
+    session = IncrementalSession(_default(), threshold=0.0, refresh_every=1000, executor=executor)
     rows = validate(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 5, 20, 28)}, 200, 0.05)))
     assert len(rows) == 200 and not any(r["refreshed"] for r in rows[1:])
     assert max(r["rel_l2"] for r in rows) <= 1e-5
 
 
-def test_threshold_rounds_and_refresh_restores():
+def test_threshold_rounds_and_refresh_restores(executor):
     """Feed-forward (the state is an ordinary input here): a refresh makes the output exact again."""
-    session = IncrementalSession(_default(), threshold=0.3, refresh_every=10, state_map={})
+    session = IncrementalSession(_default(), threshold=0.3, refresh_every=10, state_map={}, executor=executor)
     frames = random_walk({"voxel": (1, 5, 20, 28), "state": (1, 16, 20, 28)}, 21, 0.05)
     rows = validate(session, frames)
     assert any(r["rel_l2"] > 1e-4 for r in rows)  # rounding does change the output...
@@ -108,8 +108,8 @@ def test_step_temporaries_share_slots_only_with_disjoint_lifetimes(build):
         assert temps.total_bytes < naive / 2
 
 
-def test_stats_count_skipped_work_on_sparse_input():
-    session = IncrementalSession(_default(), threshold=0.0, refresh_every=100)
+def test_stats_count_skipped_work_on_sparse_input(executor):
+    session = IncrementalSession(_default(), threshold=0.0, refresh_every=100, executor=executor)
     x = np.zeros((1, 5, 20, 28), np.float32)
     session.step({"voxel": x})
     x = x.copy()
@@ -123,15 +123,11 @@ def test_stats_count_skipped_work_on_sparse_input():
     assert np.isfinite(unchanged["image"]).all()
 
 
-@pytest.mark.parametrize("name", sorted(n for n, c in CASES.items() if c[0] not in ("Gather",)))
-def test_every_op_increment_matches_dense(name):
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_every_op_increment_matches_dense(name, executor):
     """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""
-    op, inputs, attrs, *rest = CASES[name]
-    opset = rest[0] if rest else 13
-    n_outputs = rest[1] if len(rest) > 1 else 1
-    model = ev.load_model(one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs],
-                                         attrs, opset=opset, n_outputs=n_outputs))
-    session = IncrementalSession(model, threshold=0.0, refresh_every=1000)
+    model = ev.load_model(case_model(name))
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
     shapes = {s.name: s.shape for s in model.inputs}
     rows = validate(session, random_walk(shapes, 6, 0.2, seed=3))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
@@ -220,7 +216,7 @@ def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
 @pytest.mark.parametrize("model,encoding,bins", [
     ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count", None),
     ("firenet/firenet_1000_dynamicHW.onnx", "voxel", 5)])
-def test_real_events_drive_both_firenets_exactly(model, encoding, bins):
+def test_real_events_drive_both_firenets_exactly(model, encoding, bins, executor):
     """t_p = 0 over 200 real 1 ms steps of a DVS128 recording (25 without EVCONV_LONG): equal to onnxruntime
     at every step, the recurrent state fed back by both."""
     need_fixtures()
@@ -228,7 +224,8 @@ def test_real_events_drive_both_firenets_exactly(model, encoding, bins):
     frames = sliding_windows(events, encoding, bins=bins, steps=200 if LONG else 25)
     first, _ = next(sliding_windows(events, encoding, bins=bins, steps=1))
     model = ev.load_model(FIXTURES / "models" / model)
-    session = IncrementalSession(model, {model.inputs[0].name: first.shape}, threshold=0.0, refresh_every=1000)
+    session = IncrementalSession(model, {model.inputs[0].name: first.shape}, threshold=0.0, refresh_every=1000,
+                                 executor=executor)
     rows = validate(session, ({session.inputs[0]: x} for x, _ in frames))
     assert len(rows) == (200 if LONG else 25) and max(r["rel_l2"] for r in rows) <= 1e-5
 
@@ -243,13 +240,13 @@ def test_conformance_models_incremental_equals_dense_for_200_steps(path):
     assert result["steps"] == 200 and result["worst_rel_l2"] <= 1e-5, result
 
 
-def test_run_events_feeds_event_increments_like_stepping_on_frames():
+def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
     """The session consumes (x, x↑) windows directly: the same outputs as step(x) at every step, refreshes included."""
     from evconv.events import synthetic_events
 
     model = ev.load_model(build_default_model(**SMALL))
     events = synthetic_events(width=SMALL["width"], height=SMALL["height"], duration_us=80_000)
-    session = IncrementalSession(model, threshold=0.0, refresh_every=7)
+    session = IncrementalSession(model, threshold=0.0, refresh_every=7, executor=executor)
     reference = IncrementalSession(model, threshold=0.0, refresh_every=7)
     windows = [(x.copy(), inc.copy()) for x, inc in sliding_windows(events, "voxel", 20_000, 1_000, 5, steps=20)]
     for (x, _), outputs in zip(windows, session.run_events(iter(windows))):

@@ -151,12 +151,7 @@ CASES = {
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_op_matches_onnxruntime(name):
-    op, inputs, attrs, *rest = CASES[name]
-    opset = rest[0] if rest else 13
-    n_outputs = rest[1] if len(rest) > 1 else 1
-    model = one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs,
-                           opset=opset, n_outputs=n_outputs)
-    assert_matches_ort(model, tol=1e-5)
+    assert_matches_ort(case_model(name), tol=1e-5)
 
 
 def _chain(nodes, inputs, outputs, inits=(), opset=13, output_shapes=None):
@@ -217,12 +212,35 @@ def test_identity_on_graph_output_keeps_its_name():
     assert_matches_ort(model)
 
 
-def test_cast_round_trip():
+def cast_round_trip():
     nodes = [helper.make_node("Cast", ["x"], ["i"], to=onnx.TensorProto.INT64),
              helper.make_node("Cast", ["i"], ["out"], to=onnx.TensorProto.FLOAT)]
-    model = _chain(nodes, [("x", [2, 3, 4, 5])], ["out"])
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"])
+
+
+def sqrt_of_abs():
+    return _chain([helper.make_node("Abs", ["x"], ["a"]), helper.make_node("Sqrt", ["a"], ["out"])],
+                  [("x", [2, 3, 4, 5])], ["out"])
+
+
+CHAINS = {"cast_round_trip": cast_round_trip, "sqrt_of_abs": sqrt_of_abs}  # ops that need another op before them
+
+
+def case_model(name):
+    op, inputs, attrs, *rest = CASES[name]
+    opset = rest[0] if rest else 13
+    n_outputs = rest[1] if len(rest) > 1 else 1
+    return one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs,
+                          opset=opset, n_outputs=n_outputs)
+
+
+def test_cast_round_trip():
     feeds = {"x": (np.random.default_rng(3).standard_normal((2, 3, 4, 5)) * 5).astype(np.float32)}
-    assert_matches_ort(model, feeds)
+    assert_matches_ort(cast_round_trip(), feeds)
+
+
+def test_sqrt_of_abs():
+    assert_matches_ort(sqrt_of_abs(), tol=1e-6)
 
 
 def test_symbolic_dims_bind_per_feed_shape():

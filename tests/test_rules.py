@@ -1,0 +1,40 @@
+"""The op registries agree: importer handlers, the IR's op groups, the dense interpreter, the increment rules."""
+from __future__ import annotations
+
+import evconv as ev
+from evconv.executors import numpy_ref
+from evconv.importers.registry import HANDLERS
+from evconv.ir import OP_GROUPS, OpGroup
+from evconv.rules import GROUP_KINDS, Kind, rule_for
+
+from .test_ops import CASES, CHAINS, case_model
+
+FOLDED_ONLY = {"Constant", "Shape", "ConstantOfShape"}  # always constant: folded away (test_shape_chain_folds_into_reshape)
+INSERTED_BY_PASSES = {"Sparsify"}
+
+
+def _imported(model):
+    return ev.load_model(model).bind()
+
+
+def test_every_handler_has_a_case_and_every_ir_op_is_emitted_interpreted_and_ruled():
+    graphs = [_imported(case_model(name)) for name in CASES] + [_imported(build()) for build in CHAINS.values()]
+    onnx_ops = {CASES[name][0] for name in CASES} | {n.op_type for build in CHAINS.values() for n in build().graph.node}
+    assert set(HANDLERS) == onnx_ops | FOLDED_ONLY
+    emitted = {node.op for graph in graphs for node in graph.nodes}
+    assert emitted | INSERTED_BY_PASSES == set(OP_GROUPS) == set(numpy_ref.OPS)
+    assert set(GROUP_KINDS) == set(OpGroup)
+    for graph in graphs:
+        for node in graph.nodes:
+            rule_for(graph, node)  # every emitted node has a rule
+
+
+def test_rule_kinds_follow_which_inputs_are_constant():
+    def kind(name):
+        graph = _imported(case_model(name))
+        return rule_for(graph, graph.nodes[0]).kind
+
+    assert kind("mul") is Kind.PRODUCT and kind("gemm_two_variables") is Kind.PRODUCT
+    assert kind("matmul_const_right") is Kind.LINEAR and kind("div_const") is Kind.LINEAR
+    assert kind("relu") is Kind.ACCUMULATOR and kind("maxpool") is Kind.ACCUMULATOR
+    assert kind("softmax") is Kind.DENSE and kind("gather_const_indices") is Kind.LINEAR
