@@ -17,7 +17,7 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import numpy_helper
 
-from ..errors import ModelLoadError, ShapeError, UndefinedValueError, UnsupportedOpError
+from ..errors import ModelLoadError, ShapeError, SymbolicDimsError, UndefinedValueError, UnsupportedOpError
 from ..ir import Graph, Node, Value, toposort
 from ..passes import fold_batchnorm, fold_constant, probe_shapes
 
@@ -79,8 +79,7 @@ class OnnxModel:
             if len(shape) != len(spec.shape) or any(isinstance(s, int) and s != g for s, g in zip(spec.shape, shape)):
                 raise ShapeError(f"input '{spec.name}' expects shape {_fmt(spec.shape)}, got {_fmt(shape)}")
             if not all(isinstance(d, int) and d > 0 for d in shape):
-                raise ShapeError(f"input '{spec.name}' has symbolic dims {_fmt(spec.shape)}: give a concrete shape, "
-                                 f"e.g. --shape {spec.name}={'x'.join(str(d) if isinstance(d, int) else '?' for d in spec.shape)}")
+                raise SymbolicDimsError(spec.name, spec.shape)
             shapes[spec.name] = shape
         return shapes
 

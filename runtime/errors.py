@@ -42,6 +42,15 @@ class ShapeError(EvconvError):
     """A shape is unknown after binding, or dims are left symbolic."""
 
 
+class SymbolicDimsError(ShapeError):
+    """An input's shape has symbolic dims and no concrete shape was given for it."""
+
+    def __init__(self, name: str, shape: tuple):
+        self.name, self.shape = name, tuple(shape)
+        dims = ", ".join(str(d) for d in shape)
+        super().__init__(f"input '{name}' has symbolic dims [{dims}]: give its concrete shape")
+
+
 class FeedError(EvconvError):
     """A feed passed to run() does not match the model's inputs."""
 

@@ -45,3 +45,14 @@ def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) 
         if on_step:
             on_step(rows[-1], frame)
     return rows
+
+
+def stream_report(session: IncrementalSession, frames: Iterable[dict]) -> dict:
+    """The incremental run of `evconv compare --steps/--events`: worst errors per output over the stream,
+    per-step relative L2, skipped fraction and refreshes."""
+    rows = validate(session, frames)
+    outputs = {name: {key: max(r["outputs"][name][key] for r in rows) for key in ("max_abs", "rel_l2")}
+               for name in rows[0]["outputs"]}
+    return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),
+                rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
+                refreshed=[r["refreshed"] for r in rows])

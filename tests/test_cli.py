@@ -100,6 +100,14 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
         assert "Traceback" not in out.stderr
 
 
+def test_symbolic_dims_error_gets_a_copy_pasteable_shape_hint(tmp_path):
+    path = tmp_path / "relu.onnx"
+    path.write_bytes(one_node_model("Relu", [(1, 3, "H", "W")]).SerializeToString())
+    out = evconv("compare", str(path))
+    assert out.returncode == 2 and "input 'in0' has symbolic dims [1, 3, H, W]" in out.stderr
+    assert out.stderr.rstrip().endswith("e.g. --shape in0=1x3x?x?")
+
+
 def test_compare_incremental_on_synthetic_events_json():
     out = evconv("compare", "--events", "synthetic", "--steps", "4", "--threshold", "0", "--refresh", "100", "--json")
     assert out.returncode == 0, out.stderr

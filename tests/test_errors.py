@@ -103,8 +103,9 @@ def test_unknown_output_name(relu_session):
 
 def test_symbolic_dims_without_a_shape():
     model = ev.load_model(one_node_model("Relu", [(1, 3, "H", "W")]))
-    with pytest.raises(errors.ShapeError, match="symbolic dims.*--shape in0="):
+    with pytest.raises(errors.SymbolicDimsError, match="input 'in0' has symbolic dims \\[1, 3, H, W\\]") as caught:
         model.bind()
+    assert "--" not in str(caught.value)  # the library names no CLI flag; the CLI adds the hint (test_cli)
 
 
 def test_bound_shape_contradicting_a_static_dim():

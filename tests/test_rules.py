@@ -1,6 +1,9 @@
 """The op registries agree: importer handlers, the IR's op groups, the dense interpreter, the increment rules."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import evconv as ev
 from evconv.executors import numpy_ref
 from evconv.importers.registry import HANDLERS
@@ -38,3 +41,18 @@ def test_rule_kinds_follow_which_inputs_are_constant():
     assert kind("matmul_const_right") is Kind.LINEAR and kind("div_const") is Kind.LINEAR
     assert kind("relu") is Kind.ACCUMULATOR and kind("maxpool") is Kind.ACCUMULATOR
     assert kind("softmax") is Kind.DENSE and kind("gather_const_indices") is Kind.LINEAR
+
+
+def _fresh_python(code: str) -> str:
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd="/")
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def test_imports_go_one_way():
+    """The importer loads alone (no cycle through the session), and the IR loads without onnx."""
+    assert _fresh_python("import evconv.importers; print(evconv.importers.load_model.__module__)").strip() == \
+        "evconv.importers.onnx_model"
+    assert _fresh_python("import sys, evconv.ir, evconv.rules, evconv.tiles; print('onnx' in sys.modules)").strip() == "False"
+    assert _fresh_python("import importlib.util as u; print([n for n in ('runtime', 'tools', 'importers') "
+                         "if u.find_spec(n)])").strip() == "[]"

@@ -12,17 +12,16 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 import evconv as ev
-from ..cost import node_flops, node_params
-from ..errors import EvconvError, FeedError, ShapeError
 
-from ..errors import GraphError
+from ..errors import EvconvError, FeedError, GraphError, ShapeError, SymbolicDimsError
 from ..incremental import IncrementalSession
-from ..validation import random_walk, validate
+from ..inspection import inspect_report
+from ..validation import random_walk, stream_report
 
 from .default_model import build_default_model
 from .images import image_like, write_frames
-from .profile import (Probes, default_probe_layers, default_probe_steps, markdown_table, profile_stream,
-                      render_table, write_plots)
+from .profile import (Probes, default_probe_layers, default_probe_steps, profile_stream, render_table, summary_line,
+                      write_report)
 from .streams import SYNTHETIC, EventStream
 
 DEFAULT_MODEL = "default"
@@ -45,26 +44,6 @@ def _load(args):
     if args.model == DEFAULT_MODEL:
         return ev.load_model(build_default_model(), strict=False, name="default (the bundled FireNet-like model)")
     return ev.load_model(args.model, strict=False)
-
-
-def _value_json(graph, name):
-    value = graph.values[name]
-    return dict(name=name, shape=list(value.shape), dtype=str(value.dtype))
-
-
-def inspect_report(model, shapes) -> dict:
-    report = dict(model=model.source, opset=model.opset, unsupported=model.unsupported())
-    report["inputs"] = [dict(name=s.name, shape=list(s.shape), dtype=str(s.dtype)) for s in model.inputs]
-    if report["unsupported"]:
-        return report
-    graph = model.bind(model.input_shapes(shapes))
-    report["outputs"] = [_value_json(graph, n) for n in graph.outputs]
-    report["nodes"] = [dict(name=n.name, op=n.op, group=n.group.value, inputs=n.inputs, outputs=n.outputs,
-                            output_shapes=[list(graph.values[o].shape) for o in n.outputs],
-                            params=node_params(graph, n), flops=node_flops(graph, n)) for n in graph.nodes]
-    report["totals"] = dict(nodes=len(graph.nodes), params=sum(n["params"] for n in report["nodes"]),
-                            flops=sum(n["flops"] for n in report["nodes"]))
-    return report
 
 
 def cmd_inspect(args, console) -> int:
@@ -134,13 +113,7 @@ def _incremental_report(args, model, shapes) -> dict:
         stream = _stream(args)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
-    rows = validate(session, frames)
-    outputs = {name: {key: max(r["outputs"][name][key] for r in rows) for key in ("max_abs", "rel_l2")}
-               for name in rows[0]["outputs"]}
-    return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),
-                threshold=args.threshold, refresh=args.refresh, events=args.events,
-                rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
-                refreshed=[r["refreshed"] for r in rows])
+    return dict(**stream_report(session, frames), threshold=args.threshold, refresh=args.refresh, events=args.events)
 
 
 def _supported(model):
@@ -182,29 +155,15 @@ def cmd_profile(args, console) -> int:
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
                   device=args.device, **report)
     if args.plots:
-        report["plots"] = write_plots(report, probes, args.plots)
-        summary = _profile_summary(report)
-        Path(args.plots, "profile.md").write_text(f"# {model.source}\n\n{summary}\n\n{markdown_table(report)}")
-        Path(args.plots, "profile.json").write_text(json.dumps(report, indent=1))
+        write_report(report, probes, args.plots)
     if args.json:
         print(json.dumps(report))
         return 0
     console.print(render_table(report, f"{model.source}: {report['steps']} steps"))
-    console.print(_profile_summary(report))
+    console.print(summary_line(report))
     if args.plots:
         console.print(f"pictures: {', '.join(report['plots'])} (report: {args.plots}/profile.json, profile.md)")
     return 0
-
-
-def _profile_summary(report: dict) -> str:
-    t, e = report["totals"], report["error"]
-    return (f"{report['steps']} steps of {report['step_ms']} ms ({report['events']}, {report['encoding']}, "
-            f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}: "
-            f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
-            f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step (NumPy reference) vs "
-            f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
-            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}; planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
-            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
 
 
 def cmd_demo(args, console) -> int:
@@ -364,6 +323,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _hint(exc: EvconvError) -> str:
+    """What to type, for errors whose fix is a CLI option."""
+    if isinstance(exc, SymbolicDimsError):
+        return f", e.g. --shape {exc.name}={'x'.join(str(d) if isinstance(d, int) else '?' for d in exc.shape)}"
+    return ""
+
+
 COMMANDS = {"inspect": cmd_inspect, "compare": cmd_compare, "profile": cmd_profile, "run": cmd_run,
             "demo": cmd_demo}
 
@@ -376,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args, console)
     except EvconvError as exc:
-        print(f"evconv: error: {exc}", file=sys.stderr)
+        print(f"evconv: error: {exc}{_hint(exc)}", file=sys.stderr)
         return 2
 
 

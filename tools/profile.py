@@ -7,6 +7,7 @@ skipped fraction per layer and the error curve.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -105,7 +106,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   onnxruntime_ms_per_step=1e3 * float(np.mean([r["reference_seconds"] for r in incremental])),
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
                   most_sparsity_lost=worst["node"])
-    return dict(steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
+    return dict(executor=session.executor.name, steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
                 tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
                 layers=layers, totals=totals,
                 error=dict(worst_rel_l2=max(r["rel_l2"] for r in rows), mean_rel_l2=float(np.mean([r["rel_l2"] for r in rows])),
@@ -151,6 +152,26 @@ def markdown_table(report: dict) -> str:
     lines.append(f"| total | | | | {t['skipped_fraction']:.1%} | {t['dense_mflops']:.2f} | {t['executed_mflops']:.2f} "
                  f"| {t['ms_per_step']:.2f} | | {t['state_bytes'] / 1024:.0f} |")
     return "\n".join(lines) + "\n"
+
+
+def summary_line(report: dict) -> str:
+    """One paragraph: what was skipped, where sparsity was lost, time against onnxruntime, error, memory."""
+    t, e = report["totals"], report["error"]
+    return (f"{report['steps']} steps of {report['step_ms']} ms ({report['events']}, {report['encoding']}, "
+            f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}: "
+            f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
+            f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step ({report['executor']} executor) vs "
+            f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
+            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}; planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
+            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
+
+
+def write_report(report: dict, probes: Probes | None, directory: str | Path) -> None:
+    """The pictures, profile.md (summary and table) and profile.json into `directory`; report["plots"] lists
+    the pictures."""
+    report["plots"] = write_plots(report, probes, directory)
+    Path(directory, "profile.md").write_text(f"# {report['model']}\n\n{summary_line(report)}\n\n{markdown_table(report)}")
+    Path(directory, "profile.json").write_text(json.dumps(report, indent=1))
 
 
 def write_plots(report: dict, probes: Probes | None, directory: str | Path) -> list[str]:
