@@ -7,17 +7,17 @@ from importlib import import_module
 
 from ..errors import EvconvError
 
-# name -> (module, class): loaded on first use, so a CPU-only install never imports torch
-DENSE = {"numpy": ("numpy_ref", "NumpyDenseExecutor")}
+# name -> (module, class): loaded on first use, so the NumPy path never imports torch
+DENSE = {"numpy": ("numpy_ref", "NumpyDenseExecutor"), "torch": ("torch_ref", "TorchDenseExecutor")}
 INCREMENTAL = {"numpy": ("numpy_incremental", "NumpyIncrementalExecutor")}
-DEVICE_DEFAULTS = {"cpu": "numpy"}
+DEFAULTS = {"dense": {"cpu": "numpy", "cuda": "torch"}, "incremental": {"cpu": "numpy"}}
 
 
 def _load(table: dict, kind: str, name: str | None, device: str):
     if name is None:
-        if device not in DEVICE_DEFAULTS:
-            raise EvconvError(f"device '{device}': no {kind} executor runs there; devices: {sorted(DEVICE_DEFAULTS)}")
-        name = DEVICE_DEFAULTS[device]
+        if device not in DEFAULTS[kind]:
+            raise EvconvError(f"device '{device}': no {kind} executor runs there; devices: {sorted(DEFAULTS[kind])}")
+        name = DEFAULTS[kind][device]
     if name not in table:
         raise EvconvError(f"no {kind} executor named '{name}'; executors: {sorted(table)}")
     module, cls = table[name]
@@ -26,7 +26,7 @@ def _load(table: dict, kind: str, name: str | None, device: str):
 
 def dense_executor(name: str | None = None, device: str = "cpu"):
     """An instance of the dense executor `name`, or the default one on `device`."""
-    return _load(DENSE, "dense", name, device)()
+    return _load(DENSE, "dense", name, device)(device=device)
 
 
 def incremental_executor_class(name: str | None = None, device: str = "cpu"):

@@ -459,5 +459,9 @@ class NumpyDenseExecutor(DenseExecutor):
 
     name = "numpy"
 
+    def __init__(self, device: str = "cpu"):
+        if device != "cpu":
+            raise EvconvError(f"the NumPy executor runs on the CPU, not on '{device}'")
+
     def run(self, graph: Graph, feeds: dict[str, np.ndarray], keep=frozenset()) -> dict[str, np.ndarray]:
         return run(graph, feeds, keep)

@@ -1,0 +1,413 @@
+"""The IR's ops in torch: the dense GPU path (cuDNN convolutions), the refresh and the dense baseline.
+
+One function per op with the signature of its NumPy specification
+(runtime.executors.numpy_ref), tested equal to it op by op. Shape-only
+arithmetic (pool pads, resize coordinates, slice indices) is done once on
+the host with the specification's own helpers, so both agree by construction.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import EvconvError
+from ..ir import Graph, Node
+from . import numpy_ref
+from .base import DenseExecutor
+
+OPS = {}
+
+
+def op(*names):
+    def register(fn):
+        for name in names:
+            if name in OPS:
+                raise RuntimeError(f"op {name} registered twice")
+            OPS[name] = fn
+        return fn
+
+    return register
+
+
+def run_node(node: Node, inputs: list) -> tuple:
+    try:
+        out = OPS[node.op](node, *inputs)
+    except EvconvError:
+        raise
+    except Exception as exc:  # say which node
+        raise RuntimeError(f"node '{node.name}' ({node.op}) failed in torch: {exc}") from exc
+    return out if isinstance(out, tuple) else (out,)
+
+
+def torch_dtype(dtype) -> torch.dtype:
+    return torch.from_numpy(np.zeros(0, np.dtype(dtype))).dtype
+
+
+def _spatial_pad(x, pads, value=0.0):
+    """ONNX pads (all begins, then all ends, spatial axes) -> F.pad (last axis first)."""
+    n = len(pads) // 2
+    order = [p for i in reversed(range(n)) for p in (pads[i], pads[n + i])]
+    return F.pad(x, order, value=value) if any(order) else x
+
+
+_CONV = {1: F.conv1d, 2: F.conv2d, 3: F.conv3d}
+_CONV_T = {1: F.conv_transpose1d, 2: F.conv_transpose2d, 3: F.conv_transpose3d}
+
+
+# ---------------------------------------------------------------- linear
+@op("Conv")
+def conv(node, x, w, b=None):
+    a = node.attrs
+    return _CONV[x.ndim - 2](_spatial_pad(x, a["pads"]), w, b, a["strides"], 0, a["dilations"], a["group"])
+
+
+@op("ConvTranspose")
+def conv_transpose(node, x, w, b=None):
+    a = node.attrs
+    nd = x.ndim - 2
+    y = _CONV_T[nd](x, w, b, a["strides"], 0, a["output_padding"], a["group"], a["dilations"])
+    pads = a["pads"]
+    crop = tuple(slice(pads[i], y.shape[2 + i] - pads[nd + i]) for i in range(nd))
+    return y[(slice(None),) * 2 + crop].contiguous()
+
+
+@op("Gemm")
+def gemm(node, a_, b, c=None):
+    at = node.attrs
+    y = at["alpha"] * ((a_.T if at["transA"] else a_) @ (b.T if at["transB"] else b))
+    return y if c is None else y + at["beta"] * c
+
+
+@op("MatMul")
+def matmul(node, a, b):
+    return torch.matmul(a, b)
+
+
+@op("Add")
+def add(node, a, b):
+    return a + b
+
+
+@op("Sub")
+def sub(node, a, b):
+    return a - b
+
+
+@op("Mul")
+def mul(node, a, b):
+    return a * b
+
+
+@op("Div")
+def div(node, a, b):
+    return a / b if a.is_floating_point() or b.is_floating_point() else torch.div(a, b, rounding_mode="trunc")
+
+
+@op("Sum")
+def sum_(node, *xs):
+    return sum(xs[1:], xs[0])
+
+
+@op("Max")
+def max_(node, *xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = torch.maximum(out, x)
+    return out
+
+
+@op("Min")
+def min_(node, *xs):
+    out = xs[0]
+    for x in xs[1:]:
+        out = torch.minimum(out, x)
+    return out
+
+
+@op("Neg")
+def neg(node, x):
+    return -x
+
+
+def _window_sums(x, kernel, strides, dilations):
+    """Sum over every pooling window: a depthwise conv with a kernel of ones (dilation included)."""
+    n, c = x.shape[:2]
+    ones = torch.ones((1, 1) + tuple(kernel), dtype=x.dtype, device=x.device)
+    flat = x.reshape((n * c, 1) + x.shape[2:])
+    sums = _CONV[len(kernel)](flat, ones, None, strides, 0, dilations)
+    return sums.reshape((n, c) + sums.shape[2:])
+
+
+@op("AveragePool")
+def average_pool(node, x):
+    a = node.attrs
+    pads = numpy_ref._pool_pads(x, node)
+    sums = _window_sums(_spatial_pad(x, pads), a["kernel_shape"], a["strides"], a["dilations"])
+    ones = torch.ones((1, 1) + x.shape[2:], dtype=x.dtype, device=x.device)
+    if a["count_include_pad"]:
+        counted = _spatial_pad(_spatial_pad(ones, a["pads"], 1.0), [p - q for p, q in zip(pads, a["pads"])])
+    else:
+        counted = _spatial_pad(ones, pads)
+    return sums / _window_sums(counted, a["kernel_shape"], a["strides"], a["dilations"])
+
+
+@op("GlobalAveragePool")
+def global_average_pool(node, x):
+    return x.mean(dim=tuple(range(2, x.ndim)), keepdim=True)
+
+
+@op("BatchNormalization")
+def batch_normalization(node, x, scale, shift):
+    shape = (1, -1) + (1,) * (x.ndim - 2)
+    return x * scale.reshape(shape) + shift.reshape(shape)
+
+
+@op("ReduceSum")
+def reduce_sum(node, x):
+    return torch.sum(x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
+
+
+@op("ReduceMean")
+def reduce_mean(node, x):
+    return torch.mean(x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
+
+
+def _take(x, axis: int, indices: np.ndarray):
+    return torch.index_select(x, axis, torch.as_tensor(indices, dtype=torch.int64, device=x.device))
+
+
+@op("Pad")
+def pad(node, x):
+    a = node.attrs
+    n = x.ndim
+    widths = list(zip(a["pads"][:n], a["pads"][n:]))
+    x = x[tuple(slice(-min(b, 0), x.shape[i] + min(e, 0)) for i, (b, e) in enumerate(widths))]
+    widths = [(max(b, 0), max(e, 0)) for b, e in widths]
+    if a["mode"] == "constant":
+        return F.pad(x, [p for b, e in reversed(widths) for p in (b, e)], value=float(a["value"]))
+    for axis, (b, e) in enumerate(widths):  # reflect, edge, wrap: gather the source index of every position
+        if b or e:
+            size = x.shape[axis]
+            index = np.arange(-b, size + e)
+            if a["mode"] == "edge":
+                index = np.clip(index, 0, size - 1)
+            elif a["mode"] == "wrap":
+                index = index % size
+            else:
+                period = 2 * (size - 1)
+                index = np.abs(index) % period
+                index = np.where(index >= size, period - index, index)
+            x = _take(x, axis, index)
+    return x
+
+
+@op("Resize")
+def resize(node, x):
+    a = node.attrs
+    y = x
+    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
+        if in_len == out_len and scale == 1.0:
+            continue
+        coords = numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
+        if a["mode"] == "nearest":
+            y = _take(y, axis, np.clip(numpy_ref._nearest_index(coords, a["nearest_mode"]), 0, in_len - 1))
+            continue
+        coords = np.clip(coords, 0, in_len - 1)
+        lo = np.floor(coords).astype(np.int64)
+        hi = np.minimum(lo + 1, in_len - 1)
+        w = torch.as_tensor((coords - lo).astype(np.float32), device=x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
+        y = _take(y, axis, lo) * (1 - w) + _take(y, axis, hi) * w
+    return y
+
+
+# ---------------------------------------------------------------- layout
+@op("Identity", "Sparsify")
+def identity(node, x):
+    return x
+
+
+@op("Reshape")
+def reshape(node, x):
+    return x.reshape(node.attrs["shape"])
+
+
+@op("Transpose")
+def transpose(node, x):
+    return x.permute(node.attrs["perm"]).contiguous()
+
+
+@op("Concat")
+def concat(node, *xs):
+    return torch.cat(xs, dim=node.attrs["axis"])
+
+
+@op("Split")
+def split(node, x):
+    return tuple(t.contiguous() for t in torch.split(x, list(node.attrs["split"]), dim=node.attrs["axis"]))
+
+
+@op("Slice")
+def slice_(node, x):
+    for axis, s in enumerate(node.attrs["slices"]):
+        index = np.arange(*slice(*s).indices(x.shape[axis]))
+        if len(index) != x.shape[axis] or (len(index) and index[0] != 0) or np.any(np.diff(index) != 1):
+            x = _take(x, axis, index)
+    return x
+
+
+@op("Expand")
+def expand(node, x):
+    shape = np.broadcast_shapes(tuple(x.shape), tuple(node.attrs["shape"]))
+    return x.expand(shape).contiguous()
+
+
+@op("Tile")
+def tile(node, x):
+    return x.repeat(tuple(node.attrs["repeats"]))
+
+
+@op("Gather")
+def gather(node, data, indices):
+    axis = node.attrs["axis"] % data.ndim
+    indices = torch.where(indices < 0, indices + data.shape[axis], indices).to(torch.int64)
+    out = torch.index_select(data, axis, indices.reshape(-1))
+    return out.reshape(data.shape[:axis] + indices.shape + data.shape[axis + 1:])
+
+
+@op("DepthToSpace")
+def depth_to_space(node, x):
+    b, (n, c, h, w) = node.attrs["blocksize"], x.shape
+    if node.attrs["mode"] == "DCR":
+        y = x.reshape(n, b, b, c // (b * b), h, w).permute(0, 3, 4, 1, 5, 2)
+    else:
+        y = x.reshape(n, c // (b * b), b, b, h, w).permute(0, 1, 4, 2, 5, 3)
+    return y.reshape(n, c // (b * b), h * b, w * b)
+
+
+# ---------------------------------------------------------------- unary
+UNARY = {
+    "Relu": lambda x, a: torch.relu(x),
+    "LeakyRelu": lambda x, a: torch.where(x >= 0, x, x * a["alpha"]),
+    "Sigmoid": lambda x, a: torch.sigmoid(x),
+    "Tanh": lambda x, a: torch.tanh(x),
+    "Clip": lambda x, a: torch.clamp(x, float(a["min"]), float(a["max"])),
+    "Elu": lambda x, a: torch.where(x > 0, x, a["alpha"] * torch.expm1(torch.clamp(x, max=0))),
+    "Selu": lambda x, a: a["gamma"] * torch.where(x > 0, x, a["alpha"] * torch.expm1(torch.clamp(x, max=0))),
+    "HardSigmoid": lambda x, a: torch.clamp(a["alpha"] * x + a["beta"], 0, 1),
+    "HardSwish": lambda x, a: x * torch.clamp(x / 6 + 0.5, 0, 1),
+    "Softplus": lambda x, a: torch.logaddexp(x, torch.zeros((), dtype=x.dtype, device=x.device)),
+    "Softsign": lambda x, a: x / (1 + torch.abs(x)),
+    "Exp": lambda x, a: torch.exp(x),
+    "Abs": lambda x, a: torch.abs(x),
+    "Sqrt": lambda x, a: torch.sqrt(x),
+    "Cast": lambda x, a: x.to(torch_dtype(a["to"])),
+}
+
+
+def unary(node, x):
+    return UNARY[node.op](x, node.attrs)
+
+
+for _name in UNARY:
+    op(_name)(unary)
+
+
+@op("PRelu")
+def prelu(node, x, slope):
+    return torch.where(x >= 0, x, x * slope)
+
+
+@op("Pow")
+def pow_(node, x, exponent):
+    return torch.pow(x, exponent).to(x.dtype)
+
+
+# ---------------------------------------------------------------- pooling
+_MAX_POOL = {1: F.max_pool1d, 2: F.max_pool2d, 3: F.max_pool3d}
+
+
+@op("MaxPool")
+def max_pool(node, x):
+    a = node.attrs
+    padded = _spatial_pad(x, numpy_ref._pool_pads(x, node), -math.inf)
+    return _MAX_POOL[x.ndim - 2](padded, a["kernel_shape"], a["strides"], 0, a["dilations"])
+
+
+@op("GlobalMaxPool")
+def global_max_pool(node, x):
+    return torch.amax(x, dim=tuple(range(2, x.ndim)), keepdim=True)
+
+
+# ---------------------------------------------------------------- dense
+@op("Softmax")
+def softmax(node, x):
+    axes = tuple(node.attrs["axes"])
+    e = torch.exp(x - torch.amax(x, dim=axes, keepdim=True))
+    return e / e.sum(dim=axes, keepdim=True)
+
+
+@op("LogSoftmax")
+def log_softmax(node, x):
+    axes = tuple(node.attrs["axes"])
+    shifted = x - torch.amax(x, dim=axes, keepdim=True)
+    return shifted - torch.log(torch.exp(shifted).sum(dim=axes, keepdim=True))
+
+
+@op("LRN")
+def lrn(node, x):
+    a = node.attrs
+    size, c = a["size"], x.shape[1]
+    sq = F.pad(torch.square(x).movedim(1, -1), ((size - 1) // 2, size // 2)).movedim(-1, 1)
+    window_sum = sum(sq[:, i:i + c] for i in range(size))
+    return x / (a["bias"] + a["alpha"] / size * window_sum) ** a["beta"]
+
+
+@op("InstanceNormalization")
+def instance_normalization(node, x, scale, bias):
+    axes = tuple(range(2, x.ndim))
+    mean = x.mean(dim=axes, keepdim=True)
+    var = x.var(dim=axes, keepdim=True, unbiased=False)
+    shape = (1, -1) + (1,) * (x.ndim - 2)
+    return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale.reshape(shape) + bias.reshape(shape)
+
+
+# ---------------------------------------------------------------- executor
+def to_device(array: np.ndarray, device) -> torch.Tensor:
+    return torch.from_numpy(np.require(array, requirements=["C", "W"])).to(device)
+
+
+class TorchDenseExecutor(DenseExecutor):
+    """The graph on torch tensors (cuDNN on a GPU); constants move to the device once per graph."""
+
+    name = "torch"
+
+    def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu"):
+        self.device = torch.device(device)
+        self._constants: dict[int, dict[str, torch.Tensor]] = {}
+
+    def constants(self, graph: Graph) -> dict[str, torch.Tensor]:
+        if id(graph) not in self._constants:
+            self._constants[id(graph)] = {k: to_device(v, self.device) for k, v in graph.constants.items()}
+        return self._constants[id(graph)]
+
+    def run_tensors(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset()) -> dict[str, torch.Tensor]:
+        """Device tensors in, device tensors out (temporaries dropped after their last use)."""
+        env = dict(self.constants(graph))
+        env.update(feeds)
+        wanted = set(graph.outputs) | set(keep)
+        last = graph.last_use()
+        with torch.no_grad():
+            for i, node in enumerate(graph.nodes):
+                for name, value in zip(node.outputs, run_node(node, [env[n] if n else None for n in node.inputs])):
+                    env[name] = value
+                for name in set(node.inputs):
+                    if name and last.get(name) == i and name not in wanted and name not in graph.constants:
+                        env.pop(name, None)
+        return {name: env[name] for name in wanted}
+
+    def run(self, graph: Graph, feeds: dict[str, np.ndarray], keep=frozenset()) -> dict[str, np.ndarray]:
+        out = self.run_tensors(graph, {k: to_device(v, self.device) for k, v in feeds.items()}, keep)
+        return {name: value.cpu().numpy() for name, value in out.items()}
