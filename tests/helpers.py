@@ -13,7 +13,26 @@ from evconv.events import Events
 
 ONNX_DATA = Path(onnx.__file__).parent / "backend" / "test" / "data"
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
-INCREMENTAL_EXECUTORS = ["numpy"]  # every incremental executor runs the semantics tests (tests/conftest.py)
+
+
+def cuda_available() -> bool:
+    try:
+        import torch
+    except ImportError:
+        return False
+    return torch.cuda.is_available()
+
+
+def triton_available() -> bool:
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# every incremental executor runs the semantics tests (tests/conftest.py)
+INCREMENTAL_EXECUTORS = ["numpy"]
 
 
 def need_fixtures():

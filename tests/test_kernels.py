@@ -1,0 +1,108 @@
+"""Each Triton kernel against its torch reference and the NumPy rule, on small odd shapes, with no tile,
+one tile, a corner, random tiles and every tile active (Triton's interpreter on a CPU)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evconv import tiles
+from evconv.executors.numpy_incremental import masked_conv as numpy_masked_conv
+from evconv.executors.numpy_incremental import masked_conv_transpose as numpy_masked_conv_transpose
+from evconv.ir import Node
+
+from .helpers import triton_available
+
+torch = pytest.importorskip("torch")
+if not triton_available():
+    pytest.skip("triton is not installed", allow_module_level=True)
+
+from evconv.triton_kernels import reference  # noqa: E402
+from evconv.triton_kernels.masked_conv import masked_conv  # noqa: E402
+from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
+
+TILE = tiles.TileSpec(4, 4, 4)
+DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _activity(kind: str, shape, rng) -> np.ndarray:
+    """Which elements are non-zero: none, one pixel, a corner tile, random tiles, everything."""
+    n, c, h, w = shape
+    where = np.zeros(shape, bool)
+    if kind == "one":
+        where[0, c // 2, h // 2, w // 2] = True
+    elif kind == "corner":
+        where[:, :, h - 1, w - 1] = True  # the last, partial tile
+    elif kind == "random":
+        tiles_on = rng.random((n, 1, -(-h // 4), -(-w // 4))) < 0.3
+        where = np.repeat(np.repeat(tiles_on, 4, 2), 4, 3)[:, :, :h, :w] & (rng.random(shape) < 0.5)
+    elif kind == "all":
+        where[:] = True
+    return where
+
+
+def _t(a):
+    return torch.as_tensor(np.array(a)).to(DEVICE)
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+@pytest.mark.parametrize("threshold", [0.0, 0.3])
+def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
+    rng = np.random.default_rng(hash(activity) % 2**32)
+    shape = (1, 6, 9, 11)
+    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    residual = (rng.standard_normal(shape) * 0.05).astype(np.float32) * (threshold > 0)
+    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
+    scale = np.float32(0.8)
+    state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
+    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE)
+    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
+    y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
+    torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(mask, mask_ref, rtol=0, atol=0)
+    for got, want in zip(state, ref_state):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.cpu().numpy(), TILE))
+    np.testing.assert_allclose((y + state[0]).cpu().numpy(), residual + x, rtol=1e-6, atol=1e-6)  # nothing lost
+
+
+CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
+    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None),
+    "1x1": (6, 3, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False, None),
+    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False, None),
+    "1x3_asym_pad": (4, 5, (1, 3), (1, 1), (0, 1, 0, 0), (1, 1), False, None),
+    "3x3_dilated": (5, 6, (3, 3), (1, 1), (2, 2, 2, 2), (2, 2), False, None),
+    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, (1, 1)),
+}
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+@pytest.mark.parametrize("name", sorted(CONVS))
+def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
+    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
+    rng = np.random.default_rng(len(name) * 7 + len(activity))
+    shape = (2, c, 11, 13)
+    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1)
+    if transposed:
+        attrs["output_padding"] = out_pad
+        w = rng.standard_normal((c, m) + kernel).astype(np.float32)
+        out_hw = [s * (i - 1) + op + d * (k - 1) + 1 - b - e for i, k, s, d, op, b, e in
+                  zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
+    else:
+        w = rng.standard_normal((m, c) + kernel).astype(np.float32)
+        out_hw = [(i + b + e - d * (k - 1) - 1) // s + 1 for i, k, s, d, b, e in
+                  zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
+    out_shape = (2, m, *out_hw)
+    in_mask = tiles.tile_mask(x, TILE)
+    y, out_mask, reach = masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, TILE, transposed)
+    y_ref, mask_ref, reach_ref = reference.masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, TILE, transposed)
+    torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out_mask, mask_ref, rtol=0, atol=0)
+    torch.testing.assert_close(reach, reach_ref, rtol=0, atol=0)
+    spec = numpy_masked_conv_transpose if transposed else numpy_masked_conv
+    node = Node("ConvTranspose" if transposed else "Conv", "c", [], [], attrs)
+    y_np, mask_np, _ = spec(node, x, w, out_shape, TILE, in_mask)
+    np.testing.assert_allclose(y.cpu().numpy(), y_np, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
+    if activity == "none":
+        assert not out_mask.any() and not y.any()

@@ -1,0 +1,103 @@
+"""Torch eager references of the kernels' contracts (the same arguments and results), for the tests.
+
+Each follows the NumPy specification in runtime/ (tiles.py for masks, numpy_incremental.py for the
+rules) with torch ops, so a kernel is checked against two independent implementations.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+COLUMN_SHIFT = 16
+
+
+def _blocks(nonzero: torch.Tensor, tile) -> torch.Tensor:
+    """(N, C, H, W) bool -> (N, CB, TH, tile h, TW, tile w): any channel of the block set at the pixel."""
+    n, c, h, w = nonzero.shape
+    _, cb, th, tw = tile.grid(nonzero.shape)
+    padded = F.pad(nonzero, (0, tw * tile.width - w, 0, th * tile.height - h, 0, cb * tile.channels - c))
+    return padded.reshape(n, cb, tile.channels, th, tile.height, tw, tile.width).any(dim=2)
+
+
+def _edge_bits(pixels: torch.Tensor, tile) -> torch.Tensor:
+    """(..., TH, tile h, TW, tile w) bool -> (..., TH, TW) int32."""
+    rows = pixels.any(dim=-1).to(torch.int64)  # (..., TH, h, TW)
+    cols = pixels.any(dim=-3).to(torch.int64)  # (..., TH, TW, w)
+    row_w = 1 << torch.arange(tile.height, device=pixels.device)
+    col_w = 1 << (COLUMN_SHIFT + torch.arange(tile.width, device=pixels.device))
+    bits = torch.einsum("...ahb,h->...ab", rows, row_w) | (cols * col_w).sum(-1)
+    return torch.where(bits >= 2**31, bits - 2**32, bits).to(torch.int32)
+
+
+def tile_mask(x: torch.Tensor, tile) -> torch.Tensor:
+    return _edge_bits(_blocks(x != 0, tile), tile)
+
+
+def mask_pixels(mask: torch.Tensor, tile, height: int, width: int) -> torch.Tensor:
+    """(N, CB, TH, TW) int32 -> (N, CB, H, W) bool: row bit and column bit set."""
+    bits = mask.to(torch.int64)[..., None] & 0xFFFFFFFF
+    rows = (bits >> torch.arange(tile.height, device=mask.device)) & 1
+    cols = (bits >> (COLUMN_SHIFT + torch.arange(tile.width, device=mask.device))) & 1
+    pix = (rows[..., :, None] & cols[..., None, :]).bool()  # (N, CB, TH, TW, h, w)
+    n, cb, th, tw = mask.shape
+    return pix.permute(0, 1, 2, 4, 3, 5).reshape(n, cb, th * tile.height, tw * tile.width)[..., :height, :width]
+
+
+def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile):
+    """The Triton kernel's contract: returns (y↑, mask); residual, rolling and scale change in place."""
+    k = threshold * scale
+    carried = residual + x
+    emitted = k * torch.floor(0.5 + carried / k) if float(k) > 0 else carried.clone()
+    residual.copy_(carried - emitted)
+    rolling.add_(rolling_weight * (x - rolling))
+    scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
+    return emitted, tile_mask(emitted, tile)
+
+
+def _reached_pixels(marked: torch.Tensor, out_shape, kernel, attrs, transposed: bool) -> torch.Tensor:
+    """(N, CB, H, W) bool -> (N, CB, HO, WO) bool: output pixels each block's marked pixels reach."""
+    n, cb, h, w = marked.shape
+    flat = marked.reshape(n * cb, 1, h, w).float()
+    ones = torch.ones((1, 1) + tuple(kernel), device=marked.device)
+    strides, pads, dilations = attrs["strides"], attrs["pads"], attrs["dilations"]
+    if transposed:
+        full = F.conv_transpose2d(flat, ones, stride=strides, dilation=dilations,
+                                  output_padding=attrs.get("output_padding", (0, 0)))
+        full = F.pad(full, (0, max(0, out_shape[3] + pads[1] - full.shape[3]), 0,
+                            max(0, out_shape[2] + pads[0] - full.shape[2])))
+        reached = full[..., pads[0]:pads[0] + out_shape[2], pads[1]:pads[1] + out_shape[3]]
+    else:
+        padded = F.pad(flat, (pads[1], pads[3], pads[0], pads[2]))
+        reached = F.conv2d(padded, ones, stride=strides, dilation=dilations)[..., :out_shape[2], :out_shape[3]]
+    return (reached > 0).reshape(n, cb, out_shape[2], out_shape[3])
+
+
+def conv_mask(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False):
+    """(output mask, reach) as the Triton kernel writes them."""
+    reached = _reached_pixels(mask_pixels(in_mask, tile, in_shape[2], in_shape[3]), out_shape, kernel, attrs,
+                              transposed)
+    per_tile = _edge_bits(_blocks(reached.any(dim=1, keepdim=True), _one_block(tile))[:, 0], tile)
+    _, ocb, _, _ = tile.grid(out_shape)
+    reach = _blocks(reached, _one_block(tile)).any(dim=-1).any(dim=-2).to(torch.int32)
+    return per_tile[:, None].expand(-1, ocb, -1, -1).contiguous(), reach
+
+
+def _one_block(tile):
+    return type(tile)(tile.height, tile.width, 1)
+
+
+def masked_conv(x, w, in_mask, out_shape, attrs, tile, transposed=False):
+    """(y↑, output mask, reach): the conv of the marked pixels only, on the reached tiles only."""
+    marked = mask_pixels(in_mask, tile, x.shape[2], x.shape[3])
+    x = torch.where(marked.repeat_interleave(tile.channels, dim=1)[:, : x.shape[1]], x, 0.0)
+    pads = attrs["pads"]
+    if transposed:
+        y = F.conv_transpose2d(x, w, stride=attrs["strides"], dilation=attrs["dilations"],
+                               output_padding=attrs.get("output_padding", (0, 0)))
+        y = y[..., pads[0]:y.shape[2] - pads[2], pads[1]:y.shape[3] - pads[3]]
+    else:
+        y = F.conv2d(F.pad(x, (pads[1], pads[3], pads[0], pads[2])), w, stride=attrs["strides"],
+                     dilation=attrs["dilations"])
+    out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed)
+    area = (out_mask[:, :1] != 0).repeat_interleave(tile.height, 2).repeat_interleave(tile.width, 3)
+    return y * area[..., : out_shape[2], : out_shape[3]], out_mask, reach
