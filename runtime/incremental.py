@@ -82,7 +82,7 @@ class IncrementalSession:
         self.refresh_every, self.tile = refresh_every, tile
         self.plan = plan(self.graph, tile)
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(
-            self.graph, self.plan, tile, self.state_map)
+            self.graph, self.plan, tile, self.state_map, device=device)
         self.refresh_with = refresh_with
         self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with)
         self._dense_session = None

@@ -32,7 +32,12 @@ def triton_available() -> bool:
 
 
 # every incremental executor runs the semantics tests (tests/conftest.py)
-INCREMENTAL_EXECUTORS = ["numpy"]
+INCREMENTAL_EXECUTORS = ["numpy"] + (["triton"] if triton_available() else [])
+
+
+def interpreted(executor: str) -> bool:
+    """Triton kernels in the interpreter (no GPU): slow, so such cases run fewer and smaller steps."""
+    return executor == "triton" and not cuda_available()
 
 
 def need_fixtures():

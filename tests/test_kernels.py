@@ -80,7 +80,7 @@ CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_p
 def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
     rng = np.random.default_rng(len(name) * 7 + len(activity))
-    shape = (2, c, 11, 13)
+    shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)  # the interpreter is slow: keep outputs small
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1)
     if transposed:

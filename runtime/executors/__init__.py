@@ -9,8 +9,9 @@ from ..errors import EvconvError
 
 # name -> (module, class): loaded on first use, so the NumPy path never imports torch
 DENSE = {"numpy": ("numpy_ref", "NumpyDenseExecutor"), "torch": ("torch_ref", "TorchDenseExecutor")}
-INCREMENTAL = {"numpy": ("numpy_incremental", "NumpyIncrementalExecutor")}
-DEFAULTS = {"dense": {"cpu": "numpy", "cuda": "torch"}, "incremental": {"cpu": "numpy"}}
+INCREMENTAL = {"numpy": ("numpy_incremental", "NumpyIncrementalExecutor"),
+               "triton": ("triton_incremental", "TritonIncrementalExecutor")}
+DEFAULTS = {"dense": {"cpu": "numpy", "cuda": "torch"}, "incremental": {"cpu": "numpy", "cuda": "triton"}}
 
 
 def _load(table: dict, kind: str, name: str | None, device: str):

@@ -18,11 +18,13 @@ the Triton kernel executes it.
 """
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 
 from .. import tiles
+from ..errors import EvconvError
 from ..ir import Graph, Node
 from ..planner import Plan
 from ..rules import Kind, MaskRule
@@ -39,17 +41,46 @@ from .numpy_ref import _pad_spatial, _windows
 ROLLING_WEIGHT = 0.02
 
 
-def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...]) -> tuple:
-    """L(x↑): the op with its constant offsets removed."""
+def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...], ops=numpy_ref) -> tuple:
+    """L(x↑): the op with its constant offsets removed (`ops`: the op table of the array backend)."""
     args = list(args)
     for i in offsets:
         if i < len(args) and args[i] is not None:
-            args[i] = None if node.op != "BatchNormalization" else np.zeros_like(args[i])
+            args[i] = None if node.op != "BatchNormalization" else ops.zeros_like(args[i])
     if node.op in ("Add", "Sub", "Sum"):
-        args = [np.zeros_like(a) if name in graph.constants else a for name, a in zip(node.inputs, args)]
+        args = [ops.zeros_like(a) if name in graph.constants else a for name, a in zip(node.inputs, args)]
     if node.op == "Pad" and node.attrs["mode"] == "constant":
         node = Node(node.op, node.name, node.inputs, node.outputs, {**node.attrs, "value": 0.0})
-    return numpy_ref.run_node(node, args)
+    return ops.run_node(node, args)
+
+
+def accumulator_increment(graph: Graph, node: Node, rule, incs: dict, constants: dict, state: dict, ops=numpy_ref):
+    """The rules that read accumulated inputs (`state[("accumulator", v)]`, the value before this step):
+    DENSE recomputes and differences against its previous output; PRODUCT is bilinear; the rest
+    (unary, pooling) take f(x_acc + x↑) - f(x_acc)."""
+    variables = graph.variable_inputs(node)
+    acc = {v: state[("accumulator", v)] for v in variables}
+    if rule.kind is Kind.DENSE:
+        full = [constants.get(n, acc[n] + incs[n] if n in acc else None) if n else None for n in node.inputs]
+        outs = []
+        for name, value in zip(node.outputs, ops.run_node(node, full)):
+            previous = state[("dense_output", name)]
+            outs.append(value - previous)
+            previous[...] = value
+        return outs
+    if rule.kind is Kind.PRODUCT:  # bilinear: f(a + a↑, b↑) + f(a↑, b)
+        a, b = variables[:2]
+        first = [acc[a] + incs[a] if n == a else incs[b] if n == b else constants.get(n) if n else None
+                 for n in node.inputs]
+        second = [incs[a] if n == a else acc[b] if n == b else constants.get(n) if n else None for n in node.inputs]
+        for i in rule.offsets:
+            if i < len(first):
+                first[i] = second[i] = None
+        return [f + s for f, s in zip(ops.run_node(node, first), ops.run_node(node, second))]
+    (x,) = variables
+    new = [constants.get(n, acc[x] + incs[x] if n == x else None) if n else None for n in node.inputs]
+    old = [constants.get(n, acc[x] if n == x else None) if n else None for n in node.inputs]
+    return [y1 - y0 for y1, y0 in zip(ops.run_node(node, new), ops.run_node(node, old))]
 
 
 def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int) -> np.ndarray:
@@ -132,7 +163,10 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     name = "numpy"
 
-    def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec, state_map: dict[str, str]):
+    def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec, state_map: dict[str, str],
+                 device: str | None = None):
+        if device not in (None, "cpu"):
+            raise EvconvError(f"the NumPy executor runs on the CPU, not on '{device}'")
         super().__init__(graph, plan, spec, state_map)
         self.state = plan.allocate()
         self.temporaries = plan.temporaries.allocate()  # each step's increments and masks live here
@@ -171,21 +205,22 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
             state[("previous_input", name)] += inc
         incs, masks = {}, {}
         for name, x in increments.items():
-            self._produced(name, x, tiles.tile_mask(x, self.spec), incs, masks)
-        self.input_activity = {name: tiles.active_fraction(masks[name]) for name in increments}
+            self._produced(name, x, self._tile_mask(x), incs, masks)
+        self.input_activity = {name: self._fraction(masks[name]) for name in increments} if self.collect_stats else {}
         stats = []
         self.probed = {}
         for index, node in enumerate(self.graph.nodes):
             start = time.perf_counter()
             outs, out_masks, executed = self._node_increment(node, incs, masks)
-            seconds = time.perf_counter() - start
             for name, value, mask in zip(node.outputs, outs, out_masks):
                 self._produced(name, value, mask, incs, masks)
             first = masks[node.outputs[0]]
-            stats.append(LayerStats(node.name, node.op, tiles.count(first), first.size, self.dense_flops[node.name],
-                                    executed, self.rules[node.name].dense_fallback, seconds))
+            if self.collect_stats:
+                stats.append(LayerStats(node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel")
+                                        else first.size, self.dense_flops[node.name], executed(),
+                                        self.rules[node.name].dense_fallback, self._elapsed(start)))
             if node.name in self.probes:
-                self.probed[node.name] = tiles.active(first)
+                self.probed[node.name] = self._active(first)
             for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
                 if name and self.last_use.get(name) == index:
                     if name in self.accumulated:
@@ -199,6 +234,58 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         if name in self.output_names:
             self.state[("output_sum", name)] += incs[name]
 
+    def _node_increment(self, node: Node, incs, masks):
+        """(output increments, output masks, executed FLOPs as a function: a GPU reads them back only when asked)."""
+        graph, rule = self.graph, self.rules[node.name]
+        variables = graph.variable_inputs(node)
+        if self._unchanged(variables, masks):
+            return self._zero(node)  # nothing changed upstream: skip the node entirely
+        if rule.kind is Kind.SPARSIFY:
+            return self._sparsify(node, incs[node.inputs[0]])
+        args = [self.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
+        if rule.mask is MaskRule.CONV:
+            return self._conv(node, args, masks[node.inputs[0]])
+        if rule.kind is Kind.LINEAR:
+            outs = linear_increment(graph, node, args, rule.offsets, self.ops)
+        else:
+            outs = accumulator_increment(graph, node, rule, incs, self.constants, self.state, self.ops)
+        if rule.mask is MaskRule.OR:
+            out_masks = [functools.reduce(self.ops.bitwise_or, [masks[v] for v in variables])] * len(outs)
+        else:
+            out_masks = [self._tile_mask(out) for out in outs]
+        return list(outs), out_masks, lambda: self._executed_flops(node, out_masks[0])
+
+    def _executed_flops(self, node: Node, mask) -> int:
+        """Elementwise ops work on active output tiles only; dense fallbacks and the rest do all their work."""
+        dense = self.dense_flops[node.name]
+        return int(round(dense * self._fraction(mask))) if self.rules[node.name].tile_local else dense
+
+    # ---------------------------------------------------------------- what a device changes
+    ops = numpy_ref  # the op table increments run through
+    collect_stats = True
+
+    @property
+    def constants(self):
+        return self.graph.constants
+
+    def _tile_mask(self, x):
+        return tiles.tile_mask(x, self.spec)
+
+    def _fraction(self, mask) -> float:
+        return tiles.active_fraction(mask)
+
+    def _count(self, mask) -> int:
+        return tiles.count(mask)
+
+    def _active(self, mask) -> np.ndarray:
+        return tiles.active(mask)
+
+    def _elapsed(self, start: float) -> float:
+        return time.perf_counter() - start
+
+    def _unchanged(self, variables, masks) -> bool:
+        return all(not masks[v].any() for v in variables)
+
     def _place(self, kind: str, name: str, value: np.ndarray) -> np.ndarray:
         """Move a step temporary into its planned slot (NumPy ops allocate their results; the plan bounds
         what a step keeps, and is the allocation plan of a GPU executor)."""
@@ -209,62 +296,12 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
     def _zero(self, node):
         shapes = [self.graph.values[o].shape for o in node.outputs]
         return ([np.zeros(s, self.graph.values[o].dtype) for s, o in zip(shapes, node.outputs)],
-                [np.zeros(self.spec.grid(s), np.int32) for s in shapes], 0)
+                [np.zeros(self.spec.grid(s), np.int32) for s in shapes], lambda: 0)
 
-    def _node_increment(self, node: Node, incs, masks):
-        graph, rule = self.graph, self.rules[node.name]
-        variables = graph.variable_inputs(node)
-        if all(not masks[v].any() for v in variables):
-            return self._zero(node)  # nothing changed upstream: skip the node entirely
-        if rule.kind is Kind.SPARSIFY:
-            return self._sparsify(node, incs[node.inputs[0]])
-        args = [graph.constants.get(name, incs.get(name)) if name else None for name in node.inputs]
-        if rule.mask is MaskRule.CONV:
-            conv = masked_conv if node.op == "Conv" else masked_conv_transpose
-            y, mask, executed = conv(node, args[0], args[1], graph.values[node.outputs[0]].shape, self.spec,
-                                     masks[node.inputs[0]])
-            return [y], [mask], executed
-        if rule.kind is Kind.LINEAR:
-            outs = linear_increment(graph, node, args, rule.offsets)
-        else:
-            outs = self._accumulator_rule(node, incs, variables, rule)
-        if rule.mask is MaskRule.OR:
-            out_masks = [np.bitwise_or.reduce([masks[v] for v in variables])] * len(outs)
-        else:
-            out_masks = [tiles.tile_mask(out, self.spec) for out in outs]
-        return list(outs), out_masks, self._executed_flops(node, out_masks[0])
-
-    def _executed_flops(self, node: Node, mask: np.ndarray) -> int:
-        """Elementwise ops work on active output tiles only; dense fallbacks and the rest do all their work."""
-        dense = self.dense_flops[node.name]
-        return int(round(dense * tiles.active_fraction(mask))) if self.rules[node.name].tile_local else dense
-
-    def _accumulator_rule(self, node, incs, variables, rule):
-        graph, state = self.graph, self.state
-        acc = {v: state[("accumulator", v)] for v in variables}
-        if rule.kind is Kind.DENSE:
-            full = [graph.constants.get(n, acc[n] + incs[n] if n in acc else None) if n else None for n in node.inputs]
-            new = numpy_ref.run_node(node, full)
-            outs = []
-            for name, value in zip(node.outputs, new):
-                previous = state[("dense_output", name)]
-                outs.append(value - previous)
-                previous[...] = value
-            return outs
-        if rule.kind is Kind.PRODUCT:  # bilinear: f(a + a↑, b↑) + f(a↑, b)
-            a, b = variables[:2]
-            first = [acc[a] + incs[a] if n == a else incs[b] if n == b else graph.constants.get(n) if n else None
-                     for n in node.inputs]
-            second = [incs[a] if n == a else acc[b] if n == b else graph.constants.get(n) if n else None
-                      for n in node.inputs]
-            for i in rule.offsets:
-                if i < len(first):
-                    first[i] = second[i] = None
-            return [f + s for f, s in zip(numpy_ref.run_node(node, first), numpy_ref.run_node(node, second))]
-        (x,) = variables
-        new = [graph.constants.get(n, acc[x] + incs[x] if n == x else None) if n else None for n in node.inputs]
-        old = [graph.constants.get(n, acc[x] if n == x else None) if n else None for n in node.inputs]
-        return [y1 - y0 for y1, y0 in zip(numpy_ref.run_node(node, new), numpy_ref.run_node(node, old))]
+    def _conv(self, node, args, in_mask):
+        conv = masked_conv if node.op == "Conv" else masked_conv_transpose
+        y, mask, executed = conv(node, args[0], args[1], self.graph.values[node.outputs[0]].shape, self.spec, in_mask)
+        return [y], [mask], lambda: executed
 
     def _sparsify(self, node, x):
         """Round to multiples of k = t_p x scale, carrying the residual; then update the scale for the next step."""
@@ -276,4 +313,5 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         np.subtract(carried, emitted, out=residual)
         rolling += np.float32(ROLLING_WEIGHT) * (x - rolling)
         scale[...] = np.sqrt(np.mean(np.square(rolling, dtype=np.float64)))
-        return [emitted], [tiles.tile_mask(emitted, self.spec)], x.size  # fused: the mask is written in the same pass
+        # fused: the mask is written in the same pass
+        return [emitted], [tiles.tile_mask(emitted, self.spec)], lambda: x.size

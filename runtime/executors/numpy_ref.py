@@ -17,6 +17,7 @@ from ..ir import Graph, Node
 from .base import DenseExecutor
 
 OPS = {}
+zeros_like, bitwise_or = np.zeros_like, np.bitwise_or  # what the incremental rules need beyond the ops
 
 
 def op(*names):

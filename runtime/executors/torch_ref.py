@@ -19,6 +19,7 @@ from . import numpy_ref
 from .base import DenseExecutor
 
 OPS = {}
+zeros_like, bitwise_or = torch.zeros_like, torch.bitwise_or  # what the incremental rules need beyond the ops
 
 
 def op(*names):

@@ -1,0 +1,178 @@
+"""The incremental executor on a GPU: torch tensors, Triton kernels for the sparsifiers and convolutions.
+
+It runs the NumPy executor's step (numpy_incremental: the specification) with device hooks: every state
+buffer of the plan lives on the device, allocated once; increments go through the torch op table
+(torch_ref) with the same rules; sparsifiers are the fused sparsify-plus-mask kernel, 2-D convolutions
+and transposed convolutions the masked tile kernels (grouped ones: the conv-mask kernel plus a dense
+torch conv of the increment). Nothing in a step waits for the host, so on CUDA the steady-state step is
+captured once as a CUDA graph and replayed; per-layer stats (`collect_stats`, what the profiler shows)
+need the host and run the same step eagerly. On a CPU it runs under Triton's interpreter
+(TRITON_INTERPRET=1), which is how CI tests it.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import torch
+
+from .. import tiles
+from ..errors import EvconvError
+from ..ir import Graph
+from . import torch_ref
+from .base import IncrementalExecutor, LayerStats
+from .numpy_incremental import ROLLING_WEIGHT, NumpyIncrementalExecutor, _conv_work
+from .torch_ref import to_device, torch_dtype
+
+
+class TritonIncrementalExecutor(NumpyIncrementalExecutor):
+    name = "triton"
+    ops = torch_ref
+
+    def __init__(self, graph: Graph, plan, spec: tiles.TileSpec, state_map: dict[str, str], device: str | None = None):
+        IncrementalExecutor.__init__(self, graph, plan, spec, state_map)
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if self.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") != "1":
+            raise EvconvError("the Triton executor needs a CUDA GPU; on a CPU it runs only under Triton's "
+                              "interpreter (TRITON_INTERPRET=1 before triton is imported)")
+        from ..triton_kernels import masked_conv, sparsify  # noqa: F401  (fail here, not in the first step)
+
+        self._constants = {k: to_device(v, self.device) for k, v in graph.constants.items()}
+        self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
+                      for b in plan.buffers}
+        self._sumsq = {n.outputs[0]: torch.zeros(1, device=self.device) for n in graph.nodes if n.op == "Sparsify"}
+        self.accumulated = {k[1] for k in self.state if k[0] == "accumulator"}
+        self.output_names = set(graph.outputs)
+        self.last_use = graph.last_use()
+        self.collect_stats = True  # False: no per-layer stats, and on CUDA each step replays one captured graph
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._static: dict[str, torch.Tensor] = {}
+
+    # ---------------------------------------------------------------- the interface
+    def reset(self) -> None:
+        for buffer in self.state.values():
+            buffer.zero_()
+
+    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+        for (kind, name), buf in self.state.items():
+            if kind in ("accumulator", "dense_output", "output_sum"):
+                buf.copy_(self._tensor(dense[name]))
+            elif kind == "previous_input":
+                buf.copy_(self._tensor(feeds[name]))
+            elif kind == "residual":
+                buf.zero_()
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        return {name: self.state[("output_sum", name)].to("cpu", copy=True).numpy() for name in self.graph.outputs}
+
+    def previous_inputs(self) -> dict[str, np.ndarray]:
+        return {name: self.state[("previous_input", name)].to("cpu", copy=True).numpy() for name in self.graph.inputs}
+
+    def step(self, increments) -> list[LayerStats]:
+        """Increments as NumPy arrays or device tensors."""
+        if self.collect_stats or self.device.type != "cuda":
+            return super().step({name: self._tensor(v) for name, v in increments.items()})
+        if self._graph is None:
+            self._capture(increments)
+        for name, value in increments.items():
+            self._static[name].copy_(self._tensor(value), non_blocking=True)
+        self._graph.replay()
+        return []
+
+    def _capture(self, increments) -> None:
+        """Warm up (compiles the kernels) and capture one step; the state is restored, so capturing
+        advances nothing."""
+        self._static = {name: self._tensor(v).clone() for name, v in increments.items()}
+        saved = {key: buf.clone() for key, buf in self.state.items()}
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                NumpyIncrementalExecutor.step(self, self._static)
+        torch.cuda.current_stream().wait_stream(side)
+        self._graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self._graph):
+            NumpyIncrementalExecutor.step(self, self._static)
+        for key, buf in self.state.items():
+            buf.copy_(saved[key])
+
+    # ---------------------------------------------------------------- device hooks of the step
+    @property
+    def constants(self):
+        return self._constants
+
+    def _tensor(self, value) -> torch.Tensor:
+        return value.to(self.device) if isinstance(value, torch.Tensor) else to_device(value, self.device)
+
+    def _tile_mask(self, x):
+        from ..triton_kernels import reference
+
+        if x.ndim != 4:
+            return (x != 0).any().reshape(1).to(torch.int32)
+        return reference.tile_mask(x, self.spec)
+
+    def _fraction(self, mask) -> float:
+        return float((mask != 0).float().mean()) if mask.numel() else 0.0
+
+    def _count(self, mask) -> int:
+        return int(torch.count_nonzero(mask))
+
+    def _active(self, mask) -> np.ndarray:
+        return (mask != 0).cpu().numpy()
+
+    def _elapsed(self, start: float) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter() - start
+
+    def _unchanged(self, variables, masks) -> bool:
+        return False  # deciding would wait for the device: the kernels skip inactive tiles themselves
+
+    def _place(self, kind: str, name: str, value):
+        return value
+
+    def _conv(self, node, args, in_mask):
+        from ..triton_kernels.masked_conv import conv_mask, masked_conv
+
+        x, w = args[0], args[1]
+        out_shape = self.graph.values[node.outputs[0]].shape
+        transposed = node.op == "ConvTranspose"
+        if node.attrs["group"] == 1:
+            y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed)
+        else:  # grouped: the mask kernel decides the tiles, torch convolves the increment densely
+            one = {**node.attrs, "group": 1}
+            out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], one, self.spec, transposed)
+            y = torch_ref.run_node(node, [x, w])[0] * self._tile_area(out_mask, out_shape)
+        return [y], [out_mask], lambda: self._conv_flops(node, x.shape, w.shape, in_mask, reach, out_shape)
+
+    def _tile_area(self, mask, shape):
+        active = (mask[:, :1] != 0).repeat_interleave(self.spec.height, 2).repeat_interleave(self.spec.width, 3)
+        return active[..., : shape[2], : shape[3]]
+
+    def _conv_flops(self, node, x_shape, w_shape, in_mask, reach, out_shape) -> int:
+        """Counted as the NumPy specification counts them."""
+        if node.op == "ConvTranspose":
+            return _conv_work(in_mask.cpu().numpy() != 0, self.spec, x_shape[2:], x_shape[1], int(np.prod(w_shape[1:])))
+        per_pixel = (w_shape[0] // node.attrs["group"]) * w_shape[2] * w_shape[3]
+        return _conv_work(reach.cpu().numpy() != 0, self.spec, out_shape[2:], x_shape[1], per_pixel)
+
+    def _sparsify(self, node, x):
+        from ..triton_kernels.sparsify import sparsify
+
+        name = node.outputs[0]
+        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+        if x.ndim != 4:  # a Gemm's 2-D input: the same rule in torch
+            return self._sparsify_dense(node, x, residual, rolling, scale)
+        y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT, self.spec,
+                           sumsq=self._sumsq[name])
+        return [y], [mask], lambda: x.numel()
+
+    def _sparsify_dense(self, node, x, residual, rolling, scale):
+        k = node.attrs["threshold"] * scale
+        carried = residual + x
+        emitted = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
+        residual.copy_(carried - emitted)
+        rolling.add_(ROLLING_WEIGHT * (x - rolling))
+        scale.copy_(torch.sqrt(torch.mean(rolling * rolling)))
+        return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
