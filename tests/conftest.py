@@ -1,15 +1,20 @@
 """One suite over every executor: tests of incremental semantics take the `executor` fixture. Without a
-GPU, Triton kernels run in Triton's interpreter (set before anything imports triton)."""
+GPU, Triton kernels run in Triton's interpreter: set before anything imports triton (helpers does)."""
 from __future__ import annotations
 
 import os
 
 import pytest
 
-from .helpers import INCREMENTAL_EXECUTORS, cuda_available
+try:
+    import torch
 
-if not cuda_available():
-    os.environ.setdefault("TRITON_INTERPRET", "1")
+    if not torch.cuda.is_available():
+        os.environ.setdefault("TRITON_INTERPRET", "1")
+except ImportError:
+    pass
+
+from .helpers import INCREMENTAL_EXECUTORS  # noqa: E402
 
 
 @pytest.fixture(params=INCREMENTAL_EXECUTORS)

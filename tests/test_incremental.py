@@ -21,31 +21,44 @@ from evconv.tools.default_model import build_default_model
 
 from evconv.tools.conformance_stream import light_models, logits_model, randomize_constant_of_shape_weights, stream_model
 
-from .helpers import FIXTURES, load_events, need_fixtures, one_node_model
+from .helpers import FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model
 from .test_ops import CASES, case_model
 
 SMALL = dict(height=20, width=28)
 LONG = bool(os.environ.get("EVCONV_LONG"))  # the long stream cases
 
 
-def _default(**kw):
-    return ev.load_model(build_default_model(**SMALL), name="default")
+TINY = dict(height=8, width=12)  # for the Triton interpreter
+
+
+def _size(executor="numpy") -> dict:
+    return TINY if interpreted(executor) else SMALL
+
+
+def _default(executor="numpy"):
+    return ev.load_model(build_default_model(**_size(executor)), name="default")
+
+
+def _voxel(executor="numpy", channels=5):
+    return (1, channels, _size(executor)["height"], _size(executor)["width"])
 
 
 def test_zero_threshold_equals_dense_every_step(executor):
-    session = IncrementalSession(_default(), threshold=0.0, refresh_every=1000, executor=executor)
-    rows = validate(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 5, 20, 28)}, 200, 0.05)))
-    assert len(rows) == 200 and not any(r["refreshed"] for r in rows[1:])
+    steps = 6 if interpreted(executor) else 200
+    session = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor)
+    rows = validate(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, steps, 0.05)))
+    assert len(rows) == steps and not any(r["refreshed"] for r in rows[1:])
     assert max(r["rel_l2"] for r in rows) <= 1e-5
 
 
 def test_threshold_rounds_and_refresh_restores(executor):
     """Feed-forward (the state is an ordinary input here): a refresh makes the output exact again."""
-    session = IncrementalSession(_default(), threshold=0.3, refresh_every=10, state_map={}, executor=executor)
-    frames = random_walk({"voxel": (1, 5, 20, 28), "state": (1, 16, 20, 28)}, 21, 0.05)
+    every = 3 if interpreted(executor) else 10
+    session = IncrementalSession(_default(executor), threshold=0.3, refresh_every=every, state_map={}, executor=executor)
+    frames = random_walk({"voxel": _voxel(executor), "state": _voxel(executor, 16)}, 2 * every + 1, 0.05)
     rows = validate(session, frames)
     assert any(r["rel_l2"] > 1e-4 for r in rows)  # rounding does change the output...
-    assert rows[10]["refreshed"] and rows[10]["rel_l2"] <= 1e-5 and rows[20]["rel_l2"] <= 1e-5  # ...refresh resets it
+    assert rows[every]["refreshed"] and rows[every]["rel_l2"] <= 1e-5 and rows[2 * every]["rel_l2"] <= 1e-5  # ...refresh resets it
 
 
 def test_state_pairs_found_by_name_and_shape():
@@ -109,14 +122,15 @@ def test_step_temporaries_share_slots_only_with_disjoint_lifetimes(build):
 
 
 def test_stats_count_skipped_work_on_sparse_input(executor):
-    session = IncrementalSession(_default(), threshold=0.0, refresh_every=100, executor=executor)
-    x = np.zeros((1, 5, 20, 28), np.float32)
+    session = IncrementalSession(_default(executor), threshold=0.0, refresh_every=100, executor=executor)
+    x = np.zeros(_voxel(executor), np.float32)
     session.step({"voxel": x})
     x = x.copy()
     x[0, 2, 5, 6] = 1.0  # one event-like change
     session.step({"voxel": x})
     head = next(l for l in session.history[-1].layers if l.node == "head")
-    assert 0 < head.executed_flops < head.dense_flops / 10 and head.active_tiles < head.total_tiles
+    assert head.active_tiles == 1  # the 3x3 reach of pixel (5, 6) stays inside output tile (1, 1)
+    assert 0 < head.executed_flops <= head.dense_flops / head.total_tiles
     unchanged = session.step({"voxel": x})  # no change at all: nothing upstream of the state runs
     head = next(l for l in session.history[-1].layers if l.node == "head")
     assert head.executed_flops == 0 and head.active_tiles == 0
@@ -129,7 +143,7 @@ def test_every_op_increment_matches_dense(name, executor):
     model = ev.load_model(case_model(name))
     session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
     shapes = {s.name: s.shape for s in model.inputs}
-    rows = validate(session, random_walk(shapes, 6, 0.2, seed=3))
+    rows = validate(session, random_walk(shapes, 3 if interpreted(executor) else 6, 0.2, seed=3))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 
@@ -220,6 +234,8 @@ def test_real_events_drive_both_firenets_exactly(model, encoding, bins, executor
     """t_p = 0 over 200 real 1 ms steps of a DVS128 recording (25 without EVCONV_LONG): equal to onnxruntime
     at every step, the recurrent state fed back by both."""
     need_fixtures()
+    if interpreted(executor):
+        pytest.skip("128x128 is too large for the Triton interpreter: test_triton_executor_follows_numpy_on_firenet")
     events = load_events("dvs128_lifetime/stripes.npz")
     frames = sliding_windows(events, encoding, bins=bins, steps=200 if LONG else 25)
     first, _ = next(sliding_windows(events, encoding, bins=bins, steps=1))
@@ -244,15 +260,37 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
     """The session consumes (x, x↑) windows directly: the same outputs as step(x) at every step, refreshes included."""
     from evconv.events import synthetic_events
 
-    model = ev.load_model(build_default_model(**SMALL))
-    events = synthetic_events(width=SMALL["width"], height=SMALL["height"], duration_us=80_000)
-    session = IncrementalSession(model, threshold=0.0, refresh_every=7, executor=executor)
-    reference = IncrementalSession(model, threshold=0.0, refresh_every=7)
-    windows = [(x.copy(), inc.copy()) for x, inc in sliding_windows(events, "voxel", 20_000, 1_000, 5, steps=20)]
+    size, (steps, every) = _size(executor), (8, 3) if interpreted(executor) else (20, 7)
+    model = ev.load_model(build_default_model(**size))
+    events = synthetic_events(width=size["width"], height=size["height"], duration_us=80_000)
+    session = IncrementalSession(model, threshold=0.0, refresh_every=every, executor=executor)
+    reference = IncrementalSession(model, threshold=0.0, refresh_every=every)
+    windows = [(x.copy(), inc.copy()) for x, inc in sliding_windows(events, "voxel", 20_000, 1_000, 5, steps=steps)]
     for (x, _), outputs in zip(windows, session.run_events(iter(windows))):
         expected = reference.step({"voxel": x})
         for name in outputs:
             np.testing.assert_allclose(outputs[name], expected[name], rtol=1e-5, atol=1e-6)
-    assert session.steps == 20 and sum(s.refreshed for s in session.history) == 3
+    assert session.steps == steps and sum(s.refreshed for s in session.history) == -(-steps // every)
     with pytest.raises(ev.errors.FeedShapeError, match="expects"):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
+
+
+@pytest.mark.parametrize("threshold,tol", [(0.0, 1e-5), (0.1, 1e-3)])
+def test_triton_executor_follows_numpy_on_firenet(threshold, tol):
+    """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
+    crop of real DVS128 voxel windows: equal at t_p = 0; at t_p = 0.1 within float differences of the scale
+    (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision."""
+    need_fixtures()
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    events = load_events("dvs128_lifetime/stripes.npz")
+    frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
+    model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
+    sessions = [IncrementalSession(model, {"voxel": frames[0].shape}, threshold=threshold, refresh_every=1000,
+                                   executor=name) for name in ("numpy", "triton")]
+    for x in frames:
+        spec, gpu = (s.step({"voxel": x}) for s in sessions)
+        for name in spec:
+            assert np.linalg.norm(gpu[name] - spec[name]) <= tol * np.linalg.norm(spec[name]), name
+        assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
+            [l.active_tiles for l in sessions[0].history[-1].layers]
