@@ -1,6 +1,7 @@
 """Shared test helpers: model builders, the reference comparison, fixture paths."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import evconv as ev
 from evconv.events import Events
 
 ONNX_DATA = Path(onnx.__file__).parent / "backend" / "test" / "data"
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+FIXTURES = Path(os.environ.get("EVCONV_FIXTURES", Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
 
 
 def cuda_available() -> bool:

@@ -13,6 +13,7 @@ from rich.table import Table
 
 import evconv as ev
 
+from ..executors import resolve_device
 from ..errors import EvconvError, FeedError, GraphError, ShapeError, SymbolicDimsError
 from ..incremental import IncrementalSession
 from ..inspection import inspect_report
@@ -98,8 +99,13 @@ def _layer_thresholds(items: list[str] | None) -> dict[str, float]:
 
 
 def _session(args, model, shapes) -> IncrementalSession:
+    """On a GPU: the Triton executor, refreshed by the torch dense executor (checked against onnxruntime by
+    compare and profile)."""
+    args.device = resolve_device(getattr(args, "device", "cpu"))
+    on_gpu = args.device == "cuda"
     return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh,
-                              thresholds=_layer_thresholds(args.layer_threshold))
+                              thresholds=_layer_thresholds(args.layer_threshold), device=args.device,
+                              refresh_with="torch" if on_gpu else "onnxruntime")
 
 
 def _incremental_report(args, model, shapes) -> dict:
@@ -140,9 +146,6 @@ def _stream_session(args):
 
 
 def cmd_profile(args, console) -> int:
-    if args.device != "cpu":
-        raise EvconvError(f"--device {args.device}: the GPU executor is not built yet; only the NumPy reference "
-                          "executor runs (--device cpu)")
     model, stream, session = _stream_session(args)
     layers = args.layers.split(",") if args.layers else default_probe_layers(session)
     unknown = set(layers) - {n.name for n in session.graph.nodes}
@@ -270,9 +273,14 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                         "`evconv inspect` lists it), overriding --threshold (repeatable)")
 
 
+def _device_option(p):
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help="auto (default: cuda when a GPU is visible), cpu (the NumPy reference executor) or cuda "
+                        "(the Triton executor; its refresh runs the torch dense executor)")
+
+
 def _profile_options(p):
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
-                   help="executor: cpu (the NumPy reference, default) or cuda (the Triton executor, once built)")
+    _device_option(p)
     p.add_argument("--plots", metavar="DIR", help="write heatmaps.png, skipped_per_layer.png, error.png and the report "
                         "(profile.json, profile.md) into DIR")
     p.add_argument("--layers", metavar="A,B,..", help="layers shown in the heatmaps (default: 4 evenly spaced convs)")
@@ -303,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--seed", type=int, default=0, help="seed of the random inputs")
     compare.add_argument("--tol", type=float, help="exit 1 when the worst relative L2 error exceeds this")
     _stream_options(compare, None, events_default=None)
+    _device_option(compare)
     profile = model_command("profile", "Run an event stream incrementally and densely; per layer: active tiles, "
                                        "skipped FLOPs, time, state bytes; the layer that loses most sparsity marked.")
     _stream_options(profile, 100)
@@ -315,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "window_end_us and skipped_fraction")
     run.add_argument("--images", metavar="DIR", help="write image-like outputs as PNG frames (flow as a colour wheel)")
     run.add_argument("--states", action="store_true", help="also keep the recurrent state outputs in OUT.npz")
+    _device_option(run)
     demo = model_command("demo", "The bundled model on the bundled synthetic scene: profile table, error, pictures.",
                          model=False)
     _stream_options(demo, 100)

@@ -89,6 +89,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                 probes.masks[(row["step"], layer)] = mask[0]
         if probes and row["step"] + 1 in probes.steps:
             previous["x"] = x.copy()  # event windows update their buffers in place
+        previous["increment"] = x - previous["last"] if "last" in previous else None
+        previous["last"] = x.copy()
         if on_step:
             on_step(row, frame)
 
@@ -96,6 +98,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
         session.executor.probes = set(probes.layers)
     rows = validate(session, frames, on_step=collect)
     session.executor.probes = set()
+    captured = captured_step_ms(session, {first_input: previous["increment"]}) if rows and len(rows) > 1 else None
     layers = layer_rows(session)
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
@@ -106,6 +109,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   onnxruntime_ms_per_step=1e3 * float(np.mean([r["reference_seconds"] for r in incremental])),
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
                   most_sparsity_lost=worst["node"])
+    if captured is not None:
+        totals["captured_ms_per_step"] = captured
     return dict(executor=session.executor.name, steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
                 tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
                 layers=layers, totals=totals,
@@ -113,6 +118,30 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                            worst_max_abs=max(r["max_abs"] for r in rows)),
                 rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
                 refreshed=[r["refreshed"] for r in rows])
+
+
+def captured_step_ms(session: IncrementalSession, increments: dict, repeats: int = 50) -> float | None:
+    """On a GPU, the steady-state step as the captured CUDA graph runs it (no per-layer stats, nothing read
+    back), timed by CUDA events over replays of the stream's last real input increment; None elsewhere. It
+    advances the state, so it runs after the report's steps."""
+    executor = session.executor
+    if getattr(executor, "device", None) is None or executor.device.type != "cuda":
+        return None
+    import torch
+
+    increments = {name: torch.from_numpy(v).to(executor.device) for name, v in increments.items()}
+    executor.collect_stats = False
+    try:
+        executor.step(increments)  # capture
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        for _ in range(repeats):
+            executor.step(increments)
+        end.record()
+        torch.cuda.synchronize()
+        return start.elapsed_time(end) / repeats
+    finally:
+        executor.collect_stats = True
 
 
 def _count(value: float) -> str:
@@ -160,10 +189,15 @@ def summary_line(report: dict) -> str:
     return (f"{report['steps']} steps of {report['step_ms']} ms ({report['events']}, {report['encoding']}, "
             f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}: "
             f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
-            f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step ({report['executor']} executor) vs "
+            f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step ({report['executor']} executor{_captured(t)}) vs "
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
             f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}; planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
             f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
+
+
+def _captured(totals: dict) -> str:
+    ms = totals.get("captured_ms_per_step")
+    return "" if ms is None else f" with per-layer stats; {ms:.3f} ms as one captured CUDA graph"
 
 
 def write_report(report: dict, probes: Probes | None, directory: str | Path) -> None:

@@ -32,3 +32,20 @@ def dense_executor(name: str | None = None, device: str = "cpu"):
 
 def incremental_executor_class(name: str | None = None, device: str = "cpu"):
     return _load(INCREMENTAL, "incremental", name, device)
+
+
+def resolve_device(device: str) -> str:
+    """"auto" -> "cuda" when torch sees a CUDA GPU, else "cpu"; "cuda" must exist."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise EvconvError(f"device '{device}': devices are auto, cpu and cuda")
+    if device == "cpu":
+        return device
+    try:
+        import torch
+    except ImportError:
+        available = False
+    else:
+        available = torch.cuda.is_available()
+    if device == "cuda" and not available:
+        raise EvconvError("device 'cuda': no CUDA GPU is visible to torch (or torch is not installed)")
+    return "cuda" if available else "cpu"
