@@ -1,0 +1,279 @@
+"""GPU benchmarks of the Triton executor against cuDNN, in one run on one card (issue [GPU executor] item 5).
+
+    python -m evconv.tools.bench_gpu [--quick] [--out DIR] [--fixtures DIR]
+
+(a) masked conv (conv mask + masked conv kernels, one CUDA graph) vs the best cuDNN run (fp32, TF32, fp16
+    channels-last; cudnn.benchmark) at active-tile fractions 0-100%, on the issue's shapes;
+(b) eight 32-channel 3x3 layers on real 1 ms count increments (sparsify + masked conv each) vs the same
+    eight cuDNN convs, each side one CUDA graph;
+(c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
+    and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16),
+    with the error against onnxruntime and the skipped fraction.
+Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph)
+unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import triton
+from triton.testing import do_bench_cudagraph
+
+from .. import tiles
+from ..executors.torch_ref import TorchDenseExecutor, to_device
+from ..importers import load_model
+from ..incremental import IncrementalSession
+from ..session import error_stats, onnxruntime_session
+from ..triton_kernels.masked_conv import masked_conv
+from ..triton_kernels.reference import tile_mask as torch_tile_mask
+from ..triton_kernels.sparsify import sparsify
+from .streams import EventStream
+
+TILE = tiles.TileSpec()
+FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
+
+
+def _ms(fn) -> float:
+    return float(do_bench_cudagraph(fn, rep=200, return_mode="median"))
+
+
+def _sparse_increment(c, h, w, fraction, rng) -> torch.Tensor:
+    """Random values in a `fraction` of the 4x4 tiles (every channel), zero elsewhere."""
+    th, tw = -(-h // 4), -(-w // 4)
+    on = torch.from_numpy(rng.random((1, 1, th, tw)) < fraction)
+    area = on.repeat_interleave(4, 2).repeat_interleave(4, 3)[..., :h, :w]
+    return (torch.randn(1, c, h, w) * area).float().cuda().contiguous()
+
+
+def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1) -> tuple[float, str]:
+    """The fastest of cuDNN fp32, TF32 and fp16 channels-last on this conv."""
+    torch.backends.cudnn.benchmark = True
+    results = {}
+    for name in ("fp32", "tf32", "fp16-cl"):
+        torch.backends.cudnn.allow_tf32 = name == "tf32"
+        if name == "fp16-cl":
+            xx, ww = x.half().to(memory_format=torch.channels_last), w.half().to(memory_format=torch.channels_last)
+        else:
+            xx, ww = x, w
+        results[name] = _ms(lambda: F.conv2d(xx, ww, padding=padding))
+    torch.backends.cudnn.allow_tf32 = False
+    name = min(results, key=results.get)
+    return results[name], name
+
+
+def bench_masked_conv(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(0)
+    rows = []
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    for c, m, h, wd in SHAPES[:2] if quick else SHAPES:
+        w = (torch.randn(m, c, 3, 3, device="cuda") * 0.1).contiguous()
+        dense_ms, dense_kind = best_cudnn(torch.randn(1, c, h, wd, device="cuda"), w)
+        for fraction in FRACTIONS[::2] if quick else FRACTIONS:
+            x = _sparse_increment(c, h, wd, fraction, rng)
+            mask = torch_tile_mask(x, TILE)
+            out = torch.empty(1, m, h, wd, device="cuda")
+            out_mask = torch.empty(TILE.grid(out.shape), dtype=torch.int32, device="cuda")
+            reach = torch.empty((1, mask.shape[1]) + out_mask.shape[2:], dtype=torch.int32, device="cuda")
+            row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
+            for precision in ("ieee", "tf32"):
+                run = lambda: masked_conv(x, w, mask, out.shape, attrs, TILE, out=out, out_mask=out_mask,  # noqa: E731
+                                          reach=reach, precision=precision)
+                run()
+                ref = F.conv2d(x, w, padding=1)
+                row[f"{precision}_rel_err"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
+                row[f"{precision}_ms"] = _ms(run)
+                row[f"{precision}_speedup"] = dense_ms / row[f"{precision}_ms"]
+            row["computed_tiles"] = float((out_mask[:, 0] != 0).float().mean())
+            rows.append(row)
+    return rows
+
+
+def _count_increments(path: Path, steps: int) -> list[torch.Tensor]:
+    stream = EventStream(str(path), "count", 50.0, 1.0, steps + 1)
+    return [torch.from_numpy(inc.copy()).cuda() for _, inc in list(stream.windows())[1:]]
+
+
+def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
+    """Eight 32-channel 3x3 convs: 2->32, then 7 x 32->32, on real count increments."""
+    rows = []
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    for name in ("dvs128_lifetime/stripes.npz", "ecd_slider_depth/events_chunk.npz")[: 1 if quick else 2]:
+        increments = _count_increments(fixtures / "events" / name, 20)
+        _, c, h, wd = increments[0].shape
+        weights = [(torch.randn(32, c if i == 0 else 32, 3, 3, device="cuda") * 0.2).contiguous() for i in range(8)]
+        x_static = increments[-1].clone()
+        bufs = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
+        residual = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
+        rolling = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
+        scale = [torch.zeros((), device="cuda") for _ in range(8)]
+
+        def incremental():
+            x = x_static
+            mask = torch_tile_mask(x, TILE)
+            for i, w in enumerate(weights):
+                if i:
+                    x, mask = sparsify(x, residual[i], rolling[i], scale[i], 0.0, 0.02, TILE)
+                x, mask, _ = masked_conv(x, w, mask, bufs[i].shape, attrs, TILE, out=bufs[i])
+            return x
+
+        def dense():
+            x = x_static
+            for w in weights:
+                x = F.conv2d(x, w, padding=1)
+            return x
+
+        torch.backends.cudnn.benchmark = True
+        dense_ms = _ms(dense)
+        times, fractions = [], []
+        for inc in increments[-5:]:
+            x_static.copy_(inc)
+            times.append(_ms(incremental))
+            fractions.append(float((torch_tile_mask(x_static, TILE) != 0).float().mean()))
+        err = float((incremental() - dense()).norm() / dense().norm().clamp_min(1e-30))
+        rows.append(dict(stream=name, shape=f"{c}x{h}x{wd}", input_active_tiles=float(np.mean(fractions)),
+                         incremental_ms=float(np.median(times)), cudnn_fp32_ms=dense_ms,
+                         speedup=dense_ms / float(np.median(times)), rel_err=err))
+    return rows
+
+
+def _dense_graph(executor, graph, feeds):
+    static = {k: v.clone() for k, v in feeds.items()}
+    for _ in range(2):
+        executor.run_tensors(graph, static)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        out = executor.run_tensors(graph, static)
+    return g, out
+
+
+def bench_firenet(fixtures: Path, quick: bool) -> list[dict]:
+    rows = []
+    cases = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
+    steps = 60 if quick else 300
+    for model_name, encoding in cases:
+        model = load_model(fixtures / "models" / model_name)
+        stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps)
+        frames = [x.copy() for x in stream.frames()]
+        for threshold in (0.0, 0.1):
+            session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
+                                         device="cuda", refresh_with="torch")
+            # accuracy and skipped work, with per-layer stats
+            reference = onnxruntime_session(session.model)
+            state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
+            errors, skipped = [], []
+            primary = [o for o in session.graph.outputs if o not in session.state_map.values()]
+            for x in frames:
+                ours = session.step({session.inputs[0]: x})
+                theirs = dict(zip(session.graph.outputs, reference.run(session.graph.outputs, {session.inputs[0]: x, **state})))
+                state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
+                errors.append(max(error_stats(ours[o], theirs[o])["rel_l2"] for o in primary))
+                if not session.history[-1].refreshed:
+                    skipped.append(session.history[-1].skipped_fraction)
+            # timing: every step of the stream again through the captured graph, refreshes included
+            session.reset()
+            session.executor.collect_stats = False
+            step_ms = []
+            for x in frames:
+                torch.cuda.synchronize()
+                start = time.perf_counter()
+                session.step({session.inputs[0]: x})
+                torch.cuda.synchronize()
+                step_ms.append(1e3 * (time.perf_counter() - start))
+            increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
+            replay = []
+            for inc in increments:
+                replay.append(_ms(lambda: session.executor.step({session.inputs[0]: inc})))
+            rows.append(dict(model=model_name, encoding=encoding, threshold=threshold, steps=len(frames),
+                             worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
+                             skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
+                             session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
+                             session_step_p99_ms=float(np.percentile(step_ms[2:], 99))))
+        # dense baselines on the same input
+        graph = session.graph
+        feeds = {session.inputs[0]: to_device(frames[-1], "cuda")}
+        feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
+        dense = TorchDenseExecutor("cuda")
+        torch.backends.cudnn.benchmark = True
+        eager = _ms(lambda: dense.run_tensors(graph, feeds))
+        g, _ = _dense_graph(dense, graph, feeds)
+        graphed = _ms(g.replay)
+        half = TorchDenseExecutor("cuda")
+        half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
+        gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
+        graphed_half = _ms(gh.replay)
+        for row in rows[-2:]:
+            row.update(dense_eager_fp32_ms=eager, dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=graphed_half)
+            best = min(eager, graphed, graphed_half)
+            row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
+    return rows
+
+
+def _table(rows: list[dict], columns: list[str]) -> str:
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}" if abs(v) < 1000 else f"{v:.0f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m evconv.tools.bench_gpu", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer shapes, fractions and steps")
+    parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
+    parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
+    parser.add_argument("--parts", default="abc", help="which benchmarks: a, b, c (default abc)")
+    args = parser.parse_args(argv)
+    fixtures = Path(args.fixtures)
+    header = dict(card=torch.cuda.get_device_name(), torch=torch.__version__, triton=triton.__version__,
+                  date=datetime.date.today().isoformat(), commit=_commit())
+    results = dict(header=header)
+    if "a" in args.parts:
+        results["masked_conv"] = bench_masked_conv(args.quick)
+    if "b" in args.parts:
+        results["stack"] = bench_stack(fixtures, args.quick)
+    if "c" in args.parts:
+        results["firenet"] = bench_firenet(fixtures, args.quick)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
+    text = [f"# GPU benchmark: {header['card']}, torch {header['torch']}, triton {header['triton']}, "
+            f"commit {header['commit']}, {header['date']}"]
+    if "masked_conv" in results:
+        text += ["", "## (a) masked 3x3 conv vs the best cuDNN", "", _table(results["masked_conv"], [
+            "shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms", "ieee_ms", "ieee_speedup", "tf32_ms",
+            "tf32_speedup", "ieee_rel_err", "tf32_rel_err"])]
+    if "stack" in results:
+        text += ["", "## (b) eight 32-channel 3x3 layers on real 1 ms increments", "", _table(results["stack"], [
+            "stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"])]
+    if "firenet" in results:
+        text += ["", "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, refresh 100)", "",
+                 _table(results["firenet"], ["model", "encoding", "threshold", "skipped_fraction", "worst_rel_l2",
+                                             "captured_step_ms", "session_step_median_ms", "session_step_p99_ms",
+                                             "dense_eager_fp32_ms", "dense_graph_fp32_ms", "dense_graph_fp16_ms",
+                                             "speedup_vs_best_dense"])]
+    (out / "bench_gpu.md").write_text("\n".join(text) + "\n")
+    print("\n".join(text))
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+if __name__ == "__main__":
+    main()
