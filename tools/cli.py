@@ -171,8 +171,11 @@ def cmd_profile(args, console) -> int:
 
 def cmd_demo(args, console) -> int:
     args.model, args.events, args.shape = DEFAULT_MODEL, SYNTHETIC, None
-    console.print("evconv demo: the bundled FireNet-like model on the bundled synthetic event scene, "
-                  "incremental (NumPy) vs onnxruntime dense")
+    args.device = resolve_device(args.device)
+    executor = "the Triton executor on the GPU" if args.device == "cuda" else "the NumPy executor on the CPU"
+    if not args.json:
+        console.print(f"evconv demo: the bundled FireNet-like model on the bundled synthetic event scene, "
+                      f"incremental ({executor}) vs onnxruntime dense")
     return cmd_profile(args, console)
 
 
