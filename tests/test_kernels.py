@@ -17,6 +17,7 @@ if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
 from evconv.triton_kernels import reference  # noqa: E402
+from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
 from evconv.triton_kernels.masked_conv import masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
 
@@ -106,3 +107,29 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
     if activity == "none":
         assert not out_mask.any() and not y.any()
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+def test_tile_mask_kernel_equals_reference_and_numpy(activity):
+    rng = np.random.default_rng(len(activity))
+    shape = (2, 6, 9, 11)
+    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    mask = tile_mask(_t(x), TILE)
+    torch.testing.assert_close(mask, reference.tile_mask(_t(x), TILE), rtol=0, atol=0)
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(x, TILE))
+
+
+@pytest.mark.parametrize("op", sorted(UNARY_CODES))
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+def test_unary_increment_kernel_equals_the_rule(op, activity):
+    rng = np.random.default_rng(len(op) + len(activity))
+    shape = (1, 6, 9, 11)
+    inc = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    acc = (rng.standard_normal(shape) * 2).astype(np.float32)
+    f = {"Relu": lambda v: np.maximum(v, 0), "LeakyRelu": lambda v: np.where(v >= 0, v, 0.1 * v),
+         "Sigmoid": lambda v: 1 / (1 + np.exp(-v)), "Tanh": np.tanh}[op]
+    for update in (False, True):
+        acc_t = _t(acc)
+        y = unary_increment(op, _t(inc), acc_t, _t(tiles.tile_mask(inc, TILE)), TILE, alpha=0.1, update=update)
+        np.testing.assert_allclose(y.cpu().numpy(), f(acc + inc) - f(acc), rtol=1e-5, atol=2e-6)
+        np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)

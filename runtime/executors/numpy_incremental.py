@@ -224,7 +224,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
             for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
                 if name and self.last_use.get(name) == index:
                     if name in self.accumulated:
-                        self.state[("accumulator", name)] += incs[name]
+                        self._accumulate(name, incs[name])
                     incs.pop(name, None)
                     masks.pop(name, None)
         return stats
@@ -282,6 +282,9 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     def _elapsed(self, start: float) -> float:
         return time.perf_counter() - start
+
+    def _accumulate(self, name: str, increment) -> None:
+        self.state[("accumulator", name)] += increment
 
     def _unchanged(self, variables, masks) -> bool:
         return all(not masks[v].any() for v in variables)

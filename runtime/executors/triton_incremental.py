@@ -21,6 +21,8 @@ from .. import tiles
 from ..errors import EvconvError
 from ..ir import Graph
 from . import torch_ref
+from ..rules import MaskRule
+from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import ROLLING_WEIGHT, NumpyIncrementalExecutor, _conv_work
 from .torch_ref import to_device, torch_dtype
@@ -36,8 +38,6 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if self.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") != "1":
             raise EvconvError("the Triton executor needs a CUDA GPU; on a CPU it runs only under Triton's "
                               "interpreter (TRITON_INTERPRET=1 before triton is imported)")
-        from ..triton_kernels import masked_conv, sparsify  # noqa: F401  (fail here, not in the first step)
-
         self._constants = {k: to_device(v, self.device) for k, v in graph.constants.items()}
         self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
                       for b in plan.buffers}
@@ -46,6 +46,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.output_names = set(graph.outputs)
         self.last_use = graph.last_use()
         self.collect_stats = True  # False: no per-layer stats, and on CUDA each step replays one captured graph
+        # unary nonlinearities with a kernel: increment and accumulator update in one pass when the node is
+        # its input's last reader
+        self._unary_kernel = {n.name for n in graph.nodes if n.op in UNARY_CODES and self.rules[n.name].mask is MaskRule.OR
+                              and len(graph.values[n.inputs[0]].shape) == 4}
+        self._fused_updates = {n.inputs[0] for i, n in enumerate(graph.nodes)
+                               if n.name in self._unary_kernel and self.last_use[n.inputs[0]] == i}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -106,11 +112,21 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return value.to(self.device) if isinstance(value, torch.Tensor) else to_device(value, self.device)
 
     def _tile_mask(self, x):
-        from ..triton_kernels import reference
-
         if x.ndim != 4:
             return (x != 0).any().reshape(1).to(torch.int32)
-        return reference.tile_mask(x, self.spec)
+        return tile_mask(x.contiguous(), self.spec)
+
+    def _node_increment(self, node, incs, masks):
+        if node.name not in self._unary_kernel:
+            return super()._node_increment(node, incs, masks)
+        x = node.inputs[0]
+        y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], masks[x], self.spec,
+                            node.attrs.get("alpha", 0.0), update=x in self._fused_updates)
+        return [y], [masks[x]], lambda: self._executed_flops(node, masks[x])
+
+    def _accumulate(self, name: str, increment) -> None:
+        if name not in self._fused_updates:  # else the unary kernel has added it
+            super()._accumulate(name, increment)
 
     def _fraction(self, mask) -> float:
         return float((mask != 0).float().mean()) if mask.numel() else 0.0
