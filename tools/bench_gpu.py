@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -239,35 +240,36 @@ def main(argv=None):
     header = dict(card=torch.cuda.get_device_name(), torch=torch.__version__, triton=triton.__version__,
                   date=datetime.date.today().isoformat(), commit=_commit())
     results = dict(header=header)
-    if "a" in args.parts:
-        results["masked_conv"] = bench_masked_conv(args.quick)
-    if "b" in args.parts:
-        results["stack"] = bench_stack(fixtures, args.quick)
-    if "c" in args.parts:
-        results["firenet"] = bench_firenet(fixtures, args.quick)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
     text = [f"# GPU benchmark: {header['card']}, torch {header['torch']}, triton {header['triton']}, "
             f"commit {header['commit']}, {header['date']}"]
-    if "masked_conv" in results:
-        text += ["", "## (a) masked 3x3 conv vs the best cuDNN", "", _table(results["masked_conv"], [
-            "shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms", "ieee_ms", "ieee_speedup", "tf32_ms",
-            "tf32_speedup", "ieee_rel_err", "tf32_rel_err"])]
-    if "stack" in results:
-        text += ["", "## (b) eight 32-channel 3x3 layers on real 1 ms increments", "", _table(results["stack"], [
-            "stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"])]
-    if "firenet" in results:
-        text += ["", "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, refresh 100)", "",
-                 _table(results["firenet"], ["model", "encoding", "threshold", "skipped_fraction", "worst_rel_l2",
-                                             "captured_step_ms", "session_step_median_ms", "session_step_p99_ms",
-                                             "dense_eager_fp32_ms", "dense_graph_fp32_ms", "dense_graph_fp16_ms",
-                                             "speedup_vs_best_dense"])]
-    (out / "bench_gpu.md").write_text("\n".join(text) + "\n")
-    print("\n".join(text))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for part, key, run, title, columns in PARTS:
+        if part not in args.parts:
+            continue
+        results[key] = run(fixtures, args.quick)
+        text += ["", title, "", _table(results[key], columns)]
+        print("\n".join(text[-4:]), flush=True)  # each table as soon as it is measured
+        (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
+        (out / "bench_gpu.md").write_text("\n".join(text) + "\n")
+
+
+PARTS = [
+    ("a", "masked_conv", lambda fixtures, quick: bench_masked_conv(quick), "## (a) masked 3x3 conv vs the best cuDNN",
+     ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms", "ieee_ms", "ieee_speedup", "tf32_ms",
+      "tf32_speedup", "ieee_rel_err", "tf32_rel_err"]),
+    ("b", "stack", bench_stack, "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
+     ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
+    ("c", "firenet", bench_firenet, "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
+     "refresh 100)", ["model", "encoding", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
+                      "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
+                      "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
+]
 
 
 def _commit() -> str:
+    if os.environ.get("EVCONV_COMMIT"):
+        return os.environ["EVCONV_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                               cwd=Path(__file__).parent).stdout.strip() or "unknown"
