@@ -18,7 +18,7 @@ if not triton_available():
 
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
-from evconv.triton_kernels.masked_conv import masked_conv  # noqa: E402
+from evconv.triton_kernels.masked_conv import masked_conv, written_shape  # noqa: E402
 from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
 
 TILE = tiles.TileSpec(4, 4, 4)
@@ -133,3 +133,21 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
         y = unary_increment(op, _t(inc), acc_t, _t(tiles.tile_mask(inc, TILE)), TILE, alpha=0.1, update=update)
         np.testing.assert_allclose(y.cpu().numpy(), f(acc + inc) - f(acc), rtol=1e-5, atol=2e-6)
         np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)
+
+
+def test_persistent_output_clears_only_what_it_wrote_before():
+    """With `written`, an unreached tile is not stored: the tiles written last call are cleared, the rest
+    keep the zeros they had, and every call still equals the reference."""
+    rng = np.random.default_rng(5)
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
+    out_shape = (1, 7, 11, 13)
+    out = torch.zeros(out_shape, device=DEVICE)
+    written = torch.zeros(written_shape(out_shape, TILE), dtype=torch.int8, device=DEVICE)
+    for activity in ("random", "one", "none", "corner", "all", "one"):
+        x = _t((rng.standard_normal((1, 5, 11, 13)) * _activity(activity, (1, 5, 11, 13), rng)).astype(np.float32))
+        mask = reference.tile_mask(x, TILE)
+        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, out=out, written=written)
+        assert y.data_ptr() == out.data_ptr()
+        torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
+        assert torch.equal(written[:, 0] != 0, (out_mask[0, 0] != 0).reshape(-1))

@@ -33,7 +33,7 @@ from ..executors.torch_ref import TorchDenseExecutor, to_device
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.masked_conv import masked_conv
+from ..triton_kernels.masked_conv import masked_conv, written_shape
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import sparsify
 from .streams import EventStream
@@ -84,10 +84,11 @@ def bench_masked_conv(quick: bool) -> list[dict]:
             out = torch.empty(1, m, h, wd, device="cuda")
             out_mask = torch.empty(TILE.grid(out.shape), dtype=torch.int32, device="cuda")
             reach = torch.empty((1, mask.shape[1]) + out_mask.shape[2:], dtype=torch.int32, device="cuda")
+            written = torch.zeros(written_shape(out.shape, TILE), dtype=torch.int8, device="cuda")
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             for precision in ("ieee", "tf32"):
                 run = lambda: masked_conv(x, w, mask, out.shape, attrs, TILE, out=out, out_mask=out_mask,  # noqa: E731
-                                          reach=reach, precision=precision)
+                                          reach=reach, precision=precision, written=written)
                 run()
                 ref = F.conv2d(x, w, padding=1)
                 row[f"{precision}_rel_err"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
@@ -113,6 +114,7 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
         weights = [(torch.randn(32, c if i == 0 else 32, 3, 3, device="cuda") * 0.2).contiguous() for i in range(8)]
         x_static = increments[-1].clone()
         bufs = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
+        written = [torch.zeros(written_shape(b.shape, TILE), dtype=torch.int8, device="cuda") for b in bufs]
         residual = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
         rolling = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
         scale = [torch.zeros((), device="cuda") for _ in range(8)]
@@ -123,7 +125,7 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
             for i, w in enumerate(weights):
                 if i:
                     x, mask = sparsify(x, residual[i], rolling[i], scale[i], 0.0, 0.02, TILE)
-                x, mask, _ = masked_conv(x, w, mask, bufs[i].shape, attrs, TILE, out=bufs[i])
+                x, mask, _ = masked_conv(x, w, mask, bufs[i].shape, attrs, TILE, out=bufs[i], written=written[i])
             return x
 
         def dense():

@@ -83,7 +83,7 @@ def _conv_mask_kernel(
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW,
     # geometry
@@ -91,6 +91,7 @@ def _masked_conv_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
+    PERSISTENT: tl.constexpr,
 ):
     pid = tl.program_id(0)  # output tile
     tw = pid % OTW
@@ -103,7 +104,13 @@ def _masked_conv_kernel(
     k = tl.arange(0, BLOCK_K)
     inside = (oy < HO) & (ox < WO)
     acc = tl.zeros((TILE_H * TILE_W, BLOCK_M), tl.float32)
-    if tl.load(out_mask_ptr + ((n * OCB) * OTH + th) * OTW + tw) != 0:
+    reached = tl.load(out_mask_ptr + ((n * OCB) * OTH + th) * OTW + tw) != 0
+    store = True
+    if PERSISTENT:  # y keeps zeros where nothing was written: clear only the tiles written last step
+        written = written_ptr + pid * tl.num_programs(1) + tl.program_id(1)
+        store = reached | (tl.load(written) != 0)
+        tl.store(written, reached.to(tl.int8))
+    if reached:
         for cb in range(CB):
             if tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw) != 0:
                 c = cb * CHANNELS + k
@@ -120,8 +127,9 @@ def _masked_conv_kernel(
                             w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
                         wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
                         acc += tl.dot(xv, wv, input_precision=PRECISION)
-    tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc,
-             mask=inside[:, None] & (m[None, :] < M))
+    if store:
+        tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc,
+                 mask=inside[:, None] & (m[None, :] < M))
 
 
 def _geometry(attrs):
@@ -153,10 +161,12 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None, reach: torch.Tensor | None = None,
-                precision: str = "ieee"):
+                precision: str = "ieee", written: torch.Tensor | None = None):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32; w (M, C, KH, KW), or (C, M, KH, KW) when transposed; precision "ieee" (exact
-    fp32) or "tf32"."""
+    fp32) or "tf32". `written` (int8, `written_shape(...)`, zeros at first) with the same `out` every call
+    makes the output persistent: only reached tiles, and those reached by the previous call, are stored,
+    so an unreached tile costs no memory traffic at all."""
     check_tensors("masked_conv", x=x, w=w)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
@@ -166,13 +176,26 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     out = torch.empty(out_shape, dtype=torch.float32, device=x.device) if out is None else out
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = out_mask.shape
-    block_m = max(16, min(64, triton.next_power_of_2(m)))
+    block_m = _block_m(m)
+    if written is not None and (out is None or tuple(written.shape) != written_shape(out_shape, tile)):
+        raise KernelInputError(f"masked_conv: a persistent output needs `out` and `written` of shape "
+                               f"{written_shape(out_shape, tile)}")
     _masked_conv_kernel[(n * oth * otw, triton.cdiv(m, block_m))](
-        x, w, out, in_mask, out_mask, reach,
+        x, w, out, in_mask, out_mask, reach, out if written is None else written,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
         *_geometry(attrs),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
-        PRECISION=precision,
+        PRECISION=precision, PERSISTENT=written is not None,
     )
     return out, out_mask, reach
+
+
+def _block_m(m: int) -> int:
+    return max(16, min(64, triton.next_power_of_2(m)))
+
+
+def written_shape(out_shape, tile) -> tuple[int, ...]:
+    """(programs over output tiles, programs over output channels) of the masked conv's grid."""
+    n, m, ho, wo = out_shape
+    return (n * -(-ho // tile.height) * -(-wo // tile.width), -(-m // _block_m(m)))
