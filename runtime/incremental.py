@@ -79,6 +79,8 @@ class IncrementalSession:
             if s_in not in self.graph.inputs or s_out not in self.graph.outputs:
                 raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input and a graph output")
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
+        # the outputs that matter to the user: not recurrent states (all outputs if every one is a state)
+        self.primary_outputs = [o for o in self.graph.outputs if o not in self.state_map.values()] or list(self.graph.outputs)
         self.refresh_every, self.tile = refresh_every, tile
         self.plan = plan(self.graph, tile)
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(

@@ -22,6 +22,21 @@ def random_walk(shapes: dict[str, tuple], steps: int, density: float = 0.02, see
             v[where] += rng.standard_normal(np.count_nonzero(where)).astype(np.float32) * 0.5
 
 
+def task_error(ours: np.ndarray, reference: np.ndarray) -> dict:
+    """What the error means for the task, where the output's shape says what it is: a 2-channel map is
+    optical flow (mean endpoint error in pixels, and relative to the mean flow magnitude); a 1- or
+    3-channel map is an image (PSNR in dB over the reference's value range). Else {}."""
+    if ours.ndim != 4 or ours.shape[0] != 1 or ours.shape[1] not in (1, 2, 3) or min(ours.shape[2:]) < 4:
+        return {}
+    if ours.shape[1] == 2:
+        epe = float(np.mean(np.linalg.norm(ours - reference, axis=1)))
+        magnitude = float(np.mean(np.linalg.norm(reference, axis=1)))
+        return dict(epe_px=epe, relative_epe=epe / magnitude if magnitude > 0 else float(epe > 0))
+    mse = float(np.mean(np.square(ours.astype(np.float64) - reference)))
+    peak = float(reference.max() - reference.min())
+    return dict(psnr_db=10 * np.log10(peak**2 / mse) if mse > 0 and peak > 0 else float("inf"))
+
+
 def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> list[dict]:
     """Each frame through the session and through onnxruntime dense (its own recurrence); per-step errors
     and wall times (`seconds` ours, `reference_seconds` onnxruntime's). on_step(row, frame) sees each step."""
@@ -37,10 +52,13 @@ def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) 
         seconds, reference_seconds = middle - start, time.perf_counter() - middle
         state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
         errors = {n: error_stats(ours[n], theirs[n]) for n in ours}
+        primary = session.primary_outputs
         last = session.history[-1]
         rows.append(dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
                          rel_l2=max(e["rel_l2"] for e in errors.values()),
                          max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
+                         primary_rel_l2=max(errors[n]["rel_l2"] for n in primary),
+                         task={n: task_error(ours[n], theirs[n]) for n in primary if task_error(ours[n], theirs[n])},
                          seconds=seconds, reference_seconds=reference_seconds))
         if on_step:
             on_step(rows[-1], frame)
@@ -55,4 +73,19 @@ def stream_report(session: IncrementalSession, frames: Iterable[dict]) -> dict:
                for name in rows[0]["outputs"]}
     return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),
                 rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
-                refreshed=[r["refreshed"] for r in rows])
+                refreshed=[r["refreshed"] for r in rows], **primary_summary(rows))
+
+
+def primary_summary(rows: list[dict]) -> dict:
+    """Errors of the primary outputs (not recurrent states) over a run: worst and mean relative L2, per
+    step, and each task measure's worst (largest EPE, lowest PSNR) and mean."""
+    out = dict(worst_primary_rel_l2=max(r["primary_rel_l2"] for r in rows),
+               mean_primary_rel_l2=float(np.mean([r["primary_rel_l2"] for r in rows])),
+               primary_rel_l2=[r["primary_rel_l2"] for r in rows], task={})
+    for name in rows[0]["task"]:
+        for key in rows[0]["task"][name]:
+            values = [r["task"][name][key] for r in rows if name in r["task"]]
+            finite = [v for v in values if np.isfinite(v)]
+            worst = min(values) if key == "psnr_db" else max(values)
+            out["task"].setdefault(name, {})[key] = dict(worst=worst, mean=float(np.mean(finite)) if finite else worst)
+    return out

@@ -16,7 +16,7 @@ from rich.table import Table
 
 from ..incremental import IncrementalSession
 from ..rules import SPARSIFIED_OPS
-from ..validation import validate
+from ..validation import primary_summary, validate
 
 PROBE_COUNT = 4  # heatmap layers and steps shown by default
 
@@ -115,7 +115,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                 tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
                 layers=layers, totals=totals,
                 error=dict(worst_rel_l2=max(r["rel_l2"] for r in rows), mean_rel_l2=float(np.mean([r["rel_l2"] for r in rows])),
-                           worst_max_abs=max(r["max_abs"] for r in rows)),
+                           worst_max_abs=max(r["max_abs"] for r in rows), **primary_summary(rows)),
                 rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
                 refreshed=[r["refreshed"] for r in rows])
 
@@ -191,8 +191,18 @@ def summary_line(report: dict) -> str:
             f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
             f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step ({report['executor']} executor{_captured(t)}) vs "
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
-            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e}; planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
+            f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e} (primary outputs {e['worst_primary_rel_l2']:.2e}, "
+            f"mean {e['mean_primary_rel_l2']:.2e}{_task_text(e['task'])}); planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
             f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
+
+
+def _task_text(task: dict) -> str:
+    parts = []
+    for name, measures in task.items():
+        for key, v in measures.items():
+            unit = {"epe_px": " px EPE", "relative_epe": " relative EPE", "psnr_db": " dB PSNR"}[key]
+            parts.append(f"{name}: {v['mean']:.3g}{unit} (worst {v['worst']:.3g})")
+    return "; " + ", ".join(parts) if parts else ""
 
 
 def _captured(totals: dict) -> str:

@@ -1,0 +1,36 @@
+"""Errors that mean something: the primary outputs apart from the recurrent states, and task measures."""
+from __future__ import annotations
+
+import numpy as np
+
+import evconv as ev
+from evconv.incremental import IncrementalSession
+from evconv.tools.default_model import build_default_model
+from evconv.validation import random_walk, stream_report, task_error
+
+
+def test_flow_error_is_the_mean_endpoint_error():
+    reference = np.zeros((1, 2, 8, 8), np.float32)
+    reference[:, 0] = 2.0  # 2 px to the right everywhere
+    ours = reference.copy()
+    ours[:, 1] = 0.5  # 0.5 px off vertically everywhere
+    measures = task_error(ours, reference)
+    assert np.isclose(measures["epe_px"], 0.5) and np.isclose(measures["relative_epe"], 0.25)
+
+
+def test_image_error_is_psnr_over_the_references_range():
+    reference = np.linspace(0, 1, 64, dtype=np.float32).reshape(1, 1, 8, 8)
+    ours = reference + np.float32(0.01)
+    assert np.isclose(task_error(ours, reference)["psnr_db"], 40.0, atol=1e-3)
+    assert task_error(np.zeros((1, 32, 8, 8)), np.zeros((1, 32, 8, 8))) == {}  # a feature map: no task measure
+
+
+def test_primary_outputs_exclude_the_recurrent_state():
+    model = ev.load_model(build_default_model(height=12, width=16))
+    session = IncrementalSession(model, threshold=0.3, refresh_every=100)
+    assert session.primary_outputs == ["image"]
+    report = stream_report(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 5, 12, 16)}, 6, 0.05)))
+    per_output = report["outputs"]
+    assert report["worst_primary_rel_l2"] == per_output["image"]["rel_l2"] > 0
+    assert report["worst_rel_l2"] == max(o["rel_l2"] for o in per_output.values())
+    assert set(report["task"]["image"]["psnr_db"]) == {"worst", "mean"}
