@@ -65,15 +65,17 @@ class IncrementalSession:
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
-    ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`.
+    ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`;
+    gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"
+    (the same, at most a `budget` fraction of the tiles per step).
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
-                 executor: str | None = None, device: str = "cpu"):
+                 executor: str | None = None, device: str = "cpu", gate: str = "element", budget: float = 1.0):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
-        self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds)
+        self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
         self.state_map = dict(find_state_pairs(self.graph) if state_map is None else state_map)
         for s_in, s_out in self.state_map.items():
             if s_in not in self.graph.inputs or s_out not in self.graph.outputs:

@@ -52,13 +52,19 @@ def fold_batchnorm(graph: Graph) -> None:
         graph.values.pop(name, None)
 
 
-def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None) -> list[str]:
+def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None,
+                       gate: str = "element", budget: float = 1.0) -> list[str]:
     """Put a Sparsify node before the activation input of chosen layers; return their names.
 
     policy: "default" (every op the rules mark sparsified: Conv, ConvTranspose, Gemm), "none", or a list of
     node names.
-    overrides: {layer name: threshold} for per-layer t_p.
+    overrides: {layer name: threshold} for per-layer t_p. gate, budget: how each decides what to emit
+    (executors/numpy_incremental.py: SPARSIFY_GATES).
     """
+    if gate not in ("element", "tile", "budget"):
+        raise GraphError(f"sparsifier gate '{gate}': gates are element, tile and budget")
+    if not 0.0 < budget <= 1.0:
+        raise GraphError(f"sparsifier budget {budget}: a fraction of the tiles, in (0, 1]")
     overrides = overrides or {}
     if policy == "none":
         chosen = set()
@@ -77,7 +83,8 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
         source = node.inputs[0] if node.inputs else ""
         if node.name in chosen and source and source not in graph.constants:
             name = f"{node.name}__sparsify"
-            nodes.append(Node("Sparsify", name, [source], [name], dict(threshold=overrides.get(node.name, threshold))))
+            attrs = dict(threshold=overrides.get(node.name, threshold), gate=gate, budget=budget)
+            nodes.append(Node("Sparsify", name, [source], [name], attrs))
             graph.values[name] = Value(name, graph.values[source].shape, graph.values[source].dtype)
             node.inputs = [name] + node.inputs[1:]
             inserted.append(name)

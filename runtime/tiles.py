@@ -84,6 +84,23 @@ def mask_pixels(mask: np.ndarray, spec: TileSpec, height: int, width: int) -> np
     return pix[..., :height, :width]
 
 
+def tile_rms(x: np.ndarray, spec: TileSpec) -> np.ndarray:
+    """(N, CB, TH, TW): the RMS of each (channel block, tile) of x over its in-bounds elements."""
+    n, c, h, w = x.shape
+    gn, gc, gh, gw = spec.grid(x.shape)
+    pad = ((0, 0), (0, gc * spec.channels - c), (0, gh * spec.height - h), (0, gw * spec.width - w))
+    squares = np.pad(np.square(x, dtype=np.float64), pad).reshape(n, gc, spec.channels, gh, spec.height, gw, spec.width)
+    counts = np.einsum("b,ij->bij", block_channels(spec, c), tile_pixels(spec, h, w))
+    return np.sqrt(squares.sum(axis=(2, 4, 6)) / counts)
+
+
+def expand(selected: np.ndarray, spec: TileSpec, shape) -> np.ndarray:
+    """(N, CB, TH, TW) bool -> a bool of `shape` (N, C, H, W): every element of the selected tiles."""
+    n, c, h, w = shape
+    out = np.repeat(np.repeat(np.repeat(selected, spec.channels, 1), spec.height, 2), spec.width, 3)
+    return out[:, :c, :h, :w]
+
+
 def active(mask: np.ndarray) -> np.ndarray:
     return mask != 0
 
@@ -139,5 +156,6 @@ def block_channels(spec: TileSpec, channels: int) -> np.ndarray:
     return np.minimum(spec.channels, channels - np.arange(0, channels, spec.channels))
 
 
-__all__ = ["TileSpec", "tile_mask", "pixels_mask", "mask_pixels", "active", "reach", "transposed_reach",
+__all__ = ["TileSpec", "tile_mask", "pixels_mask", "mask_pixels", "tile_rms", "expand", "active", "reach",
+           "transposed_reach",
            "active_fraction", "count", "tile_pixels", "block_channels"]

@@ -294,3 +294,35 @@ def test_triton_executor_follows_numpy_on_firenet(threshold, tol):
             assert np.linalg.norm(gpu[name] - spec[name]) <= tol * np.linalg.norm(spec[name]), name
         assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
             [l.active_tiles for l in sessions[0].history[-1].layers]
+
+
+@pytest.mark.parametrize("gate", ["element", "tile", "budget"])
+def test_every_gate_is_exact_at_zero_threshold(gate, executor):
+    steps = 4 if interpreted(executor) else 20
+    session = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor, gate=gate)
+    rows = validate(session, ({"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, steps, 0.05)))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5
+
+
+@pytest.mark.parametrize("gate,budget", [("tile", 1.0), ("budget", 0.25)])
+def test_tile_gates_hold_whole_tiles_and_keep_what_they_hold(gate, budget):
+    """A tile is emitted whole or held whole; emitted + residual = carried; the budget caps the emitted tiles."""
+    model = ev.load_model(one_node_model("Conv", [(1, 8, 12, 16), np.ones((4, 8, 3, 3), np.float32)]))
+    spec = tiles.TileSpec(4, 4, 4)
+    session = IncrementalSession(model, threshold=20.0, refresh_every=1000, tile=spec, gate=gate, budget=budget)
+    name = session.sparsifiers[0]
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((1, 8, 12, 16)).astype(np.float32)
+    session.step({"in0": x})
+    for _ in range(6):
+        x = x + (rng.standard_normal(x.shape) * (rng.random(x.shape) < 0.3)).astype(np.float32)
+        out = session.step({"in0": x})["out0"]
+        sparsify = next(l for l in session.history[-1].layers if l.node == name)
+        assert sparsify.active_tiles <= np.ceil(budget * sparsify.total_tiles)
+    residual = session.executor.state[("residual", name)]
+    held = tiles.tile_rms(residual, spec) > 0
+    assert held.any() and not held.all()
+    assert not residual[~tiles.expand(held, spec, x.shape)].any()  # a tile is emitted whole or held whole
+    # nothing lost: the conv saw exactly the input minus what is held (the conv is linear)
+    expected = ev.InferenceSession(model).run(None, {"in0": x - residual})[0]
+    np.testing.assert_allclose(out, expected, rtol=1e-4, atol=1e-4)

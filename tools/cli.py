@@ -105,7 +105,7 @@ def _session(args, model, shapes) -> IncrementalSession:
     on_gpu = args.device == "cuda"
     return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh,
                               thresholds=_layer_thresholds(args.layer_threshold), device=args.device,
-                              refresh_with="torch" if on_gpu else "onnxruntime")
+                              refresh_with="torch" if on_gpu else "onnxruntime", gate=args.gate, budget=args.budget)
 
 
 def _incremental_report(args, model, shapes) -> dict:
@@ -119,7 +119,8 @@ def _incremental_report(args, model, shapes) -> dict:
         stream = _stream(args)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
-    return dict(**stream_report(session, frames), threshold=args.threshold, refresh=args.refresh, events=args.events)
+    return dict(**stream_report(session, frames), threshold=args.threshold, refresh=args.refresh, events=args.events,
+                gate=args.gate, budget=args.budget)
 
 
 def _supported(model):
@@ -156,7 +157,7 @@ def cmd_profile(args, console) -> int:
     with progress:
         report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
-                  device=args.device, **report)
+                  device=args.device, gate=args.gate, budget=args.budget, **report)
     if args.plots:
         write_report(report, probes, args.plots)
     if args.json:
@@ -271,6 +272,12 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                    help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
                         "increments (0: exact; default 0.1)")
     p.add_argument("--refresh", type=int, default=100, metavar="N", help="dense refresh every N steps (default 100)")
+    p.add_argument("--gate", choices=("element", "tile", "budget"), default="element",
+                   help="what a sparsifier emits: element (each value rounded to a multiple of k; default), tile "
+                        "(whole 4x4 x 32-channel tiles whose carried RMS passes k, the rest held) or budget (the "
+                        "same, at most --budget of the tiles per step)")
+    p.add_argument("--budget", type=float, default=1.0, metavar="F",
+                   help="with --gate budget: the largest fraction of tiles a sparsifier emits per step (default 1)")
     p.add_argument("--layer-threshold", action="append", metavar="LAYER=T",
                    help="t_p of the sparsifier before one layer (a Conv, ConvTranspose or Gemm named as "
                         "`evconv inspect` lists it), overriding --threshold (repeatable)")

@@ -39,6 +39,12 @@ from .numpy_ref import _pad_spatial, _windows
 # 1000 steps at t_p = 0.1, against 0.46-0.57% (README). It is read before the step's update, so the first
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
 ROLLING_WEIGHT = 0.02
+# How a sparsifier decides what to emit (emitted + residual == carried exactly in every case):
+# "element" rounds each value to a multiple of k; "tile" emits a whole (channel block, tile) unit, the skip
+# unit of the kernels, when the RMS of its carried residual passes k, else holds it; "budget" does the same
+# for at most a `budget` fraction of the units per step, the largest first. t_p = 0 is exact for all three
+# (with budget 1).
+SPARSIFY_GATES = ("element", "tile", "budget")
 
 
 def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...], ops=numpy_ref) -> tuple:
@@ -307,14 +313,33 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         return [y], [mask], lambda: executed
 
     def _sparsify(self, node, x):
-        """Round to multiples of k = t_p x scale, carrying the residual; then update the scale for the next step."""
+        """The node's gate on k = t_p x scale with the residual carried forward; then the scale is updated for
+        the next step (SPARSIFY_GATES)."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         k = np.float32(node.attrs["threshold"] * float(scale))
         carried = residual + x
-        emitted = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried.copy()
+        gate = node.attrs.get("gate", "element")
+        if gate == "element" or x.ndim != 4:
+            emitted = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried.copy()
+        else:
+            emitted = np.where(tiles.expand(self._gate_tiles(carried, k, gate, node.attrs.get("budget", 1.0)),
+                                            self.spec, x.shape), carried, np.float32(0))
         np.subtract(carried, emitted, out=residual)
         rolling += np.float32(ROLLING_WEIGHT) * (x - rolling)
         scale[...] = np.sqrt(np.mean(np.square(rolling, dtype=np.float64)))
         # fused: the mask is written in the same pass
         return [emitted], [tiles.tile_mask(emitted, self.spec)], lambda: x.size
+
+    def _gate_tiles(self, carried: np.ndarray, k: float, gate: str, budget: float) -> np.ndarray:
+        """Which (channel block, tile) units emit their whole carried residual: "tile", those whose RMS passes
+        k; "budget", of those, the largest ones up to a `budget` fraction of the units."""
+        norms = tiles.tile_rms(carried, self.spec)
+        selected = norms > k
+        if gate == "budget" and budget < 1.0:
+            allowed = int(np.ceil(budget * norms.size))
+            order = np.argsort(-norms, axis=None, kind="stable")[:allowed]
+            top = np.zeros(norms.size, bool)
+            top[order] = True
+            selected &= top.reshape(norms.shape)
+        return selected

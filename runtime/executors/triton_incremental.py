@@ -187,6 +187,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         if x.ndim != 4:  # a Gemm's 2-D input: the same rule in torch
             return self._sparsify_dense(node, x, residual, rolling, scale)
+        if node.attrs.get("gate", "element") != "element":
+            return self._sparsify_gated(node, x, residual, rolling, scale)
         y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT, self.spec,
                            sumsq=self._sumsq[name])
         return [y], [mask], lambda: x.numel()
@@ -198,4 +200,27 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         residual.copy_(carried - emitted)
         rolling.add_(ROLLING_WEIGHT * (x - rolling))
         scale.copy_(torch.sqrt(torch.mean(rolling * rolling)))
+        return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
+
+    def _sparsify_gated(self, node, x, residual, rolling, scale):
+        """The tile and budget gates in torch (the NumPy executor's `_gate_tiles`)."""
+        spec, (n, c, h, w) = self.spec, x.shape
+        _, cb, th, tw = spec.grid(x.shape)
+        carried = residual + x
+        squares = torch.nn.functional.pad(carried.double() ** 2, (0, tw * spec.width - w, 0, th * spec.height - h,
+                                                                  0, cb * spec.channels - c))
+        sums = squares.reshape(n, cb, spec.channels, th, spec.height, tw, spec.width).sum(dim=(2, 4, 6))
+        counts = torch.from_numpy(np.einsum("b,ij->bij", tiles.block_channels(spec, c), tiles.tile_pixels(spec, h, w)))
+        norms = torch.sqrt(sums / counts.to(self.device))
+        selected = norms > node.attrs["threshold"] * scale
+        budget = node.attrs.get("budget", 1.0)
+        if node.attrs["gate"] == "budget" and budget < 1.0:
+            top = torch.zeros(norms.numel(), dtype=torch.bool, device=self.device)
+            top[torch.topk(norms.reshape(-1), int(np.ceil(budget * norms.numel()))).indices] = True
+            selected &= top.reshape(norms.shape)
+        area = selected.repeat_interleave(spec.channels, 1).repeat_interleave(spec.height, 2).repeat_interleave(spec.width, 3)
+        emitted = torch.where(area[:, :c, :h, :w], carried, 0.0)
+        residual.copy_(carried - emitted)
+        rolling.add_(ROLLING_WEIGHT * (x - rolling))
+        scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
         return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
