@@ -263,3 +263,15 @@ def test_profile_and_run_errors_are_one_line(tmp_path):
         out = evconv(*args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
         assert out.stderr.startswith("evconv: error: ") and out.stderr.count("\n") == 1, (args, out.stderr)
+
+
+def test_calibration_file_sets_gate_and_thresholds(tmp_path):
+    cal = tmp_path / "cal.json"
+    cal.write_text(json.dumps(dict(gate="tile", threshold=0.5, thresholds={"head": 3.0})))
+    out = evconv("compare", "--events", "synthetic", "--steps", "3", "--calibration", str(cal), "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["gate"] == "tile" and report["threshold"] == 0.5 and "worst_primary_rel_l2" in report
+    (tmp_path / "bad.json").write_text("{}")
+    out = evconv("compare", "--events", "synthetic", "--steps", "3", "--calibration", str(tmp_path / "bad.json"))
+    assert out.returncode == 2 and "not a calibration file" in out.stderr

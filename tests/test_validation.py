@@ -34,3 +34,19 @@ def test_primary_outputs_exclude_the_recurrent_state():
     assert report["worst_primary_rel_l2"] == per_output["image"]["rel_l2"] > 0
     assert report["worst_rel_l2"] == max(o["rel_l2"] for o in per_output.values())
     assert set(report["task"]["image"]["psnr_db"]) == {"worst", "mean"}
+
+
+def test_calibration_meets_its_budget_and_skips_at_least_the_common_threshold():
+    from evconv.calibration import calibrate
+
+    model = ev.load_model(build_default_model(height=12, width=16))
+    walk = list(random_walk({"voxel": (1, 5, 12, 16)}, 8, 0.05, seed=2))
+
+    def make_session(threshold, thresholds):
+        return IncrementalSession(model, threshold=threshold, thresholds=thresholds, refresh_every=100, gate="tile")
+
+    result = calibrate(make_session, lambda: ({"voxel": f["voxel"]} for f in walk), budget=0.02, ladder=(0.0, 1.0, 10.0))
+    assert result["error"] <= 0.02
+    common = [c for c in result["candidates"] if not c["thresholds"] and c["error"] <= 0.02]
+    assert result["skipped"] >= max(c["skipped"] for c in common)
+    assert all(c["error"] > 0.02 or c["skipped"] <= result["skipped"] for c in result["candidates"])

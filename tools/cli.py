@@ -13,6 +13,7 @@ from rich.table import Table
 
 import evconv as ev
 
+from ..calibration import calibrate, conv_skipped_fraction, load_calibration
 from ..executors import resolve_device
 from ..errors import EvconvError, FeedError, GraphError, ShapeError, SymbolicDimsError
 from ..incremental import IncrementalSession
@@ -98,14 +99,19 @@ def _layer_thresholds(items: list[str] | None) -> dict[str, float]:
     return thresholds
 
 
-def _session(args, model, shapes) -> IncrementalSession:
+def _session(args, model, shapes, **overrides) -> IncrementalSession:
     """On a GPU: the Triton executor, refreshed by the torch dense executor (checked against onnxruntime by
-    compare and profile)."""
+    compare and profile). A calibration file sets the gate and the thresholds."""
     args.device = resolve_device(getattr(args, "device", "cpu"))
-    on_gpu = args.device == "cuda"
-    return IncrementalSession(model, shapes, threshold=args.threshold, refresh_every=args.refresh,
-                              thresholds=_layer_thresholds(args.layer_threshold), device=args.device,
-                              refresh_with="torch" if on_gpu else "onnxruntime", gate=args.gate, budget=args.budget)
+    thresholds = _layer_thresholds(args.layer_threshold)
+    if getattr(args, "calibration", None):
+        calibration = load_calibration(args.calibration)
+        args.gate, args.threshold = calibration["gate"], calibration["threshold"]
+        thresholds = {**calibration["thresholds"], **thresholds}
+    options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
+                   refresh_with="torch" if args.device == "cuda" else "onnxruntime", gate=args.gate,
+                   budget=args.tile_budget)
+    return IncrementalSession(model, shapes, **{**options, **overrides})
 
 
 def _incremental_report(args, model, shapes) -> dict:
@@ -120,7 +126,7 @@ def _incremental_report(args, model, shapes) -> dict:
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
     return dict(**stream_report(session, frames), threshold=args.threshold, refresh=args.refresh, events=args.events,
-                gate=args.gate, budget=args.budget)
+                gate=args.gate, tile_budget=args.tile_budget)
 
 
 def _supported(model):
@@ -157,7 +163,7 @@ def cmd_profile(args, console) -> int:
     with progress:
         report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
-                  device=args.device, gate=args.gate, budget=args.budget, **report)
+                  device=args.device, gate=args.gate, tile_budget=args.tile_budget, **report)
     if args.plots:
         write_report(report, probes, args.plots)
     if args.json:
@@ -215,6 +221,44 @@ def cmd_run(args, console) -> int:
                   + ", ".join(f"{n} {shape}" for n, shape in report["arrays"].items()))
     if args.images:
         console.print(f"{len(report['images'])} PNG frames of {', '.join(shown)} written to {args.images}")
+    return 0
+
+
+def cmd_calibrate(args, console) -> int:
+    """Per-layer thresholds for the gate that keep the primary error within --budget on the stream; then
+    the result checked on --check (another recording), if given."""
+    if not Path(args.out).resolve().parent.is_dir():
+        raise EvconvError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    model, stream, _ = _stream_session(args)
+    shapes = {**stream.shapes_for(model), **_parse_shapes(args.shape)}
+    first = model.inputs[0].name
+
+    def make_session(threshold, thresholds):
+        return _session(args, model, shapes, threshold=threshold, thresholds=thresholds)
+
+    def frames():
+        return ({first: x} for x in stream.frames())
+
+    progress, advance = _progress(None)  # the greedy search stops when the budget is reached
+    with progress:
+        result = calibrate(make_session, frames, args.budget, on_candidate=advance)
+    report = dict(model=model.source, **stream.json(), gate=args.gate, refresh=args.refresh, **result)
+    if args.check:
+        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps)
+        session = make_session(result["threshold"], result["thresholds"])
+        checked = stream_report(session, ({first: x} for x in check.frames()))
+        report["check"] = dict(events=args.check, skipped=conv_skipped_fraction(session),
+                               error=checked["worst_primary_rel_l2"])
+    Path(args.out).write_text(json.dumps(report, indent=1))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    console.print(f"{model.source}, gate {args.gate}: t_p {result['threshold']} and {len(result['thresholds'])} "
+                  f"per-layer thresholds skip {result['skipped']:.1%} of the conv FLOPs at {result['error']:.2e} worst "
+                  f"primary relative L2 (budget {args.budget}) over {len(result['candidates'])} candidate runs; "
+                  f"written to {args.out}")
+    if "check" in report:
+        console.print(f"on {args.check}: skipped {report['check']['skipped']:.1%}, error {report['check']['error']:.2e}")
     return 0
 
 
@@ -276,8 +320,10 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                    help="what a sparsifier emits: element (each value rounded to a multiple of k; default), tile "
                         "(whole 4x4 x 32-channel tiles whose carried RMS passes k, the rest held) or budget (the "
                         "same, at most --budget of the tiles per step)")
-    p.add_argument("--budget", type=float, default=1.0, metavar="F",
+    p.add_argument("--tile-budget", type=float, default=1.0, metavar="F",
                    help="with --gate budget: the largest fraction of tiles a sparsifier emits per step (default 1)")
+    p.add_argument("--calibration", metavar="CAL.json",
+                   help="gate and per-layer thresholds from `evconv calibrate` (instead of --gate/--threshold)")
     p.add_argument("--layer-threshold", action="append", metavar="LAYER=T",
                    help="t_p of the sparsifier before one layer (a Conv, ConvTranspose or Gemm named as "
                         "`evconv inspect` lists it), overriding --threshold (repeatable)")
@@ -335,6 +381,14 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--images", metavar="DIR", help="write image-like outputs as PNG frames (flow as a colour wheel)")
     run.add_argument("--states", action="store_true", help="also keep the recurrent state outputs in OUT.npz")
     _device_option(run)
+    cal = model_command("calibrate", "Choose per-layer sparsifier thresholds that skip the most conv FLOPs while the "
+                                     "primary outputs stay within an error budget on a stream; write them as JSON.")
+    _stream_options(cal, 50)
+    _device_option(cal)
+    cal.add_argument("--budget", type=float, required=True, metavar="E",
+                     help="the worst relative L2 error of the primary outputs allowed over the stream, e.g. 0.01")
+    cal.add_argument("--out", required=True, metavar="CAL.json", help="where the thresholds go (--calibration reads it)")
+    cal.add_argument("--check", metavar="FILE", help="another recording to check the calibration on")
     demo = model_command("demo", "The bundled model on the bundled synthetic scene: profile table, error, pictures.",
                          model=False)
     _stream_options(demo, 100)
@@ -351,7 +405,7 @@ def _hint(exc: EvconvError) -> str:
 
 
 COMMANDS = {"inspect": cmd_inspect, "compare": cmd_compare, "profile": cmd_profile, "run": cmd_run,
-            "demo": cmd_demo}
+            "demo": cmd_demo, "calibrate": cmd_calibrate}
 
 
 def main(argv: list[str] | None = None) -> int:

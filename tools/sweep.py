@@ -15,24 +15,11 @@ import argparse
 import json
 from pathlib import Path
 
+from ..calibration import conv_skipped_fraction
 from ..importers import load_model
 from ..incremental import IncrementalSession
-from ..rules import SPARSIFIED_OPS
 from ..validation import primary_summary, validate
 from .streams import EventStream
-
-
-def conv_skipped(session: IncrementalSession) -> float:
-    """1 - executed / dense FLOPs of the conv-like layers over the incremental steps."""
-    dense = executed = 0
-    for step in session.history:
-        if step.refreshed:
-            continue
-        for layer in step.layers:
-            if layer.op in SPARSIFIED_OPS:
-                dense += layer.dense_flops
-                executed += layer.executed_flops
-    return 1 - executed / dense if dense else 0.0
 
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
@@ -43,7 +30,7 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
     return dict(events=Path(events).name, gate=gate, threshold=threshold, budget=budget, steps=len(rows),
-                conv_skipped=conv_skipped(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
+                conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
                 mean_primary_rel_l2=summary["mean_primary_rel_l2"], task=summary["task"])
 
 
