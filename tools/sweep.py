@@ -59,6 +59,7 @@ def write(points: list[dict], directory: Path, title: str) -> str:
     ax.set_xlabel("worst relative L2 of the primary output vs onnxruntime (%)")
     ax.set_ylabel("conv FLOPs skipped (%)")
     ax.set_ylim(-5, 100)
+    ax.set_xlim(left=0)
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
