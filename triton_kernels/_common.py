@@ -36,6 +36,12 @@ def check_tile(kernel: str, tile) -> None:
 
 
 @triton.jit
+def tile_index(pid, CB, TH, TW):
+    """A program's (batch, channel block, tile row, tile column), one program per mask element."""
+    return pid // (TW * TH * CB), (pid // (TW * TH)) % CB, (pid // TW) % TH, pid % TW
+
+
+@triton.jit
 def tile_offsets(n, cb, th, tw, C, H, W, TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
                  CHANNELS: tl.constexpr):
     """Offsets (BLOCK_C, TILE_H, TILE_W) of one (channel block, tile) of an NCHW tensor, and which are inside."""

@@ -10,7 +10,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import check_tensors, check_tile, edge_bits, tile_offsets
+from ._common import check_tensors, check_tile, edge_bits, tile_index, tile_offsets
 
 UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3}
 
@@ -19,10 +19,7 @@ UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3}
 def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW,
                       TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr):
     pid = tl.program_id(0)
-    tw = pid % TW
-    th = (pid // TW) % TH
-    cb = (pid // (TW * TH)) % CB
-    n = pid // (TW * TH * CB)
+    n, cb, th, tw = tile_index(pid, CB, TH, TW)
     offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     tl.store(mask_ptr + pid, edge_bits(x != 0, TILE_H, TILE_W))
@@ -45,10 +42,7 @@ def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB,
                             OP: tl.constexpr, UPDATE: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                             BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr):
     pid = tl.program_id(0)
-    tw = pid % TW
-    th = (pid // TW) % TH
-    cb = (pid // (TW * TH)) % CB
-    n = pid // (TW * TH * CB)
+    n, cb, th, tw = tile_index(pid, CB, TH, TW)
     offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
     if tl.load(mask_ptr + pid) != 0:
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)

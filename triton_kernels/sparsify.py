@@ -14,7 +14,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import check_tensors, edge_bits, tile_offsets
+from ._common import check_tensors, edge_bits, tile_index, tile_offsets
 
 
 @triton.jit
@@ -29,10 +29,7 @@ def _sparsify_kernel(
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
 ):
     pid = tl.program_id(0)  # one program per (batch, channel block, tile row, tile column)
-    tw = pid % TW
-    th = (pid // TW) % TH
-    cb = (pid // (TW * TH)) % CB
-    n = pid // (TW * TH * CB)
+    n, cb, th, tw = tile_index(pid, CB, TH, TW)
     offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)

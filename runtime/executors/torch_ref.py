@@ -7,6 +7,7 @@ the host with the specification's own helpers, so both agree by construction.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -18,7 +19,8 @@ from ..ir import Graph, Node
 from . import numpy_ref
 from .base import DenseExecutor
 
-OPS = {}
+# ops written with operators only work on tensors as they are: shared with the specification
+OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg", "Identity", "Sparsify", "Reshape")}
 zeros_like, bitwise_or = torch.zeros_like, torch.bitwise_or  # what the incremental rules need beyond the ops
 
 
@@ -87,50 +89,19 @@ def matmul(node, a, b):
     return torch.matmul(a, b)
 
 
-@op("Add")
-def add(node, a, b):
-    return a + b
-
-
-@op("Sub")
-def sub(node, a, b):
-    return a - b
-
-
-@op("Mul")
-def mul(node, a, b):
-    return a * b
-
-
 @op("Div")
 def div(node, a, b):
     return a / b if a.is_floating_point() or b.is_floating_point() else torch.div(a, b, rounding_mode="trunc")
 
 
-@op("Sum")
-def sum_(node, *xs):
-    return sum(xs[1:], xs[0])
-
-
 @op("Max")
 def max_(node, *xs):
-    out = xs[0]
-    for x in xs[1:]:
-        out = torch.maximum(out, x)
-    return out
+    return functools.reduce(torch.maximum, xs)
 
 
 @op("Min")
 def min_(node, *xs):
-    out = xs[0]
-    for x in xs[1:]:
-        out = torch.minimum(out, x)
-    return out
-
-
-@op("Neg")
-def neg(node, x):
-    return -x
+    return functools.reduce(torch.minimum, xs)
 
 
 def _window_sums(x, kernel, strides, dilations):
@@ -225,16 +196,6 @@ def resize(node, x):
 
 
 # ---------------------------------------------------------------- layout
-@op("Identity", "Sparsify")
-def identity(node, x):
-    return x
-
-
-@op("Reshape")
-def reshape(node, x):
-    return x.reshape(node.attrs["shape"])
-
-
 @op("Transpose")
 def transpose(node, x):
     return x.permute(node.attrs["perm"]).contiguous()
