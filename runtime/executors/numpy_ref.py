@@ -20,25 +20,36 @@ OPS = {}
 zeros_like, bitwise_or = np.zeros_like, np.bitwise_or  # what the incremental rules need beyond the ops
 
 
-def op(*names):
-    def register(fn):
-        for name in names:
-            if name in OPS:
-                raise RuntimeError(f"op {name} registered twice")
-            OPS[name] = fn
-        return fn
+def registrar(table: dict):
+    """The `@op(name, ...)` decorator of an op table (registering a name twice is an error)."""
+    def op(*names):
+        def register(fn):
+            for name in names:
+                if name in table:
+                    raise RuntimeError(f"op {name} registered twice")
+                table[name] = fn
+            return fn
 
-    return register
+        return register
+
+    return op
 
 
-def run_node(node: Node, inputs: list) -> tuple:
-    try:
-        out = OPS[node.op](node, *inputs)
-    except EvconvError:
-        raise
-    except Exception as exc:  # a bug or an input the importer let through: say which node
-        raise RuntimeError(f"node '{node.name}' ({node.op}) failed: {exc}") from exc
-    return out if isinstance(out, tuple) else (out,)
+def node_runner(table: dict, backend: str):
+    """run_node(node, inputs) -> a tuple of outputs, for an op table; failures name the node."""
+    def run_node(node: Node, inputs: list) -> tuple:
+        try:
+            out = table[node.op](node, *inputs)
+        except EvconvError:
+            raise
+        except Exception as exc:  # a bug or an input the importer let through: say which node
+            raise RuntimeError(f"node '{node.name}' ({node.op}) failed in {backend}: {exc}") from exc
+        return out if isinstance(out, tuple) else (out,)
+
+    return run_node
+
+
+op, run_node = registrar(OPS), node_runner(OPS, "numpy")
 
 
 def run(graph: Graph, feeds: dict[str, np.ndarray], keep: set[str] = frozenset()) -> dict[str, np.ndarray]:

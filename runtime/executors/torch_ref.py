@@ -14,8 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import EvconvError
-from ..ir import Graph, Node
+from ..ir import Graph
 from . import numpy_ref
 from .base import DenseExecutor
 
@@ -24,25 +23,7 @@ OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg",
 zeros_like, bitwise_or = torch.zeros_like, torch.bitwise_or  # what the incremental rules need beyond the ops
 
 
-def op(*names):
-    def register(fn):
-        for name in names:
-            if name in OPS:
-                raise RuntimeError(f"op {name} registered twice")
-            OPS[name] = fn
-        return fn
-
-    return register
-
-
-def run_node(node: Node, inputs: list) -> tuple:
-    try:
-        out = OPS[node.op](node, *inputs)
-    except EvconvError:
-        raise
-    except Exception as exc:  # say which node
-        raise RuntimeError(f"node '{node.name}' ({node.op}) failed in torch: {exc}") from exc
-    return out if isinstance(out, tuple) else (out,)
+op, run_node = numpy_ref.registrar(OPS), numpy_ref.node_runner(OPS, "torch")
 
 
 def torch_dtype(dtype) -> torch.dtype:
