@@ -67,5 +67,9 @@ class FeedDtypeError(FeedError):
     pass
 
 
+class FeedValueError(FeedError):
+    """A feed holds NaN or Inf: one such value would poison the incremental state until a reset."""
+
+
 class StreamError(EvconvError, ValueError):
     """An event stream cannot be encoded as asked (unknown encoding, bad window or step)."""

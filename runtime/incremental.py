@@ -14,7 +14,7 @@ from .executors import dense_executor, incremental_executor_class
 from .executors.base import IncrementalExecutor, LayerStats
 from .passes import insert_sparsifiers
 from .planner import plan
-from .session import InferenceSession, onnxruntime_session
+from .session import InferenceSession, check_finite, onnxruntime_session
 from .tiles import TileSpec
 
 _STATE_WORDS = {"prev", "previous", "new", "next", "in", "out", "input", "output", "old"}
@@ -83,6 +83,8 @@ class IncrementalSession:
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
         # the outputs that matter to the user: not recurrent states (all outputs if every one is a state)
         self.primary_outputs = [o for o in self.graph.outputs if o not in self.state_map.values()] or list(self.graph.outputs)
+        if refresh_every < 0:
+            raise GraphError(f"refresh_every {refresh_every}: a number of steps, >= 0 (0: never refresh)")
         self.refresh_every, self.tile = refresh_every, tile
         self.plan = plan(self.graph, tile)
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(
@@ -130,6 +132,8 @@ class IncrementalSession:
         return not self.steps or bool(self.refresh_every) and self.steps % self.refresh_every == 0
 
     def _advance(self, increments):
+        for name, value in increments.items():
+            check_finite(name, np.asarray(value), "the increment of input")
         layers = self.executor.step(increments)
         self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
         self.steps += 1

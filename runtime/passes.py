@@ -61,6 +61,9 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
     overrides: {layer name: threshold} for per-layer t_p. gate, budget: how each decides what to emit
     (executors/numpy_incremental.py: SPARSIFY_GATES).
     """
+    negative = {name: t for name, t in {"": threshold, **(overrides or {})}.items() if t < 0}
+    if negative:
+        raise GraphError(f"sparsifier thresholds must be >= 0 (t_p = 0 is exact): got {negative}")
     if gate not in ("element", "tile", "budget"):
         raise GraphError(f"sparsifier gate '{gate}': gates are element, tile and budget")
     if not 0.0 < budget <= 1.0:

@@ -5,7 +5,7 @@ import numpy as np
 
 from .importers import OnnxModel, load_model
 
-from .errors import FeedDtypeError, FeedNameError, FeedShapeError, ModelLoadError
+from .errors import FeedDtypeError, FeedNameError, FeedShapeError, FeedValueError, ModelLoadError
 from .executors import dense_executor
 from .ir import Graph
 
@@ -58,6 +58,7 @@ class InferenceSession:
             if value.ndim != len(spec.shape) or any(isinstance(d, int) and d != s for d, s in zip(spec.shape, value.shape)):
                 raise FeedShapeError(f"input '{name}' expects shape [{', '.join(str(d) for d in spec.shape)}], "
                                      f"got {list(value.shape)}")
+            check_finite(name, value)
             checked[name] = value
         return checked
 
@@ -70,6 +71,18 @@ class InferenceSession:
             raise FeedNameError(f"unknown output(s) {bad}; the model's outputs: {graph.outputs}")
         result = self.executor.run(graph, feeds)
         return [result[n] for n in names]
+
+
+def check_finite(name: str, value: np.ndarray, what: str = "input") -> None:
+    """Raise FeedValueError naming how many NaN and Inf values `value` holds and where the first is."""
+    if not np.issubdtype(value.dtype, np.floating):
+        return
+    bad = ~np.isfinite(value)
+    if bad.any():
+        nan, inf = int(np.isnan(value).sum()), int(np.isinf(value).sum())
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise FeedValueError(f"{what} '{name}' holds {nan} NaN and {inf} Inf values (the first at {first}); "
+                             "evconv needs finite values")
 
 
 def onnxruntime_session(model):

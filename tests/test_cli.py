@@ -275,3 +275,10 @@ def test_calibration_file_sets_gate_and_thresholds(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     out = evconv("compare", "--events", "synthetic", "--steps", "3", "--calibration", str(tmp_path / "bad.json"))
     assert out.returncode == 2 and "not a calibration file" in out.stderr
+
+
+def test_nonsense_numbers_are_refused():
+    for args, word in ((["profile", "--threshold", "-1"], "--threshold"), (["profile", "--refresh", "-5"], "--refresh"),
+                       (["compare", "--steps", "2", "--threshold", "nan"], "--threshold")):
+        out = evconv(*args)
+        assert out.returncode == 2 and word in out.stderr and out.stderr.count("\n") == 1, out.stderr

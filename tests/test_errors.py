@@ -144,3 +144,25 @@ def test_opset_newer_than_supported():
 def test_all_errors_share_the_base_class():
     for cls in (errors.ModelLoadError, errors.UnsupportedOpError, errors.GraphError, errors.ShapeError, errors.FeedError):
         assert issubclass(cls, errors.EvconvError)
+
+
+def test_non_finite_feeds_are_refused_with_where():
+    model = ev.load_model(one_node_model("Relu", [(1, 3, 4, 4)]))
+    x = np.zeros((1, 3, 4, 4), np.float32)
+    x[0, 1, 2, 3], x[0, 2, 0, 0] = np.nan, np.inf
+    with pytest.raises(errors.FeedValueError, match=r"'in0' holds 1 NaN and 1 Inf values \(the first at \(0, 1, 2, 3\)\)"):
+        ev.InferenceSession(model).run(None, {"in0": x})
+    session = ev.IncrementalSession(model, threshold=0.0)
+    session.step({"in0": np.zeros_like(x)})
+    with pytest.raises(errors.FeedValueError):
+        session.step({"in0": x})
+    with pytest.raises(errors.FeedValueError, match="increment"):
+        session.step_increment({"in0": x})
+
+
+def test_negative_thresholds_and_refresh_periods_are_refused():
+    model = ev.load_model(one_node_model("Conv", [(1, 3, 4, 4), np.ones((2, 3, 3, 3), np.float32)]))
+    with pytest.raises(errors.GraphError, match=">= 0"):
+        ev.IncrementalSession(model, threshold=-1)
+    with pytest.raises(errors.GraphError, match="refresh_every -5"):
+        ev.IncrementalSession(model, refresh_every=-5)

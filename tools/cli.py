@@ -302,6 +302,22 @@ def _positive(text: str) -> int:
     return int(text)
 
 
+def _count(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number >= 0")
+    return int(text)
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number >= 0")
+    return value
+
+
 def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--events", default=events_default, metavar="FILE|synthetic",
                    help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)"
@@ -312,10 +328,11 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
     p.add_argument("--steps", type=_positive, default=steps_default, metavar="N",
                    help=f"number of steps (default {steps_default or '100 with --events'}; fewer if the recording ends)")
-    p.add_argument("--threshold", type=float, default=0.1, metavar="T",
+    p.add_argument("--threshold", type=_non_negative, default=0.1, metavar="T",
                    help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
                         "increments (0: exact; default 0.1)")
-    p.add_argument("--refresh", type=int, default=100, metavar="N", help="dense refresh every N steps (default 100)")
+    p.add_argument("--refresh", type=_count, default=100, metavar="N",
+                   help="dense refresh every N steps (default 100; 0: only the first step is dense)")
     p.add_argument("--gate", choices=("element", "tile", "budget"), default="element",
                    help="what a sparsifier emits: element (each value rounded to a multiple of k; default), tile "
                         "(whole 4x4 x 32-channel tiles whose carried RMS passes k, the rest held) or budget (the "
