@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,12 +68,14 @@ class IncrementalSession:
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
     ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`;
     gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"
-    (the same, at most a `budget` fraction of the tiles per step).
+    (the same, at most a `budget` fraction of the tiles per step); history: how many steps' StepStats
+    `history` keeps (the newest; None: all), so a live stream's memory stays bounded.
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
-                 executor: str | None = None, device: str = "cpu", gate: str = "element", budget: float = 1.0):
+                 executor: str | None = None, device: str = "cpu", gate: str = "element", budget: float = 1.0,
+                 history: int | None = 1000):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
@@ -85,7 +88,7 @@ class IncrementalSession:
         self.primary_outputs = [o for o in self.graph.outputs if o not in self.state_map.values()] or list(self.graph.outputs)
         if refresh_every < 0:
             raise GraphError(f"refresh_every {refresh_every}: a number of steps, >= 0 (0: never refresh)")
-        self.refresh_every, self.tile = refresh_every, tile
+        self.refresh_every, self.tile, self.history_limit = refresh_every, tile, history
         self.plan = plan(self.graph, tile)
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(
             self.graph, self.plan, tile, self.state_map, device=device)
@@ -98,7 +101,7 @@ class IncrementalSession:
     def reset(self) -> None:
         self.executor.reset()
         self.steps = 0
-        self.history: list[StepStats] = []
+        self.history: deque[StepStats] = deque(maxlen=self.history_limit)
 
     # ---------------------------------------------------------------- stepping
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -326,3 +326,10 @@ def test_tile_gates_hold_whole_tiles_and_keep_what_they_hold(gate, budget):
     # nothing lost: the conv saw exactly the input minus what is held (the conv is linear)
     expected = ev.InferenceSession(model).run(None, {"in0": x - residual})[0]
     np.testing.assert_allclose(out, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_history_is_bounded_on_a_long_stream():
+    session = IncrementalSession(_default(), threshold=0.1, history=5)
+    for f in random_walk({"voxel": _voxel()}, 12, 0.05):
+        session.step({"voxel": f["voxel"]})
+    assert len(session.history) == 5 and session.history[-1].step == 11 and session.steps == 12

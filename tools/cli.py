@@ -109,6 +109,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
         args.gate, args.threshold = calibration["gate"], calibration["threshold"]
         thresholds = {**calibration["thresholds"], **thresholds}
     options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
+                   history=None,  # the commands report over all their --steps
                    refresh_with="torch" if args.device == "cuda" else "onnxruntime", gate=args.gate,
                    budget=args.tile_budget)
     return IncrementalSession(model, shapes, **{**options, **overrides})

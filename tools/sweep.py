@@ -26,7 +26,7 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
               budget: float = 1.0) -> dict:
     stream = EventStream(events, encoding, 50.0, 1.0, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
-                                 gate=gate, budget=budget)
+                                 gate=gate, budget=budget, history=None)
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
     return dict(events=Path(events).name, gate=gate, threshold=threshold, budget=budget, steps=len(rows),
