@@ -24,6 +24,7 @@ from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import conv_mask, masked_conv, written_shape
+from ..triton_kernels.sparsify import sparsify
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import ROLLING_WEIGHT, NumpyIncrementalExecutor, _conv_work
 from .torch_ref import to_device, torch_dtype
@@ -43,6 +44,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
                       for b in plan.buffers}
         self._sumsq = {n.outputs[0]: torch.zeros(1, device=self.device) for n in graph.nodes if n.op == "Sparsify"}
+        self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
+            n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
+                                        tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
+            for n in graph.nodes if n.op == "Sparsify" for shape in [graph.values[n.outputs[0]].shape] if len(shape) == 4}
         self.accumulated = {k[1] for k in self.state if k[0] == "accumulator"}
         self.output_names = set(graph.outputs)
         self.last_use = graph.last_use()
@@ -181,46 +186,41 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return _conv_work(reach.cpu().numpy() != 0, self.spec, out_shape[2:], x_shape[1], per_pixel)
 
     def _sparsify(self, node, x):
-        from ..triton_kernels.sparsify import sparsify
-
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
-        if x.ndim != 4:  # a Gemm's 2-D input: the same rule in torch
-            return self._sparsify_dense(node, x, residual, rolling, scale)
-        if node.attrs.get("gate", "element") != "element":
-            return self._sparsify_gated(node, x, residual, rolling, scale)
-        y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT, self.spec,
-                           sumsq=self._sumsq[name])
-        return [y], [mask], lambda: x.numel()
+        if x.ndim == 4 and node.attrs.get("gate", "element") == "element":
+            y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
+                               self.spec, sumsq=self._sumsq[name])
+            return [y], [mask], lambda: x.numel()
+        return self._sparsify_torch(node, x, residual, rolling, scale)
 
-    def _sparsify_dense(self, node, x, residual, rolling, scale):
+    def _sparsify_torch(self, node, x, residual, rolling, scale):
+        """The same rule in torch: element rounding of a Gemm's 2-D input, and the tile and budget gates (the
+        NumPy executor's `_gate_tiles`)."""
         k = node.attrs["threshold"] * scale
         carried = residual + x
-        emitted = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
+        if x.ndim == 4 and node.attrs.get("gate", "element") != "element":
+            emitted = torch.where(self._gate_area(node, carried, k), carried, 0.0)
+        else:
+            emitted = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
         residual.copy_(carried - emitted)
         rolling.add_(ROLLING_WEIGHT * (x - rolling))
-        scale.copy_(torch.sqrt(torch.mean(rolling * rolling)))
+        scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
         return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
 
-    def _sparsify_gated(self, node, x, residual, rolling, scale):
-        """The tile and budget gates in torch (the NumPy executor's `_gate_tiles`)."""
-        spec, (n, c, h, w) = self.spec, x.shape
-        _, cb, th, tw = spec.grid(x.shape)
-        carried = residual + x
+    def _gate_area(self, node, carried, k):
+        """The elements of the (channel block, tile) units the gate emits."""
+        spec, (n, c, h, w) = self.spec, carried.shape
+        _, cb, th, tw = spec.grid(carried.shape)
         squares = torch.nn.functional.pad(carried.double() ** 2, (0, tw * spec.width - w, 0, th * spec.height - h,
                                                                   0, cb * spec.channels - c))
         sums = squares.reshape(n, cb, spec.channels, th, spec.height, tw, spec.width).sum(dim=(2, 4, 6))
-        counts = torch.from_numpy(np.einsum("b,ij->bij", tiles.block_channels(spec, c), tiles.tile_pixels(spec, h, w)))
-        norms = torch.sqrt(sums / counts.to(self.device))
-        selected = norms > node.attrs["threshold"] * scale
+        norms = torch.sqrt(sums / self._tile_counts[node.name])
+        selected = norms > k
         budget = node.attrs.get("budget", 1.0)
         if node.attrs["gate"] == "budget" and budget < 1.0:
             top = torch.zeros(norms.numel(), dtype=torch.bool, device=self.device)
             top[torch.topk(norms.reshape(-1), int(np.ceil(budget * norms.numel()))).indices] = True
             selected &= top.reshape(norms.shape)
         area = selected.repeat_interleave(spec.channels, 1).repeat_interleave(spec.height, 2).repeat_interleave(spec.width, 3)
-        emitted = torch.where(area[:, :c, :h, :w], carried, 0.0)
-        residual.copy_(carried - emitted)
-        rolling.add_(ROLLING_WEIGHT * (x - rolling))
-        scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
-        return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
+        return area[:, :c, :h, :w]
