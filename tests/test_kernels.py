@@ -2,6 +2,11 @@
 one tile, a corner, random tiles and every tile active (Triton's interpreter on a CPU)."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -151,3 +156,12 @@ def test_persistent_output_clears_only_what_it_wrote_before():
         assert y.data_ptr() == out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
         assert torch.equal(written[:, 0] != 0, (out_mask[0, 0] != 0).reshape(-1))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="on a GPU the kernel tests compile and run them")
+def test_every_kernel_compiles_for_hopper():
+    """The interpreter accepts code the compiler refuses: compile every variant for sm_90 (no GPU needed)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    done = subprocess.run([sys.executable, str(Path(__file__).with_name("compile_kernels.py"))], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]

@@ -6,7 +6,7 @@ import torch
 import triton
 import triton.language as tl
 
-COLUMN_SHIFT: tl.constexpr = 16
+COLUMN_SHIFT = tl.constexpr(16)  # a plain global is refused by the compiler (not by the interpreter)
 
 
 class KernelInputError(ValueError):

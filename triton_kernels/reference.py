@@ -25,7 +25,7 @@ def _edge_bits(pixels: torch.Tensor, tile) -> torch.Tensor:
     cols = pixels.any(dim=-3).to(torch.int64)  # (..., TH, TW, w)
     row_w = 1 << torch.arange(tile.height, device=pixels.device)
     col_w = 1 << (COLUMN_SHIFT + torch.arange(tile.width, device=pixels.device))
-    bits = torch.einsum("...ahb,h->...ab", rows, row_w) | (cols * col_w).sum(-1)
+    bits = (rows * row_w[:, None]).sum(-2) | (cols * col_w).sum(-1)  # integer einsum has no CUDA kernel
     return torch.where(bits >= 2**31, bits - 2**32, bits).to(torch.int32)
 
 
