@@ -67,6 +67,8 @@ class IncrementalSession:
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
     ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`;
+    device: "cpu" or "cuda"; None: the named executor's own choice (Triton: the GPU when there is one),
+    else "cpu";
     gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"
     (the same, at most a `budget` fraction of the tiles per step); history: how many steps' StepStats
     `history` keeps (the newest; None: all), so a live stream's memory stays bounded.
@@ -74,7 +76,7 @@ class IncrementalSession:
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
-                 executor: str | None = None, device: str = "cpu", gate: str = "element", budget: float = 1.0,
+                 executor: str | None = None, device: str | None = None, gate: str = "element", budget: float = 1.0,
                  history: int | None = 1000):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
@@ -90,7 +92,7 @@ class IncrementalSession:
             raise GraphError(f"refresh_every {refresh_every}: a number of steps, >= 0 (0: never refresh)")
         self.refresh_every, self.tile, self.history_limit = refresh_every, tile, history
         self.plan = plan(self.graph, tile)
-        self.executor: IncrementalExecutor = incremental_executor_class(executor, device)(
+        self.executor: IncrementalExecutor = incremental_executor_class(executor, device or "cpu")(
             self.graph, self.plan, tile, self.state_map, device=device)
         self.refresh_with = refresh_with
         self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with)

@@ -140,22 +140,24 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
         np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)
 
 
-def test_persistent_output_clears_only_what_it_wrote_before():
-    """With `written`, an unreached tile is not stored: the tiles written last call are cleared, the rest
-    keep the zeros they had, and every call still equals the reference."""
+@pytest.mark.parametrize("strip", [1, 2, 4])
+def test_persistent_output_clears_only_what_it_wrote_before(strip):
+    """With `written`, an unreached strip of tiles is not stored: the strips written last call are cleared,
+    the rest keep the zeros they had, and every call still equals the reference."""
     rng = np.random.default_rng(5)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
-    out_shape = (1, 7, 11, 13)
+    out_shape = (1, 7, 11, 21)  # 6 tile columns: a partial strip of 4
     out = torch.zeros(out_shape, device=DEVICE)
-    written = torch.zeros(written_shape(out_shape, TILE), dtype=torch.int8, device=DEVICE)
+    written = torch.zeros(written_shape(out_shape, TILE, strip), dtype=torch.int8, device=DEVICE)
     for activity in ("random", "one", "none", "corner", "all", "one"):
-        x = _t((rng.standard_normal((1, 5, 11, 13)) * _activity(activity, (1, 5, 11, 13), rng)).astype(np.float32))
+        x = _t((rng.standard_normal((1, 5, 11, 21)) * _activity(activity, (1, 5, 11, 21), rng)).astype(np.float32))
         mask = reference.tile_mask(x, TILE)
-        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, out=out, written=written)
+        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, out=out, written=written, strip=strip)
         assert y.data_ptr() == out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
-        assert torch.equal(written[:, 0] != 0, (out_mask[0, 0] != 0).reshape(-1))
+        reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
+        assert torch.equal(written[:, 0] != 0, reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1))
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="on a GPU the kernel tests compile and run them")

@@ -9,7 +9,8 @@
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16),
     with the error against onnxruntime and the skipped fraction.
-Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph)
+Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
+incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
 """
 from __future__ import annotations
@@ -33,18 +34,19 @@ from ..executors.torch_ref import TorchDenseExecutor, to_device
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.masked_conv import masked_conv, written_shape
+from ..triton_kernels.masked_conv import STRIP, masked_conv, written_shape
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import sparsify
 from .streams import EventStream
 
 TILE = tiles.TileSpec()
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8)]  # (precision, tiles per program)
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 
 
-def _ms(fn) -> float:
-    return float(do_bench_cudagraph(fn, rep=200, return_mode="median"))
+def _ms(fn, rep=200) -> float:
+    return float(do_bench_cudagraph(fn, rep=rep, return_mode="median"))
 
 
 def _sparse_increment(c, h, w, fraction, rng) -> torch.Tensor:
@@ -81,19 +83,21 @@ def bench_masked_conv(quick: bool) -> list[dict]:
         for fraction in FRACTIONS[::2] if quick else FRACTIONS:
             x = _sparse_increment(c, h, wd, fraction, rng)
             mask = torch_tile_mask(x, TILE)
-            out = torch.empty(1, m, h, wd, device="cuda")
+            out = torch.zeros(1, m, h, wd, device="cuda")  # a persistent output starts at zero
             out_mask = torch.empty(TILE.grid(out.shape), dtype=torch.int32, device="cuda")
             reach = torch.empty((1, mask.shape[1]) + out_mask.shape[2:], dtype=torch.int32, device="cuda")
-            written = torch.zeros(written_shape(out.shape, TILE), dtype=torch.int8, device="cuda")
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
-            for precision in ("ieee", "tf32"):
+            ref = F.conv2d(x, w, padding=1)
+            for precision, strip in CONV_VARIANTS:
+                written = torch.zeros(written_shape(out.shape, TILE, strip), dtype=torch.int8, device="cuda")
+                out.zero_()
                 run = lambda: masked_conv(x, w, mask, out.shape, attrs, TILE, out=out, out_mask=out_mask,  # noqa: E731
-                                          reach=reach, precision=precision, written=written)
+                                          reach=reach, precision=precision, written=written, strip=strip)
                 run()
-                ref = F.conv2d(x, w, padding=1)
-                row[f"{precision}_rel_err"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
-                row[f"{precision}_ms"] = _ms(run)
-                row[f"{precision}_speedup"] = dense_ms / row[f"{precision}_ms"]
+                name = f"{precision}_s{strip}"
+                row[f"{name}_rel_err"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
+                row[f"{name}_ms"] = _ms(run, rep=50)
+                row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
             row["computed_tiles"] = float((out_mask[:, 0] != 0).float().mean())
             rows.append(row)
     return rows
@@ -194,7 +198,9 @@ def bench_firenet(fixtures: Path, quick: bool) -> list[dict]:
             increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
             replay = []
             for inc in increments:
-                replay.append(_ms(lambda: session.executor.step({session.inputs[0]: inc})))
+                # the step replays its own graph, which cannot be captured into another: timed by events
+                replay.append(float(triton.testing.do_bench(lambda: session.executor.step({session.inputs[0]: inc}),
+                                                            rep=100, return_mode="median")))
             rows.append(dict(model=model_name, encoding=encoding, threshold=threshold, steps=len(frames),
                              worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                              skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
@@ -258,8 +264,9 @@ def main(argv=None):
 
 PARTS = [
     ("a", "masked_conv", lambda fixtures, quick: bench_masked_conv(quick), "## (a) masked 3x3 conv vs the best cuDNN",
-     ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms", "ieee_ms", "ieee_speedup", "tf32_ms",
-      "tf32_speedup", "ieee_rel_err", "tf32_rel_err"]),
+     ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
+     + [f"{p}_s{s}_{what}" for p, s in CONV_VARIANTS for what in ("ms", "speedup")]
+     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32")]),
     ("b", "stack", bench_stack, "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", bench_firenet, "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "

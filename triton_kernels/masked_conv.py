@@ -6,8 +6,8 @@ runtime/executors/numpy_incremental.py):
   are set; an output pixel is reached when its receptive field meets such a pixel (pixel-precise halo). It
   writes the output mask (edge bits of the reached pixels, the same for every output channel block) and,
   per (input channel block, output tile), whether the block reaches the tile: the work the conv does.
-- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per output tile x output-channel block: an unreached
-  tile stores zeros and computes nothing; a reached one loops over the input channel blocks that reach it,
+- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip of STRIP output tiles x output-channel
+  block: an unreached strip stores zeros and computes nothing; a reached one loops over the input channel blocks that reach it,
   and for each kernel position loads only the marked pixels (conditioned fetch).
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
 divides. Groups > 1 are not handled here (the executor convolves those densely).
@@ -19,6 +19,8 @@ import triton
 import triton.language as tl
 
 from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, pixel_bits
+
+STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/bench_gpu.py (a)
 
 
 @triton.jit
@@ -91,28 +93,32 @@ def _masked_conv_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-    PERSISTENT: tl.constexpr,
+    PERSISTENT: tl.constexpr, STRIP: tl.constexpr,
 ):
-    pid = tl.program_id(0)  # output tile
-    tw = pid % OTW
-    th = (pid // OTW) % OTH
-    n = pid // (OTW * OTH)
-    p = tl.arange(0, TILE_H * TILE_W)
-    oy = th * TILE_H + p // TILE_W
-    ox = tw * TILE_W + p % TILE_W
+    pid = tl.program_id(0)  # a strip of STRIP output tiles along a tile row (wider dots, longer rows of loads)
+    OTS = tl.cdiv(OTW, STRIP)
+    ts = pid % OTS
+    th = (pid // OTS) % OTH
+    n = pid // (OTS * OTH)
+    p = tl.arange(0, TILE_H * TILE_W * STRIP)
+    oy = th * TILE_H + p // (TILE_W * STRIP)
+    ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
+    tw = ox // TILE_W  # each pixel's output tile column
     m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     k = tl.arange(0, BLOCK_K)
     inside = (oy < HO) & (ox < WO)
-    acc = tl.zeros((TILE_H * TILE_W, BLOCK_M), tl.float32)
-    reached = tl.load(out_mask_ptr + ((n * OCB) * OTH + th) * OTW + tw) != 0
+    acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
+    tile_inside = tw < OTW
+    reached = tl.max(tl.load(out_mask_ptr + ((n * OCB) * OTH + th) * OTW + tw, mask=tile_inside, other=0), axis=0) != 0
     store = True
-    if PERSISTENT:  # y keeps zeros where nothing was written: clear only the tiles written last step
+    if PERSISTENT:  # y keeps zeros where nothing was written: clear only the strips written last step
         written = written_ptr + pid * tl.num_programs(1) + tl.program_id(1)
         store = reached | (tl.load(written) != 0)
         tl.store(written, reached.to(tl.int8))
-    if reached:
+    if reached:  # an unreached tile of a reached strip loads nothing, so it computes exact zeros
         for cb in range(CB):
-            if tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw) != 0:
+            block_reach = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
+            if tl.max(block_reach, axis=0) != 0:
                 c = cb * CHANNELS + k
                 c_ok = (k < CHANNELS) & (c < C)
                 for ky in tl.static_range(KH):
@@ -161,12 +167,13 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None, reach: torch.Tensor | None = None,
-                precision: str = "ieee", written: torch.Tensor | None = None):
+                precision: str = "ieee", written: torch.Tensor | None = None, strip: int = STRIP):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32; w (M, C, KH, KW), or (C, M, KH, KW) when transposed; precision "ieee" (exact
     fp32) or "tf32". `written` (int8, `written_shape(...)`, zeros at first) with the same `out` every call
     makes the output persistent: only reached tiles, and those reached by the previous call, are stored,
-    so an unreached tile costs no memory traffic at all."""
+    so an unreached tile costs no memory traffic at all. One program computes `strip` output tiles of a
+    tile row (a power of two) and skips them all when none is reached."""
     check_tensors("masked_conv", x=x, w=w)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
@@ -177,16 +184,18 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = out_mask.shape
     block_m = _block_m(m)
-    if written is not None and (out is None or tuple(written.shape) != written_shape(out_shape, tile)):
+    if strip & (strip - 1):
+        raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
+    if written is not None and (out is None or tuple(written.shape) != written_shape(out_shape, tile, strip)):
         raise KernelInputError(f"masked_conv: a persistent output needs `out` and `written` of shape "
-                               f"{written_shape(out_shape, tile)}")
-    _masked_conv_kernel[(n * oth * otw, triton.cdiv(m, block_m))](
+                               f"{written_shape(out_shape, tile, strip)}")
+    _masked_conv_kernel[(n * oth * triton.cdiv(otw, strip), triton.cdiv(m, block_m))](
         x, w, out, in_mask, out_mask, reach, out if written is None else written,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
         *_geometry(attrs),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
-        PRECISION=precision, PERSISTENT=written is not None,
+        PRECISION=precision, PERSISTENT=written is not None, STRIP=strip,
     )
     return out, out_mask, reach
 
@@ -195,7 +204,7 @@ def _block_m(m: int) -> int:
     return max(16, min(64, triton.next_power_of_2(m)))
 
 
-def written_shape(out_shape, tile) -> tuple[int, ...]:
-    """(programs over output tiles, programs over output channels) of the masked conv's grid."""
+def written_shape(out_shape, tile, strip: int = STRIP) -> tuple[int, ...]:
+    """(programs over output strips, programs over output channels) of the masked conv's grid."""
     n, m, ho, wo = out_shape
-    return (n * -(-ho // tile.height) * -(-wo // tile.width), -(-m // _block_m(m)))
+    return (n * -(-ho // tile.height) * -(-(-(-wo // tile.width)) // strip), -(-m // _block_m(m)))

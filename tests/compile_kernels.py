@@ -1,0 +1,100 @@
+"""Compile every Triton kernel, in every variant the launchers use, for a Hopper GPU (sm_90) on a machine
+without one: the interpreter that runs the kernel tests accepts code the compiler refuses (globals that are
+not constexpr, integer ops it cannot lower), so CI compiles them too. Run without TRITON_INTERPRET:
+
+    python tests/compile_kernels.py      # prints one line per failing variant; exit 1 if any failed
+
+A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
+launchers' own checks and argument binding run unchanged on CPU tensors.
+"""
+from __future__ import annotations
+
+import itertools
+import sys
+
+import torch
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.runtime.jit import JITFunction
+
+from evconv import tiles
+from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
+from evconv.triton_kernels.masked_conv import masked_conv, written_shape
+from evconv.triton_kernels.sparsify import sparsify
+
+TARGET = GPUTarget("cuda", 90, 32)
+
+
+class _CompileOnlyDriver:
+    def get_current_device(self):
+        return 0
+
+    def get_current_stream(self, device=None):
+        return 0
+
+    def get_current_target(self):
+        return TARGET
+
+
+def _compile_only():
+    triton.runtime.driver.set_active(_CompileOnlyDriver())
+    run = JITFunction.run
+    JITFunction.run = lambda self, *args, grid, warmup, **kw: run(self, *args, grid=grid, warmup=True, **kw)
+
+
+CONVS = {  # the shapes of tests/test_kernels.py: (C, M, kernel, strides, pads, dilations, transposed)
+    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False),
+    "1x1_wide": (40, 96, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False),
+    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False),
+    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True),
+}
+
+
+def variants():
+    """(name, thunk) for every kernel variant."""
+    x = torch.randn(1, 6, 9, 11)
+    for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
+        grid = tile.grid(x.shape)
+        yield f"sparsify {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(()),
+                                                   0.1, 0.02, tile)
+        yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
+        for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
+            yield (f"unary {op} update={update} {tile}",
+                   lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
+    tile = tiles.TileSpec()
+    for (name, (c, m, k, s, p, d, transposed)), precision, persistent, strip in itertools.product(
+            CONVS.items(), ("ieee", "tf32"), (False, True), (1, 4)):
+        xc = torch.randn(2, c, 11, 13)
+        w = torch.randn(*((c, m) if transposed else (m, c)), *k)
+        attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
+        out_shape = (2, m, 22, 26) if transposed else (2, m, (11 + 2 * p[0] - k[0]) // s[0] + 1,
+                                                       (13 + 2 * p[1] - k[1]) // s[1] + 1)
+        written = torch.zeros(written_shape(out_shape, tile, strip), dtype=torch.int8) if persistent else None
+        out = torch.zeros(out_shape) if persistent else None
+        yield (f"masked_conv {name} {precision} persistent={persistent} strip={strip}",
+               lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed, out=out,
+                                   precision=precision, written=written, strip=strip))
+
+
+def tiles_mask(x, tile):
+    return torch.as_tensor(tiles.tile_mask(x.numpy(), tile))
+
+
+def main() -> int:
+    _compile_only()
+    failed = 0
+    for name, thunk in variants():
+        try:
+            thunk()
+        except Exception as error:  # report every variant, not just the first
+            failed += 1
+            print(f"FAILED {name}: {type(error).__name__}: {error}".splitlines()[0][:300])
+            cause = error.__cause__ or error.__context__
+            if cause is not None:
+                print(f"    caused by {type(cause).__name__}: {str(cause)[:600]}")
+    print(f"{failed} variant(s) failed to compile for {TARGET}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
