@@ -9,6 +9,7 @@ the NumPy interpreter (so Shape -> Gather -> Concat -> Reshape chains vanish).
 from __future__ import annotations
 
 import copy
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +59,7 @@ class OnnxModel:
         self.inputs = [InputSpec(i.name, _dims(i.type) or (), _elem_dtype(i.type))
                        for i in proto.graph.input if i.name not in initializers]
         self.outputs = [o.name for o in proto.graph.output]
+        self.batch_defaults: dict[str, str] = {}  # input -> its symbolic batch dim, bound to 1 by default
 
     def unsupported(self) -> list[dict]:
         """Nodes without a handler: name, op, domain, opset."""
@@ -66,16 +68,23 @@ class OnnxModel:
 
     def input_shapes(self, given: dict | None = None) -> dict[str, tuple[int, ...]]:
         """Concrete shape per input: the model's where static, else `given`. A symbolic dim given for one
-        input binds the same symbol in every other input (voxel 1x5xHxW binds the state's H and W)."""
+        input binds the same symbol in every other input (voxel 1x5xHxW binds the state's H and W); a
+        symbolic leading dim not given is the batch, bound to 1 (recorded in `batch_defaults`)."""
         given = dict(given or {})
         unknown = set(given) - {i.name for i in self.inputs}
         if unknown:
             raise ShapeError(f"shape given for unknown input(s) {sorted(unknown)}; inputs: {[i.name for i in self.inputs]}")
+        for name, shape in given.items():
+            if not all(isinstance(d, (int, np.integer)) and d > 0 for d in shape):
+                raise ShapeError(f"input '{name}': every dim must be a whole number >= 1, got {_fmt(shape)}")
         symbols = {d: g for spec in self.inputs if spec.name in given
                    for d, g in zip(spec.shape, given[spec.name]) if isinstance(d, str)}
         shapes = {}
         for spec in self.inputs:
             shape = tuple(given.get(spec.name, [symbols.get(d, d) for d in spec.shape]))
+            if shape and not isinstance(shape[0], int):  # a symbolic leading (batch) dim nobody gave: 1
+                self.batch_defaults[spec.name] = spec.shape[0] or "?"
+                shape = (1,) + shape[1:]
             if len(shape) != len(spec.shape) or any(isinstance(s, int) and s != g for s, g in zip(spec.shape, shape)):
                 raise ShapeError(f"input '{spec.name}' expects shape {_fmt(spec.shape)}, got {_fmt(shape)}")
             if not all(isinstance(d, int) and d > 0 for d in shape):
@@ -100,8 +109,24 @@ class OnnxModel:
         types = {vi.name: (_dims(vi.type), _elem_dtype(vi.type)) for vi in
                  list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)
                  if vi.type.HasField("tensor_type")}
+        check_memory(types.values(), shapes, "the model's activations alone")
         constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
         return _convert(self, graph, types, constants, shapes)
+
+
+def check_memory(arrays, shapes: dict, what: str) -> None:
+    """Refuse input shapes whose arrays ((dims, dtype) pairs: every activation once, a lower bound of what
+    a run holds) exceed this machine's memory, before anything is allocated."""
+    need = sum(int(np.prod(dims)) * np.dtype(dtype).itemsize for dims, dtype in arrays
+               if dims is not None and all(isinstance(d, int) for d in dims))
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # no sysconf (Windows): nothing to compare with
+        return
+    if need > have:
+        given = ", ".join(f"{name}={'x'.join(map(str, shape))}" for name, shape in shapes.items())
+        raise ShapeError(f"inputs {given}: {what} need {need / 2**30:.1f} GiB, more than "
+                         f"this machine's {have / 2**30:.1f} GiB of memory; give smaller shapes")
 
 
 def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
@@ -214,6 +239,10 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
 def _read(source, name) -> onnx.ModelProto:
     if not isinstance(source, bytes):
         path = Path(source)
+        if path.is_dir():
+            models = sorted(p.name for p in path.glob("*.onnx"))
+            raise ModelLoadError(f"{name}: is a folder, not an .onnx file"
+                                 + (f"; it holds {', '.join(models[:5])}" if models else ""))
         if not path.is_file():
             raise ModelLoadError(f"{name}: no such file")
     try:

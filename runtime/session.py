@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .importers import OnnxModel, load_model
+from .importers.onnx_model import check_memory
 
 from .errors import FeedDtypeError, FeedNameError, FeedShapeError, FeedValueError, ModelLoadError
 from .executors import dense_executor
@@ -119,8 +120,9 @@ def random_feeds(model, shapes: dict | None = None, seed: int = 0) -> dict[str, 
     """Seeded random inputs: normal floats, small non-negative integers."""
     model = _as_model(model)
     rng = np.random.default_rng(seed)
-    feeds = {}
-    for name, shape in model.input_shapes(shapes).items():
+    feeds, shapes = {}, model.input_shapes(shapes)
+    check_memory([(shape, np.float64) for shape in shapes.values()], shapes, "random inputs (drawn in float64)")
+    for name, shape in shapes.items():
         dtype = next(s.dtype for s in model.inputs if s.name == name)
         if np.issubdtype(dtype, np.floating):
             feeds[name] = rng.standard_normal(shape).astype(dtype)

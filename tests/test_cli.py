@@ -105,7 +105,8 @@ def test_symbolic_dims_error_gets_a_copy_pasteable_shape_hint(tmp_path):
     path.write_bytes(one_node_model("Relu", [(1, 3, "H", "W")]).SerializeToString())
     out = evconv("compare", str(path))
     assert out.returncode == 2 and "input 'in0' has symbolic dims [1, 3, H, W]" in out.stderr
-    assert out.stderr.rstrip().endswith("e.g. --shape in0=1x3x?x?")
+    assert "e.g. --shape in0=1x3x128x128 (or --events FILE" in out.stderr
+    assert evconv("compare", str(path), "--shape", "in0=1x3x128x128").returncode == 0  # the hint, pasted, works
 
 
 def test_compare_incremental_on_synthetic_events_json():
@@ -226,6 +227,15 @@ def test_demo_prints_the_table_and_writes_pictures(tmp_path):
     assert_picture(tmp_path / "error.png")
 
 
+def test_demo_runs_on_a_given_recording():
+    """--events FILE: the bundled model is built at the recording's sensor size (DVS128: 128 x 128)."""
+    need_fixtures()
+    out = evconv("demo", "--steps", "3", "--events", FIXTURES / "events/dvs128_lifetime/stripes.npz", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["events"].endswith("stripes.npz") and report["layers"][0]["output_shape"][2:] == [128, 128]
+
+
 def test_help_describes_every_option():
     from evconv.tools.cli import build_parser
 
@@ -282,3 +292,42 @@ def test_nonsense_numbers_are_refused():
                        (["compare", "--steps", "2", "--threshold", "nan"], "--threshold")):
         out = evconv(*args)
         assert out.returncode == 2 and word in out.stderr and out.stderr.count("\n") == 1, out.stderr
+
+
+def test_first_contact_mistakes_get_one_line_naming_the_problem(tmp_path):
+    """A folder as the model, shapes that cannot fit in memory, zero dims, a voxel grid of no bins."""
+    dynamic = tmp_path / "conv.onnx"
+    dynamic.write_bytes(one_node_model("Conv", [(1, 2, "H", "W"), np.ones((4, 2, 3, 3), np.float32)],
+                                       dict(pads=[1, 1, 1, 1])).SerializeToString())
+    cases = [(["inspect", str(tmp_path)], "is a folder, not an .onnx file; it holds conv.onnx"),
+             (["compare", str(dynamic), "--shape", "in0=1x2x300000x300000"], "GiB, more than this machine's"),
+             (["compare", str(dynamic), "--shape", "in0=1x2x0x64"], "every dim must be a whole number >= 1"),
+             (["profile", "--encoding", "voxel:0", "--steps", "2"], "at least 1 time bin")]
+    for args, message in cases:
+        out = evconv(*args)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1 and message in out.stderr, (args, out.stderr)
+
+
+def test_symbolic_batch_dim_binds_to_one_and_says_so(tmp_path):
+    batched = tmp_path / "relu.onnx"
+    batched.write_bytes(one_node_model("Relu", [("N", 1, 8, 8)]).SerializeToString())
+    out = evconv("compare", str(batched), "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["worst_rel_l2"] == 0
+    assert "input 'in0' has a symbolic batch dim N, bound to 1" in out.stderr
+    assert evconv("compare", str(batched), "--shape", "in0=3x1x8x8").stderr == ""
+
+
+def test_inspect_lists_a_symbolic_model_without_shapes():
+    need_fixtures()
+    model = FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx"
+    out = evconv("inspect", model, "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["symbolic"] == "voxel" and report["totals"]["flops"] is None and report["totals"]["params"] > 30000
+    conv = next(n for n in report["nodes"] if n["op"] == "Conv")
+    assert all(isinstance(d, str) for d in conv["output_shapes"][0][2:]) and conv["params"] > 0 and conv["flops"] is None
+    table = evconv("inspect", model)
+    assert table.returncode == 0 and "e.g. --shape voxel=1x5x128x128" in table.stdout
+    bound = json.loads(evconv("inspect", model, "--shape", "voxel=1x5x32x32", "--json").stdout)
+    assert "symbolic" not in bound and bound["totals"]["flops"] > 0

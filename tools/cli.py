@@ -20,7 +20,7 @@ from ..incremental import IncrementalSession
 from ..inspection import inspect_report
 from ..validation import random_walk, stream_report
 
-from .default_model import build_default_model
+from .default_model import HEIGHT, WIDTH, build_default_model
 from .images import image_like, write_frames
 from .profile import (Probes, default_probe_layers, default_probe_steps, profile_stream, render_table, summary_line,
                       write_report)
@@ -43,9 +43,11 @@ def _parse_shapes(items: list[str]) -> dict[str, tuple[int, ...]]:
 
 
 def _load(args):
-    if args.model == DEFAULT_MODEL:
-        return ev.load_model(build_default_model(), strict=False, name="default (the bundled FireNet-like model)")
-    return ev.load_model(args.model, strict=False)
+    if args.model == DEFAULT_MODEL:  # built at the demo's sensor size when it is given a recording
+        size = getattr(args, "default_model_size", None) or (HEIGHT, WIDTH)
+        return ev.load_model(build_default_model(*size), strict=False, name="default (the bundled FireNet-like model)")
+    args.loaded_model = ev.load_model(args.model, strict=False)  # main() reports the batch dims it bound
+    return args.loaded_model
 
 
 def cmd_inspect(args, console) -> int:
@@ -62,13 +64,17 @@ def cmd_inspect(args, console) -> int:
         console.print(table)
         console.print(f"supported ops: {', '.join(ev.supported_ops())}")
         return 1
+    mflops = lambda flops: "" if flops is None else f"{flops / 1e6:.2f}"  # noqa: E731  (None: symbolic shapes)
     table = Table("node", "op", "group", "output shape", "params", "MFLOPs", title="layers")
     for n in report["nodes"]:
-        table.add_row(n["name"], n["op"], n["group"], " ".join(str(s) for s in n["output_shapes"]),
-                      f"{n['params']:,}", f"{n['flops'] / 1e6:.2f}")
+        table.add_row(n["name"], n["op"], n["group"] or "", " ".join(str(s) for s in n["output_shapes"]),
+                      f"{n['params']:,}", mflops(n["flops"]))
     totals = report["totals"]
-    table.add_row("total", "", "", "", f"{totals['params']:,}", f"{totals['flops'] / 1e6:.2f}", style="bold")
+    table.add_row("total", "", "", "", f"{totals['params']:,}", mflops(totals["flops"]), style="bold")
     console.print(table)
+    if "symbolic" in report:
+        spec = next(i for i in report["inputs"] if i["name"] == report["symbolic"])
+        console.print(f"shapes are symbolic: FLOPs need concrete ones{_shape_hint(spec['name'], spec['shape'])}")
     return 0
 
 
@@ -178,11 +184,15 @@ def cmd_profile(args, console) -> int:
 
 
 def cmd_demo(args, console) -> int:
-    args.model, args.events, args.shape = DEFAULT_MODEL, SYNTHETIC, None
+    args.model, args.shape = DEFAULT_MODEL, None
     args.device = resolve_device(args.device)
     executor = "the Triton executor on the GPU" if args.device == "cuda" else "the NumPy executor on the CPU"
+    scene = "the bundled synthetic event scene" if args.events == SYNTHETIC else args.events
+    if args.events != SYNTHETIC:
+        stream = _stream(args)
+        args.default_model_size = (stream.height, stream.width)
     if not args.json:
-        console.print(f"evconv demo: the bundled FireNet-like model on the bundled synthetic event scene, "
+        console.print(f"evconv demo: the bundled FireNet-like model on {scene}, "
                       f"incremental ({executor}) vs onnxruntime dense")
     return cmd_profile(args, console)
 
@@ -415,10 +425,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _shape_hint(name: str, shape) -> str:
+    """A --shape that can be pasted: the model's static dims, 128 for each symbolic one."""
+    example = "x".join(str(d) if isinstance(d, int) and d > 0 else "128" for d in shape)
+    return f", e.g. --shape {name}={example} (or --events FILE, which sizes it from the recording)"
+
+
 def _hint(exc: EvconvError) -> str:
     """What to type, for errors whose fix is a CLI option."""
     if isinstance(exc, SymbolicDimsError):
-        return f", e.g. --shape {exc.name}={'x'.join(str(d) if isinstance(d, int) else '?' for d in exc.shape)}"
+        return _shape_hint(exc.name, exc.shape)
     return ""
 
 
@@ -436,6 +452,10 @@ def main(argv: list[str] | None = None) -> int:
     except EvconvError as exc:
         print(f"evconv: error: {exc}{_hint(exc)}", file=sys.stderr)
         return 2
+    finally:
+        for name, dim in getattr(getattr(args, "loaded_model", None), "batch_defaults", {}).items():
+            print(f"evconv: note: input '{name}' has a symbolic batch dim {dim}, bound to 1 (--shape sets it)",
+                  file=sys.stderr)
 
 
 if __name__ == "__main__":

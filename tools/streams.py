@@ -20,6 +20,8 @@ def parse_encoding(text: str) -> tuple[str, int | None]:
     name, _, bins = text.partition(":")
     if bins and not bins.isdigit():
         raise StreamError(f"--encoding '{text}' is not NAME[:BINS]; e.g. voxel:5 or count")
+    if bins and int(bins) < 1:
+        raise StreamError(f"--encoding '{text}': a voxel grid needs at least 1 time bin; e.g. voxel:5")
     return name, int(bins) if bins else None
 
 
