@@ -331,3 +331,11 @@ def test_inspect_lists_a_symbolic_model_without_shapes():
     assert table.returncode == 0 and "e.g. --shape voxel=1x5x128x128" in table.stdout
     bound = json.loads(evconv("inspect", model, "--shape", "voxel=1x5x32x32", "--json").stdout)
     assert "symbolic" not in bound and bound["totals"]["flops"] > 0
+
+
+def test_the_cpu_path_imports_neither_torch_nor_triton():
+    """They are the `gpu` extra: the main job on a CPU must run without them."""
+    code = ("import sys; from evconv.tools.cli import main; main(['compare', '--events', 'synthetic', '--steps', '2',"
+            " '--json']); sys.exit(sorted({'torch', 'triton', 'tqdm'} & set(sys.modules)) != [])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
