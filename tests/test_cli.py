@@ -333,9 +333,9 @@ def test_inspect_lists_a_symbolic_model_without_shapes():
     assert "symbolic" not in bound and bound["totals"]["flops"] > 0
 
 
-def test_the_cpu_path_imports_neither_torch_nor_triton():
-    """They are the `gpu` extra: the main job on a CPU must run without them."""
-    code = ("import sys; from evconv.tools.cli import main; main(['compare', '--events', 'synthetic', '--steps', '2',"
-            " '--json']); sys.exit(sorted({'torch', 'triton', 'tqdm'} & set(sys.modules)) != [])")
+def test_the_cpu_path_runs_without_torch_and_triton():
+    """They are the `gpu` extra: the main job on a CPU must run where they cannot be imported."""
+    code = ("import sys; sys.modules.update(torch=None, triton=None, tqdm=None); from evconv.tools.cli import main; "
+            "sys.exit(main(['demo', '--steps', '2', '--json']))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
