@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -44,6 +45,7 @@ class StepStats:
     refreshed: bool
     layers: list[LayerStats] = field(default_factory=list)
     inputs: dict[str, float] = field(default_factory=dict)  # active tile fraction of each input increment
+    reset_non_finite: list[str] = field(default_factory=list)  # sparsifiers whose statistics a refresh zeroed
 
     @property
     def dense_flops(self) -> int:
@@ -147,8 +149,12 @@ class IncrementalSession:
     def refresh(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A dense pass on the true inputs re-initialises every accumulator, output sum, residual and scale."""
         full = self.executor.dense_feeds(feeds)
-        self.executor.load_dense(self.dense_values(full), full)
-        self.history.append(StepStats(self.steps, True, self.executor.refresh_stats()))
+        reset = self.executor.load_dense(self.dense_values(full), full)
+        if reset:
+            warnings.warn(f"step {self.steps}: non-finite values had got into the rolling statistics of "
+                          f"{', '.join(reset)} (an overflow inside the model); this refresh zeroed them",
+                          RuntimeWarning, stacklevel=2)
+        self.history.append(StepStats(self.steps, True, self.executor.refresh_stats(), reset_non_finite=reset))
         self.steps += 1
         return self.executor.outputs()
 

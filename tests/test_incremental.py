@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 import onnx
@@ -333,3 +334,21 @@ def test_history_is_bounded_on_a_long_stream():
     for f in random_walk({"voxel": _voxel()}, 12, 0.05):
         session.step({"voxel": f["voxel"]})
     assert len(session.history) == 5 and session.history[-1].step == 11 and session.steps == 12
+
+
+def test_refresh_zeroes_poisoned_stream_statistics(executor):
+    """A NaN that got into a sparsifier's rolling average (an overflow inside) would keep its scale NaN for
+    good, since a refresh keeps the stream statistics: the refresh zeroes them instead, says so, and the
+    steps after it are finite again."""
+    session = IncrementalSession(_default(executor), threshold=0.1, refresh_every=3, executor=executor)
+    frames = [f["voxel"] for f in random_walk({"voxel": _voxel(executor)}, 7, 0.05)]
+    for x in frames[:2]:
+        session.step({"voxel": x})
+    name = session.sparsifiers[1]
+    session.executor.state[("rolling_input", name)][(0,) * 4] = float("nan")
+    session.step({"voxel": frames[2]})  # the scale is read before its update: NaN from the next step on
+    with pytest.warns(RuntimeWarning, match=f"rolling statistics of {re.escape(name)}"):
+        session.step({"voxel": frames[3]})  # the refresh
+    assert session.history[-1].refreshed and session.history[-1].reset_non_finite == [name]
+    for x in frames[4:6]:  # without the reset every output would be NaN from here on
+        assert all(np.isfinite(v).all() for v in session.step({"voxel": x}).values())

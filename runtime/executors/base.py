@@ -69,10 +69,11 @@ class IncrementalExecutor(abc.ABC):
         """Every state buffer to zero."""
 
     @abc.abstractmethod
-    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> list[str]:
         """Re-initialise from a dense pass: accumulators, dense-fallback outputs and output sums from
         `dense` (the values `needed_dense_values` names), previous inputs from `feeds`, residuals to 0.
-        The sparsifiers' rolling averages and scales describe the stream and are kept."""
+        The sparsifiers' rolling averages and scales describe the stream and are kept, unless a non-finite
+        value got into them (an overflow inside): those are zeroed, and their values returned."""
 
     @abc.abstractmethod
     def step(self, increments: dict[str, np.ndarray]) -> list[LayerStats]:

@@ -32,6 +32,8 @@ from . import numpy_ref
 from .base import IncrementalExecutor, LayerStats
 from .numpy_ref import _pad_spatial, _windows
 
+STREAM_STATISTICS = ("rolling_input", "scale")  # what a refresh keeps: they describe the stream, not a step
+
 # The sparsifier scale is the paper's "norm of the rolling average of the input to the sparsification
 # layer", made size independent: the RMS of an exponential moving average of the layer's input
 # increments over about 50 steps (one 50 ms window at 1 ms steps: the mean change per step over the
@@ -184,7 +186,8 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         for buffer in self.state.values():
             buffer[...] = 0
 
-    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> list[str]:
+        reset = []
         for (kind, name), buf in self.state.items():
             if kind in ("accumulator", "dense_output", "output_sum"):
                 buf[...] = dense[name]
@@ -192,6 +195,10 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
                 buf[...] = feeds[name]
             elif kind == "residual":
                 buf[...] = 0.0
+            elif kind in STREAM_STATISTICS and not np.isfinite(buf).all():
+                buf[...] = 0.0
+                reset.append(name)
+        return sorted(set(reset))
 
     def outputs(self) -> dict[str, np.ndarray]:
         return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}

@@ -26,7 +26,7 @@ from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import conv_mask, masked_conv, written_shape
 from ..triton_kernels.sparsify import sparsify
 from .base import IncrementalExecutor, LayerStats
-from .numpy_incremental import ROLLING_WEIGHT, NumpyIncrementalExecutor, _conv_work
+from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work
 from .torch_ref import to_device, torch_dtype
 
 
@@ -71,7 +71,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         for buffer in list(self.state.values()) + [b for pair in self._conv_out.values() for b in pair]:
             buffer.zero_()
 
-    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> None:
+    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> list[str]:
+        reset = []
         for (kind, name), buf in self.state.items():
             if kind in ("accumulator", "dense_output", "output_sum"):
                 buf.copy_(self._tensor(dense[name]))
@@ -79,6 +80,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 buf.copy_(self._tensor(feeds[name]))
             elif kind == "residual":
                 buf.zero_()
+            elif kind in STREAM_STATISTICS and not bool(torch.isfinite(buf).all()):  # one sync per refresh
+                buf.zero_()
+                reset.append(name)
+        return sorted(set(reset))
 
     def outputs(self) -> dict[str, np.ndarray]:
         return {name: self.state[("output_sum", name)].to("cpu", copy=True).numpy() for name in self.graph.outputs}
