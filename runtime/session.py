@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import onnx
 
 from .importers import OnnxModel, load_model
 from .importers.onnx_model import check_memory
@@ -108,12 +109,39 @@ def error_stats(actual: np.ndarray, reference: np.ndarray) -> dict:
 
 
 def compare_with_onnxruntime(model, feeds: dict, session: InferenceSession | None = None) -> dict:
-    """Run both and report {outputs: {name: {max_abs, rel_l2}}, worst_rel_l2}."""
+    """Run both and report {outputs: {name: {max_abs, rel_l2}}, worst_rel_l2}. A model ending in Softmax
+    also gets `logits` (its input, compared the same way, and counted in worst_rel_l2): saturated
+    probabilities can agree exactly while the logits differ."""
     session = session or InferenceSession(model)
     ours = dict(zip(session.get_outputs(), session.run(None, feeds)))
     theirs = dict(zip(session.get_outputs(), onnxruntime_session(session.model).run(None, feeds)))
-    outputs = {name: error_stats(ours[name], theirs[name]) for name in ours}
-    return dict(outputs=outputs, worst_rel_l2=max((o["rel_l2"] for o in outputs.values()), default=0.0))
+    report = dict(outputs={name: error_stats(ours[name], theirs[name]) for name in ours})
+    proto = session.model.proto
+    if proto.graph.node and proto.graph.node[-1].op_type == "Softmax":
+        logits = load_model(logits_model(proto), strict=False, name=session.model.source)
+        report["logits"] = compare_with_onnxruntime(logits, feeds)["outputs"]
+    compared = list(report["outputs"].values()) + list(report.get("logits", {}).values())
+    return dict(report, worst_rel_l2=max((o["rel_l2"] for o in compared), default=0.0))
+
+
+def logits_model(proto: onnx.ModelProto) -> onnx.ModelProto:
+    """The model with its final Softmax's input (the logits) as its output; others as they are.
+
+    Softmax hides errors: with random weights ResNet-50's and ShuffleNet's probabilities saturate to one-hot
+    (any small error gives exactly the same output), and with the shipped 0.02 weights SqueezeNet's logits
+    are all ~6.8e9, equal up to rounding, so its softmax turns ulp-level differences into O(1) ones."""
+    if proto.graph.node[-1].op_type != "Softmax":
+        return proto
+    model = onnx.ModelProto()
+    model.CopyFrom(proto)
+    last = model.graph.node[-1]
+    model.graph.node.pop()
+    del model.graph.output[:]
+    shape = [d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]  # softmax keeps the shape
+    model.graph.output.append(onnx.helper.make_tensor_value_info(last.input[0], onnx.TensorProto.FLOAT, shape))
+    return model
+
+
 
 
 def random_feeds(model, shapes: dict | None = None, seed: int = 0) -> dict[str, np.ndarray]:

@@ -339,3 +339,20 @@ def test_the_cpu_path_runs_without_torch_and_triton():
             "sys.exit(main(['demo', '--steps', '2', '--json']))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_compare_on_a_classifier_also_compares_its_logits(tmp_path):
+    from onnx import TensorProto, helper, numpy_helper
+
+    weights = numpy_helper.from_array(np.random.default_rng(0).standard_normal((8, 4)).astype(np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["logits"], name="fc"),
+         helper.make_node("Softmax", ["logits"], ["prob"], name="softmax", axis=-1)], "classifier",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, 8])],
+        [helper.make_tensor_value_info("prob", TensorProto.FLOAT, [2, 4])], [weights])
+    path = tmp_path / "classifier.onnx"
+    path.write_bytes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]).SerializeToString())
+    report = json.loads(evconv("compare", path, "--json").stdout)
+    assert set(report["outputs"]) == {"prob"} and set(report["logits"]) == {"logits"}
+    assert report["worst_rel_l2"] == max(report["outputs"]["prob"]["rel_l2"], report["logits"]["logits"]["rel_l2"])
+    assert "logits: the final Softmax's input" in evconv("compare", path).stdout

@@ -13,7 +13,8 @@ import evconv as ev
 from evconv.errors import ModelLoadError
 from evconv.events import encode
 
-from evconv.tools.conformance_stream import logits_model, randomize_constant_of_shape_weights
+from evconv.session import logits_model
+from evconv.tools.conformance_stream import randomize_constant_of_shape_weights
 
 from .helpers import FIXTURES, ONNX_DATA, assert_matches_ort, load_events, need_fixtures
 

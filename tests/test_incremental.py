@@ -20,7 +20,8 @@ from evconv.ir import Node
 from evconv.validation import random_walk, validate
 from evconv.tools.default_model import build_default_model
 
-from evconv.tools.conformance_stream import light_models, logits_model, randomize_constant_of_shape_weights, stream_model
+from evconv.session import logits_model
+from evconv.tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
 
 from .helpers import FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model
 from .test_ops import CASES, case_model

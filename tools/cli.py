@@ -290,6 +290,8 @@ def cmd_compare(args, console) -> int:
     table = Table("output", "max abs error", "relative L2 error", title=f"evconv (NumPy) vs onnxruntime: {model.source}")
     for name, stats in report["outputs"].items():
         table.add_row(name, f"{stats['max_abs']:.3e}", f"{stats['rel_l2']:.3e}")
+    for name, stats in report.get("logits", {}).items():  # a classifier: its probabilities may saturate
+        table.add_row(f"{name} (logits: the final Softmax's input)", f"{stats['max_abs']:.3e}", f"{stats['rel_l2']:.3e}")
     console.print(table)
     if "steps" in report:
         incremental = [f for f, r in zip(report["skipped_fraction"], report["refreshed"]) if not r]

@@ -4,7 +4,7 @@
 
 Models default to onnx's light models (the conformance set of tests/test_conformance.py) with
 seeded He-scaled random weights, compared on their logits (the final Softmax left out: see
-logits_model); the input is a random walk changing 2% of its elements a step.
+evconv.session.logits_model); the input is a random walk changing 2% of its elements a step.
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from onnx import helper, numpy_helper
 
 import evconv as ev
 from ..incremental import IncrementalSession
+from ..session import logits_model
 from ..validation import random_walk, validate
 
 LIGHT = Path(onnx.__file__).parent / "backend" / "test" / "data" / "light"
@@ -57,24 +58,6 @@ def randomize_constant_of_shape_weights(proto: onnx.ModelProto, seed=0) -> onnx.
         del node.input[:]
         del node.attribute[:]
         node.attribute.append(helper.make_attribute("value", tensor))
-    return model
-
-
-def logits_model(proto: onnx.ModelProto) -> onnx.ModelProto:
-    """The model with its final Softmax's input (the logits) as its output; others as they are.
-
-    Softmax hides errors: with random weights ResNet-50's and ShuffleNet's probabilities saturate to one-hot
-    (any small error gives exactly the same output), and with the shipped 0.02 weights SqueezeNet's logits
-    are all ~6.8e9, equal up to rounding, so its softmax turns ulp-level differences into O(1) ones."""
-    if proto.graph.node[-1].op_type != "Softmax":
-        return proto
-    model = onnx.ModelProto()
-    model.CopyFrom(proto)
-    last = model.graph.node[-1]
-    model.graph.node.pop()
-    del model.graph.output[:]
-    shape = [d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]  # softmax keeps the shape
-    model.graph.output.append(onnx.helper.make_tensor_value_info(last.input[0], onnx.TensorProto.FLOAT, shape))
     return model
 
 
