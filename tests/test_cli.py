@@ -295,14 +295,17 @@ def test_nonsense_numbers_are_refused():
 
 
 def test_first_contact_mistakes_get_one_line_naming_the_problem(tmp_path):
-    """A folder as the model, shapes that cannot fit in memory, zero dims, a voxel grid of no bins."""
+    """A folder as the model, shapes that cannot fit in memory, zero dims, a voxel grid of no bins, an
+    encoding with the wrong number of channels for the model."""
     dynamic = tmp_path / "conv.onnx"
     dynamic.write_bytes(one_node_model("Conv", [(1, 2, "H", "W"), np.ones((4, 2, 3, 3), np.float32)],
                                        dict(pads=[1, 1, 1, 1])).SerializeToString())
     cases = [(["inspect", str(tmp_path)], "is a folder, not an .onnx file; it holds conv.onnx"),
              (["compare", str(dynamic), "--shape", "in0=1x2x300000x300000"], "GiB, more than this machine's"),
              (["compare", str(dynamic), "--shape", "in0=1x2x0x64"], "every dim must be a whole number >= 1"),
-             (["profile", "--encoding", "voxel:0", "--steps", "2"], "at least 1 time bin")]
+             (["profile", "--encoding", "voxel:0", "--steps", "2"], "at least 1 time bin"),
+             (["profile", str(dynamic), "--steps", "2"], "takes 2 channels; --encoding voxel:5 gives 5: try --encoding count"),
+             (["profile", "--encoding", "count", "--steps", "2"], "takes 5 channels; --encoding count gives 2: try --encoding voxel:5")]
     for args, message in cases:
         out = evconv(*args)
         assert out.returncode == 2 and out.stderr.count("\n") == 1 and message in out.stderr, (args, out.stderr)

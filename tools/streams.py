@@ -75,7 +75,13 @@ class EventStream:
 
     def shapes_for(self, model) -> dict:
         """The stream feeds the model's first input; its frame shape binds the symbolic dims of every input."""
-        return {model.inputs[0].name: self.frame_shape()}
+        spec, shape = model.inputs[0], self.frame_shape()
+        channels = spec.shape[1] if len(spec.shape) == 4 else None
+        if isinstance(channels, int) and channels != shape[1]:
+            fits = "count (2 channels: the polarities)" if channels == 2 else f"voxel:{channels}"
+            raise StreamError(f"input '{spec.name}' takes {channels} channels; --encoding {self.encoding} gives "
+                              f"{shape[1]}: try --encoding {fits}")
+        return {spec.name: shape}
 
     def json(self) -> dict:
         return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms)
