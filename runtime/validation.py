@@ -65,10 +65,10 @@ def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) 
     return rows
 
 
-def stream_report(session: IncrementalSession, frames: Iterable[dict]) -> dict:
+def stream_report(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> dict:
     """The incremental run of `evconv compare --steps/--events`: worst errors per output over the stream,
-    per-step relative L2, skipped fraction and refreshes."""
-    rows = validate(session, frames)
+    per-step relative L2, skipped fraction and refreshes. on_step(row, frame) as in validate."""
+    rows = validate(session, frames, on_step)
     outputs = {name: {key: max(r["outputs"][name][key] for r in rows) for key in ("max_abs", "rel_l2")}
                for name in rows[0]["outputs"]}
     return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),

@@ -359,3 +359,16 @@ def test_compare_on_a_classifier_also_compares_its_logits(tmp_path):
     assert set(report["outputs"]) == {"prob"} and set(report["logits"]) == {"logits"}
     assert report["worst_rel_l2"] == max(report["outputs"]["prob"]["rel_l2"], report["logits"]["logits"]["rel_l2"])
     assert "logits: the final Softmax's input" in evconv("compare", path).stdout
+
+
+def test_progress_in_a_log_is_a_line_every_few_seconds(capsys):
+    from evconv.tools.cli import _LogProgress, _progress
+
+    progress, advance = _progress(3)  # pytest's stderr is not a terminal
+    assert isinstance(progress, _LogProgress) and progress.every == 5.0
+    log = _LogProgress(4, every=0.0)
+    with log:
+        for _ in range(4):
+            log.advance()
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 4 and lines[1].startswith("evconv: 2/4 steps, ") and "s left" in lines[1]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -122,7 +123,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
 
 
 def _incremental_report(args, model, shapes) -> dict:
-    """Incremental vs dense over an event stream, or over a random walk of every input."""
+    """Incremental vs dense over an event stream, or over a random walk of every input (with progress)."""
     if args.events is None:
         walk_shapes = model.input_shapes(shapes or None)
         session = _session(args, model, walk_shapes)
@@ -132,7 +133,10 @@ def _incremental_report(args, model, shapes) -> dict:
         stream = _stream(args)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
-    return dict(**stream_report(session, frames), threshold=args.threshold, refresh=args.refresh, events=args.events,
+    progress, advance = _progress(args.steps)
+    with progress:
+        report = stream_report(session, frames, on_step=advance)
+    return dict(**report, threshold=args.threshold, refresh=args.refresh, events=args.events,
                 gate=args.gate, tile_budget=args.tile_budget)
 
 
@@ -143,11 +147,39 @@ def _supported(model):
     return model
 
 
-def _progress(total: int):
-    """A progress bar on stderr when it is a terminal (stdout stays clean for --json); advance() per step."""
+class _LogProgress:
+    """Progress where stderr is not a terminal (a log, CI): one line every `every` seconds."""
+
+    def __init__(self, total: int | None, every: float = 5.0):
+        self.total, self.every, self.done = total, every, 0
+        self.start = self.last = time.monotonic()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def advance(self, *_):
+        self.done += 1
+        now = time.monotonic()
+        if now - self.last < self.every:
+            return
+        self.last, rate = now, self.done / (now - self.start)
+        of = f"/{self.total}" if self.total else ""
+        left = f", about {(self.total - self.done) / rate:.0f} s left" if self.total else ""
+        print(f"evconv: {self.done}{of} steps, {rate:.1f}/s{left}", file=sys.stderr, flush=True)
+
+
+def _progress(total: int | None):
+    """Progress on stderr (stdout stays clean for --json): a bar on a terminal, else a line every few
+    seconds; returns (context manager, advance() to call per step)."""
     console = Console(stderr=True)
+    if not console.is_terminal:
+        log = _LogProgress(total)
+        return log, log.advance
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                        console=console, transient=True, disable=not console.is_terminal)
+                        console=console, transient=True)
     task = progress.add_task("steps", total=total)
     return progress, lambda *_: progress.advance(task)
 
