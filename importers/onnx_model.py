@@ -138,6 +138,7 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
         for i, name in enumerate(proto_node.input):
             proto_node.input[i] = aliases.get(name, name)
         handler = lookup(proto_node.op_type, proto_node.domain, model.opset)
+        ctx.node = proto_node
         result = handler(proto_node, ctx)
         for item in result if isinstance(result, list) else [result]:
             if isinstance(item, Alias):

@@ -183,6 +183,30 @@ def test_shape_chain_folds_into_reshape():
     assert_matches_ort(model, shapes={"x": (2, 3, 3, 11)})
 
 
+@pytest.mark.parametrize("after", ["Concat", "Flatten"])
+def test_torch_chunk_export_imports(after):
+    """torch.chunk as torchvision's ShuffleNet v2 exports it: the split point computed from the shape
+    (Shape -> Gather -> Add -> Div -> Mul -> Slice), so onnx's inference leaves the halves' shapes unknown,
+    and the Concat (or a Flatten, whose target comes from its output shape) after them with it."""
+    nodes = [
+        helper.make_node("Shape", ["x"], ["s"]),
+        helper.make_node("Gather", ["s", "one"], ["c"], axis=0),
+        helper.make_node("Add", ["c", "one"], ["c1"]),
+        helper.make_node("Div", ["c1", "two"], ["half"]),
+        helper.make_node("Mul", ["half", "one"], ["end"]),
+        helper.make_node("Unsqueeze", ["end", "axes"], ["end1"]),
+        helper.make_node("Slice", ["x", "start", "end1", "axes1"], ["a"]),
+        helper.make_node("Slice", ["x", "end1", "big", "axes1"], ["b"]),
+        helper.make_node("Relu", ["b"], ["rb"]),
+        helper.make_node("Concat", ["a", "rb"], ["out"], axis=1) if after == "Concat" else
+        helper.make_node("Flatten", ["rb"], ["out"], axis=1),
+    ]
+    inits = [("one", np.array(1, np.int64)), ("two", np.array(2, np.int64)), ("axes", i64(0)), ("axes1", i64(1)),
+             ("start", i64(0)), ("big", i64(2**62))]
+    model = _chain(nodes, [("x", [1, 6, 5, 7])], ["out"], inits, output_shapes=[None])
+    assert_matches_ort(model)
+
+
 def test_batchnorm_folds_into_conv():
     nodes = [helper.make_node("Conv", ["x", "w", "b"], ["c"], pads=[1, 1, 1, 1]),
              helper.make_node("BatchNormalization", ["c", "g", "beta", "m", "v"], ["bn"]),

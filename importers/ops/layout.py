@@ -42,7 +42,7 @@ def transpose(node, ctx):
 
 @handler("Concat")
 def concat(node, ctx):
-    rank = len(ctx.shape(node.output[0]))
+    rank = len(ctx.shape(node.input[0]))
     return ctx.ir(node, "Concat", attrs=dict(axis=axis_of(ctx.attrs(node)["axis"], rank)))
 
 
