@@ -372,3 +372,15 @@ def test_progress_in_a_log_is_a_line_every_few_seconds(capsys):
             log.advance()
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 4 and lines[1].startswith("evconv: 2/4 steps, ") and "s left" in lines[1]
+
+
+def test_a_short_or_unsized_recording_gets_a_note():
+    need_fixtures()
+    text = FIXTURES / "events/ecd_slider_depth/events_chunk.txt"
+    out = evconv("compare", "--events", text, "--encoding", "count", "--steps", "100000", "--window", "20",
+                 "--step", "50", FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "--shape",
+                 "event_cnt=1x2x180x240", "--json")
+    assert out.returncode == 0, out.stderr
+    steps = json.loads(out.stdout)["steps"]
+    assert "does not say its sensor size: sized 240x180 from its largest coordinates" in out.stderr
+    assert f"ends after {steps} step(s) of 20 ms windows moving 50 ms; --steps asked for 100000" in out.stderr

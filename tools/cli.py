@@ -90,7 +90,8 @@ def _feeds(args, model, shapes):
 
 
 def _stream(args) -> EventStream:
-    return EventStream(args.events, args.encoding, args.window, args.step, args.steps)
+    args.stream = EventStream(args.events, args.encoding, args.window, args.step, args.steps)  # main() prints its notes
+    return args.stream
 
 
 def _layer_thresholds(items: list[str] | None) -> dict[str, float]:
@@ -482,14 +483,15 @@ def main(argv: list[str] | None = None) -> int:
     if not console.is_terminal:  # piped or captured: wide enough for the profile table
         console = Console(width=180)
     try:
-        return COMMANDS[args.command](args, console)
+        code = COMMANDS[args.command](args, console)
     except EvconvError as exc:
         print(f"evconv: error: {exc}{_hint(exc)}", file=sys.stderr)
         return 2
-    finally:
-        for name, dim in getattr(getattr(args, "loaded_model", None), "batch_defaults", {}).items():
-            print(f"evconv: note: input '{name}' has a symbolic batch dim {dim}, bound to 1 (--shape sets it)",
-                  file=sys.stderr)
+    notes = [f"input '{name}' has a symbolic batch dim {dim}, bound to 1 (--shape sets it)"
+             for name, dim in getattr(getattr(args, "loaded_model", None), "batch_defaults", {}).items()]
+    for note in notes + getattr(getattr(args, "stream", None), "notes", []):
+        print(f"evconv: note: {note}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":
