@@ -162,10 +162,10 @@ def _dense_graph(executor, graph, feeds):
     return g, out
 
 
-def bench_firenet(fixtures: Path, quick: bool) -> list[dict]:
+def bench_firenet(fixtures: Path, quick: bool, steps: int = 300) -> list[dict]:
     rows = []
     cases = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
-    steps = 60 if quick else 300
+    steps = 60 if quick else steps
     for model_name, encoding in cases:
         model = load_model(fixtures / "models" / model_name)
         stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps)
@@ -243,6 +243,7 @@ def main(argv=None):
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
     parser.add_argument("--parts", default="abc", help="which benchmarks: a, b, c (default abc)")
+    parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     args = parser.parse_args(argv)
     fixtures = Path(args.fixtures)
     header = dict(card=torch.cuda.get_device_name(), torch=torch.__version__, triton=triton.__version__,
@@ -255,7 +256,7 @@ def main(argv=None):
     for part, key, run, title, columns in PARTS:
         if part not in args.parts:
             continue
-        results[key] = run(fixtures, args.quick)
+        results[key] = run(fixtures, args.quick) if part != "c" else bench_firenet(fixtures, args.quick, args.firenet_steps)
         text += ["", title, "", _table(results[key], columns)]
         print("\n".join(text[-4:]), flush=True)  # each table as soon as it is measured
         (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
