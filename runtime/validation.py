@@ -1,9 +1,8 @@
 """Incremental vs dense: run a stream through both, per-step errors."""
 from __future__ import annotations
 
-from typing import Iterable
-
 import time
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -40,10 +39,19 @@ def task_error(ours: np.ndarray, reference: np.ndarray) -> dict:
 def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> list[dict]:
     """Each frame through the session and through onnxruntime dense (its own recurrence); per-step errors
     and wall times (`seconds` ours, `reference_seconds` onnxruntime's). on_step(row, frame) sees each step."""
+    rows = []
+    for row, frame in validation_rows(session, frames):
+        rows.append(row)
+        if on_step:
+            on_step(row, frame)
+    return rows
+
+
+def validation_rows(session: IncrementalSession, frames: Iterable[dict]) -> Iterator[tuple[dict, dict]]:
+    """validate's (row, frame) one step at a time, keeping nothing: for streams with no end."""
     reference = onnxruntime_session(session.model)
     names = [o.name for o in reference.get_outputs()]
     state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
-    rows = []
     for frame in frames:
         start = time.perf_counter()
         ours = session.step(frame)
@@ -54,15 +62,12 @@ def validate(session: IncrementalSession, frames: Iterable[dict], on_step=None) 
         errors = {n: error_stats(ours[n], theirs[n]) for n in ours}
         primary = session.primary_outputs
         last = session.history[-1]
-        rows.append(dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
-                         rel_l2=max(e["rel_l2"] for e in errors.values()),
-                         max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
-                         primary_rel_l2=max(errors[n]["rel_l2"] for n in primary),
-                         task={n: task_error(ours[n], theirs[n]) for n in primary if task_error(ours[n], theirs[n])},
-                         seconds=seconds, reference_seconds=reference_seconds))
-        if on_step:
-            on_step(rows[-1], frame)
-    return rows
+        yield dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
+                   rel_l2=max(e["rel_l2"] for e in errors.values()),
+                   max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
+                   primary_rel_l2=max(errors[n]["rel_l2"] for n in primary),
+                   task={n: task_error(ours[n], theirs[n]) for n in primary if task_error(ours[n], theirs[n])},
+                   seconds=seconds, reference_seconds=reference_seconds), frame
 
 
 def stream_report(session: IncrementalSession, frames: Iterable[dict], on_step=None) -> dict:
