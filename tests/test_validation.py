@@ -1,6 +1,8 @@
 """Errors that mean something: the primary outputs apart from the recurrent states, and task measures."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 import evconv as ev
@@ -50,3 +52,20 @@ def test_calibration_meets_its_budget_and_skips_at_least_the_common_threshold():
     common = [c for c in result["candidates"] if not c["thresholds"] and c["error"] <= 0.02]
     assert result["skipped"] >= max(c["skipped"] for c in common)
     assert all(c["error"] > 0.02 or c["skipped"] <= result["skipped"] for c in result["candidates"])
+
+
+def test_soak_loops_the_recording_and_samples_memory_and_error(tmp_path):
+    """The CI-sized soak (the 10,000-step one is in results/soak_firenet/): 30 steps of the bundled model
+    on the synthetic scene with 20 ms steps, which ends after 13, so the loop restarts it twice."""
+    from evconv.tools.soak import looped_frames, main
+    from evconv.tools.streams import EventStream
+
+    stream = EventStream("synthetic", "voxel:5", 50.0, 20.0)
+    frames = [f["voxel"] for f in looped_frames(stream, "voxel", 30)]
+    assert len(frames) == 30 and np.array_equal(frames[0], frames[13]) and not np.array_equal(frames[0], frames[12])
+    assert main(["--steps", "30", "--every", "10", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "soak.json").read_text())
+    assert [s["step"] for s in report["samples"]] == [10, 20, 30]
+    assert all(s["rss_mib"] > 10 for s in report["samples"]) and abs(report["rss_growth_mib"]) < 200
+    assert 0 < report["worst_primary_rel_l2"] < 0.05
+    assert (tmp_path / "soak.png").stat().st_size > 10_000 and "rss_growth_mib" in (tmp_path / "soak.md").read_text()
