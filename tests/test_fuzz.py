@@ -97,6 +97,7 @@ graphs = st.tuples(st.integers(2, 6), st.integers(5, 12), st.integers(5, 12),
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(graphs)
 @example((3, 7, 9, [("conv", 2), ("act", 0), ("conv", 1), ("add", 0), ("pool", 1), ("mul", 0)]))
+@example((3, 7, 9, [("mul", 0)]))  # found: x * x took (x + x↑)^2 + x↑^2 as its increment (the product rule by name)
 @example((4, 8, 8, [("split", 0), ("depthwise", 0), ("concat", 0), ("resize", 1), ("conv", 4)]))
 def test_random_graph_dense_and_incremental_match(spec):
     channels, height, width, layers = spec

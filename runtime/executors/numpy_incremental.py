@@ -76,11 +76,13 @@ def accumulator_increment(graph: Graph, node: Node, rule, incs: dict, constants:
             outs.append(value - previous)
             previous[...] = value
         return outs
-    if rule.kind is Kind.PRODUCT:  # bilinear: f(a + a↑, b↑) + f(a↑, b)
-        a, b = variables[:2]
-        first = [acc[a] + incs[a] if n == a else incs[b] if n == b else constants.get(n) if n else None
-                 for n in node.inputs]
-        second = [incs[a] if n == a else acc[b] if n == b else constants.get(n) if n else None for n in node.inputs]
+    if rule.kind is Kind.PRODUCT:  # bilinear: f(a + a↑, b↑) + f(a↑, b), by position (a may be b: x * x)
+        ia, ib = [i for i, n in enumerate(node.inputs) if n and n not in constants][:2]
+        a, b = node.inputs[ia], node.inputs[ib]
+        first = [constants.get(n) if n else None for n in node.inputs]
+        second = list(first)
+        first[ia], first[ib] = acc[a] + incs[a], incs[b]
+        second[ia], second[ib] = incs[a], acc[b]
         for i in rule.offsets:
             if i < len(first):
                 first[i] = second[i] = None
