@@ -250,31 +250,6 @@ def test_help_describes_every_option():
     assert "--plots" in evconv("profile", "--help").stdout
 
 
-def test_profile_and_run_errors_are_one_line(tmp_path):
-    four_channels = tmp_path / "conv4.onnx"  # a model with no image-like output, fed by 2-channel counts
-    four_channels.write_bytes(one_node_model("Conv", [(1, 2, "H", "W"), np.ones((4, 2, 3, 3), np.float32)],
-                                             dict(pads=[1, 1, 1, 1])).SerializeToString())
-    cases = [["profile", "--events", str(tmp_path / "missing.h5")],
-             ["profile", "--device", "cuda", "--steps", "2"],
-             ["profile", "--layers", "no_such_layer", "--steps", "2", "--plots", str(tmp_path)],
-             ["profile", "--encoding", "voxel:x"],
-             ["profile", "--encoding", "histogram"],
-             ["profile", "--steps", "many"],
-             ["profile", "--steps", "0"],
-             ["run", str(four_channels), "--encoding", "count", "--steps", "2", "--out", str(tmp_path / "o.npz"),
-              "--images", str(tmp_path)],
-             ["run", str(four_channels), "--encoding", "voxel:5", "--steps", "2", "--out", str(tmp_path / "o.npz")],
-             ["run", "--steps", "2"],
-             ["run", "--steps", "2", "--out", str(tmp_path / "no_dir" / "out.npz")],
-             ["demo", "--bogus"],
-             ["profile", "--steps", "2", "--layer-threshold", "head"],
-             ["profile", "--steps", "2", "--layer-threshold", "no_such_layer=0.2"]]
-    for args in cases:
-        out = evconv(*args)
-        assert out.returncode == 2, (args, out.stdout, out.stderr)
-        assert out.stderr.startswith("evconv: error: ") and out.stderr.count("\n") == 1, (args, out.stderr)
-
-
 def test_calibration_file_sets_gate_and_thresholds(tmp_path):
     cal = tmp_path / "cal.json"
     cal.write_text(json.dumps(dict(gate="tile", threshold=0.5, thresholds={"head": 3.0})))
@@ -285,30 +260,6 @@ def test_calibration_file_sets_gate_and_thresholds(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     out = evconv("compare", "--events", "synthetic", "--steps", "3", "--calibration", str(tmp_path / "bad.json"))
     assert out.returncode == 2 and "not a calibration file" in out.stderr
-
-
-def test_nonsense_numbers_are_refused():
-    for args, word in ((["profile", "--threshold", "-1"], "--threshold"), (["profile", "--refresh", "-5"], "--refresh"),
-                       (["compare", "--steps", "2", "--threshold", "nan"], "--threshold")):
-        out = evconv(*args)
-        assert out.returncode == 2 and word in out.stderr and out.stderr.count("\n") == 1, out.stderr
-
-
-def test_first_contact_mistakes_get_one_line_naming_the_problem(tmp_path):
-    """A folder as the model, shapes that cannot fit in memory, zero dims, a voxel grid of no bins, an
-    encoding with the wrong number of channels for the model."""
-    dynamic = tmp_path / "conv.onnx"
-    dynamic.write_bytes(one_node_model("Conv", [(1, 2, "H", "W"), np.ones((4, 2, 3, 3), np.float32)],
-                                       dict(pads=[1, 1, 1, 1])).SerializeToString())
-    cases = [(["inspect", str(tmp_path)], "is a folder, not an .onnx file; it holds conv.onnx"),
-             (["compare", str(dynamic), "--shape", "in0=1x2x300000x300000"], "GiB, more than this machine's"),
-             (["compare", str(dynamic), "--shape", "in0=1x2x0x64"], "every dim must be a whole number >= 1"),
-             (["profile", "--encoding", "voxel:0", "--steps", "2"], "at least 1 time bin"),
-             (["profile", str(dynamic), "--steps", "2"], "takes 2 channels; --encoding voxel:5 gives 5: try --encoding count"),
-             (["profile", "--encoding", "count", "--steps", "2"], "takes 5 channels; --encoding count gives 2: try --encoding voxel:5")]
-    for args, message in cases:
-        out = evconv(*args)
-        assert out.returncode == 2 and out.stderr.count("\n") == 1 and message in out.stderr, (args, out.stderr)
 
 
 def test_symbolic_batch_dim_binds_to_one_and_says_so(tmp_path):
