@@ -196,14 +196,15 @@ def test_run_writes_outputs_per_step_and_flow_frames(tmp_path):
 
 
 def test_run_voxel_reconstruction_frames(tmp_path):
+    """The README's example: --out and --images in a folder that does not exist yet."""
     need_fixtures()
     model = FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx"
     out = evconv("run", str(model), "--events", str(FIXTURES / "events/ecd_slider_depth/events_chunk.txt"),
-                 "--steps", "3", "--out", str(tmp_path / "out.npz"), "--images", str(tmp_path / "frames"))
+                 "--steps", "3", "--out", str(tmp_path / "new/out.npz"), "--images", str(tmp_path / "new/frames"))
     assert out.returncode == 0, out.stderr
-    frames = sorted((tmp_path / "frames").glob("*.png"))
+    frames = sorted((tmp_path / "new/frames").glob("*.png"))
     assert len(frames) == 3  # the image only: the state outputs are not pictures
-    with np.load(tmp_path / "out.npz") as data:
+    with np.load(tmp_path / "new/out.npz") as data:
         assert set(data.files) == {"image", "window_end_us", "skipped_fraction"}  # states only with --states
     assert_picture(frames[-1], (180, 240))
 

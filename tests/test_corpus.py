@@ -130,7 +130,7 @@ CORPUS = {
                                     "no_such_layer"),
     "calibration file": (lambda t: ["compare", "--steps", "2", "--calibration", _calibration(t)], "not a calibration file"),
     "run without --out": (lambda t: ["run", *STREAM], "--out"),
-    "run into a missing folder": (lambda t: ["run", *STREAM, "--out", str(t / "no_dir" / "out.npz")], "no_dir"),
+    "run into a file": (lambda t: ["run", *STREAM, "--out", _write(t / "a_file", b"") + "/out.npz"], "cannot make its folder"),
     "images of no image output": (lambda t: ["run", _conv(t, "four.onnx"), "--encoding", "count", *STREAM, "--out",
                                              str(t / "o.npz"), "--images", str(t)], "image"),
 }

@@ -230,9 +230,16 @@ def cmd_demo(args, console) -> int:
     return cmd_profile(args, console)
 
 
+def _out_folder(out: str) -> None:
+    """Make --out's folder before the run (so a bad path fails first, not after it)."""
+    try:
+        Path(out).resolve().parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise EvconvError(f"--out {out}: cannot make its folder {Path(out).parent} ({exc.strerror})") from None
+
+
 def cmd_run(args, console) -> int:
-    if not Path(args.out).resolve().parent.is_dir():  # fail before the run, not after it
-        raise EvconvError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    _out_folder(args.out)
     model, stream, session = _stream_session(args)
     states = set(session.state_map.values())
     names = [n for n in session.graph.outputs if args.states or n not in states]
@@ -271,8 +278,7 @@ def cmd_run(args, console) -> int:
 def cmd_calibrate(args, console) -> int:
     """Per-layer thresholds for the gate that keep the primary error within --budget on the stream; then
     the result checked on --check (another recording), if given."""
-    if not Path(args.out).resolve().parent.is_dir():
-        raise EvconvError(f"--out {args.out}: the folder {Path(args.out).parent} does not exist")
+    _out_folder(args.out)
     model, stream, _ = _stream_session(args)
     shapes = {**stream.shapes_for(model), **_parse_shapes(args.shape)}
     first = model.inputs[0].name
