@@ -353,3 +353,31 @@ def test_refresh_zeroes_poisoned_stream_statistics(executor):
     assert session.history[-1].refreshed and session.history[-1].reset_non_finite == [name]
     for x in frames[4:6]:  # without the reset every output would be NaN from here on
         assert all(np.isfinite(v).all() for v in session.step({"voxel": x}).values())
+
+
+def _deep_model(layers=20, channels=16, size=32, seed=0):
+    """A 20-layer feed-forward conv/ReLU stack, He-scaled weights: where float32 running sums could drift."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    nodes, inits, x = [], [], "x"
+    for i in range(layers):
+        cin = 2 if i == 0 else channels
+        w = (rng.standard_normal((channels, cin, 3, 3)) * np.sqrt(2 / (9 * cin))).astype(np.float32)
+        inits += [numpy_helper.from_array(w, f"w{i}"),
+                  numpy_helper.from_array((rng.standard_normal(channels) * 0.1).astype(np.float32), f"b{i}")]
+        nodes += [helper.make_node("Conv", [x, f"w{i}", f"b{i}"], [f"c{i}"], name=f"conv{i}", pads=[1] * 4),
+                  helper.make_node("Relu", [f"c{i}"], [f"r{i}"], name=f"relu{i}")]
+        x = f"r{i}"
+    graph = helper.make_graph(nodes, "deep", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, size, size])],
+                              [helper.make_tensor_value_info(x, TensorProto.FLOAT, [1, channels, size, size])], inits)
+    return ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]))
+
+
+def test_deep_network_stays_exact_without_refresh():
+    """t_p = 0 and no refresh after the first step: 100 steps (1000 with EVCONV_LONG=1; measured 2.0e-6 at
+    step 1000) within 1e-5 of dense, with float32 accumulators and output sums."""
+    steps = 1000 if os.environ.get("EVCONV_LONG") else 100
+    session = IncrementalSession(_deep_model(), threshold=0.0, refresh_every=0)
+    rows = validate(session, random_walk({"x": (1, 2, 32, 32)}, steps, density=0.05, seed=1))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5
