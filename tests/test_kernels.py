@@ -23,6 +23,7 @@ if not triton_available():
 
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
+from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import masked_conv, written_shape  # noqa: E402
 from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
 
@@ -167,3 +168,26 @@ def test_every_kernel_compiles_for_hopper():
     done = subprocess.run([sys.executable, str(Path(__file__).with_name("compile_kernels.py"))], env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("activity", ["none", "random", "all"])
+def test_masked_conv_half_storage_accumulates_in_fp32(activity):
+    """fp16 increments and weights, fp32 sums: within fp16's rounding of the fp32 reference."""
+    rng = np.random.default_rng(len(activity))
+    shape = (1, 6, 9, 11)
+    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    w = rng.standard_normal((5, 6, 3, 3)).astype(np.float32)
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    half = torch.float16
+    xh, wh = _t(x).to(half), _t(w).to(half)
+    y, out_mask, _ = masked_conv(xh, wh, _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)
+    assert y.dtype == half
+    y_ref, mask_ref, _ = reference.masked_conv(xh.float(), wh.float(), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11),
+                                               attrs, TILE)
+    torch.testing.assert_close(out_mask, mask_ref, rtol=0, atol=0)
+    scale = float(y_ref.abs().max()) or 1.0
+    assert float((y.float() - y_ref).abs().max()) <= 4e-3 * scale
+    if activity == "none":
+        assert not y.any()
+    with pytest.raises(KernelInputError, match="storage dtypes"):
+        masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)

@@ -41,7 +41,8 @@ from .streams import EventStream
 
 TILE = tiles.TileSpec()
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8)]  # (precision, tiles per program)
+# (precision or fp16 storage, tiles per program)
+CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8), ("fp16", STRIP)]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 
 
@@ -89,13 +90,15 @@ def bench_masked_conv(quick: bool) -> list[dict]:
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1)
             for precision, strip in CONV_VARIANTS:
+                storage = torch.float16 if precision == "fp16" else torch.float32
+                xs, ws, ys = x.to(storage), w.to(storage), torch.zeros_like(out, dtype=storage)  # persistent: from 0
                 written = torch.zeros(written_shape(out.shape, TILE, strip), dtype=torch.int8, device="cuda")
-                out.zero_()
-                run = lambda: masked_conv(x, w, mask, out.shape, attrs, TILE, out=out, out_mask=out_mask,  # noqa: E731
-                                          reach=reach, precision=precision, written=written, strip=strip)
+                run = lambda: masked_conv(xs, ws, mask, out.shape, attrs, TILE, out=ys, out_mask=out_mask,  # noqa: E731
+                                          reach=reach, precision="ieee" if precision == "fp16" else precision,
+                                          written=written, strip=strip)
                 run()
                 name = f"{precision}_s{strip}"
-                row[f"{name}_rel_err"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
+                row[f"{name}_rel_err"] = float((ys.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
             row["computed_tiles"] = float((out_mask[:, 0] != 0).float().mean())
@@ -267,7 +270,7 @@ PARTS = [
     ("a", "masked_conv", lambda fixtures, quick: bench_masked_conv(quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
      + [f"{p}_s{s}_{what}" for p, s in CONV_VARIANTS for what in ("ms", "speedup")]
-     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32")]),
+     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
     ("b", "stack", bench_stack, "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", bench_firenet, "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "

@@ -20,6 +20,7 @@ import triton.language as tl
 
 from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, pixel_bits
 
+STORAGE = (torch.float32, torch.float16)  # bf16: Triton's interpreter mis-reads it, so CI could not check it
 STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/bench_gpu.py (a)
 
 
@@ -132,9 +133,9 @@ def _masked_conv_kernel(
                         else:  # weights (M, C, KH, KW)
                             w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
                         wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
-                        acc += tl.dot(xv, wv, input_precision=PRECISION)
+                        acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16/bf16: fp32 accumulation
     if store:
-        tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc,
+        tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
 
 
@@ -169,18 +170,22 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
                 out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None, reach: torch.Tensor | None = None,
                 precision: str = "ieee", written: torch.Tensor | None = None, strip: int = STRIP):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
-    x (N, C, H, W) float32; w (M, C, KH, KW), or (C, M, KH, KW) when transposed; precision "ieee" (exact
-    fp32) or "tf32". `written` (int8, `written_shape(...)`, zeros at first) with the same `out` every call
+    x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
+    KW), or (C, M, KH, KW) when transposed, of x's dtype; precision "ieee" (exact fp32) or "tf32" (fp32
+    storage only). `written` (int8, `written_shape(...)`, zeros at first) with the same `out` every call
     makes the output persistent: only reached tiles, and those reached by the previous call, are stored,
     so an unreached tile costs no memory traffic at all. One program computes `strip` output tiles of a
     tile row (a power of two) and skips them all when none is reached."""
-    check_tensors("masked_conv", x=x, w=w)
+    if x.dtype not in STORAGE:
+        raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
+    check_tensors("masked_conv", dtype=x.dtype, x=x, w=w)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
     if (w.shape[0] if transposed else w.shape[1]) != c:
         raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels")
     out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, out_mask, reach)
-    out = torch.empty(out_shape, dtype=torch.float32, device=x.device) if out is None else out
+    out = torch.empty(out_shape, dtype=x.dtype, device=x.device) if out is None else out
+    check_tensors("masked_conv", dtype=x.dtype, out=out)
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = out_mask.shape
     block_m = _block_m(m)
