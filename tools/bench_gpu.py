@@ -259,7 +259,7 @@ def main(argv=None):
     for part, key, run, title, columns in PARTS:
         if part not in args.parts:
             continue
-        results[key] = run(fixtures, args.quick) if part != "c" else bench_firenet(fixtures, args.quick, args.firenet_steps)
+        results[key] = run(fixtures, args)
         text += ["", title, "", _table(results[key], columns)]
         print("\n".join(text[-4:]), flush=True)  # each table as soon as it is measured
         (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
@@ -267,13 +267,15 @@ def main(argv=None):
 
 
 PARTS = [
-    ("a", "masked_conv", lambda fixtures, quick: bench_masked_conv(quick), "## (a) masked 3x3 conv vs the best cuDNN",
+    ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
      + [f"{p}_s{s}_{what}" for p, s in CONV_VARIANTS for what in ("ms", "speedup")]
      + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
-    ("b", "stack", bench_stack, "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
+    ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
+     "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
-    ("c", "firenet", bench_firenet, "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
+    ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
+     "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
