@@ -69,3 +69,23 @@ def test_soak_loops_the_recording_and_samples_memory_and_error(tmp_path):
     assert all(s["rss_mib"] > 10 for s in report["samples"]) and abs(report["rss_growth_mib"]) < 200
     assert 0 < report["worst_primary_rel_l2"] < 0.05
     assert (tmp_path / "soak.png").stat().st_size > 10_000 and "rss_growth_mib" in (tmp_path / "soak.md").read_text()
+
+
+def test_sweep_runs_each_budget_of_the_budget_gate(tmp_path):
+    import onnx
+
+    from evconv.tools.sweep import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    main([str(path), "--events", "synthetic", "--steps", "3", "--gates", "element,budget", "--thresholds", "0,0.3",
+          "--budgets", "0.1,0.5", "--out", str(tmp_path / "sweep")])
+    points = json.loads((tmp_path / "sweep" / "frontier.json").read_text())
+    assert sorted((p["gate"], p["threshold"], p["budget"]) for p in points) == [
+        ("budget", 0.0, 0.1), ("budget", 0.0, 0.5), ("budget", 0.3, 0.1), ("budget", 0.3, 0.5),
+        ("element", 0.0, 1.0), ("element", 0.3, 1.0)]
+    exact, capped = ([p for p in points if p["threshold"] == 0 and p["gate"] == gate] for gate in ("element", "budget"))
+    assert exact[0]["worst_primary_rel_l2"] <= 1e-5  # a budget below 1 holds tiles back even at t_p = 0:
+    assert all(p["conv_skipped"] > exact[0]["conv_skipped"] for p in capped)  # more skipped, some error
+    assert all(p["worst_primary_rel_l2"] > 1e-5 for p in capped)
+    assert (tmp_path / "sweep" / "frontier.png").stat().st_size > 10_000
