@@ -32,8 +32,6 @@ def inspect_report(model, shapes=None) -> dict:
     return report
 
 
-
-
 def _symbolic_report(model) -> dict:
     """Without concrete shapes: the ONNX nodes with their symbolic output shapes (onnx's shape inference)
     and parameters; no FLOPs, no groups (they need the bound graph)."""

@@ -142,8 +142,6 @@ def logits_model(proto: onnx.ModelProto) -> onnx.ModelProto:
     return model
 
 
-
-
 def random_feeds(model, shapes: dict | None = None, seed: int = 0) -> dict[str, np.ndarray]:
     """Seeded random inputs: normal floats, small non-negative integers."""
     model = _as_model(model)

@@ -61,12 +61,13 @@ def validation_rows(session: IncrementalSession, frames: Iterable[dict]) -> Iter
         state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
         errors = {n: error_stats(ours[n], theirs[n]) for n in ours}
         primary = session.primary_outputs
+        tasks = {n: task_error(ours[n], theirs[n]) for n in primary}
         last = session.history[-1]
         yield dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
                    rel_l2=max(e["rel_l2"] for e in errors.values()),
                    max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
                    primary_rel_l2=max(errors[n]["rel_l2"] for n in primary),
-                   task={n: task_error(ours[n], theirs[n]) for n in primary if task_error(ours[n], theirs[n])},
+                   task={n: t for n, t in tasks.items() if t},
                    seconds=seconds, reference_seconds=reference_seconds), frame
 
 

@@ -388,7 +388,7 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--gate", choices=("element", "tile", "budget"), default="element",
                    help="what a sparsifier emits: element (each value rounded to a multiple of k; default), tile "
                         "(whole 4x4 x 32-channel tiles whose carried RMS passes k, the rest held) or budget (the "
-                        "same, at most --budget of the tiles per step)")
+                        "same, at most --tile-budget of the tiles per step)")
     p.add_argument("--tile-budget", type=float, default=1.0, metavar="F",
                    help="with --gate budget: the largest fraction of tiles a sparsifier emits per step (default 1)")
     p.add_argument("--calibration", metavar="CAL.json",

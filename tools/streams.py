@@ -40,8 +40,8 @@ class EventStream:
         self.name, self.bins = parse_encoding(self.encoding)
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
         self._whole: Events | None = None
-        self.notes: list[str] = []  # what a user should know about the stream (the CLI prints them)
-        self.steps_done = 0
+        self._sized_from_coordinates = False
+        self.steps_done = 0  # windows the last pass over the recording gave
         if self.source == SYNTHETIC:
             self._whole = synthetic_events()
         else:
@@ -51,8 +51,7 @@ class EventStream:
                 if "sensor size" not in str(exc):
                     raise
                 self._whole = read_events(self.source)
-                self.notes.append(f"{self.source} does not say its sensor size: sized {self._whole.width}x"
-                                  f"{self._whole.height} from its largest coordinates")
+                self._sized_from_coordinates = True
             else:
                 self.width, self.height = (first.width, first.height) if first is not None else (1, 1)
                 self.start_us = int(first.t[0]) if first is not None and len(first) else 0
@@ -61,16 +60,25 @@ class EventStream:
             self.start_us = int(self._whole.t[0]) if len(self._whole) else 0
 
     def windows(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """(x(n), x↑(n)) per step (buffers the next step may overwrite); counts them in steps_done, and
-        notes a recording that ends before `steps`."""
+        """(x(n), x↑(n)) per step (buffers the next step may overwrite), counted in steps_done."""
         chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
         self.steps_done = 0
         for window in StreamWindows(chunks, self.name, self.window_us, self.step_us, self.bins, steps=self.steps):
             self.steps_done += 1
             yield window
+
+    @property
+    def notes(self) -> list[str]:
+        """What a user should know about the stream (the CLI prints them): a size guessed from the events,
+        a recording that ended before `steps`."""
+        notes = []
+        if self._sized_from_coordinates:
+            notes.append(f"{self.source} does not say its sensor size: sized {self.width}x{self.height} from its "
+                         "largest coordinates")
         if self.steps and self.steps_done < self.steps:
-            self.notes.append(f"{self.source} ends after {self.steps_done} step(s) of {self.window_ms:g} ms windows "
-                              f"moving {self.step_ms:g} ms; --steps asked for {self.steps}")
+            notes.append(f"{self.source} ends after {self.steps_done} step(s) of {self.window_ms:g} ms windows "
+                         f"moving {self.step_ms:g} ms; --steps asked for {self.steps}")
+        return notes
 
     def frames(self) -> Iterator[np.ndarray]:
         """x(n) per step."""

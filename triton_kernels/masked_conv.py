@@ -7,8 +7,8 @@ runtime/executors/numpy_incremental.py):
   writes the output mask (edge bits of the reached pixels, the same for every output channel block) and,
   per (input channel block, output tile), whether the block reaches the tile: the work the conv does.
 - `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip of STRIP output tiles x output-channel
-  block: an unreached strip stores zeros and computes nothing; a reached one loops over the input channel blocks that reach it,
-  and for each kernel position loads only the marked pixels (conditioned fetch).
+  block: an unreached strip stores zeros and computes nothing; a reached one loops over the input channel
+  blocks that reach it, and for each kernel position loads only the marked pixels (conditioned fetch).
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
 divides. Groups > 1 are not handled here (the executor convolves those densely).
 """
@@ -133,7 +133,7 @@ def _masked_conv_kernel(
                         else:  # weights (M, C, KH, KW)
                             w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
                         wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
-                        acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16/bf16: fp32 accumulation
+                        acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     if store:
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))

@@ -165,7 +165,6 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return value
 
     def _conv(self, node, args, in_mask):
-
         x, w = args[0], args[1]
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
