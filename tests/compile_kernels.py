@@ -19,7 +19,7 @@ from triton.runtime.jit import JITFunction
 
 from evconv import tiles
 from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
-from evconv.triton_kernels.masked_conv import STRIP, masked_conv, written_shape
+from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
@@ -62,20 +62,19 @@ def variants():
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
     tile = tiles.TileSpec()
-    fp32 = itertools.product([("ieee", torch.float32), ("tf32", torch.float32)], (False, True), (1, 4))
-    half = itertools.product([("ieee", torch.float16)], (True,), (STRIP,))
-    for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), persistent, strip) in itertools.product(
+    fp32 = itertools.product([("ieee", torch.float32), ("tf32", torch.float32)], (1, 4, 8))
+    half = itertools.product([("ieee", torch.float16)], (STRIP,))
+    for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), list(fp32) + list(half)):
         xc = torch.randn(2, c, 11, 13).to(dtype)
         w = torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype)
         attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
         out_shape = (2, m, 22, 26) if transposed else (2, m, (11 + 2 * p[0] - k[0]) // s[0] + 1,
                                                        (13 + 2 * p[1] - k[1]) // s[1] + 1)
-        written = torch.zeros(written_shape(out_shape, tile, strip), dtype=torch.int8) if persistent else None
-        out = torch.zeros(out_shape, dtype=dtype) if persistent else None
-        yield (f"masked_conv {name} {precision} {dtype} persistent={persistent} strip={strip}",
-               lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed, out=out,
-                                   precision=precision, written=written, strip=strip))
+        buffers = ConvBuffers.allocate(xc.shape, out_shape, tile, strip, dtype)
+        yield (f"masked_conv {name} {precision} {dtype} strip={strip}",
+               lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed,
+                                   precision=precision, buffers=buffers))
 
 
 def tiles_mask(x, tile):

@@ -24,7 +24,7 @@ if not triton_available():
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
-from evconv.triton_kernels.masked_conv import masked_conv, written_shape  # noqa: E402
+from evconv.triton_kernels.masked_conv import ConvBuffers, masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
 
 TILE = tiles.TileSpec(4, 4, 4)
@@ -143,22 +143,27 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
 
 @pytest.mark.parametrize("strip", [1, 2, 4])
 def test_persistent_output_clears_only_what_it_wrote_before(strip):
-    """With `written`, an unreached strip of tiles is not stored: the strips written last call are cleared,
-    the rest keep the zeros they had, and every call still equals the reference."""
+    """With the same buffers, an unreached strip of tiles is not stored: the conv visits the strips reached now
+    or written last call (those are cleared), the rest keep their zeros, and every call equals the reference.
+    72 output tiles: the mask kernel runs several programs that append to one list."""
     rng = np.random.default_rng(5)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
-    out_shape = (1, 7, 11, 21)  # 6 tile columns: a partial strip of 4
-    out = torch.zeros(out_shape, device=DEVICE)
-    written = torch.zeros(written_shape(out_shape, TILE, strip), dtype=torch.int8, device=DEVICE)
+    in_shape, out_shape = (1, 5, 45, 21), (1, 7, 45, 21)  # 6 tile columns: a partial strip of 4
+    buffers = ConvBuffers.allocate(in_shape, out_shape, TILE, strip, device=DEVICE)
+    before = torch.zeros_like(buffers.written, dtype=torch.bool)
     for activity in ("random", "one", "none", "corner", "all", "one"):
-        x = _t((rng.standard_normal((1, 5, 11, 21)) * _activity(activity, (1, 5, 11, 21), rng)).astype(np.float32))
+        x = _t((rng.standard_normal(in_shape) * _activity(activity, in_shape, rng)).astype(np.float32))
         mask = reference.tile_mask(x, TILE)
-        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, out=out, written=written, strip=strip)
-        assert y.data_ptr() == out.data_ptr()
+        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers)
+        assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
         reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
-        assert torch.equal(written[:, 0] != 0, reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1))
+        reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)
+        assert torch.equal(buffers.written != 0, reached)
+        listed = buffers.strips[: int(buffers.count)]
+        assert sorted(listed.tolist()) == [2 * s + int(reached[s]) for s in torch.nonzero(reached | before).flatten()]
+        before = reached
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="on a GPU the kernel tests compile and run them")

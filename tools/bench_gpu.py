@@ -34,7 +34,7 @@ from ..executors.torch_ref import TorchDenseExecutor, to_device
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.masked_conv import STRIP, masked_conv, written_shape
+from ..triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import sparsify
 from .streams import EventStream
@@ -84,24 +84,21 @@ def bench_masked_conv(quick: bool) -> list[dict]:
         for fraction in FRACTIONS[::2] if quick else FRACTIONS:
             x = _sparse_increment(c, h, wd, fraction, rng)
             mask = torch_tile_mask(x, TILE)
-            out = torch.zeros(1, m, h, wd, device="cuda")  # a persistent output starts at zero
-            out_mask = torch.empty(TILE.grid(out.shape), dtype=torch.int32, device="cuda")
-            reach = torch.empty((1, mask.shape[1]) + out_mask.shape[2:], dtype=torch.int32, device="cuda")
+            out_shape = (1, m, h, wd)
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1)
             for precision, strip in CONV_VARIANTS:
                 storage = torch.float16 if precision == "fp16" else torch.float32
-                xs, ws, ys = x.to(storage), w.to(storage), torch.zeros_like(out, dtype=storage)  # persistent: from 0
-                written = torch.zeros(written_shape(out.shape, TILE, strip), dtype=torch.int8, device="cuda")
-                run = lambda: masked_conv(xs, ws, mask, out.shape, attrs, TILE, out=ys, out_mask=out_mask,  # noqa: E731
-                                          reach=reach, precision="ieee" if precision == "fp16" else precision,
-                                          written=written, strip=strip)
+                xs, ws = x.to(storage), w.to(storage)
+                buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
+                run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
+                                          precision="ieee" if precision == "fp16" else precision, buffers=buffers)
                 run()
                 name = f"{precision}_s{strip}"
-                row[f"{name}_rel_err"] = float((ys.float() - ref).norm() / ref.norm().clamp_min(1e-30))
+                row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
-            row["computed_tiles"] = float((out_mask[:, 0] != 0).float().mean())
+            row["computed_tiles"] = float((buffers.out_mask[:, 0] != 0).float().mean())
             rows.append(row)
     return rows
 
@@ -120,8 +117,8 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
         _, c, h, wd = increments[0].shape
         weights = [(torch.randn(32, c if i == 0 else 32, 3, 3, device="cuda") * 0.2).contiguous() for i in range(8)]
         x_static = increments[-1].clone()
-        bufs = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
-        written = [torch.zeros(written_shape(b.shape, TILE), dtype=torch.int8, device="cuda") for b in bufs]
+        bufs = [ConvBuffers.allocate((1, c if i == 0 else 32, h, wd), (1, 32, h, wd), TILE, device="cuda")
+                for i in range(8)]
         residual = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
         rolling = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
         scale = [torch.zeros((), device="cuda") for _ in range(8)]
@@ -132,7 +129,7 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
             for i, w in enumerate(weights):
                 if i:
                     x, mask = sparsify(x, residual[i], rolling[i], scale[i], 0.0, 0.02, TILE)
-                x, mask, _ = masked_conv(x, w, mask, bufs[i].shape, attrs, TILE, out=bufs[i], written=written[i])
+                x, mask, _ = masked_conv(x, w, mask, bufs[i].out.shape, attrs, TILE, buffers=bufs[i])
             return x
 
         def dense():

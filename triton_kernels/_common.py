@@ -55,13 +55,13 @@ def tile_offsets(n, cb, th, tw, C, H, W, TILE_H: tl.constexpr, TILE_W: tl.conste
 @triton.jit
 def edge_bits(nonzero, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
     """(BLOCK_C, TILE_H, TILE_W) bool -> int32: rows with a non-zero in bits 0.., columns in bits 16.."""
-    pixels = tl.max(nonzero.to(tl.int32), axis=0)
-    return pixel_bits(pixels, TILE_H, TILE_W)
+    return tl.sum(tile_bits(tl.max(nonzero.to(tl.int32), axis=0)[None, :, :], TILE_H, TILE_W), axis=0)
 
 
 @triton.jit
-def pixel_bits(pixels, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
-    """(TILE_H, TILE_W) int32 0/1 -> the tile's edge bits."""
-    rows = tl.max(pixels, axis=1)
-    cols = tl.max(pixels, axis=0)
-    return tl.sum(rows << tl.arange(0, TILE_H), axis=0) | tl.sum(cols << (COLUMN_SHIFT + tl.arange(0, TILE_W)), axis=0)
+def tile_bits(pixels, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
+    """(T, TILE_H, TILE_W) int32 0/1 -> (T,) the edge bits of each of T tiles."""
+    rows = tl.max(pixels, axis=2)
+    cols = tl.max(pixels, axis=1)
+    return (tl.sum(rows << tl.arange(0, TILE_H)[None, :], axis=1)
+            | tl.sum(cols << (COLUMN_SHIFT + tl.arange(0, TILE_W)[None, :]), axis=1))

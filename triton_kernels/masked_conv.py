@@ -1,27 +1,35 @@
 """Masked tile convolution (and transposed convolution) of an increment, driven by its tile mask.
 
-Two kernels, both over output tiles (the NumPy specification is `masked_conv` / `masked_conv_transpose` in
+Two kernels (the NumPy specification is `masked_conv` / `masked_conv_transpose` in
 runtime/executors/numpy_incremental.py):
-- `_conv_mask_kernel` reads only the input mask: a pixel may be non-zero where its row and column bits
-  are set; an output pixel is reached when its receptive field meets such a pixel (pixel-precise halo). It
-  writes the output mask (edge bits of the reached pixels, the same for every output channel block) and,
-  per (input channel block, output tile), whether the block reaches the tile: the work the conv does.
-- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip of STRIP output tiles x output-channel
-  block: an unreached strip stores zeros and computes nothing; a reached one loops over the input channel
-  blocks that reach it, and for each kernel position loads only the marked pixels (conditioned fetch).
+- `_conv_mask_kernel`, a block of output tiles per program, reads only the input mask: a pixel may be
+  non-zero where its row and column bits are set; an output pixel is reached when its receptive field meets
+  such a pixel (pixel-precise halo). It writes the output mask (edge bits of the reached pixels, the same for
+  every output channel block), per (input channel block, output tile) whether the block reaches the tile,
+  and a device-side list of the strips of STRIP output tiles the conv must visit.
+- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip x output-channel block, on a fixed grid of
+  a few programs per SM that walk that list (so the grid fits a CUDA graph, and its idle cost follows the
+  activity, not the image size): a reached strip loops over the input channel blocks that reach it and,
+  for each kernel position, loads only the marked pixels (conditioned fetch); a strip listed only because
+  the previous call wrote it stores zeros.
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
 divides. Groups > 1 are not handled here (the executor convolves those densely).
 """
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
+
 import torch
 import triton
 import triton.language as tl
 
-from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, pixel_bits
+from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, tile_bits
 
 STORAGE = (torch.float32, torch.float16)  # bf16: Triton's interpreter mis-reads it, so CI could not check it
 STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/bench_gpu.py (a)
+TILES_PER_MASK_PROGRAM = 64  # the conv-mask kernel's block of output tiles
+PROGRAMS_PER_SM = 4
 
 
 @triton.jit
@@ -54,87 +62,98 @@ def _marked(mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid, TILE_H: tl.constexpr, 
 @triton.jit
 def _conv_mask_kernel(
     # pointers
-    in_mask_ptr, out_mask_ptr, reach_ptr,
+    in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, strips_ptr,
     # sizes
-    H, W, HO, WO, CB, ITH, ITW, OCB, OTH, OTW,
+    H, W, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS,
     # geometry
     SH, SW, PT, PL, DH, DW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr,
+    STRIP: tl.constexpr, BLOCK_S: tl.constexpr,
 ):
-    pid = tl.program_id(0)  # one program per (batch, output tile row, output tile column)
-    tw = pid % OTW
-    th = (pid // OTW) % OTH
-    n = pid // (OTW * OTH)
-    oy = th * TILE_H + tl.arange(0, TILE_H)[:, None]
-    ox = tw * TILE_W + tl.arange(0, TILE_W)[None, :]
-    inside = (oy < HO) & (ox < WO)
-    reached = tl.zeros((TILE_H, TILE_W), tl.int32)
+    # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
+    t = tl.arange(0, BLOCK_S * STRIP)
+    strip = tl.program_id(0) * BLOCK_S + t // STRIP
+    OTS = tl.cdiv(OTW, STRIP)
+    tw = (strip % OTS) * STRIP + t % STRIP
+    th = (strip // OTS) % OTH
+    n = strip // (OTS * OTH)
+    tile_ok = (strip < STRIPS) & (tw < OTW)
+    oy = (th * TILE_H)[:, None, None] + tl.arange(0, TILE_H)[None, :, None]
+    ox = (tw * TILE_W)[:, None, None] + tl.arange(0, TILE_W)[None, None, :]
+    inside = tile_ok[:, None, None] & (oy < HO) & (ox < WO)
+    n3 = n[:, None, None]
+    reached = tl.zeros((BLOCK_S * STRIP, TILE_H, TILE_W), tl.int32)
     for cb in range(CB):
-        block = tl.zeros((TILE_H, TILE_W), tl.int32)
+        block = tl.zeros((BLOCK_S * STRIP, TILE_H, TILE_W), tl.int32)
         for ky in tl.static_range(KH):
             for kx in tl.static_range(KW):
                 iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-                block = block | _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-        tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=1), axis=0))
+                block = block | _marked(in_mask_ptr, n3, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+        tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
+                 mask=tile_ok)
         reached = reached | block
-    bits = pixel_bits(reached, TILE_H, TILE_W)
+    bits = tile_bits(reached, TILE_H, TILE_W)
     for ocb in range(OCB):
-        tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits)
+        tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
+    # the conv's work list: strips reached now (compute) or written last call (store their zeros)
+    s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
+    s_ok = s < STRIPS
+    strip_reached = tl.max(tl.reshape((bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
+    listed = ((strip_reached | tl.load(written_ptr + s, mask=s_ok, other=0)) != 0) & s_ok
+    tl.store(written_ptr + s, strip_reached.to(tl.int8), mask=s_ok)
+    position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0) - 1
+    tl.store(strips_ptr + position, s * 2 + strip_reached, mask=listed)
 
 
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, strips_ptr,
     # sizes
-    C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW,
+    C, H, W, M, HO, WO, CB, ITH, ITW, OTH, OTW,
     # geometry
     SH, SW, PT, PL, DH, DW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-    PERSISTENT: tl.constexpr, STRIP: tl.constexpr,
+    STRIP: tl.constexpr,
 ):
-    pid = tl.program_id(0)  # a strip of STRIP output tiles along a tile row (wider dots, longer rows of loads)
+    # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
-    ts = pid % OTS
-    th = (pid // OTS) % OTH
-    n = pid // (OTS * OTH)
     p = tl.arange(0, TILE_H * TILE_W * STRIP)
-    oy = th * TILE_H + p // (TILE_W * STRIP)
-    ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
-    tw = ox // TILE_W  # each pixel's output tile column
     m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     k = tl.arange(0, BLOCK_K)
-    inside = (oy < HO) & (ox < WO)
-    acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
-    tile_inside = tw < OTW
-    reached = tl.max(tl.load(out_mask_ptr + ((n * OCB) * OTH + th) * OTW + tw, mask=tile_inside, other=0), axis=0) != 0
-    store = True
-    if PERSISTENT:  # y keeps zeros where nothing was written: clear only the strips written last step
-        written = written_ptr + pid * tl.num_programs(1) + tl.program_id(1)
-        store = reached | (tl.load(written) != 0)
-        tl.store(written, reached.to(tl.int8))
-    if reached:  # an unreached tile of a reached strip loads nothing, so it computes exact zeros
-        for cb in range(CB):
-            block_reach = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
-            if tl.max(block_reach, axis=0) != 0:
-                c = cb * CHANNELS + k
-                c_ok = (k < CHANNELS) & (c < C)
-                for ky in tl.static_range(KH):
-                    for kx in tl.static_range(KW):
-                        iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-                        marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-                        xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
-                                     mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
-                        if TRANSPOSED:  # weights (C, M, KH, KW)
-                            w_off = ((c[:, None] * M + m[None, :]) * KH + ky) * KW + kx
-                        else:  # weights (M, C, KH, KW)
-                            w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
-                        wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
-                        acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
-    if store:
+    for i in range(tl.program_id(0), tl.load(count_ptr), tl.num_programs(0)):
+        entry = tl.load(strips_ptr + i)
+        strip = entry // 2
+        ts = strip % OTS
+        th = (strip // OTS) % OTH
+        n = strip // (OTS * OTH)
+        oy = th * TILE_H + p // (TILE_W * STRIP)
+        ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
+        tw = ox // TILE_W  # each pixel's output tile column
+        inside = (oy < HO) & (ox < WO)
+        tile_inside = tw < OTW
+        acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
+        if entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
+            for cb in range(CB):  # an unreached tile of a reached strip loads nothing: exact zeros
+                block_reach = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
+                if tl.max(block_reach, axis=0) != 0:
+                    c = cb * CHANNELS + k
+                    c_ok = (k < CHANNELS) & (c < C)
+                    for ky in tl.static_range(KH):
+                        for kx in tl.static_range(KW):
+                            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+                            marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+                            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
+                                         mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
+                            if TRANSPOSED:  # weights (C, M, KH, KW)
+                                w_off = ((c[:, None] * M + m[None, :]) * KH + ky) * KW + kx
+                            else:  # weights (M, C, KH, KW)
+                                w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
+                            wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
+                            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
 
@@ -147,35 +166,68 @@ def _geometry(attrs):
     return strides[0], strides[1], pads[0], pads[1], dilations[0], dilations[1]
 
 
+@dataclass
+class ConvBuffers:
+    """What one masked conv writes, allocated once. `out` is persistent: a strip of tiles that is not reached
+    is not stored at all (it keeps its zeros), only the strips `written` by the previous call are cleared; the
+    mask kernel lists the strips to visit (reached now or written before: `count`, `strips`)."""
+    out: torch.Tensor
+    out_mask: torch.Tensor  # int32 (N, OCB, OTH, OTW), the same for every output channel block
+    reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
+    written: torch.Tensor  # int8 (strips,)
+    count: torch.Tensor  # int32 (1,)
+    strips: torch.Tensor  # int32 (strips,): 2 x strip + (1 if reached)
+    strip: int
+
+    @classmethod
+    def allocate(cls, in_shape, out_shape, tile, strip: int = STRIP, dtype=torch.float32, device="cpu"):
+        if strip < 1 or strip & (strip - 1):
+            raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
+        n, ocb, oth, otw = tile.grid(out_shape)
+        strips = n * oth * -(-otw // strip)
+        grid = dict(dtype=torch.int32, device=device)
+        return cls(torch.zeros(out_shape, dtype=dtype, device=device), torch.zeros((n, ocb, oth, otw), **grid),
+                   torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
+                   torch.zeros(strips, dtype=torch.int8, device=device), torch.zeros(1, **grid),
+                   torch.zeros(strips, **grid), strip)
+
+    def zero_(self) -> None:
+        self.out.zero_()
+        self.written.zero_()
+
+
 def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, transposed=False,
-              out_mask: torch.Tensor | None = None, reach: torch.Tensor | None = None):
-    """The output mask (N, OCB, OTH, OTW) and the reach (N, CB, OTH, OTW: 1 where input channel block
-    reaches the output tile) of a conv whose input has mask `in_mask` (N, CB, ITH, ITW)."""
+              buffers: ConvBuffers | None = None):
+    """The output mask (N, OCB, OTH, OTW) and the reach (N, CB, OTH, OTW) of a conv whose input has mask
+    `in_mask` (N, CB, ITH, ITW); also the list of strips the masked conv visits (in `buffers`)."""
     check_tile("conv_mask", tile)
     check_tensors("conv_mask", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(in_shape))
+    b = ConvBuffers.allocate(in_shape, out_shape, tile, device=in_mask.device) if buffers is None else buffers
     n, cb, ith, itw = in_mask.shape
-    _, ocb, oth, otw = tile.grid(out_shape)
-    out_mask = torch.empty((n, ocb, oth, otw), dtype=torch.int32, device=in_mask.device) if out_mask is None else out_mask
-    reach = torch.empty((n, cb, oth, otw), dtype=torch.int32, device=in_mask.device) if reach is None else reach
-    _conv_mask_kernel[(n * oth * otw,)](
-        in_mask, out_mask, reach,
-        in_shape[2], in_shape[3], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
+    _, ocb, oth, otw = b.out_mask.shape
+    if tuple(b.out_mask.shape) != tile.grid(out_shape) or b.reach.shape[1] != cb:
+        raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
+                               f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
+    block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
+    b.count.zero_()
+    _conv_mask_kernel[(triton.cdiv(b.strips.numel(), block_s),)](
+        in_mask, b.out_mask, b.reach, b.written, b.count, b.strips,
+        in_shape[2], in_shape[3], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, b.strips.numel(),
         *_geometry(attrs),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, TRANSPOSED=transposed,
+        STRIP=b.strip, BLOCK_S=block_s,
     )
-    return out_mask, reach
+    return b.out_mask, b.reach
 
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
-                out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None, reach: torch.Tensor | None = None,
-                precision: str = "ieee", written: torch.Tensor | None = None, strip: int = STRIP):
+                precision: str = "ieee", buffers: ConvBuffers | None = None):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype; precision "ieee" (exact fp32) or "tf32" (fp32
-    storage only). `written` (int8, `written_shape(...)`, zeros at first) with the same `out` every call
-    makes the output persistent: only reached tiles, and those reached by the previous call, are stored,
-    so an unreached tile costs no memory traffic at all. One program computes `strip` output tiles of a
-    tile row (a power of two) and skips them all when none is reached."""
+    storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
+    unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
+    `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_tensors("masked_conv", dtype=x.dtype, x=x, w=w)
@@ -183,33 +235,27 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     m = w.shape[1] if transposed else w.shape[0]
     if (w.shape[0] if transposed else w.shape[1]) != c:
         raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels")
-    out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, out_mask, reach)
-    out = torch.empty(out_shape, dtype=x.dtype, device=x.device) if out is None else out
-    check_tensors("masked_conv", dtype=x.dtype, out=out)
+    b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
+    check_tensors("masked_conv", dtype=x.dtype, shape=out_shape, out=b.out)
+    conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b)
     _, cb, ith, itw = in_mask.shape
-    _, ocb, oth, otw = out_mask.shape
-    block_m = _block_m(m)
-    if strip & (strip - 1):
-        raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
-    if written is not None and (out is None or tuple(written.shape) != written_shape(out_shape, tile, strip)):
-        raise KernelInputError(f"masked_conv: a persistent output needs `out` and `written` of shape "
-                               f"{written_shape(out_shape, tile, strip)}")
-    _masked_conv_kernel[(n * oth * triton.cdiv(otw, strip), triton.cdiv(m, block_m))](
-        x, w, out, in_mask, out_mask, reach, out if written is None else written,
-        c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
+    _, _, oth, otw = b.out_mask.shape
+    block_m = max(16, min(64, triton.next_power_of_2(m)))
+    _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), triton.cdiv(m, block_m))](
+        x, w, b.out, in_mask, b.reach, b.count, b.strips,
+        c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, oth, otw,
         *_geometry(attrs),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
-        PRECISION=precision, PERSISTENT=written is not None, STRIP=strip,
+        PRECISION=precision, STRIP=b.strip,
     )
-    return out, out_mask, reach
+    return b.out, b.out_mask, b.reach
 
 
-def _block_m(m: int) -> int:
-    return max(16, min(64, triton.next_power_of_2(m)))
-
-
-def written_shape(out_shape, tile, strip: int = STRIP) -> tuple[int, ...]:
-    """(programs over output strips, programs over output channels) of the masked conv's grid."""
-    n, m, ho, wo = out_shape
-    return (n * -(-ho // tile.height) * -(-(-(-wo // tile.width)) // strip), -(-m // _block_m(m)))
+@functools.lru_cache
+def _programs(device: torch.device) -> int:
+    """The persistent conv's grid: a few programs per SM on a GPU; in the interpreter a few, so that tests
+    see programs that visit several strips."""
+    if device.type != "cuda":
+        return 3
+    return PROGRAMS_PER_SM * torch.cuda.get_device_properties(device).multi_processor_count

@@ -23,7 +23,7 @@ from ..ir import Graph
 from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
-from ..triton_kernels.masked_conv import conv_mask, masked_conv, written_shape
+from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import sparsify
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work
@@ -59,16 +59,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._fused_updates = {n.inputs[0] for i, n in enumerate(graph.nodes)
                                if n.name in self._unary_kernel and self.last_use[n.inputs[0]] == i}
         # each conv writes its increment into its own buffer, where tiles it did not reach stay zero
-        self._conv_out = {n.name: (torch.zeros(graph.values[n.outputs[0]].shape, device=self.device),
-                                   torch.zeros(written_shape(graph.values[n.outputs[0]].shape, spec), dtype=torch.int8,
-                                               device=self.device))
-                          for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV and n.attrs["group"] == 1}
+        self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
+                                                           graph.values[n.outputs[0]].shape, spec, device=self.device)
+                              for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
     # ---------------------------------------------------------------- the interface
     def reset(self) -> None:
-        for buffer in list(self.state.values()) + [b for pair in self._conv_out.values() for b in pair]:
+        for buffer in list(self.state.values()) + list(self._conv_buffers.values()):
             buffer.zero_()
 
     def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> list[str]:
@@ -168,14 +167,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         x, w = args[0], args[1]
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
-        if node.name in self._conv_out:
-            out, written = self._conv_out[node.name]
-            y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed, out=out,
-                                             written=written)
+        buffers = self._conv_buffers[node.name]
+        if node.attrs["group"] == 1:
+            y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
+                                             buffers=buffers)
         else:  # grouped: the mask kernel decides the tiles, torch convolves the increment densely
             one = {**node.attrs, "group": 1}
-            out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], one, self.spec, transposed)
-            y = torch_ref.run_node(node, [x, w])[0] * self._tile_area(out_mask, out_shape)
+            out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], one, self.spec, transposed, buffers)
+            y = torch.mul(torch_ref.run_node(node, [x, w])[0], self._tile_area(out_mask, out_shape), out=buffers.out)
         return [y], [out_mask], lambda: self._conv_flops(node, x.shape, w.shape, in_mask, reach, out_shape)
 
     def _tile_area(self, mask, shape):
