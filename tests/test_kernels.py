@@ -2,6 +2,7 @@
 one tile, a corner, random tiles and every tile active (Triton's interpreter on a CPU)."""
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -24,8 +25,8 @@ if not triton_available():
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
-from evconv.triton_kernels.masked_conv import ConvBuffers, masked_conv  # noqa: E402
-from evconv.triton_kernels.sparsify import sparsify  # noqa: E402
+from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
+from evconv.triton_kernels.sparsify import sparsify, sparsify_scratch  # noqa: E402
 
 TILE = tiles.TileSpec(4, 4, 4)
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
@@ -61,7 +62,9 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
     scale = np.float32(0.8)
     state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
-    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE)
+    scratch = sparsify_scratch(DEVICE)
+    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, scratch=scratch)
+    assert not any(t.any() for t in scratch)  # the last program wrote the scale and zeroed the scratch
     ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
     y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
     torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
@@ -155,14 +158,18 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip):
     for activity in ("random", "one", "none", "corner", "all", "one"):
         x = _t((rng.standard_normal(in_shape) * _activity(activity, in_shape, rng)).astype(np.float32))
         mask = reference.tile_mask(x, TILE)
+        copy = dataclasses.replace(buffers, written=buffers.written.clone(), count=buffers.count.clone(),
+                                   strips=buffers.strips.clone())
+        conv_mask(mask, in_shape, out_shape, (3, 3), attrs, TILE, buffers=copy, listing=True)  # the conv's list
         y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers)
         assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
         reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
         reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)
-        assert torch.equal(buffers.written != 0, reached)
-        listed = buffers.strips[: int(buffers.count)]
+        assert torch.equal(buffers.written != 0, reached) and torch.equal(copy.written, buffers.written)
+        listed = copy.strips[: int(copy.count[0])]
         assert sorted(listed.tolist()) == [2 * s + int(reached[s]) for s in torch.nonzero(reached | before).flatten()]
+        assert not buffers.count.any()  # the conv's last program reset the list for the next call
         before = reached
 
 

@@ -69,7 +69,7 @@ def _conv_mask_kernel(
     SH, SW, PT, PL, DH, DW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr,
-    STRIP: tl.constexpr, BLOCK_S: tl.constexpr,
+    STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
 ):
     # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
     t = tl.arange(0, BLOCK_S * STRIP)
@@ -96,20 +96,20 @@ def _conv_mask_kernel(
     bits = tile_bits(reached, TILE_H, TILE_W)
     for ocb in range(OCB):
         tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
-    # the conv's work list: strips reached now (compute) or written last call (store their zeros)
-    s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
-    s_ok = s < STRIPS
-    strip_reached = tl.max(tl.reshape((bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
-    listed = ((strip_reached | tl.load(written_ptr + s, mask=s_ok, other=0)) != 0) & s_ok
-    tl.store(written_ptr + s, strip_reached.to(tl.int8), mask=s_ok)
-    position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0) - 1
-    tl.store(strips_ptr + position, s * 2 + strip_reached, mask=listed)
+    if LIST:  # the conv's work list: strips reached now (compute) or written last call (store their zeros)
+        s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
+        s_ok = s < STRIPS
+        strip_reached = tl.max(tl.reshape((bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
+        listed = ((strip_reached | tl.load(written_ptr + s, mask=s_ok, other=0)) != 0) & s_ok
+        tl.store(written_ptr + s, strip_reached.to(tl.int8), mask=s_ok)
+        position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0)
+        tl.store(strips_ptr + position - 1, s * 2 + strip_reached, mask=listed)
 
 
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, strips_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, done_ptr, strips_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OTH, OTW,
     # geometry
@@ -156,6 +156,10 @@ def _masked_conv_kernel(
                             acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
+    # every program read the count before it counts itself done, so the last one may reset the list
+    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
+        tl.store(count_ptr, 0)
+        tl.store(done_ptr, 0)
 
 
 def _geometry(attrs):
@@ -175,7 +179,7 @@ class ConvBuffers:
     out_mask: torch.Tensor  # int32 (N, OCB, OTH, OTW), the same for every output channel block
     reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
     written: torch.Tensor  # int8 (strips,)
-    count: torch.Tensor  # int32 (1,)
+    count: torch.Tensor  # int32 (2,): listed strips, conv programs done (zeros between calls)
     strips: torch.Tensor  # int32 (strips,): 2 x strip + (1 if reached)
     strip: int
 
@@ -188,7 +192,7 @@ class ConvBuffers:
         grid = dict(dtype=torch.int32, device=device)
         return cls(torch.zeros(out_shape, dtype=dtype, device=device), torch.zeros((n, ocb, oth, otw), **grid),
                    torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
-                   torch.zeros(strips, dtype=torch.int8, device=device), torch.zeros(1, **grid),
+                   torch.zeros(strips, dtype=torch.int8, device=device), torch.zeros(2, **grid),
                    torch.zeros(strips, **grid), strip)
 
     def zero_(self) -> None:
@@ -197,9 +201,10 @@ class ConvBuffers:
 
 
 def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, transposed=False,
-              buffers: ConvBuffers | None = None):
+              buffers: ConvBuffers | None = None, listing: bool = False):
     """The output mask (N, OCB, OTH, OTW) and the reach (N, CB, OTH, OTW) of a conv whose input has mask
-    `in_mask` (N, CB, ITH, ITW); also the list of strips the masked conv visits (in `buffers`)."""
+    `in_mask` (N, CB, ITH, ITW); `listing` (masked_conv's call, which consumes it) also writes the list of
+    strips the conv visits and updates `written`."""
     check_tile("conv_mask", tile)
     check_tensors("conv_mask", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(in_shape))
     b = ConvBuffers.allocate(in_shape, out_shape, tile, device=in_mask.device) if buffers is None else buffers
@@ -209,13 +214,12 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
         raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
                                f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
-    b.count.zero_()
     _conv_mask_kernel[(triton.cdiv(b.strips.numel(), block_s),)](
         in_mask, b.out_mask, b.reach, b.written, b.count, b.strips,
         in_shape[2], in_shape[3], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, b.strips.numel(),
         *_geometry(attrs),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, TRANSPOSED=transposed,
-        STRIP=b.strip, BLOCK_S=block_s,
+        STRIP=b.strip, BLOCK_S=block_s, LIST=listing,
     )
     return b.out_mask, b.reach
 
@@ -237,12 +241,12 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels")
     b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
     check_tensors("masked_conv", dtype=x.dtype, shape=out_shape, out=b.out)
-    conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b)
+    conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
     _, _, oth, otw = b.out_mask.shape
     block_m = max(16, min(64, triton.next_power_of_2(m)))
     _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), triton.cdiv(m, block_m))](
-        x, w, b.out, in_mask, b.reach, b.count, b.strips,
+        x, w, b.out, in_mask, b.reach, b.count, b.count[1:], b.strips,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, oth, otw,
         *_geometry(attrs),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,

@@ -5,8 +5,10 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     carried = residual + x↑
     y↑      = k · floor(0.5 + carried / k)      (carried itself when k = 0)
     residual = carried - y↑
-    rolling += w · (x↑ - rolling);  sumsq += Σ rolling²   (the next step's scale: sqrt(sumsq / numel))
+    rolling += w · (x↑ - rolling);  sumsq += Σ rolling²
     mask    = the edge bits of y↑ per (channel block, tile)
+    scale   = sqrt(sumsq / numel), written by the last program to finish (the next step's k), which also
+              zeroes the scratch: the step is one launch
 """
 from __future__ import annotations
 
@@ -20,9 +22,9 @@ from ._common import check_tensors, edge_bits, tile_index, tile_offsets
 @triton.jit
 def _sparsify_kernel(
     # pointers
-    x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, scale_ptr,
+    x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
     # sizes
-    C, H, W, CB, TH, TW,
+    C, H, W, CB, TH, TW, NUMEL,
     # rule
     threshold, rolling_weight,
     # meta
@@ -42,28 +44,38 @@ def _sparsify_kernel(
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
-    tl.atomic_add(sumsq_ptr, tl.sum(tl.sum(tl.sum(rolling * rolling, axis=2), axis=1), axis=0))
     tl.store(mask_ptr + pid, edge_bits(emitted != 0, TILE_H, TILE_W))
+    tl.atomic_add(sumsq_ptr, tl.sum(tl.sum(tl.sum(rolling * rolling, axis=2), axis=1), axis=0))
+    # every program read the scale before it counts itself done (atomics order), so the last may replace it
+    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
+        tl.store(scale_ptr, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr, 0.0), NUMEL)))
+        tl.store(sumsq_ptr, 0.0)
+        tl.store(done_ptr, 0)
 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-             sumsq: torch.Tensor | None = None):
+             scratch: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Round x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale (a 0-d tensor,
     read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). `out`, `mask`
-    and `sumsq` (a 1-element float32 scratch) may be planned buffers."""
+    and `scratch` (`sparsify_scratch`: zeros, which the kernel leaves as zeros) may be planned buffers."""
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
+    check_tensors("sparsify", scale=scale, shape=())
     n, c, h, w = x.shape
     grid_shape = tile.grid(x.shape)
     out = torch.empty_like(x) if out is None else out
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
-    sumsq = torch.zeros(1, dtype=torch.float32, device=x.device) if sumsq is None else sumsq.zero_()
+    sumsq, done = sparsify_scratch(x.device) if scratch is None else scratch
     _, cb, th, tw = grid_shape
     _sparsify_kernel[(n * cb * th * tw,)](
-        x, residual, rolling, out, mask, sumsq, scale,
-        c, h, w, cb, th, tw,
+        x, residual, rolling, out, mask, sumsq, done, scale,
+        c, h, w, cb, th, tw, float(x.numel()),
         float(threshold), float(rolling_weight),
         TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
     )
-    scale.copy_(torch.sqrt(sumsq / x.numel()).reshape(scale.shape))
     return out, mask
+
+
+def sparsify_scratch(device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kernel's sum of squares (float32) and count of finished programs (int32)."""
+    return torch.zeros(1, device=device), torch.zeros(1, dtype=torch.int32, device=device)

@@ -24,7 +24,7 @@ from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
-from ..triton_kernels.sparsify import sparsify
+from ..triton_kernels.sparsify import sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work
 from .torch_ref import to_device, torch_dtype
@@ -43,7 +43,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._constants = {k: to_device(v, self.device) for k, v in graph.constants.items()}
         self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
                       for b in plan.buffers}
-        self._sumsq = {n.outputs[0]: torch.zeros(1, device=self.device) for n in graph.nodes if n.op == "Sparsify"}
+        self._scratch = {n.outputs[0]: sparsify_scratch(self.device) for n in graph.nodes if n.op == "Sparsify"}
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
             n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
                                         tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
@@ -193,7 +193,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         if x.ndim == 4 and node.attrs.get("gate", "element") == "element":
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
-                               self.spec, sumsq=self._sumsq[name])
+                               self.spec, scratch=self._scratch[name])
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
