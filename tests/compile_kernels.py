@@ -18,7 +18,7 @@ from triton.backends.compiler import GPUTarget
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
+from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import sparsify
 
@@ -58,6 +58,10 @@ def variants():
         yield f"sparsify {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(()),
                                                    0.1, 0.02, tile)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
+        for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
+            yield (f"binary {op} update={update} {tile}",
+                   lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
+                                            torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))

@@ -149,6 +149,24 @@ def test_every_op_increment_matches_dense(name, executor):
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 
+def test_shared_readers_update_each_accumulator_once(executor):
+    """x read by two nonlinearities and by x * x, x * y and x - y: each accumulator is updated once, by its
+    last reader (the fused kernels of the Triton executor update in their own pass)."""
+    from onnx import helper
+    nodes = [helper.make_node("Mul", ["x", "x"], ["xx"]), helper.make_node("Sub", ["x", "y"], ["d"]),
+             helper.make_node("Mul", ["d", "y"], ["dy"]), helper.make_node("Sigmoid", ["x"], ["s"]),
+             helper.make_node("Tanh", ["x"], ["t"]), helper.make_node("Mul", ["s", "t"], ["st"]),
+             helper.make_node("Add", ["st", "xx"], ["u"]), helper.make_node("Add", ["u", "dy"], ["out"])]
+    shape = [1, 5, 7, 9]
+    graph = helper.make_graph(nodes, "shared", [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, shape)
+                                                for n in ("x", "y")],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, shape)])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
+    rows = validate(session, random_walk({"x": shape, "y": shape}, 4, 0.3, seed=5))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
 # ---------------------------------------------------------------- properties
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(0.01, 1.0), st.integers(1, 12))

@@ -23,7 +23,7 @@ if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
 from evconv.triton_kernels import reference  # noqa: E402
-from evconv.triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment  # noqa: E402
+from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment  # noqa: E402,E501
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import sparsify, sparsify_scratch  # noqa: E402
@@ -142,6 +142,32 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
         y = unary_increment(op, _t(inc), acc_t, _t(tiles.tile_mask(inc, TILE)), TILE, alpha=0.1, update=update)
         np.testing.assert_allclose(y.cpu().numpy(), f(acc + inc) - f(acc), rtol=1e-5, atol=2e-6)
         np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("op", sorted(BINARY_CODES))
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+def test_binary_increment_kernel_equals_the_rule(op, activity):
+    """a↑ ± b↑, and the product rule (a + a↑)·b↑ + a↑·b with its accumulator updates; the mask is the OR."""
+    rng = np.random.default_rng(len(op) * 3 + len(activity))
+    shape = (2, 6, 9, 11)
+    a, b = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32) for _ in range(2))
+    b *= rng.random(shape) < 0.5  # the masks differ
+    a_acc, b_acc = ((rng.standard_normal(shape) * 2).astype(np.float32) for _ in range(2))
+    a_mask, b_mask = tiles.tile_mask(a, TILE), tiles.tile_mask(b, TILE)
+    want = {"Add": a + b, "Sub": a - b, "Mul": (a_acc + a) * (b_acc + b) - a_acc * b_acc}[op]
+    for update in (False, True):
+        accs = [_t(a_acc), _t(b_acc)]
+        y, mask = binary_increment(op, _t(a), _t(b), _t(a_mask), _t(b_mask), TILE, *accs, update_a=update,
+                                   update_b=update)
+        np.testing.assert_allclose(y.cpu().numpy(), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(mask.cpu().numpy(), a_mask | b_mask)
+        updated = update and op == "Mul"
+        np.testing.assert_allclose(accs[0].cpu().numpy(), a_acc + a if updated else a_acc, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(accs[1].cpu().numpy(), b_acc + b if updated else b_acc, rtol=1e-6, atol=1e-6)
+    acc = _t(a_acc)  # x * x: one accumulator, updated once
+    y, _ = binary_increment("Mul", _t(a), _t(a), _t(a_mask), _t(a_mask), TILE, acc, acc, update_a=True)
+    np.testing.assert_allclose(y.cpu().numpy(), (a_acc + a) ** 2 - a_acc ** 2, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(acc.cpu().numpy(), a_acc + a, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("strip", [1, 2, 4])

@@ -1,8 +1,10 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor,
-and the increment of a unary nonlinearity with its accumulator (DESIGN.md section 2):
+the increment of a unary nonlinearity with its accumulator, and of a two-variable Add, Sub or Mul with
+its output mask (DESIGN.md section 2):
 
-    y↑ = f(x_acc + x↑) - f(x_acc)     on the tiles the input mask marks, 0 elsewhere
-    x_acc += x↑                        in the same pass, when this node is the accumulator's last reader
+    y↑ = f(x_acc + x↑) - f(x_acc)             on the tiles the input mask marks, 0 elsewhere
+    y↑ = a↑ ± b↑;  y↑ = (a + a↑)·b↑ + a↑·b     on the tiles either input mask marks (the product rule)
+    x_acc += x↑                                in the same pass, when this node is the accumulator's last reader
 """
 from __future__ import annotations
 
@@ -10,9 +12,10 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import check_tensors, check_tile, edge_bits, tile_index, tile_offsets
+from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_index, tile_offsets
 
 UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3}
+BINARY_CODES = {"Add": 0, "Sub": 1, "Mul": 2}
 
 
 @triton.jit
@@ -55,6 +58,35 @@ def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB,
         tl.store(y_ptr + offsets, tl.zeros((BLOCK_C, TILE_H, TILE_W), tl.float32), mask=inside)
 
 
+@triton.jit
+def _binary_increment_kernel(a_ptr, b_ptr, a_acc_ptr, b_acc_ptr, y_ptr, a_mask_ptr, b_mask_ptr, out_mask_ptr,
+                             C, H, W, CB, TH, TW, OP: tl.constexpr, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
+                             TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
+                             CHANNELS: tl.constexpr):
+    pid = tl.program_id(0)
+    n, cb, th, tw = tile_index(pid, CB, TH, TW)
+    offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
+    bits = tl.load(a_mask_ptr + pid) | tl.load(b_mask_ptr + pid)
+    tl.store(out_mask_ptr + pid, bits)
+    y = tl.zeros((BLOCK_C, TILE_H, TILE_W), tl.float32)
+    if bits != 0:
+        a = tl.load(a_ptr + offsets, mask=inside, other=0.0)
+        b = tl.load(b_ptr + offsets, mask=inside, other=0.0)
+        if OP == 0:
+            y = a + b
+        elif OP == 1:
+            y = a - b
+        else:  # both accumulators are read before either is updated (a may be b: x * x)
+            a_acc = tl.load(a_acc_ptr + offsets, mask=inside, other=0.0)
+            b_acc = tl.load(b_acc_ptr + offsets, mask=inside, other=0.0)
+            y = (a_acc + a) * b + a * b_acc
+            if UPDATE_A:
+                tl.store(a_acc_ptr + offsets, a_acc + a, mask=inside)
+            if UPDATE_B:
+                tl.store(b_acc_ptr + offsets, b_acc + b, mask=inside)
+    tl.store(y_ptr + offsets, y, mask=inside)
+
+
 def _grid_args(x, tile):
     n, c, h, w = x.shape
     _, cb, th, tw = tile.grid(x.shape)
@@ -83,3 +115,25 @@ def unary_increment(op: str, x: torch.Tensor, acc: torch.Tensor, mask: torch.Ten
     grid, sizes, meta = _grid_args(x, tile)
     _unary_increment_kernel[grid](x, acc, out, mask, float(alpha), *sizes, OP=UNARY_CODES[op], UPDATE=update, **meta)
     return out
+
+
+def binary_increment(op: str, a: torch.Tensor, b: torch.Tensor, a_mask: torch.Tensor, b_mask: torch.Tensor, tile,
+                     a_acc: torch.Tensor | None = None, b_acc: torch.Tensor | None = None, update_a: bool = False,
+                     update_b: bool = False, out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None):
+    """(y↑, its mask: a_mask | b_mask) of y = a op b for two increments of one shape; Mul also reads the
+    accumulators (the values before this step) and, with `update_a`/`update_b`, adds the increments into them."""
+    if op not in BINARY_CODES:
+        raise ValueError(f"binary_increment: {op} has no kernel; kernels: {sorted(BINARY_CODES)}")
+    check_tile("binary_increment", tile)
+    product = op == "Mul"
+    if product and (a_acc is None or b_acc is None):
+        raise KernelInputError("binary_increment: Mul's product rule needs both accumulators")
+    check_tensors("binary_increment", a=a, b=b, a_acc=a_acc, b_acc=b_acc, shape=a.shape)
+    check_tensors("binary_increment", dtype=torch.int32, a_mask=a_mask, b_mask=b_mask, shape=tile.grid(a.shape))
+    out = torch.empty_like(a) if out is None else out
+    out_mask = torch.empty_like(a_mask) if out_mask is None else out_mask
+    grid, sizes, meta = _grid_args(a, tile)
+    _binary_increment_kernel[grid](a, b, a_acc if product else a, b_acc if product else b, out, a_mask, b_mask,
+                                   out_mask, *sizes, OP=BINARY_CODES[op], UPDATE_A=product and update_a,
+                                   UPDATE_B=product and update_b, **meta)
+    return out, out_mask

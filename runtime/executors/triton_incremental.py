@@ -22,7 +22,7 @@ from ..errors import EvconvError
 from ..ir import Graph
 from . import torch_ref
 from ..rules import MaskRule
-from ..triton_kernels.elementwise import UNARY_CODES, tile_mask, unary_increment
+from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
@@ -56,8 +56,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # its input's last reader
         self._unary_kernel = {n.name for n in graph.nodes if n.op in UNARY_CODES and self.rules[n.name].mask is MaskRule.OR
                               and len(graph.values[n.inputs[0]].shape) == 4}
-        self._fused_updates = {n.inputs[0] for i, n in enumerate(graph.nodes)
-                               if n.name in self._unary_kernel and self.last_use[n.inputs[0]] == i}
+        # Add, Sub, Mul of two variables of one shape: increment and mask (and Mul's updates) in one pass
+        self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
+                               and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
+        # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
+        self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
+                         if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
+        self._fused_updates = set().union(*self._updates.values())
         # each conv writes its increment into its own buffer, where tiles it did not reach stay zero
         self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
                                                            graph.values[n.outputs[0]].shape, spec, device=self.device)
@@ -132,12 +137,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
+        if node.name in self._binary_kernel:
+            return self._binary_increment(node, incs, masks)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
         x = node.inputs[0]
         y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], masks[x], self.spec,
-                            node.attrs.get("alpha", 0.0), update=x in self._fused_updates)
+                            node.attrs.get("alpha", 0.0), update=x in self._updates[node.name])
         return [y], [masks[x]], lambda: self._executed_flops(node, masks[x])
+
+    def _binary_increment(self, node, incs, masks):
+        a, b = node.inputs
+        product = node.op == "Mul"
+        accumulators = dict(a_acc=self.state[("accumulator", a)], b_acc=self.state[("accumulator", b)]) if product else {}
+        y, mask = binary_increment(node.op, incs[a], incs[b], masks[a], masks[b], self.spec, **accumulators,
+                                   update_a=a in self._updates.get(node.name, ()),
+                                   update_b=b != a and b in self._updates.get(node.name, ()))
+        return [y], [mask], lambda: self._executed_flops(node, mask)
 
     def _accumulate(self, name: str, increment) -> None:
         if name not in self._fused_updates:  # else the unary kernel has added it
