@@ -203,7 +203,8 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300) -> list[dict]:
                 replay.append(float(triton.testing.do_bench(lambda: session.executor.step({session.inputs[0]: inc}),
                                                             rep=100, return_mode="median")))
             rows.append(dict(model=model_name, encoding=encoding, threshold=threshold, steps=len(frames),
-                             kernels_per_step=_kernels_per_step(session.executor, {session.inputs[0]: increments[-1]}),
+                             kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
+                                 session.executor, {session.inputs[0]: increments[-1]})),
                              worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                              skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
                              session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
@@ -221,18 +222,18 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300) -> list[dict]:
         half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
         gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
         graphed_half = _ms(gh.replay)
+        dense_kernels = _kernels(lambda: dense.run_tensors(graph, feeds))
         for row in rows[-2:]:
-            row.update(dense_eager_fp32_ms=eager, dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=graphed_half)
+            row.update(dense_kernels=dense_kernels, dense_eager_fp32_ms=eager, dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=graphed_half)
             best = min(eager, graphed, graphed_half)
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
     return rows
 
 
-def _kernels_per_step(executor, increments) -> int:
-    """GPU kernels (and memsets/copies) of one step, run eagerly under the torch profiler: what the captured
-    graph replays."""
+def _kernels(fn) -> int:
+    """GPU kernels (and memsets, copies) fn launches, counted by the torch profiler: what a graph of it replays."""
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-        NumpyIncrementalExecutor.step(executor, increments)
+        fn()
         torch.cuda.synchronize()
     return sum(1 for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA)
 
@@ -284,7 +285,7 @@ PARTS = [
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
+     "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
 ]
