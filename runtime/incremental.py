@@ -14,7 +14,7 @@ from .importers import OnnxModel, load_model
 from .errors import FeedNameError, FeedShapeError, GraphError
 from .executors import dense_executor, incremental_executor_class
 from .executors.base import IncrementalExecutor, LayerStats
-from .passes import insert_sparsifiers
+from .passes import insert_sparsifiers, insert_state_sparsifiers
 from .planner import plan
 from .session import InferenceSession, check_finite, onnxruntime_session
 from .tiles import TileSpec
@@ -73,13 +73,14 @@ class IncrementalSession:
     else "cpu";
     gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"
     (the same, at most a `budget` fraction of the tiles per step); history: how many steps' StepStats
-    `history` keeps (the newest; None: all), so a live stream's memory stays bounded.
+    `history` keeps (the newest; None: all), so a live stream's memory stays bounded; state_threshold:
+    t_p of a sparsifier on each recurrent state input (None: the fed-back state is not gated).
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
                  executor: str | None = None, device: str | None = None, gate: str = "element", budget: float = 1.0,
-                 history: int | None = 1000):
+                 history: int | None = 1000, state_threshold: float | None = None):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
@@ -87,6 +88,8 @@ class IncrementalSession:
         for s_in, s_out in self.state_map.items():
             if s_in not in self.graph.inputs or s_out not in self.graph.outputs:
                 raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input and a graph output")
+        if state_threshold is not None:
+            self.sparsifiers += insert_state_sparsifiers(self.graph, self.state_map, state_threshold, gate, budget)
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]
         # the outputs that matter to the user: not recurrent states (all outputs if every one is a state)
         self.primary_outputs = [o for o in self.graph.outputs if o not in self.state_map.values()] or list(self.graph.outputs)

@@ -94,3 +94,25 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
         nodes.append(node)
     graph.nodes = nodes
     return inserted
+
+
+def insert_state_sparsifiers(graph: Graph, state_inputs, threshold: float, gate: str = "element",
+                             budget: float = 1.0) -> list[str]:
+    """Put a Sparsify node on each recurrent state input, read by all its readers; return their names.
+
+    The fed-back state increment is then gated like any activation: what it holds stays in its residual and
+    is fed later, so the network sees the state to within the gate's k. Without it the state's increment is
+    dense every step (its own feedback, h = (1 - z) h + ..., never decays to exact zeros), and so is the
+    work of every layer downstream of it."""
+    if threshold < 0:
+        raise GraphError(f"state sparsifier threshold must be >= 0 (t_p = 0 is exact): got {threshold}")
+    inserted = []
+    for state in state_inputs:
+        name = f"{state}__sparsify"
+        for node in graph.nodes:
+            node.inputs = [name if i == state else i for i in node.inputs]
+        graph.nodes.insert(0, Node("Sparsify", name, [state], [name], dict(threshold=threshold, gate=gate,
+                                                                                budget=budget)))
+        graph.values[name] = Value(name, graph.values[state].shape, graph.values[state].dtype)
+        inserted.append(name)
+    return inserted

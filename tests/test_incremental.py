@@ -53,6 +53,24 @@ def test_zero_threshold_equals_dense_every_step(executor):
     assert max(r["rel_l2"] for r in rows) <= 1e-5
 
 
+@pytest.mark.parametrize("gate", ["element", "tile"])
+def test_state_sparsifier_is_exact_at_zero_and_holds_above(gate, executor):
+    """A sparsifier on the fed-back state: t_p = 0 stays exact; above it, the state that goes in is held to
+    within the gate and the residual carries the rest (the error stays bounded, it does not build up)."""
+    if interpreted(executor) and gate == "element":
+        pytest.skip("the pass is the executors' common ground: the interpreter runs the tile gate only (CI time)")
+    steps = 15 if interpreted(executor) else 40  # the scale builds up from zero over the first steps
+    frames = list(random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=2))
+    exact = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor, gate=gate,
+                               state_threshold=0.0)
+    assert "state__sparsify" in exact.sparsifiers
+    assert max(r["rel_l2"] for r in validate(exact, frames)) <= 1e-5
+    held = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor, gate=gate,
+                              state_threshold=5.0)
+    errors = [r["rel_l2"] for r in validate(held, frames)]
+    assert 1e-5 < max(errors) < 0.5
+
+
 def test_threshold_rounds_and_refresh_restores(executor):
     """Feed-forward (the state is an ordinary input here): a refresh makes the output exact again."""
     every = 3 if interpreted(executor) else 10

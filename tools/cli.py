@@ -119,7 +119,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
     options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
                    history=None,  # the commands report over all their --steps
                    refresh_with="torch" if args.device == "cuda" else "onnxruntime", gate=args.gate,
-                   budget=args.tile_budget)
+                   budget=args.tile_budget, state_threshold=args.state_threshold)
     return IncrementalSession(model, shapes, **{**options, **overrides})
 
 
@@ -138,7 +138,7 @@ def _incremental_report(args, model, shapes) -> dict:
     with progress:
         report = stream_report(session, frames, on_step=advance)
     return dict(**report, threshold=args.threshold, refresh=args.refresh, events=args.events,
-                gate=args.gate, tile_budget=args.tile_budget)
+                gate=args.gate, tile_budget=args.tile_budget, state_threshold=args.state_threshold)
 
 
 def _supported(model):
@@ -203,7 +203,8 @@ def cmd_profile(args, console) -> int:
     with progress:
         report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
-                  device=args.device, gate=args.gate, tile_budget=args.tile_budget, **report)
+                  device=args.device, gate=args.gate, tile_budget=args.tile_budget,
+                  state_threshold=args.state_threshold, **report)
     if args.plots:
         write_report(report, probes, args.plots)
     if args.json:
@@ -391,6 +392,9 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                         "same, at most --tile-budget of the tiles per step)")
     p.add_argument("--tile-budget", type=float, default=1.0, metavar="F",
                    help="with --gate budget: the largest fraction of tiles a sparsifier emits per step (default 1)")
+    p.add_argument("--state-threshold", type=_non_negative, metavar="T",
+                   help="t_p of a sparsifier on each recurrent state input, with the same gate (default: none, the "
+                        "fed-back state increment goes in whole)")
     p.add_argument("--calibration", metavar="CAL.json",
                    help="gate and per-layer thresholds from `evconv calibrate` (instead of --gate/--threshold)")
     p.add_argument("--layer-threshold", action="append", metavar="LAYER=T",
