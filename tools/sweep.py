@@ -19,15 +19,16 @@ from pathlib import Path
 from ..calibration import conv_skipped_fraction
 from ..importers import load_model
 from ..incremental import IncrementalSession
+from ..tiles import TileSpec
 from ..validation import primary_summary, validate
 from .streams import EventStream
 
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
-              budget: float = 1.0) -> dict:
+              budget: float = 1.0, tile: TileSpec = TileSpec()) -> dict:
     stream = EventStream(events, encoding, 50.0, 1.0, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
-                                 gate=gate, budget=budget, history=None)
+                                 gate=gate, budget=budget, history=None, tile=tile)
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
     return dict(events=Path(events).name, gate=gate, threshold=threshold, budget=budget, steps=len(rows),

@@ -1,0 +1,58 @@
+"""Skip granularity (issue [model zoo] item 5, the paper's comparison with DeltaCNN): the conv FLOPs skipped
+exactly (t_p = 0) with evconv's masks (4x4 pixel tiles x 32-channel blocks) against coarser tiles (8x8,
+16x16) and a DeltaCNN-style mask (one bit per pixel across all channels), on the same real streams.
+
+    python -m evconv.tools.granularity MODEL --events FILE [FILE...] --encoding count --steps 100 --out DIR
+
+Writes DIR/granularity.md and DIR/granularity.json and prints the table. The work is counted as the
+executors count it: per (computed output tile, input channel block) pair, the halo pixel-precise.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ..importers import load_model
+from ..tiles import TileSpec
+from .sweep import run_point
+
+ALL_CHANNELS = 1 << 16  # one channel block however wide the layer
+GRANULARITIES = {  # name: tile
+    "evconv 4x4 x 32 ch": TileSpec(4, 4, 32),
+    "4x4 x all ch": TileSpec(4, 4, ALL_CHANNELS),
+    "8x8 x 32 ch": TileSpec(8, 8, 32),
+    "16x16 x 32 ch": TileSpec(16, 16, 32),
+    "DeltaCNN-style 1x1 x all ch": TileSpec(1, 1, ALL_CHANNELS),
+}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m evconv.tools.granularity", description=__doc__.splitlines()[0])
+    parser.add_argument("model")
+    parser.add_argument("--events", nargs="+", required=True)
+    parser.add_argument("--encoding", default="count")
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    model = load_model(args.model)
+    points = []
+    for events in args.events:
+        for name, tile in GRANULARITIES.items():
+            point = run_point(model, events, args.encoding, "element", 0.0, args.steps, args.steps, tile=tile)
+            points.append(dict(point, granularity=name))
+            print(f"{point['events']}: {name}: {point['conv_skipped']:.1%} skipped "
+                  f"(error {point['worst_primary_rel_l2']:.1e})", flush=True)
+    lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps", "",
+             "| recording | mask | conv FLOPs skipped | worst primary rel. L2 |", "|" + " --- |" * 4]
+    lines += [f"| {p['events']} | {p['granularity']} | {p['conv_skipped']:.1%} | {p['worst_primary_rel_l2']:.1e} |"
+              for p in points]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "granularity.md").write_text("\n".join(lines) + "\n")
+    (out / "granularity.json").write_text(json.dumps(points, indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
