@@ -97,8 +97,8 @@ def tile_rms(x: np.ndarray, spec: TileSpec) -> np.ndarray:
 def expand(selected: np.ndarray, spec: TileSpec, shape) -> np.ndarray:
     """(N, CB, TH, TW) bool -> a bool of `shape` (N, C, H, W): every element of the selected tiles."""
     n, c, h, w = shape
-    out = np.repeat(np.repeat(np.repeat(selected, spec.channels, 1), spec.height, 2), spec.width, 3)
-    return out[:, :c, :h, :w]
+    out = np.repeat(np.repeat(selected[:, np.arange(c) // spec.channels], spec.height, 2), spec.width, 3)
+    return out[:, :, :h, :w]
 
 
 def active(mask: np.ndarray) -> np.ndarray:

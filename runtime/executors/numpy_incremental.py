@@ -100,7 +100,7 @@ def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int
 
 def _marked_only(x: np.ndarray, marked: np.ndarray, spec: tiles.TileSpec) -> np.ndarray:
     """x where its channel block's mask marks the pixel, else 0: a kernel loads nothing else."""
-    return np.where(marked.repeat(spec.channels, axis=1)[:, : x.shape[1]], x, np.float32(0))
+    return np.where(marked[:, np.arange(x.shape[1]) // spec.channels], x, np.float32(0))  # each channel's block
 
 
 def _conv_work(pairs: np.ndarray, spec, out_hw, in_channels: int, per_pixel: int) -> int:
