@@ -45,6 +45,7 @@ FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program)
 CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8), ("fp16", STRIP)]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
+QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the target points
 
 
 def _ms(fn, rep=200) -> float:
@@ -79,10 +80,10 @@ def bench_masked_conv(quick: bool) -> list[dict]:
     rng = np.random.default_rng(0)
     rows = []
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
-    for c, m, h, wd in SHAPES[:2] if quick else SHAPES:
+    for c, m, h, wd in QUICK_SHAPES if quick else SHAPES:
         w = (torch.randn(m, c, 3, 3, device="cuda") * 0.1).contiguous()
         dense_ms, dense_kind = best_cudnn(torch.randn(1, c, h, wd, device="cuda"), w)
-        for fraction in FRACTIONS[::2] if quick else FRACTIONS:
+        for fraction in QUICK_FRACTIONS if quick else FRACTIONS:
             x = _sparse_increment(c, h, wd, fraction, rng)
             mask = torch_tile_mask(x, TILE)
             out_shape = (1, m, h, wd)
@@ -251,7 +252,8 @@ def _table(rows: list[dict], columns: list[str]) -> str:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m evconv.tools.bench_gpu", description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer shapes, fractions and steps")
+    parser.add_argument("--quick", action="store_true", help="the target points only (32->32 at 260x346 and "
+                        "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
     parser.add_argument("--parts", default="abc", help="which benchmarks: a, b, c (default abc)")
