@@ -95,13 +95,13 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     """t_p = 0 under every mask: exact; coarser masks never skip more than evconv's 4x4 x 32-channel tiles."""
     import onnx
 
-    from evconv.tools.granularity import GRANULARITIES, main
+    from evconv.tools.granularity import granularities, main
 
     path = tmp_path / "default.onnx"
     onnx.save(build_default_model(), path)
     main([str(path), "--events", "synthetic", "--steps", "3", "--encoding", "voxel:5", "--out", str(tmp_path / "g")])
     points = {p["granularity"]: p for p in json.loads((tmp_path / "g" / "granularity.json").read_text())}
-    assert sorted(points) == sorted(GRANULARITIES)
+    assert sorted(points) == sorted(granularities(16))
     assert all(p["worst_primary_rel_l2"] <= 1e-5 for p in points.values())
     fine = points["evconv 4x4 x 32 ch"]["conv_skipped"]
     assert fine > 0 and all(points[k]["conv_skipped"] <= fine for k in ("8x8 x 32 ch", "16x16 x 32 ch", "4x4 x all ch"))

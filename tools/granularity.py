@@ -15,16 +15,19 @@ from pathlib import Path
 
 from ..importers import load_model
 from ..tiles import TileSpec
+from .streams import EventStream
 from .sweep import run_point
 
-ALL_CHANNELS = 1 << 16  # one channel block however wide the layer
-GRANULARITIES = {  # name: tile
-    "evconv 4x4 x 32 ch": TileSpec(4, 4, 32),
-    "4x4 x all ch": TileSpec(4, 4, ALL_CHANNELS),
-    "8x8 x 32 ch": TileSpec(8, 8, 32),
-    "16x16 x 32 ch": TileSpec(16, 16, 32),
-    "DeltaCNN-style 1x1 x all ch": TileSpec(1, 1, ALL_CHANNELS),
-}
+def granularities(all_channels: int) -> dict[str, TileSpec]:
+    """name: tile; `all_channels`, the model's widest layer, makes one channel block of every layer."""
+    return {"evconv 4x4 x 32 ch": TileSpec(4, 4, 32), "4x4 x all ch": TileSpec(4, 4, all_channels),
+            "8x8 x 32 ch": TileSpec(8, 8, 32), "16x16 x 32 ch": TileSpec(16, 16, 32),
+            "DeltaCNN-style 1x1 x all ch": TileSpec(1, 1, all_channels)}
+
+
+def widest(model, events: str, encoding: str) -> int:
+    graph = model.bind(model.input_shapes(EventStream(events, encoding, 50.0, 1.0, 1).shapes_for(model)))
+    return max(v.shape[1] for v in graph.values.values() if len(v.shape) == 4)
 
 
 def main(argv=None):
@@ -38,7 +41,7 @@ def main(argv=None):
     model = load_model(args.model)
     points = []
     for events in args.events:
-        for name, tile in GRANULARITIES.items():
+        for name, tile in granularities(widest(model, events, args.encoding)).items():
             point = run_point(model, events, args.encoding, "element", 0.0, args.steps, args.steps, tile=tile)
             points.append(dict(point, granularity=name))
             print(f"{point['events']}: {name}: {point['conv_skipped']:.1%} skipped "
