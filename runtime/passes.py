@@ -101,9 +101,8 @@ def insert_state_sparsifiers(graph: Graph, state_inputs, threshold: float, gate:
     """Put a Sparsify node on each recurrent state input, read by all its readers; return their names.
 
     The fed-back state increment is then gated like any activation: what it holds stays in its residual and
-    is fed later, so the network sees the state to within the gate's k. Without it the state's increment is
-    dense every step (its own feedback, h = (1 - z) h + ..., never decays to exact zeros), and so is the
-    work of every layer downstream of it."""
+    is fed later, so the network sees the state to within the gate's k. Whether that pays depends on how
+    quiet the state is (on event_flow FireNet it does not: results/state_gate_event_flow_firenet)."""
     if threshold < 0:
         raise GraphError(f"state sparsifier threshold must be >= 0 (t_p = 0 is exact): got {threshold}")
     inserted = []

@@ -156,7 +156,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return [y], [mask], lambda: self._executed_flops(node, mask)
 
     def _accumulate(self, name: str, increment) -> None:
-        if name not in self._fused_updates:  # else the unary kernel has added it
+        if name not in self._fused_updates:  # else a fused kernel (unary, Mul) has added it
             super()._accumulate(name, increment)
 
     def _fraction(self, mask) -> float:
