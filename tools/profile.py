@@ -107,6 +107,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
     totals = dict(dense_mflops=dense, executed_mflops=executed, skipped_fraction=1 - executed / dense if dense else 0.0,
                   ms_per_step=1e3 * float(np.mean([r["seconds"] for r in incremental])),
                   onnxruntime_ms_per_step=1e3 * float(np.mean([r["reference_seconds"] for r in incremental])),
+                  ms_per_step_median=1e3 * float(np.median([r["seconds"] for r in rows])),  # refreshes included
+                  ms_per_step_p99=1e3 * float(np.percentile([r["seconds"] for r in rows], 99)),
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
                   most_sparsity_lost=worst["node"])
     if captured is not None:

@@ -1,0 +1,137 @@
+"""The paper's table, measured by evconv: every zoo network (and the FireNet fixtures, when given) on one
+real event stream, dense against incremental (issue [model zoo] item 2).
+
+    python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
+        [--device auto|cpu|cuda] [--out DIR]
+
+Per network: dense step latency (onnxruntime on the CPU; on a GPU also the captured incremental step), the
+incremental step (mean, median and p99 with its refreshes), dense and executed MFLOPs, skipped work, and the
+primary output's worst relative L2 against onnxruntime's own recurrence. The zoo networks are exported at
+the stream's size with their random He weights (tools/zoo.py): their sparsity is only indicative until
+they are distilled. --quick (CI) runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
+Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
+zoo_bench.png into --out and prints the table.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import platform
+from pathlib import Path
+
+from ..importers import load_model
+from ..incremental import IncrementalSession
+from ..executors import resolve_device
+from . import zoo
+from .profile import profile_stream
+from .streams import EventStream
+
+FIXTURE_MODELS = {"firenet (fixture)": ("models/firenet/firenet_1000_dynamicHW.onnx", "voxel:5"),
+                  "event_flow firenet (fixture)": ("models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")}
+QUICK_SIZE = (32, 48)
+
+
+def _encoding(name: str) -> str:
+    (input_name, channels), = zoo.NETWORKS[name].inputs.items()
+    return "count" if input_name == "count" else f"voxel:{channels}"
+
+
+def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
+              crop) -> dict:
+    model = load_model(path)
+    stream = EventStream(events, encoding, 50.0, 1.0, steps)
+    shapes = stream.shapes_for(model)
+    if crop:
+        shapes = {name: shape[:2] + tuple(crop) for name, shape in shapes.items()}
+    session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None,
+                                 refresh_with="torch" if device == "cuda" else "onnxruntime")
+    name = session.inputs[0]
+    frames = ({name: x[..., : shapes[name][2], : shapes[name][3]]} for x in stream.frames())
+    report = profile_stream(session, frames)
+    totals, error = report["totals"], report["error"]
+    return dict(network=label, executor=report["executor"], input=f"{encoding} {'x'.join(map(str, shapes[name][1:]))}",
+                steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
+                incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
+                captured_ms=totals.get("captured_ms_per_step"), dense_mflops=totals["dense_mflops"],
+                executed_mflops=totals["executed_mflops"], skipped=totals["skipped_fraction"],
+                worst_primary_rel_l2=error["worst_primary_rel_l2"])
+
+
+def write(rows: list[dict], out: Path, header: str) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# {header}", "", "| network | input | run | latency (ms/step) | median / p99 (ms) | MFLOPs "
+             "| FLOPs vs dense | primary rel. L2 |", "|" + " --- |" * 8]
+    for r in rows:
+        lines.append(f"| {r['network']} | {r['input']} | dense (onnxruntime) | {r['dense_ms']:.2f} | | "
+                     f"{r['dense_mflops']:.1f} | 1 | 0 |")
+        fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
+        lines.append(f"| | | incremental ({r['executor']}, {r['steps']} steps) | {r['incremental_ms']:.2f}{fast} | "
+                     f"{r['incremental_median_ms']:.2f} / {r['incremental_p99_ms']:.2f} | {r['executed_mflops']:.1f} | "
+                     f"{1 - r['skipped']:.3f} | {r['worst_primary_rel_l2']:.2e} |")
+    text = "\n".join(lines) + "\n"
+    (out / "zoo_bench.md").write_text(text)
+    with open(out / "zoo_bench.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "zoo_bench.json").write_text(json.dumps(dict(header=header, rows=rows), indent=1))
+    _plot(rows, out / "zoo_bench.png", header)
+    return text
+
+
+def _plot(rows, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    names = [r["network"] for r in rows]
+    x = range(len(rows))
+    ax.bar([i - 0.2 for i in x], [100 * (1 - r["skipped"]) for r in rows], 0.4, label="FLOPs executed (% of dense)")
+    ax.bar([i + 0.2 for i in x], [100 * r["dense_ms"] / r["incremental_ms"] for r in rows], 0.4,
+           label="speed vs dense (% , dense / incremental latency)")
+    ax.set_xticks(list(x), names, rotation=20, fontsize=7)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evconv.tools.zoo_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="4 steps of the synthetic scene, 32 x 48 crops (CI)")
+    parser.add_argument("--events", default="synthetic", help="an event file (default: the bundled synthetic scene)")
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--threshold", type=float, default=0.1)
+    parser.add_argument("--fixtures", help="../shared/fixtures: adds both FireNet fixtures to the table")
+    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--networks", default=",".join(zoo.NETWORKS), help="zoo networks (default: all)")
+    parser.add_argument("--out", default="evconv-out/zoo_bench")
+    args = parser.parse_args(argv)
+    device = resolve_device(args.device)
+    events, steps, crop = ("synthetic", 4, QUICK_SIZE) if args.quick else (args.events, args.steps, None)
+    sensor = EventStream(events, "count", 50.0, 1.0, 1)
+    height, width = crop or (sensor.height, sensor.width)
+    out = Path(args.out)
+    cases = [(name, zoo.export(name, out / "models" / f"{name}.onnx", height, width), _encoding(name))
+             for name in args.networks.split(",")]
+    if args.fixtures and not args.quick:
+        cases += [(label, Path(args.fixtures) / path, encoding) for label, (path, encoding) in FIXTURE_MODELS.items()]
+    rows = []
+    for label, path, encoding in cases:
+        rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop))
+        print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
+              f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
+    card = __import__("torch").cuda.get_device_name() if device == "cuda" else "no GPU"
+    header = (f"Zoo benchmark: {Path(events).name}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
+              f"refresh 100; CPU {platform.processor() or platform.machine()}, {card}; {datetime.date.today()}")
+    print(write(rows, out, header))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
