@@ -19,6 +19,7 @@ import csv
 import datetime
 import json
 import platform
+import tempfile
 from pathlib import Path
 
 from ..importers import load_model
@@ -116,20 +117,20 @@ def main(argv=None) -> int:
     events, steps, crop = ("synthetic", 4, QUICK_SIZE) if args.quick else (args.events, args.steps, None)
     sensor = EventStream(events, "count", 50.0, 1.0, 1)
     height, width = crop or (sensor.height, sensor.width)
-    out = Path(args.out)
-    cases = [(name, zoo.export(name, out / "models" / f"{name}.onnx", height, width), _encoding(name))
-             for name in args.networks.split(",")]
-    if args.fixtures and not args.quick:
-        cases += [(label, Path(args.fixtures) / path, encoding) for label, (path, encoding) in FIXTURE_MODELS.items()]
     rows = []
-    for label, path, encoding in cases:
-        rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop))
-        print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
-              f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
+    with tempfile.TemporaryDirectory() as models:  # exported at the stream's size (evflownet: 53 MB)
+        cases = [(name, zoo.export(name, Path(models) / f"{name}.onnx", height, width), _encoding(name))
+                 for name in args.networks.split(",")]
+        if args.fixtures and not args.quick:
+            cases += [(label, Path(args.fixtures) / path, enc) for label, (path, enc) in FIXTURE_MODELS.items()]
+        for label, path, encoding in cases:
+            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop))
+            print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
+                  f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
     card = __import__("torch").cuda.get_device_name() if device == "cuda" else "no GPU"
     header = (f"Zoo benchmark: {Path(events).name}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
               f"refresh 100; CPU {platform.processor() or platform.machine()}, {card}; {datetime.date.today()}")
-    print(write(rows, out, header))
+    print(write(rows, Path(args.out), header))
     return 0
 
 
