@@ -20,7 +20,7 @@ from triton.runtime.jit import JITFunction
 from evconv import tiles
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
-from evconv.triton_kernels.sparsify import sparsify
+from evconv.triton_kernels.sparsify import GATES, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
 
@@ -55,8 +55,9 @@ def variants():
     x = torch.randn(1, 6, 9, 11)
     for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
         grid = tile.grid(x.shape)
-        yield f"sparsify {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(()),
-                                                   0.1, 0.02, tile)
+        for gate in GATES:
+            yield f"sparsify {gate} {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x),
+                                                              torch.ones(()), 0.1, 0.02, tile, gate=gate)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",

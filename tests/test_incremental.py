@@ -313,10 +313,10 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
 
 
-@pytest.mark.parametrize("threshold,tol", [(0.0, 1e-5), (0.1, 1e-3)])
-def test_triton_executor_follows_numpy_on_firenet(threshold, tol):
+@pytest.mark.parametrize("gate,threshold,tol", [("element", 0.0, 1e-5), ("element", 0.1, 1e-3), ("tile", 0.3, 1e-3)])
+def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
-    crop of real DVS128 voxel windows: equal at t_p = 0; at t_p = 0.1 within float differences of the scale
+    crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
@@ -325,7 +325,7 @@ def test_triton_executor_follows_numpy_on_firenet(threshold, tol):
     frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
     model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
     sessions = [IncrementalSession(model, {"voxel": frames[0].shape}, threshold=threshold, refresh_every=1000,
-                                   executor=name) for name in ("numpy", "triton")]
+                                   executor=name, gate=gate) for name in ("numpy", "triton")]
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:

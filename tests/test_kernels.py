@@ -53,6 +53,32 @@ def _t(a):
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+@pytest.mark.parametrize("threshold", [0.0, 0.3, 1.0])
+def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold):
+    """The tile gate: a (channel block, tile) unit whose carried RMS passes k goes out whole, the rest is held
+    (runtime.tiles.tile_rms is the rule); nothing is lost; the statistics update as with element rounding."""
+    rng = np.random.default_rng(hash(activity) % 2**32 + 1)
+    shape = (1, 6, 9, 11)
+    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    residual = (rng.standard_normal(shape) * 0.3).astype(np.float32) * (activity != "none")
+    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
+    state = [_t(a.copy()) for a in (residual, rolling, np.array(np.float32(0.8)))]
+    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, gate="tile")
+    carried = residual + x
+    emit = tiles.expand(tiles.tile_rms(carried, TILE) > np.float32(threshold * 0.8), TILE, shape)
+    np.testing.assert_array_equal(y.cpu().numpy(), np.where(emit, carried, 0))
+    np.testing.assert_array_equal(state[0].cpu().numpy(), np.where(emit, 0, carried))
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.cpu().numpy(), TILE))
+    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(np.float32(0.8)))]
+    reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
+    torch.testing.assert_close(state[1:], ref_state[1:], rtol=1e-5, atol=1e-6)
+    if threshold == 1.0 and activity == "random":
+        assert 0 < emit.mean() < 1  # some units held, some emitted
+    with pytest.raises(KernelInputError, match="gates: element, tile"):
+        sparsify(_t(x), *state, threshold, 0.02, TILE, gate="budget")
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("threshold", [0.0, 0.3])
 def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
     rng = np.random.default_rng(hash(activity) % 2**32)

@@ -3,7 +3,8 @@ rolling scale statistics and writes the tile mask (DESIGN.md section 3, the NumP
 runtime/executors/numpy_incremental.py: `_sparsify`).
 
     carried = residual + x↑
-    y↑      = k · floor(0.5 + carried / k)      (carried itself when k = 0)
+    y↑      = k · floor(0.5 + carried / k)      (carried itself when k = 0; the element gate)
+            = carried on the (channel block, tile) units whose RMS of carried passes k, else 0 (the tile gate)
     residual = carried - y↑
     rolling += w · (x↑ - rolling);  sumsq += Σ rolling²
     mask    = the edge bits of y↑ per (channel block, tile)
@@ -16,7 +17,9 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import check_tensors, edge_bits, tile_index, tile_offsets
+from ._common import KernelInputError, check_tensors, edge_bits, tile_index, tile_offsets
+
+GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
 
 @triton.jit
@@ -29,6 +32,7 @@ def _sparsify_kernel(
     threshold, rolling_weight,
     # meta
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+    TILE_GATE: tl.constexpr,
 ):
     pid = tl.program_id(0)  # one program per (batch, channel block, tile row, tile column)
     n, cb, th, tw = tile_index(pid, CB, TH, TW)
@@ -38,8 +42,14 @@ def _sparsify_kernel(
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     k = threshold * tl.load(scale_ptr)
     carried = residual + x
-    safe_k = tl.where(k > 0, k, 1.0)
-    emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
+    if TILE_GATE:  # the unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
+        squares = carried.to(tl.float64) * carried.to(tl.float64)
+        rms = tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=2), axis=1), axis=0)
+                      / tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=2), axis=1), axis=0))
+        emitted = tl.where(rms > k.to(tl.float64), carried, 0.0)
+    else:  # each value rounded to a multiple of k
+        safe_k = tl.where(k > 0, k, 1.0)
+        emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
     tl.store(out_ptr + offsets, emitted, mask=inside)
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)
@@ -55,10 +65,14 @@ def _sparsify_kernel(
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-             scratch: tuple[torch.Tensor, torch.Tensor] | None = None):
-    """Round x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale (a 0-d tensor,
-    read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). `out`, `mask`
-    and `scratch` (`sparsify_scratch`: zeros, which the kernel leaves as zeros) may be planned buffers."""
+             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element"):
+    """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale (a 0-d tensor,
+    read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
+    (round each value to a multiple of k) or "tile" (emit a whole (channel block, tile) unit whose carried
+    RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
+    leaves as zeros) may be planned buffers."""
+    if gate not in GATES:
+        raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
     check_tensors("sparsify", scale=scale, shape=())
     n, c, h, w = x.shape
@@ -72,6 +86,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         c, h, w, cb, th, tw, float(x.numel()),
         float(threshold), float(rolling_weight),
         TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
+        TILE_GATE=gate == "tile",
     )
     return out, mask
 

@@ -24,7 +24,7 @@ from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
-from ..triton_kernels.sparsify import sparsify, sparsify_scratch
+from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work
 from .torch_ref import to_device, torch_dtype
@@ -207,15 +207,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _sparsify(self, node, x):
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
-        if x.ndim == 4 and node.attrs.get("gate", "element") == "element":
+        gate = node.attrs.get("gate", "element")
+        if gate == "budget" and node.attrs.get("budget", 1.0) >= 1.0:
+            gate = "tile"  # a budget of every unit is the tile gate
+        if x.ndim == 4 and gate in SPARSIFY_KERNEL_GATES:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
-                               self.spec, scratch=self._scratch[name])
+                               self.spec, scratch=self._scratch[name], gate=gate)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
     def _sparsify_torch(self, node, x, residual, rolling, scale):
-        """The same rule in torch: element rounding of a Gemm's 2-D input, and the tile and budget gates (the
-        NumPy executor's `_gate_tiles`)."""
+        """The same rule in torch: element rounding of a Gemm's 2-D input, and the budget gate (the NumPy
+        executor's `_gate_tiles`: it ranks every unit of the tensor)."""
         k = node.attrs["threshold"] * scale
         carried = residual + x
         if x.ndim == 4 and node.attrs.get("gate", "element") != "element":
