@@ -39,6 +39,7 @@ from ..triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import sparsify
 from .streams import EventStream
+from .tables import markdown_table
 
 TILE = tiles.TileSpec()
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
@@ -245,9 +246,7 @@ def _table(rows: list[dict], columns: list[str]) -> str:
             return f"{v:.4g}" if abs(v) < 1000 else f"{v:.0f}"
         return str(v)
 
-    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
-    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
+    return "\n".join(markdown_table(columns, [[fmt(r.get(c, "")) for c in columns] for r in rows]))
 
 
 def main(argv=None):

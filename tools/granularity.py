@@ -17,6 +17,7 @@ from ..importers import load_model
 from ..tiles import TileSpec
 from .streams import EventStream
 from .sweep import run_point
+from .tables import markdown_table
 
 def granularities(all_channels: int) -> dict[str, TileSpec]:
     """name: tile; `all_channels`, the model's widest layer, makes one channel block of every layer."""
@@ -46,10 +47,10 @@ def main(argv=None):
             points.append(dict(point, granularity=name))
             print(f"{point['events']}: {name}: {point['conv_skipped']:.1%} skipped "
                   f"(error {point['worst_primary_rel_l2']:.1e})", flush=True)
-    lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps", "",
-             "| recording | mask | conv FLOPs skipped | worst primary rel. L2 |", "|" + " --- |" * 4]
-    lines += [f"| {p['events']} | {p['granularity']} | {p['conv_skipped']:.1%} | {p['worst_primary_rel_l2']:.1e} |"
-              for p in points]
+    lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps", ""]
+    lines += markdown_table(["recording", "mask", "conv FLOPs skipped", "worst primary rel. L2"],
+                            [[p["events"], p["granularity"], f"{p['conv_skipped']:.1%}",
+                              f"{p['worst_primary_rel_l2']:.1e}"] for p in points])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "granularity.md").write_text("\n".join(lines) + "\n")

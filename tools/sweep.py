@@ -22,6 +22,7 @@ from ..incremental import IncrementalSession
 from ..tiles import TileSpec
 from ..validation import primary_summary, validate
 from .streams import EventStream
+from .tables import markdown_table
 
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
@@ -43,11 +44,11 @@ def write(points: list[dict], directory: Path, title: str) -> str:
     import matplotlib.pyplot as plt
 
     directory.mkdir(parents=True, exist_ok=True)
-    lines = [f"# {title}", "", "| recording | gate | t_p | budget | steps | conv FLOPs skipped | worst primary rel. L2 "
-             "| mean primary rel. L2 |", "|" + " --- |" * 8]
-    for p in points:
-        lines.append(f"| {p['events']} | {p['gate']} | {p['threshold']} | {p['budget']} | {p['steps']} "
-                     f"| {p['conv_skipped']:.1%} | {p['worst_primary_rel_l2']:.2e} | {p['mean_primary_rel_l2']:.2e} |")
+    lines = [f"# {title}", ""] + markdown_table(
+        ["recording", "gate", "t_p", "budget", "steps", "conv FLOPs skipped", "worst primary rel. L2",
+         "mean primary rel. L2"],
+        [[p["events"], p["gate"], p["threshold"], p["budget"], p["steps"], f"{p['conv_skipped']:.1%}",
+          f"{p['worst_primary_rel_l2']:.2e}", f"{p['mean_primary_rel_l2']:.2e}"] for p in points])
     text = "\n".join(lines) + "\n"
     (directory / "frontier.md").write_text(text)
     (directory / "frontier.json").write_text(json.dumps(points, indent=1))

@@ -28,6 +28,7 @@ from ..executors import resolve_device
 from . import zoo
 from .profile import profile_stream
 from .streams import EventStream
+from .tables import markdown_table
 
 FIXTURE_MODELS = {"firenet (fixture)": ("models/firenet/firenet_1000_dynamicHW.onnx", "voxel:5"),
                   "event_flow firenet (fixture)": ("models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")}
@@ -62,15 +63,16 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
 
 def write(rows: list[dict], out: Path, header: str) -> str:
     out.mkdir(parents=True, exist_ok=True)
-    lines = [f"# {header}", "", "| network | input | run | latency (ms/step) | median / p99 (ms) | MFLOPs "
-             "| FLOPs vs dense | primary rel. L2 |", "|" + " --- |" * 8]
+    cells = []
     for r in rows:
-        lines.append(f"| {r['network']} | {r['input']} | dense (onnxruntime) | {r['dense_ms']:.2f} | | "
-                     f"{r['dense_mflops']:.1f} | 1 | 0 |")
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
-        lines.append(f"| | | incremental ({r['executor']}, {r['steps']} steps) | {r['incremental_ms']:.2f}{fast} | "
-                     f"{r['incremental_median_ms']:.2f} / {r['incremental_p99_ms']:.2f} | {r['executed_mflops']:.1f} | "
-                     f"{1 - r['skipped']:.3f} | {r['worst_primary_rel_l2']:.2e} |")
+        cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",
+                      f"{r['dense_mflops']:.1f}", 1, 0])
+        cells.append(["", "", f"incremental ({r['executor']}, {r['steps']} steps)", f"{r['incremental_ms']:.2f}{fast}",
+                      f"{r['incremental_median_ms']:.2f} / {r['incremental_p99_ms']:.2f}", f"{r['executed_mflops']:.1f}",
+                      f"{1 - r['skipped']:.3f}", f"{r['worst_primary_rel_l2']:.2e}"])
+    lines = [f"# {header}", ""] + markdown_table(["network", "input", "run", "latency (ms/step)", "median / p99 (ms)",
+                                                  "MFLOPs", "FLOPs vs dense", "primary rel. L2"], cells)
     text = "\n".join(lines) + "\n"
     (out / "zoo_bench.md").write_text(text)
     with open(out / "zoo_bench.csv", "w", newline="") as f:
