@@ -57,9 +57,9 @@ def _t(a):
 def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold):
     """The tile gate: a (channel block, tile) unit whose carried RMS passes k goes out whole, the rest is held
     (runtime.tiles.tile_rms is the rule); nothing is lost; the statistics update as with element rounding."""
-    rng = np.random.default_rng(hash(activity) % 2**32 + 1)
+    rng = np.random.default_rng(len(activity) + 1)  # not hash(): Python salts str hashes per process
     shape = (1, 6, 9, 11)
-    x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    x = (2 * rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)  # RMS ~1.4 > k
     residual = (rng.standard_normal(shape) * 0.3).astype(np.float32) * (activity != "none")
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
     state = [_t(a.copy()) for a in (residual, rolling, np.array(np.float32(0.8)))]
@@ -81,7 +81,7 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("threshold", [0.0, 0.3])
 def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
-    rng = np.random.default_rng(hash(activity) % 2**32)
+    rng = np.random.default_rng(len(activity))
     shape = (1, 6, 9, 11)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     residual = (rng.standard_normal(shape) * 0.05).astype(np.float32) * (threshold > 0)
