@@ -105,3 +105,5 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     assert all(p["worst_primary_rel_l2"] <= 1e-5 for p in points.values())
     fine = points["evconv 4x4 x 32 ch"]["conv_skipped"]
     assert fine > 0 and all(points[k]["conv_skipped"] <= fine for k in ("8x8 x 32 ch", "16x16 x 32 ch", "4x4 x all ch"))
+    # each mask is really used: coarser tiles skip less, per-pixel masks more (1.2%, 0.0%, 2.5% here)
+    assert points["16x16 x 32 ch"]["conv_skipped"] < fine < points["DeltaCNN-style 1x1 x all ch"]["conv_skipped"]
