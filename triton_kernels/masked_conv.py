@@ -109,7 +109,7 @@ def _conv_mask_kernel(
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, done_ptr, strips_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, strips_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OTH, OTW,
     # geometry
@@ -157,9 +157,9 @@ def _masked_conv_kernel(
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
     # every program read the count before it counts itself done, so the last one may reset the list
-    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
+    if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
-        tl.store(done_ptr, 0)
+        tl.store(count_ptr + 1, 0)
 
 
 def _geometry(attrs):
@@ -246,7 +246,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     _, _, oth, otw = b.out_mask.shape
     block_m = max(16, min(64, triton.next_power_of_2(m)))
     _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), triton.cdiv(m, block_m))](
-        x, w, b.out, in_mask, b.reach, b.count, b.count[1:], b.strips,
+        x, w, b.out, in_mask, b.reach, b.count, b.strips,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, oth, otw,
         *_geometry(attrs),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
