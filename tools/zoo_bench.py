@@ -22,6 +22,8 @@ import platform
 import tempfile
 from pathlib import Path
 
+import torch
+
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..executors import resolve_device
@@ -129,11 +131,7 @@ def main(argv=None) -> int:
             rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
-    card = "no GPU"
-    if device == "cuda":
-        import torch  # only here: a CPU install has no torch
-
-        card = torch.cuda.get_device_name()
+    card = torch.cuda.get_device_name() if device == "cuda" else "no GPU"
     header = (f"Zoo benchmark: {Path(events).name}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
               f"refresh 100; CPU {platform.processor() or platform.machine()}, {card}; {datetime.date.today()}")
     print(write(rows, Path(args.out), header))
