@@ -41,3 +41,23 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     table = (tmp_path / "zoo_bench.md").read_text()
     assert table.count("dense (onnxruntime)") == len(rows) and table.count("incremental (numpy") == len(rows)
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
+
+
+def test_delayed_unet_tool_compares_both_networks_layer_by_layer(tmp_path):
+    """`python -m evconv.tools.delayed_unet` (item 4): both networks' conv layers, grouped by block, from
+    the same measured run; the Delayed UNet's decoders cost less than the UNet's."""
+    import json
+
+    from evconv.tools.delayed_unet import main
+
+    assert main(["--steps", "2", "--size", "32x48", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "delayed_unet.json").read_text())
+    for network in ("evflownet", "delayed_unet"):
+        layers = result["layers"][network]
+        assert layers and all(l["op"] in ("Conv", "ConvTranspose") for l in layers)
+        assert all(0 < l["active_tile_fraction"] <= 1 for l in layers)
+    decoder_mflops = {n: sum(l["dense_mflops"] for l in result["layers"][n] if "decoders" in l["node"])
+                      for n in result["layers"]}
+    assert decoder_mflops["delayed_unet"] < decoder_mflops["evflownet"]
+    assert "final" in (tmp_path / "delayed_unet.md").read_text()
+    assert (tmp_path / "delayed_unet.png").stat().st_size > 10_000

@@ -42,8 +42,10 @@ def _encoding(name: str) -> str:
     return "count" if input_name == "count" else f"voxel:{channels}"
 
 
-def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-              crop) -> dict:
+def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
+               crop) -> tuple[dict, str]:
+    """The profile report of `steps` incremental steps of the model at `path` (cropped to `crop`, if given),
+    and the input's description ("voxel:5 5x128x128")."""
     model = load_model(path)
     stream = EventStream(events, encoding, 50.0, 1.0, steps)
     shapes = stream.shapes_for(model)
@@ -53,9 +55,14 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
                                  refresh_with="torch" if device == "cuda" else "onnxruntime")
     name = session.inputs[0]
     frames = ({name: x[..., : shapes[name][2], : shapes[name][3]]} for x in stream.frames())
-    report = profile_stream(session, frames)
+    return profile_stream(session, frames), f"{encoding} {'x'.join(map(str, shapes[name][1:]))}"
+
+
+def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
+              crop) -> dict:
+    report, described = run_report(path, events, encoding, steps, threshold, device, crop)
     totals, error = report["totals"], report["error"]
-    return dict(network=label, executor=report["executor"], input=f"{encoding} {'x'.join(map(str, shapes[name][1:]))}",
+    return dict(network=label, executor=report["executor"], input=described,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
                 captured_ms=totals.get("captured_ms_per_step"), dense_mflops=totals["dense_mflops"],
