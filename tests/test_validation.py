@@ -91,6 +91,27 @@ def test_sweep_runs_each_budget_of_the_budget_gate(tmp_path):
     assert (tmp_path / "sweep" / "frontier.png").stat().st_size > 10_000
 
 
+def test_sweep_ablates_step_length_and_refresh_period(tmp_path):
+    """The paper's ablations (model zoo item 3): the cross product of the step lengths and refresh periods,
+    each point measured (latency of both runs), exact at t_p = 0 for every setting, and the ablation plot."""
+    import onnx
+
+    from evconv.tools.sweep import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    main([str(path), "--events", "synthetic", "--steps", "4", "--gates", "element", "--thresholds", "0,0.3",
+          "--step-ms", "1,5", "--refresh", "2,never", "--out", str(tmp_path / "sweep")])
+    points = json.loads((tmp_path / "sweep" / "frontier.json").read_text())
+    assert sorted((p["threshold"], p["step_ms"], p["refresh"]) for p in points) == [
+        (t, s, r) for t in (0.0, 0.3) for s in (1.0, 5.0) for r in (0, 2)]
+    assert all(p["steps"] == 4 and p["ms_per_step"] > 0 and p["dense_ms"] > 0 for p in points)
+    assert all(p["worst_primary_rel_l2"] <= 1e-5 for p in points if p["threshold"] == 0)
+    assert all(p["worst_primary_rel_l2"] > 1e-5 for p in points if p["threshold"] == 0.3)
+    assert "never" in (tmp_path / "sweep" / "frontier.md").read_text()
+    assert (tmp_path / "sweep" / "ablation.png").stat().st_size > 10_000
+
+
 def test_granularity_counts_each_mask_exactly(tmp_path):
     """t_p = 0 under every mask: exact; coarser masks never skip more than evconv's 4x4 x 32-channel tiles."""
     import onnx

@@ -1,20 +1,27 @@
 """The skip-versus-error frontier: skipped conv FLOPs against the primary output's error, per sparsifier
-gate and threshold, on real recordings (issue [sparsity] item 5).
+gate and threshold, on real recordings (issue [sparsity] item 5), and the paper's ablations over the
+threshold, the step length and the refresh period (issue [model zoo] item 3).
 
     python -m evconv.tools.sweep MODEL --events FILE [FILE...] --encoding count --gates element,tile,budget
-        --thresholds 0,0.1,0.3,1 [--budgets 0.05,0.1,0.2] --steps 200 --out DIR
+        --thresholds 0,0.1,0.3,1 [--budgets 0.05,0.1,0.2] [--step-ms 1,2,5,10] [--refresh 20,100,500,never]
+        --steps 200 --out DIR
 
 Writes DIR/frontier.md (a table) and DIR/frontier.png (one curve per gate and recording), and prints the
 table. The budget gate runs once per --budgets value (the largest fraction of tiles a sparsifier emits a
-step); the other gates ignore it. Each point is one run with a refresh every --refresh steps; skipped FLOPs are over the conv-like
-layers (Conv, ConvTranspose, Gemm) on the incremental steps; the error is the worst and mean relative L2
-of the primary outputs (not recurrent states) against onnxruntime's own recurrence.
+step); the other gates ignore it. Each point is one run of the cross product of the lists; skipped FLOPs
+are over the conv-like layers (Conv, ConvTranspose, Gemm) on the incremental steps; the error is the worst
+and mean relative L2 of the primary outputs (not recurrent states) against onnxruntime's own recurrence;
+the latency is the median step of this machine's executor (numpy) against onnxruntime's dense run. Where
+t_p, the step or the refresh period takes several values, DIR/ablation.png draws skipped FLOPs, error and
+latency against each of them.
 """
 from __future__ import annotations
 
 import argparse
 import json
 from pathlib import Path
+
+import numpy as np
 
 from ..calibration import conv_skipped_fraction
 from ..importers import load_model
@@ -26,13 +33,17 @@ from .tables import markdown_table
 
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
-              budget: float = 1.0, tile: TileSpec = TileSpec()) -> dict:
-    stream = EventStream(events, encoding, 50.0, 1.0, steps)
+              budget: float = 1.0, tile: TileSpec = TileSpec(), step_ms: float = 1.0) -> dict:
+    """One run: `steps` steps of `step_ms` over a 50 ms window, a dense refresh every `refresh` (0: never)."""
+    stream = EventStream(events, encoding, 50.0, step_ms, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
                                  gate=gate, budget=budget, history=None, tile=tile)
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
+    incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
     return dict(events=Path(events).name, gate=gate, threshold=threshold, budget=budget, steps=len(rows),
+                step_ms=step_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
+                dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
                 conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
                 mean_primary_rel_l2=summary["mean_primary_rel_l2"], task=summary["task"])
 
@@ -45,19 +56,19 @@ def write(points: list[dict], directory: Path, title: str) -> str:
 
     directory.mkdir(parents=True, exist_ok=True)
     lines = [f"# {title}", ""] + markdown_table(
-        ["recording", "gate", "t_p", "budget", "steps", "conv FLOPs skipped", "worst primary rel. L2",
-         "mean primary rel. L2"],
-        [[p["events"], p["gate"], p["threshold"], p["budget"], p["steps"], f"{p['conv_skipped']:.1%}",
-          f"{p['worst_primary_rel_l2']:.2e}", f"{p['mean_primary_rel_l2']:.2e}"] for p in points])
+        ["recording", "gate", "t_p", "budget", "step (ms)", "refresh", "steps", "conv FLOPs skipped",
+         "worst primary rel. L2", "mean primary rel. L2", "ms/step (median)", "dense ms (onnxruntime)"],
+        [[p["events"], p["gate"], p["threshold"], p["budget"], p["step_ms"], p["refresh"] or "never", p["steps"],
+          f"{p['conv_skipped']:.1%}", f"{p['worst_primary_rel_l2']:.2e}", f"{p['mean_primary_rel_l2']:.2e}",
+          f"{p['ms_per_step']:.2f}", f"{p['dense_ms']:.2f}"] for p in points])
     text = "\n".join(lines) + "\n"
     (directory / "frontier.md").write_text(text)
     (directory / "frontier.json").write_text(json.dumps(points, indent=1))
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    curve_of = lambda p: (p["events"], p["gate"], p["budget"])  # noqa: E731
-    for key in sorted({curve_of(p) for p in points}):
-        curve = sorted((p for p in points if curve_of(p) == key), key=lambda p: p["threshold"])
+    for key in sorted({_curve(p) for p in points}):
+        curve = sorted((p for p in points if _curve(p) == key), key=lambda p: p["threshold"])
         ax.plot([100 * p["worst_primary_rel_l2"] for p in curve], [100 * p["conv_skipped"] for p in curve], "o-",
-                label=f"{key[0]} {key[1]}" + (f" {key[2]:g}" if key[1] == "budget" else ""))
+                label=_label(curve[0]))
     ax.axvline(1.0, color="0.7", lw=0.8)
     ax.set_xscale("symlog", linthresh=0.01)
     ax.set_xlabel("worst relative L2 of the primary output vs onnxruntime (%)")
@@ -69,7 +80,50 @@ def write(points: list[dict], directory: Path, title: str) -> str:
     fig.tight_layout()
     fig.savefig(directory / "frontier.png", dpi=100)
     plt.close(fig)
+    swept = [key for key in ABLATED if len({p[key] for p in points}) > 1]
+    if swept:
+        _plot_ablation(plt, points, swept, directory / "ablation.png", title)
     return text
+
+
+ABLATED = {"threshold": "t_p", "step_ms": "step (ms)", "refresh": "refresh period (steps, 0: never)"}
+
+
+def _curve(point: dict) -> tuple:
+    return point["events"], point["gate"], point["budget"], point["step_ms"], point["refresh"]
+
+
+def _label(point: dict) -> str:
+    label = f"{point['events']} {point['gate']}" + (f" {point['budget']:g}" if point["gate"] == "budget" else "")
+    return label + f" {point['step_ms']:g} ms, refresh {point['refresh'] or 'never'}"
+
+
+def _plot_ablation(plt, points: list[dict], swept: list[str], path: Path, title: str) -> None:
+    """Per swept parameter, skipped FLOPs, error and latency against it, one line per other setting."""
+    metrics = {"conv_skipped": "conv FLOPs skipped (%)", "worst_primary_rel_l2": "worst primary rel. L2 (%)",
+               "ms_per_step": "ms/step (median)"}
+    fig, axes = plt.subplots(len(swept), len(metrics), figsize=(11, 3.2 * len(swept)), squeeze=False)
+    for row, key in zip(axes, swept):
+        others = [k for k in ("events", "gate", "budget", *ABLATED) if k != key]
+        setting_of = lambda p: tuple(p[k] for k in others)  # noqa: E731
+        order = (lambda p: p["refresh"] or float("inf")) if key == "refresh" else (lambda p: p[key])
+        for setting in sorted({setting_of(p) for p in points}):
+            line = sorted((p for p in points if setting_of(p) == setting), key=order)
+            if len(line) < 2:
+                continue
+            xs = [str(p[key] or "never") if key == "refresh" else f"{p[key]:g}" for p in line]
+            label = " ".join(f"{k}={v}" for k, v in zip(others, setting) if k != "budget" or line[0]["gate"] == "budget")
+            for ax, metric in zip(row, metrics):
+                scale = 1 if metric == "ms_per_step" else 100
+                ax.plot(xs, [scale * p[metric] for p in line], "o-", label=label)
+        for ax, label in zip(row, metrics.values()):
+            ax.set_xlabel(ABLATED[key])
+            ax.set_ylabel(label)
+        row[0].legend(fontsize=6)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main(argv=None):
@@ -81,15 +135,26 @@ def main(argv=None):
     parser.add_argument("--thresholds", default="0,0.1,0.3,1")
     parser.add_argument("--budgets", default="0.1", help="tile budgets of the budget gate (default 0.1)")
     parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--refresh", type=int, default=100)
+    parser.add_argument("--step-ms", default="1", help="step lengths in ms (default 1)")
+    parser.add_argument("--refresh", default="100", help="refresh periods in steps, 'never' for none (default 100)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     model = load_model(args.model)
-    points = [run_point(model, events, args.encoding, gate, float(t), args.steps, args.refresh, budget)
-              for events in args.events for gate in args.gates.split(",") for t in args.thresholds.split(",")
-              for budget in ([float(b) for b in args.budgets.split(",")] if gate == "budget" else [1.0])]
-    print(write(points, Path(args.out), f"{Path(args.model).name}, {args.encoding}, 50 ms window, 1 ms step, "
-                                        f"refresh {args.refresh}"))
+    refreshes = [0 if r == "never" else int(r) for r in args.refresh.split(",")]
+    step_lengths = [float(s) for s in args.step_ms.split(",")]
+    points = []
+    for events in args.events:
+        for gate in args.gates.split(","):
+            for budget in ([float(b) for b in args.budgets.split(",")] if gate == "budget" else [1.0]):
+                for t in args.thresholds.split(","):
+                    for step_ms in step_lengths:
+                        for refresh in refreshes:
+                            points.append(run_point(model, events, args.encoding, gate, float(t), args.steps,
+                                                    refresh, budget, step_ms=step_ms))
+                            print(f"{_label(points[-1])} t_p {t}: {points[-1]['conv_skipped']:.1%} skipped, "
+                                  f"error {points[-1]['worst_primary_rel_l2']:.1e}", flush=True)
+    print(write(points, Path(args.out), f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, "
+                                        f"step {args.step_ms} ms, refresh {args.refresh}"))
 
 
 if __name__ == "__main__":
