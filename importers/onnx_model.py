@@ -60,6 +60,7 @@ class OnnxModel:
                        for i in proto.graph.input if i.name not in initializers]
         self.outputs = [o.name for o in proto.graph.output]
         self.batch_defaults: dict[str, str] = {}  # input -> its symbolic batch dim, bound to 1 by default
+        self.batch: int | None = None  # set by rebatched: every output must keep it
 
     def unsupported(self) -> list[dict]:
         """Nodes without a handler: name, op, domain, opset."""
@@ -92,6 +93,26 @@ class OnnxModel:
             shapes[spec.name] = shape
         return shapes
 
+    def rebatched(self, batch: int) -> "OnnxModel":
+        """The same model taking `batch` streams at once (one per batch row): the leading dim of every input
+        of rank >= 2, 1 or symbolic in the file, becomes `batch`. A graph that fixes the batch inside (a
+        Reshape to [1, -1]) fails at `bind` with the node shape inference stopped at."""
+        if batch < 1:
+            raise ShapeError(f"batch {batch}: a number of streams, >= 1")
+        proto = copy.deepcopy(self.proto)
+        for value in proto.graph.input:
+            dims = value.type.tensor_type.shape.dim
+            if value.name not in {i.name for i in self.inputs} or len(dims) < 2:
+                continue
+            if dims[0].HasField("dim_value") and dims[0].dim_value != 1:
+                raise ShapeError(f"input '{value.name}' fixes its batch to {dims[0].dim_value}; only a batch of 1 "
+                                 f"or a symbolic one can become {batch}")
+            dims[0].Clear()
+            dims[0].dim_value = batch
+        model = OnnxModel(proto, f"{self.source} (batch {batch})")
+        model.batch = batch
+        return model
+
     def bind(self, shapes: dict | None = None) -> Graph:
         shapes = self.input_shapes(shapes)
         proto = copy.deepcopy(self.proto)
@@ -111,7 +132,21 @@ class OnnxModel:
                  if vi.type.HasField("tensor_type")}
         check_memory(types.values(), shapes, "the model's activations alone")
         constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
-        return _convert(self, graph, types, constants, shapes)
+        ir = _convert(self, graph, types, constants, shapes)
+        if self.batch is not None:
+            _check_batch_kept(ir, self.batch)
+        return ir
+
+
+def _check_batch_kept(ir: Graph, batch: int) -> None:
+    """A graph that fixes its batch inside mixes the streams' rows: refuse it rather than answer wrongly."""
+    for name in ir.outputs:
+        shape = ir.values[name].shape
+        if len(shape) and shape[0] != batch:
+            producer = next(n for n in ir.nodes if name in n.outputs)
+            raise ShapeError(f"output '{name}' has leading dim {shape[0]}, not the batch {batch}: the graph fixes its "
+                             f"batch inside (e.g. a Reshape to [1, ...] before node '{producer.name}'); re-export it "
+                             "with a dynamic batch dim")
 
 
 def check_memory(arrays, shapes: dict, what: str) -> None:

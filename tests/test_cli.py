@@ -170,6 +170,17 @@ def test_profile_json_and_plots_on_a_recording(tmp_path):
     assert "most sparsity lost" in (tmp_path / "profile.md").read_text()
 
 
+def test_profile_runs_a_batch_of_streams_of_one_recording():
+    """--batch 2: the model's batch of 1 becomes 2, two offsets of the synthetic scene run as one step; the
+    report says so and the error is measured against onnxruntime's batched run."""
+    out = evconv("profile", "--steps", "3", "--threshold", "0", "--batch", "2", "--batch-offset", "10", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["batch"] == 2 and report["batch_offset_ms"] == 10 and report["model"].endswith("(batch 2)")
+    assert report["error"]["worst_rel_l2"] <= 1e-5 and report["layers"][0]["output_shape"][0] == 2
+    assert "--batch: '0' is not a positive" in evconv("profile", "--steps", "2", "--batch", "0").stderr
+
+
 def test_profile_table_marks_the_layer_that_loses_most_sparsity():
     need_fixtures()
     out = evconv("profile", str(FIXTURES / FLOW_MODEL), "--events", str(FIXTURES / STRIPES), "--encoding", "count",

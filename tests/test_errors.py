@@ -114,6 +114,18 @@ def test_bound_shape_contradicting_a_static_dim():
         model.bind({"in0": (1, 4, 5, 5)})
 
 
+def test_rebatching_refuses_a_fixed_batch_and_a_graph_that_fixes_it_inside():
+    with pytest.raises(errors.ShapeError, match="input 'in0' fixes its batch to 3"):
+        ev.load_model(one_node_model("Relu", [(3, 4, 5, 5)])).rebatched(2)
+    with pytest.raises(errors.ShapeError, match="batch 0: a number of streams"):
+        ev.load_model(one_node_model("Relu", [(1, 4, 5, 5)])).rebatched(0)
+    flattened = one_node_model("Reshape", [(1, 4, 5, 5), np.array([1, -1], np.int64)])  # mixes the rows
+    with pytest.raises(errors.ShapeError, match="output 'out0' has leading dim 1, not the batch 2.*'the_reshape'"):
+        ev.load_model(flattened).rebatched(2).bind()
+    kept = one_node_model("Reshape", [(1, 4, 5, 5), np.array([-1, 100], np.int64)])
+    assert ev.load_model(kept).rebatched(2).bind().values["out0"].shape == (2, 100)
+
+
 def test_graph_outputs_without_shapes_load_as_onnxruntime_loads_them():
     """Exporters may leave graph outputs untyped in shape; onnx's checker alone would reject them."""
     graph = helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g",

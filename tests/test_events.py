@@ -209,3 +209,24 @@ def test_voxel_grid_agrees_with_tonic(bins):
     theirs = functional.to_voxel_grid_numpy(events, sensor, bins)[:, 0]
     ours = encode("voxel", ev, int(ev.t[0]), int(ev.t[-1]), bins=bins + 1)[0][:bins]
     np.testing.assert_allclose(ours, theirs, atol=1e-5)
+
+
+def test_a_batch_stacks_streams_starting_one_offset_apart():
+    """EventStream(batch=B): row b is the stream that starts b x offset later, step for step; the stream
+    ends when its last row's recording does, and says so."""
+    from evconv.tools.streams import EventStream
+
+    single = [x.copy() for x in EventStream("synthetic", "count", 20.0, 2.0, 12).frames()]
+    batch = EventStream("synthetic", "count", 20.0, 2.0, 6, batch=3, offset_ms=6.0)
+    frames = [x.copy() for x in batch.frames()]
+    assert batch.frame_shape() == (3,) + single[0].shape[1:] and len(frames) == 6
+    for n, frame in enumerate(frames):
+        for b in range(3):
+            np.testing.assert_array_equal(frame[b], single[n + 3 * b][0])
+    assert batch.json()["batch"] == 3 and batch.json()["batch_offset_ms"] == 6.0
+    assert any(frame.any() for frame in frames) and not np.array_equal(frames[2][0], frames[2][1])
+    long = EventStream("synthetic", "count", 20.0, 2.0, 10_000, batch=2)
+    steps = sum(1 for _ in long.frames())
+    assert steps < 10_000 and "the last of the batch's 2 streams starts 20 ms in" in long.notes[0]
+    with pytest.raises(StreamError, match="--batch 0"):
+        EventStream("synthetic", batch=0)

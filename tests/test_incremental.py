@@ -81,6 +81,25 @@ def test_threshold_rounds_and_refresh_restores(executor):
     assert rows[every]["refreshed"] and rows[every]["rel_l2"] <= 1e-5 and rows[2 * every]["rel_l2"] <= 1e-5  # ...refresh resets it
 
 
+def test_a_batch_of_streams_equals_each_stream_alone(executor):
+    """OnnxModel.rebatched (--batch): B streams as the batch rows of one step; at t_p = 0 each row equals
+    its stream run alone (the recurrent state fed back per row) and onnxruntime's batched run."""
+    steps = 3 if interpreted(executor) else 8
+    model = _default(executor)
+    walks = [list(random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=seed)) for seed in (4, 5)]
+    stacked = [{"voxel": np.concatenate([walk[n]["voxel"] for walk in walks])} for n in range(steps)]
+    checked = IncrementalSession(model.rebatched(2), threshold=0.0, refresh_every=1000, executor=executor)
+    assert max(r["rel_l2"] for r in validate(checked, stacked)) <= 1e-5
+    batched = IncrementalSession(model.rebatched(2), threshold=0.0, refresh_every=1000, executor=executor)
+    alone = [IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor) for _ in walks]
+    assert batched.state_map and batched.graph.values["voxel"].shape[0] == 2
+    for n in range(steps):
+        together = batched.step(stacked[n])
+        for row, (session, walk) in enumerate(zip(alone, walks)):
+            for name, value in session.step(walk[n]).items():
+                np.testing.assert_allclose(together[name][row], value[0], rtol=1e-5, atol=1e-5)
+
+
 def test_state_pairs_found_by_name_and_shape():
     graph = ev.load_model(build_default_model(**SMALL)).bind()
     assert find_state_pairs(graph) == {"state": "state_out"}

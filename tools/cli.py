@@ -90,7 +90,8 @@ def _feeds(args, model, shapes):
 
 
 def _stream(args) -> EventStream:
-    args.stream = EventStream(args.events, args.encoding, args.window, args.step, args.steps)  # main() prints its notes
+    args.stream = EventStream(args.events, args.encoding, args.window, args.step, args.steps,  # main() prints its notes
+                              getattr(args, "batch", 1), getattr(args, "batch_offset", None))
     return args.stream
 
 
@@ -132,6 +133,7 @@ def _incremental_report(args, model, shapes) -> dict:
                   for f in random_walk(walk_shapes, args.steps, seed=args.seed))
     else:
         stream = _stream(args)
+        model = stream.model_for(model)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
     progress, advance = _progress(args.steps)
@@ -186,8 +188,8 @@ def _progress(total: int | None):
 
 
 def _stream_session(args):
-    model = _supported(_load(args))
     stream = _stream(args)
+    model = stream.model_for(_supported(_load(args)))
     session = _session(args, model, {**stream.shapes_for(model), **_parse_shapes(args.shape)})
     return model, stream, session
 
@@ -295,7 +297,7 @@ def cmd_calibrate(args, console) -> int:
         result = calibrate(make_session, frames, args.budget, on_candidate=advance)
     report = dict(model=model.source, **stream.json(), gate=args.gate, refresh=args.refresh, **result)
     if args.check:
-        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps)
+        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms)
         session = make_session(result["threshold"], result["thresholds"])
         checked = stream_report(session, ({first: x} for x in check.frames()))
         report["check"] = dict(events=args.check, skipped=conv_skipped_fraction(session),
@@ -381,6 +383,11 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
     p.add_argument("--steps", type=_positive, default=steps_default, metavar="N",
                    help=f"number of steps (default {steps_default or '100 with --events'}; fewer if the recording ends)")
+    p.add_argument("--batch", type=_positive, default=1, metavar="B",
+                   help="run B streams of the recording at once, as the batch rows of one step (default 1); the "
+                        "model's batch of 1 becomes B")
+    p.add_argument("--batch-offset", type=_non_negative, metavar="MS",
+                   help="with --batch: how much later each stream starts than the one before (default: one window)")
     p.add_argument("--threshold", type=_non_negative, default=0.1, metavar="T",
                    help="t_p of the sparsifiers: k = t_p x RMS of the rolling average of each one's input "
                         "increments (0: exact; default 0.1)")

@@ -3,6 +3,7 @@ encoding, sliding window, and the input shapes it binds."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import islice
 from typing import Iterator
 
 import numpy as np
@@ -29,16 +30,23 @@ def parse_encoding(text: str) -> tuple[str, int | None]:
 class EventStream:
     """Encoded sliding windows of an event recording (or of the bundled synthetic scene). A file whose
     sensor size is known is read in chunks as the windows advance, so a recording longer than memory
-    streams; a text file (no size in it) is read whole and sized by its coordinates."""
+    streams; a text file (no size in it) is read whole and sized by its coordinates. A batch of B stacks B
+    streams of the recording, stream b starting b x offset_ms later (default: one window), as batch rows."""
     source: str
     encoding: str = "voxel:5"
     window_ms: float = 50.0
     step_ms: float = 1.0
     steps: int | None = None
+    batch: int = 1
+    offset_ms: float | None = None
 
     def __post_init__(self):
         self.name, self.bins = parse_encoding(self.encoding)
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
+        if self.batch < 1:
+            raise StreamError(f"--batch {self.batch}: a number of streams, >= 1")
+        self.offset_ms = self.window_ms if self.offset_ms is None else self.offset_ms
+        self.offset_steps = round(self.offset_ms / self.step_ms)
         self._whole: Events | None = None
         self._sized_from_coordinates = False
         self.steps_done = 0  # windows the last pass over the recording gave
@@ -60,12 +68,18 @@ class EventStream:
             self.start_us = int(self._whole.t[0]) if len(self._whole) else 0
 
     def windows(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """(x(n), x↑(n)) per step (buffers the next step may overwrite), counted in steps_done."""
-        chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
+        """(x(n), x↑(n)) per step (buffers the next step may overwrite), counted in steps_done; with a batch,
+        the streams' windows stacked."""
+        streams = [islice(self._windows(None if self.steps is None else self.steps + b * self.offset_steps),
+                          b * self.offset_steps, None) for b in range(self.batch)]
         self.steps_done = 0
-        for window in StreamWindows(chunks, self.name, self.window_us, self.step_us, self.bins, steps=self.steps):
+        for windows in zip(*streams):
             self.steps_done += 1
-            yield window
+            yield windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows))
+
+    def _windows(self, steps: int | None) -> StreamWindows:
+        chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
+        return StreamWindows(chunks, self.name, self.window_us, self.step_us, self.bins, steps=steps)
 
     @property
     def notes(self) -> list[str]:
@@ -76,8 +90,10 @@ class EventStream:
             notes.append(f"{self.source} does not say its sensor size: sized {self.width}x{self.height} from its "
                          "largest coordinates")
         if self.steps and self.steps_done < self.steps:
+            late = (f" (the last of the batch's {self.batch} streams starts "
+                    f"{(self.batch - 1) * self.offset_steps * self.step_ms:g} ms in)") if self.batch > 1 else ""
             notes.append(f"{self.source} ends after {self.steps_done} step(s) of {self.window_ms:g} ms windows "
-                         f"moving {self.step_ms:g} ms; --steps asked for {self.steps}")
+                         f"moving {self.step_ms:g} ms{late}; --steps asked for {self.steps}")
         return notes
 
     def frames(self) -> Iterator[np.ndarray]:
@@ -87,10 +103,14 @@ class EventStream:
     def frame_shape(self) -> tuple:
         nothing = Events(np.zeros(0, np.int64), *(np.zeros(0, dt) for dt in (np.uint16, np.uint16, np.uint8)),
                          self.width, self.height)
-        return encode(self.name, nothing, 0, self.window_us, self.bins).shape
+        return (self.batch,) + encode(self.name, nothing, 0, self.window_us, self.bins).shape[1:]
 
     def window_end_us(self, step: int) -> int:
         return self.start_us + self.window_us + step * self.step_us
+
+    def model_for(self, model):
+        """The model taking this stream's batch (OnnxModel.rebatched), itself for a batch of 1."""
+        return model.rebatched(self.batch) if self.batch > 1 else model
 
     def shapes_for(self, model) -> dict:
         """The stream feeds the model's first input; its frame shape binds the symbolic dims of every input."""
@@ -103,4 +123,5 @@ class EventStream:
         return {spec.name: shape}
 
     def json(self) -> dict:
-        return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms)
+        return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms,
+                    batch=self.batch, batch_offset_ms=self.offset_ms)
