@@ -8,7 +8,8 @@
     eight cuDNN convs, each side one CUDA graph;
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16),
-    with the error against onnxruntime and the skipped fraction.
+    with the error against onnxruntime and the skipped fraction;
+(d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -42,6 +43,7 @@ from .streams import EventStream
 from .tables import markdown_table
 
 TILE = tiles.TileSpec()
+BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program)
 CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8), ("fp16", STRIP)]
@@ -165,70 +167,81 @@ def _dense_graph(executor, graph, feeds):
     return g, out
 
 
-def bench_firenet(fixtures: Path, quick: bool, steps: int = 300) -> list[dict]:
+def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
+    """Error against onnxruntime and skipped work over the frames; then the same frames timed through the
+    session (refreshes included) and the captured step replayed on the last increments."""
+    reference = onnxruntime_session(session.model)
+    state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
+    errors, skipped = [], []
+    primary = [o for o in session.graph.outputs if o not in session.state_map.values()]
+    name = session.inputs[0]
+    for x in frames:
+        ours = session.step({name: x})
+        theirs = dict(zip(session.graph.outputs, reference.run(session.graph.outputs, {name: x, **state})))
+        state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
+        errors.append(max(error_stats(ours[o], theirs[o])["rel_l2"] for o in primary))
+        if not session.history[-1].refreshed:
+            skipped.append(session.history[-1].skipped_fraction)
+    session.reset()
+    session.executor.collect_stats = False
+    step_ms = []
+    for x in frames:
+        torch.cuda.synchronize()
+        start = time.perf_counter()
+        session.step({name: x})
+        torch.cuda.synchronize()
+        step_ms.append(1e3 * (time.perf_counter() - start))
+    increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
+    # the step replays its own graph, which cannot be captured into another: timed by events
+    replay = [float(triton.testing.do_bench(lambda: session.executor.step({name: inc}), rep=100, return_mode="median"))
+              for inc in increments]
+    return dict(steps=len(frames), kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
+                    session.executor, {name: increments[-1]})),
+                worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
+                skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
+                session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
+                session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
+
+
+def _dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
+    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32 and fp16."""
+    graph = session.graph
+    feeds = {session.inputs[0]: to_device(frame, "cuda")}
+    feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
+    dense = TorchDenseExecutor("cuda")
+    torch.backends.cudnn.benchmark = True
+    eager = _ms(lambda: dense.run_tensors(graph, feeds))
+    g, _ = _dense_graph(dense, graph, feeds)
+    graphed = _ms(g.replay)
+    half = TorchDenseExecutor("cuda")
+    half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
+    gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
+    return dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
+                dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_ms(gh.replay))
+
+
+FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
+
+
+def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1) -> list[dict]:
+    """(c) with batch 1; (d) with a batch of `batch` offsets (one window apart) of the stream."""
     rows = []
-    cases = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
     steps = 60 if quick else steps
-    for model_name, encoding in cases:
-        model = load_model(fixtures / "models" / model_name)
-        stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps)
+    for model_name, encoding in FIRENETS:
+        stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps, batch)
+        model = stream.model_for(load_model(fixtures / "models" / model_name))
         frames = [x.copy() for x in stream.frames()]
         for threshold in (0.0, 0.1):
             session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
                                          device="cuda", refresh_with="torch")
-            # accuracy and skipped work, with per-layer stats
-            reference = onnxruntime_session(session.model)
-            state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
-            errors, skipped = [], []
-            primary = [o for o in session.graph.outputs if o not in session.state_map.values()]
-            for x in frames:
-                ours = session.step({session.inputs[0]: x})
-                theirs = dict(zip(session.graph.outputs, reference.run(session.graph.outputs, {session.inputs[0]: x, **state})))
-                state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
-                errors.append(max(error_stats(ours[o], theirs[o])["rel_l2"] for o in primary))
-                if not session.history[-1].refreshed:
-                    skipped.append(session.history[-1].skipped_fraction)
-            # timing: every step of the stream again through the captured graph, refreshes included
-            session.reset()
-            session.executor.collect_stats = False
-            step_ms = []
-            for x in frames:
-                torch.cuda.synchronize()
-                start = time.perf_counter()
-                session.step({session.inputs[0]: x})
-                torch.cuda.synchronize()
-                step_ms.append(1e3 * (time.perf_counter() - start))
-            increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
-            replay = []
-            for inc in increments:
-                # the step replays its own graph, which cannot be captured into another: timed by events
-                replay.append(float(triton.testing.do_bench(lambda: session.executor.step({session.inputs[0]: inc}),
-                                                            rep=100, return_mode="median")))
-            rows.append(dict(model=model_name, encoding=encoding, threshold=threshold, steps=len(frames),
-                             kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
-                                 session.executor, {session.inputs[0]: increments[-1]})),
-                             worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
-                             skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
-                             session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
-                             session_step_p99_ms=float(np.percentile(step_ms[2:], 99))))
-        # dense baselines on the same input
-        graph = session.graph
-        feeds = {session.inputs[0]: to_device(frames[-1], "cuda")}
-        feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
-        dense = TorchDenseExecutor("cuda")
-        torch.backends.cudnn.benchmark = True
-        eager = _ms(lambda: dense.run_tensors(graph, feeds))
-        g, _ = _dense_graph(dense, graph, feeds)
-        graphed = _ms(g.replay)
-        half = TorchDenseExecutor("cuda")
-        half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
-        gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
-        graphed_half = _ms(gh.replay)
-        dense_kernels = _kernels(lambda: dense.run_tensors(graph, feeds))
+            rows.append(dict(model=model_name, encoding=encoding, batch=batch, threshold=threshold,
+                             **_measure(session, frames)))
+        dense = _dense_baselines(session, frames[-1])
         for row in rows[-2:]:
-            row.update(dense_kernels=dense_kernels, dense_eager_fp32_ms=eager, dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=graphed_half)
-            best = min(eager, graphed, graphed_half)
+            row.update(dense)
+            best = min(dense["dense_eager_fp32_ms"], dense["dense_graph_fp32_ms"], dense["dense_graph_fp16_ms"])
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
+            row["captured_ms_per_stream"] = row["captured_step_ms"] / batch
     return rows
 
 
@@ -255,7 +268,7 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abc", help="which benchmarks: a, b, c (default abc)")
+    parser.add_argument("--parts", default="abcd", help="which benchmarks: a, b, c, d (default abcd)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     args = parser.parse_args(argv)
     fixtures = Path(args.fixtures)
@@ -289,6 +302,10 @@ PARTS = [
      "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
+    ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH),
+     f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
+     ["model", "encoding", "batch", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
+      "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
 ]
 
 
