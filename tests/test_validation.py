@@ -10,6 +10,8 @@ from evconv.incremental import IncrementalSession
 from evconv.tools.default_model import build_default_model
 from evconv.validation import random_walk, stream_report, task_error
 
+from .helpers import one_node_model
+
 
 def test_flow_error_is_the_mean_endpoint_error():
     reference = np.zeros((1, 2, 8, 8), np.float32)
@@ -128,3 +130,27 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     assert fine > 0 and all(points[k]["conv_skipped"] <= fine for k in ("8x8 x 32 ch", "16x16 x 32 ch", "4x4 x all ch"))
     # each mask is really used: coarser tiles skip less, per-pixel masks more (1.2%, 0.0%, 2.5% here)
     assert points["16x16 x 32 ch"]["conv_skipped"] < fine < points["DeltaCNN-style 1x1 x all ch"]["conv_skipped"]
+
+
+def test_state_motion_counts_the_state_units_that_move(tmp_path):
+    """tools/state_motion (the floor on state-path work): per state, the share of units moving more than
+    a x RMS(state) shrinks as a grows, measured over the steps after --skip; a model with no state is named."""
+    import onnx
+    import pytest
+
+    from evconv.errors import GraphError
+    from evconv.tools.state_motion import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    assert main([str(path), "--events", "synthetic", "--encoding", "voxel:5", "--steps", "8", "--skip", "3",
+                 "--fractions", "0.001,0.1,10", "--out", str(tmp_path / "motion")]) == 0
+    rows = json.loads((tmp_path / "motion" / "state_motion.json").read_text())["rows"]
+    assert [r["state"] for r in rows] == ["state"] and rows[0]["steps"] == 5
+    moved = list(rows[0]["moved"].values())
+    assert moved == sorted(moved, reverse=True) and 0 < moved[0] <= 1 and moved[-1] == 0
+    assert rows[0]["increment_rms_over_state_rms"] > 0
+    stateless = tmp_path / "relu.onnx"
+    onnx.save(one_node_model("Relu", [(1, 5, "H", "W")]), stateless)
+    with pytest.raises(GraphError, match="has no recurrent state"):
+        main([str(stateless), "--events", "synthetic", "--encoding", "voxel:5", "--out", str(tmp_path / "none")])
