@@ -208,7 +208,9 @@ def test_shared_readers_update_each_accumulator_once(executor):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(0.01, 1.0), st.integers(1, 12))
 def test_sparsifier_invariant(seed, threshold, steps):
-    """Sum of emitted increments + residual == sum of input increments; |residual| <= k/2 with the step's k."""
+    """Sum of emitted increments + residual == sum of input increments; nothing is emitted where x↑ is 0 (an
+    unchanged value holds its residual, so rounding never activates a tile t_p = 0 leaves empty);
+    |residual| <= k/2 with the step's k where x↑ changed, with the largest k so far elsewhere."""
     model = ev.load_model(one_node_model("Conv", [(1, 3, 7, 9), np.ones((2, 3, 3, 3), np.float32)]))
     session = IncrementalSession(model, threshold=threshold)
     executor, name = session.executor, session.sparsifiers[0]
@@ -216,22 +218,47 @@ def test_sparsifier_invariant(seed, threshold, steps):
     x0 = rng.standard_normal((1, 3, 7, 9)).astype(np.float32)
     executor.load_dense({"out0": np.zeros((1, 2, 5, 7), np.float32), "in0": x0}, {"in0": x0})
     node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
-    total_in, total_out = np.zeros((1, 3, 7, 9)), np.zeros((1, 3, 7, 9))
+    total_in, total_out, largest_k = np.zeros((1, 3, 7, 9)), np.zeros((1, 3, 7, 9)), 0.0
     for _ in range(steps):
         x = (rng.standard_normal((1, 3, 7, 9)) * rng.choice([0.01, 1, 10])).astype(np.float32)
         x[rng.random(x.shape) < 0.5] = 0
         k = threshold * float(executor.state[("scale", name)])
+        largest_k = max(largest_k, k)
         (y,), (mask,), _ = executor._sparsify(node, x)
         total_in += x
         total_out += y
         residual = executor.state[("residual", name)]
+        assert not y[x == 0].any()
         ulps = 4 * np.spacing(np.abs(x) + np.abs(y))  # float32 rounding of x_c - y where k << |x|
-        assert np.all(np.abs(residual) <= k / 2 * (1 + 1e-5) + 1e-6 + ulps)
+        bound = np.where(x != 0, k, largest_k) / 2 * (1 + 1e-5) + 1e-6 + ulps
+        assert np.all(np.abs(residual) <= bound)
         if k:  # emitted values are multiples of k
             quotient = y.astype(np.float64) / np.float32(k)
             assert np.all(np.abs(quotient - np.round(quotient)) <= 1e-3 + 1e-6 * np.abs(quotient))
         np.testing.assert_array_equal(mask, tiles.tile_mask(y, executor.spec))
     np.testing.assert_allclose(total_out + residual, total_in, rtol=1e-4, atol=1e-4)
+
+
+def test_element_rounding_never_skips_less_than_exact_on_a_feed_forward_stream():
+    """A real event stream through a feed-forward model (the default model, its state input held at zero):
+    rounding at t_p > 0 only ever zeroes values, so every layer skips at least what t_p = 0 skips. (Before
+    unchanged values held their residual, the scale shrinking between steps released residuals into
+    empty tiles and t_p = 0.3 skipped less than t_p = 0.)"""
+    from evconv.tools.streams import EventStream
+
+    model = ev.load_model(build_default_model())
+    stream = EventStream("synthetic", "voxel:5", 20.0, 1.0, 40)
+    shapes = {**stream.shapes_for(model), "state": (1, 16) + stream.frame_shape()[2:]}
+    state = np.zeros(shapes["state"], np.float32)
+    frames = [{"voxel": x.copy(), "state": state} for x in stream.frames()]
+    skipped = {}
+    for threshold in (0.0, 0.3):
+        session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=1000, state_map={})
+        for frame in frames:
+            session.step(frame)
+        skipped[threshold] = [s.skipped_fraction for s in list(session.history)[1:]]
+    assert np.mean(skipped[0.0]) > 0.05
+    assert all(rounded >= exact - 1e-9 for rounded, exact in zip(skipped[0.3], skipped[0.0]))
 
 
 def test_sparsifier_scale_is_rms_of_rolling_input_average():

@@ -47,7 +47,8 @@ def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile):
     """The Triton kernel's contract: returns (y↑, mask); residual, rolling and scale change in place."""
     k = threshold * scale
     carried = residual + x
-    emitted = k * torch.floor(0.5 + carried / k) if float(k) > 0 else carried.clone()
+    rounded = k * torch.floor(0.5 + carried / k) if float(k) > 0 else carried
+    emitted = torch.where(x != 0, rounded, 0.0)  # an unchanged value holds its residual
     residual.copy_(carried - emitted)
     rolling.add_(rolling_weight * (x - rolling))
     scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())

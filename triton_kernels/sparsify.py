@@ -3,7 +3,7 @@ rolling scale statistics and writes the tile mask (DESIGN.md section 3, the NumP
 runtime/executors/numpy_incremental.py: `_sparsify`).
 
     carried = residual + x↑
-    y↑      = k · floor(0.5 + carried / k)      (carried itself when k = 0; the element gate)
+    y↑      = k · floor(0.5 + carried / k) where x↑ != 0, else 0    (carried itself when k = 0; the element gate)
             = carried on the (channel block, tile) units whose RMS of carried passes k, else 0 (the tile gate)
     residual = carried - y↑
     rolling += w · (x↑ - rolling);  sumsq += Σ rolling²
@@ -47,9 +47,10 @@ def _sparsify_kernel(
         rms = tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=2), axis=1), axis=0)
                       / tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=2), axis=1), axis=0))
         emitted = tl.where(rms > k.to(tl.float64), carried, 0.0)
-    else:  # each value rounded to a multiple of k
+    else:  # each changed value rounded to a multiple of k; an unchanged one holds its residual
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
+        emitted = tl.where(x != 0, emitted, 0.0)
     tl.store(out_ptr + offsets, emitted, mask=inside)
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)

@@ -42,7 +42,9 @@ STREAM_STATISTICS = ("rolling_input", "scale")  # what a refresh keeps: they des
 # step after reset() rounds nothing, and a GPU kernel can update it in the same pass as the rounding.
 ROLLING_WEIGHT = 0.02
 # How a sparsifier decides what to emit (emitted + residual == carried exactly in every case):
-# "element" rounds each value to a multiple of k; "tile" emits a whole (channel block, tile) unit, the skip
+# "element" rounds each changed value (x↑ != 0) with its carried residual to a multiple of k, and an unchanged
+# one holds its residual (else a residual left under k/2 is emitted once k shrinks, in tiles that t_p = 0
+# leaves empty: event_flow FireNet skipped 12.3% at t_p = 0.1 against 17.7% at 0; now 17.7%); "tile" emits a whole (channel block, tile) unit, the skip
 # unit of the kernels, when the RMS of its carried residual passes k, else holds it; "budget" does the same
 # for at most a `budget` fraction of the units per step, the largest first. t_p = 0 is exact for all three
 # (with budget 1).
@@ -330,7 +332,8 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         carried = residual + x
         gate = node.attrs.get("gate", "element")
         if gate == "element" or x.ndim != 4:
-            emitted = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried.copy()
+            rounded = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried
+            emitted = np.where(x != 0, rounded, np.float32(0))
         else:
             emitted = np.where(tiles.expand(self._gate_tiles(carried, k, gate, node.attrs.get("budget", 1.0)),
                                             self.spec, x.shape), carried, np.float32(0))

@@ -224,7 +224,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if x.ndim == 4 and node.attrs.get("gate", "element") != "element":
             emitted = torch.where(self._gate_area(node, carried, k), carried, 0.0)
         else:
-            emitted = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
+            rounded = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
+            emitted = torch.where(x != 0, rounded, 0.0)
         residual.copy_(carried - emitted)
         rolling.add_(ROLLING_WEIGHT * (x - rolling))
         scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
