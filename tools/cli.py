@@ -394,7 +394,8 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--refresh", type=_count, default=100, metavar="N",
                    help="dense refresh every N steps (default 100; 0: only the first step is dense)")
     p.add_argument("--gate", choices=("element", "tile", "budget"), default="element",
-                   help="what a sparsifier emits: element (each value rounded to a multiple of k; default), tile "
+                   help="what a sparsifier emits: element (each changed value rounded to a multiple of k, an unchanged one "
+                        "holding its residual; default), tile "
                         "(whole 4x4 x 32-channel tiles whose carried RMS passes k, the rest held) or budget (the "
                         "same, at most --tile-budget of the tiles per step)")
     p.add_argument("--tile-budget", type=float, default=1.0, metavar="F",
