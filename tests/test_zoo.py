@@ -2,6 +2,7 @@
 densely, and run incrementally at t_p = 0 equal to dense (small inputs; the paper's sizes are the default)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 import evconv as ev
@@ -33,7 +34,7 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
 
     assert main(["--quick", "--device", "cpu", "--out", str(tmp_path)]) == 0
     rows = list(csv.DictReader(open(tmp_path / "zoo_bench.csv")))
-    assert [r["network"] for r in rows] == list(zoo.NETWORKS)
+    assert [r["network"] for r in rows] == [f"{name} (random)" for name in zoo.NETWORKS]
     for r in rows:
         assert float(r["dense_ms"]) > 0 and float(r["incremental_ms"]) > 0
         assert 0 < float(r["executed_mflops"]) <= float(r["dense_mflops"])
@@ -61,3 +62,24 @@ def test_delayed_unet_tool_compares_both_networks_layer_by_layer(tmp_path):
     assert decoder_mflops["delayed_unet"] < decoder_mflops["evflownet"]
     assert "final" in (tmp_path / "delayed_unet.md").read_text()
     assert (tmp_path / "delayed_unet.png").stat().st_size > 10_000
+
+
+def test_distill_writes_weights_the_zoo_exports_and_says_how_they_were_made(tmp_path):
+    """tools/distill (item 1's weights): a student trained on the teacher's flow, its state dict loadable by
+    zoo.export, and distill.json with the samples, the flow scale, the losses and the check's endpoint error."""
+    import json
+
+    from evconv.tools.distill import main
+    from .helpers import FIXTURES, need_fixtures
+
+    need_fixtures()
+    teacher = FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx"
+    assert main([str(teacher), "--events", "synthetic", "--check", "synthetic", "--steps", "12", "--every", "6",
+                 "--epochs", "2", "--networks", "fireflownet", "--device", "cpu", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "distill.json").read_text())
+    assert record["samples"] == 2 and record["size"] == [96, 128] and record["flow_scale"] > 0
+    trained = record["networks"]["fireflownet"]
+    assert trained["encoding"] == "count" and len(trained["losses"]) == 2 and trained["check"]["epe_px"] > 0
+    distilled = ev.load_model(export("fireflownet", tmp_path / "d.onnx", 32, 48, weights=tmp_path / "fireflownet.pt"))
+    random = ev.load_model(export("fireflownet", tmp_path / "r.onnx", 32, 48))
+    assert not np.array_equal(distilled.proto.graph.initializer[0].raw_data, random.proto.graph.initializer[0].raw_data)

@@ -76,6 +76,7 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--size", help="HxW crop (default: the stream's sensor size)")
+    parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); else random")
     parser.add_argument("--out", default="evconv-out/delayed_unet")
     args = parser.parse_args(argv)
     sensor = EventStream(args.events, "count", 50.0, 1.0, 1)
@@ -83,14 +84,17 @@ def main(argv=None) -> int:
     layers, totals = {}, {}
     with tempfile.TemporaryDirectory() as models:
         for network in NETWORKS:
-            path = zoo.export(network, Path(models) / f"{network}.onnx", height, width)
+            path = zoo.export(network, Path(models) / f"{network}.onnx", height, width,
+                              zoo.weights_in(args.weights, network))
             report, described = run_report(path, args.events, "voxel:5", args.steps, args.threshold, "cpu",
                                            (height, width))
             layers[network], totals[network] = conv_layers(report), report["totals"]
             print(f"{network}: {report['totals']['skipped_fraction']:.1%} of the FLOPs skipped, primary error "
                   f"{report['error']['worst_primary_rel_l2']:.1e}", flush=True)
     title = (f"UNet vs Delayed UNet: {Path(args.events).name}, voxel:5 {height}x{width}, {args.steps} steps of 1 ms, "
-             f"t_p {args.threshold}, random He weights; {datetime.date.today()}")
+             f"t_p {args.threshold}, weights: "
+             + ", ".join(f"{n} {'distilled' if zoo.weights_in(args.weights, n) else 'random He'}" for n in NETWORKS)
+             + f"; {datetime.date.today()}")
     cells = [row for network in NETWORKS for row in block_rows(network, layers[network])]
     cells += [[network, "all layers", "", "", f"{totals[network]['skipped_fraction']:.1%}",
                f"{totals[network]['dense_mflops']:.1f}"] for network in NETWORKS]

@@ -182,9 +182,19 @@ def build(name: str, seed: int = 0) -> nn.Module:
     return net
 
 
-def export(name: str, path: Path, height: int | None = None, width: int | None = None) -> Path:
-    """The network at (height, width) (default: its paper size) as an ONNX file (opset 17)."""
+def weights_in(folder: str | Path | None, name: str) -> Path | None:
+    """FOLDER/NAME.pt when it exists (distilled weights), else None (the random ones)."""
+    path = Path(folder) / f"{name}.pt" if folder else None
+    return path if path is not None and path.is_file() else None
+
+
+def export(name: str, path: Path, height: int | None = None, width: int | None = None,
+           weights: Path | None = None) -> Path:
+    """The network at (height, width) (default: its paper size) as an ONNX file (opset 17); `weights`, a
+    state dict (tools/distill.py writes them), replaces the random ones."""
     net = build(name)
+    if weights is not None:
+        net.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     height, width = height or SIZES[name][0], width or SIZES[name][1]
     (input_name, channels), = net.inputs.items()
     args, names, outputs = [torch.zeros(1, channels, height, width)], [input_name], ["output"]

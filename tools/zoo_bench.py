@@ -7,8 +7,8 @@ real event stream, dense against incremental (issue [model zoo] item 2).
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also the captured incremental step), the
 incremental step (mean, median and p99 with its refreshes), dense and executed MFLOPs, skipped work, and the
 primary output's worst relative L2 against onnxruntime's own recurrence. The zoo networks are exported at
-the stream's size with their random He weights (tools/zoo.py): their sparsity is only indicative until
-they are distilled. --quick (CI) runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
+the stream's size with their random He weights (tools/zoo.py), or the distilled ones of --weights
+(tools/distill.py); each row says which. --quick (CI) runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
 zoo_bench.png into --out and prints the table.
 """
@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     parser.add_argument("--fixtures", help="../shared/fixtures: adds both FireNet fixtures to the table")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--networks", default=",".join(zoo.NETWORKS), help="zoo networks (default: all)")
+    parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
@@ -130,8 +131,9 @@ def main(argv=None) -> int:
     height, width = crop or (sensor.height, sensor.width)
     rows = []
     with tempfile.TemporaryDirectory() as models:  # exported at the stream's size (evflownet: 53 MB)
-        cases = [(name, zoo.export(name, Path(models) / f"{name}.onnx", height, width), _encoding(name))
-                 for name in args.networks.split(",")]
+        cases = [(f"{name} ({'distilled' if zoo.weights_in(args.weights, name) else 'random'})",
+                  zoo.export(name, Path(models) / f"{name}.onnx", height, width, zoo.weights_in(args.weights, name)),
+                  _encoding(name)) for name in args.networks.split(",")]
         if args.fixtures and not args.quick:
             cases += [(label, Path(args.fixtures) / path, enc) for label, (path, enc) in FIXTURE_MODELS.items()]
         for label, path, encoding in cases:
