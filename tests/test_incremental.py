@@ -239,7 +239,8 @@ def test_sparsifier_invariant(seed, threshold, steps):
     np.testing.assert_allclose(total_out + residual, total_in, rtol=1e-4, atol=1e-4)
 
 
-def test_element_rounding_never_skips_less_than_exact_on_a_feed_forward_stream():
+@pytest.mark.parametrize("gate", ["element", "tile"])
+def test_rounding_never_skips_less_than_exact_on_a_feed_forward_stream(gate):
     """A real event stream through a feed-forward model (the default model, its state input held at zero):
     rounding at t_p > 0 only ever zeroes values, so every layer skips at least what t_p = 0 skips. (Before
     unchanged values held their residual, the scale shrinking between steps released residuals into
@@ -253,7 +254,7 @@ def test_element_rounding_never_skips_less_than_exact_on_a_feed_forward_stream()
     frames = [{"voxel": x.copy(), "state": state} for x in stream.frames()]
     skipped = {}
     for threshold in (0.0, 0.3):
-        session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=1000, state_map={})
+        session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=1000, state_map={}, gate=gate)
         for frame in frames:
             session.step(frame)
         skipped[threshold] = [s.skipped_fraction for s in list(session.history)[1:]]
