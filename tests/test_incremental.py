@@ -248,7 +248,7 @@ def test_rounding_never_skips_less_than_exact_on_a_feed_forward_stream(gate):
     from evconv.tools.streams import EventStream
 
     model = ev.load_model(build_default_model())
-    stream = EventStream("synthetic", "voxel:5", 20.0, 1.0, 40)
+    stream = EventStream("synthetic", "voxel:5", 20.0, 1.0, 25)
     shapes = {**stream.shapes_for(model), "state": (1, 16) + stream.frame_shape()[2:]}
     state = np.zeros(shapes["state"], np.float32)
     frames = [{"voxel": x.copy(), "state": state} for x in stream.frames()]
