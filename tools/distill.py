@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=int, default=5, help="one sample every N steps of 1 ms (default 5)")
     parser.add_argument("--steps", type=int, help="steps per recording (default: all)")
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (default 1e-3)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="evconv-out/distilled")
     args = parser.parse_args(argv)
@@ -116,14 +117,15 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     record = dict(teacher=Path(args.teacher).name, events=[Path(e).name for e in args.events],
                   check=Path(args.check).name, every=args.every, samples=len(targets), size=list(targets.shape[2:]),
-                  flow_scale=flow_scale, epochs=args.epochs, device=args.device, date=datetime.date.today().isoformat(),
+                  flow_scale=flow_scale, epochs=args.epochs, lr=args.lr, device=args.device, date=datetime.date.today().isoformat(),
                   networks={})
     for name in args.networks.split(","):
         encoding = "count" if "count" in zoo.NETWORKS[name].inputs else "voxel:5"
-        net, losses = train(name, inputs[encoding], targets / flow_scale, args.epochs, args.device)
+        net, losses = train(name, inputs[encoding], targets / flow_scale, args.epochs, args.device, lr=args.lr)
         torch.save(net.state_dict(), out / f"{name}.pt")
         check = endpoint_error(flow_scale * predict(net, check_inputs[encoding]), check_targets)
-        record["networks"][name] = dict(encoding=encoding, losses=losses, check=check)
+        zero = float(np.mean((targets / flow_scale) ** 2))  # the loss of predicting no flow
+        record["networks"][name] = dict(encoding=encoding, losses=losses, zero_flow_loss=zero, check=check)
         print(f"{name}: on {record['check']} endpoint error {check['epe_px']:.3f} px against a mean teacher flow "
               f"of {check['mean_flow_px']:.3f} px ({check['relative_epe']:.0%})", flush=True)
         (out / "distill.json").write_text(json.dumps(record, indent=1))
