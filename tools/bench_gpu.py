@@ -212,12 +212,17 @@ def _dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
     torch.backends.cudnn.benchmark = True
     eager = _ms(lambda: dense.run_tensors(graph, feeds))
     g, _ = _dense_graph(dense, graph, feeds)
-    graphed = _ms(g.replay)
+    graphed = _replay_ms(g)
     half = TorchDenseExecutor("cuda")
     half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
     gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
     return dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
-                dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_ms(gh.replay))
+                dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh))
+
+
+def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
+    """A captured graph's replay, timed by CUDA events (a replay cannot be captured into another graph)."""
+    return float(triton.testing.do_bench(graph.replay, rep=200, return_mode="median"))
 
 
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
