@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 from pathlib import Path
 
@@ -96,6 +97,24 @@ def predict(net: torch.nn.Module, inputs: np.ndarray) -> np.ndarray:
         return np.concatenate([net(torch.from_numpy(inputs[i:i + 8])).numpy() for i in range(0, len(inputs), 8)])
 
 
+def cached_samples(args, out: Path):
+    """The training and check samples; kept in DIR/samples-KEY.npz (the teacher's run over every step is
+    most of a short distillation's time), KEY naming the teacher, the recordings and the sampling."""
+    key = hashlib.sha1(json.dumps([Path(args.teacher).name, args.events, args.check, args.every, args.steps])
+                       .encode()).hexdigest()[:12]
+    path = out / f"samples-{key}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            return ({e: z[f"train_{e}"] for e in ("count", "voxel:5")}, z["train_targets"],
+                    {e: z[f"check_{e}"] for e in ("count", "voxel:5")}, z["check_targets"])
+    teacher = load_model(args.teacher)
+    inputs, targets = gather(teacher, args.events, args.every, args.steps)
+    check_inputs, check_targets = gather(teacher, [args.check], args.every, args.steps)
+    np.savez(path, train_targets=targets, check_targets=check_targets, **{f"train_{e}": x for e, x in inputs.items()},
+             **{f"check_{e}": x for e, x in check_inputs.items()})
+    return inputs, targets, check_inputs, check_targets
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evconv.tools.distill", description=__doc__.splitlines()[0])
     parser.add_argument("teacher", help="the event_flow FireNet fixture (counts in, flow out)")
@@ -109,23 +128,27 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="evconv-out/distilled")
     args = parser.parse_args(argv)
-    teacher = load_model(args.teacher)
-    inputs, targets = gather(teacher, args.events, args.every, args.steps)
-    check_inputs, check_targets = gather(teacher, [args.check], args.every, args.steps)
-    flow_scale = float(np.percentile(np.abs(targets), 99)) or 1.0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    inputs, targets, check_inputs, check_targets = cached_samples(args, out)
+    flow_scale = float(np.percentile(np.abs(targets), 99)) or 1.0
     record = dict(teacher=Path(args.teacher).name, events=[Path(e).name for e in args.events],
                   check=Path(args.check).name, every=args.every, samples=len(targets), size=list(targets.shape[2:]),
-                  flow_scale=flow_scale, epochs=args.epochs, lr=args.lr, device=args.device, date=datetime.date.today().isoformat(),
-                  networks={})
+                  flow_scale=flow_scale, networks={})
+    previous = out / "distill.json"
+    if previous.is_file():  # networks distilled earlier into DIR from the same samples stay listed
+        earlier = json.loads(previous.read_text())
+        if {k: earlier.get(k) for k in record if k != "networks"} == {k: v for k, v in record.items() if k != "networks"}:
+            record["networks"] = earlier["networks"]
     for name in args.networks.split(","):
         encoding = "count" if "count" in zoo.NETWORKS[name].inputs else "voxel:5"
         net, losses = train(name, inputs[encoding], targets / flow_scale, args.epochs, args.device, lr=args.lr)
         torch.save(net.state_dict(), out / f"{name}.pt")
         check = endpoint_error(flow_scale * predict(net, check_inputs[encoding]), check_targets)
         zero = float(np.mean((targets / flow_scale) ** 2))  # the loss of predicting no flow
-        record["networks"][name] = dict(encoding=encoding, losses=losses, zero_flow_loss=zero, check=check)
+        record["networks"][name] = dict(encoding=encoding, epochs=args.epochs, lr=args.lr, device=args.device,
+                                        date=datetime.date.today().isoformat(), losses=losses, zero_flow_loss=zero,
+                                        check=check)
         print(f"{name}: on {record['check']} endpoint error {check['epe_px']:.3f} px against a mean teacher flow "
               f"of {check['mean_flow_px']:.3f} px ({check['relative_epe']:.0%})", flush=True)
         (out / "distill.json").write_text(json.dumps(record, indent=1))
