@@ -96,7 +96,7 @@ class OnnxModel:
     def rebatched(self, batch: int) -> "OnnxModel":
         """The same model taking `batch` streams at once (one per batch row): the leading dim of every input
         of rank >= 2, 1 or symbolic in the file, becomes `batch`. A graph that fixes the batch inside (a
-        Reshape to [1, -1]) fails at `bind` with the node shape inference stopped at."""
+        Reshape to [1, -1]) is refused at `bind`, naming the output that lost the batch and its node."""
         if batch < 1:
             raise ShapeError(f"batch {batch}: a number of streams, >= 1")
         proto = copy.deepcopy(self.proto)
