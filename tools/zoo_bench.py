@@ -4,9 +4,10 @@ real event stream, dense against incremental (issue [model zoo] item 2).
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
         [--device auto|cpu|cuda] [--out DIR]
 
-Per network: dense step latency (onnxruntime on the CPU; on a GPU also the captured incremental step), the
-incremental step (mean, median and p99 with its refreshes), dense and executed MFLOPs, skipped work, and the
-primary output's worst relative L2 against onnxruntime's own recurrence. The zoo networks are exported at
+Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
+captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
+executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
+recurrence. The zoo networks are exported at
 the stream's size with their random He weights (tools/zoo.py), or the distilled ones of --weights
 (tools/distill.py); each row says which. --quick (CI) runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
@@ -54,8 +55,19 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
     session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None,
                                  refresh_with="torch" if device == "cuda" else "onnxruntime")
     name = session.inputs[0]
-    frames = ({name: x[..., : shapes[name][2], : shapes[name][3]]} for x in stream.frames())
-    return profile_stream(session, frames), f"{encoding} {'x'.join(map(str, shapes[name][1:]))}"
+    last = {}
+
+    def frames():
+        for x in stream.frames():
+            last[name] = x[..., : shapes[name][2], : shapes[name][3]]
+            yield dict(last)
+
+    report = profile_stream(session, frames())
+    if device == "cuda":  # the dense GPU baselines of bench_gpu (c) on the last frame
+        from .bench_gpu import _dense_baselines
+
+        report["totals"]["dense_gpu"] = _dense_baselines(session, last[name].copy())
+    return report, f"{encoding} {'x'.join(map(str, shapes[name][1:]))}"
 
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
@@ -65,7 +77,9 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
     return dict(network=label, executor=report["executor"], input=described,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
-                captured_ms=totals.get("captured_ms_per_step"), dense_mflops=totals["dense_mflops"],
+                captured_ms=totals.get("captured_ms_per_step"),
+                best_dense_gpu_ms=min(v for k, v in totals["dense_gpu"].items() if k.endswith("_ms"))
+                if "dense_gpu" in totals else None, dense_mflops=totals["dense_mflops"],
                 executed_mflops=totals["executed_mflops"], skipped=totals["skipped_fraction"],
                 worst_primary_rel_l2=error["worst_primary_rel_l2"])
 
@@ -75,6 +89,9 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     cells = []
     for r in rows:
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
+        if r["best_dense_gpu_ms"] is not None:
+            cells.append([r["network"], r["input"], "dense (torch on the GPU, best of eager / graph fp32 / fp16)",
+                          f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",
                       f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append(["", "", f"incremental ({r['executor']}, {r['steps']} steps)", f"{r['incremental_ms']:.2f}{fast}",
