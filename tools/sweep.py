@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -140,19 +141,21 @@ def main(argv=None):
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     model = load_model(args.model)
-    refreshes = [0 if r == "never" else int(r) for r in args.refresh.split(",")]
-    step_lengths = [float(s) for s in args.step_ms.split(",")]
+    try:
+        thresholds = [float(t) for t in args.thresholds.split(",")]
+        step_lengths = [float(s) for s in args.step_ms.split(",")]
+        refreshes = [0 if r == "never" else int(r) for r in args.refresh.split(",")]
+        budgets = [float(b) for b in args.budgets.split(",")]
+    except ValueError as exc:
+        parser.error(f"--thresholds, --step-ms, --refresh and --budgets are comma-separated numbers ({exc})")
+    runs = [(events, gate, budget) for events in args.events for gate in args.gates.split(",")
+            for budget in (budgets if gate == "budget" else [1.0])]
     points = []
-    for events in args.events:
-        for gate in args.gates.split(","):
-            for budget in ([float(b) for b in args.budgets.split(",")] if gate == "budget" else [1.0]):
-                for t in args.thresholds.split(","):
-                    for step_ms in step_lengths:
-                        for refresh in refreshes:
-                            points.append(run_point(model, events, args.encoding, gate, float(t), args.steps,
-                                                    refresh, budget, step_ms=step_ms))
-                            print(f"{_label(points[-1])} t_p {t}: {points[-1]['conv_skipped']:.1%} skipped, "
-                                  f"error {points[-1]['worst_primary_rel_l2']:.1e}", flush=True)
+    for (events, gate, budget), threshold, step_ms, refresh in product(runs, thresholds, step_lengths, refreshes):
+        points.append(run_point(model, events, args.encoding, gate, threshold, args.steps, refresh, budget,
+                                step_ms=step_ms))
+        print(f"{_label(points[-1])} t_p {threshold:g}: {points[-1]['conv_skipped']:.1%} skipped, "
+              f"error {points[-1]['worst_primary_rel_l2']:.1e}", flush=True)
     print(write(points, Path(args.out), f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, "
                                         f"step {args.step_ms} ms, refresh {args.refresh}"))
 
