@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import StreamError
 from ..importers import load_model
 from ..incremental import find_state_pairs
 from ..session import onnxruntime_session
@@ -37,7 +38,7 @@ MULTIPLE = 16  # the UNets halve the size four times
 def samples(teacher, events: str, every: int, steps: int | None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per every-th step: each student encoding of the window (crop to a multiple of 16), and the
     teacher's flow on the same window."""
-    streams = {"count": EventStream(events, "count", 50.0, 1.0, steps), "voxel:5": EventStream(events, "voxel:5", 50.0, 1.0, steps)}
+    streams = {encoding: EventStream(events, encoding, 50.0, 1.0, steps) for encoding in ("count", "voxel:5")}
     graph = teacher.bind(teacher.input_shapes(streams["count"].shapes_for(teacher)))
     pairs = find_state_pairs(graph)
     flow = next(o for o in graph.outputs if o not in pairs.values())
@@ -60,7 +61,7 @@ def gather(teacher, recordings: list[str], every: int, steps: int | None):
     parts = [samples(teacher, events, every, steps) for events in recordings]
     sizes = {p[1].shape[2:] for p in parts}
     if len(sizes) > 1:
-        raise SystemExit(f"the recordings have different sizes {sorted(sizes)}: distil on one sensor's recordings")
+        raise StreamError(f"the recordings have different sizes {sorted(sizes)}: distil on one sensor's recordings")
     return {name: np.concatenate([p[0][name] for p in parts]) for name in parts[0][0]}, np.concatenate([p[1] for p in parts])
 
 
