@@ -203,7 +203,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
 
-def _dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
+def dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
     """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32 and fp16."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
@@ -241,7 +241,7 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1)
                                          device="cuda", refresh_with="torch")
             rows.append(dict(model=model_name, encoding=encoding, batch=batch, threshold=threshold,
                              **_measure(session, frames)))
-        dense = _dense_baselines(session, frames[-1])
+        dense = dense_baselines(session, frames[-1])
         for row in rows[-2:]:
             row.update(dense)
             best = min(dense["dense_eager_fp32_ms"], dense["dense_graph_fp32_ms"], dense["dense_graph_fp16_ms"])

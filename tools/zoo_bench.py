@@ -2,14 +2,14 @@
 real event stream, dense against incremental (issue [model zoo] item 2).
 
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
-        [--device auto|cpu|cuda] [--out DIR]
+        [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--out DIR]
 
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
 captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
 executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
-recurrence. The zoo networks are exported at
-the stream's size with their random He weights (tools/zoo.py), or the distilled ones of --weights
-(tools/distill.py); each row says which. --quick (CI) runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
+recurrence. The zoo networks are exported at the stream's size with their random He weights
+(tools/zoo.py), or the distilled ones of --weights (tools/distill.py); each row says which. --quick (CI)
+runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
 zoo_bench.png into --out and prints the table.
 """
@@ -64,9 +64,9 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
 
     report = profile_stream(session, frames())
     if device == "cuda":  # the dense GPU baselines of bench_gpu (c) on the last frame
-        from .bench_gpu import _dense_baselines
+        from .bench_gpu import dense_baselines
 
-        report["totals"]["dense_gpu"] = _dense_baselines(session, last[name].copy())
+        report["totals"]["dense_gpu"] = dense_baselines(session, last[name].copy())
     return report, f"{encoding} {'x'.join(map(str, shapes[name][1:]))}"
 
 
