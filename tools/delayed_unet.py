@@ -1,12 +1,13 @@
 """The Delayed Multires-UNet's claim (issue [model zoo] item 4): per-layer increment sparsity of EV-FlowNet's
 UNet against the Delayed UNet (tools/zoo.py) on the same event stream.
 
-    python -m evconv.tools.delayed_unet [--events FILE] [--steps N] [--threshold T] [--out DIR]
+    python -m evconv.tools.delayed_unet [--events FILE] [--steps N] [--threshold T] [--size HxW] [--weights DIR]
+        [--out DIR]
 
 In a UNet every decoder level takes the upsampled output of the coarser level, whose receptive field covers
 the whole image, so one event makes the whole decoder active; the Delayed UNet feeds each level only its
 skip connection and the upsampled coarser prediction. Both networks run the same stream at the same size
-with the same weights' statistics (random He weights until distilled). Writes DIR/delayed_unet.md (per
+with random He weights, or the distilled ones of --weights (tools/distill.py). Writes DIR/delayed_unet.md (per
 block: mean active-tile fraction and skipped conv FLOPs), delayed_unet.json (per layer) and
 delayed_unet.png (per conv layer, active tiles of both networks) and prints the table.
 """

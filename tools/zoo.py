@@ -1,5 +1,5 @@
 """The paper's networks as PyTorch modules, each exported to ONNX by one command at the paper's input size
-(issue [model zoo], item 1: architectures; the weights are random, He-scaled, until they are distilled).
+(issue [model zoo], item 1: architectures; random He-scaled weights, or distilled ones from tools/distill.py).
 
     python -m evconv.tools.zoo [--out DIR] [--height H --width W] [NAME ...]
 
