@@ -52,7 +52,7 @@ def state_motion(model, events: str, encoding: str, steps: int, fractions: list[
                 relative[s].append(float(np.sqrt(np.mean(np.square(new[s] - state[s], dtype=np.float64)))) / scale)
         state = new
     if not relative[next(iter(pairs))]:
-        raise StreamError(f"{events}: only {n + 1} steps, none after --skip {skip}")
+        raise StreamError(f"{events}: only {stream.steps_done} steps, none after --skip {skip}")
     return [dict(events=Path(events).name, state=s, steps=len(relative[s]),
                  moved={str(a): float(v) for a, v in zip(fractions, np.mean(moved[s], axis=0))},
                  increment_rms_over_state_rms=float(np.mean(relative[s]))) for s in pairs]

@@ -69,7 +69,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element"):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale (a 0-d tensor,
     read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
-    (round each value to a multiple of k) or "tile" (emit a whole (channel block, tile) unit whose carried
+    (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile" (emit a whole (channel block, tile) unit whose carried
     RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
     leaves as zeros) may be planned buffers."""
     if gate not in GATES:

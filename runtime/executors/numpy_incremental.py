@@ -44,10 +44,10 @@ ROLLING_WEIGHT = 0.02
 # How a sparsifier decides what to emit (emitted + residual == carried exactly in every case):
 # "element" rounds each changed value (x↑ != 0) with its carried residual to a multiple of k, and an unchanged
 # one holds its residual (else a residual left under k/2 is emitted once k shrinks, in tiles that t_p = 0
-# leaves empty: event_flow FireNet skipped 12.3% at t_p = 0.1 against 17.7% at 0; now 17.7%); "tile" emits a whole (channel block, tile) unit, the skip
-# unit of the kernels, when the RMS of its carried residual passes k, else holds it; "budget" does the same
-# for at most a `budget` fraction of the units per step, the largest first. t_p = 0 is exact for all three
-# (with budget 1).
+# leaves empty: event_flow FireNet skipped 12.3% at t_p = 0.1 against 17.7% at 0; now 17.7%); "tile" emits
+# a whole (channel block, tile) unit, the skip unit of the kernels, when the RMS of its carried residual
+# passes k, else holds it; "budget" does the same for at most a `budget` fraction of the units per step, the
+# largest first. t_p = 0 is exact for all three (with budget 1).
 SPARSIFY_GATES = ("element", "tile", "budget")
 
 
