@@ -74,13 +74,18 @@ class IncrementalSession:
     gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"
     (the same, at most a `budget` fraction of the tiles per step); history: how many steps' StepStats
     `history` keeps (the newest; None: all), so a live stream's memory stays bounded; state_threshold:
-    t_p of a sparsifier on each recurrent state input (None: the fed-back state is not gated).
+    t_p of a sparsifier on each recurrent state input (None: the fed-back state is not gated); layer_stats:
+    False keeps no per-layer stats (history's steps have no layers, so no skipped work either), and on a GPU
+    each step then replays one captured CUDA graph with nothing read back: the fast path; precision: of the
+    convolutions: "fp32" (the default: exact), or on the Triton executor "tf32" (as torch lets cuDNN
+    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums: fastest).
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
                  executor: str | None = None, device: str | None = None, gate: str = "element", budget: float = 1.0,
-                 history: int | None = 1000, state_threshold: float | None = None):
+                 history: int | None = 1000, state_threshold: float | None = None, layer_stats: bool = True,
+                 precision: str | None = None):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
@@ -98,7 +103,8 @@ class IncrementalSession:
         self.refresh_every, self.tile, self.history_limit = refresh_every, tile, history
         self.plan = plan(self.graph, tile)
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device or "cpu")(
-            self.graph, self.plan, tile, self.state_map, device=device)
+            self.graph, self.plan, tile, self.state_map, device=device, precision=precision)
+        self.executor.collect_stats = layer_stats
         self.refresh_with = refresh_with
         self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with)
         self._dense_session = None
@@ -116,13 +122,13 @@ class IncrementalSession:
         feeds = self._check(feeds)
         if self._refresh_due():
             return self.refresh(feeds)
-        return self._advance(self.executor.increments_from(feeds))
+        return self._advance(self.executor.increments_from(feeds))  # differences of checked feeds
 
     def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Like step, given the input increments x(n) - x(n-1) directly (as built from events)."""
         if self._refresh_due():
             return self.refresh(self.executor.inputs_after(increments))
-        return self._advance(increments)
+        return self._advance(self._checked_increments(increments))
 
     def run_events(self, windows):
         """Feed (x(n), x↑(n)) pairs, as sliding_windows / StreamWindows yield them, to the model's one
@@ -136,14 +142,18 @@ class IncrementalSession:
         for x, increment in windows:
             if increment.shape != expected:
                 raise FeedShapeError(f"input '{name}' expects {expected}; the event windows give {increment.shape}")
-            yield self.refresh({name: x}) if self._refresh_due() else self._advance({name: increment})
+            yield self.refresh({name: x}) if self._refresh_due() else self._advance(self._checked_increments({name: increment}))
 
     def _refresh_due(self) -> bool:
         return not self.steps or bool(self.refresh_every) and self.steps % self.refresh_every == 0
 
-    def _advance(self, increments):
+    @staticmethod
+    def _checked_increments(increments):
         for name, value in increments.items():
             check_finite(name, np.asarray(value), "the increment of input")
+        return increments
+
+    def _advance(self, increments):
         layers = self.executor.step(increments)
         self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
         self.steps += 1
@@ -195,8 +205,7 @@ class IncrementalSession:
         if unknown or missing:
             raise FeedNameError(f"step() takes the inputs {self.inputs} (state inputs {sorted(self.state_map)} come "
                                 f"from the session); got {sorted(feeds)}")
-        zeros = {s: np.zeros(self.graph.values[s].shape, self.graph.values[s].dtype) for s in self.state_map}
-        return {k: v for k, v in self._checker.check_feeds({**feeds, **zeros}).items() if k in self.inputs}
+        return self._checker.check_feeds(feeds, self.inputs)
 
     # ---------------------------------------------------------------- reports
     def memory_report(self) -> dict:

@@ -44,9 +44,9 @@ class InferenceSession:
             self._graphs[key] = self.model.bind(shapes)
         return self._graphs[key]
 
-    def check_feeds(self, feeds: dict) -> dict[str, np.ndarray]:
-        """Names, dtypes and shapes of the feeds against the model's inputs."""
-        expected = {spec.name: spec for spec in self.model.inputs}
+    def check_feeds(self, feeds: dict, names: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Names, dtypes and shapes of the feeds against the model's inputs (`names`: only those)."""
+        expected = {spec.name: spec for spec in self.model.inputs if names is None or spec.name in names}
         unknown, missing = set(feeds) - set(expected), set(expected) - set(feeds)
         if unknown or missing:
             raise FeedNameError(f"feeds {sorted(feeds)} do not match the model's inputs {sorted(expected)}"

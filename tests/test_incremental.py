@@ -176,6 +176,46 @@ def test_stats_count_skipped_work_on_sparse_input(executor):
     assert np.isfinite(unchanged["image"]).all()
 
 
+def test_without_layer_stats_steps_stay_exact_and_outputs_are_each_steps_own(executor):
+    """layer_stats=False (a GPU's captured graph) changes nothing of the result; a step's outputs, read after
+    later steps, are still that step's (a device executor snapshots them)."""
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, 4, 0.05)]
+    session = IncrementalSession(_default(executor), threshold=0.0, executor=executor, layer_stats=False)
+    outputs = [session.step(f) for f in frames]
+    assert [len(s.layers) for s in session.history][1:] == [0, 0, 0]
+    reference = IncrementalSession(_default(executor), threshold=0.0)  # NumPy, with stats, read at once
+    for f, ours in zip(frames, outputs):
+        theirs = {name: value.copy() for name, value in reference.step(f).items()}
+        assert sorted(ours) == sorted(theirs)
+        for name in theirs:
+            assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
+    assert not np.allclose(outputs[1]["image"], outputs[3]["image"])  # the frames differ
+
+
+def test_a_precision_an_executor_lacks_is_refused_by_name():
+    with pytest.raises(ev.EvconvError, match="precision 'fp16': the NumPy executor computes in fp32"):
+        IncrementalSession(_default(), precision="fp16")
+    if "triton" in INCREMENTAL_EXECUTORS:
+        with pytest.raises(ev.EvconvError, match="precision 'bf16': the Triton executor's are fp32, tf32, fp16"):
+            IncrementalSession(_default("triton"), executor="triton", precision="bf16")
+
+
+def test_layer_device_times_name_every_node_and_leave_the_state():
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05)]
+    session = IncrementalSession(_default("triton"), threshold=0.0, executor="triton")
+    for f in frames[:2]:
+        before = dict(session.step(f))
+    times = session.executor.layer_device_ms(session.executor.increments_from(frames[2]), repeats=1)
+    assert list(times) == [n.name for n in session.graph.nodes] and all(t > 0 for t in times.values())
+    assert np.array_equal(dict(session.executor.outputs())["image"], before["image"])  # the state restored
+    reference = IncrementalSession(_default("triton"), threshold=0.0)
+    for f in frames:
+        expected = reference.step(f)["image"]
+    assert np.allclose(session.step(frames[2])["image"], expected, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_every_op_increment_matches_dense(name, executor):
     """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""
@@ -360,11 +400,13 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
 
 
-@pytest.mark.parametrize("gate,threshold,tol", [("element", 0.0, 1e-5), ("element", 0.1, 1e-3), ("tile", 0.3, 1e-3)])
-def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol):
+@pytest.mark.parametrize("gate,threshold,tol,precision", [("element", 0.0, 1e-5, "fp32"), ("element", 0.1, 1e-3, "fp32"),
+                                                          ("tile", 0.3, 1e-3, "fp32"), ("element", 0.0, 1e-3, "fp16")])
+def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
-    (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision."""
+    (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision; with
+    fp16 convolutions within 1e-3."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -372,13 +414,16 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol):
     frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
     model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
     sessions = [IncrementalSession(model, {"voxel": frames[0].shape}, threshold=threshold, refresh_every=1000,
-                                   executor=name, gate=gate) for name in ("numpy", "triton")]
+                                   executor=name, gate=gate, precision=p)
+                for name, p in (("numpy", "fp32"), ("triton", precision))]
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:
             assert np.linalg.norm(gpu[name] - spec[name]) <= tol * np.linalg.norm(spec[name]), name
-        assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
-            [l.active_tiles for l in sessions[0].history[-1].layers]
+        if precision == "fp32":  # (fp16 may flush a tiny value to zero)
+            assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
+                [l.active_tiles for l in sessions[0].history[-1].layers]
+    assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
 
 
 @pytest.mark.parametrize("gate", ["element", "tile", "budget"])

@@ -80,7 +80,10 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("threshold", [0.0, 0.3])
-def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
+@pytest.mark.parametrize("storage", ["float32", "float16"])
+def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
+    """float16 storage of y↑ (a half-precision conv's input): its rounding stays in the residual."""
+    storage = getattr(torch, storage)
     rng = np.random.default_rng(len(activity))
     shape = (1, 6, 9, 11)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
@@ -89,16 +92,20 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold):
     scale = np.float32(0.8)
     state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
     scratch = sparsify_scratch(DEVICE)
-    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, scratch=scratch)
+    out = torch.empty(shape, dtype=storage, device=DEVICE)
+    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, out=out, scratch=scratch)
     assert not any(t.any() for t in scratch)  # the last program wrote the scale and zeroed the scratch
     ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
-    y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
+    y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE, storage)
+    assert y.dtype == y_ref.dtype == storage
     torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(mask, mask_ref, rtol=0, atol=0)
     for got, want in zip(state, ref_state):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.cpu().numpy(), TILE))
-    np.testing.assert_allclose((y + state[0]).cpu().numpy(), residual + x, rtol=1e-6, atol=1e-6)  # nothing lost
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.float().cpu().numpy(), TILE))
+    np.testing.assert_allclose((y.float() + state[0]).cpu().numpy(), residual + x, rtol=1e-6, atol=1e-6)  # nothing lost
+    if storage == torch.float16 and activity == "all":
+        assert state[0].abs().max() > 0  # the rounding to float16 is what the residual holds
 
 
 CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
@@ -253,5 +260,8 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
     assert float((y.float() - y_ref).abs().max()) <= 4e-3 * scale
     if activity == "none":
         assert not y.any()
+    wide = ConvBuffers.allocate(shape, (1, 5, 9, 11), TILE, device=DEVICE)  # float32 out: only the sums' rounding
+    y32, _, _ = masked_conv(xh, wh, _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE, buffers=wide)
+    assert y32.dtype == torch.float32 and float((y32 - y_ref).abs().max()) <= 1e-5 * scale
     with pytest.raises(KernelInputError, match="storage dtypes"):
         masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)

@@ -195,8 +195,9 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
     # the step replays its own graph, which cannot be captured into another: timed by events
     replay = [float(triton.testing.do_bench(lambda: session.executor.step({name: inc}), rep=100, return_mode="median"))
               for inc in increments]
+    kernel_ms = sum(session.executor.layer_device_ms({name: increments[-1]}).values())
     return dict(steps=len(frames), kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
-                    session.executor, {name: increments[-1]})),
+                    session.executor, {name: increments[-1]})), kernel_ms_per_step=kernel_ms,
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                 skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
@@ -304,7 +305,7 @@ PARTS = [
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
+     "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH),

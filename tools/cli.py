@@ -120,7 +120,8 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
     options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
                    history=None,  # the commands report over all their --steps
                    refresh_with="torch" if args.device == "cuda" else "onnxruntime", gate=args.gate,
-                   budget=args.tile_budget, state_threshold=args.state_threshold)
+                   budget=args.tile_budget, state_threshold=args.state_threshold,
+                   precision=getattr(args, "precision", None))
     return IncrementalSession(model, shapes, **{**options, **overrides})
 
 
@@ -205,7 +206,8 @@ def cmd_profile(args, console) -> int:
     with progress:
         report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
-                  device=args.device, gate=args.gate, tile_budget=args.tile_budget,
+                  device=args.device, precision=session.executor.precision, gate=args.gate,
+                  tile_budget=args.tile_budget,
                   state_threshold=args.state_threshold, **report)
     if args.plots:
         write_report(report, probes, args.plots)
@@ -414,6 +416,9 @@ def _device_option(p):
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                    help="auto (default: cuda when a GPU is visible), cpu (the NumPy reference executor) or cuda "
                         "(the Triton executor; its refresh runs the torch dense executor)")
+    p.add_argument("--precision", choices=("fp32", "tf32", "fp16"),
+                   help="of the convolutions on cuda: fp32 (default, exact), tf32 (as torch's cuDNN by default) "
+                        "or fp16 (half-precision increments and weights, fp32 sums: fastest); the CPU computes in fp32")
 
 
 def _profile_options(p):

@@ -98,8 +98,12 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
         session.executor.probes = set(probes.layers)
     rows = validate(session, frames, on_step=collect)
     session.executor.probes = set()
-    captured = captured_step_ms(session, {first_input: previous["increment"]}) if rows and len(rows) > 1 else None
+    last = {first_input: previous["increment"]} if rows and len(rows) > 1 else None
+    captured = captured_step_ms(session, last) if last else None
     layers = layer_rows(session)
+    device_ms = layer_device_ms(session, last) if captured is not None else None
+    for layer in layers if device_ms else []:
+        layer["device_ms_per_step"] = device_ms[layer["node"]]
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
     executed = sum(l["executed_mflops"] for l in layers)
@@ -113,6 +117,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   most_sparsity_lost=worst["node"])
     if captured is not None:
         totals["captured_ms_per_step"] = captured
+    if device_ms:
+        totals["device_ms_per_step"] = sum(device_ms.values())
     return dict(executor=session.executor.name, steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),
                 tile=dict(height=session.tile.height, width=session.tile.width, channels=session.tile.channels),
                 layers=layers, totals=totals,
@@ -126,13 +132,13 @@ def captured_step_ms(session: IncrementalSession, increments: dict, repeats: int
     """On a GPU, the steady-state step as the captured CUDA graph runs it (no per-layer stats, nothing read
     back), timed by CUDA events over replays of the stream's last real input increment; None elsewhere. It
     advances the state, so it runs after the report's steps."""
-    executor = session.executor
-    if getattr(executor, "device", None) is None or executor.device.type != "cuda":
+    executor = _gpu_executor(session)
+    if executor is None:
         return None
     import torch
 
     increments = {name: torch.from_numpy(v).to(executor.device) for name, v in increments.items()}
-    executor.collect_stats = False
+    collect, executor.collect_stats = executor.collect_stats, False
     try:
         executor.step(increments)  # capture
         start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
@@ -143,7 +149,18 @@ def captured_step_ms(session: IncrementalSession, increments: dict, repeats: int
         torch.cuda.synchronize()
         return start.elapsed_time(end) / repeats
     finally:
-        executor.collect_stats = True
+        executor.collect_stats = collect
+
+
+def layer_device_ms(session: IncrementalSession, increments: dict) -> dict[str, float] | None:
+    """On a GPU, each layer's kernel time in a step on the stream's last increment (the torch profiler)."""
+    executor = _gpu_executor(session)
+    return None if executor is None else executor.layer_device_ms(increments)
+
+
+def _gpu_executor(session: IncrementalSession):
+    executor = session.executor
+    return executor if getattr(executor, "device", None) is not None and executor.device.type == "cuda" else None
 
 
 def _count(value: float) -> str:
@@ -152,8 +169,9 @@ def _count(value: float) -> str:
 
 def render_table(report: dict, title: str) -> Table:
     """The per-layer table; the layer that loses the most sparsity is marked."""
+    gpu = "device_ms_per_step" in report["totals"]
     table = Table("layer", "op", "output", "active tiles", "p95", "of", "skipped", "dense MFLOPs", "executed MFLOPs",
-                  "ms/step", "fallback", "state KiB", title=title)
+                  "ms/step", *["GPU us/step"] * gpu, "fallback", "state KiB", title=title)
     worst = report["totals"]["most_sparsity_lost"]
     for l in report["layers"]:
         marked = l["node"] == worst
@@ -161,27 +179,35 @@ def render_table(report: dict, title: str) -> Table:
                       "x".join(str(d) for d in l["output_shape"]),
                       _count(l["active_tiles_mean"]), _count(l["active_tiles_p95"]), f"{l['total_tiles']:,}",
                       f"{l['skipped_fraction']:.1%}", f"{l['dense_mflops']:.2f}", f"{l['executed_mflops']:.2f}",
-                      f"{l['ms_per_step']:.2f}", "yes" if l["dense_fallback"] else "", f"{l['state_bytes'] / 1024:.0f}",
-                      style="bold red" if marked else None)
+                      f"{l['ms_per_step']:.2f}", *_gpu_us(l, gpu), "yes" if l["dense_fallback"] else "",
+                      f"{l['state_bytes'] / 1024:.0f}", style="bold red" if marked else None)
     t = report["totals"]
     table.add_row("total", "", "", "", "", "", f"{t['skipped_fraction']:.1%}", f"{t['dense_mflops']:.2f}",
-                  f"{t['executed_mflops']:.2f}", f"{t['ms_per_step']:.2f}", "", f"{t['state_bytes'] / 1024:.0f}",
-                  style="bold")
+                  f"{t['executed_mflops']:.2f}", f"{t['ms_per_step']:.2f}", *_gpu_us(t, gpu), "",
+                  f"{t['state_bytes'] / 1024:.0f}", style="bold")
     return table
 
 
+def _gpu_us(row: dict, shown: bool) -> list[str]:
+    """The GPU kernel time column, where the report has one."""
+    return [f"{1e3 * row['device_ms_per_step']:.1f}"] if shown else []
+
+
 def markdown_table(report: dict) -> str:
+    gpu = "device_ms_per_step" in report["totals"]
     lines = ["| layer | op | output | active tiles (mean / p95 / total) | skipped FLOPs | dense MFLOPs | executed MFLOPs "
-             "| ms/step | dense fallback | state KiB |", "| --- " * 10 + "|"]
+             "| ms/step |" + " GPU us/step |" * gpu + " dense fallback | state KiB |", "| --- " * (10 + gpu) + "|"]
     for l in report["layers"]:
         mark = " (most sparsity lost)" if l["node"] == report["totals"]["most_sparsity_lost"] else ""
         lines.append(f"| {l['node']}{mark} | {l['op']} | {'x'.join(map(str, l['output_shape']))} "
                      f"| {_count(l['active_tiles_mean'])} / {_count(l['active_tiles_p95'])} / {l['total_tiles']} "
                      f"| {l['skipped_fraction']:.1%} | {l['dense_mflops']:.2f} | {l['executed_mflops']:.2f} "
-                     f"| {l['ms_per_step']:.2f} | {'yes' if l['dense_fallback'] else 'no'} | {l['state_bytes'] / 1024:.0f} |")
+                     f"| {l['ms_per_step']:.2f} |" + "".join(f" {v} |" for v in _gpu_us(l, gpu))
+                     + f" {'yes' if l['dense_fallback'] else 'no'} | {l['state_bytes'] / 1024:.0f} |")
     t = report["totals"]
     lines.append(f"| total | | | | {t['skipped_fraction']:.1%} | {t['dense_mflops']:.2f} | {t['executed_mflops']:.2f} "
-                 f"| {t['ms_per_step']:.2f} | | {t['state_bytes'] / 1024:.0f} |")
+                 f"| {t['ms_per_step']:.2f} |" + "".join(f" {v} |" for v in _gpu_us(t, gpu))
+                 + f" | {t['state_bytes'] / 1024:.0f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -228,8 +228,8 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
                 precision: str = "ieee", buffers: ConvBuffers | None = None):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
-    KW), or (C, M, KH, KW) when transposed, of x's dtype; precision "ieee" (exact fp32) or "tf32" (fp32
-    storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
+    KW), or (C, M, KH, KW) when transposed, of x's dtype; y↑ in x's dtype or float32 (the buffers' `out`);
+    precision "ieee" (exact fp32) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips."""
     if x.dtype not in STORAGE:
@@ -240,7 +240,9 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     if (w.shape[0] if transposed else w.shape[1]) != c:
         raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels")
     b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
-    check_tensors("masked_conv", dtype=x.dtype, shape=out_shape, out=b.out)
+    if b.out.dtype not in (x.dtype, torch.float32):
+        raise KernelInputError(f"masked_conv: 'out' is {b.out.dtype}; it takes x's dtype ({x.dtype}) or float32")
+    check_tensors("masked_conv", dtype=b.out.dtype, shape=out_shape, out=b.out)
     conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
     _, _, oth, otw = b.out_mask.shape

@@ -43,13 +43,13 @@ def mask_pixels(mask: torch.Tensor, tile, height: int, width: int) -> torch.Tens
     return pix.permute(0, 1, 2, 4, 3, 5).reshape(n, cb, th * tile.height, tw * tile.width)[..., :height, :width]
 
 
-def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile):
-    """The Triton kernel's contract: returns (y↑, mask); residual, rolling and scale change in place."""
+def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile, storage=torch.float32):
+    """The Triton kernel's contract: returns (y↑ in `storage`, mask); residual, rolling and scale change in place."""
     k = threshold * scale
     carried = residual + x
     rounded = k * torch.floor(0.5 + carried / k) if float(k) > 0 else carried
-    emitted = torch.where(x != 0, rounded, 0.0)  # an unchanged value holds its residual
-    residual.copy_(carried - emitted)
+    emitted = torch.where(x != 0, rounded, 0.0).to(storage)  # an unchanged value holds its residual
+    residual.copy_(carried - emitted.float())
     rolling.add_(rolling_weight * (x - rolling))
     scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
     return emitted, tile_mask(emitted, tile)

@@ -8,6 +8,7 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     residual = carried - y↑
     rolling += w · (x↑ - rolling);  sumsq += Σ rolling²
     mask    = the edge bits of y↑ per (channel block, tile)
+    (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
     scale   = sqrt(sumsq / numel), written by the last program to finish (the next step's k), which also
               zeroes the scratch: the step is one launch
 """
@@ -51,7 +52,9 @@ def _sparsify_kernel(
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
         emitted = tl.where(x != 0, emitted, 0.0)
-    tl.store(out_ptr + offsets, emitted, mask=inside)
+    stored = emitted.to(out_ptr.dtype.element_ty)  # fp16 storage: its rounding goes into the residual
+    emitted = stored.to(tl.float32)
+    tl.store(out_ptr + offsets, stored, mask=inside)
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
@@ -71,7 +74,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
     (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile" (emit a whole (channel block, tile) unit whose carried
     RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
-    leaves as zeros) may be planned buffers."""
+    leaves as zeros) may be planned buffers; `out` may be float16 (y↑ as stored, its rounding kept in the
+    residual)."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
@@ -79,6 +83,9 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     n, c, h, w = x.shape
     grid_shape = tile.grid(x.shape)
     out = torch.empty_like(x) if out is None else out
+    if out.dtype not in (torch.float32, torch.float16):
+        raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
+    check_tensors("sparsify", dtype=out.dtype, out=out, shape=x.shape)
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device) if scratch is None else scratch
     _, cb, th, tw = grid_shape

@@ -9,6 +9,7 @@ NumPy executors are the specification the others are tested against.
 from __future__ import annotations
 
 import abc
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -80,12 +81,12 @@ class IncrementalExecutor(abc.ABC):
         """Advance by the increments of the non-state inputs (the state feeds back inside); per-layer stats."""
 
     @abc.abstractmethod
-    def outputs(self) -> dict[str, np.ndarray]:
-        """The running output sums, as NumPy copies."""
+    def outputs(self) -> Mapping[str, np.ndarray]:
+        """The running output sums, as NumPy copies (a device executor copies each when it is first read)."""
 
     @abc.abstractmethod
-    def previous_inputs(self) -> dict[str, np.ndarray]:
-        """x(n-1) of every graph input, the state inputs included, as NumPy copies."""
+    def previous_inputs(self, names=None) -> dict[str, np.ndarray]:
+        """x(n-1) of the graph inputs `names` (None: all, the state inputs included), as NumPy copies."""
 
     # ---------------------------------------------------------------- shared: what follows from the rules
     def needed_dense_values(self) -> set[str]:
@@ -103,12 +104,12 @@ class IncrementalExecutor(abc.ABC):
 
     def increments_from(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """x(n) - x(n-1) of the given (non-state) inputs."""
-        previous = self.previous_inputs()
+        previous = self.previous_inputs(feeds)
         return {name: value - previous[name] for name, value in feeds.items()}
 
     def inputs_after(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """x(n-1) + x↑(n) of the given (non-state) inputs."""
-        previous = self.previous_inputs()
+        previous = self.previous_inputs(increments)
         return {name: previous[name] + inc for name, inc in increments.items()}
 
     def dense_feeds(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -18,6 +18,7 @@ the Triton kernel executes it.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 
@@ -176,10 +177,14 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
     name = "numpy"
 
     def __init__(self, graph: Graph, plan: Plan, spec: tiles.TileSpec, state_map: dict[str, str],
-                 device: str | None = None):
+                 device: str | None = None, precision: str | None = None):
         if device not in (None, "cpu"):
             raise EvconvError(f"the NumPy executor runs on the CPU, not on '{device}'")
+        if precision not in (None, "fp32"):
+            raise EvconvError(f"precision '{precision}': the NumPy executor computes in fp32 (tf32 and fp16 are "
+                              "the Triton executor's)")
         super().__init__(graph, plan, spec, state_map)
+        self.precision = "fp32"
         self.state = plan.allocate()
         self.temporaries = plan.temporaries.allocate()  # each step's increments and masks live here
         self.accumulated = {k[1] for k in self.state if k[0] == "accumulator"}
@@ -207,8 +212,8 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
     def outputs(self) -> dict[str, np.ndarray]:
         return {name: self.state[("output_sum", name)].copy() for name in self.graph.outputs}
 
-    def previous_inputs(self) -> dict[str, np.ndarray]:
-        return {name: self.state[("previous_input", name)].copy() for name in self.graph.inputs}
+    def previous_inputs(self, names=None) -> dict[str, np.ndarray]:
+        return {name: self.state[("previous_input", name)].copy() for name in (self.graph.inputs if names is None else names)}
 
     # ---------------------------------------------------------------- one incremental step
     def step(self, increments: dict[str, np.ndarray]) -> list[LayerStats]:
@@ -227,23 +232,29 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         stats = []
         self.probed = {}
         for index, node in enumerate(self.graph.nodes):
-            start = time.perf_counter()
-            outs, out_masks, executed = self._node_increment(node, incs, masks)
-            for name, value, mask in zip(node.outputs, outs, out_masks):
-                self._produced(name, value, mask, incs, masks)
-            first = masks[node.outputs[0]]
-            if self.collect_stats:
-                stats.append(LayerStats(node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel")
-                                        else first.size, self.dense_flops[node.name], executed(),
-                                        self.rules[node.name].dense_fallback, self._elapsed(start)))
-            if node.name in self.probes:
-                self.probed[node.name] = self._active(first)
-            for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
-                if name and self.last_use.get(name) == index:
-                    if name in self.accumulated:
-                        self._accumulate(name, incs[name])
-                    incs.pop(name, None)
-                    masks.pop(name, None)
+            with self._node_scope(node):
+                stats += self._advance_node(index, node, incs, masks)
+        return stats
+
+    def _advance_node(self, index: int, node: Node, incs, masks) -> list[LayerStats]:
+        start = time.perf_counter()
+        outs, out_masks, executed = self._node_increment(node, incs, masks)
+        for name, value, mask in zip(node.outputs, outs, out_masks):
+            self._produced(name, value, mask, incs, masks)
+        first = masks[node.outputs[0]]
+        stats = []
+        if self.collect_stats:
+            stats.append(LayerStats(node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel")
+                                    else first.size, self.dense_flops[node.name], executed(),
+                                    self.rules[node.name].dense_fallback, self._elapsed(start)))
+        if node.name in self.probes:
+            self.probed[node.name] = self._active(first)
+        for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
+            if name and self.last_use.get(name) == index:
+                if name in self.accumulated:
+                    self._accumulate(name, incs[name])
+                incs.pop(name, None)
+                masks.pop(name, None)
         return stats
 
     def _produced(self, name, value, mask, incs, masks):
@@ -299,6 +310,10 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     def _elapsed(self, start: float) -> float:
         return time.perf_counter() - start
+
+    def _node_scope(self, node: Node):
+        """Around each node's work in a step (a device executor's profiler names it there)."""
+        return contextlib.nullcontext()
 
     def _accumulate(self, name: str, increment) -> None:
         self.state[("accumulator", name)] += increment

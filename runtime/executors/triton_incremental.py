@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Mapping
 
 import numpy as np
 import torch
@@ -30,12 +31,42 @@ from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrement
 from .torch_ref import to_device, torch_dtype
 
 
+class DeviceOutputs(Mapping):
+    """Output tensors read as NumPy arrays, each copied from the device when first read."""
+
+    def __init__(self, tensors: dict[str, torch.Tensor]):
+        self._tensors, self._arrays = tensors, {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._arrays:
+            self._arrays[name] = self._tensors[name].cpu().numpy()
+        return self._arrays[name]
+
+    def __iter__(self):
+        return iter(self._tensors)
+
+    def __len__(self) -> int:
+        return len(self._tensors)
+
+
+# precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
+# Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
+# recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
+# convolutions use by default.
+PRECISIONS = {"fp32": (torch.float32, "ieee"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
+
+
 class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     name = "triton"
     ops = torch_ref
 
-    def __init__(self, graph: Graph, plan, spec: tiles.TileSpec, state_map: dict[str, str], device: str | None = None):
+    def __init__(self, graph: Graph, plan, spec: tiles.TileSpec, state_map: dict[str, str], device: str | None = None,
+                 precision: str | None = None):
         IncrementalExecutor.__init__(self, graph, plan, spec, state_map)
+        if (precision or "fp32") not in PRECISIONS:
+            raise EvconvError(f"precision '{precision}': the Triton executor's are {', '.join(PRECISIONS)}")
+        self.precision = precision or "fp32"
+        storage, self._dot_precision = PRECISIONS[self.precision]
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if self.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") != "1":
             raise EvconvError("the Triton executor needs a CUDA GPU; on a CPU it runs only under Triton's "
@@ -67,6 +98,19 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
                                                            graph.values[n.outputs[0]].shape, spec, device=self.device)
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
+        # the sparsifiers read only by masked conv kernels store y↑ in the conv storage, those convs' weights too
+        kernel_convs = {n.name for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.attrs["group"] == 1
+                        and n.inputs[1] in graph.constants}
+        readers = {}
+        for n in graph.nodes:
+            for v in n.inputs:
+                readers.setdefault(v, set()).add(n.name)
+        sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
+        stored = {v for v in sparsified if readers.get(v, {None}) <= kernel_convs and v not in self.output_names}
+        self._sparse_out = {v: torch.empty(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
+                                           device=self.device) for v in sparsified}
+        self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
+                         if n.name in kernel_convs and n.inputs[0] in stored}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -89,11 +133,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 reset.append(name)
         return sorted(set(reset))
 
-    def outputs(self) -> dict[str, np.ndarray]:
-        return {name: self.state[("output_sum", name)].to("cpu", copy=True).numpy() for name in self.graph.outputs}
+    def outputs(self) -> Mapping[str, np.ndarray]:
+        """A snapshot on the device, copied to the host output by output when read: a recurrent model's
+        states (megabytes, each step) cross only if asked for."""
+        return DeviceOutputs({name: self.state[("output_sum", name)].clone() for name in self.graph.outputs})
 
-    def previous_inputs(self) -> dict[str, np.ndarray]:
-        return {name: self.state[("previous_input", name)].to("cpu", copy=True).numpy() for name in self.graph.inputs}
+    def previous_inputs(self, names=None) -> dict[str, np.ndarray]:
+        return {name: self.state[("previous_input", name)].to("cpu", copy=True).numpy()
+                for name in (self.graph.inputs if names is None else names)}
+
+    def increments_from(self, feeds) -> dict[str, torch.Tensor]:
+        """On the device: only the new inputs cross."""
+        return {name: self._tensor(value) - self.state[("previous_input", name)] for name, value in feeds.items()}
 
     def step(self, increments) -> list[LayerStats]:
         """Increments as NumPy arrays or device tensors."""
@@ -105,6 +156,32 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             self._static[name].copy_(self._tensor(value), non_blocking=True)
         self._graph.replay()
         return []
+
+    def layer_device_ms(self, increments, repeats: int = 3) -> dict[str, float]:
+        """Per node, the time its kernels take on the device in a step, by the torch profiler (on a CPU,
+        under the interpreter: its CPU time): what the captured graph replays, without the gaps between
+        launches. A mean over `repeats` eager steps on `increments`; the state is restored afterwards."""
+        from torch.profiler import ProfilerActivity, profile, record_function
+
+        increments = {name: self._tensor(v) for name, v in increments.items()}
+        saved = {key: buf.clone() for key, buf in self.state.items()}
+        collect, self.collect_stats = self.collect_stats, False
+        on_device = self.device.type == "cuda"
+        self._node_scope = lambda node: record_function(f"evconv::{node.name}")
+        try:
+            NumpyIncrementalExecutor.step(self, increments)  # compiles what a first step compiles
+            with profile(activities=[ProfilerActivity.CPU] + [ProfilerActivity.CUDA] * on_device) as prof:
+                for _ in range(repeats):
+                    NumpyIncrementalExecutor.step(self, increments)
+                if on_device:
+                    torch.cuda.synchronize(self.device)
+        finally:
+            del self._node_scope
+            self.collect_stats = collect
+            for key, buf in self.state.items():
+                buf.copy_(saved[key])
+        times = {e.key: e.device_time_total if on_device else e.cpu_time_total for e in prof.key_averages()}
+        return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
 
     def _capture(self, increments) -> None:
         """Warm up (compiles the kernels) and capture one step; the state is restored, so capturing
@@ -185,8 +262,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
         if node.attrs["group"] == 1:
+            w = self._weights.get(node.name, w)
             y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
-                                             buffers=buffers)
+                                             self._dot_precision, buffers)
         else:  # grouped: the mask kernel decides the tiles, torch convolves the increment densely
             one = {**node.attrs, "group": 1}
             out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], one, self.spec, transposed, buffers)
@@ -212,7 +290,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             gate = "tile"  # a budget of every unit is the tile gate
         if x.ndim == 4 and gate in SPARSIFY_KERNEL_GATES:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
-                               self.spec, scratch=self._scratch[name], gate=gate)
+                               self.spec, out=self._sparse_out[name], scratch=self._scratch[name], gate=gate)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
