@@ -226,6 +226,7 @@ def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
     return float(triton.testing.do_bench(graph.replay, rep=200, return_mode="median"))
 
 
+RUNS = [("fp32", 0.0), ("fp16", 0.0), ("fp16", 0.1)]  # (c), (d): (conv precision, t_p)
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
 
 
@@ -237,13 +238,13 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1)
         stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps, batch)
         model = stream.model_for(load_model(fixtures / "models" / model_name))
         frames = [x.copy() for x in stream.frames()]
-        for threshold in (0.0, 0.1):
+        for precision, threshold in RUNS:
             session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
-                                         device="cuda", refresh_with="torch")
-            rows.append(dict(model=model_name, encoding=encoding, batch=batch, threshold=threshold,
+                                         device="cuda", refresh_with="torch", precision=precision)
+            rows.append(dict(model=model_name, encoding=encoding, batch=batch, precision=precision, threshold=threshold,
                              **_measure(session, frames)))
         dense = dense_baselines(session, frames[-1])
-        for row in rows[-2:]:
+        for row in rows[-len(RUNS):]:
             row.update(dense)
             best = min(dense["dense_eager_fp32_ms"], dense["dense_graph_fp32_ms"], dense["dense_graph_fp16_ms"])
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
@@ -305,12 +306,12 @@ PARTS = [
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step",
+     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
-     ["model", "encoding", "batch", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
+     ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
       "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
 ]
 
