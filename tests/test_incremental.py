@@ -192,6 +192,26 @@ def test_without_layer_stats_steps_stay_exact_and_outputs_are_each_steps_own(exe
     assert not np.allclose(outputs[1]["image"], outputs[3]["image"])  # the frames differ
 
 
+@pytest.mark.parametrize("every", [1, 2])
+def test_dense_convs_equal_the_masked_ones(every):
+    """Convs the GPU executor runs densely (all of them, or every other one between masked ones) give the
+    NumPy executor's outputs; their work counts as dense."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.004, seed=3)]
+    spec, gpu = (IncrementalSession(_default("triton"), threshold=0.0, executor=name) for name in ("numpy", "triton"))
+    convs = [n.name for n in gpu.graph.nodes if n.op == "Conv"]
+    dense = set(convs[every - 1::every])  # the first conv (the only sparse one here) stays masked in [2]
+    gpu.executor.dense_convs = dense
+    for f in frames:
+        theirs, ours = spec.step(f), gpu.step(f)
+        for name in theirs:
+            assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
+    layers = {l.node: l for l in gpu.history[-1].layers}
+    assert all(layers[c].executed_flops == layers[c].dense_flops for c in dense)
+    assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
+
+
 def test_a_precision_an_executor_lacks_is_refused_by_name():
     with pytest.raises(ev.EvconvError, match="precision 'fp16': the NumPy executor computes in fp32"):
         IncrementalSession(_default(), precision="fp16")

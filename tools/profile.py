@@ -104,6 +104,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
     device_ms = layer_device_ms(session, last) if captured is not None else None
     for layer in layers if device_ms else []:
         layer["device_ms_per_step"] = device_ms[layer["node"]]
+        layer["dense_when_captured"] = layer["node"] in session.executor.dense_convs
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
     executed = sum(l["executed_mflops"] for l in layers)

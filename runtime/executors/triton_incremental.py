@@ -49,6 +49,9 @@ class DeviceOutputs(Mapping):
         return len(self._tensors)
 
 
+# A conv whose computed output tiles reach this fraction runs faster dense (cuDNN on the whole increment):
+# the masked kernel costs about 2.4x cuDNN per computed tile (results/bench_gpu/h100_83be650, fp16).
+DENSE_FROM = 0.5
 # precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
 # Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
 # recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
@@ -111,6 +114,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
+        # convs run densely by cuDNN on the increment (an all-active output mask): at least `dense_from` of
+        # their output tiles were computed when the step was captured (None: never; tests set dense_convs)
+        self.dense_from: float | None = DENSE_FROM
+        self.dense_convs: set[str] = set()
+        self._all_active = {n.name: to_device(tiles.tile_mask(np.ones(graph.values[n.outputs[0]].shape, np.float32), spec),
+                                              self.device) for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -184,15 +193,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
 
     def _capture(self, increments) -> None:
-        """Warm up (compiles the kernels) and capture one step; the state is restored, so capturing
-        advances nothing."""
+        """Warm up (compiles the kernels), choose the dense convs from the warm-up's activity, and capture
+        one step; the state is restored, so capturing advances nothing."""
         self._static = {name: self._tensor(v).clone() for name, v in increments.items()}
         saved = {key: buf.clone() for key, buf in self.state.items()}
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):
-            for _ in range(2):
-                NumpyIncrementalExecutor.step(self, self._static)
+            NumpyIncrementalExecutor.step(self, self._static)
+            if self.dense_from is not None:
+                self.dense_convs = {name for name, b in self._conv_buffers.items()
+                                    if self._fraction(b.out_mask) >= self.dense_from}
+            NumpyIncrementalExecutor.step(self, self._static)
         torch.cuda.current_stream().wait_stream(side)
         self._graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self._graph):
@@ -261,6 +273,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
+        if node.name in self.dense_convs:
+            y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
+            mask = self._all_active[node.name]
+            return [y], [mask], lambda: self.dense_flops[node.name]
         if node.attrs["group"] == 1:
             w = self._weights.get(node.name, w)
             y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
