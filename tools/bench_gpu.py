@@ -200,6 +200,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                     session.executor, {name: increments[-1]})), kernel_ms_per_step=kernel_ms,
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                 skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
+                dense_convs=len(session.executor.dense_convs),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
@@ -306,7 +307,7 @@ PARTS = [
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step",
+     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH),
