@@ -11,7 +11,8 @@ table. The budget gate runs once per --budgets value (the largest fraction of ti
 step); the other gates ignore it. Each point is one run of the cross product of the lists; skipped FLOPs
 are over the conv-like layers (Conv, ConvTranspose, Gemm) on the incremental steps; the error is the worst
 and mean relative L2 of the primary outputs (not recurrent states) against onnxruntime's own recurrence;
-the latency is the median step of this machine's executor (numpy) against onnxruntime's dense run. Where
+the latency is the median step of the executor (numpy; with --device cuda the Triton executor's eager step
+with stats) against onnxruntime's dense run on this machine's CPU. Where
 t_p, the step or the refresh period takes several values, DIR/ablation.png draws skipped FLOPs, error and
 latency against each of them.
 """
@@ -34,15 +35,19 @@ from .tables import markdown_table
 
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
-              budget: float = 1.0, tile: TileSpec = TileSpec(), step_ms: float = 1.0) -> dict:
-    """One run: `steps` steps of `step_ms` over a 50 ms window, a dense refresh every `refresh` (0: never)."""
+              budget: float = 1.0, tile: TileSpec = TileSpec(), step_ms: float = 1.0, device: str = "cpu",
+              precision: str | None = None) -> dict:
+    """One run: `steps` steps of `step_ms` over a 50 ms window, a dense refresh every `refresh` (0: never);
+    on device "cuda" the Triton executor, refreshed by the torch dense one (the error is still onnxruntime's)."""
     stream = EventStream(events, encoding, 50.0, step_ms, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
-                                 gate=gate, budget=budget, history=None, tile=tile)
+                                 gate=gate, budget=budget, history=None, tile=tile, device=device,
+                                 refresh_with="torch" if device == "cuda" else "onnxruntime", precision=precision)
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
-    return dict(events=Path(events).name, gate=gate, threshold=threshold, budget=budget, steps=len(rows),
+    return dict(events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
+                threshold=threshold, budget=budget, steps=len(rows),
                 step_ms=step_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
                 dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
                 conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
@@ -138,6 +143,9 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--step-ms", default="1", help="step lengths in ms (default 1)")
     parser.add_argument("--refresh", default="100", help="refresh periods in steps, 'never' for none (default 100)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                        help="cpu (the NumPy executor, default) or cuda (the Triton executor)")
+    parser.add_argument("--precision", choices=("fp32", "tf32", "fp16"), help="of the convs on cuda (default fp32)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     model = load_model(args.model)
@@ -150,14 +158,23 @@ def main(argv=None):
         parser.error(f"--thresholds, --step-ms, --refresh and --budgets are comma-separated numbers ({exc})")
     runs = [(events, gate, budget) for events in args.events for gate in args.gates.split(",")
             for budget in (budgets if gate == "budget" else [1.0])]
+    where = f"{_card()}, {args.precision or 'fp32'}" if args.device == "cuda" else "NumPy on the CPU"
+    title = (f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, step {args.step_ms} ms, "
+             f"refresh {args.refresh} ({where})")
     points = []
     for (events, gate, budget), threshold, step_ms, refresh in product(runs, thresholds, step_lengths, refreshes):
         points.append(run_point(model, events, args.encoding, gate, threshold, args.steps, refresh, budget,
-                                step_ms=step_ms))
+                                step_ms=step_ms, device=args.device, precision=args.precision))
         print(f"{_label(points[-1])} t_p {threshold:g}: {points[-1]['conv_skipped']:.1%} skipped, "
               f"error {points[-1]['worst_primary_rel_l2']:.1e}", flush=True)
-    print(write(points, Path(args.out), f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, "
-                                        f"step {args.step_ms} ms, refresh {args.refresh}"))
+        text = write(points, Path(args.out), title)  # after every point: a long sweep cut short keeps its points
+    print(text)
+
+
+def _card() -> str:
+    import torch
+
+    return torch.cuda.get_device_name()
 
 
 if __name__ == "__main__":

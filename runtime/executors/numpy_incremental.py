@@ -234,19 +234,21 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         for index, node in enumerate(self.graph.nodes):
             with self._node_scope(node):
                 stats += self._advance_node(index, node, incs, masks)
-        return stats
+        return self._read_stats(stats)
 
-    def _advance_node(self, index: int, node: Node, incs, masks) -> list[LayerStats]:
-        start = time.perf_counter()
+    def _advance_node(self, index: int, node: Node, incs, masks) -> list:
+        """The node's increments; its LayerStats (or, on a device, what reads them after the step)."""
+        stop = self._stopwatch()
         outs, out_masks, executed = self._node_increment(node, incs, masks)
         for name, value, mask in zip(node.outputs, outs, out_masks):
             self._produced(name, value, mask, incs, masks)
         first = masks[node.outputs[0]]
         stats = []
         if self.collect_stats:
-            stats.append(LayerStats(node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel")
-                                    else first.size, self.dense_flops[node.name], executed(),
-                                    self.rules[node.name].dense_fallback, self._elapsed(start)))
+            seconds = stop()
+            stats.append(self._layer_stats(lambda: LayerStats(
+                node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel") else first.size,
+                self.dense_flops[node.name], executed(), self.rules[node.name].dense_fallback, seconds())))
         if node.name in self.probes:
             self.probed[node.name] = self._active(first)
         for name in set(node.inputs):  # temporaries die at their last use: their slots serve later values
@@ -308,8 +310,20 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
     def _active(self, mask) -> np.ndarray:
         return tiles.active(mask)
 
-    def _elapsed(self, start: float) -> float:
-        return time.perf_counter() - start
+    def _stopwatch(self):
+        """Started now; calling it stops it and gives what reads the seconds."""
+        start = time.perf_counter()
+
+        def stop():
+            seconds = time.perf_counter() - start
+            return lambda: seconds
+        return stop
+
+    def _layer_stats(self, read):
+        return read()  # at once: a later value of the step may take this one's slot
+
+    def _read_stats(self, stats: list) -> list[LayerStats]:
+        return stats
 
     def _node_scope(self, node: Node):
         """Around each node's work in a step (a device executor's profiler names it there)."""

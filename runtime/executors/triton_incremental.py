@@ -12,7 +12,6 @@ need the host and run the same step eagerly. On a CPU it runs under Triton's int
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Mapping
 
 import numpy as np
@@ -257,10 +256,26 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _active(self, mask) -> np.ndarray:
         return (mask != 0).cpu().numpy()
 
-    def _elapsed(self, start: float) -> float:
+    def _stopwatch(self):
+        """On CUDA, events around the node's kernels: its time on the GPU's timeline, read after the step."""
+        if self.device.type != "cuda":
+            return super()._stopwatch()
+        start = torch.cuda.Event(enable_timing=True)
+        start.record()
+
+        def stop():
+            end = torch.cuda.Event(enable_timing=True)
+            end.record()
+            return lambda: start.elapsed_time(end) / 1e3
+        return stop
+
+    def _layer_stats(self, read):
+        return read  # after the step: every mask and count is its node's own buffer, so nothing waits per node
+
+    def _read_stats(self, stats: list) -> list[LayerStats]:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
-        return time.perf_counter() - start
+        return [read() for read in stats]
 
     def _unchanged(self, variables, masks) -> bool:
         return False  # deciding would wait for the device: the kernels skip inactive tiles themselves
