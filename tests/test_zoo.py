@@ -34,7 +34,7 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
 
     assert main(["--quick", "--device", "cpu", "--out", str(tmp_path)]) == 0
     rows = list(csv.DictReader(open(tmp_path / "zoo_bench.csv")))
-    assert [r["network"] for r in rows] == [f"{name} (random)" for name in zoo.NETWORKS]
+    assert [r["network"] for r in rows] == [f"{name} (random)" for name in zoo.PAPER]
     for r in rows:
         assert float(r["dense_ms"]) > 0 and float(r["incremental_ms"]) > 0
         assert 0 < float(r["executed_mflops"]) <= float(r["dense_mflops"])
@@ -52,6 +52,9 @@ def test_delayed_unet_tool_compares_both_networks_layer_by_layer(tmp_path):
     from evconv.tools.delayed_unet import main
 
     assert main(["--steps", "2", "--size", "32x48", "--out", str(tmp_path)]) == 0
+    assert main(["--steps", "2", "--size", "32x48", "--encoding", "count", "--out", str(tmp_path / "count")]) == 0
+    on_counts = json.loads((tmp_path / "count" / "delayed_unet.json").read_text())
+    assert sorted(on_counts["layers"]) == ["delayed_unet_count", "evflownet_count"]
     result = json.loads((tmp_path / "delayed_unet.json").read_text())
     for network in ("evflownet", "delayed_unet"):
         layers = result["layers"][network]

@@ -24,7 +24,7 @@ from .streams import EventStream
 from .tables import markdown_table
 from .zoo_bench import run_report
 
-NETWORKS = ("evflownet", "delayed_unet")
+NETWORKS = ("evflownet", "delayed_unet")  # on counts: these names with "_count" (tools/zoo.py)
 CONV_OPS = ("Conv", "ConvTranspose")
 
 
@@ -78,27 +78,30 @@ def main(argv=None) -> int:
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--size", help="HxW crop (default: the stream's sensor size)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); else random")
+    parser.add_argument("--encoding", choices=("voxel:5", "count"), default="voxel:5",
+                        help="the UNets' input: 5-bin voxel grids (default) or 2-channel event counts")
     parser.add_argument("--out", default="evconv-out/delayed_unet")
     args = parser.parse_args(argv)
     sensor = EventStream(args.events, "count", 50.0, 1.0, 1)
     height, width = map(int, args.size.split("x")) if args.size else (sensor.height, sensor.width)
     layers, totals = {}, {}
+    networks = [n + ("_count" if args.encoding == "count" else "") for n in NETWORKS]
     with tempfile.TemporaryDirectory() as models:
-        for network in NETWORKS:
+        for network in networks:
             path = zoo.export(network, Path(models) / f"{network}.onnx", height, width,
                               zoo.weights_in(args.weights, network))
-            report, described = run_report(path, args.events, "voxel:5", args.steps, args.threshold, "cpu",
+            report, described = run_report(path, args.events, args.encoding, args.steps, args.threshold, "cpu",
                                            (height, width))
             layers[network], totals[network] = conv_layers(report), report["totals"]
             print(f"{network}: {report['totals']['skipped_fraction']:.1%} of the FLOPs skipped, primary error "
                   f"{report['error']['worst_primary_rel_l2']:.1e}", flush=True)
-    title = (f"UNet vs Delayed UNet: {Path(args.events).name}, voxel:5 {height}x{width}, {args.steps} steps of 1 ms, "
-             f"t_p {args.threshold}, weights: "
-             + ", ".join(f"{n} {'distilled' if zoo.weights_in(args.weights, n) else 'random He'}" for n in NETWORKS)
+    title = (f"UNet vs Delayed UNet: {Path(args.events).name}, {args.encoding} {height}x{width}, {args.steps} steps "
+             f"of 1 ms, t_p {args.threshold}, weights: "
+             + ", ".join(f"{n} {'distilled' if zoo.weights_in(args.weights, n) else 'random He'}" for n in networks)
              + f"; {datetime.date.today()}")
-    cells = [row for network in NETWORKS for row in block_rows(network, layers[network])]
+    cells = [row for network in networks for row in block_rows(network, layers[network])]
     cells += [[network, "all layers", "", "", f"{totals[network]['skipped_fraction']:.1%}",
-               f"{totals[network]['dense_mflops']:.1f}"] for network in NETWORKS]
+               f"{totals[network]['dense_mflops']:.1f}"] for network in networks]
     lines = [f"# {title}", ""] + markdown_table(["network", "block", "convs", "mean active tiles",
                                                  "conv FLOPs skipped", "dense MFLOPs"], cells)
     out = Path(args.out)

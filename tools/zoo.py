@@ -12,7 +12,9 @@
 - delayed_unet: the paper's Delayed Multires-UNet: decoders take only their skip and the upsampled coarser
   prediction (not the coarser decoder's output); every decoder output and every prediction is upsampled
   to full size, concatenated, and goes through two final convs.
-Inputs are 5-bin voxel grids ("voxel", 1 x 5 x H x W; yole and fireflownet take 2-channel counts, "count").
+- evflownet_count, delayed_unet_count: the two UNets on 2-channel event counts.
+Inputs are 5-bin voxel grids ("voxel", 1 x 5 x H x W; yole, fireflownet and the _count UNets take 2-channel
+counts, "count").
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 SIZES = {"fireflownet": (260, 346), "evflownet": (256, 336), "e2depth": (256, 336), "yole": (180, 240),
-         "delayed_unet": (256, 336)}  # the paper's sensors, cropped to multiples of 16 where a UNet needs it
+         "delayed_unet": (256, 336), "evflownet_count": (256, 336), "delayed_unet_count": (256, 336)}  # the paper's sensors, cropped to multiples of 16 where a UNet needs it
 
 
 def conv(cin, cout, stride=1, k=3):
@@ -72,11 +74,11 @@ class EVFlowNet(nn.Module):
 
     def __init__(self):
         super().__init__()
-        w = self.widths
-        self.encoders = nn.ModuleList([conv(5, w[0], 2), conv(w[0], w[1], 2), conv(w[1], w[2], 2), conv(w[2], w[3], 2)])
+        w, (c,) = self.widths, self.inputs.values()
+        self.encoders = nn.ModuleList([conv(c, w[0], 2), conv(w[0], w[1], 2), conv(w[1], w[2], 2), conv(w[2], w[3], 2)])
         self.res = nn.Sequential(Residual(w[3]), Residual(w[3]))
         self.decoders = nn.ModuleList([Decoder(w[3], w[2], w[2]), Decoder(w[2], w[1], w[1], 2),
-                                       Decoder(w[1], w[0], w[0], 2), Decoder(w[0], 5, 32, 2)])
+                                       Decoder(w[1], w[0], w[0], 2), Decoder(w[0], c, 32, 2)])
 
     def forward(self, voxel):
         skips, x = [voxel], voxel
@@ -150,9 +152,9 @@ class DelayedUNet(EVFlowNet):
 
     def __init__(self):
         super().__init__()
-        w = self.widths
+        w, (c,) = self.widths, self.inputs.values()
         self.decoders = nn.ModuleList([Decoder(w[3], w[2], 32), Decoder(0, w[1], 32, 2), Decoder(0, w[0], 32, 2),
-                                       Decoder(0, 5, 32, 2)])
+                                       Decoder(0, c, 32, 2)])
         self.final = nn.Sequential(conv(4 * (32 + 2), 32), nn.Conv2d(32, 2, 3, 1, 1))
 
     def forward(self, voxel):
@@ -168,8 +170,18 @@ class DelayedUNet(EVFlowNet):
         return torch.tanh(self.final(torch.cat(gathered, 1)))
 
 
+class EVFlowNetCount(EVFlowNet):
+    """EV-FlowNet on event counts (2 channels), as FireFlowNet takes them."""
+    inputs = {"count": 2}
+
+
+class DelayedUNetCount(DelayedUNet):
+    inputs = {"count": 2}
+
+
 NETWORKS = {"fireflownet": FireFlowNet, "evflownet": EVFlowNet, "e2depth": E2Depth, "yole": Yole,
-            "delayed_unet": DelayedUNet}
+            "delayed_unet": DelayedUNet, "evflownet_count": EVFlowNetCount, "delayed_unet_count": DelayedUNetCount}
+PAPER = ("fireflownet", "evflownet", "e2depth", "yole", "delayed_unet")  # the paper's five, the tables' default
 
 
 def build(name: str, seed: int = 0) -> nn.Module:
@@ -213,7 +225,8 @@ def export(name: str, path: Path, height: int | None = None, width: int | None =
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evconv.tools.zoo", description=__doc__.splitlines()[0])
-    parser.add_argument("names", nargs="*", default=sorted(NETWORKS), help=f"networks: {', '.join(sorted(NETWORKS))}")
+    parser.add_argument("names", nargs="*", default=PAPER, help=f"networks: {', '.join(sorted(NETWORKS))} (default: "
+                        f"{', '.join(PAPER)})")
     parser.add_argument("--out", default="evconv-zoo", help="folder for NAME.onnx (default evconv-zoo)")
     parser.add_argument("--height", type=int, help="input height (default: the network's paper size)")
     parser.add_argument("--width", type=int, help="input width")

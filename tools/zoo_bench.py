@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--fixtures", help="../shared/fixtures: adds both FireNet fixtures to the table")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    parser.add_argument("--networks", default=",".join(zoo.NETWORKS), help="zoo networks (default: all)")
+    parser.add_argument("--networks", default=",".join(zoo.PAPER), help="zoo networks (default: the paper's five)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
