@@ -106,7 +106,12 @@ class IncrementalSession:
             self.graph, self.plan, tile, self.state_map, device=device, precision=precision)
         self.executor.collect_stats = layer_stats
         self.refresh_with = refresh_with
-        self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with)
+        # a dense executor other than NumPy's refreshes on the incremental executor's device
+        where = "cpu" if refresh_with == "numpy" else str(getattr(self.executor, "device", "cpu"))
+        self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with, where)
+        # and there nothing crosses to the host
+        self._refresh_on_device = hasattr(self._dense_executor, "run_tensors") and \
+            self._dense_executor.device == getattr(self.executor, "device", None)
         self._dense_session = None
         self._checker = InferenceSession(self.model, self.model.input_shapes(input_shapes))
         self.reset()
@@ -161,7 +166,7 @@ class IncrementalSession:
 
     def refresh(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A dense pass on the true inputs re-initialises every accumulator, output sum, residual and scale."""
-        full = self.executor.dense_feeds(feeds)
+        full = self.executor.dense_feeds(feeds, on_device=self._refresh_on_device)
         reset = self.executor.load_dense(self.dense_values(full), full)
         if reset:
             warnings.warn(f"step {self.steps}: non-finite values had got into the rolling statistics of "
@@ -175,6 +180,8 @@ class IncrementalSession:
     def dense_values(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Every value a refresh needs, from one dense run."""
         needed = self.executor.needed_dense_values()
+        if self._refresh_on_device:
+            return self._dense_executor.run_tensors(self.graph, feeds, keep=needed)
         if self._dense_executor is not None:
             return self._dense_executor.run(self.graph, feeds, keep=needed)
         # a sparsifier's output is its input when dense: ask onnxruntime for the input

@@ -212,6 +212,30 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
+def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
+    """refresh_with="torch" refreshes the GPU executor on its own device (run_tensors: no NumPy round
+    trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the
+    rounding decisions may differ by float differences of the scale, as in the FireNet test)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors.torch_ref import TorchDenseExecutor
+
+    def no_host_round_trip(*args, **kwargs):
+        raise AssertionError("the refresh went through the host")
+
+    monkeypatch.setattr(TorchDenseExecutor, "run", no_host_round_trip)
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 5, 0.05, seed=5)]
+    gpu = IncrementalSession(_default("triton"), threshold=0.1, refresh_every=2, executor="triton", refresh_with="torch")
+    spec = IncrementalSession(_default("triton"), threshold=0.1, refresh_every=2)
+    assert gpu._dense_executor.device == gpu.executor.device
+    for f in frames:
+        theirs, ours = spec.step(f), gpu.step(f)
+        tol = 1e-5 if gpu.history[-1].refreshed else 1e-3
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - theirs[name]) <= tol * np.linalg.norm(theirs[name]), name
+    assert [s.refreshed for s in gpu.history] == [True, False, True, False, True]
+
+
 def test_a_precision_an_executor_lacks_is_refused_by_name():
     with pytest.raises(ev.EvconvError, match="precision 'fp16': the NumPy executor computes in fp32"):
         IncrementalSession(_default(), precision="fp16")

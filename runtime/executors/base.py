@@ -112,8 +112,9 @@ class IncrementalExecutor(abc.ABC):
         previous = self.previous_inputs(increments)
         return {name: previous[name] + inc for name, inc in increments.items()}
 
-    def dense_feeds(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The non-state feeds plus each state input's current value (its state output's running sum)."""
+    def dense_feeds(self, feeds: dict[str, np.ndarray], on_device: bool = False) -> dict[str, np.ndarray]:
+        """The non-state feeds plus each state input's current value (its state output's running sum);
+        on_device: as the executor's own tensors, for a dense executor on its device."""
         outputs = self.outputs()
         return {**feeds, **{s_in: outputs[s_out] for s_in, s_out in self.state_map.items()}}
 

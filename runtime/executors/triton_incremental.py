@@ -127,8 +127,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         for buffer in list(self.state.values()) + list(self._conv_buffers.values()):
             buffer.zero_()
 
-    def load_dense(self, dense: dict[str, np.ndarray], feeds: dict[str, np.ndarray]) -> list[str]:
-        reset = []
+    def load_dense(self, dense: dict, feeds: dict) -> list[str]:
+        """From NumPy arrays or device tensors (a dense pass on the device: nothing crosses to the host)."""
+        statistics = []
         for (kind, name), buf in self.state.items():
             if kind in ("accumulator", "dense_output", "output_sum"):
                 buf.copy_(self._tensor(dense[name]))
@@ -136,10 +137,22 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 buf.copy_(self._tensor(feeds[name]))
             elif kind == "residual":
                 buf.zero_()
-            elif kind in STREAM_STATISTICS and not bool(torch.isfinite(buf).all()):  # one sync per refresh
+            elif kind in STREAM_STATISTICS:
+                statistics.append((name, buf))
+        if not statistics:
+            return []
+        finite = torch.stack([torch.isfinite(buf).all() for _, buf in statistics]).cpu()  # one sync a refresh
+        for (name, buf), ok in zip(statistics, finite):
+            if not ok:
                 buf.zero_()
-                reset.append(name)
-        return sorted(set(reset))
+        return sorted({name for (name, _), ok in zip(statistics, finite) if not ok})
+
+    def dense_feeds(self, feeds, on_device: bool = False) -> dict:
+        if not on_device:
+            return super().dense_feeds(feeds)
+        # copies: the refresh overwrites the output sums before it stores these as the previous inputs
+        return {**{name: self._tensor(v) for name, v in feeds.items()},
+                **{s_in: self.state[("output_sum", s_out)].clone() for s_in, s_out in self.state_map.items()}}
 
     def outputs(self) -> Mapping[str, np.ndarray]:
         """A snapshot on the device, copied to the host output by output when read: a recurrent model's
@@ -230,9 +243,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
         x = node.inputs[0]
-        y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], masks[x], self.spec,
+        mask = masks[x]
+        y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], mask, self.spec,
                             node.attrs.get("alpha", 0.0), update=x in self._updates[node.name])
-        return [y], [masks[x]], lambda: self._executed_flops(node, masks[x])
+        return [y], [mask], lambda: self._executed_flops(node, mask)
 
     def _binary_increment(self, node, incs, masks):
         a, b = node.inputs
