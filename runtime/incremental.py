@@ -180,8 +180,8 @@ class IncrementalSession:
     def dense_values(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Every value a refresh needs, from one dense run."""
         needed = self.executor.needed_dense_values()
-        if self._refresh_on_device:
-            return self._dense_executor.run_tensors(self.graph, feeds, keep=needed)
+        if self._refresh_on_device:  # (on CUDA one captured graph; load_dense copies out of it at once)
+            return self._dense_executor.run_captured(self.graph, feeds, keep=needed)
         if self._dense_executor is not None:
             return self._dense_executor.run(self.graph, feeds, keep=needed)
         # a sparsifier's output is its input when dense: ask onnxruntime for the input

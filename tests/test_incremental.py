@@ -213,7 +213,7 @@ def test_dense_convs_equal_the_masked_ones(every):
 
 
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
-    """refresh_with="torch" refreshes the GPU executor on its own device (run_tensors: no NumPy round
+    """refresh_with="torch" refreshes the GPU executor on its own device (run_captured: no NumPy round
     trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the
     rounding decisions may differ by float differences of the scale, as in the FireNet test)."""
     if "triton" not in INCREMENTAL_EXECUTORS:

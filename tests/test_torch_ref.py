@@ -43,3 +43,22 @@ def test_firenet_fixture_equals_the_numpy_specification():
              "h0": rng.standard_normal((1, 16, 20, 30)).astype(np.float32),
              "h1": rng.standard_normal((1, 16, 20, 30)).astype(np.float32)}
     _assert_same(model, feeds, tol=1e-4)
+
+
+def test_a_captured_dense_run_follows_new_feeds_like_an_eager_one():
+    """run_captured (a refresh on the GPU: one CUDA graph, replayed on new feeds) equals run_tensors on each
+    of several feeds, intermediates kept included; on a CPU it is run_tensors itself."""
+    from evconv.tools.default_model import build_default_model
+
+    model = ev.load_model(build_default_model(height=12, width=20), name="default")
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    executor = dense_executor("torch", device)
+    graph = model.bind({"voxel": (1, 5, 12, 20), "state": (1, 16, 12, 20)})
+    keep = {graph.nodes[3].outputs[0]}
+    for seed in range(3):
+        feeds = {k: torch.from_numpy(v).to(device) for k, v in ev.random_feeds(model, seed=seed).items()}
+        eager = {k: v.clone() for k, v in executor.run_tensors(graph, feeds, keep).items()}
+        captured = executor.run_captured(graph, feeds, keep)
+        assert sorted(captured) == sorted(eager)
+        for name in eager:
+            torch.testing.assert_close(captured[name], eager[name], rtol=1e-5, atol=1e-6)

@@ -330,6 +330,7 @@ class TorchDenseExecutor(DenseExecutor):
     def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu"):
         self.device = torch.device(device)
         self._constants: dict[int, dict[str, torch.Tensor]] = {}
+        self._captured: dict[tuple, tuple] = {}  # (graph id, kept values) -> (CUDA graph, its feeds, its results)
 
     def constants(self, graph: Graph) -> dict[str, torch.Tensor]:
         if id(graph) not in self._constants:
@@ -350,6 +351,30 @@ class TorchDenseExecutor(DenseExecutor):
                     if name and last.get(name) == i and name not in wanted and name not in graph.constants:
                         env.pop(name, None)
         return {name: env[name] for name in wanted}
+
+    def run_captured(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset()) -> dict[str, torch.Tensor]:
+        """run_tensors, on CUDA as one CUDA graph captured on the first call and replayed after (a refresh
+        then costs the host one launch, not one per op). The results are the graph's own buffers: the next
+        call overwrites them. Elsewhere, run_tensors."""
+        if self.device.type != "cuda":
+            return self.run_tensors(graph, feeds, keep)
+        key = (id(graph), frozenset(keep))
+        if key not in self._captured:
+            static = {name: value.clone() for name, value in feeds.items()}
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                self.run_tensors(graph, static, keep)  # warm-up: cuDNN picks its algorithms outside the capture
+            torch.cuda.current_stream().wait_stream(side)
+            captured = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(captured):
+                outputs = self.run_tensors(graph, static, keep)
+            self._captured[key] = (captured, static, outputs)
+        captured, static, outputs = self._captured[key]
+        for name, value in feeds.items():
+            static[name].copy_(value)
+        captured.replay()
+        return outputs
 
     def run(self, graph: Graph, feeds: dict[str, np.ndarray], keep=frozenset()) -> dict[str, np.ndarray]:
         out = self.run_tensors(graph, {k: to_device(v, self.device) for k, v in feeds.items()}, keep)
