@@ -93,7 +93,8 @@ def test_inspect_lists_unsupported_ops(tmp_path):
 
 def test_bad_inputs_are_one_line_errors(tmp_path):
     for args in (["inspect", str(tmp_path / "missing.onnx")], ["inspect", "--shape", "oops"],
-                 ["compare", "--inputs", str(tmp_path / "none.npz")]):
+                 ["compare", "--inputs", str(tmp_path / "none.npz")],
+                 ["profile", "--steps", "2", "--device", "cpu", "--precision", "fp16"]):
         out = evconv(*args)
         assert out.returncode == 2, (args, out.stderr)
         assert out.stderr.startswith("evconv: error: ") and out.stderr.count("\n") == 1, out.stderr
