@@ -7,7 +7,8 @@
 (b) eight 32-channel 3x3 layers on real 1 ms count increments (sparsify + masked conv each) vs the same
     eight cuDNN convs, each side one CUDA graph;
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
-    and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16),
+    and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
+    with --compile also torch.compile),
     with the error against onnxruntime and the skipped fraction;
 (d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
@@ -205,8 +206,9 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
 
-def dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
-    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32 and fp16."""
+def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bool = False) -> dict:
+    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32 and fp16, and with
+    `compiled` torch.compile fp16 (inductor's fusions and its own CUDA graphs)."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
@@ -218,8 +220,24 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray) -> dict:
     half = TorchDenseExecutor("cuda")
     half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
     gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
-    return dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
-                dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh))
+    result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
+                  dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh))
+    if compiled:
+        result["dense_compiled_fp16_ms"] = _compiled_ms(half, graph, {k: v.half() for k, v in feeds.items()})
+    return result
+
+
+def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
+    """torch.compile of the dense graph ("reduce-overhead": inductor's kernels in CUDA graphs); None, with
+    the reason printed, where inductor fails on it."""
+    try:
+        run = torch.compile(lambda f: executor.run_tensors(graph, f), mode="reduce-overhead", dynamic=False)
+        for _ in range(3):
+            run(feeds)
+        return float(triton.testing.do_bench(lambda: run(feeds), rep=200, return_mode="median"))
+    except Exception as exc:  # inductor raises its own types
+        print(f"torch.compile failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
+        return None
 
 
 def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
@@ -231,8 +249,9 @@ RUNS = [("fp32", 0.0), ("fp16", 0.0), ("fp16", 0.1)]  # (c), (d): (conv precisio
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
 
 
-def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1) -> list[dict]:
-    """(c) with batch 1; (d) with a batch of `batch` offsets (one window apart) of the stream."""
+def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1, compiled: bool = False) -> list[dict]:
+    """(c) with batch 1; (d) with a batch of `batch` offsets (one window apart) of the stream; `compiled`
+    adds torch.compile to the dense baselines."""
     rows = []
     steps = 60 if quick else steps
     for model_name, encoding in FIRENETS:
@@ -244,10 +263,10 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1)
                                          device="cuda", refresh_with="torch", precision=precision)
             rows.append(dict(model=model_name, encoding=encoding, batch=batch, precision=precision, threshold=threshold,
                              **_measure(session, frames)))
-        dense = dense_baselines(session, frames[-1])
+        dense = dense_baselines(session, frames[-1], compiled)
         for row in rows[-len(RUNS):]:
             row.update(dense)
-            best = min(dense["dense_eager_fp32_ms"], dense["dense_graph_fp32_ms"], dense["dense_graph_fp16_ms"])
+            best = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
             row["captured_ms_per_stream"] = row["captured_step_ms"] / batch
     return rows
@@ -278,6 +297,8 @@ def main(argv=None):
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
     parser.add_argument("--parts", default="abcd", help="which benchmarks: a, b, c, d (default abcd)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
+    parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
+                        "(c) and (d) (compiling takes minutes)")
     args = parser.parse_args(argv)
     fixtures = Path(args.fixtures)
     header = dict(card=torch.cuda.get_device_name(), torch=torch.__version__, triton=triton.__version__,
@@ -305,15 +326,15 @@ PARTS = [
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
-    ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps),
+    ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
-                      "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
-    ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH),
+                      "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
+    ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
-      "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "speedup_vs_best_dense"]),
+      "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
 ]
 
 
