@@ -68,6 +68,7 @@ class IncrementalSession:
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
+    ("numpy", "torch": on the incremental executor's device); None: torch on a GPU executor, else onnxruntime
     ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`;
     device: "cpu" or "cuda"; None: the named executor's own choice (Triton: the GPU when there is one),
     else "cpu";
@@ -82,7 +83,7 @@ class IncrementalSession:
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
-                 sparsify="default", thresholds=None, state_map=None, refresh_with="onnxruntime",
+                 sparsify="default", thresholds=None, state_map=None, refresh_with: str | None = None,
                  executor: str | None = None, device: str | None = None, gate: str = "element", budget: float = 1.0,
                  history: int | None = 1000, state_threshold: float | None = None, layer_stats: bool = True,
                  precision: str | None = None):
@@ -105,6 +106,8 @@ class IncrementalSession:
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device or "cpu")(
             self.graph, self.plan, tile, self.state_map, device=device, precision=precision)
         self.executor.collect_stats = layer_stats
+        on_gpu = str(getattr(self.executor, "device", "cpu")).startswith("cuda")
+        refresh_with = refresh_with or ("torch" if on_gpu else "onnxruntime")
         self.refresh_with = refresh_with
         # a dense executor other than NumPy's refreshes on the incremental executor's device
         where = "cpu" if refresh_with == "numpy" else str(getattr(self.executor, "device", "cpu"))

@@ -118,8 +118,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
         args.gate, args.threshold = calibration["gate"], calibration["threshold"]
         thresholds = {**calibration["thresholds"], **thresholds}
     options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
-                   history=None,  # the commands report over all their --steps
-                   refresh_with="torch" if args.device == "cuda" else "onnxruntime", gate=args.gate,
+                   history=None, gate=args.gate,  # history: the commands report over all their --steps
                    budget=args.tile_budget, state_threshold=args.state_threshold,
                    precision=getattr(args, "precision", None))
     return IncrementalSession(model, shapes, **{**options, **overrides})

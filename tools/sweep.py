@@ -41,8 +41,7 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     on device "cuda" the Triton executor, refreshed by the torch dense one (the error is still onnxruntime's)."""
     stream = EventStream(events, encoding, 50.0, step_ms, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
-                                 gate=gate, budget=budget, history=None, tile=tile, device=device,
-                                 refresh_with="torch" if device == "cuda" else "onnxruntime", precision=precision)
+                                 gate=gate, budget=budget, history=None, tile=tile, device=device, precision=precision)
     rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
     summary = primary_summary(rows)
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]

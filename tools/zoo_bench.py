@@ -52,8 +52,7 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
     shapes = stream.shapes_for(model)
     if crop:
         shapes = {name: shape[:2] + tuple(crop) for name, shape in shapes.items()}
-    session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None,
-                                 refresh_with="torch" if device == "cuda" else "onnxruntime")
+    session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None)
     name = session.inputs[0]
     last = {}
 
