@@ -68,8 +68,8 @@ class IncrementalSession:
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
-    ("numpy", "torch": on the incremental executor's device); None: torch on a GPU executor, else onnxruntime
-    ("numpy"); executor: an incremental executor's name (runtime.executors), else the default on `device`;
+    ("numpy"; "torch", on the incremental executor's device); None: torch on a GPU executor, else onnxruntime;
+    executor: an incremental executor's name (runtime.executors), else the default on `device`;
     device: "cpu" or "cuda"; None: the named executor's own choice (Triton: the GPU when there is one),
     else "cpu";
     gate: "element" (round each value), "tile" (emit whole tiles whose carried RMS passes k) or "budget"

@@ -234,7 +234,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         for index, node in enumerate(self.graph.nodes):
             with self._node_scope(node):
                 stats += self._advance_node(index, node, incs, masks)
-        return self._read_stats(stats)
+        return self._resolved(stats)
 
     def _advance_node(self, index: int, node: Node, incs, masks) -> list:
         """The node's increments; its LayerStats (or, on a device, what reads them after the step)."""
@@ -246,7 +246,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         stats = []
         if self.collect_stats:
             seconds = stop()
-            stats.append(self._layer_stats(lambda: LayerStats(
+            stats.append(self._deferred(lambda: LayerStats(
                 node.name, node.op, self._count(first), first.numel() if hasattr(first, "numel") else first.size,
                 self.dense_flops[node.name], executed(), self.rules[node.name].dense_fallback, seconds())))
         if node.name in self.probes:
@@ -319,10 +319,10 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
             return lambda: seconds
         return stop
 
-    def _layer_stats(self, read):
+    def _deferred(self, read):
         return read()  # at once: a later value of the step may take this one's slot
 
-    def _read_stats(self, stats: list) -> list[LayerStats]:
+    def _resolved(self, stats: list) -> list[LayerStats]:
         return stats
 
     def _node_scope(self, node: Node):

@@ -211,6 +211,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         saved = {key: buf.clone() for key, buf in self.state.items()}
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
+        if self.dense_from is not None:
+            self.dense_convs = set()  # every conv masked in the warm-up, so that each measures its tiles
         with torch.cuda.stream(side):
             NumpyIncrementalExecutor.step(self, self._static)
             if self.dense_from is not None:
@@ -283,10 +285,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             return lambda: start.elapsed_time(end) / 1e3
         return stop
 
-    def _layer_stats(self, read):
+    def _deferred(self, read):
         return read  # after the step: every mask and count is its node's own buffer, so nothing waits per node
 
-    def _read_stats(self, stats: list) -> list[LayerStats]:
+    def _resolved(self, stats: list) -> list[LayerStats]:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         return [read() for read in stats]
