@@ -112,17 +112,25 @@ def _pool_pads(x, node):
 # ---------------------------------------------------------------- linear
 @op("Conv")
 def conv(node, x, w, b=None):
+    """A sum over the kernel positions of (outputs x channels) @ (channels x output pixels), per group: each
+    position reads a strided slice of the padded input (an im2col matrix is 9x the input for a 3x3 kernel,
+    and gathering it cost most of a step)."""
     a = node.attrs
-    g = a["group"]
-    n, c = x.shape[:2]
+    g, strides, dilations = a["group"], a["strides"], a["dilations"]
+    n = x.shape[0]
     m, cg = w.shape[:2]
     kernel = w.shape[2:]
-    win = _windows(_pad_spatial(x, a["pads"]), kernel, a["strides"], a["dilations"])
-    out_sp = win.shape[2 : 2 + len(kernel)]
-    p, kp = math.prod(out_sp), math.prod(kernel)
-    win = win.reshape(n, g, cg, p, kp).transpose(0, 1, 3, 2, 4).reshape(n, g, p, cg * kp)
-    wmat = w.reshape(g, m // g, cg * kp).transpose(0, 2, 1)
-    y = np.matmul(win, wmat).transpose(0, 1, 3, 2).reshape(n, m, *out_sp)
+    padded = _pad_spatial(x, a["pads"])
+    out_sp = tuple((size - d * (k - 1) - 1) // s + 1
+                   for size, k, s, d in zip(padded.shape[2:], kernel, strides, dilations))
+    pixels = math.prod(out_sp)
+    # (positions, groups, outputs, channels), contiguous per position: BLAS takes no strided operand
+    per_position = np.ascontiguousarray(np.moveaxis(w.reshape(g, m // g, cg, -1), -1, 0))
+    y = np.zeros((n, g, m // g, pixels), np.float32)
+    for weights, position in zip(per_position, itertools.product(*map(range, kernel))):
+        window = tuple(slice(k * d, k * d + s * (o - 1) + 1, s) for k, d, s, o in zip(position, dilations, strides, out_sp))
+        y += np.matmul(weights, padded[(slice(None),) * 2 + window].reshape(n, g, cg, pixels))
+    y = y.reshape(n, m, *out_sp)
     if b is not None:
         y = y + b.reshape((1, m) + (1,) * len(kernel))
     return y.astype(np.float32, copy=False)
