@@ -140,7 +140,7 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
     out_tiles = out_mask[:, 0] != 0
     n_i, h_i, w_i = np.nonzero(_tile_area(out_tiles, spec, ho, wo))
     y = np.zeros(out_shape, np.float32)
-    if out_tiles.all():  # every tile computes: the dense im2col is the same work, without the gather
+    if out_tiles.mean() >= 0.3:  # the dense conv, faster here than the gather: an unreached window sums to 0
         y = numpy_ref.conv(node, x, w)
     elif len(n_i):
         win = _windows(_pad_spatial(x, a["pads"]), (kh, kw), a["strides"], a["dilations"])
