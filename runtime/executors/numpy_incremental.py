@@ -238,7 +238,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     def _advance_node(self, index: int, node: Node, incs, masks) -> list:
         """The node's increments; its LayerStats (or, on a device, what reads them after the step)."""
-        stop = self._stopwatch()
+        stop = self._stopwatch() if self.collect_stats else None  # (no timing events in a CUDA graph capture)
         outs, out_masks, executed = self._node_increment(node, incs, masks)
         for name, value, mask in zip(node.outputs, outs, out_masks):
             self._produced(name, value, mask, incs, masks)
