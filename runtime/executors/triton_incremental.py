@@ -289,7 +289,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return read  # after the step: every mask and count is its node's own buffer, so nothing waits per node
 
     def _resolved(self, stats: list) -> list[LayerStats]:
-        if self.device.type == "cuda":
+        if stats and self.device.type == "cuda":  # (none while a CUDA graph captures the step)
             torch.cuda.synchronize(self.device)
         return [read() for read in stats]
 
