@@ -343,7 +343,9 @@ class TorchDenseExecutor(DenseExecutor):
         env.update(feeds)
         wanted = set(graph.outputs) | set(keep)
         last = graph.last_use()
-        with torch.no_grad():
+        # fp32 convolutions in fp32 (torch lets cuDNN use TF32 by default): a refresh is the truth
+        with torch.no_grad(), torch.backends.cudnn.flags(enabled=True, benchmark=torch.backends.cudnn.benchmark,
+                                                         allow_tf32=False):
             for i, node in enumerate(graph.nodes):
                 for name, value in zip(node.outputs, run_node(node, [env[n] if n else None for n in node.inputs])):
                     env[name] = value

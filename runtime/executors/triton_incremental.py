@@ -201,7 +201,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             self.collect_stats = collect
             for key, buf in self.state.items():
                 buf.copy_(saved[key])
-        times = {e.key: e.device_time_total if on_device else e.cpu_time_total for e in prof.key_averages()}
+        times: dict[str, float] = {}
+        for e in prof.events():  # the host-side ranges: their kernels (the device-side copy of a range spans its gaps)
+            if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU:
+                times[e.name] = times.get(e.name, 0.0) + (e.device_time_total if on_device else e.cpu_time_total)
         return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
 
     def _capture(self, increments) -> None:
@@ -305,7 +308,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
         if node.name in self.dense_convs:
-            y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
+            with torch.backends.cudnn.flags(enabled=True, benchmark=torch.backends.cudnn.benchmark,
+                                            allow_tf32=self.precision == "tf32"):  # fp32 stays exact
+                y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
             mask = self._all_active[node.name]
             return [y], [mask], lambda: self.dense_flops[node.name]
         if node.attrs["group"] == 1:
