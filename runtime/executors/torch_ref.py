@@ -128,8 +128,20 @@ def reduce_mean(node, x):
     return torch.mean(x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
 
 
+@functools.lru_cache(maxsize=1024)
+def _on_device(data: bytes, dtype: str, shape: tuple, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.frombuffer(data, dtype).reshape(shape).copy()).to(device)
+
+
+def _host_array(array: np.ndarray, device) -> torch.Tensor:
+    """An index or weight array an op computes on the host, on the device once: a step captured as a CUDA
+    graph (after a warm-up that made these) then copies nothing from the host, which a capture forbids."""
+    array = np.ascontiguousarray(array)
+    return _on_device(array.tobytes(), array.dtype.str, array.shape, torch.device(device))
+
+
 def _take(x, axis: int, indices: np.ndarray):
-    return torch.index_select(x, axis, torch.as_tensor(indices, dtype=torch.int64, device=x.device))
+    return torch.index_select(x, axis, _host_array(indices.astype(np.int64), x.device))
 
 
 @op("Pad")
@@ -171,7 +183,7 @@ def resize(node, x):
         coords = np.clip(coords, 0, in_len - 1)
         lo = np.floor(coords).astype(np.int64)
         hi = np.minimum(lo + 1, in_len - 1)
-        w = torch.as_tensor((coords - lo).astype(np.float32), device=x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
+        w = _host_array((coords - lo).astype(np.float32), x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
         y = _take(y, axis, lo) * (1 - w) + _take(y, axis, hi) * w
     return y
 
@@ -362,21 +374,29 @@ class TorchDenseExecutor(DenseExecutor):
             return self.run_tensors(graph, feeds, keep)
         key = (id(graph), frozenset(keep))
         if key not in self._captured:
-            static = {name: value.clone() for name, value in feeds.items()}
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):
-                self.run_tensors(graph, static, keep)  # warm-up: cuDNN picks its algorithms outside the capture
-            torch.cuda.current_stream().wait_stream(side)
-            captured = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(captured):
-                outputs = self.run_tensors(graph, static, keep)
-            self._captured[key] = (captured, static, outputs)
+            self._captured[key] = self._capture(graph, feeds, keep)
+        if self._captured[key] is None:  # the graph does what a capture cannot (a host sync): eager
+            return self.run_tensors(graph, feeds, keep)
         captured, static, outputs = self._captured[key]
         for name, value in feeds.items():
             static[name].copy_(value)
         captured.replay()
         return outputs
+
+    def _capture(self, graph: Graph, feeds: dict[str, torch.Tensor], keep) -> tuple | None:
+        static = {name: value.clone() for name, value in feeds.items()}
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            self.run_tensors(graph, static, keep)  # warm-up: cuDNN's algorithms, the ops' host-made indices
+        torch.cuda.current_stream().wait_stream(side)
+        captured = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(captured):
+                outputs = self.run_tensors(graph, static, keep)
+        except RuntimeError:  # torch's CUDA errors derive from it
+            return None
+        return captured, static, outputs
 
     def run(self, graph: Graph, feeds: dict[str, np.ndarray], keep=frozenset()) -> dict[str, np.ndarray]:
         out = self.run_tensors(graph, {k: to_device(v, self.device) for k, v in feeds.items()}, keep)
