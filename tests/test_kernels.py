@@ -58,7 +58,7 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
     """The tile gate: a (channel block, tile) unit whose carried RMS passes k goes out whole, the rest is held
     (runtime.tiles.tile_rms is the rule); nothing is lost; the statistics update as with element rounding."""
     rng = np.random.default_rng(len(activity) + 1)  # not hash(): Python salts str hashes per process
-    shape = (1, 6, 9, 11)
+    shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     x = (2 * rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)  # RMS ~1.4 > k
     residual = (rng.standard_normal(shape) * 0.3).astype(np.float32) * (activity != "none")
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
@@ -85,7 +85,7 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     """float16 storage of y↑ (a half-precision conv's input): its rounding stays in the residual."""
     storage = getattr(torch, storage)
     rng = np.random.default_rng(len(activity))
-    shape = (1, 6, 9, 11)
+    shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     residual = (rng.standard_normal(shape) * 0.05).astype(np.float32) * (threshold > 0)
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
@@ -154,7 +154,7 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 def test_tile_mask_kernel_equals_reference_and_numpy(activity):
     rng = np.random.default_rng(len(activity))
-    shape = (2, 6, 9, 11)
+    shape = (2, 6, 9, 23)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     mask = tile_mask(_t(x), TILE)
     torch.testing.assert_close(mask, reference.tile_mask(_t(x), TILE), rtol=0, atol=0)
@@ -165,7 +165,7 @@ def test_tile_mask_kernel_equals_reference_and_numpy(activity):
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
 def test_unary_increment_kernel_equals_the_rule(op, activity):
     rng = np.random.default_rng(len(op) + len(activity))
-    shape = (1, 6, 9, 11)
+    shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     inc = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     acc = (rng.standard_normal(shape) * 2).astype(np.float32)
     f = {"Relu": lambda v: np.maximum(v, 0), "LeakyRelu": lambda v: np.where(v >= 0, v, 0.1 * v),
@@ -182,7 +182,7 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
 def test_binary_increment_kernel_equals_the_rule(op, activity):
     """a↑ ± b↑, and the product rule (a + a↑)·b↑ + a↑·b with its accumulator updates; the mask is the OR."""
     rng = np.random.default_rng(len(op) * 3 + len(activity))
-    shape = (2, 6, 9, 11)
+    shape = (2, 6, 9, 23)
     a, b = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32) for _ in range(2))
     b *= rng.random(shape) < 0.5  # the masks differ
     a_acc, b_acc = ((rng.standard_normal(shape) * 2).astype(np.float32) for _ in range(2))

@@ -35,27 +35,47 @@ def check_tile(kernel: str, tile) -> None:
             raise KernelInputError(f"{kernel}: tile {what} {size} is not a power of two (Triton's block shapes)")
 
 
-@triton.jit
-def tile_index(pid, CB, TH, TW):
-    """A program's (batch, channel block, tile row, tile column), one program per mask element."""
-    return pid // (TW * TH * CB), (pid // (TW * TH)) % CB, (pid // TW) % TH, pid % TW
+# tiles a program of the elementwise kernels covers along a tile row: at one tile a program, the 12
+# sparsifiers of an event_flow FireNet step took 248 us of its 737 us of kernels on an H100 (20 us each, two
+# same-address atomics a program), the 20 increment kernels 163 us; a strip reads contiguous rows, one
+# atomic each (not yet measured on a card)
+ELEMENTWISE_STRIP = 4
+
+
+def grid_args(x, tile):
+    """A launch over (batch, channel block, tile row, strip of ELEMENTWISE_STRIP tiles): grid, sizes, meta."""
+    n, c, h, w = x.shape
+    _, cb, th, tw = tile.grid(x.shape)
+    strips = triton.cdiv(tw, ELEMENTWISE_STRIP)
+    return (n * cb * th * strips,), (c, h, w, cb, th, tw, strips), dict(
+        TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
+        STRIP=ELEMENTWISE_STRIP)
 
 
 @triton.jit
-def tile_offsets(n, cb, th, tw, C, H, W, TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
-                 CHANNELS: tl.constexpr):
-    """Offsets (BLOCK_C, TILE_H, TILE_W) of one (channel block, tile) of an NCHW tensor, and which are inside."""
-    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
-    h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None]
-    w = tw * TILE_W + tl.arange(0, TILE_W)[None, None, :]
-    inside = (tl.arange(0, BLOCK_C)[:, None, None] < CHANNELS) & (c < C) & (h < H) & (w < W)
-    return ((n * C + c) * H + h) * W + w, inside
+def tile_index(pid, CB, TH, TS):
+    """A program's (batch, channel block, tile row, strip of tiles in the row), one program per strip."""
+    return pid // (TS * TH * CB), (pid // (TS * TH)) % CB, (pid // TS) % TH, pid % TS
+
+
+@triton.jit
+def tile_offsets(n, cb, th, ts, C, H, W, TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
+                 CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+    """Offsets (BLOCK_C, TILE_H, STRIP, TILE_W) of one channel block of the STRIP tiles ts * STRIP.. of a tile
+    row of an NCHW tensor (a strip's rows are contiguous in memory), which are inside, and the tiles' columns."""
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+    h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
+    tw = ts * STRIP + tl.arange(0, STRIP)
+    w = (tw * TILE_W)[None, None, :, None] + tl.arange(0, TILE_W)[None, None, None, :]
+    inside = (tl.arange(0, BLOCK_C)[:, None, None, None] < CHANNELS) & (c < C) & (h < H) & (w < W)
+    return ((n * C + c) * H + h) * W + w, inside, tw
 
 
 @triton.jit
 def edge_bits(nonzero, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
-    """(BLOCK_C, TILE_H, TILE_W) bool -> int32: rows with a non-zero in bits 0.., columns in bits 16.."""
-    return tl.sum(tile_bits(tl.max(nonzero.to(tl.int32), axis=0)[None, :, :], TILE_H, TILE_W), axis=0)
+    """(BLOCK_C, TILE_H, STRIP, TILE_W) bool -> (STRIP,) int32: each tile's rows with a non-zero in bits 0..,
+    its columns in bits 16.."""
+    return tile_bits(tl.permute(tl.max(nonzero.to(tl.int32), axis=0), (1, 0, 2)), TILE_H, TILE_W)
 
 
 @triton.jit

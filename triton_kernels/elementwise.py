@@ -12,20 +12,20 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_index, tile_offsets
+from ._common import KernelInputError, check_tensors, check_tile, edge_bits, grid_args, tile_index, tile_offsets
 
 UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3}
 BINARY_CODES = {"Add": 0, "Sub": 1, "Mul": 2}
 
 
 @triton.jit
-def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW,
-                      TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr):
-    pid = tl.program_id(0)
-    n, cb, th, tw = tile_index(pid, CB, TH, TW)
-    offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
+def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW, TS,
+                      TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+                      STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
-    tl.store(mask_ptr + pid, edge_bits(x != 0, TILE_H, TILE_W))
+    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(x != 0, TILE_H, TILE_W), mask=tw < TW)
 
 
 @triton.jit
@@ -41,57 +41,47 @@ def _apply(x, OP: tl.constexpr, alpha):
 
 
 @triton.jit
-def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB, TH, TW,
+def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB, TH, TW, TS,
                             OP: tl.constexpr, UPDATE: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                            BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr):
-    pid = tl.program_id(0)
-    n, cb, th, tw = tile_index(pid, CB, TH, TW)
-    offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
-    if tl.load(mask_ptr + pid) != 0:
-        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
-        acc = tl.load(acc_ptr + offsets, mask=inside, other=0.0)
-        new = acc + x
-        tl.store(y_ptr + offsets, _apply(new, OP, alpha) - _apply(acc, OP, alpha), mask=inside)
-        if UPDATE:
-            tl.store(acc_ptr + offsets, new, mask=inside)
-    else:
-        tl.store(y_ptr + offsets, tl.zeros((BLOCK_C, TILE_H, TILE_W), tl.float32), mask=inside)
+                            BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    active = tl.load(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
+    on = inside & active[None, None, :, None]  # an inactive tile loads nothing and stores zeros
+    x = tl.load(x_ptr + offsets, mask=on, other=0.0)
+    acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
+    new = acc + x
+    tl.store(y_ptr + offsets, tl.where(on, _apply(new, OP, alpha) - _apply(acc, OP, alpha), 0.0), mask=inside)
+    if UPDATE:
+        tl.store(acc_ptr + offsets, new, mask=on)
 
 
 @triton.jit
 def _binary_increment_kernel(a_ptr, b_ptr, a_acc_ptr, b_acc_ptr, y_ptr, a_mask_ptr, b_mask_ptr, out_mask_ptr,
-                             C, H, W, CB, TH, TW, OP: tl.constexpr, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
+                             C, H, W, CB, TH, TW, TS, OP: tl.constexpr, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
                              TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
-                             CHANNELS: tl.constexpr):
-    pid = tl.program_id(0)
-    n, cb, th, tw = tile_index(pid, CB, TH, TW)
-    offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
-    bits = tl.load(a_mask_ptr + pid) | tl.load(b_mask_ptr + pid)
-    tl.store(out_mask_ptr + pid, bits)
-    y = tl.zeros((BLOCK_C, TILE_H, TILE_W), tl.float32)
-    if bits != 0:
-        a = tl.load(a_ptr + offsets, mask=inside, other=0.0)
-        b = tl.load(b_ptr + offsets, mask=inside, other=0.0)
-        if OP == 0:
-            y = a + b
-        elif OP == 1:
-            y = a - b
-        else:  # both accumulators are read before either is updated (a may be b: x * x)
-            a_acc = tl.load(a_acc_ptr + offsets, mask=inside, other=0.0)
-            b_acc = tl.load(b_acc_ptr + offsets, mask=inside, other=0.0)
-            y = (a_acc + a) * b + a * b_acc
-            if UPDATE_A:
-                tl.store(a_acc_ptr + offsets, a_acc + a, mask=inside)
-            if UPDATE_B:
-                tl.store(b_acc_ptr + offsets, b_acc + b, mask=inside)
+                             CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    at = ((n * CB + cb) * TH + th) * TW + tw
+    bits = tl.load(a_mask_ptr + at, mask=tw < TW, other=0) | tl.load(b_mask_ptr + at, mask=tw < TW, other=0)
+    tl.store(out_mask_ptr + at, bits, mask=tw < TW)
+    on = inside & (bits != 0)[None, None, :, None]
+    a = tl.load(a_ptr + offsets, mask=on, other=0.0)
+    b = tl.load(b_ptr + offsets, mask=on, other=0.0)
+    if OP == 0:
+        y = a + b
+    elif OP == 1:
+        y = a - b
+    else:  # both accumulators are read before either is updated (a may be b: x * x)
+        a_acc = tl.load(a_acc_ptr + offsets, mask=on, other=0.0)
+        b_acc = tl.load(b_acc_ptr + offsets, mask=on, other=0.0)
+        y = (a_acc + a) * b + a * b_acc
+        if UPDATE_A:
+            tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
+        if UPDATE_B:
+            tl.store(b_acc_ptr + offsets, b_acc + b, mask=on)
     tl.store(y_ptr + offsets, y, mask=inside)
-
-
-def _grid_args(x, tile):
-    n, c, h, w = x.shape
-    _, cb, th, tw = tile.grid(x.shape)
-    return (n * cb * th * tw,), (c, h, w, cb, th, tw), dict(
-        TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels)
 
 
 def tile_mask(x: torch.Tensor, tile, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -99,7 +89,7 @@ def tile_mask(x: torch.Tensor, tile, out: torch.Tensor | None = None) -> torch.T
     check_tile("tile_mask", tile)
     check_tensors("tile_mask", x=x)
     out = torch.empty(tile.grid(x.shape), dtype=torch.int32, device=x.device) if out is None else out
-    grid, sizes, meta = _grid_args(x, tile)
+    grid, sizes, meta = grid_args(x, tile)
     _tile_mask_kernel[grid](x, out, *sizes, **meta)
     return out
 
@@ -112,7 +102,7 @@ def unary_increment(op: str, x: torch.Tensor, acc: torch.Tensor, mask: torch.Ten
     check_tile("unary_increment", tile)
     check_tensors("unary_increment", x=x, acc=acc, shape=x.shape)
     out = torch.empty_like(x) if out is None else out
-    grid, sizes, meta = _grid_args(x, tile)
+    grid, sizes, meta = grid_args(x, tile)
     _unary_increment_kernel[grid](x, acc, out, mask, float(alpha), *sizes, OP=UNARY_CODES[op], UPDATE=update, **meta)
     return out
 
@@ -132,7 +122,7 @@ def binary_increment(op: str, a: torch.Tensor, b: torch.Tensor, a_mask: torch.Te
     check_tensors("binary_increment", dtype=torch.int32, a_mask=a_mask, b_mask=b_mask, shape=tile.grid(a.shape))
     out = torch.empty_like(a) if out is None else out
     out_mask = torch.empty_like(a_mask) if out_mask is None else out_mask
-    grid, sizes, meta = _grid_args(a, tile)
+    grid, sizes, meta = grid_args(a, tile)
     _binary_increment_kernel[grid](a, b, a_acc if product else a, b_acc if product else b, out, a_mask, b_mask,
                                    out_mask, *sizes, OP=BINARY_CODES[op], UPDATE_A=product and update_a,
                                    UPDATE_B=product and update_b, **meta)

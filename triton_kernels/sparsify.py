@@ -18,7 +18,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, edge_bits, tile_index, tile_offsets
+from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -28,26 +28,26 @@ def _sparsify_kernel(
     # pointers
     x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
     # sizes
-    C, H, W, CB, TH, TW, NUMEL,
+    C, H, W, CB, TH, TW, TS, NUMEL,
     # rule
     threshold, rolling_weight,
     # meta
-    TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+    TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
     TILE_GATE: tl.constexpr,
 ):
-    pid = tl.program_id(0)  # one program per (batch, channel block, tile row, tile column)
-    n, cb, th, tw = tile_index(pid, CB, TH, TW)
-    offsets, inside = tile_offsets(n, cb, th, tw, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS)
+    # one program per (batch, channel block, tile row, strip of STRIP tiles)
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     k = threshold * tl.load(scale_ptr)
     carried = residual + x
-    if TILE_GATE:  # the unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
+    if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
         squares = carried.to(tl.float64) * carried.to(tl.float64)
-        rms = tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=2), axis=1), axis=0)
-                      / tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=2), axis=1), axis=0))
-        emitted = tl.where(rms > k.to(tl.float64), carried, 0.0)
+        count = tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=3), axis=1), axis=0)
+        rms = tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=3), axis=1), axis=0) / tl.maximum(count, 1.0))
+        emitted = tl.where((rms > k.to(tl.float64))[None, None, :, None], carried, 0.0)
     else:  # each changed value rounded to a multiple of k; an unchanged one holds its residual
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
@@ -58,8 +58,8 @@ def _sparsify_kernel(
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
-    tl.store(mask_ptr + pid, edge_bits(emitted != 0, TILE_H, TILE_W))
-    tl.atomic_add(sumsq_ptr, tl.sum(tl.sum(tl.sum(rolling * rolling, axis=2), axis=1), axis=0))
+    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(emitted != 0, TILE_H, TILE_W), mask=tw < TW)
+    tl.atomic_add(sumsq_ptr, tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0))
     # every program read the scale before it counts itself done (atomics order), so the last may replace it
     if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
         tl.store(scale_ptr, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr, 0.0), NUMEL)))
@@ -80,7 +80,6 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
     check_tensors("sparsify", scale=scale, shape=())
-    n, c, h, w = x.shape
     grid_shape = tile.grid(x.shape)
     out = torch.empty_like(x) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
@@ -88,14 +87,9 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=x.shape)
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device) if scratch is None else scratch
-    _, cb, th, tw = grid_shape
-    _sparsify_kernel[(n * cb * th * tw,)](
-        x, residual, rolling, out, mask, sumsq, done, scale,
-        c, h, w, cb, th, tw, float(x.numel()),
-        float(threshold), float(rolling_weight),
-        TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
-        TILE_GATE=gate == "tile",
-    )
+    grid, sizes, meta = grid_args(x, tile)
+    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, *sizes, float(x.numel()),
+                           float(threshold), float(rolling_weight), **meta, TILE_GATE=gate == "tile")
     return out, mask
 
 
