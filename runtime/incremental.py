@@ -106,12 +106,11 @@ class IncrementalSession:
         self.executor: IncrementalExecutor = incremental_executor_class(executor, device or "cpu")(
             self.graph, self.plan, tile, self.state_map, device=device, precision=precision)
         self.executor.collect_stats = layer_stats
-        on_gpu = str(getattr(self.executor, "device", "cpu")).startswith("cuda")
-        refresh_with = refresh_with or ("torch" if on_gpu else "onnxruntime")
-        self.refresh_with = refresh_with
+        where = str(getattr(self.executor, "device", "cpu"))
+        self.refresh_with = refresh_with = refresh_with or ("torch" if where.startswith("cuda") else "onnxruntime")
         # a dense executor other than NumPy's refreshes on the incremental executor's device
-        where = "cpu" if refresh_with == "numpy" else str(getattr(self.executor, "device", "cpu"))
-        self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(refresh_with, where)
+        self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(
+            refresh_with, "cpu" if refresh_with == "numpy" else where)
         # and there nothing crosses to the host
         self._refresh_on_device = hasattr(self._dense_executor, "run_tensors") and \
             self._dense_executor.device == getattr(self.executor, "device", None)

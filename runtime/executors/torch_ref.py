@@ -140,6 +140,13 @@ def _host_array(array: np.ndarray, device) -> torch.Tensor:
     return _on_device(array.tobytes(), array.dtype.str, array.shape, torch.device(device))
 
 
+def cudnn_tf32(allowed: bool):
+    """A context where cuDNN convolutions may (or may not) round fp32 to TF32, the other cuDNN flags kept
+    (torch allows TF32 by default)."""
+    b = torch.backends.cudnn
+    return b.flags(enabled=b.enabled, benchmark=b.benchmark, deterministic=b.deterministic, allow_tf32=allowed)
+
+
 def _take(x, axis: int, indices: np.ndarray):
     return torch.index_select(x, axis, _host_array(indices.astype(np.int64), x.device))
 
@@ -355,9 +362,7 @@ class TorchDenseExecutor(DenseExecutor):
         env.update(feeds)
         wanted = set(graph.outputs) | set(keep)
         last = graph.last_use()
-        # fp32 convolutions in fp32 (torch lets cuDNN use TF32 by default): a refresh is the truth
-        with torch.no_grad(), torch.backends.cudnn.flags(enabled=True, benchmark=torch.backends.cudnn.benchmark,
-                                                         allow_tf32=False):
+        with torch.no_grad(), cudnn_tf32(False):  # fp32 convolutions in fp32: a refresh is the truth
             for i, node in enumerate(graph.nodes):
                 for name, value in zip(node.outputs, run_node(node, [env[n] if n else None for n in node.inputs])):
                     env[name] = value

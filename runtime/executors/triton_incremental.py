@@ -103,12 +103,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage, those convs' weights too
         kernel_convs = {n.name for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.attrs["group"] == 1
                         and n.inputs[1] in graph.constants}
-        readers = {}
-        for n in graph.nodes:
-            for v in n.inputs:
-                readers.setdefault(v, set()).add(n.name)
+        readers = graph.consumers()
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
-        stored = {v for v in sparsified if readers.get(v, {None}) <= kernel_convs and v not in self.output_names}
+        stored = {v for v in sparsified if v in readers and {r.name for r in readers[v]} <= kernel_convs
+                  and v not in self.output_names}
         self._sparse_out = {v: torch.empty(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
@@ -119,6 +117,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.dense_convs: set[str] = set()
         self._all_active = {n.name: to_device(tiles.tile_mask(np.ones(graph.values[n.outputs[0]].shape, np.float32), spec),
                                               self.device) for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
+        self._increments = {name: torch.empty(graph.values[name].shape, dtype=torch_dtype(graph.values[name].dtype),
+                                              device=self.device) for name in graph.inputs}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -164,8 +164,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name in (self.graph.inputs if names is None else names)}
 
     def increments_from(self, feeds) -> dict[str, torch.Tensor]:
-        """On the device: only the new inputs cross."""
-        return {name: self._tensor(value) - self.state[("previous_input", name)] for name, value in feeds.items()}
+        """On the device, into buffers planned once (overwritten by the next step's): only the new inputs cross."""
+        return {name: self._increments[name].copy_(value if isinstance(value, torch.Tensor)
+                                                   else torch.from_numpy(np.ascontiguousarray(value)))
+                .sub_(self.state[("previous_input", name)]) for name, value in feeds.items()}
 
     def step(self, increments) -> list[LayerStats]:
         """Increments as NumPy arrays or device tensors."""
@@ -308,8 +310,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
         if node.name in self.dense_convs:
-            with torch.backends.cudnn.flags(enabled=True, benchmark=torch.backends.cudnn.benchmark,
-                                            allow_tf32=self.precision == "tf32"):  # fp32 stays exact
+            with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
                 y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
             mask = self._all_active[node.name]
             return [y], [mask], lambda: self.dense_flops[node.name]
