@@ -79,7 +79,7 @@ class IncrementalSession:
     False keeps no per-layer stats (history's steps have no layers, so no skipped work either), and on a GPU
     each step then replays one captured CUDA graph with nothing read back: the fast path; precision: of the
     convolutions: "fp32" (the default: exact), or on the Triton executor "tf32" (as torch lets cuDNN
-    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums: fastest).
+    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums).
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),

@@ -417,7 +417,7 @@ def _device_option(p):
                         "(the Triton executor; its refresh runs the torch dense executor)")
     p.add_argument("--precision", choices=("fp32", "tf32", "fp16"),
                    help="of the convolutions on cuda: fp32 (default, exact), tf32 (as torch's cuDNN by default) "
-                        "or fp16 (half-precision increments and weights, fp32 sums: fastest); the CPU computes in fp32")
+                        "or fp16 (half-precision increments and weights, fp32 sums); the CPU computes in fp32")
 
 
 def _profile_options(p):
