@@ -212,6 +212,31 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
+def test_at_tp0_the_fast_step_skips_the_sparsifiers_of_dense_convs(monkeypatch):
+    """Without layer stats at t_p = 0 a sparsifier read only by dense convs is the identity: its kernel does
+    not run, the masked conv's does, and the outputs stay the NumPy executor's."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    launched = []
+    real = triton_incremental.sparsify
+    monkeypatch.setattr(triton_incremental, "sparsify", lambda x, *a, **k: launched.append(x.shape) or real(x, *a, **k))
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=4)]
+    for threshold in (0.0, 0.1):
+        spec = IncrementalSession(_default("triton"), threshold=threshold)
+        gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
+        convs = [n for n in gpu.graph.nodes if n.op == "Conv"]
+        gpu.executor.dense_convs = {n.name for n in convs[1:]}
+        launched.clear()
+        for f in frames:
+            theirs, ours = spec.step(f), gpu.step(f)
+            for name in theirs:
+                assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
+        per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
+        assert per_step == (1 if threshold == 0 else len(convs)), threshold
+
+
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
     """refresh_with="torch" refreshes the GPU executor on its own device (run_captured: no NumPy round
     trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the

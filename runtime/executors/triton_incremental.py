@@ -107,6 +107,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
         stored = {v for v in sparsified if v in readers and {r.name for r in readers[v]} <= kernel_convs
                   and v not in self.output_names}
+        self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
         self._sparse_out = {v: torch.empty(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
@@ -245,6 +246,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
+        if node.op == "Sparsify" and self._passes_through(node):
+            x = node.inputs[0]
+            return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._binary_kernel:
             return self._binary_increment(node, incs, masks)
         if node.name not in self._unary_kernel:
@@ -334,6 +338,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             return _conv_work(in_mask.cpu().numpy() != 0, self.spec, x_shape[2:], x_shape[1], int(np.prod(w_shape[1:])))
         per_pixel = (w_shape[0] // node.attrs["group"]) * w_shape[2] * w_shape[3]
         return _conv_work(reach.cpu().numpy() != 0, self.spec, out_shape[2:], x_shape[1], per_pixel)
+
+    def _passes_through(self, node) -> bool:
+        """At t_p = 0 the element and tile gates emit every change (the residual stays zero), so a sparsifier
+        read only by dense convs, which ignore masks, is the identity: the fast step skips its pass. Not so
+        with fp16 storage, whose rounding the residual carries, nor for a budget, which may hold changes."""
+        name = node.outputs[0]
+        return (not self.collect_stats and node.attrs["threshold"] == 0 and name in self._sparse_out
+                and self._sparse_out[name].dtype == torch.float32
+                and not (node.attrs.get("gate") == "budget" and node.attrs.get("budget", 1.0) < 1.0)
+                and name not in self.output_names and self._sparse_readers.get(name, {None}) <= self.dense_convs)
 
     def _sparsify(self, node, x):
         name = node.outputs[0]
