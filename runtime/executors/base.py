@@ -32,7 +32,7 @@ class DenseExecutor(abc.ABC):
         """The graph outputs plus the values named in `keep`."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class LayerStats:
     node: str
     op: str
@@ -60,6 +60,7 @@ class IncrementalExecutor(abc.ABC):
         self.graph, self.plan, self.spec, self.state_map = graph, plan, spec, dict(state_map)
         self.rules = {node.name: rule_for(graph, node) for node in graph.nodes}
         self.dense_flops = {node.name: node_flops(graph, node) for node in graph.nodes}
+        self._refresh_stats: list[LayerStats] | None = None
         self.probes: set[str] = set()
         self.probed: dict[str, np.ndarray] = {}
         self.input_activity: dict[str, float] = {}
@@ -119,10 +120,11 @@ class IncrementalExecutor(abc.ABC):
         return {**feeds, **{s_in: outputs[s_out] for s_in, s_out in self.state_map.items()}}
 
     def refresh_stats(self) -> list[LayerStats]:
-        """A refresh computes every tile of every layer."""
-        stats = []
-        for node in self.graph.nodes:
-            total = int(np.prod(self.spec.grid(self.graph.values[node.outputs[0]].shape)))
-            flops = self.dense_flops[node.name]
-            stats.append(LayerStats(node.name, node.op, total, total, flops, flops, True))
-        return stats
+        """A refresh computes every tile of every layer (the same every time: built once)."""
+        if self._refresh_stats is None:
+            self._refresh_stats = []
+            for node in self.graph.nodes:
+                total = int(np.prod(self.spec.grid(self.graph.values[node.outputs[0]].shape)))
+                flops = self.dense_flops[node.name]
+                self._refresh_stats.append(LayerStats(node.name, node.op, total, total, flops, flops, True))
+        return list(self._refresh_stats)

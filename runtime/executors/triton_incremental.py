@@ -129,20 +129,26 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             buffer.zero_()
 
     def load_dense(self, dense: dict, feeds: dict) -> list[str]:
-        """From NumPy arrays or device tensors (a dense pass on the device: nothing crosses to the host)."""
-        statistics = []
+        """From NumPy arrays or device tensors (a dense pass on the device: nothing crosses to the host). The
+        copies, zeroings and checks are multi-tensor ops, a few launches each: a refresh's host time is not
+        one launch per buffer."""
+        targets, sources, residuals, statistics = [], [], [], []
         for (kind, name), buf in self.state.items():
-            if kind in ("accumulator", "dense_output", "output_sum"):
-                buf.copy_(self._tensor(dense[name]))
-            elif kind == "previous_input":
-                buf.copy_(self._tensor(feeds[name]))
+            if kind in ("accumulator", "dense_output", "output_sum", "previous_input"):
+                targets.append(buf)
+                sources.append(self._tensor(feeds[name] if kind == "previous_input" else dense[name]))
             elif kind == "residual":
-                buf.zero_()
+                residuals.append(buf)
             elif kind in STREAM_STATISTICS:
                 statistics.append((name, buf))
+        if targets:
+            torch._foreach_copy_(targets, sources)
+        if residuals:
+            torch._foreach_zero_(residuals)
         if not statistics:
             return []
-        finite = torch.stack([torch.isfinite(buf).all() for _, buf in statistics]).cpu()  # one sync a refresh
+        # the largest magnitude of each: NaN or inf where a non-finite value got in; one sync a refresh
+        finite = torch.isfinite(torch.stack(torch._foreach_norm([buf for _, buf in statistics], float("inf")))).cpu()
         for (name, buf), ok in zip(statistics, finite):
             if not ok:
                 buf.zero_()
