@@ -30,6 +30,11 @@ from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrement
 from .torch_ref import to_device, torch_dtype
 
 
+def _as_tensor(value) -> torch.Tensor:
+    """A tensor as it is, a NumPy array as a tensor on its memory (copy_ then moves it in one transfer)."""
+    return value if isinstance(value, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(value))
+
+
 class DeviceOutputs(Mapping):
     """Output tensors read as NumPy arrays, each copied from the device when first read."""
 
@@ -172,9 +177,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def increments_from(self, feeds) -> dict[str, torch.Tensor]:
         """On the device, into buffers planned once (overwritten by the next step's): only the new inputs cross."""
-        return {name: self._increments[name].copy_(value if isinstance(value, torch.Tensor)
-                                                   else torch.from_numpy(np.ascontiguousarray(value)))
-                .sub_(self.state[("previous_input", name)]) for name, value in feeds.items()}
+        return {name: self._increments[name].copy_(_as_tensor(value)).sub_(self.state[("previous_input", name)])
+                for name, value in feeds.items()}
 
     def step(self, increments) -> list[LayerStats]:
         """Increments as NumPy arrays or device tensors."""
@@ -183,7 +187,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if self._graph is None:
             self._capture(increments)
         for name, value in increments.items():
-            self._static[name].copy_(self._tensor(value), non_blocking=True)
+            if value is not self._static[name]:  # (increments_from wrote it there already)
+                self._static[name].copy_(_as_tensor(value), non_blocking=True)
         self._graph.replay()
         return []
 
@@ -219,7 +224,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _capture(self, increments) -> None:
         """Warm up (compiles the kernels), choose the dense convs from the warm-up's activity, and capture
         one step; the state is restored, so capturing advances nothing."""
-        self._static = {name: self._tensor(v).clone() for name, v in increments.items()}
+        # the graph reads the increments from increments_from's buffers
+        self._static = {name: self._increments[name] if v is self._increments[name] else
+                        self._increments[name].copy_(self._tensor(v)) for name, v in increments.items()}
         saved = {key: buf.clone() for key, buf in self.state.items()}
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
