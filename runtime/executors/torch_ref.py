@@ -42,17 +42,30 @@ _CONV_T = {1: F.conv_transpose1d, 2: F.conv_transpose2d, 3: F.conv_transpose3d}
 
 
 # ---------------------------------------------------------------- linear
+def _symmetric(pads) -> tuple | None:
+    """ONNX pads as torch's per-axis padding when every axis pads its two ends alike (then no separate pad
+    or crop kernel runs), else None."""
+    n = len(pads) // 2
+    return tuple(pads[:n]) if list(pads[:n]) == list(pads[n:]) else None
+
+
 @op("Conv")
 def conv(node, x, w, b=None):
     a = node.attrs
-    return _CONV[x.ndim - 2](_spatial_pad(x, a["pads"]), w, b, a["strides"], 0, a["dilations"], a["group"])
+    padding = _symmetric(a["pads"])
+    if padding is None:
+        x, padding = _spatial_pad(x, a["pads"]), 0
+    return _CONV[x.ndim - 2](x, w, b, a["strides"], padding, a["dilations"], a["group"])
 
 
 @op("ConvTranspose")
 def conv_transpose(node, x, w, b=None):
     a = node.attrs
     nd = x.ndim - 2
-    y = _CONV_T[nd](x, w, b, a["strides"], 0, a["output_padding"], a["group"], a["dilations"])
+    padding = _symmetric(a["pads"])
+    y = _CONV_T[nd](x, w, b, a["strides"], padding or 0, a["output_padding"], a["group"], a["dilations"])
+    if padding is not None:
+        return y
     pads = a["pads"]
     crop = tuple(slice(pads[i], y.shape[2 + i] - pads[nd + i]) for i in range(nd))
     return y[(slice(None),) * 2 + crop].contiguous()
