@@ -59,6 +59,10 @@ def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, .
         if i < len(args) and args[i] is not None:
             args[i] = None if node.op != "BatchNormalization" else ops.zeros_like(args[i])
     if node.op in ("Add", "Sub", "Sum"):
+        variables = [i for i, name in enumerate(node.inputs) if name not in graph.constants]
+        if len(variables) == 1 and tuple(args[variables[0]].shape) == tuple(graph.values[node.outputs[0]].shape):
+            x = args[variables[0]]  # a bias or an offset: the increment passes as it is (no kernel)
+            return (ops.negative(x) if node.op == "Sub" and variables[0] == 1 else x,)
         args = [ops.zeros_like(a) if name in graph.constants else a for name, a in zip(node.inputs, args)]
     if node.op == "Pad" and node.attrs["mode"] == "constant":
         node = Node(node.op, node.name, node.inputs, node.outputs, {**node.attrs, "value": 0.0})

@@ -17,7 +17,8 @@ from ..ir import Graph, Node
 from .base import DenseExecutor
 
 OPS = {}
-zeros_like, bitwise_or = np.zeros_like, np.bitwise_or  # what the incremental rules need beyond the ops
+# what the incremental rules need beyond the ops
+zeros_like, bitwise_or, negative = np.zeros_like, np.bitwise_or, np.negative
 
 
 def registrar(table: dict):

@@ -20,7 +20,8 @@ from .base import DenseExecutor
 
 # ops written with operators only work on tensors as they are: shared with the specification
 OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg", "Identity", "Sparsify", "Reshape")}
-zeros_like, bitwise_or = torch.zeros_like, torch.bitwise_or  # what the incremental rules need beyond the ops
+# what the incremental rules need beyond the ops
+zeros_like, bitwise_or, negative = torch.zeros_like, torch.bitwise_or, torch.negative
 
 
 op, run_node = numpy_ref.registrar(OPS), numpy_ref.node_runner(OPS, "torch")
