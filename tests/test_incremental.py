@@ -212,9 +212,9 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
-def test_at_tp0_the_fast_step_skips_the_sparsifiers_of_dense_convs(monkeypatch):
-    """Without layer stats at t_p = 0 a sparsifier read only by dense convs is the identity: its kernel does
-    not run, the masked conv's does, and the outputs stay the NumPy executor's."""
+def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
+    """Without layer stats at t_p = 0 a sparsifier is the identity: its kernel does not run (before a
+    masked conv only the tile mask is made), and the outputs stay the NumPy executor's."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
@@ -234,7 +234,7 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers_of_dense_convs(monkeypatch):
             for name in theirs:
                 assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
         per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
-        assert per_step == (1 if threshold == 0 else len(convs)), threshold
+        assert per_step == (0 if threshold == 0 else len(convs)), threshold
 
 
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):

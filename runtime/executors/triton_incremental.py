@@ -260,8 +260,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _node_increment(self, node, incs, masks):
         if node.op == "Sparsify" and self._passes_through(node):
-            x = node.inputs[0]
-            return [incs[x]], [masks[x]], lambda: 0
+            x, name = node.inputs[0], node.outputs[0]
+            # a masked conv wants the exact mask (x's own may mark tiles of zeros); a dense one none
+            exact = not self._sparse_readers.get(name, {None}) <= self.dense_convs
+            return [incs[x]], [self._tile_mask(incs[x]) if exact else masks[x]], lambda: 0
         if node.name in self._binary_kernel:
             return self._binary_increment(node, incs, masks)
         if node.name not in self._unary_kernel:
@@ -353,14 +355,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return _conv_work(reach.cpu().numpy() != 0, self.spec, out_shape[2:], x_shape[1], per_pixel)
 
     def _passes_through(self, node) -> bool:
-        """At t_p = 0 the element and tile gates emit every change (the residual stays zero), so a sparsifier
-        read only by dense convs, which ignore masks, is the identity: the fast step skips its pass. Not so
-        with fp16 storage, whose rounding the residual carries, nor for a budget, which may hold changes."""
+        """At t_p = 0 the element and tile gates emit every change (the residual stays zero): a sparsifier is
+        the identity, and the fast step computes only the tile mask, if a masked conv reads it. Not so with
+        fp16 storage, whose rounding the residual carries, nor for a budget, which may hold changes."""
         name = node.outputs[0]
         return (not self.collect_stats and node.attrs["threshold"] == 0 and name in self._sparse_out
-                and self._sparse_out[name].dtype == torch.float32
-                and not (node.attrs.get("gate") == "budget" and node.attrs.get("budget", 1.0) < 1.0)
-                and name not in self.output_names and self._sparse_readers.get(name, {None}) <= self.dense_convs)
+                and self._sparse_out[name].dtype == torch.float32 and name not in self.output_names
+                and not (node.attrs.get("gate") == "budget" and node.attrs.get("budget", 1.0) < 1.0))
 
     def _sparsify(self, node, x):
         name = node.outputs[0]
