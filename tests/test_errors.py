@@ -178,3 +178,23 @@ def test_negative_thresholds_and_refresh_periods_are_refused():
         ev.IncrementalSession(model, threshold=-1)
     with pytest.raises(errors.GraphError, match="refresh_every -5"):
         ev.IncrementalSession(model, refresh_every=-5)
+
+
+def test_device_auto_decides_without_torch_where_no_gpu_driver_is(monkeypatch):
+    """"auto" is "cpu" at once where no NVIDIA device file exists (importing torch costs seconds); where one
+    exists torch decides; "cuda" without a GPU is refused by name; unknown devices list the known ones."""
+    import torch
+
+    from evconv import executors
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(executors, "_gpu_driver_present", lambda: False)
+    assert executors.resolve_device("auto") == "cpu"
+    monkeypatch.setattr(executors, "_gpu_driver_present", lambda: True)
+    assert executors.resolve_device("auto") == "cuda"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert executors.resolve_device("auto") == "cpu"
+    with pytest.raises(ev.EvconvError, match="device 'cuda': no CUDA GPU is visible"):
+        executors.resolve_device("cuda")
+    with pytest.raises(ev.EvconvError, match="devices are auto, cpu and cuda"):
+        executors.resolve_device("tpu")

@@ -3,6 +3,8 @@ state of a stream by increments (runtime.executors.base says what each implement
 the specification; a new executor is one module with a class, named here."""
 from __future__ import annotations
 
+import os
+import sys
 from importlib import import_module
 
 from ..errors import EvconvError
@@ -38,8 +40,8 @@ def resolve_device(device: str) -> str:
     """"auto" -> "cuda" when torch sees a CUDA GPU, else "cpu"; "cuda" must exist."""
     if device not in ("auto", "cpu", "cuda"):
         raise EvconvError(f"device '{device}': devices are auto, cpu and cuda")
-    if device == "cpu":
-        return device
+    if device == "cpu" or (device == "auto" and not _gpu_driver_present()):
+        return "cpu"  # (without importing torch: seconds on a CPU machine)
     try:
         import torch
     except ImportError:
@@ -49,3 +51,8 @@ def resolve_device(device: str) -> str:
     if device == "cuda" and not available:
         raise EvconvError("device 'cuda': no CUDA GPU is visible to torch (or torch is not installed)")
     return "cuda" if available else "cpu"
+
+
+def _gpu_driver_present() -> bool:
+    """False only where no GPU can be: a Linux without NVIDIA's (or WSL's) device files."""
+    return not sys.platform.startswith("linux") or any(os.path.exists(p) for p in ("/dev/nvidiactl", "/dev/dxg"))
