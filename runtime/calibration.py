@@ -63,7 +63,8 @@ def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[
             break
         best = dict(threshold=t, thresholds={}, **result)
     probe = make_session(threshold=best["threshold"], thresholds={})
-    layers = sorted((n for n in probe.graph.nodes if n.op in SPARSIFIED_OPS and f"{n.name}__sparsify" in probe.sparsifiers),
+    sparsified = set(probe.sparsifiers)  # (each names its output value)
+    layers = sorted((n for n in probe.graph.nodes if n.op in SPARSIFIED_OPS and n.inputs[0] in sparsified),
                     key=lambda n: -probe.executor.dense_flops[n.name])
     for node in layers:  # then each layer up the ladder while the budget holds
         for t in [t for t in ladder if t > best["thresholds"].get(node.name, best["threshold"])]:

@@ -59,7 +59,8 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
     policy: "default" (every op the rules mark sparsified: Conv, ConvTranspose, Gemm), "none", or a list of
     node names.
     overrides: {layer name: threshold} for per-layer t_p. gate, budget: how each decides what to emit
-    (executors/numpy_incremental.py: SPARSIFY_GATES).
+    (executors/numpy_incremental.py: SPARSIFY_GATES). Layers reading one value with one threshold share
+    one sparsifier, named after the first.
     """
     negative = {name: t for name, t in {"": threshold, **(overrides or {})}.items() if t < 0}
     if negative:
@@ -81,16 +82,20 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
     unknown = set(overrides) - {n.name for n in graph.nodes}
     if unknown:
         raise GraphError(f"threshold overrides name unknown node(s) {sorted(unknown)}")
-    nodes, inserted = [], []
+    nodes, inserted, shared = [], [], {}
     for node in graph.nodes:
         source = node.inputs[0] if node.inputs else ""
         if node.name in chosen and source and source not in graph.constants:
-            name = f"{node.name}__sparsify"
             attrs = dict(threshold=overrides.get(node.name, threshold), gate=gate, budget=budget)
-            nodes.append(Node("Sparsify", name, [source], [name], attrs))
-            graph.values[name] = Value(name, graph.values[source].shape, graph.values[source].dtype)
-            node.inputs = [name] + node.inputs[1:]
-            inserted.append(name)
+            # layers that read one value with one threshold share its sparsifier: the same input and the
+            # same rule give the same y↑ (a ConvGRU's gates read one concatenation)
+            key = (source, attrs["threshold"])
+            if key not in shared:
+                shared[key] = name = f"{node.name}__sparsify"
+                nodes.append(Node("Sparsify", name, [source], [name], attrs))
+                graph.values[name] = Value(name, graph.values[source].shape, graph.values[source].dtype)
+                inserted.append(name)
+            node.inputs = [shared[key]] + node.inputs[1:]
         nodes.append(node)
     graph.nodes = nodes
     return inserted

@@ -234,7 +234,7 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
             for name in theirs:
                 assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
         per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
-        assert per_step == (0 if threshold == 0 else len(convs)), threshold
+        assert per_step == (0 if threshold == 0 else len(gpu.sparsifiers)), threshold
 
 
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
@@ -578,3 +578,21 @@ def test_deep_network_stays_exact_without_refresh():
     session = IncrementalSession(_deep_model(), threshold=0.0, refresh_every=0)
     rows = validate(session, random_walk({"x": (1, 2, 32, 32)}, steps, density=0.05, seed=1))
     assert max(r["rel_l2"] for r in rows) <= 1e-5
+
+
+def test_layers_reading_one_value_share_its_sparsifier_unless_their_thresholds_differ():
+    """A ConvGRU's reset and update gates read one concatenation: one sparsifier serves both (same input,
+    same rule, same y↑), and the outputs are those of a sparsifier each; a per-layer threshold splits them."""
+    shared = IncrementalSession(_default(), threshold=0.1)
+    readers = {}
+    for node in shared.graph.nodes:
+        if node.op == "Conv":
+            readers.setdefault(node.inputs[0], []).append(node.name)
+    pairs = [names for names in readers.values() if len(names) > 1]
+    assert pairs and sorted(readers) == sorted(shared.sparsifiers)
+    split = IncrementalSession(_default(), threshold=0.1, thresholds={pairs[0][1]: 0.1 * (1 + 1e-9)})
+    assert len(split.sparsifiers) == len(shared.sparsifiers) + 1
+    for f in random_walk({"voxel": _voxel()}, 6, 0.05, seed=2):
+        ours, theirs = shared.step({"voxel": f["voxel"]}), split.step({"voxel": f["voxel"]})
+        for name in theirs:
+            assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
