@@ -110,9 +110,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                         and n.inputs[1] in graph.constants}
         readers = graph.consumers()
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
-        stored = {v for v in sparsified if v in readers and {r.name for r in readers[v]} <= kernel_convs
-                  and v not in self.output_names}
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
+        stored = {v for v, names in self._sparse_readers.items() if names <= kernel_convs and v not in self.output_names}
         self._sparse_out = {v: torch.empty(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
