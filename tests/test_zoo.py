@@ -44,6 +44,24 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
 
 
+
+def test_zoo_benchmark_runs_a_batch_of_streams_in_one_step(tmp_path):
+    """--batch B: B offsets of the stream as batch rows, dense and incremental; B times the dense FLOPs of one
+    stream, and the rows say their batch."""
+    import csv
+
+    from evconv.tools.zoo_bench import main
+
+    for batch in (1, 3):
+        assert main(["--quick", "--device", "cpu", "--networks", "fireflownet", "--batch", str(batch),
+                     "--out", str(tmp_path / str(batch))]) == 0
+    one, three = (next(csv.DictReader(open(tmp_path / b / "zoo_bench.csv"))) for b in ("1", "3"))
+    assert (one["batch"], three["batch"]) == ("1", "3") and three["input"].startswith("count 3x2x")
+    assert abs(float(three["dense_mflops"]) - 3 * float(one["dense_mflops"])) < 1e-6 * float(three["dense_mflops"])
+    assert 0 < float(three["executed_mflops"]) < float(three["dense_mflops"])
+    assert float(three["worst_primary_rel_l2"]) < 0.05
+    assert "a batch of 3 streams" in (tmp_path / "3" / "zoo_bench.md").read_text()
+
 def test_delayed_unet_tool_compares_both_networks_layer_by_layer(tmp_path):
     """`python -m evconv.tools.delayed_unet` (item 4): both networks' conv layers, grouped by block, from
     the same measured run; the Delayed UNet's decoders cost less than the UNet's."""

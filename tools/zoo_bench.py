@@ -2,12 +2,13 @@
 real event stream, dense against incremental (issue [model zoo] item 2).
 
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
-        [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--out DIR]
+        [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--batch B] [--out DIR]
 
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
 captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
 executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
-recurrence. The zoo networks are exported at the stream's size with their random He weights
+recurrence. --batch B runs B streams of the recording (each one window later than the one before) as the
+batch rows of one step, dense and incremental alike (latencies are per step of the batch). The zoo networks are exported at the stream's size with their random He weights
 (tools/zoo.py), or the distilled ones of --weights (tools/distill.py); each row says which. --quick (CI)
 runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
@@ -44,11 +45,11 @@ def _encoding(name: str) -> str:
 
 
 def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-               crop) -> tuple[dict, str]:
-    """The profile report of `steps` incremental steps of the model at `path` (cropped to `crop`, if given),
-    and the input's description ("voxel:5 5x128x128")."""
-    model = load_model(path)
-    stream = EventStream(events, encoding, 50.0, 1.0, steps)
+               crop, batch: int = 1) -> tuple[dict, str]:
+    """The profile report of `steps` incremental steps of the model at `path` (cropped to `crop`, if given)
+    on a batch of `batch` streams, and the input's description ("voxel:5 5x128x128", "count 8x2x128x128")."""
+    stream = EventStream(events, encoding, 50.0, 1.0, steps, batch)
+    model = stream.model_for(load_model(path))
     shapes = stream.shapes_for(model)
     if crop:
         shapes = {name: shape[:2] + tuple(crop) for name, shape in shapes.items()}
@@ -66,14 +67,14 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
         from .bench_gpu import dense_baselines
 
         report["totals"]["dense_gpu"] = dense_baselines(session, last[name].copy())
-    return report, f"{encoding} {'x'.join(map(str, shapes[name][1:]))}"
+    return report, f"{encoding} {'x'.join(map(str, shapes[name][0 if batch > 1 else 1:]))}"
 
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-              crop) -> dict:
-    report, described = run_report(path, events, encoding, steps, threshold, device, crop)
+              crop, batch: int = 1) -> dict:
+    report, described = run_report(path, events, encoding, steps, threshold, device, crop, batch)
     totals, error = report["totals"], report["error"]
-    return dict(network=label, executor=report["executor"], input=described,
+    return dict(network=label, executor=report["executor"], input=described, batch=batch,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
                 captured_ms=totals.get("captured_ms_per_step"),
@@ -139,6 +140,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--networks", default=",".join(zoo.PAPER), help="zoo networks (default: the paper's five)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
+    parser.add_argument("--batch", type=int, default=1, help="streams a step, as batch rows (default 1)")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
@@ -153,11 +155,12 @@ def main(argv=None) -> int:
         if args.fixtures and not args.quick:
             cases += [(label, Path(args.fixtures) / path, enc) for label, (path, enc) in FIXTURE_MODELS.items()]
         for label, path, encoding in cases:
-            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop))
+            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop, args.batch))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
     card = torch.cuda.get_device_name() if device == "cuda" else "no GPU"
-    header = (f"Zoo benchmark: {Path(events).name}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
+    streams = f", a batch of {args.batch} streams" if args.batch > 1 else ""
+    header = (f"Zoo benchmark: {Path(events).name}{streams}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
               f"refresh 100; CPU {platform.processor() or platform.machine()}, {card}; {datetime.date.today()}")
     print(write(rows, Path(args.out), header))
     return 0
