@@ -4,13 +4,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 import evconv as ev
 from evconv.incremental import IncrementalSession
 from evconv.tools.default_model import build_default_model
 from evconv.validation import random_walk, stream_report, task_error
 
-from .helpers import one_node_model
+from .helpers import cuda_available, one_node_model
 
 
 def test_flow_error_is_the_mean_endpoint_error():
@@ -132,11 +133,28 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     assert points["16x16 x 32 ch"]["conv_skipped"] < fine < points["DeltaCNN-style 1x1 x all ch"]["conv_skipped"]
 
 
+
+@pytest.mark.skipif(not cuda_available(), reason="the GPU latency columns need a CUDA GPU")
+def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
+    """--device cuda: each granularity's captured step and the best dense torch run, both measured, in the
+    table; the error is still exact."""
+    import onnx
+
+    from evconv.tools.granularity import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    main([str(path), "--events", "synthetic", "--steps", "6", "--encoding", "voxel:5", "--device", "cuda",
+          "--out", str(tmp_path / "g")])
+    points = json.loads((tmp_path / "g" / "granularity.json").read_text())
+    assert all(p["captured_step_ms"] > 0 and p["best_dense_gpu_ms"] > 0 for p in points)
+    assert all(p["worst_primary_rel_l2"] <= 1e-5 for p in points)
+    assert "dense / captured" in (tmp_path / "g" / "granularity.md").read_text()
+
 def test_state_motion_counts_the_state_units_that_move(tmp_path):
     """tools/state_motion (the floor on state-path work): per state, the share of units moving more than
     a x RMS(state) shrinks as a grows, measured over the steps after --skip; a model with no state is named."""
     import onnx
-    import pytest
 
     from evconv.errors import GraphError
     from evconv.tools.state_motion import main

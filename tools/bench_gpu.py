@@ -193,17 +193,26 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
         torch.cuda.synchronize()
         step_ms.append(1e3 * (time.perf_counter() - start))
     increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
-    # the step replays its own graph, which cannot be captured into another: timed by events
-    replay = [float(triton.testing.do_bench(lambda: session.executor.step({name: inc}), rep=100, return_mode="median"))
-              for inc in increments]
+    captured_ms = captured_step_ms(session, increments)
     kernel_ms = sum(session.executor.layer_device_ms({name: increments[-1]}).values())
     return dict(steps=len(frames), kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
                     session.executor, {name: increments[-1]})), kernel_ms_per_step=kernel_ms,
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
-                skipped_fraction=float(np.mean(skipped)), captured_step_ms=float(np.median(replay)),
+                skipped_fraction=float(np.mean(skipped)), captured_step_ms=captured_ms,
                 dense_convs=len(session.executor.dense_convs),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
+
+
+
+def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]) -> float:
+    """The session's captured step (no per-layer stats) replayed on each of `increments` (device tensors of
+    its first input), the median over them; the state advances with each replay. The step replays its own
+    graph, which cannot be captured into another: timed by CUDA events (do_bench)."""
+    session.executor.collect_stats = False
+    name = session.inputs[0]
+    return float(np.median([triton.testing.do_bench(lambda: session.executor.step({name: inc}), rep=100,
+                                                    return_mode="median") for inc in increments]))
 
 
 def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bool = False) -> dict:

@@ -2,10 +2,13 @@
 exactly (t_p = 0) with evconv's masks (4x4 pixel tiles x 32-channel blocks) against coarser tiles (8x8,
 16x16) and a DeltaCNN-style mask (one bit per pixel across all channels), on the same real streams.
 
-    python -m evconv.tools.granularity MODEL --events FILE [FILE...] --encoding count --steps 100 --out DIR
+    python -m evconv.tools.granularity MODEL --events FILE [FILE...] --encoding count --steps 100
+        [--device cpu|cuda] --out DIR
 
 Writes DIR/granularity.md and DIR/granularity.json and prints the table. The work is counted as the
-executors count it: per (computed output tile, input channel block) pair, the halo pixel-precise.
+executors count it: per (computed output tile, input channel block) pair, the halo pixel-precise. With
+--device cuda each granularity also gets its GPU latency: the Triton executor's captured step at that tile
+against the best dense torch run on the card.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ from pathlib import Path
 from ..importers import load_model
 from ..tiles import TileSpec
 from .streams import EventStream
-from .sweep import run_point
+from .sweep import GPU_COLUMNS, gpu_card, gpu_cells, run_point
 from .tables import markdown_table
 
 def granularities(all_channels: int) -> dict[str, TileSpec]:
@@ -37,20 +40,24 @@ def main(argv=None):
     parser.add_argument("--events", nargs="+", required=True)
     parser.add_argument("--encoding", default="count")
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     model = load_model(args.model)
     points = []
     for events in args.events:
         for name, tile in granularities(widest(model, events, args.encoding)).items():
-            point = run_point(model, events, args.encoding, "element", 0.0, args.steps, args.steps, tile=tile)
+            point = run_point(model, events, args.encoding, "element", 0.0, args.steps, args.steps, tile=tile,
+                              device=args.device)
             points.append(dict(point, granularity=name))
             print(f"{point['events']}: {name}: {point['conv_skipped']:.1%} skipped "
                   f"(error {point['worst_primary_rel_l2']:.1e})", flush=True)
-    lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps", ""]
-    lines += markdown_table(["recording", "mask", "conv FLOPs skipped", "worst primary rel. L2"],
+    gpu = args.device == "cuda"
+    where = f", {gpu_card()}" if gpu else ""
+    lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps{where}", ""]
+    lines += markdown_table(["recording", "mask", "conv FLOPs skipped", "worst primary rel. L2"] + GPU_COLUMNS * gpu,
                             [[p["events"], p["granularity"], f"{p['conv_skipped']:.1%}",
-                              f"{p['worst_primary_rel_l2']:.1e}"] for p in points])
+                              f"{p['worst_primary_rel_l2']:.1e}"] + (gpu_cells(p) if gpu else []) for p in points])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "granularity.md").write_text("\n".join(lines) + "\n")

@@ -12,7 +12,8 @@ step); the other gates ignore it. Each point is one run of the cross product of 
 are over the conv-like layers (Conv, ConvTranspose, Gemm) on the incremental steps; the error is the worst
 and mean relative L2 of the primary outputs (not recurrent states) against onnxruntime's own recurrence;
 the latency is the median step of the executor (numpy; with --device cuda the Triton executor's eager step
-with stats) against onnxruntime's dense run on this machine's CPU. Where
+with stats) against onnxruntime's dense run on this machine's CPU; with --device cuda also the captured step
+(no stats) replayed on the stream's last increments against the best dense torch run on the card. Where
 t_p, the step or the refresh period takes several values, DIR/ablation.png draws skipped FLOPs, error and
 latency against each of them.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import deque
 from itertools import product
 from pathlib import Path
 
@@ -42,15 +44,32 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     stream = EventStream(events, encoding, 50.0, step_ms, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
                                  gate=gate, budget=budget, history=None, tile=tile, device=device, precision=precision)
-    rows = validate(session, ({session.inputs[0]: x} for x in stream.frames()))
+    name, last = session.inputs[0], deque(maxlen=GPU_TIMED + 1)  # the frames the GPU timing replays
+
+    def feeds():
+        for x in stream.frames():
+            last.append(x.copy())
+            yield {name: x}
+    rows = validate(session, feeds())
     summary = primary_summary(rows)
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
-    return dict(events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
-                threshold=threshold, budget=budget, steps=len(rows),
-                step_ms=step_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
-                dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
-                conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
-                mean_primary_rel_l2=summary["mean_primary_rel_l2"], task=summary["task"])
+    point = dict(events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
+                 threshold=threshold, budget=budget, steps=len(rows),
+                 step_ms=step_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
+                 dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
+                 conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
+                 mean_primary_rel_l2=summary["mean_primary_rel_l2"], task=summary["task"])
+    if device == "cuda":  # the GPU latency of this point: its captured step on the stream's last increments
+        import torch
+
+        from .bench_gpu import captured_step_ms, dense_baselines
+
+        frames = list(last)
+        dense = dense_baselines(session, frames[-1])
+        point.update(captured_step_ms=captured_step_ms(session, [torch.from_numpy(b - a).cuda()
+                                                                 for a, b in zip(frames, frames[1:])]),
+                     best_dense_gpu_ms=min(v for k, v in dense.items() if k.endswith("_ms")))
+    return point
 
 
 def write(points: list[dict], directory: Path, title: str) -> str:
@@ -60,12 +79,14 @@ def write(points: list[dict], directory: Path, title: str) -> str:
     import matplotlib.pyplot as plt
 
     directory.mkdir(parents=True, exist_ok=True)
+    gpu = all("captured_step_ms" in p for p in points)
     lines = [f"# {title}", ""] + markdown_table(
         ["recording", "gate", "t_p", "budget", "step (ms)", "refresh", "steps", "conv FLOPs skipped",
-         "worst primary rel. L2", "mean primary rel. L2", "ms/step (median)", "dense ms (onnxruntime)"],
+         "worst primary rel. L2", "mean primary rel. L2", "ms/step (median)", "dense ms (onnxruntime)"]
+        + GPU_COLUMNS * gpu,
         [[p["events"], p["gate"], p["threshold"], p["budget"], p["step_ms"], p["refresh"] or "never", p["steps"],
           f"{p['conv_skipped']:.1%}", f"{p['worst_primary_rel_l2']:.2e}", f"{p['mean_primary_rel_l2']:.2e}",
-          f"{p['ms_per_step']:.2f}", f"{p['dense_ms']:.2f}"] for p in points])
+          f"{p['ms_per_step']:.2f}", f"{p['dense_ms']:.2f}"] + (gpu_cells(p) if gpu else []) for p in points])
     text = "\n".join(lines) + "\n"
     (directory / "frontier.md").write_text(text)
     (directory / "frontier.json").write_text(json.dumps(points, indent=1))
@@ -89,6 +110,16 @@ def write(points: list[dict], directory: Path, title: str) -> str:
     if swept:
         _plot_ablation(plt, points, swept, directory / "ablation.png", title)
     return text
+
+
+GPU_TIMED = 4  # increments the captured step is timed on
+GPU_COLUMNS = ["captured step (GPU ms)", "best dense (GPU ms)", "dense / captured"]
+
+
+def gpu_cells(point: dict) -> list[str]:
+    """A GPU point's captured step, the best dense torch run on the same card, and their ratio."""
+    return [f"{point['captured_step_ms']:.3f}", f"{point['best_dense_gpu_ms']:.3f}",
+            f"{point['best_dense_gpu_ms'] / point['captured_step_ms']:.2f}x"]
 
 
 ABLATED = {"threshold": "t_p", "step_ms": "step (ms)", "refresh": "refresh period (steps, 0: never)"}
@@ -157,7 +188,7 @@ def main(argv=None):
         parser.error(f"--thresholds, --step-ms, --refresh and --budgets are comma-separated numbers ({exc})")
     runs = [(events, gate, budget) for events in args.events for gate in args.gates.split(",")
             for budget in (budgets if gate == "budget" else [1.0])]
-    where = f"{_card()}, {args.precision or 'fp32'}" if args.device == "cuda" else "NumPy on the CPU"
+    where = f"{gpu_card()}, {args.precision or 'fp32'}" if args.device == "cuda" else "NumPy on the CPU"
     title = (f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, step {args.step_ms} ms, "
              f"refresh {args.refresh} ({where})")
     points = []
@@ -170,7 +201,7 @@ def main(argv=None):
     print(text)
 
 
-def _card() -> str:
+def gpu_card() -> str:
     import torch
 
     return torch.cuda.get_device_name()
