@@ -61,7 +61,8 @@ def chunks_of(ev, sizes):
     return [ev.take(slice(a, b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
-@pytest.mark.parametrize("encoding,bins", [("count", None), ("frame", None), ("voxel", 3), ("timestamp", None)])
+@pytest.mark.parametrize("encoding,bins", [("count", None), ("frame", None), ("voxel", 3), ("voxel_aligned", 5),
+                                           ("timestamp", None)])
 def test_streaming_chunks_equal_the_in_memory_windows_with_bounded_memory(encoding, bins):
     """Chunks of random sizes (some empty) give the same x(n) and x↑(n) at every step as the whole recording,
     holding no more than one window (plus a step) and one chunk of events."""
@@ -134,6 +135,37 @@ def test_voxel_grid_bilinear_in_time_and_signed():
     ts = encode("timestamp", ev, 0, 100)[0]
     assert ts[0, 1, 1] == pytest.approx(1.01) and ts[1, 0, 1] == pytest.approx(0.51) and ts[1, 0, 0] == 0
 
+
+
+def test_aligned_voxel_grid_keeps_each_events_weights_between_grid_points():
+    """voxel_aligned: centres on an absolute grid (window / (B - 1) apart). On the grid it is voxel_grid;
+    between grid points an event's weights stay put (newer than the last centre: all in the last bin), so
+    the increment is exactly the entering and leaving events'; crossing a grid point moves every bin down."""
+    ev = synthetic_events(duration_us=120_000, seed=2)
+    window, bins = 40_000, 5  # centres 10 ms apart
+    on_grid = 60_000
+    np.testing.assert_array_equal(encode("voxel_aligned", ev.window(on_grid - window, on_grid), on_grid - window,
+                                         on_grid, bins), encode("voxel", ev.window(on_grid - window, on_grid),
+                                                                on_grid - window, on_grid, bins))
+    a, b = 63_000, 64_000  # one step between grid points
+    x_a = encode("voxel_aligned", ev.window(a - window, a), a - window, a, bins)
+    x_b = encode("voxel_aligned", ev.window(b - window, b), b - window, b, bins)
+    stayed = ev.window(b - window, a)
+    entered, left = ev.window(a, b), ev.window(a - window, b - window)
+    assert len(entered) and len(left)
+    weights = lambda part: encode("voxel_aligned", part, a - window, a, bins)  # noqa: E731 (a's centres)
+    np.testing.assert_allclose(x_b - x_a, weights(entered) - weights(left), atol=1e-5)
+    assert np.all(weights(entered)[0, :-1] == 0)  # newer than the last centre: the last bin only
+    np.testing.assert_allclose(x_a, weights(stayed) + weights(left), atol=1e-5)
+    relative = encode("voxel", ev.window(b - window, b), b - window, b, bins)
+    touched = lambda x: np.count_nonzero(x)  # noqa: E731
+    assert touched(x_b - x_a) < touched(relative - encode("voxel", ev.window(a - window, a), a - window, a, bins)) / 3
+    # crossing the grid point at 70 ms: every bin moves down by one (the oldest leaves)
+    c, d = 69_500, 70_500
+    x_c = encode("voxel_aligned", ev.window(c - window, c), c - window, c, bins)
+    x_d = encode("voxel_aligned", ev.window(d - window, d), d - window, d, bins)
+    assert touched(x_d - x_c) > 3 * touched(weights(ev.window(c, d)))
+    assert encode("voxel_aligned", ev, 0, 1000, bins=1).shape == (1, 1, ev.height, ev.width)
 
 def test_synthetic_scene_is_deterministic_and_sparse():
     a, b = synthetic_events(duration_us=60_000, seed=3), synthetic_events(duration_us=60_000, seed=3)

@@ -379,7 +379,8 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                    help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)"
                         + (f"; default {events_default}" if events_default else ""))
     p.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
-                   help="voxel[:B] (B time bins), count, timestamp or frame (default voxel:5)")
+                   help="voxel[:B] (B time bins), voxel_aligned[:B] (its bins on an absolute time grid: "
+                        "sparse increments), count, timestamp or frame (default voxel:5)")
     p.add_argument("--window", type=float, default=50.0, metavar="MS", help="window length in ms (default 50)")
     p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
     p.add_argument("--steps", type=_positive, default=steps_default, metavar="N",

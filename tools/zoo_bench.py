@@ -2,13 +2,16 @@
 real event stream, dense against incremental (issue [model zoo] item 2).
 
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
-        [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--batch B] [--out DIR]
+        [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--batch B] [--voxel voxel|voxel_aligned]
+        [--out DIR]
 
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
 captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
 executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
 recurrence. --batch B runs B streams of the recording (each one window later than the one before) as the
-batch rows of one step, dense and incremental alike (latencies are per step of the batch). The zoo networks are exported at the stream's size with their random He weights
+batch rows of one step, dense and incremental alike (latencies are per step of the batch). --voxel
+voxel_aligned feeds the voxel-input networks a grid whose bins lie on an absolute time grid (sparse
+increments; the default `voxel` slides its bins with the window). The zoo networks are exported at the stream's size with their random He weights
 (tools/zoo.py), or the distilled ones of --weights (tools/distill.py); each row says which. --quick (CI)
 runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
@@ -39,9 +42,9 @@ FIXTURE_MODELS = {"firenet (fixture)": ("models/firenet/firenet_1000_dynamicHW.o
 QUICK_SIZE = (32, 48)
 
 
-def _encoding(name: str) -> str:
+def _encoding(name: str, voxel: str) -> str:
     (input_name, channels), = zoo.NETWORKS[name].inputs.items()
-    return "count" if input_name == "count" else f"voxel:{channels}"
+    return "count" if input_name == "count" else f"{voxel}:{channels}"
 
 
 def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
@@ -141,6 +144,8 @@ def main(argv=None) -> int:
     parser.add_argument("--networks", default=",".join(zoo.PAPER), help="zoo networks (default: the paper's five)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
     parser.add_argument("--batch", type=int, default=1, help="streams a step, as batch rows (default 1)")
+    parser.add_argument("--voxel", default="voxel", choices=("voxel", "voxel_aligned"),
+                        help="the voxel encoding of the voxel-input networks (default voxel)")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
@@ -151,9 +156,10 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as models:  # exported at the stream's size (evflownet: 53 MB)
         cases = [(f"{name} ({'distilled' if zoo.weights_in(args.weights, name) else 'random'})",
                   zoo.export(name, Path(models) / f"{name}.onnx", height, width, zoo.weights_in(args.weights, name)),
-                  _encoding(name)) for name in args.networks.split(",")]
+                  _encoding(name, args.voxel)) for name in args.networks.split(",")]
         if args.fixtures and not args.quick:
-            cases += [(label, Path(args.fixtures) / path, enc) for label, (path, enc) in FIXTURE_MODELS.items()]
+            cases += [(label, Path(args.fixtures) / path, enc.replace("voxel", args.voxel))
+                      for label, (path, enc) in FIXTURE_MODELS.items()]
         for label, path, encoding in cases:
             rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop, args.batch))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "

@@ -49,7 +49,11 @@ def signed_frame(ev: Events, t_start: int, t_end: int, bins: int = 1) -> np.ndar
 
 def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarray:
     """B bins over [t_start, t_end), each event split bilinearly between its two nearest bins, polarity-signed."""
-    tn = (bins - 1) * (ev.t - t_start) / max(t_end - t_start, 1)
+    return _bilinear(ev, (bins - 1) * (ev.t - t_start) / max(t_end - t_start, 1), bins)
+
+
+def _bilinear(ev: Events, tn: np.ndarray, bins: int) -> np.ndarray:
+    """Each event split between bins floor(tn) and floor(tn) + 1 by its position tn in [0, B - 1]."""
     lower = np.floor(tn).astype(np.int64)
     upper_weight = tn - lower
     polarity = ev.p.astype(np.float64) * 2 - 1
@@ -61,6 +65,18 @@ def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarra
     return _grid(bins, ev, flat, weight)
 
 
+def aligned_voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarray:
+    """voxel_grid with its bin centres on an absolute time grid of spacing (t_end - t_start) / (B - 1):
+    the last centre is the grid point at or before t_end, and an event newer than it counts wholly in the
+    last bin. As the window slides, an event keeps its weights (the increment holds only the events that
+    enter and leave, as a count's does) until t_end crosses a grid point, where every bin moves down by
+    one; at the grid points it equals voxel_grid."""
+    if bins == 1:
+        return voxel_grid(ev, t_start, t_end, bins)
+    first_centre = t_start - t_end % ((t_end - t_start) / (bins - 1))  # (% of floats is exact)
+    return _bilinear(ev, np.minimum((bins - 1) * (ev.t - first_centre) / max(t_end - t_start, 1), bins - 1), bins)
+
+
 def timestamp_image(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:
     """Two channels (ON, OFF): the most recent event time in the window, in (0, 1]; 0 where none."""
     out = np.zeros((2, ev.height, ev.width), np.float32)
@@ -70,7 +86,8 @@ def timestamp_image(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.n
     return out[None]
 
 
-ENCODINGS = {"voxel": voxel_grid, "count": event_count, "timestamp": timestamp_image, "frame": signed_frame}
+ENCODINGS = {"voxel": voxel_grid, "voxel_aligned": aligned_voxel_grid, "count": event_count,
+             "timestamp": timestamp_image, "frame": signed_frame}
 
 
 def encode(name: str, ev: Events, t_start: int, t_end: int, bins: int | None = None) -> np.ndarray:
