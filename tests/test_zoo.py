@@ -41,6 +41,7 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
         assert 0 <= float(r["worst_primary_rel_l2"]) < 0.05
     table = (tmp_path / "zoo_bench.md").read_text()
     assert table.count("dense (onnxruntime)") == len(rows) and table.count("incremental (numpy") == len(rows)
+    assert "| fireflownet (random) | FireFlowNet | 0.130 | 1.16x |" in table  # beside the paper's own ratios
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
 
 

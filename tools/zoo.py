@@ -182,6 +182,11 @@ class DelayedUNetCount(DelayedUNet):
 NETWORKS = {"fireflownet": FireFlowNet, "evflownet": EVFlowNet, "e2depth": E2Depth, "yole": Yole,
             "delayed_unet": DelayedUNet, "evflownet_count": EVFlowNetCount, "delayed_unet_count": DelayedUNetCount}
 PAPER = ("fireflownet", "evflownet", "e2depth", "yole", "delayed_unet")  # the paper's five, the tables' default
+# the paper's own numbers (its Tables I-III, RTX 3060, 346x260 / 240x180): network, dense and incremental latency
+# (ms), dense and incremental MFLOPs
+PAPER_TABLES = {"fireflownet": ("FireFlowNet", 4.4, 3.8, 122.4, 15.9), "evflownet": ("EVFlowNet", 9.5, 8.91, 364.0, 62.5),
+                "e2depth": ("ConvLSTM-UNet (E2Depth)", 18.0, 12.0, 1023.9, 44.1), "yole": ("YOLE", 26.0, 24.6, 58.9, 6.8),
+                "delayed_unet": ("Delayed Multires-UNet", 8.1, 6.6, 416.7, 51.9)}
 
 
 def build(name: str, seed: int = 0) -> nn.Module:

@@ -102,6 +102,7 @@ def write(rows: list[dict], out: Path, header: str) -> str:
                       f"{1 - r['skipped']:.3f}", f"{r['worst_primary_rel_l2']:.2e}"])
     lines = [f"# {header}", ""] + markdown_table(["network", "input", "run", "latency (ms/step)", "median / p99 (ms)",
                                                   "MFLOPs", "FLOPs vs dense", "primary rel. L2"], cells)
+    lines += [""] + _against_the_paper(rows)
     text = "\n".join(lines) + "\n"
     (out / "zoo_bench.md").write_text(text)
     with open(out / "zoo_bench.csv", "w", newline="") as f:
@@ -111,6 +112,26 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     (out / "zoo_bench.json").write_text(json.dumps(dict(header=header, rows=rows), indent=1))
     _plot(rows, out / "zoo_bench.png", header)
     return text
+
+
+def _against_the_paper(rows: list[dict]) -> list[str]:
+    """The ratios beside the paper's own (its Tables I-III): FLOPs executed and dense / incremental latency
+    (> 1: the incremental step is faster)."""
+    cells = []
+    for r in rows:
+        paper = zoo.PAPER_TABLES.get(r["network"].split(" (")[0])
+        if paper is None:
+            continue
+        name, dense_ms, incremental_ms, dense_mflops, incremental_mflops = paper
+        gpu = f"{r['best_dense_gpu_ms'] / r['captured_ms']:.2f}x" if r["best_dense_gpu_ms"] and r["captured_ms"] else ""
+        cells.append([r["network"], name, f"{incremental_mflops / dense_mflops:.3f}", f"{dense_ms / incremental_ms:.2f}x",
+                      f"{1 - r['skipped']:.3f}", f"{r['dense_ms'] / r['incremental_ms']:.2f}x", gpu])
+    if not cells:
+        return []
+    return ["Against the paper (its Tables I-III: RTX 3060, 346x260 or 240x180, its own datasets; speed is dense / "
+            "incremental latency, > 1 faster):", ""] + markdown_table(
+        ["network", "paper's network", "paper: FLOPs executed", "paper: speed", "evconv: FLOPs executed",
+         "evconv CPU: onnxruntime / NumPy", "evconv GPU: best dense / captured"], cells)
 
 
 def _plot(rows, path: Path, title: str) -> None:
