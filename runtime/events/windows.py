@@ -4,7 +4,9 @@ For additive encodings (count, frame) the increment is built from the events
 that enter and leave the window, never by re-encoding the window. A voxel
 grid's bins are relative to the window start, so sliding it moves every
 event's weights: its increment is the difference of two encodings (dense).
-The timestamp image is not additive either.
+An aligned voxel grid's increment is that difference too (re-encoded each
+step), but sparse: its bins move only at its time grid's points. The
+timestamp image is not additive either.
 
 Events may arrive in time-sorted chunks (as from a live camera): only the
 events of the current window and the latest chunk are held, so memory stays
