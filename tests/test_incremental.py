@@ -277,7 +277,9 @@ def test_layer_device_times_name_every_node_and_leave_the_state():
     for f in frames[:2]:
         before = dict(session.step(f))
     times = session.executor.layer_device_ms(session.executor.increments_from(frames[2]), repeats=1)
-    assert list(times) == [n.name for n in session.graph.nodes] and all(t > 0 for t in times.values())
+    assert list(times) == [n.name for n in session.graph.nodes] and all(t >= 0 for t in times.values())
+    # on a GPU a node that launches nothing takes 0 (a t_p 0 sparsifier before a dense conv, a bias Add)
+    assert all(times[n.name] > 0 for n in session.graph.nodes if n.op in ("Conv", "Relu", "Sigmoid", "Tanh"))
     assert np.array_equal(dict(session.executor.outputs())["image"], before["image"])  # the state restored
     reference = IncrementalSession(_default("triton"), threshold=0.0)
     for f in frames:
