@@ -53,9 +53,12 @@ class DeviceOutputs(Mapping):
         return len(self._tensors)
 
 
-# A conv whose computed output tiles reach this fraction runs faster dense (cuDNN on the whole increment):
-# the masked kernel costs about 2.4x cuDNN per computed tile (results/bench_gpu/h100_83be650, fp16).
-DENSE_FROM = 0.5
+# Which convs run dense (cuDNN on the whole increment): "measured" times each conv both ways when the step is
+# captured, each as a replayed CUDA graph on the warm-up's increment, and keeps the faster. A fixed fraction
+# of computed output tiles (0.5 until measured otherwise) made the step slower where more was skipped: on an
+# H100 the masked kernel lost to cuDNN at every density of event_flow FireNet's 128x128 layers (0.73 ms a
+# step on DVS128 building, 18% skipped, against 0.48 ms on stripes, 6%; results/bench_gpu/NOTES.md).
+DENSE_FROM = "measured"
 # precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
 # Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
 # recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
@@ -116,9 +119,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
-        # convs run densely by cuDNN on the increment (an all-active output mask): at least `dense_from` of
-        # their output tiles were computed when the step was captured (None: never; tests set dense_convs)
-        self.dense_from: float | None = DENSE_FROM
+        # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
+        # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
+        # tiles, or None (never; tests set dense_convs)
+        self.dense_from: float | str | None = DENSE_FROM
+        self._conv_inputs: dict | None = None  # (node, args, input mask) of each conv, kept by a timed warm-up
         self.dense_convs: set[str] = set()
         self._all_active = {n.name: to_device(tiles.tile_mask(np.ones(graph.values[n.outputs[0]].shape, np.float32), spec),
                                               self.device) for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
@@ -231,9 +236,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         side.wait_stream(torch.cuda.current_stream())
         if self.dense_from is not None:
             self.dense_convs = set()  # every conv masked in the warm-up, so that each measures its tiles
+            self._conv_inputs = {} if self.dense_from == "measured" else None
         with torch.cuda.stream(side):
             NumpyIncrementalExecutor.step(self, self._static)
-            if self.dense_from is not None:
+            if self.dense_from == "measured":
+                self.dense_convs = {name for name, (node, args, in_mask) in self._conv_inputs.items()
+                                    if _graph_ms(lambda: self._dense_conv(node, args))
+                                    < _graph_ms(lambda: self._masked_conv(node, args, in_mask))}
+                self._conv_inputs = None
+            elif self.dense_from is not None:
                 self.dense_convs = {name for name, b in self._conv_buffers.items()
                                     if self._fraction(b.out_mask) >= self.dense_from}
             NumpyIncrementalExecutor.step(self, self._static)
@@ -323,15 +334,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return value
 
     def _conv(self, node, args, in_mask):
+        if self._conv_inputs is not None:  # a warm-up that times each conv both ways afterwards
+            self._conv_inputs[node.name] = (node, [args[0].clone(), *args[1:]], in_mask.clone())
+        if node.name in self.dense_convs:
+            return self._dense_conv(node, args)
+        return self._masked_conv(node, args, in_mask)
+
+    def _dense_conv(self, node, args):
+        x, w = args[0], args[1]
+        with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
+            y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
+        return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
+
+    def _masked_conv(self, node, args, in_mask):
         x, w = args[0], args[1]
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
-        if node.name in self.dense_convs:
-            with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
-                y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
-            mask = self._all_active[node.name]
-            return [y], [mask], lambda: self.dense_flops[node.name]
         if node.attrs["group"] == 1:
             w = self._weights.get(node.name, w)
             y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
@@ -405,3 +424,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             selected &= top.reshape(norms.shape)
         area = selected.repeat_interleave(spec.channels, 1).repeat_interleave(spec.height, 2).repeat_interleave(spec.width, 3)
         return area[:, :c, :h, :w]
+
+
+def _graph_ms(run, repeats: int = 20) -> float:
+    """A step's part timed as the captured step runs it: captured alone into a CUDA graph (no host launch
+    costs), replayed `repeats` times between CUDA events; ms a replay."""
+    run()  # compiles, and makes what the capture must not allocate for the first time
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        run()
+    graph.replay()
+    start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    start.record()
+    for _ in range(repeats):
+        graph.replay()
+    end.record()
+    end.synchronize()
+    return start.elapsed_time(end) / repeats
