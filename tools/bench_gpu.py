@@ -263,6 +263,9 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
     adds torch.compile to the dense baselines."""
     rows = []
     steps = 60 if quick else steps
+    # the incremental step's dense convs choose their cuDNN algorithms as the dense baselines do (these set
+    # it too, after the first model's sessions had captured their steps with cuDNN's heuristics, until 3141670)
+    torch.backends.cudnn.benchmark = True
     for model_name, encoding in FIRENETS:
         stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps, batch)
         model = stream.model_for(load_model(fixtures / "models" / model_name))

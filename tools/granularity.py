@@ -52,17 +52,22 @@ def main(argv=None):
             points.append(dict(point, granularity=name))
             print(f"{point['events']}: {name}: {point['conv_skipped']:.1%} skipped "
                   f"(error {point['worst_primary_rel_l2']:.1e})", flush=True)
+            text = write(points, Path(args.out), args)  # after every point: a run cut short keeps its points
+    print(text)
+
+
+def write(points: list[dict], out: Path, args) -> str:
     gpu = args.device == "cuda"
     where = f", {gpu_card()}" if gpu else ""
     lines = [f"# Skip granularity at t_p = 0: {Path(args.model).name}, {args.encoding}, {args.steps} steps{where}", ""]
     lines += markdown_table(["recording", "mask", "conv FLOPs skipped", "worst primary rel. L2"] + GPU_COLUMNS * gpu,
                             [[p["events"], p["granularity"], f"{p['conv_skipped']:.1%}",
                               f"{p['worst_primary_rel_l2']:.1e}"] + (gpu_cells(p) if gpu else []) for p in points])
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "granularity.md").write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    (out / "granularity.md").write_text(text)
     (out / "granularity.json").write_text(json.dumps(points, indent=1))
-    print("\n".join(lines))
+    return text
 
 
 if __name__ == "__main__":

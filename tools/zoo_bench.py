@@ -181,15 +181,17 @@ def main(argv=None) -> int:
         if args.fixtures and not args.quick:
             cases += [(label, Path(args.fixtures) / path, enc.replace("voxel", args.voxel))
                       for label, (path, enc) in FIXTURE_MODELS.items()]
+        card = torch.cuda.get_device_name() if device == "cuda" else "no GPU"
+        streams = f", a batch of {args.batch} streams" if args.batch > 1 else ""
+        header = (f"Zoo benchmark: {Path(events).name}{streams}, {steps} steps of 1 ms (50 ms window), t_p "
+                  f"{args.threshold}, refresh 100; CPU {platform.processor() or platform.machine()}, {card}; "
+                  f"{datetime.date.today()}")
         for label, path, encoding in cases:
             rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop, args.batch))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
-    card = torch.cuda.get_device_name() if device == "cuda" else "no GPU"
-    streams = f", a batch of {args.batch} streams" if args.batch > 1 else ""
-    header = (f"Zoo benchmark: {Path(events).name}{streams}, {steps} steps of 1 ms (50 ms window), t_p {args.threshold}, "
-              f"refresh 100; CPU {platform.processor() or platform.machine()}, {card}; {datetime.date.today()}")
-    print(write(rows, Path(args.out), header))
+            text = write(rows, Path(args.out), header)  # after every network: a run cut short keeps its rows
+    print(text)
     return 0
 
 
