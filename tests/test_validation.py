@@ -113,6 +113,14 @@ def test_sweep_ablates_step_length_and_refresh_period(tmp_path):
     assert all(p["worst_primary_rel_l2"] > 1e-5 for p in points if p["threshold"] == 0.3)
     assert "never" in (tmp_path / "sweep" / "frontier.md").read_text()
     assert (tmp_path / "sweep" / "ablation.png").stat().st_size > 10_000
+    # --window-ms: a shorter window (for recordings shorter than 50 ms and the steps) is a different input
+    main([str(path), "--events", "synthetic", "--steps", "4", "--gates", "element", "--thresholds", "0",
+          "--window-ms", "5", "--out", str(tmp_path / "short")])
+    short, = json.loads((tmp_path / "short" / "frontier.json").read_text())
+    assert short["window_ms"] == 5 and short["worst_primary_rel_l2"] <= 1e-5
+    assert short["conv_skipped"] != next(p for p in points if p["step_ms"] == 1 and p["refresh"] == 2
+                                         and p["threshold"] == 0)["conv_skipped"]
+    assert "5 ms window" in (tmp_path / "short" / "frontier.md").read_text()
 
 
 def test_granularity_counts_each_mask_exactly(tmp_path):

@@ -38,10 +38,10 @@ from .tables import markdown_table
 
 def run_point(model, events: str, encoding: str, gate: str, threshold: float, steps: int, refresh: int,
               budget: float = 1.0, tile: TileSpec = TileSpec(), step_ms: float = 1.0, device: str = "cpu",
-              precision: str | None = None) -> dict:
-    """One run: `steps` steps of `step_ms` over a 50 ms window, a dense refresh every `refresh` (0: never);
+              precision: str | None = None, window_ms: float = 50.0) -> dict:
+    """One run: `steps` steps of `step_ms` over a `window_ms` window, a dense refresh every `refresh` (0: never);
     on device "cuda" the Triton executor, refreshed by the torch dense one (the error is still onnxruntime's)."""
-    stream = EventStream(events, encoding, 50.0, step_ms, steps)
+    stream = EventStream(events, encoding, window_ms, step_ms, steps)
     session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh,
                                  gate=gate, budget=budget, history=None, tile=tile, device=device, precision=precision)
     name, last = session.inputs[0], deque(maxlen=GPU_TIMED + 1)  # the frames the GPU timing replays
@@ -55,7 +55,7 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
     point = dict(events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
                  threshold=threshold, budget=budget, steps=len(rows),
-                 step_ms=step_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
+                 step_ms=step_ms, window_ms=window_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
                  dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
                  conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
                  mean_primary_rel_l2=summary["mean_primary_rel_l2"], task=summary["task"])
@@ -172,6 +172,8 @@ def main(argv=None):
     parser.add_argument("--budgets", default="0.1", help="tile budgets of the budget gate (default 0.1)")
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--step-ms", default="1", help="step lengths in ms (default 1)")
+    parser.add_argument("--window-ms", type=float, default=50.0,
+                        help="the window in ms (default 50; shorter for recordings shorter than a window and the steps)")
     parser.add_argument("--refresh", default="100", help="refresh periods in steps, 'never' for none (default 100)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                         help="cpu (the NumPy executor, default) or cuda (the Triton executor)")
@@ -189,12 +191,13 @@ def main(argv=None):
     runs = [(events, gate, budget) for events in args.events for gate in args.gates.split(",")
             for budget in (budgets if gate == "budget" else [1.0])]
     where = f"{gpu_card()}, {args.precision or 'fp32'}" if args.device == "cuda" else "NumPy on the CPU"
-    title = (f"{Path(args.model).name}, {args.encoding}, 50 ms window, {args.steps} steps, step {args.step_ms} ms, "
+    title = (f"{Path(args.model).name}, {args.encoding}, {args.window_ms:g} ms window, {args.steps} steps, step {args.step_ms} ms, "
              f"refresh {args.refresh} ({where})")
     points = []
     for (events, gate, budget), threshold, step_ms, refresh in product(runs, thresholds, step_lengths, refreshes):
         points.append(run_point(model, events, args.encoding, gate, threshold, args.steps, refresh, budget,
-                                step_ms=step_ms, device=args.device, precision=args.precision))
+                                step_ms=step_ms, device=args.device, precision=args.precision,
+                                window_ms=args.window_ms))
         print(f"{_label(points[-1])} t_p {threshold:g}: {points[-1]['conv_skipped']:.1%} skipped, "
               f"error {points[-1]['worst_primary_rel_l2']:.1e}", flush=True)
         text = write(points, Path(args.out), title)  # after every point: a long sweep cut short keeps its points
