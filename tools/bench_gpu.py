@@ -204,7 +204,6 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
 
-
 def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]) -> float:
     """The session's captured step (no per-layer stats) replayed on each of `increments` (device tensors of
     its first input), the median over them; the state advances with each replay. The step replays its own

@@ -48,7 +48,8 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
 
     def feeds():
         for x in stream.frames():
-            last.append(x.copy())
+            if device == "cuda":
+                last.append(x.copy())
             yield {name: x}
     rows = validate(session, feeds())
     summary = primary_summary(rows)
