@@ -11,9 +11,10 @@ executed MFLOPs, skipped work, and the primary output's worst relative L2 agains
 recurrence. --batch B runs B streams of the recording (each one window later than the one before) as the
 batch rows of one step, dense and incremental alike (latencies are per step of the batch). --voxel
 voxel_aligned feeds the voxel-input networks a grid whose bins lie on an absolute time grid (sparse
-increments; the default `voxel` slides its bins with the window). The zoo networks are exported at the stream's size with their random He weights
-(tools/zoo.py), or the distilled ones of --weights (tools/distill.py); each row says which. --quick (CI)
-runs 4 steps of the bundled synthetic scene on 32 x 48 crops.
+increments; the default `voxel` slides its bins with the window). The zoo networks are exported at the
+stream's size with their random He weights (tools/zoo.py), or the distilled ones of --weights
+(tools/distill.py); each row says which. --quick (CI) runs 4 steps of the bundled synthetic scene on
+32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
 zoo_bench.png into --out and prints the table.
 """
