@@ -121,6 +121,13 @@ def test_sweep_ablates_step_length_and_refresh_period(tmp_path):
     assert short["conv_skipped"] != next(p for p in points if p["step_ms"] == 1 and p["refresh"] == 2
                                          and p["threshold"] == 0)["conv_skipped"]
     assert "5 ms window" in (tmp_path / "short" / "frontier.md").read_text()
+    # tools/frontier_summary: every run's points, per model, beside the target
+    from evconv.tools.frontier_summary import main as summary
+
+    assert summary([str(tmp_path / "sweep"), str(tmp_path / "short"), "--out", str(tmp_path / "all")]) == 0
+    table = (tmp_path / "all" / "frontier_summary.md").read_text()
+    assert "## default.onnx" in table and f"{len(points) + 1} points" in table and table.count("| synthetic |") == 9
+    assert (tmp_path / "all" / "default.png").stat().st_size > 10_000
 
 
 def test_granularity_counts_each_mask_exactly(tmp_path):

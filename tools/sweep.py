@@ -54,7 +54,7 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     rows = validate(session, feeds())
     summary = primary_summary(rows)
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
-    point = dict(events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
+    point = dict(model=Path(str(model.source)).name, encoding=encoding, events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
                  threshold=threshold, budget=budget, steps=len(rows),
                  step_ms=step_ms, window_ms=window_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
                  dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
