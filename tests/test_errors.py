@@ -198,3 +198,20 @@ def test_device_auto_decides_without_torch_where_no_gpu_driver_is(monkeypatch):
         executors.resolve_device("cuda")
     with pytest.raises(ev.EvconvError, match="devices are auto, cpu and cuda"):
         executors.resolve_device("tpu")
+
+
+def test_the_tools_report_bad_input_in_one_line(tmp_path, capsys):
+    """`python -m evconv.tools.NAME` (run_tool): evconv's errors as one line and exit status 2, as the CLI
+    gives them; the tool's main still raises them to a caller."""
+    from evconv.tools import run_tool
+    from evconv.tools.default_model import build_default_model
+    from evconv.tools.sweep import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    argv = [str(path), "--events", "synthetic", "--encoding", "voxel:5,count", "--out", str(tmp_path / "out")]
+    assert run_tool(lambda: main(argv)) == 2
+    assert capsys.readouterr().err == ("evconv: error: --encoding 'voxel:5,count' is not NAME[:BINS]; "
+                                       "e.g. voxel:5 or count\n")
+    with pytest.raises(errors.StreamError):
+        main(argv)

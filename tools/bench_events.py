@@ -10,6 +10,7 @@ import argparse
 import time
 
 from ..events import read_events, sliding_windows
+from . import run_tool
 from .streams import parse_encoding
 
 
@@ -42,4 +43,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_tool(main))

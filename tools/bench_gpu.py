@@ -40,6 +40,7 @@ from ..session import error_stats, onnxruntime_session
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import sparsify
+from . import run_tool
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -360,4 +361,4 @@ def _commit() -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_tool(main))

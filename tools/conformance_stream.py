@@ -22,6 +22,7 @@ import evconv as ev
 from ..incremental import IncrementalSession
 from ..session import logits_model
 from ..validation import random_walk, validate
+from . import run_tool
 
 LIGHT = Path(onnx.__file__).parent / "backend" / "test" / "data" / "light"
 
@@ -96,4 +97,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_tool(main))

@@ -19,6 +19,7 @@ import json
 import tempfile
 from pathlib import Path
 
+from . import run_tool
 from . import zoo
 from .streams import EventStream
 from .tables import markdown_table
@@ -114,4 +115,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -28,6 +28,7 @@ from ..errors import StreamError
 from ..importers import load_model
 from ..incremental import find_state_pairs
 from ..session import onnxruntime_session
+from . import run_tool
 from . import zoo
 from .streams import EventStream
 
@@ -157,4 +158,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+from . import run_tool
 from .tables import markdown_table
 
 TARGET_SKIPPED, TARGET_ERROR = 0.80, 0.01
@@ -88,4 +89,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ..importers import load_model
 from ..tiles import TileSpec
+from . import run_tool
 from .streams import EventStream
 from .sweep import GPU_COLUMNS, gpu_card, gpu_cells, run_point
 from .tables import markdown_table
@@ -71,4 +72,4 @@ def write(points: list[dict], out: Path, args) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_tool(main))

@@ -22,6 +22,7 @@ import evconv as ev
 
 from ..incremental import IncrementalSession
 from ..validation import validation_rows
+from . import run_tool
 from .default_model import build_default_model
 from .streams import SYNTHETIC, EventStream
 
@@ -125,4 +126,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -24,6 +24,7 @@ from ..importers import load_model
 from ..incremental import find_state_pairs
 from ..session import onnxruntime_session
 from ..tiles import TileSpec, tile_rms
+from . import run_tool
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -88,4 +89,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -32,6 +32,7 @@ from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..tiles import TileSpec
 from ..validation import primary_summary, validate
+from . import run_tool
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -212,4 +213,4 @@ def gpu_card() -> str:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(run_tool(main))

@@ -25,6 +25,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import run_tool
+
 SIZES = {"fireflownet": (260, 346), "evflownet": (256, 336), "e2depth": (256, 336), "yole": (180, 240),
          "delayed_unet": (256, 336), "evflownet_count": (256, 336), "delayed_unet_count": (256, 336)}  # the paper's sensors, cropped to multiples of 16 where a UNet needs it
 
@@ -244,4 +246,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))

@@ -33,6 +33,7 @@ import torch
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..executors import resolve_device
+from . import run_tool
 from . import zoo
 from .profile import profile_stream
 from .streams import EventStream
@@ -197,4 +198,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_tool(main))
