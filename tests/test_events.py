@@ -136,7 +136,6 @@ def test_voxel_grid_bilinear_in_time_and_signed():
     assert ts[0, 1, 1] == pytest.approx(1.01) and ts[1, 0, 1] == pytest.approx(0.51) and ts[1, 0, 0] == 0
 
 
-
 def test_aligned_voxel_grid_keeps_each_events_weights_between_grid_points():
     """voxel_aligned: centres on an absolute grid (window / (B - 1) apart). On the grid it is voxel_grid;
     between grid points an event's weights stay put (newer than the last centre: all in the last bin), so
@@ -166,6 +165,7 @@ def test_aligned_voxel_grid_keeps_each_events_weights_between_grid_points():
     x_d = encode("voxel_aligned", ev.window(d - window, d), d - window, d, bins)
     assert touched(x_d - x_c) > 3 * touched(weights(ev.window(c, d)))
     assert encode("voxel_aligned", ev, 0, 1000, bins=1).shape == (1, 1, ev.height, ev.width)
+
 
 def test_synthetic_scene_is_deterministic_and_sparse():
     a, b = synthetic_events(duration_us=60_000, seed=3), synthetic_events(duration_us=60_000, seed=3)

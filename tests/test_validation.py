@@ -148,7 +148,6 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     assert points["16x16 x 32 ch"]["conv_skipped"] < fine < points["DeltaCNN-style 1x1 x all ch"]["conv_skipped"]
 
 
-
 @pytest.mark.skipif(not cuda_available(), reason="the GPU latency columns need a CUDA GPU")
 def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
     """--device cuda: each granularity's captured step and the best dense torch run, both measured, in the
@@ -165,6 +164,7 @@ def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
     assert all(p["captured_step_ms"] > 0 and p["best_dense_gpu_ms"] > 0 for p in points)
     assert all(p["worst_primary_rel_l2"] <= 1e-5 for p in points)
     assert "dense / captured" in (tmp_path / "g" / "granularity.md").read_text()
+
 
 def test_state_motion_counts_the_state_units_that_move(tmp_path):
     """tools/state_motion (the floor on state-path work): per state, the share of units moving more than

@@ -45,7 +45,6 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
 
 
-
 def test_zoo_benchmark_runs_a_batch_of_streams_in_one_step(tmp_path):
     """--batch B: B offsets of the stream as batch rows, dense and incremental; B times the dense FLOPs of one
     stream, and the rows say their batch."""
@@ -62,6 +61,7 @@ def test_zoo_benchmark_runs_a_batch_of_streams_in_one_step(tmp_path):
     assert 0 < float(three["executed_mflops"]) < float(three["dense_mflops"])
     assert float(three["worst_primary_rel_l2"]) < 0.05
     assert "a batch of 3 streams" in (tmp_path / "3" / "zoo_bench.md").read_text()
+
 
 def test_delayed_unet_tool_compares_both_networks_layer_by_layer(tmp_path):
     """`python -m evconv.tools.delayed_unet` (item 4): both networks' conv layers, grouped by block, from
