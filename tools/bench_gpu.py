@@ -254,7 +254,8 @@ def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
     return float(triton.testing.do_bench(graph.replay, rep=200, return_mode="median"))
 
 
-RUNS = [("fp32", 0.0), ("fp32", 0.1), ("fp16", 0.0)]  # (c), (d): (conv precision, t_p): exact, the default t_p, fp16
+# (c), (d): (conv precision, t_p): exact, the default t_p, TF32 (what cuDNN's fp32 baseline uses), fp16
+RUNS = [("fp32", 0.0), ("fp32", 0.1), ("tf32", 0.0), ("fp16", 0.0)]
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
 
 
