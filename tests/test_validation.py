@@ -128,6 +128,13 @@ def test_sweep_ablates_step_length_and_refresh_period(tmp_path):
     table = (tmp_path / "all" / "frontier_summary.md").read_text()
     assert "## default.onnx" in table and f"{len(points) + 1} points" in table and table.count("| synthetic |") == 9
     assert (tmp_path / "all" / "default.png").stat().st_size > 10_000
+    # results/frontier_* matches the summary's own folder (and any other): those are skipped, not a traceback
+    (tmp_path / "frontier_notes").mkdir()
+    assert summary([str(tmp_path / "sweep"), str(tmp_path / "all"), str(tmp_path / "frontier_notes"),
+                    "--out", str(tmp_path / "all")]) == 0
+    assert f"{len(points)} points" in (tmp_path / "all" / "frontier_summary.md").read_text()
+    with pytest.raises(ev.EvconvError, match="no sweep points in .*frontier_notes"):
+        summary([str(tmp_path / "frontier_notes"), "--out", str(tmp_path / "none")])
 
 
 def test_granularity_counts_each_mask_exactly(tmp_path):

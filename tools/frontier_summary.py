@@ -14,6 +14,7 @@ import argparse
 import json
 from pathlib import Path
 
+from ..errors import EvconvError
 from . import run_tool
 from .tables import markdown_table
 
@@ -60,8 +61,15 @@ def main(argv=None) -> int:
     parser.add_argument("folders", nargs="+", help="sweep output folders (each with frontier.json and frontier.md)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
-    points = [p for folder in args.folders for p in read_points(Path(folder))]
     out = Path(args.out)
+    folders = [Path(f) for f in args.folders]
+    for folder in folders:  # (results/frontier_* names this tool's own output folder too)
+        if not (folder / "frontier.json").is_file() and folder.resolve() != out.resolve():
+            print(f"skipped {folder}: no frontier.json (not a sweep output folder)")
+    points = [p for folder in folders if (folder / "frontier.json").is_file() for p in read_points(folder)]
+    if not points:
+        raise EvconvError(f"no sweep points in {', '.join(args.folders)}: each folder needs the frontier.json "
+                          "that `python -m evconv.tools.sweep --out DIR` writes")
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# The skip-versus-error frontier, every sweep run (target: >= {TARGET_SKIPPED:.0%} skipped at "
              f"<= {TARGET_ERROR:.0%} error)", ""]
