@@ -56,6 +56,28 @@ def test_enter_leave_increments_equal_full_encodings(stream, encoding):
     assert steps >= 650
 
 
+def test_aligned_voxel_grid_is_built_from_entering_and_leaving_events(monkeypatch):
+    """voxel_aligned: each step equals the window's own encoding; between the grid's points (every
+    window / (B - 1)) the increment comes from the events entering and leaving (x(n-1) + x↑(n) == x(n)
+    exactly), and only at a grid point is the window re-encoded."""
+    from evconv.events import windows
+
+    encoded = []
+    monkeypatch.setattr(windows, "encode", lambda *a, **k: encoded.append(a[2]) or encode(*a, **k))
+    ev = synthetic_events(duration_us=150_000, seed=3)
+    t0, previous, steps = int(ev.t[0]), None, 0
+    for n, (x, inc) in enumerate(sliding_windows(ev, "voxel_aligned", 20_000, 1_000, 5)):
+        lo = t0 + n * 1000
+        np.testing.assert_allclose(x, encode("voxel_aligned", ev.window(lo, lo + 20_000), lo, lo + 20_000, 5),
+                                   rtol=0, atol=1e-5 * np.abs(x).max())
+        if previous is not None and lo not in encoded:
+            np.testing.assert_array_equal(previous + inc, x)
+        assert np.abs(inc).max() > 0 and np.count_nonzero(inc) < 0.5 * inc.size or lo in encoded
+        previous, steps = x.copy(), steps + 1
+    grid_points = {lo for lo in range(t0 + 1000, t0 + steps * 1000, 1000) if (lo + 20_000) // 5000 != (lo + 19_000) // 5000}
+    assert steps > 100 and set(encoded[1:]) == grid_points  # 20 ms / 4: a grid point every 5 ms
+
+
 def chunks_of(ev, sizes):
     edges = np.cumsum([0] + list(sizes))
     return [ev.take(slice(a, b)) for a, b in zip(edges[:-1], edges[1:])]

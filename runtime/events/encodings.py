@@ -54,6 +54,11 @@ def voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarra
 
 def _bilinear(ev: Events, tn: np.ndarray, bins: int) -> np.ndarray:
     """Each event split between bins floor(tn) and floor(tn) + 1 by its position tn in [0, B - 1]."""
+    return _grid(bins, ev, *_bilinear_contributions(ev, tn, bins))
+
+
+def _bilinear_contributions(ev: Events, tn: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index and weight of each event's share of its two nearest bins."""
     lower = np.floor(tn).astype(np.int64)
     upper_weight = tn - lower
     polarity = ev.p.astype(np.float64) * 2 - 1
@@ -62,7 +67,7 @@ def _bilinear(ev: Events, tn: np.ndarray, bins: int) -> np.ndarray:
     keep = bin_index < bins  # an event on the last bin's centre has no upper neighbour
     flat = (bin_index * (ev.height * ev.width) + np.concatenate([pixel, pixel]))[keep]
     weight = np.concatenate([polarity * (1 - upper_weight), polarity * upper_weight])[keep]
-    return _grid(bins, ev, flat, weight)
+    return flat, weight
 
 
 def aligned_voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> np.ndarray:
@@ -73,8 +78,22 @@ def aligned_voxel_grid(ev: Events, t_start: int, t_end: int, bins: int = 5) -> n
     one; at the grid points it equals voxel_grid."""
     if bins == 1:
         return voxel_grid(ev, t_start, t_end, bins)
-    first_centre = t_start - t_end % ((t_end - t_start) / (bins - 1))  # (% of floats is exact)
-    return _bilinear(ev, np.minimum((bins - 1) * (ev.t - first_centre) / max(t_end - t_start, 1), bins - 1), bins)
+    return _grid(bins, ev, *aligned_contributions(ev, t_start, t_end, bins))
+
+
+def aligned_first_centre(t_start: int, t_end: int, bins: int) -> float:
+    """The first bin centre of the aligned grid of window [t_start, t_end): the same for every window until
+    t_end crosses a grid point."""
+    return t_start - t_end % ((t_end - t_start) / (bins - 1))  # (% of floats is exact)
+
+
+def aligned_contributions(ev: Events, t_start: int, t_end: int, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat index and weight of each event in the aligned voxel grid of [t_start, t_end) (bins > 1): an
+    event's weights depend only on the grid, so between grid points a window's grid changes by the
+    contributions of the events entering and leaving it (windows.py)."""
+    first_centre = aligned_first_centre(t_start, t_end, bins)
+    tn = np.minimum((bins - 1) * (ev.t - first_centre) / max(t_end - t_start, 1), bins - 1)
+    return _bilinear_contributions(ev, tn, bins)
 
 
 def timestamp_image(ev: Events, t_start: int, t_end: int, bins: int = 2) -> np.ndarray:

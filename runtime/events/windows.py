@@ -4,9 +4,10 @@ For additive encodings (count, frame) the increment is built from the events
 that enter and leave the window, never by re-encoding the window. A voxel
 grid's bins are relative to the window start, so sliding it moves every
 event's weights: its increment is the difference of two encodings (dense).
-An aligned voxel grid's increment is that difference too (re-encoded each
-step), but sparse: its bins move only at its time grid's points. The
-timestamp image is not additive either.
+An aligned voxel grid is additive between its time grid's points (an event
+keeps its weights there): built from the entering and leaving events too,
+re-encoded only at a grid point, where every bin moves. The timestamp image
+is not additive.
 
 Events may arrive in time-sorted chunks (as from a live camera): only the
 events of the current window and the latest chunk are held, so memory stays
@@ -19,7 +20,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..errors import StreamError
-from .encodings import ADDITIVE, ENCODINGS, encode
+from .encodings import ADDITIVE, ENCODINGS, aligned_contributions, aligned_first_centre, encode
 from .stream import Events
 
 
@@ -28,9 +29,9 @@ class StreamWindows:
 
     chunks: time-sorted Events chunks, each starting at or after the previous one's last event.
     A window is yielded once an event at or after its end has arrived (or, for the first window,
-    when the stream ends). For additive encodings both arrays are buffers updated in place each
-    step (work proportional to the events that enter and leave; x↑(0) is x(0)'s own buffer): copy
-    them to keep them.
+    when the stream ends). Both arrays are buffers updated in place each step (for additive encodings,
+    and an aligned voxel grid between its grid points, work proportional to the events that enter and
+    leave; x↑(0) is x(0)'s own buffer): copy them to keep them.
     `peak_buffered` is the most events held at once.
     """
 
@@ -68,31 +69,45 @@ class StreamWindows:
         window, step, name, bins = self.window_us, self.step_us, self.encoding, self.bins
         arrived(t0 + window)
         current = encode(name, held.window(t0, t0 + window), t0, t0 + window, bins)
-        additive = name in ADDITIVE
-        yield current, (current if additive else current.copy())  # x↑(0) is x(0)
-        if additive:
-            contributions = ADDITIVE[name][1]
-            increment = np.zeros(current.shape, current.dtype)  # calloc: pages are touched where events land
-            flat_current, flat_increment = current.reshape(-1), increment.reshape(-1)
-            touched = np.zeros(0, np.int64)
+        yield current, current  # x↑(0) is x(0)
+        increment = np.zeros(current.shape, current.dtype)  # calloc: pages are touched where events land
+        flat_current, flat_increment = current.reshape(-1), increment.reshape(-1)
+        touched = np.zeros(0, np.int64)  # where the last increment is non-zero; None: anywhere
         n = 1
         while self.steps is None or n < self.steps:
             lo, hi = t0 + n * step, t0 + n * step + window
             if not arrived(hi):
                 return
-            if additive:
+            contributions = self._contributions(lo, hi)
+            if contributions is not None:
                 entering, enter_weight = contributions(held.window(hi - step, hi))
                 leaving, leave_weight = contributions(held.window(lo - step, lo))
-                flat_increment[touched] = 0
+                if touched is None:
+                    increment.fill(0)
+                else:
+                    flat_increment[touched] = 0
                 touched = np.concatenate([entering, leaving])
                 np.add.at(flat_increment, touched, np.concatenate([enter_weight, -leave_weight]))
                 flat_current[touched] += flat_increment[touched]  # a repeated index writes the same sum again
             else:
                 new = encode(name, held.window(lo, hi), lo, hi, bins)
-                increment, current = new - current, new
+                np.subtract(new, current, out=increment)
+                current[...] = new
+                touched = None
             held = held.window(lo, np.iinfo(np.int64).max)  # what no later window needs is dropped
             yield current, increment
             n += 1
+
+    def _contributions(self, lo: int, hi: int):
+        """How the events entering and leaving window [lo, hi) change it, or None where it must be
+        re-encoded: an aligned voxel grid's own weights while its grid stays (a grid point ends that)."""
+        if self.encoding in ADDITIVE:
+            return ADDITIVE[self.encoding][1]
+        bins = 5 if self.bins is None else self.bins  # (aligned_voxel_grid's default)
+        if self.encoding != "voxel_aligned" or bins == 1 or (
+                aligned_first_centre(lo, hi, bins) != aligned_first_centre(lo - self.step_us, hi - self.step_us, bins)):
+            return None
+        return lambda ev: aligned_contributions(ev, lo, hi, bins)
 
 
 def _append(held: Events, chunk: Events) -> Events:
