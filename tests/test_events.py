@@ -194,7 +194,7 @@ def test_synthetic_scene_is_deterministic_and_sparse():
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_array_equal(a.x, b.x)
     assert len(a) > 1000 and set(np.unique(a.p)) == {0, 1} and np.all(np.diff(a.t) >= 0)
-    increments = [inc for _, inc in sliding_windows(a, "count", steps=5)][1:]
+    increments = [inc.copy() for _, inc in sliding_windows(a, "count", steps=5)][1:]
     assert 0 < np.mean([np.mean(i != 0) for i in increments]) < 0.05
 
 

@@ -23,6 +23,7 @@ import json
 import os
 import subprocess
 import time
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -112,7 +113,8 @@ def bench_masked_conv(quick: bool) -> list[dict]:
 
 def _count_increments(path: Path, steps: int) -> list[torch.Tensor]:
     stream = EventStream(str(path), "count", 50.0, 1.0, steps + 1)
-    return [torch.from_numpy(inc.copy()).cuda() for _, inc in list(stream.windows())[1:]]
+    # each copied as it comes: the stream's increment is one buffer, overwritten every step
+    return [torch.from_numpy(inc.copy()).cuda() for _, inc in islice(stream.windows(), 1, None)]
 
 
 def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
