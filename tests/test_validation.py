@@ -64,7 +64,7 @@ def test_soak_loops_the_recording_and_samples_memory_and_error(tmp_path):
     from evconv.tools.streams import EventStream
 
     stream = EventStream("synthetic", "voxel:5", 50.0, 20.0)
-    frames = [f["voxel"] for f in looped_frames(stream, "voxel", 30)]
+    frames = [f["voxel"].copy() for f in looped_frames(stream, "voxel", 30)]  # (each step overwrites the buffer)
     assert len(frames) == 30 and np.array_equal(frames[0], frames[13]) and not np.array_equal(frames[0], frames[12])
     assert main(["--steps", "30", "--every", "10", "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "soak.json").read_text())
