@@ -212,6 +212,54 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
+def test_the_measured_dense_choice_runs_each_conv_both_ways_on_its_warm_up_input(monkeypatch):
+    """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; both
+    ways of running it give the same increment there, and the way the timer finds faster is kept; a timer
+    that fails (a card refusing a capture) leaves the fraction rule, with a warning."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+
+    from evconv.executors import triton_incremental
+    from evconv.executors.numpy_incremental import NumpyIncrementalExecutor
+
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 2, 0.004, seed=6)]
+    gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", layer_stats=False)
+    gpu.step(frames[0])  # (a refresh)
+    executor, convs = gpu.executor, [n.name for n in gpu.graph.nodes if n.op == "Conv"]
+    assert executor.dense_from == "measured"
+
+    saved = {key: buffer.clone() for key, buffer in executor.state.items()}
+
+    def warm_up():  # on the same state each time, as the capture's warm-up
+        for key, buffer in executor.state.items():
+            buffer.copy_(saved[key])
+        executor._conv_inputs = {}
+        NumpyIncrementalExecutor.step(executor, executor.increments_from(frames[1]))
+        assert sorted(executor._conv_inputs) == sorted(convs)
+
+    increments = []
+
+    def timer(run):  # calls alternate dense, masked for each conv: the first conv is faster dense, the rest masked
+        increments.append(run()[0][0].clone())
+        dense, first = len(increments) % 2 == 1, len(increments) <= 2
+        return 1.0 if dense == first else 2.0
+
+    warm_up()
+    assert executor._chosen_dense_convs(timer) == {convs[0]} and len(increments) == 2 * len(convs)
+    for dense, masked in zip(increments[::2], increments[1::2]):
+        assert torch.allclose(dense, masked, rtol=1e-5, atol=1e-6)
+    assert any(masked.abs().sum() > 0 for masked in increments[1::2])
+
+    def refused(run):
+        raise RuntimeError("operation not permitted when stream is capturing")
+
+    warm_up()
+    monkeypatch.setattr(triton_incremental, "DENSE_FRACTION", 0.9)  # (the first conv computes 2/3 of its tiles here)
+    with pytest.warns(UserWarning, match="timing each conv both ways failed .*not permitted"):
+        assert executor._chosen_dense_convs(refused) == set(convs[1:])
+
+
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
     """Without layer stats at t_p = 0 a sparsifier is the identity: its kernel does not run (before a
     masked conv only the tile mask is made), and the outputs stay the NumPy executor's."""

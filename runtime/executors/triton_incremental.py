@@ -12,6 +12,7 @@ need the host and run the same step eagerly. On a CPU it runs under Triton's int
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -59,6 +60,7 @@ class DeviceOutputs(Mapping):
 # H100 the masked kernel lost to cuDNN at every density of event_flow FireNet's 128x128 layers (0.73 ms a
 # step on DVS128 building, 18% skipped, against 0.48 ms on stripes, 6%; results/bench_gpu/NOTES.md).
 DENSE_FROM = "measured"
+DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
 # Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
 # recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
@@ -239,14 +241,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             self._conv_inputs = {} if self.dense_from == "measured" else None
         with torch.cuda.stream(side):
             NumpyIncrementalExecutor.step(self, self._static)
-            if self.dense_from == "measured":
-                self.dense_convs = {name for name, (node, args, in_mask) in self._conv_inputs.items()
-                                    if _graph_ms(lambda: self._dense_conv(node, args))
-                                    < _graph_ms(lambda: self._masked_conv(node, args, in_mask))}
-                self._conv_inputs = None
-            elif self.dense_from is not None:
-                self.dense_convs = {name for name, b in self._conv_buffers.items()
-                                    if self._fraction(b.out_mask) >= self.dense_from}
+            if self.dense_from is not None:
+                self.dense_convs = self._chosen_dense_convs(_graph_ms)
             NumpyIncrementalExecutor.step(self, self._static)
         torch.cuda.current_stream().wait_stream(side)
         self._graph = torch.cuda.CUDAGraph()
@@ -254,6 +250,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             NumpyIncrementalExecutor.step(self, self._static)
         for key, buf in self.state.items():
             buf.copy_(saved[key])
+
+    def _chosen_dense_convs(self, time) -> set[str]:
+        """After a warm-up step: the convs to run dense. "measured": each conv on the warm-up's input, timed
+        both ways by `time` (a callable's ms), the faster way kept; where timing fails (a card that refuses
+        a capture), the fraction rule at DENSE_FRACTION, with a warning. A fraction: the convs whose computed
+        output tiles in the warm-up reach it."""
+        fraction = self.dense_from
+        if fraction == "measured":
+            inputs, self._conv_inputs = self._conv_inputs, None
+            try:
+                return {name for name, (node, args, in_mask) in inputs.items()
+                        if time(lambda: self._dense_conv(node, args)) < time(lambda: self._masked_conv(node, args, in_mask))}
+            except RuntimeError as exc:
+                warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
+                              "of their output tiles computed")
+                fraction = DENSE_FRACTION
+        return {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
 
     # ---------------------------------------------------------------- device hooks of the step
     @property
