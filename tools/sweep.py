@@ -55,8 +55,8 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     rows = validate(session, feeds())
     summary = primary_summary(rows)
     incremental = [r["seconds"] for r in rows if not r["refreshed"]] or [r["seconds"] for r in rows]
-    point = dict(model=Path(str(model.source)).name, encoding=encoding, events=Path(events).name, device=device, precision=session.executor.precision, gate=gate,
-                 threshold=threshold, budget=budget, steps=len(rows),
+    point = dict(model=Path(str(model.source)).name, encoding=encoding, events=Path(events).name, device=device,
+                 precision=session.executor.precision, gate=gate, threshold=threshold, budget=budget, steps=len(rows),
                  step_ms=step_ms, window_ms=window_ms, refresh=refresh, ms_per_step=1e3 * float(np.median(incremental)),
                  dense_ms=1e3 * float(np.median([r["reference_seconds"] for r in rows])),
                  conv_skipped=conv_skipped_fraction(session), worst_primary_rel_l2=summary["worst_primary_rel_l2"],
@@ -193,8 +193,8 @@ def main(argv=None):
     runs = [(events, gate, budget) for events in args.events for gate in args.gates.split(",")
             for budget in (budgets if gate == "budget" else [1.0])]
     where = f"{gpu_card()}, {args.precision or 'fp32'}" if args.device == "cuda" else "NumPy on the CPU"
-    title = (f"{Path(args.model).name}, {args.encoding}, {args.window_ms:g} ms window, {args.steps} steps, step {args.step_ms} ms, "
-             f"refresh {args.refresh} ({where})")
+    title = (f"{Path(args.model).name}, {args.encoding}, {args.window_ms:g} ms window, {args.steps} steps, "
+             f"step {args.step_ms} ms, refresh {args.refresh} ({where})")
     points = []
     for (events, gate, budget), threshold, step_ms, refresh in product(runs, thresholds, step_lengths, refreshes):
         points.append(run_point(model, events, args.encoding, gate, threshold, args.steps, refresh, budget,
