@@ -236,8 +236,24 @@ def test_demo_prints_the_table_and_writes_pictures(tmp_path):
     out = evconv("demo", "--steps", "4", "--plots", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert "most sparsity lost" in out.stdout and "pictures:" in out.stdout
-    assert_picture(tmp_path / "heatmaps.png")
-    assert_picture(tmp_path / "error.png")
+    assert "what each bundled model skipped" in out.stdout and "default-feedforward" in out.stdout
+    for folder in (tmp_path, tmp_path / "feedforward"):
+        assert_picture(folder / "heatmaps.png")
+        assert_picture(folder / "error.png")
+
+
+def test_demo_json_adds_the_feedforward_model_on_the_aligned_encoding():
+    """The recurrent model's report as before (the contract), and the feed-forward one beside it: on the same
+    scene it skips far more (its increments are the aligned input's), exactly at t_p 0."""
+    out = evconv("demo", "--steps", "4", "--threshold", "0", "--plots", "", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    feedforward = report["feedforward"]
+    assert report["model"].startswith("default (") and report["encoding"] == "voxel:5" and "layers" in report
+    assert feedforward["model"].startswith("default-feedforward") and feedforward["encoding"] == "voxel_aligned:5"
+    assert feedforward["totals"]["skipped_fraction"] > report["totals"]["skipped_fraction"] + 0.3
+    assert feedforward["error"]["worst_primary_rel_l2"] < 1e-5
+    assert not any(layer["op"] in ("Concat", "Mul") for layer in feedforward["layers"])  # no state path
 
 
 def test_demo_runs_on_a_given_recording():

@@ -21,13 +21,15 @@ from ..incremental import IncrementalSession
 from ..inspection import inspect_report
 from ..validation import random_walk, stream_report
 
-from .default_model import HEIGHT, WIDTH, build_default_model
+from .default_model import HEIGHT, WIDTH, build_default_model, build_feedforward_model
 from .images import image_like, write_frames
 from .profile import (Probes, default_probe_layers, default_probe_steps, profile_stream, render_table, summary_line,
                       write_report)
 from .streams import SYNTHETIC, EventStream
 
-DEFAULT_MODEL = "default"
+DEFAULT_MODEL, FEEDFORWARD_MODEL = "default", "default-feedforward"
+BUNDLED = {DEFAULT_MODEL: (build_default_model, "the bundled FireNet-like model"),  # name: (builder, what it is)
+           FEEDFORWARD_MODEL: (build_feedforward_model, "the bundled feed-forward FireFlowNet-like model")}
 
 
 def _parse_shapes(items: list[str]) -> dict[str, tuple[int, ...]]:
@@ -44,9 +46,10 @@ def _parse_shapes(items: list[str]) -> dict[str, tuple[int, ...]]:
 
 
 def _load(args):
-    if args.model == DEFAULT_MODEL:  # built at the demo's sensor size when it is given a recording
+    if args.model in BUNDLED:  # built at the demo's sensor size when it is given a recording
         size = getattr(args, "default_model_size", None) or (HEIGHT, WIDTH)
-        return ev.load_model(build_default_model(*size), strict=False, name="default (the bundled FireNet-like model)")
+        build, what = BUNDLED[args.model]
+        return ev.load_model(build(*size), strict=False, name=f"{args.model} ({what})")
     args.loaded_model = ev.load_model(args.model, strict=False)  # main() reports the batch dims it bound
     return args.loaded_model
 
@@ -194,7 +197,8 @@ def _stream_session(args):
     return model, stream, session
 
 
-def cmd_profile(args, console) -> int:
+def _profile_report(args) -> dict:
+    """`evconv profile`'s run and report (its pictures written when --plots names a folder)."""
     model, stream, session = _stream_session(args)
     layers = args.layers.split(",") if args.layers else default_probe_layers(session)
     unknown = set(layers) - {n.name for n in session.graph.nodes}
@@ -210,17 +214,34 @@ def cmd_profile(args, console) -> int:
                   state_threshold=args.state_threshold, **report)
     if args.plots:
         write_report(report, probes, args.plots)
+    return report
+
+
+def _print_profile(report: dict, plots: str | None, console) -> None:
+    console.print(render_table(report, f"{report['model']}: {report['steps']} steps"))
+    console.print(summary_line(report))
+    if plots:
+        console.print(f"pictures: {', '.join(report['plots'])} (report: {plots}/profile.json, profile.md)")
+
+
+def cmd_profile(args, console) -> int:
+    report = _profile_report(args)
     if args.json:
         print(json.dumps(report))
-        return 0
-    console.print(render_table(report, f"{model.source}: {report['steps']} steps"))
-    console.print(summary_line(report))
-    if args.plots:
-        console.print(f"pictures: {', '.join(report['plots'])} (report: {args.plots}/profile.json, profile.md)")
+    else:
+        _print_profile(report, args.plots, console)
     return 0
 
 
+def aligned_encoding(encoding: str) -> str:
+    """voxel[:B] -> voxel_aligned[:B] (its bins on an absolute time grid: sparse increments); others as given."""
+    name, sep, bins = encoding.partition(":")
+    return f"voxel_aligned{sep}{bins}" if name == "voxel" else encoding
+
+
 def cmd_demo(args, console) -> int:
+    """The bundled recurrent model, then the bundled feed-forward one on the aligned encoding: where a recurrent
+    state moves everywhere little is skipped; a feed-forward network skips what its input leaves unchanged."""
     args.model, args.shape = DEFAULT_MODEL, None
     args.device = resolve_device(args.device)
     executor = "the Triton executor on the GPU" if args.device == "cuda" else "the NumPy executor on the CPU"
@@ -228,10 +249,36 @@ def cmd_demo(args, console) -> int:
     if args.events != SYNTHETIC:
         stream = _stream(args)
         args.default_model_size = (stream.height, stream.width)
+    feedforward_args = argparse.Namespace(**{**vars(args), "model": FEEDFORWARD_MODEL, "layers": None,
+                                             "encoding": aligned_encoding(args.encoding),
+                                             "plots": args.plots and str(Path(args.plots) / "feedforward")})
     if not args.json:
         console.print(f"evconv demo: the bundled FireNet-like model on {scene}, "
                       f"incremental ({executor}) vs onnxruntime dense")
-    return cmd_profile(args, console)
+    recurrent = _profile_report(args)
+    if not args.json:
+        _print_profile(recurrent, args.plots, console)
+        console.print(f"\nthen the bundled feed-forward FireFlowNet-like model on the same scene, encoded "
+                      f"{feedforward_args.encoding}:")
+    feedforward = _profile_report(feedforward_args)
+    if args.json:
+        print(json.dumps({**recurrent, "feedforward": feedforward}))
+        return 0
+    _print_profile(feedforward, feedforward_args.plots, console)
+    console.print(_demo_table(recurrent, feedforward))
+    return 0
+
+
+def _demo_table(*reports: dict) -> Table:
+    table = Table("bundled model", "encoding", "skipped FLOPs", "primary rel L2 (worst)", "ms/step",
+                  "onnxruntime ms/step", title="what each bundled model skipped (a recurrent state that moves "
+                  "everywhere keeps the convs after it dense)")
+    for r in reports:
+        t = r["totals"]
+        table.add_row(r["model"], r["encoding"], f"{t['skipped_fraction']:.1%}",
+                      f"{r['error']['worst_primary_rel_l2']:.2e}", f"{t['ms_per_step']:.1f} ({r['executor']})",
+                      f"{t['onnxruntime_ms_per_step']:.1f}")
+    return table
 
 
 def _out_folder(out: str) -> None:
@@ -439,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         if model:
             p.add_argument("model", nargs="?", default=DEFAULT_MODEL,
-                           help=f"an ONNX file, or '{DEFAULT_MODEL}' (the bundled FireNet-like model; the default)")
+                           help=f"an ONNX file, or '{DEFAULT_MODEL}' (the bundled FireNet-like recurrent model; the default) "
+                                f"or '{FEEDFORWARD_MODEL}' (the bundled feed-forward one)")
             p.add_argument("--shape", action="append", metavar="NAME=D1xD2x..",
                            help="concrete shape of an input with symbolic dims (repeatable)")
         p.add_argument("--json", action="store_true", help="print one JSON object on stdout instead of tables")
@@ -475,7 +523,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the worst relative L2 error of the primary outputs allowed over the stream, e.g. 0.01")
     cal.add_argument("--out", required=True, metavar="CAL.json", help="where the thresholds go (--calibration reads it)")
     cal.add_argument("--check", metavar="FILE", help="another recording to check the calibration on")
-    demo = model_command("demo", "The bundled model on the bundled synthetic scene: profile table, error, pictures.",
+    demo = model_command("demo", "The bundled models on the bundled synthetic scene: the recurrent one, then the "
+                                 "feed-forward one (voxel encodings aligned): profile tables, error, pictures.",
                          model=False)
     _stream_options(demo, 100)
     _profile_options(demo)
