@@ -86,10 +86,11 @@ def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, o
     for node in graph.nodes:
         source = node.inputs[0] if node.inputs else ""
         if node.name in chosen and source and source not in graph.constants:
-            attrs = dict(threshold=overrides.get(node.name, threshold), gate=gate, budget=budget)
+            attrs = dict(threshold=overrides.get(node.name, threshold), gate=gate, budget=budget,
+                         batch_axis=1 if node.op == "Gemm" and node.attrs.get("transA", 0) else 0)
             # layers that read one value with one threshold share its sparsifier: the same input and the
             # same rule give the same y↑ (a ConvGRU's gates read one concatenation)
-            key = (source, attrs["threshold"])
+            key = (source, attrs["threshold"], attrs["batch_axis"])
             if key not in shared:
                 shared[key] = name = f"{node.name}__sparsify"
                 nodes.append(Node("Sparsify", name, [source], [name], attrs))

@@ -123,7 +123,8 @@ def plan(graph: Graph, spec: TileSpec = TileSpec()) -> Plan:
         if rule.kind is Kind.SPARSIFY:
             buffers.append(Buffer("residual", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
             buffers.append(Buffer("rolling_input", node.outputs[0], node.name, value.shape, np.dtype(np.float32)))
-            buffers.append(Buffer("scale", node.outputs[0], node.name, (), np.dtype(np.float32)))
+            rows = value.shape[node.attrs.get("batch_axis", 0)] if value.shape else 1  # a scale per batch row
+            buffers.append(Buffer("scale", node.outputs[0], node.name, (rows,), np.dtype(np.float32)))
     for name in graph.outputs:
         v = graph.values[name]
         buffers.append(Buffer("output_sum", name, "", v.shape, v.dtype))

@@ -57,7 +57,7 @@ def variants():
         grid = tile.grid(x.shape)
         for gate in GATES:
             yield f"sparsify {gate} {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x),
-                                                              torch.ones(()), 0.1, 0.02, tile, gate=gate)
+                                                              torch.ones(1), 0.1, 0.02, tile, gate=gate)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",

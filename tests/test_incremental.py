@@ -81,17 +81,25 @@ def test_threshold_rounds_and_refresh_restores(executor):
     assert rows[every]["refreshed"] and rows[every]["rel_l2"] <= 1e-5 and rows[2 * every]["rel_l2"] <= 1e-5  # ...refresh resets it
 
 
-def test_a_batch_of_streams_equals_each_stream_alone(executor):
-    """OnnxModel.rebatched (--batch): B streams as the batch rows of one step; at t_p = 0 each row equals
-    its stream run alone (the recurrent state fed back per row) and onnxruntime's batched run."""
+@pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.3, "element"), (0.3, "tile"), (0.3, "budget")])
+def test_a_batch_of_streams_equals_each_stream_alone(threshold, gate, executor):
+    """OnnxModel.rebatched (--batch): B streams as the batch rows of one step; each row equals its stream run
+    alone (the recurrent state fed back per row; each row rounded by its own scale and budget, though the
+    second stream moves 20x more than the first), and at t_p = 0 onnxruntime's batched run."""
+    if interpreted(executor) and gate == "element" and threshold:
+        pytest.skip("the interpreter runs the kernel gates' batch rows in test_kernels (CI time)")
     steps = 3 if interpreted(executor) else 8
     model = _default(executor)
     walks = [list(random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=seed)) for seed in (4, 5)]
+    walks[1] = [{"voxel": 20 * frame["voxel"]} for frame in walks[1]]
     stacked = [{"voxel": np.concatenate([walk[n]["voxel"] for walk in walks])} for n in range(steps)]
-    checked = IncrementalSession(model.rebatched(2), threshold=0.0, refresh_every=1000, executor=executor)
-    assert max(r["rel_l2"] for r in validate(checked, stacked)) <= 1e-5
-    batched = IncrementalSession(model.rebatched(2), threshold=0.0, refresh_every=1000, executor=executor)
-    alone = [IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor) for _ in walks]
+    options = dict(threshold=threshold, gate=gate, budget=0.5 if gate == "budget" else 1.0, refresh_every=1000,
+                   executor=executor)
+    if not threshold:
+        checked = IncrementalSession(model.rebatched(2), **options)
+        assert max(r["rel_l2"] for r in validate(checked, stacked)) <= 1e-5
+    batched = IncrementalSession(model.rebatched(2), **options)
+    alone = [IncrementalSession(model, **options) for _ in walks]
     assert batched.state_map and batched.graph.values["voxel"].shape[0] == 2
     for n in range(steps):
         together = batched.step(stacked[n])
@@ -381,7 +389,7 @@ def test_sparsifier_invariant(seed, threshold, steps):
     for _ in range(steps):
         x = (rng.standard_normal((1, 3, 7, 9)) * rng.choice([0.01, 1, 10])).astype(np.float32)
         x[rng.random(x.shape) < 0.5] = 0
-        k = threshold * float(executor.state[("scale", name)])
+        k = threshold * float(executor.state[("scale", name)][0])
         largest_k = max(largest_k, k)
         (y,), (mask,), _ = executor._sparsify(node, x)
         total_in += x
@@ -441,7 +449,7 @@ def test_sparsifier_scale_is_rms_of_rolling_input_average():
             assert np.abs(executor.state[("residual", name)]).max() <= k / 2 * (1 + 1e-5)
         previous_residual = executor.state[("residual", name)].copy()
         average += ROLLING_WEIGHT * (x - average)
-        np.testing.assert_allclose(float(executor.state[("scale", name)]), np.sqrt(np.mean(average ** 2)), rtol=1e-5)
+        np.testing.assert_allclose(float(executor.state[("scale", name)][0]), np.sqrt(np.mean(average ** 2)), rtol=1e-5)
 
 
 conv_cases = st.fixed_dictionaries(dict(

@@ -62,14 +62,14 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
     x = (2 * rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)  # RMS ~1.4 > k
     residual = (rng.standard_normal(shape) * 0.3).astype(np.float32) * (activity != "none")
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
-    state = [_t(a.copy()) for a in (residual, rolling, np.array(np.float32(0.8)))]
+    state = [_t(a.copy()) for a in (residual, rolling, np.array([0.8], np.float32))]
     y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, gate="tile")
     carried = residual + x
     emit = tiles.expand(tiles.tile_rms(carried, TILE) > np.float32(threshold * 0.8), TILE, shape)
     np.testing.assert_array_equal(y.cpu().numpy(), np.where(emit, carried, 0))
     np.testing.assert_array_equal(state[0].cpu().numpy(), np.where(emit, 0, carried))
     np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.cpu().numpy(), TILE))
-    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(np.float32(0.8)))]
+    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array([0.8], np.float32))]
     reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
     torch.testing.assert_close(state[1:], ref_state[1:], rtol=1e-5, atol=1e-6)
     if threshold == 1.0 and activity == "random":
@@ -89,13 +89,13 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     residual = (rng.standard_normal(shape) * 0.05).astype(np.float32) * (threshold > 0)
     rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
-    scale = np.float32(0.8)
-    state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
+    scale = np.array([0.8], np.float32)
+    state = [_t(a.copy()) for a in (residual, rolling, scale)]
     scratch = sparsify_scratch(DEVICE)
     out = torch.empty(shape, dtype=storage, device=DEVICE)
     y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, out=out, scratch=scratch)
     assert not any(t.any() for t in scratch)  # the last program wrote the scale and zeroed the scratch
-    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array(scale))]
+    ref_state = [_t(a.copy()) for a in (residual, rolling, scale)]
     y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE, storage)
     assert y.dtype == y_ref.dtype == storage
     torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
@@ -107,6 +107,34 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     if storage == torch.float16 and activity == "all":
         assert state[0].abs().max() > 0  # the rounding to float16 is what the residual holds
 
+
+
+@pytest.mark.parametrize("gate", ["element", "tile"])
+def test_sparsify_rounds_each_batch_row_by_its_own_scale(gate):
+    """Batched streams: row n's k is t_p x scale[n], and scale[n] becomes the RMS of row n's rolling average
+    only, so a busy row does not coarsen a quiet one (the NumPy rule of each row run alone)."""
+    rng = np.random.default_rng(3)
+    shape = (3, 6, 9, 23)
+    x = (rng.standard_normal(shape) * (rng.random(shape) < 0.5)).astype(np.float32)
+    rolling = (np.abs(rng.standard_normal(shape)) * np.array([0.1, 1.0, 3.0])[:, None, None, None]).astype(np.float32)
+    scale = np.array([0.05, 0.8, 4.0], np.float32)  # row 0 nearly exact, row 2 coarse
+    state = [_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)]
+    y, mask = sparsify(_t(x), *state, 0.5, 0.02, TILE, gate=gate)
+    for n in range(shape[0]):
+        row = [_t(a[n:n + 1].copy()) for a in (np.zeros(shape, np.float32), rolling, scale)]
+        y_row, mask_row = sparsify(_t(x[n:n + 1]), *row, 0.5, 0.02, TILE, gate=gate)
+        torch.testing.assert_close(y[n:n + 1], y_row, rtol=0, atol=0)
+        torch.testing.assert_close(mask[n:n + 1], mask_row, rtol=0, atol=0)
+        for got, want in zip(state, row):
+            torch.testing.assert_close(got[n:n + 1], want, rtol=1e-6, atol=0)
+    assert len(set(state[2].tolist())) == 3 and (y[0] != 0).sum() > (y[2] != 0).sum()
+    if gate == "element":
+        ref_state = [_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)]
+        y_ref, _ = reference.sparsify(_t(x), *ref_state, 0.5, 0.02, TILE)
+        torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(state[2], ref_state[2], rtol=1e-5, atol=0)
+    with pytest.raises(KernelInputError, match="scale"):
+        sparsify(_t(x), _t(np.zeros(shape, np.float32)), _t(rolling), _t(scale[:1]), 0.5, 0.02, TILE)
 
 CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
     "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None),

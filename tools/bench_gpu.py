@@ -130,7 +130,7 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
                 for i in range(8)]
         residual = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
         rolling = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
-        scale = [torch.zeros((), device="cuda") for _ in range(8)]
+        scale = [torch.zeros(1, device="cuda") for _ in range(8)]
 
         def incremental():
             x = x_static

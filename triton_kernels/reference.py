@@ -45,13 +45,13 @@ def mask_pixels(mask: torch.Tensor, tile, height: int, width: int) -> torch.Tens
 
 def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile, storage=torch.float32):
     """The Triton kernel's contract: returns (y↑ in `storage`, mask); residual, rolling and scale change in place."""
-    k = threshold * scale
+    k = threshold * scale.reshape(-1, 1, 1, 1)  # one scale per batch row
     carried = residual + x
-    rounded = k * torch.floor(0.5 + carried / k) if float(k) > 0 else carried
+    rounded = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
     emitted = torch.where(x != 0, rounded, 0.0).to(storage)  # an unchanged value holds its residual
     residual.copy_(carried - emitted.float())
     rolling.add_(rolling_weight * (x - rolling))
-    scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
+    scale.copy_(torch.sqrt(torch.mean(rolling.double().reshape(len(x), -1) ** 2, dim=1)).float())
     return emitted, tile_mask(emitted, tile)
 
 

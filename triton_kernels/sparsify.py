@@ -6,11 +6,12 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     y↑      = k · floor(0.5 + carried / k) where x↑ != 0, else 0    (carried itself when k = 0; the element gate)
             = carried on the (channel block, tile) units whose RMS of carried passes k, else 0 (the tile gate)
     residual = carried - y↑
-    rolling += w · (x↑ - rolling);  sumsq += Σ rolling²
+    rolling += w · (x↑ - rolling);  sumsq[n] += Σ rolling² over batch row n
     mask    = the edge bits of y↑ per (channel block, tile)
     (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
-    scale   = sqrt(sumsq / numel), written by the last program to finish (the next step's k), which also
-              zeroes the scratch: the step is one launch
+    scale[n] = sqrt(sumsq[n] / numel of a row), written by the last program to finish (the next step's k of
+              row n: batched streams are rounded as each would be alone), which also zeroes the scratch: the
+              step is one launch
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ def _sparsify_kernel(
     # pointers
     x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
     # sizes
-    C, H, W, CB, TH, TW, TS, NUMEL,
+    N, C, H, W, CB, TH, TW, TS, ROW_NUMEL,
     # rule
     threshold, rolling_weight,
     # meta
@@ -41,7 +42,7 @@ def _sparsify_kernel(
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
-    k = threshold * tl.load(scale_ptr)
+    k = threshold * tl.load(scale_ptr + n)
     carried = residual + x
     if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
         squares = carried.to(tl.float64) * carried.to(tl.float64)
@@ -59,19 +60,20 @@ def _sparsify_kernel(
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(emitted != 0, TILE_H, TILE_W), mask=tw < TW)
-    tl.atomic_add(sumsq_ptr, tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0))
-    # every program read the scale before it counts itself done (atomics order), so the last may replace it
+    tl.atomic_add(sumsq_ptr + n, tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0))
+    # every program read its scale before it counts itself done (atomics order), so the last may replace them
     if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
-        tl.store(scale_ptr, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr, 0.0), NUMEL)))
-        tl.store(sumsq_ptr, 0.0)
+        for row in range(N):
+            tl.store(scale_ptr + row, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr + row, 0.0), ROW_NUMEL)))
+            tl.store(sumsq_ptr + row, 0.0)
         tl.store(done_ptr, 0)
 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element"):
-    """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale (a 0-d tensor,
-    read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
+    """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
+    batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
     (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile" (emit a whole (channel block, tile) unit whose carried
     RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
     leaves as zeros) may be planned buffers; `out` may be float16 (y↑ as stored, its rounding kept in the
@@ -79,20 +81,22 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
-    check_tensors("sparsify", scale=scale, shape=())
+    check_tensors("sparsify", scale=scale, shape=x.shape[:1])
     grid_shape = tile.grid(x.shape)
     out = torch.empty_like(x) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=x.shape)
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
-    sumsq, done = sparsify_scratch(x.device) if scratch is None else scratch
+    sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
+    check_tensors("sparsify", sumsq=sumsq, shape=x.shape[:1])
     grid, sizes, meta = grid_args(x, tile)
-    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, *sizes, float(x.numel()),
+    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, x.shape[0], *sizes,
+                           float(x[0].numel()),
                            float(threshold), float(rolling_weight), **meta, TILE_GATE=gate == "tile")
     return out, mask
 
 
-def sparsify_scratch(device) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kernel's sum of squares (float32) and count of finished programs (int32)."""
-    return torch.zeros(1, device=device), torch.zeros(1, dtype=torch.int32, device=device)
+def sparsify_scratch(device, rows: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kernel's sums of squares (float32, one per batch row) and count of finished programs (int32)."""
+    return torch.zeros(rows, device=device), torch.zeros(1, dtype=torch.int32, device=device)

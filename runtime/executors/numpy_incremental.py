@@ -50,6 +50,18 @@ ROLLING_WEIGHT = 0.02
 # passes k, else holds it; "budget" does the same for at most a `budget` fraction of the units per step, the
 # largest first. t_p = 0 is exact for all three (with budget 1).
 SPARSIFY_GATES = ("element", "tile", "budget")
+# Each batch row (the sparsifier's `batch_axis`, 0 but for a Gemm's transposed A) has its own scale and budget:
+# streams batched together are rounded as each would be alone.
+
+
+def row_scale(scale, x, axis: int):
+    """The sparsifier's per-row scale shaped to broadcast against its input x along the batch axis."""
+    return scale.reshape([-1 if i == axis else 1 for i in range(x.ndim)])
+
+
+def rows_first(x, axis: int):
+    """x as (rows, the rest of a row's values), the batch axis first."""
+    return x.swapaxes(0, axis).reshape(x.shape[axis], -1)
 
 
 def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...], ops=numpy_ref) -> tuple:
@@ -361,30 +373,32 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         the next step (SPARSIFY_GATES)."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
-        k = np.float32(node.attrs["threshold"] * float(scale))
+        axis = node.attrs.get("batch_axis", 0)
+        k = np.float32(node.attrs["threshold"]) * row_scale(scale, x, axis)
         carried = residual + x
         gate = node.attrs.get("gate", "element")
         if gate == "element" or x.ndim != 4:
-            rounded = k * np.floor(np.float32(0.5) + carried / k) if k > 0 else carried
+            with np.errstate(divide="ignore", invalid="ignore"):  # rows with k = 0 take carried itself
+                rounded = np.where(k > 0, k * np.floor(np.float32(0.5) + carried / k), carried)
             emitted = np.where(x != 0, rounded, np.float32(0))
         else:
             emitted = np.where(tiles.expand(self._gate_tiles(carried, k, gate, node.attrs.get("budget", 1.0)),
                                             self.spec, x.shape), carried, np.float32(0))
         np.subtract(carried, emitted, out=residual)
         rolling += np.float32(ROLLING_WEIGHT) * (x - rolling)
-        scale[...] = np.sqrt(np.mean(np.square(rolling, dtype=np.float64)))
+        scale[...] = np.sqrt(np.mean(np.square(rows_first(rolling, axis), dtype=np.float64), axis=1))
         # fused: the mask is written in the same pass
         return [emitted], [tiles.tile_mask(emitted, self.spec)], lambda: x.size
 
-    def _gate_tiles(self, carried: np.ndarray, k: float, gate: str, budget: float) -> np.ndarray:
+    def _gate_tiles(self, carried: np.ndarray, k: np.ndarray, gate: str, budget: float) -> np.ndarray:
         """Which (channel block, tile) units emit their whole carried residual: "tile", those whose RMS passes
-        k; "budget", of those, the largest ones up to a `budget` fraction of the units."""
+        their row's k; "budget", of those, the largest ones up to a `budget` fraction of each row's units."""
         norms = tiles.tile_rms(carried, self.spec)
         selected = norms > k
         if gate == "budget" and budget < 1.0:
-            allowed = int(np.ceil(budget * norms.size))
-            order = np.argsort(-norms, axis=None, kind="stable")[:allowed]
-            top = np.zeros(norms.size, bool)
-            top[order] = True
+            per_row = norms.reshape(len(norms), -1)
+            order = np.argsort(-per_row, axis=1, kind="stable")[:, :int(np.ceil(budget * per_row.shape[1]))]
+            top = np.zeros(per_row.shape, bool)
+            np.put_along_axis(top, order, True, axis=1)
             selected &= top.reshape(norms.shape)
         return selected

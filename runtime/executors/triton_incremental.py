@@ -27,7 +27,8 @@ from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_incre
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
-from .numpy_incremental import ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work
+from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, row_scale,
+                                rows_first)
 from .torch_ref import to_device, torch_dtype
 
 
@@ -86,7 +87,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._constants = {k: to_device(v, self.device) for k, v in graph.constants.items()}
         self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
                       for b in plan.buffers}
-        self._scratch = {n.outputs[0]: sparsify_scratch(self.device) for n in graph.nodes if n.op == "Sparsify"}
+        self._scratch = {n.outputs[0]: sparsify_scratch(self.device, self.state[("scale", n.outputs[0])].numel())
+                         for n in graph.nodes if n.op == "Sparsify"}
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
             n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
                                         tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
@@ -409,7 +411,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _sparsify_torch(self, node, x, residual, rolling, scale):
         """The same rule in torch: element rounding of a Gemm's 2-D input, and the budget gate (the NumPy
         executor's `_gate_tiles`: it ranks every unit of the tensor)."""
-        k = node.attrs["threshold"] * scale
+        axis = node.attrs.get("batch_axis", 0)
+        k = node.attrs["threshold"] * row_scale(scale, x, axis)
         carried = residual + x
         if x.ndim == 4 and node.attrs.get("gate", "element") != "element":
             emitted = torch.where(self._gate_area(node, carried, k), carried, 0.0)
@@ -418,7 +421,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             emitted = torch.where(x != 0, rounded, 0.0)
         residual.copy_(carried - emitted)
         rolling.add_(ROLLING_WEIGHT * (x - rolling))
-        scale.copy_(torch.sqrt(torch.mean(rolling.double() ** 2)).float())
+        scale.copy_(torch.sqrt(torch.mean(rows_first(rolling, axis).double() ** 2, dim=1)).float())
         return [emitted], [self._tile_mask(emitted)], lambda: x.numel()
 
     def _gate_area(self, node, carried, k):
@@ -431,9 +434,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         norms = torch.sqrt(sums / self._tile_counts[node.name])
         selected = norms > k
         budget = node.attrs.get("budget", 1.0)
-        if node.attrs["gate"] == "budget" and budget < 1.0:
-            top = torch.zeros(norms.numel(), dtype=torch.bool, device=self.device)
-            top[torch.topk(norms.reshape(-1), int(np.ceil(budget * norms.numel()))).indices] = True
+        if node.attrs["gate"] == "budget" and budget < 1.0:  # each batch row's own budget
+            per_row = norms.reshape(n, -1)
+            top = torch.zeros(per_row.shape, dtype=torch.bool, device=self.device)
+            top.scatter_(1, torch.topk(per_row, int(np.ceil(budget * per_row.shape[1])), dim=1).indices, True)
             selected &= top.reshape(norms.shape)
         area = selected.repeat_interleave(spec.channels, 1).repeat_interleave(spec.height, 2).repeat_interleave(spec.width, 3)
         return area[:, :c, :h, :w]
