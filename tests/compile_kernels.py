@@ -58,6 +58,9 @@ def variants():
         for gate in GATES:
             yield f"sparsify {gate} {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x),
                                                               torch.ones(1), 0.1, 0.02, tile, gate=gate)
+            before = ("Relu", x.clone(), torch.ones(grid, dtype=torch.int32), 0.0, True)
+            yield f"sparsify {gate} after Relu {tile}", lambda: sparsify(
+                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, before=before)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",

@@ -297,6 +297,37 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
         assert per_step == (0 if threshold == 0 else len(gpu.sparsifiers)), threshold
 
 
+@pytest.mark.parametrize("gate", ["element", "tile"])
+def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypatch):
+    """Without layer stats, a ReLU whose increment only a sparsifier reads runs inside that sparsifier's
+    kernel (no unary launch of its own) and gives the unfused step's outputs (with layer stats every node runs
+    on its own); both stay the NumPy executor's to within a rounding decision (1e-3, as elsewhere at t_p > 0)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    launched = []
+    real = triton_incremental.unary_increment
+    monkeypatch.setattr(triton_incremental, "unary_increment",
+                        lambda op, *a, **k: launched.append(op) or real(op, *a, **k))
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=6)]
+    spec = IncrementalSession(_default("triton"), threshold=0.1, gate=gate)
+    fast = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton", layer_stats=False)
+    unfused = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton")
+    assert {u.name for u in fast.executor._unary_before.values()} == {"res1_relu", "res_relu"}
+    unaries = len(fast.executor._unary_kernel)
+    for n, f in enumerate(frames):  # the first step is a refresh: no increments
+        launched.clear()
+        ours = fast.step(f)
+        assert len(launched) == (unaries - 2 if n else 0)
+        launched.clear()
+        theirs, alone = spec.step(f), unfused.step(f)
+        assert len(launched) == (unaries if n else 0)
+        for name in theirs:
+            np.testing.assert_allclose(ours[name], alone[name], rtol=1e-6, atol=1e-7)
+            assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-3 * np.linalg.norm(theirs[name]), name
+
+
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
     """refresh_with="torch" refreshes the GPU executor on its own device (run_captured: no NumPy round
     trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the

@@ -205,6 +205,31 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
         np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("op, gate, activity", [("Relu", "element", "random"), ("Relu", "tile", "one"),
+                                                ("LeakyRelu", "element", "all"), ("Sigmoid", "tile", "random"),
+                                                ("Tanh", "element", "none")])
+def test_sparsify_fused_with_the_unary_before_equals_the_two_kernels(op, gate, activity):
+    """before=: the unary increment computed inside the sparsify pass equals unary_increment then sparsify
+    (y↑, mask, residual, rolling, scale, and the unary's accumulator when it updates it)."""
+    rng = np.random.default_rng(len(op) + len(gate) + len(activity))
+    shape = (2, 6, 9, 23)
+    inc = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    inc[0, :, :4, :4] = 0  # an inactive tile whose accumulator must not move
+    acc = (rng.standard_normal(shape) * 2).astype(np.float32)
+    residual = (rng.standard_normal(shape) * 0.05).astype(np.float32)
+    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
+    in_mask = _t(tiles.tile_mask(inc, TILE))
+    for update in (False, True):
+        two = [_t(a.copy()) for a in (acc, residual, rolling, np.array([0.4, 0.9], np.float32))]
+        x = unary_increment(op, _t(inc), two[0], in_mask, TILE, alpha=0.1, update=update)
+        want = sparsify(x, *two[1:], 0.3, 0.02, TILE, gate=gate)
+        one = [_t(a.copy()) for a in (acc, residual, rolling, np.array([0.4, 0.9], np.float32))]
+        got = sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, gate=gate, before=(op, one[0], in_mask, 0.1, update))
+        for a, b in zip(got + tuple(one), want + tuple(two)):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
+        sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, before=("Abs", one[0], in_mask, 0.1, False))
+
 @pytest.mark.parametrize("op", sorted(BINARY_CODES))
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
 def test_binary_increment_kernel_equals_the_rule(op, activity):

@@ -12,6 +12,9 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     scale[n] = sqrt(sumsq[n] / numel of a row), written by the last program to finish (the next step's k of
               row n: batched streams are rounded as each would be alone), which also zeroes the scratch: the
               step is one launch
+Fused with the unary nonlinearity before it (`before=`, when the sparsifier is that increment's only reader):
+x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's rule), acc += u↑ if asked, in the
+same pass: one launch and one write and read of x↑ fewer.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
+from .elementwise import UNARY_CODES, _apply
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -27,19 +31,28 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 @triton.jit
 def _sparsify_kernel(
     # pointers
-    x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
+    x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr, acc_ptr, in_mask_ptr,
     # sizes
     N, C, H, W, CB, TH, TW, TS, ROW_NUMEL,
     # rule
-    threshold, rolling_weight,
+    threshold, rolling_weight, alpha,
     # meta
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
-    TILE_GATE: tl.constexpr,
+    TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
 ):
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-    x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+    if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment: x↑ = f(acc + u↑) - f(acc) where u↑'s tile is active
+        active = tl.load(in_mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
+        on = inside & active[None, None, :, None]
+        u = tl.load(x_ptr + offsets, mask=on, other=0.0)
+        acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
+        x = tl.where(on, _apply(acc + u, UNARY, alpha) - _apply(acc, UNARY, alpha), 0.0)
+        if UPDATE_ACC:
+            tl.store(acc_ptr + offsets, acc + u, mask=on)
+    else:
+        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     k = threshold * tl.load(scale_ptr + n)
@@ -71,13 +84,14 @@ def _sparsify_kernel(
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element"):
+             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
     (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile" (emit a whole (channel block, tile) unit whose carried
     RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
     leaves as zeros) may be planned buffers; `out` may be float16 (y↑ as stored, its rounding kept in the
-    residual)."""
+    residual). `before` = (op, acc, u↑'s mask, alpha, update) fuses the unary op whose increment x↑ would be:
+    x is then u↑, its input increment (elementwise.unary_increment's arguments)."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
@@ -90,10 +104,16 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
     check_tensors("sparsify", sumsq=sumsq, shape=x.shape[:1])
+    op, acc, in_mask, alpha, update = before or ("", x, mask, 0.0, False)
+    if before is not None:
+        if op not in UNARY_CODES:
+            raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+        check_tensors("sparsify", acc=acc, shape=x.shape)
+        check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=grid_shape)
     grid, sizes, meta = grid_args(x, tile)
-    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, x.shape[0], *sizes,
-                           float(x[0].numel()),
-                           float(threshold), float(rolling_weight), **meta, TILE_GATE=gate == "tile")
+    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, acc, in_mask, x.shape[0], *sizes,
+                           float(x[0].numel()), float(threshold), float(rolling_weight), float(alpha), **meta,
+                           TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update))
     return out, mask
 
 

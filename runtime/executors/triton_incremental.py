@@ -123,6 +123,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                            device=self.device) for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
+        # a unary kernel's increment that only a sparsifier reads is computed inside that sparsifier's kernel
+        # when it runs (the fast step): one launch, one write and one read of the increment fewer
+        producers = graph.producers()
+        self._unary_before = {n.name: producers[n.inputs[0]] for n in graph.nodes if n.op == "Sparsify"
+                              and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel
+                              and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
+                              and n.inputs[0] not in self.accumulated}
+        self._sparsifier_after = {u.name: next(n for n in graph.nodes if n.name == s)
+                                  for s, u in self._unary_before.items()}
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
         # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
         # tiles, or None (never; tests set dense_convs)
@@ -284,6 +293,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
+        if node.name in self._sparsifier_after and self._fuses(self._sparsifier_after[node.name]):
+            x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
+            return [incs[x]], [masks[x]], lambda: 0
+        if node.op == "Sparsify" and self._fuses(node):
+            unary = self._unary_before[node.name]
+            u = unary.inputs[0]
+            before = (unary.op, self.state[("accumulator", u)], masks[node.inputs[0]], unary.attrs.get("alpha", 0.0),
+                      u in self._updates[unary.name])
+            return self._sparsify(node, incs[node.inputs[0]], before)
         if node.op == "Sparsify" and self._passes_through(node):
             x, name = node.inputs[0], node.outputs[0]
             # a masked conv wants the exact mask (x's own may mark tiles of zeros); a dense one none
@@ -396,15 +414,28 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 and self._sparse_out[name].dtype == torch.float32 and name not in self.output_names
                 and not (node.attrs.get("gate") == "budget" and node.attrs.get("budget", 1.0) < 1.0))
 
-    def _sparsify(self, node, x):
-        name = node.outputs[0]
-        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+    def _kernel_gate(self, node) -> str | None:
+        """The sparsify kernel's gate for this sparsifier, or None where the torch rule runs instead."""
         gate = node.attrs.get("gate", "element")
         if gate == "budget" and node.attrs.get("budget", 1.0) >= 1.0:
             gate = "tile"  # a budget of every unit is the tile gate
-        if x.ndim == 4 and gate in SPARSIFY_KERNEL_GATES:
+        return gate if gate in SPARSIFY_KERNEL_GATES and len(self.graph.values[node.outputs[0]].shape) == 4 else None
+
+    def _fuses(self, node) -> bool:
+        """Whether this sparsifier's kernel runs now with the unary before it fused in (not with layer stats,
+        which time and count that node on its own)."""
+        return (not self.collect_stats and node.name in self._unary_before and self._kernel_gate(node) is not None
+                and not self._passes_through(node))
+
+    def _sparsify(self, node, x, before=None):
+        """`before`: the fused unary's (op, accumulator, input mask, alpha, update); x is then its input."""
+        name = node.outputs[0]
+        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+        gate = self._kernel_gate(node)
+        if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
-                               self.spec, out=self._sparse_out[name], scratch=self._scratch[name], gate=gate)
+                               self.spec, out=self._sparse_out[name], scratch=self._scratch[name], gate=gate,
+                               before=before)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
