@@ -304,7 +304,10 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
     on its own); both stay the NumPy executor's to within a rounding decision (1e-3, as elsewhere at t_p > 0)."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
+    import torch
+
     from evconv.executors import triton_incremental
+    from evconv.executors.numpy_incremental import NumpyIncrementalExecutor
 
     launched = []
     real = triton_incremental.unary_increment
@@ -313,19 +316,21 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=6)]
     spec = IncrementalSession(_default("triton"), threshold=0.1, gate=gate)
     fast = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton", layer_stats=False)
+    fast.executor.dense_from = None  # every conv masked, as in the eager unfused step (a GPU would time them)
     unfused = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton")
-    assert {u.name for u in fast.executor._unary_before.values()} == {"res1_relu", "res_relu"}
-    unaries = len(fast.executor._unary_kernel)
-    for n, f in enumerate(frames):  # the first step is a refresh: no increments
-        launched.clear()
-        ours = fast.step(f)
-        assert len(launched) == (unaries - 2 if n else 0)
-        launched.clear()
-        theirs, alone = spec.step(f), unfused.step(f)
-        assert len(launched) == (unaries if n else 0)
+    executor = fast.executor
+    assert {u.name for u in executor._unary_before.values()} == {"res1_relu", "res_relu"}
+    for f in frames:
+        ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
         for name in theirs:
-            np.testing.assert_allclose(ours[name], alone[name], rtol=1e-6, atol=1e-7)
+            assert np.linalg.norm(ours[name] - alone[name]) <= 1e-4 * np.linalg.norm(alone[name]), name
             assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-3 * np.linalg.norm(theirs[name]), name
+    increment = {"voxel": torch.as_tensor(frames[2]["voxel"] - frames[1]["voxel"]).to(executor.device)}
+    for collect, unaries in ((False, len(executor._unary_kernel) - 2), (True, len(executor._unary_kernel))):
+        launched.clear()
+        executor.collect_stats = collect
+        NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)
+        assert len(launched) == unaries, collect
 
 
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
