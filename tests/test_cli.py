@@ -254,6 +254,8 @@ def test_demo_json_adds_the_feedforward_model_on_the_aligned_encoding():
     assert feedforward["totals"]["skipped_fraction"] > report["totals"]["skipped_fraction"] + 0.3
     assert feedforward["error"]["worst_primary_rel_l2"] < 1e-5
     assert not any(layer["op"] in ("Concat", "Mul") for layer in feedforward["layers"])  # no state path
+    tuned = evconv("demo", "--steps", "2", "--plots", "", "--layer-threshold", "res1=0.5", "--json")
+    assert tuned.returncode == 0, tuned.stderr  # a layer of the recurrent model: the second run ignores it
 
 
 def test_demo_runs_on_a_given_recording():

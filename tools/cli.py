@@ -233,7 +233,7 @@ def cmd_profile(args, console) -> int:
     return 0
 
 
-def aligned_encoding(encoding: str) -> str:
+def _aligned_encoding(encoding: str) -> str:
     """voxel[:B] -> voxel_aligned[:B] (its bins on an absolute time grid: sparse increments); others as given."""
     name, sep, bins = encoding.partition(":")
     return f"voxel_aligned{sep}{bins}" if name == "voxel" else encoding
@@ -249,13 +249,16 @@ def cmd_demo(args, console) -> int:
     if args.events != SYNTHETIC:
         stream = _stream(args)
         args.default_model_size = (stream.height, stream.width)
-    feedforward_args = argparse.Namespace(**{**vars(args), "model": FEEDFORWARD_MODEL, "layers": None,
-                                             "encoding": aligned_encoding(args.encoding),
-                                             "plots": args.plots and str(Path(args.plots) / "feedforward")})
     if not args.json:
         console.print(f"evconv demo: the bundled FireNet-like model on {scene}, "
                       f"incremental ({executor}) vs onnxruntime dense")
     recurrent = _profile_report(args)
+    # the same stream and rule (a calibration's gate and t_p as the first run resolved them); per-layer
+    # thresholds and probed layers name the first model's layers
+    feedforward_args = argparse.Namespace(**{**vars(args), "model": FEEDFORWARD_MODEL, "layers": None,
+                                             "calibration": None, "layer_threshold": None,
+                                             "encoding": _aligned_encoding(args.encoding),
+                                             "plots": args.plots and str(Path(args.plots) / "feedforward")})
     if not args.json:
         _print_profile(recurrent, args.plots, console)
         console.print(f"\nthen the bundled feed-forward FireFlowNet-like model on the same scene, encoded "
