@@ -126,12 +126,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # a unary kernel's increment that only a sparsifier reads is computed inside that sparsifier's kernel
         # when it runs (the fast step): one launch, one write and one read of the increment fewer
         producers = graph.producers()
-        self._unary_before = {n.name: producers[n.inputs[0]] for n in graph.nodes if n.op == "Sparsify"
-                              and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel
-                              and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
-                              and n.inputs[0] not in self.accumulated}
-        self._sparsifier_after = {u.name: next(n for n in graph.nodes if n.name == s)
-                                  for s, u in self._unary_before.items()}
+        fusable = [(n, producers[n.inputs[0]]) for n in graph.nodes if n.op == "Sparsify"
+                   and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel
+                   and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
+                   and n.inputs[0] not in self.accumulated]
+        self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
+        self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
         # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
         # tiles, or None (never; tests set dense_convs)
