@@ -78,7 +78,7 @@ class StreamWindows:
             lo, hi = t0 + n * step, t0 + n * step + window
             if not arrived(hi):
                 return
-            contributions = self._contributions(lo, hi)
+            contributions = self._contributions(lo, hi, current.shape[1])
             if contributions is not None:
                 entering, enter_weight = contributions(held.window(hi - step, hi))
                 leaving, leave_weight = contributions(held.window(lo - step, lo))
@@ -98,12 +98,12 @@ class StreamWindows:
             yield current, increment
             n += 1
 
-    def _contributions(self, lo: int, hi: int):
+    def _contributions(self, lo: int, hi: int, bins: int):
         """How the events entering and leaving window [lo, hi) change it, or None where it must be
-        re-encoded: an aligned voxel grid's own weights while its grid stays (a grid point ends that)."""
+        re-encoded: an aligned voxel grid's own weights while its grid stays (a grid point ends that).
+        bins: the encoded grid's channels (a voxel grid's bins)."""
         if self.encoding in ADDITIVE:
             return ADDITIVE[self.encoding][1]
-        bins = 5 if self.bins is None else self.bins  # (aligned_voxel_grid's default)
         if self.encoding != "voxel_aligned" or bins == 1 or (
                 aligned_first_centre(lo, hi, bins) != aligned_first_centre(lo - self.step_us, hi - self.step_us, bins)):
             return None
