@@ -60,6 +60,43 @@ def _marked(mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid, TILE_H: tl.constexpr, 
 
 
 @triton.jit
+def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
+                KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
+    """1 at each output pixel (oy, ox) whose receptive field meets a pixel that input block cb's mask marks."""
+    reached = tl.zeros(oy.shape, tl.int32)
+    for ky in tl.static_range(KH):
+        for kx in tl.static_range(KW):
+            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+            reached = reached | _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+    return reached
+
+
+@triton.jit
+def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M, CB, ITH, ITW,
+                  SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
+                  TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr, TRANSPOSED: tl.constexpr,
+                  PRECISION: tl.constexpr):
+    """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
+    those (conditioned fetch)."""
+    k = tl.arange(0, BLOCK_K)
+    c = cb * CHANNELS + k
+    c_ok = (k < CHANNELS) & (c < C)
+    for ky in tl.static_range(KH):
+        for kx in tl.static_range(KW):
+            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+            marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
+                         mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
+            if TRANSPOSED:  # weights (C, M, KH, KW)
+                w_off = ((c[:, None] * M + m[None, :]) * KH + ky) * KW + kx
+            else:  # weights (M, C, KH, KW)
+                w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
+            wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
+            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
+    return acc
+
+
+@triton.jit
 def _conv_mask_kernel(
     # pointers
     in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, strips_ptr,
@@ -85,11 +122,8 @@ def _conv_mask_kernel(
     n3 = n[:, None, None]
     reached = tl.zeros((BLOCK_S * STRIP, TILE_H, TILE_W), tl.int32)
     for cb in range(CB):
-        block = tl.zeros((BLOCK_S * STRIP, TILE_H, TILE_W), tl.int32)
-        for ky in tl.static_range(KH):
-            for kx in tl.static_range(KW):
-                iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-                block = block | _marked(in_mask_ptr, n3, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+        block = block_reach(in_mask_ptr, n3, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW,
+                            TILE_H, TILE_W, TRANSPOSED)
         tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
                  mask=tile_ok)
         reached = reached | block
@@ -123,7 +157,6 @@ def _masked_conv_kernel(
     OTS = tl.cdiv(OTW, STRIP)
     p = tl.arange(0, TILE_H * TILE_W * STRIP)
     m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    k = tl.arange(0, BLOCK_K)
     for i in range(tl.program_id(0), tl.load(count_ptr), tl.num_programs(0)):
         entry = tl.load(strips_ptr + i)
         strip = entry // 2
@@ -138,22 +171,11 @@ def _masked_conv_kernel(
         acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
         if entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
             for cb in range(CB):  # an unreached tile of a reached strip loads nothing: exact zeros
-                block_reach = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
-                if tl.max(block_reach, axis=0) != 0:
-                    c = cb * CHANNELS + k
-                    c_ok = (k < CHANNELS) & (c < C)
-                    for ky in tl.static_range(KH):
-                        for kx in tl.static_range(KW):
-                            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-                            marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-                            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
-                                         mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
-                            if TRANSPOSED:  # weights (C, M, KH, KW)
-                                w_off = ((c[:, None] * M + m[None, :]) * KH + ky) * KW + kx
-                            else:  # weights (M, C, KH, KW)
-                                w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
-                            wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & (m[None, :] < M), other=0.0)
-                            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
+                tiles_reached = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
+                if tl.max(tiles_reached, axis=0) != 0:
+                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m < M, C, H, W, M,
+                                        CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, CHANNELS,
+                                        BLOCK_K, TRANSPOSED, PRECISION)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
     # every program read the count before it counts itself done, so the last one may reset the list

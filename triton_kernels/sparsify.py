@@ -43,16 +43,33 @@ def _sparsify_kernel(
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-    if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment: x↑ = f(acc + u↑) - f(acc) where u↑'s tile is active
-        active = tl.load(in_mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
-        on = inside & active[None, None, :, None]
-        u = tl.load(x_ptr + offsets, mask=on, other=0.0)
-        acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
-        x = tl.where(on, _apply(acc + u, UNARY, alpha) - _apply(acc, UNARY, alpha), 0.0)
-        if UPDATE_ACC:
-            tl.store(acc_ptr + offsets, acc + u, mask=on)
+    units = ((n * CB + cb) * TH + th) * TW + tw
+    if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment, applied where u↑'s tile is active
+        on = inside & (tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0)[None, None, :, None]
+        x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
+                               UPDATE_ACC)
     else:
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+    gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr,
+                   scale_ptr, threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+    finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
+
+
+@triton.jit
+def unary_increment_of(u, acc_ptr, offsets, on, alpha, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr):
+    """x↑ = f(acc + u↑) - f(acc) where `on`, else 0; acc += u↑ there if asked (elementwise.py's rule)."""
+    acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
+    if UPDATE_ACC:
+        tl.store(acc_ptr + offsets, acc + u, mask=on)
+    return tl.where(on, _apply(acc + u, UNARY, alpha) - _apply(acc, UNARY, alpha), 0.0)
+
+
+@triton.jit
+def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr,
+                   scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                   TILE_GATE: tl.constexpr):
+    """The rule on x↑, a (BLOCK_C, TILE_H, STRIP, TILE_W) block of batch row n at `offsets`: y↑, residual,
+    rolling and the strip's mask words (`units`) stored, its rolling squares added to row n's sum."""
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     k = threshold * tl.load(scale_ptr + n)
@@ -72,10 +89,15 @@ def _sparsify_kernel(
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
-    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(emitted != 0, TILE_H, TILE_W), mask=tw < TW)
+    tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
     tl.atomic_add(sumsq_ptr + n, tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0))
-    # every program read its scale before it counts itself done (atomics order), so the last may replace them
-    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
+
+
+@triton.jit
+def finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL):
+    """The last program to finish writes each row's next scale and zeroes the scratch. Every program read
+    its scales before it counts itself done (atomics order), so the last may replace them."""
+    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
         for row in range(N):
             tl.store(scale_ptr + row, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr + row, 0.0), ROW_NUMEL)))
             tl.store(sumsq_ptr + row, 0.0)
