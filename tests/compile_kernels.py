@@ -18,6 +18,7 @@ from triton.backends.compiler import GPUTarget
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
+from evconv.triton_kernels.conv_gate import conv_gate
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import GATES, sparsify
@@ -83,6 +84,15 @@ def variants():
         yield (f"masked_conv {name} {precision} {dtype} strip={strip}",
                lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed,
                                    precision=precision, buffers=buffers))
+        if strip != STRIP:
+            continue
+        state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
+        fusions = [("Relu", "element")] + ([("Sigmoid", "tile"), (None, "element")] if name == "3x3" else [])
+        for op, gate in fusions:
+            unary = (op, state[0], 0.0, True) if op else None
+            yield (f"conv_gate {name} {precision} {dtype} {op} {gate}",
+                   lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
+                                     unary, transposed, precision, gate, out=torch.empty(out_shape, dtype=dtype)))
 
 
 def tiles_mask(x, tile):

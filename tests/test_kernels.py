@@ -318,3 +318,68 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
     assert y32.dtype == torch.float32 and float((y32 - y_ref).abs().max()) <= 1e-5 * scale
     with pytest.raises(KernelInputError, match="storage dtypes"):
         masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)
+
+
+@pytest.mark.parametrize("name, activity, op, gate", [
+    ("3x3", "random", "Relu", "element"), ("3x3", "none", "Relu", "element"), ("3x3", "all", "Sigmoid", "tile"),
+    ("3x3", "one", None, "element"), ("5x5_stride2", "corner", "LeakyRelu", "element"),
+    ("1x3_asym_pad", "random", "Tanh", "tile"), ("3x3_dilated", "random", None, "tile"),
+    ("transposed_stride2", "random", "Relu", "element"), ("1x1", "all", "Relu", "element")])
+def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate):
+    """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
+    unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
+    and for the element gate the torch reference of the three. Run twice on the same state (the scale the
+    first call wrote is the second's k)."""
+    from evconv.triton_kernels.conv_gate import conv_gate
+    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
+    rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
+    shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1, output_padding=out_pad or (0, 0))
+    w = rng.standard_normal(((c, m) if transposed else (m, c)) + kernel).astype(np.float32)
+    if transposed:
+        out_hw = [s * (i - 1) + o + d * (k - 1) + 1 - b - e for i, k, s, d, o, b, e in
+                  zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
+    else:
+        out_hw = [(i + b + e - d * (k - 1) - 1) // s + 1 for i, k, s, d, b, e in
+                  zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
+    out_shape = (2, m, *out_hw)
+    state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
+             (rng.standard_normal(out_shape) * 0.05).astype(np.float32),
+             np.abs(rng.standard_normal(out_shape)).astype(np.float32), np.array([0.4, 0.9], np.float32)]
+    fused, apart, ref = ([_t(a.copy()) for a in state] for _ in range(3))
+    for call in range(2):
+        x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+        x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
+        for update in (False, True):
+            unary = (op, fused[0], 0.1, update) if op else None
+            got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
+                            gate=gate)
+            u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
+            v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
+            want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
+            for a, b in zip(got + tuple(fused), want + tuple(apart)):
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+            if gate == "element":
+                u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
+                v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
+                expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
+                for a, b in zip(got + tuple(fused), expected + tuple(ref)):
+                    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    if activity == "none" and op is None:
+        assert not got[1].any()
+
+
+def test_conv_gate_refuses_what_it_cannot_run():
+    from evconv.triton_kernels.conv_gate import conv_gate
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    x, w = torch.ones(1, 3, 8, 8, device=DEVICE), torch.ones(5, 3, 3, 3, device=DEVICE)
+    state = [torch.zeros(1, 5, 8, 8, device=DEVICE) for _ in range(2)] + [torch.ones(1, device=DEVICE)]
+    mask = reference.tile_mask(x, TILE)
+    with pytest.raises(KernelInputError, match="do not take 4 input channels"):
+        conv_gate(torch.ones(1, 4, 8, 8, device=DEVICE), w, mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02)
+    with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
+        conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02, unary=("Abs", state[0], 0.0, False))
+    with pytest.raises(KernelInputError, match="group 1 only"):
+        conv_gate(x, w, mask, (1, 5, 8, 8), {**attrs, "group": 3}, TILE, *state, 0.1, 0.02)
+    with pytest.raises(KernelInputError, match="'residual' has shape"):
+        conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, torch.zeros(1, 5, 8, 7, device=DEVICE), *state[1:], 0.1, 0.02)

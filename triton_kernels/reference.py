@@ -102,3 +102,13 @@ def masked_conv(x, w, in_mask, out_shape, attrs, tile, transposed=False):
     out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed)
     area = (out_mask[:, :1] != 0).repeat_interleave(tile.height, 2).repeat_interleave(tile.width, 3)
     return y * area[..., : out_shape[2], : out_shape[3]], out_mask, reach
+
+
+def unary_increment(op, x, acc, alpha=0.0, update=False):
+    """f(acc + x↑) - f(acc) (zero where x↑ is: an inactive tile's), acc += x↑ if asked."""
+    f = {"Relu": torch.relu, "LeakyRelu": lambda v: F.leaky_relu(v, alpha), "Sigmoid": torch.sigmoid,
+         "Tanh": torch.tanh}[op]
+    y = f(acc + x) - f(acc)
+    if update:
+        acc.add_(x)
+    return y

@@ -1,0 +1,125 @@
+"""A layer in one kernel: masked conv -> nonlinearity increment -> the next sparsifier and its mask, the
+fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per output strip:
+
+    u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo)
+    v↑ = f(acc + u↑) - f(acc), acc += u↑ if asked                   (when a unary op sits between; else v↑ = u↑)
+    y↑, residual, rolling, scale, mask: the sparsifier's rule on v↑ (sparsify.py)
+
+A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
+tiles: the rule runs on all of them (the rolling statistics decay everywhere), the conv's product only
+where its input mask reaches. No conv-mask kernel, no work list, u↑ and v↑ never stored: one launch where
+the unfused layer takes three (conv mask, conv, sparsify with the unary) and two full-tensor passes fewer.
+"""
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from ._common import KernelInputError, check_tensors, check_tile, tile_offsets
+from .elementwise import UNARY_CODES
+from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
+from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch, unary_increment_of
+
+
+@triton.jit
+def _conv_gate_kernel(
+    # pointers
+    x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
+    # sizes
+    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
+    # geometry
+    SH, SW, PT, PL, DH, DW,
+    # rule
+    threshold, rolling_weight, alpha,
+    # meta
+    KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
+    BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
+    STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
+):
+    # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
+    ocb = tl.program_id(1)
+    p = tl.arange(0, TILE_H * STRIP * TILE_W)  # a strip's pixels, row-major
+    j = tl.arange(0, BLOCK_C)
+    m = ocb * CHANNELS + j
+    m_ok = (j < CHANNELS) & (m < M)
+    for s in range(tl.program_id(0), N * OTH * OTS, tl.num_programs(0)):
+        ts = s % OTS
+        th = (s // OTS) % OTH
+        n = s // (OTS * OTH)
+        oy = th * TILE_H + p // (TILE_W * STRIP)
+        ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
+        pixel_inside = (oy < HO) & (ox < WO)
+        product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
+        reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
+        for cb in range(CB):  # a block that reaches no pixel of the strip loads nothing
+            block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW,
+                                KH, KW, TILE_H, TILE_W, TRANSPOSED)
+            if tl.max(block, axis=0) != 0:
+                reached = reached | block
+                product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
+                                        C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W,
+                                        CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+        # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
+        u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
+        on = tl.reshape(reached, (TILE_H, STRIP, TILE_W))[None, :, :, :] != 0
+        offsets, inside, tw = tile_offsets(n, ocb, th, ts, M, HO, WO, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+        if UNARY >= 0:
+            v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
+        else:
+            v = tl.where(inside, u, 0.0)
+        gate_and_store(v, n, offsets, inside, ((n * OCB + ocb) * OTH + th) * OTW + tw, tw < OTW, residual_ptr,
+                       rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
+                       TILE_GATE)
+    finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
+
+
+def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile,
+              residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
+              unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
+              out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None):
+    """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
+    and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
+    takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
+    `unary` = (op, acc, alpha, update): f and the conv output's accumulator (float32, updated in place if
+    `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's."""
+    if x.dtype not in STORAGE:
+        raise KernelInputError(f"conv_gate: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
+    if gate not in GATES:
+        raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
+    check_tile("conv_gate", tile)
+    check_tensors("conv_gate", dtype=x.dtype, x=x, w=w)
+    n, c, h, wd = x.shape
+    m = w.shape[1] if transposed else w.shape[0]
+    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, m):
+        raise KernelInputError(f"conv_gate: weights {tuple(w.shape)} do not take {c} input channels to output "
+                               f"{tuple(out_shape)}")
+    check_tensors("conv_gate", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
+    check_tensors("conv_gate", residual=residual, rolling=rolling, shape=out_shape)
+    check_tensors("conv_gate", scale=scale, shape=(n,))
+    op, acc, alpha, update = unary or ("", residual, 0.0, False)
+    if unary is not None:
+        if op not in UNARY_CODES:
+            raise KernelInputError(f"conv_gate: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+        check_tensors("conv_gate", acc=acc, shape=out_shape)
+    out = torch.empty(out_shape, device=x.device) if out is None else out
+    if out.dtype not in (torch.float32, torch.float16):
+        raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
+    check_tensors("conv_gate", dtype=out.dtype, out=out, shape=out_shape)
+    grid_shape = tile.grid(out_shape)
+    mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
+    check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
+    sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    _, cb, ith, itw = in_mask.shape
+    _, ocb, oth, otw = grid_shape
+    ots = triton.cdiv(otw, STRIP)
+    _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
+        x, w, in_mask, acc, residual, rolling, out, mask, sumsq, done, scale,
+        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
+        *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
+        KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
+        BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
+        BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
+        STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
+    )
+    return out, mask
