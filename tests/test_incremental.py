@@ -224,10 +224,12 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
-def test_the_measured_dense_choice_runs_each_conv_both_ways_on_its_warm_up_input(monkeypatch):
-    """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; both
-    ways of running it give the same increment there, and the way the timer finds faster is kept; a timer
-    that fails (a card refusing a capture) leaves the fraction rule, with a warning."""
+def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monkeypatch):
+    """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; the
+    ways of running it (dense, masked and, for a conv heading a layer, the one conv_gate kernel against the
+    faster way plus the unary and sparsifier after it) give the same increment there, and the way the timer
+    finds fastest is kept; a timer that fails (a card refusing a capture) leaves the fraction rule, with a
+    warning."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -239,29 +241,39 @@ def test_the_measured_dense_choice_runs_each_conv_both_ways_on_its_warm_up_input
     gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", layer_stats=False)
     gpu.step(frames[0])  # (a refresh)
     executor, convs = gpu.executor, [n.name for n in gpu.graph.nodes if n.op == "Conv"]
-    assert executor.dense_from == "measured"
-
+    assert executor.dense_from == "measured" and executor.fused_convs == {"res1"}  # res1 -> res1_relu -> sparsifier
     saved = {key: buffer.clone() for key, buffer in executor.state.items()}
 
-    def warm_up():  # on the same state each time, as the capture's warm-up
+    def restore():
         for key, buffer in executor.state.items():
             buffer.copy_(saved[key])
-        executor._conv_inputs = {}
+
+    def warm_up():  # on the same state each time, as the capture's warm-up
+        restore()
+        executor.dense_convs, executor.fused_convs, executor._conv_inputs = set(), set(), {}
         NumpyIncrementalExecutor.step(executor, executor.increments_from(frames[1]))
         assert sorted(executor._conv_inputs) == sorted(convs)
+        restore()
 
-    increments = []
+    def timer(times):
+        """Each conv is timed dense, masked (and res1 then the rest of its layer, and fused): these times in turn."""
+        def time(run):
+            restore()  # so that every way starts from one state and their increments compare
+            result = run()
+            runs.append(result if isinstance(result, torch.Tensor) else result[0][0].clone())
+            return times[len(runs) - 1]
+        return time
 
-    def timer(run):  # calls alternate dense, masked for each conv: the first conv is faster dense, the rest masked
-        increments.append(run()[0][0].clone())
-        dense, first = len(increments) % 2 == 1, len(increments) <= 2
-        return 1.0 if dense == first else 2.0
-
-    warm_up()
-    assert executor._chosen_dense_convs(timer) == {convs[0]} and len(increments) == 2 * len(convs)
-    for dense, masked in zip(increments[::2], increments[1::2]):
-        assert torch.allclose(dense, masked, rtol=1e-5, atol=1e-6)
-    assert any(masked.abs().sum() > 0 for masked in increments[1::2])
+    ways = {c: [1.0, 2.0] if i == 0 else [2.0, 1.0] for i, c in enumerate(convs)}  # the first faster dense
+    for fused_ms, fused in ((1.5, {"res1"}), (2.5, set())):  # res1: masked 1 + rest 1 against fused
+        warm_up()
+        runs = []
+        times = [t for c in convs for t in ways[c] + ([1.0, fused_ms] if c == "res1" else [])]
+        assert executor._chosen_ways(timer(times)) == ({convs[0]}, fused) and len(runs) == len(times)
+    pairs = [runs[i:i + 2] for i in range(0, len(runs), 2)]  # (dense, masked), ..., (rest, fused) of res1, ...
+    for first, second in pairs:
+        assert torch.allclose(first, second, rtol=1e-5, atol=1e-6)
+    assert any(second.abs().sum() > 0 for _, second in pairs)
 
     def refused(run):
         raise RuntimeError("operation not permitted when stream is capturing")
@@ -269,7 +281,7 @@ def test_the_measured_dense_choice_runs_each_conv_both_ways_on_its_warm_up_input
     warm_up()
     monkeypatch.setattr(triton_incremental, "DENSE_FRACTION", 0.9)  # (the first conv computes 2/3 of its tiles here)
     with pytest.warns(UserWarning, match="timing each conv both ways failed .*not permitted"):
-        assert executor._chosen_dense_convs(refused) == set(convs[1:])
+        assert executor._chosen_ways(refused) == (set(convs[1:]), set())
 
 
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
@@ -331,6 +343,48 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
         executor.collect_stats = collect
         NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)
         assert len(launched) == unaries, collect
+
+
+@pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.1, "element"), (0.1, "tile")])
+def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold, gate, monkeypatch):
+    """Without layer stats, a conv whose increment only a ReLU reads, that ReLU and the sparsifier after it
+    run as one conv_gate kernel (the feed-forward model has three such layers: their convs launch no masked
+    conv, their sparsifiers no sparsify); the outputs are the unfused step's and the NumPy executor's (t_p 0:
+    exact; else to within a rounding decision, as above). A conv chosen dense leaves its layer unfused."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+
+    from evconv.executors import triton_incremental
+    from evconv.executors.numpy_incremental import NumpyIncrementalExecutor
+    from evconv.tools.default_model import build_feedforward_model
+
+    launched = []
+    for kernel in ("conv_gate", "masked_conv", "sparsify"):
+        real = getattr(triton_incremental, kernel)
+        monkeypatch.setattr(triton_incremental, kernel,
+                            lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
+    model = ev.load_model(build_feedforward_model(**_size("triton")), name="ff")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=8)]
+    spec = IncrementalSession(model, threshold=threshold, gate=gate)
+    fast = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton", layer_stats=False)
+    unfused = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton")
+    executor = fast.executor
+    assert executor.fused_convs == {"conv1", "res1a", "res2a"}
+    for f in frames:
+        ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - alone[name]) <= 1e-4 * np.linalg.norm(alone[name]), name
+            limit = 1e-5 if threshold == 0 else 1e-3
+            assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
+    increment = {"voxel": torch.as_tensor(frames[2]["voxel"] - frames[1]["voxel"]).to(executor.device)}
+    convs = sum(n.op == "Conv" for n in fast.graph.nodes)
+    for dense, fused in ((set(), 3), ({"res1a"}, 2)):
+        launched.clear()
+        executor.dense_convs = dense
+        NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)
+        assert launched.count("conv_gate") == fused and launched.count("masked_conv") == convs - fused - len(dense)
+        assert launched.count("sparsify") == (0 if threshold == 0 else len(fast.sparsifiers) - fused), launched
 
 
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):

@@ -10,7 +10,11 @@
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
     with --compile also torch.compile),
     with the error against onnxruntime and the skipped fraction;
-(d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8.
+(d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8;
+(e) the layer fusion (a conv, its nonlinearity and the next sparsifier as one conv_gate kernel, where the
+    capture measures it faster): each network's captured step with it and without it, vs the best dense
+    run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
+    (--weights DIR: distilled weights), both FireNet fixtures on stripes.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -22,6 +26,7 @@ import datetime
 import json
 import os
 import subprocess
+import tempfile
 import time
 from itertools import islice
 from pathlib import Path
@@ -203,6 +208,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                 skipped_fraction=float(np.mean(skipped)), captured_step_ms=captured_ms,
                 dense_convs=len(session.executor.dense_convs),
+                fused_layers=len(session.executor.fused_convs - session.executor.dense_convs),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
@@ -287,6 +293,48 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
     return rows
 
 
+def _fusion_networks(fixtures: Path, steps: int, weights: str | None):
+    """(label, model, stream) of (e)."""
+    from .default_model import build_feedforward_model
+    from .zoo import export, weights_in
+
+    synthetic = EventStream("synthetic", "voxel_aligned:5", 50.0, 1.0, steps)
+    yield "bundled feed-forward", synthetic.model_for(load_model(build_feedforward_model(), name="ff")), synthetic
+    flip = EventStream(str(fixtures / "events/dvs128_lifetime/flip.npz"), "count", 50.0, 1.0, steps)
+    path = export("fireflownet", Path(tempfile.mkdtemp()) / "fireflownet.onnx", weights=weights_in(weights, "fireflownet"))
+    label = "zoo FireFlowNet" + (" (distilled)" if weights_in(weights, "fireflownet") else " (random)")
+    yield label, flip.model_for(load_model(path)), flip
+    for model_name, encoding in FIRENETS:
+        stripes = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps)
+        yield model_name.split("/")[0], stripes.model_for(load_model(fixtures / "models" / model_name)), stripes
+
+
+def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
+    """(e): per network and t_p, the captured step with the layers fused that the capture measured faster,
+    and with none fused (fuse_layers off; the nonlinearity-in-sparsifier fusion stays), vs the best dense."""
+    rows = []
+    torch.backends.cudnn.benchmark = True
+    for label, model, stream in _fusion_networks(fixtures, 40 if quick else 120, weights):
+        frames = [x.copy() for x in stream.frames()]
+        for threshold in (0.0, 0.1):
+            row = dict(network=label, threshold=threshold)
+            for way in ("fused", "unfused"):
+                session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
+                                             device="cuda", refresh_with="torch")
+                session.executor.fuse_layers = way == "fused"
+                measured = _measure(session, frames)
+                row.update({f"{way}_{k}": measured[k] for k in ("captured_step_ms", "kernels_per_step", "worst_rel_l2")})
+                row.update(skipped_fraction=measured["skipped_fraction"], layers=len(session.executor._layer_of_conv),
+                           **({"fused_layers": measured["fused_layers"]} if way == "fused" else {}))
+            dense = dense_baselines(session, frames[-1])
+            row["best_dense_ms"] = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)
+            row["fusion_speedup"] = row["unfused_captured_step_ms"] / row["fused_captured_step_ms"]
+            row["speedup_vs_best_dense"] = row["best_dense_ms"] / row["fused_captured_step_ms"]
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
 def _kernels(fn) -> int:
     """GPU kernels (and memsets, copies) fn launches, counted by the torch profiler: what a graph of it replays."""
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
@@ -310,7 +358,8 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcd", help="which benchmarks: a, b, c, d (default abcd)")
+    parser.add_argument("--parts", default="abcde", help="which benchmarks: a, b, c, d, e (default abcde)")
+    parser.add_argument("--weights", help="(e): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
@@ -343,13 +392,18 @@ PARTS = [
      ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs",
+     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
                       "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
       "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
+    ("e", "fusion", lambda fixtures, args: bench_fusion(fixtures, args.quick, args.weights),
+     "## (e) layers fused (conv + nonlinearity + next sparsifier in one kernel) vs unfused vs dense (fp32)",
+     ["network", "threshold", "skipped_fraction", "layers", "fused_layers", "fused_kernels_per_step",
+      "unfused_kernels_per_step", "fused_captured_step_ms", "unfused_captured_step_ms", "best_dense_ms",
+      "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
 ]
 
 

@@ -102,9 +102,11 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
     captured = captured_step_ms(session, last) if last else None
     layers = layer_rows(session)
     device_ms = layer_device_ms(session, last) if captured is not None else None
+    fused = session.executor.fused_nodes if device_ms else set()
     for layer in layers if device_ms else []:
         layer["device_ms_per_step"] = device_ms[layer["node"]]
         layer["dense_when_captured"] = layer["node"] in session.executor.dense_convs
+        layer["fused_when_captured"] = layer["node"] in fused
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
     executed = sum(l["executed_mflops"] for l in layers)

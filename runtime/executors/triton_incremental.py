@@ -23,6 +23,7 @@ from ..errors import EvconvError
 from ..ir import Graph
 from . import torch_ref
 from ..rules import MaskRule
+from ..triton_kernels.conv_gate import conv_gate
 from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, sparsify, sparsify_scratch
@@ -132,6 +133,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                    and n.inputs[0] not in self.accumulated]
         self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
         self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
+        # a conv whose increment only such a unary reads heads a layer (conv, unary, sparsifier) that one
+        # conv_gate kernel can run: where the capture measures it faster (on a CPU, always)
+        layers = [(sparsifier, producers[unary.inputs[0]], unary) for sparsifier, unary in fusable
+                  if unary.inputs[0] in producers and producers[unary.inputs[0]].name in kernel_convs
+                  and len(readers[unary.inputs[0]]) == 1 and unary.inputs[0] not in self.output_names]
+        self._layer_before = {sparsifier.name: (conv, unary) for sparsifier, conv, unary in layers}
+        self._layer_of_conv = {conv.name: sparsifier for sparsifier, conv, _ in layers}
+        self.fused_convs: set[str] = set(self._layer_of_conv)
+        self.fuse_layers = True  # False: no layer runs as one kernel (the unfused step, to measure against)
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
         # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
         # tiles, or None (never; tests set dense_convs)
@@ -247,13 +257,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         saved = {key: buf.clone() for key, buf in self.state.items()}
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
-        if self.dense_from is not None:
-            self.dense_convs = set()  # every conv masked in the warm-up, so that each measures its tiles
+        if self.dense_from is not None:  # every conv masked and unfused in the warm-up: each measures its tiles
+            self.dense_convs, self.fused_convs = set(), set()
             self._conv_inputs = {} if self.dense_from == "measured" else None
         with torch.cuda.stream(side):
             NumpyIncrementalExecutor.step(self, self._static)
             if self.dense_from is not None:
-                self.dense_convs = self._chosen_dense_convs(_graph_ms)
+                self.dense_convs, self.fused_convs = self._chosen_ways(_graph_ms)
             NumpyIncrementalExecutor.step(self, self._static)
         torch.cuda.current_stream().wait_stream(side)
         self._graph = torch.cuda.CUDAGraph()
@@ -262,22 +272,45 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         for key, buf in self.state.items():
             buf.copy_(saved[key])
 
-    def _chosen_dense_convs(self, time) -> set[str]:
-        """After a warm-up step: the convs to run dense. "measured": each conv on the warm-up's input, timed
-        both ways by `time` (a callable's ms), the faster way kept; where timing fails (a card that refuses
-        a capture), the fraction rule at DENSE_FRACTION, with a warning. A fraction: the convs whose computed
-        output tiles in the warm-up reach it."""
+    def _chosen_ways(self, time) -> tuple[set[str], set[str]]:
+        """After a warm-up step: (the convs to run dense, the convs to run fused with their layer).
+        "measured": each conv on the warm-up's input, timed both ways by `time` (a callable's ms); a conv
+        heading a layer also as the layer's one conv_gate kernel, against its faster way plus the unary and
+        sparsifier after it as the unfused step runs them; the fastest kept. Where timing fails (a card
+        that refuses a capture), the fraction rule at DENSE_FRACTION, with a warning. A fraction: dense the
+        convs whose computed output tiles in the warm-up reach it, fused the layers of the others."""
         fraction = self.dense_from
         if fraction == "measured":
             inputs, self._conv_inputs = self._conv_inputs, None
+            ways = {}
             try:
-                return {name for name, (node, args, in_mask) in inputs.items()
-                        if time(lambda: self._dense_conv(node, args)) < time(lambda: self._masked_conv(node, args, in_mask))}
+                for name, (node, args, in_mask) in inputs.items():
+                    ways[name] = {"dense": time(lambda: self._dense_conv(node, args)),
+                                  "masked": time(lambda: self._masked_conv(node, args, in_mask))}
+                    if name in self._layer_of_conv and self.fuse_layers:
+                        sparsifier = self._layer_of_conv[name]
+                        y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
+                        rest = time(lambda: self._layer_rest(sparsifier, y, y_mask))
+                        ways[name] = {way: ms + rest for way, ms in ways[name].items()}
+                        ways[name]["fused"] = time(lambda: self._conv_gate(sparsifier, args[0], in_mask))
+                best = {name: min(times, key=times.get) for name, times in ways.items()}
+                return ({name for name, way in best.items() if way == "dense"},
+                        {name for name, way in best.items() if way == "fused"})
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
                               "of their output tiles computed")
                 fraction = DENSE_FRACTION
-        return {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
+        dense = {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
+        return dense, set(self._layer_of_conv) - dense if self.fuse_layers else set()
+
+    def _layer_rest(self, sparsifier, y, y_mask):
+        """The unary and the sparsifier after a layer's conv as the unfused step runs them, on its y↑."""
+        _, unary = self._layer_before[sparsifier.name]
+        incs, masks = {unary.inputs[0]: y}, {unary.inputs[0]: y_mask}
+        for node in (unary, sparsifier):
+            outs, out_masks, _ = self._node_increment(node, incs, masks)
+            incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
+        return incs[sparsifier.outputs[0]]
 
     # ---------------------------------------------------------------- device hooks of the step
     @property
@@ -293,10 +326,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
-        if node.name in self._sparsifier_after and self._fuses(self._sparsifier_after[node.name]):
-            x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
+        if node.name in self._layer_of_conv and self._fusion(self._layer_of_conv[node.name]) == "layer" or (
+                node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name])):
+            x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the node
             return [incs[x]], [masks[x]], lambda: 0
-        if node.op == "Sparsify" and self._fuses(node):
+        if node.op == "Sparsify" and self._fusion(node) == "layer":
+            return self._conv_gate(node, incs[node.inputs[0]], masks[node.inputs[0]])
+        if node.op == "Sparsify" and self._fusion(node) == "unary":
             unary = self._unary_before[node.name]
             u = unary.inputs[0]
             before = (unary.op, self.state[("accumulator", u)], masks[node.inputs[0]], unary.attrs.get("alpha", 0.0),
@@ -421,11 +457,38 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             gate = "tile"  # a budget of every unit is the tile gate
         return gate if gate in SPARSIFY_KERNEL_GATES and len(self.graph.values[node.outputs[0]].shape) == 4 else None
 
-    def _fuses(self, node) -> bool:
-        """Whether this sparsifier's kernel runs now with the unary before it fused in (not with layer stats,
-        which time and count that node on its own)."""
-        return (not self.collect_stats and node.name in self._unary_before and self._kernel_gate(node) is not None
-                and not self._passes_through(node))
+    @property
+    def fused_nodes(self) -> set[str]:
+        """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, unary
+        and sparsifier (the sparsifier's kernel time is the layer's)."""
+        return {name for conv_name, sparsifier in self._layer_of_conv.items()
+                if self.fuse_layers and conv_name in self.fused_convs - self.dense_convs
+                and self._kernel_gate(sparsifier) is not None
+                for name in (conv_name, self._unary_before[sparsifier.name].name, sparsifier.name)}
+
+    def _fusion(self, node) -> str | None:
+        """How sparsifier `node` runs now: "layer" (the conv and the unary before it, and itself, in one
+        conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone). Only without
+        layer stats, which time and count every node on its own."""
+        if self.collect_stats or node.name not in self._unary_before or self._kernel_gate(node) is None:
+            return None
+        conv = self._layer_before.get(node.name, (None,))[0]
+        if self.fuse_layers and conv is not None and conv.name in self.fused_convs - self.dense_convs:
+            return "layer"
+        return None if self._passes_through(node) else "unary"
+
+    def _conv_gate(self, node, x, in_mask):
+        """The layer that ends in sparsifier `node`, in one kernel; x↑ and its mask are the conv's input's."""
+        conv, unary = self._layer_before[node.name]
+        name, u = node.outputs[0], unary.inputs[0]
+        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+        fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
+        y, mask = conv_gate(x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
+                            self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
+                            node.attrs["threshold"], ROLLING_WEIGHT, fused, conv.op == "ConvTranspose",
+                            self._dot_precision, self._kernel_gate(node), out=self._sparse_out[name],
+                            scratch=self._scratch[name])
+        return [y], [mask], lambda: 0
 
     def _sparsify(self, node, x, before=None):
         """`before`: the fused unary's (op, accumulator, input mask, alpha, update); x is then its input."""
