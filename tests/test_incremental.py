@@ -303,8 +303,9 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
         launched.clear()
         for f in frames:
             theirs, ours = spec.step(f), gpu.step(f)
-            for name in theirs:
-                assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
+            for name in theirs:  # t_p > 0: to within a rounding decision (float differences of the scale)
+                limit = 1e-5 if threshold == 0 else 1e-3
+                assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
         per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
         assert per_step == (0 if threshold == 0 else len(gpu.sparsifiers)), threshold
 
