@@ -87,12 +87,15 @@ def variants():
         if strip != STRIP:
             continue
         state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
-        fusions = [("Relu", "element")] + ([("Sigmoid", "tile"), (None, "element")] if name == "3x3" else [])
-        for op, gate in fusions:
+        keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
+        fusions = [("Relu", "element", None)] + ([("Sigmoid", "tile", None), (None, "element", None),
+                                                   ("Relu", "element", keep)] if name == "3x3" else [])
+        for op, gate, kept in fusions:
             unary = (op, state[0], 0.0, True) if op else None
-            yield (f"conv_gate {name} {precision} {dtype} {op} {gate}",
+            yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
-                                     unary, transposed, precision, gate, out=torch.empty(out_shape, dtype=dtype)))
+                                     unary, transposed, precision, gate, out=torch.empty(out_shape, dtype=dtype),
+                                     keep=kept))
 
 
 def tiles_mask(x, tile):

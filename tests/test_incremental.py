@@ -348,9 +348,9 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
 
 @pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.1, "element"), (0.1, "tile")])
 def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold, gate, monkeypatch):
-    """Without layer stats, a conv whose increment only a ReLU reads, that ReLU and the sparsifier after it
-    run as one conv_gate kernel (the feed-forward model has three such layers: their convs launch no masked
-    conv, their sparsifiers no sparsify); the outputs are the unfused step's and the NumPy executor's (t_p 0:
+    """Without layer stats, a conv whose increment only a ReLU reads, that ReLU and a sparsifier after it
+    run as one conv_gate kernel (the feed-forward model has five such layers, two of whose ReLUs a residual
+    Add reads too: their convs launch no masked conv, their sparsifiers no sparsify); the outputs are the unfused step's and the NumPy executor's (t_p 0:
     exact; else to within a rounding decision, as above). A conv chosen dense leaves its layer unfused."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -371,7 +371,7 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     fast = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton", layer_stats=False)
     unfused = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton")
     executor = fast.executor
-    assert executor.fused_convs == {"conv1", "res1a", "res2a"}
+    assert executor.fused_convs == {"conv1", "conv2", "res1a", "conv3", "res2a"}  # conv2, conv3: ReLUs read twice
     for f in frames:
         ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
         for name in theirs:
@@ -380,7 +380,7 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
     increment = {"voxel": torch.as_tensor(frames[2]["voxel"] - frames[1]["voxel"]).to(executor.device)}
     convs = sum(n.op == "Conv" for n in fast.graph.nodes)
-    for dense, fused in ((set(), 3), ({"res1a"}, 2)):
+    for dense, fused in ((set(), 5), ({"res1a"}, 4)):
         launched.clear()
         executor.dense_convs = dense
         NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)

@@ -352,12 +352,15 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
         for update in (False, True):
             unary = (op, fused[0], 0.1, update) if op else None
+            keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
+                                                                            device=DEVICE))
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                            gate=gate)
+                            gate=gate, keep=keep if update else None)
             u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
             v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
             want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
-            for a, b in zip(got + tuple(fused), want + tuple(apart)):
+            kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
+            for a, b in zip(got + tuple(fused) + kept[0], want + tuple(apart) + kept[1]):
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
             if gate == "element":
                 u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]

@@ -4,11 +4,12 @@ fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per ou
     u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo)
     v↑ = f(acc + u↑) - f(acc), acc += u↑ if asked                   (when a unary op sits between; else v↑ = u↑)
     y↑, residual, rolling, scale, mask: the sparsifier's rule on v↑ (sparsify.py)
+    v↑ and its mask (the reached tiles) stored too, if other nodes read v↑
 
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
 tiles: the rule runs on all of them (the rolling statistics decay everywhere), the conv's product only
-where its input mask reaches. No conv-mask kernel, no work list, u↑ and v↑ never stored: one launch where
-the unfused layer takes three (conv mask, conv, sparsify with the unary) and two full-tensor passes fewer.
+where its input mask reaches. No conv-mask kernel, no work list, u↑ never stored: one launch where the
+unfused layer takes three or four (conv mask, conv, [unary,] sparsify), and two full-tensor passes fewer.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, check_tile, tile_offsets
+from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
 from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch, unary_increment_of
@@ -26,6 +27,7 @@ from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch, un
 def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
+    v_ptr, v_mask_ptr,
     # sizes
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
     # geometry
@@ -36,6 +38,7 @@ def _conv_gate_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
+    STORE_V: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -68,7 +71,11 @@ def _conv_gate_kernel(
             v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
         else:
             v = tl.where(inside, u, 0.0)
-        gate_and_store(v, n, offsets, inside, ((n * OCB + ocb) * OTH + th) * OTW + tw, tw < OTW, residual_ptr,
+        units = ((n * OCB + ocb) * OTH + th) * OTW + tw
+        if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
+            tl.store(v_ptr + offsets, v, mask=inside)
+            tl.store(v_mask_ptr + units, edge_bits(inside & on, TILE_H, TILE_W), mask=tw < OTW)
+        gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr,
                        rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
                        TILE_GATE)
     finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
@@ -77,12 +84,14 @@ def _conv_gate_kernel(
 def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile,
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
-              out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None):
+              out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
     `unary` = (op, acc, alpha, update): f and the conv output's accumulator (float32, updated in place if
-    `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's."""
+    `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's;
+    `keep` = (v↑ float32 of `out_shape`, its mask int32): buffers that also receive the unary's increment
+    and mask (the reached tiles, as unary_increment's) for other readers of v↑."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"conv_gate: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     if gate not in GATES:
@@ -110,16 +119,21 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
     sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    v, v_mask = keep or (out, mask)
+    if keep is not None:
+        check_tensors("conv_gate", v=v, shape=out_shape)
+        check_tensors("conv_gate", dtype=torch.int32, v_mask=v_mask, shape=grid_shape)
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = grid_shape
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
-        x, w, in_mask, acc, residual, rolling, out, mask, sumsq, done, scale,
+        x, w, in_mask, acc, residual, rolling, out, mask, sumsq, done, scale, v, v_mask,
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
         *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
+        STORE_V=keep is not None,
     )
     return out, mask

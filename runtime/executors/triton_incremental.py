@@ -133,13 +133,24 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                    and n.inputs[0] not in self.accumulated]
         self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
         self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
-        # a conv whose increment only such a unary reads heads a layer (conv, unary, sparsifier) that one
-        # conv_gate kernel can run: where the capture measures it faster (on a CPU, always)
-        layers = [(sparsifier, producers[unary.inputs[0]], unary) for sparsifier, unary in fusable
-                  if unary.inputs[0] in producers and producers[unary.inputs[0]].name in kernel_convs
-                  and len(readers[unary.inputs[0]]) == 1 and unary.inputs[0] not in self.output_names]
-        self._layer_before = {sparsifier.name: (conv, unary) for sparsifier, conv, unary in layers}
-        self._layer_of_conv = {conv.name: sparsifier for sparsifier, conv, _ in layers}
+        # a conv whose increment only a unary kernel reads, that unary and a sparsifier of its increment make a
+        # layer one conv_gate kernel can run (where the capture measures it faster; on a CPU, always); it runs
+        # at the unary's node, and stores the unary's increment too where anything else needs it
+        layers = {}
+        for n in graph.nodes:
+            unary = producers.get(n.inputs[0]) if n.op == "Sparsify" else None
+            conv = producers.get(unary.inputs[0]) if unary is not None and unary.name in self._unary_kernel else None
+            if (conv is not None and conv.name in kernel_convs and conv.name not in layers
+                    and len(readers[unary.inputs[0]]) == 1 and unary.inputs[0] not in self.output_names):
+                layers[conv.name] = (n, conv, unary)
+        self._layer_before = {sparsifier.name: (conv, unary) for sparsifier, conv, unary in layers.values()}
+        self._layer_of_conv = {conv.name: sparsifier for sparsifier, conv, _ in layers.values()}
+        self._layer_at = {node.name: sparsifier for sparsifier, conv, unary in layers.values() for node in (conv, unary)}
+        self._kept = {unary.name: (torch.zeros(shape, device=self.device),
+                                   torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
+                      for _, _, unary in layers.values() for v in unary.outputs for shape in [graph.values[v].shape]
+                      if len(readers[v]) > 1 or v in self.output_names or v in self.accumulated}
+        self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its unary's node to its sparsifier's
         self.fused_convs: set[str] = set(self._layer_of_conv)
         self.fuse_layers = True  # False: no layer runs as one kernel (the unfused step, to measure against)
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
@@ -292,7 +303,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                         y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
                         rest = time(lambda: self._layer_rest(sparsifier, y, y_mask))
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
-                        ways[name]["fused"] = time(lambda: self._conv_gate(sparsifier, args[0], in_mask))
+                        ways[name]["fused"] = time(lambda: self._fused_layer(sparsifier, args[0], in_mask))
                 best = {name: min(times, key=times.get) for name, times in ways.items()}
                 return ({name for name, way in best.items() if way == "dense"},
                         {name for name, way in best.items() if way == "fused"})
@@ -302,6 +313,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 fraction = DENSE_FRACTION
         dense = {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
         return dense, set(self._layer_of_conv) - dense if self.fuse_layers else set()
+
+    def _fused_layer(self, sparsifier, x, in_mask):
+        """The layer's one kernel on its conv's input; its sparsifier's y↑."""
+        self._conv_gate(sparsifier, x, in_mask)
+        return self._layer_out.pop(sparsifier.name)[0]
 
     def _layer_rest(self, sparsifier, y, y_mask):
         """The unary and the sparsifier after a layer's conv as the unfused step runs them, on its y↑."""
@@ -326,12 +342,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
-        if node.name in self._layer_of_conv and self._fusion(self._layer_of_conv[node.name]) == "layer" or (
-                node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name])):
-            x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the node
-            return [incs[x]], [masks[x]], lambda: 0
+        layer = self._layer_at.get(node.name)
+        if layer is not None and self._fusion(layer) == "layer":
+            x = node.inputs[0]
+            if node.name == self._layer_before[layer.name][1].name:
+                return self._conv_gate(layer, incs[x], masks[x])
+            return [incs[x]], [masks[x]], lambda: 0  # the conv: a stand-in (its unary's node runs the layer)
         if node.op == "Sparsify" and self._fusion(node) == "layer":
-            return self._conv_gate(node, incs[node.inputs[0]], masks[node.inputs[0]])
+            y, mask = self._layer_out.pop(node.name)
+            return [y], [mask], lambda: 0
+        if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
+            x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
+            return [incs[x]], [masks[x]], lambda: 0
         if node.op == "Sparsify" and self._fusion(node) == "unary":
             unary = self._unary_before[node.name]
             u = unary.inputs[0]
@@ -464,31 +486,35 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return {name for conv_name, sparsifier in self._layer_of_conv.items()
                 if self.fuse_layers and conv_name in self.fused_convs - self.dense_convs
                 and self._kernel_gate(sparsifier) is not None
-                for name in (conv_name, self._unary_before[sparsifier.name].name, sparsifier.name)}
+                for name in (conv_name, self._layer_before[sparsifier.name][1].name, sparsifier.name)}
 
     def _fusion(self, node) -> str | None:
         """How sparsifier `node` runs now: "layer" (the conv and the unary before it, and itself, in one
         conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone). Only without
         layer stats, which time and count every node on its own."""
-        if self.collect_stats or node.name not in self._unary_before or self._kernel_gate(node) is None:
+        if self.collect_stats or self._kernel_gate(node) is None:
             return None
         conv = self._layer_before.get(node.name, (None,))[0]
         if self.fuse_layers and conv is not None and conv.name in self.fused_convs - self.dense_convs:
             return "layer"
-        return None if self._passes_through(node) else "unary"
+        return "unary" if node.name in self._unary_before and not self._passes_through(node) else None
 
     def _conv_gate(self, node, x, in_mask):
-        """The layer that ends in sparsifier `node`, in one kernel; x↑ and its mask are the conv's input's."""
+        """The layer that ends in sparsifier `node`, in one kernel, at its unary's node: x↑ and its mask are
+        the conv's input's. Keeps the sparsifier's (y↑, mask) for its node; returns the unary's increment
+        (a stand-in where only the sparsifier reads it)."""
         conv, unary = self._layer_before[node.name]
         name, u = node.outputs[0], unary.inputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
-        y, mask = conv_gate(x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
-                            self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
-                            node.attrs["threshold"], ROLLING_WEIGHT, fused, conv.op == "ConvTranspose",
-                            self._dot_precision, self._kernel_gate(node), out=self._sparse_out[name],
-                            scratch=self._scratch[name])
-        return [y], [mask], lambda: 0
+        kept = self._kept.get(unary.name)
+        self._layer_out[node.name] = conv_gate(
+            x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
+            self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale, node.attrs["threshold"],
+            ROLLING_WEIGHT, fused, conv.op == "ConvTranspose", self._dot_precision, self._kernel_gate(node),
+            out=self._sparse_out[name], scratch=self._scratch[name], keep=kept)
+        v, v_mask = kept or (x, in_mask)
+        return [v], [v_mask], lambda: 0
 
     def _sparsify(self, node, x, before=None):
         """`before`: the fused unary's (op, accumulator, input mask, alpha, update); x is then its input."""
