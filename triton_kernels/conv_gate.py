@@ -46,6 +46,9 @@ def _conv_gate_kernel(
     j = tl.arange(0, BLOCK_C)
     m = ocb * CHANNELS + j
     m_ok = (j < CHANNELS) & (m < M)
+    # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
+    row = tl.program_id(0) // (OTH * OTS)
+    row_sum = 0.0
     for s in range(tl.program_id(0), N * OTH * OTS, tl.num_programs(0)):
         ts = s % OTS
         th = (s // OTS) % OTH
@@ -75,9 +78,13 @@ def _conv_gate_kernel(
         if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
             tl.store(v_ptr + offsets, v, mask=inside)
             tl.store(v_mask_ptr + units, edge_bits(inside & on, TILE_H, TILE_W), mask=tw < OTW)
-        gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr,
-                       rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
-                       TILE_GATE)
+        if n != row:
+            tl.atomic_add(sumsq_ptr + row, row_sum)
+            row = n
+            row_sum = 0.0
+        row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, out_ptr, mask_ptr,
+                                  scale_ptr, threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+    tl.atomic_add(sumsq_ptr + row, row_sum)
     finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
 
 

@@ -50,8 +50,9 @@ def _sparsify_kernel(
                                UPDATE_ACC)
     else:
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
-    gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr,
-                   scale_ptr, threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+    tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
+                                                out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H,
+                                                TILE_W, TILE_GATE))
     finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
 
 
@@ -65,11 +66,11 @@ def unary_increment_of(u, acc_ptr, offsets, on, alpha, UNARY: tl.constexpr, UPDA
 
 
 @triton.jit
-def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr,
-                   scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                   TILE_GATE: tl.constexpr):
+def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, out_ptr, mask_ptr, scale_ptr,
+                   threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TILE_GATE: tl.constexpr):
     """The rule on x↑, a (BLOCK_C, TILE_H, STRIP, TILE_W) block of batch row n at `offsets`: y↑, residual,
-    rolling and the strip's mask words (`units`) stored, its rolling squares added to row n's sum."""
+    rolling and the strip's mask words (`units`) stored; returns the block's sum of rolling squares (its
+    part of row n's next scale)."""
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     k = threshold * tl.load(scale_ptr + n)
@@ -90,7 +91,7 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     rolling = rolling + rolling_weight * (x - rolling)
     tl.store(rolling_ptr + offsets, rolling, mask=inside)
     tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
-    tl.atomic_add(sumsq_ptr + n, tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0))
+    return tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0)
 
 
 @triton.jit
