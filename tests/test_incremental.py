@@ -371,6 +371,7 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     fast = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton", layer_stats=False)
     unfused = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton")
     executor = fast.executor
+    executor.dense_from = None  # every layer fused, every other conv masked (a GPU would time them)
     assert executor.fused_convs == {"conv1", "conv2", "res1a", "conv3", "res2a"}  # conv2, conv3: ReLUs read twice
     for f in frames:
         ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
