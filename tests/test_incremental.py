@@ -283,6 +283,15 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     with pytest.warns(UserWarning, match="timing each conv both ways failed .*not permitted"):
         assert executor._chosen_ways(refused) == (set(convs[1:]), set())
 
+    # a budget below every unit has no kernel gate: its layer is never timed fused (nor fused)
+    budget = IncrementalSession(_default("triton"), threshold=0.1, gate="budget", budget=0.5, executor="triton",
+                                layer_stats=False)
+    budget.step(frames[0])
+    budget.executor._conv_inputs = {}
+    NumpyIncrementalExecutor.step(budget.executor, budget.executor.increments_from(frames[1]))
+    runs = []
+    assert budget.executor._chosen_ways(timer([1.0, 2.0] * len(convs)))[1] == set() and len(runs) == 2 * len(convs)
+
 
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
     """Without layer stats at t_p = 0 a sparsifier is the identity: its kernel does not run (before a

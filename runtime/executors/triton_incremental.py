@@ -298,8 +298,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name, (node, args, in_mask) in inputs.items():
                     ways[name] = {"dense": time(lambda: self._dense_conv(node, args)),
                                   "masked": time(lambda: self._masked_conv(node, args, in_mask))}
-                    if name in self._layer_of_conv and self.fuse_layers:
-                        sparsifier = self._layer_of_conv[name]
+                    sparsifier = self._layer_of_conv.get(name)
+                    if sparsifier is not None and self.fuse_layers and self._kernel_gate(sparsifier) is not None:
                         y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
                         rest = time(lambda: self._layer_rest(sparsifier, y, y_mask))
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
