@@ -310,13 +310,13 @@ def _fusion_networks(fixtures: Path, steps: int, weights: str | None):
 
 
 def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
-    """(e): per network and t_p, the captured step with the layers fused that the capture measured faster,
+    """(e): per network and t_p (quick: 0.1 only), the captured step with the layers fused that the capture measured faster,
     and with none fused (fuse_layers off; the nonlinearity-in-sparsifier fusion stays), vs the best dense."""
     rows = []
     torch.backends.cudnn.benchmark = True
     for label, model, stream in _fusion_networks(fixtures, 40 if quick else 120, weights):
         frames = [x.copy() for x in stream.frames()]
-        for threshold in (0.0, 0.1):
+        for threshold in (0.1,) if quick else (0.0, 0.1):
             row = dict(network=label, threshold=threshold)
             for way in ("fused", "unfused"):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
