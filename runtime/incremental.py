@@ -123,6 +123,11 @@ class IncrementalSession:
         self.steps = 0
         self.history: deque[StepStats] = deque(maxlen=self.history_limit)
 
+    def warm_up(self) -> None:
+        """Compile the executor's kernels now (the Triton executor's take seconds on first use), leaving the
+        state as it was: so that no timed step includes compiling."""
+        self.executor.warm_up()
+
     # ---------------------------------------------------------------- stepping
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Next input values (not the state inputs) -> full outputs (running sums)."""

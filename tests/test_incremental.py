@@ -398,6 +398,22 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
         assert launched.count("sparsify") == (0 if threshold == 0 else len(fast.sparsifiers) - fused), launched
 
 
+def test_warm_up_compiles_without_moving_the_state():
+    """warm_up (what the profiler runs before it times steps) is an eager step on zero input increments with
+    the state kept: a session warmed up before its first step and mid-stream (where the recurrent state's
+    increment is not zero) gives the same outputs as one that was not."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
+    warmed, plain = (IncrementalSession(_default("triton"), threshold=0.1, executor="triton") for _ in range(2))
+    for i, f in enumerate(frames):
+        if i in (0, 2):
+            warmed.warm_up()
+        ours, theirs = warmed.step(f), plain.step(f)
+        for name in theirs:
+            np.testing.assert_array_equal(ours[name], theirs[name], err_msg=f"{name}, step {i}")
+
+
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
     """refresh_with="torch" refreshes the GPU executor on its own device (run_captured: no NumPy round
     trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the

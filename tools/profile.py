@@ -96,6 +96,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
 
     if probes:
         session.executor.probes = set(probes.layers)
+    session.warm_up()  # the Triton kernels compile now, not inside the first steps' times
     rows = validate(session, frames, on_step=collect)
     session.executor.probes = set()
     last = {first_input: previous["increment"]} if rows and len(rows) > 1 else None

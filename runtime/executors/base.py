@@ -103,6 +103,10 @@ class IncrementalExecutor(abc.ABC):
                 names.add(node.inputs[0])
         return names
 
+    def warm_up(self) -> None:
+        """Compile what a first step would (an executor whose kernels compile on first use), leaving the
+        state as it was: so that no timed step includes compiling. Nothing to do here."""
+
     def increments_from(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """x(n) - x(n-1) of the given (non-state) inputs."""
         previous = self.previous_inputs(feeds)

@@ -11,6 +11,7 @@ need the host and run the same step eagerly. On a CPU it runs under Triton's int
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 from collections.abc import Mapping
@@ -237,27 +238,43 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         from torch.profiler import ProfilerActivity, profile, record_function
 
         increments = {name: self._tensor(v) for name, v in increments.items()}
-        saved = {key: buf.clone() for key, buf in self.state.items()}
         collect, self.collect_stats = self.collect_stats, False
         on_device = self.device.type == "cuda"
         self._node_scope = lambda node: record_function(f"evconv::{node.name}")
         try:
-            NumpyIncrementalExecutor.step(self, increments)  # compiles what a first step compiles
-            with profile(activities=[ProfilerActivity.CPU] + [ProfilerActivity.CUDA] * on_device) as prof:
-                for _ in range(repeats):
-                    NumpyIncrementalExecutor.step(self, increments)
-                if on_device:
-                    torch.cuda.synchronize(self.device)
+            with self._state_kept():
+                NumpyIncrementalExecutor.step(self, increments)  # compiles what a first step compiles
+                with profile(activities=[ProfilerActivity.CPU] + [ProfilerActivity.CUDA] * on_device) as prof:
+                    for _ in range(repeats):
+                        NumpyIncrementalExecutor.step(self, increments)
+                    if on_device:
+                        torch.cuda.synchronize(self.device)
         finally:
             del self._node_scope
             self.collect_stats = collect
-            for key, buf in self.state.items():
-                buf.copy_(saved[key])
         times: dict[str, float] = {}
         for e in prof.events():  # the host-side ranges: their kernels (the device-side copy of a range spans its gaps)
             if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU:
                 times[e.name] = times.get(e.name, 0.0) + (e.device_time_total if on_device else e.cpu_time_total)
         return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
+
+    def warm_up(self) -> None:
+        """One eager step on zero input increments with the state kept: every kernel the step launches
+        compiles now (seconds on a first run), not in the stream's first timed step. (The persistent conv
+        outputs need no restoring: each call clears what the last one wrote.)"""
+        with self._state_kept():
+            NumpyIncrementalExecutor.step(self, {name: torch.zeros_like(buffer) for name, buffer in self._increments.items()
+                                                 if name not in self.state_map})
+
+    @contextlib.contextmanager
+    def _state_kept(self):
+        """The state buffers as they were before the block, whatever it stepped."""
+        saved = {key: buf.clone() for key, buf in self.state.items()}
+        try:
+            yield
+        finally:
+            for key, buf in self.state.items():
+                buf.copy_(saved[key])
 
     def _capture(self, increments) -> None:
         """Warm up (compiles the kernels), choose the dense convs from the warm-up's activity, and capture
@@ -265,23 +282,21 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # the graph reads the increments from increments_from's buffers
         self._static = {name: self._increments[name] if v is self._increments[name] else
                         self._increments[name].copy_(self._tensor(v)) for name, v in increments.items()}
-        saved = {key: buf.clone() for key, buf in self.state.items()}
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
         if self.dense_from is not None:  # every conv masked and unfused in the warm-up: each measures its tiles
             self.dense_convs, self.fused_convs = set(), set()
             self._conv_inputs = {} if self.dense_from == "measured" else None
-        with torch.cuda.stream(side):
-            NumpyIncrementalExecutor.step(self, self._static)
-            if self.dense_from is not None:
-                self.dense_convs, self.fused_convs = self._chosen_ways(_graph_ms)
-            NumpyIncrementalExecutor.step(self, self._static)
-        torch.cuda.current_stream().wait_stream(side)
-        self._graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self._graph):
-            NumpyIncrementalExecutor.step(self, self._static)
-        for key, buf in self.state.items():
-            buf.copy_(saved[key])
+        with self._state_kept():  # (its copies are queued before the side stream waits for them)
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):
+                NumpyIncrementalExecutor.step(self, self._static)
+                if self.dense_from is not None:
+                    self.dense_convs, self.fused_convs = self._chosen_ways(_graph_ms)
+                NumpyIncrementalExecutor.step(self, self._static)
+            torch.cuda.current_stream().wait_stream(side)
+            self._graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(self._graph):
+                NumpyIncrementalExecutor.step(self, self._static)
 
     def _chosen_ways(self, time) -> tuple[set[str], set[str]]:
         """After a warm-up step: (the convs to run dense, the convs to run fused with their layer).
