@@ -310,8 +310,9 @@ def _fusion_networks(fixtures: Path, steps: int, weights: str | None):
 
 
 def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
-    """(e): per network and t_p (quick: 0.1 only), the captured step with the layers fused that the capture measured faster,
-    and with none fused (fuse_layers off; the nonlinearity-in-sparsifier fusion stays), vs the best dense."""
+    """(e): per network and t_p (quick: 0.1 only), the captured step with the layers fused that the capture
+    measured faster, and with none fused (fuse_layers off; the nonlinearity-in-sparsifier fusion stays), vs
+    the best dense."""
     rows = []
     torch.backends.cudnn.benchmark = True
     for label, model, stream in _fusion_networks(fixtures, 40 if quick else 120, weights):

@@ -18,9 +18,9 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
-from .elementwise import UNARY_CODES
+from .elementwise import UNARY_CODES, unary_increment_of
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
-from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch, unary_increment_of
+from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch
 
 
 @triton.jit

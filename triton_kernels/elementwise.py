@@ -48,12 +48,17 @@ def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB,
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     active = tl.load(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
     on = inside & active[None, None, :, None]  # an inactive tile loads nothing and stores zeros
-    x = tl.load(x_ptr + offsets, mask=on, other=0.0)
+    y = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, OP, UPDATE)
+    tl.store(y_ptr + offsets, y, mask=inside)
+
+
+@triton.jit
+def unary_increment_of(u, acc_ptr, offsets, on, alpha, OP: tl.constexpr, UPDATE: tl.constexpr):
+    """f(acc + u↑) - f(acc) where `on`, else 0; acc += u↑ there if asked (also the fused kernels' rule)."""
     acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
-    new = acc + x
-    tl.store(y_ptr + offsets, tl.where(on, _apply(new, OP, alpha) - _apply(acc, OP, alpha), 0.0), mask=inside)
     if UPDATE:
-        tl.store(acc_ptr + offsets, new, mask=on)
+        tl.store(acc_ptr + offsets, acc + u, mask=on)
+    return tl.where(on, _apply(acc + u, OP, alpha) - _apply(acc, OP, alpha), 0.0)
 
 
 @triton.jit

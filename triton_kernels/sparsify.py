@@ -23,7 +23,7 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
-from .elementwise import UNARY_CODES, _apply
+from .elementwise import UNARY_CODES, unary_increment_of
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -54,15 +54,6 @@ def _sparsify_kernel(
                                                 out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H,
                                                 TILE_W, TILE_GATE))
     finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
-
-
-@triton.jit
-def unary_increment_of(u, acc_ptr, offsets, on, alpha, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr):
-    """x↑ = f(acc + u↑) - f(acc) where `on`, else 0; acc += u↑ there if asked (elementwise.py's rule)."""
-    acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
-    if UPDATE_ACC:
-        tl.store(acc_ptr + offsets, acc + u, mask=on)
-    return tl.where(on, _apply(acc + u, UNARY, alpha) - _apply(acc, UNARY, alpha), 0.0)
 
 
 @triton.jit
