@@ -21,7 +21,7 @@ from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
-from evconv.triton_kernels.sparsify import GATES, sparsify
+from evconv.triton_kernels.sparsify import GATES, rolling_stamps, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
 
@@ -56,12 +56,13 @@ def variants():
     x = torch.randn(1, 6, 9, 11)
     for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
         grid = tile.grid(x.shape)
-        for gate in GATES:
-            yield f"sparsify {gate} {tile}", lambda: sparsify(x, torch.zeros_like(x), torch.zeros_like(x),
-                                                              torch.ones(1), 0.1, 0.02, tile, gate=gate)
-            before = ("Relu", x.clone(), torch.ones(grid, dtype=torch.int32), 0.0, True)
-            yield f"sparsify {gate} after Relu {tile}", lambda: sparsify(
-                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, before=before)
+        for gate, lazy in itertools.product(GATES, (False, True)):
+            stamps = rolling_stamps(grid, "cpu") if lazy else None
+            yield f"sparsify {gate} lazy={lazy} {tile}", lambda: sparsify(
+                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, stamps=stamps)
+            yield f"sparsify {gate} lazy={lazy} after Relu {tile}", lambda: sparsify(
+                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
+                before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), stamps=stamps)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",
@@ -90,12 +91,13 @@ def variants():
         keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
         fusions = [("Relu", "element", None)] + ([("Sigmoid", "tile", None), (None, "element", None),
                                                    ("Relu", "element", keep)] if name == "3x3" else [])
-        for op, gate, kept in fusions:
+        for (op, gate, kept), lazy in itertools.product(fusions, (False, True)):
             unary = (op, state[0], 0.0, True) if op else None
-            yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None}",
+            stamps = rolling_stamps(tile.grid(out_shape), "cpu") if lazy else None
+            yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None} lazy={lazy}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
-                                     unary, transposed, precision, gate, out=torch.empty(out_shape, dtype=dtype),
-                                     keep=kept))
+                                     unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
+                                     keep=kept, stamps=stamps))
 
 
 def tiles_mask(x, tile):

@@ -26,7 +26,7 @@ from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment  # noqa: E402,E501
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
-from evconv.triton_kernels.sparsify import sparsify, sparsify_scratch  # noqa: E402
+from evconv.triton_kernels.sparsify import current_rolling, rolling_stamps, sparsify, sparsify_scratch  # noqa: E402,E501
 
 TILE = tiles.TileSpec(4, 4, 4)
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
@@ -52,6 +52,13 @@ def _t(a):
     return torch.as_tensor(np.array(a)).to(DEVICE)
 
 
+def _rolling(shape, rng, rows=None):
+    """A rolling average and its scale (the RMS of each batch row's): the kernels update the scale from its
+    change, so the two must agree."""
+    rolling = (np.abs(rng.standard_normal(shape)) * (np.array(rows)[:, None, None, None] if rows else 1)).astype(np.float32)
+    return rolling, np.sqrt(np.mean(np.square(rolling.reshape(shape[0], -1), dtype=np.float64), axis=1)).astype(np.float32)
+
+
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("threshold", [0.0, 0.3, 1.0])
 def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold):
@@ -61,15 +68,15 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
     shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     x = (2 * rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)  # RMS ~1.4 > k
     residual = (rng.standard_normal(shape) * 0.3).astype(np.float32) * (activity != "none")
-    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
-    state = [_t(a.copy()) for a in (residual, rolling, np.array([0.8], np.float32))]
+    rolling, scale = _rolling(shape, rng)
+    state = [_t(a.copy()) for a in (residual, rolling, scale)]
     y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, gate="tile")
     carried = residual + x
-    emit = tiles.expand(tiles.tile_rms(carried, TILE) > np.float32(threshold * 0.8), TILE, shape)
+    emit = tiles.expand(tiles.tile_rms(carried, TILE) > np.float32(threshold) * scale[0], TILE, shape)
     np.testing.assert_array_equal(y.cpu().numpy(), np.where(emit, carried, 0))
     np.testing.assert_array_equal(state[0].cpu().numpy(), np.where(emit, 0, carried))
     np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.cpu().numpy(), TILE))
-    ref_state = [_t(a.copy()) for a in (residual, rolling, np.array([0.8], np.float32))]
+    ref_state = [_t(a.copy()) for a in (residual, rolling, scale)]
     reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE)
     torch.testing.assert_close(state[1:], ref_state[1:], rtol=1e-5, atol=1e-6)
     if threshold == 1.0 and activity == "random":
@@ -88,8 +95,7 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
     residual = (rng.standard_normal(shape) * 0.05).astype(np.float32) * (threshold > 0)
-    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
-    scale = np.array([0.8], np.float32)
+    rolling, scale = _rolling(shape, rng)
     state = [_t(a.copy()) for a in (residual, rolling, scale)]
     scratch = sparsify_scratch(DEVICE)
     out = torch.empty(shape, dtype=storage, device=DEVICE)
@@ -116,8 +122,7 @@ def test_sparsify_rounds_each_batch_row_by_its_own_scale(gate):
     rng = np.random.default_rng(3)
     shape = (3, 6, 9, 23)
     x = (rng.standard_normal(shape) * (rng.random(shape) < 0.5)).astype(np.float32)
-    rolling = (np.abs(rng.standard_normal(shape)) * np.array([0.1, 1.0, 3.0])[:, None, None, None]).astype(np.float32)
-    scale = np.array([0.05, 0.8, 4.0], np.float32)  # row 0 nearly exact, row 2 coarse
+    rolling, scale = _rolling(shape, rng, rows=[0.1, 1.0, 3.0])  # row 0 nearly exact, row 2 coarse
     state = [_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)]
     y, mask = sparsify(_t(x), *state, 0.5, 0.02, TILE, gate=gate)
     for n in range(shape[0]):
@@ -135,6 +140,33 @@ def test_sparsify_rounds_each_batch_row_by_its_own_scale(gate):
         torch.testing.assert_close(state[2], ref_state[2], rtol=1e-5, atol=0)
     with pytest.raises(KernelInputError, match="scale"):
         sparsify(_t(x), _t(np.zeros(shape, np.float32)), _t(rolling), _t(scale[:1]), 0.5, 0.02, TILE)
+
+def test_sparsify_with_stamps_reads_only_marked_strips_and_keeps_the_rule():
+    """stamps=: over a stream of steps (random tiles, none, one, a corner, all), the element gate with lazily
+    decayed rolling averages equals the reference step by step (y↑, mask, residual, the rolling average it
+    keeps, scale); a step whose mask marks nothing leaves residual, rolling and stamps as they were and
+    zeroes only the y↑ the last step had set."""
+    rng = np.random.default_rng(11)
+    shape = (2, 6, 9, 23)
+    rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0])
+    lazy, ref = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)] for _ in range(2))
+    stamps = rolling_stamps(TILE.grid(shape), DEVICE)
+    out, mask = torch.zeros(shape, device=DEVICE), torch.zeros(TILE.grid(shape), dtype=torch.int32, device=DEVICE)
+    steps = ("random", "none", "one", "corner", "all", "random", "none")
+    for activity in steps:
+        x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+        untouched = [t.clone() for t in (lazy[0], lazy[1], stamps[0])]
+        y, y_mask = sparsify(_t(x), *lazy, 0.3, 0.02, TILE, out=out, mask=mask, in_mask=_t(tiles.tile_mask(x, TILE)),
+                             stamps=stamps)
+        y_ref, mask_ref = reference.sparsify(_t(x), *ref, 0.3, 0.02, TILE)
+        torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(y_mask, mask_ref, rtol=0, atol=0)
+        for got, want in zip((lazy[0], current_rolling(lazy[1], stamps, 0.02, TILE), lazy[2]), ref):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+        if activity == "none":
+            assert all(torch.equal(a, b) for a, b in zip(untouched, (lazy[0], lazy[1], stamps[0])))
+    assert int(stamps[1]) == len(steps) and 0 < int(stamps[0].min()) < int(stamps[0].max())
+
 
 CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
     "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None),
@@ -217,18 +249,19 @@ def test_sparsify_fused_with_the_unary_before_equals_the_two_kernels(op, gate, a
     inc[0, :, :4, :4] = 0  # an inactive tile whose accumulator must not move
     acc = (rng.standard_normal(shape) * 2).astype(np.float32)
     residual = (rng.standard_normal(shape) * 0.05).astype(np.float32)
-    rolling = np.abs(rng.standard_normal(shape)).astype(np.float32)
+    rolling, scale = _rolling(shape, rng, rows=[0.4, 0.9])
     in_mask = _t(tiles.tile_mask(inc, TILE))
     for update in (False, True):
-        two = [_t(a.copy()) for a in (acc, residual, rolling, np.array([0.4, 0.9], np.float32))]
+        two = [_t(a.copy()) for a in (acc, residual, rolling, scale)]
         x = unary_increment(op, _t(inc), two[0], in_mask, TILE, alpha=0.1, update=update)
         want = sparsify(x, *two[1:], 0.3, 0.02, TILE, gate=gate)
-        one = [_t(a.copy()) for a in (acc, residual, rolling, np.array([0.4, 0.9], np.float32))]
-        got = sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, gate=gate, before=(op, one[0], in_mask, 0.1, update))
+        one = [_t(a.copy()) for a in (acc, residual, rolling, scale)]
+        got = sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, gate=gate, before=(op, one[0], 0.1, update),
+                       in_mask=in_mask)
         for a, b in zip(got + tuple(one), want + tuple(two)):
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
     with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
-        sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, before=("Abs", one[0], in_mask, 0.1, False))
+        sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, before=("Abs", one[0], 0.1, False))
 
 @pytest.mark.parametrize("op", sorted(BINARY_CODES))
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
@@ -328,8 +361,9 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
-    and for the element gate the torch reference of the three. Run twice on the same state (the scale the
-    first call wrote is the second's k)."""
+    and for the element gate the torch reference of the three. Run four times on the same state (the scale the
+    last call wrote is the next one's k; two inputs), the fused layer with stamps (the strips it reaches nowhere
+    skipped, their rolling averages decayed lazily), the others without."""
     from evconv.triton_kernels.conv_gate import conv_gate
     c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
@@ -344,9 +378,11 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
                   zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
     out_shape = (2, m, *out_hw)
     state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
-             (rng.standard_normal(out_shape) * 0.05).astype(np.float32),
-             np.abs(rng.standard_normal(out_shape)).astype(np.float32), np.array([0.4, 0.9], np.float32)]
+             (rng.standard_normal(out_shape) * 0.05).astype(np.float32), *_rolling(out_shape, rng, rows=[0.4, 0.9])]
     fused, apart, ref = ([_t(a.copy()) for a in state] for _ in range(3))
+    stamps = rolling_stamps(TILE.grid(out_shape), DEVICE)
+    out, out_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
+                                                                        device=DEVICE)
     for call in range(2):
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
@@ -355,18 +391,19 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
             keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                             device=DEVICE))
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                            gate=gate, keep=keep if update else None)
+                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, stamps=stamps)
+            now = [*fused[:2], current_rolling(fused[2], stamps, 0.02, TILE), fused[3]]
             u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
             v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
             want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
             kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
-            for a, b in zip(got + tuple(fused) + kept[0], want + tuple(apart) + kept[1]):
+            for a, b in zip(got + tuple(now) + kept[0], want + tuple(apart) + kept[1]):
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
             if gate == "element":
                 u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
                 v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
                 expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
-                for a, b in zip(got + tuple(fused), expected + tuple(ref)):
+                for a, b in zip(got + tuple(now), expected + tuple(ref)):
                     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     if activity == "none" and op is None:
         assert not got[1].any()

@@ -7,9 +7,11 @@ fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per ou
     v↑ and its mask (the reached tiles) stored too, if other nodes read v↑
 
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
-tiles: the rule runs on all of them (the rolling statistics decay everywhere), the conv's product only
-where its input mask reaches. No conv-mask kernel, no work list, u↑ never stored: one launch where the
-unfused layer takes three or four (conv mask, conv, [unary,] sparsify), and two full-tensor passes fewer.
+tiles and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
+the strips it reaches (with `stamps`, the rolling averages of the others decay lazily, sparsify.py; without,
+on every strip), the others only clear what the last call left set. No conv-mask kernel, no work list, u↑
+never stored: one launch where the unfused layer takes three or four (conv mask, conv, [unary,] sparsify),
+and no full-tensor pass.
 """
 from __future__ import annotations
 
@@ -20,14 +22,14 @@ import triton.language as tl
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, unary_increment_of
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
-from .sparsify import GATES, finish_scales, gate_and_store, sparsify_scratch
+from .sparsify import GATES, _stamps, clear_strip, finish_scales, gate_and_store, sparsify_scratch
 
 
 @triton.jit
 def _conv_gate_kernel(
     # pointers
-    x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
-    v_ptr, v_mask_ptr,
+    x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, out_ptr, mask_ptr, sumsq_ptr,
+    done_ptr, scale_ptr, v_ptr, v_mask_ptr,
     # sizes
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
     # geometry
@@ -38,7 +40,7 @@ def _conv_gate_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
-    STORE_V: tl.constexpr,
+    STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -49,6 +51,7 @@ def _conv_gate_kernel(
     # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
     row = tl.program_id(0) // (OTH * OTS)
     row_sum = 0.0
+    step = tl.load(step_ptr)
     for s in range(tl.program_id(0), N * OTH * OTS, tl.num_programs(0)):
         ts = s % OTS
         th = (s // OTS) % OTH
@@ -66,39 +69,47 @@ def _conv_gate_kernel(
                 product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                         C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W,
                                         CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
-        # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
-        u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
-        on = tl.reshape(reached, (TILE_H, STRIP, TILE_W))[None, :, :, :] != 0
         offsets, inside, tw = tile_offsets(n, ocb, th, ts, M, HO, WO, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-        if UNARY >= 0:
-            v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
-        else:
-            v = tl.where(inside, u, 0.0)
         units = ((n * OCB + ocb) * OTH + th) * OTW + tw
-        if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
-            tl.store(v_ptr + offsets, v, mask=inside)
-            tl.store(v_mask_ptr + units, edge_bits(inside & on, TILE_H, TILE_W), mask=tw < OTW)
         if n != row:
             tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
             row_sum = 0.0
-        row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, out_ptr, mask_ptr,
-                                  scale_ptr, threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+        if tl.max(reached, axis=0) + EVERY_STRIP > 0:
+            # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
+            u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
+            on = tl.reshape(reached, (TILE_H, STRIP, TILE_W))[None, :, :, :] != 0
+            if UNARY >= 0:
+                v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
+            else:
+                v = tl.where(inside, u, 0.0)
+            if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
+                tl.store(v_ptr + offsets, v, mask=inside)
+                tl.store(v_mask_ptr + units, edge_bits(inside & on, TILE_H, TILE_W), mask=tw < OTW)
+            row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, stamp_ptr,
+                                      step, out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
+                                      TILE_GATE)
+        else:  # reached nowhere: v↑ = 0, and the sparsifier's rule leaves all but y↑ as it is
+            clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW)
+            if STORE_V:
+                clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
     tl.atomic_add(sumsq_ptr + row, row_sum)
-    finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
+    finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
 def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile,
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
-              out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None):
+              out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
+              stamps=None):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
     `unary` = (op, acc, alpha, update): f and the conv output's accumulator (float32, updated in place if
     `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's;
     `keep` = (v↑ float32 of `out_shape`, its mask int32): buffers that also receive the unary's increment
-    and mask (the reached tiles, as unary_increment's) for other readers of v↑."""
+    and mask (the reached tiles, as unary_increment's) for other readers of v↑. `stamps` as sparsify's: a
+    strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"conv_gate: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     if gate not in GATES:
@@ -118,14 +129,15 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
         if op not in UNARY_CODES:
             raise KernelInputError(f"conv_gate: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("conv_gate", acc=acc, shape=out_shape)
-    out = torch.empty(out_shape, device=x.device) if out is None else out
+    out = torch.zeros(out_shape, device=x.device) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
     check_tensors("conv_gate", dtype=out.dtype, out=out, shape=out_shape)
     grid_shape = tile.grid(out_shape)
-    mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
+    mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
     sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    stamp, step = _stamps("conv_gate", stamps, grid_shape, x.device)
     v, v_mask = keep or (out, mask)
     if keep is not None:
         check_tensors("conv_gate", v=v, shape=out_shape)
@@ -134,13 +146,13 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     _, ocb, oth, otw = grid_shape
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
-        x, w, in_mask, acc, residual, rolling, out, mask, sumsq, done, scale, v, v_mask,
+        x, w, in_mask, acc, residual, rolling, stamp, step, out, mask, sumsq, done, scale, v, v_mask,
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
         *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
-        STORE_V=keep is not None,
+        STORE_V=keep is not None, EVERY_STRIP=int(stamps is None or gate == "tile"),
     )
     return out, mask

@@ -6,12 +6,19 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     y↑      = k · floor(0.5 + carried / k) where x↑ != 0, else 0    (carried itself when k = 0; the element gate)
             = carried on the (channel block, tile) units whose RMS of carried passes k, else 0 (the tile gate)
     residual = carried - y↑
-    rolling += w · (x↑ - rolling);  sumsq[n] += Σ rolling² over batch row n
-    mask    = the edge bits of y↑ per (channel block, tile)
-    (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
-    scale[n] = sqrt(sumsq[n] / numel of a row), written by the last program to finish (the next step's k of
+    rolling += w · (x↑ - rolling);  scale[n] = RMS of row n's rolling, from its change: the scale is
+              sqrt((1 - w)² scale² + Σ (rolling² - ((1 - w) rolling_before)²) / numel of a row), since a
+              value x↑ leaves at 0 only decays; written by the last program to finish (the next step's k of
               row n: batched streams are rounded as each would be alone), which also zeroes the scratch: the
               step is one launch
+    mask    = the edge bits of y↑ per (channel block, tile)
+    (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
+Work that follows the activity (`stamps=`, the executor's fast step; the element gate): a strip of tiles
+that x↑'s mask marks nowhere is not read. x↑ = 0 there, so nothing of it changes but y↑ (zeroed, and only
+where its old mask says it was set: `out` and `mask` are the last call's) and its rolling averages, whose
+decay waits in a step stamp per (channel block, tile) and is applied, (1 - w)^age, when the tile next
+moves. Without stamps (and for the tile gate, which may emit a held residual without new input) every
+strip runs the rule.
 Fused with the unary nonlinearity before it (`before=`, when the sparsifier is that increment's only reader):
 x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's rule), acc += u↑ if asked, in the
 same pass: one launch and one write and read of x↑ fewer.
@@ -31,39 +38,49 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 @triton.jit
 def _sparsify_kernel(
     # pointers
-    x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr, acc_ptr, in_mask_ptr,
+    x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr, acc_ptr,
+    in_mask_ptr,
     # sizes
     N, C, H, W, CB, TH, TW, TS, ROW_NUMEL,
     # rule
     threshold, rolling_weight, alpha,
     # meta
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
-    TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
+    TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
 ):
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     units = ((n * CB + cb) * TH + th) * TW + tw
-    if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment, applied where u↑'s tile is active
-        on = inside & (tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0)[None, None, :, None]
-        x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
-                               UPDATE_ACC)
+    marked = tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0  # where x↑ (u↑, fused) may be non-zero
+    step = tl.load(step_ptr)
+    if tl.max(marked.to(tl.int32), axis=0) + EVERY_STRIP > 0:
+        if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment, applied where u↑'s tile is active
+            on = inside & marked[None, None, :, None]
+            x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
+                                   UPDATE_ACC)
+        else:
+            x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+        tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
+                                                    stamp_ptr, step, out_ptr, mask_ptr, scale_ptr, threshold,
+                                                    rolling_weight, TILE_H, TILE_W, TILE_GATE))
     else:
-        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
-    tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
-                                                out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H,
-                                                TILE_W, TILE_GATE))
-    finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL)
+        clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW)
+    finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
 @triton.jit
-def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, out_ptr, mask_ptr, scale_ptr,
-                   threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TILE_GATE: tl.constexpr):
+def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, step, out_ptr,
+                   mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                   TILE_GATE: tl.constexpr):
     """The rule on x↑, a (BLOCK_C, TILE_H, STRIP, TILE_W) block of batch row n at `offsets`: y↑, residual,
-    rolling and the strip's mask words (`units`) stored; returns the block's sum of rolling squares (its
-    part of row n's next scale)."""
+    rolling (brought up to date from its units' stamps, then stamped) and the strip's mask words (`units`)
+    stored; returns the block's change of row n's sum of rolling squares beyond its decay."""
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
-    rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
+    age = step - tl.load(stamp_ptr + units, mask=units_ok, other=0)  # steps since the unit's rolling was current
+    decay = 1.0 - rolling_weight
+    kept = tl.where(age == 0, 1.0, tl.exp2(tl.log2(decay) * age.to(tl.float32)))  # (1 - w)^age; w = 1 too
+    before = tl.load(rolling_ptr + offsets, mask=inside, other=0.0) * kept[None, None, :, None]
     k = threshold * tl.load(scale_ptr + n)
     carried = residual + x
     if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
@@ -79,56 +96,105 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     emitted = stored.to(tl.float32)
     tl.store(out_ptr + offsets, stored, mask=inside)
     tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
-    rolling = rolling + rolling_weight * (x - rolling)
-    tl.store(rolling_ptr + offsets, rolling, mask=inside)
+    tl.store(rolling_ptr + offsets, before + rolling_weight * (x - before), mask=inside)
+    tl.store(stamp_ptr + units, step + 1, mask=units_ok)
     tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
-    return tl.sum(tl.sum(tl.sum(tl.sum(rolling * rolling, axis=3), axis=2), axis=1), axis=0)
+    # rolling² - (decay · before)² = w x↑ (2 decay · before + w x↑): no cancellation where x↑ is small
+    change = rolling_weight * x * (2.0 * decay * before + rolling_weight * x)
+    return tl.sum(tl.sum(tl.sum(tl.sum(change, axis=3), axis=2), axis=1), axis=0)
 
 
 @triton.jit
-def finish_scales(sumsq_ptr, done_ptr, scale_ptr, N, ROW_NUMEL):
-    """The last program to finish writes each row's next scale and zeroes the scratch. Every program read
-    its scales before it counts itself done (atomics order), so the last may replace them."""
+def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok):
+    """A strip the rule skips: its values zeroed if its old mask words mark any (else they are zeros), and
+    its mask words zeroed."""
+    if tl.max((tl.load(mask_ptr + units, mask=units_ok, other=0) != 0).to(tl.int32), axis=0) != 0:
+        tl.store(ptr + offsets, 0.0, mask=inside)
+        tl.store(mask_ptr + units, 0, mask=units_ok)
+
+
+@triton.jit
+def finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight):
+    """The last program to finish writes each row's next scale and the next step, and zeroes the scratch.
+    Every program read its scales and the step before it counts itself done (atomics order), so the last
+    may replace them."""
     if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
+        decay = 1.0 - rolling_weight
         for row in range(N):
-            tl.store(scale_ptr + row, tl.sqrt_rn(tl.div_rn(tl.atomic_add(sumsq_ptr + row, 0.0), ROW_NUMEL)))
+            scale = tl.load(scale_ptr + row)
+            mean = decay * decay * scale * scale + tl.div_rn(tl.atomic_add(sumsq_ptr + row, 0.0), ROW_NUMEL)
+            tl.store(scale_ptr + row, tl.sqrt_rn(tl.maximum(mean, 0.0)))
             tl.store(sumsq_ptr + row, 0.0)
         tl.store(done_ptr, 0)
+        tl.store(step_ptr, step + 1)
 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None):
+             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
+             in_mask: torch.Tensor | None = None, stamps: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
-    batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate: "element"
-    (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile" (emit a whole (channel block, tile) unit whose carried
-    RMS passes k, else hold it). `out`, `mask` and `scratch` (`sparsify_scratch`: zeros, which the kernel
-    leaves as zeros) may be planned buffers; `out` may be float16 (y↑ as stored, its rounding kept in the
-    residual). `before` = (op, acc, u↑'s mask, alpha, update) fuses the unary op whose increment x↑ would be:
-    x is then u↑, its input increment (elementwise.unary_increment's arguments)."""
+    batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
+    "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
+    (emit a whole (channel block, tile) unit whose carried RMS passes k, else hold it). `out`, `mask` and
+    `scratch` (`sparsify_scratch`: zeros, which the kernel leaves as zeros) may be planned buffers; `out`
+    may be float16 (y↑ as stored, its rounding kept in the residual). `in_mask`: x↑'s tile mask (None: every
+    tile may be non-zero). `stamps` = (`rolling_stamps`: the step of each unit's rolling average, the step
+    count): rolling is then stored lazily (`current_rolling` reads it) and strips in_mask leaves idle are
+    skipped, with `out` and `mask` the previous call's (zeros at first). `before` = (op, acc, alpha, update)
+    fuses the unary op whose increment x↑ would be: x is then u↑, its input increment, and in_mask u↑'s
+    (elementwise.unary_increment's arguments)."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
     check_tensors("sparsify", scale=scale, shape=x.shape[:1])
     grid_shape = tile.grid(x.shape)
-    out = torch.empty_like(x) if out is None else out
+    out = torch.zeros_like(x) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=x.shape)
-    mask = torch.empty(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
+    mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
     check_tensors("sparsify", sumsq=sumsq, shape=x.shape[:1])
-    op, acc, in_mask, alpha, update = before or ("", x, mask, 0.0, False)
+    in_mask = torch.ones(grid_shape, dtype=torch.int32, device=x.device) if in_mask is None else in_mask
+    check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=grid_shape)
+    stamp, step = _stamps("sparsify", stamps, grid_shape, x.device)
+    op, acc, alpha, update = before or ("", x, 0.0, False)
     if before is not None:
         if op not in UNARY_CODES:
             raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("sparsify", acc=acc, shape=x.shape)
-        check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=grid_shape)
     grid, sizes, meta = grid_args(x, tile)
-    _sparsify_kernel[grid](x, residual, rolling, out, mask, sumsq, done, scale, acc, in_mask, x.shape[0], *sizes,
-                           float(x[0].numel()), float(threshold), float(rolling_weight), float(alpha), **meta,
-                           TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update))
+    _sparsify_kernel[grid](x, residual, rolling, stamp, step, out, mask, sumsq, done, scale, acc, in_mask,
+                           x.shape[0], *sizes, float(x[0].numel()), float(threshold), float(rolling_weight),
+                           float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
+                           UPDATE_ACC=bool(update), EVERY_STRIP=int(stamps is None or gate == "tile"))
     return out, mask
+
+
+def _stamps(kernel: str, stamps, grid_shape, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rolling averages' (stamps, step) checked, or a stand-in (every unit current) when not kept."""
+    if stamps is None:
+        return rolling_stamps(grid_shape, device)
+    check_tensors(kernel, dtype=torch.int32, stamps=stamps[0], shape=grid_shape)
+    check_tensors(kernel, dtype=torch.int32, step=stamps[1], shape=(1,))
+    return stamps
+
+
+def rolling_stamps(grid_shape, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """A sparsifier's lazily decayed rolling average, from its first step: each unit's step stamp (int32 of
+    its tile mask's shape) and the step count (int32 (1,)), both zeros: the average is current."""
+    return torch.zeros(grid_shape, dtype=torch.int32, device=device), torch.zeros(1, dtype=torch.int32, device=device)
+
+
+def current_rolling(rolling: torch.Tensor, stamps: tuple[torch.Tensor, torch.Tensor], rolling_weight: float, tile):
+    """The rolling average as the rule keeps it (each unit's stored value decayed by (1 - w)^age)."""
+    stamp, step = stamps
+    age = (step - stamp).double()
+    kept = (1.0 - rolling_weight) ** age
+    n, c, h, w = rolling.shape
+    expanded = kept.repeat_interleave(tile.channels, 1).repeat_interleave(tile.height, 2).repeat_interleave(tile.width, 3)
+    return (rolling.double() * expanded[:, :c, :h, :w]).float()
 
 
 def sparsify_scratch(device, rows: int = 1) -> tuple[torch.Tensor, torch.Tensor]:

@@ -27,7 +27,7 @@ from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate
 from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
-from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, sparsify, sparsify_scratch
+from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, rolling_stamps, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, row_scale,
                                 rows_first)
@@ -91,6 +91,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                       for b in plan.buffers}
         self._scratch = {n.outputs[0]: sparsify_scratch(self.device, self.state[("scale", n.outputs[0])].numel())
                          for n in graph.nodes if n.op == "Sparsify"}
+        # the kernels' sparsifiers keep their rolling averages lazily: a step stamp per tile, and a step count
+        for n in graph.nodes:
+            if n.op == "Sparsify" and self._kernel_gate(n) is not None:
+                stamp, step = rolling_stamps(spec.grid(graph.values[n.outputs[0]].shape), self.device)
+                self.state[("rolling_stamp", n.outputs[0])], self.state[("rolling_step", n.outputs[0])] = stamp, step
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
             n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
                                         tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
@@ -121,8 +126,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
         stored = {v for v, names in self._sparse_readers.items() if names <= kernel_convs and v not in self.output_names}
-        self._sparse_out = {v: torch.empty(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
+        # y↑ and its mask, kept from step to step: a kernel skips the strips its input leaves idle, and
+        # clears only what it had set there
+        self._sparse_out = {v: torch.zeros(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
                                            device=self.device) for v in sparsified}
+        self._sparse_mask = {v: torch.zeros(spec.grid(graph.values[v].shape), dtype=torch.int32, device=self.device)
+                             for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
         # a unary kernel's increment that only a sparsifier reads is computed inside that sparsifier's kernel
@@ -193,10 +202,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             return []
         # the largest magnitude of each: NaN or inf where a non-finite value got in; one sync a refresh
         finite = torch.isfinite(torch.stack(torch._foreach_norm([buf for _, buf in statistics], float("inf")))).cpu()
-        for (name, buf), ok in zip(statistics, finite):
-            if not ok:
+        poisoned = sorted({name for (name, _), ok in zip(statistics, finite) if not ok})
+        for name, buf in statistics:  # all of a sparsifier's: its scale follows its rolling average's change
+            if name in poisoned:
                 buf.zero_()
-        return sorted({name for (name, _), ok in zip(statistics, finite) if not ok})
+        return poisoned
 
     def dense_feeds(self, feeds, on_device: bool = False) -> dict:
         if not on_device:
@@ -372,14 +382,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if node.op == "Sparsify" and self._fusion(node) == "unary":
             unary = self._unary_before[node.name]
             u = unary.inputs[0]
-            before = (unary.op, self.state[("accumulator", u)], masks[node.inputs[0]], unary.attrs.get("alpha", 0.0),
-                      u in self._updates[unary.name])
-            return self._sparsify(node, incs[node.inputs[0]], before)
+            before = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
+            return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]], before)
         if node.op == "Sparsify" and self._passes_through(node):
             x, name = node.inputs[0], node.outputs[0]
             # a masked conv wants the exact mask (x's own may mark tiles of zeros); a dense one none
             exact = not self._sparse_readers.get(name, {None}) <= self.dense_convs
             return [incs[x]], [self._tile_mask(incs[x]) if exact else masks[x]], lambda: 0
+        if node.op == "Sparsify":
+            return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]])
         if node.name in self._binary_kernel:
             return self._binary_increment(node, incs, masks)
         if node.name not in self._unary_kernel:
@@ -527,21 +538,27 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
             self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale, node.attrs["threshold"],
             ROLLING_WEIGHT, fused, conv.op == "ConvTranspose", self._dot_precision, self._kernel_gate(node),
-            out=self._sparse_out[name], scratch=self._scratch[name], keep=kept)
+            out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
+            stamps=self._stamps(name))
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
-    def _sparsify(self, node, x, before=None):
-        """`before`: the fused unary's (op, accumulator, input mask, alpha, update); x is then its input."""
+    def _sparsify(self, node, x, in_mask=None, before=None):
+        """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
+        are then its input's."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         gate = self._kernel_gate(node)
         if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
-                               self.spec, out=self._sparse_out[name], scratch=self._scratch[name], gate=gate,
-                               before=before)
+                               self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
+                               scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
+                               stamps=self._stamps(name))
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
+
+    def _stamps(self, name: str):
+        return self.state[("rolling_stamp", name)], self.state[("rolling_step", name)]
 
     def _sparsify_torch(self, node, x, residual, rolling, scale):
         """The same rule in torch: element rounding of a Gemm's 2-D input, and the budget gate (the NumPy
