@@ -89,15 +89,18 @@ def variants():
             continue
         state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
         keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
-        fusions = [("Relu", "element", None)] + ([("Sigmoid", "tile", None), (None, "element", None),
-                                                   ("Relu", "element", keep)] if name == "3x3" else [])
-        for (op, gate, kept), lazy in itertools.product(fusions, (False, True)):
+        add = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
+        fusions = [("Relu", "element", None, None)] + ([
+            ("Sigmoid", "tile", None, None), (None, "element", None, None), ("Relu", "element", keep, None),
+            ("Relu", "element", None, add), ("Relu", "element", keep, add)] if name == "3x3" else [])
+        for (op, gate, kept, added), lazy in itertools.product(fusions, (False, True)):
             unary = (op, state[0], 0.0, True) if op else None
             stamps = rolling_stamps(tile.grid(out_shape), "cpu") if lazy else None
-            yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None} lazy={lazy}",
+            yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None} add={added is not None} "
+                   f"lazy={lazy}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
-                                     keep=kept, stamps=stamps))
+                                     keep=kept, stamps=stamps, add=added))
 
 
 def tiles_mask(x, tile):

@@ -357,10 +357,12 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
 
 @pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.1, "element"), (0.1, "tile")])
 def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold, gate, monkeypatch):
-    """Without layer stats, a conv whose increment only a ReLU reads, that ReLU and a sparsifier after it
-    run as one conv_gate kernel (the feed-forward model has five such layers, two of whose ReLUs a residual
-    Add reads too: their convs launch no masked conv, their sparsifiers no sparsify); the outputs are the unfused step's and the NumPy executor's (t_p 0:
-    exact; else to within a rounding decision, as above). A conv chosen dense leaves its layer unfused."""
+    """Without layer stats, a conv whose increment only a ReLU reads (or only a residual Add the ReLU reads),
+    that ReLU and a sparsifier after it run as one conv_gate kernel (the feed-forward model has seven such
+    layers, two of whose ReLUs a residual Add reads too, two with the Add inside: their convs launch no
+    masked conv, their sparsifiers no sparsify, their Adds no binary kernel); the outputs are the unfused
+    step's and the NumPy executor's (t_p 0: exact; else to within a rounding decision, as above). A conv
+    chosen dense leaves its layer unfused."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -370,7 +372,7 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     from evconv.tools.default_model import build_feedforward_model
 
     launched = []
-    for kernel in ("conv_gate", "masked_conv", "sparsify"):
+    for kernel in ("conv_gate", "masked_conv", "sparsify", "binary_increment"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel,
                             lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
@@ -381,7 +383,8 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     unfused = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton")
     executor = fast.executor
     executor.dense_from = None  # every layer fused, every other conv masked (a GPU would time them)
-    assert executor.fused_convs == {"conv1", "conv2", "res1a", "conv3", "res2a"}  # conv2, conv3: ReLUs read twice
+    # conv2, conv3: ReLUs read twice; res1b, res2b: conv -> Add -> ReLU
+    assert executor.fused_convs == {"conv1", "conv2", "res1a", "res1b", "conv3", "res2a", "res2b"}
     for f in frames:
         ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
         for name in theirs:
@@ -390,12 +393,13 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
     increment = {"voxel": torch.as_tensor(frames[2]["voxel"] - frames[1]["voxel"]).to(executor.device)}
     convs = sum(n.op == "Conv" for n in fast.graph.nodes)
-    for dense, fused in ((set(), 5), ({"res1a"}, 4)):
+    for dense, fused, adds in ((set(), 7, 0), ({"res1a"}, 6, 0), ({"res2b"}, 6, 1)):
         launched.clear()
         executor.dense_convs = dense
         NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)
         assert launched.count("conv_gate") == fused and launched.count("masked_conv") == convs - fused - len(dense)
         assert launched.count("sparsify") == (0 if threshold == 0 else len(fast.sparsifiers) - fused), launched
+        assert launched.count("binary_increment") == adds
 
 
 def test_warm_up_compiles_without_moving_the_state():

@@ -353,17 +353,19 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
         masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)
 
 
-@pytest.mark.parametrize("name, activity, op, gate", [
-    ("3x3", "random", "Relu", "element"), ("3x3", "none", "Relu", "element"), ("3x3", "all", "Sigmoid", "tile"),
-    ("3x3", "one", None, "element"), ("5x5_stride2", "corner", "LeakyRelu", "element"),
-    ("1x3_asym_pad", "random", "Tanh", "tile"), ("3x3_dilated", "random", None, "tile"),
-    ("transposed_stride2", "random", "Relu", "element"), ("1x1", "all", "Relu", "element")])
-def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate):
+@pytest.mark.parametrize("name, activity, op, gate, add", [
+    ("3x3", "random", "Relu", "element", False), ("3x3", "none", "Relu", "element", True),
+    ("3x3", "all", "Sigmoid", "tile", False), ("3x3", "one", None, "element", False),
+    ("5x5_stride2", "corner", "LeakyRelu", "element", False), ("1x3_asym_pad", "random", "Tanh", "tile", True),
+    ("3x3_dilated", "random", None, "tile", False), ("transposed_stride2", "random", "Relu", "element", False),
+    ("1x1", "all", "Relu", "element", False)])
+def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
     and for the element gate the torch reference of the three. Run four times on the same state (the scale the
     last call wrote is the next one's k; two inputs), the fused layer with stamps (the strips it reaches nowhere
-    skipped, their rolling averages decayed lazily), the others without."""
+    skipped, their rolling averages decayed lazily), the others without. `add`: a residual Add of another
+    increment (random tiles) between the conv and the unary, against binary_increment's."""
     from evconv.triton_kernels.conv_gate import conv_gate
     c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
@@ -386,14 +388,19 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     for call in range(2):
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
+        a = (rng.standard_normal(out_shape) * _activity("random", out_shape, rng)).astype(np.float32)
+        addend = (_t(a), _t(tiles.tile_mask(a, TILE))) if add else None
         for update in (False, True):
             unary = (op, fused[0], 0.1, update) if op else None
             keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                             device=DEVICE))
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, stamps=stamps)
+                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, stamps=stamps,
+                            add=addend)
             now = [*fused[:2], current_rolling(fused[2], stamps, 0.02, TILE), fused[3]]
             u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
+            if add:
+                u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
             v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
             want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
             kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
@@ -401,6 +408,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
             if gate == "element":
                 u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
+                u_ref = u_ref + addend[0] if add else u_ref
                 v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
                 expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
                 for a, b in zip(got + tuple(now), expected + tuple(ref)):

@@ -208,7 +208,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
                 skipped_fraction=float(np.mean(skipped)), captured_step_ms=captured_ms,
                 dense_convs=len(session.executor.dense_convs),
-                fused_layers=len(session.executor.fused_convs - session.executor.dense_convs),
+                fused_layers=len(session.executor.fused_layers),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
 
@@ -325,7 +325,7 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
                 session.executor.fuse_layers = way == "fused"
                 measured = _measure(session, frames)
                 row.update({f"{way}_{k}": measured[k] for k in ("captured_step_ms", "kernels_per_step", "worst_rel_l2")})
-                row.update(skipped_fraction=measured["skipped_fraction"], layers=len(session.executor._layer_of_conv),
+                row.update(skipped_fraction=measured["skipped_fraction"], layers=len(session.executor.layers),
                            **({"fused_layers": measured["fused_layers"]} if way == "fused" else {}))
             dense = dense_baselines(session, frames[-1])
             row["best_dense_ms"] = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)

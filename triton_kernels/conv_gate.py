@@ -2,6 +2,7 @@
 fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per output strip:
 
     u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo)
+       [+ a↑ on the tiles a↑'s mask marks                           (a residual Add between conv and unary)]
     v↑ = f(acc + u↑) - f(acc), acc += u↑ if asked                   (when a unary op sits between; else v↑ = u↑)
     y↑, residual, rolling, scale, mask: the sparsifier's rule on v↑ (sparsify.py)
     v↑ and its mask (the reached tiles) stored too, if other nodes read v↑
@@ -29,7 +30,7 @@ from .sparsify import GATES, _stamps, clear_strip, finish_scales, gate_and_store
 def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, out_ptr, mask_ptr, sumsq_ptr,
-    done_ptr, scale_ptr, v_ptr, v_mask_ptr,
+    done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr,
     # sizes
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
     # geometry
@@ -40,7 +41,7 @@ def _conv_gate_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
-    STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr,
+    STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -75,17 +76,28 @@ def _conv_gate_kernel(
             tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
             row_sum = 0.0
-        if tl.max(reached, axis=0) + EVERY_STRIP > 0:
+        if ADD:
+            added = tl.load(add_mask_ptr + units, mask=tw < OTW, other=0)
+            busy = tl.max(reached, axis=0) + tl.max((added != 0).to(tl.int32), axis=0) + EVERY_STRIP
+        else:
+            busy = tl.max(reached, axis=0) + EVERY_STRIP
+        if busy > 0:
             # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
             u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
             on = tl.reshape(reached, (TILE_H, STRIP, TILE_W))[None, :, :, :] != 0
+            v_mask = edge_bits(inside & on, TILE_H, TILE_W)
+            if ADD:  # the Add's increment and mask (the OR), as the binary kernel would give them
+                marked = (added != 0)[None, None, :, None]
+                u += tl.load(add_ptr + offsets, mask=inside & marked, other=0.0)
+                on = on | marked
+                v_mask = v_mask | added
             if UNARY >= 0:
                 v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
             else:
                 v = tl.where(inside, u, 0.0)
             if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
                 tl.store(v_ptr + offsets, v, mask=inside)
-                tl.store(v_mask_ptr + units, edge_bits(inside & on, TILE_H, TILE_W), mask=tw < OTW)
+                tl.store(v_mask_ptr + units, v_mask, mask=tw < OTW)
             row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, stamp_ptr,
                                       step, out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
                                       TILE_GATE)
@@ -101,7 +113,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
               out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
-              stamps=None):
+              stamps=None, add=None):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
@@ -109,7 +121,8 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's;
     `keep` = (v↑ float32 of `out_shape`, its mask int32): buffers that also receive the unary's increment
     and mask (the reached tiles, as unary_increment's) for other readers of v↑. `stamps` as sparsify's: a
-    strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's)."""
+    strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's). `add` =
+    (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"conv_gate: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     if gate not in GATES:
@@ -138,6 +151,10 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
     sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
     stamp, step = _stamps("conv_gate", stamps, grid_shape, x.device)
+    addend, add_mask = add or (out, mask)
+    if add is not None:
+        check_tensors("conv_gate", addend=addend, shape=out_shape)
+        check_tensors("conv_gate", dtype=torch.int32, add_mask=add_mask, shape=grid_shape)
     v, v_mask = keep or (out, mask)
     if keep is not None:
         check_tensors("conv_gate", v=v, shape=out_shape)
@@ -146,13 +163,13 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     _, ocb, oth, otw = grid_shape
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
-        x, w, in_mask, acc, residual, rolling, stamp, step, out, mask, sumsq, done, scale, v, v_mask,
+        x, w, in_mask, acc, residual, rolling, stamp, step, out, mask, sumsq, done, scale, v, v_mask, addend, add_mask,
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
         *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
-        STORE_V=keep is not None, EVERY_STRIP=int(stamps is None or gate == "tile"),
+        STORE_V=keep is not None, EVERY_STRIP=int(stamps is None or gate == "tile"), ADD=add is not None,
     )
     return out, mask

@@ -15,13 +15,14 @@ import contextlib
 import os
 import warnings
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from .. import tiles
 from ..errors import EvconvError
-from ..ir import Graph
+from ..ir import Graph, Node
 from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate
@@ -143,25 +144,21 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                    and n.inputs[0] not in self.accumulated]
         self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
         self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
-        # a conv whose increment only a unary kernel reads, that unary and a sparsifier of its increment make a
-        # layer one conv_gate kernel can run (where the capture measures it faster; on a CPU, always); it runs
-        # at the unary's node, and stores the unary's increment too where anything else needs it
-        layers = {}
-        for n in graph.nodes:
-            unary = producers.get(n.inputs[0]) if n.op == "Sparsify" else None
-            conv = producers.get(unary.inputs[0]) if unary is not None and unary.name in self._unary_kernel else None
-            if (conv is not None and conv.name in kernel_convs and conv.name not in layers
-                    and len(readers[unary.inputs[0]]) == 1 and unary.inputs[0] not in self.output_names):
-                layers[conv.name] = (n, conv, unary)
-        self._layer_before = {sparsifier.name: (conv, unary) for sparsifier, conv, unary in layers.values()}
-        self._layer_of_conv = {conv.name: sparsifier for sparsifier, conv, _ in layers.values()}
-        self._layer_at = {node.name: sparsifier for sparsifier, conv, unary in layers.values() for node in (conv, unary)}
-        self._kept = {unary.name: (torch.zeros(shape, device=self.device),
-                                   torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
-                      for _, _, unary in layers.values() for v in unary.outputs for shape in [graph.values[v].shape]
+        # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
+        # that unary and a sparsifier of its increment make a layer one conv_gate kernel can run (where the
+        # capture measures it faster; on a CPU, always); it stores the unary's increment too where anything
+        # else needs it
+        self._layers = {layer.conv.name: layer for layer in _layers(graph, kernel_convs, self._unary_kernel,
+                                                                     self._binary_kernel, self.accumulated)}
+        self._layer_at = {node.name: layer for layer in self._layers.values() for node in layer.nodes + (layer.sparsifier,)}
+        self._kept = {layer.unary.name: (torch.zeros(shape, device=self.device),
+                                         torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
+                      for layer in self._layers.values() for v in layer.unary.outputs
+                      for shape in [graph.values[v].shape]
                       if len(readers[v]) > 1 or v in self.output_names or v in self.accumulated}
-        self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its unary's node to its sparsifier's
-        self.fused_convs: set[str] = set(self._layer_of_conv)
+        self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its kernel's node to its sparsifier's
+        self._addends: dict[str, tuple] = {}  # each residual layer's other increment and mask, kept by a timed warm-up
+        self.fused_convs: set[str] = set(self._layers)
         self.fuse_layers = True  # False: no layer runs as one kernel (the unfused step, to measure against)
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
         # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
@@ -323,12 +320,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name, (node, args, in_mask) in inputs.items():
                     ways[name] = {"dense": time(lambda: self._dense_conv(node, args)),
                                   "masked": time(lambda: self._masked_conv(node, args, in_mask))}
-                    sparsifier = self._layer_of_conv.get(name)
-                    if sparsifier is not None and self.fuse_layers and self._kernel_gate(sparsifier) is not None:
+                    if name in self.layers and self.fuse_layers:
+                        layer = self._layers[name]
                         y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
-                        rest = time(lambda: self._layer_rest(sparsifier, y, y_mask))
+                        rest = time(lambda: self._layer_rest(layer, y, y_mask))
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
-                        ways[name]["fused"] = time(lambda: self._fused_layer(sparsifier, args[0], in_mask))
+                        ways[name]["fused"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                 best = {name: min(times, key=times.get) for name, times in ways.items()}
                 return ({name for name, way in best.items() if way == "dense"},
                         {name for name, way in best.items() if way == "fused"})
@@ -337,21 +334,27 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                               "of their output tiles computed")
                 fraction = DENSE_FRACTION
         dense = {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
-        return dense, set(self._layer_of_conv) - dense if self.fuse_layers else set()
+        return dense, set(self._layers) - dense if self.fuse_layers else set()
 
-    def _fused_layer(self, sparsifier, x, in_mask):
+    def _layer_inputs(self, layer, x, in_mask):
+        """The increments and masks a layer's nodes read, with x↑ its conv's output (or input: the kernel's)."""
+        incs, masks = {layer.conv.outputs[0]: x}, {layer.conv.outputs[0]: in_mask}
+        if layer.add is not None:
+            incs[layer.addend], masks[layer.addend] = self._addends[layer.conv.name]
+        return incs, masks
+
+    def _fused_layer(self, layer, x, in_mask):
         """The layer's one kernel on its conv's input; its sparsifier's y↑."""
-        self._conv_gate(sparsifier, x, in_mask)
-        return self._layer_out.pop(sparsifier.name)[0]
+        self._conv_gate(layer, *self._layer_inputs(layer, x, in_mask))
+        return self._layer_out.pop(layer.sparsifier.name)[0]
 
-    def _layer_rest(self, sparsifier, y, y_mask):
-        """The unary and the sparsifier after a layer's conv as the unfused step runs them, on its y↑."""
-        _, unary = self._layer_before[sparsifier.name]
-        incs, masks = {unary.inputs[0]: y}, {unary.inputs[0]: y_mask}
-        for node in (unary, sparsifier):
+    def _layer_rest(self, layer, y, y_mask):
+        """The nodes after a layer's conv as the unfused step runs them, on its y↑."""
+        incs, masks = self._layer_inputs(layer, y, y_mask)
+        for node in layer.nodes[1:] + (layer.sparsifier,):
             outs, out_masks, _ = self._node_increment(node, incs, masks)
             incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
-        return incs[sparsifier.outputs[0]]
+        return incs[layer.sparsifier.outputs[0]]
 
     # ---------------------------------------------------------------- device hooks of the step
     @property
@@ -368,14 +371,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _node_increment(self, node, incs, masks):
         layer = self._layer_at.get(node.name)
-        if layer is not None and self._fusion(layer) == "layer":
-            x = node.inputs[0]
-            if node.name == self._layer_before[layer.name][1].name:
-                return self._conv_gate(layer, incs[x], masks[x])
-            return [incs[x]], [masks[x]], lambda: 0  # the conv: a stand-in (its unary's node runs the layer)
-        if node.op == "Sparsify" and self._fusion(node) == "layer":
-            y, mask = self._layer_out.pop(node.name)
-            return [y], [mask], lambda: 0
+        if layer is not None and self._fusion(layer.sparsifier) == "layer":
+            if node.name == layer.sparsifier.name:
+                y, mask = self._layer_out.pop(node.name)
+                return [y], [mask], lambda: 0
+            if node.name == layer.kernel_node.name:
+                return self._conv_gate(layer, incs, masks)
+            x = node.inputs[0]  # a stand-in: the conv's is its input, the unary's after an Add the kernel's v↑
+            return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
             x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
             return [incs[x]], [masks[x]], lambda: 0
@@ -392,6 +395,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if node.op == "Sparsify":
             return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]])
         if node.name in self._binary_kernel:
+            if self._conv_inputs is not None and layer is not None:  # a timed warm-up: the layer's other input
+                self._addends[layer.conv.name] = (incs[layer.addend].clone(), masks[layer.addend].clone())
             return self._binary_increment(node, incs, masks)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
@@ -506,13 +511,22 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return gate if gate in SPARSIFY_KERNEL_GATES and len(self.graph.values[node.outputs[0]].shape) == 4 else None
 
     @property
+    def layers(self) -> dict[str, str]:
+        """The layers one conv_gate kernel can run: {conv: the sparsifier the layer ends in}."""
+        return {conv: layer.sparsifier.name for conv, layer in self._layers.items()
+                if self._kernel_gate(layer.sparsifier) is not None}
+
+    @property
+    def fused_layers(self) -> set[str]:
+        """The convs whose layers a step without layer stats runs as one conv_gate kernel."""
+        return set(self.layers) & (self.fused_convs - self.dense_convs) if self.fuse_layers else set()
+
+    @property
     def fused_nodes(self) -> set[str]:
         """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, unary
         and sparsifier (the sparsifier's kernel time is the layer's)."""
-        return {name for conv_name, sparsifier in self._layer_of_conv.items()
-                if self.fuse_layers and conv_name in self.fused_convs - self.dense_convs
-                and self._kernel_gate(sparsifier) is not None
-                for name in (conv_name, self._layer_before[sparsifier.name][1].name, sparsifier.name)}
+        return {name for conv in self.fused_layers for layer in [self._layers[conv]]
+                for name in [node.name for node in layer.nodes] + [layer.sparsifier.name]}
 
     def _fusion(self, node) -> str | None:
         """How sparsifier `node` runs now: "layer" (the conv and the unary before it, and itself, in one
@@ -520,26 +534,28 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         layer stats, which time and count every node on its own."""
         if self.collect_stats or self._kernel_gate(node) is None:
             return None
-        conv = self._layer_before.get(node.name, (None,))[0]
-        if self.fuse_layers and conv is not None and conv.name in self.fused_convs - self.dense_convs:
+        layer = self._layer_at.get(node.name)
+        if self.fuse_layers and layer is not None and layer.conv.name in self.fused_convs - self.dense_convs:
             return "layer"
         return "unary" if node.name in self._unary_before and not self._passes_through(node) else None
 
-    def _conv_gate(self, node, x, in_mask):
-        """The layer that ends in sparsifier `node`, in one kernel, at its unary's node: x↑ and its mask are
-        the conv's input's. Keeps the sparsifier's (y↑, mask) for its node; returns the unary's increment
-        (a stand-in where only the sparsifier reads it)."""
-        conv, unary = self._layer_before[node.name]
+    def _conv_gate(self, layer, incs, masks):
+        """The layer in one kernel, at its kernel node (every input computed by then): x↑ and its mask are the
+        conv's input's (the conv's stand-in). Keeps the sparsifier's (y↑, mask) for its node; returns the
+        unary's increment (a stand-in where only the sparsifier reads it)."""
+        conv, unary, node = layer.conv, layer.unary, layer.sparsifier
+        x, in_mask = incs[conv.outputs[0]], masks[conv.outputs[0]]
         name, u = node.outputs[0], unary.inputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
         kept = self._kept.get(unary.name)
-        self._layer_out[node.name] = conv_gate(
+        add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
+        self._layer_out[name] = conv_gate(
             x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
             self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale, node.attrs["threshold"],
             ROLLING_WEIGHT, fused, conv.op == "ConvTranspose", self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
-            stamps=self._stamps(name))
+            stamps=self._stamps(name), add=add)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
@@ -593,6 +609,52 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             selected &= top.reshape(norms.shape)
         area = selected.repeat_interleave(spec.channels, 1).repeat_interleave(spec.height, 2).repeat_interleave(spec.width, 3)
         return area[:, :c, :h, :w]
+
+
+class Layer(NamedTuple):
+    """conv -> [Add of another increment] -> unary -> sparsifier: what one conv_gate kernel runs."""
+    sparsifier: Node
+    conv: Node
+    unary: Node
+    add: Node | None = None
+    addend: str | None = None  # the Add's other input
+
+    @property
+    def nodes(self) -> tuple[Node, ...]:
+        """Before the sparsifier, in graph order."""
+        return (self.conv,) + ((self.add,) if self.add is not None else ()) + (self.unary,)
+
+    @property
+    def kernel_node(self) -> Node:
+        """Where the kernel runs: the last node before the unary, whose turn comes after every input's."""
+        return self.add if self.add is not None else self.unary
+
+
+def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulated) -> list[Layer]:
+    """Each sparsifier after a unary kernel whose input only that unary reads, produced by a kernel conv or by
+    an Add (of two variables) of a kernel conv's increment that only the Add reads and another increment."""
+    producers, readers = graph.producers(), graph.consumers()
+
+    def read_once(value):  # by one node, and not a graph output
+        return len(readers.get(value, ())) == 1 and value not in graph.outputs
+
+    layers, convs = [], set()
+    for node in graph.nodes:
+        unary = producers.get(node.inputs[0]) if node.op == "Sparsify" else None
+        if unary is None or unary.name not in unary_kernels or not read_once(unary.inputs[0]):
+            continue  # (the unary's input accumulates: the kernel updates it)
+        source, add, addend = producers.get(unary.inputs[0]), None, None
+        if source is not None and source.op == "Add" and source.name in binary_kernels:
+            convs_in = [v for v in source.inputs if v in producers and producers[v].name in kernel_convs
+                        and read_once(v) and v not in accumulated]
+            if not convs_in or source.inputs[0] == source.inputs[1]:
+                continue
+            add, addend = source, next(v for v in source.inputs if v != convs_in[0])
+            source = producers[convs_in[0]]
+        if source is not None and source.name in kernel_convs and source.name not in convs:
+            convs.add(source.name)
+            layers.append(Layer(node, source, unary, add, addend))
+    return layers
 
 
 def _graph_ms(run, repeats: int = 20) -> float:
