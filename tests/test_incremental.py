@@ -227,7 +227,8 @@ def test_dense_convs_equal_the_masked_ones(every):
 def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monkeypatch):
     """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; the
     ways of running it (dense, masked and, for a conv heading a layer, the one conv_gate kernel against the
-    faster way plus the unary and sparsifier after it) give the same increment there, and the way the timer
+    faster way plus the nodes after it up to the sparsifier, a residual Add's other input as the warm-up had
+    it) give the same increment there, and the way the timer
     finds fastest is kept; a timer that fails (a card refusing a capture) leaves the fraction rule, with a
     warning."""
     if "triton" not in INCREMENTAL_EXECUTORS:
@@ -241,7 +242,8 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", layer_stats=False)
     gpu.step(frames[0])  # (a refresh)
     executor, convs = gpu.executor, [n.name for n in gpu.graph.nodes if n.op == "Conv"]
-    assert executor.dense_from == "measured" and executor.fused_convs == {"res1"}  # res1 -> res1_relu -> sparsifier
+    layers = {"res1", "res2"}  # res1 -> res1_relu -> sparsifier; res2 -> res_add (+ h) -> res_relu -> sparsifier
+    assert executor.dense_from == "measured" and executor.fused_convs == layers
     saved = {key: buffer.clone() for key, buffer in executor.state.items()}
 
     def restore():
@@ -256,7 +258,7 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
         restore()
 
     def timer(times):
-        """Each conv is timed dense, masked (and res1 then the rest of its layer, and fused): these times in turn."""
+        """Each conv is timed dense, masked (and a layer's then the rest of it, and fused): these times in turn."""
         def time(run):
             restore()  # so that every way starts from one state and their increments compare
             result = run()
@@ -265,10 +267,10 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
         return time
 
     ways = {c: [1.0, 2.0] if i == 0 else [2.0, 1.0] for i, c in enumerate(convs)}  # the first faster dense
-    for fused_ms, fused in ((1.5, {"res1"}), (2.5, set())):  # res1: masked 1 + rest 1 against fused
+    for fused_ms, fused in ((1.5, layers), (2.5, set())):  # masked 1 + rest 1 against fused
         warm_up()
         runs = []
-        times = [t for c in convs for t in ways[c] + ([1.0, fused_ms] if c == "res1" else [])]
+        times = [t for c in convs for t in ways[c] + ([1.0, fused_ms] if c in layers else [])]
         assert executor._chosen_ways(timer(times)) == ({convs[0]}, fused) and len(runs) == len(times)
     pairs = [runs[i:i + 2] for i in range(0, len(runs), 2)]  # (dense, masked), ..., (rest, fused) of res1, ...
     for first, second in pairs:
