@@ -150,7 +150,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # else needs it
         self._layers = {layer.conv.name: layer for layer in _layers(graph, kernel_convs, self._unary_kernel,
                                                                      self._binary_kernel, self.accumulated)}
-        self._layer_at = {node.name: layer for layer in self._layers.values() for node in layer.nodes + (layer.sparsifier,)}
+        self._layer_at = {node.name: layer for layer in self._layers.values()
+                          for node in layer.nodes + (layer.sparsifier,)}
         self._kept = {layer.unary.name: (torch.zeros(shape, device=self.device),
                                          torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
                       for layer in self._layers.values() for v in layer.unary.outputs
