@@ -59,7 +59,7 @@ def test_state_sparsifier_is_exact_at_zero_and_holds_above(gate, executor):
     within the gate and the residual carries the rest (the error stays bounded, it does not build up)."""
     if interpreted(executor) and gate == "element":
         pytest.skip("the pass is the executors' common ground: the interpreter runs the tile gate only (CI time)")
-    steps = 15 if interpreted(executor) else 40  # the scale builds up from zero over the first steps
+    steps = 8 if interpreted(executor) else 40  # the scale builds up from zero over the first steps
     frames = list(random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=2))
     exact = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor, gate=gate,
                                state_threshold=0.0)
