@@ -21,7 +21,7 @@ from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
-from evconv.triton_kernels.sparsify import GATES, rolling_stamps, sparsify
+from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
 
@@ -57,12 +57,12 @@ def variants():
     for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
         grid = tile.grid(x.shape)
         for gate, lazy in itertools.product(GATES, (False, True)):
-            stamps = rolling_stamps(grid, "cpu") if lazy else None
+            skip = SkipState.zeros(grid, "cpu") if lazy else None
             yield f"sparsify {gate} lazy={lazy} {tile}", lambda: sparsify(
-                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, stamps=stamps)
+                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=skip)
             yield f"sparsify {gate} lazy={lazy} after Relu {tile}", lambda: sparsify(
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
-                before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), stamps=stamps)
+                before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",
@@ -95,12 +95,12 @@ def variants():
             ("Relu", "element", None, add), ("Relu", "element", keep, add)] if name == "3x3" else [])
         for (op, gate, kept, added), lazy in itertools.product(fusions, (False, True)):
             unary = (op, state[0], 0.0, True) if op else None
-            stamps = rolling_stamps(tile.grid(out_shape), "cpu") if lazy else None
+            skip = SkipState.zeros(tile.grid(out_shape), "cpu") if lazy else None
             yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None} add={added is not None} "
                    f"lazy={lazy}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
-                                     keep=kept, stamps=stamps, add=added))
+                                     keep=kept, skip=skip, add=added))
 
 
 def tiles_mask(x, tile):

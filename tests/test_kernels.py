@@ -26,7 +26,7 @@ from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment  # noqa: E402,E501
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
-from evconv.triton_kernels.sparsify import current_rolling, rolling_stamps, sparsify, sparsify_scratch  # noqa: E402,E501
+from evconv.triton_kernels.sparsify import SkipState, current_rolling, sparsify, sparsify_scratch  # noqa: E402,E501
 
 TILE = tiles.TileSpec(4, 4, 4)
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
@@ -141,31 +141,45 @@ def test_sparsify_rounds_each_batch_row_by_its_own_scale(gate):
     with pytest.raises(KernelInputError, match="scale"):
         sparsify(_t(x), _t(np.zeros(shape, np.float32)), _t(rolling), _t(scale[:1]), 0.5, 0.02, TILE)
 
-def test_sparsify_with_stamps_reads_only_marked_strips_and_keeps_the_rule():
-    """stamps=: over a stream of steps (random tiles, none, one, a corner, all), the element gate with lazily
-    decayed rolling averages equals the reference step by step (y↑, mask, residual, the rolling average it
-    keeps, scale); a step whose mask marks nothing leaves residual, rolling and stamps as they were and
-    zeroes only the y↑ the last step had set."""
+@pytest.mark.parametrize("gate", ["element", "tile"])
+def test_sparsify_with_skip_reads_only_marked_strips_and_keeps_the_rule(gate):
+    """skip=: over a stream of steps (random tiles, none, one, a corner, all, then idle steps), the gate with
+    lazily decayed rolling averages equals the rule run on every strip step by step (y↑, mask, residual, the
+    rolling average it keeps, scale; for the element gate the torch reference too); a step whose mask marks
+    nothing leaves residual, rolling and stamps as they were (element gate), and the tile gate emits a held
+    residual on an idle step once the shrinking scale lets it."""
     rng = np.random.default_rng(11)
     shape = (2, 6, 9, 23)
     rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0])
-    lazy, ref = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)] for _ in range(2))
-    stamps = rolling_stamps(TILE.grid(shape), DEVICE)
+    lazy, full = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)] for _ in range(2))
+    skip = SkipState.zeros(TILE.grid(shape), DEVICE)
     out, mask = torch.zeros(shape, device=DEVICE), torch.zeros(TILE.grid(shape), dtype=torch.int32, device=DEVICE)
-    steps = ("random", "none", "one", "corner", "all", "random", "none")
+    threshold = 0.3 if gate == "element" else 1.5  # the tile gate holds most units at first
+    weight = 0.2  # a short rolling average: idle steps shrink the scale (and k) fast
+    steps = ("random", "none", "one", "corner", "all", "random") + ("none",) * 5
+    emitted_idle = False
     for activity in steps:
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
-        untouched = [t.clone() for t in (lazy[0], lazy[1], stamps[0])]
-        y, y_mask = sparsify(_t(x), *lazy, 0.3, 0.02, TILE, out=out, mask=mask, in_mask=_t(tiles.tile_mask(x, TILE)),
-                             stamps=stamps)
-        y_ref, mask_ref = reference.sparsify(_t(x), *ref, 0.3, 0.02, TILE)
-        torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-6)
-        torch.testing.assert_close(y_mask, mask_ref, rtol=0, atol=0)
-        for got, want in zip((lazy[0], current_rolling(lazy[1], stamps, 0.02, TILE), lazy[2]), ref):
-            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
-        if activity == "none":
-            assert all(torch.equal(a, b) for a, b in zip(untouched, (lazy[0], lazy[1], stamps[0])))
-    assert int(stamps[1]) == len(steps) and 0 < int(stamps[0].min()) < int(stamps[0].max())
+        untouched = [t.clone() for t in (lazy[0], lazy[1], skip.stamps)]
+        y, y_mask = sparsify(_t(x), *lazy, threshold, weight, TILE, out=out, mask=mask, gate=gate,
+                             in_mask=_t(tiles.tile_mask(x, TILE)), skip=skip)
+        want, want_mask = sparsify(_t(x), *full, threshold, weight, TILE, gate=gate)
+        torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(y_mask, want_mask, rtol=0, atol=0)
+        for got, expected in zip((lazy[0], current_rolling(lazy[1], skip, weight, TILE), lazy[2]), full):
+            torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+        if activity == "none" and gate == "element":
+            assert all(torch.equal(a, b) for a, b in zip(untouched, (lazy[0], lazy[1], skip.stamps)))
+        emitted_idle |= activity == "none" and bool(y.any())
+    assert int(skip.step) == len(steps) and 0 < int(skip.stamps.min()) < int(skip.stamps.max())
+    assert emitted_idle == (gate == "tile")
+    if gate == "element":
+        ref = [t.clone() for t in full]  # the state both have now
+        for activity in ("random", "all"):
+            x = _t((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32))
+            y, _ = sparsify(x, *lazy, threshold, weight, TILE, out=out, mask=mask, in_mask=reference.tile_mask(x, TILE),
+                            skip=skip)
+            torch.testing.assert_close(y, reference.sparsify(x, *ref, threshold, weight, TILE)[0], rtol=1e-5, atol=1e-6)
 
 
 CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
@@ -363,7 +377,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
     and for the element gate the torch reference of the three. Run four times on the same state (the scale the
-    last call wrote is the next one's k; two inputs), the fused layer with stamps (the strips it reaches nowhere
+    last call wrote is the next one's k; two inputs), the fused layer with `skip` (the strips it reaches nowhere
     skipped, their rolling averages decayed lazily), the others without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's."""
     from evconv.triton_kernels.conv_gate import conv_gate
@@ -382,7 +396,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
              (rng.standard_normal(out_shape) * 0.05).astype(np.float32), *_rolling(out_shape, rng, rows=[0.4, 0.9])]
     fused, apart, ref = ([_t(a.copy()) for a in state] for _ in range(3))
-    stamps = rolling_stamps(TILE.grid(out_shape), DEVICE)
+    skip = SkipState.zeros(TILE.grid(out_shape), DEVICE)
     out, out_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
                                                                         device=DEVICE)
     for call in range(2):
@@ -395,9 +409,9 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
             keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                             device=DEVICE))
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, stamps=stamps,
+                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
                             add=addend)
-            now = [*fused[:2], current_rolling(fused[2], stamps, 0.02, TILE), fused[3]]
+            now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
             u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
             if add:
                 u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)

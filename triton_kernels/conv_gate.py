@@ -9,7 +9,7 @@ fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per ou
 
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
 tiles and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
-the strips it reaches (with `stamps`, the rolling averages of the others decay lazily, sparsify.py; without,
+the strips it reaches (with `skip`, the rolling averages of the others decay lazily, sparsify.py; without,
 on every strip), the others only clear what the last call left set. No conv-mask kernel, no work list, u↑
 never stored: one launch where the unfused layer takes three or four (conv mask, conv, [unary,] sparsify),
 and no full-tensor pass.
@@ -23,14 +23,14 @@ import triton.language as tl
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, unary_increment_of
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
-from .sparsify import GATES, _stamps, clear_strip, finish_scales, gate_and_store, sparsify_scratch
+from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
 @triton.jit
 def _conv_gate_kernel(
     # pointers
-    x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, out_ptr, mask_ptr, sumsq_ptr,
-    done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr,
+    x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
+    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr,
     # sizes
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
     # geometry
@@ -81,6 +81,8 @@ def _conv_gate_kernel(
             busy = tl.max(reached, axis=0) + tl.max((added != 0).to(tl.int32), axis=0) + EVERY_STRIP
         else:
             busy = tl.max(reached, axis=0) + EVERY_STRIP
+        if TILE_GATE:
+            busy += held_passes(held_ptr, units, tw < OTW, threshold * tl.load(scale_ptr + n))
         if busy > 0:
             # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
             u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
@@ -99,9 +101,9 @@ def _conv_gate_kernel(
                 tl.store(v_ptr + offsets, v, mask=inside)
                 tl.store(v_mask_ptr + units, v_mask, mask=tw < OTW)
             row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, stamp_ptr,
-                                      step, out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H, TILE_W,
-                                      TILE_GATE)
-        else:  # reached nowhere: v↑ = 0, and the sparsifier's rule leaves all but y↑ as it is
+                                      step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H,
+                                      TILE_W, TILE_GATE)
+        else:  # reached nowhere (and nothing held to emit): v↑ = 0, and the rule leaves all but y↑ as it is
             clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW)
             if STORE_V:
                 clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
@@ -113,14 +115,14 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
               out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
-              stamps=None, add=None):
+              skip=None, add=None):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
     `unary` = (op, acc, alpha, update): f and the conv output's accumulator (float32, updated in place if
     `update`), or None for y↑ = the sparsified conv increment; `gate`, `out`, `mask`, `scratch` as sparsify's;
     `keep` = (v↑ float32 of `out_shape`, its mask int32): buffers that also receive the unary's increment
-    and mask (the reached tiles, as unary_increment's) for other readers of v↑. `stamps` as sparsify's: a
+    and mask (the reached tiles, as unary_increment's) for other readers of v↑. `skip` as sparsify's: a
     strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's). `add` =
     (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f."""
     if x.dtype not in STORAGE:
@@ -150,7 +152,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
     sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
-    stamp, step = _stamps("conv_gate", stamps, grid_shape, x.device)
+    lazy = SkipState.checked("conv_gate", skip, grid_shape, x.device)
     addend, add_mask = add or (out, mask)
     if add is not None:
         check_tensors("conv_gate", addend=addend, shape=out_shape)
@@ -163,13 +165,14 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     _, ocb, oth, otw = grid_shape
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
-        x, w, in_mask, acc, residual, rolling, stamp, step, out, mask, sumsq, done, scale, v, v_mask, addend, add_mask,
+        x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
+        v_mask, addend, add_mask,
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
         *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
-        STORE_V=keep is not None, EVERY_STRIP=int(stamps is None or gate == "tile"), ADD=add is not None,
+        STORE_V=keep is not None, EVERY_STRIP=int(skip is None), ADD=add is not None,
     )
     return out, mask

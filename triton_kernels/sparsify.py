@@ -13,17 +13,19 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
               step is one launch
     mask    = the edge bits of y↑ per (channel block, tile)
     (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
-Work that follows the activity (`stamps=`, the executor's fast step; the element gate): a strip of tiles
-that x↑'s mask marks nowhere is not read. x↑ = 0 there, so nothing of it changes but y↑ (zeroed, and only
-where its old mask says it was set: `out` and `mask` are the last call's) and its rolling averages, whose
-decay waits in a step stamp per (channel block, tile) and is applied, (1 - w)^age, when the tile next
-moves. Without stamps (and for the tile gate, which may emit a held residual without new input) every
-strip runs the rule.
+Work that follows the activity (`skip=`, the executor's fast step): a strip of tiles that x↑'s mask marks
+nowhere is not read. x↑ = 0 there, so nothing of it changes but y↑ (zeroed, and only where its old mask
+says it was set: `out` and `mask` are the last call's) and its rolling averages, whose decay waits in a
+step stamp per (channel block, tile) and is applied, (1 - w)^age, when the tile next moves; for the tile
+gate, which may emit a held residual without new input once k shrinks, a strip is also read where the
+RMS of a unit's held residual (kept per unit) passes k. Without `skip` every strip runs the rule.
 Fused with the unary nonlinearity before it (`before=`, when the sparsifier is that increment's only reader):
 x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's rule), acc += u↑ if asked, in the
 same pass: one launch and one write and read of x↑ fewer.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import triton
@@ -38,8 +40,8 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 @triton.jit
 def _sparsify_kernel(
     # pointers
-    x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr, acc_ptr,
-    in_mask_ptr,
+    x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
+    acc_ptr, in_mask_ptr,
     # sizes
     N, C, H, W, CB, TH, TW, TS, ROW_NUMEL,
     # rule
@@ -54,7 +56,10 @@ def _sparsify_kernel(
     units = ((n * CB + cb) * TH + th) * TW + tw
     marked = tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0  # where x↑ (u↑, fused) may be non-zero
     step = tl.load(step_ptr)
-    if tl.max(marked.to(tl.int32), axis=0) + EVERY_STRIP > 0:
+    busy = tl.max(marked.to(tl.int32), axis=0) + EVERY_STRIP
+    if TILE_GATE:
+        busy += held_passes(held_ptr, units, tw < TW, threshold * tl.load(scale_ptr + n))
+    if busy > 0:
         if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment, applied where u↑'s tile is active
             on = inside & marked[None, None, :, None]
             x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
@@ -62,20 +67,21 @@ def _sparsify_kernel(
         else:
             x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
-                                                    stamp_ptr, step, out_ptr, mask_ptr, scale_ptr, threshold,
-                                                    rolling_weight, TILE_H, TILE_W, TILE_GATE))
+                                                    stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr,
+                                                    threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE))
     else:
         clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW)
     finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
 @triton.jit
-def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, step, out_ptr,
-                   mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, step, held_ptr,
+                   out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                    TILE_GATE: tl.constexpr):
     """The rule on x↑, a (BLOCK_C, TILE_H, STRIP, TILE_W) block of batch row n at `offsets`: y↑, residual,
-    rolling (brought up to date from its units' stamps, then stamped) and the strip's mask words (`units`)
-    stored; returns the block's change of row n's sum of rolling squares beyond its decay."""
+    rolling (brought up to date from its units' stamps, then stamped), the strip's mask words (`units`) and,
+    for the tile gate, the RMS of each unit's new residual stored; returns the block's change of row n's sum
+    of rolling squares beyond its decay."""
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     age = step - tl.load(stamp_ptr + units, mask=units_ok, other=0)  # steps since the unit's rolling was current
     decay = 1.0 - rolling_weight
@@ -84,10 +90,7 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     k = threshold * tl.load(scale_ptr + n)
     carried = residual + x
     if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
-        squares = carried.to(tl.float64) * carried.to(tl.float64)
-        count = tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=3), axis=1), axis=0)
-        rms = tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=3), axis=1), axis=0) / tl.maximum(count, 1.0))
-        emitted = tl.where((rms > k.to(tl.float64))[None, None, :, None], carried, 0.0)
+        emitted = tl.where((unit_rms(carried, inside) > k.to(tl.float64))[None, None, :, None], carried, 0.0)
     else:  # each changed value rounded to a multiple of k; an unchanged one holds its residual
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
@@ -95,13 +98,32 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     stored = emitted.to(out_ptr.dtype.element_ty)  # fp16 storage: its rounding goes into the residual
     emitted = stored.to(tl.float32)
     tl.store(out_ptr + offsets, stored, mask=inside)
-    tl.store(residual_ptr + offsets, carried - emitted, mask=inside)
+    residual = carried - emitted
+    tl.store(residual_ptr + offsets, residual, mask=inside)
+    if TILE_GATE:  # what an idle step's gate would see: the same fp64 sums of the same values
+        tl.store(held_ptr + units, unit_rms(residual, inside), mask=units_ok)
     tl.store(rolling_ptr + offsets, before + rolling_weight * (x - before), mask=inside)
     tl.store(stamp_ptr + units, step + 1, mask=units_ok)
     tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
     # rolling² - (decay · before)² = w x↑ (2 decay · before + w x↑): no cancellation where x↑ is small
     change = rolling_weight * x * (2.0 * decay * before + rolling_weight * x)
     return tl.sum(tl.sum(tl.sum(tl.sum(change, axis=3), axis=2), axis=1), axis=0)
+
+
+@triton.jit
+def unit_rms(values, inside):
+    """(BLOCK_C, TILE_H, STRIP, TILE_W) -> (STRIP,) float64: each (channel block, tile) unit's RMS over its
+    in-bounds values."""
+    squares = values.to(tl.float64) * values.to(tl.float64)
+    count = tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=3), axis=1), axis=0)
+    return tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=3), axis=1), axis=0) / tl.maximum(count, 1.0))
+
+
+@triton.jit
+def held_passes(held_ptr, units, units_ok, k):
+    """1 where a unit of the strip holds a residual whose RMS passes k (the tile gate emits it), else 0."""
+    held = tl.load(held_ptr + units, mask=units_ok, other=0.0)
+    return tl.max((held > k.to(tl.float64)).to(tl.int32), axis=0)
 
 
 @triton.jit
@@ -132,16 +154,16 @@ def finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
-             in_mask: torch.Tensor | None = None, stamps: tuple[torch.Tensor, torch.Tensor] | None = None):
+             in_mask: torch.Tensor | None = None, skip: SkipState | None = None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
     (emit a whole (channel block, tile) unit whose carried RMS passes k, else hold it). `out`, `mask` and
     `scratch` (`sparsify_scratch`: zeros, which the kernel leaves as zeros) may be planned buffers; `out`
     may be float16 (y↑ as stored, its rounding kept in the residual). `in_mask`: x↑'s tile mask (None: every
-    tile may be non-zero). `stamps` = (`rolling_stamps`: the step of each unit's rolling average, the step
-    count): rolling is then stored lazily (`current_rolling` reads it) and strips in_mask leaves idle are
-    skipped, with `out` and `mask` the previous call's (zeros at first). `before` = (op, acc, alpha, update)
+    tile may be non-zero). `skip` (`SkipState.zeros` at first): rolling is then stored lazily
+    (`current_rolling` reads it) and strips in_mask leaves idle are skipped, with `out` and `mask` the
+    previous call's (zeros at first). `before` = (op, acc, alpha, update)
     fuses the unary op whose increment x↑ would be: x is then u↑, its input increment, and in_mask u↑'s
     (elementwise.unary_increment's arguments)."""
     if gate not in GATES:
@@ -158,39 +180,50 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", sumsq=sumsq, shape=x.shape[:1])
     in_mask = torch.ones(grid_shape, dtype=torch.int32, device=x.device) if in_mask is None else in_mask
     check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=grid_shape)
-    stamp, step = _stamps("sparsify", stamps, grid_shape, x.device)
+    lazy = SkipState.checked("sparsify", skip, grid_shape, x.device)
     op, acc, alpha, update = before or ("", x, 0.0, False)
     if before is not None:
         if op not in UNARY_CODES:
             raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("sparsify", acc=acc, shape=x.shape)
     grid, sizes, meta = grid_args(x, tile)
-    _sparsify_kernel[grid](x, residual, rolling, stamp, step, out, mask, sumsq, done, scale, acc, in_mask,
+    _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
+                           acc, in_mask,
                            x.shape[0], *sizes, float(x[0].numel()), float(threshold), float(rolling_weight),
                            float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
-                           UPDATE_ACC=bool(update), EVERY_STRIP=int(stamps is None or gate == "tile"))
+                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None))
     return out, mask
 
 
-def _stamps(kernel: str, stamps, grid_shape, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """The rolling averages' (stamps, step) checked, or a stand-in (every unit current) when not kept."""
-    if stamps is None:
-        return rolling_stamps(grid_shape, device)
-    check_tensors(kernel, dtype=torch.int32, stamps=stamps[0], shape=grid_shape)
-    check_tensors(kernel, dtype=torch.int32, step=stamps[1], shape=(1,))
-    return stamps
+@dataclass(frozen=True)
+class SkipState:
+    """What a sparsifier keeps to skip the strips its input leaves idle: each (channel block, tile) unit's
+    rolling-average step stamp (int32), the step count (int32 (1,)) and the RMS of each unit's held residual
+    (float64; the tile gate's). Zeros: every average current, nothing held."""
+    stamps: torch.Tensor
+    step: torch.Tensor
+    held: torch.Tensor
+
+    @staticmethod
+    def zeros(grid_shape, device) -> SkipState:
+        return SkipState(torch.zeros(grid_shape, dtype=torch.int32, device=device),
+                         torch.zeros(1, dtype=torch.int32, device=device),
+                         torch.zeros(grid_shape, dtype=torch.float64, device=device))
+
+    @staticmethod
+    def checked(kernel: str, skip: SkipState | None, grid_shape, device) -> SkipState:
+        """`skip` checked, or a stand-in (every unit current; its updates unread) when none is kept."""
+        if skip is None:
+            return SkipState.zeros(grid_shape, device)
+        check_tensors(kernel, dtype=torch.int32, stamps=skip.stamps, shape=grid_shape)
+        check_tensors(kernel, dtype=torch.int32, step=skip.step, shape=(1,))
+        check_tensors(kernel, dtype=torch.float64, held=skip.held, shape=grid_shape)
+        return skip
 
 
-def rolling_stamps(grid_shape, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """A sparsifier's lazily decayed rolling average, from its first step: each unit's step stamp (int32 of
-    its tile mask's shape) and the step count (int32 (1,)), both zeros: the average is current."""
-    return torch.zeros(grid_shape, dtype=torch.int32, device=device), torch.zeros(1, dtype=torch.int32, device=device)
-
-
-def current_rolling(rolling: torch.Tensor, stamps: tuple[torch.Tensor, torch.Tensor], rolling_weight: float, tile):
+def current_rolling(rolling: torch.Tensor, skip: SkipState, rolling_weight: float, tile):
     """The rolling average as the rule keeps it (each unit's stored value decayed by (1 - w)^age)."""
-    stamp, step = stamps
-    age = (step - stamp).double()
+    age = (skip.step - skip.stamps).double()
     kept = (1.0 - rolling_weight) ** age
     n, c, h, w = rolling.shape
     expanded = kept.repeat_interleave(tile.channels, 1).repeat_interleave(tile.height, 2).repeat_interleave(tile.width, 3)

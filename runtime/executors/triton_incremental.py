@@ -28,7 +28,7 @@ from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate
 from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
-from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, rolling_stamps, sparsify, sparsify_scratch
+from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, row_scale,
                                 rows_first)
@@ -70,6 +70,7 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
 # convolutions use by default.
 PRECISIONS = {"fp32": (torch.float32, "ieee"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
+SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
 class TritonIncrementalExecutor(NumpyIncrementalExecutor):
@@ -92,11 +93,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                       for b in plan.buffers}
         self._scratch = {n.outputs[0]: sparsify_scratch(self.device, self.state[("scale", n.outputs[0])].numel())
                          for n in graph.nodes if n.op == "Sparsify"}
-        # the kernels' sparsifiers keep their rolling averages lazily: a step stamp per tile, and a step count
+        # the kernels' sparsifiers skip idle strips: rolling averages kept lazily (a step stamp per tile, a step
+        # count) and, for the tile gate, the RMS of each tile's held residual
         for n in graph.nodes:
             if n.op == "Sparsify" and self._kernel_gate(n) is not None:
-                stamp, step = rolling_stamps(spec.grid(graph.values[n.outputs[0]].shape), self.device)
-                self.state[("rolling_stamp", n.outputs[0])], self.state[("rolling_step", n.outputs[0])] = stamp, step
+                skip = SkipState.zeros(spec.grid(graph.values[n.outputs[0]].shape), self.device)
+                for kind, buffer in zip(SKIP_KINDS, (skip.stamps, skip.step, skip.held)):
+                    self.state[(kind, n.outputs[0])] = buffer
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
             n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
                                         tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
@@ -188,7 +191,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if kind in ("accumulator", "dense_output", "output_sum", "previous_input"):
                 targets.append(buf)
                 sources.append(self._tensor(feeds[name] if kind == "previous_input" else dense[name]))
-            elif kind == "residual":
+            elif kind in ("residual", "residual_rms"):
                 residuals.append(buf)
             elif kind in STREAM_STATISTICS:
                 statistics.append((name, buf))
@@ -556,7 +559,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale, node.attrs["threshold"],
             ROLLING_WEIGHT, fused, conv.op == "ConvTranspose", self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
-            stamps=self._stamps(name), add=add)
+            skip=self._skip(name), add=add)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
@@ -570,12 +573,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
-                               stamps=self._stamps(name))
+                               skip=self._skip(name))
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
-    def _stamps(self, name: str):
-        return self.state[("rolling_stamp", name)], self.state[("rolling_step", name)]
+    def _skip(self, name: str) -> SkipState:
+        return SkipState(*(self.state[(kind, name)] for kind in SKIP_KINDS))
 
     def _sparsify_torch(self, node, x, residual, rolling, scale):
         """The same rule in torch: element rounding of a Gemm's 2-D input, and the budget gate (the NumPy
