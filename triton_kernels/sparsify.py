@@ -163,9 +163,9 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     may be float16 (y↑ as stored, its rounding kept in the residual). `in_mask`: x↑'s tile mask (None: every
     tile may be non-zero). `skip` (`SkipState.zeros` at first): rolling is then stored lazily
     (`current_rolling` reads it) and strips in_mask leaves idle are skipped, with `out` and `mask` the
-    previous call's (zeros at first). `before` = (op, acc, alpha, update)
-    fuses the unary op whose increment x↑ would be: x is then u↑, its input increment, and in_mask u↑'s
-    (elementwise.unary_increment's arguments)."""
+    previous call's (zeros at first). `before` = (op, acc, alpha, update) fuses the unary op whose increment
+    x↑ would be: x is then u↑, its input increment, and in_mask u↑'s (elementwise.unary_increment's
+    arguments)."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
@@ -188,9 +188,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         check_tensors("sparsify", acc=acc, shape=x.shape)
     grid, sizes, meta = grid_args(x, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
-                           acc, in_mask,
-                           x.shape[0], *sizes, float(x[0].numel()), float(threshold), float(rolling_weight),
-                           float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
+                           acc, in_mask, x.shape[0], *sizes, float(x[0].numel()), float(threshold),
+                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
                            UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None))
     return out, mask
 
