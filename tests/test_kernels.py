@@ -429,6 +429,8 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
                     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     if activity == "none" and op is None:
         assert not got[1].any()
+    if gate == "element" and activity in ("none", "one", "corner"):  # a strip reached nowhere was skipped: its
+        assert int(skip.step) == 4 and int(skip.stamps.min()) < 4  # units keep an older stamp than the last call's
 
 
 def test_conv_gate_refuses_what_it_cannot_run():

@@ -533,7 +533,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name in [node.name for node in layer.nodes] + [layer.sparsifier.name]}
 
     def _fusion(self, node) -> str | None:
-        """How sparsifier `node` runs now: "layer" (the conv and the unary before it, and itself, in one
+        """How sparsifier `node` runs now: "layer" (the conv, Add and unary before it, and itself, in one
         conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone). Only without
         layer stats, which time and count every node on its own."""
         if self.collect_stats or self._kernel_gate(node) is None:
@@ -630,7 +630,7 @@ class Layer(NamedTuple):
 
     @property
     def kernel_node(self) -> Node:
-        """Where the kernel runs: the last node before the unary, whose turn comes after every input's."""
+        """Where the kernel runs: the Add if there is one (its turn comes after every input's), else the unary."""
         return self.add if self.add is not None else self.unary
 
 
