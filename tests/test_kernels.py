@@ -367,6 +367,21 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
         masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)
 
 
+def _layer_case(name: str, rng):
+    """A fused layer's conv from CONVS on a batch of 2: (input shape, attrs, weights, output shape, transposed)."""
+    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
+    shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1, output_padding=out_pad or (0, 0))
+    w = rng.standard_normal(((c, m) if transposed else (m, c)) + kernel).astype(np.float32)
+    if transposed:
+        out_hw = [s * (i - 1) + o + d * (k - 1) + 1 - b - e for i, k, s, d, o, b, e in
+                  zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
+    else:
+        out_hw = [(i + b + e - d * (k - 1) - 1) // s + 1 for i, k, s, d, b, e in
+                  zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
+    return shape, attrs, w, (2, m, *out_hw), transposed
+
+
 @pytest.mark.parametrize("name, activity, op, gate, add", [
     ("3x3", "random", "Relu", "element", False), ("3x3", "none", "Relu", "element", True),
     ("3x3", "all", "Sigmoid", "tile", False), ("3x3", "one", None, "element", False),
@@ -381,18 +396,8 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     skipped, their rolling averages decayed lazily), the others without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's."""
     from evconv.triton_kernels.conv_gate import conv_gate
-    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
-    shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)
-    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1, output_padding=out_pad or (0, 0))
-    w = rng.standard_normal(((c, m) if transposed else (m, c)) + kernel).astype(np.float32)
-    if transposed:
-        out_hw = [s * (i - 1) + o + d * (k - 1) + 1 - b - e for i, k, s, d, o, b, e in
-                  zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
-    else:
-        out_hw = [(i + b + e - d * (k - 1) - 1) // s + 1 for i, k, s, d, b, e in
-                  zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
-    out_shape = (2, m, *out_hw)
+    shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
     state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
              (rng.standard_normal(out_shape) * 0.05).astype(np.float32), *_rolling(out_shape, rng, rows=[0.4, 0.9])]
     fused, apart, ref = ([_t(a.copy()) for a in state] for _ in range(3))
@@ -431,6 +436,41 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         assert not got[1].any()
     if gate == "element" and activity in ("none", "one", "corner"):  # a strip reached nowhere was skipped: its
         assert int(skip.step) == 4 and int(skip.stamps.min()) < 4  # units keep an older stamp than the last call's
+
+
+@pytest.mark.parametrize("name, activities, op", [
+    ("3x3", ("random", "none", "one"), "Tanh"), ("5x5_stride2", ("all", "corner"), "Relu"),
+    ("transposed_stride2", ("one", "random"), "Sigmoid")])
+def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op):
+    """A layer with no sparsifier after it (conv -> Tanh -> a graph output) in one kernel: v↑ and its mask
+    as masked_conv then unary_increment give them, the accumulator updated, the output's total summed;
+    calls on the same buffers in turn (an idle call clears what the last one set)."""
+    from evconv.triton_kernels.conv_gate import conv_unary
+    rng = np.random.default_rng(len(name) + len(op))
+    shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
+    acc = (rng.standard_normal(out_shape) * 2).astype(np.float32)
+    fused_acc, apart_acc, ref_acc = (_t(acc.copy()) for _ in range(3))
+    total, want_total = (_t(np.full(out_shape, 0.5, np.float32)) for _ in range(2))
+    out, out_mask = torch.full(out_shape, 7.0, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
+                                                                           device=DEVICE)
+    out_mask[:] = _t(tiles.tile_mask(np.ones(out_shape, np.float32), TILE))  # the first call clears it all
+    for activity in activities:
+        x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+        x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
+        got = conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, (op, fused_acc, 0.0, True), transposed,
+                         out=out, mask=out_mask, total=total)
+        u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
+        v = unary_increment(op, u, apart_acc, u_mask, TILE, update=True)
+        want_total += v
+        for a, b in zip(got + (fused_acc, total), (v, u_mask, apart_acc, want_total)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
+        torch.testing.assert_close(got[0], reference.unary_increment(op, u_ref, ref_acc, update=True),
+                                   rtol=1e-5, atol=1e-5)
+        if activity == "none":
+            assert not got[0].any() and not got[1].any()
+    with pytest.raises(KernelInputError, match="no unary op"):
+        conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, None, transposed)
 
 
 def test_conv_gate_refuses_what_it_cannot_run():

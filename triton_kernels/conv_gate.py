@@ -1,5 +1,6 @@
 """A layer in one kernel: masked conv -> nonlinearity increment -> the next sparsifier and its mask, the
-fusion of conv epilogue, increment and sparsifier (issue [GPU executor]). Per output strip:
+fusion of conv epilogue, increment and sparsifier (issue [GPU executor]); `conv_unary`, the same kernel for a
+layer with no sparsifier after it (the unary's increment is the result). Per output strip:
 
     u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo)
        [+ a↑ on the tiles a↑'s mask marks                           (a residual Add between conv and unary)]
@@ -30,7 +31,7 @@ from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_sto
 def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
-    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr,
+    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr,
     # sizes
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
     # geometry
@@ -41,7 +42,7 @@ def _conv_gate_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
-    STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr,
+    STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -72,7 +73,7 @@ def _conv_gate_kernel(
                                         CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
         offsets, inside, tw = tile_offsets(n, ocb, th, ts, M, HO, WO, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
         units = ((n * OCB + ocb) * OTH + th) * OTW + tw
-        if n != row:
+        if GATE and n != row:
             tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
             row_sum = 0.0
@@ -81,7 +82,7 @@ def _conv_gate_kernel(
             busy = tl.max(reached, axis=0) + tl.max((added != 0).to(tl.int32), axis=0) + EVERY_STRIP
         else:
             busy = tl.max(reached, axis=0) + EVERY_STRIP
-        if TILE_GATE:
+        if GATE and TILE_GATE:
             busy += held_passes(held_ptr, units, tw < OTW, threshold * tl.load(scale_ptr + n))
         if busy > 0:
             # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
@@ -100,15 +101,23 @@ def _conv_gate_kernel(
             if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
                 tl.store(v_ptr + offsets, v, mask=inside)
                 tl.store(v_mask_ptr + units, v_mask, mask=tw < OTW)
-            row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr, stamp_ptr,
-                                      step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H,
-                                      TILE_W, TILE_GATE)
+            if GATE:
+                row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr,
+                                          stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold,
+                                          rolling_weight, TILE_H, TILE_W, TILE_GATE)
+            else:  # no sparsifier after the layer: v↑ and its mask are what it gives
+                tl.store(out_ptr + offsets, v, mask=inside)
+                tl.store(mask_ptr + units, v_mask, mask=tw < OTW)
+            if TOTAL:  # a graph output's sum of its increments
+                total = tl.load(total_ptr + offsets, mask=inside, other=0.0)
+                tl.store(total_ptr + offsets, total + v, mask=inside)
         else:  # reached nowhere (and nothing held to emit): v↑ = 0, and the rule leaves all but y↑ as it is
             clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW)
             if STORE_V:
                 clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
-    tl.atomic_add(sumsq_ptr + row, row_sum)
-    finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
+    if GATE:
+        tl.atomic_add(sumsq_ptr + row, row_sum)
+        finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
 def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile,
@@ -125,54 +134,87 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     and mask (the reached tiles, as unary_increment's) for other readers of v↑. `skip` as sparsify's: a
     strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's). `add` =
     (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f."""
-    if x.dtype not in STORAGE:
-        raise KernelInputError(f"conv_gate: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     if gate not in GATES:
         raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
-    check_tile("conv_gate", tile)
-    check_tensors("conv_gate", dtype=x.dtype, x=x, w=w)
-    n, c, h, wd = x.shape
-    m = w.shape[1] if transposed else w.shape[0]
-    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, m):
-        raise KernelInputError(f"conv_gate: weights {tuple(w.shape)} do not take {c} input channels to output "
-                               f"{tuple(out_shape)}")
-    check_tensors("conv_gate", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
+    n = x.shape[0]
     check_tensors("conv_gate", residual=residual, rolling=rolling, shape=out_shape)
     check_tensors("conv_gate", scale=scale, shape=(n,))
-    op, acc, alpha, update = unary or ("", residual, 0.0, False)
-    if unary is not None:
-        if op not in UNARY_CODES:
-            raise KernelInputError(f"conv_gate: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
-        check_tensors("conv_gate", acc=acc, shape=out_shape)
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
-    check_tensors("conv_gate", dtype=out.dtype, out=out, shape=out_shape)
+    sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)
+    return _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
+                   rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, done, lazy),
+                   keep=keep, every_strip=skip is None, add=add)
+
+
+def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, unary,
+               transposed: bool = False, precision: str = "ieee", out: torch.Tensor | None = None,
+               mask: torch.Tensor | None = None, total: torch.Tensor | None = None):
+    """A layer with no sparsifier after it (a graph output's: conv -> Tanh -> flow): (v↑, its mask), f's
+    increment of conv(x↑, w) on the tiles the conv reaches, as masked_conv then unary_increment give them, in
+    one pass; x↑, w, in_mask, `unary` as conv_gate's. The strips the conv reaches nowhere are skipped (`out`
+    and `mask` are then the previous call's, cleared where that mask was set). `total` (float32 of
+    `out_shape`): the output's sum of its increments, v↑ added in the same pass."""
+    if unary is None:
+        raise KernelInputError("conv_unary: no unary op given (a conv alone is masked_conv)")
+    out = torch.zeros(out_shape, device=x.device) if out is None else out
+    check_tensors("conv_unary", out=out, total=total, shape=out_shape)
+    return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
+                   total=total)
+
+
+def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask, rule=None,
+            keep=None, every_strip=False, add=None, total=None):
+    """Checks what both launchers take and runs the kernel: with the sparsifier's `rule` = (residual,
+    rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, done counter, SkipState), or
+    none (out, mask are v↑'s)."""
+    if x.dtype not in STORAGE:
+        raise KernelInputError(f"{kernel}: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
+    check_tile(kernel, tile)
+    check_tensors(kernel, dtype=x.dtype, x=x, w=w)
+    n, c, h, wd = x.shape
+    m = w.shape[1] if transposed else w.shape[0]
+    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, m):
+        raise KernelInputError(f"{kernel}: weights {tuple(w.shape)} do not take {c} input channels to output "
+                               f"{tuple(out_shape)}")
+    check_tensors(kernel, dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
+    op, acc, alpha, update = unary or ("", out, 0.0, False)
+    if unary is not None:
+        if op not in UNARY_CODES:
+            raise KernelInputError(f"{kernel}: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+        check_tensors(kernel, acc=acc, shape=out_shape)
+    check_tensors(kernel, dtype=out.dtype, out=out, shape=out_shape)
     grid_shape = tile.grid(out_shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
-    check_tensors("conv_gate", dtype=torch.int32, mask=mask, shape=grid_shape)
-    sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
-    lazy = SkipState.checked("conv_gate", skip, grid_shape, x.device)
+    check_tensors(kernel, dtype=torch.int32, mask=mask, shape=grid_shape)
+    gated = rule is not None
+    if not gated:  # stand-ins the kernel does not read
+        lazy = SkipState.zeros((1, 1, 1, 1), x.device)
+        rule = (out, out, out, 0.0, 0.0, "element", out, lazy.step, lazy)
+    residual, rolling, scale, threshold, rolling_weight, gate, sumsq, done, lazy = rule
     addend, add_mask = add or (out, mask)
     if add is not None:
-        check_tensors("conv_gate", addend=addend, shape=out_shape)
-        check_tensors("conv_gate", dtype=torch.int32, add_mask=add_mask, shape=grid_shape)
+        check_tensors(kernel, addend=addend, shape=out_shape)
+        check_tensors(kernel, dtype=torch.int32, add_mask=add_mask, shape=grid_shape)
     v, v_mask = keep or (out, mask)
     if keep is not None:
-        check_tensors("conv_gate", v=v, shape=out_shape)
-        check_tensors("conv_gate", dtype=torch.int32, v_mask=v_mask, shape=grid_shape)
+        check_tensors(kernel, v=v, shape=out_shape)
+        check_tensors(kernel, dtype=torch.int32, v_mask=v_mask, shape=grid_shape)
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = grid_shape
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
-        v_mask, addend, add_mask,
-        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(residual[0].numel()),
-        *_geometry(attrs), float(threshold), float(rolling_weight), float(alpha),
+        v_mask, addend, add_mask, out if total is None else total,
+        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()),
+        *_geometry(attrs), threshold, rolling_weight, float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
-        STORE_V=keep is not None, EVERY_STRIP=int(skip is None), ADD=add is not None,
+        STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
+        TOTAL=total is not None,
     )
     return out, mask
