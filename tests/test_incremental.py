@@ -242,7 +242,10 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", layer_stats=False)
     gpu.step(frames[0])  # (a refresh)
     executor, convs = gpu.executor, [n.name for n in gpu.graph.nodes if n.op == "Conv"]
-    layers = {"res1", "res2"}  # res1 -> res1_relu -> sparsifier; res2 -> res_add (+ h) -> res_relu -> sparsifier
+    # res1 -> res1_relu -> sparsifier; res2 -> res_add (+ h) -> res_relu -> sparsifier; the others conv -> unary
+    # with no sparsifier after it (head -> head_relu -> Concat, the ConvGRU's gates, pred -> Sigmoid -> image)
+    tails = {"head", "gru_update", "gru_reset", "gru_candidate", "pred"}
+    layers = {"res1", "res2"} | tails
     assert executor.dense_from == "measured" and executor.fused_convs == layers
     saved = {key: buffer.clone() for key, buffer in executor.state.items()}
 
@@ -266,11 +269,12 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return times[len(runs) - 1]
         return time
 
-    ways = {c: [1.0, 2.0] if i == 0 else [2.0, 1.0] for i, c in enumerate(convs)}  # the first faster dense
-    for fused_ms, fused in ((1.5, layers), (2.5, set())):  # masked 1 + rest 1 against fused
+    # the first faster dense (1 + rest 1 against fused 2.5), the others masked 1 + rest 1 against fused
+    ways = {c: [1.0, 2.0, 1.0, 2.5] if i == 0 else [2.0, 1.0, 1.0] for i, c in enumerate(convs)}
+    for fused_ms, fused in ((1.5, layers - {convs[0]}), (2.5, set())):
         warm_up()
         runs = []
-        times = [t for c in convs for t in ways[c] + ([1.0, fused_ms] if c in layers else [])]
+        times = [t for i, c in enumerate(convs) for t in ways[c] + ([fused_ms] if i > 0 else [])]
         assert executor._chosen_ways(timer(times)) == ({convs[0]}, fused) and len(runs) == len(times)
     pairs = [runs[i:i + 2] for i in range(0, len(runs), 2)]  # (dense, masked), ..., (rest, fused) of res1, ...
     for first, second in pairs:
@@ -283,16 +287,18 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     warm_up()
     monkeypatch.setattr(triton_incremental, "DENSE_FRACTION", 0.9)  # (the first conv computes 2/3 of its tiles here)
     with pytest.warns(UserWarning, match="timing each conv both ways failed .*not permitted"):
-        assert executor._chosen_ways(refused) == (set(convs[1:]), set())
+        assert executor._chosen_ways(refused) == (set(convs[1:]), {convs[0]})
 
-    # a budget below every unit has no kernel gate: its layer is never timed fused (nor fused)
+    # a budget below every unit has no kernel gate: a layer ending in such a sparsifier is never timed fused
+    # (nor fused); one with no sparsifier is
     budget = IncrementalSession(_default("triton"), threshold=0.1, gate="budget", budget=0.5, executor="triton",
                                 layer_stats=False)
     budget.step(frames[0])
-    budget.executor._conv_inputs = {}
+    budget.executor.fused_convs, budget.executor._conv_inputs = set(), {}  # (as the capture's warm-up)
     NumpyIncrementalExecutor.step(budget.executor, budget.executor.increments_from(frames[1]))
     runs = []
-    assert budget.executor._chosen_ways(timer([1.0, 2.0] * len(convs)))[1] == set() and len(runs) == 2 * len(convs)
+    times = [t for c in convs for t in [1.0, 2.0] + ([1.0, 0.5] if c in tails else [])]
+    assert budget.executor._chosen_ways(timer(times))[1] == tails and len(runs) == len(times)
 
 
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
@@ -362,9 +368,10 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     """Without layer stats, a conv whose increment only a ReLU reads (or only a residual Add the ReLU reads),
     that ReLU and a sparsifier after it run as one conv_gate kernel (the feed-forward model has seven such
     layers, two of whose ReLUs a residual Add reads too, two with the Add inside: their convs launch no
-    masked conv, their sparsifiers no sparsify, their Adds no binary kernel); the outputs are the unfused
-    step's and the NumPy executor's (t_p 0: exact; else to within a rounding decision, as above). A conv
-    chosen dense leaves its layer unfused."""
+    masked conv, their sparsifiers no sparsify, their Adds no binary kernel), and the prediction conv -> Tanh
+    -> flow, with no sparsifier after it, one conv_unary kernel (no unary launch; it sums the output too);
+    the outputs are the unfused step's and the NumPy executor's (t_p 0: exact; else to within a rounding
+    decision, as above). A conv chosen dense leaves its layer unfused."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -374,7 +381,7 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     from evconv.tools.default_model import build_feedforward_model
 
     launched = []
-    for kernel in ("conv_gate", "masked_conv", "sparsify", "binary_increment"):
+    for kernel in ("conv_gate", "conv_unary", "masked_conv", "sparsify", "binary_increment", "unary_increment"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel,
                             lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
@@ -385,8 +392,8 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     unfused = IncrementalSession(model, threshold=threshold, gate=gate, executor="triton")
     executor = fast.executor
     executor.dense_from = None  # every layer fused, every other conv masked (a GPU would time them)
-    # conv2, conv3: ReLUs read twice; res1b, res2b: conv -> Add -> ReLU
-    assert executor.fused_convs == {"conv1", "conv2", "res1a", "res1b", "conv3", "res2a", "res2b"}
+    # conv2, conv3: ReLUs read twice; res1b, res2b: conv -> Add -> ReLU; pred -> Tanh -> flow, no sparsifier
+    assert executor.fused_convs == {"conv1", "conv2", "res1a", "res1b", "conv3", "res2a", "res2b", "pred"}
     for f in frames:
         ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
         for name in theirs:
@@ -395,13 +402,17 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
     increment = {"voxel": torch.as_tensor(frames[2]["voxel"] - frames[1]["voxel"]).to(executor.device)}
     convs = sum(n.op == "Conv" for n in fast.graph.nodes)
-    for dense, fused, adds in ((set(), 7, 0), ({"res1a"}, 6, 0), ({"res2b"}, 6, 1)):
+    unaries = []
+    for dense, fused, tail, adds in ((set(), 7, 1, 0), ({"res1a"}, 6, 1, 0), ({"res2b"}, 6, 1, 1), ({"pred"}, 7, 0, 0)):
         launched.clear()
         executor.dense_convs = dense
         NumpyIncrementalExecutor.step(executor, increment)  # one eager pass (on a GPU, what the graph captures)
-        assert launched.count("conv_gate") == fused and launched.count("masked_conv") == convs - fused - len(dense)
+        assert launched.count("conv_gate") == fused and launched.count("conv_unary") == tail
+        assert launched.count("masked_conv") == convs - fused - tail - len(dense)
         assert launched.count("sparsify") == (0 if threshold == 0 else len(fast.sparsifiers) - fused), launched
         assert launched.count("binary_increment") == adds
+        unaries.append(launched.count("unary_increment"))
+    assert unaries[-1] == unaries[0] + 1  # the Tanh's own launch where pred runs dense
 
 
 def test_warm_up_compiles_without_moving_the_state():

@@ -25,7 +25,7 @@ from ..errors import EvconvError
 from ..ir import Graph, Node
 from . import torch_ref
 from ..rules import MaskRule
-from ..triton_kernels.conv_gate import conv_gate
+from ..triton_kernels.conv_gate import conv_gate, conv_unary
 from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
@@ -148,19 +148,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
         self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
-        # that unary and a sparsifier of its increment make a layer one conv_gate kernel can run (where the
-        # capture measures it faster; on a CPU, always); it stores the unary's increment too where anything
-        # else needs it
+        # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
+        # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
+        # anything else needs it (always, without a sparsifier: it is the layer's result)
         self._layers = {layer.conv.name: layer for layer in _layers(graph, kernel_convs, self._unary_kernel,
                                                                      self._binary_kernel, self.accumulated)}
-        self._layer_at = {node.name: layer for layer in self._layers.values()
-                          for node in layer.nodes + (layer.sparsifier,)}
+        self._layer_at = {node.name: layer for layer in self._layers.values() for node in layer.nodes + layer.gate}
         self._kept = {layer.unary.name: (torch.zeros(shape, device=self.device),
                                          torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
                       for layer in self._layers.values() for v in layer.unary.outputs
                       for shape in [graph.values[v].shape]
-                      if len(readers[v]) > 1 or v in self.output_names or v in self.accumulated}
+                      if len(readers.get(v, ())) > 1 or v in self.output_names or v in self.accumulated
+                      or layer.sparsifier is None}
         self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its kernel's node to its sparsifier's
+        self._totalled: set[str] = set()  # graph outputs whose sums a fused layer's kernel updated in this step
         self._addends: dict[str, tuple] = {}  # each residual layer's other increment and mask, kept by a timed warm-up
         self.fused_convs: set[str] = set(self._layers)
         self.fuse_layers = True  # False: no layer runs as one kernel (the unfused step, to measure against)
@@ -348,17 +349,17 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return incs, masks
 
     def _fused_layer(self, layer, x, in_mask):
-        """The layer's one kernel on its conv's input; its sparsifier's y↑."""
-        self._conv_gate(layer, *self._layer_inputs(layer, x, in_mask))
-        return self._layer_out.pop(layer.sparsifier.name)[0]
+        """The layer's one kernel on its conv's input; its result (its sparsifier's y↑, or the unary's v↑)."""
+        v = self._conv_gate(layer, *self._layer_inputs(layer, x, in_mask))[0][0]
+        return v if layer.sparsifier is None else self._layer_out.pop(layer.sparsifier.name)[0]
 
     def _layer_rest(self, layer, y, y_mask):
         """The nodes after a layer's conv as the unfused step runs them, on its y↑."""
         incs, masks = self._layer_inputs(layer, y, y_mask)
-        for node in layer.nodes[1:] + (layer.sparsifier,):
+        for node in layer.nodes[1:] + layer.gate:
             outs, out_masks, _ = self._node_increment(node, incs, masks)
             incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
-        return incs[layer.sparsifier.outputs[0]]
+        return incs[layer.last.outputs[0]]
 
     # ---------------------------------------------------------------- device hooks of the step
     @property
@@ -375,12 +376,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _node_increment(self, node, incs, masks):
         layer = self._layer_at.get(node.name)
-        if layer is not None and self._fusion(layer.sparsifier) == "layer":
-            if node.name == layer.sparsifier.name:
+        if layer is not None and self._layer_fused(layer):
+            if node is layer.sparsifier:
                 y, mask = self._layer_out.pop(node.name)
                 return [y], [mask], lambda: 0
             if node.name == layer.kernel_node.name:
-                return self._conv_gate(layer, incs, masks)
+                summed = layer.sparsifier is None and node.outputs[0] in self.output_names
+                self._totalled |= {node.outputs[0]} if summed else set()
+                return self._conv_gate(layer, incs, masks, summed)
             x = node.inputs[0]  # a stand-in: the conv's is its input, the unary's after an Add the kernel's v↑
             return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
@@ -418,6 +421,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                    update_a=a in self._updates.get(node.name, ()),
                                    update_b=b != a and b in self._updates.get(node.name, ()))
         return [y], [mask], lambda: self._executed_flops(node, mask)
+
+    def _produced(self, name, value, mask, incs, masks):
+        if name not in self._totalled:
+            return super()._produced(name, value, mask, incs, masks)
+        self._totalled.remove(name)  # its layer's kernel added it to the output's sum
+        incs[name], masks[name] = value, mask
 
     def _accumulate(self, name: str, increment) -> None:
         if name not in self._fused_updates:  # else a fused kernel (unary, Mul) has added it
@@ -516,9 +525,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     @property
     def layers(self) -> dict[str, str]:
-        """The layers one conv_gate kernel can run: {conv: the sparsifier the layer ends in}."""
-        return {conv: layer.sparsifier.name for conv, layer in self._layers.items()
-                if self._kernel_gate(layer.sparsifier) is not None}
+        """The layers one conv_gate kernel can run: {conv: the node the layer ends in (its sparsifier, or its
+        unary where no sparsifier follows)}."""
+        return {conv: layer.last.name for conv, layer in self._layers.items()
+                if layer.sparsifier is None or self._kernel_gate(layer.sparsifier) is not None}
 
     @property
     def fused_layers(self) -> set[str]:
@@ -527,37 +537,48 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     @property
     def fused_nodes(self) -> set[str]:
-        """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, unary
-        and sparsifier (the sparsifier's kernel time is the layer's)."""
-        return {name for conv in self.fused_layers for layer in [self._layers[conv]]
-                for name in [node.name for node in layer.nodes] + [layer.sparsifier.name]}
+        """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, Add,
+        unary and sparsifier (the kernel's time is the layer's last node's)."""
+        return {node.name for conv in self.fused_layers for layer in [self._layers[conv]]
+                for node in layer.nodes + layer.gate}
+
+    def _layer_fused(self, layer) -> bool:
+        """Whether the layer runs as one kernel now: only without layer stats, which time and count every
+        node on its own."""
+        return not self.collect_stats and layer.conv.name in self.fused_layers
 
     def _fusion(self, node) -> str | None:
         """How sparsifier `node` runs now: "layer" (the conv, Add and unary before it, and itself, in one
-        conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone). Only without
-        layer stats, which time and count every node on its own."""
+        conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone)."""
         if self.collect_stats or self._kernel_gate(node) is None:
             return None
         layer = self._layer_at.get(node.name)
-        if self.fuse_layers and layer is not None and layer.conv.name in self.fused_convs - self.dense_convs:
+        if layer is not None and self._layer_fused(layer):
             return "layer"
         return "unary" if node.name in self._unary_before and not self._passes_through(node) else None
 
-    def _conv_gate(self, layer, incs, masks):
+    def _conv_gate(self, layer, incs, masks, summed: bool = False):
         """The layer in one kernel, at its kernel node (every input computed by then): x↑ and its mask are the
         conv's input's (the conv's stand-in). Keeps the sparsifier's (y↑, mask) for its node; returns the
-        unary's increment (a stand-in where only the sparsifier reads it)."""
+        unary's increment (a stand-in where only the sparsifier reads it). `summed`: the kernel adds the
+        unary's increment to its output's sum (a layer without a sparsifier, ending in a graph output)."""
         conv, unary, node = layer.conv, layer.unary, layer.sparsifier
         x, in_mask = incs[conv.outputs[0]], masks[conv.outputs[0]]
-        name, u = node.outputs[0], unary.inputs[0]
-        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+        u = unary.inputs[0]
         fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
         kept = self._kept.get(unary.name)
         add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
+        x, w, transposed = x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), conv.op == "ConvTranspose"
+        if node is None:
+            total = self.state[("output_sum", unary.outputs[0])] if summed else None
+            v, v_mask = conv_unary(x, w, in_mask, self.graph.values[unary.outputs[0]].shape, conv.attrs, self.spec,
+                                   fused, transposed, self._dot_precision, *kept, total=total, add=add)
+            return [v], [v_mask], lambda: 0
+        name = node.outputs[0]
+        residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         self._layer_out[name] = conv_gate(
-            x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), in_mask,
-            self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale, node.attrs["threshold"],
-            ROLLING_WEIGHT, fused, conv.op == "ConvTranspose", self._dot_precision, self._kernel_gate(node),
+            x, w, in_mask, self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
+            node.attrs["threshold"], ROLLING_WEIGHT, fused, transposed, self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
             skip=self._skip(name), add=add)
         v, v_mask = kept or (x, in_mask)
@@ -616,8 +637,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
 
 class Layer(NamedTuple):
-    """conv -> [Add of another increment] -> unary -> sparsifier: what one conv_gate kernel runs."""
-    sparsifier: Node
+    """conv -> [Add of another increment] -> unary [-> sparsifier]: what one conv_gate kernel runs."""
+    sparsifier: Node | None  # None: the unary's increment is the layer's result (conv_unary)
     conv: Node
     unary: Node
     add: Node | None = None
@@ -629,24 +650,34 @@ class Layer(NamedTuple):
         return (self.conv,) + ((self.add,) if self.add is not None else ()) + (self.unary,)
 
     @property
+    def gate(self) -> tuple[Node, ...]:
+        """The sparsifier, if there is one."""
+        return (self.sparsifier,) if self.sparsifier is not None else ()
+
+    @property
+    def last(self) -> Node:
+        return self.sparsifier if self.sparsifier is not None else self.unary
+
+    @property
     def kernel_node(self) -> Node:
         """Where the kernel runs: the Add if there is one (its turn comes after every input's), else the unary."""
         return self.add if self.add is not None else self.unary
 
 
 def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulated) -> list[Layer]:
-    """Each sparsifier after a unary kernel whose input only that unary reads, produced by a kernel conv or by
-    an Add (of two variables) of a kernel conv's increment that only the Add reads and another increment."""
+    """Each unary kernel whose input only that unary reads, produced by a kernel conv or by an Add (of two
+    variables) of a kernel conv's increment that only the Add reads and another increment; with the
+    sparsifier of its increment if there is one."""
     producers, readers = graph.producers(), graph.consumers()
 
     def read_once(value):  # by one node, and not a graph output
         return len(readers.get(value, ())) == 1 and value not in graph.outputs
 
     layers, convs = [], set()
-    for node in graph.nodes:
-        unary = producers.get(node.inputs[0]) if node.op == "Sparsify" else None
-        if unary is None or unary.name not in unary_kernels or not read_once(unary.inputs[0]):
+    for unary in graph.nodes:
+        if unary.name not in unary_kernels or not read_once(unary.inputs[0]):
             continue  # (the unary's input accumulates: the kernel updates it)
+        node = next((r for r in readers.get(unary.outputs[0], ()) if r.op == "Sparsify"), None)
         source, add, addend = producers.get(unary.inputs[0]), None, None
         if source is not None and source.op == "Add" and source.name in binary_kernels:
             convs_in = [v for v in source.inputs if v in producers and producers[v].name in kernel_convs
