@@ -347,6 +347,7 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
     spec = IncrementalSession(_default("triton"), threshold=0.1, gate=gate)
     fast = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton", layer_stats=False)
     fast.executor.dense_from = None  # every conv masked, as in the eager unfused step (a GPU would time them)
+    fast.executor.fuse_layers = False  # (else each ReLU runs inside its conv's layer kernel)
     unfused = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton")
     executor = fast.executor
     assert {u.name for u in executor._unary_before.values()} == {"res1_relu", "res_relu"}
