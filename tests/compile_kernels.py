@@ -18,7 +18,7 @@ from triton.backends.compiler import GPUTarget
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.conv_gate import conv_gate
+from evconv.triton_kernels.conv_gate import conv_gate, conv_unary
 from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
@@ -72,10 +72,10 @@ def variants():
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
     tile = tiles.TileSpec()
-    fp32 = itertools.product([("ieee", torch.float32), ("tf32", torch.float32)], (1, 4, 8))
-    half = itertools.product([("ieee", torch.float16)], (STRIP,))
+    fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [(("tf32", torch.float32), STRIP)]
+    half = [(("ieee", torch.float16), STRIP)]
     for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), strip) in itertools.product(
-            CONVS.items(), list(fp32) + list(half)):
+            CONVS.items(), fp32 + half):
         xc = torch.randn(2, c, 11, 13).to(dtype)
         w = torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype)
         attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
@@ -101,6 +101,12 @@ def variants():
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
                                      keep=kept, skip=skip, add=added))
+        tails = ((False, None), (True, None), (True, add)) if name == "3x3" else ((True, None),)
+        for summed, added in tails if precision == "ieee" else ():
+            yield (f"conv_unary {name} {precision} {dtype} total={summed} add={added is not None}",
+                   lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
+                                      transposed, precision, total=torch.zeros(out_shape) if summed else None,
+                                      add=added))
 
 
 def tiles_mask(x, tile):

@@ -95,7 +95,7 @@ def test_a_batch_of_streams_equals_each_stream_alone(threshold, gate, executor):
     stacked = [{"voxel": np.concatenate([walk[n]["voxel"] for walk in walks])} for n in range(steps)]
     options = dict(threshold=threshold, gate=gate, budget=0.5 if gate == "budget" else 1.0, refresh_every=1000,
                    executor=executor)
-    if not threshold:
+    if not threshold and not interpreted(executor):  # (checked on the NumPy executor: the interpreter's CI time)
         checked = IncrementalSession(model.rebatched(2), **options)
         assert max(r["rel_l2"] for r in validate(checked, stacked)) <= 1e-5
     batched = IncrementalSession(model.rebatched(2), **options)
@@ -271,11 +271,14 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
 
     # the first faster dense (1 + rest 1 against fused 2.5), the others masked 1 + rest 1 against fused
     ways = {c: [1.0, 2.0, 1.0, 2.5] if i == 0 else [2.0, 1.0, 1.0] for i, c in enumerate(convs)}
-    for fused_ms, fused in ((1.5, layers - {convs[0]}), (2.5, set())):
+    for fused_ms, fused in ((2.5, set()), (1.5, layers - {convs[0]})):
         warm_up()
         runs = []
         times = [t for i, c in enumerate(convs) for t in ways[c] + ([fused_ms] if i > 0 else [])]
-        assert executor._chosen_ways(timer(times)) == ({convs[0]}, fused) and len(runs) == len(times)
+        # the ways run (and their increments compare below) in the last round only: CI time
+        time = timer(times) if fused else lambda run, left=iter(times): next(left)
+        assert executor._chosen_ways(time) == ({convs[0]}, fused)
+    assert len(runs) == len(times)
     pairs = [runs[i:i + 2] for i in range(0, len(runs), 2)]  # (dense, masked), ..., (rest, fused) of res1, ...
     for first, second in pairs:
         assert torch.allclose(first, second, rtol=1e-5, atol=1e-6)

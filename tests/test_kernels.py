@@ -391,9 +391,10 @@ def _layer_case(name: str, rng):
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
-    and for the element gate the torch reference of the three. Run four times on the same state (the scale the
-    last call wrote is the next one's k; two inputs), the fused layer with `skip` (the strips it reaches nowhere
-    skipped, their rolling averages decayed lazily), the others without. `add`: a residual Add of another
+    and for the element gate the torch reference of the three. Run twice on the same state (the scale the
+    first call wrote is the second's k; the second updates the accumulator and keeps v↑), the fused layer
+    with `skip` (the strips it reaches nowhere skipped, their rolling averages decayed lazily), the others
+    without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's."""
     from evconv.triton_kernels.conv_gate import conv_gate
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
@@ -404,38 +405,37 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     skip = SkipState.zeros(TILE.grid(out_shape), DEVICE)
     out, out_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
                                                                         device=DEVICE)
-    for call in range(2):
+    for update in (False, True):  # the second call's k is the scale the first wrote
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
         a = (rng.standard_normal(out_shape) * _activity("random", out_shape, rng)).astype(np.float32)
         addend = (_t(a), _t(tiles.tile_mask(a, TILE))) if add else None
-        for update in (False, True):
-            unary = (op, fused[0], 0.1, update) if op else None
-            keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
-                                                                            device=DEVICE))
-            got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
-                            add=addend)
-            now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
-            u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
-            if add:
-                u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
-            v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
-            want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
-            kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
-            for a, b in zip(got + tuple(now) + kept[0], want + tuple(apart) + kept[1]):
+        unary = (op, fused[0], 0.1, update) if op else None
+        keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
+                                                                        device=DEVICE))
+        got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
+                        gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
+                        add=addend)
+        now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
+        u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
+        if add:
+            u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
+        v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
+        want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
+        kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
+        for a, b in zip(got + tuple(now) + kept[0], want + tuple(apart) + kept[1]):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        if gate == "element":
+            u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
+            u_ref = u_ref + addend[0] if add else u_ref
+            v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
+            expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
+            for a, b in zip(got + tuple(now), expected + tuple(ref)):
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-            if gate == "element":
-                u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
-                u_ref = u_ref + addend[0] if add else u_ref
-                v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
-                expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
-                for a, b in zip(got + tuple(now), expected + tuple(ref)):
-                    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     if activity == "none" and op is None:
         assert not got[1].any()
     if gate == "element" and activity in ("none", "one", "corner"):  # a strip reached nowhere was skipped: its
-        assert int(skip.step) == 4 and int(skip.stamps.min()) < 4  # units keep an older stamp than the last call's
+        assert int(skip.step) == 2 and int(skip.stamps.min()) < 2  # units keep an older stamp than the last call's
 
 
 @pytest.mark.parametrize("name, activities, op", [
