@@ -86,7 +86,7 @@ def test_a_batch_of_streams_equals_each_stream_alone(threshold, gate, executor):
     """OnnxModel.rebatched (--batch): B streams as the batch rows of one step; each row equals its stream run
     alone (the recurrent state fed back per row; each row rounded by its own scale and budget, though the
     second stream moves 20x more than the first), and at t_p = 0 onnxruntime's batched run."""
-    if interpreted(executor) and gate == "element" and threshold:
+    if interpreted(executor) and gate == "element":
         pytest.skip("the interpreter runs the kernel gates' batch rows in test_kernels (CI time)")
     steps = 3 if interpreted(executor) else 8
     model = _default(executor)
@@ -95,7 +95,7 @@ def test_a_batch_of_streams_equals_each_stream_alone(threshold, gate, executor):
     stacked = [{"voxel": np.concatenate([walk[n]["voxel"] for walk in walks])} for n in range(steps)]
     options = dict(threshold=threshold, gate=gate, budget=0.5 if gate == "budget" else 1.0, refresh_every=1000,
                    executor=executor)
-    if not threshold and not interpreted(executor):  # (checked on the NumPy executor: the interpreter's CI time)
+    if not threshold:
         checked = IncrementalSession(model.rebatched(2), **options)
         assert max(r["rel_l2"] for r in validate(checked, stacked)) <= 1e-5
     batched = IncrementalSession(model.rebatched(2), **options)

@@ -303,7 +303,8 @@ def test_binary_increment_kernel_equals_the_rule(op, activity):
     np.testing.assert_allclose(acc.cpu().numpy(), a_acc + a, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("strip", [2, 4])  # (1: 51 s of the CI suite; the default is 4)
+@pytest.mark.parametrize("strip", [4] + [pytest.param(s, marks=pytest.mark.skipif(
+    not os.environ.get("EVCONV_LONG"), reason="51 s and 38 s of the CI suite: EVCONV_LONG=1")) for s in (1, 2)])
 def test_persistent_output_clears_only_what_it_wrote_before(strip):
     """With the same buffers, an unreached strip of tiles is not stored: the conv visits the strips reached now
     or written last call (those are cleared), the rest keep their zeros, and every call equals the reference.

@@ -190,9 +190,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     check_tensors(kernel, dtype=torch.int32, mask=mask, shape=grid_shape)
     gated = rule is not None
-    if not gated:  # stand-ins the kernel does not read
-        lazy = SkipState.zeros((1, 1, 1, 1), x.device)
-        rule = (out, out, out, 0.0, 0.0, "element", out, lazy.step, lazy)
+    if not gated:  # stand-ins the kernel does not read (none allocated: a captured step would launch a fill)
+        rule = (out, out, out, 0.0, 0.0, "element", out, mask, SkipState(mask, mask, out))
     residual, rolling, scale, threshold, rolling_weight, gate, sumsq, done, lazy = rule
     addend, add_mask = add or (out, mask)
     if add is not None:

@@ -568,7 +568,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
         kept = self._kept.get(unary.name)
         add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
-        x, w, transposed = x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]]), conv.op == "ConvTranspose"
+        x, w = x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]])
+        transposed = conv.op == "ConvTranspose"
         if node is None:
             total = self.state[("output_sum", unary.outputs[0])] if summed else None
             v, v_mask = conv_unary(x, w, in_mask, self.graph.values[unary.outputs[0]].shape, conv.attrs, self.spec,
