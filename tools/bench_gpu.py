@@ -11,8 +11,8 @@
     with --compile also torch.compile),
     with the error against onnxruntime and the skipped fraction;
 (d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8;
-(e) the layer fusion (a conv, its nonlinearity and the next sparsifier as one conv_gate kernel, where the
-    capture measures it faster): each network's captured step with it and without it, vs the best dense
+(e) the layer fusion (a conv, its nonlinearity and the next sparsifier, if any, as one conv_gate kernel,
+    where the capture measures it faster): each network's captured step with it and without it, vs the best dense
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
     (--weights DIR: distilled weights), both FireNet fixtures on stripes.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
@@ -401,7 +401,7 @@ PARTS = [
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
       "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
     ("e", "fusion", lambda fixtures, args: bench_fusion(fixtures, args.quick, args.weights),
-     "## (e) layers fused (conv + nonlinearity + next sparsifier in one kernel) vs unfused vs dense (fp32)",
+     "## (e) layers fused (conv + nonlinearity [+ next sparsifier] in one kernel) vs unfused vs dense (fp32)",
      ["network", "threshold", "skipped_fraction", "layers", "fused_layers", "fused_kernels_per_step",
       "unfused_kernels_per_step", "fused_captured_step_ms", "unfused_captured_step_ms", "best_dense_ms",
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
