@@ -439,13 +439,14 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         assert int(skip.step) == 2 and int(skip.stamps.min()) < 2  # units keep an older stamp than the last call's
 
 
-@pytest.mark.parametrize("name, activities, op", [
-    ("3x3", ("random", "none", "one"), "Tanh"), ("5x5_stride2", ("all", "corner"), "Relu"),
-    ("transposed_stride2", ("one", "random"), "Sigmoid")])
-def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op):
+@pytest.mark.parametrize("name, activities, op, add", [
+    ("3x3", ("random", "none", "one"), "Tanh", False), ("5x5_stride2", ("all", "corner"), "Relu", False),
+    ("transposed_stride2", ("one", "random"), "Sigmoid", True)])
+def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op, add):
     """A layer with no sparsifier after it (conv -> Tanh -> a graph output) in one kernel: v↑ and its mask
     as masked_conv then unary_increment give them, the accumulator updated, the output's total summed;
-    calls on the same buffers in turn (an idle call clears what the last one set)."""
+    calls on the same buffers in turn (an idle call clears what the last one set). `add`: a residual Add of
+    another increment (random tiles) before the unary, against binary_increment's."""
     from evconv.triton_kernels.conv_gate import conv_unary
     rng = np.random.default_rng(len(name) + len(op))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
@@ -458,14 +459,19 @@ def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op
     for activity in activities:
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
+        a = (rng.standard_normal(out_shape) * _activity("random", out_shape, rng)).astype(np.float32)
+        addend = (_t(a), _t(tiles.tile_mask(a, TILE))) if add else None
         got = conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, (op, fused_acc, 0.0, True), transposed,
-                         out=out, mask=out_mask, total=total)
+                         out=out, mask=out_mask, total=total, add=addend)
         u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
+        if add:
+            u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
         v = unary_increment(op, u, apart_acc, u_mask, TILE, update=True)
         want_total += v
         for a, b in zip(got + (fused_acc, total), (v, u_mask, apart_acc, want_total)):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
         u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
+        u_ref = u_ref + addend[0] if add else u_ref
         torch.testing.assert_close(got[0], reference.unary_increment(op, u_ref, ref_acc, update=True),
                                    rtol=1e-5, atol=1e-5)
         if activity == "none":

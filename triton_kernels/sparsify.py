@@ -189,8 +189,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     grid, sizes, meta = grid_args(x, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
                            acc, in_mask, x.shape[0], *sizes, float(x[0].numel()), float(threshold),
-                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
-                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None))
+                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile",
+                           UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None))
     return out, mask
 
 

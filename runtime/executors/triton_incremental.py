@@ -382,7 +382,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 return [y], [mask], lambda: 0
             if node.name == layer.kernel_node.name:
                 summed = layer.sparsifier is None and node.outputs[0] in self.output_names
-                self._totalled |= {node.outputs[0]} if summed else set()
+                if summed:
+                    self._totalled.add(node.outputs[0])
                 return self._conv_gate(layer, incs, masks, summed)
             x = node.inputs[0]  # a stand-in: the conv's is its input, the unary's after an Add the kernel's v↑
             return [incs[x]], [masks[x]], lambda: 0
