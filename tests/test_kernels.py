@@ -23,7 +23,8 @@ if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
 from evconv.triton_kernels import reference  # noqa: E402
-from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment  # noqa: E402,E501
+from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment,  # noqa: E402
+                                              product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import SkipState, current_rolling, sparsify, sparsify_scratch  # noqa: E402,E501
@@ -301,6 +302,51 @@ def test_binary_increment_kernel_equals_the_rule(op, activity):
     y, _ = binary_increment("Mul", _t(a), _t(a), _t(a_mask), _t(a_mask), TILE, acc, acc, update_a=True)
     np.testing.assert_allclose(y.cpu().numpy(), (a_acc + a) ** 2 - a_acc ** 2, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(acc.cpu().numpy(), a_acc + a, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+def test_product_sum_increment_equals_two_products_and_their_sum(activity):
+    """A ConvGRU's h·(1 - z) + n·z: (a·b)↑ + (c·d)↑ with b the negated increment of z (its own accumulator),
+    equal to binary_increment's Mul, Mul, Add and to the values' difference; the mask is the OR of the four;
+    each accumulator updated as asked, the one two factors share (z, in d and in the next case's a) once."""
+    rng = np.random.default_rng(len(activity) + 7)
+    shape = (2, 6, 9, 23)
+    h, z, n = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32) for _ in range(3))
+    z *= rng.random(shape) < 0.5  # the masks differ
+    n[:, :, :4] = 0
+    h_acc, n_acc = ((rng.standard_normal(shape) * 2).astype(np.float32) for _ in range(2))
+    z_acc = rng.random(shape).astype(np.float32)
+    s_acc = (1 - z_acc).astype(np.float32)
+    masks = {k: tiles.tile_mask(v, TILE) for k, v in (("h", h), ("z", z), ("n", n))}
+    want = (h_acc + h) * (s_acc - z) + (n_acc + n) * (z_acc + z) - h_acc * s_acc - n_acc * z_acc
+    for update in (False, True):
+        accs = {k: _t(v) for k, v in (("h", h_acc), ("s", s_acc), ("n", n_acc), ("z", z_acc))}
+        factors = [Factor(_t(h), accs["h"], _t(masks["h"]), update=update),
+                   Factor(_t(z), accs["s"], _t(masks["z"]), sign=-1.0, update=update),
+                   Factor(_t(n), accs["n"], _t(masks["n"]), update=update),
+                   Factor(_t(z), accs["z"], _t(masks["z"]), update=update)]
+        before = {k: v.clone() for k, v in accs.items()}
+        y, mask = product_sum_increment(factors, TILE)
+        np.testing.assert_allclose(y.cpu().numpy(), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(mask.cpu().numpy(), masks["h"] | masks["z"] | masks["n"])
+        for k, inc in (("h", h), ("s", -z), ("n", n), ("z", z)):
+            expected = before[k].cpu().numpy() + inc if update else before[k].cpu().numpy()
+            np.testing.assert_allclose(accs[k].cpu().numpy(), expected, rtol=1e-6, atol=1e-6)
+        p, p_mask = binary_increment("Mul", _t(h), _t(-z), _t(masks["h"]), _t(masks["z"]), TILE, before["h"], before["s"])
+        q, q_mask = binary_increment("Mul", _t(n), _t(z), _t(masks["n"]), _t(masks["z"]), TILE, before["n"], before["z"])
+        unfused, _ = binary_increment("Add", p, q, p_mask, q_mask, TILE)
+        torch.testing.assert_close(y, unfused, rtol=1e-6, atol=1e-7)
+    z_acc_t = _t(z_acc)  # z·z + n·z: z's accumulator in three factors, updated once
+    factors = [Factor(_t(z), z_acc_t, _t(masks["z"]), update=True), Factor(_t(z), z_acc_t, _t(masks["z"]), update=True),
+               Factor(_t(n), _t(n_acc), _t(masks["n"])), Factor(_t(z), z_acc_t, _t(masks["z"]), update=True)]
+    y, _ = product_sum_increment(factors, TILE)
+    np.testing.assert_allclose(y.cpu().numpy(), (z_acc + z) ** 2 - z_acc ** 2 + (n_acc + n) * (z_acc + z) - n_acc * z_acc,
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(z_acc_t.cpu().numpy(), z_acc + z, rtol=1e-6, atol=1e-6)
+    with pytest.raises(KernelInputError, match="3 factors given, expected 4"):
+        product_sum_increment(factors[:3], TILE)
+    with pytest.raises(KernelInputError, match="'factor 2 acc' has shape"):
+        product_sum_increment(factors[:2] + [Factor(_t(n), _t(n_acc[:, :3]), _t(masks["n"]))] + factors[3:], TILE)
 
 
 @pytest.mark.parametrize("strip", [4] + [pytest.param(s, marks=pytest.mark.skipif(

@@ -1,12 +1,16 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor,
-the increment of a unary nonlinearity with its accumulator, and of a two-variable Add, Sub or Mul with
-its output mask (DESIGN.md section 2):
+the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its
+output mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four
+nodes' increments in one pass) (DESIGN.md section 2):
 
     y↑ = f(x_acc + x↑) - f(x_acc)             on the tiles the input mask marks, 0 elsewhere
     y↑ = a↑ ± b↑;  y↑ = (a + a↑)·b↑ + a↑·b     on the tiles either input mask marks (the product rule)
+    y↑ = (a·b)↑ + (c·d)↑                       each product by its rule, on the tiles any factor's mask marks
     x_acc += x↑                                in the same pass, when this node is the accumulator's last reader
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import triton
@@ -81,11 +85,52 @@ def _binary_increment_kernel(a_ptr, b_ptr, a_acc_ptr, b_acc_ptr, y_ptr, a_mask_p
     else:  # both accumulators are read before either is updated (a may be b: x * x)
         a_acc = tl.load(a_acc_ptr + offsets, mask=on, other=0.0)
         b_acc = tl.load(b_acc_ptr + offsets, mask=on, other=0.0)
-        y = (a_acc + a) * b + a * b_acc
+        y = product_increment(a, a_acc, b, b_acc)
         if UPDATE_A:
             tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
         if UPDATE_B:
             tl.store(b_acc_ptr + offsets, b_acc + b, mask=on)
+    tl.store(y_ptr + offsets, y, mask=inside)
+
+
+@triton.jit
+def product_increment(a, a_acc, b, b_acc):
+    """(a_acc + a↑)·(b_acc + b↑) - a_acc·b_acc, without the cancellation."""
+    return (a_acc + a) * b + a * b_acc
+
+
+@triton.jit
+def _factor(inc_ptr, acc_ptr, sign, offsets, on):
+    return sign * tl.load(inc_ptr + offsets, mask=on, other=0.0), tl.load(acc_ptr + offsets, mask=on, other=0.0)
+
+
+@triton.jit
+def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_ptr, c_ptr, c_acc_ptr, c_mask_ptr,
+                        d_ptr, d_acc_ptr, d_mask_ptr, y_ptr, out_mask_ptr, a_sign, b_sign, c_sign, d_sign,
+                        C, H, W, CB, TH, TW, TS, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
+                        UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                        BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    at = ((n * CB + cb) * TH + th) * TW + tw
+    bits = (tl.load(a_mask_ptr + at, mask=tw < TW, other=0) | tl.load(b_mask_ptr + at, mask=tw < TW, other=0)
+            | tl.load(c_mask_ptr + at, mask=tw < TW, other=0) | tl.load(d_mask_ptr + at, mask=tw < TW, other=0))
+    tl.store(out_mask_ptr + at, bits, mask=tw < TW)
+    on = inside & (bits != 0)[None, None, :, None]
+    # every accumulator is read before any is updated (a factor may appear twice)
+    a, a_acc = _factor(a_ptr, a_acc_ptr, a_sign, offsets, on)
+    b, b_acc = _factor(b_ptr, b_acc_ptr, b_sign, offsets, on)
+    c, c_acc = _factor(c_ptr, c_acc_ptr, c_sign, offsets, on)
+    d, d_acc = _factor(d_ptr, d_acc_ptr, d_sign, offsets, on)
+    y = product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, d, d_acc)
+    if UPDATE_A:
+        tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
+    if UPDATE_B:
+        tl.store(b_acc_ptr + offsets, b_acc + b, mask=on)
+    if UPDATE_C:
+        tl.store(c_acc_ptr + offsets, c_acc + c, mask=on)
+    if UPDATE_D:
+        tl.store(d_acc_ptr + offsets, d_acc + d, mask=on)
     tl.store(y_ptr + offsets, y, mask=inside)
 
 
@@ -131,4 +176,39 @@ def binary_increment(op: str, a: torch.Tensor, b: torch.Tensor, a_mask: torch.Te
     _binary_increment_kernel[grid](a, b, a_acc if product else a, b_acc if product else b, out, a_mask, b_mask,
                                    out_mask, *sizes, OP=BINARY_CODES[op], UPDATE_A=product and update_a,
                                    UPDATE_B=product and update_b, **meta)
+    return out, out_mask
+
+
+class Factor(NamedTuple):
+    """One factor of product_sum_increment: `sign` times the increment `inc` (a Sub of a constant's factor
+    is the other operand's increment, negated), the factor's accumulator (its value before this step), the
+    increment's tile mask, and whether to add the (signed) increment into the accumulator."""
+    inc: torch.Tensor
+    acc: torch.Tensor
+    mask: torch.Tensor
+    sign: float = 1.0
+    update: bool = False
+
+
+def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None):
+    """(y↑, its mask: the OR of the factors') of y = a·b + c·d, `factors` the four Factors a, b, c, d: each
+    product by the product rule, every accumulator read before any is updated; an accumulator two factors
+    share is updated once."""
+    if len(factors) != 4:
+        raise KernelInputError(f"product_sum_increment: {len(factors)} factors given, expected 4 (a·b + c·d)")
+    check_tile("product_sum_increment", tile)
+    shape = factors[0].inc.shape
+    for i, f in enumerate(factors):
+        check_tensors("product_sum_increment", **{f"factor {i} inc": f.inc, f"factor {i} acc": f.acc}, shape=shape)
+        check_tensors("product_sum_increment", dtype=torch.int32, **{f"factor {i} mask": f.mask}, shape=tile.grid(shape))
+    updated, flags = set(), []
+    for f in factors:  # an accumulator updated twice would add its increment twice
+        flags.append(f.update and f.acc.data_ptr() not in updated)
+        updated |= {f.acc.data_ptr()} if f.update else set()
+    out = torch.empty_like(factors[0].inc) if out is None else out
+    out_mask = torch.empty_like(factors[0].mask) if out_mask is None else out_mask
+    grid, sizes, meta = grid_args(out, tile)
+    _product_sum_kernel[grid](*(t for f in factors for t in (f.inc, f.acc, f.mask)), out, out_mask,
+                              *(float(f.sign) for f in factors), *sizes, UPDATE_A=flags[0], UPDATE_B=flags[1],
+                              UPDATE_C=flags[2], UPDATE_D=flags[3], **meta)
     return out, out_mask
