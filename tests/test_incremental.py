@@ -419,6 +419,46 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     assert unaries[-1] == unaries[0] + 1  # the Tanh's own launch where pred runs dense
 
 
+@pytest.mark.parametrize("threshold", [0.0, 0.1])
+def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
+    """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:
+    three binary kernels and a torch negation) is one product_sum kernel; steps with and without layer stats
+    interleave on one session (the accumulators stay the unfused step's) and follow the NumPy executor (t_p
+    0: exact; else to within a rounding decision). fuse_layers=False runs the four nodes on their own."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    launched = []
+    for kernel in ("product_sum_increment", "binary_increment"):
+        real = getattr(triton_incremental, kernel)
+        monkeypatch.setattr(triton_incremental, kernel,
+                            lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
+    spec = IncrementalSession(_default("triton"), threshold=threshold)
+    gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
+    executor = gpu.executor
+    executor.dense_from = None
+    assert [[n.name for n in g.nodes] for g in executor._product_sums.values()] == \
+        [["gru_1mz", "gru_keep", "gru_zn", "state_out"]]
+    states = []
+    for i, f in enumerate(frames):
+        executor.collect_stats = i == 2  # (step 0 is a refresh)
+        executor.fuse_layers = i != 3
+        launched.clear()
+        ours, theirs = gpu.step(f), spec.step(f)
+        if i:
+            fused = not executor.collect_stats and executor.fuse_layers
+            assert launched.count("product_sum_increment") == fused
+            # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused)
+            assert launched.count("binary_increment") == (1 if fused else 5), launched
+        limit = 1e-5 if threshold == 0 else 1e-3
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)
+        states.append(ours["state_out"])
+    assert not np.allclose(states[1], states[3])  # the state moved
+
+
 def test_warm_up_compiles_without_moving_the_state():
     """warm_up (what the profiler runs before it times steps) is an eager step on zero input increments with
     the state kept: a session warmed up before its first step and mid-stream (where the recurrent state's

@@ -26,7 +26,8 @@ from ..ir import Graph, Node
 from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary
-from ..triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
+from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, product_sum_increment,
+                                          tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
@@ -160,11 +161,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                       for shape in [graph.values[v].shape]
                       if len(readers.get(v, ())) > 1 or v in self.output_names or v in self.accumulated
                       or layer.sparsifier is None}
+        # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the Subs of a
+        # constant only a product reads: one product_sum kernel, at the Add, where the step has no layer stats
+        self._product_sums = {g.add.name: g for g in _product_sums(graph, self._binary_kernel)}
+        self._product_at = {node.name: g for g in self._product_sums.values() for node in g.nodes}
+        self._factors: dict[str, list] = {}  # each product's factors' (increment, mask), kept from its turn to the Add's
         self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its kernel's node to its sparsifier's
         self._totalled: set[str] = set()  # graph outputs whose sums a fused layer's kernel updated in this step
         self._addends: dict[str, tuple] = {}  # each residual layer's other increment and mask, kept by a timed warm-up
         self.fused_convs: set[str] = set(self._layers)
-        self.fuse_layers = True  # False: no layer runs as one kernel (the unfused step, to measure against)
+        self.fuse_layers = True  # False: no layer nor sum of products runs as one kernel (the unfused step)
         # convs run densely by cuDNN on the increment (an all-active output mask), chosen when the step is
         # captured: "measured" (the faster way on the warm-up's increment), a fraction of computed output
         # tiles, or None (never; tests set dense_convs)
@@ -387,6 +393,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 return self._conv_gate(layer, incs, masks, summed)
             x = node.inputs[0]  # a stand-in: the conv's is its input, the unary's after an Add the kernel's v↑
             return [incs[x]], [masks[x]], lambda: 0
+        group = self._product_at.get(node.name)
+        if group is not None and self.fuse_layers and not self.collect_stats:
+            if node is group.add:
+                return self._product_sum(group)
+            if node.op == "Mul":  # its factors, kept for the kernel (they may die before the Add)
+                self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
+            x = self.graph.variable_inputs(node)[0]  # a stand-in (a Sub's: its variable's increment, unsigned)
+            return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
             x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
             return [incs[x]], [masks[x]], lambda: 0
@@ -422,6 +436,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                    update_a=a in self._updates.get(node.name, ()),
                                    update_b=b != a and b in self._updates.get(node.name, ()))
         return [y], [mask], lambda: self._executed_flops(node, mask)
+
+    def _product_sum(self, group):
+        kept = [factor for product in group.products for factor in self._factors.pop(product.name)]
+        factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, sign, v in self._updates[product.name])
+                   for (inc, mask), (product, v, sign) in zip(kept, group.factors)]
+        y, mask = product_sum_increment(factors, self.spec)
+        return [y], [mask], lambda: 0
 
     def _produced(self, name, value, mask, incs, masks):
         if name not in self._totalled:
@@ -692,6 +713,54 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
             convs.add(source.name)
             layers.append(Layer(node, source, unary, add, addend))
     return layers
+
+
+class ProductSum(NamedTuple):
+    """Add(Mul(a, b), Mul(c, d)), a factor perhaps a Sub of a constant and a variable: one product_sum kernel."""
+    add: Node
+    products: tuple[Node, Node]
+    complements: tuple[Node, ...]  # the factors that are Subs of a constant, read by their product alone
+    factors: tuple[tuple[Node, str, float], ...]  # (product, factor, the sign of its increment's variable's)
+
+    @property
+    def nodes(self) -> tuple[Node, ...]:
+        return self.complements + self.products + (self.add,)
+
+
+def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
+    """Each Add kernel of two Mul kernels' increments that only the Add reads, unless a factor's accumulator
+    would be updated between its product and the Add (by a last reader there)."""
+    producers, readers, last_use = graph.producers(), graph.consumers(), graph.last_use()
+    index = {node.name: i for i, node in enumerate(graph.nodes)}
+
+    def read_once(value):  # by one node, and not a graph output
+        return len(readers.get(value, ())) == 1 and value not in graph.outputs
+
+    def complement(value):  # the Sub of a constant and a variable of the value's shape that makes it, if any
+        sub = producers.get(value)
+        if sub is None or sub.op != "Sub" or not read_once(value) or len(graph.variable_inputs(sub)) != 1:
+            return None
+        return sub if graph.values[graph.variable_inputs(sub)[0]].shape == graph.values[value].shape else None
+
+    groups = []
+    for add in graph.nodes:
+        if add.op != "Add" or add.name not in binary_kernels or add.inputs[0] == add.inputs[1]:
+            continue
+        products = tuple(producers.get(v) for v in add.inputs)
+        if not all(p is not None and p.op == "Mul" and p.name in binary_kernels and read_once(v)
+                   for p, v in zip(products, add.inputs)):
+            continue
+        if any(index[p.name] < last_use[v] < index[add.name] for p in products for v in p.inputs):
+            continue
+        subs, factors = [], []
+        for product in products:
+            for v in product.inputs:
+                sub = complement(v)
+                if sub is not None and all(sub is not known for known in subs):
+                    subs.append(sub)
+                factors.append((product, v, -1.0 if sub is not None and sub.inputs[1] not in graph.constants else 1.0))
+        groups.append(ProductSum(add, products, tuple(subs), tuple(factors)))
+    return groups
 
 
 def _graph_ms(run, repeats: int = 20) -> float:
