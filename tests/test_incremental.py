@@ -422,7 +422,8 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
 @pytest.mark.parametrize("threshold", [0.0, 0.1])
 def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
     """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:
-    three binary kernels and a torch negation) is one product_sum kernel; steps with and without layer stats
+    three binary kernels and a torch negation) is one product_sum kernel, and each Concat one concat kernel
+    (the copy and its mask); steps with and without layer stats
     interleave on one session (the accumulators stay the unfused step's) and follow the NumPy executor (t_p
     0: exact; else to within a rounding decision). fuse_layers=False runs the four nodes on their own."""
     if "triton" not in INCREMENTAL_EXECUTORS:
@@ -430,7 +431,7 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
     from evconv.executors import triton_incremental
 
     launched = []
-    for kernel in ("product_sum_increment", "binary_increment"):
+    for kernel in ("product_sum_increment", "binary_increment", "concat"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel,
                             lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
@@ -452,6 +453,7 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
             assert launched.count("product_sum_increment") == fused
             # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused)
             assert launched.count("binary_increment") == (1 if fused else 5), launched
+            assert launched.count("concat") == 2
         limit = 1e-5 if threshold == 0 else 1e-3
         for name in theirs:
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)

@@ -23,7 +23,7 @@ if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
 from evconv.triton_kernels import reference  # noqa: E402
-from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment,  # noqa: E402
+from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,  # noqa: E402,E501
                                               product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
@@ -302,6 +302,21 @@ def test_binary_increment_kernel_equals_the_rule(op, activity):
     y, _ = binary_increment("Mul", _t(a), _t(a), _t(a_mask), _t(a_mask), TILE, acc, acc, update_a=True)
     np.testing.assert_allclose(y.cpu().numpy(), (a_acc + a) ** 2 - a_acc ** 2, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(acc.cpu().numpy(), a_acc + a, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+def test_concat_equals_torch_cat_and_its_tile_mask(activity):
+    """Channels 3 + 6: a channel block of the output takes channels of both inputs."""
+    rng = np.random.default_rng(len(activity) + 11)
+    a, b = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+            for shape in ((2, 3, 9, 23), (2, 6, 9, 23)))
+    y, mask = concat(_t(a), _t(b), TILE)
+    want = np.concatenate([a, b], axis=1)
+    np.testing.assert_array_equal(y.cpu().numpy(), want)
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(want, TILE))
+    torch.testing.assert_close(mask, reference.tile_mask(torch.cat([_t(a), _t(b)], 1), TILE).to(mask.dtype))
+    with pytest.raises(KernelInputError, match=r"concat: 'a' \(2, 3, 9, 23\) and 'b' \(2, 6, 9, 22\)"):
+        concat(_t(a), _t(b[..., :22].copy()), TILE)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])

@@ -1,5 +1,5 @@
-"""One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor,
-the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its
+"""One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, a
+channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its
 output mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four
 nodes' increments in one pass) (DESIGN.md section 2):
 
@@ -30,6 +30,21 @@ def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW, TS,
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(x != 0, TILE_H, TILE_W), mask=tw < TW)
+
+
+@triton.jit
+def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, CA, C, H, W, CB, TH, TW, TS,
+                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+                   STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+    pixel = offsets - (n * C + c) * H * W  # h * W + w
+    a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
+    b = tl.load(b_ptr + (n * (C - CA) + c - CA) * H * W + pixel, mask=inside & (c >= CA), other=0.0)
+    y = tl.where(c < CA, a, b)
+    tl.store(y_ptr + offsets, y, mask=inside)
+    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
 
 
 @triton.jit
@@ -142,6 +157,22 @@ def tile_mask(x: torch.Tensor, tile, out: torch.Tensor | None = None) -> torch.T
     grid, sizes, meta = grid_args(x, tile)
     _tile_mask_kernel[grid](x, out, *sizes, **meta)
     return out
+
+
+def concat(a: torch.Tensor, b: torch.Tensor, tile, out: torch.Tensor | None = None,
+           mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(torch.cat((a, b), 1), its tile mask) of two NCHW float32 tensors, in one pass."""
+    check_tile("concat", tile)
+    check_tensors("concat", a=a, b=b)
+    if a.ndim != 4 or b.ndim != 4 or a.shape[:1] + a.shape[2:] != b.shape[:1] + b.shape[2:]:
+        raise KernelInputError(f"concat: 'a' {tuple(a.shape)} and 'b' {tuple(b.shape)} are not NCHW tensors that "
+                               "differ in channels only")
+    shape = (a.shape[0], a.shape[1] + b.shape[1], *a.shape[2:])
+    out = torch.empty(shape, dtype=a.dtype, device=a.device) if out is None else out
+    mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=a.device) if mask is None else mask
+    grid, sizes, meta = grid_args(out, tile)
+    _concat_kernel[grid](a, b, out, mask, a.shape[1], *sizes, **meta)
+    return out, mask
 
 
 def unary_increment(op: str, x: torch.Tensor, acc: torch.Tensor, mask: torch.Tensor, tile, alpha: float = 0.0,

@@ -26,8 +26,8 @@ from ..ir import Graph, Node
 from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary
-from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, product_sum_increment,
-                                          tile_mask, unary_increment)
+from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
+                                          product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
@@ -116,6 +116,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # Add, Sub, Mul of two variables of one shape: increment and mask (and Mul's updates) in one pass
         self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
                                and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
+        # a channel Concat of two variables: the copy and its tile mask in one pass
+        self._concat_kernel = {n.name for n in graph.nodes if n.op == "Concat" and len(graph.values[n.outputs[0]].shape) == 4
+                               and n.attrs["axis"] in (1, -3) and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
         self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
                          if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
@@ -420,6 +423,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if self._conv_inputs is not None and layer is not None:  # a timed warm-up: the layer's other input
                 self._addends[layer.conv.name] = (incs[layer.addend].clone(), masks[layer.addend].clone())
             return self._binary_increment(node, incs, masks)
+        if node.name in self._concat_kernel:
+            y, mask = concat(*(incs[v].contiguous() for v in node.inputs), self.spec)
+            return [y], [mask], lambda: self._executed_flops(node, mask)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
         x = node.inputs[0]
