@@ -10,6 +10,7 @@ launchers' own checks and argument binding run unchanged on CPU tensors.
 from __future__ import annotations
 
 import itertools
+import os
 import sys
 
 import torch
@@ -19,7 +20,8 @@ from triton.runtime.jit import JITFunction
 
 from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate, conv_unary
-from evconv.triton_kernels.elementwise import BINARY_CODES, UNARY_CODES, binary_increment, tile_mask, unary_increment
+from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
+                                              product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
 
@@ -68,6 +70,10 @@ def variants():
             yield (f"binary {op} update={update} {tile}",
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
+        yield f"concat {tile}", lambda: concat(x, x[:, :5].clone(), tile)
+        for update in (False, True):
+            factors = [Factor(x, x.clone(), torch.ones(grid, dtype=torch.int32), sign, update) for sign in (1, -1, 1, 1)]
+            yield f"product_sum update={update} {tile}", lambda: product_sum_increment(factors, tile)
         for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
@@ -90,10 +96,14 @@ def variants():
         state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
         keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
         add = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
-        fusions = [("Relu", "element", None, None)] + ([
+        # every fusion on one conv in exact fp32; elsewhere the executor's usual one (the product's variants
+        # are masked_conv's): a cold compile of every variant took 11.7 min on a CI-like CPU
+        every = name == "3x3" and precision == "ieee" and dtype == torch.float32
+        fusions = list(itertools.product([("Relu", "element", None, None)] + ([
             ("Sigmoid", "tile", None, None), (None, "element", None, None), ("Relu", "element", keep, None),
-            ("Relu", "element", None, add), ("Relu", "element", keep, add)] if name == "3x3" else [])
-        for (op, gate, kept, added), lazy in itertools.product(fusions, (False, True)):
+            ("Relu", "element", None, add), ("Relu", "element", keep, add)] if every else []),
+            (False, True) if every else (True,)))
+        for (op, gate, kept, added), lazy in fusions:
             unary = (op, state[0], 0.0, True) if op else None
             skip = SkipState.zeros(tile.grid(out_shape), "cpu") if lazy else None
             yield (f"conv_gate {name} {precision} {dtype} {op} {gate} keep={kept is not None} add={added is not None} "
@@ -101,7 +111,7 @@ def variants():
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
                                      keep=kept, skip=skip, add=added))
-        tails = ((False, None), (True, None), (True, add)) if name == "3x3" else ((True, None),)
+        tails = ((False, None), (True, None), (True, add)) if every else ((True, None),)
         for summed, added in tails if precision == "ieee" else ():
             yield (f"conv_unary {name} {precision} {dtype} total={summed} add={added is not None}",
                    lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
@@ -113,20 +123,36 @@ def tiles_mask(x, tile):
     return torch.as_tensor(tiles.tile_mask(x.float().numpy(), tile))
 
 
-def main() -> int:
+def main(workers: int = 2) -> int:
+    """Each of `workers` forked processes compiles every workers-th variant (a compile takes one core)."""
     _compile_only()
+    children = []
+    for worker in range(workers - 1):
+        pid = os.fork()
+        if pid == 0:
+            os._exit(_compile_share(worker, workers))
+        children.append(pid)
+    failed = _compile_share(workers - 1, workers)
+    failed += sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in children)
+    print(f"{failed} variant(s) failed to compile for {TARGET}")
+    return 1 if failed else 0
+
+
+def _compile_share(worker: int, workers: int) -> int:
+    """Compiles this worker's share of the variants; the count that failed (each reported)."""
     failed = 0
-    for name, thunk in variants():
+    for i, (name, thunk) in enumerate(variants()):
+        if i % workers != worker:
+            continue
         try:
             thunk()
         except Exception as error:  # report every variant, not just the first
             failed += 1
-            print(f"FAILED {name}: {type(error).__name__}: {error}".splitlines()[0][:300])
+            print(f"FAILED {name}: {type(error).__name__}: {error}".splitlines()[0][:300], flush=True)
             cause = error.__cause__ or error.__context__
             if cause is not None:
-                print(f"    caused by {type(cause).__name__}: {str(cause)[:600]}")
-    print(f"{failed} variant(s) failed to compile for {TARGET}")
-    return 1 if failed else 0
+                print(f"    caused by {type(cause).__name__}: {str(cause)[:600]}", flush=True)
+    return min(failed, 255)
 
 
 if __name__ == "__main__":
