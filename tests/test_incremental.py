@@ -419,6 +419,65 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     assert unaries[-1] == unaries[0] + 1  # the Tanh's own launch where pred runs dense
 
 
+def _biased_convs_model(height: int, width: int) -> onnx.ModelProto:
+    """voxel -> conv -> Add(bias) -> Relu -> conv -> Sub(bias) -> Relu -> y, the biases separate nodes (as some
+    exporters write them), and conv -> Sub(constant - conv) -> Relu -> z, which negates its increment."""
+    from onnx import helper, numpy_helper
+
+    rng = np.random.default_rng(5)
+    weights = {"w1": rng.standard_normal((6, 3, 3, 3)) * 0.4, "b1": rng.standard_normal((1, 6, 1, 1)),
+               "w2": rng.standard_normal((6, 6, 3, 3)) * 0.3, "b2": rng.standard_normal((1, 6, 1, 1)),
+               "w3": rng.standard_normal((4, 6, 1, 1)), "b3": rng.standard_normal((1, 4, 1, 1))}
+    conv = dict(kernel_shape=[3, 3], pads=[1, 1, 1, 1])
+    nodes = [helper.make_node("Conv", ["voxel", "w1"], ["c1"], name="conv1", **conv),
+             helper.make_node("Add", ["c1", "b1"], ["a1"], name="bias1"),
+             helper.make_node("Relu", ["a1"], ["r1"], name="relu1"),
+             helper.make_node("Conv", ["r1", "w2"], ["c2"], name="conv2", **conv),
+             helper.make_node("Sub", ["c2", "b2"], ["a2"], name="bias2"),
+             helper.make_node("Relu", ["a2"], ["y"], name="relu2"),
+             helper.make_node("Conv", ["r1", "w3"], ["c3"], name="conv3", kernel_shape=[1, 1]),
+             helper.make_node("Sub", ["b3", "c3"], ["a3"], name="negated"),
+             helper.make_node("Relu", ["a3"], ["z"], name="relu3")]
+    value = lambda name, c: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, [1, c, height, width])
+    graph = helper.make_graph(nodes, "biased", [value("voxel", 3)], [value("y", 6), value("z", 4)],
+                              [numpy_helper.from_array(w.astype(np.float32), name) for name, w in weights.items()])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.1])
+def test_a_bias_after_a_conv_stays_inside_its_layer(threshold, monkeypatch):
+    """A conv's bias as its own Add or Sub of a constant (its increment passes as it is) is part of the conv's
+    layer: conv1 -> bias1 -> relu1 -> sparsifier one conv_gate kernel, conv2 -> bias2 -> relu2 -> y one
+    conv_unary kernel; conv3 -> constant - conv3 (the increment negated) -> relu3 is no layer. The fast step
+    follows the NumPy executor (t_p 0: exact; else to within a rounding decision)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    launched = []
+    for kernel in ("conv_gate", "conv_unary", "masked_conv", "unary_increment"):
+        real = getattr(triton_incremental, kernel)
+        monkeypatch.setattr(triton_incremental, kernel,
+                            lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
+    model = ev.load_model(_biased_convs_model(**TINY), name="biased")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 3, TINY["height"], TINY["width"])}, 4, 0.2,
+                                                          seed=4)]
+    spec = IncrementalSession(model, threshold=threshold)
+    fast = IncrementalSession(model, threshold=threshold, executor="triton", layer_stats=False)
+    fast.executor.dense_from = None
+    assert {conv: [n.name for n in layer.nodes] for conv, layer in fast.executor._layers.items()} == \
+        {"conv1": ["conv1", "bias1", "relu1"], "conv2": ["conv2", "bias2", "relu2"]}
+    for i, f in enumerate(frames):
+        launched.clear()
+        ours, theirs = fast.step(f), spec.step(f)
+        if i:  # (step 0 is a refresh)
+            assert sorted(launched) == ["conv_gate", "conv_unary", "masked_conv", "unary_increment"], launched
+        limit = 1e-5 if threshold == 0 else 1e-3
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)
+    assert np.linalg.norm(ours["y"]) > 0 and np.linalg.norm(ours["z"]) > 0
+
+
 @pytest.mark.parametrize("threshold", [0.0, 0.1])
 def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
     """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:

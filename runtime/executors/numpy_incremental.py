@@ -64,6 +64,17 @@ def rows_first(x, axis: int):
     return x.swapaxes(0, axis).reshape(x.shape[axis], -1)
 
 
+def offset_sign(graph: Graph, node: Node) -> int | None:
+    """For an Add, Sub or Sum of one variable and constants, of the variable's shape: the sign its increment
+    passes with (-1: a constant minus the variable); None for any other node."""
+    variables = [i for i, name in enumerate(node.inputs) if name not in graph.constants]
+    if node.op not in ("Add", "Sub", "Sum") or len(variables) != 1:
+        return None
+    if tuple(graph.values[node.inputs[variables[0]]].shape) != tuple(graph.values[node.outputs[0]].shape):
+        return None
+    return -1 if node.op == "Sub" and variables[0] == 1 else 1
+
+
 def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, ...], ops=numpy_ref) -> tuple:
     """L(x↑): the op with its constant offsets removed (`ops`: the op table of the array backend)."""
     args = list(args)
@@ -71,10 +82,10 @@ def linear_increment(graph: Graph, node: Node, args: list, offsets: tuple[int, .
         if i < len(args) and args[i] is not None:
             args[i] = None if node.op != "BatchNormalization" else ops.zeros_like(args[i])
     if node.op in ("Add", "Sub", "Sum"):
-        variables = [i for i, name in enumerate(node.inputs) if name not in graph.constants]
-        if len(variables) == 1 and tuple(args[variables[0]].shape) == tuple(graph.values[node.outputs[0]].shape):
-            x = args[variables[0]]  # a bias or an offset: the increment passes as it is (no kernel)
-            return (ops.negative(x) if node.op == "Sub" and variables[0] == 1 else x,)
+        sign = offset_sign(graph, node)
+        if sign is not None:  # a bias or an offset: the increment passes as it is (no kernel)
+            x = next(a for name, a in zip(node.inputs, args) if name not in graph.constants)
+            return (x if sign > 0 else ops.negative(x),)
         args = [ops.zeros_like(a) if name in graph.constants else a for name, a in zip(node.inputs, args)]
     if node.op == "Pad" and node.attrs["mode"] == "constant":
         node = Node(node.op, node.name, node.inputs, node.outputs, {**node.attrs, "value": 0.0})

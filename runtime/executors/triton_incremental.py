@@ -31,8 +31,8 @@ from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, bin
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
-from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, row_scale,
-                                rows_first)
+from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
+                                row_scale, rows_first)
 from .torch_ref import to_device, torch_dtype
 
 
@@ -352,7 +352,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _layer_inputs(self, layer, x, in_mask):
         """The increments and masks a layer's nodes read, with x↑ its conv's output (or input: the kernel's)."""
-        incs, masks = {layer.conv.outputs[0]: x}, {layer.conv.outputs[0]: in_mask}
+        incs = {layer.conv.outputs[0]: x, layer.carrier: x}  # (the kernel reads the carrier, the rest the conv's)
+        masks = {layer.conv.outputs[0]: in_mask, layer.carrier: in_mask}
         if layer.add is not None:
             incs[layer.addend], masks[layer.addend] = self._addends[layer.conv.name]
         return incs, masks
@@ -394,8 +395,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 if summed:
                     self._totalled.add(node.outputs[0])
                 return self._conv_gate(layer, incs, masks, summed)
-            x = node.inputs[0]  # a stand-in: the conv's is its input, the unary's after an Add the kernel's v↑
-            return [incs[x]], [masks[x]], lambda: 0
+            x = self.graph.variable_inputs(node)[0]  # a stand-in: the conv's is its input (as is the bias's then),
+            return [incs[x]], [masks[x]], lambda: 0   # the unary's after an Add the kernel's v↑
         group = self._product_at.get(node.name)
         if group is not None and self.fuse_layers and not self.collect_stats:
             if node is group.add:
@@ -565,8 +566,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     @property
     def fused_nodes(self) -> set[str]:
-        """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, Add,
-        unary and sparsifier (the kernel's time is the layer's last node's)."""
+        """The nodes a step without layer stats runs inside conv_gate kernels: each fused layer's conv, bias,
+        Add, unary and sparsifier (the kernel's time is the layer's last node's)."""
         return {node.name for conv in self.fused_layers for layer in [self._layers[conv]]
                 for node in layer.nodes + layer.gate}
 
@@ -591,7 +592,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         unary's increment (a stand-in where only the sparsifier reads it). `summed`: the kernel adds the
         unary's increment to its output's sum (a layer without a sparsifier, ending in a graph output)."""
         conv, unary, node = layer.conv, layer.unary, layer.sparsifier
-        x, in_mask = incs[conv.outputs[0]], masks[conv.outputs[0]]
+        x, in_mask = incs[layer.carrier], masks[layer.carrier]
         u = unary.inputs[0]
         fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
         kept = self._kept.get(unary.name)
@@ -666,17 +667,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
 
 class Layer(NamedTuple):
-    """conv -> [Add of another increment] -> unary [-> sparsifier]: what one conv_gate kernel runs."""
+    """conv -> [bias] -> [Add of another increment] -> unary [-> sparsifier]: what one conv_gate kernel runs."""
     sparsifier: Node | None  # None: the unary's increment is the layer's result (conv_unary)
     conv: Node
     unary: Node
     add: Node | None = None
     addend: str | None = None  # the Add's other input
+    bias: Node | None = None  # an Add or Sub of a constant after the conv (its increment passes as it is)
 
     @property
     def nodes(self) -> tuple[Node, ...]:
         """Before the sparsifier, in graph order."""
-        return (self.conv,) + ((self.add,) if self.add is not None else ()) + (self.unary,)
+        return (self.conv,) + tuple(n for n in (self.bias, self.add) if n is not None) + (self.unary,)
 
     @property
     def gate(self) -> tuple[Node, ...]:
@@ -692,15 +694,32 @@ class Layer(NamedTuple):
         """Where the kernel runs: the Add if there is one (its turn comes after every input's), else the unary."""
         return self.add if self.add is not None else self.unary
 
+    @property
+    def carrier(self) -> str:
+        """The value the kernel node reads of the conv's chain: at the kernel's turn, its stand-in carries the
+        conv's input increment."""
+        return self.unary.inputs[0] if self.add is None else next(v for v in self.add.inputs if v != self.addend)
+
 
 def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulated) -> list[Layer]:
-    """Each unary kernel whose input only that unary reads, produced by a kernel conv or by an Add (of two
-    variables) of a kernel conv's increment that only the Add reads and another increment; with the
-    sparsifier of its increment if there is one."""
+    """Each unary kernel whose input only that unary reads, produced by a kernel conv (perhaps through a bias:
+    an Add or Sub of a constant the increment passes as it is) or by an Add (of two variables) of such a
+    conv's increment that only the Add reads and another increment; with the sparsifier of its increment if
+    there is one."""
     producers, readers = graph.producers(), graph.consumers()
 
     def read_once(value):  # by one node, and not a graph output
         return len(readers.get(value, ())) == 1 and value not in graph.outputs
+
+    def conv_of(value):  # (the kernel conv whose increment `value` is, the bias between or None), or None
+        node = producers.get(value)
+        bias = node if node is not None and offset_sign(graph, node) == 1 else None
+        if bias is not None:
+            value = graph.variable_inputs(bias)[0]
+            if not read_once(value) or value in accumulated:
+                return None
+        conv = producers.get(value)
+        return (conv, bias) if conv is not None and conv.name in kernel_convs else None
 
     layers, convs = [], set()
     for unary in graph.nodes:
@@ -708,16 +727,16 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
             continue  # (the unary's input accumulates: the kernel updates it)
         node = next((r for r in readers.get(unary.outputs[0], ()) if r.op == "Sparsify"), None)
         source, add, addend = producers.get(unary.inputs[0]), None, None
+        chain = conv_of(unary.inputs[0])
         if source is not None and source.op == "Add" and source.name in binary_kernels:
-            convs_in = [v for v in source.inputs if v in producers and producers[v].name in kernel_convs
-                        and read_once(v) and v not in accumulated]
+            convs_in = [v for v in source.inputs if conv_of(v) is not None and read_once(v) and v not in accumulated]
             if not convs_in or source.inputs[0] == source.inputs[1]:
                 continue
             add, addend = source, next(v for v in source.inputs if v != convs_in[0])
-            source = producers[convs_in[0]]
-        if source is not None and source.name in kernel_convs and source.name not in convs:
-            convs.add(source.name)
-            layers.append(Layer(node, source, unary, add, addend))
+            chain = conv_of(convs_in[0])
+        if chain is not None and chain[0].name not in convs:
+            convs.add(chain[0].name)
+            layers.append(Layer(node, chain[0], unary, add, addend, chain[1]))
     return layers
 
 
