@@ -419,6 +419,44 @@ def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold,
     assert unaries[-1] == unaries[0] + 1  # the Tanh's own launch where pred runs dense
 
 
+def _products_model(kind: str, shape) -> onnx.ModelProto:
+    """y = a·(1 - b) + c·d ("gru"); the same with Relu(a) -> e read between the products and the Add, a's
+    last reader, whose accumulator update would come before the kernel's ("late"); y = a·b + a·c ("shared")."""
+    from onnx import helper, numpy_helper
+
+    mul = lambda x, y, out: helper.make_node("Mul", [x, y], [out], name=out)
+    if kind == "shared":
+        nodes = [mul("a", "b", "p"), mul("a", "c", "q")]
+    else:
+        nodes = [helper.make_node("Sub", ["one", "b"], ["s"], name="s"), mul("a", "s", "p"), mul("c", "d", "q")]
+    nodes += [helper.make_node("Relu", ["a"], ["e"], name="e")] if kind == "late" else []
+    nodes += [helper.make_node("Add", ["p", "q"], ["y"], name="y")]
+    value = lambda name: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, list(shape))
+    graph = helper.make_graph(nodes, kind, [value(v) for v in "abcd" if kind != "shared" or v != "d"],
+                              [value("y")] + ([value("e")] if kind == "late" else []),
+                              [numpy_helper.from_array(np.ones((1,), np.float32), "one")])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8)
+
+
+@pytest.mark.parametrize("kind, group", [("gru", ["s", "p", "q", "y"]), ("late", None), ("shared", ["p", "q", "y"])])
+def test_a_sum_of_products_is_one_kernel_where_its_accumulators_allow(kind, group):
+    """The fast step's product_sum kernel follows the NumPy executor; a factor whose last reader comes between
+    its product and the Add (its accumulator updated there) keeps the nodes apart; a factor in both products
+    is read before its one update."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    shape = (1, 5, 6, 9)
+    model = ev.load_model(_products_model(kind, shape), name=kind)
+    frames = random_walk({v.name: shape for v in model.inputs}, 4, 0.3, seed=2)
+    spec = IncrementalSession(model, threshold=0.0)
+    fast = IncrementalSession(model, threshold=0.0, executor="triton", layer_stats=False)
+    assert [[n.name for n in g.nodes] for g in fast.executor._product_sums.values()] == ([group] if group else [])
+    for f in frames:
+        ours, theirs = fast.step(f), spec.step(f)
+        for name in theirs:
+            np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6)
+
+
 def _biased_convs_model(height: int, width: int) -> onnx.ModelProto:
     """voxel -> conv -> Add(bias) -> Relu -> conv -> Sub(bias) -> Relu -> y, the biases separate nodes (as some
     exporters write them), and conv -> Sub(constant - conv) -> Relu -> z, which negates its increment."""

@@ -775,7 +775,9 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
         if not all(p is not None and p.op == "Mul" and p.name in binary_kernels and read_once(v)
                    for p, v in zip(products, add.inputs)):
             continue
-        if any(index[p.name] < last_use[v] < index[add.name] for p in products for v in p.inputs):
+        inside = {index[p.name] for p in products}  # (a last reader that is the other product: the kernel's)
+        if any(index[p.name] < last_use[v] < index[add.name] and last_use[v] not in inside
+               for p in products for v in p.inputs):
             continue
         subs, factors = [], []
         for product in products:
