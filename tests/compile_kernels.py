@@ -66,6 +66,8 @@ def variants():
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
                 before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
+        if tile == tiles.TileSpec(4, 4, 4):
+            continue  # (the kernels below compute no tile bits: two tile shapes are enough)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
@@ -82,6 +84,8 @@ def variants():
     half = [(("ieee", torch.float16), STRIP)]
     for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), fp32 + half):
+        if name != "3x3" and (strip != STRIP or precision == "tf32"):
+            continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
         w = torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype)
         attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
