@@ -164,8 +164,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                       for shape in [graph.values[v].shape]
                       if len(readers.get(v, ())) > 1 or v in self.output_names or v in self.accumulated
                       or layer.sparsifier is None}
-        # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the Subs of a
-        # constant only a product reads: one product_sum kernel, at the Add, where the step has no layer stats
+        # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the offsets of a
+        # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
         self._product_sums = {g.add.name: g for g in _product_sums(graph, self._binary_kernel)}
         self._product_at = {node.name: g for g in self._product_sums.values() for node in g.nodes}
         self._factors: dict[str, list] = {}  # each product's factors' (increment, mask), kept from its turn to the Add's
@@ -403,7 +403,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 return self._product_sum(group)
             if node.op == "Mul":  # its factors, kept for the kernel (they may die before the Add)
                 self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
-            x = self.graph.variable_inputs(node)[0]  # a stand-in (a Sub's: its variable's increment, unsigned)
+            x = self.graph.variable_inputs(node)[0]  # a stand-in (an offset's: its variable's increment, unsigned)
             return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
             x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
@@ -741,15 +741,15 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
 
 
 class ProductSum(NamedTuple):
-    """Add(Mul(a, b), Mul(c, d)), a factor perhaps a Sub of a constant and a variable: one product_sum kernel."""
+    """Add(Mul(a, b), Mul(c, d)), a factor perhaps an offset of a variable (1 - z): one product_sum kernel."""
     add: Node
     products: tuple[Node, Node]
-    complements: tuple[Node, ...]  # the factors that are Subs of a constant, read by their product alone
-    factors: tuple[tuple[Node, str, float], ...]  # (product, factor, the sign of its increment's variable's)
+    offsets: tuple[Node, ...]  # the factors that are an Add or Sub of a constant, read by their product alone
+    factors: tuple[tuple[Node, str, float], ...]  # (product, factor, its increment's sign: the offset's variable's)
 
     @property
     def nodes(self) -> tuple[Node, ...]:
-        return self.complements + self.products + (self.add,)
+        return self.offsets + self.products + (self.add,)
 
 
 def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
@@ -761,11 +761,9 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
     def read_once(value):  # by one node, and not a graph output
         return len(readers.get(value, ())) == 1 and value not in graph.outputs
 
-    def complement(value):  # the Sub of a constant and a variable of the value's shape that makes it, if any
-        sub = producers.get(value)
-        if sub is None or sub.op != "Sub" or not read_once(value) or len(graph.variable_inputs(sub)) != 1:
-            return None
-        return sub if graph.values[graph.variable_inputs(sub)[0]].shape == graph.values[value].shape else None
+    def offset(value):  # the Add or Sub of a constant (1 - z) that makes the value, read by its product alone
+        node = producers.get(value)
+        return node if node is not None and offset_sign(graph, node) is not None and read_once(value) else None
 
     groups = []
     for add in graph.nodes:
@@ -779,14 +777,14 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
         if any(index[p.name] < last_use[v] < index[add.name] and last_use[v] not in inside
                for p in products for v in p.inputs):
             continue
-        subs, factors = [], []
+        offsets, factors = [], []
         for product in products:
             for v in product.inputs:
-                sub = complement(v)
-                if sub is not None and all(sub is not known for known in subs):
-                    subs.append(sub)
-                factors.append((product, v, -1.0 if sub is not None and sub.inputs[1] not in graph.constants else 1.0))
-        groups.append(ProductSum(add, products, tuple(subs), tuple(factors)))
+                node = offset(v)
+                if node is not None and all(node is not known for known in offsets):
+                    offsets.append(node)
+                factors.append((product, v, float(offset_sign(graph, node)) if node is not None else 1.0))
+        groups.append(ProductSum(add, products, tuple(offsets), tuple(factors)))
     return groups
 
 
