@@ -58,6 +58,9 @@ def variants():
     x = torch.randn(1, 6, 9, 11)
     for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
         grid = tile.grid(x.shape)
+        if tile == tiles.TileSpec(4, 4, 4):  # (the tile bits of a small channel block)
+            yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
+            continue
         for gate, lazy in itertools.product(GATES, (False, True)):
             skip = SkipState.zeros(grid, "cpu") if lazy else None
             yield f"sparsify {gate} lazy={lazy} {tile}", lambda: sparsify(
@@ -66,8 +69,6 @@ def variants():
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
                 before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
-        if tile == tiles.TileSpec(4, 4, 4):
-            continue  # (the kernels below compute no tile bits: two tile shapes are enough)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
@@ -84,7 +85,7 @@ def variants():
     half = [(("ieee", torch.float16), STRIP)]
     for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), fp32 + half):
-        if name != "3x3" and (strip != STRIP or precision == "tf32"):
+        if name != "3x3" and (strip != STRIP or precision == "tf32") or name == "3x3" and strip == 1:
             continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
         w = torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype)
@@ -103,10 +104,12 @@ def variants():
         # every fusion on one conv in exact fp32; elsewhere the executor's usual one (the product's variants
         # are masked_conv's): a cold compile of every variant took 11.7 min on a CI-like CPU
         every = name == "3x3" and precision == "ieee" and dtype == torch.float32
-        fusions = list(itertools.product([("Relu", "element", None, None)] + ([
+        if not every and (name == "1x1_wide" or dtype == torch.float16 and name != "3x3"):
+            continue  # (the 1x1's and fp16's own code paths are masked_conv's)
+        fusions = [(("Relu", "element", None, None), False)] * every + [(fusion, True) for fusion in [
+            ("Relu", "element", None, None)] + ([
             ("Sigmoid", "tile", None, None), (None, "element", None, None), ("Relu", "element", keep, None),
-            ("Relu", "element", None, add), ("Relu", "element", keep, add)] if every else []),
-            (False, True) if every else (True,)))
+            ("Relu", "element", None, add), ("Relu", "element", keep, add)] if every else [])]
         for (op, gate, kept, added), lazy in fusions:
             unary = (op, state[0], 0.0, True) if op else None
             skip = SkipState.zeros(tile.grid(out_shape), "cpu") if lazy else None

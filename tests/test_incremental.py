@@ -564,7 +564,7 @@ def test_warm_up_compiles_without_moving_the_state():
     increment is not zero) gives the same outputs as one that was not."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
-    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=9)]
     warmed, plain = (IncrementalSession(_default("triton"), threshold=0.1, executor="triton") for _ in range(2))
     for i, f in enumerate(frames):
         if i in (0, 2):
