@@ -1,7 +1,7 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, a
-channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its
-output mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four
-nodes' increments in one pass) (DESIGN.md section 2):
+channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator,
+of a two-variable Add, Sub or Mul with its output mask, and of a sum of two products (a ConvGRU's
+(1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four nodes' increments in one pass) (DESIGN.md section 2):
 
     y↑ = f(x_acc + x↑) - f(x_acc)             on the tiles the input mask marks, 0 elsewhere
     y↑ = a↑ ± b↑;  y↑ = (a + a↑)·b↑ + a↑·b     on the tiles either input mask marks (the product rule)
@@ -211,8 +211,8 @@ def binary_increment(op: str, a: torch.Tensor, b: torch.Tensor, a_mask: torch.Te
 
 
 class Factor(NamedTuple):
-    """One factor of product_sum_increment: `sign` times the increment `inc` (a Sub of a constant's factor
-    is the other operand's increment, negated), the factor's accumulator (its value before this step), the
+    """One factor of product_sum_increment: `sign` times the increment `inc` (the factor 1 - z's is z's,
+    negated), the factor's accumulator (its value before this step), the
     increment's tile mask, and whether to add the (signed) increment into the accumulator."""
     inc: torch.Tensor
     acc: torch.Tensor
@@ -231,7 +231,8 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
     shape = factors[0].inc.shape
     for i, f in enumerate(factors):
         check_tensors("product_sum_increment", **{f"factor {i} inc": f.inc, f"factor {i} acc": f.acc}, shape=shape)
-        check_tensors("product_sum_increment", dtype=torch.int32, **{f"factor {i} mask": f.mask}, shape=tile.grid(shape))
+        check_tensors("product_sum_increment", dtype=torch.int32, **{f"factor {i} mask": f.mask},
+                      shape=tile.grid(shape))
     updated, flags = set(), []
     for f in factors:  # an accumulator updated twice would add its increment twice
         flags.append(f.update and f.acc.data_ptr() not in updated)

@@ -117,8 +117,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
                                and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
         # a channel Concat of two variables: the copy and its tile mask in one pass
-        self._concat_kernel = {n.name for n in graph.nodes if n.op == "Concat" and len(graph.values[n.outputs[0]].shape) == 4
-                               and n.attrs["axis"] in (1, -3) and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
+        self._concat_kernel = {n.name for n in graph.nodes if n.op == "Concat" and n.attrs["axis"] in (1, -3)
+                               and len(graph.values[n.outputs[0]].shape) == 4
+                               and np.dtype(graph.values[n.outputs[0]].dtype) == np.float32
+                               and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
         self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
                          if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
