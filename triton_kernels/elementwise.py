@@ -38,13 +38,37 @@ def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, CA, C, H, W, CB, TH, TW, TS,
                    STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    y = concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
+    tl.store(y_ptr + offsets, y, mask=inside)
+    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
+
+
+@triton.jit
+def concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr):
+    """The block at `offsets` (tile_offsets' of the (N, C, H, W) Concat) read from its inputs: channels
+    below CA from a (N, CA, H, W), the rest from b (N, C - CA, H, W)."""
     c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
     pixel = offsets - (n * C + c) * H * W  # h * W + w
     a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
     b = tl.load(b_ptr + (n * (C - CA) + c - CA) * H * W + pixel, mask=inside & (c >= CA), other=0.0)
-    y = tl.where(c < CA, a, b)
-    tl.store(y_ptr + offsets, y, mask=inside)
-    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
+    return tl.where(c < CA, a, b)
+
+
+@triton.jit
+def concat_marked(a_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS: tl.constexpr):
+    """(STRIP,) bool: where the Concat's channel block cb may be non-zero, from its inputs' tile masks (a's
+    blocks start at channel 0, b's at CA: a block of the Concat overlaps one of a's and up to two of b's)."""
+    first, last = cb * CHANNELS, tl.minimum(cb * CHANNELS + CHANNELS, C) - 1
+    a_blocks, b_blocks = tl.cdiv(CA, CHANNELS), tl.cdiv(C - CA, CHANNELS)
+    # the tiles of the strip to read of each input's mask: all, or none where the block has none of its
+    # channels (a bound, not a scalar condition ANDed to a vector: the interpreter refuses that mask)
+    in_a = tw < tl.where(first < CA, TW, 0)
+    in_b = tw < tl.where(last >= CA, TW, 0)
+    low, high = tl.maximum(first - CA, 0) // CHANNELS, tl.maximum(last - CA, 0) // CHANNELS
+    marked_a = tl.load(a_mask_ptr + ((n * a_blocks + cb) * TH + th) * TW + tw, mask=in_a, other=0)
+    marked_b_low = tl.load(b_mask_ptr + ((n * b_blocks + low) * TH + th) * TW + tw, mask=in_b, other=0)
+    marked_b_high = tl.load(b_mask_ptr + ((n * b_blocks + high) * TH + th) * TW + tw, mask=in_b, other=0)
+    return (marked_a | marked_b_low | marked_b_high) != 0
 
 
 @triton.jit
@@ -163,16 +187,21 @@ def concat(a: torch.Tensor, b: torch.Tensor, tile, out: torch.Tensor | None = No
            mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(torch.cat((a, b), 1), its tile mask) of two NCHW float32 tensors, in one pass."""
     check_tile("concat", tile)
-    check_tensors("concat", a=a, b=b)
-    if a.ndim != 4 or b.ndim != 4 or a.shape[:1] + a.shape[2:] != b.shape[:1] + b.shape[2:]:
-        raise KernelInputError(f"concat: 'a' {tuple(a.shape)} and 'b' {tuple(b.shape)} are not NCHW tensors that "
-                               "differ in channels only")
-    shape = (a.shape[0], a.shape[1] + b.shape[1], *a.shape[2:])
+    shape = concat_shape("concat", a, b)
     out = torch.empty(shape, dtype=a.dtype, device=a.device) if out is None else out
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=a.device) if mask is None else mask
     grid, sizes, meta = grid_args(out, tile)
     _concat_kernel[grid](a, b, out, mask, a.shape[1], *sizes, **meta)
     return out, mask
+
+
+def concat_shape(kernel: str, a: torch.Tensor, b: torch.Tensor) -> tuple[int, ...]:
+    """The shape of the channel Concat of a and b, checked."""
+    check_tensors(kernel, a=a, b=b)
+    if a.ndim != 4 or b.ndim != 4 or a.shape[:1] + a.shape[2:] != b.shape[:1] + b.shape[2:]:
+        raise KernelInputError(f"{kernel}: 'a' {tuple(a.shape)} and 'b' {tuple(b.shape)} are not NCHW tensors that "
+                               "differ in channels only")
+    return (a.shape[0], a.shape[1] + b.shape[1], *a.shape[2:])
 
 
 def unary_increment(op: str, x: torch.Tensor, acc: torch.Tensor, mask: torch.Tensor, tile, alpha: float = 0.0,

@@ -21,7 +21,8 @@ gate, which may emit a held residual without new input once k shrinks, a strip i
 RMS of a unit's held residual (kept per unit) passes k. Without `skip` every strip runs the rule.
 Fused with the unary nonlinearity before it (`before=`, when the sparsifier is that increment's only reader):
 x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's rule), acc += u↑ if asked, in the
-same pass: one launch and one write and read of x↑ fewer.
+same pass: one launch and one write and read of x↑ fewer. Fused with a channel Concat before it (`concat=`):
+x↑ read from the Concat's two inputs, its mask from theirs (elementwise.concat's copy is not made).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
-from .elementwise import UNARY_CODES, unary_increment_of
+from .elementwise import UNARY_CODES, concat_load, concat_marked, concat_shape, unary_increment_of
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -41,20 +42,24 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 def _sparsify_kernel(
     # pointers
     x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
-    acc_ptr, in_mask_ptr,
+    acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr,
     # sizes
-    N, C, H, W, CB, TH, TW, TS, ROW_NUMEL,
+    N, C, H, W, CB, TH, TW, TS, ROW_NUMEL, CA,
     # rule
     threshold, rolling_weight, alpha,
     # meta
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
     TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
+    CONCAT: tl.constexpr,
 ):
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     units = ((n * CB + cb) * TH + th) * TW + tw
-    marked = tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0  # where x↑ (u↑, fused) may be non-zero
+    if CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
+        marked = concat_marked(in_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
+    else:  # where x↑ (u↑, fused) may be non-zero
+        marked = tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0
     step = tl.load(step_ptr)
     busy = tl.max(marked.to(tl.int32), axis=0) + EVERY_STRIP
     if TILE_GATE:
@@ -64,6 +69,8 @@ def _sparsify_kernel(
             on = inside & marked[None, None, :, None]
             x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
                                    UPDATE_ACC)
+        elif CONCAT:
+            x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
         else:
             x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
@@ -154,7 +161,8 @@ def finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
-             in_mask: torch.Tensor | None = None, skip: SkipState | None = None):
+             in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
+             concat: tuple[torch.Tensor, torch.Tensor] | None = None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
@@ -165,32 +173,40 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     (`current_rolling` reads it) and strips in_mask leaves idle are skipped, with `out` and `mask` the
     previous call's (zeros at first). `before` = (op, acc, alpha, update) fuses the unary op whose increment
     x↑ would be: x is then u↑, its input increment, and in_mask u↑'s (elementwise.unary_increment's
-    arguments)."""
+    arguments). `concat` = (b↑, its tile mask) fuses the channel Concat of x and b↑ (N, C - CA, H, W): x↑ is
+    that Concat (the shape of residual, rolling and out), x (N, CA, H, W) with in_mask its own mask."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
-    check_tensors("sparsify", x=x, residual=residual, rolling=rolling, shape=x.shape)
-    check_tensors("sparsify", scale=scale, shape=x.shape[:1])
-    grid_shape = tile.grid(x.shape)
-    out = torch.zeros_like(x) if out is None else out
+    if before is not None and concat is not None:
+        raise KernelInputError("sparsify: a fused unary and a fused Concat together; one of them at a time")
+    b, b_mask = concat or (x, None)
+    shape = x.shape if concat is None else concat_shape("sparsify", x, b)
+    check_tensors("sparsify", x=x)
+    check_tensors("sparsify", residual=residual, rolling=rolling, shape=shape)
+    check_tensors("sparsify", scale=scale, shape=shape[:1])
+    grid_shape = tile.grid(shape)
+    out = torch.zeros(shape, device=x.device) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
-    check_tensors("sparsify", dtype=out.dtype, out=out, shape=x.shape)
+    check_tensors("sparsify", dtype=out.dtype, out=out, shape=shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
-    sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
-    check_tensors("sparsify", sumsq=sumsq, shape=x.shape[:1])
-    in_mask = torch.ones(grid_shape, dtype=torch.int32, device=x.device) if in_mask is None else in_mask
-    check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=grid_shape)
+    sumsq, done = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
+    check_tensors("sparsify", sumsq=sumsq, shape=shape[:1])
+    in_mask = torch.ones(tile.grid(x.shape), dtype=torch.int32, device=x.device) if in_mask is None else in_mask
+    check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
+    check_tensors("sparsify", dtype=torch.int32, b_mask=b_mask, shape=tile.grid(b.shape))
     lazy = SkipState.checked("sparsify", skip, grid_shape, x.device)
     op, acc, alpha, update = before or ("", x, 0.0, False)
     if before is not None:
         if op not in UNARY_CODES:
             raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("sparsify", acc=acc, shape=x.shape)
-    grid, sizes, meta = grid_args(x, tile)
+    grid, sizes, meta = grid_args(residual, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
-                           acc, in_mask, x.shape[0], *sizes, float(x[0].numel()), float(threshold),
-                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile",
-                           UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None))
+                           acc, in_mask, b, in_mask if b_mask is None else b_mask, shape[0], *sizes,
+                           float(residual[0].numel()), x.shape[1], float(threshold), float(rolling_weight),
+                           float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
+                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None)
     return out, mask
 
 
