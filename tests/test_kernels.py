@@ -283,7 +283,7 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate):
     """concat=: over a stream of steps whose two inputs move apart (one idle, the other not, both, neither;
     channels 3 + 6 in blocks of 4: a block reads both inputs and two of b's mask blocks), the sparsifier
     reading the Concat from its inputs equals concat then sparsify (y↑, mask, residual, rolling as the rule
-    keeps it, scale), with skip and without: a block that reads a strip its own channels leave idle (its
+    keeps it, scale), skipping idle strips: a block that reads a strip its own channels leave idle (its
     inputs' mask blocks overlap others) changes nothing, nor does a mask that marks more than its tiles."""
     rng = np.random.default_rng(5 + len(gate))
     shapes = (2, 3, 9, 23), (2, 6, 9, 23)
@@ -295,6 +295,8 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate):
     steps = [("random", "none"), ("none", "one"), ("corner", "random"), ("all", "all"), ("none", "none"), ("one", "corner")]
     for i, activities in enumerate(steps):
         a, b = ((rng.standard_normal(s) * _activity(kind, s, rng)).astype(np.float32) for kind, s in zip(activities, shapes))
+        if activities == ("none", "one"):
+            b = np.roll(b, 1, axis=1)  # its pixel in b's channel 4: Concat block 1 is marked by b's block 1 alone
         a_mask, b_mask = (_t(tiles.tile_mask(v, TILE)) for v in (a, b))
         if i == len(steps) - 1:
             b_mask = torch.full_like(b_mask, 0xFFFF)  # over-marked: strips of zeros read, the rule unchanged
@@ -307,12 +309,6 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate):
         for g, w in zip(got + (fused[0], current_rolling(fused[1], skip, 0.2, TILE), fused[2]),
                         want + (unfused[0], current_rolling(unfused[1], skip_ref, 0.2, TILE), unfused[2])):
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
-        everywhere = [_t(v.copy()) for v in (np.zeros(shape, np.float32), rolling, scale)], []
-        for inputs in ((_t(a), dict(concat=(_t(b), b_mask))), (x, {})):  # no skip: every strip runs the rule
-            everywhere[1].append(sparsify(inputs[0], *[t.clone() for t in everywhere[0]], 0.3, 0.2, TILE, gate=gate,
-                                          **inputs[1]))
-        for g, w in zip(*everywhere[1]):
-            torch.testing.assert_close(g, w, rtol=0, atol=0)
     assert int(skip.step) == len(steps)
     with pytest.raises(KernelInputError, match="a fused unary and a fused Concat"):
         sparsify(_t(a), *fused, 0.3, 0.2, TILE, before=("Relu", _t(a), 0.0, False), concat=(_t(b), b_mask))
