@@ -68,6 +68,12 @@ def variants():
             yield f"sparsify {gate} lazy={lazy} after Relu {tile}", lambda: sparsify(
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
                 before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
+        b, both = x[:, :5].clone(), torch.zeros(1, 11, 9, 11)
+        for gate in GATES:  # (the executor's fused Concat: lazy)
+            yield f"sparsify {gate} lazy=True after Concat {tile}", lambda: sparsify(
+                x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=SkipState.zeros(
+                    tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32),
+                concat=(b, torch.ones(tile.grid(b.shape), dtype=torch.int32)))
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",

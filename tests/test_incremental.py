@@ -353,7 +353,7 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
     fast.executor.fuse_layers = False  # (else each ReLU runs inside its conv's layer kernel)
     unfused = IncrementalSession(_default("triton"), threshold=0.1, gate=gate, executor="triton")
     executor = fast.executor
-    assert {u.name for u in executor._unary_before.values()} == {"res1_relu", "res_relu"}
+    assert {u.name for u in executor._before.values() if u.op != "Concat"} == {"res1_relu", "res_relu"}
     for f in frames:
         ours, theirs, alone = fast.step(f), spec.step(f), unfused.step(f)
         for name in theirs:
@@ -519,19 +519,20 @@ def test_a_bias_after_a_conv_stays_inside_its_layer(threshold, monkeypatch):
 @pytest.mark.parametrize("threshold", [0.0, 0.1])
 def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
     """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:
-    three binary kernels and a torch negation) is one product_sum kernel, and each Concat one concat kernel
-    (the copy and its mask); steps with and without layer stats
-    interleave on one session (the accumulators stay the unfused step's) and follow the NumPy executor (t_p
-    0: exact; else to within a rounding decision). fuse_layers=False runs the four nodes on their own."""
+    three binary kernels and a torch negation) is one product_sum kernel, and each Concat is read from its
+    inputs inside the sparsifier after it (t_p 0, where that sparsifier is the identity: one concat kernel,
+    the copy and its mask); steps with and without layer stats interleave on one session (the accumulators
+    stay the unfused step's) and follow the NumPy executor (t_p 0: exact; else to within a rounding
+    decision). fuse_layers=False runs the four nodes on their own."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
 
     launched = []
-    for kernel in ("product_sum_increment", "binary_increment", "concat"):
+    for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify"):
         real = getattr(triton_incremental, kernel)
-        monkeypatch.setattr(triton_incremental, kernel,
-                            lambda *a, _kernel=kernel, _real=real, **k: launched.append(_kernel) or _real(*a, **k))
+        monkeypatch.setattr(triton_incremental, kernel, lambda *a, _kernel=kernel, _real=real, **k: launched.append(
+            _kernel + "+concat" * (k.get("concat") is not None)) or _real(*a, **k))
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
     spec = IncrementalSession(_default("triton"), threshold=threshold)
     gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
@@ -550,7 +551,8 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
             assert launched.count("product_sum_increment") == fused
             # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused)
             assert launched.count("binary_increment") == (1 if fused else 5), launched
-            assert launched.count("concat") == 2
+            concats = 2 if threshold == 0 or executor.collect_stats else 0
+            assert (launched.count("concat"), launched.count("sparsify+concat")) == (concats, 2 - concats), launched
         limit = 1e-5 if threshold == 0 else 1e-3
         for name in theirs:
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)

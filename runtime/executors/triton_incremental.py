@@ -121,6 +121,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                and len(graph.values[n.outputs[0]].shape) == 4
                                and np.dtype(graph.values[n.outputs[0]].dtype) == np.float32
                                and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
+        # values whose mask is their exact tile mask (edge bits of what the concat kernel wrote)
+        self._exact_masks = {n.outputs[0] for n in graph.nodes if n.name in self._concat_kernel}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
         self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
                          if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
@@ -144,15 +146,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                              for v in sparsified}
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
-        # a unary kernel's increment that only a sparsifier reads is computed inside that sparsifier's kernel
-        # when it runs (the fast step): one launch, one write and one read of the increment fewer
+        # a unary kernel's increment, or a Concat kernel's, that only a sparsifier reads is computed inside
+        # that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
         producers = graph.producers()
         fusable = [(n, producers[n.inputs[0]]) for n in graph.nodes if n.op == "Sparsify"
-                   and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel
+                   and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel | self._concat_kernel
                    and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
                    and n.inputs[0] not in self.accumulated]
-        self._unary_before = {sparsifier.name: unary for sparsifier, unary in fusable}
-        self._sparsifier_after = {unary.name: sparsifier for sparsifier, unary in fusable}
+        self._before = {sparsifier.name: node for sparsifier, node in fusable}
+        self._sparsifier_after = {node.name: sparsifier for sparsifier, node in fusable}
+        self._parts: dict[str, tuple] = {}  # each fused Concat's inputs' (increment, mask), kept for its sparsifier
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
         # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
         # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
@@ -407,18 +410,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
             x = self.graph.variable_inputs(node)[0]  # a stand-in (an offset's: its variable's increment, unsigned)
             return [incs[x]], [masks[x]], lambda: 0
-        if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) == "unary":
+        if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) is not None:
+            if node.op == "Concat":  # (its inputs may die before the sparsifier's turn)
+                self._parts[node.outputs[0]] = [(incs[v], masks[v]) for v in node.inputs]
             x = node.inputs[0]  # a stand-in: the sparsifier after it reads this input and applies the op
             return [incs[x]], [masks[x]], lambda: 0
+        if node.op == "Sparsify" and self._fusion(node) == "concat":
+            (a, a_mask), (b, b_mask) = self._parts.pop(node.inputs[0])
+            return self._sparsify(node, a.contiguous(), a_mask, concat=(b.contiguous(), b_mask))
         if node.op == "Sparsify" and self._fusion(node) == "unary":
-            unary = self._unary_before[node.name]
+            unary = self._before[node.name]
             u = unary.inputs[0]
             before = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
             return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]], before)
         if node.op == "Sparsify" and self._passes_through(node):
             x, name = node.inputs[0], node.outputs[0]
             # a masked conv wants the exact mask (x's own may mark tiles of zeros); a dense one none
-            exact = not self._sparse_readers.get(name, {None}) <= self.dense_convs
+            exact = not self._sparse_readers.get(name, {None}) <= self.dense_convs and x not in self._exact_masks
             return [incs[x]], [self._tile_mask(incs[x]) if exact else masks[x]], lambda: 0
         if node.op == "Sparsify":
             return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]])
@@ -580,13 +588,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _fusion(self, node) -> str | None:
         """How sparsifier `node` runs now: "layer" (the conv, Add and unary before it, and itself, in one
-        conv_gate kernel), "unary" (the unary before it inside its kernel) or None (alone)."""
+        conv_gate kernel), "unary" or "concat" (the node before it inside its kernel) or None (alone)."""
         if self.collect_stats or self._kernel_gate(node) is None:
             return None
         layer = self._layer_at.get(node.name)
         if layer is not None and self._layer_fused(layer):
             return "layer"
-        return "unary" if node.name in self._unary_before and not self._passes_through(node) else None
+        before = self._before.get(node.name)
+        if before is None or self._passes_through(node):
+            return None
+        return "concat" if before.op == "Concat" else "unary"
 
     def _conv_gate(self, layer, incs, masks, summed: bool = False):
         """The layer in one kernel, at its kernel node (every input computed by then): x↑ and its mask are the
@@ -616,9 +627,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
-    def _sparsify(self, node, x, in_mask=None, before=None):
+    def _sparsify(self, node, x, in_mask=None, before=None, concat=None):
         """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
-        are then its input's."""
+        are then its input's; `concat`: the fused Concat's second input (increment, mask), x and in_mask are
+        then its first's."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         gate = self._kernel_gate(node)
@@ -626,7 +638,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
-                               skip=self._skip(name))
+                               skip=self._skip(name), concat=concat)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
