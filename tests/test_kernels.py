@@ -24,7 +24,7 @@ if not triton_available():
 
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,  # noqa: E402,E501
-                                              product_sum_increment, tile_mask, unary_increment)
+                                              input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import SkipState, current_rolling, sparsify, sparsify_scratch  # noqa: E402,E501
@@ -357,11 +357,35 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
         concat(_t(a), _t(b[..., :22].copy()), TILE)
 
 
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+def test_input_increment_advances_the_previous_input_and_masks_the_increment(activity):
+    """An input's increment (or a state input's: its new value less the previous) and its tile mask, the
+    previous input advanced by it: the NumPy step's rule, previous += increment, bit for bit."""
+    rng = np.random.default_rng(len(activity) + 3)
+    shape = (2, 6, 9, 23)
+    inc = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+    previous = rng.standard_normal(shape).astype(np.float32)
+    kept = _t(previous)
+    y, mask = input_increment(_t(inc), kept, TILE)
+    np.testing.assert_array_equal(y.cpu().numpy(), inc)
+    np.testing.assert_array_equal(kept.cpu().numpy(), previous + inc)
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(inc, TILE))
+    value = previous + inc * np.float32(1.3)  # a state's new value: its increment computed in the pass
+    kept = _t(previous)
+    y, mask = input_increment(_t(value), kept, TILE, difference=True, out=torch.full(shape, 7.0, device=DEVICE))
+    np.testing.assert_array_equal(y.cpu().numpy(), value - previous)
+    np.testing.assert_array_equal(kept.cpu().numpy(), previous + (value - previous))
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(value - previous, TILE))
+    with pytest.raises(KernelInputError, match=r"input_increment: 'previous' has shape \(2, 6, 9, 22\)"):
+        input_increment(_t(inc), _t(previous[..., :22].copy()), TILE)
+
+
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
 def test_product_sum_increment_equals_two_products_and_their_sum(activity):
     """A ConvGRU's h·(1 - z) + n·z: (a·b)↑ + (c·d)↑ with b the negated increment of z (its own accumulator),
     equal to binary_increment's Mul, Mul, Add and to the values' difference; the mask is the OR of the four;
-    each accumulator updated as asked, the one two factors share (z, in d and in the next case's a) once."""
+    each accumulator updated as asked, the one two factors share (z, in d and in the next case's a) once;
+    `total` (the new state's output sum) gains y↑."""
     rng = np.random.default_rng(len(activity) + 7)
     shape = (2, 6, 9, 23)
     h, z, n = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32) for _ in range(3))
@@ -379,8 +403,12 @@ def test_product_sum_increment_equals_two_products_and_their_sum(activity):
                    Factor(_t(n), accs["n"], _t(masks["n"]), update=update),
                    Factor(_t(z), accs["z"], _t(masks["z"]), update=update)]
         before = {k: v.clone() for k, v in accs.items()}
-        y, mask = product_sum_increment(factors, TILE)
+        total = rng.standard_normal(shape).astype(np.float32)
+        total_t = _t(total) if update else None
+        y, mask = product_sum_increment(factors, TILE, total=total_t)
         np.testing.assert_allclose(y.cpu().numpy(), want, rtol=1e-5, atol=1e-5)
+        if update:
+            np.testing.assert_array_equal(total_t.cpu().numpy(), total + y.cpu().numpy())
         np.testing.assert_array_equal(mask.cpu().numpy(), masks["h"] | masks["z"] | masks["n"])
         for k, inc in (("h", h), ("s", -z), ("n", n), ("z", z)):
             expected = before[k].cpu().numpy() + inc if update else before[k].cpu().numpy()

@@ -1,5 +1,5 @@
-"""One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, a
-channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator,
+"""One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, an
+input's increment with its mask and the previous input advanced, a channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator,
 of a two-variable Add, Sub or Mul with its output mask, and of a sum of two products (a ConvGRU's
 (1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four nodes' increments in one pass) (DESIGN.md section 2):
 
@@ -30,6 +30,23 @@ def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW, TS,
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(x != 0, TILE_H, TILE_W), mask=tw < TW)
+
+
+@triton.jit
+def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, TH, TW, TS, DIFFERENCE: tl.constexpr,
+                            TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+                            STRIP: tl.constexpr):
+    n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
+    offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+    previous = tl.load(previous_ptr + offsets, mask=inside, other=0.0)
+    if DIFFERENCE:  # x is the new value
+        y = x - previous
+        tl.store(y_ptr + offsets, y, mask=inside)
+    else:
+        y = x
+    tl.store(previous_ptr + offsets, previous + y, mask=inside)  # (not x: the rule adds the increment)
+    tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
 
 
 @triton.jit
@@ -145,9 +162,10 @@ def _factor(inc_ptr, acc_ptr, sign, offsets, on):
 
 @triton.jit
 def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_ptr, c_ptr, c_acc_ptr, c_mask_ptr,
-                        d_ptr, d_acc_ptr, d_mask_ptr, y_ptr, out_mask_ptr, a_sign, b_sign, c_sign, d_sign,
+                        d_ptr, d_acc_ptr, d_mask_ptr, y_ptr, out_mask_ptr, total_ptr, a_sign, b_sign, c_sign, d_sign,
                         C, H, W, CB, TH, TW, TS, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
-                        UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                        UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr, TOTAL: tl.constexpr,
+                        TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                         BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
@@ -170,6 +188,8 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
         tl.store(c_acc_ptr + offsets, c_acc + c, mask=on)
     if UPDATE_D:
         tl.store(d_acc_ptr + offsets, d_acc + d, mask=on)
+    if TOTAL:  # y's graph output's sum (y↑ is zero off `on`)
+        tl.store(total_ptr + offsets, tl.load(total_ptr + offsets, mask=on, other=0.0) + y, mask=on)
     tl.store(y_ptr + offsets, y, mask=inside)
 
 
@@ -181,6 +201,23 @@ def tile_mask(x: torch.Tensor, tile, out: torch.Tensor | None = None) -> torch.T
     grid, sizes, meta = grid_args(x, tile)
     _tile_mask_kernel[grid](x, out, *sizes, **meta)
     return out
+
+
+def input_increment(x: torch.Tensor, previous: torch.Tensor, tile, difference: bool = False,
+                    out: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+    """(an input's increment, its tile mask), with `previous` (the input's last value) advanced by the
+    increment in place: x is the increment, or with `difference` the new value (its increment x - previous,
+    a state input's, written to `out`)."""
+    check_tile("input_increment", tile)
+    if x.ndim != 4:
+        raise KernelInputError(f"input_increment: 'x' has shape {tuple(x.shape)}, expected an NCHW tensor")
+    check_tensors("input_increment", x=x, previous=previous, out=out, shape=x.shape)
+    y = (torch.empty_like(x) if out is None else out) if difference else x
+    mask = torch.empty(tile.grid(x.shape), dtype=torch.int32, device=x.device) if mask is None else mask
+    check_tensors("input_increment", dtype=torch.int32, mask=mask, shape=tile.grid(x.shape))
+    grid, sizes, meta = grid_args(x, tile)
+    _input_increment_kernel[grid](x, previous, y, mask, *sizes, DIFFERENCE=difference, **meta)
+    return y, mask
 
 
 def concat(a: torch.Tensor, b: torch.Tensor, tile, out: torch.Tensor | None = None,
@@ -250,10 +287,11 @@ class Factor(NamedTuple):
     update: bool = False
 
 
-def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None):
+def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None,
+                          total: torch.Tensor | None = None):
     """(y↑, its mask: the OR of the factors') of y = a·b + c·d, `factors` the four Factors a, b, c, d: each
     product by the product rule, every accumulator read before any is updated; an accumulator two factors
-    share is updated once."""
+    share is updated once. `total`: y's sum as a graph output, y↑ added to it in the same pass."""
     if len(factors) != 4:
         raise KernelInputError(f"product_sum_increment: {len(factors)} factors given, expected 4 (a·b + c·d)")
     check_tile("product_sum_increment", tile)
@@ -262,6 +300,7 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
         check_tensors("product_sum_increment", **{f"factor {i} inc": f.inc, f"factor {i} acc": f.acc}, shape=shape)
         check_tensors("product_sum_increment", dtype=torch.int32, **{f"factor {i} mask": f.mask},
                       shape=tile.grid(shape))
+    check_tensors("product_sum_increment", total=total, shape=shape)
     updated, flags = set(), []
     for f in factors:  # an accumulator updated twice would add its increment twice
         flags.append(f.update and f.acc.data_ptr() not in updated)
@@ -270,6 +309,7 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
     out_mask = torch.empty_like(factors[0].mask) if out_mask is None else out_mask
     grid, sizes, meta = grid_args(out, tile)
     _product_sum_kernel[grid](*(t for f in factors for t in (f.inc, f.acc, f.mask)), out, out_mask,
-                              *(float(f.sign) for f in factors), *sizes, UPDATE_A=flags[0], UPDATE_B=flags[1],
-                              UPDATE_C=flags[2], UPDATE_D=flags[3], **meta)
+                              out if total is None else total, *(float(f.sign) for f in factors), *sizes,
+                              UPDATE_A=flags[0], UPDATE_B=flags[1], UPDATE_C=flags[2], UPDATE_D=flags[3],
+                              TOTAL=total is not None, **meta)
     return out, out_mask

@@ -246,22 +246,28 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
     def step(self, increments: dict[str, np.ndarray]) -> list[LayerStats]:
         """Input increments -> every value's increment, node by node; output sums and accumulators updated
         in place (an accumulator once the value's last reader has run); per-layer stats."""
-        state = self.state
-        increments = dict(increments)
-        for s_in, s_out in self.state_map.items():  # the state input takes the last state output
-            increments[s_in] = state[("output_sum", s_out)] - state[("previous_input", s_in)]
-        for name, inc in increments.items():
-            state[("previous_input", name)] += inc
         incs, masks = {}, {}
-        for name, x in increments.items():
-            self._produced(name, x, self._tile_mask(x), incs, masks)
-        self.input_activity = {name: self._fraction(masks[name]) for name in increments} if self.collect_stats else {}
+        inputs = self._input_increments(increments, list(self.state_map))
+        for name, (x, mask) in inputs.items():
+            self._produced(name, x, mask, incs, masks)
+        self.input_activity = {name: self._fraction(masks[name]) for name in inputs} if self.collect_stats else {}
         stats = []
         self.probed = {}
         for index, node in enumerate(self.graph.nodes):
             with self._node_scope(node):
                 stats += self._advance_node(index, node, incs, masks)
         return self._resolved(stats)
+
+    def _input_increments(self, increments, states) -> dict:
+        """{input: (increment, tile mask)} of the given graph inputs and of the state inputs `states` (each
+        takes its state output's sum: its increment is that less its previous value); every previous input
+        advanced by its increment."""
+        increments = dict(increments)
+        for s_in in states:
+            increments[s_in] = self.state[("output_sum", self.state_map[s_in])] - self.state[("previous_input", s_in)]
+        for name, inc in increments.items():
+            self.state[("previous_input", name)] += inc
+        return {name: (x, self._tile_mask(x)) for name, x in increments.items()}
 
     def _advance_node(self, index: int, node: Node, incs, masks) -> list:
         """The node's increments; its LayerStats (or, on a device, what reads them after the step)."""

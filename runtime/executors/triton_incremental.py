@@ -27,7 +27,7 @@ from . import torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
-                                          product_sum_increment, tile_mask, unary_increment)
+                                          input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
@@ -384,6 +384,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _tensor(self, value) -> torch.Tensor:
         return value.to(self.device) if isinstance(value, torch.Tensor) else to_device(value, self.device)
 
+    def _input_increments(self, increments, states) -> dict:
+        """A 4-D float32 input's in one pass (its mask, the previous input advanced, and a state input's
+        increment into its planned buffer); any other input's as the specification computes it."""
+        def one_pass(name):
+            previous = self.state[("previous_input", name)]
+            return previous.ndim == 4 and previous.dtype == torch.float32
+
+        done = {name: input_increment(x.contiguous(), self.state[("previous_input", name)], self.spec)
+                for name, x in increments.items() if one_pass(name)}
+        for s_in in filter(one_pass, states):
+            done[s_in] = input_increment(self.state[("output_sum", self.state_map[s_in])],
+                                         self.state[("previous_input", s_in)], self.spec, difference=True,
+                                         out=self._increments[s_in])
+        rest = super()._input_increments({n: x for n, x in increments.items() if n not in done},
+                                         [s for s in states if s not in done])
+        return {**done, **rest}
+
     def _tile_mask(self, x):
         if x.ndim != 4:
             return (x != 0).any().reshape(1).to(torch.int32)
@@ -458,7 +475,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         kept = [factor for product in group.products for factor in self._factors.pop(product.name)]
         factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, sign, v in self._updates[product.name])
                    for (inc, mask), (product, v, sign) in zip(kept, group.factors)]
-        y, mask = product_sum_increment(factors, self.spec)
+        name = group.add.outputs[0]
+        total = self.state[("output_sum", name)] if name in self.output_names else None
+        if total is not None:  # (a recurrent state: the kernel adds the step's increment to its sum)
+            self._totalled.add(name)
+        y, mask = product_sum_increment(factors, self.spec, total=total)
         return [y], [mask], lambda: 0
 
     def _produced(self, name, value, mask, incs, masks):
