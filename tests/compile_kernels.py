@@ -21,7 +21,7 @@ from triton.runtime.jit import JITFunction
 from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate, conv_unary
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
-                                              product_sum_increment, tile_mask, unary_increment)
+                                              input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
 
@@ -80,9 +80,12 @@ def variants():
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         yield f"concat {tile}", lambda: concat(x, x[:, :5].clone(), tile)
+        for difference in (False, True):
+            yield f"input_increment difference={difference} {tile}", lambda: input_increment(x, x.clone(), tile, difference)
         for update in (False, True):
             factors = [Factor(x, x.clone(), torch.ones(grid, dtype=torch.int32), sign, update) for sign in (1, -1, 1, 1)]
-            yield f"product_sum update={update} {tile}", lambda: product_sum_increment(factors, tile)
+            yield f"product_sum update={update} total={update} {tile}", lambda: product_sum_increment(
+                factors, tile, total=x.clone() if update else None)
         for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
