@@ -810,13 +810,15 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
 
 
-@pytest.mark.parametrize("gate,threshold,tol,precision", [("element", 0.0, 1e-5, "fp32"), ("element", 0.1, 1e-3, "fp32"),
-                                                          ("tile", 0.3, 1e-3, "fp32"), ("element", 0.0, 1e-3, "fp16")])
-def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision):
+@pytest.mark.parametrize("gate,threshold,tol,precision,fast", [
+    ("element", 0.0, 1e-5, "fp32", False), ("element", 0.1, 1e-3, "fp32", False), ("tile", 0.3, 1e-3, "fp32", True),
+    ("element", 0.0, 1e-3, "fp16", False)])
+def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision; with
-    fp16 convolutions within 1e-3."""
+    fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
+    ConvGRU new states, Concats inside their sparsifiers and input increments each one kernel)."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -824,13 +826,15 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
     model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
     sessions = [IncrementalSession(model, {"voxel": frames[0].shape}, threshold=threshold, refresh_every=1000,
-                                   executor=name, gate=gate, precision=p)
+                                   executor=name, gate=gate, precision=p, layer_stats=not (fast and name == "triton"))
                 for name, p in (("numpy", "fp32"), ("triton", precision))]
+    if fast:
+        assert len(sessions[1].executor.fused_layers) == 11 and len(sessions[1].executor._product_sums) == 2
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:
             assert np.linalg.norm(gpu[name] - spec[name]) <= tol * np.linalg.norm(spec[name]), name
-        if precision == "fp32":  # (fp16 may flush a tiny value to zero)
+        if precision == "fp32" and not fast:  # (fp16 may flush a tiny value to zero)
             assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
                 [l.active_tiles for l in sessions[0].history[-1].layers]
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
