@@ -1,7 +1,8 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, an
-input's increment with its mask and the previous input advanced, a channel Concat of two increments with its mask, the increment of a unary nonlinearity with its accumulator,
-of a two-variable Add, Sub or Mul with its output mask, and of a sum of two products (a ConvGRU's
-(1 - z)·h + z·n, a ConvLSTM's f·c + i·g: four nodes' increments in one pass) (DESIGN.md section 2):
+input's increment with its mask and the previous input advanced, a channel Concat of two increments with
+its mask, the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul
+with its output mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g:
+four nodes' increments in one pass) (DESIGN.md section 2):
 
     y↑ = f(x_acc + x↑) - f(x_acc)             on the tiles the input mask marks, 0 elsewhere
     y↑ = a↑ ± b↑;  y↑ = (a + a↑)·b↑ + a↑·b     on the tiles either input mask marks (the product rule)
