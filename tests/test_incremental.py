@@ -560,6 +560,26 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
     assert not np.allclose(states[1], states[3])  # the state moved
 
 
+def test_count_launches_counts_the_fast_steps_kernels(capsys):
+    """tools/count_launches on the bundled recurrent model: the fused step launches no unary kernel, fewer
+    than half the unfused step's kernels; unfused, each conv is a masked conv's two kernels; the counts
+    name launchers and torch ops only."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import json
+
+    from evconv.tools import count_launches
+
+    assert count_launches.main(["--size", "8", "--json"]) == 0
+    ways = json.loads(capsys.readouterr().out)
+    fused, unfused = ways["fused"], ways["unfused"]
+    assert fused["total"] == sum(fused["kernels"].values()) and 2 * fused["total"] < unfused["total"], ways
+    assert "unary_increment" not in fused["kernels"] and unfused["kernels"]["unary_increment"] > 0
+    convs = sum(n.op_type == "Conv" for n in build_default_model(height=8, width=8).graph.node)
+    assert unfused["kernels"]["masked_conv"] == 2 * convs
+    assert all(k in count_launches.LAUNCHERS or k.startswith("torch ") for w in ways.values() for k in w["kernels"])
+
+
 def test_warm_up_compiles_without_moving_the_state():
     """warm_up (what the profiler runs before it times steps) is an eager step on zero input increments with
     the state kept: a session warmed up before its first step and mid-stream (where the recurrent state's

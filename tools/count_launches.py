@@ -1,0 +1,117 @@
+"""The kernels one fast step launches (no layer stats: what the captured CUDA graph replays), fused and
+unfused, counted in Triton's interpreter on a CPU: each Triton launcher's calls (a masked conv is two
+kernels: its mask and its product) and each torch op that computes (not views nor allocations).
+
+    python -m evconv.tools.count_launches [MODEL.onnx] [--size 16] [--threshold 0.1] [--json]
+
+Without a model, the bundled recurrent default. Symbolic input dims take --size; every conv runs masked
+(a card would time each against cuDNN when it captures the step); the input increments are random with 5%
+of the elements non-zero. A step on a card launches these and nothing else, so the count bounds a captured
+step from below at ~4.6 us a kernel (H100 and H200, results/bench_gpu/NOTES.md).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import warnings
+from collections import Counter
+
+# the kernels run in the interpreter; set before triton is first imported
+os.environ.setdefault("TRITON_INTERPRET", "1")
+
+import numpy as np  # noqa: E402
+
+from . import run_tool  # noqa: E402
+
+LAUNCHERS = {"conv_gate": 1, "conv_unary": 1, "masked_conv": 2, "conv_mask": 1, "sparsify": 1, "binary_increment": 1,
+             "unary_increment": 1, "tile_mask": 1, "product_sum_increment": 1, "concat": 1, "input_increment": 1}
+METADATA_OPS = ("view", "reshape", "empty", "as_strided", "slice", "select", "expand", "alias", "detach", "lift",
+                "unsqueeze", "squeeze", "permute", "transpose", "unbind", "split", "_to_copy", "_local_scalar",
+                "set_", "copy_")  # (copy_ and set_: the interpreter's own transfers; a step copies nothing)
+
+
+def count_step(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0) -> Counter:
+    """{kernel or torch op: launches} of one fast step after a first one, on the Triton executor."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from ..executors import triton_incremental
+    from ..executors.numpy_incremental import NumpyIncrementalExecutor
+    from ..incremental import IncrementalSession
+
+    shapes = {s.name: tuple(d if isinstance(d, int) else size for d in s.shape) for s in model.inputs}
+    session = IncrementalSession(model, shapes, threshold=threshold, executor="triton", layer_stats=False)
+    executor = session.executor
+    executor.dense_from, executor.fuse_layers = None, fuse
+    rng = np.random.default_rng(seed)
+    increments = {name: torch.as_tensor((rng.standard_normal(b.shape) * (rng.random(b.shape) < 0.05)).astype(np.float32))
+                  for name, b in executor._increments.items() if name not in executor.state_map}
+    NumpyIncrementalExecutor.step(executor, increments)  # (the first step: the state moves off zero)
+    counts = Counter()
+
+    class TorchOps(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            name = func.overloadpacket.__name__
+            if not any(part in name for part in METADATA_OPS) and not launching:
+                counts[f"torch {name}"] += 1
+            return func(*args, **(kwargs or {}))
+
+    launching = []  # inside a launcher: its torch ops are the interpreter's, not the step's
+    with contextlib.ExitStack() as stack:
+        for name, kernels in LAUNCHERS.items():
+            real = getattr(triton_incremental, name)
+
+            def counted(*args, _name=name, _kernels=kernels, _real=real, **kwargs):
+                counts[_name] += _kernels
+                launching.append(_name)
+                try:
+                    return _real(*args, **kwargs)
+                finally:
+                    launching.pop()
+            stack.enter_context(_patched(triton_incremental, name, counted))
+        with TorchOps():
+            NumpyIncrementalExecutor.step(executor, increments)
+    return counts
+
+
+@contextlib.contextmanager
+def _patched(module, name, value):
+    real = getattr(module, name)
+    setattr(module, name, value)
+    try:
+        yield
+    finally:
+        setattr(module, name, real)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", nargs="?", help="an ONNX model (default: the bundled recurrent model)")
+    parser.add_argument("--size", type=int, default=16, help="height and width of symbolic input dims (16)")
+    parser.add_argument("--threshold", type=float, default=0.1, help="t_p of every sparsifier (0.1)")
+    parser.add_argument("--json", action="store_true", help="the counts as JSON")
+    args = parser.parse_args(argv)
+    # the interpreter's false alarm on the edge-bit shifts (pyproject.toml says why)
+    warnings.filterwarnings("ignore", message=r"Value[\s\S]*exceeds the maximum bitwidth")
+    warnings.filterwarnings("ignore", message="overflow encountered in exp")  # (a sigmoid's far tail, exact)
+    from .. import load_model
+    from .default_model import build_default_model
+
+    model = load_model(args.model) if args.model else load_model(
+        build_default_model(height=args.size, width=args.size), name="default")
+    ways = {way: count_step(model, args.size, args.threshold, fuse=way == "fused") for way in ("fused", "unfused")}
+    if args.json:
+        print(json.dumps({way: {"total": sum(c.values()), "kernels": dict(c)} for way, c in ways.items()}, indent=1))
+        return 0
+    names = sorted(set(ways["fused"]) | set(ways["unfused"]))
+    print("| kernel | fused | unfused |\n| --- | --- | --- |")
+    for name in names:
+        print(f"| {name} | {ways['fused'][name]} | {ways['unfused'][name]} |")
+    print(f"| **a step** | **{sum(ways['fused'].values())}** | **{sum(ways['unfused'].values())}** |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_tool(main))
