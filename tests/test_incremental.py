@@ -367,7 +367,8 @@ def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypat
         assert len(launched) == unaries, collect
 
 
-@pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.1, "element"), (0.1, "tile")])
+# (the tile gate's layers without layer stats: FireNet's fast case in test_triton_executor_follows_numpy_on_firenet)
+@pytest.mark.parametrize("threshold, gate", [(0.0, "element"), (0.1, "element")])
 def test_the_fast_step_runs_conv_relu_sparsifier_layers_as_one_kernel(threshold, gate, monkeypatch):
     """Without layer stats, a conv whose increment only a ReLU reads (or only a residual Add the ReLU reads),
     that ReLU and a sparsifier after it run as one conv_gate kernel (the feed-forward model has seven such
