@@ -46,8 +46,9 @@ def count_step(model, size: int = 16, threshold: float = 0.1, fuse: bool = True,
     executor = session.executor
     executor.dense_from, executor.fuse_layers = None, fuse
     rng = np.random.default_rng(seed)
-    increments = {name: torch.as_tensor((rng.standard_normal(b.shape) * (rng.random(b.shape) < 0.05)).astype(np.float32))
-                  for name, b in executor._increments.items() if name not in executor.state_map}
+    graph = executor.graph
+    increments = {name: torch.as_tensor((rng.standard_normal(shape) * (rng.random(shape) < 0.05)).astype(np.float32))
+                  for name in graph.inputs if name not in executor.state_map for shape in [graph.values[name].shape]}
     NumpyIncrementalExecutor.step(executor, increments)  # (the first step: the state moves off zero)
     counts = Counter()
 

@@ -189,6 +189,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                               self.device) for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         self._increments = {name: torch.empty(graph.values[name].shape, dtype=torch_dtype(graph.values[name].dtype),
                                               device=self.device) for name in graph.inputs}
+        # the tile mask of each 4-D float32 input's increment (input_increment's, planned once)
+        self._input_masks = {name: torch.zeros(spec.grid(buffer.shape), dtype=torch.int32, device=self.device)
+                             for name, buffer in self._increments.items()
+                             if buffer.ndim == 4 and buffer.dtype == torch.float32}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -386,17 +390,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _input_increments(self, increments, states) -> dict:
         """A 4-D float32 input's in one pass (its mask, the previous input advanced, and a state input's
-        increment into its planned buffer); any other input's as the specification computes it."""
-        def one_pass(name):
-            previous = self.state[("previous_input", name)]
-            return previous.ndim == 4 and previous.dtype == torch.float32
-
-        done = {name: input_increment(x.contiguous(), self.state[("previous_input", name)], self.spec)
-                for name, x in increments.items() if one_pass(name)}
-        for s_in in filter(one_pass, states):
+        increment, into planned buffers); any other input's as the specification computes it."""
+        done = {name: input_increment(x.contiguous(), self.state[("previous_input", name)], self.spec,
+                                      mask=self._input_masks[name])
+                for name, x in increments.items() if name in self._input_masks}
+        for s_in in (s for s in states if s in self._input_masks):
             done[s_in] = input_increment(self.state[("output_sum", self.state_map[s_in])],
                                          self.state[("previous_input", s_in)], self.spec, difference=True,
-                                         out=self._increments[s_in])
+                                         out=self._increments[s_in], mask=self._input_masks[s_in])
         rest = super()._input_increments({n: x for n, x in increments.items() if n not in done},
                                          [s for s in states if s not in done])
         return {**done, **rest}
