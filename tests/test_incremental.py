@@ -331,6 +331,39 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
 
 
 @pytest.mark.parametrize("gate", ["element", "tile"])
+def test_a_gemm_inputs_sparsifier_is_the_kernel_and_follows_numpy(gate, monkeypatch):
+    """A Gemm's (N, F) input is gated by the sparsify kernel as (N, F, 1, 1), with and without layer stats:
+    each value rounded as the NumPy rule rounds the elements of a value that is not 4-D (whatever the gate),
+    one scale per row; a transposed A (its rows are its columns) keeps the torch rule."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    launched = []
+    real = triton_incremental.sparsify
+    monkeypatch.setattr(triton_incremental, "sparsify", lambda x, *a, **k: launched.append(x.shape) or real(x, *a, **k))
+    rng = np.random.default_rng(7)
+    cases = {"rows": ((3, 70), rng.standard_normal((50, 70)).astype(np.float32), dict(transB=1), (3, 70, 1, 1)),
+             "transposed": ((70, 3), rng.standard_normal((70, 5)).astype(np.float32), dict(transA=1), None)}
+    for name, (shape, weights, attrs, gated) in cases.items():
+        model = ev.load_model(one_node_model("Gemm", [shape, weights], attrs))
+        frames = list(random_walk({"in0": shape}, 4, 0.3, seed=2))
+        spec = IncrementalSession(model, threshold=0.1, gate=gate)
+        ways = [IncrementalSession(model, threshold=0.1, gate=gate, executor="triton", layer_stats=stats)
+                for stats in (True, False)]
+        launched.clear()
+        for f in frames:
+            theirs = spec.step(f)["out0"]
+            for way in ways:  # (a rounding decision could flip on float differences of the scale: none here)
+                assert np.allclose(way.step(f)["out0"], theirs, rtol=1e-5, atol=1e-5), (name, way.executor.collect_stats)
+        assert launched == ([gated] * 2 * (len(frames) - 1) if gated else []), name  # (the first step: a refresh)
+        want = spec.executor.state[("residual", spec.sparsifiers[0])]
+        assert np.abs(want).max() > 0, name
+        for way in ways:  # what each holds, element by element
+            assert np.allclose(way.executor.state[("residual", way.sparsifiers[0])].cpu().numpy(), want, atol=1e-6), name
+
+
+@pytest.mark.parametrize("gate", ["element", "tile"])
 def test_the_fast_step_fuses_a_relu_into_the_sparsifier_after_it(gate, monkeypatch):
     """Without layer stats, a ReLU whose increment only a sparsifier reads runs inside that sparsifier's
     kernel (no unary launch of its own) and gives the unfused step's outputs (with layer stats every node runs

@@ -75,8 +75,12 @@ def conv_transpose(node, x, w, b=None):
 @op("Gemm")
 def gemm(node, a_, b, c=None):
     at = node.attrs
-    y = at["alpha"] * ((a_.T if at["transA"] else a_) @ (b.T if at["transB"] else b))
-    return y if c is None else y + at["beta"] * c
+    y = _scaled(at["alpha"], (a_.T if at["transA"] else a_) @ (b.T if at["transB"] else b))
+    return y if c is None else y + _scaled(at["beta"], c)
+
+
+def _scaled(factor: float, x: torch.Tensor) -> torch.Tensor:
+    return x if factor == 1.0 else factor * x  # (a GPU step launches no kernel for the usual 1)
 
 
 @op("MatMul")

@@ -74,6 +74,15 @@ PRECISIONS = {"fp32": (torch.float32, "ieee"), "tf32": (torch.float32, "tf32"), 
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
+def _gate_view(shape, batch_axis: int = 0) -> tuple[int, ...] | None:
+    """The 4-D shape the sparsify kernel gates a value of `shape` as: its own, or a Gemm input's (N, F) as
+    (N, F, 1, 1) (one scale per row, as the rule keeps; its tiles one pixel of a channel block); None where
+    the torch rule runs (a transposed Gemm's A, whose rows are its columns)."""
+    if len(shape) == 4:
+        return tuple(shape)
+    return (*shape, 1, 1) if len(shape) == 2 and batch_axis == 0 else None
+
+
 class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     name = "triton"
     ops = torch_ref
@@ -98,7 +107,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # count) and, for the tile gate, the RMS of each tile's held residual
         for n in graph.nodes:
             if n.op == "Sparsify" and self._kernel_gate(n) is not None:
-                skip = SkipState.zeros(spec.grid(graph.values[n.outputs[0]].shape), self.device)
+                skip = SkipState.zeros(spec.grid(self._gate_view(n)), self.device)
                 for kind, buffer in zip(SKIP_KINDS, (skip.stamps, skip.step, skip.held)):
                     self.state[(kind, n.outputs[0])] = buffer
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
@@ -135,15 +144,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         kernel_convs = {n.name for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.attrs["group"] == 1
                         and n.inputs[1] in graph.constants}
         readers = graph.consumers()
-        sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and len(graph.values[n.outputs[0]].shape) == 4]
+        sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and self._gate_view(n) is not None]
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
         stored = {v for v, names in self._sparse_readers.items() if names <= kernel_convs and v not in self.output_names}
         # y↑ and its mask, kept from step to step: a kernel skips the strips its input leaves idle, and
         # clears only what it had set there
         self._sparse_out = {v: torch.zeros(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
                                            device=self.device) for v in sparsified}
-        self._sparse_mask = {v: torch.zeros(spec.grid(graph.values[v].shape), dtype=torch.int32, device=self.device)
-                             for v in sparsified}
+        self._sparse_mask = {n.outputs[0]: torch.zeros(spec.grid(self._gate_view(n)), dtype=torch.int32, device=self.device)
+                             for n in graph.nodes if n.outputs[0] in self._sparse_out}
+        # a Gemm input's sparsifier reads every unit (the mask of a value that is not 4-D is one flag); in a step
+        # without layer stats nothing reads that flag, and it stays set (no kernel computes it)
+        self._every_unit = {name: torch.ones_like(mask) for name, mask in self._sparse_mask.items()
+                            if len(graph.values[name].shape) == 2}
+        self._flag_set = torch.full((1,), int(tiles.DENSE_ACTIVE), dtype=torch.int32, device=self.device)
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
         # a unary kernel's increment, or a Concat kernel's, that only a sparsifier reads is computed inside
@@ -404,7 +418,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _tile_mask(self, x):
         if x.ndim != 4:
-            return (x != 0).any().reshape(1).to(torch.int32)
+            return (x != 0).any().reshape(1).to(torch.int32) if self.collect_stats else self._flag_set
         return tile_mask(x.contiguous(), self.spec)
 
     def _node_increment(self, node, incs, masks):
@@ -579,10 +593,18 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _kernel_gate(self, node) -> str | None:
         """The sparsify kernel's gate for this sparsifier, or None where the torch rule runs instead."""
+        shape = self._gate_view(node)
+        if shape is None:
+            return None
         gate = node.attrs.get("gate", "element")
+        if len(self.graph.values[node.outputs[0]].shape) != 4:
+            return "element"  # the rule rounds the elements of a value that is not 4-D, whatever its gate
         if gate == "budget" and node.attrs.get("budget", 1.0) >= 1.0:
             gate = "tile"  # a budget of every unit is the tile gate
-        return gate if gate in SPARSIFY_KERNEL_GATES and len(self.graph.values[node.outputs[0]].shape) == 4 else None
+        return gate if gate in SPARSIFY_KERNEL_GATES else None
+
+    def _gate_view(self, node) -> tuple[int, ...] | None:
+        return _gate_view(self.graph.values[node.outputs[0]].shape, node.attrs.get("batch_axis", 0))
 
     @property
     def layers(self) -> dict[str, str]:
@@ -656,6 +678,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         gate = self._kernel_gate(node)
+        if gate is not None and name in self._every_unit:  # a Gemm's (N, F) input, gated as (N, F, 1, 1)
+            view = self._gate_view(node)
+            y, _ = sparsify(x.contiguous().view(view), residual.view(view), rolling.view(view), scale,
+                            node.attrs["threshold"], ROLLING_WEIGHT, self.spec, out=self._sparse_out[name].view(view),
+                            mask=self._sparse_mask[name], scratch=self._scratch[name], gate=gate,
+                            in_mask=self._every_unit[name], skip=self._skip(name))
+            return [self._sparse_out[name]], [self._tile_mask(self._sparse_out[name])], lambda: x.numel()
         if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
