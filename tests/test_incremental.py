@@ -883,7 +883,7 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
                                    executor=name, gate=gate, precision=p, layer_stats=not (fast and name == "triton"))
                 for name, p in (("numpy", "fp32"), ("triton", precision))]
     if fast:
-        assert len(sessions[1].executor.fused_layers) == 11 and len(sessions[1].executor._product_sums) == 2
+        assert len(sessions[1].executor.fused_layers) == 12 and len(sessions[1].executor._product_sums) == 2
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:

@@ -568,14 +568,15 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
 
 @pytest.mark.parametrize("name, activities, op, add", [
     ("3x3", ("random", "none", "one"), "Tanh", False), ("5x5_stride2", ("all", "corner"), "Relu", False),
-    ("transposed_stride2", ("one", "random"), "Sigmoid", True)])
+    ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("one", "random", "none"), None, False)])
 def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op, add):
     """A layer with no sparsifier after it (conv -> Tanh -> a graph output) in one kernel: v↑ and its mask
     as masked_conv then unary_increment give them, the accumulator updated, the output's total summed;
     calls on the same buffers in turn (an idle call clears what the last one set). `add`: a residual Add of
-    another increment (random tiles) before the unary, against binary_increment's."""
+    another increment (random tiles) before the unary, against binary_increment's. No unary op: a conv that
+    is a graph output, its increment and the output's total."""
     from evconv.triton_kernels.conv_gate import conv_unary
-    rng = np.random.default_rng(len(name) + len(op))
+    rng = np.random.default_rng(len(name) + len(op or ""))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
     acc = (rng.standard_normal(out_shape) * 2).astype(np.float32)
     fused_acc, apart_acc, ref_acc = (_t(acc.copy()) for _ in range(3))
@@ -588,18 +589,18 @@ def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
         a = (rng.standard_normal(out_shape) * _activity("random", out_shape, rng)).astype(np.float32)
         addend = (_t(a), _t(tiles.tile_mask(a, TILE))) if add else None
-        got = conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, (op, fused_acc, 0.0, True), transposed,
+        got = conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, op and (op, fused_acc, 0.0, True), transposed,
                          out=out, mask=out_mask, total=total, add=addend)
         u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
         if add:
             u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
-        v = unary_increment(op, u, apart_acc, u_mask, TILE, update=True)
+        v = unary_increment(op, u, apart_acc, u_mask, TILE, update=True) if op else u
         want_total += v
         for a, b in zip(got + (fused_acc, total), (v, u_mask, apart_acc, want_total)):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
         u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
         u_ref = u_ref + addend[0] if add else u_ref
-        torch.testing.assert_close(got[0], reference.unary_increment(op, u_ref, ref_acc, update=True),
+        torch.testing.assert_close(got[0], reference.unary_increment(op, u_ref, ref_acc, update=True) if op else u_ref,
                                    rtol=1e-5, atol=1e-5)
         if activity == "none":
             assert not got[0].any() and not got[1].any()

@@ -154,11 +154,12 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
                mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None):
     """A layer with no sparsifier after it (a graph output's: conv -> Tanh -> flow): (v↑, its mask), f's
     increment of conv(x↑, w) on the tiles the conv reaches, as masked_conv then unary_increment give them, in
-    one pass; x↑, w, in_mask, `unary` as conv_gate's. The strips the conv reaches nowhere are skipped (`out`
-    and `mask` are then the previous call's, cleared where that mask was set). `total` (float32 of
-    `out_shape`): the output's sum of its increments, v↑ added in the same pass; `add` as conv_gate's."""
-    if unary is None:
-        raise KernelInputError("conv_unary: no unary op given (a conv alone is masked_conv)")
+    one pass; x↑, w, in_mask, `unary` as conv_gate's (None: v↑ is the conv's increment). The strips the conv
+    reaches nowhere are skipped (`out` and `mask` are then the previous call's, cleared where that mask was
+    set). `total` (float32 of `out_shape`): the output's sum of its increments, v↑ added in the same pass;
+    `add` as conv_gate's."""
+    if unary is None and total is None and add is None:
+        raise KernelInputError("conv_unary: no unary op, output sum nor Add given (a conv alone is masked_conv)")
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     check_tensors("conv_unary", out=out, total=total, shape=out_shape)
     return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,

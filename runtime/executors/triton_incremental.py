@@ -177,9 +177,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._layers = {layer.conv.name: layer for layer in _layers(graph, kernel_convs, self._unary_kernel,
                                                                      self._binary_kernel, self.accumulated)}
         self._layer_at = {node.name: layer for layer in self._layers.values() for node in layer.nodes + layer.gate}
-        self._kept = {layer.unary.name: (torch.zeros(shape, device=self.device),
-                                         torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
-                      for layer in self._layers.values() for v in layer.unary.outputs
+        self._kept = {layer.conv.name: (torch.zeros(shape, device=self.device),
+                                        torch.zeros(spec.grid(shape), dtype=torch.int32, device=self.device))
+                      for layer in self._layers.values() for v in layer.result.outputs
                       for shape in [graph.values[v].shape]
                       if len(readers.get(v, ())) > 1 or v in self.output_names or v in self.accumulated
                       or layer.sparsifier is None}
@@ -650,15 +650,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         unary's increment to its output's sum (a layer without a sparsifier, ending in a graph output)."""
         conv, unary, node = layer.conv, layer.unary, layer.sparsifier
         x, in_mask = incs[layer.carrier], masks[layer.carrier]
-        u = unary.inputs[0]
-        fused = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
-        kept = self._kept.get(unary.name)
+        fused = None if unary is None else (unary.op, self.state[("accumulator", unary.inputs[0])],
+                                            unary.attrs.get("alpha", 0.0), unary.inputs[0] in self._updates[unary.name])
+        kept = self._kept.get(conv.name)
         add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
         x, w = x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]])
         transposed = conv.op == "ConvTranspose"
         if node is None:
-            total = self.state[("output_sum", unary.outputs[0])] if summed else None
-            v, v_mask = conv_unary(x, w, in_mask, self.graph.values[unary.outputs[0]].shape, conv.attrs, self.spec,
+            result = layer.result.outputs[0]
+            total = self.state[("output_sum", result)] if summed else None
+            v, v_mask = conv_unary(x, w, in_mask, self.graph.values[result].shape, conv.attrs, self.spec,
                                    fused, transposed, self._dot_precision, *kept, total=total, add=add)
             return [v], [v_mask], lambda: 0
         name = node.outputs[0]
@@ -732,10 +733,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
 
 class Layer(NamedTuple):
-    """conv -> [bias] -> [Add of another increment] -> unary [-> sparsifier]: what one conv_gate kernel runs."""
-    sparsifier: Node | None  # None: the unary's increment is the layer's result (conv_unary)
+    """conv -> [bias] -> [Add of another increment] -> unary [-> sparsifier], or conv -> [bias] as a graph
+    output: what one conv_gate (or, without a sparsifier, conv_unary) kernel runs."""
+    sparsifier: Node | None  # None: the unary's increment (or the conv's) is the layer's result (conv_unary)
     conv: Node
-    unary: Node
+    unary: Node | None  # None: a graph output's conv, its sum of increments updated in the kernel
     add: Node | None = None
     addend: str | None = None  # the Add's other input
     bias: Node | None = None  # an Add or Sub of a constant after the conv (its increment passes as it is)
@@ -743,7 +745,7 @@ class Layer(NamedTuple):
     @property
     def nodes(self) -> tuple[Node, ...]:
         """Before the sparsifier, in graph order."""
-        return (self.conv,) + tuple(n for n in (self.bias, self.add) if n is not None) + (self.unary,)
+        return (self.conv,) + tuple(n for n in (self.bias, self.add, self.unary) if n is not None)
 
     @property
     def gate(self) -> tuple[Node, ...]:
@@ -751,26 +753,35 @@ class Layer(NamedTuple):
         return (self.sparsifier,) if self.sparsifier is not None else ()
 
     @property
+    def result(self) -> Node:
+        """The node whose increment the kernel gives before any sparsifier."""
+        return self.nodes[-1]
+
+    @property
     def last(self) -> Node:
-        return self.sparsifier if self.sparsifier is not None else self.unary
+        return self.sparsifier if self.sparsifier is not None else self.result
 
     @property
     def kernel_node(self) -> Node:
-        """Where the kernel runs: the Add if there is one (its turn comes after every input's), else the unary."""
-        return self.add if self.add is not None else self.unary
+        """Where the kernel runs: the Add if there is one (its turn comes after every input's), else the last
+        node before the sparsifier."""
+        return self.add if self.add is not None else self.result
 
     @property
     def carrier(self) -> str:
         """The value the kernel node reads of the conv's chain: at the kernel's turn, its stand-in carries the
         conv's input increment."""
-        return self.unary.inputs[0] if self.add is None else next(v for v in self.add.inputs if v != self.addend)
+        if self.add is not None:
+            return next(v for v in self.add.inputs if v != self.addend)
+        return self.kernel_node.inputs[0] if self.kernel_node is not self.bias else self.conv.outputs[0]
 
 
 def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulated) -> list[Layer]:
     """Each unary kernel whose input only that unary reads, produced by a kernel conv (perhaps through a bias:
     an Add or Sub of a constant the increment passes as it is) or by an Add (of two variables) of such a
     conv's increment that only the Add reads and another increment; with the sparsifier of its increment if
-    there is one."""
+    there is one. And each graph output that only its sum reads, a kernel conv's increment (perhaps through
+    a bias)."""
     producers, readers = graph.producers(), graph.consumers()
 
     def read_once(value):  # by one node, and not a graph output
@@ -802,6 +813,11 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
         if chain is not None and chain[0].name not in convs:
             convs.add(chain[0].name)
             layers.append(Layer(node, chain[0], unary, add, addend, chain[1]))
+    for output in graph.outputs:  # a conv (perhaps through a bias) whose increment only the output's sum takes
+        chain = conv_of(output) if not readers.get(output) and output not in accumulated else None
+        if chain is not None and chain[0].name not in convs:
+            convs.add(chain[0].name)
+            layers.append(Layer(None, chain[0], None, bias=chain[1]))
     return layers
 
 
