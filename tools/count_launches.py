@@ -2,12 +2,13 @@
 unfused, counted in Triton's interpreter on a CPU: each Triton launcher's calls (a masked conv is two
 kernels: its mask and its product) and each torch op that computes (not views nor allocations).
 
-    python -m evconv.tools.count_launches [MODEL.onnx] [--size 16] [--threshold 0.1] [--json]
+    python -m evconv.tools.count_launches [MODEL.onnx] [--size 16] [--threshold 0.1] [--by-node] [--json]
 
 Without a model, the bundled recurrent default. Symbolic input dims take --size; every conv runs masked
 (a card would time each against cuDNN when it captures the step); the input increments are random with 5%
 of the elements non-zero. A step on a card launches these and nothing else, so the count bounds a captured
-step from below at ~4.6 us a kernel (H100 and H200, results/bench_gpu/NOTES.md).
+step from below at ~4.6 us a kernel (H100 and H200, results/bench_gpu/NOTES.md). --by-node: the fused
+step's launches by the graph node that made them ("(step)": the step's own, an output's sum).
 """
 from __future__ import annotations
 
@@ -32,8 +33,9 @@ METADATA_OPS = ("view", "reshape", "empty", "as_strided", "slice", "select", "ex
                 "set_", "copy_")  # (copy_ and set_: the interpreter's own transfers; a step copies nothing)
 
 
-def count_step(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0) -> Counter:
-    """{kernel or torch op: launches} of one fast step after a first one, on the Triton executor."""
+def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0) -> Counter:
+    """{(node, kernel or torch op): launches} of one fast step after a first one, on the Triton executor: the
+    node whose turn it was ("(step)" between nodes)."""
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -50,13 +52,21 @@ def count_step(model, size: int = 16, threshold: float = 0.1, fuse: bool = True,
     increments = {name: torch.as_tensor((rng.standard_normal(shape) * (rng.random(shape) < 0.05)).astype(np.float32))
                   for name in graph.inputs if name not in executor.state_map for shape in [graph.values[name].shape]}
     NumpyIncrementalExecutor.step(executor, increments)  # (the first step: the state moves off zero)
-    counts = Counter()
+    counts, turn = Counter(), ["(step)"]
+    node_increment = executor._node_increment
+
+    def at_node(node, *args):
+        turn.append(node.name)
+        try:
+            return node_increment(node, *args)
+        finally:
+            turn.pop()
 
     class TorchOps(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             name = func.overloadpacket.__name__
             if not any(part in name for part in METADATA_OPS) and not launching:
-                counts[f"torch {name}"] += 1
+                counts[turn[-1], f"torch {name}"] += 1
             return func(*args, **(kwargs or {}))
 
     launching = []  # inside a launcher: its torch ops are the interpreter's, not the step's
@@ -65,13 +75,14 @@ def count_step(model, size: int = 16, threshold: float = 0.1, fuse: bool = True,
             real = getattr(triton_incremental, name)
 
             def counted(*args, _name=name, _kernels=kernels, _real=real, **kwargs):
-                counts[_name] += _kernels
+                counts[turn[-1], _name] += _kernels
                 launching.append(_name)
                 try:
                     return _real(*args, **kwargs)
                 finally:
                     launching.pop()
             stack.enter_context(_patched(triton_incremental, name, counted))
+        stack.enter_context(_patched(executor, "_node_increment", at_node))
         with TorchOps():
             NumpyIncrementalExecutor.step(executor, increments)
     return counts
@@ -92,6 +103,7 @@ def main(argv=None):
     parser.add_argument("model", nargs="?", help="an ONNX model (default: the bundled recurrent model)")
     parser.add_argument("--size", type=int, default=16, help="height and width of symbolic input dims (16)")
     parser.add_argument("--threshold", type=float, default=0.1, help="t_p of every sparsifier (0.1)")
+    parser.add_argument("--by-node", action="store_true", help="also the fused step's launches by node")
     parser.add_argument("--json", action="store_true", help="the counts as JSON")
     args = parser.parse_args(argv)
     # the interpreter's false alarm on the edge-bit shifts (pyproject.toml says why)
@@ -102,15 +114,27 @@ def main(argv=None):
 
     model = load_model(args.model) if args.model else load_model(
         build_default_model(height=args.size, width=args.size), name="default")
-    ways = {way: count_step(model, args.size, args.threshold, fuse=way == "fused") for way in ("fused", "unfused")}
+    by_node = {way: count_by_node(model, args.size, args.threshold, fuse=way == "fused") for way in ("fused", "unfused")}
+    ways = {way: Counter() for way in by_node}
+    for way, counts in by_node.items():
+        for (_, kernel), launches in counts.items():
+            ways[way][kernel] += launches
+    nodes = {}  # node: {kernel: launches}, in the order the step ran them
+    for (node, kernel), launches in by_node["fused"].items():
+        nodes.setdefault(node, {})[kernel] = launches
     if args.json:
-        print(json.dumps({way: {"total": sum(c.values()), "kernels": dict(c)} for way, c in ways.items()}, indent=1))
+        result = {way: {"total": sum(c.values()), "kernels": dict(c)} for way, c in ways.items()}
+        print(json.dumps({**result, **({"nodes": nodes} if args.by_node else {})}, indent=1))
         return 0
     names = sorted(set(ways["fused"]) | set(ways["unfused"]))
     print("| kernel | fused | unfused |\n| --- | --- | --- |")
     for name in names:
         print(f"| {name} | {ways['fused'][name]} | {ways['unfused'][name]} |")
     print(f"| **a step** | **{sum(ways['fused'].values())}** | **{sum(ways['unfused'].values())}** |")
+    if args.by_node:
+        print("\n| node (fused step) | launches |\n| --- | --- |")
+        for node, kernels in nodes.items():
+            print(f"| {node} | {', '.join(f'{k} {n}' for k, n in kernels.items())} |")
     return 0
 
 
