@@ -594,6 +594,49 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
     assert not np.allclose(states[1], states[3])  # the state moved
 
 
+def _decoder_model():
+    """conv -> ReLU -> MaxPool -> conv -> ReLU, both upsampled by Resize and concatenated with the first ReLU
+    (three inputs: the torch Concat) -> conv: a UNet decoder's shape, 8 x 12."""
+    from onnx import helper, numpy_helper
+    rng = np.random.default_rng(0)
+    inits = [numpy_helper.from_array((rng.standard_normal(s) * 0.3).astype(np.float32), n)
+             for n, s in (("w0", (8, 3, 3, 3)), ("w1", (8, 8, 3, 3)), ("w2", (2, 24, 3, 3)))]
+    inits.append(numpy_helper.from_array(np.array([1, 1, 2, 2], np.float32), "scales"))
+    pads = dict(pads=[1, 1, 1, 1])
+    nodes = [helper.make_node("Conv", ["x", "w0"], ["a"], name="enc", **pads),
+             helper.make_node("Relu", ["a"], ["ar"], name="enc_relu"),
+             helper.make_node("MaxPool", ["ar"], ["p"], name="pool", kernel_shape=[2, 2], strides=[2, 2]),
+             helper.make_node("Conv", ["p", "w1"], ["b"], name="mid", **pads),
+             helper.make_node("Relu", ["b"], ["br"], name="mid_relu"),
+             helper.make_node("Resize", ["br", "", "scales"], ["u"], name="up", mode="nearest"),
+             helper.make_node("Resize", ["p", "", "scales"], ["u2"], name="up2", mode="nearest"),
+             helper.make_node("Concat", ["u", "ar", "u2"], ["c"], name="cat", axis=1),
+             helper.make_node("Conv", ["c", "w2"], ["out"], name="dec", **pads)]
+    graph = helper.make_graph(nodes, "decoder", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 3, 8, 12])],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [1, 2, 8, 12])], inits)
+    return ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+
+
+def test_a_fast_step_makes_no_mask_that_nothing_reads():
+    """Without layer stats a Resize read only by a torch Concat (which makes its own mask from its data) gets
+    no tile-mask kernel; the MaxPool's mask, which a sparsifier kernel reads, and the Concat's still do; the
+    outputs stay the NumPy executor's (t_p 0.1)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.tools.count_launches import count_by_node
+
+    model = _decoder_model()
+    launches = count_by_node(model, threshold=0.1)
+    assert launches["pool", "tile_mask"] == launches["cat", "tile_mask"] == 1, launches
+    assert not any(node in ("up", "up2") and kernel == "tile_mask" for node, kernel in launches), launches
+    frames = list(random_walk({"x": (1, 3, 8, 12)}, 4, 0.3, seed=5))
+    spec = IncrementalSession(model, threshold=0.1)
+    fast = IncrementalSession(model, threshold=0.1, executor="triton", layer_stats=False)
+    assert fast.executor._unread_masks.keys() == {"u", "u2"}
+    for f in frames:
+        np.testing.assert_allclose(fast.step(f)["out"], spec.step(f)["out"], rtol=1e-5, atol=1e-5)
+
+
 def test_count_launches_counts_the_fast_steps_kernels(capsys):
     """tools/count_launches on the bundled recurrent model: the fused step launches no unary kernel, fewer
     than half the unfused step's kernels; unfused, each conv is a masked conv's two kernels; the counts

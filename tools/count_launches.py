@@ -28,9 +28,10 @@ from . import run_tool  # noqa: E402
 
 LAUNCHERS = {"conv_gate": 1, "conv_unary": 1, "masked_conv": 2, "conv_mask": 1, "sparsify": 1, "binary_increment": 1,
              "unary_increment": 1, "tile_mask": 1, "product_sum_increment": 1, "concat": 1, "input_increment": 1}
-METADATA_OPS = ("view", "reshape", "empty", "as_strided", "slice", "select", "expand", "alias", "detach", "lift",
-                "unsqueeze", "squeeze", "permute", "transpose", "unbind", "split", "_to_copy", "_local_scalar",
-                "set_", "copy_")  # (copy_ and set_: the interpreter's own transfers; a step copies nothing)
+METADATA_OPS = {"view", "_unsafe_view", "reshape", "empty", "empty_like", "empty_strided", "new_empty", "as_strided",
+                "slice", "select", "expand", "alias", "detach", "lift_fresh", "unsqueeze", "squeeze", "permute",
+                "transpose", "t", "unbind", "split", "split_with_sizes", "_local_scalar_dense",
+                "set_", "copy_"}  # (by name: index_select computes; copy_ and set_ are the interpreter's own transfers)
 
 
 def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0) -> Counter:
@@ -65,7 +66,7 @@ def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = Tr
     class TorchOps(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             name = func.overloadpacket.__name__
-            if not any(part in name for part in METADATA_OPS) and not launching:
+            if name not in METADATA_OPS and not launching:
                 counts[turn[-1], f"torch {name}"] += 1
             return func(*args, **(kwargs or {}))
 

@@ -315,7 +315,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         if rule.mask is MaskRule.OR:
             out_masks = [functools.reduce(self.ops.bitwise_or, [masks[v] for v in variables])] * len(outs)
         else:
-            out_masks = [self._tile_mask(out) for out in outs]
+            out_masks = [self._data_mask(name, out) for name, out in zip(node.outputs, outs)]
         return list(outs), out_masks, lambda: self._executed_flops(node, out_masks[0])
 
     def _executed_flops(self, node: Node, mask) -> int:
@@ -333,6 +333,10 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     def _tile_mask(self, x):
         return tiles.tile_mask(x, self.spec)
+
+    def _data_mask(self, name: str, x):
+        """The mask of value `name` (a DATA-rule node's output) from its increment x."""
+        return self._tile_mask(x)
 
     def _fraction(self, mask) -> float:
         return tiles.active_fraction(mask)

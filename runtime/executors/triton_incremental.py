@@ -207,6 +207,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._input_masks = {name: torch.zeros(spec.grid(buffer.shape), dtype=torch.int32, device=self.device)
                              for name, buffer in self._increments.items()
                              if buffer.ndim == 4 and buffer.dtype == torch.float32}
+        # a DATA-rule node's output whose mask nothing reads in a step without layer stats (a Resize that a
+        # torch Concat reads) takes a planned all-active mask there: no tile-mask kernel
+        self._unread_masks = {v: to_device(tiles.tile_mask(np.ones(graph.values[v].shape, np.float32), spec), self.device)
+                              for v in self._masks_unread() if len(graph.values[v].shape) == 4}
         self._graph: torch.cuda.CUDAGraph | None = None
         self._static: dict[str, torch.Tensor] = {}
 
@@ -420,6 +424,26 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if x.ndim != 4:
             return (x != 0).any().reshape(1).to(torch.int32) if self.collect_stats else self._flag_set
         return tile_mask(x.contiguous(), self.spec)
+
+    def _data_mask(self, name: str, x):
+        return self._tile_mask(x) if self.collect_stats or name not in self._unread_masks else self._unread_masks[name]
+
+    def _torch_path(self, node) -> bool:
+        """Whether the node's increment runs through the torch op table (the specification's generic step)."""
+        return (node.op != "Sparsify" and self.rules[node.name].mask is not MaskRule.CONV
+                and not any(node.name in kind for kind in (self._layer_at, self._product_at, self._sparsifier_after,
+                                                           self._binary_kernel, self._concat_kernel, self._unary_kernel)))
+
+    def _masks_unread(self) -> set[str]:
+        """The DATA-rule outputs whose masks no reader takes without layer stats: every reader runs through
+        torch and makes its own output's mask from its data, or ORs the input masks into a mask none reads."""
+        read: set[str] = set()  # (a graph output's mask is read by nothing)
+        for node in reversed(self.graph.nodes):
+            torch_path = self._torch_path(node)
+            if not torch_path or (self.rules[node.name].mask is MaskRule.OR and read & set(node.outputs)):
+                read |= set(self.graph.variable_inputs(node))
+        return {v for node in self.graph.nodes if self._torch_path(node) and self.rules[node.name].mask is MaskRule.DATA
+                for v in node.outputs if v not in read}
 
     def _node_increment(self, node, incs, masks):
         layer = self._layer_at.get(node.name)
