@@ -134,6 +134,8 @@ CASES = {
                                    dict(mode="nearest", nearest_mode="round_prefer_ceil")),
     "resize_nearest_ceil": ("Resize", [X, None, np.array([1, 1, 2, 3], np.float32)],
                             dict(mode="nearest", nearest_mode="ceil")),
+    "resize_nearest_channels_and_width": ("Resize", [X, None, np.array([1, 2, 1, 1.5], np.float32)],
+                                          dict(mode="nearest")),  # (axes apart: gathered one at a time)
     "resize_linear_half_pixel": ("Resize", [X, None, np.array([1, 1, 2, 2], np.float32)], dict(mode="linear")),
     "resize_linear_pytorch": ("Resize", [X, None, None, i64(2, 3, 5, 23)],
                               dict(mode="linear", coordinate_transformation_mode="pytorch_half_pixel")),

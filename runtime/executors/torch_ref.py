@@ -169,6 +169,22 @@ def _take(x, axis: int, indices: np.ndarray):
     return torch.index_select(x, axis, _host_array(indices.astype(np.int64), x.device))
 
 
+def _gather(x, sources: dict[int, np.ndarray]):
+    """x at the given source indices of each axis: one gather where the axes are adjacent (a Resize of H and
+    W: one kernel, not one per axis)."""
+    axes = sorted(sources)
+    if not axes or axes != list(range(axes[0], axes[-1] + 1)):
+        for axis in axes:
+            x = _take(x, axis, sources[axis])
+        return x
+    index: list = [slice(None)] * x.ndim
+    for k, axis in enumerate(axes):  # an open grid: each axis's indices along its own dim
+        shape = [1] * len(axes)
+        shape[k] = -1
+        index[axis] = _host_array(sources[axis].astype(np.int64).reshape(shape), x.device)
+    return x[tuple(index)]
+
+
 @op("Pad")
 def pad(node, x):
     a = node.attrs
@@ -178,7 +194,8 @@ def pad(node, x):
     widths = [(max(b, 0), max(e, 0)) for b, e in widths]
     if a["mode"] == "constant":
         return F.pad(x, [p for b, e in reversed(widths) for p in (b, e)], value=float(a["value"]))
-    for axis, (b, e) in enumerate(widths):  # reflect, edge, wrap: gather the source index of every position
+    sources = {}  # reflect, edge, wrap: the source index of every position, gathered at once
+    for axis, (b, e) in enumerate(widths):
         if b or e:
             size = x.shape[axis]
             index = np.arange(-b, size + e)
@@ -190,25 +207,27 @@ def pad(node, x):
                 period = 2 * (size - 1)
                 index = np.abs(index) % period
                 index = np.where(index >= size, period - index, index)
-            x = _take(x, axis, index)
-    return x
+            sources[axis] = index
+    return _gather(x, sources)
 
 
 @op("Resize")
 def resize(node, x):
     a = node.attrs
+    resized = [(axis, in_len, out_len, scale) for axis, (in_len, out_len, scale)
+               in enumerate(zip(x.shape, a["sizes"], a["scales"])) if in_len != out_len or scale != 1.0]
+    coords = {axis: numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
+              for axis, in_len, out_len, scale in resized}
+    if a["mode"] == "nearest":
+        sources = {axis: np.clip(numpy_ref._nearest_index(coords[axis], a["nearest_mode"]), 0, in_len - 1)
+                   for axis, in_len, _, _ in resized}
+        return _gather(x, sources)
     y = x
-    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
-        if in_len == out_len and scale == 1.0:
-            continue
-        coords = numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
-        if a["mode"] == "nearest":
-            y = _take(y, axis, np.clip(numpy_ref._nearest_index(coords, a["nearest_mode"]), 0, in_len - 1))
-            continue
-        coords = np.clip(coords, 0, in_len - 1)
-        lo = np.floor(coords).astype(np.int64)
+    for axis, in_len, out_len, scale in resized:
+        source = np.clip(coords[axis], 0, in_len - 1)
+        lo = np.floor(source).astype(np.int64)
         hi = np.minimum(lo + 1, in_len - 1)
-        w = _host_array((coords - lo).astype(np.float32), x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
+        w = _host_array((source - lo).astype(np.float32), x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
         y = _take(y, axis, lo) * (1 - w) + _take(y, axis, hi) * w
     return y
 
