@@ -8,7 +8,8 @@ Without a model, the bundled recurrent default. Symbolic input dims take --size;
 (a card would time each against cuDNN when it captures the step); the input increments are random with 5%
 of the elements non-zero. A step on a card launches these and nothing else, so the count bounds a captured
 step from below at ~4.6 us a kernel (H100 and H200, results/bench_gpu/NOTES.md). --by-node: the fused
-step's launches by the graph node that made them ("(step)": the step's own, an output's sum).
+step's launches by the graph node that made them ("(step)": between nodes, the input increments, the
+accumulator updates and the output sums).
 """
 from __future__ import annotations
 

@@ -439,8 +439,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         torch and makes its own output's mask from its data, or ORs the input masks into a mask none reads."""
         read: set[str] = set()  # (a graph output's mask is read by nothing)
         for node in reversed(self.graph.nodes):
-            torch_path = self._torch_path(node)
-            if not torch_path or (self.rules[node.name].mask is MaskRule.OR and read & set(node.outputs)):
+            if not self._torch_path(node) or (self.rules[node.name].mask is MaskRule.OR and read & set(node.outputs)):
                 read |= set(self.graph.variable_inputs(node))
         return {v for node in self.graph.nodes if self._torch_path(node) and self.rules[node.name].mask is MaskRule.DATA
                 for v in node.outputs if v not in read}
@@ -617,8 +616,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _kernel_gate(self, node) -> str | None:
         """The sparsify kernel's gate for this sparsifier, or None where the torch rule runs instead."""
-        shape = self._gate_view(node)
-        if shape is None:
+        if self._gate_view(node) is None:
             return None
         gate = node.attrs.get("gate", "element")
         if len(self.graph.values[node.outputs[0]].shape) != 4:
@@ -705,10 +703,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         gate = self._kernel_gate(node)
         if gate is not None and name in self._every_unit:  # a Gemm's (N, F) input, gated as (N, F, 1, 1)
             view = self._gate_view(node)
-            y, _ = sparsify(x.contiguous().view(view), residual.view(view), rolling.view(view), scale,
-                            node.attrs["threshold"], ROLLING_WEIGHT, self.spec, out=self._sparse_out[name].view(view),
-                            mask=self._sparse_mask[name], scratch=self._scratch[name], gate=gate,
-                            in_mask=self._every_unit[name], skip=self._skip(name))
+            sparsify(x.contiguous().view(view), residual.view(view), rolling.view(view), scale, node.attrs["threshold"],
+                     ROLLING_WEIGHT, self.spec, out=self._sparse_out[name].view(view), mask=self._sparse_mask[name],
+                     scratch=self._scratch[name], gate=gate, in_mask=self._every_unit[name], skip=self._skip(name))
             return [self._sparse_out[name]], [self._tile_mask(self._sparse_out[name])], lambda: x.numel()
         if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
