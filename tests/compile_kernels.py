@@ -127,12 +127,13 @@ def variants():
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
                                      keep=kept, skip=skip, add=added))
-        tails = ((False, None), (True, None), (True, add)) if every else ((True, None),)
-        for summed, added in tails if precision == "ieee" else ():
-            yield (f"conv_unary {name} {precision} {dtype} total={summed} add={added is not None}",
-                   lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
-                                      transposed, precision, total=torch.zeros(out_shape) if summed else None,
-                                      add=added))
+        tails = ((False, None, "Tanh"), (True, None, "Tanh"), (True, add, "Tanh"), (True, None, None)) if every else (
+            (True, None, "Tanh"),)
+        for summed, added, op in tails if precision == "ieee" else ():
+            yield (f"conv_unary {name} {precision} {dtype} {op} total={summed} add={added is not None}",
+                   lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile,
+                                      op and (op, state[0], 0.0, True), transposed, precision,
+                                      total=torch.zeros(out_shape) if summed else None, add=added))
 
 
 def tiles_mask(x, tile):

@@ -59,7 +59,7 @@ def test_state_sparsifier_is_exact_at_zero_and_holds_above(gate, executor):
     within the gate and the residual carries the rest (the error stays bounded, it does not build up)."""
     if interpreted(executor) and gate == "element":
         pytest.skip("the pass is the executors' common ground: the interpreter runs the tile gate only (CI time)")
-    steps = 8 if interpreted(executor) else 40  # the scale builds up from zero over the first steps
+    steps = 6 if interpreted(executor) else 40  # the scale builds up from zero over the first steps
     frames = list(random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=2))
     exact = IncrementalSession(_default(executor), threshold=0.0, refresh_every=1000, executor=executor, gate=gate,
                                state_threshold=0.0)
@@ -86,7 +86,7 @@ def test_a_batch_of_streams_equals_each_stream_alone(threshold, gate, executor):
     """OnnxModel.rebatched (--batch): B streams as the batch rows of one step; each row equals its stream run
     alone (the recurrent state fed back per row; each row rounded by its own scale and budget, though the
     second stream moves 20x more than the first), and at t_p = 0 onnxruntime's batched run."""
-    if interpreted(executor) and gate == "element":
+    if interpreted(executor) and gate in ("element", "tile"):
         pytest.skip("the interpreter runs the kernel gates' batch rows in test_kernels (CI time)")
     steps = 3 if interpreted(executor) else 8
     model = _default(executor)

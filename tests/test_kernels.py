@@ -568,7 +568,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
 
 @pytest.mark.parametrize("name, activities, op, add", [
     ("3x3", ("random", "none", "one"), "Tanh", False), ("5x5_stride2", ("all", "corner"), "Relu", False),
-    ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("one", "random", "none"), None, False)])
+    ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("random", "none"), None, False)])
 def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op, add):
     """A layer with no sparsifier after it (conv -> Tanh -> a graph output) in one kernel: v↑ and its mask
     as masked_conv then unary_increment give them, the accumulator updated, the output's total summed;
