@@ -74,6 +74,11 @@ def variants():
                 x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=SkipState.zeros(
                     tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32),
                 concat=(b, torch.ones(tile.grid(b.shape), dtype=torch.int32)))
+        factors = [Factor(b, b.clone(), torch.ones(tile.grid(b.shape), dtype=torch.int32), 1.0, update)
+                   for update in (True, False)]
+        yield f"sparsify element lazy=True after Concat of a product {tile}", lambda: sparsify(
+            x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, skip=SkipState.zeros(
+                tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32), concat_product=factors)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",

@@ -278,42 +278,56 @@ def test_sparsify_fused_with_the_unary_before_equals_the_two_kernels(op, gate, a
     with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
         sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, before=("Abs", one[0], 0.1, False))
 
-@pytest.mark.parametrize("gate", ["element", "tile"])
-def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate):
+@pytest.mark.parametrize("gate, product", [("element", False), ("tile", False), ("element", True)])
+def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate, product):
     """concat=: over a stream of steps whose two inputs move apart (one idle, the other not, both, neither;
     channels 3 + 6 in blocks of 4: a block reads both inputs and two of b's mask blocks), the sparsifier
     reading the Concat from its inputs equals concat then sparsify (y↑, mask, residual, rolling as the rule
     keeps it, scale), skipping idle strips: a block that reads a strip its own channels leave idle (its
-    inputs' mask blocks overlap others) changes nothing, nor does a mask that marks more than its tiles."""
-    rng = np.random.default_rng(5 + len(gate))
+    inputs' mask blocks overlap others) changes nothing, nor does a mask that marks more than its tiles.
+    concat_product=: b is a product of two factors moving on other tiles, one accumulator updated: equals
+    the binary Mul kernel, then concat, then sparsify (the accumulators too)."""
+    rng = np.random.default_rng(5 + len(gate) + product)
     shapes = (2, 3, 9, 23), (2, 6, 9, 23)
     shape = (2, 9, 9, 23)
     rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0])
     fused, unfused = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale)] for _ in range(2))
     planned = [(SkipState.zeros(TILE.grid(shape), DEVICE), torch.zeros(shape, device=DEVICE),
                 torch.zeros(TILE.grid(shape), dtype=torch.int32, device=DEVICE)) for _ in range(2)]
+    factor_accs = [(rng.standard_normal(shapes[1]) * 2).astype(np.float32) for _ in range(2)]
+    accs, accs_ref = ([_t(a.copy()) for a in factor_accs] for _ in range(2))
     steps = [("random", "none"), ("none", "one"), ("corner", "random"), ("all", "all"), ("none", "none"), ("one", "corner")]
     for i, activities in enumerate(steps):
         a, b = ((rng.standard_normal(s) * _activity(kind, s, rng)).astype(np.float32) for kind, s in zip(activities, shapes))
+        q = (rng.standard_normal(shapes[1]) * _activity(steps[i - 1][1], shapes[1], rng)).astype(np.float32)
         if activities == ("none", "one"):
             b = np.roll(b, 1, axis=1)  # its pixel in b's channel 4: Concat block 1 is marked by b's block 1 alone
-        a_mask, b_mask = (_t(tiles.tile_mask(v, TILE)) for v in (a, b))
+        a_mask, b_mask, q_mask = (_t(tiles.tile_mask(v, TILE)) for v in (a, b, q))
         if i == len(steps) - 1:
             b_mask = torch.full_like(b_mask, 0xFFFF)  # over-marked: strips of zeros read, the rule unchanged
-        x, x_mask = concat(_t(a), _t(b), TILE)
+        second = _t(b)
+        if product:
+            second, _ = binary_increment("Mul", _t(b), _t(q), b_mask, q_mask, TILE, *accs_ref, update_a=True)
+        x, x_mask = concat(_t(a), second, TILE)
         (skip, out, mask), (skip_ref, out_ref, mask_ref) = planned
+        parts = dict(concat_product=(Factor(_t(b), accs[0], b_mask, 1.0, True), Factor(_t(q), accs[1], q_mask))
+                     ) if product else dict(concat=(_t(b), b_mask))
         got = sparsify(_t(a), *fused, 0.3, 0.2, TILE, out=out, mask=mask, gate=gate, in_mask=a_mask, skip=skip,
-                       concat=(_t(b), b_mask))
+                       **parts)
         want = sparsify(x, *unfused, 0.3, 0.2, TILE, out=out_ref, mask=mask_ref, gate=gate, in_mask=x_mask,
                         skip=skip_ref)
-        for g, w in zip(got + (fused[0], current_rolling(fused[1], skip, 0.2, TILE), fused[2]),
-                        want + (unfused[0], current_rolling(unfused[1], skip_ref, 0.2, TILE), unfused[2])):
+        for g, w in zip(got + (fused[0], current_rolling(fused[1], skip, 0.2, TILE), fused[2], *accs),
+                        want + (unfused[0], current_rolling(unfused[1], skip_ref, 0.2, TILE), unfused[2], *accs_ref)):
             torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
     assert int(skip.step) == len(steps)
-    with pytest.raises(KernelInputError, match="a fused unary and a fused Concat"):
+    assert product == bool((accs[0] != _t(factor_accs[0])).any())  # (the update is tested, not vacuous)
+    with pytest.raises(KernelInputError, match="more than one of a fused unary, Concat"):
         sparsify(_t(a), *fused, 0.3, 0.2, TILE, before=("Relu", _t(a), 0.0, False), concat=(_t(b), b_mask))
     with pytest.raises(KernelInputError, match=r"'residual' has shape \(2, 9, 9, 23\), expected \(2, 8, 9, 23\)"):
         sparsify(_t(a), *fused, 0.3, 0.2, TILE, concat=(_t(b[:, :5].copy()), b_mask[:, :2].contiguous()))
+    with pytest.raises(KernelInputError, match=r"'q_acc' has shape \(2, 5, 9, 23\), expected \(2, 6, 9, 23\)"):
+        sparsify(_t(a), *fused, 0.3, 0.2, TILE, concat_product=(Factor(_t(b), accs[0], b_mask),
+                                                               Factor(_t(q), accs[1][:, :5].contiguous(), q_mask)))
 
 
 @pytest.mark.parametrize("op", sorted(BINARY_CODES))

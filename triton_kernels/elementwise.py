@@ -73,6 +73,32 @@ def concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS: tl.
 
 
 @triton.jit
+def concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside, n, cb,
+                        th, tw, CA, C, H, W, TH, TW, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr,
+                        UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr):
+    """concat_load's block where the second input is a product b·q (N, C - CA, H, W): its increment by the
+    product rule on the tiles either factor's mask marks (the binary Mul kernel's), each accumulator updated
+    there if asked (every accumulator read before either is updated)."""
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+    pixel = offsets - (n * C + c) * H * W  # h * W + w
+    a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
+    # each channel's mask word of its tile in b's and q's masks (whose blocks start at channel CA)
+    words = ((n * tl.cdiv(C - CA, CHANNELS) + (c - CA) // CHANNELS) * TH + th) * TW + tw[None, None, :, None]
+    in_b = (c >= CA) & (c < C) & (tw < TW)[None, None, :, None]
+    marked = tl.load(b_mask_ptr + words, mask=in_b, other=0) | tl.load(q_mask_ptr + words, mask=in_b, other=0)
+    on = inside & (marked != 0)
+    at = (n * (C - CA) + c - CA) * H * W + pixel
+    b, b_acc = tl.load(b_ptr + at, mask=on, other=0.0), tl.load(b_acc_ptr + at, mask=on, other=0.0)
+    q, q_acc = tl.load(q_ptr + at, mask=on, other=0.0), tl.load(q_acc_ptr + at, mask=on, other=0.0)
+    product = product_increment(b, b_acc, q, q_acc)
+    if UPDATE_B:
+        tl.store(b_acc_ptr + at, b_acc + b, mask=on)
+    if UPDATE_Q:
+        tl.store(q_acc_ptr + at, q_acc + q, mask=on)
+    return tl.where(c < CA, a, product)
+
+
+@triton.jit
 def concat_marked(a_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS: tl.constexpr):
     """(STRIP,) bool: where the Concat's channel block cb may be non-zero, from its inputs' tile masks (a's
     blocks start at channel 0, b's at CA: a block of the Concat overlaps one of a's and up to two of b's)."""

@@ -22,7 +22,9 @@ RMS of a unit's held residual (kept per unit) passes k. Without `skip` every str
 Fused with the unary nonlinearity before it (`before=`, when the sparsifier is that increment's only reader):
 x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's rule), acc += u↑ if asked, in the
 same pass: one launch and one write and read of x↑ fewer. Fused with a channel Concat before it (`concat=`):
-x↑ read from the Concat's two inputs, its mask from theirs (elementwise.concat's copy is not made).
+x↑ read from the Concat's two inputs, its mask from theirs (elementwise.concat's copy is not made); the
+second input may be a product of two increments (`concat_product=`, a ConvGRU's reset h·r), its increment
+and accumulator updates made in the same pass by the binary Mul kernel's rule.
 """
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
-from .elementwise import UNARY_CODES, concat_load, concat_marked, concat_shape, unary_increment_of
+from .elementwise import (UNARY_CODES, Factor, concat_load, concat_marked, concat_product_load, concat_shape,
+                          unary_increment_of)
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -42,7 +45,7 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 def _sparsify_kernel(
     # pointers
     x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
-    acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr,
+    acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr, b_acc_ptr, q_ptr, q_acc_ptr, q_mask_ptr,
     # sizes
     N, C, H, W, CB, TH, TW, TS, ROW_NUMEL, CA,
     # rule
@@ -50,7 +53,7 @@ def _sparsify_kernel(
     # meta
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
     TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
-    CONCAT: tl.constexpr,
+    CONCAT: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
 ):
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
@@ -58,6 +61,8 @@ def _sparsify_kernel(
     units = ((n * CB + cb) * TH + th) * TW + tw
     if CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
         marked = concat_marked(in_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
+        if PRODUCT:  # (the second input is b·q: where either factor moves)
+            marked = marked | concat_marked(in_mask_ptr, q_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
     else:  # where x↑ (u↑, fused) may be non-zero
         marked = tl.load(in_mask_ptr + units, mask=tw < TW, other=0) != 0
     step = tl.load(step_ptr)
@@ -69,6 +74,9 @@ def _sparsify_kernel(
             on = inside & marked[None, None, :, None]
             x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
                                    UPDATE_ACC)
+        elif PRODUCT:
+            x = concat_product_load(x_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets,
+                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
         elif CONCAT:
             x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
         else:
@@ -162,7 +170,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
              in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
-             concat: tuple[torch.Tensor, torch.Tensor] | None = None):
+             concat: tuple[torch.Tensor, torch.Tensor] | None = None,
+             concat_product: tuple[Factor, Factor] | None = None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
@@ -174,11 +183,18 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     previous call's (zeros at first). `before` = (op, acc, alpha, update) fuses the unary op whose increment
     x↑ would be: x is then u↑, its input increment, and in_mask u↑'s (elementwise.unary_increment's
     arguments). `concat` = (b↑, its tile mask) fuses the channel Concat of x and b↑ (N, C - CA, H, W): x↑ is
-    that Concat (the shape of residual, rolling and out), x (N, CA, H, W) with in_mask its own mask."""
+    that Concat (the shape of residual, rolling and out), x (N, CA, H, W) with in_mask its own mask.
+    `concat_product` = two Factors b, q (their increments, accumulators, masks and updates; signs 1) instead
+    of `concat`: the Concat's second input is the product b·q, its increment by the product rule."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
-    if before is not None and concat is not None:
-        raise KernelInputError("sparsify: a fused unary and a fused Concat together; one of them at a time")
+    if sum(part is not None for part in (before, concat, concat_product)) > 1:
+        raise KernelInputError("sparsify: more than one of a fused unary, Concat and Concat of a product; one at a time")
+    b_factor, q_factor = concat_product or (None, None)
+    if concat_product is not None:  # (b's increment and mask are checked as the Concat's b↑ is)
+        concat = (b_factor.inc, b_factor.mask)
+        check_tensors("sparsify", b_acc=b_factor.acc, q=q_factor.inc, q_acc=q_factor.acc, shape=b_factor.inc.shape)
+        check_tensors("sparsify", dtype=torch.int32, q_mask=q_factor.mask, shape=tile.grid(b_factor.inc.shape))
     b, b_mask = concat or (x, None)
     shape = x.shape if concat is None else concat_shape("sparsify", x, b)
     check_tensors("sparsify", x=x)
@@ -201,12 +217,16 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         if op not in UNARY_CODES:
             raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("sparsify", acc=acc, shape=x.shape)
+    product = (b_factor.acc, q_factor.inc, q_factor.acc, q_factor.mask) if concat_product else (b, b, b, in_mask)
+    update_b = bool(b_factor and b_factor.update)  # (b·b: one accumulator, updated once)
+    update_q = bool(q_factor and q_factor.update and q_factor.acc.data_ptr() != b_factor.acc.data_ptr())
     grid, sizes, meta = grid_args(residual, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
-                           acc, in_mask, b, in_mask if b_mask is None else b_mask, shape[0], *sizes,
+                           acc, in_mask, b, in_mask if b_mask is None else b_mask, *product, shape[0], *sizes,
                            float(residual[0].numel()), x.shape[1], float(threshold), float(rolling_weight),
                            float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
-                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None)
+                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
+                           PRODUCT=concat_product is not None, UPDATE_B=update_b, UPDATE_Q=update_q)
     return out, mask
 
 
