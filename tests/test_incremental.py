@@ -554,8 +554,8 @@ def test_a_bias_after_a_conv_stays_inside_its_layer(threshold, monkeypatch):
 def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
     """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:
     three binary kernels and a torch negation) is one product_sum kernel, and each Concat is read from its
-    inputs inside the sparsifier after it (t_p 0, where that sparsifier is the identity: one concat kernel,
-    the copy and its mask); steps with and without layer stats interleave on one session (the accumulators
+    inputs inside the sparsifier after it, the reset product h·r that one reads too (t_p 0, where that
+    sparsifier is the identity: one concat kernel, the copy and its mask); steps with and without layer stats interleave on one session (the accumulators
     stay the unfused step's) and follow the NumPy executor (t_p 0: exact; else to within a rounding
     decision). fuse_layers=False runs the four nodes on their own."""
     if "triton" not in INCREMENTAL_EXECUTORS:
@@ -566,7 +566,8 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
     for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel, lambda *a, _kernel=kernel, _real=real, **k: launched.append(
-            _kernel + "+concat" * (k.get("concat") is not None)) or _real(*a, **k))
+            _kernel + "+concat" * (k.get("concat") is not None) + "+product" * (k.get("concat_product") is not None))
+            or _real(*a, **k))
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
     spec = IncrementalSession(_default("triton"), threshold=threshold)
     gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
@@ -583,10 +584,12 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
         if i:
             fused = not executor.collect_stats and executor.fuse_layers
             assert launched.count("product_sum_increment") == fused
-            # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused)
-            assert launched.count("binary_increment") == (1 if fused else 5), launched
+            # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused); gru_rh inside the
+            # sparsifier that reads its Concat when that sparsifier is not the identity
             concats = 2 if threshold == 0 or executor.collect_stats else 0
-            assert (launched.count("concat"), launched.count("sparsify+concat")) == (concats, 2 - concats), launched
+            assert launched.count("binary_increment") == (0 if fused else 4) + (concats > 0), launched
+            assert (launched.count("concat"), launched.count("sparsify+concat"),
+                    launched.count("sparsify+product")) == (concats, (2 - concats) // 2, (2 - concats) // 2), launched
         limit = 1e-5 if threshold == 0 else 1e-3
         for name in theirs:
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)
@@ -932,7 +935,8 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
                                    executor=name, gate=gate, precision=p, layer_stats=not (fast and name == "triton"))
                 for name, p in (("numpy", "fp32"), ("triton", precision))]
     if fast:
-        assert len(sessions[1].executor.fused_layers) == 12 and len(sessions[1].executor._product_sums) == 2
+        executor = sessions[1].executor
+        assert len(executor.fused_layers) == 12 and len(executor._product_sums) == len(executor._concat_products) == 2
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:

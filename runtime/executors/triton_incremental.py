@@ -170,6 +170,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._before = {sparsifier.name: node for sparsifier, node in fusable}
         self._sparsifier_after = {node.name: sparsifier for sparsifier, node in fusable}
         self._parts: dict[str, tuple] = {}  # each fused Concat's inputs' (increment, mask), kept for its sparsifier
+        # and a Mul kernel's increment that only such a Concat reads, as its second input (a ConvGRU's reset
+        # h·r), inside that kernel too: its factors' increments kept from the Mul's turn (in self._factors)
+        self._concat_products = _concat_products(graph, self._before, self._binary_kernel, self.accumulated)
+        self._product_before = {mul.name: self._sparsifier_after[concat]
+                                for concat, mul in self._concat_products.items()}
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
         # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
         # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
@@ -465,6 +470,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
             x = self.graph.variable_inputs(node)[0]  # a stand-in (an offset's: its variable's increment, unsigned)
             return [incs[x]], [masks[x]], lambda: 0
+        if node.name in self._product_before and self._fusion(self._product_before[node.name]) == "concat":
+            self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
+            x = node.inputs[0]  # a stand-in: the sparsifier after its Concat computes the product
+            return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) is not None:
             if node.op == "Concat":  # (its inputs may die before the sparsifier's turn)
                 self._parts[node.outputs[0]] = [(incs[v], masks[v]) for v in node.inputs]
@@ -472,7 +481,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             return [incs[x]], [masks[x]], lambda: 0
         if node.op == "Sparsify" and self._fusion(node) == "concat":
             (a, a_mask), (b, b_mask) = self._parts.pop(node.inputs[0])
-            return self._sparsify(node, a.contiguous(), a_mask, concat=(b.contiguous(), b_mask))
+            mul = self._concat_products.get(self._before[node.name].name)
+            if mul is None:
+                return self._sparsify(node, a.contiguous(), a_mask, concat=(b.contiguous(), b_mask))
+            factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name])
+                       for (inc, mask), v in zip(self._factors.pop(mul.name), mul.inputs)]
+            return self._sparsify(node, a.contiguous(), a_mask, concat_product=factors)
         if node.op == "Sparsify" and self._fusion(node) == "unary":
             unary = self._before[node.name]
             u = unary.inputs[0]
@@ -694,10 +708,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
-    def _sparsify(self, node, x, in_mask=None, before=None, concat=None):
+    def _sparsify(self, node, x, in_mask=None, before=None, concat=None, concat_product=None):
         """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
-        are then its input's; `concat`: the fused Concat's second input (increment, mask), x and in_mask are
-        then its first's."""
+        are then its input's; `concat`: the fused Concat's second input (increment, mask), or `concat_product`:
+        the two Factors of the Mul that makes it, x and in_mask are then its first's."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         gate = self._kernel_gate(node)
@@ -711,7 +725,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
-                               skip=self._skip(name), concat=concat)
+                               skip=self._skip(name), concat=concat, concat_product=concat_product)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
@@ -888,6 +902,23 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
                 factors.append((product, v, float(offset_sign(graph, node)) if node is not None else 1.0))
         groups.append(ProductSum(add, products, tuple(offsets), tuple(factors)))
     return groups
+
+
+def _concat_products(graph: Graph, before: dict, binary_kernels, accumulated) -> dict[str, Node]:
+    """{Concat: Mul} for each Concat a sparsifier's kernel reads (`before`: {sparsifier: the node it fuses})
+    whose second input is a Mul kernel's increment that only the Concat reads, unless a factor's accumulator
+    would be updated between the Mul and the sparsifier (by a last reader there)."""
+    producers, readers, last_use = graph.producers(), graph.consumers(), graph.last_use()
+    index = {node.name: i for i, node in enumerate(graph.nodes)}
+    found = {}
+    for sparsifier, concat in before.items():
+        mul = producers.get(concat.inputs[-1]) if concat.op == "Concat" else None
+        if (mul is None or mul.op != "Mul" or mul.name not in binary_kernels or len(readers[mul.outputs[0]]) != 1
+                or mul.outputs[0] in graph.outputs or mul.outputs[0] in accumulated):
+            continue
+        if not any(index[mul.name] < last_use[v] < index[sparsifier] for v in mul.inputs):
+            found[concat.name] = mul
+    return found
 
 
 def _graph_ms(run, repeats: int = 20) -> float:
