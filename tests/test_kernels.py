@@ -278,7 +278,7 @@ def test_sparsify_fused_with_the_unary_before_equals_the_two_kernels(op, gate, a
     with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
         sparsify(_t(inc), *one[1:], 0.3, 0.02, TILE, before=("Abs", one[0], 0.1, False))
 
-@pytest.mark.parametrize("gate, product", [("element", False), ("tile", False), ("element", True)])
+@pytest.mark.parametrize("gate, product", [("tile", False), ("element", True)])  # (element, plain: the executor tests)
 def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate, product):
     """concat=: over a stream of steps whose two inputs move apart (one idle, the other not, both, neither;
     channels 3 + 6 in blocks of 4: a block reads both inputs and two of b's mask blocks), the sparsifier
