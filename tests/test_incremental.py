@@ -306,21 +306,24 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
 
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
     """Without layer stats at t_p = 0 a sparsifier is the identity: its kernel does not run (before a
-    masked conv only the tile mask is made), and the outputs stay the NumPy executor's."""
+    masked conv only the tile mask is made, and none where its input's mask is exact: the graph input's,
+    from its increment's kernel), and the outputs stay the NumPy executor's."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
 
-    launched = []
-    real = triton_incremental.sparsify
+    launched, masks_made = [], []
+    real, real_mask = triton_incremental.sparsify, triton_incremental.tile_mask
     monkeypatch.setattr(triton_incremental, "sparsify", lambda x, *a, **k: launched.append(x.shape) or real(x, *a, **k))
+    monkeypatch.setattr(triton_incremental, "tile_mask", lambda x, *a: masks_made.append(x.shape) or real_mask(x, *a))
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=4)]
     for threshold in (0.0, 0.1):
         spec = IncrementalSession(_default("triton"), threshold=threshold)
         gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
         convs = [n for n in gpu.graph.nodes if n.op == "Conv"]
-        gpu.executor.dense_convs = {n.name for n in convs[1:]}
+        gpu.executor.dense_convs = {n.name for n in convs[1:]}  # (the masked one reads the input's sparsifier)
         launched.clear()
+        masks_made.clear()
         for f in frames:
             theirs, ours = spec.step(f), gpu.step(f)
             for name in theirs:  # t_p > 0: to within a rounding decision (float differences of the scale)
@@ -328,6 +331,7 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
                 assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
         per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
         assert per_step == (0 if threshold == 0 else len(gpu.sparsifiers)), threshold
+        assert threshold or not masks_made
 
 
 @pytest.mark.parametrize("gate", ["element", "tile"])

@@ -130,7 +130,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                and len(graph.values[n.outputs[0]].shape) == 4
                                and np.dtype(graph.values[n.outputs[0]].dtype) == np.float32
                                and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
-        # values whose mask is their exact tile mask (edge bits of what the concat kernel wrote)
+        # values whose mask is their exact tile mask (edge bits of what the concat or input_increment kernel wrote)
         self._exact_masks = {n.outputs[0] for n in graph.nodes if n.name in self._concat_kernel}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
         self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
@@ -212,6 +212,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._input_masks = {name: torch.zeros(spec.grid(buffer.shape), dtype=torch.int32, device=self.device)
                              for name, buffer in self._increments.items()
                              if buffer.ndim == 4 and buffer.dtype == torch.float32}
+        self._exact_masks |= set(self._input_masks)
         # a DATA-rule node's output whose mask nothing reads in a step without layer stats (a Resize that a
         # torch Concat reads) takes a planned all-active mask there: no tile-mask kernel
         self._unread_masks = {v: to_device(tiles.tile_mask(np.ones(graph.values[v].shape, np.float32), spec), self.device)
