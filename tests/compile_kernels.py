@@ -76,6 +76,9 @@ def variants():
                 concat=(b, torch.ones(tile.grid(b.shape), dtype=torch.int32)))
         factors = [Factor(b, b.clone(), torch.ones(tile.grid(b.shape), dtype=torch.int32), 1.0, update)
                    for update in (True, False)]
+        yield f"sparsify element lazy=True advancing an input {tile}", lambda: sparsify(
+            x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile,
+            skip=SkipState.zeros(grid, "cpu"), advance=x.clone())
         yield f"sparsify element lazy=True after Concat of a product {tile}", lambda: sparsify(
             x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, skip=SkipState.zeros(
                 tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32), concat_product=factors)

@@ -648,7 +648,7 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     """tools/count_launches on the bundled recurrent model: the fused step launches no unary kernel, fewer
     than half the unfused step's kernels; unfused, each conv is a masked conv's two kernels; the counts
     name launchers and torch ops only; by node, they add up to the fused step's, each a graph node's or the
-    step's own (the input increments)."""
+    step's own (the state input's increment)."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import json
@@ -661,7 +661,9 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     fused, unfused, nodes = ways["fused"], ways["unfused"], ways.pop("nodes")
     assert sum((Counter(k) for k in nodes.values()), Counter()) == Counter(fused["kernels"])
     names = {n.name for n in build_default_model(height=8, width=8).graph.node}
-    assert nodes["(step)"] == {"input_increment": 2}, nodes  # (a sparsifier is named after the node it feeds)
+    # the state's increment (the voxel input's sparsifier advances that input); a sparsifier is named after
+    # the node it feeds
+    assert nodes["(step)"] == {"input_increment": 1} and nodes["head__sparsify"] == {"sparsify": 1}, nodes
     assert {n.removesuffix("__sparsify") for n in nodes} - {"(step)"} <= names, nodes
     assert fused["total"] == sum(fused["kernels"].values()) and 2 * fused["total"] < unfused["total"], ways
     assert "unary_increment" not in fused["kernels"] and unfused["kernels"]["unary_increment"] > 0

@@ -330,6 +330,33 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate, prod
                                                                Factor(_t(q), accs[1][:, :5].contiguous(), q_mask)))
 
 
+def test_sparsify_advancing_an_input_equals_input_increment_then_sparsify():
+    """advance=: over a stream of steps (none, one, corner, random, all, none active), the sparsifier that finds
+    where a graph input's increment moved and advances its previous value itself equals input_increment then
+    sparsify on its mask (y↑, mask, residual, rolling as the rule keeps it, scale, the previous input)."""
+    rng = np.random.default_rng(8)
+    shape = (2, 5, 9, 23)
+    rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0])
+    previous = rng.standard_normal(shape).astype(np.float32)
+    fused, unfused = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale, previous)] for _ in range(2))
+    planned = [(SkipState.zeros(TILE.grid(shape), DEVICE), torch.zeros(shape, device=DEVICE),
+                torch.zeros(TILE.grid(shape), dtype=torch.int32, device=DEVICE)) for _ in range(2)]
+    for activity in ("none", "one", "corner", "random", "all", "none"):
+        inc = _t((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32))
+        (skip, out, mask), (skip_ref, out_ref, mask_ref) = planned
+        got = sparsify(inc, *fused[:3], 0.3, 0.2, TILE, out=out, mask=mask, skip=skip, advance=fused[3])
+        _, in_mask = input_increment(inc, unfused[3], TILE)
+        want = sparsify(inc, *unfused[:3], 0.3, 0.2, TILE, out=out_ref, mask=mask_ref, in_mask=in_mask, skip=skip_ref)
+        for g, w in zip(got + (fused[0], current_rolling(fused[1], skip, 0.2, TILE), *fused[2:]),
+                        want + (unfused[0], current_rolling(unfused[1], skip_ref, 0.2, TILE), *unfused[2:])):
+            torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
+    assert not torch.equal(fused[3], _t(previous)) and int(skip.step) == 6
+    with pytest.raises(KernelInputError, match="has no in_mask"):
+        sparsify(inc, *fused[:3], 0.3, 0.2, TILE, in_mask=in_mask, advance=fused[3])
+    with pytest.raises(KernelInputError, match=r"'advance' has shape \(2, 5, 9, 22\), expected \(2, 5, 9, 23\)"):
+        sparsify(inc, *fused[:3], 0.3, 0.2, TILE, advance=fused[3][..., :22].contiguous())
+
+
 @pytest.mark.parametrize("op", sorted(BINARY_CODES))
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
 def test_binary_increment_kernel_equals_the_rule(op, activity):

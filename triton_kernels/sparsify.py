@@ -24,7 +24,9 @@ x↑ = f(acc + u↑) - f(acc) on the tiles u↑'s mask marks (elementwise.py's r
 same pass: one launch and one write and read of x↑ fewer. Fused with a channel Concat before it (`concat=`):
 x↑ read from the Concat's two inputs, its mask from theirs (elementwise.concat's copy is not made); the
 second input may be a product of two increments (`concat_product=`, a ConvGRU's reset h·r), its increment
-and accumulator updates made in the same pass by the binary Mul kernel's rule.
+and accumulator updates made in the same pass by the binary Mul kernel's rule. A graph input's increment
+(`advance=`): its mask is not made first (elementwise.input_increment's launch); every strip is read to
+find where it moved, and the input's previous value is advanced by it in the same pass.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 def _sparsify_kernel(
     # pointers
     x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
-    acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr, b_acc_ptr, q_ptr, q_acc_ptr, q_mask_ptr,
+    acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr, b_acc_ptr, q_ptr, q_acc_ptr, q_mask_ptr, previous_ptr,
     # sizes
     N, C, H, W, CB, TH, TW, TS, ROW_NUMEL, CA,
     # rule
@@ -54,12 +56,18 @@ def _sparsify_kernel(
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
     TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
     CONCAT: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
+    ADVANCE: tl.constexpr,
 ):
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     units = ((n * CB + cb) * TH + th) * TW + tw
-    if CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
+    if ADVANCE:  # x↑ is a graph input's, with no mask: read to find where it moved; its previous value advanced
+        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+        moved = inside & (x != 0)
+        tl.store(previous_ptr + offsets, tl.load(previous_ptr + offsets, mask=moved, other=0.0) + x, mask=moved)
+        marked = tl.max(tl.max(tl.max(moved.to(tl.int32), axis=3), axis=1), axis=0) != 0
+    elif CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
         marked = concat_marked(in_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
         if PRODUCT:  # (the second input is b·q: where either factor moves)
             marked = marked | concat_marked(in_mask_ptr, q_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
@@ -79,7 +87,7 @@ def _sparsify_kernel(
                                     inside, n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
         elif CONCAT:
             x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
-        else:
+        elif not ADVANCE:  # (read above)
             x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
                                                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr,
@@ -171,7 +179,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
              in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
              concat: tuple[torch.Tensor, torch.Tensor] | None = None,
-             concat_product: tuple[Factor, Factor] | None = None):
+             concat_product: tuple[Factor, Factor] | None = None, advance: torch.Tensor | None = None):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
@@ -185,11 +193,17 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     arguments). `concat` = (b↑, its tile mask) fuses the channel Concat of x and b↑ (N, C - CA, H, W): x↑ is
     that Concat (the shape of residual, rolling and out), x (N, CA, H, W) with in_mask its own mask.
     `concat_product` = two Factors b, q (their increments, accumulators, masks and updates; signs 1) instead
-    of `concat`: the Concat's second input is the product b·q, its increment by the product rule."""
+    of `concat`: the Concat's second input is the product b·q, its increment by the product rule. `advance`:
+    x↑ is a graph input's increment, with no in_mask, and `advance` that input's previous value, which x↑ is
+    added to (where it is non-zero) in the same pass."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
-    if sum(part is not None for part in (before, concat, concat_product)) > 1:
-        raise KernelInputError("sparsify: more than one of a fused unary, Concat and Concat of a product; one at a time")
+    if sum(part is not None for part in (before, concat, concat_product, advance)) > 1:
+        raise KernelInputError("sparsify: more than one of a fused unary, Concat, Concat of a product and input "
+                               "advance; one at a time")
+    if advance is not None and in_mask is not None:
+        raise KernelInputError("sparsify: an input's increment to advance has no in_mask (the kernel finds it)")
+    check_tensors("sparsify", advance=advance, shape=x.shape)
     b_factor, q_factor = concat_product or (None, None)
     if concat_product is not None:  # (b's increment and mask are checked as the Concat's b↑ is)
         concat = (b_factor.inc, b_factor.mask)
@@ -208,7 +222,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
     check_tensors("sparsify", sumsq=sumsq, shape=shape[:1])
-    in_mask = torch.ones(tile.grid(x.shape), dtype=torch.int32, device=x.device) if in_mask is None else in_mask
+    if in_mask is None and advance is None:
+        in_mask = torch.ones(tile.grid(x.shape), dtype=torch.int32, device=x.device)
     check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
     check_tensors("sparsify", dtype=torch.int32, b_mask=b_mask, shape=tile.grid(b.shape))
     lazy = SkipState.checked("sparsify", skip, grid_shape, x.device)
@@ -217,16 +232,19 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         if op not in UNARY_CODES:
             raise KernelInputError(f"sparsify: a fused {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
         check_tensors("sparsify", acc=acc, shape=x.shape)
+    in_mask = mask if in_mask is None else in_mask  # (advance: a stand-in the kernel does not read)
     product = (b_factor.acc, q_factor.inc, q_factor.acc, q_factor.mask) if concat_product else (b, b, b, in_mask)
     update_b = bool(b_factor and b_factor.update)  # (b·b: one accumulator, updated once)
     update_q = bool(q_factor and q_factor.update and q_factor.acc.data_ptr() != b_factor.acc.data_ptr())
     grid, sizes, meta = grid_args(residual, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
-                           acc, in_mask, b, in_mask if b_mask is None else b_mask, *product, shape[0], *sizes,
+                           acc, in_mask, b, in_mask if b_mask is None else b_mask, *product,
+                           x if advance is None else advance, shape[0], *sizes,
                            float(residual[0].numel()), x.shape[1], float(threshold), float(rolling_weight),
                            float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
                            UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
-                           PRODUCT=concat_product is not None, UPDATE_B=update_b, UPDATE_Q=update_q)
+                           PRODUCT=concat_product is not None, UPDATE_B=update_b, UPDATE_Q=update_q,
+                           ADVANCE=advance is not None)
     return out, mask
 
 

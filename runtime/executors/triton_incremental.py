@@ -213,6 +213,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                              for name, buffer in self._increments.items()
                              if buffer.ndim == 4 and buffer.dtype == torch.float32}
         self._exact_masks |= set(self._input_masks)
+        # a graph input (not a state) that only a sparsifier reads: in the fast step that sparsifier's kernel
+        # finds where the increment moved and advances the previous input itself (no input_increment launch)
+        self._advanced_by = {name: readers[name][0] for name in self._input_masks
+                             if name not in self.state_map and name not in self.output_names
+                             and len(readers.get(name, ())) == 1 and readers[name][0].op == "Sparsify"}
         # a DATA-rule node's output whose mask nothing reads in a step without layer stats (a Resize that a
         # torch Concat reads) takes a planned all-active mask there: no tile-mask kernel
         self._unread_masks = {v: to_device(tiles.tile_mask(np.ones(graph.values[v].shape, np.float32), spec), self.device)
@@ -416,7 +421,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         """A 4-D float32 input's in one pass (its mask, the previous input advanced, and a state input's
         increment, into planned buffers); any other input's as the specification computes it."""
         done = {name: input_increment(x.contiguous(), self.state[("previous_input", name)], self.spec,
-                                      mask=self._input_masks[name])
+                                      mask=self._input_masks[name]) if not self._advanced(name) else (x, None)
                 for name, x in increments.items() if name in self._input_masks}
         for s_in in (s for s in states if s in self._input_masks):
             done[s_in] = input_increment(self.state[("output_sum", self.state_map[s_in])],
@@ -488,6 +493,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name])
                        for (inc, mask), v in zip(self._factors.pop(mul.name), mul.inputs)]
             return self._sparsify(node, a.contiguous(), a_mask, concat_product=factors)
+        if node.op == "Sparsify" and self._fusion(node) == "input":
+            x = node.inputs[0]
+            return self._sparsify(node, incs[x].contiguous(), advance=self.state[("previous_input", x)])
         if node.op == "Sparsify" and self._fusion(node) == "unary":
             unary = self._before[node.name]
             u = unary.inputs[0]
@@ -669,16 +677,24 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _fusion(self, node) -> str | None:
         """How sparsifier `node` runs now: "layer" (the conv, Add and unary before it, and itself, in one
-        conv_gate kernel), "unary" or "concat" (the node before it inside its kernel) or None (alone)."""
+        conv_gate kernel), "unary" or "concat" (the node before it inside its kernel), "input" (it advances
+        the graph input it reads) or None (alone)."""
         if self.collect_stats or self._kernel_gate(node) is None:
             return None
         layer = self._layer_at.get(node.name)
         if layer is not None and self._layer_fused(layer):
             return "layer"
         before = self._before.get(node.name)
-        if before is None or self._passes_through(node):
+        if self._passes_through(node):
             return None
+        if before is None:
+            return "input" if self._advanced_by.get(node.inputs[0]) is node else None
         return "concat" if before.op == "Concat" else "unary"
+
+    def _advanced(self, name: str) -> bool:
+        """Whether graph input `name`'s sparsifier advances it this step (its increment kernel does not run)."""
+        sparsifier = self._advanced_by.get(name)
+        return sparsifier is not None and self._fusion(sparsifier) == "input"
 
     def _conv_gate(self, layer, incs, masks, summed: bool = False):
         """The layer in one kernel, at its kernel node (every input computed by then): x↑ and its mask are the
@@ -709,10 +725,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
-    def _sparsify(self, node, x, in_mask=None, before=None, concat=None, concat_product=None):
+    def _sparsify(self, node, x, in_mask=None, before=None, concat=None, concat_product=None, advance=None):
         """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
         are then its input's; `concat`: the fused Concat's second input (increment, mask), or `concat_product`:
-        the two Factors of the Mul that makes it, x and in_mask are then its first's."""
+        the two Factors of the Mul that makes it, x and in_mask are then its first's; `advance`: x is a graph
+        input's increment (no mask), this its previous value to advance."""
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         gate = self._kernel_gate(node)
@@ -726,7 +743,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
-                               skip=self._skip(name), concat=concat, concat_product=concat_product)
+                               skip=self._skip(name), concat=concat, concat_product=concat_product, advance=advance)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
