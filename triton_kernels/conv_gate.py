@@ -31,9 +31,9 @@ from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_sto
 def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
-    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr,
-    # sizes
-    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL,
+    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr, out2_ptr, mask2_ptr, acc2_ptr,
+    # sizes (SPLIT: the output channel blocks of out_ptr when PAIRED; the rest go to out2_ptr)
+    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT,
     # geometry
     SH, SW, PT, PL, DH, DW,
     # rule
@@ -43,6 +43,7 @@ def _conv_gate_kernel(
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
     STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
+    PAIRED: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -50,6 +51,13 @@ def _conv_gate_kernel(
     j = tl.arange(0, BLOCK_C)
     m = ocb * CHANNELS + j
     m_ok = (j < CHANNELS) & (m < M)
+    out_block, out_channels, out_blocks = ocb, M, OCB  # of the output this program writes
+    if PAIRED:  # two layers of one input in one launch: w's first SPLIT blocks make out_ptr's, the rest out2_ptr's
+        if ocb >= SPLIT:
+            out_ptr, mask_ptr, acc_ptr = out2_ptr, mask2_ptr, acc2_ptr
+            out_block, out_channels, out_blocks = ocb - SPLIT, M - SPLIT * CHANNELS, OCB - SPLIT
+        else:
+            out_channels, out_blocks = SPLIT * CHANNELS, SPLIT
     # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
     row = tl.program_id(0) // (OTH * OTS)
     row_sum = 0.0
@@ -71,8 +79,9 @@ def _conv_gate_kernel(
                 product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                         C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W,
                                         CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
-        offsets, inside, tw = tile_offsets(n, ocb, th, ts, M, HO, WO, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-        units = ((n * OCB + ocb) * OTH + th) * OTW + tw
+        offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
+                                           CHANNELS, STRIP)
+        units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
         if GATE and n != row:
             tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
@@ -151,33 +160,47 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
 
 def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, unary,
                transposed: bool = False, precision: str = "ieee", out: torch.Tensor | None = None,
-               mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None):
+               mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None, paired=None):
     """A layer with no sparsifier after it (a graph output's: conv -> Tanh -> flow): (v↑, its mask), f's
     increment of conv(x↑, w) on the tiles the conv reaches, as masked_conv then unary_increment give them, in
     one pass; x↑, w, in_mask, `unary` as conv_gate's (None: v↑ is the conv's increment). The strips the conv
     reaches nowhere are skipped (`out` and `mask` are then the previous call's, cleared where that mask was
     set). `total` (float32 of `out_shape`): the output's sum of its increments, v↑ added in the same pass;
-    `add` as conv_gate's."""
+    `add` as conv_gate's. `paired` = (out2, mask2, acc2): a second layer on the same x↑ in the same launch
+    (a ConvGRU's update and reset gates): w (not transposed) holds both layers' weights, out_shape[1] output
+    channels (a multiple of the tile's channel block) for `out`, the rest for out2 (float32 (N, M2, HO, WO)),
+    through the same unary op (acc2 the second's accumulator, updated if the first's is); no total nor add."""
     if unary is None and total is None and add is None:
         raise KernelInputError("conv_unary: no unary op, output sum nor Add given (a conv alone is masked_conv)")
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     check_tensors("conv_unary", out=out, total=total, shape=out_shape)
+    if paired is not None:
+        out2, mask2, acc2 = paired
+        second = (out_shape[0], w.shape[0] - out_shape[1], *out_shape[2:])
+        if unary is None or total is not None or add is not None or transposed or out_shape[1] % tile.channels:
+            raise KernelInputError(f"conv_unary: a paired layer needs a unary op, no total nor Add, a conv that is not "
+                                   f"transposed and first output channels ({out_shape[1]}) a multiple of "
+                                   f"{tile.channels}")
+        check_tensors("conv_unary", out2=out2, acc2=acc2, shape=second)
+        check_tensors("conv_unary", dtype=torch.int32, mask2=mask2, shape=tile.grid(second))
     return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
-                   add=add, total=total)
+                   add=add, total=total, paired=paired)
 
 
 def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask, rule=None,
-            keep=None, every_strip=False, add=None, total=None):
+            keep=None, every_strip=False, add=None, total=None, paired=None):
     """Checks what both launchers take and runs the kernel: with the sparsifier's `rule` = (residual,
     rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, done counter, SkipState), or
-    none (out, mask are v↑'s)."""
+    none (out, mask are v↑'s); `paired` (checked by conv_unary): the second layer's (out2, mask2, acc2),
+    w's output channels after out_shape[1]."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"{kernel}: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_tile(kernel, tile)
     check_tensors(kernel, dtype=x.dtype, x=x, w=w)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
-    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, m):
+    first = m - paired[0].shape[1] if paired else m  # the output channels of `out`
+    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, first):
         raise KernelInputError(f"{kernel}: weights {tuple(w.shape)} do not take {c} input channels to output "
                                f"{tuple(out_shape)}")
     check_tensors(kernel, dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
@@ -203,18 +226,20 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         check_tensors(kernel, v=v, shape=out_shape)
         check_tensors(kernel, dtype=torch.int32, v_mask=v_mask, shape=grid_shape)
     _, cb, ith, itw = in_mask.shape
+    out2, mask2, acc2 = paired or (out, mask, out)  # (stand-ins the kernel does not read)
     _, ocb, oth, otw = grid_shape
+    split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
-        v_mask, addend, add_mask, out if total is None else total,
-        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()),
+        v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
+        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         *_geometry(attrs), threshold, rolling_weight, float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
-        TOTAL=total is not None,
+        TOTAL=total is not None, PAIRED=paired is not None,
     )
     return out, mask
