@@ -19,7 +19,7 @@ from triton.backends.compiler import GPUTarget
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.conv_gate import conv_gate, conv_unary
+from evconv.triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
@@ -142,6 +142,12 @@ def variants():
                    lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile,
                                       op and (op, state[0], 0.0, True), transposed, precision,
                                       total=torch.zeros(out_shape) if summed else None, add=added))
+        if every:  # (a ConvGRU's two gates in one launch)
+            yield (f"conv_unary {name} {precision} {dtype} Sigmoid paired",
+                   lambda: conv_unary(xc, paired_weights(w, w, tile), tiles_mask(xc, tile), out_shape, attrs, tile,
+                                      ("Sigmoid", state[0], 0.0, True), precision=precision,
+                                      paired=(torch.zeros(out_shape), torch.zeros(tile.grid(out_shape),
+                                                                              dtype=torch.int32), state[1])))
 
 
 def tiles_mask(x, tile):

@@ -930,7 +930,8 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision; with
     fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
-    ConvGRU new states, Concats inside their sparsifiers and input increments each one kernel)."""
+    ConvGRU new states, Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's
+    update and reset gates one kernel together)."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -942,7 +943,8 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
                 for name, p in (("numpy", "fp32"), ("triton", precision))]
     if fast:
         executor = sessions[1].executor
-        assert len(executor.fused_layers) == 12 and len(executor._product_sums) == len(executor._concat_products) == 2
+        assert len(executor.fused_layers) == 12
+        assert len(executor._product_sums) == len(executor._concat_products) == len(executor._pairs) == 2
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:

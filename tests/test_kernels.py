@@ -652,12 +652,12 @@ def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op
 def test_paired_conv_unary_equals_the_two_layers_apart():
     """paired=: two layers on one x↑ (a ConvGRU's update and reset gates: conv -> Sigmoid each) in one launch,
     w holding both layers' weights: each layer's v↑, mask and updated accumulator as its own conv_unary
-    call gives them, over calls in turn on the same buffers (random, none, one active); the second layer's
-    channels not a multiple of the channel block, the first's one."""
-    from evconv.triton_kernels.conv_gate import conv_unary
+    call gives them, over calls in turn on the same buffers (random, none, one active); neither layer's
+    channels a multiple of the channel block (the first's padded by paired_weights)."""
+    from evconv.triton_kernels.conv_gate import conv_unary, paired_weights
     rng = np.random.default_rng(12)
     shape, attrs = (1, 5, 9, 11), dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
-    widths = (2 * TILE.channels, 5)
+    widths = (TILE.channels + 2, 5)
     ws = [rng.standard_normal((m, 5, 3, 3)).astype(np.float32) for m in widths]
     shapes = [(1, m, 9, 11) for m in widths]
     accs = [(rng.standard_normal(s) * 2).astype(np.float32) for s in shapes]
@@ -667,20 +667,24 @@ def test_paired_conv_unary_equals_the_two_layers_apart():
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
         (acc, acc2), (out, out2), (mask, mask2) = paired
-        got = conv_unary(x_t, _t(np.concatenate(ws)), in_mask, shapes[0], attrs, TILE, ("Sigmoid", acc, 0.0, True),
-                         out=out, mask=mask, paired=(out2, mask2, acc2))
+        got = conv_unary(x_t, paired_weights(*map(_t, ws), TILE), in_mask, shapes[0], attrs, TILE,
+                         ("Sigmoid", acc, 0.0, True), out=out, mask=mask, paired=(out2, mask2, acc2))
         want = [conv_unary(x_t, _t(w), in_mask, s, attrs, TILE, ("Sigmoid", a, 0.0, True), out=o, mask=k)
                 for w, s, a, o, k in zip(ws, shapes, *apart)]
         assert got[0] is out
         for a, b in zip((out, mask, acc, out2, mask2, acc2), (*want[0], apart[0][0], *want[1], apart[0][1])):
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
         assert bool(out2.any()) == (activity != "none")
-    with pytest.raises(KernelInputError, match=r"first output channels \(5\) a multiple"):
-        conv_unary(x_t, _t(np.concatenate(ws[::-1])), in_mask, shapes[1], attrs, TILE, ("Sigmoid", acc2, 0.0, True),
-                   paired=(out, mask, acc))
-    with pytest.raises(KernelInputError, match=r"'out2' has shape \(1, 8, 9, 11\), expected \(1, 5, 9, 11\)"):
+    with pytest.raises(KernelInputError, match="a paired layer needs a unary op"):
+        conv_unary(x_t, paired_weights(*map(_t, ws), TILE), in_mask, shapes[0], attrs, TILE, None,
+                   total=out, paired=(out2, mask2, acc2))
+    with pytest.raises(KernelInputError, match=r"'out2' has shape \(1, 6, 9, 11\), expected \(1, 5, 9, 11\)"):
+        conv_unary(x_t, paired_weights(*map(_t, ws), TILE), in_mask, shapes[0], attrs, TILE,
+                   ("Sigmoid", acc, 0.0, True), paired=(out, mask, acc))
+    with pytest.raises(KernelInputError, match=r"'out2' has shape \(1, 5, 9, 11\), expected \(1, 3, 9, 11\)"):
+        # (weights not padded: the second layer's channels start at the first's next block)
         conv_unary(x_t, _t(np.concatenate(ws)), in_mask, shapes[0], attrs, TILE, ("Sigmoid", acc, 0.0, True),
-                   paired=(out, mask, acc))
+                   paired=(out2, mask2, acc2))
 
 
 def test_conv_gate_refuses_what_it_cannot_run():

@@ -32,8 +32,8 @@ def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
     sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr, out2_ptr, mask2_ptr, acc2_ptr,
-    # sizes (SPLIT: the output channel blocks of out_ptr when PAIRED; the rest go to out2_ptr)
-    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT,
+    # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
+    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST,
     # geometry
     SH, SW, PT, PL, DH, DW,
     # rule
@@ -52,12 +52,12 @@ def _conv_gate_kernel(
     m = ocb * CHANNELS + j
     m_ok = (j < CHANNELS) & (m < M)
     out_block, out_channels, out_blocks = ocb, M, OCB  # of the output this program writes
-    if PAIRED:  # two layers of one input in one launch: w's first SPLIT blocks make out_ptr's, the rest out2_ptr's
+    if PAIRED:  # two layers of one input in one launch
         if ocb >= SPLIT:
             out_ptr, mask_ptr, acc_ptr = out2_ptr, mask2_ptr, acc2_ptr
             out_block, out_channels, out_blocks = ocb - SPLIT, M - SPLIT * CHANNELS, OCB - SPLIT
         else:
-            out_channels, out_blocks = SPLIT * CHANNELS, SPLIT
+            out_channels, out_blocks = FIRST, SPLIT
     # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
     row = tl.program_id(0) // (OTH * OTS)
     row_sum = 0.0
@@ -167,20 +167,19 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
     reaches nowhere are skipped (`out` and `mask` are then the previous call's, cleared where that mask was
     set). `total` (float32 of `out_shape`): the output's sum of its increments, v↑ added in the same pass;
     `add` as conv_gate's. `paired` = (out2, mask2, acc2): a second layer on the same x↑ in the same launch
-    (a ConvGRU's update and reset gates): w (not transposed) holds both layers' weights, out_shape[1] output
-    channels (a multiple of the tile's channel block) for `out`, the rest for out2 (float32 (N, M2, HO, WO)),
-    through the same unary op (acc2 the second's accumulator, updated if the first's is); no total nor add."""
+    (a ConvGRU's update and reset gates): w (not transposed) is `paired_weights` of both layers' (the first
+    out_shape[1] output channels for `out`, the rest for out2, float32 (N, M2, HO, WO)), through the same
+    unary op (acc2 the second's accumulator, updated if the first's is); no total nor add."""
     if unary is None and total is None and add is None:
         raise KernelInputError("conv_unary: no unary op, output sum nor Add given (a conv alone is masked_conv)")
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     check_tensors("conv_unary", out=out, total=total, shape=out_shape)
     if paired is not None:
         out2, mask2, acc2 = paired
-        second = (out_shape[0], w.shape[0] - out_shape[1], *out_shape[2:])
-        if unary is None or total is not None or add is not None or transposed or out_shape[1] % tile.channels:
-            raise KernelInputError(f"conv_unary: a paired layer needs a unary op, no total nor Add, a conv that is not "
-                                   f"transposed and first output channels ({out_shape[1]}) a multiple of "
-                                   f"{tile.channels}")
+        second = (out_shape[0], w.shape[0] - _padded(out_shape[1], tile), *out_shape[2:])
+        if unary is None or total is not None or add is not None or transposed:
+            raise KernelInputError("conv_unary: a paired layer needs a unary op, no total nor Add, and a conv that is "
+                                   "not transposed")
         check_tensors("conv_unary", out2=out2, acc2=acc2, shape=second)
         check_tensors("conv_unary", dtype=torch.int32, mask2=mask2, shape=tile.grid(second))
     return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
@@ -199,8 +198,9 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     check_tensors(kernel, dtype=x.dtype, x=x, w=w)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
-    first = m - paired[0].shape[1] if paired else m  # the output channels of `out`
-    if (w.shape[0] if transposed else w.shape[1]) != c or tuple(out_shape[:2]) != (n, first):
+    first = m - paired[0].shape[1] if paired else m  # the output channels of `out` (paired: and its padding)
+    if (w.shape[0] if transposed else w.shape[1]) != c or (n, first) != (out_shape[0], _padded(out_shape[1], tile)
+                                                                      if paired else out_shape[1]):
         raise KernelInputError(f"{kernel}: weights {tuple(w.shape)} do not take {c} input channels to output "
                                f"{tuple(out_shape)}")
     check_tensors(kernel, dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
@@ -234,6 +234,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
+        out_shape[1],
         *_geometry(attrs), threshold, rolling_weight, float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
@@ -243,3 +244,15 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         TOTAL=total is not None, PAIRED=paired is not None,
     )
     return out, mask
+
+
+def paired_weights(w: torch.Tensor, w2: torch.Tensor, tile) -> torch.Tensor:
+    """Two layers' conv weights (M, C, KH, KW) and (M2, C, KH, KW) as conv_unary's `paired` takes them: w's
+    output channels padded with zeros to a multiple of the tile's channel block (so that no block straddles
+    both layers), then w2's."""
+    padding = w.new_zeros((_padded(w.shape[0], tile) - w.shape[0], *w.shape[1:]))
+    return torch.cat([w, padding, w2])
+
+
+def _padded(channels: int, tile) -> int:
+    return triton.cdiv(channels, tile.channels) * tile.channels

@@ -25,7 +25,7 @@ from ..errors import EvconvError
 from ..ir import Graph, Node
 from . import torch_ref
 from ..rules import MaskRule
-from ..triton_kernels.conv_gate import conv_gate, conv_unary
+from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
@@ -188,6 +188,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                       for shape in [graph.values[v].shape]
                       if len(readers.get(v, ())) > 1 or v in self.output_names or v in self.accumulated
                       or layer.sparsifier is None}
+        # two layers with no sparsifier after them on one input, with one unary op (a ConvGRU's update and reset
+        # gates): one conv_unary launch at the first's turn, where both run fused ({first conv: second layer})
+        self._pairs = _paired_layers(graph, self._layers.values(), self._updates)
+        self._second_of = {second.conv.name: first for first, second in self._pairs.items()}
+        self._pair_weights = {first: paired_weights(self._conv_weight(self._layers[first].conv),
+                                                    self._conv_weight(second.conv), spec)
+                              for first, second in self._pairs.items()}
         # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the offsets of a
         # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
         self._product_sums = {g.add.name: g for g in _product_sums(graph, self._binary_kernel)}
@@ -707,13 +714,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                             unary.attrs.get("alpha", 0.0), unary.inputs[0] in self._updates[unary.name])
         kept = self._kept.get(conv.name)
         add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
-        x, w = x.contiguous(), self._weights.get(conv.name, self._constants[conv.inputs[1]])
+        x, w = x.contiguous(), self._conv_weight(conv)
         transposed = conv.op == "ConvTranspose"
         if node is None:
+            if self._pair_fused(self._second_of.get(conv.name)):  # its kernel ran at the first layer's turn
+                return [kept[0]], [kept[1]], lambda: 0
+            paired = None
+            if self._pair_fused(conv.name):
+                second = self._pairs[conv.name]
+                w = self._pair_weights[conv.name]
+                paired = (*self._kept[second.conv.name], self.state[("accumulator", second.unary.inputs[0])])
             result = layer.result.outputs[0]
             total = self.state[("output_sum", result)] if summed else None
             v, v_mask = conv_unary(x, w, in_mask, self.graph.values[result].shape, conv.attrs, self.spec,
-                                   fused, transposed, self._dot_precision, *kept, total=total, add=add)
+                                   fused, transposed, self._dot_precision, *kept, total=total, add=add, paired=paired)
             return [v], [v_mask], lambda: 0
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
@@ -724,6 +738,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             skip=self._skip(name), add=add)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
+
+    def _conv_weight(self, conv):
+        return self._weights.get(conv.name, self._constants[conv.inputs[1]])
+
+    def _pair_fused(self, first: str | None) -> bool:
+        """Whether the pair of layers that conv `first` heads runs as one kernel now (both layers fused)."""
+        return first in self._pairs and {first, self._pairs[first].conv.name} <= self.fused_layers and not self.collect_stats
 
     def _sparsify(self, node, x, in_mask=None, before=None, concat=None, concat_product=None, advance=None):
         """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
@@ -872,6 +893,32 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
             convs.add(chain[0].name)
             layers.append(Layer(None, chain[0], None, bias=chain[1]))
     return layers
+
+
+def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
+    """{first conv: second layer} for pairs of layers with no sparsifier, Add nor graph output, whose convs
+    (not transposed) read one value with the same attributes and weight shapes but for their output
+    channels, each to the same unary op updating its accumulator alike: in graph order, each layer in one
+    pair at most."""
+    index = {node.name: i for i, node in enumerate(graph.nodes)}
+
+    def key(layer):
+        conv, unary = layer.conv, layer.unary
+        return (conv.inputs[0], repr(sorted(conv.attrs.items())), graph.constants[conv.inputs[1]].shape[1:],
+                unary.op, unary.attrs.get("alpha", 0.0), unary.inputs[0] in updates[unary.name])
+
+    candidates = sorted((layer for layer in layers if layer.sparsifier is None and layer.unary is not None
+                         and layer.add is None and layer.conv.op == "Conv"
+                         and layer.result.outputs[0] not in graph.outputs), key=lambda l: index[l.kernel_node.name])
+    pairs, taken = {}, set()
+    for i, first in enumerate(candidates):
+        if first.conv.name in taken:
+            continue
+        second = next((l for l in candidates[i + 1:] if l.conv.name not in taken and key(l) == key(first)), None)
+        if second is not None:
+            pairs[first.conv.name] = second
+            taken |= {first.conv.name, second.conv.name}
+    return pairs
 
 
 class ProductSum(NamedTuple):
