@@ -744,7 +744,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _pair_fused(self, first: str | None) -> bool:
         """Whether the pair of layers that conv `first` heads runs as one kernel now (both layers fused)."""
-        return first in self._pairs and {first, self._pairs[first].conv.name} <= self.fused_layers and not self.collect_stats
+        return (first in self._pairs and not self.collect_stats
+                and {first, self._pairs[first].conv.name} <= self.fused_layers)
 
     def _sparsify(self, node, x, in_mask=None, before=None, concat=None, concat_product=None, advance=None):
         """`in_mask`: x's tile mask; `before`: the fused unary's (op, accumulator, alpha, update), x and in_mask
