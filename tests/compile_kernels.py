@@ -88,6 +88,7 @@ def variants():
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         yield f"concat {tile}", lambda: concat(x, x[:, :5].clone(), tile)
+        yield f"concat of a product {tile}", lambda: concat(x, None, tile, product=factors)
         for difference in (False, True):
             yield f"input_increment difference={difference} {tile}", lambda: input_increment(x, x.clone(), tile, difference)
         for update in (False, True):

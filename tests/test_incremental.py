@@ -588,10 +588,10 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
         if i:
             fused = not executor.collect_stats and executor.fuse_layers
             assert launched.count("product_sum_increment") == fused
-            # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused); gru_rh inside the
-            # sparsifier that reads its Concat when that sparsifier is not the identity
+            # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused); without layer
+            # stats gru_rh inside the kernel that reads its Concat (the sparsifier's, or the concat's at t_p 0)
             concats = 2 if threshold == 0 or executor.collect_stats else 0
-            assert launched.count("binary_increment") == (0 if fused else 4) + (concats > 0), launched
+            assert launched.count("binary_increment") == (0 if fused else 4) + executor.collect_stats, launched
             assert (launched.count("concat"), launched.count("sparsify+concat"),
                     launched.count("sparsify+product")) == (concats, (2 - concats) // 2, (2 - concats) // 2), launched
         limit = 1e-5 if threshold == 0 else 1e-3

@@ -396,6 +396,17 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
     torch.testing.assert_close(mask, reference.tile_mask(torch.cat([_t(a), _t(b)], 1), TILE).to(mask.dtype))
     with pytest.raises(KernelInputError, match=r"concat: 'a' \(2, 3, 9, 23\) and 'b' \(2, 6, 9, 22\)"):
         concat(_t(a), _t(b[..., :22].copy()), TILE)
+    # the second input a product b·q, q moving elsewhere (t_p 0's fused reset h·r): as binary Mul, then concat
+    q = (rng.standard_normal(b.shape) * _activity("random", b.shape, rng)).astype(np.float32)
+    accs = [(rng.standard_normal(b.shape) * 2).astype(np.float32) for _ in range(2)]
+    b_mask, q_mask = _t(tiles.tile_mask(b, TILE)), _t(tiles.tile_mask(q, TILE))
+    got_accs, want_accs = ([_t(v.copy()) for v in accs] for _ in range(2))
+    y, mask = concat(_t(a), None, TILE, product=(Factor(_t(b), got_accs[0], b_mask, 1.0, True),
+                                                 Factor(_t(q), got_accs[1], q_mask)))
+    product, _ = binary_increment("Mul", _t(b), _t(q), b_mask, q_mask, TILE, *want_accs, update_a=True)
+    want, want_mask = concat(_t(a), product, TILE)
+    for g, w in zip((y, mask, *got_accs), (want, want_mask, *want_accs)):
+        torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

@@ -51,12 +51,17 @@ def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, T
 
 
 @triton.jit
-def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, CA, C, H, W, CB, TH, TW, TS,
+def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, CA, C, H, W,
+                   CB, TH, TW, TS, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
                    STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-    y = concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
+    if PRODUCT:  # b is the product b·q (a ConvGRU's reset h·r): its increment by the product rule
+        y = concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
+                                n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
+    else:
+        y = concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
     tl.store(y_ptr + offsets, y, mask=inside)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
 
@@ -247,16 +252,30 @@ def input_increment(x: torch.Tensor, previous: torch.Tensor, tile, difference: b
     return y, mask
 
 
-def concat(a: torch.Tensor, b: torch.Tensor, tile, out: torch.Tensor | None = None,
-           mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(torch.cat((a, b), 1), its tile mask) of two NCHW float32 tensors, in one pass."""
+def concat(a: torch.Tensor, b: torch.Tensor | None, tile, out: torch.Tensor | None = None,
+           mask: torch.Tensor | None = None, product: tuple[Factor, Factor] | None = None):
+    """(torch.cat((a, b), 1), its tile mask) of two NCHW float32 tensors, in one pass. `product` = two
+    Factors b, q instead of b (their increments, accumulators, masks and updates; signs 1): the second
+    input is the product b·q, its increment by the product rule (binary_increment's Mul)."""
     check_tile("concat", tile)
+    b_factor, q_factor = product or (None, None)
+    if product is not None:
+        b = b_factor.inc
+        check_tensors("concat", b_acc=b_factor.acc, q=q_factor.inc, q_acc=q_factor.acc, shape=b.shape)
+        check_tensors("concat", dtype=torch.int32, b_mask=b_factor.mask, q_mask=q_factor.mask, shape=tile.grid(b.shape))
     shape = concat_shape("concat", a, b)
     out = torch.empty(shape, dtype=a.dtype, device=a.device) if out is None else out
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=a.device) if mask is None else mask
+    factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (b, mask, b, b, mask)
     grid, sizes, meta = grid_args(out, tile)
-    _concat_kernel[grid](a, b, out, mask, a.shape[1], *sizes, **meta)
+    _concat_kernel[grid](a, b, out, mask, *factors, a.shape[1], *sizes, PRODUCT=product is not None,
+                         **product_updates(b_factor, q_factor), **meta)
     return out, mask
+
+
+def product_updates(b: Factor | None, q: Factor | None) -> dict[str, bool]:
+    """The UPDATE_B and UPDATE_Q flags of a fused product b·q (b·b: one accumulator, updated once)."""
+    return dict(UPDATE_B=bool(b and b.update), UPDATE_Q=bool(q and q.update and q.acc.data_ptr() != b.acc.data_ptr()))
 
 
 def concat_shape(kernel: str, a: torch.Tensor, b: torch.Tensor) -> tuple[int, ...]:

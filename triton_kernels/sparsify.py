@@ -37,8 +37,8 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
-from .elementwise import (UNARY_CODES, Factor, concat_load, concat_marked, concat_product_load, concat_shape,
-                          unary_increment_of)
+from .elementwise import (UNARY_CODES, Factor, concat_load, concat_marked, concat_product_load, product_updates,
+                          concat_shape, unary_increment_of)
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -234,8 +234,6 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         check_tensors("sparsify", acc=acc, shape=x.shape)
     in_mask = mask if in_mask is None else in_mask  # (advance: a stand-in the kernel does not read)
     product = (b_factor.acc, q_factor.inc, q_factor.acc, q_factor.mask) if concat_product else (b, b, b, in_mask)
-    update_b = bool(b_factor and b_factor.update)  # (b·b: one accumulator, updated once)
-    update_q = bool(q_factor and q_factor.update and q_factor.acc.data_ptr() != b_factor.acc.data_ptr())
     grid, sizes, meta = grid_args(residual, tile)
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
                            acc, in_mask, b, in_mask if b_mask is None else b_mask, *product,
@@ -243,7 +241,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
                            float(residual[0].numel()), x.shape[1], float(threshold), float(rolling_weight),
                            float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
                            UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
-                           PRODUCT=concat_product is not None, UPDATE_B=update_b, UPDATE_Q=update_q,
+                           PRODUCT=concat_product is not None, **product_updates(b_factor, q_factor),
                            ADVANCE=advance is not None)
     return out, mask
 

@@ -171,10 +171,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._sparsifier_after = {node.name: sparsifier for sparsifier, node in fusable}
         self._parts: dict[str, tuple] = {}  # each fused Concat's inputs' (increment, mask), kept for its sparsifier
         # and a Mul kernel's increment that only such a Concat reads, as its second input (a ConvGRU's reset
-        # h·r), inside that kernel too: its factors' increments kept from the Mul's turn (in self._factors)
+        # h·r), inside that kernel too (or inside the concat kernel, where the sparsifier is the identity) in
+        # the fast step: its factors' increments kept from the Mul's turn (in self._factors)
         self._concat_products = _concat_products(graph, self._before, self._binary_kernel, self.accumulated)
-        self._product_before = {mul.name: self._sparsifier_after[concat]
-                                for concat, mul in self._concat_products.items()}
+        self._concat_muls = {mul.name for mul in self._concat_products.values()}
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
         # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
         # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
@@ -483,9 +483,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
             x = self.graph.variable_inputs(node)[0]  # a stand-in (an offset's: its variable's increment, unsigned)
             return [incs[x]], [masks[x]], lambda: 0
-        if node.name in self._product_before and self._fusion(self._product_before[node.name]) == "concat":
+        if node.name in self._concat_muls and not self.collect_stats:
             self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
-            x = node.inputs[0]  # a stand-in: the sparsifier after its Concat computes the product
+            x = node.inputs[0]  # a stand-in: its Concat's kernel, or the sparsifier's after it, computes the product
             return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._sparsifier_after and self._fusion(self._sparsifier_after[node.name]) is not None:
             if node.op == "Concat":  # (its inputs may die before the sparsifier's turn)
@@ -497,9 +497,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             mul = self._concat_products.get(self._before[node.name].name)
             if mul is None:
                 return self._sparsify(node, a.contiguous(), a_mask, concat=(b.contiguous(), b_mask))
-            factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name])
-                       for (inc, mask), v in zip(self._factors.pop(mul.name), mul.inputs)]
-            return self._sparsify(node, a.contiguous(), a_mask, concat_product=factors)
+            return self._sparsify(node, a.contiguous(), a_mask, concat_product=self._product_factors(mul))
         if node.op == "Sparsify" and self._fusion(node) == "input":
             x = node.inputs[0]
             return self._sparsify(node, incs[x].contiguous(), advance=self.state[("previous_input", x)])
@@ -520,7 +518,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 self._addends[layer.conv.name] = (incs[layer.addend].clone(), masks[layer.addend].clone())
             return self._binary_increment(node, incs, masks)
         if node.name in self._concat_kernel:
-            y, mask = concat(*(incs[v].contiguous() for v in node.inputs), self.spec)
+            mul = self._concat_products.get(node.name)
+            if mul is not None and not self.collect_stats:  # (the Mul's increment is a stand-in)
+                y, mask = concat(incs[node.inputs[0]].contiguous(), None, self.spec, product=self._product_factors(mul))
+            else:
+                y, mask = concat(*(incs[v].contiguous() for v in node.inputs), self.spec)
             return [y], [mask], lambda: self._executed_flops(node, mask)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
@@ -529,6 +531,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], mask, self.spec,
                             node.attrs.get("alpha", 0.0), update=x in self._updates[node.name])
         return [y], [mask], lambda: self._executed_flops(node, mask)
+
+    def _product_factors(self, mul) -> list[Factor]:
+        """The Factors of a Mul fused into its Concat's kernel, from the increments kept at its turn."""
+        return [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name])
+                for (inc, mask), v in zip(self._factors.pop(mul.name), mul.inputs)]
 
     def _binary_increment(self, node, incs, masks):
         a, b = node.inputs
