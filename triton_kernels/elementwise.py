@@ -260,9 +260,7 @@ def concat(a: torch.Tensor, b: torch.Tensor | None, tile, out: torch.Tensor | No
     check_tile("concat", tile)
     b_factor, q_factor = product or (None, None)
     if product is not None:
-        b = b_factor.inc
-        check_tensors("concat", b_acc=b_factor.acc, q=q_factor.inc, q_acc=q_factor.acc, shape=b.shape)
-        check_tensors("concat", dtype=torch.int32, b_mask=b_factor.mask, q_mask=q_factor.mask, shape=tile.grid(b.shape))
+        b = check_product("concat", product, tile)
     shape = concat_shape("concat", a, b)
     out = torch.empty(shape, dtype=a.dtype, device=a.device) if out is None else out
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=a.device) if mask is None else mask
@@ -271,6 +269,16 @@ def concat(a: torch.Tensor, b: torch.Tensor | None, tile, out: torch.Tensor | No
     _concat_kernel[grid](a, b, out, mask, *factors, a.shape[1], *sizes, PRODUCT=product is not None,
                          **product_updates(b_factor, q_factor), **meta)
     return out, mask
+
+
+def check_product(kernel: str, product: tuple[Factor, Factor], tile) -> torch.Tensor:
+    """A fused product b·q's Factors checked against b's increment (each accumulator and q's increment of its
+    shape, both masks of its tile grid); returns b's increment (the fused Concat's second input's shape)."""
+    b, q = product
+    check_tensors(kernel, b=b.inc)
+    check_tensors(kernel, b_acc=b.acc, q=q.inc, q_acc=q.acc, shape=b.inc.shape)
+    check_tensors(kernel, dtype=torch.int32, b_mask=b.mask, q_mask=q.mask, shape=tile.grid(b.inc.shape))
+    return b.inc
 
 
 def product_updates(b: Factor | None, q: Factor | None) -> dict[str, bool]:

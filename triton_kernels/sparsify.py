@@ -37,8 +37,8 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
-from .elementwise import (UNARY_CODES, Factor, concat_load, concat_marked, concat_product_load, product_updates,
-                          concat_shape, unary_increment_of)
+from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
+                          concat_shape, product_updates, unary_increment_of)
 
 GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: torch (the executor)
 
@@ -205,10 +205,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         raise KernelInputError("sparsify: an input's increment to advance has no in_mask (the kernel finds it)")
     check_tensors("sparsify", advance=advance, shape=x.shape)
     b_factor, q_factor = concat_product or (None, None)
-    if concat_product is not None:  # (b's increment and mask are checked as the Concat's b↑ is)
-        concat = (b_factor.inc, b_factor.mask)
-        check_tensors("sparsify", b_acc=b_factor.acc, q=q_factor.inc, q_acc=q_factor.acc, shape=b_factor.inc.shape)
-        check_tensors("sparsify", dtype=torch.int32, q_mask=q_factor.mask, shape=tile.grid(b_factor.inc.shape))
+    if concat_product is not None:
+        concat = (check_product("sparsify", concat_product, tile), b_factor.mask)
     b, b_mask = concat or (x, None)
     shape = x.shape if concat is None else concat_shape("sparsify", x, b)
     check_tensors("sparsify", x=x)
