@@ -561,31 +561,37 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
     inputs inside the sparsifier after it, the reset product h·r that one reads too (t_p 0, where that
     sparsifier is the identity: one concat kernel, the copy and its mask); steps with and without layer stats interleave on one session (the accumulators
     stay the unfused step's) and follow the NumPy executor (t_p 0: exact; else to within a rounding
-    decision). fuse_layers=False runs the four nodes on their own."""
+    decision). fuse_layers=False runs the four nodes on their own. No kernel makes the state input's
+    increment: the product_sum kernel writes the next step's (the unfused Add's is copied there, a refresh
+    puts the refreshed state less the fed one), and the state's previous value stays the NumPy executor's."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
 
     launched = []
-    for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify"):
+    for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify", "input_increment"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel, lambda *a, _kernel=kernel, _real=real, **k: launched.append(
-            _kernel + "+concat" * (k.get("concat") is not None) + "+product" * (k.get("concat_product") is not None))
+            _kernel + "+concat" * (k.get("concat") is not None) + "+product" * (k.get("concat_product") is not None)
+            + "+difference" * bool(k.get("difference")))
             or _real(*a, **k))
-    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=9)]
-    spec = IncrementalSession(_default("triton"), threshold=threshold)
-    gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False)
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 7, 0.05, seed=9)]
+    spec = IncrementalSession(_default("triton"), threshold=threshold, refresh_every=3)
+    gpu = IncrementalSession(_default("triton"), threshold=threshold, executor="triton", layer_stats=False,
+                             refresh_every=3)
     executor = gpu.executor
     executor.dense_from = None
     assert [[n.name for n in g.nodes] for g in executor._product_sums.values()] == \
         [["gru_1mz", "gru_keep", "gru_zn", "state_out"]]
+    assert executor._carried == {"state_out": "state"}
     states = []
     for i, f in enumerate(frames):
-        executor.collect_stats = i == 2  # (step 0 is a refresh)
-        executor.fuse_layers = i != 3
+        executor.collect_stats = i == 2  # (steps 0 and 3 are refreshes)
+        executor.fuse_layers = i != 5
         launched.clear()
         ours, theirs = gpu.step(f), spec.step(f)
-        if i:
+        if i % 3:
+            assert "input_increment+difference" not in launched, launched  # (the voxel input's may run)
             fused = not executor.collect_stats and executor.fuse_layers
             assert launched.count("product_sum_increment") == fused
             # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused); without layer
@@ -597,8 +603,10 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
         limit = 1e-5 if threshold == 0 else 1e-3
         for name in theirs:
             assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), (i, name)
+        previous, want = executor.previous_inputs(["state"])["state"], spec.executor.previous_inputs()["state"]
+        assert np.linalg.norm(previous - want) <= limit * np.linalg.norm(want), i
         states.append(ours["state_out"])
-    assert not np.allclose(states[1], states[3])  # the state moved
+    assert not np.allclose(states[1], states[2]) and not np.allclose(states[4], states[6])  # the state moved
 
 
 def _decoder_model():
@@ -647,8 +655,9 @@ def test_a_fast_step_makes_no_mask_that_nothing_reads():
 def test_count_launches_counts_the_fast_steps_kernels(capsys):
     """tools/count_launches on the bundled recurrent model: the fused step launches no unary kernel, fewer
     than half the unfused step's kernels; unfused, each conv is a masked conv's two kernels; the counts
-    name launchers and torch ops only; by node, they add up to the fused step's, each a graph node's or the
-    step's own (the state input's increment)."""
+    name launchers and torch ops only; by node, they add up to the fused step's, each a graph node's: none is
+    the step's own (the voxel input's sparsifier advances that input, the new state's product_sum kernel
+    writes the next step's state increment)."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import json
@@ -661,10 +670,9 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     fused, unfused, nodes = ways["fused"], ways["unfused"], ways.pop("nodes")
     assert sum((Counter(k) for k in nodes.values()), Counter()) == Counter(fused["kernels"])
     names = {n.name for n in build_default_model(height=8, width=8).graph.node}
-    # the state's increment (the voxel input's sparsifier advances that input); a sparsifier is named after
-    # the node it feeds
-    assert nodes["(step)"] == {"input_increment": 1} and nodes["head__sparsify"] == {"sparsify": 1}, nodes
-    assert {n.removesuffix("__sparsify") for n in nodes} - {"(step)"} <= names, nodes
+    # (a sparsifier is named after the node it feeds)
+    assert nodes["head__sparsify"] == {"sparsify": 1} and nodes["state_out"] == {"product_sum_increment": 1}, nodes
+    assert {n.removesuffix("__sparsify") for n in nodes} <= names, nodes
     assert fused["total"] == sum(fused["kernels"].values()) and 2 * fused["total"] < unfused["total"], ways
     assert "unary_increment" not in fused["kernels"] and unfused["kernels"]["unary_increment"] > 0
     convs = sum(n.op_type == "Conv" for n in build_default_model(height=8, width=8).graph.node)

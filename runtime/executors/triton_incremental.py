@@ -219,7 +219,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._input_masks = {name: torch.zeros(spec.grid(buffer.shape), dtype=torch.int32, device=self.device)
                              for name, buffer in self._increments.items()
                              if buffer.ndim == 4 and buffer.dtype == torch.float32}
-        self._exact_masks |= set(self._input_masks)
+        # a recurrent state whose new value a product_sum kernel makes (a ConvGRU's h) after the last read of the
+        # state input's increment: that kernel writes the next step's state increment and mask in place (the
+        # step's increment of the state's sum), so no kernel takes the sum's difference with the previous value
+        self._carried = _carried_states(graph, self.state_map, self._input_masks, self._product_sums)
+        for s_in in self._carried.values():  # (in self.state: a warm-up or a capture restores them)
+            self.state[("carried_increment", s_in)] = torch.zeros_like(self._increments[s_in])
+            self.state[("carried_mask", s_in)] = torch.zeros_like(self._input_masks[s_in])
+        # (a carried mask is its product's: the OR of the factors' masks)
+        self._exact_masks |= set(self._input_masks) - set(self._carried.values())
         # a graph input (not a state) that only a sparsifier reads: in the fast step that sparsifier's kernel
         # finds where the increment moved and advances the previous input itself (no input_increment launch)
         self._advanced_by = {name: readers[name][0] for name in self._input_masks
@@ -252,6 +260,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 statistics.append((name, buf))
         if targets:
             torch._foreach_copy_(targets, sources)
+        for s_out, s_in in self._carried.items():  # the next step's state increment: the refreshed state less the fed
+            carried = torch.sub(self.state[("output_sum", s_out)], self.state[("previous_input", s_in)],
+                                out=self.state[("carried_increment", s_in)])
+            tile_mask(carried, self.spec, out=self.state[("carried_mask", s_in)])
         if residuals:
             torch._foreach_zero_(residuals)
         if not statistics:
@@ -277,8 +289,15 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return DeviceOutputs({name: self.state[("output_sum", name)].clone() for name in self.graph.outputs})
 
     def previous_inputs(self, names=None) -> dict[str, np.ndarray]:
-        return {name: self.state[("previous_input", name)].to("cpu", copy=True).numpy()
+        return {name: self._previous_input(name).to("cpu", copy=True).numpy()
                 for name in (self.graph.inputs if names is None else names)}
+
+    def _previous_input(self, name: str) -> torch.Tensor:
+        """A carried state's previous value is its sum less the last step's increment (its previous-input
+        buffer is the refresh's feed, which no step advances)."""
+        if name in self.state_map and self.state_map[name] in self._carried:
+            return self.state[("output_sum", self.state_map[name])] - self.state[("carried_increment", name)]
+        return self.state[("previous_input", name)]
 
     def increments_from(self, feeds) -> dict[str, torch.Tensor]:
         """On the device, into buffers planned once (overwritten by the next step's): only the new inputs cross."""
@@ -431,6 +450,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                       mask=self._input_masks[name]) if not self._advanced(name) else (x, None)
                 for name, x in increments.items() if name in self._input_masks}
         for s_in in (s for s in states if s in self._input_masks):
+            if self.state_map[s_in] in self._carried:  # written by the last step's product_sum kernel
+                done[s_in] = self.state[("carried_increment", s_in)], self.state[("carried_mask", s_in)]
+                continue
             done[s_in] = input_increment(self.state[("output_sum", self.state_map[s_in])],
                                          self.state[("previous_input", s_in)], self.spec, difference=True,
                                          out=self._increments[s_in], mask=self._input_masks[s_in])
@@ -554,14 +576,22 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         total = self.state[("output_sum", name)] if name in self.output_names else None
         if total is not None:  # (a recurrent state: the kernel adds the step's increment to its sum)
             self._totalled.add(name)
-        y, mask = product_sum_increment(factors, self.spec, total=total)
+        s_in = self._carried.get(name)
+        carried = {} if s_in is None else dict(out=self.state[("carried_increment", s_in)],
+                                               out_mask=self.state[("carried_mask", s_in)])
+        y, mask = product_sum_increment(factors, self.spec, total=total, **carried)
         return [y], [mask], lambda: 0
 
     def _produced(self, name, value, mask, incs, masks):
-        if name not in self._totalled:
-            return super()._produced(name, value, mask, incs, masks)
-        self._totalled.remove(name)  # its layer's kernel added it to the output's sum
-        incs[name], masks[name] = value, mask
+        if name in self._totalled:
+            self._totalled.remove(name)  # its layer's kernel added it to the output's sum
+            incs[name], masks[name] = value, mask
+        else:
+            super()._produced(name, value, mask, incs, masks)
+        s_in = self._carried.get(name)
+        if s_in is not None and value is not self.state[("carried_increment", s_in)]:  # (not the product_sum kernel's)
+            self.state[("carried_increment", s_in)].copy_(value)
+            self.state[("carried_mask", s_in)].copy_(mask)
 
     def _accumulate(self, name: str, increment) -> None:
         if name not in self._fused_updates:  # else a fused kernel (unary, Mul) has added it
@@ -975,6 +1005,17 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
                 factors.append((product, v, float(offset_sign(graph, node)) if node is not None else 1.0))
         groups.append(ProductSum(add, products, tuple(offsets), tuple(factors)))
     return groups
+
+
+def _carried_states(graph: Graph, state_map, input_masks, product_sums) -> dict[str, str]:
+    """{state output: state input} of each state pair with a tile mask whose output a product sum's Add
+    makes after the last read of the state input's increment (that Add's kernel may overwrite it)."""
+    index = {node.name: i for i, node in enumerate(graph.nodes)}
+    last_use = graph.last_use()
+    made_by = {group.add.outputs[0]: group.add for group in product_sums.values()}
+    return {s_out: s_in for s_in, s_out in state_map.items()
+            if s_in in input_masks and s_out in made_by and graph.values[s_out].shape == graph.values[s_in].shape
+            and last_use.get(s_in, -1) <= index[made_by[s_out].name]}
 
 
 def _concat_products(graph: Graph, before: dict, binary_kernels, accumulated) -> dict[str, Node]:
