@@ -315,7 +315,7 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
     launched, masks_made = [], []
     real, real_mask = triton_incremental.sparsify, triton_incremental.tile_mask
     monkeypatch.setattr(triton_incremental, "sparsify", lambda x, *a, **k: launched.append(x.shape) or real(x, *a, **k))
-    monkeypatch.setattr(triton_incremental, "tile_mask", lambda x, *a: masks_made.append(x.shape) or real_mask(x, *a))
+    monkeypatch.setattr(triton_incremental, "tile_mask", lambda x, *a, **k: masks_made.append(x.shape) or real_mask(x, *a, **k))
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=4)]
     for threshold in (0.0, 0.1):
         spec = IncrementalSession(_default("triton"), threshold=threshold)
@@ -324,12 +324,15 @@ def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
         gpu.executor.dense_convs = {n.name for n in convs[1:]}  # (the masked one reads the input's sparsifier)
         launched.clear()
         masks_made.clear()
-        for f in frames:
+        for i, f in enumerate(frames):
             theirs, ours = spec.step(f), gpu.step(f)
             for name in theirs:  # t_p > 0: to within a rounding decision (float differences of the scale)
                 limit = 1e-5 if threshold == 0 else 1e-3
                 assert np.linalg.norm(ours[name] - theirs[name]) <= limit * np.linalg.norm(theirs[name]), name
-        per_step = len(launched) // (len(frames) - 1)  # the first step is a refresh
+            if i == 0:  # a refresh (it makes the carried state's mask)
+                launched.clear()
+                masks_made.clear()
+        per_step = len(launched) // (len(frames) - 1)
         assert per_step == (0 if threshold == 0 else len(gpu.sparsifiers)), threshold
         assert threshold or not masks_made
 
