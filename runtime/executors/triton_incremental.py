@@ -219,9 +219,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._input_masks = {name: torch.zeros(spec.grid(buffer.shape), dtype=torch.int32, device=self.device)
                              for name, buffer in self._increments.items()
                              if buffer.ndim == 4 and buffer.dtype == torch.float32}
-        # a recurrent state whose new value a product_sum kernel makes (a ConvGRU's h) after the last read of the
-        # state input's increment: that kernel writes the next step's state increment and mask in place (the
-        # step's increment of the state's sum), so no kernel takes the sum's difference with the previous value
+        # a recurrent state whose new value a product sum's Add makes (a ConvGRU's h) after the last read of the
+        # state input's increment: the Add's kernel (product_sum, or binary unfused) writes the next step's
+        # state increment and mask over the state input's, so no kernel takes the sum's difference with the
+        # previous value
         self._carried = _carried_states(graph, self.state_map, self._input_masks, self._product_sums)
         for s_in in self._carried.values():  # (in self.state: a warm-up or a capture restores them)
             self.state[("carried_increment", s_in)] = torch.zeros_like(self._increments[s_in])
@@ -565,7 +566,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         accumulators = dict(a_acc=self.state[("accumulator", a)], b_acc=self.state[("accumulator", b)]) if product else {}
         y, mask = binary_increment(node.op, incs[a], incs[b], masks[a], masks[b], self.spec, **accumulators,
                                    update_a=a in self._updates.get(node.name, ()),
-                                   update_b=b != a and b in self._updates.get(node.name, ()))
+                                   update_b=b != a and b in self._updates.get(node.name, ()),
+                                   **self._carried_out(node.outputs[0]))
         return [y], [mask], lambda: self._executed_flops(node, mask)
 
     def _product_sum(self, group):
@@ -576,22 +578,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         total = self.state[("output_sum", name)] if name in self.output_names else None
         if total is not None:  # (a recurrent state: the kernel adds the step's increment to its sum)
             self._totalled.add(name)
-        s_in = self._carried.get(name)
-        carried = {} if s_in is None else dict(out=self.state[("carried_increment", s_in)],
-                                               out_mask=self.state[("carried_mask", s_in)])
-        y, mask = product_sum_increment(factors, self.spec, total=total, **carried)
+        y, mask = product_sum_increment(factors, self.spec, total=total, **self._carried_out(name))
         return [y], [mask], lambda: 0
 
-    def _produced(self, name, value, mask, incs, masks):
-        if name in self._totalled:
-            self._totalled.remove(name)  # its layer's kernel added it to the output's sum
-            incs[name], masks[name] = value, mask
-        else:
-            super()._produced(name, value, mask, incs, masks)
+    def _carried_out(self, name: str) -> dict:
+        """Where a kernel writes value `name`'s increment and mask: a carried state's over its state input's."""
         s_in = self._carried.get(name)
-        if s_in is not None and value is not self.state[("carried_increment", s_in)]:  # (not the product_sum kernel's)
-            self.state[("carried_increment", s_in)].copy_(value)
-            self.state[("carried_mask", s_in)].copy_(mask)
+        return {} if s_in is None else dict(out=self.state[("carried_increment", s_in)],
+                                            out_mask=self.state[("carried_mask", s_in)])
+
+    def _produced(self, name, value, mask, incs, masks):
+        if name not in self._totalled:
+            return super()._produced(name, value, mask, incs, masks)
+        self._totalled.remove(name)  # its layer's kernel added it to the output's sum
+        incs[name], masks[name] = value, mask
 
     def _accumulate(self, name: str, increment) -> None:
         if name not in self._fused_updates:  # else a fused kernel (unary, Mul) has added it
