@@ -712,3 +712,27 @@ def test_conv_gate_refuses_what_it_cannot_run():
         conv_gate(x, w, mask, (1, 5, 8, 8), {**attrs, "group": 3}, TILE, *state, 0.1, 0.02)
     with pytest.raises(KernelInputError, match="'residual' has shape"):
         conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, torch.zeros(1, 5, 8, 7, device=DEVICE), *state[1:], 0.1, 0.02)
+
+
+def test_bench_stack_ways_equal_the_dense_stack():
+    """tools/bench_gpu (b)'s conv stack (three layers here, eight there), unfused, fused (conv_gate) and fused
+    with float16 storage, equals the dense torch stack on increments with none, one, a corner, random and every tile active, one
+    after another on the same buffers (what a graph replay does)."""
+    import torch.nn.functional as F
+
+    from evconv.tools.bench_gpu import stack_runs
+
+    rng = np.random.default_rng(11)
+    x = torch.zeros(1, 2, 9, 13, device=DEVICE)
+    weights = [_t((rng.standard_normal((5, 2 if i == 0 else 5, 3, 3)) * 0.4).astype(np.float32)) for i in range(3)]
+    ways = stack_runs(x, weights)
+    for activity in ("none", "one", "corner", "random", "all", "one"):
+        x.copy_(_t(np.where(_activity(activity, x.shape, rng), rng.standard_normal(x.shape), 0).astype(np.float32)))
+        want = x
+        for w in weights:
+            want = F.conv2d(want, w, padding=1)
+        for way, run in ways.items():
+            got = run().float()
+            limit = 1e-2 if way.endswith("fp16") else 1e-5
+            assert float((got - want).norm()) <= limit * max(float(want.norm()), 1e-6), (way, activity)
+        assert activity == "none" or float(want.norm()) > 0

@@ -4,8 +4,9 @@
 
 (a) masked conv (conv mask + masked conv kernels, one CUDA graph) vs the best cuDNN run (fp32, TF32, fp16
     channels-last; cudnn.benchmark) at active-tile fractions 0-100%, on the issue's shapes;
-(b) eight 32-channel 3x3 layers on real 1 ms count increments (sparsify + masked conv each) vs the same
-    eight cuDNN convs, each side one CUDA graph;
+(b) eight 32-channel 3x3 layers on real 1 ms count increments (unfused: sparsify + masked conv each; fused:
+    each conv with the next sparsifier in one conv_gate kernel, fp32 and fp16 storage) vs the same eight
+    cuDNN convs (the best of fp32, TF32, fp16 channels-last), each side one CUDA graph;
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
     with --compile also torch.compile),
@@ -43,9 +44,11 @@ from ..executors.torch_ref import TorchDenseExecutor, to_device
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
+from ..triton_kernels.conv_gate import conv_gate
+from ..triton_kernels.elementwise import tile_mask
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
-from ..triton_kernels.sparsify import sparsify
+from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
 from .streams import EventStream
 from .tables import markdown_table
@@ -122,47 +125,103 @@ def _count_increments(path: Path, steps: int) -> list[torch.Tensor]:
     return [torch.from_numpy(inc.copy()).cuda() for _, inc in islice(stream.windows(), 1, None)]
 
 
-def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
-    """Eight 32-channel 3x3 convs: 2->32, then 7 x 32->32, on real count increments."""
-    rows = []
+def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
+    """{way: a callable returning the stack's output increment} of the eight-conv stack (no nonlinearity) on
+    the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
+    after the first), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
+    executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ and
+    the weights after the first layer stored as float16). Every buffer is allocated here, once."""
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    n, c, h, wd = x.shape
+    shape, device = (n, weights[0].shape[0], h, wd), x.device
+    grid = TILE.grid(shape)
+
+    def layer_state():
+        return [torch.zeros(shape, device=device) for _ in range(2)] + [torch.zeros(n, device=device)]
+
+    def unfused():
+        state = [layer_state() for _ in weights]
+        bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device)
+                for i in range(len(weights))]
+
+        def run():
+            y, mask = x, tile_mask(x, TILE)
+            for i, w in enumerate(weights):
+                if i:
+                    y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
+                y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, buffers=bufs[i])
+            return y
+        return run
+
+    def fused(storage):
+        ws = [weights[0]] + [w.to(storage) for w in weights[1:]]
+        state = [layer_state() for _ in weights[1:]]
+        outs = [torch.zeros(shape, dtype=storage, device=device) for _ in weights[1:]]
+        masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
+        scratch = [sparsify_scratch(device, n) for _ in weights[1:]]
+        skip = [SkipState.zeros(grid, device) for _ in weights[1:]]
+        last = ConvBuffers.allocate(shape, shape, TILE, device=device)
+        in_mask = torch.zeros(TILE.grid(x.shape), dtype=torch.int32, device=device)
+
+        def run():
+            y, mask = x, tile_mask(x, TILE, out=in_mask)
+            for i, w in enumerate(ws[:-1]):
+                y, mask = conv_gate(y, w, mask, shape, attrs, TILE, *state[i], 0.0, 0.02, out=outs[i], mask=masks[i],
+                                    scratch=scratch[i], skip=skip[i])
+            return masked_conv(y, ws[-1], mask, shape, attrs, TILE, buffers=last)[0]
+        return run
+
+    return {"unfused": unfused(), "fused": fused(torch.float32), "fused_fp16": fused(torch.float16)}
+
+
+def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
+    """{precision: a callable} of the same eight convs by cuDNN: fp32, TF32 and fp16 channels-last."""
+    def run(cast, tf32):
+        ws = [cast(w) for w in weights]
+
+        def dense():
+            torch.backends.cudnn.allow_tf32 = tf32
+            y = cast(x)
+            for w in ws:
+                y = F.conv2d(y, w, padding=1)
+            return y
+        return dense
+    half = lambda t: t.half().to(memory_format=torch.channels_last)  # noqa: E731
+    return {"fp32": run(lambda t: t, False), "tf32": run(lambda t: t, True), "fp16": run(half, False)}
+
+
+def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
+    """Eight 32-channel 3x3 convs: 2->32, then 7 x 32->32, on real count increments; each way one CUDA graph
+    against the best of the dense stack's precisions."""
+    rows = []
+    torch.backends.cudnn.benchmark = True
     for name in ("dvs128_lifetime/stripes.npz", "ecd_slider_depth/events_chunk.npz")[: 1 if quick else 2]:
         increments = _count_increments(fixtures / "events" / name, 20)
         _, c, h, wd = increments[0].shape
         weights = [(torch.randn(32, c if i == 0 else 32, 3, 3, device="cuda") * 0.2).contiguous() for i in range(8)]
         x_static = increments[-1].clone()
-        bufs = [ConvBuffers.allocate((1, c if i == 0 else 32, h, wd), (1, 32, h, wd), TILE, device="cuda")
-                for i in range(8)]
-        residual = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
-        rolling = [torch.zeros(1, 32, h, wd, device="cuda") for _ in range(8)]
-        scale = [torch.zeros(1, device="cuda") for _ in range(8)]
-
-        def incremental():
-            x = x_static
-            mask = torch_tile_mask(x, TILE)
-            for i, w in enumerate(weights):
-                if i:
-                    x, mask = sparsify(x, residual[i], rolling[i], scale[i], 0.0, 0.02, TILE)
-                x, mask, _ = masked_conv(x, w, mask, bufs[i].out.shape, attrs, TILE, buffers=bufs[i])
-            return x
-
-        def dense():
-            x = x_static
-            for w in weights:
-                x = F.conv2d(x, w, padding=1)
-            return x
-
-        torch.backends.cudnn.benchmark = True
-        dense_ms = _ms(dense)
-        times, fractions = [], []
+        ways, dense = stack_runs(x_static, weights), dense_stack_runs(x_static, weights)
+        row = dict(stream=name, shape=f"{c}x{h}x{wd}")
+        for precision, run in dense.items():
+            row[f"cudnn_{precision}_ms"] = _ms(run)
+        torch.backends.cudnn.allow_tf32 = False
+        best = min(row[f"cudnn_{p}_ms"] for p in dense)
+        times, fractions = {way: [] for way in ways}, []
         for inc in increments[-5:]:
             x_static.copy_(inc)
-            times.append(_ms(incremental))
             fractions.append(float((torch_tile_mask(x_static, TILE) != 0).float().mean()))
-        err = float((incremental() - dense()).norm() / dense().norm().clamp_min(1e-30))
-        rows.append(dict(stream=name, shape=f"{c}x{h}x{wd}", input_active_tiles=float(np.mean(fractions)),
-                         incremental_ms=float(np.median(times)), cudnn_fp32_ms=dense_ms,
-                         speedup=dense_ms / float(np.median(times)), rel_err=err))
+            for way, run in ways.items():
+                times[way].append(_ms(run))
+        row["input_active_tiles"] = float(np.mean(fractions))
+        want = dense["fp32"]()
+        for way, run in ways.items():
+            row[f"{way}_ms"] = float(np.median(times[way]))
+            row[f"{way}_speedup"] = best / row[f"{way}_ms"]
+            row[f"{way}_rel_err"] = float((run().float() - want).norm() / want.norm().clamp_min(1e-30))
+        # (the earlier runs' columns: the unfused stack against cuDNN fp32)
+        row.update(incremental_ms=row["unfused_ms"], speedup=row["cudnn_fp32_ms"] / row["unfused_ms"],
+                   rel_err=row["unfused_rel_err"])
+        rows.append(row)
     return rows
 
 
@@ -390,7 +449,8 @@ PARTS = [
      + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
-     ["stream", "shape", "input_active_tiles", "incremental_ms", "cudnn_fp32_ms", "speedup", "rel_err"]),
+     ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
+     + [f"{way}_{what}" for way in ("unfused", "fused", "fused_fp16") for what in ("ms", "speedup", "rel_err")]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
