@@ -698,6 +698,46 @@ def test_paired_conv_unary_equals_the_two_layers_apart():
                    paired=(out2, mask2, acc2))
 
 
+def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
+    """product=: a ConvGRU's new state (1 - z)·h + z·n in its candidate layer's kernel (conv -> Tanh is n):
+    y↑, its mask, the state's sum and every accumulator (the Tanh input's, 1 - z's, h's, z's, n's) as
+    conv_unary then product_sum_increment give them, over calls in turn on the same buffers, where the conv
+    reaches tiles the other factors leave idle and the other way round (random, none, one, corner)."""
+    from evconv.triton_kernels.conv_gate import conv_unary
+    rng = np.random.default_rng(13)
+    shape, out_shape = (1, 5, 9, 11), (1, TILE.channels + 3, 9, 11)
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    w = _t(rng.standard_normal((out_shape[1], 5, 3, 3)).astype(np.float32) * 0.3)
+    # accumulators: the Tanh input's, 1 - z's, h's, z's, n's; then the state's sum
+    start = [(rng.standard_normal(out_shape) * 0.5).astype(np.float32) for _ in range(6)]
+    fused, apart = ([_t(a.copy()) for a in start] for _ in range(2))
+    y, y_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32, device=DEVICE)
+    v, v_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32, device=DEVICE)
+    for activity, moved in (("random", "one"), ("none", "corner"), ("one", "none"), ("corner", "random")):
+        x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
+        z, h = ((rng.standard_normal(out_shape) * _activity(moved, out_shape, rng) * 0.1).astype(np.float32)
+                for _ in range(2))
+        x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
+        z_t, h_t, z_mask, h_mask = _t(z), _t(h), _t(tiles.tile_mask(z, TILE)), _t(tiles.tile_mask(h, TILE))
+
+        def factors(accs, n=None, n_mask=None):  # (1 - z)·h + z·n
+            return [Factor(z_t, accs[1], z_mask, -1.0, True), Factor(h_t, accs[2], h_mask, 1.0, True),
+                    Factor(z_t, accs[3], z_mask, 1.0, True), Factor(n, accs[4], n_mask, 1.0, True)]
+        got = conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, ("Tanh", fused[0], 0.0, True), out=y, mask=y_mask,
+                         total=fused[5], product=factors(fused))
+        conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, ("Tanh", apart[0], 0.0, True), out=v, mask=v_mask)
+        want = product_sum_increment(factors(apart, v, v_mask), TILE, total=apart[5])
+        assert got[0] is y
+        for a, b in zip((*got, *fused), (*want, *apart)):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+        assert bool(y.any()) == (activity != "none" or moved != "none")
+    with pytest.raises(KernelInputError, match="a product needs a unary op"):
+        conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, None, total=y, product=factors(fused))
+    with pytest.raises(KernelInputError, match=r"'factor 1 inc' has shape \(1, 5, 9, 11\)"):
+        conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, ("Tanh", fused[0], 0.0, True),
+                   product=[Factor(z_t, fused[1], z_mask), Factor(x_t, fused[2], h_mask), *factors(fused)[2:]])
+
+
 def test_conv_gate_refuses_what_it_cannot_run():
     from evconv.triton_kernels.conv_gate import conv_gate
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)

@@ -7,10 +7,12 @@ layer with no sparsifier after it (the unary's increment is the result). Per out
     v↑ = f(acc + u↑) - f(acc), acc += u↑ if asked                   (when a unary op sits between; else v↑ = u↑)
     y↑, residual, rolling, scale, mask: the sparsifier's rule on v↑ (sparsify.py)
     v↑ and its mask (the reached tiles) stored too, if other nodes read v↑
+    [or, with no sparsifier, y↑ = the increment of a·b + c·v by the product rule on the tiles any factor's
+     mask marks: a ConvGRU's new state (1 - z)·h + z·n after its candidate layer, v↑ never stored]
 
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
 tiles and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
-the strips it reaches (with `skip`, the rolling averages of the others decay lazily, sparsify.py; without,
+the strips it reaches (and the product's factors mark) (with `skip`, the rolling averages of the others decay lazily, sparsify.py; without,
 on every strip), the others only clear what the last call left set. No conv-mask kernel, no work list, u↑
 never stored: one launch where the unfused layer takes three or four (conv mask, conv, [unary,] sparsify),
 and no full-tensor pass.
@@ -22,7 +24,7 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
-from .elementwise import UNARY_CODES, unary_increment_of
+from .elementwise import UNARY_CODES, Factor, factor_load, product_increment, unary_increment_of, update_flags
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
@@ -32,6 +34,9 @@ def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
     sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr, out2_ptr, mask2_ptr, acc2_ptr,
+    # PRODUCT: a·b + c·v↑'s layer (factors' increments, accumulators, masks; v's accumulator), out_ptr its y↑
+    pa_ptr, pa_acc_ptr, pa_mask_ptr, pb_ptr, pb_acc_ptr, pb_mask_ptr, pc_ptr, pc_acc_ptr, pc_mask_ptr, pd_acc_ptr,
+    pa_sign, pb_sign, pc_sign,
     # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST,
     # geometry
@@ -43,7 +48,8 @@ def _conv_gate_kernel(
     BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
     STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
-    PAIRED: tl.constexpr,
+    PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
+    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -93,6 +99,10 @@ def _conv_gate_kernel(
             busy = tl.max(reached, axis=0) + EVERY_STRIP
         if GATE and TILE_GATE:
             busy += held_passes(held_ptr, units, tw < OTW, threshold * tl.load(scale_ptr + n))
+        if PRODUCT:  # y↑ is also non-zero where another factor moves
+            moved = (tl.load(pa_mask_ptr + units, mask=tw < OTW, other=0) | tl.load(pb_mask_ptr + units, mask=tw < OTW, other=0)
+                     | tl.load(pc_mask_ptr + units, mask=tw < OTW, other=0))
+            busy += tl.max((moved != 0).to(tl.int32), axis=0)
         if busy > 0:
             # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
             u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
@@ -114,6 +124,24 @@ def _conv_gate_kernel(
                 row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr,
                                           stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold,
                                           rolling_weight, TILE_H, TILE_W, TILE_GATE)
+            elif PRODUCT:  # v↑ is the factor d of y = a·b + c·d (product_sum_increment's rule), y↑ what it gives
+                v_mask = v_mask | moved
+                on = inside & (v_mask != 0)[None, None, :, None]
+                a, a_acc = factor_load(pa_ptr, pa_acc_ptr, pa_sign, offsets, on)
+                b, b_acc = factor_load(pb_ptr, pb_acc_ptr, pb_sign, offsets, on)
+                c, c_acc = factor_load(pc_ptr, pc_acc_ptr, pc_sign, offsets, on)
+                d_acc = tl.load(pd_acc_ptr + offsets, mask=on, other=0.0)  # (every accumulator read before updates)
+                if UPDATE_PA:
+                    tl.store(pa_acc_ptr + offsets, a_acc + a, mask=on)
+                if UPDATE_PB:
+                    tl.store(pb_acc_ptr + offsets, b_acc + b, mask=on)
+                if UPDATE_PC:
+                    tl.store(pc_acc_ptr + offsets, c_acc + c, mask=on)
+                if UPDATE_PD:
+                    tl.store(pd_acc_ptr + offsets, d_acc + v, mask=on)
+                v = product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, v, d_acc)
+                tl.store(out_ptr + offsets, v, mask=inside)
+                tl.store(mask_ptr + units, v_mask, mask=tw < OTW)
             else:  # no sparsifier after the layer: v↑ and its mask are what it gives
                 tl.store(out_ptr + offsets, v, mask=inside)
                 tl.store(mask_ptr + units, v_mask, mask=tw < OTW)
@@ -160,7 +188,8 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
 
 def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, unary,
                transposed: bool = False, precision: str = "ieee", out: torch.Tensor | None = None,
-               mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None, paired=None):
+               mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None, paired=None,
+               product: tuple[Factor, Factor, Factor, Factor] | None = None):
     """A layer with no sparsifier after it (a graph output's: conv -> Tanh -> flow): (v↑, its mask), f's
     increment of conv(x↑, w) on the tiles the conv reaches, as masked_conv then unary_increment give them, in
     one pass; x↑, w, in_mask, `unary` as conv_gate's (None: v↑ is the conv's increment). The strips the conv
@@ -169,11 +198,22 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
     `add` as conv_gate's. `paired` = (out2, mask2, acc2): a second layer on the same x↑ in the same launch
     (a ConvGRU's update and reset gates): w (not transposed) is `paired_weights` of both layers' (the first
     out_shape[1] output channels for `out`, the rest for out2, float32 (N, M2, HO, WO)), through the same
-    unary op (acc2 the second's accumulator, updated if the first's is); no total nor add."""
+    unary op (acc2 the second's accumulator, updated if the first's is); no total nor add. `product` = four
+    Factors a, b, c, d: the layer's v↑ is d's increment (d.inc and d.mask are not read), and the result is
+    y↑ = the increment of a·b + c·d and its mask (the OR of the factors'), as product_sum_increment gives it
+    after this layer's kernel (`total` then y's sum); v↑ is not stored."""
     if unary is None and total is None and add is None:
         raise KernelInputError("conv_unary: no unary op, output sum nor Add given (a conv alone is masked_conv)")
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     check_tensors("conv_unary", out=out, total=total, shape=out_shape)
+    if product is not None:
+        if unary is None or add is not None or paired is not None:
+            raise KernelInputError("conv_unary: a product needs a unary op, and no Add nor paired layer")
+        for i, f in enumerate(product):
+            check_tensors("conv_unary", **{f"factor {i} acc": f.acc}, **({f"factor {i} inc": f.inc} if i < 3 else {}),
+                          shape=out_shape)
+            if i < 3:
+                check_tensors("conv_unary", dtype=torch.int32, **{f"factor {i} mask": f.mask}, shape=tile.grid(out_shape))
     if paired is not None:
         out2, mask2, acc2 = paired
         second = (out_shape[0], w.shape[0] - _padded(out_shape[1], tile), *out_shape[2:])
@@ -183,11 +223,11 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
         check_tensors("conv_unary", out2=out2, acc2=acc2, shape=second)
         check_tensors("conv_unary", dtype=torch.int32, mask2=mask2, shape=tile.grid(second))
     return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
-                   add=add, total=total, paired=paired)
+                   add=add, total=total, paired=paired, product=product)
 
 
 def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask, rule=None,
-            keep=None, every_strip=False, add=None, total=None, paired=None):
+            keep=None, every_strip=False, add=None, total=None, paired=None, product=None):
     """Checks what both launchers take and runs the kernel: with the sparsifier's `rule` = (residual,
     rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, done counter, SkipState), or
     none (out, mask are v↑'s); `paired` (checked by conv_unary): the second layer's (out2, mask2, acc2),
@@ -227,12 +267,15 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         check_tensors(kernel, dtype=torch.int32, v_mask=v_mask, shape=grid_shape)
     _, cb, ith, itw = in_mask.shape
     out2, mask2, acc2 = paired or (out, mask, out)  # (stand-ins the kernel does not read)
+    fa, fb, fc, fd = product or [Factor(out, out, mask)] * 4  # (stand-ins too)
+    flags = update_flags(product) if product else [False] * 4
     _, ocb, oth, otw = grid_shape
     split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
     ots = triton.cdiv(otw, STRIP)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
+        *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1],
         *_geometry(attrs), threshold, rolling_weight, float(alpha),
@@ -241,7 +284,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
-        TOTAL=total is not None, PAIRED=paired is not None,
+        TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
+        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3],
     )
     return out, mask
 

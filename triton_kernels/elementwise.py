@@ -188,7 +188,7 @@ def product_increment(a, a_acc, b, b_acc):
 
 
 @triton.jit
-def _factor(inc_ptr, acc_ptr, sign, offsets, on):
+def factor_load(inc_ptr, acc_ptr, sign, offsets, on):
     return sign * tl.load(inc_ptr + offsets, mask=on, other=0.0), tl.load(acc_ptr + offsets, mask=on, other=0.0)
 
 
@@ -207,10 +207,10 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
     tl.store(out_mask_ptr + at, bits, mask=tw < TW)
     on = inside & (bits != 0)[None, None, :, None]
     # every accumulator is read before any is updated (a factor may appear twice)
-    a, a_acc = _factor(a_ptr, a_acc_ptr, a_sign, offsets, on)
-    b, b_acc = _factor(b_ptr, b_acc_ptr, b_sign, offsets, on)
-    c, c_acc = _factor(c_ptr, c_acc_ptr, c_sign, offsets, on)
-    d, d_acc = _factor(d_ptr, d_acc_ptr, d_sign, offsets, on)
+    a, a_acc = factor_load(a_ptr, a_acc_ptr, a_sign, offsets, on)
+    b, b_acc = factor_load(b_ptr, b_acc_ptr, b_sign, offsets, on)
+    c, c_acc = factor_load(c_ptr, c_acc_ptr, c_sign, offsets, on)
+    d, d_acc = factor_load(d_ptr, d_acc_ptr, d_sign, offsets, on)
     y = product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, d, d_acc)
     if UPDATE_A:
         tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
@@ -341,6 +341,16 @@ class Factor(NamedTuple):
     update: bool = False
 
 
+def update_flags(factors) -> list[bool]:
+    """Whether the kernel updates each factor's accumulator: an accumulator two factors share (z and 1 - z's
+    variable's) is updated once, or it would add its increment twice."""
+    updated, flags = set(), []
+    for f in factors:
+        flags.append(f.update and f.acc.data_ptr() not in updated)
+        updated |= {f.acc.data_ptr()} if f.update else set()
+    return flags
+
+
 def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_mask: torch.Tensor | None = None,
                           total: torch.Tensor | None = None):
     """(y↑, its mask: the OR of the factors') of y = a·b + c·d, `factors` the four Factors a, b, c, d: each
@@ -355,10 +365,7 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
         check_tensors("product_sum_increment", dtype=torch.int32, **{f"factor {i} mask": f.mask},
                       shape=tile.grid(shape))
     check_tensors("product_sum_increment", total=total, shape=shape)
-    updated, flags = set(), []
-    for f in factors:  # an accumulator updated twice would add its increment twice
-        flags.append(f.update and f.acc.data_ptr() not in updated)
-        updated |= {f.acc.data_ptr()} if f.update else set()
+    flags = update_flags(factors)
     out = torch.empty_like(factors[0].inc) if out is None else out
     out_mask = torch.empty_like(factors[0].mask) if out_mask is None else out_mask
     grid, sizes, meta = grid_args(out, tile)
