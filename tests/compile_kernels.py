@@ -149,6 +149,11 @@ def variants():
                                       ("Sigmoid", state[0], 0.0, True), precision=precision,
                                       paired=(torch.zeros(out_shape), torch.zeros(tile.grid(out_shape),
                                                                               dtype=torch.int32), state[1])))
+            factor = Factor(state[1], state[2], torch.zeros(tile.grid(out_shape), dtype=torch.int32))
+            yield (f"conv_unary {name} {precision} {dtype} Tanh product",  # (a ConvGRU's new state)
+                   lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
+                                      precision=precision, total=torch.zeros(out_shape),
+                                      product=[factor._replace(sign=-1.0, update=True), factor, factor, factor]))
 
 
 def tiles_mask(x, tile):

@@ -560,22 +560,24 @@ def test_a_bias_after_a_conv_stays_inside_its_layer(threshold, monkeypatch):
 @pytest.mark.parametrize("threshold", [0.0, 0.1])
 def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeypatch):
     """Without layer stats, the ConvGRU's new state (1 - z)·h + z·n (a Sub of a constant, two Muls, an Add:
-    three binary kernels and a torch negation) is one product_sum kernel, and each Concat is read from its
+    three binary kernels and a torch negation) is computed in the candidate layer's kernel (conv -> Tanh is
+    n; a product_sum kernel where that layer runs apart), and each Concat is read from its
     inputs inside the sparsifier after it, the reset product h·r that one reads too (t_p 0, where that
     sparsifier is the identity: one concat kernel, the copy and its mask); steps with and without layer stats interleave on one session (the accumulators
     stay the unfused step's) and follow the NumPy executor (t_p 0: exact; else to within a rounding
     decision). fuse_layers=False runs the four nodes on their own. No kernel makes the state input's
-    increment: the product_sum kernel writes the next step's (the unfused Add's is copied there, a refresh
-    puts the refreshed state less the fed one), and the state's previous value stays the NumPy executor's."""
+    increment: the kernel of the Add writes the next step's (a refresh puts the refreshed state less the fed
+    one there), and the state's previous value stays the NumPy executor's."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
 
     launched = []
-    for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify", "input_increment"):
+    for kernel in ("product_sum_increment", "binary_increment", "concat", "sparsify", "input_increment", "conv_unary"):
         real = getattr(triton_incremental, kernel)
         monkeypatch.setattr(triton_incremental, kernel, lambda *a, _kernel=kernel, _real=real, **k: launched.append(
-            _kernel + "+concat" * (k.get("concat") is not None) + "+product" * (k.get("concat_product") is not None)
+            _kernel + "+concat" * (k.get("concat") is not None)
+            + "+product" * (k.get("concat_product") is not None or _kernel == "conv_unary" and k.get("product") is not None)
             + "+difference" * bool(k.get("difference")))
             or _real(*a, **k))
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 7, 0.05, seed=9)]
@@ -596,7 +598,7 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
         if i % 3:
             assert "input_increment+difference" not in launched, launched  # (the voxel input's may run)
             fused = not executor.collect_stats and executor.fuse_layers
-            assert launched.count("product_sum_increment") == fused
+            assert launched.count("conv_unary+product") == fused and "product_sum_increment" not in launched
             # unfused: gru_rh, the four, and res_add (in the res2 layer's kernel when fused); without layer
             # stats gru_rh inside the kernel that reads its Concat (the sparsifier's, or the concat's at t_p 0)
             concats = 2 if threshold == 0 or executor.collect_stats else 0
@@ -610,6 +612,30 @@ def test_the_fast_step_runs_a_convgru_new_state_as_one_kernel(threshold, monkeyp
         assert np.linalg.norm(previous - want) <= limit * np.linalg.norm(want), i
         states.append(ours["state_out"])
     assert not np.allclose(states[1], states[2]) and not np.allclose(states[4], states[6])  # the state moved
+
+
+@pytest.mark.parametrize("swap_add,swap_mul", [(True, True), (True, False), (False, True)])
+def test_the_candidate_layers_kernel_takes_its_factor_in_any_place(swap_add, swap_mul):
+    """The new state's Add and the candidate's Mul with their inputs in either order (z·n or n·z, first or
+    second product): the candidate layer's kernel computes the sum, and the fast step follows the NumPy
+    executor at t_p 0."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    proto = build_default_model(**_size("triton"))
+    for node in proto.graph.node:
+        if (node.name, node.op_type) in (("state_out", "Add"), ("gru_zn", "Mul")) and \
+                (swap_add if node.op_type == "Add" else swap_mul):
+            node.input[:] = node.input[::-1]
+    model = ev.load_model(proto, name="swapped")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.05, seed=3)]
+    spec = IncrementalSession(model, threshold=0.0)
+    fast = IncrementalSession(model, threshold=0.0, executor="triton", layer_stats=False)
+    fast.executor.dense_from = None
+    assert [layer.conv.name for layer in fast.executor._product_layers.values()] == ["gru_candidate"]
+    for f in frames:
+        ours, theirs = fast.step(f), spec.step(f)
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
 
 
 def _decoder_model():
@@ -659,8 +685,8 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     """tools/count_launches on the bundled recurrent model: the fused step launches no unary kernel, fewer
     than half the unfused step's kernels; unfused, each conv is a masked conv's two kernels; the counts
     name launchers and torch ops only; by node, they add up to the fused step's, each a graph node's: none is
-    the step's own (the voxel input's sparsifier advances that input, the new state's product_sum kernel
-    writes the next step's state increment)."""
+    the step's own (the voxel input's sparsifier advances that input, the new state's kernel writes the
+    next step's state increment); the candidate layer's kernel runs at the new state's turn."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import json
@@ -674,7 +700,8 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     assert sum((Counter(k) for k in nodes.values()), Counter()) == Counter(fused["kernels"])
     names = {n.name for n in build_default_model(height=8, width=8).graph.node}
     # (a sparsifier is named after the node it feeds)
-    assert nodes["head__sparsify"] == {"sparsify": 1} and nodes["state_out"] == {"product_sum_increment": 1}, nodes
+    assert nodes["head__sparsify"] == {"sparsify": 1} and nodes["state_out"] == {"conv_unary": 1}, nodes
+    assert "gru_n" not in nodes, nodes
     assert {n.removesuffix("__sparsify") for n in nodes} <= names, nodes
     assert fused["total"] == sum(fused["kernels"].values()) and 2 * fused["total"] < unfused["total"], ways
     assert "unary_increment" not in fused["kernels"] and unfused["kernels"]["unary_increment"] > 0
@@ -941,8 +968,9 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision; with
     fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
-    ConvGRU new states, Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's
-    update and reset gates one kernel together)."""
+    Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's update and reset
+    gates one kernel together, its new state inside its candidate layer's kernel, which also writes the
+    next step's state increment)."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -956,6 +984,7 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
         executor = sessions[1].executor
         assert len(executor.fused_layers) == 12
         assert len(executor._product_sums) == len(executor._concat_products) == len(executor._pairs) == 2
+        assert len(executor._product_layers) == len(executor._carried) == 2
     for x in frames:
         spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:

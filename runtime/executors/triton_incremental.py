@@ -199,6 +199,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
         self._product_sums = {g.add.name: g for g in _product_sums(graph, self._binary_kernel)}
         self._product_at = {node.name: g for g in self._product_sums.values() for node in g.nodes}
+        # and where a factor is a layer's result that only its product reads (a ConvGRU's candidate n), that
+        # layer's kernel computes the sum at the Add's turn ({Add: layer}; y↑ in planned buffers)
+        paired = set(self._pairs) | set(self._second_of)
+        self._product_layers = {add: layer for add, group in self._product_sums.items()
+                                for layer in [_factor_layer(graph, group, self._layers.values())]
+                                if layer is not None and layer.conv.name not in paired}
+        self._product_convs = {layer.conv.name for layer in self._product_layers.values()}
+        self._deferred_inputs: dict[str, tuple] = {}  # each such layer's conv input (x↑, mask), kept from its turn
         self._factors: dict[str, list] = {}  # each product's factors' (increment, mask), kept from its turn to the Add's
         self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its kernel's node to its sparsifier's
         self._totalled: set[str] = set()  # graph outputs whose sums a fused layer's kernel updated in this step
@@ -229,6 +237,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             self.state[("carried_mask", s_in)] = torch.zeros_like(self._input_masks[s_in])
         # (a carried mask is its product's: the OR of the factors' masks)
         self._exact_masks |= set(self._input_masks) - set(self._carried.values())
+        # y↑ and its mask of each product a layer's kernel computes (a carried state's: the state input's)
+        self._product_out = {add: self._carried_out(name) or dict(out=torch.zeros(shape, device=self.device),
+                                                                  out_mask=torch.zeros(spec.grid(shape), dtype=torch.int32,
+                                                                                       device=self.device))
+                             for add in self._product_layers for name in [self._product_sums[add].add.outputs[0]]
+                             for shape in [graph.values[name].shape]}
         # a graph input (not a state) that only a sparsifier reads: in the fast step that sparsifier's kernel
         # finds where the increment moved and advances the previous input itself (no input_increment launch)
         self._advanced_by = {name: readers[name][0] for name in self._input_masks
@@ -491,6 +505,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if node is layer.sparsifier:
                 y, mask = self._layer_out.pop(node.name)
                 return [y], [mask], lambda: 0
+            if node.name == layer.kernel_node.name and self._in_product(layer):
+                self._deferred_inputs[layer.conv.name] = (incs[layer.carrier], masks[layer.carrier])
+                x = layer.carrier  # a stand-in: the product's Add runs the layer's kernel
+                return [incs[x]], [masks[x]], lambda: 0
             if node.name == layer.kernel_node.name:
                 summed = layer.sparsifier is None and node.outputs[0] in self.output_names
                 if summed:
@@ -578,7 +596,22 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         total = self.state[("output_sum", name)] if name in self.output_names else None
         if total is not None:  # (a recurrent state: the kernel adds the step's increment to its sum)
             self._totalled.add(name)
-        y, mask = product_sum_increment(factors, self.spec, total=total, **self._carried_out(name))
+        layer = self._product_layers.get(group.add.name)
+        if layer is None or not self._in_product(layer):
+            y, mask = product_sum_increment(factors, self.spec, total=total, **self._carried_out(name))
+            return [y], [mask], lambda: 0
+        # the layer's result as the last factor (a·b + c·d = c·d + a·b, c·d = d·c)
+        at = [v for _, v, _ in group.factors].index(layer.result.outputs[0])
+        factors = factors[2:] + factors[:2] if at < 2 else factors
+        factors = factors[:2] + factors[2:][::-1] if at % 2 == 0 else factors
+        x, in_mask = self._deferred_inputs.pop(layer.conv.name)
+        unary = layer.unary
+        fused = (unary.op, self.state[("accumulator", unary.inputs[0])], unary.attrs.get("alpha", 0.0),
+                 unary.inputs[0] in self._updates[unary.name])
+        out = self._product_out[group.add.name]
+        y, mask = conv_unary(x.contiguous(), self._conv_weight(layer.conv), in_mask, self.graph.values[name].shape,
+                             layer.conv.attrs, self.spec, fused, layer.conv.op == "ConvTranspose", self._dot_precision,
+                             out["out"], out["out_mask"], total=total, product=factors)
         return [y], [mask], lambda: 0
 
     def _carried_out(self, name: str) -> dict:
@@ -778,6 +811,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _conv_weight(self, conv):
         return self._weights.get(conv.name, self._constants[conv.inputs[1]])
+
+    def _in_product(self, layer) -> bool:
+        """Whether a product sum's Add runs this layer's kernel now (the layer fused, and so the sum)."""
+        return layer.conv.name in self._product_convs and self._layer_fused(layer)
 
     def _pair_fused(self, first: str | None) -> bool:
         """Whether the pair of layers that conv `first` heads runs as one kernel now (both layers fused)."""
@@ -1005,6 +1042,16 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
                 factors.append((product, v, float(offset_sign(graph, node)) if node is not None else 1.0))
         groups.append(ProductSum(add, products, tuple(offsets), tuple(factors)))
     return groups
+
+
+def _factor_layer(graph: Graph, group: ProductSum, layers) -> Layer | None:
+    """The layer with a unary op and no sparsifier, Add nor graph output whose result is a factor of the
+    product sum that only its product reads, if any."""
+    readers = graph.consumers()
+    factors = {v for product, v, _ in group.factors
+               if v not in graph.outputs and [r.name for r in readers.get(v, ())] == [product.name]}
+    return next((layer for layer in layers if layer.sparsifier is None and layer.unary is not None and layer.add is None
+                 and layer.result.outputs[0] in factors), None)
 
 
 def _carried_states(graph: Graph, state_map, input_masks, product_sums) -> dict[str, str]:
