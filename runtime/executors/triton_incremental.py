@@ -465,7 +465,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                       mask=self._input_masks[name]) if not self._advanced(name) else (x, None)
                 for name, x in increments.items() if name in self._input_masks}
         for s_in in (s for s in states if s in self._input_masks):
-            if self.state_map[s_in] in self._carried:  # written by the last step's product_sum kernel
+            if self.state_map[s_in] in self._carried:  # written by the kernel of the last step's state Add
                 done[s_in] = self.state[("carried_increment", s_in)], self.state[("carried_mask", s_in)]
                 continue
             done[s_in] = input_increment(self.state[("output_sum", self.state_map[s_in])],
@@ -543,10 +543,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             x = node.inputs[0]
             return self._sparsify(node, incs[x].contiguous(), advance=self.state[("previous_input", x)])
         if node.op == "Sparsify" and self._fusion(node) == "unary":
-            unary = self._before[node.name]
-            u = unary.inputs[0]
-            before = (unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name])
-            return self._sparsify(node, incs[node.inputs[0]], masks[node.inputs[0]], before)
+            x = node.inputs[0]
+            return self._sparsify(node, incs[x], masks[x], self._unary_args(self._before[node.name]))
         if node.op == "Sparsify" and self._passes_through(node):
             x, name = node.inputs[0], node.outputs[0]
             # a masked conv wants the exact mask (x's own may mark tiles of zeros); a dense one none
@@ -605,13 +603,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         factors = factors[2:] + factors[:2] if at < 2 else factors
         factors = factors[:2] + factors[2:][::-1] if at % 2 == 0 else factors
         x, in_mask = self._deferred_inputs.pop(layer.conv.name)
-        unary = layer.unary
-        fused = (unary.op, self.state[("accumulator", unary.inputs[0])], unary.attrs.get("alpha", 0.0),
-                 unary.inputs[0] in self._updates[unary.name])
         out = self._product_out[group.add.name]
         y, mask = conv_unary(x.contiguous(), self._conv_weight(layer.conv), in_mask, self.graph.values[name].shape,
-                             layer.conv.attrs, self.spec, fused, layer.conv.op == "ConvTranspose", self._dot_precision,
-                             out["out"], out["out_mask"], total=total, product=factors)
+                             layer.conv.attrs, self.spec, self._unary_args(layer.unary), layer.conv.op == "ConvTranspose",
+                             self._dot_precision, out["out"], out["out_mask"], total=total, product=factors)
         return [y], [mask], lambda: 0
 
     def _carried_out(self, name: str) -> dict:
@@ -780,8 +775,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         unary's increment to its output's sum (a layer without a sparsifier, ending in a graph output)."""
         conv, unary, node = layer.conv, layer.unary, layer.sparsifier
         x, in_mask = incs[layer.carrier], masks[layer.carrier]
-        fused = None if unary is None else (unary.op, self.state[("accumulator", unary.inputs[0])],
-                                            unary.attrs.get("alpha", 0.0), unary.inputs[0] in self._updates[unary.name])
+        fused = None if unary is None else self._unary_args(unary)
         kept = self._kept.get(conv.name)
         add = (incs[layer.addend].contiguous(), masks[layer.addend]) if layer.add is not None else None
         x, w = x.contiguous(), self._conv_weight(conv)
@@ -808,6 +802,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             skip=self._skip(name), add=add)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
+
+    def _unary_args(self, unary) -> tuple:
+        """A fused unary op as the kernels take it: (op, its input's accumulator, alpha, whether to update it)."""
+        u = unary.inputs[0]
+        return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
 
     def _conv_weight(self, conv):
         return self._weights.get(conv.name, self._constants[conv.inputs[1]])
