@@ -24,7 +24,7 @@ import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
-from .elementwise import UNARY_CODES, Factor, factor_load, product_increment, unary_increment_of, update_flags
+from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
@@ -127,19 +127,8 @@ def _conv_gate_kernel(
             elif PRODUCT:  # v↑ is the factor d of y = a·b + c·d (product_sum_increment's rule), y↑ what it gives
                 v_mask = v_mask | moved
                 on = inside & (v_mask != 0)[None, None, :, None]
-                a, a_acc = factor_load(pa_ptr, pa_acc_ptr, pa_sign, offsets, on)
-                b, b_acc = factor_load(pb_ptr, pb_acc_ptr, pb_sign, offsets, on)
-                c, c_acc = factor_load(pc_ptr, pc_acc_ptr, pc_sign, offsets, on)
-                d_acc = tl.load(pd_acc_ptr + offsets, mask=on, other=0.0)  # (every accumulator read before updates)
-                if UPDATE_PA:
-                    tl.store(pa_acc_ptr + offsets, a_acc + a, mask=on)
-                if UPDATE_PB:
-                    tl.store(pb_acc_ptr + offsets, b_acc + b, mask=on)
-                if UPDATE_PC:
-                    tl.store(pc_acc_ptr + offsets, c_acc + c, mask=on)
-                if UPDATE_PD:
-                    tl.store(pd_acc_ptr + offsets, d_acc + v, mask=on)
-                v = product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, v, d_acc)
+                v = product_sum_of(pa_ptr, pa_acc_ptr, pa_sign, pb_ptr, pb_acc_ptr, pb_sign, pc_ptr, pc_acc_ptr, pc_sign,
+                                   v, pd_acc_ptr, offsets, on, UPDATE_PA, UPDATE_PB, UPDATE_PC, UPDATE_PD)
                 tl.store(out_ptr + offsets, v, mask=inside)
                 tl.store(mask_ptr + units, v_mask, mask=tw < OTW)
             else:  # no sparsifier after the layer: v↑ and its mask are what it gives

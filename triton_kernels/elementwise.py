@@ -188,8 +188,28 @@ def product_increment(a, a_acc, b, b_acc):
 
 
 @triton.jit
-def factor_load(inc_ptr, acc_ptr, sign, offsets, on):
+def _factor(inc_ptr, acc_ptr, sign, offsets, on):
     return sign * tl.load(inc_ptr + offsets, mask=on, other=0.0), tl.load(acc_ptr + offsets, mask=on, other=0.0)
+
+
+@triton.jit
+def product_sum_of(a_ptr, a_acc_ptr, a_sign, b_ptr, b_acc_ptr, b_sign, c_ptr, c_acc_ptr, c_sign, d, d_acc_ptr, offsets, on,
+                   UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr):
+    """y↑ of y = a·b + c·d where `on` (d↑ given, the other increments loaded with their signs), each
+    accumulator updated if asked: every one is read before any is updated (a factor may appear twice)."""
+    a, a_acc = _factor(a_ptr, a_acc_ptr, a_sign, offsets, on)
+    b, b_acc = _factor(b_ptr, b_acc_ptr, b_sign, offsets, on)
+    c, c_acc = _factor(c_ptr, c_acc_ptr, c_sign, offsets, on)
+    d_acc = tl.load(d_acc_ptr + offsets, mask=on, other=0.0)
+    if UPDATE_A:
+        tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
+    if UPDATE_B:
+        tl.store(b_acc_ptr + offsets, b_acc + b, mask=on)
+    if UPDATE_C:
+        tl.store(c_acc_ptr + offsets, c_acc + c, mask=on)
+    if UPDATE_D:
+        tl.store(d_acc_ptr + offsets, d_acc + d, mask=on)
+    return product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, d, d_acc)
 
 
 @triton.jit
@@ -206,20 +226,9 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
             | tl.load(c_mask_ptr + at, mask=tw < TW, other=0) | tl.load(d_mask_ptr + at, mask=tw < TW, other=0))
     tl.store(out_mask_ptr + at, bits, mask=tw < TW)
     on = inside & (bits != 0)[None, None, :, None]
-    # every accumulator is read before any is updated (a factor may appear twice)
-    a, a_acc = factor_load(a_ptr, a_acc_ptr, a_sign, offsets, on)
-    b, b_acc = factor_load(b_ptr, b_acc_ptr, b_sign, offsets, on)
-    c, c_acc = factor_load(c_ptr, c_acc_ptr, c_sign, offsets, on)
-    d, d_acc = factor_load(d_ptr, d_acc_ptr, d_sign, offsets, on)
-    y = product_increment(a, a_acc, b, b_acc) + product_increment(c, c_acc, d, d_acc)
-    if UPDATE_A:
-        tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
-    if UPDATE_B:
-        tl.store(b_acc_ptr + offsets, b_acc + b, mask=on)
-    if UPDATE_C:
-        tl.store(c_acc_ptr + offsets, c_acc + c, mask=on)
-    if UPDATE_D:
-        tl.store(d_acc_ptr + offsets, d_acc + d, mask=on)
+    d = d_sign * tl.load(d_ptr + offsets, mask=on, other=0.0)
+    y = product_sum_of(a_ptr, a_acc_ptr, a_sign, b_ptr, b_acc_ptr, b_sign, c_ptr, c_acc_ptr, c_sign, d, d_acc_ptr,
+                       offsets, on, UPDATE_A, UPDATE_B, UPDATE_C, UPDATE_D)
     if TOTAL:  # y's graph output's sum (y↑ is zero off `on`)
         tl.store(total_ptr + offsets, tl.load(total_ptr + offsets, mask=on, other=0.0) + y, mask=on)
     tl.store(y_ptr + offsets, y, mask=inside)
