@@ -638,6 +638,31 @@ def test_the_candidate_layers_kernel_takes_its_factor_in_any_place(swap_add, swa
             assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
 
 
+def test_a_state_read_after_its_new_value_is_not_carried():
+    """The state input read again after the new state is made (a graph output state·state_out): its
+    increment is still needed then, so it is not carried (its increment kernel runs), the candidate layer's
+    kernel writes the new state's increment into planned buffers of its own, and the fast step follows the
+    NumPy executor at t_p 0."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from onnx import helper
+
+    proto = build_default_model(**_size("triton"))
+    proto.graph.node.append(helper.make_node("Mul", ["state", "state_out"], ["late"], name="late"))
+    proto.graph.output.append(helper.make_tensor_value_info("late", onnx.TensorProto.FLOAT, None))
+    model = ev.load_model(proto, name="late")
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.05, seed=6)]
+    spec = IncrementalSession(model, threshold=0.0, refresh_every=3)
+    fast = IncrementalSession(model, threshold=0.0, executor="triton", layer_stats=False, refresh_every=3)
+    fast.executor.dense_from = None
+    assert not fast.executor._carried and len(fast.executor._product_layers) == 1
+    for f in frames:
+        ours, theirs = fast.step(f), spec.step(f)
+        for name in theirs:
+            assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-5 * np.linalg.norm(theirs[name]), name
+    assert np.linalg.norm(theirs["late"]) > 0
+
+
 def _decoder_model():
     """conv -> ReLU -> MaxPool -> conv -> ReLU, both upsampled by Resize and concatenated with the first ReLU
     (three inputs: the torch Concat) -> conv: a UNet decoder's shape, 8 x 12."""
