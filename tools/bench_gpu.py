@@ -135,6 +135,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     n, c, h, wd = x.shape
     shape, device = (n, weights[0].shape[0], h, wd), x.device
     grid = TILE.grid(shape)
+    in_mask = torch.zeros(TILE.grid(x.shape), dtype=torch.int32, device=device)  # x's, made by the kernel
 
     def layer_state():
         return [torch.zeros(shape, device=device) for _ in range(2)] + [torch.zeros(n, device=device)]
@@ -145,7 +146,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
                 for i in range(len(weights))]
 
         def run():
-            y, mask = x, tile_mask(x, TILE)
+            y, mask = x, tile_mask(x, TILE, out=in_mask)
             for i, w in enumerate(weights):
                 if i:
                     y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
@@ -161,7 +162,6 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         scratch = [sparsify_scratch(device, n) for _ in weights[1:]]
         skip = [SkipState.zeros(grid, device) for _ in weights[1:]]
         last = ConvBuffers.allocate(shape, shape, TILE, device=device)
-        in_mask = torch.zeros(TILE.grid(x.shape), dtype=torch.int32, device=device)
 
         def run():
             y, mask = x, tile_mask(x, TILE, out=in_mask)
