@@ -102,6 +102,10 @@ def test_distill_writes_weights_the_zoo_exports_and_says_how_they_were_made(tmp_
     assert record["samples"] == 2 and record["size"] == [96, 128] and record["flow_scale"] > 0
     trained = record["networks"]["fireflownet"]
     assert trained["encoding"] == "count" and len(trained["losses"]) == 2 and trained["check"]["epe_px"] > 0
-    distilled = ev.load_model(export("fireflownet", tmp_path / "d.onnx", 32, 48, weights=tmp_path / "fireflownet.pt"))
+    from evconv.tools.zoo import main as zoo_main
+
+    assert zoo_main(["fireflownet", "--height", "32", "--width", "48", "--weights", str(tmp_path),
+                     "--out", str(tmp_path / "d")]) == 0  # the export command takes them from the folder
+    distilled = ev.load_model(tmp_path / "d" / "fireflownet.onnx")
     random = ev.load_model(export("fireflownet", tmp_path / "r.onnx", 32, 48))
     assert not np.array_equal(distilled.proto.graph.initializer[0].raw_data, random.proto.graph.initializer[0].raw_data)

@@ -1,7 +1,7 @@
 """The paper's networks as PyTorch modules, each exported to ONNX by one command at the paper's input size
 (issue [model zoo], item 1: architectures; random He-scaled weights, or distilled ones from tools/distill.py).
 
-    python -m evconv.tools.zoo [--out DIR] [--height H --width W] [NAME ...]
+    python -m evconv.tools.zoo [--out DIR] [--height H --width W] [--weights DIR] [NAME ...]
 
 - fireflownet: FireFlowNet, a stride-1 stack of 32-channel 3x3 convs with two residual blocks; flow out.
 - evflownet: EV-FlowNet, a 4-level UNet (64-512 channels, stride-2 encoders, two residual blocks,
@@ -237,11 +237,14 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="evconv-zoo", help="folder for NAME.onnx (default evconv-zoo)")
     parser.add_argument("--height", type=int, help="input height (default: the network's paper size)")
     parser.add_argument("--width", type=int, help="input width")
+    parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
     args = parser.parse_args(argv)
     for name in args.names:
         if name not in NETWORKS:
             parser.error(f"no network '{name}'; networks: {', '.join(sorted(NETWORKS))}")
-        print(export(name, Path(args.out) / f"{name}.onnx", args.height, args.width))
+        weights = weights_in(args.weights, name)
+        path = export(name, Path(args.out) / f"{name}.onnx", args.height, args.width, weights)
+        print(f"{path} ({'distilled: ' + str(weights) if weights else 'random weights'})")
     return 0
 
 
