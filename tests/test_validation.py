@@ -155,6 +155,22 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
     assert points["16x16 x 32 ch"]["conv_skipped"] < fine < points["DeltaCNN-style 1x1 x all ch"]["conv_skipped"]
 
 
+def test_granularity_runs_the_masks_named_and_names_an_unknown_one(tmp_path, capsys):
+    import onnx
+
+    from evconv.tools.granularity import main
+
+    path = tmp_path / "default.onnx"
+    onnx.save(build_default_model(), path)
+    main([str(path), "--events", "synthetic", "--steps", "2", "--encoding", "voxel:5", "--masks", "pixel,8x8",
+          "--out", str(tmp_path / "g")])
+    points = json.loads((tmp_path / "g" / "granularity.json").read_text())
+    assert [p["granularity"] for p in points] == ["DeltaCNN-style 1x1 x all ch", "8x8 x 32 ch"]
+    with pytest.raises(SystemExit):
+        main([str(path), "--events", "synthetic", "--masks", "4x4,2x2", "--out", str(tmp_path / "bad")])
+    assert "no mask 2x2; masks: 4x4, 4x4-all, 8x8, 16x16, pixel" in capsys.readouterr().err
+
+
 @pytest.mark.skipif(not cuda_available(), reason="the GPU latency columns need a CUDA GPU")
 def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
     """--device cuda: each granularity's captured step and the best dense torch run, both measured, in the

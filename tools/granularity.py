@@ -3,12 +3,13 @@ exactly (t_p = 0) with evconv's masks (4x4 pixel tiles x 32-channel blocks) agai
 16x16) and a DeltaCNN-style mask (one bit per pixel across all channels), on the same real streams.
 
     python -m evconv.tools.granularity MODEL --events FILE [FILE...] --encoding count --steps 100
-        [--device cpu|cuda] --out DIR
+        [--device cpu|cuda] [--masks 4x4,4x4-all,8x8,16x16,pixel] --out DIR
 
 Writes DIR/granularity.md and DIR/granularity.json and prints the table. The work is counted as the
 executors count it: per (computed output tile, input channel block) pair, the halo pixel-precise. With
 --device cuda each granularity also gets its GPU latency: the Triton executor's captured step at that tile
-against the best dense torch run on the card.
+against the best dense torch run on the card. --masks runs only the masks named (default all: on a GPU
+each tile size compiles its own kernels, 16x16 the slowest).
 """
 from __future__ import annotations
 
@@ -23,11 +24,16 @@ from .streams import EventStream
 from .sweep import GPU_COLUMNS, gpu_card, gpu_cells, run_point
 from .tables import markdown_table
 
-def granularities(all_channels: int) -> dict[str, TileSpec]:
-    """name: tile; `all_channels`, the model's widest layer, makes one channel block of every layer."""
-    return {"evconv 4x4 x 32 ch": TileSpec(4, 4, 32), "4x4 x all ch": TileSpec(4, 4, all_channels),
-            "8x8 x 32 ch": TileSpec(8, 8, 32), "16x16 x 32 ch": TileSpec(16, 16, 32),
-            "DeltaCNN-style 1x1 x all ch": TileSpec(1, 1, all_channels)}
+# --masks name: (the table's label, tile height, width, channels; None: one block of every layer's channels)
+MASKS = {"4x4": ("evconv 4x4 x 32 ch", 4, 4, 32), "4x4-all": ("4x4 x all ch", 4, 4, None),
+         "8x8": ("8x8 x 32 ch", 8, 8, 32), "16x16": ("16x16 x 32 ch", 16, 16, 32),
+         "pixel": ("DeltaCNN-style 1x1 x all ch", 1, 1, None)}
+
+
+def granularities(all_channels: int, names=tuple(MASKS)) -> dict[str, TileSpec]:
+    """label: tile of each mask named; `all_channels`, the model's widest layer, makes one channel block of
+    every layer."""
+    return {label: TileSpec(h, w, c or all_channels) for label, h, w, c in (MASKS[name] for name in names)}
 
 
 def widest(model, events: str, encoding: str) -> int:
@@ -42,12 +48,16 @@ def main(argv=None):
     parser.add_argument("--encoding", default="count")
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--masks", default=",".join(MASKS), help=f"masks to run, of {', '.join(MASKS)} (default all)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
+    names = args.masks.split(",")
+    if not set(names) <= set(MASKS):
+        parser.error(f"no mask {', '.join(sorted(set(names) - set(MASKS)))}; masks: {', '.join(MASKS)}")
     model = load_model(args.model)
     points = []
     for events in args.events:
-        for name, tile in granularities(widest(model, events, args.encoding)).items():
+        for name, tile in granularities(widest(model, events, args.encoding), names).items():
             point = run_point(model, events, args.encoding, "element", 0.0, args.steps, args.steps, tile=tile,
                               device=args.device)
             points.append(dict(point, granularity=name))
