@@ -124,9 +124,14 @@ class IncrementalSession:
         self.history: deque[StepStats] = deque(maxlen=self.history_limit)
 
     def warm_up(self) -> None:
-        """Compile the executor's kernels now (the Triton executor's take seconds on first use), leaving the
-        state as it was: so that no timed step includes compiling."""
+        """Compile the executor's kernels now (the Triton executor's take seconds on first use) and build the
+        refresh's dense path (onnxruntime with the intermediates exposed, or the dense graph captured on the
+        GPU) by one dense pass on zero inputs, leaving the state as it was: so that no timed step includes
+        compiling or building (a first refresh took 264 ms against 10-15 ms for the next, on a 64 x 64
+        FireFlowNet on this project's CPU)."""
         self.executor.warm_up()
+        zeros = {name: np.zeros(self.graph.values[name].shape, self.graph.values[name].dtype) for name in self.inputs}
+        self.dense_values(self.executor.dense_feeds(zeros, on_device=self._refresh_on_device))
 
     # ---------------------------------------------------------------- stepping
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -751,6 +751,24 @@ def test_warm_up_compiles_without_moving_the_state():
             np.testing.assert_array_equal(ours[name], theirs[name], err_msg=f"{name}, step {i}")
 
 
+def test_warm_up_builds_the_refresh_so_no_step_does(monkeypatch):
+    """warm_up also builds the dense refresh's onnxruntime session (with the intermediates exposed): a
+    warmed-up session's refreshes build none, an unwarmed one's first refresh does; the outputs are the same."""
+    import evconv.incremental as incremental
+
+    built = []
+    build = incremental.onnxruntime_session
+    monkeypatch.setattr(incremental, "onnxruntime_session", lambda *a, **k: built.append(1) or build(*a, **k))
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("numpy")}, 4, 0.05, seed=3)]
+    warmed, plain = (IncrementalSession(_default("numpy"), threshold=0.1, refresh_every=2) for _ in range(2))
+    warmed.warm_up()
+    assert len(built) == 1
+    for f in frames:
+        ours = warmed.step(f)
+        np.testing.assert_array_equal(ours["image"], plain.step(f)["image"])
+    assert len(built) == 2 and warmed.history[0].refreshed and warmed.history[2].refreshed
+
+
 def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact(monkeypatch):
     """refresh_with="torch" refreshes the GPU executor on its own device (run_captured: no NumPy round
     trip); every other step is a refresh, which gives the NumPy session's outputs exactly (between them the
