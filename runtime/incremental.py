@@ -127,8 +127,7 @@ class IncrementalSession:
         """Compile the executor's kernels now (the Triton executor's take seconds on first use) and build the
         refresh's dense path (onnxruntime with the intermediates exposed, or the dense graph captured on the
         GPU) by one dense pass on zero inputs, leaving the state as it was: so that no timed step includes
-        compiling or building (a first refresh took 264 ms against 10-15 ms for the next, on a 64 x 64
-        FireFlowNet on this project's CPU)."""
+        compiling or building (a first refresh costs many later ones)."""
         self.executor.warm_up()
         zeros = {name: np.zeros(self.graph.values[name].shape, self.graph.values[name].dtype) for name in self.inputs}
         self.dense_values(self.executor.dense_feeds(zeros, on_device=self._refresh_on_device))

@@ -156,6 +156,7 @@ def test_granularity_counts_each_mask_exactly(tmp_path):
 
 
 def test_granularity_runs_the_masks_named_and_names_an_unknown_one(tmp_path, capsys):
+    """--masks: only the masks named, in that order; an unknown name is refused with the list of names."""
     import onnx
 
     from evconv.tools.granularity import main
