@@ -13,9 +13,9 @@ layer with no sparsifier after it (the unary's increment is the result). Per out
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
 tiles and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
 the strips it reaches or a product's factors mark (with `skip`, the rolling averages of the others decay
-lazily, sparsify.py; without, on every strip), the others only clear what the last call left set. No conv-mask kernel, no work list, u↑
-never stored: one launch where the unfused layer takes three or four (conv mask, conv, [unary,] sparsify),
-and no full-tensor pass.
+lazily, sparsify.py; without, on every strip), the others only clear what the last call left set. No
+conv-mask kernel, no work list, u↑ never stored: one launch where the unfused layer takes three or four
+(conv mask, conv, [unary,] sparsify), and no full-tensor pass.
 """
 from __future__ import annotations
 
