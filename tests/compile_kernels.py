@@ -22,7 +22,7 @@ from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
-from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
+from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
@@ -106,7 +106,7 @@ def variants():
         if name != "3x3" and (strip != STRIP or precision == "tf32") or name == "3x3" and strip == 1:
             continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
-        w = torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype)
+        w = gemm_weights(torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype), transposed)  # the executor's
         attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
         out_shape = (2, m, 22, 26) if transposed else (2, m, (11 + 2 * p[0] - k[0]) // s[0] + 1,
                                                        (13 + 2 * p[1] - k[1]) // s[1] + 1)

@@ -26,7 +26,7 @@ from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,  # noqa: E402,E501
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
-from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv  # noqa: E402
+from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, gemm_weights, masked_conv  # noqa: E402
 from evconv.triton_kernels.sparsify import SkipState, current_rolling, sparsify, sparsify_scratch  # noqa: E402,E501
 
 TILE = tiles.TileSpec(4, 4, 4)
@@ -212,7 +212,10 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
                   zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
     out_shape = (2, m, *out_hw)
     in_mask = tiles.tile_mask(x, TILE)
-    y, out_mask, reach = masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, TILE, transposed)
+    # the weights as ONNX lays them out, and as the executor does (output channels contiguous)
+    weights = _t(w) if activity in ("none", "one", "corner") else gemm_weights(_t(w), transposed)
+    assert torch.equal(weights, _t(w)) and (weights.is_contiguous() or weights.stride(1 if transposed else 0) == 1)
+    y, out_mask, reach = masked_conv(_t(x), weights, _t(in_mask), out_shape, attrs, TILE, transposed)
     y_ref, mask_ref, reach_ref = reference.masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, TILE, transposed)
     torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out_mask, mask_ref, rtol=0, atol=0)
@@ -750,6 +753,8 @@ def test_conv_gate_refuses_what_it_cannot_run():
         conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02, unary=("Abs", state[0], 0.0, False))
     with pytest.raises(KernelInputError, match="group 1 only"):
         conv_gate(x, w, mask, (1, 5, 8, 8), {**attrs, "group": 3}, TILE, *state, 0.1, 0.02)
+    with pytest.raises(KernelInputError, match="'w' is a 4-D torch.float16 tensor"):
+        conv_gate(x, w.half(), mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02)
     with pytest.raises(KernelInputError, match="'residual' has shape"):
         conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, torch.zeros(1, 5, 8, 7, device=DEVICE), *state[1:], 0.1, 0.02)
 

@@ -46,7 +46,7 @@ from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
 from ..triton_kernels.conv_gate import conv_gate
 from ..triton_kernels.elementwise import tile_mask
-from ..triton_kernels.masked_conv import STRIP, ConvBuffers, masked_conv
+from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
@@ -56,8 +56,9 @@ from .tables import markdown_table
 TILE = tiles.TileSpec()
 BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-# (precision or fp16 storage, tiles per program)
-CONV_VARIANTS = [("ieee", STRIP), ("tf32", 1), ("tf32", 2), ("tf32", 4), ("tf32", 8), ("fp16", STRIP)]
+# (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx")
+CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"),
+                 ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", STRIP, "onnx")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 
@@ -103,14 +104,15 @@ def bench_masked_conv(quick: bool) -> list[dict]:
             out_shape = (1, m, h, wd)
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1)
-            for precision, strip in CONV_VARIANTS:
+            for precision, strip, layout in CONV_VARIANTS:
                 storage = torch.float16 if precision == "fp16" else torch.float32
                 xs, ws = x.to(storage), w.to(storage)
+                ws = gemm_weights(ws) if layout == "gemm" else ws
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if precision == "fp16" else precision, buffers=buffers)
                 run()
-                name = f"{precision}_s{strip}"
+                name = f"{precision}_s{strip}" + ("_onnx" if layout == "onnx" else "")
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
@@ -130,7 +132,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
     after the first), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
     executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ and
-    the weights after the first layer stored as float16). Every buffer is allocated here, once."""
+    the weights after the first layer stored as float16); the kernels' weights in the executor's layout
+    (gemm_weights). Every buffer is allocated here, once."""
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     n, c, h, wd = x.shape
     shape, device = (n, weights[0].shape[0], h, wd), x.device
@@ -141,13 +144,14 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         return [torch.zeros(shape, device=device) for _ in range(2)] + [torch.zeros(n, device=device)]
 
     def unfused():
+        ws = [gemm_weights(w) for w in weights]
         state = [layer_state() for _ in weights]
         bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device)
                 for i in range(len(weights))]
 
         def run():
             y, mask = x, tile_mask(x, TILE, out=in_mask)
-            for i, w in enumerate(weights):
+            for i, w in enumerate(ws):
                 if i:
                     y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
                 y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, buffers=bufs[i])
@@ -155,7 +159,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         return run
 
     def fused(storage):
-        ws = [weights[0]] + [w.to(storage) for w in weights[1:]]
+        ws = [gemm_weights(w) for w in [weights[0]] + [w.to(storage) for w in weights[1:]]]
         state = [layer_state() for _ in weights[1:]]
         outs = [torch.zeros(shape, dtype=storage, device=device) for _ in weights[1:]]
         masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
@@ -445,7 +449,7 @@ def main(argv=None):
 PARTS = [
     ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
-     + [f"{p}_s{s}_{what}" for p, s in CONV_VARIANTS for what in ("ms", "speedup")]
+     + [f"{p}_s{s}{'_onnx' * (layout == 'onnx')}_{what}" for p, s, layout in CONV_VARIANTS for what in ("ms", "speedup")]
      + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",

@@ -25,7 +25,8 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import STORAGE, STRIP, _geometry, _programs, block_product, block_reach
+from .masked_conv import (STORAGE, STRIP, _geometry, _programs, block_product, block_reach, check_weights,
+                          gemm_weights, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -39,8 +40,8 @@ def _conv_gate_kernel(
     pa_sign, pb_sign, pc_sign,
     # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST,
-    # geometry
-    SH, SW, PT, PL, DH, DW,
+    # geometry, weight strides
+    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
     # rule
     threshold, rolling_weight, alpha,
     # meta
@@ -83,8 +84,8 @@ def _conv_gate_kernel(
             if tl.max(block, axis=0) != 0:
                 reached = reached | block
                 product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
-                                        C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W,
-                                        CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+                                        C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
+                                        KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
         offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
                                            CHANNELS, STRIP)
         units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
@@ -224,7 +225,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     if x.dtype not in STORAGE:
         raise KernelInputError(f"{kernel}: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_tile(kernel, tile)
-    check_tensors(kernel, dtype=x.dtype, x=x, w=w)
+    check_tensors(kernel, dtype=x.dtype, x=x)
+    check_weights(kernel, w, x)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
     first = m - paired[0].shape[1] if paired else m  # the output channels of `out` (paired: and its padding)
@@ -267,7 +269,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1],
-        *_geometry(attrs), threshold, rolling_weight, float(alpha),
+        *_geometry(attrs), *weight_strides(w, transposed), threshold, rolling_weight, float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
@@ -282,9 +284,9 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
 def paired_weights(w: torch.Tensor, w2: torch.Tensor, tile) -> torch.Tensor:
     """Two layers' conv weights (M, C, KH, KW) and (M2, C, KH, KW) as conv_unary's `paired` takes them: w's
     output channels padded with zeros to a multiple of the tile's channel block (so that no block straddles
-    both layers), then w2's."""
+    both layers), then w2's; in gemm_weights' layout."""
     padding = w.new_zeros((_padded(w.shape[0], tile) - w.shape[0], *w.shape[1:]))
-    return torch.cat([w, padding, w2])
+    return gemm_weights(torch.cat([w, padding, w2]))
 
 
 def _padded(channels: int, tile) -> int:

@@ -73,11 +73,12 @@ def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, 
 
 @triton.jit
 def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M, CB, ITH, ITW,
-                  SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
-                  TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr, TRANSPOSED: tl.constexpr,
-                  PRECISION: tl.constexpr):
+                  SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
+                  TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
+                  TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr):
     """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
-    those (conditioned fetch)."""
+    those (conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
+    kx * WS_KW (weight_strides)."""
     k = tl.arange(0, BLOCK_K)
     c = cb * CHANNELS + k
     c_ok = (k < CHANNELS) & (c < C)
@@ -87,10 +88,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
             marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
             xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
                          mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
-            if TRANSPOSED:  # weights (C, M, KH, KW)
-                w_off = ((c[:, None] * M + m[None, :]) * KH + ky) * KW + kx
-            else:  # weights (M, C, KH, KW)
-                w_off = ((m[None, :] * C + c[:, None]) * KH + ky) * KW + kx
+            w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
             wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
             acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     return acc
@@ -146,8 +144,8 @@ def _masked_conv_kernel(
     x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, strips_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OTH, OTW,
-    # geometry
-    SH, SW, PT, PL, DH, DW,
+    # geometry, weight strides
+    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
@@ -174,14 +172,36 @@ def _masked_conv_kernel(
                 tiles_reached = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
                 if tl.max(tiles_reached, axis=0) != 0:
                     acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m < M, C, H, W, M,
-                                        CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, CHANNELS,
-                                        BLOCK_K, TRANSPOSED, PRECISION)
+                                        CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
+                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & (m[None, :] < M))
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
         tl.store(count_ptr + 1, 0)
+
+
+def weight_strides(w: torch.Tensor, transposed: bool) -> tuple[int, int, int, int]:
+    """The strides of w along (input channel, output channel, ky, kx): w is (M, C, KH, KW), or (C, M, KH, KW)
+    when transposed, in any memory layout (gemm_weights gives the fast one)."""
+    sc, sm = (w.stride(0), w.stride(1)) if transposed else (w.stride(1), w.stride(0))
+    return sc, sm, w.stride(2), w.stride(3)
+
+
+def gemm_weights(w: torch.Tensor, transposed: bool = False) -> torch.Tensor:
+    """w with its shape kept and its memory laid out (KH, KW, C, M): the (input block, output block) slice a
+    kernel position loads is then contiguous along the output channels, one coalesced load instead of a
+    gather at a stride of C x KH x KW elements."""
+    order = (2, 3, 0, 1) if transposed else (2, 3, 1, 0)
+    laid = w.permute(*order).contiguous()
+    return laid.permute(2, 3, 0, 1) if transposed else laid.permute(3, 2, 0, 1)
+
+
+def check_weights(kernel: str, w: torch.Tensor, x: torch.Tensor) -> None:
+    if w.dtype != x.dtype or w.device != x.device or w.dim() != 4:
+        raise KernelInputError(f"{kernel}: 'w' is a {w.dim()}-D {w.dtype} tensor on {w.device}; expected 4-D "
+                               f"{x.dtype} on {x.device} (x's)")
 
 
 def _geometry(attrs):
@@ -250,13 +270,14 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
                 precision: str = "ieee", buffers: ConvBuffers | None = None):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
-    KW), or (C, M, KH, KW) when transposed, of x's dtype; y↑ in x's dtype or float32 (the buffers' `out`);
+    KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
-    check_tensors("masked_conv", dtype=x.dtype, x=x, w=w)
+    check_tensors("masked_conv", dtype=x.dtype, x=x)
+    check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
     m = w.shape[1] if transposed else w.shape[0]
     if (w.shape[0] if transposed else w.shape[1]) != c:
@@ -272,7 +293,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), triton.cdiv(m, block_m))](
         x, w, b.out, in_mask, b.reach, b.count, b.strips,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, oth, otw,
-        *_geometry(attrs),
+        *_geometry(attrs), *weight_strides(w, transposed),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip,

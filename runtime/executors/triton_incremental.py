@@ -28,7 +28,7 @@ from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
-from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, masked_conv
+from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, gemm_weights, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
@@ -160,6 +160,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._flag_set = torch.full((1,), int(tiles.DENSE_ACTIVE), dtype=torch.int32, device=self.device)
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
                          if n.name in kernel_convs and n.inputs[0] in stored}
+        # the conv kernels' copy, laid out for their loads (cuDNN keeps the ONNX layout of self._weights)
+        self._kernel_weights = {n.name: gemm_weights(self._weights.get(n.name, self._constants[n.inputs[1]]),
+                                                     n.op == "ConvTranspose")
+                                for n in graph.nodes if n.name in kernel_convs and self._constants[n.inputs[1]].ndim == 4}
         # a unary kernel's increment, or a Concat kernel's, that only a sparsifier reads is computed inside
         # that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
         producers = graph.producers()
@@ -679,8 +683,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
-        if node.attrs["group"] == 1:
-            w = self._weights.get(node.name, w)
+        if node.name in self._kernel_weights:
+            w = self._kernel_weights[node.name]
             y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
                                              self._dot_precision, buffers)
         else:  # grouped: the mask kernel decides the tiles, torch convolves the increment densely
@@ -809,7 +813,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
 
     def _conv_weight(self, conv):
-        return self._weights.get(conv.name, self._constants[conv.inputs[1]])
+        return self._kernel_weights[conv.name]
 
     def _in_product(self, layer) -> bool:
         """Whether a product sum's Add runs this layer's kernel now (the layer fused, and so the sum)."""
