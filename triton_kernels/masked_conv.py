@@ -34,7 +34,10 @@ PROGRAMS_PER_SM = 4
 
 @triton.jit
 def _source(oy, ox, ky: tl.constexpr, kx: tl.constexpr, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED: tl.constexpr):
-    """Input pixel (iy, ix) that kernel position (ky, kx) of output pixel (oy, ox) reads, and whether it exists."""
+    """Input pixel (iy, ix) that kernel position (ky, kx) of output pixel (oy, ox) reads, and whether it exists
+    (where it does not, (iy, ix) may lie outside the image: loads mask it). Not clamped in a convolution, so
+    that the compiler sees a strip row's pixels contiguous and loads x along them: clamped, a warp's lanes
+    read 32 channels of one pixel, 32 cache lines a load (the sm_90 TTGIR shows the layout)."""
     if TRANSPOSED:
         ny = oy + PT - ky * DH
         nx = ox + PL - kx * DW
@@ -47,14 +50,14 @@ def _source(oy, ox, ky: tl.constexpr, kx: tl.constexpr, H, W, SH, SW, PT, PL, DH
         iy = oy * SH - PT + ky * DH
         ix = ox * SW - PL + kx * DW
         valid = (iy >= 0) & (iy < H) & (ix >= 0) & (ix < W)
-        iy = tl.maximum(iy, 0)
-        ix = tl.maximum(ix, 0)
     return iy, ix, valid
 
 
 @triton.jit
 def _marked(mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
     """1 where the input mask of block cb marks pixel (iy, ix): its row bit and its column bit are set."""
+    iy = tl.maximum(iy, 0)  # (an invalid pixel's bits are 0; its shifts must still be in range)
+    ix = tl.maximum(ix, 0)
     bits = tl.load(mask_ptr + ((n * CB + cb) * ITH + iy // TILE_H) * ITW + ix // TILE_W, mask=valid, other=0)
     return (bits >> (iy % TILE_H)) & (bits >> (COLUMN_SHIFT + ix % TILE_W)) & 1
 
