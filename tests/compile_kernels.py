@@ -5,12 +5,15 @@ not constexpr, integer ops it cannot lower), so CI compiles them too. Run withou
     python tests/compile_kernels.py      # prints one line per failing variant; exit 1 if any failed
 
 A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
-launchers' own checks and argument binding run unchanged on CPU tensors.
+launchers' own checks and argument binding run unchanged on CPU tensors. It also reads the compiled
+layout of the conv kernels' operand loads: a warp must read x along the pixels and w along the output
+channels (the other way, each lane reads its own cache line: several times slower, and no test sees it).
 """
 from __future__ import annotations
 
 import itertools
 import os
+import re
 import sys
 
 import torch
@@ -160,6 +163,41 @@ def tiles_mask(x, tile):
     return torch.as_tensor(tiles.tile_mask(x.float().numpy(), tile))
 
 
+def coalescing_problems() -> list[str]:
+    """The conv kernels' `tl.dot` operand loads that do not run along x's pixels (the layout's fastest axis,
+    order[0], is 0) or w's output channels (order[0] is 1 and a thread holds several of them: the compiler
+    found them contiguous), in the sm_90 TTGIR of a 32 -> 32 channel 3x3 conv."""
+    compiled = {}
+    run = JITFunction.run
+
+    def keep(self, *args, grid, warmup, **kw):
+        compiled[self.fn.__name__] = run(self, *args, grid=grid, warmup=warmup, **kw)
+        return compiled[self.fn.__name__]
+    tile, out_shape = tiles.TileSpec(), (1, 32, 16, 40)
+    x, w = torch.randn(1, 32, 16, 40), gemm_weights(torch.randn(32, 32, 3, 3))
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    JITFunction.run = keep
+    try:
+        masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile)
+        conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape), torch.zeros(out_shape),
+                  torch.ones(1), 0.1, 0.02)
+    finally:
+        JITFunction.run = run
+    problems = []
+    for kernel in ("_masked_conv_kernel", "_conv_gate_kernel"):
+        ir = compiled[kernel].asm["ttgir"]
+        layouts = dict(re.findall(r"^(#blocked\d*) = #ttg.blocked<\{(.*?)\}>", ir, re.M))
+        for operand, axis in (("xv", 0), ("wv", 1)):
+            found = re.findall(rf"%{operand}[_0-9]* = tt.load .*?: tensor<[0-9x]+!tt.ptr<f\d+>, (#blocked\d*)>", ir)
+            for layout in {layouts[name] for name in found}:
+                per_thread = [int(n) for n in re.search(r"sizePerThread = \[(\d+), (\d+)", layout).groups()]
+                if int(re.search(r"order = \[(\d+)", layout).group(1)) != axis or axis == 1 and per_thread[1] == 1:
+                    problems.append(f"{kernel}: a {operand} load does not run along axis {axis}: {layout}")
+            if not found:
+                problems.append(f"{kernel}: no {operand} load found in the TTGIR (renamed?)")
+    return problems
+
+
 def main(workers: int = 2) -> int:
     """Each of `workers` forked processes compiles every workers-th variant (a compile takes one core)."""
     _compile_only()
@@ -172,7 +210,9 @@ def main(workers: int = 2) -> int:
     failed = _compile_share(workers - 1, workers)
     failed += sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in children)
     print(f"{failed} variant(s) failed to compile for {TARGET}")
-    return 1 if failed else 0
+    problems = coalescing_problems()
+    print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels")
+    return 1 if failed or problems else 0
 
 
 def _compile_share(worker: int, workers: int) -> int:
