@@ -63,6 +63,11 @@ SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256,
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 
 
+def _variant(precision: str, strip: int, layout: str) -> str:
+    """A conv variant's column prefix in (a)."""
+    return f"{precision}_s{strip}" + ("_onnx" if layout == "onnx" else "")
+
+
 def _ms(fn, rep=200) -> float:
     return float(do_bench_cudagraph(fn, rep=rep, return_mode="median"))
 
@@ -112,7 +117,7 @@ def bench_masked_conv(quick: bool) -> list[dict]:
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if precision == "fp16" else precision, buffers=buffers)
                 run()
-                name = f"{precision}_s{strip}" + ("_onnx" if layout == "onnx" else "")
+                name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
@@ -449,7 +454,7 @@ def main(argv=None):
 PARTS = [
     ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
-     + [f"{p}_s{s}{'_onnx' * (layout == 'onnx')}_{what}" for p, s, layout in CONV_VARIANTS for what in ("ms", "speedup")]
+     + [f"{_variant(*v)}_{what}" for v in CONV_VARIANTS for what in ("ms", "speedup")]
      + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
