@@ -565,21 +565,23 @@ def _layer_case(name: str, rng):
     return shape, attrs, w, (2, m, *out_hw), transposed
 
 
-@pytest.mark.parametrize("name, activity, op, gate, add", [
-    ("3x3", "random", "Relu", "element", False), ("3x3", "none", "Relu", "element", True),
-    ("3x3", "all", "Sigmoid", "tile", False), ("3x3", "one", None, "element", False),
-    ("5x5_stride2", "corner", "LeakyRelu", "element", False), ("1x3_asym_pad", "random", "Tanh", "tile", True),
-    ("3x3_dilated", "random", None, "tile", False), ("transposed_stride2", "random", "Relu", "element", False),
-    ("1x1", "all", "Relu", "element", False)])
-def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add):
+@pytest.mark.parametrize("name, activity, op, gate, add, strip", [
+    ("3x3", "random", "Relu", "element", False, 4), ("3x3", "none", "Relu", "element", True, 4),
+    ("3x3", "all", "Sigmoid", "tile", False, 4), ("3x3", "one", None, "element", False, 4),
+    ("5x5_stride2", "corner", "LeakyRelu", "element", False, 4), ("1x3_asym_pad", "random", "Tanh", "tile", True, 4),
+    ("3x3_dilated", "random", None, "tile", False, 4), ("transposed_stride2", "random", "Relu", "element", False, 4),
+    ("1x1", "all", "Relu", "element", False, 4), ("1x3_asym_pad", "random", "Relu", "tile", True, 1),
+    ("5x5_stride2", "random", "Tanh", "element", False, 2)])
+def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
     and for the element gate the torch reference of the three. Run twice on the same state (the scale the
     first call wrote is the second's k; the second updates the accumulator and keeps v↑), the fused layer
     with `skip` (the strips it reaches nowhere skipped, their rolling averages decayed lazily), the others
     without. `add`: a residual Add of another
-    increment (random tiles) between the conv and the unary, against binary_increment's."""
-    from evconv.triton_kernels.conv_gate import conv_gate
+    increment (random tiles) between the conv and the unary, against binary_increment's. `strip`: the
+    fused kernel's strip of output tiles (LaunchShape; 4 the default)."""
+    from evconv.triton_kernels.conv_gate import LaunchShape, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
     state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
@@ -596,9 +598,10 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         unary = (op, fused[0], 0.1, update) if op else None
         keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                         device=DEVICE))
-        got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
-                        gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
-                        add=addend)
+        with launched_as(LaunchShape(strip=strip)):
+            got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
+                            gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
+                            add=addend)
         now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
         u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
         if add:

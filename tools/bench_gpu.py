@@ -15,7 +15,9 @@
 (e) the layer fusion (a conv, its nonlinearity and the next sparsifier, if any, as one conv_gate kernel,
     where the capture measures it faster): each network's captured step with it and without it, vs the best dense
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
-    (--weights DIR: distilled weights), both FireNet fixtures on stripes.
+    (--weights DIR: distilled weights), both FireNet fixtures on stripes;
+(f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
+    FireFlowNet's captured step on DVS128 flip in each shape of LAUNCH_SHAPES.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -44,7 +46,7 @@ from ..executors.torch_ref import TorchDenseExecutor, to_device
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.conv_gate import conv_gate
+from ..triton_kernels.conv_gate import LaunchShape, conv_gate, launched_as
 from ..triton_kernels.elementwise import tile_mask
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
@@ -404,6 +406,41 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
     return rows
 
 
+# (f): the layer kernels' launch shapes timed; the first is the default
+LAUNCH_SHAPES = [LaunchShape(), LaunchShape(strip=1), LaunchShape(strip=2), LaunchShape(strip=8),
+                 LaunchShape(num_warps=2), LaunchShape(num_warps=8), LaunchShape(programs_per_sm=8),
+                 LaunchShape(strip=2, programs_per_sm=8)]
+
+
+def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
+    """(f): the zoo FireFlowNet's captured step on DVS128 flip (t_p 0.1, layers fused) with its layer kernels
+    launched in each of LAUNCH_SHAPES, vs the best dense; a shape that fails to compile or run is a row with
+    its error."""
+    torch.backends.cudnn.benchmark = True
+    label, model, stream = next(islice(_fusion_networks(fixtures, 20 if quick else 60, weights), 1, 2))
+    frames = [x.copy() for x in stream.frames()]
+    rows, session = [], None
+    for shape in LAUNCH_SHAPES:
+        row = dict(network=label, strip=shape.strip, num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm)
+        try:
+            with launched_as(shape):
+                session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
+                                             device="cuda", refresh_with="torch")
+                measured = _measure(session, frames)
+            row.update({k: measured[k] for k in ("captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
+                                                 "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2")})
+        except Exception as exc:  # Triton's compile errors and CUDA's have their own types
+            row["error"] = f"{type(exc).__name__}: {str(exc)[:160]}"
+        rows.append(row)
+        print(row, flush=True)
+    timed = [row for row in rows if "captured_step_ms" in row]
+    if timed:
+        best = min(v for k, v in dense_baselines(session, frames[-1]).items() if k.endswith("_ms") and v is not None)
+        for row in timed:
+            row.update(best_dense_ms=best, speedup_vs_best_dense=best / row["captured_step_ms"])
+    return rows
+
+
 def _kernels(fn) -> int:
     """GPU kernels (and memsets, copies) fn launches, counted by the torch profiler: what a graph of it replays."""
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
@@ -427,8 +464,8 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcde", help="which benchmarks: a, b, c, d, e (default abcde)")
-    parser.add_argument("--weights", help="(e): a folder of distilled zoo weights (tools/distill.py --out)")
+    parser.add_argument("--parts", default="abcdef", help="which benchmarks: a, b, c, d, e, f (default abcdef)")
+    parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
@@ -474,6 +511,11 @@ PARTS = [
      ["network", "threshold", "skipped_fraction", "layers", "fused_layers", "fused_kernels_per_step",
       "unfused_kernels_per_step", "fused_captured_step_ms", "unfused_captured_step_ms", "best_dense_ms",
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
+    ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
+     "## (f) the layer kernels' launch shape (zoo FireFlowNet, DVS128 flip, t_p 0.1, fp32)",
+     ["network", "strip", "num_warps", "programs_per_sm", "captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
+      "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
+      "error"]),
 ]
 
 

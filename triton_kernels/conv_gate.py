@@ -10,8 +10,8 @@ layer with no sparsifier after it (the unary's increment is the result). Per out
     [or, with no sparsifier, y↑ = the increment of a·b + c·v by the product rule on the tiles any factor's
      mask marks: a ConvGRU's new state (1 - z)·h + z·n after its candidate layer, v↑ never stored]
 
-A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of STRIP output
-tiles and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
+A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of output tiles
+(LaunchShape: the strip's tiles, warps, programs per SM) and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
 the strips it reaches or a product's factors mark (with `skip`, the rolling averages of the others decay
 lazily, sparsify.py; without, on every strip), the others only clear what the last call left set. No
 conv-mask kernel, no work list, u↑ never stored: one launch where the unfused layer takes three or four
@@ -19,15 +19,42 @@ conv-mask kernel, no work list, u↑ never stored: one launch where the unfused 
 """
 from __future__ import annotations
 
+import contextlib
+from dataclasses import dataclass
+
 import torch
 import triton
 import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (STORAGE, STRIP, _geometry, _programs, block_product, block_reach, check_weights,
+from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _programs, block_product, block_reach, check_weights,
                           gemm_weights, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
+
+
+@dataclass(frozen=True)
+class LaunchShape:
+    """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row), warps
+    a program, and programs per SM of the persistent grid. The default is a guess, not yet tuned on a card:
+    tools/bench_gpu.py (f) times others on a network's captured step."""
+    strip: int = STRIP
+    num_warps: int = 4
+    programs_per_sm: int = PROGRAMS_PER_SM
+
+
+LAUNCH = LaunchShape()
+
+
+@contextlib.contextmanager
+def launched_as(shape: LaunchShape):
+    """The layer kernels launched in `shape` inside the block (a benchmark's sweep), the default after it."""
+    global LAUNCH
+    before, LAUNCH = LAUNCH, shape
+    try:
+        yield
+    finally:
+        LAUNCH = before
 
 
 @triton.jit
@@ -262,8 +289,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     flags = update_flags(product) if product else [False] * 4
     _, ocb, oth, otw = grid_shape
     split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
-    ots = triton.cdiv(otw, STRIP)
-    _conv_gate_kernel[(min(n * oth * ots, _programs(x.device)), ocb)](
+    ots = triton.cdiv(otw, LAUNCH.strip)
+    _conv_gate_kernel[(min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm)), ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
@@ -273,10 +300,10 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
-        STRIP=STRIP, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
+        STRIP=LAUNCH.strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
-        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3],
+        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], num_warps=LAUNCH.num_warps,
     )
     return out, mask
 

@@ -305,9 +305,9 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
 
 
 @functools.lru_cache
-def _programs(device: torch.device) -> int:
-    """The persistent conv's grid: a few programs per SM on a GPU; in the interpreter a few, so that tests
+def _programs(device: torch.device, per_sm: int = PROGRAMS_PER_SM) -> int:
+    """The persistent conv's grid: `per_sm` programs per SM on a GPU; in the interpreter a few, so that tests
     see programs that visit several strips."""
     if device.type != "cuda":
         return 3
-    return PROGRAMS_PER_SM * torch.cuda.get_device_properties(device).multi_processor_count
+    return per_sm * torch.cuda.get_device_properties(device).multi_processor_count
