@@ -46,6 +46,7 @@ class StepStats:
     layers: list[LayerStats] = field(default_factory=list)
     inputs: dict[str, float] = field(default_factory=dict)  # active tile fraction of each input increment
     reset_non_finite: list[str] = field(default_factory=list)  # sparsifiers whose statistics a refresh zeroed
+    refresh_started: bool = False  # an overlapped refresh of this step's inputs ran beside it (loaded next step)
 
     @property
     def dense_flops(self) -> int:
@@ -79,14 +80,19 @@ class IncrementalSession:
     False keeps no per-layer stats (history's steps have no layers, so no skipped work either), and on a GPU
     each step then replays one captured CUDA graph with nothing read back: the fast path; precision: of the
     convolutions: "fp32" (the default: exact), or on the Triton executor "tf32" (as torch lets cuDNN
-    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums).
+    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums);
+    overlap_refresh: a due refresh (after the first step) runs its dense pass beside an incremental step of
+    the same inputs, and the dense values are loaded before the next step's increment (on a GPU the dense
+    graph replays on a second CUDA stream: a refresh step costs about an incremental one, not a dense pass
+    more); that step's output is then the incremental one, the next step's is as after a refresh. None: on
+    where the refresh runs on a CUDA device.
     """
 
     def __init__(self, model, input_shapes=None, threshold=0.1, refresh_every=100, tile=TileSpec(),
                  sparsify="default", thresholds=None, state_map=None, refresh_with: str | None = None,
                  executor: str | None = None, device: str | None = None, gate: str = "element", budget: float = 1.0,
                  history: int | None = 1000, state_threshold: float | None = None, layer_stats: bool = True,
-                 precision: str | None = None):
+                 precision: str | None = None, overlap_refresh: bool | None = None):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
         self.graph = self.model.bind(self.model.input_shapes(input_shapes))
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
@@ -114,12 +120,15 @@ class IncrementalSession:
         # and there nothing crosses to the host
         self._refresh_on_device = hasattr(self._dense_executor, "run_tensors") and \
             self._dense_executor.device == getattr(self.executor, "device", None)
+        self.overlap_refresh = (self._refresh_on_device and self._dense_executor.device.type == "cuda"
+                                if overlap_refresh is None else overlap_refresh)
         self._dense_session = None
         self._checker = InferenceSession(self.model, self.model.input_shapes(input_shapes))
         self.reset()
 
     def reset(self) -> None:
         self.executor.reset()
+        self._started_refresh = None  # (dense values, feeds) of an overlapped refresh, loaded at the next step
         self.steps = 0
         self.history: deque[StepStats] = deque(maxlen=self.history_limit)
 
@@ -136,15 +145,11 @@ class IncrementalSession:
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Next input values (not the state inputs) -> full outputs (running sums)."""
         feeds = self._check(feeds)
-        if self._refresh_due():
-            return self.refresh(feeds)
-        return self._advance(self.executor.increments_from(feeds))  # differences of checked feeds
+        return self._next(lambda: feeds, lambda: self.executor.increments_from(feeds))  # differences of checked feeds
 
     def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Like step, given the input increments x(n) - x(n-1) directly (as built from events)."""
-        if self._refresh_due():
-            return self.refresh(self.executor.inputs_after(increments))
-        return self._advance(self._checked_increments(increments))
+        return self._next(lambda: self.executor.inputs_after(increments), lambda: self._checked_increments(increments))
 
     def run_events(self, windows):
         """Feed (x(n), x↑(n)) pairs, as sliding_windows / StreamWindows yield them, to the model's one
@@ -158,7 +163,32 @@ class IncrementalSession:
         for x, increment in windows:
             if increment.shape != expected:
                 raise FeedShapeError(f"input '{name}' expects {expected}; the event windows give {increment.shape}")
-            yield self.refresh({name: x}) if self._refresh_due() else self._advance(self._checked_increments({name: increment}))
+            yield self._next(lambda: {name: x}, lambda: self._checked_increments({name: increment}))
+
+    def _next(self, inputs, increments) -> dict[str, np.ndarray]:
+        """The next step from its inputs x(n) or its increments (each made when wanted, after an overlapped
+        refresh is loaded): a refresh when one is due (overlapped: its dense pass started, then an
+        incremental step), else an incremental step."""
+        reset = self._load_started_refresh()
+        if not self._refresh_due():
+            return self._advance(increments(), reset)
+        if not (self.overlap_refresh and self.steps):
+            return self.refresh(inputs())
+        # the state inputs as they are before this step, and the feeds, which a stream may overwrite: copies
+        full = {k: v.clone() if hasattr(v, "clone") else np.array(v) for k, v in
+                self.executor.dense_feeds(inputs(), on_device=self._refresh_on_device).items()}
+        self._started_refresh = self.dense_values(full, background=True), full
+        return self._advance(increments(), reset, refresh_started=True)
+
+    def _load_started_refresh(self) -> list[str]:
+        """An overlapped refresh's dense values loaded (waiting for them on the GPU); the sparsifiers whose
+        non-finite statistics it zeroed."""
+        if self._started_refresh is None:
+            return []
+        (values, full), self._started_refresh = self._started_refresh, None
+        if self._refresh_on_device:
+            self._dense_executor.join()
+        return self._load(values, full)
 
     def _refresh_due(self) -> bool:
         return not self.steps or bool(self.refresh_every) and self.steps % self.refresh_every == 0
@@ -169,30 +199,37 @@ class IncrementalSession:
             check_finite(name, np.asarray(value), "the increment of input")
         return increments
 
-    def _advance(self, increments):
+    def _advance(self, increments, reset=(), refresh_started=False):
         layers = self.executor.step(increments)
-        self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity)))
+        self.history.append(StepStats(self.steps, False, layers, dict(self.executor.input_activity), list(reset),
+                                      refresh_started))
         self.steps += 1
         return self.executor.outputs()
 
     def refresh(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """A dense pass on the true inputs re-initialises every accumulator, output sum, residual and scale."""
+        self._started_refresh = None  # (an overlapped one of an earlier step: superseded)
         full = self.executor.dense_feeds(feeds, on_device=self._refresh_on_device)
-        reset = self.executor.load_dense(self.dense_values(full), full)
-        if reset:
-            warnings.warn(f"step {self.steps}: non-finite values had got into the rolling statistics of "
-                          f"{', '.join(reset)} (an overflow inside the model); this refresh zeroed them",
-                          RuntimeWarning, stacklevel=2)
+        reset = self._load(self.dense_values(full), full)
         self.history.append(StepStats(self.steps, True, self.executor.refresh_stats(), reset_non_finite=reset))
         self.steps += 1
         return self.executor.outputs()
 
+    def _load(self, values, full) -> list[str]:
+        reset = self.executor.load_dense(values, full)
+        if reset:
+            warnings.warn(f"step {self.steps}: non-finite values had got into the rolling statistics of "
+                          f"{', '.join(reset)} (an overflow inside the model); this refresh zeroed them",
+                          RuntimeWarning, stacklevel=3)
+        return reset
+
     # ---------------------------------------------------------------- dense values
-    def dense_values(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Every value a refresh needs, from one dense run."""
+    def dense_values(self, feeds: dict[str, np.ndarray], background: bool = False) -> dict[str, np.ndarray]:
+        """Every value a refresh needs, from one dense run (`background`: on a GPU, beside the work queued
+        next; the dense executor's join() waits for it)."""
         needed = self.executor.needed_dense_values()
         if self._refresh_on_device:  # (on CUDA one captured graph; load_dense copies out of it at once)
-            return self._dense_executor.run_captured(self.graph, feeds, keep=needed)
+            return self._dense_executor.run_captured(self.graph, feeds, keep=needed, background=background)
         if self._dense_executor is not None:
             return self._dense_executor.run(self.graph, feeds, keep=needed)
         # a sparsifier's output is its input when dense: ask onnxruntime for the input

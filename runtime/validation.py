@@ -63,7 +63,8 @@ def validation_rows(session: IncrementalSession, frames: Iterable[dict]) -> Iter
         primary = session.primary_outputs
         tasks = {n: task_error(ours[n], theirs[n]) for n in primary}
         last = session.history[-1]
-        yield dict(step=last.step, refreshed=last.refreshed, skipped_fraction=last.skipped_fraction,
+        yield dict(step=last.step, refreshed=last.refreshed, refresh_started=last.refresh_started,
+                   skipped_fraction=last.skipped_fraction,
                    rel_l2=max(e["rel_l2"] for e in errors.values()),
                    max_abs=max(e["max_abs"] for e in errors.values()), outputs=errors,
                    primary_rel_l2=max(errors[n]["rel_l2"] for n in primary),
@@ -79,7 +80,8 @@ def stream_report(session: IncrementalSession, frames: Iterable[dict], on_step=N
                for name in rows[0]["outputs"]}
     return dict(outputs=outputs, worst_rel_l2=max(r["rel_l2"] for r in rows), steps=len(rows),
                 rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
-                refreshed=[r["refreshed"] for r in rows], **primary_summary(rows))
+                refreshed=[r["refreshed"] for r in rows], refresh_started=[r["refresh_started"] for r in rows],
+                refresh_overlap=session.overlap_refresh, **primary_summary(rows))
 
 
 def primary_summary(rows: list[dict]) -> dict:

@@ -117,6 +117,12 @@ def test_compare_incremental_on_synthetic_events_json():
     assert report["steps"] == 4 and len(report["rel_l2"]) == 4 and len(report["skipped_fraction"]) == 4
     assert report["refreshed"] == [True, False, False, False]
     assert report["worst_rel_l2"] <= 1e-5 and set(report["outputs"]) == {"image", "state_out"}
+    assert not report["refresh_overlap"] and not any(report["refresh_started"])  # (auto: a CPU refreshes in turn)
+    out = evconv("compare", "--events", "synthetic", "--steps", "4", "--threshold", "0", "--refresh", "2",
+                 "--refresh-overlap", "on", "--json")
+    overlapped = json.loads(out.stdout)
+    assert overlapped["refreshed"] == [True, False, False, False] and overlapped["refresh_overlap"]
+    assert overlapped["refresh_started"] == [False, False, True, False] and overlapped["worst_rel_l2"] <= 1e-5
 
 
 def test_compare_incremental_on_a_fixture_recording():

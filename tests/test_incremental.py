@@ -793,6 +793,36 @@ def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact
     assert [s.refreshed for s in gpu.history] == [True, False, True, False, True]
 
 
+def test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step(executor):
+    """overlap_refresh: a due refresh's dense pass (of that step's inputs and the state before it) runs beside
+    the step's incremental pass, whose output the step returns, and is loaded before the next step's
+    increment. Equal step by step to the same done by hand on a session that never refreshes (the dense
+    values taken before the step, loaded after it), over a recurrent stream with refreshes at t_p 0.3 (a
+    different order would round differently); the overlapped session fed from one buffer, overwritten each
+    step (as an event stream's); the Triton executor refreshed by torch on its device."""
+    every, steps = (2, 4) if interpreted(executor) else (3, 8)
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=7)]
+    on_device = executor == "triton"
+    options = dict(threshold=0.3, executor=executor, refresh_with="torch" if on_device else "onnxruntime")
+    overlapped = IncrementalSession(_default(executor), refresh_every=every, overlap_refresh=True, **options)
+    by_hand = IncrementalSession(_default(executor), refresh_every=0, **options)
+    started, buffer = None, np.zeros_like(frames[0]["voxel"])
+    for n, frame in enumerate(frames):
+        buffer[...] = frame["voxel"]
+        if started:
+            by_hand.executor.load_dense(*started)
+        started = None
+        if n and n % every == 0:
+            full = {k: v.clone() if on_device else np.array(v)
+                    for k, v in by_hand.executor.dense_feeds(frame, on_device=on_device).items()}
+            started = by_hand.dense_values(full), full
+        theirs, ours = by_hand.step(frame), overlapped.step({"voxel": buffer})
+        for name in theirs:
+            np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-6, atol=1e-6, err_msg=f"{name}, step {n}")
+    assert [s.refresh_started for s in overlapped.history] == [n > 0 and n % every == 0 for n in range(steps)]
+    assert [s.refreshed for s in overlapped.history] == [True] + [False] * (steps - 1)
+
+
 def test_a_precision_an_executor_lacks_is_refused_by_name():
     with pytest.raises(ev.EvconvError, match="precision 'fp16': the NumPy executor computes in fp32"):
         IncrementalSession(_default(), precision="fp16")

@@ -261,15 +261,16 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
         errors.append(max(error_stats(ours[o], theirs[o])["rel_l2"] for o in primary))
         if not session.history[-1].refreshed:
             skipped.append(session.history[-1].skipped_fraction)
-    session.reset()
     session.executor.collect_stats = False
-    step_ms = []
-    for x in frames:
-        torch.cuda.synchronize()
-        start = time.perf_counter()
-        session.step({name: x})
-        torch.cuda.synchronize()
-        step_ms.append(1e3 * (time.perf_counter() - start))
+    step_ms = _session_step_ms(session, frames)
+    # a refresh every 10 steps, overlapped (the GPU session's default) and in turn: the p99 is a refresh's
+    every, overlap = session.refresh_every, session.overlap_refresh
+    session.refresh_every, refreshing = 10, {}
+    for overlap in (True, False):
+        session.overlap_refresh = overlap
+        ms = _session_step_ms(session, frames)[2:]
+        refreshing["overlapped" if overlap else "in_turn"] = (np.median(ms), np.percentile(ms, 99))
+    session.refresh_every, session.overlap_refresh = every, overlap
     increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
     captured_ms = captured_step_ms(session, increments)
     kernel_ms = sum(session.executor.layer_device_ms({name: increments[-1]}).values())
@@ -280,7 +281,24 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
                 dense_convs=len(session.executor.dense_convs),
                 fused_layers=len(session.executor.fused_layers),
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
-                session_step_p99_ms=float(np.percentile(step_ms[2:], 99)))
+                session_step_p99_ms=float(np.percentile(step_ms[2:], 99)),
+                **{f"refresh10_{way}_{what}_ms": float(v) for way, pair in refreshing.items()
+                   for what, v in zip(("median", "p99"), pair)})
+
+
+def _session_step_ms(session: IncrementalSession, frames: list[np.ndarray]) -> list[float]:
+    """Each frame's session.step from a reset, from an idle device (as between the steps of a 1 ms stream)
+    until its outputs are ready, in ms: refreshes and host work included, not an overlapped refresh's dense
+    pass on its own stream."""
+    session.reset()
+    name, step_ms = session.inputs[0], []
+    for x in frames:
+        torch.cuda.synchronize()
+        start = time.perf_counter()
+        session.step({name: x})
+        torch.cuda.current_stream().synchronize()
+        step_ms.append(1e3 * (time.perf_counter() - start))
+    return step_ms
 
 
 def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]) -> float:
@@ -500,7 +518,9 @@ PARTS = [
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
-                      "session_step_median_ms", "session_step_p99_ms", "dense_eager_fp32_ms", "dense_graph_fp32_ms",
+                      "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
+                      "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
+                      "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",

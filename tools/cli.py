@@ -123,7 +123,8 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
     options = dict(threshold=args.threshold, thresholds=thresholds, refresh_every=args.refresh, device=args.device,
                    history=None, gate=args.gate,  # history: the commands report over all their --steps
                    budget=args.tile_budget, state_threshold=args.state_threshold,
-                   precision=getattr(args, "precision", None))
+                   precision=getattr(args, "precision", None),
+                   overlap_refresh={"auto": None, "on": True, "off": False}[args.refresh_overlap])
     return IncrementalSession(model, shapes, **{**options, **overrides})
 
 
@@ -389,7 +390,8 @@ def cmd_compare(args, console) -> int:
     console.print(table)
     if "steps" in report:
         incremental = [f for f, r in zip(report["skipped_fraction"], report["refreshed"]) if not r]
-        console.print(f"{report['steps']} steps, t_p={report['threshold']}, refresh every {report['refresh']}: "
+        console.print(f"{report['steps']} steps, t_p={report['threshold']}, refresh every {report['refresh']}"
+                      f"{' (overlapped)' if report.get('refresh_overlap') else ''}: "
                       f"mean skipped FLOPs {np.mean(incremental) if incremental else 0:.1%} (incremental steps)")
     console.print(f"worst relative L2 error: {report['worst_rel_l2']:.3e}"
                   + (f" [red]> --tol {args.tol}[/]" if failed else ""))
@@ -446,6 +448,10 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
                         "increments (0: exact; default 0.1)")
     p.add_argument("--refresh", type=_count, default=100, metavar="N",
                    help="dense refresh every N steps (default 100; 0: only the first step is dense)")
+    p.add_argument("--refresh-overlap", choices=("auto", "on", "off"), default="auto",
+                   help="a due refresh's dense pass runs beside that step's incremental one (on a GPU on a second "
+                        "CUDA stream) and is loaded before the next step, whose output is then as after a "
+                        "refresh (auto, the default: on where the refresh runs on a CUDA device)")
     p.add_argument("--gate", choices=("element", "tile", "budget"), default="element",
                    help="what a sparsifier emits: element (each changed value rounded to a multiple of k, an unchanged one "
                         "holding its residual; default), tile "

@@ -129,7 +129,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                 error=dict(worst_rel_l2=max(r["rel_l2"] for r in rows), mean_rel_l2=float(np.mean([r["rel_l2"] for r in rows])),
                            worst_max_abs=max(r["max_abs"] for r in rows), **primary_summary(rows)),
                 rel_l2=[r["rel_l2"] for r in rows], skipped_fraction=[r["skipped_fraction"] for r in rows],
-                refreshed=[r["refreshed"] for r in rows])
+                refreshed=[r["refreshed"] for r in rows], refresh_overlap=session.overlap_refresh,
+                refresh_started=[r["refresh_started"] for r in rows])
 
 
 def captured_step_ms(session: IncrementalSession, increments: dict, repeats: int = 50) -> float | None:
@@ -219,7 +220,8 @@ def summary_line(report: dict) -> str:
     """One paragraph: what was skipped, where sparsity was lost, time against onnxruntime, error, memory."""
     t, e = report["totals"], report["error"]
     return (f"{report['steps']} steps of {report['step_ms']} ms ({report['events']}, {report['encoding']}, "
-            f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}: "
+            f"{report['window_ms']} ms window), t_p={report['threshold']}, refresh every {report['refresh']}"
+            f"{' (overlapped)' if report.get('refresh_overlap') else ''}: "
             f"skipped {t['skipped_fraction']:.1%} of {t['dense_mflops']:.1f} MFLOPs per step; most sparsity lost at "
             f"{t['most_sparsity_lost']}; {t['ms_per_step']:.1f} ms/step ({report['executor']} executor{_captured(t)}) vs "
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
@@ -306,11 +308,12 @@ def write_plots(report: dict, probes: Probes | None, directory: str | Path) -> l
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     steps = np.arange(len(report["rel_l2"]))
     top.semilogy(steps, np.maximum(report["rel_l2"], 1e-9))
-    for s in steps[np.array(report["refreshed"], bool)]:
+    refreshes = np.array(report["refreshed"], bool) | np.array(report.get("refresh_started", [False] * len(steps)), bool)
+    for s in steps[refreshes]:
         top.axvline(s, color="0.8", lw=0.5)
     top.set_ylabel("relative L2 vs onnxruntime")
     bottom.plot(steps, report["skipped_fraction"])
     bottom.set_ylabel("skipped FLOPs")
-    bottom.set_xlabel("step (grey lines: dense refresh)")
+    bottom.set_xlabel("step (grey lines: dense refresh, or an overlapped one started)")
     save(fig, "error.png")
     return written

@@ -387,6 +387,7 @@ class TorchDenseExecutor(DenseExecutor):
         self.device = torch.device(device)
         self._constants: dict[int, dict[str, torch.Tensor]] = {}
         self._captured: dict[tuple, tuple] = {}  # (graph id, kept values) -> (CUDA graph, its feeds, its results)
+        self._side = None  # the CUDA stream of background replays
 
     def constants(self, graph: Graph) -> dict[str, torch.Tensor]:
         if id(graph) not in self._constants:
@@ -408,10 +409,13 @@ class TorchDenseExecutor(DenseExecutor):
                         env.pop(name, None)
         return {name: env[name] for name in wanted}
 
-    def run_captured(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset()) -> dict[str, torch.Tensor]:
+    def run_captured(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset(),
+                     background: bool = False) -> dict[str, torch.Tensor]:
         """run_tensors, on CUDA as one CUDA graph captured on the first call and replayed after (a refresh
         then costs the host one launch, not one per op). The results are the graph's own buffers: the next
-        call overwrites them. Elsewhere, run_tensors."""
+        call overwrites them. `background`: the replay runs on a second CUDA stream, beside the work queued
+        next on the current one (the feeds are copied first, in the current stream's order); join() makes
+        the current stream wait for it before the results are read. Elsewhere, run_tensors."""
         if self.device.type != "cuda":
             return self.run_tensors(graph, feeds, keep)
         key = (id(graph), frozenset(keep))
@@ -422,8 +426,20 @@ class TorchDenseExecutor(DenseExecutor):
         captured, static, outputs = self._captured[key]
         for name, value in feeds.items():
             static[name].copy_(value)
-        captured.replay()
+        if not background:
+            captured.replay()
+            return outputs
+        if self._side is None:
+            self._side = torch.cuda.Stream(self.device)
+        self._side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(self._side):
+            captured.replay()
         return outputs
+
+    def join(self) -> None:
+        """The current stream waits for a background replay (run_captured), if any ran."""
+        if self._side is not None:
+            torch.cuda.current_stream().wait_stream(self._side)
 
     def _capture(self, graph: Graph, feeds: dict[str, torch.Tensor], keep) -> tuple | None:
         static = {name: value.clone() for name, value in feeds.items()}
