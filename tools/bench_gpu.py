@@ -424,26 +424,28 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
     return rows
 
 
-# (f): the layer kernels' launch shapes timed; the first is the default
-LAUNCH_SHAPES = [LaunchShape(), LaunchShape(strip=1), LaunchShape(strip=2), LaunchShape(strip=8),
-                 LaunchShape(num_warps=2), LaunchShape(num_warps=8), LaunchShape(programs_per_sm=8),
-                 LaunchShape(strip=2, programs_per_sm=8)]
+# (f): (launch shape, precision) of the layer kernels timed; the first is the default
+LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=1), "fp32"), (LaunchShape(strip=2), "fp32"),
+                 (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
+                 (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
+                 (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
     """(f): the zoo FireFlowNet's captured step on DVS128 flip (t_p 0.1, layers fused) with its layer kernels
-    launched in each of LAUNCH_SHAPES, vs the best dense; a shape that fails to compile or run is a row with
-    its error."""
+    launched in each shape and precision of LAUNCH_SHAPES, vs the best dense; one that fails to compile or
+    run is a row with its error."""
     torch.backends.cudnn.benchmark = True
     label, model, stream = next(islice(_fusion_networks(fixtures, 20 if quick else 60, weights), 1, 2))
     frames = [x.copy() for x in stream.frames()]
     rows, session = [], None
-    for shape in LAUNCH_SHAPES:
-        row = dict(network=label, strip=shape.strip, num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm)
+    for shape, precision in LAUNCH_SHAPES:
+        row = dict(network=label, strip=shape.strip, num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm,
+                   precision=precision)
         try:
             with launched_as(shape):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
-                                             device="cuda", refresh_with="torch")
+                                             device="cuda", refresh_with="torch", precision=precision)
                 measured = _measure(session, frames)
             row.update({k: measured[k] for k in ("captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
                                                  "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2")})
@@ -532,8 +534,8 @@ PARTS = [
       "unfused_kernels_per_step", "fused_captured_step_ms", "unfused_captured_step_ms", "best_dense_ms",
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
-     "## (f) the layer kernels' launch shape (zoo FireFlowNet, DVS128 flip, t_p 0.1, fp32)",
-     ["network", "strip", "num_warps", "programs_per_sm", "captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
+     "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
+     ["network", "strip", "num_warps", "programs_per_sm", "precision", "captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
       "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
 ]
