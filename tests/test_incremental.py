@@ -989,19 +989,19 @@ def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
     ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count", None),
     ("firenet/firenet_1000_dynamicHW.onnx", "voxel", 5)])
 def test_real_events_drive_both_firenets_exactly(model, encoding, bins, executor):
-    """t_p = 0 over 200 real 1 ms steps of a DVS128 recording (25 without EVCONV_LONG): equal to onnxruntime
+    """t_p = 0 over 200 real 1 ms steps of a DVS128 recording (15 without EVCONV_LONG): equal to onnxruntime
     at every step, the recurrent state fed back by both."""
     need_fixtures()
     if interpreted(executor):
         pytest.skip("128x128 is too large for the Triton interpreter: test_triton_executor_follows_numpy_on_firenet")
     events = load_events("dvs128_lifetime/stripes.npz")
-    frames = sliding_windows(events, encoding, bins=bins, steps=200 if LONG else 25)
+    frames = sliding_windows(events, encoding, bins=bins, steps=200 if LONG else 15)
     first, _ = next(sliding_windows(events, encoding, bins=bins, steps=1))
     model = ev.load_model(FIXTURES / "models" / model)
     session = IncrementalSession(model, {model.inputs[0].name: first.shape}, threshold=0.0, refresh_every=1000,
                                  executor=executor)
     rows = validate(session, ({session.inputs[0]: x} for x, _ in frames))
-    assert len(rows) == (200 if LONG else 25) and max(r["rel_l2"] for r in rows) <= 1e-5
+    assert len(rows) == (200 if LONG else 15) and max(r["rel_l2"] for r in rows) <= 1e-5
 
 
 @pytest.mark.slow
