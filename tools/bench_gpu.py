@@ -17,7 +17,7 @@
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
     (--weights DIR: distilled weights), both FireNet fixtures on stripes;
 (f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
-    FireFlowNet's captured step on DVS128 flip in each shape of LAUNCH_SHAPES.
+    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -264,13 +264,13 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
     session.executor.collect_stats = False
     step_ms = _session_step_ms(session, frames)
     # a refresh every 10 steps, overlapped (the GPU session's default) and in turn: the p99 is a refresh's
-    every, overlap = session.refresh_every, session.overlap_refresh
+    kept = session.refresh_every, session.overlap_refresh
     session.refresh_every, refreshing = 10, {}
     for overlap in (True, False):
         session.overlap_refresh = overlap
         ms = _session_step_ms(session, frames)[2:]
         refreshing["overlapped" if overlap else "in_turn"] = (np.median(ms), np.percentile(ms, 99))
-    session.refresh_every, session.overlap_refresh = every, overlap
+    session.refresh_every, session.overlap_refresh = kept
     increments = [torch.from_numpy(b - a).cuda() for a, b in zip(frames[-6:], frames[-5:])]
     captured_ms = captured_step_ms(session, increments)
     kernel_ms = sum(session.executor.layer_device_ms({name: increments[-1]}).values())
