@@ -424,6 +424,7 @@ class TorchDenseExecutor(DenseExecutor):
         if self._captured[key] is None:  # the graph does what a capture cannot (a host sync): eager
             return self.run_tensors(graph, feeds, keep)
         captured, static, outputs = self._captured[key]
+        self.join()  # (a background replay still running uses the same buffers)
         for name, value in feeds.items():
             static[name].copy_(value)
         if not background:
