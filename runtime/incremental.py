@@ -174,9 +174,9 @@ class IncrementalSession:
             return self._advance(increments(), reset)
         if not (self.overlap_refresh and self.steps):
             return self.refresh(inputs())
-        # the state inputs as they are before this step, and the feeds, which a stream may overwrite: copies
-        full = {k: v.clone() if hasattr(v, "clone") else np.array(v) for k, v in
-                self.executor.dense_feeds(inputs(), on_device=self._refresh_on_device).items()}
+        # copies of the feeds, which a stream may overwrite (dense_feeds copies the state inputs as they are now)
+        full = self.executor.dense_feeds({k: np.array(v) for k, v in inputs().items()},
+                                         on_device=self._refresh_on_device)
         self._started_refresh = self.dense_values(full, background=True), full
         return self._advance(increments(), reset, refresh_started=True)
 

@@ -438,7 +438,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     torch.backends.cudnn.benchmark = True
     label, model, stream = next(islice(_fusion_networks(fixtures, 20 if quick else 60, weights), 1, 2))
     frames = [x.copy() for x in stream.frames()]
-    rows, session = [], None
+    rows = []
     for shape, precision in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip, num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm,
                    precision=precision)
@@ -535,8 +535,8 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "precision", "captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
-      "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
+     ["network", "strip", "num_warps", "programs_per_sm", "precision", "captured_step_ms", "kernel_ms_per_step",
+      "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
 ]
 

@@ -308,7 +308,7 @@ def write_plots(report: dict, probes: Probes | None, directory: str | Path) -> l
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     steps = np.arange(len(report["rel_l2"]))
     top.semilogy(steps, np.maximum(report["rel_l2"], 1e-9))
-    refreshes = np.array(report["refreshed"], bool) | np.array(report.get("refresh_started", [False] * len(steps)), bool)
+    refreshes = np.array(report["refreshed"], bool) | np.array(report["refresh_started"], bool)
     for s in steps[refreshes]:
         top.axvline(s, color="0.8", lw=0.5)
     top.set_ylabel("relative L2 vs onnxruntime")

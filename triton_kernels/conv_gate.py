@@ -11,9 +11,10 @@ layer with no sparsifier after it (the unary's increment is the result). Per out
      mask marks: a ConvGRU's new state (1 - z)·h + z·n after its candidate layer, v↑ never stored]
 
 A fixed grid of a few programs per SM (capturable in a CUDA graph) walks every strip of output tiles
-(LaunchShape: the strip's tiles, warps, programs per SM) and computes which pixels x↑'s mask reaches; the conv's product, the increment and the rule run on
-the strips it reaches or a product's factors mark (with `skip`, the rolling averages of the others decay
-lazily, sparsify.py; without, on every strip), the others only clear what the last call left set. No
+(LaunchShape: the strip's tiles, warps, programs per SM) and computes which pixels x↑'s mask reaches;
+the conv's product, the increment and the rule run on the strips it reaches or a product's factors mark
+(with `skip`, the rolling averages of the others decay lazily, sparsify.py; without, on every strip), the
+others only clear what the last call left set. No
 conv-mask kernel, no work list, u↑ never stored: one launch where the unfused layer takes three or four
 (conv mask, conv, [unary,] sparsify), and no full-tensor pass.
 """
@@ -28,8 +29,8 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _programs, block_product, block_reach, check_weights,
-                          gemm_weights, weight_strides)
+from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _programs, block_product, block_reach,
+                          check_weights, gemm_weights, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
