@@ -101,6 +101,17 @@ def expand(selected: np.ndarray, spec: TileSpec, shape) -> np.ndarray:
     return out[:, :, :h, :w]
 
 
+def feeding_blocks(in_channels: int, out_channels: int, group: int, spec: TileSpec) -> np.ndarray:
+    """(CB, OCB) bool: input channel block b feeds output channel block o, some channel of b being an input of
+    some channel of o's group (in group 1 every block feeds every block; depthwise, block b feeds block b)."""
+    shares_group = (np.arange(in_channels)[:, None] // (in_channels // group)
+                    == np.arange(out_channels)[None, :] // (out_channels // group))
+    feeds = np.zeros((-(-in_channels // spec.channels), -(-out_channels // spec.channels)), bool)
+    np.logical_or.at(feeds, (np.arange(in_channels)[:, None] // spec.channels,
+                             np.arange(out_channels)[None, :] // spec.channels), shares_group)
+    return feeds
+
+
 def active(mask: np.ndarray) -> np.ndarray:
     return mask != 0
 
@@ -157,5 +168,5 @@ def block_channels(spec: TileSpec, channels: int) -> np.ndarray:
 
 
 __all__ = ["TileSpec", "tile_mask", "pixels_mask", "mask_pixels", "tile_rms", "expand", "active", "reach",
-           "transposed_reach",
+           "transposed_reach", "feeding_blocks",
            "active_fraction", "count", "tile_pixels", "block_channels"]

@@ -48,11 +48,13 @@ def _compile_only():
     JITFunction.run = lambda self, *args, grid, warmup, **kw: run(self, *args, grid=grid, warmup=True, **kw)
 
 
-CONVS = {  # the shapes of tests/test_kernels.py: (C, M, kernel, strides, pads, dilations, transposed)
-    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False),
-    "1x1_wide": (40, 96, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False),
-    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False),
-    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True),
+CONVS = {  # the shapes of tests/test_kernels.py: (C, M, kernel, strides, pads, dilations, transposed, group)
+    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, 1),
+    "1x1_wide": (40, 96, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False, 1),
+    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False, 1),
+    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, 1),
+    "3x3_depthwise": (6, 6, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, 6),
+    "transposed_groups2": (4, 6, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, 2),
 }
 
 
@@ -104,21 +106,22 @@ def variants():
     tile = tiles.TileSpec()
     fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [(("tf32", torch.float32), STRIP)]
     half = [(("ieee", torch.float16), STRIP)]
-    for (name, (c, m, k, s, p, d, transposed)), ((precision, dtype), strip) in itertools.product(
+    for (name, (c, m, k, s, p, d, transposed, g)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), fp32 + half):
         if name != "3x3" and (strip != STRIP or precision == "tf32") or name == "3x3" and strip == 1:
             continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
-        w = gemm_weights(torch.randn(*((c, m) if transposed else (m, c)), *k).to(dtype), transposed)  # the executor's
-        attrs = dict(strides=s, pads=p, dilations=d, group=1, output_padding=(1, 1))
+        w = torch.randn(*((c, m // g) if transposed else (m, c // g)), *k).to(dtype)
+        w = gemm_weights(w, transposed) if g == 1 else w  # the executor's layouts
+        attrs = dict(strides=s, pads=p, dilations=d, group=g, output_padding=(1, 1))
         out_shape = (2, m, 22, 26) if transposed else (2, m, (11 + 2 * p[0] - k[0]) // s[0] + 1,
                                                        (13 + 2 * p[1] - k[1]) // s[1] + 1)
         buffers = ConvBuffers.allocate(xc.shape, out_shape, tile, strip, dtype)
         yield (f"masked_conv {name} {precision} {dtype} strip={strip}",
                lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed,
                                    precision=precision, buffers=buffers))
-        if strip != STRIP:
-            continue
+        if strip != STRIP or g > 1:
+            continue  # (the layer kernels take group 1)
         state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
         keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
         add = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))

@@ -877,6 +877,31 @@ def test_shared_readers_update_each_accumulator_once(executor):
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 
+def test_a_depthwise_conv_keeps_each_channel_blocks_mask_and_the_pointwise_conv_reads_only_the_active(executor):
+    """Depthwise 3x3, Relu, pointwise 1x1 (a MobileNet block), 64 channels in two blocks of 32: a change in
+    the first block's channels reaches only the first block of the depthwise output (its own tile), so the
+    pointwise conv computes that block's 32 channels and not the idle block's; exact against onnxruntime."""
+    from onnx import helper
+    rng = np.random.default_rng(7)
+    inits = [onnx.numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), n)
+             for n, s in (("dw", (64, 1, 3, 3)), ("pw", (16, 64, 1, 1)))]
+    nodes = [helper.make_node("Conv", ["x", "dw"], ["d"], name="depthwise", group=64, pads=[1] * 4),
+             helper.make_node("Relu", ["d"], ["r"]), helper.make_node("Conv", ["r", "pw"], ["out"], name="pointwise")]
+    graph = helper.make_graph(nodes, "separable", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 64, 8, 8])],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [1, 16, 8, 8])], inits)
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
+    x = rng.standard_normal((1, 64, 8, 8)).astype(np.float32)
+    moved = x.copy()
+    moved[0, 3:20, 5, 6] += 1.0  # channels of the first block, one pixel: its 3x3 reach stays in tile (1, 1)
+    rows = validate(session, [{"x": x}, {"x": moved}])
+    layers = {l.node: l for l in session.history[-1].layers}
+    assert layers["depthwise"].active_tiles == layers["pointwise"].active_tiles == 1
+    assert layers["pointwise"].executed_flops == 2 * 16 * 32 * 16  # tile pixels x block channels x outputs
+    rows += validate(session, random_walk({"x": (1, 64, 8, 8)}, 2, 0.05, seed=4))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
 # ---------------------------------------------------------------- properties
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(0.01, 1.0), st.integers(1, 12))

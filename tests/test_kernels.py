@@ -183,31 +183,36 @@ def test_sparsify_with_skip_reads_only_marked_strips_and_keeps_the_rule(gate):
             torch.testing.assert_close(y, reference.sparsify(x, *ref, threshold, weight, TILE)[0], rtol=1e-5, atol=1e-6)
 
 
-CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding)
-    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None),
-    "1x1": (6, 3, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False, None),
-    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False, None),
-    "1x3_asym_pad": (4, 5, (1, 3), (1, 1), (0, 1, 0, 0), (1, 1), False, None),
-    "3x3_dilated": (5, 6, (3, 3), (1, 1), (2, 2, 2, 2), (2, 2), False, None),
-    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, (1, 1)),
+CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_padding, group)
+    "3x3": (5, 7, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None, 1),
+    "1x1": (6, 3, (1, 1), (1, 1), (0, 0, 0, 0), (1, 1), False, None, 1),
+    "5x5_stride2": (3, 4, (5, 5), (2, 2), (2, 2, 2, 2), (1, 1), False, None, 1),
+    "1x3_asym_pad": (4, 5, (1, 3), (1, 1), (0, 1, 0, 0), (1, 1), False, None, 1),
+    "3x3_dilated": (5, 6, (3, 3), (1, 1), (2, 2, 2, 2), (2, 2), False, None, 1),
+    "transposed_stride2": (5, 4, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, (1, 1), 1),
+    # grouped: a group's channels straddle the 4-channel blocks (one output block fed by two input blocks)
+    "3x3_groups2": (6, 8, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None, 2),
+    "3x3_depthwise_stride2": (9, 9, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), False, None, 9),
+    "5x5_depthwise_x2_dilated": (5, 10, (5, 5), (1, 1), (4, 4, 4, 4), (2, 2), False, None, 5),
+    "transposed_groups2_stride2": (4, 6, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, (1, 1), 2),
 }
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("name", sorted(CONVS))
 def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
-    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
+    c, m, kernel, strides, pads, dilations, transposed, out_pad, group = CONVS[name]
     rng = np.random.default_rng(len(name) * 7 + len(activity))
     shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)  # the interpreter is slow: keep outputs small
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
-    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1)
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=group)
     if transposed:
         attrs["output_padding"] = out_pad
-        w = rng.standard_normal((c, m) + kernel).astype(np.float32)
+        w = rng.standard_normal((c, m // group) + kernel).astype(np.float32)
         out_hw = [s * (i - 1) + op + d * (k - 1) + 1 - b - e for i, k, s, d, op, b, e in
                   zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
     else:
-        w = rng.standard_normal((m, c) + kernel).astype(np.float32)
+        w = rng.standard_normal((m, c // group) + kernel).astype(np.float32)
         out_hw = [(i + b + e - d * (k - 1) - 1) // s + 1 for i, k, s, d, b, e in
                   zip(shape[2:], kernel, strides, dilations, pads[:2], pads[2:])]
     out_shape = (2, m, *out_hw)
@@ -552,7 +557,7 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
 
 def _layer_case(name: str, rng):
     """A fused layer's conv from CONVS on a batch of 2: (input shape, attrs, weights, output shape, transposed)."""
-    c, m, kernel, strides, pads, dilations, transposed, out_pad = CONVS[name]
+    c, m, kernel, strides, pads, dilations, transposed, out_pad, _ = CONVS[name]
     shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)
     attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1, output_padding=out_pad or (0, 0))
     w = rng.standard_normal(((c, m) if transposed else (m, c)) + kernel).astype(np.float32)

@@ -297,7 +297,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1],
-        *_geometry(attrs), *weight_strides(w, transposed), threshold, rolling_weight, float(alpha),
+        *_geometry(attrs, kernel, grouped=False), *weight_strides(w, transposed), threshold, rolling_weight, float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,

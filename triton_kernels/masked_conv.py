@@ -98,16 +98,64 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
 
 
 @triton.jit
+def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
+                    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
+                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, TRANSPOSED: tl.constexpr):
+    """acc (pixels, output channels m) plus a grouped conv's sums: output m takes the CG input channels of its
+    group (grp = m // MG), loading only their marked pixels; one product a kernel position and channel of the
+    group (no tl.dot: a depthwise conv has one input channel an output). The weights' element (input channel
+    ci of the group, output m) at ci * WS_C + grp * WS_G + (m - grp * MG) * WS_M + ky * WS_KH + kx * WS_KW."""
+    grp = m // MG
+    w_base = grp * WS_G + (m - grp * MG) * WS_M
+    for ci in range(CG):
+        c = grp * CG + ci
+        for ky in tl.static_range(KH):
+            for kx in tl.static_range(KW):
+                iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+                load_ok = (valid & inside)[:, None] & m_ok[None, :]
+                marked = _marked(in_mask_ptr, n, (c // CHANNELS)[None, :], CB, ITH, ITW, iy[:, None], ix[:, None],
+                                 load_ok, TILE_H, TILE_W)
+                xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None], mask=marked != 0,
+                             other=0.0)
+                wv = tl.load(w_ptr + w_base + ci * WS_C + ky * WS_KH + kx * WS_KW, mask=m_ok, other=0.0)
+                acc += xv.to(tl.float32) * wv.to(tl.float32)[None, :]
+    return acc
+
+
+@triton.jit
+def _fed_by(ocb, M, CG, MG, CHANNELS: tl.constexpr):
+    """The input channel blocks lo..hi that feed output channel block ocb: those of its groups' channels."""
+    lo = (ocb * CHANNELS // MG) * CG // CHANNELS
+    hi = ((tl.minimum((ocb + 1) * CHANNELS, M) - 1) // MG * CG + CG - 1) // CHANNELS
+    return lo, hi
+
+
+@triton.jit
+def _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW, OTH, OTW,
+                  SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
+                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
+    """The output pixels that input blocks lo..hi reach; stores each block's reach of each tile."""
+    reached = tl.zeros(inside.shape, tl.int32)
+    for cb in range(lo, hi + 1):
+        block = block_reach(in_mask_ptr, n[:, None, None], cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL,
+                            DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+        tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
+                 mask=tile_ok)
+        reached = reached | block
+    return reached
+
+
+@triton.jit
 def _conv_mask_kernel(
     # pointers
     in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, strips_ptr,
     # sizes
-    H, W, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS,
+    C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS, CG, MG,
     # geometry
     SH, SW, PT, PL, DH, DW,
     # meta
-    KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr,
-    STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
+    KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
+    TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
 ):
     # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
     t = tl.arange(0, BLOCK_S * STRIP)
@@ -120,21 +168,25 @@ def _conv_mask_kernel(
     oy = (th * TILE_H)[:, None, None] + tl.arange(0, TILE_H)[None, :, None]
     ox = (tw * TILE_W)[:, None, None] + tl.arange(0, TILE_W)[None, None, :]
     inside = tile_ok[:, None, None] & (oy < HO) & (ox < WO)
-    n3 = n[:, None, None]
-    reached = tl.zeros((BLOCK_S * STRIP, TILE_H, TILE_W), tl.int32)
-    for cb in range(CB):
-        block = block_reach(in_mask_ptr, n3, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH, KW,
-                            TILE_H, TILE_W, TRANSPOSED)
-        tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
-                 mask=tile_ok)
-        reached = reached | block
-    bits = tile_bits(reached, TILE_H, TILE_W)
-    for ocb in range(OCB):
-        tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
+    if GROUPED:  # each output block the pixels its own input blocks reach
+        any_bits = tl.zeros(tw.shape, tl.int32)
+        for ocb in range(OCB):
+            lo, hi = _fed_by(ocb, M, CG, MG, CHANNELS)
+            reached = _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
+                                    ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+            bits = tile_bits(reached, TILE_H, TILE_W)
+            tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
+            any_bits = any_bits | bits
+    else:  # every input block feeds every output block: one mask for all
+        reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
+                                ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+        any_bits = tile_bits(reached, TILE_H, TILE_W)
+        for ocb in range(OCB):
+            tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
     if LIST:  # the conv's work list: strips reached now (compute) or written last call (store their zeros)
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
         s_ok = s < STRIPS
-        strip_reached = tl.max(tl.reshape((bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
+        strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
         listed = ((strip_reached | tl.load(written_ptr + s, mask=s_ok, other=0)) != 0) & s_ok
         tl.store(written_ptr + s, strip_reached.to(tl.int8), mask=s_ok)
         position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0)
@@ -144,20 +196,21 @@ def _conv_mask_kernel(
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, reach_ptr, count_ptr, strips_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, count_ptr, strips_ptr,
     # sizes
-    C, H, W, M, HO, WO, CB, ITH, ITW, OTH, OTW,
+    C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, M_STEP,
     # geometry, weight strides
-    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
+    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-    STRIP: tl.constexpr,
+    STRIP: tl.constexpr, GROUPED: tl.constexpr,
 ):
     # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
     p = tl.arange(0, TILE_H * TILE_W * STRIP)
-    m = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
+    m = tl.program_id(1) * M_STEP + tl.arange(0, BLOCK_M)  # grouped: output channel block program_id(1)
+    m_ok = (tl.arange(0, BLOCK_M) < M_STEP) & (m < M)
     for i in range(tl.program_id(0), tl.load(count_ptr), tl.num_programs(0)):
         entry = tl.load(strips_ptr + i)
         strip = entry // 2
@@ -170,15 +223,22 @@ def _masked_conv_kernel(
         inside = (oy < HO) & (ox < WO)
         tile_inside = tw < OTW
         acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
-        if entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
+        if entry % 2 != 0 and GROUPED:  # this block's tiles that its own input blocks reach
+            block_tiles = tl.load(out_mask_ptr + ((n * OCB + tl.program_id(1)) * OTH + th) * OTW + tw,
+                                  mask=tile_inside, other=0)
+            if tl.max(block_tiles, axis=0) != 0:
+                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
+                                      ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
+                                      TILE_H, TILE_W, CHANNELS, TRANSPOSED)
+        elif entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
             for cb in range(CB):  # an unreached tile of a reached strip loads nothing: exact zeros
                 tiles_reached = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
                 if tl.max(tiles_reached, axis=0) != 0:
-                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m < M, C, H, W, M,
+                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
                                         TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
-                 mask=inside[:, None] & (m[None, :] < M))
+                 mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
@@ -207,12 +267,21 @@ def check_weights(kernel: str, w: torch.Tensor, x: torch.Tensor) -> None:
                                f"{x.dtype} on {x.device} (x's)")
 
 
-def _geometry(attrs):
+def _geometry(attrs, kernel="masked_conv", grouped=True):
     strides, pads, dilations = attrs["strides"], attrs["pads"], attrs["dilations"]
-    if len(strides) != 2 or attrs.get("group", 1) != 1:
-        raise KernelInputError(f"masked_conv: 2-D convolutions with group 1 only (got {len(strides)}-D, "
-                               f"group {attrs.get('group', 1)})")
+    if len(strides) != 2 or not grouped and attrs.get("group", 1) != 1:
+        raise KernelInputError(f"{kernel}: 2-D convolutions{'' if grouped else ' with group 1 only'} (got "
+                               f"{len(strides)}-D, group {attrs.get('group', 1)})")
     return strides[0], strides[1], pads[0], pads[1], dilations[0], dilations[1]
+
+
+def _groups(attrs, in_channels: int, out_channels: int, kernel: str) -> tuple[int, int, int]:
+    """(group, input channels per group, outputs per group)."""
+    g = attrs.get("group", 1)
+    if g < 1 or in_channels % g or out_channels % g:
+        raise KernelInputError(f"{kernel}: group {g} does not divide {in_channels} input and {out_channels} "
+                               "output channels")
+    return g, in_channels // g, out_channels // g
 
 
 @dataclass
@@ -258,13 +327,15 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
     if tuple(b.out_mask.shape) != tile.grid(out_shape) or b.reach.shape[1] != cb:
         raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
                                f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
+    g, cg, mg = _groups(attrs, in_shape[1], out_shape[1], "conv_mask")
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
     _conv_mask_kernel[(triton.cdiv(b.strips.numel(), block_s),)](
         in_mask, b.out_mask, b.reach, b.written, b.count, b.strips,
-        in_shape[2], in_shape[3], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, b.strips.numel(),
-        *_geometry(attrs),
-        KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, TRANSPOSED=transposed,
-        STRIP=b.strip, BLOCK_S=block_s, LIST=listing,
+        in_shape[1], in_shape[2], in_shape[3], out_shape[1], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
+        b.strips.numel(), cg, mg,
+        *_geometry(attrs, "conv_mask"),
+        KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
+        TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing,
     )
     return b.out_mask, b.reach
 
@@ -282,24 +353,32 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     check_tensors("masked_conv", dtype=x.dtype, x=x)
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
-    m = w.shape[1] if transposed else w.shape[0]
-    if (w.shape[0] if transposed else w.shape[1]) != c:
-        raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels")
+    m = out_shape[1]
+    g, cg, mg = _groups(attrs, c, m, "masked_conv")
+    if tuple(w.shape[:2]) != ((c, mg) if transposed else (m, cg)):
+        raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels to {m} "
+                               f"outputs in {g} group{'s' if g > 1 else ''}")
     b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
     if b.out.dtype not in (x.dtype, torch.float32):
         raise KernelInputError(f"masked_conv: 'out' is {b.out.dtype}; it takes x's dtype ({x.dtype}) or float32")
     check_tensors("masked_conv", dtype=b.out.dtype, shape=out_shape, out=b.out)
     conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
-    _, _, oth, otw = b.out_mask.shape
-    block_m = max(16, min(64, triton.next_power_of_2(m)))
-    _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), triton.cdiv(m, block_m))](
-        x, w, b.out, in_mask, b.reach, b.count, b.strips,
-        c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, oth, otw,
-        *_geometry(attrs), *weight_strides(w, transposed),
+    _, ocb, oth, otw = b.out_mask.shape
+    # group 1: blocks of 16-64 outputs, tl.dot; grouped: one output channel block a program, its mask's
+    if g > 1:
+        block_m, m_step, blocks = triton.next_power_of_2(tile.channels), tile.channels, ocb
+    else:
+        block_m = m_step = max(16, min(64, triton.next_power_of_2(m)))
+        blocks = triton.cdiv(m, block_m)
+    ws_c, ws_m, ws_kh, ws_kw = weight_strides(w, transposed)
+    _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), blocks)](
+        x, w, b.out, in_mask, b.out_mask, b.reach, b.count, b.strips,
+        c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, cg, mg, m_step,
+        *_geometry(attrs), ws_c, cg * ws_c if transposed else mg * ws_m, ws_m, ws_kh, ws_kw,
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
-        PRECISION=precision, STRIP=b.strip,
+        PRECISION=precision, STRIP=b.strip, GROUPED=g > 1,
     )
     return b.out, b.out_mask, b.reach
 

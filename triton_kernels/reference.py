@@ -74,13 +74,16 @@ def _reached_pixels(marked: torch.Tensor, out_shape, kernel, attrs, transposed: 
 
 
 def conv_mask(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False):
-    """(output mask, reach) as the Triton kernel writes them."""
+    """(output mask, reach) as the Triton kernel writes them: each output channel takes the pixels the blocks
+    of its group's input channels reach, each output block the union of its channels'."""
     reached = _reached_pixels(mask_pixels(in_mask, tile, in_shape[2], in_shape[3]), out_shape, kernel, attrs,
                               transposed)
-    per_tile = _edge_bits(_blocks(reached.any(dim=1, keepdim=True), _one_block(tile))[:, 0], tile)
-    _, ocb, _, _ = tile.grid(out_shape)
+    n, c, m, group = in_shape[0], in_shape[1], out_shape[1], attrs.get("group", 1)
+    per_channel = reached.repeat_interleave(tile.channels, dim=1)[:, :c]  # each input channel's block's
+    per_output = per_channel.reshape(n, group, c // group, *reached.shape[2:]).any(dim=2)
+    per_output = per_output.repeat_interleave(m // group, dim=1)
     reach = _blocks(reached, _one_block(tile)).any(dim=-1).any(dim=-2).to(torch.int32)
-    return per_tile[:, None].expand(-1, ocb, -1, -1).contiguous(), reach
+    return _edge_bits(_blocks(per_output, tile), tile), reach
 
 
 def _one_block(tile):
@@ -91,17 +94,18 @@ def masked_conv(x, w, in_mask, out_shape, attrs, tile, transposed=False):
     """(y↑, output mask, reach): the conv of the marked pixels only, on the reached tiles only."""
     marked = mask_pixels(in_mask, tile, x.shape[2], x.shape[3])
     x = torch.where(marked.repeat_interleave(tile.channels, dim=1)[:, : x.shape[1]], x, 0.0)
-    pads = attrs["pads"]
+    pads, group = attrs["pads"], attrs.get("group", 1)
     if transposed:
-        y = F.conv_transpose2d(x, w, stride=attrs["strides"], dilation=attrs["dilations"],
+        y = F.conv_transpose2d(x, w, stride=attrs["strides"], dilation=attrs["dilations"], groups=group,
                                output_padding=attrs.get("output_padding", (0, 0)))
         y = y[..., pads[0]:y.shape[2] - pads[2], pads[1]:y.shape[3] - pads[3]]
     else:
         y = F.conv2d(F.pad(x, (pads[1], pads[3], pads[0], pads[2])), w, stride=attrs["strides"],
-                     dilation=attrs["dilations"])
+                     dilation=attrs["dilations"], groups=group)
     out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed)
-    area = (out_mask[:, :1] != 0).repeat_interleave(tile.height, 2).repeat_interleave(tile.width, 3)
-    return y * area[..., : out_shape[2], : out_shape[3]], out_mask, reach
+    area = (out_mask != 0).repeat_interleave(tile.channels, 1).repeat_interleave(tile.height, 2)
+    area = area.repeat_interleave(tile.width, 3)
+    return y * area[:, : out_shape[1], : out_shape[2], : out_shape[3]], out_mask, reach
 
 
 def unary_increment(op, x, acc, alpha=0.0, update=False):

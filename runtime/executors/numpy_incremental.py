@@ -140,10 +140,12 @@ def _conv_work(pairs: np.ndarray, spec, out_hw, in_channels: int, per_pixel: int
     return int(2 * macs * per_pixel)
 
 
-def _conv_output_mask(out_pixels: np.ndarray, spec, out_shape) -> np.ndarray:
-    """The reached pixels' mask, the same for every output channel block (a conv mixes all channels)."""
-    per_tile = tiles.pixels_mask(out_pixels, spec)
-    return np.broadcast_to(per_tile[:, None], (out_shape[0], spec.grid(out_shape)[1]) + per_tile.shape[1:]).copy()
+def _conv_output_mask(reached: np.ndarray, spec, out_shape, group: int, in_channels: int) -> np.ndarray:
+    """(N, CB, HO, WO) bool, the output pixels each input block reaches -> the output mask: each output block
+    the reached pixels of the input blocks that feed it (in group 1 all of them: the same for every block)."""
+    feeds = tiles.feeding_blocks(in_channels, out_shape[1], group, spec).astype(np.float32)
+    pixels = np.moveaxis(np.tensordot(reached.astype(np.float32), feeds, axes=([1], [0])), -1, 1) > 0
+    return tiles.pixels_mask(pixels.reshape((-1,) + pixels.shape[2:]), spec).reshape(spec.grid(out_shape))
 
 
 def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec, in_mask: np.ndarray):
@@ -151,7 +153,9 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
 
     Returns (y↑, output mask, executed FLOPs). An output tile is computed when
     its receptive field meets a pixel the input mask marks (row and column bit
-    set) in some channel block; the work counted is, per computed output tile,
+    set) in some channel block; each output channel block's mask keeps the
+    pixels that the blocks feeding it reach (all blocks in group 1; in a
+    depthwise conv, its own block). The work counted is, per computed output tile,
     its pixels x the channels of every input block with a marked pixel in the
     tile's receptive field x (outputs per group) x kernel size.
     """
@@ -163,8 +167,8 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
     x = _marked_only(x, marked, spec)
     rf = tiles.reach(marked, (kh, kw), a["strides"], a["pads"], a["dilations"],
                      (ho, wo))  # (N, CB, Ho, Wo): the block has a marked pixel in the window
-    out_mask = _conv_output_mask(rf.any(axis=1), spec, out_shape)
-    out_tiles = out_mask[:, 0] != 0
+    out_mask = _conv_output_mask(rf, spec, out_shape, g, c)
+    out_tiles = np.any(out_mask != 0, axis=1)
     n_i, h_i, w_i = np.nonzero(_tile_area(out_tiles, spec, ho, wo))
     y = np.zeros(out_shape, np.float32)
     if out_tiles.mean() >= 0.3:  # the dense conv, faster here than the gather: an unreached window sums to 0
@@ -182,7 +186,8 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
 def masked_conv_transpose(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles.TileSpec,
                           in_mask: np.ndarray):
     """ConvTranspose of an increment (no bias), input-stationary: each marked input (channel block, tile)
-    scatters into the output pixels its kernel positions reach, and only those tiles are active.
+    scatters into the output pixels its kernel positions reach, and only those tiles are active (in the
+    output blocks it feeds).
     Returns (y↑, output mask, executed FLOPs: marked input tiles' pixels x block channels x outputs per
     group x kernel size)."""
     a = node.attrs
@@ -190,9 +195,9 @@ def masked_conv_transpose(node: Node, x: np.ndarray, w: np.ndarray, out_shape, s
     ho, wo = out_shape[2:]
     marked = tiles.mask_pixels(in_mask, spec, h, wd)
     kernel = w.shape[2:]
-    out_pixels = tiles.transposed_reach(marked.any(axis=1), kernel, a["strides"], a["pads"], a["dilations"], (ho, wo))
-    out_mask = _conv_output_mask(out_pixels, spec, out_shape)
-    area = _tile_area(out_mask[:, 0] != 0, spec, ho, wo)
+    reached = tiles.transposed_reach(marked, kernel, a["strides"], a["pads"], a["dilations"], (ho, wo))
+    out_mask = _conv_output_mask(reached, spec, out_shape, a["group"], c)
+    area = _tile_area(np.any(out_mask != 0, axis=1), spec, ho, wo)
     y = numpy_ref.conv_transpose(node, _marked_only(x, marked, spec), w) * area[:, None]
     flops = _conv_work(in_mask != 0, spec, (h, wd), c, int(np.prod(w.shape[1:])))
     return y.astype(np.float32, copy=False), out_mask, flops

@@ -3,8 +3,7 @@
 It runs the NumPy executor's step (numpy_incremental: the specification) with device hooks: every state
 buffer of the plan lives on the device, allocated once; increments go through the torch op table
 (torch_ref) with the same rules; sparsifiers are the fused sparsify-plus-mask kernel, 2-D convolutions
-and transposed convolutions the masked tile kernels (grouped ones: the conv-mask kernel plus a dense
-torch conv of the increment). Nothing in a step waits for the host, so on CUDA the steady-state step is
+and transposed convolutions the masked tile kernels (grouped and depthwise ones too). Nothing in a step waits for the host, so on CUDA the steady-state step is
 captured once as a CUDA graph and replayed; per-layer stats (`collect_stats`, what the profiler shows)
 need the host and run the same step eagerly. On a CPU it runs under Triton's interpreter
 (TRITON_INTERPRET=1), which is how CI tests it.
@@ -28,7 +27,7 @@ from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
-from ..triton_kernels.masked_conv import ConvBuffers, conv_mask, gemm_weights, masked_conv
+from ..triton_kernels.masked_conv import ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
@@ -141,12 +140,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                                            graph.values[n.outputs[0]].shape, spec, device=self.device)
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage, those convs' weights too
-        kernel_convs = {n.name for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.attrs["group"] == 1
-                        and n.inputs[1] in graph.constants}
+        convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
+        masked_convs = {n.name for n in convs}
+        kernel_convs = {n.name for n in convs if n.attrs["group"] == 1}  # (the layer kernels take these)
         readers = graph.consumers()
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and self._gate_view(n) is not None]
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
-        stored = {v for v, names in self._sparse_readers.items() if names <= kernel_convs and v not in self.output_names}
+        stored = {v for v, names in self._sparse_readers.items() if names <= masked_convs and v not in self.output_names}
         # y↑ and its mask, kept from step to step: a kernel skips the strips its input leaves idle, and
         # clears only what it had set there
         self._sparse_out = {v: torch.zeros(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
@@ -158,8 +158,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._every_unit = {name: torch.ones_like(mask) for name, mask in self._sparse_mask.items()
                             if len(graph.values[name].shape) == 2}
         self._flag_set = torch.full((1,), int(tiles.DENSE_ACTIVE), dtype=torch.int32, device=self.device)
-        self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in graph.nodes
-                         if n.name in kernel_convs and n.inputs[0] in stored}
+        self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in convs if n.inputs[0] in stored}
         # the conv kernels' copy, laid out for their loads (cuDNN keeps the ONNX layout of self._weights)
         self._kernel_weights = {n.name: gemm_weights(self._weights.get(n.name, self._constants[n.inputs[1]]),
                                                      n.op == "ConvTranspose")
@@ -683,19 +682,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
-        if node.name in self._kernel_weights:
-            w = self._kernel_weights[node.name]
-            y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
-                                             self._dot_precision, buffers)
-        else:  # grouped: the mask kernel decides the tiles, torch convolves the increment densely
-            one = {**node.attrs, "group": 1}
-            out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], one, self.spec, transposed, buffers)
-            y = torch.mul(torch_ref.run_node(node, [x, w])[0], self._tile_area(out_mask, out_shape), out=buffers.out)
+        w = self._kernel_weights.get(node.name, self._weights.get(node.name, w))  # (grouped: ONNX's layout)
+        y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
+                                         self._dot_precision, buffers)
         return [y], [out_mask], lambda: self._conv_flops(node, x.shape, w.shape, in_mask, reach, out_shape)
-
-    def _tile_area(self, mask, shape):
-        active = (mask[:, :1] != 0).repeat_interleave(self.spec.height, 2).repeat_interleave(self.spec.width, 3)
-        return active[..., : shape[2], : shape[3]]
 
     def _conv_flops(self, node, x_shape, w_shape, in_mask, reach, out_shape) -> int:
         """Counted as the NumPy specification counts them."""
