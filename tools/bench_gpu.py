@@ -17,7 +17,9 @@
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
     (--weights DIR: distilled weights), both FireNet fixtures on stripes;
 (f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
-    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES.
+    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES;
+(g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
+    cuDNN depthwise conv.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -63,6 +65,8 @@ CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm
                  ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", STRIP, "onnx")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
+DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
+DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, "onnx"), ("fp16", STRIP, "onnx")]
 
 
 def _variant(precision: str, strip: int, layout: str) -> str:
@@ -82,7 +86,7 @@ def _sparse_increment(c, h, w, fraction, rng) -> torch.Tensor:
     return (torch.randn(1, c, h, w) * area).float().cuda().contiguous()
 
 
-def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1) -> tuple[float, str]:
+def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1, groups=1) -> tuple[float, str]:
     """The fastest of cuDNN fp32, TF32 and fp16 channels-last on this conv."""
     torch.backends.cudnn.benchmark = True
     results = {}
@@ -92,26 +96,29 @@ def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1) -> tuple[float, str]
             xx, ww = x.half().to(memory_format=torch.channels_last), w.half().to(memory_format=torch.channels_last)
         else:
             xx, ww = x, w
-        results[name] = _ms(lambda: F.conv2d(xx, ww, padding=padding))
+        results[name] = _ms(lambda: F.conv2d(xx, ww, padding=padding, groups=groups))
     torch.backends.cudnn.allow_tf32 = False
     name = min(results, key=results.get)
     return results[name], name
 
 
-def bench_masked_conv(quick: bool) -> list[dict]:
+def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
+    """(a), or (g) with `depthwise`."""
     rng = np.random.default_rng(0)
     rows = []
-    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
-    for c, m, h, wd in QUICK_SHAPES if quick else SHAPES:
-        w = (torch.randn(m, c, 3, 3, device="cuda") * 0.1).contiguous()
-        dense_ms, dense_kind = best_cudnn(torch.randn(1, c, h, wd, device="cuda"), w)
+    shapes = (DEPTHWISE_SHAPES[:1] if quick else DEPTHWISE_SHAPES) if depthwise else QUICK_SHAPES if quick else SHAPES
+    for c, m, h, wd in shapes:
+        group = c if depthwise else 1
+        attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=group)
+        w = (torch.randn(m, c // group, 3, 3, device="cuda") * 0.1).contiguous()
+        dense_ms, dense_kind = best_cudnn(torch.randn(1, c, h, wd, device="cuda"), w, groups=group)
         for fraction in QUICK_FRACTIONS if quick else FRACTIONS:
             x = _sparse_increment(c, h, wd, fraction, rng)
             mask = torch_tile_mask(x, TILE)
             out_shape = (1, m, h, wd)
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
-            ref = F.conv2d(x, w, padding=1)
-            for precision, strip, layout in CONV_VARIANTS:
+            ref = F.conv2d(x, w, padding=1, groups=group)
+            for precision, strip, layout in DEPTHWISE_VARIANTS if depthwise else CONV_VARIANTS:
                 storage = torch.float16 if precision == "fp16" else torch.float32
                 xs, ws = x.to(storage), w.to(storage)
                 ws = gemm_weights(ws) if layout == "gemm" else ws
@@ -123,7 +130,7 @@ def bench_masked_conv(quick: bool) -> list[dict]:
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
-            row["computed_tiles"] = float((buffers.out_mask[:, 0] != 0).float().mean())
+            row["computed_tiles"] = float((buffers.out_mask != 0).float().mean())
             rows.append(row)
     return rows
 
@@ -484,7 +491,7 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcdef", help="which benchmarks: a, b, c, d, e, f (default abcdef)")
+    parser.add_argument("--parts", default="abcdefg", help="which benchmarks: a-g (default all)")
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
@@ -538,6 +545,11 @@ PARTS = [
      ["network", "strip", "num_warps", "programs_per_sm", "precision", "captured_step_ms", "kernel_ms_per_step",
       "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
+    ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
+     "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",
+     ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
+     + [f"{_variant(*v)}_{what}" for v in DEPTHWISE_VARIANTS for what in ("ms", "speedup")]
+     + [f"{p}_s{STRIP}_onnx_rel_err" for p in ("ieee", "fp16")]),
 ]
 
 
