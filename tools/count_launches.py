@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from . import run_tool  # noqa: E402
 
-LAUNCHERS = {"conv_gate": 1, "conv_unary": 1, "masked_conv": 2, "conv_mask": 1, "sparsify": 1, "binary_increment": 1,
+LAUNCHERS = {"conv_gate": 1, "conv_unary": 1, "masked_conv": 2, "sparsify": 1, "binary_increment": 1,
              "unary_increment": 1, "tile_mask": 1, "product_sum_increment": 1, "concat": 1, "input_increment": 1}
 METADATA_OPS = {"view", "_unsafe_view", "reshape", "empty", "empty_like", "empty_strided", "new_empty", "as_strided",
                 "slice", "select", "expand", "alias", "detach", "lift_fresh", "unsqueeze", "squeeze", "permute",
