@@ -98,7 +98,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
 
 
 @triton.jit
-def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
+def _grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
                     SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, TRANSPOSED: tl.constexpr):
     """acc (pixels, output channels m) plus a grouped conv's sums: output m takes the CG input channels of its
@@ -227,7 +227,7 @@ def _masked_conv_kernel(
             block_tiles = tl.load(out_mask_ptr + ((n * OCB + tl.program_id(1)) * OTH + th) * OTW + tw,
                                   mask=tile_inside, other=0)
             if tl.max(block_tiles, axis=0) != 0:
-                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
+                acc = _grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
                                       ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
                                       TILE_H, TILE_W, CHANNELS, TRANSPOSED)
         elif entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
