@@ -44,6 +44,9 @@ def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = Tr
     from ..executors import triton_incremental
     from ..executors.numpy_incremental import NumpyIncrementalExecutor
     from ..incremental import IncrementalSession
+    from ..triton_kernels import interpreter
+
+    interpreter.speed_up()  # (what the tests run with)
 
     shapes = {s.name: tuple(d if isinstance(d, int) else size for d in s.shape) for s in model.inputs}
     session = IncrementalSession(model, shapes, threshold=threshold, executor="triton", layer_stats=False)
