@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from evconv import tiles
 from evconv.executors.numpy_incremental import masked_conv as numpy_masked_conv
@@ -232,6 +234,34 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
     if activity == "none":
         assert not out_mask.any() and not y.any()
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(2, 4), st.integers(1, 3), st.integers(1, 3), st.integers(1, 5), st.sampled_from([1, 3]),
+       st.integers(1, 2), st.integers(1, 2), st.booleans(), st.integers(0, 2**31 - 1))
+def test_grouped_masked_conv_on_any_block_alignment_equals_reference_and_spec(group, cg, mg, channels, k, stride,
+                                                                              dilation, transposed, seed):
+    """Groups of cg inputs and mg outputs against channel blocks of 1-5 channels (a group across blocks, a
+    block across groups), with some input channels idle: each output block's mask from its own groups'."""
+    rng = np.random.default_rng(seed)
+    tile, c, m = tiles.TileSpec(4, 4, channels), group * cg, group * mg
+    pad, out_pad = dilation * (k - 1) // 2, stride - 1
+    x = (rng.standard_normal((1, c, 7, 9)) * (rng.random((1, c, 7, 9)) < 0.15)).astype(np.float32)
+    x[:, rng.random(c) < 0.5] = 0
+    attrs = dict(strides=(stride,) * 2, pads=(pad,) * 4, dilations=(dilation,) * 2, group=group,
+                 output_padding=(out_pad,) * 2 if transposed else (0, 0))
+    w = rng.standard_normal(((c, mg) if transposed else (m, cg)) + (k, k)).astype(np.float32)
+    out_hw = [stride * (i - 1) + out_pad + dilation * (k - 1) + 1 - 2 * pad if transposed
+              else (i + 2 * pad - dilation * (k - 1) - 1) // stride + 1 for i in (7, 9)]
+    out_shape, in_mask = (1, m, *out_hw), tiles.tile_mask(x, tile)
+    got = masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, tile, transposed)
+    for a, b in zip(got, reference.masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, tile, transposed)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    spec = numpy_masked_conv_transpose if transposed else numpy_masked_conv
+    y_np, mask_np, _ = spec(Node("ConvTranspose" if transposed else "Conv", "c", [], [], attrs), x, w, out_shape, tile,
+                            in_mask)
+    np.testing.assert_allclose(got[0].cpu().numpy(), y_np, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got[1].cpu().numpy(), mask_np)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
