@@ -238,30 +238,36 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
 
 @settings(max_examples=10, deadline=None)
 @given(st.integers(2, 4), st.integers(1, 3), st.integers(1, 3), st.integers(1, 5), st.sampled_from([1, 3]),
-       st.integers(1, 2), st.integers(1, 2), st.booleans(), st.integers(0, 2**31 - 1))
+       st.integers(1, 2), st.integers(1, 2), st.booleans(), st.booleans(), st.integers(0, 2**31 - 1))
 def test_grouped_masked_conv_on_any_block_alignment_equals_reference_and_spec(group, cg, mg, channels, k, stride,
-                                                                              dilation, transposed, seed):
+                                                                              dilation, transposed, half, seed):
     """Groups of cg inputs and mg outputs against channel blocks of 1-5 channels (a group across blocks, a
-    block across groups), with some input channels idle: each output block's mask from its own groups'."""
+    block across groups), with some input channels idle: each output block's mask from its own groups'; in
+    fp32, or fp16 storage (fp32 sums: the output's rounding only)."""
     rng = np.random.default_rng(seed)
     tile, c, m = tiles.TileSpec(4, 4, channels), group * cg, group * mg
     pad, out_pad = dilation * (k - 1) // 2, stride - 1
-    x = (rng.standard_normal((1, c, 7, 9)) * (rng.random((1, c, 7, 9)) < 0.15)).astype(np.float32)
+    storage = np.float16 if half else np.float32
+    x = (rng.standard_normal((1, c, 7, 9)) * (rng.random((1, c, 7, 9)) < 0.15)).astype(storage).astype(np.float32)
     x[:, rng.random(c) < 0.5] = 0
     attrs = dict(strides=(stride,) * 2, pads=(pad,) * 4, dilations=(dilation,) * 2, group=group,
                  output_padding=(out_pad,) * 2 if transposed else (0, 0))
-    w = rng.standard_normal(((c, mg) if transposed else (m, cg)) + (k, k)).astype(np.float32)
+    w = rng.standard_normal(((c, mg) if transposed else (m, cg)) + (k, k)).astype(storage).astype(np.float32)
     out_hw = [stride * (i - 1) + out_pad + dilation * (k - 1) + 1 - 2 * pad if transposed
               else (i + 2 * pad - dilation * (k - 1) - 1) // stride + 1 for i in (7, 9)]
     out_shape, in_mask = (1, m, *out_hw), tiles.tile_mask(x, tile)
-    got = masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, tile, transposed)
-    for a, b in zip(got, reference.masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, tile, transposed)):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    dtype = torch.float16 if half else torch.float32
+    y, out_mask, reach = masked_conv(_t(x).to(dtype), _t(w).to(dtype), _t(in_mask), out_shape, attrs, tile, transposed)
+    y_ref, mask_ref, reach_ref = reference.masked_conv(_t(x), _t(w), _t(in_mask), out_shape, attrs, tile, transposed)
+    assert y.dtype == dtype
+    torch.testing.assert_close(y.float(), y_ref, rtol=1e-3 if half else 1e-5, atol=1e-2 if half else 1e-5)
+    torch.testing.assert_close(out_mask, mask_ref, rtol=0, atol=0)
+    torch.testing.assert_close(reach, reach_ref, rtol=0, atol=0)
     spec = numpy_masked_conv_transpose if transposed else numpy_masked_conv
     y_np, mask_np, _ = spec(Node("ConvTranspose" if transposed else "Conv", "c", [], [], attrs), x, w, out_shape, tile,
                             in_mask)
-    np.testing.assert_allclose(got[0].cpu().numpy(), y_np, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(got[1].cpu().numpy(), mask_np)
+    np.testing.assert_allclose(y_ref.cpu().numpy(), y_np, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
