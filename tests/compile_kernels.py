@@ -120,8 +120,8 @@ def variants():
         yield (f"masked_conv {name} {precision} {dtype} strip={strip}",
                lambda: masked_conv(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, transposed,
                                    precision=precision, buffers=buffers))
-        if strip != STRIP or g > 1:
-            continue  # (the layer kernels take group 1)
+        if strip != STRIP or transposed and g > 1:
+            continue  # (the grouped layer's own code path is the depthwise one's)
         state = [torch.zeros(out_shape) for _ in range(3)] + [torch.ones(2)]
         keep = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))
         add = (torch.zeros(out_shape), torch.zeros(tile.grid(out_shape), dtype=torch.int32))

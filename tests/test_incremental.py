@@ -880,7 +880,8 @@ def test_shared_readers_update_each_accumulator_once(executor):
 def test_a_depthwise_conv_keeps_each_channel_blocks_mask_and_the_pointwise_conv_reads_only_the_active(executor):
     """Depthwise 3x3, Relu, pointwise 1x1 (a MobileNet block), 64 channels in two blocks of 32: a change in
     the first block's channels reaches only the first block of the depthwise output (its own tile), so the
-    pointwise conv computes that block's 32 channels and not the idle block's; exact against onnxruntime."""
+    pointwise conv computes that block's 32 channels and not the idle block's; exact against onnxruntime,
+    and so is the Triton executor's fast step, whose depthwise layer is one fused kernel."""
     from onnx import helper
     rng = np.random.default_rng(7)
     inits = [onnx.numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), n)
@@ -899,6 +900,10 @@ def test_a_depthwise_conv_keeps_each_channel_blocks_mask_and_the_pointwise_conv_
     assert layers["depthwise"].active_tiles == layers["pointwise"].active_tiles == 1
     assert layers["pointwise"].executed_flops == 2 * 16 * 32 * 16  # tile pixels x block channels x outputs
     rows += validate(session, random_walk({"x": (1, 64, 8, 8)}, 2, 0.05, seed=4))
+    if executor == "triton":  # the fast step: depthwise conv, Relu and the next sparsifier one kernel
+        fast = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor, layer_stats=False)
+        assert fast.executor.fused_layers == {"depthwise", "pointwise"}  # (the second: its output sum)
+        rows += validate(fast, [{"x": x}, {"x": moved}, *random_walk({"x": (1, 64, 8, 8)}, 2, 0.05, seed=5)])
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 

@@ -593,10 +593,10 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
 
 def _layer_case(name: str, rng):
     """A fused layer's conv from CONVS on a batch of 2: (input shape, attrs, weights, output shape, transposed)."""
-    c, m, kernel, strides, pads, dilations, transposed, out_pad, _ = CONVS[name]
+    c, m, kernel, strides, pads, dilations, transposed, out_pad, group = CONVS[name]
     shape = (2, c, 6, 7) if transposed else (2, c, 11, 13)
-    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=1, output_padding=out_pad or (0, 0))
-    w = rng.standard_normal(((c, m) if transposed else (m, c)) + kernel).astype(np.float32)
+    attrs = dict(strides=strides, pads=pads, dilations=dilations, group=group, output_padding=out_pad or (0, 0))
+    w = rng.standard_normal(((c, m // group) if transposed else (m, c // group)) + kernel).astype(np.float32)
     if transposed:
         out_hw = [s * (i - 1) + o + d * (k - 1) + 1 - b - e for i, k, s, d, o, b, e in
                   zip(shape[2:], kernel, strides, dilations, out_pad, pads[:2], pads[2:])]
@@ -612,7 +612,8 @@ def _layer_case(name: str, rng):
     ("5x5_stride2", "corner", "LeakyRelu", "element", False, 4), ("1x3_asym_pad", "random", "Tanh", "tile", True, 4),
     ("3x3_dilated", "random", None, "tile", False, 4), ("transposed_stride2", "random", "Relu", "element", False, 4),
     ("1x1", "all", "Relu", "element", False, 4), ("1x3_asym_pad", "random", "Relu", "tile", True, 1),
-    ("5x5_stride2", "random", "Tanh", "element", False, 2)])
+    ("5x5_stride2", "random", "Tanh", "element", False, 2), ("3x3_groups2", "random", "Relu", "element", True, 4),
+    ("3x3_depthwise_stride2", "one", "Sigmoid", "tile", False, 4)])
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
@@ -667,7 +668,8 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
 
 @pytest.mark.parametrize("name, activities, op, add", [
     ("3x3", ("random", "none", "one"), "Tanh", False), ("5x5_stride2", ("all", "corner"), "Relu", False),
-    ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("random", "none"), None, False)])
+    ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("random", "none"), None, False),
+    ("3x3_depthwise_stride2", ("random", "none", "one"), "Relu", False)])
 def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op, add):
     """A layer with no sparsifier after it (conv -> Tanh -> a graph output) in one kernel: v↑ and its mask
     as masked_conv then unary_increment give them, the accumulator updated, the output's total summed;
@@ -795,7 +797,7 @@ def test_conv_gate_refuses_what_it_cannot_run():
         conv_gate(torch.ones(1, 4, 8, 8, device=DEVICE), w, mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02)
     with pytest.raises(KernelInputError, match="a fused Abs has no kernel"):
         conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02, unary=("Abs", state[0], 0.0, False))
-    with pytest.raises(KernelInputError, match="group 1 only"):
+    with pytest.raises(KernelInputError, match="do not take 3 input channels to output .* in 3 groups"):
         conv_gate(x, w, mask, (1, 5, 8, 8), {**attrs, "group": 3}, TILE, *state, 0.1, 0.02)
     with pytest.raises(KernelInputError, match="'w' is a 4-D torch.float16 tensor"):
         conv_gate(x, w.half(), mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02)

@@ -29,8 +29,8 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _programs, block_product, block_reach,
-                          check_weights, gemm_weights, weight_strides)
+from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
+                          check_weights, fed_by, gemm_weights, grouped_product, grouped_weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -67,9 +67,9 @@ def _conv_gate_kernel(
     pa_ptr, pa_acc_ptr, pa_mask_ptr, pb_ptr, pb_acc_ptr, pb_mask_ptr, pc_ptr, pc_acc_ptr, pc_mask_ptr, pd_acc_ptr,
     pa_sign, pb_sign, pc_sign,
     # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
-    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST,
+    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST, CG, MG,
     # geometry, weight strides
-    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
+    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
     # rule
     threshold, rolling_weight, alpha,
     # meta
@@ -78,7 +78,7 @@ def _conv_gate_kernel(
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
     STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
-    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr,
+    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -106,14 +106,23 @@ def _conv_gate_kernel(
         pixel_inside = (oy < HO) & (ox < WO)
         product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
         reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
-        for cb in range(CB):  # a block that reaches no pixel of the strip loads nothing
+        if GROUPED:  # the input blocks that feed this output block
+            lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
+        else:
+            lo, hi = 0, CB - 1
+        for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
             block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW,
                                 KH, KW, TILE_H, TILE_W, TRANSPOSED)
             if tl.max(block, axis=0) != 0:
                 reached = reached | block
-                product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
-                                        C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
-                                        KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+                if not GROUPED:
+                    product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
+                                            C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
+                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+        if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
+            product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
+                                       CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
+                                       KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED)
         offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
                                            CHANNELS, STRIP)
         units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
@@ -256,12 +265,16 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     check_tensors(kernel, dtype=x.dtype, x=x)
     check_weights(kernel, w, x)
     n, c, h, wd = x.shape
-    m = w.shape[1] if transposed else w.shape[0]
+    group = attrs.get("group", 1)
+    if paired and group != 1:
+        raise KernelInputError(f"{kernel}: a paired layer takes convs of group 1 (got group {group})")
+    m = w.shape[1] * group if transposed else w.shape[0]
     first = m - paired[0].shape[1] if paired else m  # the output channels of `out` (paired: and its padding)
-    if (w.shape[0] if transposed else w.shape[1]) != c or (n, first) != (out_shape[0], _padded(out_shape[1], tile)
-                                                                      if paired else out_shape[1]):
+    if (w.shape[0] if transposed else w.shape[1] * group) != c or \
+            (n, first) != (out_shape[0], _padded(out_shape[1], tile) if paired else out_shape[1]):
         raise KernelInputError(f"{kernel}: weights {tuple(w.shape)} do not take {c} input channels to output "
-                               f"{tuple(out_shape)}")
+                               f"{tuple(out_shape)} in {group} group{'s' if group > 1 else ''}")
+    group, cg, mg = _groups(attrs, c, m, kernel)
     check_tensors(kernel, dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
     op, acc, alpha, update = unary or ("", out, 0.0, False)
     if unary is not None:
@@ -296,15 +309,16 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
-        out_shape[1],
-        *_geometry(attrs, kernel, grouped=False), *weight_strides(w, transposed), threshold, rolling_weight, float(alpha),
+        out_shape[1], cg, mg,
+        *_geometry(attrs, kernel), *grouped_weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
+        float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=LAUNCH.strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
-        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], num_warps=LAUNCH.num_warps,
+        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1, num_warps=LAUNCH.num_warps,
     )
     return out, mask
 

@@ -98,7 +98,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
 
 
 @triton.jit
-def _grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
+def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
                     SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, TRANSPOSED: tl.constexpr):
     """acc (pixels, output channels m) plus a grouped conv's sums: output m takes the CG input channels of its
@@ -123,7 +123,7 @@ def _grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok,
 
 
 @triton.jit
-def _fed_by(ocb, M, CG, MG, CHANNELS: tl.constexpr):
+def fed_by(ocb, M, CG, MG, CHANNELS: tl.constexpr):
     """The input channel blocks lo..hi that feed output channel block ocb: those of its groups' channels."""
     lo = (ocb * CHANNELS // MG) * CG // CHANNELS
     hi = ((tl.minimum((ocb + 1) * CHANNELS, M) - 1) // MG * CG + CG - 1) // CHANNELS
@@ -171,7 +171,7 @@ def _conv_mask_kernel(
     if GROUPED:  # each output block the pixels its own input blocks reach
         any_bits = tl.zeros(tw.shape, tl.int32)
         for ocb in range(OCB):
-            lo, hi = _fed_by(ocb, M, CG, MG, CHANNELS)
+            lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
             reached = _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
                                     ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
             bits = tile_bits(reached, TILE_H, TILE_W)
@@ -227,7 +227,7 @@ def _masked_conv_kernel(
             block_tiles = tl.load(out_mask_ptr + ((n * OCB + tl.program_id(1)) * OTH + th) * OTW + tw,
                                   mask=tile_inside, other=0)
             if tl.max(block_tiles, axis=0) != 0:
-                acc = _grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
+                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
                                       ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
                                       TILE_H, TILE_W, CHANNELS, TRANSPOSED)
         elif entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
@@ -252,6 +252,13 @@ def weight_strides(w: torch.Tensor, transposed: bool) -> tuple[int, int, int, in
     return sc, sm, w.stride(2), w.stride(3)
 
 
+def grouped_weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
+    """The strides along (input channel of a group, group, output of a group, ky, kx), for groups of cg
+    input and mg output channels (group 1: cg = C, mg = M, the group's stride unused)."""
+    sc, sm, skh, skw = weight_strides(w, transposed)
+    return sc, cg * sc if transposed else mg * sm, sm, skh, skw
+
+
 def gemm_weights(w: torch.Tensor, transposed: bool = False) -> torch.Tensor:
     """w with its shape kept and its memory laid out (KH, KW, C, M): the (input block, output block) slice a
     kernel position loads is then contiguous along the output channels, one coalesced load instead of a
@@ -267,11 +274,10 @@ def check_weights(kernel: str, w: torch.Tensor, x: torch.Tensor) -> None:
                                f"{x.dtype} on {x.device} (x's)")
 
 
-def _geometry(attrs, kernel="masked_conv", grouped=True):
+def _geometry(attrs, kernel="masked_conv"):
     strides, pads, dilations = attrs["strides"], attrs["pads"], attrs["dilations"]
-    if len(strides) != 2 or not grouped and attrs.get("group", 1) != 1:
-        raise KernelInputError(f"{kernel}: 2-D convolutions{'' if grouped else ' with group 1 only'} (got "
-                               f"{len(strides)}-D, group {attrs.get('group', 1)})")
+    if len(strides) != 2:
+        raise KernelInputError(f"{kernel}: 2-D convolutions only (got {len(strides)}-D)")
     return strides[0], strides[1], pads[0], pads[1], dilations[0], dilations[1]
 
 
@@ -371,11 +377,10 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     else:
         block_m = m_step = max(16, min(64, triton.next_power_of_2(m)))
         blocks = triton.cdiv(m, block_m)
-    ws_c, ws_m, ws_kh, ws_kw = weight_strides(w, transposed)
     _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), blocks)](
         x, w, b.out, in_mask, b.out_mask, b.reach, b.count, b.strips,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, cg, mg, m_step,
-        *_geometry(attrs), ws_c, cg * ws_c if transposed else mg * ws_m, ws_m, ws_kh, ws_kw,
+        *_geometry(attrs), *grouped_weight_strides(w, transposed, cg, mg),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1,

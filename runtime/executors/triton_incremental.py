@@ -141,12 +141,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage, those convs' weights too
         convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
-        masked_convs = {n.name for n in convs}
-        kernel_convs = {n.name for n in convs if n.attrs["group"] == 1}  # (the layer kernels take these)
+        kernel_convs = {n.name for n in convs}
         readers = graph.consumers()
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and self._gate_view(n) is not None]
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
-        stored = {v for v, names in self._sparse_readers.items() if names <= masked_convs and v not in self.output_names}
+        stored = {v for v, names in self._sparse_readers.items() if names <= kernel_convs and v not in self.output_names}
         # y↑ and its mask, kept from step to step: a kernel skips the strips its input leaves idle, and
         # clears only what it had set there
         self._sparse_out = {v: torch.zeros(graph.values[v].shape, dtype=storage if v in stored else torch.float32,
@@ -159,10 +158,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                             if len(graph.values[name].shape) == 2}
         self._flag_set = torch.full((1,), int(tiles.DENSE_ACTIVE), dtype=torch.int32, device=self.device)
         self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in convs if n.inputs[0] in stored}
-        # the conv kernels' copy, laid out for their loads (cuDNN keeps the ONNX layout of self._weights)
-        self._kernel_weights = {n.name: gemm_weights(self._weights.get(n.name, self._constants[n.inputs[1]]),
-                                                     n.op == "ConvTranspose")
-                                for n in graph.nodes if n.name in kernel_convs and self._constants[n.inputs[1]].ndim == 4}
+        # the conv kernels' copy, laid out for their tl.dot loads (cuDNN keeps the ONNX layout of self._weights,
+        # and so do the grouped kernels, which load one weight an output)
+        self._kernel_weights = {n.name: gemm_weights(w, n.op == "ConvTranspose") if n.attrs["group"] == 1 else w
+                                for n in convs if self._constants[n.inputs[1]].ndim == 4
+                                for w in [self._weights.get(n.name, self._constants[n.inputs[1]])]}
         # a unary kernel's increment, or a Concat kernel's, that only a sparsifier reads is computed inside
         # that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
         producers = graph.producers()
@@ -682,7 +682,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
-        w = self._kernel_weights.get(node.name, self._weights.get(node.name, w))  # (grouped: ONNX's layout)
+        w = self._kernel_weights.get(node.name, w)
         y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
                                          self._dot_precision, buffers)
         return [y], [out_mask], lambda: self._conv_flops(node, x.shape, w.shape, in_mask, reach, out_shape)
@@ -965,7 +965,7 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
 
 def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
     """{first conv: second layer} for pairs of layers with no sparsifier, Add nor graph output, whose convs
-    (not transposed) read one value with the same attributes and weight shapes but for their output
+    (not transposed, group 1) read one value with the same attributes and weight shapes but for their output
     channels, each to the same unary op updating its accumulator alike: in graph order, each layer in one
     pair at most."""
     index = {node.name: i for i, node in enumerate(graph.nodes)}
@@ -976,7 +976,7 @@ def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
                 unary.op, unary.attrs.get("alpha", 0.0), unary.inputs[0] in updates[unary.name])
 
     candidates = sorted((layer for layer in layers if layer.sparsifier is None and layer.unary is not None
-                         and layer.add is None and layer.conv.op == "Conv"
+                         and layer.add is None and layer.conv.op == "Conv" and layer.conv.attrs["group"] == 1
                          and layer.result.outputs[0] not in graph.outputs), key=lambda l: index[l.kernel_node.name])
     pairs, taken = {}, set()
     for i, first in enumerate(candidates):
@@ -1038,13 +1038,13 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
 
 
 def _factor_layer(graph: Graph, group: ProductSum, layers) -> Layer | None:
-    """The layer with a unary op and no sparsifier, Add nor graph output whose result is a factor of the
-    product sum that only its product reads, if any."""
+    """The layer (of a group-1 conv) with a unary op and no sparsifier, Add nor graph output whose result is a
+    factor of the product sum that only its product reads, if any."""
     readers = graph.consumers()
     factors = {v for product, v, _ in group.factors
                if v not in graph.outputs and [r.name for r in readers.get(v, ())] == [product.name]}
     return next((layer for layer in layers if layer.sparsifier is None and layer.unary is not None and layer.add is None
-                 and layer.result.outputs[0] in factors), None)
+                 and layer.conv.attrs["group"] == 1 and layer.result.outputs[0] in factors), None)
 
 
 def _carried_states(graph: Graph, state_map, input_masks, product_sums) -> dict[str, str]:
