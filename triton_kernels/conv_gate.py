@@ -2,7 +2,8 @@
 fusion of conv epilogue, increment and sparsifier (issue [GPU executor]); `conv_unary`, the same kernel for a
 layer with no sparsifier after it (the unary's increment is the result). Per output strip:
 
-    u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo)
+    u↑ = conv(x↑, w) at the output pixels x↑'s mask reaches        (masked_conv.py's product, pixel-precise halo;
+                                                                    grouped: each output block from its groups')
        [+ a↑ on the tiles a↑'s mask marks                           (a residual Add between conv and unary)]
     v↑ = f(acc + u↑) - f(acc), acc += u↑ if asked                   (when a unary op sits between; else v↑ = u↑)
     y↑, residual, rolling, scale, mask: the sparsifier's rule on v↑ (sparsify.py)

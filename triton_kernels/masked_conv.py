@@ -13,7 +13,9 @@ runtime/executors/numpy_incremental.py):
   for each kernel position, loads only the marked pixels (conditioned fetch); a strip listed only because
   the previous call wrote it stores zeros.
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
-divides. Groups > 1 are not handled here (the executor convolves those densely).
+divides. A grouped (or depthwise) conv gives each output channel block the mask of the input blocks of its
+groups (`fed_by`), and its conv program, one output block, sums each output's group channels without
+`tl.dot` (`grouped_product`: a depthwise output has one input channel).
 """
 from __future__ import annotations
 
