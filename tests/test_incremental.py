@@ -888,8 +888,9 @@ def test_a_depthwise_conv_keeps_each_channel_blocks_mask_and_the_pointwise_conv_
              for n, s in (("dw", (64, 1, 3, 3)), ("pw", (16, 64, 1, 1)))]
     nodes = [helper.make_node("Conv", ["x", "dw"], ["d"], name="depthwise", group=64, pads=[1] * 4),
              helper.make_node("Relu", ["d"], ["r"]), helper.make_node("Conv", ["r", "pw"], ["out"], name="pointwise")]
-    graph = helper.make_graph(nodes, "separable", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 64, 8, 8])],
-                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [1, 16, 8, 8])], inits)
+    x_info, out_info = (helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, [1, c, 8, 8])
+                        for name, c in (("x", 64), ("out", 16)))
+    graph = helper.make_graph(nodes, "separable", [x_info], [out_info], inits)
     model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
     session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
     x = rng.standard_normal((1, 64, 8, 8)).astype(np.float32)

@@ -3,10 +3,10 @@
 It runs the NumPy executor's step (numpy_incremental: the specification) with device hooks: every state
 buffer of the plan lives on the device, allocated once; increments go through the torch op table
 (torch_ref) with the same rules; sparsifiers are the fused sparsify-plus-mask kernel, 2-D convolutions
-and transposed convolutions the masked tile kernels (grouped and depthwise ones too). Nothing in a step waits for the host, so on CUDA the steady-state step is
-captured once as a CUDA graph and replayed; per-layer stats (`collect_stats`, what the profiler shows)
-need the host and run the same step eagerly. On a CPU it runs under Triton's interpreter
-(TRITON_INTERPRET=1), which is how CI tests it.
+and transposed convolutions (grouped and depthwise ones too) the masked tile kernels. Nothing in a step
+waits for the host, so on CUDA the steady-state step is captured once as a CUDA graph and replayed;
+per-layer stats (`collect_stats`, what the profiler shows) need the host and run the same step eagerly.
+On a CPU it runs under Triton's interpreter (TRITON_INTERPRET=1), which is how CI tests it.
 """
 from __future__ import annotations
 
