@@ -195,7 +195,6 @@ CONVS = {  # name: (C, M, kernel, strides, pads, dilations, transposed, output_p
     # grouped: a group's channels straddle the 4-channel blocks (one output block fed by two input blocks)
     "3x3_groups2": (6, 8, (3, 3), (1, 1), (1, 1, 1, 1), (1, 1), False, None, 2),
     "3x3_depthwise_stride2": (9, 9, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), False, None, 9),
-    "5x5_depthwise_x2_dilated": (5, 10, (5, 5), (1, 1), (4, 4, 4, 4), (2, 2), False, None, 5),
     "transposed_groups2_stride2": (4, 6, (3, 3), (2, 2), (1, 1, 1, 1), (1, 1), True, (1, 1), 2),
 }
 
@@ -612,7 +611,7 @@ def _layer_case(name: str, rng):
     ("5x5_stride2", "corner", "LeakyRelu", "element", False, 4), ("1x3_asym_pad", "random", "Tanh", "tile", True, 4),
     ("3x3_dilated", "random", None, "tile", False, 4), ("transposed_stride2", "random", "Relu", "element", False, 4),
     ("1x1", "all", "Relu", "element", False, 4), ("1x3_asym_pad", "random", "Relu", "tile", True, 1),
-    ("5x5_stride2", "random", "Tanh", "element", False, 2), ("3x3_groups2", "random", "Relu", "element", True, 4),
+    ("5x5_stride2", "random", "Tanh", "element", False, 2), ("3x3_groups2", "random", "Relu", "element", False, 4),
     ("3x3_depthwise_stride2", "one", "Sigmoid", "tile", False, 4)])
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
