@@ -104,12 +104,11 @@ def expand(selected: np.ndarray, spec: TileSpec, shape) -> np.ndarray:
 def feeding_blocks(in_channels: int, out_channels: int, group: int, spec: TileSpec) -> np.ndarray:
     """(CB, OCB) bool: input channel block b feeds output channel block o, some channel of b being an input of
     some channel of o's group (in group 1 every block feeds every block; depthwise, block b feeds block b)."""
-    shares_group = (np.arange(in_channels)[:, None] // (in_channels // group)
-                    == np.arange(out_channels)[None, :] // (out_channels // group))
-    feeds = np.zeros((-(-in_channels // spec.channels), -(-out_channels // spec.channels)), bool)
-    np.logical_or.at(feeds, (np.arange(in_channels)[:, None] // spec.channels,
-                             np.arange(out_channels)[None, :] // spec.channels), shares_group)
-    return feeds
+    cb, ocb = -(-in_channels // spec.channels), -(-out_channels // spec.channels)
+    shares_group = np.zeros((cb * spec.channels, ocb * spec.channels), bool)  # (padding channels: no group)
+    shares_group[:in_channels, :out_channels] = (np.arange(in_channels)[:, None] // (in_channels // group)
+                                                 == np.arange(out_channels)[None, :] // (out_channels // group))
+    return shares_group.reshape(cb, spec.channels, ocb, spec.channels).any(axis=(1, 3))
 
 
 def active(mask: np.ndarray) -> np.ndarray:

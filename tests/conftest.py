@@ -14,12 +14,11 @@ try:
 except ImportError:
     pass
 
+from evconv.triton_kernels import interpreter  # noqa: E402
+
 from .helpers import INCREMENTAL_EXECUTORS  # noqa: E402
 
-if INCREMENTAL_EXECUTORS[-1] == "triton":
-    from evconv.triton_kernels import interpreter
-
-    interpreter.speed_up()
+interpreter.speed_up()  # (where kernels run in Triton's interpreter)
 
 
 @pytest.fixture(params=INCREMENTAL_EXECUTORS)

@@ -31,7 +31,7 @@ import triton.language as tl
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
-                          check_weights, fed_by, gemm_weights, grouped_product, grouped_weight_strides)
+                          check_weights, fed_by, gemm_weights, grouped_product, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -311,7 +311,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1], cg, mg,
-        *_geometry(attrs, kernel), *grouped_weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
+        *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),

@@ -247,18 +247,13 @@ def _masked_conv_kernel(
         tl.store(count_ptr + 1, 0)
 
 
-def weight_strides(w: torch.Tensor, transposed: bool) -> tuple[int, int, int, int]:
-    """The strides of w along (input channel, output channel, ky, kx): w is (M, C, KH, KW), or (C, M, KH, KW)
-    when transposed, in any memory layout (gemm_weights gives the fast one)."""
+def weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
+    """The strides of w along (input channel of a group, group, output channel of a group, ky, kx), for
+    groups of cg input and mg output channels (group 1: cg = C, mg = M, the group's stride unused): w is
+    (M, cg, KH, KW), or (C, mg, KH, KW) when transposed, in any memory layout (gemm_weights gives the fast
+    one)."""
     sc, sm = (w.stride(0), w.stride(1)) if transposed else (w.stride(1), w.stride(0))
-    return sc, sm, w.stride(2), w.stride(3)
-
-
-def grouped_weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
-    """The strides along (input channel of a group, group, output of a group, ky, kx), for groups of cg
-    input and mg output channels (group 1: cg = C, mg = M, the group's stride unused)."""
-    sc, sm, skh, skw = weight_strides(w, transposed)
-    return sc, cg * sc if transposed else mg * sm, sm, skh, skw
+    return sc, cg * sc if transposed else mg * sm, sm, w.stride(2), w.stride(3)
 
 
 def gemm_weights(w: torch.Tensor, transposed: bool = False) -> torch.Tensor:
@@ -382,7 +377,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), blocks)](
         x, w, b.out, in_mask, b.out_mask, b.reach, b.count, b.strips,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, cg, mg, m_step,
-        *_geometry(attrs), *grouped_weight_strides(w, transposed, cg, mg),
+        *_geometry(attrs), *weight_strides(w, transposed, cg, mg),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1,
