@@ -25,7 +25,7 @@ if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
 from evconv.triton_kernels import reference  # noqa: E402
-from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,  # noqa: E402,E501
+from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,  # noqa: E402,E501
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels._common import KernelInputError  # noqa: E402
 from evconv.triton_kernels.masked_conv import ConvBuffers, conv_mask, gemm_weights, masked_conv  # noqa: E402
@@ -450,6 +450,31 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
     want, want_mask = concat(_t(a), product, TILE)
     for g, w in zip((y, mask, *got_accs), (want, want_mask, *want_accs)):
         torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
+def test_concat_reads_three_inputs_and_nearest_resizes_of_them_without_copies(activity):
+    """Channels 3 + 5 + 2 at 9 x 23: the first input read through a nearest Resize (rows and columns from
+    5 x 12, any source indices, repeated and out of order), the third too, the second as is; or two inputs,
+    the second resized: torch.cat of the gathered inputs and its tile mask, bit for bit."""
+    rng = np.random.default_rng(len(activity) + 17)
+    small, full = (2, 3, 5, 12), (2, 5, 9, 23)
+    a, d = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in (small, (2, 2, 4, 7)))
+    b = (rng.standard_normal(full) * _activity(activity, full, rng)).astype(np.float32)
+    a_rows, d_rows = np.minimum(np.arange(9) // 2, 4), rng.integers(0, 4, 9)
+    a_cols, d_cols = np.minimum(np.arange(23) // 2, 11), rng.integers(0, 7, 23)
+    resized_a = Resized(_t(a), *(_t(i.astype(np.int32)) for i in (a_rows, a_cols)))
+    resized_d = Resized(_t(d), *(_t(i.astype(np.int32)) for i in (d_rows, d_cols)))
+    for parts, want in (((resized_a, _t(b), resized_d), [a[:, :, a_rows][..., a_cols], b, d[:, :, d_rows][..., d_cols]]),
+                        ((_t(b), resized_d), [b, d[:, :, d_rows][..., d_cols]])):
+        y, mask = concat(*parts[:2], TILE, d=parts[2] if len(parts) > 2 else None)
+        want = np.concatenate(want, axis=1)
+        np.testing.assert_array_equal(y.cpu().numpy(), want)
+        np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(want, TILE))
+    with pytest.raises(KernelInputError, match=r"concat: 'a' \(2, 3, 9, 23\) and 'b' \(2, 5, 9, 22\)"):
+        concat(Resized(_t(a), resized_a.rows, resized_a.cols[:23]), _t(b[..., :22].copy()), TILE)
+    with pytest.raises(KernelInputError, match="concat: 'd's rows' is torch.int64"):
+        concat(_t(b), _t(b), TILE, d=Resized(_t(d), _t(d_rows), resized_d.cols))
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

@@ -1,7 +1,8 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, an
-input's increment with its mask and the previous input advanced, a channel Concat of two increments with
-its mask, the increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul
-with its output mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g:
+input's increment with its mask and the previous input advanced, a channel Concat of two or three
+increments with its mask (an input may be read through a nearest Resize of its rows and columns), the
+increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its output
+mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g:
 four nodes' increments in one pass) (DESIGN.md section 2):
 
     y↑ = f(x_acc + x↑) - f(x_acc)             on the tiles the input mask marks, 0 elsewhere
@@ -51,8 +52,10 @@ def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, T
 
 
 @triton.jit
-def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, CA, C, H, W,
+def _concat_kernel(a_ptr, b_ptr, d_ptr, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr,
+                   a_rows, a_cols, b_rows, b_cols, d_rows, d_cols, CA, CAB, C, H, W, HA, WA, HB, WB, HD, WD,
                    CB, TH, TW, TS, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
+                   RESIZE_A: tl.constexpr, RESIZE_B: tl.constexpr, RESIZE_D: tl.constexpr,
                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
                    STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
@@ -60,10 +63,27 @@ def _concat_kernel(a_ptr, b_ptr, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, 
     if PRODUCT:  # b is the product b·q (a ConvGRU's reset h·r): its increment by the product rule
         y = concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
                                 n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
-    else:
-        y = concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
+    else:  # channels below CA from a, below CAB from b, the rest from d
+        c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+        h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
+        w = (tw * TILE_W)[None, None, :, None] + tl.arange(0, TILE_W)[None, None, None, :]
+        a = part_load(a_ptr, a_rows, a_cols, n, c, CA, HA, WA, h, w, H, W, inside & (c < CA), RESIZE_A)
+        b = part_load(b_ptr, b_rows, b_cols, n, c - CA, CAB - CA, HB, WB, h, w, H, W,
+                      inside & (c >= CA) & (c < CAB), RESIZE_B)
+        d = part_load(d_ptr, d_rows, d_cols, n, c - CAB, C - CAB, HD, WD, h, w, H, W, inside & (c >= CAB), RESIZE_D)
+        y = tl.where(c < CA, a, tl.where(c < CAB, b, d))
     tl.store(y_ptr + offsets, y, mask=inside)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
+
+
+@triton.jit
+def part_load(ptr, rows_ptr, cols_ptr, n, c, CP, HP, WP, h, w, H, W, on, RESIZE: tl.constexpr):
+    """A Concat input (N, CP, HP, WP) at its channels c and the output's pixels (h, w): itself or, the input
+    of a nearest Resize, at source row rows[h] and column cols[w]."""
+    if RESIZE:
+        h = tl.load(rows_ptr + h, mask=h < H, other=0)
+        w = tl.load(cols_ptr + w, mask=w < W, other=0)
+    return tl.load(ptr + ((n * CP + c) * HP + h) * WP + w, mask=on, other=0.0)
 
 
 @triton.jit
@@ -261,23 +281,57 @@ def input_increment(x: torch.Tensor, previous: torch.Tensor, tile, difference: b
     return y, mask
 
 
-def concat(a: torch.Tensor, b: torch.Tensor | None, tile, out: torch.Tensor | None = None,
-           mask: torch.Tensor | None = None, product: tuple[Factor, Factor] | None = None):
-    """(torch.cat((a, b), 1), its tile mask) of two NCHW float32 tensors, in one pass. `product` = two
-    Factors b, q instead of b (their increments, accumulators, masks and updates; signs 1): the second
+class Resized(NamedTuple):
+    """A Concat input read through a nearest Resize of its rows and columns: x (N, C, h, w) at source row
+    rows[i] and column cols[j] of each output pixel (int32, each in bounds: the executor's plan)."""
+    x: torch.Tensor
+    rows: torch.Tensor
+    cols: torch.Tensor
+
+
+def concat(a: torch.Tensor | Resized, b: torch.Tensor | Resized | None, tile, out: torch.Tensor | None = None,
+           mask: torch.Tensor | None = None, product: tuple[Factor, Factor] | None = None,
+           d: torch.Tensor | Resized | None = None):
+    """(torch.cat((a, b[, d]), 1), its tile mask) of NCHW float32 tensors, in one pass; each input may be a
+    Resized (read through its nearest Resize: no copy of it is made). `product` = two Factors b, q instead of
+    b (their increments, accumulators, masks and updates; signs 1; two inputs, none resized): the second
     input is the product b·q, its increment by the product rule (binary_increment's Mul)."""
     check_tile("concat", tile)
     b_factor, q_factor = product or (None, None)
     if product is not None:
+        if isinstance(a, Resized) or d is not None:
+            raise KernelInputError("concat: a product's Concat has two inputs, none resized")
         b = check_product("concat", product, tile)
-    shape = concat_shape("concat", a, b)
-    out = torch.empty(shape, dtype=a.dtype, device=a.device) if out is None else out
-    mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=a.device) if mask is None else mask
-    factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (b, mask, b, b, mask)
+    named = {name: part for name, part in (("a", a), ("b", b), ("d", d)) if part is not None}
+    check_tensors("concat", **{name: getattr(part, "x", part) for name, part in named.items()})
+    parts = [_part("concat", name, part) for name, part in named.items()]
+    shape = concat_shape("concat", **{name: seen for name, (*_, seen) in zip(named, parts)})
+    ca, cab = (shape[1] - sum(seen[1] for *_, seen in parts[k:]) for k in (1, 2))
+    parts += parts[-1:] * (3 - len(parts))  # (a stand-in d: no channel reads it)
+    out = torch.empty(shape, dtype=torch.float32, device=parts[0][0].device) if out is None else out
+    check_tensors("concat", out=out, shape=shape)
+    mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=out.device) if mask is None else mask
+    x = parts[1][0]
+    factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (x, mask, x, x, mask)
     grid, sizes, meta = grid_args(out, tile)
-    _concat_kernel[grid](a, b, out, mask, *factors, a.shape[1], *sizes, PRODUCT=product is not None,
-                         **product_updates(b_factor, q_factor), **meta)
+    indices = (i for _, rows, cols, _, _ in parts for i in (rows, cols))
+    _concat_kernel[grid](*(x for x, *_ in parts), out, mask, *factors, *indices,
+                         ca, cab, *sizes[:3], *(n for x, *_ in parts for n in x.shape[2:]), *sizes[3:],
+                         PRODUCT=product is not None, **product_updates(b_factor, q_factor),
+                         **{f"RESIZE_{k}": resized for k, (*_, resized, _) in zip("ABD", parts)}, **meta)
     return out, mask
+
+
+def _part(kernel: str, name: str, part: torch.Tensor | Resized):
+    """(x, rows, cols, resized, the shape the Concat sees) of a Concat input; rows and cols stand-ins where
+    it is not resized."""
+    if not isinstance(part, Resized):
+        return part, part, part, False, tuple(part.shape)
+    check_tensors(kernel, dtype=torch.int32, **{f"{name}'s rows": part.rows, f"{name}'s cols": part.cols})
+    if part.x.ndim != 4 or part.rows.ndim != 1 or part.cols.ndim != 1:
+        raise KernelInputError(f"{kernel}: '{name}' is resized from {tuple(part.x.shape)} by rows "
+                               f"{tuple(part.rows.shape)} and cols {tuple(part.cols.shape)}; expected NCHW and 1-D indices")
+    return part.x, part.rows, part.cols, True, (*part.x.shape[:2], part.rows.numel(), part.cols.numel())
 
 
 def check_product(kernel: str, product: tuple[Factor, Factor], tile) -> torch.Tensor:
@@ -295,13 +349,13 @@ def product_updates(b: Factor | None, q: Factor | None) -> dict[str, bool]:
     return dict(UPDATE_B=bool(b and b.update), UPDATE_Q=bool(q and q.update and q.acc.data_ptr() != b.acc.data_ptr()))
 
 
-def concat_shape(kernel: str, a: torch.Tensor, b: torch.Tensor) -> tuple[int, ...]:
-    """The shape of the channel Concat of a and b, checked."""
-    check_tensors(kernel, a=a, b=b)
-    if a.ndim != 4 or b.ndim != 4 or a.shape[:1] + a.shape[2:] != b.shape[:1] + b.shape[2:]:
-        raise KernelInputError(f"{kernel}: 'a' {tuple(a.shape)} and 'b' {tuple(b.shape)} are not NCHW tensors that "
-                               "differ in channels only")
-    return (a.shape[0], a.shape[1] + b.shape[1], *a.shape[2:])
+def concat_shape(kernel: str, **shapes) -> tuple[int, ...]:
+    """The shape of the channel Concat of inputs of these shapes ({name: shape}), checked."""
+    first = next(iter(shapes.values()))
+    if any(len(s) != 4 or s[:1] + s[2:] != first[:1] + first[2:] for s in shapes.values()):
+        listed = " and ".join(f"'{name}' {tuple(s)}" for name, s in shapes.items())
+        raise KernelInputError(f"{kernel}: {listed} are not NCHW tensors that differ in channels only")
+    return (first[0], sum(s[1] for s in shapes.values()), *first[2:])
 
 
 def unary_increment(op: str, x: torch.Tensor, acc: torch.Tensor, mask: torch.Tensor, tile, alpha: float = 0.0,
