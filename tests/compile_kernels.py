@@ -23,7 +23,7 @@ from triton.runtime.jit import JITFunction
 
 from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
-from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
+from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
@@ -94,6 +94,9 @@ def variants():
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         yield f"concat {tile}", lambda: concat(x, x[:, :5].clone(), tile)
         yield f"concat of a product {tile}", lambda: concat(x, None, tile, product=factors)
+        rows, cols = (torch.arange(n, dtype=torch.int32) // 2 for n in x.shape[2:])
+        small = Resized(x[:, :, ::2, ::2].contiguous(), rows, cols)
+        yield f"concat of three, two resized {tile}", lambda: concat(small, x, tile, d=small)
         for difference in (False, True):
             yield f"input_increment difference={difference} {tile}", lambda: input_increment(x, x.clone(), tile, difference)
         for update in (False, True):

@@ -663,9 +663,9 @@ def test_a_state_read_after_its_new_value_is_not_carried():
     assert np.linalg.norm(theirs["late"]) > 0
 
 
-def _decoder_model():
+def _decoder_model(up2_mode: str = "nearest"):
     """conv -> ReLU -> MaxPool -> conv -> ReLU, both upsampled by Resize and concatenated with the first ReLU
-    (three inputs: the torch Concat) -> conv: a UNet decoder's shape, 8 x 12."""
+    (three inputs) -> conv: a UNet decoder's shape, 8 x 12."""
     from onnx import helper, numpy_helper
     rng = np.random.default_rng(0)
     inits = [numpy_helper.from_array((rng.standard_normal(s) * 0.3).astype(np.float32), n)
@@ -678,7 +678,7 @@ def _decoder_model():
              helper.make_node("Conv", ["p", "w1"], ["b"], name="mid", **pads),
              helper.make_node("Relu", ["b"], ["br"], name="mid_relu"),
              helper.make_node("Resize", ["br", "", "scales"], ["u"], name="up", mode="nearest"),
-             helper.make_node("Resize", ["p", "", "scales"], ["u2"], name="up2", mode="nearest"),
+             helper.make_node("Resize", ["p", "", "scales"], ["u2"], name="up2", mode=up2_mode),
              helper.make_node("Concat", ["u", "ar", "u2"], ["c"], name="cat", axis=1),
              helper.make_node("Conv", ["c", "w2"], ["out"], name="dec", **pads)]
     graph = helper.make_graph(nodes, "decoder", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 3, 8, 12])],
@@ -686,23 +686,30 @@ def _decoder_model():
     return ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
 
 
-def test_a_fast_step_makes_no_mask_that_nothing_reads():
-    """Without layer stats a Resize read only by a torch Concat (which makes its own mask from its data) gets
-    no tile-mask kernel; the MaxPool's mask, which a sparsifier kernel reads, and the Concat's still do; the
-    outputs stay the NumPy executor's (t_p 0.1)."""
+@pytest.mark.parametrize("up2_mode", ["nearest", "linear"])
+def test_a_decoders_resizes_run_inside_its_concat_kernel_and_no_mask_is_made_that_nothing_reads(up2_mode):
+    """Without layer stats a decoder's nearest Resizes, which only its three-input Concat reads, run inside
+    the Concat's kernel (no launch, no copy of theirs); a linear one through torch, with no tile-mask kernel
+    (the Concat kernel makes its mask from its data); the MaxPool's mask, which a sparsifier kernel reads,
+    still gets one. The outputs stay the NumPy executor's (t_p 0.1), steps with layer stats (every node on
+    its own) interleaved."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.tools.count_launches import count_by_node
 
-    model = _decoder_model()
+    model = _decoder_model(up2_mode)
     launches = count_by_node(model, threshold=0.1)
-    assert launches["pool", "tile_mask"] == launches["cat", "tile_mask"] == 1, launches
-    assert not any(node in ("up", "up2") and kernel == "tile_mask" for node, kernel in launches), launches
-    frames = list(random_walk({"x": (1, 3, 8, 12)}, 4, 0.3, seed=5))
+    assert launches["pool", "tile_mask"] == launches["cat", "concat"] == 1, launches
+    resizes = {kernel for node, kernel in launches if node in ("up", "up2")}
+    assert (resizes == set()) if up2_mode == "nearest" else (resizes and all(k.startswith("torch ") for k in resizes)), \
+        launches
+    assert not any(kernel in ("tile_mask", "torch cat") for node, kernel in launches if node != "pool"), launches
+    frames = list(random_walk({"x": (1, 3, 8, 12)}, 6, 0.3, seed=5))
     spec = IncrementalSession(model, threshold=0.1)
     fast = IncrementalSession(model, threshold=0.1, executor="triton", layer_stats=False)
-    assert fast.executor._unread_masks.keys() == {"u", "u2"}
-    for f in frames:
+    assert fast.executor._unread_masks.keys() == (set() if up2_mode == "nearest" else {"u2"})
+    for k, f in enumerate(frames):
+        fast.executor.collect_stats = k % 3 == 2
         np.testing.assert_allclose(fast.step(f)["out"], spec.step(f)["out"], rtol=1e-5, atol=1e-5)
 
 

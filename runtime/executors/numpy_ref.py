@@ -304,19 +304,27 @@ def _nearest_index(coords, rounding):
     }[rounding]
 
 
+def nearest_sources(attrs: dict, shape) -> dict[int, np.ndarray]:
+    """{axis: the source index of each output index} of a nearest Resize of a tensor of this shape, for the
+    axes it resizes."""
+    return {axis: np.clip(_nearest_index(resize_source_coords(attrs["coordinate_transformation_mode"], out_len, in_len,
+                                                              scale), attrs["nearest_mode"]), 0, in_len - 1).astype(np.int64)
+            for axis, (in_len, out_len, scale) in enumerate(zip(shape, attrs["sizes"], attrs["scales"]))
+            if in_len != out_len or scale != 1.0}
+
+
 @op("Resize")
 def resize(node, x):
     a = node.attrs
     y = x
+    if a["mode"] == "nearest":
+        for axis, index in nearest_sources(a, x.shape).items():
+            y = np.take(y, index, axis=axis)
+        return y
     for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
         if in_len == out_len and scale == 1.0:
             continue
-        coords = resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
-        if a["mode"] == "nearest":
-            idx = np.clip(_nearest_index(coords, a["nearest_mode"]), 0, in_len - 1).astype(np.int64)
-            y = np.take(y, idx, axis=axis)
-            continue
-        coords = np.clip(coords, 0, in_len - 1)
+        coords = np.clip(resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale), 0, in_len - 1)
         lo = np.floor(coords).astype(np.int64)
         hi = np.minimum(lo + 1, in_len - 1)
         w = (coords - lo).astype(np.float32).reshape((-1,) + (1,) * (x.ndim - axis - 1))

@@ -214,17 +214,14 @@ def pad(node, x):
 @op("Resize")
 def resize(node, x):
     a = node.attrs
-    resized = [(axis, in_len, out_len, scale) for axis, (in_len, out_len, scale)
-               in enumerate(zip(x.shape, a["sizes"], a["scales"])) if in_len != out_len or scale != 1.0]
-    coords = {axis: numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale)
-              for axis, in_len, out_len, scale in resized}
     if a["mode"] == "nearest":
-        sources = {axis: np.clip(numpy_ref._nearest_index(coords[axis], a["nearest_mode"]), 0, in_len - 1)
-                   for axis, in_len, _, _ in resized}
-        return _gather(x, sources)
+        return _gather(x, numpy_ref.nearest_sources(a, x.shape))
     y = x
-    for axis, in_len, out_len, scale in resized:
-        source = np.clip(coords[axis], 0, in_len - 1)
+    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
+        if in_len == out_len and scale == 1.0:
+            continue
+        source = np.clip(numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale),
+                         0, in_len - 1)
         lo = np.floor(source).astype(np.int64)
         hi = np.minimum(lo + 1, in_len - 1)
         w = _host_array((source - lo).astype(np.float32), x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))

@@ -22,10 +22,10 @@ import torch
 from .. import tiles
 from ..errors import EvconvError
 from ..ir import Graph, Node
-from . import torch_ref
+from . import numpy_ref, torch_ref
 from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
-from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, binary_increment, concat,
+from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
@@ -124,11 +124,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # Add, Sub, Mul of two variables of one shape: increment and mask (and Mul's updates) in one pass
         self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
                                and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
-        # a channel Concat of two variables: the copy and its tile mask in one pass
+        # a channel Concat of two or three variables: the copy and its tile mask in one pass
         self._concat_kernel = {n.name for n in graph.nodes if n.op == "Concat" and n.attrs["axis"] in (1, -3)
                                and len(graph.values[n.outputs[0]].shape) == 4
                                and np.dtype(graph.values[n.outputs[0]].dtype) == np.float32
-                               and len(graph.variable_inputs(n)) == len(n.inputs) == 2}
+                               and len(graph.variable_inputs(n)) == len(n.inputs) in (2, 3)}
         # values whose mask is their exact tile mask (edge bits of what the concat or input_increment kernel wrote)
         self._exact_masks = {n.outputs[0] for n in graph.nodes if n.name in self._concat_kernel}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
@@ -163,11 +163,17 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._kernel_weights = {n.name: gemm_weights(w, n.op == "ConvTranspose") if n.attrs["group"] == 1 else w
                                 for n in convs if self._constants[n.inputs[1]].ndim == 4
                                 for w in [self._weights.get(n.name, self._constants[n.inputs[1]])]}
-        # a unary kernel's increment, or a Concat kernel's, that only a sparsifier reads is computed inside
-        # that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
+        # a nearest Resize of rows and columns that only a Concat kernel reads is read through by that kernel
+        # in the fast step (a UNet decoder's upsampled inputs): {its output: (node, source rows, source cols)}
+        self._resized = {value: (node, *(to_device(i, self.device) for i in indices)) for value, (node, *indices)
+                         in _read_through_resizes(graph, self._concat_kernel, self.output_names | self.accumulated).items()}
+        self._resize_nodes = {name for name, _, _ in self._resized.values()}
+        # a unary kernel's increment, or a two-input Concat kernel's, that only a sparsifier reads is computed
+        # inside that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
         producers = graph.producers()
         fusable = [(n, producers[n.inputs[0]]) for n in graph.nodes if n.op == "Sparsify"
                    and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel | self._concat_kernel
+                   and len(producers[n.inputs[0]].inputs) == 2 and not set(producers[n.inputs[0]].inputs) & set(self._resized)
                    and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
                    and n.inputs[0] not in self.accumulated]
         self._before = {sparsifier.name: node for sparsifier, node in fusable}
@@ -490,13 +496,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         """Whether the node's increment runs through the torch op table (the specification's generic step)."""
         return (node.op != "Sparsify" and self.rules[node.name].mask is not MaskRule.CONV
                 and not any(node.name in kind for kind in (self._layer_at, self._product_at, self._sparsifier_after,
-                                                           self._binary_kernel, self._concat_kernel, self._unary_kernel)))
+                                                           self._binary_kernel, self._concat_kernel, self._unary_kernel,
+                                                           self._resize_nodes)))
 
     def _masks_unread(self) -> set[str]:
         """The DATA-rule outputs whose masks no reader takes without layer stats: every reader runs through
         torch and makes its own output's mask from its data, or ORs the input masks into a mask none reads."""
         read: set[str] = set()  # (a graph output's mask is read by nothing)
         for node in reversed(self.graph.nodes):
+            if node.name in self._concat_kernel and node.name not in self._sparsifier_after:
+                continue  # (its kernel makes its mask from its data)
             if not self._torch_path(node) or (self.rules[node.name].mask is MaskRule.OR and read & set(node.outputs)):
                 read |= set(self.graph.variable_inputs(node))
         return {v for node in self.graph.nodes if self._torch_path(node) and self.rules[node.name].mask is MaskRule.DATA
@@ -526,6 +535,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if node.op == "Mul":  # its factors, kept for the kernel (they may die before the Add)
                 self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
             x = self.graph.variable_inputs(node)[0]  # a stand-in (an offset's: its variable's increment, unsigned)
+            return [incs[x]], [masks[x]], lambda: 0
+        if node.name in self._resize_nodes and not self.collect_stats:
+            x = node.inputs[0]  # a stand-in: the Concat's kernel reads x through the Resize
             return [incs[x]], [masks[x]], lambda: 0
         if node.name in self._concat_muls and not self.collect_stats:
             self._factors[node.name] = [(incs[v], masks[v]) for v in node.inputs]
@@ -564,7 +576,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if mul is not None and not self.collect_stats:  # (the Mul's increment is a stand-in)
                 y, mask = concat(incs[node.inputs[0]].contiguous(), None, self.spec, product=self._product_factors(mul))
             else:
-                y, mask = concat(*(incs[v].contiguous() for v in node.inputs), self.spec)
+                a, b, *d = (Resized(incs[v].contiguous(), *self._resized[v][1:]) if v in self._resized
+                            and not self.collect_stats else incs[v].contiguous() for v in node.inputs)
+                y, mask = concat(a, b, self.spec, d=d[0] if d else None)
             return [y], [mask], lambda: self._executed_flops(node, mask)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
@@ -1056,6 +1070,21 @@ def _carried_states(graph: Graph, state_map, input_masks, product_sums) -> dict[
     return {s_out: s_in for s_in, s_out in state_map.items()
             if s_in in input_masks and s_out in made_by and graph.values[s_out].shape == graph.values[s_in].shape
             and last_use.get(s_in, -1) <= index[made_by[s_out].name]}
+
+
+def _read_through_resizes(graph: Graph, concat_kernels, kept) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+    """{output: (node, source rows, source cols as int32)} of each nearest Resize of a 4-D tensor's rows and
+    columns whose output only one of these Concat kernels reads, none of `kept` (graph outputs, accumulated)."""
+    readers, found = graph.consumers(), {}
+    for node in graph.nodes:
+        shape, out = graph.values[node.inputs[0]].shape, node.outputs[0]
+        if (node.op != "Resize" or node.attrs["mode"] != "nearest" or len(shape) != 4 or out in kept
+                or [r.name for r in readers.get(out, ())] not in [[c] for c in concat_kernels]):
+            continue
+        sources = numpy_ref.nearest_sources(node.attrs, shape)
+        if sources.keys() <= {2, 3}:
+            found[out] = (node.name, *(sources.get(axis, np.arange(shape[axis])).astype(np.int32) for axis in (2, 3)))
+    return found
 
 
 def _concat_products(graph: Graph, before: dict, binary_kernels, accumulated) -> dict[str, Node]:
