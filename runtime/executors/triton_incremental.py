@@ -173,7 +173,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         producers = graph.producers()
         fusable = [(n, producers[n.inputs[0]]) for n in graph.nodes if n.op == "Sparsify"
                    and n.inputs[0] in producers and producers[n.inputs[0]].name in self._unary_kernel | self._concat_kernel
-                   and len(producers[n.inputs[0]].inputs) == 2 and not set(producers[n.inputs[0]].inputs) & set(self._resized)
+                   and (producers[n.inputs[0]].op != "Concat" or len(producers[n.inputs[0]].inputs) == 2
+                        and not set(producers[n.inputs[0]].inputs) & set(self._resized))
                    and len(readers[n.inputs[0]]) == 1 and n.inputs[0] not in self.output_names
                    and n.inputs[0] not in self.accumulated]
         self._before = {sparsifier.name: node for sparsifier, node in fusable}
