@@ -92,11 +92,11 @@ def variants():
             yield (f"binary {op} update={update} {tile}",
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
-        yield f"concat {tile}", lambda: concat(x, x[:, :5].clone(), tile)
-        yield f"concat of a product {tile}", lambda: concat(x, None, tile, product=factors)
+        yield f"concat {tile}", lambda: concat([x, x[:, :5].clone()], tile)
+        yield f"concat of a product {tile}", lambda: concat([x], tile, product=factors)
         rows, cols = (torch.arange(n, dtype=torch.int32) // 2 for n in x.shape[2:])
         small = Resized(x[:, :, ::2, ::2].contiguous(), rows, cols)
-        yield f"concat of three, two resized {tile}", lambda: concat(small, x, tile, d=small)
+        yield f"concat of five, three resized {tile}", lambda: concat([small, x, small, x[:, :1].clone(), small], tile)
         for difference in (False, True):
             yield f"input_increment difference={difference} {tile}", lambda: input_increment(x, x.clone(), tile, difference)
         for update in (False, True):

@@ -351,7 +351,7 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate, prod
         second = _t(b)
         if product:
             second, _ = binary_increment("Mul", _t(b), _t(q), b_mask, q_mask, TILE, *accs_ref, update_a=True)
-        x, x_mask = concat(_t(a), second, TILE)
+        x, x_mask = concat([_t(a), second], TILE)
         (skip, out, mask), (skip_ref, out_ref, mask_ref) = planned
         parts = dict(concat_product=(Factor(_t(b), accs[0], b_mask, 1.0, True), Factor(_t(q), accs[1], q_mask))
                      ) if product else dict(concat=(_t(b), b_mask))
@@ -432,49 +432,52 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
     rng = np.random.default_rng(len(activity) + 11)
     a, b = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
             for shape in ((2, 3, 9, 23), (2, 6, 9, 23)))
-    y, mask = concat(_t(a), _t(b), TILE)
+    y, mask = concat([_t(a), _t(b)], TILE)
     want = np.concatenate([a, b], axis=1)
     np.testing.assert_array_equal(y.cpu().numpy(), want)
     np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(want, TILE))
     torch.testing.assert_close(mask, reference.tile_mask(torch.cat([_t(a), _t(b)], 1), TILE).to(mask.dtype))
-    with pytest.raises(KernelInputError, match=r"concat: 'a' \(2, 3, 9, 23\) and 'b' \(2, 6, 9, 22\)"):
-        concat(_t(a), _t(b[..., :22].copy()), TILE)
+    with pytest.raises(KernelInputError, match=r"concat: 'part 0' \(2, 3, 9, 23\) and 'part 1' \(2, 6, 9, 22\)"):
+        concat([_t(a), _t(b[..., :22].copy())], TILE)
     # the second input a product b·q, q moving elsewhere (t_p 0's fused reset h·r): as binary Mul, then concat
     q = (rng.standard_normal(b.shape) * _activity("random", b.shape, rng)).astype(np.float32)
     accs = [(rng.standard_normal(b.shape) * 2).astype(np.float32) for _ in range(2)]
     b_mask, q_mask = _t(tiles.tile_mask(b, TILE)), _t(tiles.tile_mask(q, TILE))
     got_accs, want_accs = ([_t(v.copy()) for v in accs] for _ in range(2))
-    y, mask = concat(_t(a), None, TILE, product=(Factor(_t(b), got_accs[0], b_mask, 1.0, True),
+    y, mask = concat([_t(a)], TILE, product=(Factor(_t(b), got_accs[0], b_mask, 1.0, True),
                                                  Factor(_t(q), got_accs[1], q_mask)))
     product, _ = binary_increment("Mul", _t(b), _t(q), b_mask, q_mask, TILE, *want_accs, update_a=True)
-    want, want_mask = concat(_t(a), product, TILE)
+    want, want_mask = concat([_t(a), product], TILE)
     for g, w in zip((y, mask, *got_accs), (want, want_mask, *want_accs)):
         torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
-def test_concat_reads_three_inputs_and_nearest_resizes_of_them_without_copies(activity):
-    """Channels 3 + 5 + 2 at 9 x 23: the first input read through a nearest Resize (rows and columns from
-    5 x 12, any source indices, repeated and out of order), the third too, the second as is; or two inputs,
+def test_concat_reads_any_number_of_inputs_and_nearest_resizes_of_them_without_copies(activity):
+    """Five inputs of 3, 5, 2, 1 and 3 channels at 9 x 23 (channel blocks of 4 that take up to three inputs
+    each): the first and last read through one nearest Resize (rows and columns from 5 x 12), the third
+    through another (any source indices, repeated and out of order), the others as they are; or two inputs,
     the second resized: torch.cat of the gathered inputs and its tile mask, bit for bit."""
     rng = np.random.default_rng(len(activity) + 17)
-    small, full = (2, 3, 5, 12), (2, 5, 9, 23)
-    a, d = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in (small, (2, 2, 4, 7)))
-    b = (rng.standard_normal(full) * _activity(activity, full, rng)).astype(np.float32)
+    a, d = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in ((2, 3, 5, 12), (2, 2, 4, 7)))
+    b, e = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in ((2, 5, 9, 23), (2, 1, 9, 23)))
     a_rows, d_rows = np.minimum(np.arange(9) // 2, 4), rng.integers(0, 4, 9)
     a_cols, d_cols = np.minimum(np.arange(23) // 2, 11), rng.integers(0, 7, 23)
     resized_a = Resized(_t(a), *(_t(i.astype(np.int32)) for i in (a_rows, a_cols)))
     resized_d = Resized(_t(d), *(_t(i.astype(np.int32)) for i in (d_rows, d_cols)))
-    for parts, want in (((resized_a, _t(b), resized_d), [a[:, :, a_rows][..., a_cols], b, d[:, :, d_rows][..., d_cols]]),
-                        ((_t(b), resized_d), [b, d[:, :, d_rows][..., d_cols]])):
-        y, mask = concat(*parts[:2], TILE, d=parts[2] if len(parts) > 2 else None)
+    up_a, up_d = a[:, :, a_rows][..., a_cols], d[:, :, d_rows][..., d_cols]
+    for parts, want in (((resized_a, _t(b), resized_d, _t(e), resized_a), [up_a, b, up_d, e, up_a]),
+                        ((_t(b), resized_d), [b, up_d])):
+        y, mask = concat(parts, TILE)
         want = np.concatenate(want, axis=1)
         np.testing.assert_array_equal(y.cpu().numpy(), want)
         np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(want, TILE))
-    with pytest.raises(KernelInputError, match=r"concat: 'a' \(2, 3, 9, 23\) and 'b' \(2, 5, 9, 22\)"):
-        concat(Resized(_t(a), resized_a.rows, resized_a.cols[:23]), _t(b[..., :22].copy()), TILE)
-    with pytest.raises(KernelInputError, match="concat: 'd's rows' is torch.int64"):
-        concat(_t(b), _t(b), TILE, d=Resized(_t(d), _t(d_rows), resized_d.cols))
+    with pytest.raises(KernelInputError, match=r"concat: 'part 0' \(2, 3, 9, 23\) and 'part 1' \(2, 5, 9, 22\)"):
+        concat([Resized(_t(a), resized_a.rows, resized_a.cols[:23]), _t(b[..., :22].copy())], TILE)
+    with pytest.raises(KernelInputError, match="concat: 'part 2's rows' is torch.int64"):
+        concat([_t(b), _t(b), Resized(_t(d), _t(d_rows), resized_d.cols)], TILE)
+    with pytest.raises(KernelInputError, match="concat: 1 part; a Concat kernel joins two or more"):
+        concat([_t(b)], TILE)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

@@ -1,5 +1,5 @@
 """One-pass kernels for what the torch op table would do in several launches: the tile mask of a tensor, an
-input's increment with its mask and the previous input advanced, a channel Concat of two or three
+input's increment with its mask and the previous input advanced, a channel Concat of two or more
 increments with its mask (an input may be read through a nearest Resize of its rows and columns), the
 increment of a unary nonlinearity with its accumulator, of a two-variable Add, Sub or Mul with its output
 mask, and of a sum of two products (a ConvGRU's (1 - z)·h + z·n, a ConvLSTM's f·c + i·g:
@@ -12,6 +12,7 @@ four nodes' increments in one pass) (DESIGN.md section 2):
 """
 from __future__ import annotations
 
+from itertools import accumulate
 from typing import NamedTuple
 
 import torch
@@ -52,26 +53,27 @@ def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, T
 
 
 @triton.jit
-def _concat_kernel(a_ptr, b_ptr, d_ptr, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr,
-                   a_rows, a_cols, b_rows, b_cols, d_rows, d_cols, CA, CAB, C, H, W, HA, WA, HB, WB, HD, WD,
-                   CB, TH, TW, TS, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
-                   RESIZE_A: tl.constexpr, RESIZE_B: tl.constexpr, RESIZE_D: tl.constexpr,
-                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
-                   STRIP: tl.constexpr):
+def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr,
+                   q_mask_ptr, C, H, W, CB, TH, TW, TS, K: tl.constexpr, RESIZED: tl.constexpr, PRODUCT: tl.constexpr,
+                   UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                   BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
-    if PRODUCT:  # b is the product b·q (a ConvGRU's reset h·r): its increment by the product rule
-        y = concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
-                                n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
-    else:  # channels below CA from a, below CAB from b, the rest from d
+    if PRODUCT:  # the second of two inputs is the product b·q (a ConvGRU's reset h·r): by the product rule
+        y = concat_product_load(parts[0], parts[1], b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
+                                n, cb, th, tw, starts[1], C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
+    else:  # channels starts[j].. starts[j + 1] from input j; a block reads only the inputs it overlaps
         c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
         h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
         w = (tw * TILE_W)[None, None, :, None] + tl.arange(0, TILE_W)[None, None, None, :]
-        a = part_load(a_ptr, a_rows, a_cols, n, c, CA, HA, WA, h, w, H, W, inside & (c < CA), RESIZE_A)
-        b = part_load(b_ptr, b_rows, b_cols, n, c - CA, CAB - CA, HB, WB, h, w, H, W,
-                      inside & (c >= CA) & (c < CAB), RESIZE_B)
-        d = part_load(d_ptr, d_rows, d_cols, n, c - CAB, C - CAB, HD, WD, h, w, H, W, inside & (c >= CAB), RESIZE_D)
-        y = tl.where(c < CA, a, tl.where(c < CAB, b, d))
+        y = tl.zeros((BLOCK_C, TILE_H, STRIP, TILE_W), dtype=tl.float32)
+        for j in tl.static_range(K):
+            first, end = starts[j], starts[j + 1]
+            if (first < cb * CHANNELS + CHANNELS) & (end > cb * CHANNELS):
+                on = inside & (c >= first) & (c < end)
+                part = part_load(parts[j], rows[j], cols[j], n, c - first, end - first, heights[j], widths[j], h, w,
+                                 H, W, on, RESIZED[j])
+                y = tl.where(on, part, y)
     tl.store(y_ptr + offsets, y, mask=inside)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
 
@@ -289,36 +291,36 @@ class Resized(NamedTuple):
     cols: torch.Tensor
 
 
-def concat(a: torch.Tensor | Resized, b: torch.Tensor | Resized | None, tile, out: torch.Tensor | None = None,
-           mask: torch.Tensor | None = None, product: tuple[Factor, Factor] | None = None,
-           d: torch.Tensor | Resized | None = None):
-    """(torch.cat((a, b[, d]), 1), its tile mask) of NCHW float32 tensors, in one pass; each input may be a
-    Resized (read through its nearest Resize: no copy of it is made). `product` = two Factors b, q instead of
-    b (their increments, accumulators, masks and updates; signs 1; two inputs, none resized): the second
-    input is the product b·q, its increment by the product rule (binary_increment's Mul)."""
+def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+           product: tuple[Factor, Factor] | None = None):
+    """(torch.cat(parts, 1), its tile mask) of two or more NCHW float32 tensors, in one pass; each part may be
+    a Resized (read through its nearest Resize: no copy of it is made). `product` = two Factors b, q as the
+    second of two parts (their increments, accumulators, masks and updates; signs 1; `parts` the first
+    alone, not resized): the product b·q, its increment by the product rule (binary_increment's Mul)."""
     check_tile("concat", tile)
     b_factor, q_factor = product or (None, None)
+    parts = list(parts)
     if product is not None:
-        if isinstance(a, Resized) or d is not None:
-            raise KernelInputError("concat: a product's Concat has two inputs, none resized")
-        b = check_product("concat", product, tile)
-    named = {name: part for name, part in (("a", a), ("b", b), ("d", d)) if part is not None}
+        if len(parts) != 1 or isinstance(parts[0], Resized):
+            raise KernelInputError("concat: a product's Concat has one other part, not resized")
+        parts.append(check_product("concat", product, tile))
+    if len(parts) < 2:
+        raise KernelInputError(f"concat: {len(parts)} part; a Concat kernel joins two or more")
+    named = {f"part {k}": part for k, part in enumerate(parts)}
     check_tensors("concat", **{name: getattr(part, "x", part) for name, part in named.items()})
-    parts = [_part("concat", name, part) for name, part in named.items()]
-    shape = concat_shape("concat", **{name: seen for name, (*_, seen) in zip(named, parts)})
-    ca, cab = (shape[1] - sum(seen[1] for *_, seen in parts[k:]) for k in (1, 2))
-    parts += parts[-1:] * (3 - len(parts))  # (a stand-in d: no channel reads it)
-    out = torch.empty(shape, dtype=torch.float32, device=parts[0][0].device) if out is None else out
+    read = [_part("concat", name, part) for name, part in named.items()]
+    shape = concat_shape("concat", **{name: seen for name, (*_, seen) in zip(named, read)})
+    out = torch.empty(shape, dtype=torch.float32, device=read[0][0].device) if out is None else out
     check_tensors("concat", out=out, shape=shape)
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=out.device) if mask is None else mask
-    x = parts[1][0]
-    factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (x, mask, x, x, mask)
+    b = read[1][0]
+    factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (b, mask, b, b, mask)
+    xs, rows, cols, resized, seen = zip(*read)
     grid, sizes, meta = grid_args(out, tile)
-    indices = (i for _, rows, cols, _, _ in parts for i in (rows, cols))
-    _concat_kernel[grid](*(x for x, *_ in parts), out, mask, *factors, *indices,
-                         ca, cab, *sizes[:3], *(n for x, *_ in parts for n in x.shape[2:]), *sizes[3:],
-                         PRODUCT=product is not None, **product_updates(b_factor, q_factor),
-                         **{f"RESIZE_{k}": resized for k, (*_, resized, _) in zip("ABD", parts)}, **meta)
+    _concat_kernel[grid](xs, rows, cols, tuple(accumulate((s[1] for s in seen), initial=0)),
+                         tuple(x.shape[2] for x in xs), tuple(x.shape[3] for x in xs), out, mask, *factors, *sizes,
+                         K=len(xs), RESIZED=resized, PRODUCT=product is not None, **product_updates(b_factor, q_factor),
+                         **meta)
     return out, mask
 
 

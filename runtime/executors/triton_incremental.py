@@ -124,11 +124,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # Add, Sub, Mul of two variables of one shape: increment and mask (and Mul's updates) in one pass
         self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
                                and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
-        # a channel Concat of two or three variables: the copy and its tile mask in one pass
+        # a channel Concat of variables: the copy and its tile mask in one pass
         self._concat_kernel = {n.name for n in graph.nodes if n.op == "Concat" and n.attrs["axis"] in (1, -3)
                                and len(graph.values[n.outputs[0]].shape) == 4
                                and np.dtype(graph.values[n.outputs[0]].dtype) == np.float32
-                               and len(graph.variable_inputs(n)) == len(n.inputs) in (2, 3)}
+                               and len(graph.variable_inputs(n)) == len(n.inputs) >= 2}
         # values whose mask is their exact tile mask (edge bits of what the concat or input_increment kernel wrote)
         self._exact_masks = {n.outputs[0] for n in graph.nodes if n.name in self._concat_kernel}
         # the accumulators each such node updates in its pass: those of the inputs it is the last reader of
@@ -575,11 +575,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if node.name in self._concat_kernel:
             mul = self._concat_products.get(node.name)
             if mul is not None and not self.collect_stats:  # (the Mul's increment is a stand-in)
-                y, mask = concat(incs[node.inputs[0]].contiguous(), None, self.spec, product=self._product_factors(mul))
+                y, mask = concat([incs[node.inputs[0]].contiguous()], self.spec, product=self._product_factors(mul))
             else:
-                a, b, *d = (Resized(incs[v].contiguous(), *self._resized[v][1:]) if v in self._resized
-                            and not self.collect_stats else incs[v].contiguous() for v in node.inputs)
-                y, mask = concat(a, b, self.spec, d=d[0] if d else None)
+                y, mask = concat([Resized(incs[v].contiguous(), *self._resized[v][1:]) if v in self._resized
+                                  and not self.collect_stats else incs[v].contiguous() for v in node.inputs], self.spec)
             return [y], [mask], lambda: self._executed_flops(node, mask)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
