@@ -208,7 +208,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     if concat_product is not None:
         concat = (check_product("sparsify", concat_product, tile), b_factor.mask)
     b, b_mask = concat or (x, None)
-    check_tensors("sparsify", a=x, b=b)
+    if concat is not None:
+        check_tensors("sparsify", a=x, b=b)
     shape = x.shape if concat is None else concat_shape("sparsify", a=tuple(x.shape), b=tuple(b.shape))
     check_tensors("sparsify", x=x)
     check_tensors("sparsify", residual=residual, rolling=rolling, shape=shape)

@@ -166,7 +166,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # a nearest Resize of rows and columns that only a Concat kernel reads is read through by that kernel
         # in the fast step (a UNet decoder's upsampled inputs): {its output: (node, source rows, source cols)}
         self._resized = {value: (node, *(to_device(i, self.device) for i in indices)) for value, (node, *indices)
-                         in _read_through_resizes(graph, self._concat_kernel, self.output_names | self.accumulated).items()}
+                         in _read_through_resizes(graph, readers, self._concat_kernel,
+                                                  self.output_names | self.accumulated).items()}
         self._resize_nodes = {name for name, _, _ in self._resized.values()}
         # a unary kernel's increment, or a two-input Concat kernel's, that only a sparsifier reads is computed
         # inside that sparsifier's kernel when it runs (the fast step): one launch, one write and one read fewer
@@ -1072,14 +1073,15 @@ def _carried_states(graph: Graph, state_map, input_masks, product_sums) -> dict[
             and last_use.get(s_in, -1) <= index[made_by[s_out].name]}
 
 
-def _read_through_resizes(graph: Graph, concat_kernels, kept) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+def _read_through_resizes(graph: Graph, readers, concat_kernels, kept) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
     """{output: (node, source rows, source cols as int32)} of each nearest Resize of a 4-D tensor's rows and
     columns whose output only one of these Concat kernels reads, none of `kept` (graph outputs, accumulated)."""
-    readers, found = graph.consumers(), {}
+    found = {}
     for node in graph.nodes:
         shape, out = graph.values[node.inputs[0]].shape, node.outputs[0]
+        taking = readers.get(out, ())
         if (node.op != "Resize" or node.attrs["mode"] != "nearest" or len(shape) != 4 or out in kept
-                or [r.name for r in readers.get(out, ())] not in [[c] for c in concat_kernels]):
+                or len(taking) != 1 or taking[0].name not in concat_kernels):
             continue
         sources = numpy_ref.nearest_sources(node.attrs, shape)
         if sources.keys() <= {2, 3}:
