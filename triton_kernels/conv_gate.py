@@ -31,7 +31,7 @@ import triton.language as tl
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
-                          check_weights, fed_by, gemm_weights, grouped_product, weight_strides)
+                          check_weights, dot_widths, fed_by, gemm_weights, grouped_product, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -75,7 +75,7 @@ def _conv_gate_kernel(
     threshold, rolling_weight, alpha,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
-    BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
+    BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
     STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr,
     STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
@@ -119,7 +119,7 @@ def _conv_gate_kernel(
                 if not GROUPED:
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
-                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
@@ -314,7 +314,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
-        BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))),
+        **dot_widths(tile.channels, c, x.dtype, precision),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=LAUNCH.strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,

@@ -80,22 +80,23 @@ def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, 
 def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M, CB, ITH, ITW,
                   SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
-                  TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr):
+                  K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr):
     """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
     those (conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
     kx * WS_KW (weight_strides)."""
-    k = tl.arange(0, BLOCK_K)
-    c = cb * CHANNELS + k
-    c_ok = (k < CHANNELS) & (c < C)
     for ky in tl.static_range(KH):
         for kx in tl.static_range(KW):
             iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
             marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
-                         mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
-            w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
-            wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
-            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
+            for k0 in range(0, BLOCK_K, K_STEP):
+                k = k0 + tl.arange(0, K_STEP)
+                c = cb * CHANNELS + k
+                c_ok = (k < CHANNELS) & (c < C)
+                xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
+                             mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
+                w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
+                wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
+                acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     return acc
 
 
@@ -205,8 +206,8 @@ def _masked_conv_kernel(
     SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
-    BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-    STRIP: tl.constexpr, GROUPED: tl.constexpr,
+    BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
+    PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr,
 ):
     # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
@@ -238,13 +239,25 @@ def _masked_conv_kernel(
                 if tl.max(tiles_reached, axis=0) != 0:
                     acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
-                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, TRANSPOSED, PRECISION)
+                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
         tl.store(count_ptr + 1, 0)
+
+
+K_FMA = 8  # the K of an exact fp32 product (FMAs, no tensor cores): a wider K spilled registers on sm_90
+
+
+def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str) -> dict:
+    """BLOCK_K, a channel block's width in the product (padded to a power of two), and K_STEP, the K of each
+    tl.dot over it: the whole block on tensor cores (K >= 16), K_FMA in exact fp32, whose FMA product holds
+    a thread's rows and columns of both operands in registers (K = 32 took all 255 and spilled)."""
+    fma = dtype == torch.float32 and precision == "ieee"
+    width = max(K_FMA if fma else 16, triton.next_power_of_2(min(channels, c)))
+    return dict(BLOCK_K=width, K_STEP=K_FMA if fma else width)
 
 
 def weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
@@ -379,7 +392,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, cg, mg, m_step,
         *_geometry(attrs), *weight_strides(w, transposed, cg, mg),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
-        BLOCK_K=max(16, triton.next_power_of_2(min(tile.channels, c))), BLOCK_M=block_m, TRANSPOSED=transposed,
+        **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1,
     )
     return b.out, b.out_mask, b.reach
