@@ -7,18 +7,23 @@ not constexpr, integer ops it cannot lower), so CI compiles them too. Run withou
 A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
 launchers' own checks and argument binding run unchanged on CPU tensors. It also reads the compiled
 layout of the conv kernels' operand loads: a warp must read x along the pixels and w along the output
-channels (the other way, each lane reads its own cache line: several times slower, and no test sees it).
+channels (the other way, each lane reads its own cache line: several times slower, and no test sees it);
+and ptxas's report of those kernels: a 32-channel layer must not spill hundreds of bytes of registers to
+local memory a thread (as a K = 32 exact fp32 product did).
 """
 from __future__ import annotations
 
 import itertools
 import os
 import re
+import subprocess
 import sys
+import tempfile
 
 import torch
 import triton
 from triton.backends.compiler import GPUTarget
+from triton.backends.nvidia.compiler import get_ptxas
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
@@ -107,11 +112,11 @@ def variants():
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
     tile = tiles.TileSpec()
-    fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [(("tf32", torch.float32), STRIP)]
+    fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [((p, torch.float32), STRIP) for p in ("tf32x3", "tf32")]
     half = [(("ieee", torch.float16), STRIP)]
     for (name, (c, m, k, s, p, d, transposed, g)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), fp32 + half):
-        if name != "3x3" and (strip != STRIP or precision == "tf32") or name == "3x3" and strip == 1:
+        if name != "3x3" and (strip != STRIP or precision.startswith("tf32")) or name == "3x3" and strip == 1:
             continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
         w = torch.randn(*((c, m // g) if transposed else (m, c // g)), *k).to(dtype)
@@ -147,7 +152,7 @@ def variants():
                                      keep=kept, skip=skip, add=added))
         tails = ((False, None, "Tanh"), (True, None, "Tanh"), (True, add, "Tanh"), (True, None, None)) if every else (
             (True, None, "Tanh"),)
-        for summed, added, op in tails if precision == "ieee" else ():
+        for summed, added, op in tails if precision != "tf32" else ():
             yield (f"conv_unary {name} {precision} {dtype} {op} total={summed} add={added is not None}",
                    lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile,
                                       op and (op, state[0], 0.0, True), transposed, precision,
@@ -169,10 +174,9 @@ def tiles_mask(x, tile):
     return torch.as_tensor(tiles.tile_mask(x.float().numpy(), tile))
 
 
-def coalescing_problems() -> list[str]:
-    """The conv kernels' `tl.dot` operand loads that do not run along x's pixels (the layout's fastest axis,
-    order[0], is 0) or w's output channels (order[0] is 1 and a thread holds several of them: the compiler
-    found them contiguous), in the sm_90 TTGIR of a 32 -> 32 channel 3x3 conv."""
+def compiled_layer_kernels(precision: str) -> dict:
+    """The conv kernels of a 32 -> 32 channel 3x3 fp32 layer with tl.dot's `precision`, compiled for sm_90:
+    {kernel name: CompiledKernel}."""
     compiled = {}
     run = JITFunction.run
 
@@ -184,23 +188,51 @@ def coalescing_problems() -> list[str]:
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     JITFunction.run = keep
     try:
-        masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile)
+        masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision)
         conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape), torch.zeros(out_shape),
-                  torch.ones(1), 0.1, 0.02)
+                  torch.ones(1), 0.1, 0.02, precision=precision)
     finally:
         JITFunction.run = run
+    return compiled
+
+
+def coalescing_problems(compiled: dict) -> list[str]:
+    """The conv kernels' `tl.dot` operand loads (or the asynchronous copies a pipelined loop makes of them)
+    that do not run along x's pixels (the layout's fastest axis, order[0], is 0) or w's output channels
+    (order[0] is 1 and a thread holds several of them: the compiler found them contiguous), in the TTGIR."""
     problems = []
     for kernel in ("_masked_conv_kernel", "_conv_gate_kernel"):
         ir = compiled[kernel].asm["ttgir"]
         layouts = dict(re.findall(r"^(#blocked\d*) = #ttg.blocked<\{(.*?)\}>", ir, re.M))
         for operand, axis in (("xv", 0), ("wv", 1)):
-            found = re.findall(rf"%{operand}[_0-9]* = tt.load .*?: tensor<[0-9x]+!tt.ptr<f\d+>, (#blocked\d*)>", ir)
+            found = re.findall(rf"%{operand}[_0-9]* = (?:tt.load|ttg.async_copy_global_to_local) .*?: "
+                               rf"tensor<[0-9x]+!tt.ptr<f\d+>, (#blocked\d*)>", ir)
             for layout in {layouts[name] for name in found}:
                 per_thread = [int(n) for n in re.search(r"sizePerThread = \[(\d+), (\d+)", layout).groups()]
                 if int(re.search(r"order = \[(\d+)", layout).group(1)) != axis or axis == 1 and per_thread[1] == 1:
                     problems.append(f"{kernel}: a {operand} load does not run along axis {axis}: {layout}")
             if not found:
                 problems.append(f"{kernel}: no {operand} load found in the TTGIR (renamed?)")
+    return problems
+
+
+SPILL_BYTES = 128  # a thread's: a few registers' spill moves with the compiler's version; a product too wide
+                  # for the registers spilled 250-350 bytes
+
+
+def spill_problems(compiled: dict) -> list[str]:
+    """The conv kernels that ptxas (Triton's own, as it assembles them) reports spilling more than SPILL_BYTES."""
+    problems = []
+    for kernel in ("_masked_conv_kernel", "_conv_gate_kernel"):
+        with tempfile.NamedTemporaryFile("w", suffix=".ptx") as ptx:
+            ptx.write(compiled[kernel].asm["ptx"])
+            ptx.flush()
+            report = subprocess.run([get_ptxas(TARGET.arch).path, "-v", "--regAllocOptLevel=2",
+                                     f"--gpu-name=sm_{TARGET.arch}a", ptx.name, "-o", os.devnull],
+                                    capture_output=True, text=True, check=True).stderr
+        spilled = re.search(r"(\d+) bytes spill stores", report)
+        if spilled is None or int(spilled.group(1)) > SPILL_BYTES:
+            problems.append(f"{kernel}: ptxas reports {spilled.group(0) if spilled else report[-300:]}")
     return problems
 
 
@@ -216,8 +248,12 @@ def main(workers: int = 2) -> int:
     failed = _compile_share(workers - 1, workers)
     failed += sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in children)
     print(f"{failed} variant(s) failed to compile for {TARGET}")
-    problems = coalescing_problems()
-    print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels")
+    problems = []
+    for precision in ("ieee", "tf32x3"):  # exact FMAs, and the executor's fp32
+        compiled = compiled_layer_kernels(precision)
+        problems += [f"{precision}: {problem}" for problem in coalescing_problems(compiled) + spill_problems(compiled)]
+    print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels, "
+          f"and spill at most {SPILL_BYTES} bytes a thread")
     return 1 if failed or problems else 0
 
 

@@ -269,15 +269,17 @@ def test_grouped_masked_conv_on_any_block_alignment_equals_reference_and_spec(gr
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
 
 
+@pytest.mark.parametrize("precision", ["ieee", "tf32x3"])
 @pytest.mark.parametrize("channels, activity", [(21, "random"), (40, "all"), (40, "one")])
-def test_an_exact_fp32_product_takes_a_wide_channel_block_in_steps_of_k_fma(channels, activity):
-    """With 32-channel blocks (the executor's), an exact fp32 conv sums each block in tl.dots of K_FMA
-    channels (a wider K spills on sm_90): 21 inputs (three steps, the last one part-filled), 40 (a full
-    block of four steps, then a block of eight); both conv kernels against the torch reference."""
+def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity, precision):
+    """With 32-channel blocks (the executor's), a float32 conv sums each block in tl.dots of FP32_K_STEPS'
+    channels (the whole block spills on sm_90): 21 inputs (the last step part-filled), 40 (a full block in
+    steps, then a block of eight); both conv kernels against the torch reference. (The interpreter
+    computes every precision in fp32: on a GPU tf32x3 is within 1e-5 too.)"""
     from evconv.triton_kernels.conv_gate import conv_unary
-    from evconv.triton_kernels.masked_conv import K_FMA, dot_widths
+    from evconv.triton_kernels.masked_conv import FP32_K_STEPS, dot_widths
     tile = tiles.TileSpec()
-    assert dot_widths(tile.channels, channels, torch.float32, "ieee")["K_STEP"] == K_FMA < min(channels, 32)
+    assert dot_widths(tile.channels, channels, torch.float32, precision)["K_STEP"] == FP32_K_STEPS[precision] < 32
     rng = np.random.default_rng(channels)
     shape, out_shape = (1, channels, 6, 9), (1, 9, 6, 9)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
@@ -285,8 +287,9 @@ def test_an_exact_fp32_product_takes_a_wide_channel_block_in_steps_of_k_fma(chan
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     in_mask = _t(tiles.tile_mask(x, tile))
     want = reference.masked_conv(_t(x), w, in_mask, out_shape, attrs, tile)[0]
-    y = masked_conv(_t(x), w, in_mask, out_shape, attrs, tile)[0]
-    fused = conv_unary(_t(x), w, in_mask, out_shape, attrs, tile, None, total=torch.zeros(out_shape, device=DEVICE))[0]
+    y = masked_conv(_t(x), w, in_mask, out_shape, attrs, tile, precision=precision)[0]
+    fused = conv_unary(_t(x), w, in_mask, out_shape, attrs, tile, None, precision=precision,
+                       total=torch.zeros(out_shape, device=DEVICE))[0]
     for got in (y, fused):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 

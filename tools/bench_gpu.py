@@ -45,6 +45,7 @@ from triton.testing import do_bench_cudagraph
 from .. import tiles
 from ..executors.numpy_incremental import NumpyIncrementalExecutor
 from ..executors.torch_ref import TorchDenseExecutor, to_device
+from ..executors.triton_incremental import PRECISIONS
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
@@ -61,7 +62,8 @@ TILE = tiles.TileSpec()
 BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx")
-CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"),
+FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
+CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"),
                  ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", STRIP, "onnx")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the target points
@@ -168,12 +170,13 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             for i, w in enumerate(ws):
                 if i:
                     y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
-                y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, buffers=bufs[i])
+                y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, precision=FP32_DOT, buffers=bufs[i])
             return y
         return run
 
     def fused(storage):
         ws = [gemm_weights(w) for w in [weights[0]] + [w.to(storage) for w in weights[1:]]]
+        dot = FP32_DOT if storage == torch.float32 else "ieee"  # (the first layer's input stays fp32: x)
         state = [layer_state() for _ in weights[1:]]
         outs = [torch.zeros(shape, dtype=storage, device=device) for _ in weights[1:]]
         masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
@@ -184,9 +187,10 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         def run():
             y, mask = x, tile_mask(x, TILE, out=in_mask)
             for i, w in enumerate(ws[:-1]):
-                y, mask = conv_gate(y, w, mask, shape, attrs, TILE, *state[i], 0.0, 0.02, out=outs[i], mask=masks[i],
-                                    scratch=scratch[i], skip=skip[i])
-            return masked_conv(y, ws[-1], mask, shape, attrs, TILE, buffers=last)[0]
+                y, mask = conv_gate(y, w, mask, shape, attrs, TILE, *state[i], 0.0, 0.02,
+                                    precision=dot if i else FP32_DOT, out=outs[i], mask=masks[i], scratch=scratch[i],
+                                    skip=skip[i])
+            return masked_conv(y, ws[-1], mask, shape, attrs, TILE, precision=dot, buffers=last)[0]
         return run
 
     return {"unfused": unfused(), "fused": fused(torch.float32), "fused_fp16": fused(torch.float16)}
@@ -519,7 +523,7 @@ PARTS = [
     ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
      + [f"{_variant(*v)}_{what}" for v in CONV_VARIANTS for what in ("ms", "speedup")]
-     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32", "fp16")]),
+     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]

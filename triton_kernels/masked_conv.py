@@ -248,16 +248,18 @@ def _masked_conv_kernel(
         tl.store(count_ptr + 1, 0)
 
 
-K_FMA = 8  # the K of an exact fp32 product (FMAs, no tensor cores): a wider K spilled registers on sm_90
+# The K of each tl.dot over a float32 channel block whose whole width spilled registers on sm_90 (ptxas, a
+# 32 -> 32 layer): exact FMAs hold a thread's rows and columns of both operands (K = 32: 255 registers, 616
+# bytes a thread spilled in the fused layer kernel), tf32x3 two halves of each (112 bytes)
+FP32_K_STEPS = {"ieee": 8, "tf32x3": 16}
 
 
 def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str) -> dict:
-    """BLOCK_K, a channel block's width in the product (padded to a power of two), and K_STEP, the K of each
-    tl.dot over it: the whole block on tensor cores (K >= 16), K_FMA in exact fp32, whose FMA product holds
-    a thread's rows and columns of both operands in registers (K = 32 took all 255 and spilled)."""
-    fma = dtype == torch.float32 and precision == "ieee"
-    width = max(K_FMA if fma else 16, triton.next_power_of_2(min(channels, c)))
-    return dict(BLOCK_K=width, K_STEP=K_FMA if fma else width)
+    """BLOCK_K, a channel block's width in the product (padded to a power of two; tensor cores take K >= 16),
+    and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32."""
+    step = FP32_K_STEPS.get(precision) if dtype == torch.float32 else None
+    width = max(step or 16, triton.next_power_of_2(min(channels, c)))
+    return dict(BLOCK_K=width, K_STEP=min(step or width, width))
 
 
 def weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:

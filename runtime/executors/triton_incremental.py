@@ -67,9 +67,11 @@ DENSE_FROM = "measured"
 DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
 # Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
-# recovered). fp32 (the default) is exact: the NumPy specification's arithmetic; tf32 is what torch lets cuDNN
-# convolutions use by default.
-PRECISIONS = {"fp32": (torch.float32, "ieee"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
+# recovered). fp32 (the default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each
+# operand split into a TF32 head and tail, head·head + head·tail + tail·head), 1.8e-7 relative to float64 on a
+# 32 -> 32 conv where fp32 FMAs give 1.7e-7 (emulated in torch); FMAs ("ieee") ran 4.6x slower than TF32 on an
+# H100 (results/bench_gpu/h100_adebd9c (a)). tf32 is what torch lets cuDNN convolutions use by default.
+PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
