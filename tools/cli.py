@@ -474,8 +474,8 @@ def _device_option(p):
                    help="auto (default: cuda when a GPU is visible), cpu (the NumPy reference executor) or cuda "
                         "(the Triton executor; its refresh runs the torch dense executor)")
     p.add_argument("--precision", choices=("fp32", "tf32", "fp16"),
-                   help="of the convolutions on cuda: fp32 (default; fp32's accuracy, as three TF32 products on tensor cores), tf32 (as torch's cuDNN by default; "
-                        "its rounding is carried nowhere, so on a recurrent model it adds up: 3e-3 to 8e-3 on the "
+                   help="of the convolutions on cuda: fp32 (default; fp32's accuracy, as three TF32 products on "
+                        "tensor cores), tf32 (as torch's cuDNN by default; its rounding is carried nowhere, so on a recurrent model it adds up: 3e-3 to 8e-3 on the "
                         "FireNets at t_p 0) or fp16 (half-precision increments and weights, fp32 sums; the "
                         "increments' rounding stays in the sparsifiers' residuals); the CPU computes in fp32")
 
