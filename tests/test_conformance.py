@@ -25,6 +25,12 @@ EXCLUDE: dict[str, str] = {}
 LIGHT = sorted(os.path.basename(p) for p in glob.glob(str(ONNX_DATA / "light" / "*.onnx")))
 
 
+def test_the_pytorch_backend_cases_are_there():
+    """The suite below is onnx's bundled PyTorch-exported models: without them it would pass having run none."""
+    assert len(CASES) > 50, (f"{len(CASES)} pytorch-* backend cases in onnx {onnx.__version__}'s test data "
+                             f"({ONNX_DATA}); onnx 1.24 dropped them: install onnx<1.24 (the [test] extra pins it)")
+
+
 def _read_tensor(path):
     tensor = onnx.TensorProto()
     with open(path, "rb") as f:
