@@ -118,6 +118,29 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
 
 
 
+@pytest.mark.parametrize("tile", [tiles.TileSpec(16, 8, 8), tiles.TileSpec(8, 8, 32)])
+def test_a_larger_tile_takes_a_shorter_strip_with_the_same_results(tile):
+    """A tile of more elements runs the elementwise kernels in strips of fewer tiles (2 and 1 here, against
+    4: elementwise_launch): the sparsifier, a unary increment and the tile mask against the torch reference,
+    on a tensor of five tile columns (the last strip part-filled) and a partial last tile row."""
+    from evconv.triton_kernels._common import ELEMENTWISE_STRIP, elementwise_launch
+    assert elementwise_launch(tile)[0] < ELEMENTWISE_STRIP
+    rng = np.random.default_rng(tile.height)
+    shape = (1, 40, 19, 35)
+    x = (rng.standard_normal(shape) * _activity("random", shape, rng)).astype(np.float32)
+    residual = (rng.standard_normal(shape) * 0.05).astype(np.float32)
+    rolling, scale = _rolling(shape, rng)
+    state, ref_state = ([_t(a.copy()) for a in (residual, rolling, scale)] for _ in range(2))
+    y, mask = sparsify(_t(x), *state, 0.3, 0.02, tile)
+    want = reference.sparsify(_t(x), *ref_state, 0.3, 0.02, tile)
+    for got, expected in zip((y, mask, *state), (*want, *ref_state)):
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    acc = _t((rng.standard_normal(shape) * 2).astype(np.float32))
+    v = unary_increment("Tanh", _t(x), acc, reference.tile_mask(_t(x), tile), tile)
+    torch.testing.assert_close(v, reference.unary_increment("Tanh", _t(x), acc), rtol=1e-5, atol=2e-6)
+    torch.testing.assert_close(tile_mask(_t(x), tile), reference.tile_mask(_t(x), tile), rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("gate", ["element", "tile"])
 def test_sparsify_rounds_each_batch_row_by_its_own_scale(gate):
     """Batched streams: row n's k is t_p x scale[n], and scale[n] becomes the RMS of row n's rolling average

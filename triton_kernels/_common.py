@@ -38,18 +38,31 @@ def check_tile(kernel: str, tile) -> None:
 # tiles a program of the elementwise kernels covers along a tile row: at one tile a program, the 12
 # sparsifiers of an event_flow FireNet step took 248 us of its 737 us of kernels on an H100 (20 us each, two
 # same-address atomics a program), the 20 increment kernels 163 us; a strip reads contiguous rows, one
-# atomic each (not yet measured on a card)
+# atomic each (not yet measured on a card). A program holds at most ELEMENTWISE_BLOCK elements (the default
+# 4x4 tiles of 32 channels, 4 a strip): a larger tile takes a shorter strip, and one past that more warps (on
+# sm_90 a strip of four 16x8 x 8-channel tiles spilled 600-840 bytes a thread in the sparsifier)
 ELEMENTWISE_STRIP = 4
+ELEMENTWISE_BLOCK = 2048
+
+
+def elementwise_launch(tile) -> tuple[int, int]:
+    """(tiles a strip, warps a program) of the elementwise kernels for `tile`."""
+    per_tile = triton.next_power_of_2(tile.channels) * tile.height * tile.width
+    strip = ELEMENTWISE_STRIP
+    while strip > 1 and strip * per_tile > ELEMENTWISE_BLOCK:
+        strip //= 2
+    return strip, min(16, max(4, 4 * strip * per_tile // ELEMENTWISE_BLOCK))
 
 
 def grid_args(x, tile):
-    """A launch over (batch, channel block, tile row, strip of ELEMENTWISE_STRIP tiles): grid, sizes, meta."""
+    """A launch over (batch, channel block, tile row, strip of tiles): grid, sizes, meta."""
     n, c, h, w = x.shape
     _, cb, th, tw = tile.grid(x.shape)
-    strips = triton.cdiv(tw, ELEMENTWISE_STRIP)
+    strip, warps = elementwise_launch(tile)
+    strips = triton.cdiv(tw, strip)
     return (n * cb * th * strips,), (c, h, w, cb, th, tw, strips), dict(
         TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
-        STRIP=ELEMENTWISE_STRIP)
+        STRIP=strip, num_warps=warps)
 
 
 @triton.jit
