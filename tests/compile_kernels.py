@@ -112,7 +112,8 @@ def variants():
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
     tile = tiles.TileSpec()
-    fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [((p, torch.float32), STRIP) for p in ("tf32x3", "tf32")]
+    fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [
+        ((precision, torch.float32), STRIP) for precision in ("tf32x3", "tf32")]
     half = [(("ieee", torch.float16), STRIP)]
     for (name, (c, m, k, s, p, d, transposed, g)), ((precision, dtype), strip) in itertools.product(
             CONVS.items(), fp32 + half):

@@ -88,7 +88,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
         for kx in tl.static_range(KW):
             iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
             marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-            for k0 in range(0, BLOCK_K, K_STEP):
+            for k0 in range(0, BLOCK_K, K_STEP):  # a loop Triton pipelines (unrolled, every step stayed live)
                 k = k0 + tl.arange(0, K_STEP)
                 c = cb * CHANNELS + k
                 c_ok = (k < CHANNELS) & (c < C)
