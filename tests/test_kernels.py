@@ -298,7 +298,7 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
     """With 32-channel blocks (the executor's), a float32 conv sums each block in tl.dots of FP32_K_STEPS'
     channels (the whole block spills on sm_90): 21 inputs (the last step part-filled), 40 (a full block in
     steps, then a block of eight); both conv kernels against the torch reference. (The interpreter
-    computes every precision in fp32: on a GPU tf32x3 is within 1e-5 too.)"""
+    computes every precision in fp32: on a GPU the same tolerance checks tf32x3.)"""
     from evconv.triton_kernels.conv_gate import conv_unary
     from evconv.triton_kernels.masked_conv import FP32_K_STEPS, dot_widths
     tile = tiles.TileSpec()

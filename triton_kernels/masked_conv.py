@@ -259,7 +259,7 @@ def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str) -> dic
     and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32."""
     step = FP32_K_STEPS.get(precision) if dtype == torch.float32 else None
     width = max(step or 16, triton.next_power_of_2(min(channels, c)))
-    return dict(BLOCK_K=width, K_STEP=min(step or width, width))
+    return dict(BLOCK_K=width, K_STEP=step or width)
 
 
 def weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
