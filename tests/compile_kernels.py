@@ -248,7 +248,7 @@ def main(workers: int = 2) -> int:
         children.append(pid)
     failed = _compile_share(workers - 1, workers)
     failed += sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in children)
-    print(f"{failed} variant(s) failed to compile for {TARGET}")
+    print(f"{failed} variant(s) failed to compile for {TARGET} with Triton {triton.__version__}")
     problems = []
     for precision in ("ieee", "tf32x3"):  # exact FMAs, and the executor's fp32
         compiled = compiled_layer_kernels(precision)

@@ -248,18 +248,19 @@ def _masked_conv_kernel(
         tl.store(count_ptr + 1, 0)
 
 
-# The K of each tl.dot over a float32 channel block whose whole width spilled registers on sm_90 (ptxas, a
-# 32 -> 32 layer): exact FMAs hold a thread's rows and columns of both operands (K = 32: 255 registers, 616
-# bytes a thread spilled in the fused layer kernel), tf32x3 two halves of each (112 bytes)
-FP32_K_STEPS = {"ieee": 8, "tf32x3": 16}
+# The K of each tl.dot over a float32 channel block in these precisions: a whole 32-channel block spilled
+# registers on sm_90 (ptxas, a 32 -> 32 layer: exact FMAs 616 bytes a thread in the fused layer kernel,
+# tf32x3 112); 16 is the least K that Triton 3.6 (the lent GPUs') takes. TF32 takes its whole block: in
+# steps it spilled 150-600 bytes.
+FP32_K_STEPS = {"ieee": 16, "tf32x3": 16}
 
 
 def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str) -> dict:
     """BLOCK_K, a channel block's width in the product (padded to a power of two; tensor cores take K >= 16),
     and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32."""
-    step = FP32_K_STEPS.get(precision) if dtype == torch.float32 else None
-    width = max(step or 16, triton.next_power_of_2(min(channels, c)))
-    return dict(BLOCK_K=width, K_STEP=step or width)
+    width = max(16, triton.next_power_of_2(min(channels, c)))
+    step = FP32_K_STEPS.get(precision, width) if dtype == torch.float32 else width
+    return dict(BLOCK_K=width, K_STEP=min(width, step))
 
 
 def weight_strides(w: torch.Tensor, transposed: bool, cg: int, mg: int) -> tuple[int, ...]:
