@@ -27,7 +27,7 @@ from triton.backends.nvidia.compiler import get_ptxas
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
+from evconv.triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as, paired_weights
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
@@ -169,6 +169,24 @@ def variants():
                    lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
                                       precision=precision, total=torch.zeros(out_shape),
                                       product=[factor._replace(sign=-1.0, update=True), factor, factor, factor]))
+    yield from unrolled_variants(tile)
+
+
+def unrolled_variants(tile):
+    """The conv kernels with their kernel positions unrolled (tools/bench_gpu.py times them against the loop)."""
+    x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
+    shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    for precision, dtype in (("tf32x3", torch.float32), ("ieee", torch.float16)):
+        yield (f"masked_conv 3x3 {precision} {dtype} positions unrolled",
+               lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
+                                   precision=precision, positions_unrolled=True))
+
+    def layer():
+        with launched_as(LaunchShape(positions_unrolled=True)):
+            conv_gate(x, w, tiles_mask(x, tile), shape, attrs, tile, torch.zeros(shape), torch.zeros(shape),
+                      torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(shape), 0.0, True), precision="tf32x3",
+                      skip=SkipState.zeros(tile.grid(shape), "cpu"))
+    yield "conv_gate 3x3 tf32x3 Relu positions unrolled", layer
 
 
 def tiles_mask(x, tile):

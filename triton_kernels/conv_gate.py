@@ -43,6 +43,7 @@ class LaunchShape:
     strip: int = STRIP
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
+    positions_unrolled: bool = False  # the kernel positions' loop (block_product)
 
 
 LAUNCH = LaunchShape()
@@ -79,7 +80,7 @@ def _conv_gate_kernel(
     PRECISION: tl.constexpr, STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr,
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
-    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr,
+    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS_UNROLLED: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -119,7 +120,8 @@ def _conv_gate_kernel(
                 if not GROUPED:
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
-                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION)
+                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
+                                            POSITIONS_UNROLLED)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
@@ -319,7 +321,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         STRIP=LAUNCH.strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
-        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1, num_warps=LAUNCH.num_warps,
+        UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
+        POSITIONS_UNROLLED=LAUNCH.positions_unrolled, num_warps=LAUNCH.num_warps,
     )
     return out, mask
 

@@ -35,7 +35,7 @@ PROGRAMS_PER_SM = 4
 
 
 @triton.jit
-def _source(oy, ox, ky: tl.constexpr, kx: tl.constexpr, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED: tl.constexpr):
+def _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED: tl.constexpr):
     """Input pixel (iy, ix) that kernel position (ky, kx) of output pixel (oy, ox) reads, and whether it exists
     (where it does not, (iy, ix) may lie outside the image: loads mask it). Not clamped in a convolution, so
     that the compiler sees a strip row's pixels contiguous and loads x along them: clamped, a warp's lanes
@@ -80,23 +80,26 @@ def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, 
 def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M, CB, ITH, ITW,
                   SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
-                  K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr):
+                  K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
+                  POSITIONS_UNROLLED: tl.constexpr):
     """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
     those (conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
-    kx * WS_KW (weight_strides)."""
-    for ky in tl.static_range(KH):
-        for kx in tl.static_range(KW):
-            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-            marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
-            for k0 in range(0, BLOCK_K, K_STEP):  # a loop Triton pipelines (unrolled, every step stayed live)
-                k = k0 + tl.arange(0, K_STEP)
-                c = cb * CHANNELS + k
-                c_ok = (k < CHANNELS) & (c < C)
-                xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
-                             mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
-                w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
-                wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
-                acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
+    kx * WS_KW (weight_strides). The kernel positions in a loop, or POSITIONS_UNROLLED (ptxas, sm_90, a
+    32 -> 32 3x3 layer: unrolled, the masked conv holds 190-255 registers a thread; looped, 90-140)."""
+    for position in tl.range(KH * KW, loop_unroll_factor=KH * KW if POSITIONS_UNROLLED else 1):
+        ky = position // KW
+        kx = position % KW
+        iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+        marked = _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+        for k0 in range(0, BLOCK_K, K_STEP):  # a loop Triton pipelines (unrolled, every step stayed live)
+            k = k0 + tl.arange(0, K_STEP)
+            c = cb * CHANNELS + k
+            c_ok = (k < CHANNELS) & (c < C)
+            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
+                         mask=(marked[:, None] != 0) & c_ok[None, :], other=0.0)
+            w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
+            wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
+            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     return acc
 
 
@@ -207,7 +210,7 @@ def _masked_conv_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
-    PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr,
+    PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr, POSITIONS_UNROLLED: tl.constexpr,
 ):
     # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
@@ -239,7 +242,8 @@ def _masked_conv_kernel(
                 if tl.max(tiles_reached, axis=0) != 0:
                     acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
-                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION)
+                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
+                                        POSITIONS_UNROLLED)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
@@ -360,13 +364,14 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
-                precision: str = "ieee", buffers: ConvBuffers | None = None):
+                precision: str = "ieee", buffers: ConvBuffers | None = None, positions_unrolled: bool = False):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
-    `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips."""
+    `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;
+    `positions_unrolled` as block_product's."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_tensors("masked_conv", dtype=x.dtype, x=x)
@@ -396,7 +401,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         *_geometry(attrs), *weight_strides(w, transposed, cg, mg),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
-        PRECISION=precision, STRIP=b.strip, GROUPED=g > 1,
+        PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS_UNROLLED=positions_unrolled,
     )
     return b.out, b.out_mask, b.reach
 
