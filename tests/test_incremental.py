@@ -304,6 +304,48 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     assert budget.executor._chosen_ways(timer(times))[1] == tails and len(runs) == len(times)
 
 
+def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_it():
+    """A conv straight into a graph output (FireNet's image: no unary, Add nor sparsifier after it) is a layer
+    whose kernel only adds its increment to the output's sum: timed fused, it runs so (the timing once ran
+    it without the sum, which the kernel refuses: the capture failed on a card), and gives the increment
+    the masked conv does."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+    from onnx import helper, numpy_helper
+
+    from evconv.executors.numpy_incremental import NumpyIncrementalExecutor
+
+    rng = np.random.default_rng(8)
+    weights = {"w1": rng.standard_normal((6, 3, 3, 3)) * 0.4, "w2": rng.standard_normal((2, 6, 3, 3)) * 0.3}
+    conv = dict(kernel_shape=[3, 3], pads=[1, 1, 1, 1])
+    nodes = [helper.make_node("Conv", ["voxel", "w1"], ["c1"], name="conv1", **conv),
+             helper.make_node("Relu", ["c1"], ["r1"], name="relu1"),
+             helper.make_node("Conv", ["r1", "w2"], ["image"], name="pred", **conv)]
+    value = lambda name, c: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, [1, c, *TINY.values()])
+    graph = helper.make_graph(nodes, "pred", [value("voxel", 3)], [value("image", 2)],
+                              [numpy_helper.from_array(w.astype(np.float32), name) for name, w in weights.items()])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": (1, 3, *TINY.values())}, 2, 0.2, seed=8)]
+    session = IncrementalSession(model, threshold=0.0, executor="triton", layer_stats=False)
+    session.step(frames[0])  # (a refresh)
+    executor = session.executor
+    assert executor._summed(executor._layers["pred"])
+    executor.dense_convs, executor.fused_convs, executor._conv_inputs = set(), set(), {}  # (the capture's warm-up)
+    with executor._state_kept():
+        NumpyIncrementalExecutor.step(executor, executor.increments_from(frames[1]))
+        runs = []
+
+        def time(run):  # dense, masked (and a layer's rest, and fused) of each conv, in turn
+            with executor._state_kept():
+                result = run()
+            runs.append(result if isinstance(result, torch.Tensor) else result[0][0].clone())
+            return [2.0, 1.0, 1.0, 0.5][(len(runs) - 1) % 4]
+        assert executor._chosen_ways(time) == (set(), {"conv1", "pred"})
+    masked, fused = runs[5], runs[7]  # pred's masked conv and its fused layer
+    assert torch.allclose(masked, fused, rtol=1e-5, atol=1e-6) and fused.abs().sum() > 0
+
+
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):
     """Without layer stats at t_p = 0 a sparsifier is the identity: its kernel does not run (before a
     masked conv only the tile mask is made, and none where its input's mask is exact: the graph input's,

@@ -403,7 +403,8 @@ def _fusion_networks(fixtures: Path, steps: int, weights: str | None):
     synthetic = EventStream("synthetic", "voxel_aligned:5", 50.0, 1.0, steps)
     yield "bundled feed-forward", synthetic.model_for(load_model(build_feedforward_model(), name="ff")), synthetic
     flip = EventStream(str(fixtures / "events/dvs128_lifetime/flip.npz"), "count", 50.0, 1.0, steps)
-    path = export("fireflownet", Path(tempfile.mkdtemp()) / "fireflownet.onnx", weights=weights_in(weights, "fireflownet"))
+    path = export("fireflownet", Path(tempfile.mkdtemp()) / "fireflownet.onnx", flip.height, flip.width,
+                  weights=weights_in(weights, "fireflownet"))
     label = "zoo FireFlowNet" + (" (distilled)" if weights_in(weights, "fireflownet") else " (random)")
     yield label, flip.model_for(load_model(path)), flip
     for model_name, encoding in FIRENETS:

@@ -452,7 +452,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _fused_layer(self, layer, x, in_mask):
         """The layer's one kernel on its conv's input; its result (its sparsifier's y↑, or the unary's v↑)."""
-        v = self._conv_gate(layer, *self._layer_inputs(layer, x, in_mask))[0][0]
+        v = self._conv_gate(layer, *self._layer_inputs(layer, x, in_mask), self._summed(layer))[0][0]
         return v if layer.sparsifier is None else self._layer_out.pop(layer.sparsifier.name)[0]
 
     def _layer_rest(self, layer, y, y_mask):
@@ -526,10 +526,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 x = layer.carrier  # a stand-in: the product's Add runs the layer's kernel
                 return [incs[x]], [masks[x]], lambda: 0
             if node.name == layer.kernel_node.name:
-                summed = layer.sparsifier is None and node.outputs[0] in self.output_names
-                if summed:
+                if self._summed(layer):
                     self._totalled.add(node.outputs[0])
-                return self._conv_gate(layer, incs, masks, summed)
+                return self._conv_gate(layer, incs, masks, self._summed(layer))
             x = self.graph.variable_inputs(node)[0]  # a stand-in: the conv's is its input (as is the bias's then),
             return [incs[x]], [masks[x]], lambda: 0   # the unary's after an Add the kernel's v↑
         group = self._product_at.get(node.name)
@@ -778,6 +777,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         """Whether graph input `name`'s sparsifier advances it this step (its increment kernel does not run)."""
         sparsifier = self._advanced_by.get(name)
         return sparsifier is not None and self._fusion(sparsifier) == "input"
+
+    def _summed(self, layer) -> bool:
+        """Whether the layer's kernel adds its increment to a graph output's sum (no sparsifier after it)."""
+        return layer.sparsifier is None and layer.kernel_node.outputs[0] in self.output_names
 
     def _conv_gate(self, layer, incs, masks, summed: bool = False):
         """The layer in one kernel, at its kernel node (every input computed by then): x↑ and its mask are the
