@@ -831,7 +831,8 @@ def test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact
 
     monkeypatch.setattr(TorchDenseExecutor, "run", no_host_round_trip)
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 5, 0.05, seed=5)]
-    gpu = IncrementalSession(_default("triton"), threshold=0.1, refresh_every=2, executor="triton", refresh_with="torch")
+    gpu = IncrementalSession(_default("triton"), threshold=0.1, refresh_every=2, executor="triton", refresh_with="torch",
+                             overlap_refresh=False)  # (on a GPU the default overlaps: the flags below would lag)
     spec = IncrementalSession(_default("triton"), threshold=0.1, refresh_every=2)
     assert gpu._dense_executor.device == gpu.executor.device
     for f in frames:
@@ -848,7 +849,10 @@ def test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step(e
     increment. Equal step by step to the same done by hand on a session that never refreshes (the dense
     values taken before the step, loaded after it), over a recurrent stream with refreshes at t_p 0.3 (a
     different order would round differently); the overlapped session fed from one buffer, overwritten each
-    step (as an event stream's); the Triton executor refreshed by torch on its device."""
+    step (as an event stream's); the Triton executor refreshed by torch on its device. On a GPU the
+    sparsifiers' scales sum squares by float atomics, in any order: two sessions may round a value
+    differently from the second step on (seen on an H100: 4e-4 at 6 of 560 values), so there they agree
+    within 1e-3, as the refresh test's steps between refreshes do."""
     every, steps = (2, 4) if interpreted(executor) else (3, 8)
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=7)]
     on_device = executor == "triton"
@@ -867,7 +871,10 @@ def test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step(e
             started = by_hand.dense_values(full), full
         theirs, ours = by_hand.step(frame), overlapped.step({"voxel": buffer})
         for name in theirs:
-            np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-6, atol=1e-6, err_msg=f"{name}, step {n}")
+            if on_device and not interpreted(executor):  # (see the docstring)
+                assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-3 * np.linalg.norm(theirs[name]), (name, n)
+            else:
+                np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-6, atol=1e-6, err_msg=f"{name}, step {n}")
     assert [s.refresh_started for s in overlapped.history] == [n > 0 and n % every == 0 for n in range(steps)]
     assert [s.refreshed for s in overlapped.history] == [True] + [False] * (steps - 1)
 

@@ -95,13 +95,15 @@ def masked_conv(x, w, in_mask, out_shape, attrs, tile, transposed=False):
     marked = mask_pixels(in_mask, tile, x.shape[2], x.shape[3])
     x = torch.where(marked.repeat_interleave(tile.channels, dim=1)[:, : x.shape[1]], x, 0.0)
     pads, group = attrs["pads"], attrs.get("group", 1)
+    xd, wd = x.double(), w.double()  # (on a GPU, cuDNN's float32 convs round to TF32 by default)
     if transposed:
-        y = F.conv_transpose2d(x, w, stride=attrs["strides"], dilation=attrs["dilations"], groups=group,
+        y = F.conv_transpose2d(xd, wd, stride=attrs["strides"], dilation=attrs["dilations"], groups=group,
                                output_padding=attrs.get("output_padding", (0, 0)))
         y = y[..., pads[0]:y.shape[2] - pads[2], pads[1]:y.shape[3] - pads[3]]
     else:
-        y = F.conv2d(F.pad(x, (pads[1], pads[3], pads[0], pads[2])), w, stride=attrs["strides"],
+        y = F.conv2d(F.pad(xd, (pads[1], pads[3], pads[0], pads[2])), wd, stride=attrs["strides"],
                      dilation=attrs["dilations"], groups=group)
+    y = y.to(x.dtype)
     out_mask, reach = conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed)
     area = (out_mask != 0).repeat_interleave(tile.channels, 1).repeat_interleave(tile.height, 2)
     area = area.repeat_interleave(tile.width, 3)
