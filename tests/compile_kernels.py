@@ -27,13 +27,15 @@ from triton.backends.nvidia.compiler import get_ptxas
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as, paired_weights
+from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, conv_gate, conv_unary, launched_as,
+                                             paired_weights)
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
+GPU_LAUNCH = LaunchShape(strip=GPU_STRIP)  # (the tensors here are CPU tensors: launched as on a GPU)
 
 
 class _CompileOnlyDriver:
@@ -169,11 +171,12 @@ def variants():
                    lambda: conv_unary(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, ("Tanh", state[0], 0.0, True),
                                       precision=precision, total=torch.zeros(out_shape),
                                       product=[factor._replace(sign=-1.0, update=True), factor, factor, factor]))
-    yield from unrolled_variants(tile)
+    yield from launch_variants(tile)
 
 
-def unrolled_variants(tile):
-    """The conv kernels with their kernel positions unrolled (tools/bench_gpu.py times them against the loop)."""
+def launch_variants(tile):
+    """The layer kernels in the strip a GPU launches them in (CPU tensors take the interpreter's), and the
+    conv kernels with their kernel positions unrolled (tools/bench_gpu.py times them against the loop)."""
     x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
     shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     for precision, dtype in (("tf32x3", torch.float32), ("ieee", torch.float16)):
@@ -181,12 +184,17 @@ def unrolled_variants(tile):
                lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
                                    precision=precision, positions_unrolled=True))
 
-    def layer():
-        with launched_as(LaunchShape(positions_unrolled=True)):
+    def layer(launch, precision):
+        with launched_as(launch):
             conv_gate(x, w, tiles_mask(x, tile), shape, attrs, tile, torch.zeros(shape), torch.zeros(shape),
-                      torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(shape), 0.0, True), precision="tf32x3",
+                      torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(shape), 0.0, True), precision=precision,
                       skip=SkipState.zeros(tile.grid(shape), "cpu"))
-    yield "conv_gate 3x3 tf32x3 Relu positions unrolled", layer
+            conv_unary(x, w, tiles_mask(x, tile), shape, attrs, tile, ("Tanh", torch.zeros(shape), 0.0, True),
+                       precision=precision, total=torch.zeros(shape))
+    for precision in ("ieee", "tf32x3"):
+        yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP}", lambda: layer(GPU_LAUNCH, precision)
+    yield "conv_gate, conv_unary 3x3 tf32x3 positions unrolled", lambda: layer(
+        LaunchShape(strip=GPU_STRIP, positions_unrolled=True), "tf32x3")
 
 
 def tiles_mask(x, tile):
@@ -208,7 +216,8 @@ def compiled_layer_kernels(precision: str) -> dict:
     JITFunction.run = keep
     try:
         masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision)
-        conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape), torch.zeros(out_shape),
+        with launched_as(GPU_LAUNCH):
+            conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape), torch.zeros(out_shape),
                   torch.ones(1), 0.1, 0.02, precision=precision)
     finally:
         JITFunction.run = run

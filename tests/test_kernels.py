@@ -706,7 +706,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     with `skip` (the strips it reaches nowhere skipped, their rolling averages decayed lazily), the others
     without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's. `strip`: the
-    fused kernel's strip of output tiles (LaunchShape; 4 the default)."""
+    fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's)."""
     from evconv.triton_kernels.conv_gate import LaunchShape, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)

@@ -440,7 +440,7 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
 
 
 # (f): (launch shape, precision) of the layer kernels timed; the first is the default
-LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=1), "fp32"), (LaunchShape(strip=2), "fp32"),
+LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(strip=4), "fp32"),
                  (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
                  (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
                  (LaunchShape(positions_unrolled=True), "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
@@ -455,7 +455,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     frames = [x.copy() for x in stream.frames()]
     rows = []
     for shape, precision in LAUNCH_SHAPES:
-        row = dict(network=label, strip=shape.strip, num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm,
+        row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm,
                    positions_unrolled=shape.positions_unrolled, precision=precision)
         try:
             with launched_as(shape):

@@ -35,15 +35,24 @@ from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
+# The layer kernels' strip on a GPU: bench_gpu (f) on an H100 (the zoo FireFlowNet's step on DVS128 flip,
+# 94% of its conv FLOPs skipped) took 0.155 ms at 1, 0.194 at 2, 0.225 at 4, 0.279 at 8 (results/bench_gpu/)
+GPU_STRIP = 1
+
+
 @dataclass(frozen=True)
 class LaunchShape:
-    """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row), warps
-    a program, and programs per SM of the persistent grid. The default is a guess, not yet tuned on a card:
-    tools/bench_gpu.py (f) times others on a network's captured step."""
-    strip: int = STRIP
+    """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row; None:
+    GPU_STRIP on a GPU, STRIP in Triton's interpreter, the same results in a quarter of a CPU's time: the
+    kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
+    kernel positions' loop unrolled or not. tools/bench_gpu.py (f) times others on a network's captured step."""
+    strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
     positions_unrolled: bool = False  # the kernel positions' loop (block_product)
+
+    def strip_on(self, device: torch.device) -> int:
+        return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)
 
 
 LAUNCH = LaunchShape()
@@ -306,7 +315,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     flags = update_flags(product) if product else [False] * 4
     _, ocb, oth, otw = grid_shape
     split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
-    ots = triton.cdiv(otw, LAUNCH.strip)
+    strip = LAUNCH.strip_on(x.device)
+    ots = triton.cdiv(otw, strip)
     _conv_gate_kernel[(min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm)), ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
@@ -318,7 +328,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
-        STRIP=LAUNCH.strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
+        STRIP=strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
