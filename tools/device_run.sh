@@ -20,7 +20,7 @@ C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
 R=$OUT/r; mkdir -p "$R"
 FX=$DIR/fixtures; W=$DIR/distilled
-export TRITON_CACHE_DIR=/tmp/tcache
+export TRITON_CACHE_DIR=/tmp/tcache EVCONV_COMMIT=$C  # (the checkout sent may carry an older .git)
 { nvidia-smi -L; nvidia-smi --query-gpu=name,driver_version,clocks.max.sm,memory.total --format=csv
   python -c 'import sys, torch, triton, onnx, onnxruntime, numpy; print(sys.version.split()[0], "torch",
 torch.__version__, "cuda", torch.version.cuda, "triton", triton.__version__, "onnx", onnx.__version__, "ort",
