@@ -455,8 +455,9 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     frames = [x.copy() for x in stream.frames()]
     rows = []
     for shape, precision in LAUNCH_SHAPES:
-        row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps, programs_per_sm=shape.programs_per_sm,
-                   positions_unrolled=shape.positions_unrolled, precision=precision)
+        row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
+                   programs_per_sm=shape.programs_per_sm, positions_unrolled=shape.positions_unrolled,
+                   precision=precision)
         try:
             with launched_as(shape):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
