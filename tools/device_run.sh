@@ -13,12 +13,13 @@
 #       --device cpu --out .devfix/distilled   # then move its samples-*.npz cache out (the carry takes 64 MiB)
 # Run through the device tool with carry [".devfix"]:
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
-# e.g. `... 60 ef 200 acg 150 40 30 40` (about 9 min). A stage whose seconds are 0 is skipped; what each wrote
-# lands under $OUT/r, the tables' tails are printed last.
+# e.g. `... 120 cf 240 e 90 60 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
+# 2 min). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
+# returns at most 8 files), the tables' tails are printed last.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
-R=$OUT/r; mkdir -p "$R"
+R=/tmp/devrun/r; rm -rf "$R"; mkdir -p "$R"
 FX=$DIR/fixtures; W=$DIR/distilled
 export TRITON_CACHE_DIR=/tmp/tcache EVCONV_COMMIT=$C  # (the checkout sent may carry an older .git)
 { nvidia-smi -L; nvidia-smi --query-gpu=name,driver_version,clocks.max.sm,memory.total --format=csv
@@ -87,3 +88,4 @@ for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md zoo.txt profile.txt de
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
 done
 [ -f "$R/tests.txt" ] && grep -E "passed|failed|error" "$R/tests.txt" | tail -3
+tar -czf "$OUT/r.tgz" -C "$(dirname "$R")" r
