@@ -64,9 +64,11 @@ FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u":
 # the executor's, with the kernel positions unrolled instead of looped)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
-CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-u"), ("tf32", 1, "gemm"),
-                 ("tf32", 2, "gemm"), ("tf32", 4, "gemm"), ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"),
-                 ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "onnx")]
+# (TF32 at strips of 2 was 1.4-2.1x faster than at 4 on an H100, 2026-12-22: tf32x3 and fp16 at 2 decide
+# the masked conv's default)
+CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"), ("tf32x3", STRIP, "gemm-u"),
+                 ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"), ("tf32", 8, "gemm"),
+                 ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"), ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "onnx")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
