@@ -61,23 +61,26 @@ from .tables import markdown_table
 TILE = tiles.TileSpec()
 BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-# (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u":
-# the executor's, with the kernel positions unrolled instead of looped)
+# (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u",
+# "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 # (TF32 at strips of 2 was 1.4-2.1x faster than at 4 on an H100, 2026-12-22: tf32x3 and fp16 at 2 decide
 # the masked conv's default)
 CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"), ("tf32x3", STRIP, "gemm-u"),
-                 ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"), ("tf32", 8, "gemm"),
-                 ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"), ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "onnx")]
+                 ("tf32x3", STRIP, "gemm-f"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"), ("tf32", 8, "gemm"),
+                 ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"), ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"),
+                 ("fp16", STRIP, "onnx")]
+POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat"}  # (the kernel positions' loop of those layouts)
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
 DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, "onnx"), ("fp16", STRIP, "onnx")]
 
 
+
 def _variant(precision: str, strip: int, layout: str) -> str:
     """A conv variant's column prefix in (a)."""
-    return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "onnx": "_onnx"}[layout]
+    return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "onnx": "_onnx"}[layout]
 
 
 def _ms(fn, rep=200) -> float:
@@ -131,7 +134,7 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if precision == "fp16" else precision, buffers=buffers,
-                                          positions_unrolled=layout == "gemm-u")
+                                          positions=POSITIONS.get(layout, "loop"))
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
@@ -445,7 +448,8 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
 LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(strip=4), "fp32"),
                  (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
                  (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
-                 (LaunchShape(positions_unrolled=True), "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
+                 (LaunchShape(positions="unrolled"), "fp32"),
+                 (LaunchShape(positions="flat"), "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
@@ -458,7 +462,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     rows = []
     for shape, precision in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
-                   programs_per_sm=shape.programs_per_sm, positions_unrolled=shape.positions_unrolled,
+                   programs_per_sm=shape.programs_per_sm, positions=shape.positions,
                    precision=precision)
         try:
             with launched_as(shape):
@@ -553,7 +557,7 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "positions_unrolled", "precision", "captured_step_ms",
+     ["network", "strip", "num_warps", "programs_per_sm", "positions", "precision", "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),

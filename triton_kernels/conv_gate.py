@@ -30,8 +30,9 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
-                          check_weights, dot_widths, fed_by, gemm_weights, grouped_product, weight_strides)
+from .masked_conv import (POSITION_LOOPS, PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs,
+                          block_product, block_reach, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
+                          weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -45,11 +46,15 @@ class LaunchShape:
     """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row; None:
     GPU_STRIP on a GPU, STRIP in Triton's interpreter, the same results in a quarter of a CPU's time: the
     kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
-    kernel positions' loop unrolled or not. tools/bench_gpu.py (f) times others on a network's captured step."""
+    kernel positions' loop. tools/bench_gpu.py (f) times others on a network's captured step."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
-    positions_unrolled: bool = False  # the kernel positions' loop (block_product)
+    positions: str = "loop"  # the kernel positions' loop (block_product's POSITIONS)
+
+    def __post_init__(self):
+        if self.positions not in POSITION_LOOPS:
+            raise KernelInputError(f"LaunchShape: positions '{self.positions}'; the loops: {', '.join(POSITION_LOOPS)}")
 
     def strip_on(self, device: torch.device) -> int:
         return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)
@@ -89,7 +94,7 @@ def _conv_gate_kernel(
     PRECISION: tl.constexpr, STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr,
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
-    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS_UNROLLED: tl.constexpr,
+    UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -130,7 +135,7 @@ def _conv_gate_kernel(
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
                                             KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                            POSITIONS_UNROLLED)
+                                            POSITIONS)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
@@ -332,7 +337,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
-        POSITIONS_UNROLLED=LAUNCH.positions_unrolled, num_warps=LAUNCH.num_warps,
+        POSITIONS=LAUNCH.positions, num_warps=LAUNCH.num_warps,
     )
     return out, mask
 
