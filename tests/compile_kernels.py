@@ -219,8 +219,8 @@ def compiled_layer_kernels(precision: str) -> dict:
     try:
         masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision)
         with launched_as(GPU_LAUNCH):
-            conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape), torch.zeros(out_shape),
-                  torch.ones(1), 0.1, 0.02, precision=precision)
+            conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
+                      torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision)
     finally:
         JITFunction.run = run
     return compiled

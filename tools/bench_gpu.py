@@ -66,10 +66,10 @@ FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 # (TF32 at strips of 2 was 1.4-2.1x faster than at 4 on an H100, 2026-12-22: tf32x3 and fp16 at 2 decide
 # the masked conv's default)
-CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"), ("tf32x3", STRIP, "gemm-u"),
-                 ("tf32x3", STRIP, "gemm-f"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"), ("tf32", 4, "gemm"), ("tf32", 8, "gemm"),
-                 ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"), ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"),
-                 ("fp16", STRIP, "onnx")]
+CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"),
+                 ("tf32x3", STRIP, "gemm-u"), ("tf32x3", STRIP, "gemm-f"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"),
+                 ("tf32", 4, "gemm"), ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"),
+                 ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"), ("fp16", STRIP, "onnx")]
 POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat"}  # (the kernel positions' loop of those layouts)
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
@@ -448,8 +448,8 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
 LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(strip=4), "fp32"),
                  (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
                  (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
-                 (LaunchShape(positions="unrolled"), "fp32"),
-                 (LaunchShape(positions="flat"), "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
+                 (LaunchShape(positions="unrolled"), "fp32"), (LaunchShape(positions="flat"), "fp32"),
+                 (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:

@@ -30,8 +30,8 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (POSITION_LOOPS, PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs,
-                          block_product, block_reach, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
+from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
+                          check_positions, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
                           weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
@@ -53,8 +53,7 @@ class LaunchShape:
     positions: str = "loop"  # the kernel positions' loop (block_product's POSITIONS)
 
     def __post_init__(self):
-        if self.positions not in POSITION_LOOPS:
-            raise KernelInputError(f"LaunchShape: positions '{self.positions}'; the loops: {', '.join(POSITION_LOOPS)}")
+        check_positions("LaunchShape", self.positions)
 
     def strip_on(self, device: torch.device) -> int:
         return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)

@@ -35,6 +35,11 @@ PROGRAMS_PER_SM = 4
 POSITION_LOOPS = ("loop", "unrolled", "flat")  # block_product's POSITIONS
 
 
+def check_positions(where: str, positions: str) -> None:
+    if positions not in POSITION_LOOPS:
+        raise KernelInputError(f"{where}: positions '{positions}'; the loops: {', '.join(POSITION_LOOPS)}")
+
+
 @triton.jit
 def _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED: tl.constexpr):
     """Input pixel (iy, ix) that kernel position (ky, kx) of output pixel (oy, ox) reads, and whether it exists
@@ -372,14 +377,13 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
-    precision "ieee" (exact fp32) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
+    precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;
     `positions` as block_product's POSITIONS."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
-    if positions not in POSITION_LOOPS:
-        raise KernelInputError(f"masked_conv: positions '{positions}'; the loops: {', '.join(POSITION_LOOPS)}")
+    check_positions("masked_conv", positions)
     check_tensors("masked_conv", dtype=x.dtype, x=x)
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape

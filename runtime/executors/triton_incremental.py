@@ -68,9 +68,9 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
 # Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
 # recovered). fp32 (the default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each
-# operand split into a TF32 head and tail, head·head + head·tail + tail·head), 1.8e-7 relative to float64 on a
-# 32 -> 32 conv where fp32 FMAs give 1.7e-7 (emulated in torch); FMAs ("ieee") ran 4.6x slower than TF32 on an
-# H100 (results/bench_gpu/h100_adebd9c (a)). tf32 is what torch lets cuDNN convolutions use by default.
+# operand split into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative
+# to a float64 conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
+# tf32 is what torch lets cuDNN convolutions use by default.
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
@@ -526,9 +526,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 x = layer.carrier  # a stand-in: the product's Add runs the layer's kernel
                 return [incs[x]], [masks[x]], lambda: 0
             if node.name == layer.kernel_node.name:
-                if self._summed(layer):
+                summed = self._summed(layer)
+                if summed:
                     self._totalled.add(node.outputs[0])
-                return self._conv_gate(layer, incs, masks, self._summed(layer))
+                return self._conv_gate(layer, incs, masks, summed)
             x = self.graph.variable_inputs(node)[0]  # a stand-in: the conv's is its input (as is the bias's then),
             return [incs[x]], [masks[x]], lambda: 0   # the unary's after an Add the kernel's v↑
         group = self._product_at.get(node.name)
