@@ -176,14 +176,16 @@ def variants():
 
 def launch_variants(tile):
     """The layer kernels in the strip a GPU launches them in (CPU tensors take the interpreter's), and the
-    conv kernels with their kernel positions unrolled or flat (tools/bench_gpu.py times them against the loop)."""
+    conv kernels with their kernel positions unrolled or flat, the flat one also fetching the window
+    (tools/bench_gpu.py times them against the loop)."""
     x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
     shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
-    for (precision, dtype), positions in itertools.product((("tf32x3", torch.float32), ("ieee", torch.float16)),
-                                                          ("unrolled", "flat")):
-        yield (f"masked_conv 3x3 {precision} {dtype} positions {positions}",
+    for (precision, dtype), (positions, fetch) in itertools.product(
+            (("tf32x3", torch.float32), ("ieee", torch.float16)), (("unrolled", "marked"), ("flat", "marked"),
+                                                                  ("flat", "window"))):
+        yield (f"masked_conv 3x3 {precision} {dtype} positions {positions} fetch {fetch}",
                lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
-                                   precision=precision, positions=positions))
+                                   precision=precision, positions=positions, fetch=fetch))
 
     def layer(launch, precision):
         with launched_as(launch):
@@ -194,9 +196,9 @@ def launch_variants(tile):
                        precision=precision, total=torch.zeros(shape))
     for precision in ("ieee", "tf32x3"):
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP}", lambda: layer(GPU_LAUNCH, precision)
-    for positions in ("unrolled", "flat"):
-        yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions}", lambda: layer(
-            LaunchShape(strip=GPU_STRIP, positions=positions), "tf32x3")
+    for positions, fetch in (("unrolled", "marked"), ("flat", "marked"), ("flat", "window")):
+        yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch}", lambda: layer(
+            LaunchShape(strip=GPU_STRIP, positions=positions, fetch=fetch), "tf32x3")
 
 
 def tiles_mask(x, tile):

@@ -849,10 +849,9 @@ def test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step(e
     increment. Equal step by step to the same done by hand on a session that never refreshes (the dense
     values taken before the step, loaded after it), over a recurrent stream with refreshes at t_p 0.3 (a
     different order would round differently); the overlapped session fed from one buffer, overwritten each
-    step (as an event stream's); the Triton executor refreshed by torch on its device. On a GPU the
-    sparsifiers' scales sum squares by float atomics, in any order: two sessions may round a value
-    differently from the second step on (seen on an H100: 4e-4 at 6 of 560 values), so there they agree
-    within 1e-3, as the refresh test's steps between refreshes do."""
+    step (as an event stream's); the Triton executor refreshed by torch on its device (on a GPU its
+    sparsifiers' scales sum in float64 whatever order the programs' atomics come in: when they summed in
+    float32, two sessions on an H100 rounded 6 of 560 values apart)."""
     every, steps = (2, 4) if interpreted(executor) else (3, 8)
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel(executor)}, steps, 0.05, seed=7)]
     on_device = executor == "triton"
@@ -871,10 +870,7 @@ def test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step(e
             started = by_hand.dense_values(full), full
         theirs, ours = by_hand.step(frame), overlapped.step({"voxel": buffer})
         for name in theirs:
-            if on_device and not interpreted(executor):  # (see the docstring)
-                assert np.linalg.norm(ours[name] - theirs[name]) <= 1e-3 * np.linalg.norm(theirs[name]), (name, n)
-            else:
-                np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-6, atol=1e-6, err_msg=f"{name}, step {n}")
+            np.testing.assert_allclose(ours[name], theirs[name], rtol=1e-6, atol=1e-6, err_msg=f"{name}, step {n}")
     assert [s.refresh_started for s in overlapped.history] == [n > 0 and n % every == 0 for n in range(steps)]
     assert [s.refreshed for s in overlapped.history] == [True] + [False] * (steps - 1)
 
@@ -1120,20 +1116,23 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
 
 
-@pytest.mark.parametrize("gate,threshold,tol,precision,fast", [
-    ("element", 0.0, 1e-5, "fp32", False), ("element", 0.1, 1e-3, "fp32", False), ("tile", 0.3, 1e-3, "fp32", True),
-    ("element", 0.0, 1e-3, "fp16", False)])
-def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast):
+@pytest.mark.parametrize("gate,threshold,tol,precision,fast,fetch", [
+    ("element", 0.0, 1e-5, "fp32", False, "marked"), ("element", 0.1, 1e-3, "fp32", False, "marked"),
+    ("tile", 0.3, 1e-3, "fp32", True, "marked"), ("element", 0.0, 1e-5, "fp32", True, "window"),
+    ("element", 0.0, 1e-3, "fp16", False, "marked")])
+def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast, fetch):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
-    (an fp32 atomic sum on the device, a float64 mean in NumPy) that can move a rounding decision; with
-    fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
+    (float32 partial sums added in float64 on the device, one float64 mean in NumPy) that can move a
+    rounding decision; with fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
     Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's update and reset
     gates one kernel together, its new state inside its candidate layer's kernel, which also writes the
-    next step's state increment)."""
+    next step's state increment). `fetch` "window": the conv products load their receptive fields' window,
+    not only the marked pixels, which is exact where every increment is zero outside its mask."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
+    from evconv.triton_kernels.conv_gate import LaunchShape, launched_as
     events = load_events("dvs128_lifetime/stripes.npz")
     frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
     model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
@@ -1146,7 +1145,8 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
         assert len(executor._product_sums) == len(executor._concat_products) == len(executor._pairs) == 2
         assert len(executor._product_layers) == len(executor._carried) == 2
     for x in frames:
-        spec, gpu = (s.step({"voxel": x}) for s in sessions)
+        with launched_as(LaunchShape(fetch=fetch)):
+            spec, gpu = (s.step({"voxel": x}) for s in sessions)
         for name in spec:
             assert np.linalg.norm(gpu[name] - spec[name]) <= tol * np.linalg.norm(spec[name]), name
         if precision == "fp32" and not fast:  # (fp16 may flush a tiny value to zero)

@@ -317,27 +317,32 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("positions", ["loop", "unrolled", "flat"])
-def test_every_form_of_the_kernel_positions_loop_gives_the_conv(positions):
+@pytest.mark.parametrize("positions, fetch", [("loop", "marked"), ("unrolled", "marked"), ("flat", "marked"),
+                                              ("loop", "window"), ("flat", "window")])
+def test_every_form_of_the_kernel_positions_loop_gives_the_conv(positions, fetch):
     """The kernel positions looped, unrolled or in one flat loop with the channel steps (compile hints: the
-    interpreter runs them alike, a GPU's kernel tests check the compiled forms): the masked conv and the
-    fused layer on two channel blocks against the torch reference; an unknown form is refused by name."""
+    interpreter runs them alike, a GPU's kernel tests check the compiled forms), loading the marked pixels or
+    the receptive fields' window (x↑ zero outside its mask): the masked conv and the fused layer on two
+    channel blocks against the torch reference; an unknown form is refused by name."""
     from evconv.triton_kernels.conv_gate import LaunchShape, conv_unary, launched_as
-    rng = np.random.default_rng(len(positions))
+    rng = np.random.default_rng(len(positions) + len(fetch))
     shape, out_shape = (1, 40, 7, 9), (1, 9, 7, 9)
     x = (rng.standard_normal(shape) * _activity("random", shape, rng)).astype(np.float32)
     w = gemm_weights(_t(rng.standard_normal((9, 40, 3, 3)).astype(np.float32)))
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     in_mask = _t(tiles.tile_mask(x, TILE))
     want = reference.masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE)[0]
-    y = masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, precision="tf32x3", positions=positions)[0]
-    with launched_as(LaunchShape(positions=positions)):
+    y = masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, precision="tf32x3", positions=positions,
+                    fetch=fetch)[0]
+    with launched_as(LaunchShape(positions=positions, fetch=fetch)):
         fused = conv_unary(_t(x), w, in_mask, out_shape, attrs, TILE, None, precision="tf32x3",
                            total=torch.zeros(out_shape, device=DEVICE))[0]
     for got in (y, fused):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
     with pytest.raises(KernelInputError, match="positions 'spiral'; the loops: loop, unrolled, flat"):
         masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, positions="spiral")
+    with pytest.raises(KernelInputError, match="LaunchShape: fetch 'all'; the fetches: marked, window"):
+        LaunchShape(fetch="all")
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

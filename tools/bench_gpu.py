@@ -10,7 +10,7 @@
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
     with --compile also torch.compile),
-    with the error against onnxruntime and the skipped fraction;
+    with the error against onnxruntime and against the NumPy executor, and the skipped fraction;
 (d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8;
 (e) the layer fusion (a conv, its nonlinearity and the next sparsifier, if any, as one conv_gate kernel,
     where the capture measures it faster): each network's captured step with it and without it, vs the best dense
@@ -19,7 +19,9 @@
 (f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
     FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES;
 (g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
-    cuDNN depthwise conv.
+    cuDNN depthwise conv;
+(h) one fused layer kernel's anatomy: its time with no input tile active, one, 6% and all, in each launch
+    variant, with and without its sparsifier, beside the masked conv alone and cuDNN.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -49,7 +51,7 @@ from ..executors.triton_incremental import PRECISIONS
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.conv_gate import LaunchShape, conv_gate, launched_as
+from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as
 from ..triton_kernels.elementwise import tile_mask
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
@@ -62,15 +64,17 @@ TILE = tiles.TileSpec()
 BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u",
-# "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps)
+# "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps;
+# "gemm-fw": flat, fetching the receptive fields' window, not only the marked pixels)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 # (TF32 at strips of 2 was 1.4-2.1x faster than at 4 on an H100, 2026-12-22: tf32x3 and fp16 at 2 decide
 # the masked conv's default)
 CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"),
                  ("tf32x3", STRIP, "gemm-u"), ("tf32x3", STRIP, "gemm-f"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"),
                  ("tf32", 4, "gemm"), ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"),
-                 ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"), ("fp16", STRIP, "onnx")]
-POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat"}  # (the kernel positions' loop of those layouts)
+                 ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"), ("fp16", STRIP, "onnx"),
+                 ("tf32x3", STRIP, "gemm-fw"), ("fp16", STRIP, "gemm-fw")]
+POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat"}  # (the kernel positions' loop of those layouts)
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -80,7 +84,8 @@ DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, 
 
 def _variant(precision: str, strip: int, layout: str) -> str:
     """A conv variant's column prefix in (a)."""
-    return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "onnx": "_onnx"}[layout]
+    return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "gemm-fw": "_flat_window",
+                                      "onnx": "_onnx"}[layout]
 
 
 def _ms(fn, rep=200) -> float:
@@ -134,7 +139,8 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if precision == "fp16" else precision, buffers=buffers,
-                                          positions=POSITIONS.get(layout, "loop"))
+                                          positions=POSITIONS.get(layout, "loop"),
+                                          fetch="window" if layout == "gemm-fw" else "marked")
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
@@ -265,19 +271,22 @@ def _dense_graph(executor, graph, feeds):
     return g, out
 
 
-def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
-    """Error against onnxruntime and skipped work over the frames; then the same frames timed through the
-    session (refreshes included) and the captured step replayed on the last increments."""
+def _measure(session: IncrementalSession, frames: list[np.ndarray], spec: list[dict] | None = None) -> dict:
+    """Error against onnxruntime (and, given `spec`, the NumPy executor's outputs of the same frames: every
+    output, states too) and skipped work over the frames; then the same frames timed through the session
+    (refreshes included) and the captured step replayed on the last increments."""
     reference = onnxruntime_session(session.model)
     state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
-    errors, skipped = [], []
+    errors, skipped, from_spec = [], [], []
     primary = [o for o in session.graph.outputs if o not in session.state_map.values()]
     name = session.inputs[0]
-    for x in frames:
+    for i, x in enumerate(frames):
         ours = session.step({name: x})
         theirs = dict(zip(session.graph.outputs, reference.run(session.graph.outputs, {name: x, **state})))
         state = {s_in: theirs[s_out] for s_in, s_out in session.state_map.items()}
         errors.append(max(error_stats(ours[o], theirs[o])["rel_l2"] for o in primary))
+        if spec is not None:
+            from_spec.append(max(error_stats(ours[o], spec[i][o])["rel_l2"] for o in spec[i]))
         if not session.history[-1].refreshed:
             skipped.append(session.history[-1].skipped_fraction)
     session.executor.collect_stats = False
@@ -296,6 +305,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray]) -> dict:
     return dict(steps=len(frames), kernels_per_step=_kernels(lambda: NumpyIncrementalExecutor.step(
                     session.executor, {name: increments[-1]})), kernel_ms_per_step=kernel_ms,
                 worst_rel_l2=float(max(errors)), mean_rel_l2=float(np.mean(errors)),
+                **({"worst_rel_l2_vs_numpy": float(max(from_spec))} if from_spec else {}),
                 skipped_fraction=float(np.mean(skipped)), captured_step_ms=captured_ms,
                 dense_convs=len(session.executor.dense_convs),
                 fused_layers=len(session.executor.fused_layers),
@@ -386,11 +396,16 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
         stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps, batch)
         model = stream.model_for(load_model(fixtures / "models" / model_name))
         frames = [x.copy() for x in stream.frames()]
+        specs = {}  # the NumPy executor's outputs at each threshold (batch 1: the issue's "equals" check)
         for precision, threshold in RUNS:
+            if batch == 1 and threshold not in specs:
+                spec = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100)
+                specs[threshold] = [{k: np.array(v) for k, v in spec.step({spec.inputs[0]: x}).items()}
+                                    for x in frames]
             session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
                                          device="cuda", refresh_with="torch", precision=precision)
             rows.append(dict(model=model_name, encoding=encoding, batch=batch, precision=precision, threshold=threshold,
-                             **_measure(session, frames)))
+                             **_measure(session, frames, specs.get(threshold))))
         dense = dense_baselines(session, frames[-1], compiled)
         for row in rows[-len(RUNS):]:
             row.update(dense)
@@ -444,11 +459,13 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
     return rows
 
 
+FLAT_WINDOW = LaunchShape(positions="flat", fetch="window")
 # (f): (launch shape, precision) of the layer kernels timed; the first is the default
 LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(strip=4), "fp32"),
                  (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
                  (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
                  (LaunchShape(positions="unrolled"), "fp32"), (LaunchShape(positions="flat"), "fp32"),
+                 (LaunchShape(fetch="window"), "fp32"), (FLAT_WINDOW, "fp32"), (FLAT_WINDOW, "fp16"),
                  (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
 
 
@@ -462,7 +479,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     rows = []
     for shape, precision in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
-                   programs_per_sm=shape.programs_per_sm, positions=shape.positions,
+                   programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
                    precision=precision)
         try:
             with launched_as(shape):
@@ -480,6 +497,71 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
         best = min(v for k, v in dense_baselines(session, frames[-1]).items() if k.endswith("_ms") and v is not None)
         for row in timed:
             row.update(best_dense_ms=best, speedup_vs_best_dense=best / row["captured_step_ms"])
+    return rows
+
+
+# (h): (label, launch shape, precision, with the sparsifier) of one 32 -> 32 3x3 layer kernel
+ANATOMY_VARIANTS = [("layer", LaunchShape(), "fp32", True), ("flat", LaunchShape(positions="flat"), "fp32", True),
+                    ("window", LaunchShape(fetch="window"), "fp32", True), ("flat window", FLAT_WINDOW, "fp32", True),
+                    ("fp16", LaunchShape(), "fp16", True), ("fp16 flat window", FLAT_WINDOW, "fp16", True),
+                    ("no sparsifier", LaunchShape(), "fp32", False),
+                    ("1 program an SM", LaunchShape(programs_per_sm=1), "fp32", True)]
+ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
+
+
+def bench_layer_anatomy(quick: bool) -> list[dict]:
+    """(h): what one fused layer kernel costs (a 32 -> 32 3x3 conv, its ReLU increment and the next element
+    sparsifier, skipping idle strips, as the executor's fast step launches it; the zoo FireFlowNet's layer on
+    a 128 x 128 stream) with no input tile active, one, 6% (the zoo's on flip) and all, in each variant of
+    ANATOMY_VARIANTS (rel_diff: its first call's y↑ against the first variant's, the worst activity); the
+    masked conv alone (its two kernels) and cuDNN's conv beside them."""
+    rng = np.random.default_rng(0)
+    shape, attrs = (1, 32, 128, 128), dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    w = torch.randn(32, 32, 3, 3, device="cuda") * 0.1
+    inputs = {}
+    for label, fraction in ANATOMY_ACTIVITY.items():
+        x = _sparse_increment(32, 128, 128, fraction or 0.0, rng)
+        if fraction is None:
+            x[..., 64:68, 64:68] = torch.randn(32, 4, 4, device="cuda")
+        inputs[label] = x
+    rows, firsts = [], {}
+    for label, launch, precision, gated in ANATOMY_VARIANTS:
+        diffs = []
+        storage, dot = PRECISIONS[precision]
+        row = dict(variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
+                   programs_per_sm=launch.programs_per_sm, sparsifier=gated)
+        for activity, x in inputs.items():
+            xs, ws, mask = x.to(storage), gemm_weights(w.to(storage)), torch_tile_mask(x, TILE)
+            acc, residual, rolling = (torch.zeros(shape, device="cuda") for _ in range(3))
+            out, out_mask = torch.zeros(shape, dtype=storage, device="cuda"), torch.zeros_like(mask)
+            scale, scratch = torch.ones(1, device="cuda"), sparsify_scratch("cuda", 1)
+            skip = SkipState.zeros(TILE.grid(shape), "cuda")
+            with launched_as(launch):
+                if gated:
+                    run = lambda: conv_gate(xs, ws, mask, shape, attrs, TILE, residual, rolling, scale, 0.1,  # noqa: E731
+                                            0.02, ("Relu", acc, 0.0, True), precision=dot, out=out, mask=out_mask,
+                                            scratch=scratch, skip=skip)
+                else:
+                    run = lambda: conv_unary(xs, ws, mask, shape, attrs, TILE, ("Relu", acc, 0.0, True),  # noqa: E731
+                                             precision=dot, out=out, mask=out_mask)
+                run()
+                if gated:  # y↑ of the first call, against the first variant's
+                    first = firsts.setdefault(activity, out.float().clone())
+                    diffs.append(float((out.float() - first).norm() / first.norm().clamp_min(1e-30)))
+                row[f"{activity}_ms"] = _ms(run, rep=50)
+        if diffs:
+            row["rel_diff"] = max(diffs)
+        rows.append(row)
+        print(row, flush=True)
+    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="loop")
+    for activity, x in inputs.items():
+        buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda")
+        mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
+        row[f"{activity}_ms"] = _ms(lambda: masked_conv(x, ws, mask, shape, attrs, TILE, precision=FP32_DOT,
+                                                        buffers=buffers), rep=50)
+    rows.append(row)
+    dense_ms, dense_kind = best_cudnn(inputs["all"], w)
+    rows.append(dict(variant=f"cuDNN conv ({dense_kind})", **{f"{a}_ms": dense_ms for a in ANATOMY_ACTIVITY}))
     return rows
 
 
@@ -506,7 +588,7 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcdefg", help="which benchmarks: a-g (default all)")
+    parser.add_argument("--parts", default="abcdefgh", help="which benchmarks: a-h (default all)")
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
@@ -541,7 +623,7 @@ PARTS = [
      + [f"{way}_{what}" for way in ("unfused", "fused", "fused_fp16") for what in ("ms", "speedup", "rel_err")]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
+     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
                       "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
@@ -557,9 +639,13 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "positions", "precision", "captured_step_ms",
+     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "precision", "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
+    ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(args.quick),
+     "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128 x 128) by input activity",
+     ["variant", "precision", "fetch", "positions", "programs_per_sm", "sparsifier"]
+     + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
      "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]

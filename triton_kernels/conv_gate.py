@@ -45,15 +45,17 @@ GPU_STRIP = 1
 class LaunchShape:
     """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row; None:
     GPU_STRIP on a GPU, STRIP in Triton's interpreter, the same results in a quarter of a CPU's time: the
-    kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
-    kernel positions' loop. tools/bench_gpu.py (f) times others on a network's captured step."""
+    kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, the
+    kernel positions' loop and the product's fetch. tools/bench_gpu.py (f) times others on a network's
+    captured step."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
     positions: str = "loop"  # the kernel positions' loop (block_product's POSITIONS)
+    fetch: str = "marked"  # which input pixels the product loads (block_product's FETCH)
 
     def __post_init__(self):
-        check_positions("LaunchShape", self.positions)
+        check_positions("LaunchShape", self.positions, self.fetch)
 
     def strip_on(self, device: torch.device) -> int:
         return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)
@@ -94,6 +96,7 @@ def _conv_gate_kernel(
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
+    FETCH: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -134,7 +137,7 @@ def _conv_gate_kernel(
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
                                             KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                            POSITIONS)
+                                            POSITIONS, FETCH)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
@@ -223,6 +226,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
     sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    check_tensors("conv_gate", dtype=torch.float64, sumsq=sumsq, shape=(n,))
     lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)
     return _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
                    rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, done, lazy),
@@ -336,7 +340,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
-        POSITIONS=LAUNCH.positions, num_warps=LAUNCH.num_warps,
+        POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, num_warps=LAUNCH.num_warps,
     )
     return out, mask
 

@@ -162,13 +162,15 @@ def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok):
 def finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight):
     """The last program to finish writes each row's next scale and the next step, and zeroes the scratch.
     Every program read its scales and the step before it counts itself done (atomics order), so the last
-    may replace them."""
+    may replace them. The programs' float32 partial sums add up in float64 (in whatever order the atomics
+    come, the same float32 scale: float32 sums came out a last bit apart run to run on an H100, which moved
+    rounding decisions), and the mean is taken in float64, as the NumPy rule takes it."""
     if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
         decay = 1.0 - rolling_weight
         for row in range(N):
-            scale = tl.load(scale_ptr + row)
-            mean = decay * decay * scale * scale + tl.div_rn(tl.atomic_add(sumsq_ptr + row, 0.0), ROW_NUMEL)
-            tl.store(scale_ptr + row, tl.sqrt_rn(tl.maximum(mean, 0.0)))
+            scale = tl.load(scale_ptr + row).to(tl.float64)
+            mean = decay * decay * scale * scale + tl.atomic_add(sumsq_ptr + row, 0.0) / ROW_NUMEL
+            tl.store(scale_ptr + row, tl.sqrt(tl.maximum(mean, 0.0)).to(tl.float32))
             tl.store(sumsq_ptr + row, 0.0)
         tl.store(done_ptr, 0)
         tl.store(step_ptr, step + 1)
@@ -221,7 +223,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq, done = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
-    check_tensors("sparsify", sumsq=sumsq, shape=shape[:1])
+    check_tensors("sparsify", dtype=torch.float64, sumsq=sumsq, shape=shape[:1])
     if in_mask is None and advance is None:
         in_mask = torch.ones(tile.grid(x.shape), dtype=torch.int32, device=x.device)
     check_tensors("sparsify", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
@@ -282,5 +284,5 @@ def current_rolling(rolling: torch.Tensor, skip: SkipState, rolling_weight: floa
 
 
 def sparsify_scratch(device, rows: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kernel's sums of squares (float32, one per batch row) and count of finished programs (int32)."""
-    return torch.zeros(rows, device=device), torch.zeros(1, dtype=torch.int32, device=device)
+    """The kernel's sums of squares (float64, one per batch row) and count of finished programs (int32)."""
+    return torch.zeros(rows, dtype=torch.float64, device=device), torch.zeros(1, dtype=torch.int32, device=device)
