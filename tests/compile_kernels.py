@@ -176,13 +176,13 @@ def variants():
 
 def launch_variants(tile):
     """The layer kernels in the strip a GPU launches them in (CPU tensors take the interpreter's), and the
-    conv kernels with their kernel positions unrolled or flat, the flat one also fetching the window
-    (tools/bench_gpu.py times them against the loop)."""
+    conv kernels' other product forms (the default is flat, window, 3 stages; tools/bench_gpu.py times
+    them against it)."""
     x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
     shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     for (precision, dtype), (positions, fetch) in itertools.product(
-            (("tf32x3", torch.float32), ("ieee", torch.float16)), (("unrolled", "marked"), ("flat", "marked"),
-                                                                  ("flat", "window"))):
+            (("tf32x3", torch.float32), ("ieee", torch.float16)), (("loop", "marked"), ("unrolled", "marked"),
+                                                                  ("flat", "marked"))):
         yield (f"masked_conv 3x3 {precision} {dtype} positions {positions} fetch {fetch}",
                lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
                                    precision=precision, positions=positions, fetch=fetch))
@@ -196,9 +196,10 @@ def launch_variants(tile):
                        precision=precision, total=torch.zeros(shape))
     for precision in ("ieee", "tf32x3"):
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP}", lambda: layer(GPU_LAUNCH, precision)
-    for positions, fetch in (("unrolled", "marked"), ("flat", "marked"), ("flat", "window")):
-        yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch}", lambda: layer(
-            LaunchShape(strip=GPU_STRIP, positions=positions, fetch=fetch), "tf32x3")
+    for positions, fetch, stages in (("loop", "marked", 3), ("unrolled", "marked", 3), ("flat", "marked", 3),
+                                     ("flat", "window", 6)):
+        yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch} stages {stages}", lambda: layer(
+            LaunchShape(strip=GPU_STRIP, positions=positions, fetch=fetch, stages=stages), "tf32x3")
 
 
 def tiles_mask(x, tile):

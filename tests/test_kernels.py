@@ -343,6 +343,8 @@ def test_every_form_of_the_kernel_positions_loop_gives_the_conv(positions, fetch
         masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, positions="spiral")
     with pytest.raises(KernelInputError, match="LaunchShape: fetch 'all'; the fetches: marked, window"):
         LaunchShape(fetch="all")
+    with pytest.raises(KernelInputError, match="masked_conv: stages 0; a pipeline takes 1 or more"):
+        masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, stages=0)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

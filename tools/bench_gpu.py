@@ -67,13 +67,12 @@ FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps;
 # "gemm-fw": flat, fetching the receptive fields' window, not only the marked pixels)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
-# (TF32 at strips of 2 was 1.4-2.1x faster than at 4 on an H100, 2026-12-22: tf32x3 and fp16 at 2 decide
-# the masked conv's default)
-CONV_VARIANTS = [("ieee", STRIP, "gemm"), ("tf32x3", STRIP, "gemm"), ("tf32x3", 2, "gemm"),
-                 ("tf32x3", STRIP, "gemm-u"), ("tf32x3", STRIP, "gemm-f"), ("tf32", 1, "gemm"), ("tf32", 2, "gemm"),
-                 ("tf32", 4, "gemm"), ("tf32", 8, "gemm"), ("fp16", STRIP, "gemm"), ("fp16", 2, "gemm"),
-                 ("fp16", STRIP, "gemm-u"), ("fp16", STRIP, "gemm-f"), ("fp16", STRIP, "onnx"),
-                 ("tf32x3", STRIP, "gemm-fw"), ("fp16", STRIP, "gemm-fw")]
+# (on an H100, 2026-12-22: TF32 at strips of 2 was 1.4-2.1x faster than at 4; the flat loop the fastest fp32
+# form at every point; "gemm-fw", the masked conv's default, against the forms before it)
+CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x3", STRIP, "gemm-fw"),
+                 ("tf32x3", 2, "gemm-fw"), ("ieee", STRIP, "gemm-fw"), ("tf32", 2, "gemm-fw"), ("tf32", STRIP, "gemm-fw"),
+                 ("fp16", STRIP, "gemm"), ("fp16", STRIP, "gemm-fw"), ("fp16", 2, "gemm-fw"), ("fp16", STRIP, "gemm-u"),
+                 ("fp16", STRIP, "onnx")]
 POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat"}  # (the kernel positions' loop of those layouts)
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
@@ -459,14 +458,13 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
     return rows
 
 
-FLAT_WINDOW = LaunchShape(positions="flat", fetch="window")
+BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' form until 2026-12-22)
 # (f): (launch shape, precision) of the layer kernels timed; the first is the default
-LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(strip=4), "fp32"),
-                 (LaunchShape(strip=8), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
-                 (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(strip=2, programs_per_sm=8), "fp32"),
-                 (LaunchShape(positions="unrolled"), "fp32"), (LaunchShape(positions="flat"), "fp32"),
-                 (LaunchShape(fetch="window"), "fp32"), (FLAT_WINDOW, "fp32"), (FLAT_WINDOW, "fp16"),
-                 (LaunchShape(), "tf32"), (LaunchShape(), "fp16")]
+LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"),
+                 (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"),
+                 (LaunchShape(stages=2), "fp32"), (LaunchShape(stages=4), "fp32"), (LaunchShape(stages=6), "fp32"),
+                 (LaunchShape(positions="unrolled"), "fp32"), (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"),
+                 (LaunchShape(), "tf32"), (LaunchShape(), "fp16"), (LaunchShape(stages=4), "fp16")]
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
@@ -480,7 +478,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     for shape, precision in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
                    programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
-                   precision=precision)
+                   stages=shape.stages, precision=precision)
         try:
             with launched_as(shape):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
@@ -501,11 +499,11 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
 
 
 # (h): (label, launch shape, precision, with the sparsifier) of one 32 -> 32 3x3 layer kernel
-ANATOMY_VARIANTS = [("layer", LaunchShape(), "fp32", True), ("flat", LaunchShape(positions="flat"), "fp32", True),
-                    ("window", LaunchShape(fetch="window"), "fp32", True), ("flat window", FLAT_WINDOW, "fp32", True),
-                    ("fp16", LaunchShape(), "fp16", True), ("fp16 flat window", FLAT_WINDOW, "fp16", True),
-                    ("no sparsifier", LaunchShape(), "fp32", False),
-                    ("1 program an SM", LaunchShape(programs_per_sm=1), "fp32", True)]
+ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True), ("before", BEFORE, "fp32", True),
+                    ("2 stages", LaunchShape(stages=2), "fp32", True), ("4 stages", LaunchShape(stages=4), "fp32", True),
+                    ("6 stages", LaunchShape(stages=6), "fp32", True), ("2 warps", LaunchShape(num_warps=2), "fp32", True),
+                    ("fp16", LaunchShape(), "fp16", True), ("fp16 4 stages", LaunchShape(stages=4), "fp16", True),
+                    ("no sparsifier", LaunchShape(), "fp32", False)]
 ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
 
 
@@ -529,7 +527,7 @@ def bench_layer_anatomy(quick: bool) -> list[dict]:
         diffs = []
         storage, dot = PRECISIONS[precision]
         row = dict(variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
-                   programs_per_sm=launch.programs_per_sm, sparsifier=gated)
+                   stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated)
         for activity, x in inputs.items():
             xs, ws, mask = x.to(storage), gemm_weights(w.to(storage)), torch_tile_mask(x, TILE)
             acc, residual, rolling = (torch.zeros(shape, device="cuda") for _ in range(3))
@@ -553,7 +551,7 @@ def bench_layer_anatomy(quick: bool) -> list[dict]:
             row["rel_diff"] = max(diffs)
         rows.append(row)
         print(row, flush=True)
-    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="loop")
+    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="window", positions="flat", stages=3)
     for activity, x in inputs.items():
         buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda")
         mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
@@ -616,7 +614,7 @@ PARTS = [
     ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
      + [f"{_variant(*v)}_{what}" for v in CONV_VARIANTS for what in ("ms", "speedup")]
-     + [f"{p}_s{STRIP}_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]),
+     + [f"{p}_s{STRIP}_flat_window_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
@@ -639,12 +637,13 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "precision", "captured_step_ms",
+     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "precision",
+      "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
     ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(args.quick),
      "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128 x 128) by input activity",
-     ["variant", "precision", "fetch", "positions", "programs_per_sm", "sparsifier"]
+     ["variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier"]
      + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
      "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",

@@ -31,7 +31,7 @@ import triton.language as tl
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
-                          check_positions, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
+                          check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
                           weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
@@ -45,17 +45,18 @@ GPU_STRIP = 1
 class LaunchShape:
     """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row; None:
     GPU_STRIP on a GPU, STRIP in Triton's interpreter, the same results in a quarter of a CPU's time: the
-    kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, the
-    kernel positions' loop and the product's fetch. tools/bench_gpu.py (f) times others on a network's
-    captured step."""
+    kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
+    conv product's form: its positions' loop, fetch and pipeline stages (flat, window: the fastest on an
+    H100, results/bench_gpu/h100_10bdcc8). tools/bench_gpu.py (f) and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
-    positions: str = "loop"  # the kernel positions' loop (block_product's POSITIONS)
-    fetch: str = "marked"  # which input pixels the product loads (block_product's FETCH)
+    positions: str = "flat"  # the kernel positions' loop (block_product's POSITIONS)
+    fetch: str = "window"  # which input pixels the product loads (block_product's FETCH)
+    stages: int = 3  # the product loop's pipeline depth (block_product's STAGES)
 
     def __post_init__(self):
-        check_positions("LaunchShape", self.positions, self.fetch)
+        check_product("LaunchShape", self.positions, self.fetch, self.stages)
 
     def strip_on(self, device: torch.device) -> int:
         return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)
@@ -96,7 +97,7 @@ def _conv_gate_kernel(
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
-    FETCH: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr,
 ):
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
     ocb = tl.program_id(1)
@@ -137,7 +138,7 @@ def _conv_gate_kernel(
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
                                             KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                            POSITIONS, FETCH)
+                                            POSITIONS, FETCH, STAGES)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
@@ -146,7 +147,8 @@ def _conv_gate_kernel(
                                            CHANNELS, STRIP)
         units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
         if GATE and n != row:
-            tl.atomic_add(sumsq_ptr + row, row_sum)
+            if row_sum != 0.0:  # (an idle program adds nothing: no same-address atomic)
+                tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
             row_sum = 0.0
         if ADD:
@@ -199,7 +201,8 @@ def _conv_gate_kernel(
             if STORE_V:
                 clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
     if GATE:
-        tl.atomic_add(sumsq_ptr + row, row_sum)
+        if row_sum != 0.0:
+            tl.atomic_add(sumsq_ptr + row, row_sum)
         finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
@@ -340,7 +343,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
-        POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, num_warps=LAUNCH.num_warps,
+        POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, num_warps=LAUNCH.num_warps,
     )
     return out, mask
 

@@ -36,11 +36,14 @@ POSITION_LOOPS = ("loop", "unrolled", "flat")  # block_product's POSITIONS
 FETCHES = ("marked", "window")  # block_product's FETCH
 
 
-def check_positions(where: str, positions: str, fetch: str = "marked") -> None:
+def check_product(where: str, positions: str, fetch: str, stages: int) -> None:
+    """block_product's form: its positions' loop, its fetch and its loop's pipeline stages."""
     if positions not in POSITION_LOOPS:
         raise KernelInputError(f"{where}: positions '{positions}'; the loops: {', '.join(POSITION_LOOPS)}")
     if fetch not in FETCHES:
         raise KernelInputError(f"{where}: fetch '{fetch}'; the fetches: {', '.join(FETCHES)}")
+    if not isinstance(stages, int) or stages < 1:
+        raise KernelInputError(f"{where}: stages {stages!r}; a pipeline takes 1 or more")
 
 
 @triton.jit
@@ -90,7 +93,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
                   SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
                   K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-                  POSITIONS: tl.constexpr, FETCH: tl.constexpr):
+                  POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr):
     """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
     those (conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
     kx * WS_KW (weight_strides). POSITIONS, the kernel positions' loop: "loop", "unrolled" or "flat" (one
@@ -98,9 +101,10 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
     32 -> 32 3x3 layer: unrolled, the masked conv holds 190-255 registers a thread; looped, 90-140; flat,
     100-120. FETCH "marked" loads the pixels block cb's mask marks (each position's mask bits first, a
     load the pixels' load waits for); "window" every in-image pixel of the receptive fields, which equals it
-    where x↑ is zero outside its mask (the masks' contract: every kernel's output keeps it)."""
+    where x↑ is zero outside its mask (the masks' contract: every kernel's output keeps it). STAGES: the
+    software pipeline's depth (loads of the next STAGES - 1 steps in flight during a step's product)."""
     for position in tl.range(KH * KW, loop_unroll_factor=KH * KW if POSITIONS == "unrolled" else 1,
-                             flatten=POSITIONS == "flat"):
+                             flatten=POSITIONS == "flat", num_stages=STAGES):
         ky = position // KW
         kx = position % KW
         iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
@@ -228,7 +232,7 @@ def _masked_conv_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
     PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
-    FETCH: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr,
 ):
     # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
@@ -261,7 +265,7 @@ def _masked_conv_kernel(
                     acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
                                         TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                        POSITIONS, FETCH)
+                                        POSITIONS, FETCH, STAGES)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
@@ -382,18 +386,19 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
-                precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "loop",
-                fetch: str = "marked"):
+                precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
+                fetch: str = "window", stages: int = 3):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;
-    `positions` and `fetch` as block_product's POSITIONS and FETCH."""
+    `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (flat and window: the
+    fastest fp32 forms on an H100, results/bench_gpu/h100_e6bc30e, h100_10bdcc8)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
-    check_positions("masked_conv", positions, fetch)
+    check_product("masked_conv", positions, fetch, stages)
     check_tensors("masked_conv", dtype=x.dtype, x=x)
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
@@ -422,6 +427,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
+        STAGES=stages,
     )
     return b.out, b.out_mask, b.reach
 
