@@ -15,7 +15,7 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 120 cf 240 e 90 60 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
-# returns at most 8 files), the tables' tails are printed last.
+# returns at most 8 files; rewritten after each stage), the tables' tails are printed last.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
@@ -42,6 +42,7 @@ stage() {  # name seconds command...
   local t0=$SECONDS
   timeout "$secs" "$@" > "$R/$name.txt" 2>&1
   echo "== $name rc=$? $((SECONDS - t0)) s"
+  tar -czf "$OUT/r.tgz" -C "$(dirname "$R")" r  # (what is done comes back if the call itself runs out)
 }
 stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE tests/test_kernels.py \
   tests/test_incremental.py::test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact \
