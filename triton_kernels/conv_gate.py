@@ -46,8 +46,9 @@ class LaunchShape:
     """How the layer kernels launch: output tiles a program takes at a time (a strip along a tile row; None:
     GPU_STRIP on a GPU, STRIP in Triton's interpreter, the same results in a quarter of a CPU's time: the
     kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
-    conv product's form: its positions' loop, fetch and pipeline stages (flat, window: the fastest on an
-    H100, results/bench_gpu/h100_10bdcc8). tools/bench_gpu.py (f) and (h) time others."""
+    conv product's form: its positions' loop, fetch and pipeline stages (flat, window, 3: the fastest on
+    an H100 at a 32-channel layer of 128 x 128, results/bench_gpu/h100_10bdcc8, h100_0c4a067; the masked
+    conv fetches the marked pixels). tools/bench_gpu.py (f) and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM

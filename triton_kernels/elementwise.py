@@ -148,10 +148,10 @@ def _apply(x, OP: tl.constexpr, alpha):
         return tl.maximum(x, 0.0)
     elif OP == 1:
         return tl.where(x >= 0, x, x * alpha)
-    elif OP == 2:
-        return 1.0 / (1.0 + tl.exp(-x))
+    elif OP == 2:  # (an IEEE division: `/` is div.full, 2 ulp, and a recurrent state sums each step's error)
+        return tl.math.div_rn(1.0, 1.0 + tl.exp(-x))
     else:
-        return 2.0 / (1.0 + tl.exp(-2.0 * x)) - 1.0
+        return tl.math.div_rn(2.0, 1.0 + tl.exp(-2.0 * x)) - 1.0
 
 
 @triton.jit

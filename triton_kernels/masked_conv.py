@@ -387,15 +387,17 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
-                fetch: str = "window", stages: int = 3):
+                fetch: str = "marked", stages: int = 3):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;
-    `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (flat and window: the
-    fastest fp32 forms on an H100, results/bench_gpu/h100_e6bc30e, h100_10bdcc8)."""
+    `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (on an H100 the flat
+    loop was the fastest fp32 form; the window fetch as fast in fp32 and up to 1.7x slower in fp16 at
+    1280x720 and 5-20% active, where it loads the unmarked pixels of reached strips: results/bench_gpu/
+    h100_0c4a067)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
