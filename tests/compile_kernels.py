@@ -176,13 +176,13 @@ def variants():
 
 def launch_variants(tile):
     """The layer kernels in the strip a GPU launches them in (CPU tensors take the interpreter's), and the
-    conv kernels' other product forms (the default is flat, window, 3 stages; tools/bench_gpu.py times
-    them against it)."""
+    conv kernels' other product forms (the defaults: flat and window in the layer kernels, flat and marked
+    in the masked conv, 3 stages; tools/bench_gpu.py times them against each other)."""
     x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
     shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     for (precision, dtype), (positions, fetch) in itertools.product(
             (("tf32x3", torch.float32), ("ieee", torch.float16)), (("loop", "marked"), ("unrolled", "marked"),
-                                                                  ("flat", "marked"))):
+                                                                  ("flat", "window"))):
         yield (f"masked_conv 3x3 {precision} {dtype} positions {positions} fetch {fetch}",
                lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
                                    precision=precision, positions=positions, fetch=fetch))
