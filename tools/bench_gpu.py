@@ -10,7 +10,8 @@
 (c) both FireNet fixtures end to end on a real stream: the incremental step (captured CUDA graph; median
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
     with --compile also torch.compile),
-    with the error against onnxruntime and against the NumPy executor, and the skipped fraction;
+    with the error against onnxruntime and against the NumPy executor, and the skipped fraction; at t_p 0
+    also with every conv masked and with cuDNN's deterministic algorithms (where the error comes from);
 (d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8;
 (e) the layer fusion (a conv, its nonlinearity and the next sparsifier, if any, as one conv_gate kernel,
     where the capture measures it faster): each network's captured step with it and without it, vs the best dense
@@ -29,6 +30,7 @@ unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; pri
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import os
@@ -379,7 +381,24 @@ def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
 
 
 # (c), (d): (conv precision, t_p): exact, the default t_p, TF32 (what cuDNN's fp32 baseline uses), fp16
-RUNS = [("fp32", 0.0), ("fp32", 0.1), ("tf32", 0.0), ("fp16", 0.0)]
+RUNS = [("fp32", 0.0, "measured"), ("fp32", 0.1, "measured"), ("tf32", 0.0, "measured"), ("fp16", 0.0, "measured")]
+# (batch 1 only) where the error against the NumPy executor comes from: every conv masked (no cuDNN), or the
+# dense convs by cuDNN's deterministic algorithms (cudnn.benchmark picks the fastest, Winograd or FFT among them)
+DRIFT_RUNS = [("fp32", 0.0, "masked"), ("fp32", 0.0, "deterministic")]
+
+
+@contextlib.contextmanager
+def _convs_as(session: IncrementalSession, convs: str):
+    """The session's dense-conv choice as `convs` names it inside the block (see RUNS)."""
+    kept = torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic
+    if convs == "masked":
+        session.executor.dense_from = None
+    elif convs == "deterministic":
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = False, True
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = kept
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
 
 
@@ -396,17 +415,19 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
         model = stream.model_for(load_model(fixtures / "models" / model_name))
         frames = [x.copy() for x in stream.frames()]
         specs = {}  # the NumPy executor's outputs at each threshold (batch 1: the issue's "equals" check)
-        for precision, threshold in RUNS:
+        runs = RUNS + DRIFT_RUNS if batch == 1 else RUNS
+        for precision, threshold, convs in runs:
             if batch == 1 and threshold not in specs:
                 spec = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100)
                 specs[threshold] = [{k: np.array(v) for k, v in spec.step({spec.inputs[0]: x}).items()}
                                     for x in frames]
             session = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100,
                                          device="cuda", refresh_with="torch", precision=precision)
-            rows.append(dict(model=model_name, encoding=encoding, batch=batch, precision=precision, threshold=threshold,
-                             **_measure(session, frames, specs.get(threshold))))
+            with _convs_as(session, convs):
+                rows.append(dict(model=model_name, encoding=encoding, batch=batch, precision=precision,
+                                 threshold=threshold, convs=convs, **_measure(session, frames, specs.get(threshold))))
         dense = dense_baselines(session, frames[-1], compiled)
-        for row in rows[-len(RUNS):]:
+        for row in rows[-len(runs):]:
             row.update(dense)
             best = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
@@ -621,7 +642,7 @@ PARTS = [
      + [f"{way}_{what}" for way in ("unfused", "fused", "fused_fp16") for what in ("ms", "speedup", "rel_err")]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
-     "refresh 100)", ["model", "encoding", "precision", "threshold", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
+     "refresh 100)", ["model", "encoding", "precision", "threshold", "convs", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
                       "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
