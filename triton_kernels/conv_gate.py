@@ -220,7 +220,10 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     `keep` = (v↑ float32 of `out_shape`, its mask int32): buffers that also receive the unary's increment
     and mask (the reached tiles, as unary_increment's) for other readers of v↑. `skip` as sparsify's: a
     strip the conv reaches nowhere is then skipped (`out`, `mask` and `keep` the previous call's). `add` =
-    (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f."""
+    (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f.
+    x↑ is zero where `in_mask` leaves a pixel unmarked (every kernel's output is): the layer kernels' default
+    fetch loads the whole receptive field of a reached strip (`LaunchShape(fetch="marked")` loads only the
+    marked pixels, for a mask that marks less than x↑ holds)."""
     if gate not in GATES:
         raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     n = x.shape[0]

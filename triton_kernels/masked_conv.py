@@ -94,8 +94,8 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
                   K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
                   POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr):
-    """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels, loading only
-    those (conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
+    """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels (x↑ is zero
+    elsewhere, or FETCH "marked" loads only those: conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
     kx * WS_KW (weight_strides). POSITIONS, the kernel positions' loop: "loop", "unrolled" or "flat" (one
     loop with the channel steps, which Triton's pipeliner may prefetch across positions). ptxas, sm_90, a
     32 -> 32 3x3 layer: unrolled, the masked conv holds 190-255 registers a thread; looped, 90-140; flat,
