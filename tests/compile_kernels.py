@@ -177,7 +177,8 @@ def variants():
 def launch_variants(tile):
     """The layer kernels in the strip a GPU launches them in (CPU tensors take the interpreter's), and the
     conv kernels' other product forms (the defaults: flat and window in the layer kernels, flat and marked
-    in the masked conv, 3 stages; tools/bench_gpu.py times them against each other)."""
+    in the masked conv, 3 stages; tools/bench_gpu.py times them against each other) and the masked conv of
+    a channels-last x."""
     x, w = torch.randn(1, 32, 11, 13), gemm_weights(torch.randn(32, 32, 3, 3))
     shape, attrs = x.shape, dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     for (precision, dtype), (positions, fetch) in itertools.product(
@@ -186,6 +187,10 @@ def launch_variants(tile):
         yield (f"masked_conv 3x3 {precision} {dtype} positions {positions} fetch {fetch}",
                lambda: masked_conv(x.to(dtype), w.to(dtype), tiles_mask(x, tile), shape, attrs, tile,
                                    precision=precision, positions=positions, fetch=fetch))
+    for precision, dtype in (("tf32x3", torch.float32), ("ieee", torch.float16)):
+        yield (f"masked_conv 3x3 {precision} {dtype} channels-last x",
+               lambda: masked_conv(x.to(dtype).contiguous(memory_format=torch.channels_last), w.to(dtype),
+                                   tiles_mask(x, tile), shape, attrs, tile, precision=precision))
 
     def layer(launch, precision):
         with launched_as(launch):

@@ -292,6 +292,29 @@ def test_grouped_masked_conv_on_any_block_alignment_equals_reference_and_spec(gr
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
 
 
+@pytest.mark.parametrize("group", [1, 40])
+def test_masked_conv_reads_a_channels_last_input_as_the_nchw_one(group):
+    """x stored channels last (a pixel's channels one contiguous run, as cuDNN's fastest convs read them): the
+    same y↑ and masks as from the NCHW tensor and the torch reference, on two channel blocks, a strided 5x5
+    conv and a depthwise one; a tensor in neither storage is refused by name."""
+    rng = np.random.default_rng(group)
+    shape, out_shape = (1, 40, 9, 11), (1, 40, 5, 6)
+    x = (rng.standard_normal(shape) * _activity("random", shape, rng)).astype(np.float32)
+    w = gemm_weights(_t(rng.standard_normal((40, 40 // group, 5, 5)).astype(np.float32)))
+    attrs = dict(strides=(2, 2), pads=(2, 2, 2, 2), dilations=(1, 1), group=group)
+    in_mask = _t(tiles.tile_mask(x, TILE))
+    nchw = [t.clone() for t in masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, precision="tf32x3")]
+    last = _t(x).contiguous(memory_format=torch.channels_last)
+    assert not last.is_contiguous()
+    nhwc = masked_conv(last, w, in_mask, out_shape, attrs, TILE, precision="tf32x3")
+    for a, b in zip(nhwc, nchw):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(nhwc[0], reference.masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE)[0],
+                               rtol=1e-5, atol=1e-5)
+    with pytest.raises(KernelInputError, match="'x' must be contiguous, in NCHW or channels-last storage"):
+        masked_conv(_t(x).transpose(2, 3), w, in_mask, out_shape, attrs, TILE)
+
+
 @pytest.mark.parametrize("precision", ["ieee", "tf32x3"])
 @pytest.mark.parametrize("channels, activity", [(21, "random"), (40, "all"), (40, "one")])
 def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity, precision):

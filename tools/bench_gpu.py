@@ -67,15 +67,17 @@ BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 # (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u",
 # "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps;
-# "gemm-fw": flat, fetching the receptive fields' window, not only the marked pixels)
+# "gemm-fw": flat, fetching the receptive fields' window, not only the marked pixels; "gemm-cl": flat, x stored
+# channels last, a pixel's channels one contiguous run, as cuDNN's fastest reads them)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 # (on an H100, 2026-12-22: TF32 at strips of 2 was 1.4-2.1x faster than at 4; the flat loop the fastest fp32
 # form at every point; "gemm-fw", the masked conv's default, against the forms before it)
 CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x3", STRIP, "gemm-fw"),
                  ("tf32x3", 2, "gemm-fw"), ("ieee", STRIP, "gemm-fw"), ("tf32", 2, "gemm-fw"), ("tf32", STRIP, "gemm-fw"),
                  ("fp16", STRIP, "gemm"), ("fp16", STRIP, "gemm-fw"), ("fp16", 2, "gemm-fw"), ("fp16", STRIP, "gemm-u"),
-                 ("fp16", STRIP, "onnx")]
-POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat"}  # (the kernel positions' loop of those layouts)
+                 ("fp16", STRIP, "onnx"), ("tf32x3", STRIP, "gemm-cl"), ("fp16", STRIP, "gemm-cl")]
+# (the kernel positions' loop of those layouts)
+POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat", "gemm-cl": "flat"}
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -86,7 +88,7 @@ DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, 
 def _variant(precision: str, strip: int, layout: str) -> str:
     """A conv variant's column prefix in (a)."""
     return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "gemm-fw": "_flat_window",
-                                      "onnx": "_onnx"}[layout]
+                                      "gemm-cl": "_flat_nhwc", "onnx": "_onnx"}[layout]
 
 
 def _ms(fn, rep=200) -> float:
@@ -136,6 +138,8 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
             for precision, strip, layout in DEPTHWISE_VARIANTS if depthwise else CONV_VARIANTS:
                 storage = torch.float16 if precision == "fp16" else torch.float32
                 xs, ws = x.to(storage), w.to(storage)
+                if layout == "gemm-cl":
+                    xs = xs.contiguous(memory_format=torch.channels_last)
                 ws = gemm_weights(ws) if layout.startswith("gemm") else ws
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731

@@ -139,11 +139,11 @@ def _conv_gate_kernel(
                     product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
                                             C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
                                             KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                            POSITIONS, FETCH, STAGES)
+                                            POSITIONS, FETCH, STAGES, False)
         if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
             product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
                                        CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
-                                       KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED)
+                                       KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
         offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
                                            CHANNELS, STRIP)
         units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw

@@ -77,6 +77,15 @@ def _marked(mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid, TILE_H: tl.constexpr, 
 
 
 @triton.jit
+def _x_at(n, c, iy, ix, C, H, W, NHWC: tl.constexpr):
+    """The offsets of x's elements (n, c, iy, ix), pixels (iy, ix) along the first axis and channels c along
+    the second, in NCHW storage or, NHWC, channels last (a pixel's channels one contiguous run)."""
+    if NHWC:
+        return ((n * H + iy[:, None]) * W + ix[:, None]) * C + c[None, :]
+    return ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None]
+
+
+@triton.jit
 def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
                 KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
     """1 at each output pixel (oy, ox) whose receptive field meets a pixel that input block cb's mask marks."""
@@ -93,7 +102,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
                   SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                   TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
                   K_STEP: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr,
-                  POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr):
+                  POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr):
     """acc (pixels, output channels m) plus the conv of input channel block cb's marked pixels (x↑ is zero
     elsewhere, or FETCH "marked" loads only those: conditioned fetch); the weights' element (c, m, ky, kx) at c * WS_C + m * WS_M + ky * WS_KH +
     kx * WS_KW (weight_strides). POSITIONS, the kernel positions' loop: "loop", "unrolled" or "flat" (one
@@ -102,7 +111,8 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
     100-120. FETCH "marked" loads the pixels block cb's mask marks (each position's mask bits first, a
     load the pixels' load waits for); "window" every in-image pixel of the receptive fields, which equals it
     where x↑ is zero outside its mask (the masks' contract: every kernel's output keeps it). STAGES: the
-    software pipeline's depth (loads of the next STAGES - 1 steps in flight during a step's product)."""
+    software pipeline's depth (loads of the next STAGES - 1 steps in flight during a step's product). NHWC:
+    x is stored channels last (_x_at)."""
     for position in tl.range(KH * KW, loop_unroll_factor=KH * KW if POSITIONS == "unrolled" else 1,
                              flatten=POSITIONS == "flat", num_stages=STAGES):
         ky = position // KW
@@ -116,8 +126,7 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
             k = k0 + tl.arange(0, K_STEP)
             c = cb * CHANNELS + k
             c_ok = (k < CHANNELS) & (c < C)
-            xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None],
-                         mask=fetched[:, None] & c_ok[None, :], other=0.0)
+            xv = tl.load(x_ptr + _x_at(n, c, iy, ix, C, H, W, NHWC), mask=fetched[:, None] & c_ok[None, :], other=0.0)
             w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
             wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
             acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
@@ -127,11 +136,13 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
 @triton.jit
 def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH, ITW, CG, MG,
                     SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
-                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, TRANSPOSED: tl.constexpr):
+                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, TRANSPOSED: tl.constexpr,
+                    NHWC: tl.constexpr):
     """acc (pixels, output channels m) plus a grouped conv's sums: output m takes the CG input channels of its
     group (grp = m // MG), loading only their marked pixels; one product a kernel position and channel of the
     group (no tl.dot: a depthwise conv has one input channel an output). The weights' element (input channel
-    ci of the group, output m) at ci * WS_C + grp * WS_G + (m - grp * MG) * WS_M + ky * WS_KH + kx * WS_KW."""
+    ci of the group, output m) at ci * WS_C + grp * WS_G + (m - grp * MG) * WS_M + ky * WS_KH + kx * WS_KW;
+    NHWC as block_product's."""
     grp = m // MG
     w_base = grp * WS_G + (m - grp * MG) * WS_M
     for ci in range(CG):
@@ -142,8 +153,7 @@ def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, 
                 load_ok = (valid & inside)[:, None] & m_ok[None, :]
                 marked = _marked(in_mask_ptr, n, (c // CHANNELS)[None, :], CB, ITH, ITW, iy[:, None], ix[:, None],
                                  load_ok, TILE_H, TILE_W)
-                xv = tl.load(x_ptr + ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None], mask=marked != 0,
-                             other=0.0)
+                xv = tl.load(x_ptr + _x_at(n, c, iy, ix, C, H, W, NHWC), mask=marked != 0, other=0.0)
                 wv = tl.load(w_ptr + w_base + ci * WS_C + ky * WS_KH + kx * WS_KW, mask=m_ok, other=0.0)
                 acc += xv.to(tl.float32) * wv.to(tl.float32)[None, :]
     return acc
@@ -232,7 +242,7 @@ def _masked_conv_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
     PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
-    FETCH: tl.constexpr, STAGES: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr,
 ):
     # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
     OTS = tl.cdiv(OTW, STRIP)
@@ -257,7 +267,7 @@ def _masked_conv_kernel(
             if tl.max(block_tiles, axis=0) != 0:
                 acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
                                       ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
-                                      TILE_H, TILE_W, CHANNELS, TRANSPOSED)
+                                      TILE_H, TILE_W, CHANNELS, TRANSPOSED, NHWC)
         elif entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
             for cb in range(CB):  # an unreached tile of a reached strip loads nothing: exact zeros
                 tiles_reached = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
@@ -265,7 +275,7 @@ def _masked_conv_kernel(
                     acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
                                         TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                        POSITIONS, FETCH, STAGES)
+                                        POSITIONS, FETCH, STAGES, NHWC)
         tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
                  mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
@@ -389,7 +399,8 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
                 precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
                 fetch: str = "marked", stages: int = 3):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
-    x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32); w (M, C, KH,
+    x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
+    channels-last storage (y↑ and the masks are NCHW either way); w (M, C, KH,
     KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
@@ -401,7 +412,9 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
-    check_tensors("masked_conv", dtype=x.dtype, x=x)
+    nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+    if not (x.is_contiguous() or nhwc):
+        raise KernelInputError("masked_conv: 'x' must be contiguous, in NCHW or channels-last storage")
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
     m = out_shape[1]
@@ -429,7 +442,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
-        STAGES=stages,
+        STAGES=stages, NHWC=nhwc,
     )
     return b.out, b.out_mask, b.reach
 
