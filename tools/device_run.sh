@@ -13,7 +13,7 @@
 #       --device cpu --out .devfix/distilled   # then move its samples-*.npz cache out (the carry takes 64 MiB)
 # Run through the device tool with carry [".devfix"]:
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
-# e.g. `... 120 cf 240 e 90 60 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
+# e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
 # returns at most 8 files; rewritten after each stage), the tables' tails are printed last.
 set -u
