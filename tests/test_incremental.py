@@ -1155,6 +1155,54 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
 
 
+@pytest.mark.parametrize("model", ["default", "feedforward", "firenet"])
+def test_every_conv_kernel_reads_an_increment_that_is_zero_outside_its_mask(model, monkeypatch):
+    """The masks' contract that the layer kernels' window fetch relies on (they load every pixel of a
+    reached strip's receptive fields, not only the marked ones): whatever a conv kernel of the Triton
+    executor's fast step reads is zero wherever its tile mask leaves a pixel unmarked, checked at each
+    launch over a stream at t_p 0.1 (the bundled recurrent and feed-forward models on an input whose change
+    moves between two corners, so that strips go idle after moving; FireNet on an 8 x 12 crop of real DVS128
+    voxels)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import evconv.executors.triton_incremental as triton_executor
+    from evconv.triton_kernels.reference import mask_pixels
+    from evconv.tools.default_model import build_feedforward_model
+    if model == "firenet":
+        need_fixtures()
+        events = load_events("dvs128_lifetime/stripes.npz")
+        frames = [{"voxel": x[:, :, 50:58, 40:52].copy()} for x, _ in sliding_windows(events, "voxel", bins=5, steps=4)]
+        onnx_model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
+    else:
+        built = build_default_model(**TINY) if model == "default" else build_feedforward_model(**TINY)
+        onnx_model = ev.load_model(built, name=model)
+        rng = np.random.default_rng(len(model))
+        x, frames = rng.standard_normal(_voxel("triton")).astype(np.float32), []
+        for k in range(6):  # the change in one corner, then in the opposite one
+            x = x.copy()
+            corner = (slice(None), slice(None)) + ((slice(0, 4), slice(0, 4)) if k % 2 else (slice(4, 8), slice(8, 12)))
+            x[corner] += rng.standard_normal((1, 5, 4, 4)).astype(np.float32)
+            frames.append({"voxel": x})
+    session = IncrementalSession(onnx_model, {"voxel": frames[0]["voxel"].shape}, threshold=0.1, refresh_every=1000,
+                                 executor="triton", layer_stats=False)
+    reads = []
+
+    def checked(kernel):
+        def launch(x, w, in_mask, *args, **kwargs):
+            marked = mask_pixels(in_mask, session.executor.spec, x.shape[2], x.shape[3])
+            per_channel = marked.repeat_interleave(session.executor.spec.channels, 1)[:, :x.shape[1]]
+            reads.append((kernel.__name__, float(x[~per_channel].abs().max()) if (~per_channel).any() else 0.0,
+                          bool(x.any())))
+            return kernel(x, w, in_mask, *args, **kwargs)
+        return launch
+    for kernel in ("conv_gate", "conv_unary", "masked_conv"):
+        monkeypatch.setattr(triton_executor, kernel, checked(getattr(triton_executor, kernel)))
+    for frame in frames:
+        session.step(frame)
+    assert reads and all(outside == 0.0 for _, outside, _ in reads), reads
+    assert any(nonzero for _, _, nonzero in reads[len(reads) // 2:])  # (increments moved: not a test of zeros)
+
+
 @pytest.mark.parametrize("gate", ["element", "tile", "budget"])
 def test_every_gate_is_exact_at_zero_threshold(gate, executor):
     steps = 4 if interpreted(executor) else 20
