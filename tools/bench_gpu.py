@@ -525,9 +525,11 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
 
 # (h): (label, launch shape, precision, with the sparsifier) of one 32 -> 32 3x3 layer kernel
 ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True), ("before", BEFORE, "fp32", True),
-                    ("2 stages", LaunchShape(stages=2), "fp32", True), ("4 stages", LaunchShape(stages=4), "fp32", True),
-                    ("6 stages", LaunchShape(stages=6), "fp32", True), ("2 warps", LaunchShape(num_warps=2), "fp32", True),
-                    ("fp16", LaunchShape(), "fp16", True), ("fp16 4 stages", LaunchShape(stages=4), "fp16", True),
+                    ("2 stages", LaunchShape(stages=2), "fp32", True),
+                    ("4 stages", LaunchShape(stages=4), "fp32", True),
+                    ("6 stages", LaunchShape(stages=6), "fp32", True),
+                    ("2 warps", LaunchShape(num_warps=2), "fp32", True), ("fp16", LaunchShape(), "fp16", True),
+                    ("fp16 4 stages", LaunchShape(stages=4), "fp16", True),
                     ("no sparsifier", LaunchShape(), "fp32", False)]
 ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
 
@@ -576,7 +578,7 @@ def bench_layer_anatomy(quick: bool) -> list[dict]:
             row["rel_diff"] = max(diffs)
         rows.append(row)
         print(row, flush=True)
-    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="window", positions="flat", stages=3)
+    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="flat", stages=3)
     for activity, x in inputs.items():
         buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda")
         mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
