@@ -21,8 +21,8 @@
     FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES;
 (g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
     cuDNN depthwise conv;
-(h) one fused layer kernel's anatomy: its time with no input tile active, one, 6% and all, in each launch
-    variant, with and without its sparsifier, beside the masked conv alone and cuDNN.
+(h) one fused layer kernel's anatomy at 128 x 128 and 346 x 260: its time with no input tile active, one, 6%
+    and all, in each launch variant, with and without its sparsifier, beside the masked conv alone and cuDNN.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -525,35 +525,40 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
 
 # (h): (label, launch shape, precision, with the sparsifier) of one 32 -> 32 3x3 layer kernel
 ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True), ("before", BEFORE, "fp32", True),
+                    ("marked", LaunchShape(fetch="marked"), "fp32", True),
                     ("2 stages", LaunchShape(stages=2), "fp32", True),
                     ("4 stages", LaunchShape(stages=4), "fp32", True),
-                    ("6 stages", LaunchShape(stages=6), "fp32", True),
                     ("2 warps", LaunchShape(num_warps=2), "fp32", True), ("fp16", LaunchShape(), "fp16", True),
-                    ("fp16 4 stages", LaunchShape(stages=4), "fp16", True),
+                    ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True),
                     ("no sparsifier", LaunchShape(), "fp32", False)]
 ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
+ANATOMY_SIZES = [(128, 128), (260, 346)]  # DVS128's and DAVIS346's
 
 
-def bench_layer_anatomy(quick: bool) -> list[dict]:
+def bench_layer_anatomy() -> list[dict]:
     """(h): what one fused layer kernel costs (a 32 -> 32 3x3 conv, its ReLU increment and the next element
-    sparsifier, skipping idle strips, as the executor's fast step launches it; the zoo FireFlowNet's layer on
-    a 128 x 128 stream) with no input tile active, one, 6% (the zoo's on flip) and all, in each variant of
-    ANATOMY_VARIANTS (rel_diff: its first call's y↑ against the first variant's, the worst activity); the
-    masked conv alone (its two kernels) and cuDNN's conv beside them."""
+    sparsifier, skipping idle strips, as the executor's fast step launches it; the zoo FireFlowNet's layer)
+    at each of ANATOMY_SIZES with no input tile active, one, 6% (the zoo's on flip) and
+    all, in each variant of ANATOMY_VARIANTS (rel_diff: its first call's y↑ against the first variant's, the
+    worst activity); the masked conv alone (its two kernels) and cuDNN's conv beside them."""
+    return [row for h, wd in ANATOMY_SIZES for row in _layer_anatomy(h, wd)]
+
+
+def _layer_anatomy(h: int, wd: int) -> list[dict]:
     rng = np.random.default_rng(0)
-    shape, attrs = (1, 32, 128, 128), dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    shape, attrs = (1, 32, h, wd), dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = torch.randn(32, 32, 3, 3, device="cuda") * 0.1
     inputs = {}
     for label, fraction in ANATOMY_ACTIVITY.items():
-        x = _sparse_increment(32, 128, 128, fraction or 0.0, rng)
+        x = _sparse_increment(32, h, wd, fraction or 0.0, rng)
         if fraction is None:
-            x[..., 64:68, 64:68] = torch.randn(32, 4, 4, device="cuda")
+            x[..., h // 8 * 4:h // 8 * 4 + 4, wd // 8 * 4:wd // 8 * 4 + 4] = torch.randn(32, 4, 4, device="cuda")
         inputs[label] = x
-    rows, firsts = [], {}
+    rows, firsts, size = [], {}, f"{h}x{wd}"
     for label, launch, precision, gated in ANATOMY_VARIANTS:
         diffs = []
         storage, dot = PRECISIONS[precision]
-        row = dict(variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
+        row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
                    stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated)
         for activity, x in inputs.items():
             xs, ws, mask = x.to(storage), gemm_weights(w.to(storage)), torch_tile_mask(x, TILE)
@@ -578,7 +583,8 @@ def bench_layer_anatomy(quick: bool) -> list[dict]:
             row["rel_diff"] = max(diffs)
         rows.append(row)
         print(row, flush=True)
-    row = dict(variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="flat", stages=3)
+    row = dict(size=size, variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="flat",
+               stages=3)
     for activity, x in inputs.items():
         buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda")
         mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
@@ -586,7 +592,8 @@ def bench_layer_anatomy(quick: bool) -> list[dict]:
                                                         buffers=buffers), rep=50)
     rows.append(row)
     dense_ms, dense_kind = best_cudnn(inputs["all"], w)
-    rows.append(dict(variant=f"cuDNN conv ({dense_kind})", **{f"{a}_ms": dense_ms for a in ANATOMY_ACTIVITY}))
+    rows.append(dict(size=size, variant=f"cuDNN conv ({dense_kind})",
+                     **{f"{a}_ms": dense_ms for a in ANATOMY_ACTIVITY}))
     return rows
 
 
@@ -668,9 +675,9 @@ PARTS = [
       "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
-    ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(args.quick),
-     "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128 x 128) by input activity",
-     ["variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier"]
+    ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(),
+     "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier) by input activity",
+     ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier"]
      + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
      "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",
