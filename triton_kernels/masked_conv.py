@@ -88,12 +88,21 @@ def _x_at(n, c, iy, ix, C, H, W, NHWC: tl.constexpr):
 @triton.jit
 def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
                 KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
-    """1 at each output pixel (oy, ox) whose receptive field meets a pixel that input block cb's mask marks."""
-    reached = tl.zeros(oy.shape, tl.int32)
-    for ky in tl.static_range(KH):
-        for kx in tl.static_range(KW):
-            iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
-            reached = reached | _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+    """1 at each output pixel (oy, ox) whose receptive field meets a pixel that input block cb's mask marks.
+    Up to 3x3, every position's mask load in flight at once; a larger kernel loops over its rows of
+    positions (ptxas, sm_90, a 32 -> 32 layer kernel at strips of one tile: all 25 or 49 at once held
+    241-255 registers a thread and a 7x7 spilled 232-260 bytes; a row at a time 96-120, no spill)."""
+    reached = tl.zeros_like(oy + ox)  # (the pixels' shape: a loop keeps a carried value's)
+    if KH * KW <= 9:
+        for ky in tl.static_range(KH):
+            for kx in tl.static_range(KW):
+                iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+                reached = reached | _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
+    else:
+        for ky in range(KH):
+            for kx in tl.static_range(KW):
+                iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
+                reached = reached | _marked(in_mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid & inside, TILE_H, TILE_W)
     return reached
 
 
