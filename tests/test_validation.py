@@ -190,6 +190,30 @@ def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
     assert "dense / captured" in (tmp_path / "g" / "granularity.md").read_text()
 
 
+def test_precision_emulates_each_rounding_source_and_keeps_refreshes_exact(tmp_path):
+    """tools/precision (what reduced precision costs the incremental outputs): float64 convs stay near the
+    NumPy executor's float32 (the fp32 floor), fp16 weights or conv outputs leave fp16-sized errors that the
+    integration of increments carries until a refresh, which is exact on a feed-forward model (error 0 at
+    every refresh step; a recurrent model's refresh keeps its state's error)."""
+    import onnx
+
+    from evconv.tools.default_model import build_feedforward_model
+    from evconv.tools.precision import SOURCES, main
+
+    path = tmp_path / "feedforward.onnx"
+    onnx.save(build_feedforward_model(), path)
+    assert main([str(path), "--events", "synthetic", "--encoding", "voxel:5", "--steps", "9", "--refresh", "4",
+                 "--out", str(tmp_path / "p")]) == 0
+    rows = {r["source"]: r for r in json.loads((tmp_path / "p" / "precision.json").read_text())["rows"]}
+    assert list(rows) == list(SOURCES) and all(r["steps"] == 9 for r in rows.values())
+    assert 0 < rows["float64 convs"]["worst_rel_l2"] < 1e-5
+    for source in ("fp16 weights", "fp16 conv outputs", "fp16 weights and outputs"):
+        per_step = rows[source]["per_step"]
+        assert 1e-5 < rows[source]["worst_rel_l2"] < 1e-2 and rows[source]["worst_rel_l2"] == max(per_step), source
+        assert [per_step[i] for i in (0, 4, 8)] == [0, 0, 0] and min(per_step[1:4]) > 0, source
+    assert set(rows["fp16 weights"]["worst_per_output"]) == {"flow"}
+
+
 def test_state_motion_counts_the_state_units_that_move(tmp_path):
     """tools/state_motion (the floor on state-path work): per state, the share of units moving more than
     a x RMS(state) shrinks as a grows, measured over the steps after --skip; a model with no state is named."""

@@ -115,7 +115,8 @@ def _pool_pads(x, node):
 def conv(node, x, w, b=None):
     """A sum over the kernel positions of (outputs x channels) @ (channels x output pixels), per group: each
     position reads a strided slice of the padded input (an im2col matrix is 9x the input for a 3x3 kernel,
-    and gathering it cost most of a step)."""
+    and gathering it cost most of a step). Sums in the inputs' precision (float64 inputs: one rounding to
+    float32, the result's type, at the end)."""
     a = node.attrs
     g, strides, dilations = a["group"], a["strides"], a["dilations"]
     n = x.shape[0]
@@ -127,7 +128,7 @@ def conv(node, x, w, b=None):
     pixels = math.prod(out_sp)
     # (positions, groups, outputs, channels), contiguous per position: BLAS takes no strided operand
     per_position = np.ascontiguousarray(np.moveaxis(w.reshape(g, m // g, cg, -1), -1, 0))
-    y = np.zeros((n, g, m // g, pixels), np.float32)
+    y = np.zeros((n, g, m // g, pixels), np.result_type(x, w))
     for weights, position in zip(per_position, itertools.product(*map(range, kernel))):
         window = tuple(slice(k * d, k * d + s * (o - 1) + 1, s) for k, d, s, o in zip(position, dilations, strides, out_sp))
         y += np.matmul(weights, padded[(slice(None),) * 2 + window].reshape(n, g, cg, pixels))
@@ -153,7 +154,7 @@ def conv_transpose(node, x, w, b=None):
         x.reshape(n, g, cg, -1).transpose(0, 1, 3, 2), w.reshape(g, cg, mg * math.prod(kernel))
     ).reshape(n, g, *in_sp, mg, *kernel)
     full = [s * (i - 1) + d * (k - 1) + 1 + op_ for i, k, s, d, op_ in zip(in_sp, kernel, strides, dil, opad)]
-    y = np.zeros((n, g, mg, *full), np.float32)
+    y = np.zeros((n, g, mg, *full), cols.dtype)  # (sums in the inputs' precision, as conv's)
     cols = np.moveaxis(cols, 2 + nd, 2)  # (n, g, mg, *in_sp, *kernel)
     for pos in itertools.product(*(range(k) for k in kernel)):
         where = tuple(slice(p * d, p * d + s * (i - 1) + 1, s) for p, d, s, i in zip(pos, dil, strides, in_sp))

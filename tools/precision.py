@@ -1,0 +1,114 @@
+"""What reduced precision costs a model's incremental outputs, emulated on the NumPy executor: the error each
+rounding source alone leaves against the NumPy executor over a stream (issue [GPU executor]: fp32 within
+1e-5 of it, fp16 within 1e-3).
+
+    python -m evconv.tools.precision MODEL --events FILE --encoding count [--steps 60] [--threshold 0]
+        [--refresh 100] --out DIR
+
+An incremental step sums each conv's increment into accumulators, so a conv's rounding is carried forward
+and adds up, step after step, until a refresh: unlike a dense run's, the error grows with the steps. The
+sources, each applied to every conv of the increment step (refreshes stay exact, as the GPU executor's):
+  float64 convs      each conv summed in float64 and rounded once: how far any float32 implementation of
+                     the step may drift from the NumPy executor's, the floor of the fp32 target;
+  fp16 weights       the weights rounded to fp16, as the fp16 executor's kernels and cuDNN convs take them;
+  fp16 conv outputs  each conv's y↑ rounded to fp16, as a dense fp16 cuDNN conv returns it (the masked
+                     kernels sum and write float32; a sparsifier's residual carries fp16 storage of its y↑);
+  fp16 weights and outputs.
+Writes DIR/precision.md and .json: per source, the worst relative L2 over the steps (every output, states
+too, and each output), the last step's and each step's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..importers import load_model
+from ..incremental import IncrementalSession
+from ..session import error_stats
+from . import run_tool
+from .streams import EventStream
+from .tables import markdown_table
+
+SOURCES = {"float64 convs": dict(float64=True), "fp16 weights": dict(weights=True),
+           "fp16 conv outputs": dict(outputs=True), "fp16 weights and outputs": dict(weights=True, outputs=True)}
+
+
+def _fp16(a: np.ndarray) -> np.ndarray:
+    return a.astype(np.float16).astype(np.float32)
+
+
+def emulate(session: IncrementalSession, float64: bool = False, weights: bool = False, outputs: bool = False):
+    """Round the convs of the session's (NumPy) increment step as a source of SOURCES says."""
+    conv = session.executor._conv
+
+    def rounded(node, args, in_mask):
+        x, w, *rest = args
+        if float64:
+            x, w = x.astype(np.float64), w.astype(np.float64)
+        ys, masks, work = conv(node, [x, _fp16(w) if weights else w, *rest], in_mask)
+        return [_fp16(y) for y in ys] if outputs else ys, masks, work
+
+    session.executor._conv = rounded
+
+
+def precision_errors(model, events: str, encoding: str, steps: int, threshold: float, refresh: int) -> list[dict]:
+    """Per source: the worst and the last step's relative L2 against the NumPy executor, over every output
+    and per output, and each step's (every output)."""
+    stream = EventStream(events, encoding, 50.0, 1.0, steps)
+    model = stream.model_for(model)
+
+    def session(source=None):
+        s = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=refresh)
+        if source is not None:
+            emulate(s, **SOURCES[source])
+        return s
+
+    spec, emulated = session(), {source: session(source) for source in SOURCES}
+    errors = {source: [] for source in SOURCES}
+    for x in stream.frames():
+        want = spec.step({spec.inputs[0]: x})
+        for source, s in emulated.items():
+            got = s.step({s.inputs[0]: x})
+            errors[source].append({o: error_stats(got[o], want[o])["rel_l2"] for o in want})
+    rows = []
+    for source, per_step in errors.items():
+        worst = {o: max(e[o] for e in per_step) for o in per_step[0]}
+        rows.append(dict(source=source, steps=len(per_step), worst_rel_l2=max(worst.values()),
+                         last_rel_l2=max(per_step[-1].values()), worst_per_output=worst,
+                         per_step=[max(e.values()) for e in per_step]))
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evconv.tools.precision", description=__doc__.splitlines()[0])
+    parser.add_argument("model")
+    parser.add_argument("--events", required=True)
+    parser.add_argument("--encoding", default="count")
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--threshold", type=float, default=0.0)
+    parser.add_argument("--refresh", type=int, default=100)
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    rows = precision_errors(load_model(args.model), args.events, args.encoding, args.steps, args.threshold,
+                            args.refresh)
+    title = (f"Reduced precision emulated on the NumPy executor: {Path(args.model).name} on "
+             f"{Path(args.events).name}, {args.encoding}, t_p {args.threshold:g}, {rows[0]['steps']} steps, "
+             f"refresh every {args.refresh}")
+    outputs = list(rows[0]["worst_per_output"])
+    lines = [f"# {title}", ""] + markdown_table(
+        ["source", "worst rel L2", "last step's"] + [f"worst {o}" for o in outputs],
+        [[r["source"], f"{r['worst_rel_l2']:.2e}", f"{r['last_rel_l2']:.2e}"]
+         + [f"{r['worst_per_output'][o]:.2e}" for o in outputs] for r in rows])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "precision.md").write_text("\n".join(lines) + "\n")
+    (out / "precision.json").write_text(json.dumps(dict(title=title, rows=rows), indent=1))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_tool(main))
