@@ -122,7 +122,7 @@ def variants():
         if name != "3x3" and (strip != STRIP or precision.startswith("tf32")) or name == "3x3" and strip == 1:
             continue  # strips and TF32 on one conv: the shapes' own code paths are in the exact fp32 and fp16 ones
         xc = torch.randn(2, c, 11, 13).to(dtype)
-        w = torch.randn(*((c, m // g) if transposed else (m, c // g)), *k).to(dtype)
+        w = torch.randn(*((c, m // g) if transposed else (m, c // g)), *k)  # (float32 whatever x's dtype)
         w = gemm_weights(w, transposed) if g == 1 else w  # the executor's layouts
         attrs = dict(strides=s, pads=p, dilations=d, group=g, output_padding=(1, 1))
         out_shape = (2, m, 22, 26) if transposed else (2, m, (11 + 2 * p[0] - k[0]) // s[0] + 1,

@@ -704,7 +704,8 @@ def test_every_kernel_compiles_for_hopper(triton_dir):
 
 @pytest.mark.parametrize("activity", ["none", "random", "all"])
 def test_masked_conv_half_storage_accumulates_in_fp32(activity):
-    """fp16 increments and weights, fp32 sums: within fp16's rounding of the fp32 reference."""
+    """fp16 increments and weights, fp32 sums: within fp16's rounding of the fp32 reference; fp16 increments and
+    float32 weights: within float32's rounding of the exact conv."""
     rng = np.random.default_rng(len(activity))
     shape = (1, 6, 9, 11)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
@@ -724,6 +725,13 @@ def test_masked_conv_half_storage_accumulates_in_fp32(activity):
     wide = ConvBuffers.allocate(shape, (1, 5, 9, 11), TILE, device=DEVICE)  # float32 out: only the sums' rounding
     y32, _, _ = masked_conv(xh, wh, _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE, buffers=wide)
     assert y32.dtype == torch.float32 and float((y32 - y_ref).abs().max()) <= 1e-5 * scale
+    # float32 weights (the executor's): each product the weights' fp16 head and scaled tail, float32's accuracy
+    exact, _, _ = reference.masked_conv(xh.double(), _t(w).double(), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11),
+                                        attrs, TILE)
+    split, _, _ = masked_conv(xh, _t(w), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE,
+                              buffers=ConvBuffers.allocate(shape, (1, 5, 9, 11), TILE, device=DEVICE))
+    assert float((split - exact).abs().max()) <= 1e-6 * scale
+    assert activity == "none" or float((y32 - exact).abs().max()) > 1e-5 * scale  # (fp16 weights' rounding)
     with pytest.raises(KernelInputError, match="storage dtypes"):
         masked_conv(xh.to(torch.bfloat16), wh.to(torch.bfloat16), _t(tiles.tile_mask(x, TILE)), (1, 5, 9, 11), attrs, TILE)
 

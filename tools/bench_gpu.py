@@ -75,7 +75,10 @@ FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x3", STRIP, "gemm-fw"),
                  ("tf32x3", 2, "gemm-fw"), ("ieee", STRIP, "gemm-fw"), ("tf32", 2, "gemm-fw"), ("tf32", STRIP, "gemm-fw"),
                  ("fp16", STRIP, "gemm"), ("fp16", STRIP, "gemm-fw"), ("fp16", 2, "gemm-fw"), ("fp16", STRIP, "gemm-u"),
-                 ("fp16", STRIP, "onnx"), ("tf32x3", STRIP, "gemm-cl"), ("fp16", STRIP, "gemm-cl")]
+                 ("fp16", STRIP, "onnx"), ("tf32x3", STRIP, "gemm-cl"), ("fp16", STRIP, "gemm-cl"),
+                 ("fp16", STRIP, "gemm-f"), ("fp16w32", STRIP, "gemm-f")]
+# (fp16w32: fp16 x↑ and float32 weights, each product two fp16 ones, the weights' head and tail, as the
+# executor's fp16 runs them since 26th session; fp16: the weights rounded to fp16 as before)
 # (the kernel positions' loop of those layouts)
 POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat", "gemm-cl": "flat"}
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
@@ -136,14 +139,14 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1, groups=group)
             for precision, strip, layout in DEPTHWISE_VARIANTS if depthwise else CONV_VARIANTS:
-                storage = torch.float16 if precision == "fp16" else torch.float32
-                xs, ws = x.to(storage), w.to(storage)
+                storage = torch.float16 if precision.startswith("fp16") else torch.float32
+                xs, ws = x.to(storage), w if precision == "fp16w32" else w.to(storage)
                 if layout == "gemm-cl":
                     xs = xs.contiguous(memory_format=torch.channels_last)
                 ws = gemm_weights(ws) if layout.startswith("gemm") else ws
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
-                                          precision="ieee" if precision == "fp16" else precision, buffers=buffers,
+                                          precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
                                           positions=POSITIONS.get(layout, "loop"),
                                           fetch="window" if layout == "gemm-fw" else "marked")
                 run()
@@ -166,8 +169,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     """{way: a callable returning the stack's output increment} of the eight-conv stack (no nonlinearity) on
     the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
     after the first), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
-    executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ and
-    the weights after the first layer stored as float16); the kernels' weights in the executor's layout
+    executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ after
+    the first layer stored as float16); the kernels' weights float32 in the executor's layout
     (gemm_weights). Every buffer is allocated here, once."""
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     n, c, h, wd = x.shape
@@ -194,7 +197,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         return run
 
     def fused(storage):
-        ws = [gemm_weights(w) for w in [weights[0]] + [w.to(storage) for w in weights[1:]]]
+        ws = [gemm_weights(w) for w in weights]
         dot = FP32_DOT if storage == torch.float32 else "ieee"  # (the first layer's input stays fp32: x)
         state = [layer_state() for _ in weights[1:]]
         outs = [torch.zeros(shape, dtype=storage, device=device) for _ in weights[1:]]
@@ -530,6 +533,7 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True), ("before", BEFORE,
                     ("4 stages", LaunchShape(stages=4), "fp32", True),
                     ("2 warps", LaunchShape(num_warps=2), "fp32", True), ("fp16", LaunchShape(), "fp16", True),
                     ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True),
+                    ("fp16, fp16 weights", LaunchShape(), "fp16", True),
                     ("no sparsifier", LaunchShape(), "fp32", False)]
 ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
 ANATOMY_SIZES = [(128, 128), (260, 346)]  # DVS128's and DAVIS346's
@@ -561,7 +565,9 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
                    stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated)
         for activity, x in inputs.items():
-            xs, ws, mask = x.to(storage), gemm_weights(w.to(storage)), torch_tile_mask(x, TILE)
+            # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)
+            ws = gemm_weights(w.half() if label.endswith("fp16 weights") else w)
+            xs, mask = x.to(storage), torch_tile_mask(x, TILE)
             acc, residual, rolling = (torch.zeros(shape, device="cuda") for _ in range(3))
             out, out_mask = torch.zeros(shape, dtype=storage, device="cuda"), torch.zeros_like(mask)
             scale, scratch = torch.ones(1, device="cuda"), sparsify_scratch("cuda", 1)

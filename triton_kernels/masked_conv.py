@@ -29,6 +29,7 @@ import triton.language as tl
 from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, tile_bits
 
 STORAGE = (torch.float32, torch.float16)  # bf16: Triton's interpreter mis-reads it, so CI could not check it
+TAIL_SCALE = tl.constexpr(2048.0)  # _split_dot's: 2^11, fp16's mantissa
 STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/bench_gpu.py (a)
 TILES_PER_MASK_PROGRAM = 64  # the conv-mask kernel's block of output tiles
 PROGRAMS_PER_SM = 4
@@ -138,8 +139,22 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
             xv = tl.load(x_ptr + _x_at(n, c, iy, ix, C, H, W, NHWC), mask=fetched[:, None] & c_ok[None, :], other=0.0)
             w_off = c[:, None] * WS_C + m[None, :] * WS_M + ky * WS_KH + kx * WS_KW
             wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
-            acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
+            if xv.dtype != tl.float32 and wv.dtype == tl.float32:
+                acc += _split_dot(xv, wv)
+            else:
+                acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     return acc
+
+
+@triton.jit
+def _split_dot(xv, wv):
+    """xv (half precision) @ wv (float32) to about float32's accuracy on half-precision tensor cores: wv as a
+    head in xv's dtype and its tail, scaled by 2^11 into the head's range (unscaled, a 0.01 weight's tail is an
+    fp16 subnormal), each product exact in the float32 sums. Rounding the weights to fp16 instead left 2.2e-3
+    relative L2 in event_flow FireNet's flow over 60 steps (tools/precision: the increments carry it)."""
+    head = wv.to(xv.dtype)
+    tail = ((wv - head.to(tl.float32)) * TAIL_SCALE).to(xv.dtype)
+    return tl.dot(xv, head) + tl.dot(xv, tail) * (1.0 / TAIL_SCALE)
 
 
 @triton.jit
@@ -327,9 +342,10 @@ def gemm_weights(w: torch.Tensor, transposed: bool = False) -> torch.Tensor:
 
 
 def check_weights(kernel: str, w: torch.Tensor, x: torch.Tensor) -> None:
-    if w.dtype != x.dtype or w.device != x.device or w.dim() != 4:
+    """w of x's dtype, or float32 (half-precision x: the product splits w into a head and a tail)."""
+    if w.dtype not in (x.dtype, torch.float32) or w.device != x.device or w.dim() != 4:
         raise KernelInputError(f"{kernel}: 'w' is a {w.dim()}-D {w.dtype} tensor on {w.device}; expected 4-D "
-                               f"{x.dtype} on {x.device} (x's)")
+                               f"{x.dtype} or torch.float32 on {x.device} (x's)")
 
 
 def _geometry(attrs, kernel="masked_conv"):

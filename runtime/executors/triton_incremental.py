@@ -65,9 +65,9 @@ class DeviceOutputs(Mapping):
 # step on DVS128 building, 18% skipped, against 0.48 ms on stripes, 6%; results/bench_gpu/NOTES.md).
 DENSE_FROM = "measured"
 DENSE_FRACTION = 0.5  # the rule where the timing cannot run
-# precision of the masked convolutions: (storage of the conv input y↑ and weights, tl.dot's input precision).
-# Sums are fp32 in every case; fp16's rounding of y↑ stays in the sparsifier's residual (the weights' is not
-# recovered). fp32 (the default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each
+# precision of the masked convolutions: (storage of the conv input y↑, tl.dot's input precision). Weights
+# and sums are fp32 in every case (with fp16 storage each product is two fp16 ones, the weights' head and
+# tail: masked_conv._split_dot); fp16's rounding of y↑ stays in the sparsifier's residual. fp32 (the default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each
 # operand split into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative
 # to a float64 conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
 # tf32 is what torch lets cuDNN convolutions use by default.
@@ -141,7 +141,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
                                                            graph.values[n.outputs[0]].shape, spec, device=self.device)
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
-        # the sparsifiers read only by masked conv kernels store y↑ in the conv storage, those convs' weights too
+        # the sparsifiers read only by masked conv kernels store y↑ in the conv storage (the weights stay float32)
         convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
         kernel_convs = {n.name for n in convs}
         readers = graph.consumers()
@@ -159,12 +159,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._every_unit = {name: torch.ones_like(mask) for name, mask in self._sparse_mask.items()
                             if len(graph.values[name].shape) == 2}
         self._flag_set = torch.full((1,), int(tiles.DENSE_ACTIVE), dtype=torch.int32, device=self.device)
-        self._weights = {n.name: self._constants[n.inputs[1]].to(storage) for n in convs if n.inputs[0] in stored}
-        # the conv kernels' copy, laid out for their tl.dot loads (cuDNN keeps the ONNX layout of self._weights,
+        # the conv kernels' copy of the weights, laid out for their tl.dot loads (cuDNN keeps the ONNX layout,
         # and so do the grouped kernels, which load one weight an output)
         self._kernel_weights = {n.name: gemm_weights(w, n.op == "ConvTranspose") if n.attrs["group"] == 1 else w
-                                for n in convs if self._constants[n.inputs[1]].ndim == 4
-                                for w in [self._weights.get(n.name, self._constants[n.inputs[1]])]}
+                                for n in convs for w in [self._constants[n.inputs[1]]] if w.ndim == 4}
         # a nearest Resize of rows and columns that only a Concat kernel reads is read through by that kernel
         # in the fast step (a UNet decoder's upsampled inputs): {its output: (node, source rows, source cols)}
         self._resized = {value: (node, *(to_device(i, self.device) for i in indices)) for value, (node, *indices)
@@ -690,8 +688,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _dense_conv(self, node, args):
         x, w = args[0], args[1]
+        # in float32 whatever the storage: a half-precision conv's y↑ and weights are rounded where no residual
+        # carries it (tools/precision: 1.8e-3 and 2.2e-3 in event_flow FireNet's flow over 60 steps)
         with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
-            y = torch_ref.run_node(node, [x, self._weights.get(node.name, w)])[0].float()
+            y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
 
     def _masked_conv(self, node, args, in_mask):
