@@ -1,7 +1,9 @@
 """The evconv CLI and the benchmark and study tools (`python -m evconv.tools.NAME`)."""
 from __future__ import annotations
 
+import json
 import sys
+from pathlib import Path
 
 from ..errors import EvconvError
 
@@ -14,3 +16,14 @@ def run_tool(main) -> int:
     except EvconvError as exc:
         print(f"evconv: error: {exc}", file=sys.stderr)
         return 2
+
+
+def write_report(out: str, stem: str, title: str, table: list[str], rows: list[dict]) -> None:
+    """A study's report: DIR/stem.md (the title and the Markdown table, also printed) and DIR/stem.json (the
+    title and the rows)."""
+    lines = [f"# {title}", ""] + table
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    (folder / f"{stem}.json").write_text(json.dumps(dict(title=title, rows=rows), indent=1))
+    print("\n".join(lines))

@@ -20,7 +20,6 @@ too, and each output), the last step's and each step's.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ import numpy as np
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats
-from . import run_tool
+from . import run_tool, write_report
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -98,15 +97,10 @@ def main(argv=None) -> int:
              f"{Path(args.events).name}, {args.encoding}, t_p {args.threshold:g}, {rows[0]['steps']} steps, "
              f"refresh every {args.refresh}")
     outputs = list(rows[0]["worst_per_output"])
-    lines = [f"# {title}", ""] + markdown_table(
+    write_report(args.out, "precision", title, markdown_table(
         ["source", "worst rel L2", "last step's"] + [f"worst {o}" for o in outputs],
         [[r["source"], f"{r['worst_rel_l2']:.2e}", f"{r['last_rel_l2']:.2e}"]
-         + [f"{r['worst_per_output'][o]:.2e}" for o in outputs] for r in rows])
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "precision.md").write_text("\n".join(lines) + "\n")
-    (out / "precision.json").write_text(json.dumps(dict(title=title, rows=rows), indent=1))
-    print("\n".join(lines))
+         + [f"{r['worst_per_output'][o]:.2e}" for o in outputs] for r in rows]), rows)
     return 0
 
 

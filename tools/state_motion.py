@@ -14,7 +14,6 @@ on the state-path work at an error near a, whatever gate or threshold is chosen.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ from ..importers import load_model
 from ..incremental import find_state_pairs
 from ..session import onnxruntime_session
 from ..tiles import TileSpec, tile_rms
-from . import run_tool
+from . import run_tool, write_report
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -75,16 +74,11 @@ def main(argv=None) -> int:
             for r in state_motion(model, events, args.encoding, args.steps, fractions, args.skip)]
     title = (f"State motion per 1 ms step: {Path(args.model).name}, {args.encoding}, 50 ms window, steps "
              f"{args.skip}-{args.steps}, 4x4 x 32-channel units")
-    lines = [f"# {title}", ""] + markdown_table(
+    write_report(args.out, "state_motion", title, markdown_table(
         ["recording", "state", "steps", "RMS(increment) / RMS(state)"]
         + [f"units moving > {a:g} x RMS(state)" for a in fractions],
         [[r["events"], r["state"], r["steps"], f"{r['increment_rms_over_state_rms']:.2%}"]
-         + [f"{r['moved'][str(a)]:.1%}" for a in fractions] for r in rows])
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "state_motion.md").write_text("\n".join(lines) + "\n")
-    (out / "state_motion.json").write_text(json.dumps(dict(title=title, rows=rows), indent=1))
-    print("\n".join(lines))
+         + [f"{r['moved'][str(a)]:.1%}" for a in fractions] for r in rows]), rows)
     return 0
 
 
