@@ -204,6 +204,27 @@ def test_without_layer_stats_steps_stay_exact_and_outputs_are_each_steps_own(exe
     assert not np.allclose(outputs[1]["image"], outputs[3]["image"])  # the frames differ
 
 
+def test_fp16_runs_its_dense_convs_in_float32():
+    """With fp16 storage a conv run densely takes its half-precision input in float32 with the float32
+    weights (a half-precision cuDNN conv's rounded weights and output would add up in the accumulators, where
+    no residual carries them) and the kernels keep float32 weights (their products split them)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+    import torch.nn.functional as F
+
+    session = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", precision="fp16")
+    executor = session.executor
+    node = [n for n in session.graph.nodes if n.op == "Conv"][1]
+    w = executor._constants[node.inputs[1]]
+    x = torch.randn(session.graph.values[node.inputs[0]].shape, generator=torch.Generator().manual_seed(0)).half()
+    (y,), _, _ = executor._dense_conv(node, [x, w])
+    a = node.attrs
+    want = F.conv2d(x.float(), w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"], groups=a["group"])
+    assert y.dtype == torch.float32 and torch.equal(y, want)
+    assert all(k.dtype == torch.float32 for k in executor._kernel_weights.values())
+
+
 @pytest.mark.parametrize("every", [1, 2])
 def test_dense_convs_equal_the_masked_ones(every):
     """Convs the GPU executor runs densely (all of them, or every other one between masked ones) give the
