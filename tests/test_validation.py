@@ -190,6 +190,23 @@ def test_granularity_on_a_gpu_times_each_mask_against_dense(tmp_path):
     assert "dense / captured" in (tmp_path / "g" / "granularity.md").read_text()
 
 
+@pytest.mark.parametrize("shape,pads", [((1, 3, 9, 11), (1, 1, 1, 1)), ((2, 5, 8, 5), (0, 2, 1, 0))])
+def test_winograd_conv_is_the_conv(shape, pads):
+    """tools/precision's Winograd F(4x4, 3x3) conv: the direct conv in float64 on odd sizes and pads; in float32
+    its rounding is larger than the direct conv's, as cuDNN's Winograd algorithms' is."""
+    from evconv.executors import numpy_ref
+    from evconv.ir import Node
+    from evconv.tools.precision import winograd_conv
+
+    rng = np.random.default_rng(shape[1])
+    x, w = rng.standard_normal(shape), rng.standard_normal((4, shape[1], 3, 3))
+    node = Node("Conv", "c", [], [], dict(strides=(1, 1), pads=pads, dilations=(1, 1), group=1))
+    exact = numpy_ref.conv(node, x, w).astype(np.float64)
+    np.testing.assert_allclose(winograd_conv(x, w, pads), exact, rtol=1e-6, atol=1e-6)
+    err32 = np.linalg.norm(winograd_conv(x.astype(np.float32), w.astype(np.float32), pads) - exact)
+    assert np.linalg.norm(numpy_ref.conv(node, x.astype(np.float32), w.astype(np.float32)) - exact) < err32
+
+
 def test_precision_emulates_each_rounding_source_and_keeps_refreshes_exact(tmp_path):
     """tools/precision (what reduced precision costs the incremental outputs): float64 convs stay near the
     NumPy executor's float32 (the fp32 floor), fp16 weights or conv outputs leave fp16-sized errors that the
@@ -206,7 +223,7 @@ def test_precision_emulates_each_rounding_source_and_keeps_refreshes_exact(tmp_p
                  "--out", str(tmp_path / "p")]) == 0
     rows = {r["source"]: r for r in json.loads((tmp_path / "p" / "precision.json").read_text())["rows"]}
     assert list(rows) == list(SOURCES) and all(r["steps"] == 9 for r in rows.values())
-    assert 0 < rows["float64 convs"]["worst_rel_l2"] < 1e-5
+    assert 0 < rows["float64 convs"]["worst_rel_l2"] < rows["Winograd convs"]["worst_rel_l2"] < 1e-4
     for source in ("fp16 weights", "fp16 conv outputs", "fp16 weights and outputs"):
         per_step = rows[source]["per_step"]
         assert 1e-5 < rows[source]["worst_rel_l2"] < 1e-2 and rows[source]["worst_rel_l2"] == max(per_step), source

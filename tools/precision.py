@@ -10,6 +10,8 @@ and adds up, step after step, until a refresh: unlike a dense run's, the error g
 sources, each applied to every conv of the increment step (refreshes stay exact, as the GPU executor's):
   float64 convs      each conv summed in float64 and rounded once: how far any float32 implementation of
                      the step may drift from the NumPy executor's, the floor of the fp32 target;
+  Winograd convs     each 3x3 stride-1 conv by Winograd's F(4x4, 3x3) in float32 (cuDNN's fastest fp32
+                     3x3 algorithms are of this family; about 13x a direct conv's rounding);
   fp16 weights       the weights rounded to fp16, as the fp16 executor's kernels and cuDNN convs take them;
   fp16 conv outputs  each conv's y↑ rounded to fp16, as a dense fp16 cuDNN conv returns it (the masked
                      kernels sum and write float32; a sparsifier's residual carries fp16 storage of its y↑);
@@ -31,7 +33,7 @@ from . import run_tool, write_report
 from .streams import EventStream
 from .tables import markdown_table
 
-SOURCES = {"float64 convs": dict(float64=True), "fp16 weights": dict(weights=True),
+SOURCES = {"float64 convs": dict(float64=True), "Winograd convs": dict(winograd=True), "fp16 weights": dict(weights=True),
            "fp16 conv outputs": dict(outputs=True), "fp16 weights and outputs": dict(weights=True, outputs=True)}
 
 
@@ -39,7 +41,37 @@ def _fp16(a: np.ndarray) -> np.ndarray:
     return a.astype(np.float16).astype(np.float32)
 
 
-def emulate(session: IncrementalSession, float64: bool = False, weights: bool = False, outputs: bool = False):
+# Winograd F(4x4, 3x3) (Lavin and Gray 2016): a 4x4 output tile is A^T [(G g G^T) * (B^T d B)] A of its 6x6
+# input tile d and the 3x3 kernel g (float64 here, in x's dtype where used)
+WINOGRAD_BT = np.array([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0],
+                        [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]])
+WINOGRAD_G = np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+                       [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]])
+WINOGRAD_AT = np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]], float)
+
+
+def winograd_conv(x: np.ndarray, w: np.ndarray, pads) -> np.ndarray:
+    """A 3x3 stride-1 conv (group 1, no bias) by F(4x4, 3x3), every transform and sum in x's dtype."""
+    n, _, h, wd = x.shape
+    ho, wo = h + pads[0] + pads[2] - 2, wd + pads[1] + pads[3] - 2
+    th, tw = -(-ho // 4), -(-wo // 4)
+    padded = np.pad(x, ((0, 0), (0, 0), (pads[0], 4 * th + 2 - h - pads[0]), (pads[1], 4 * tw + 2 - wd - pads[1])))
+    d = np.lib.stride_tricks.sliding_window_view(padded, (6, 6), axis=(2, 3))[:, :, ::4, ::4]
+    bt, g, at = (m.astype(x.dtype) for m in (WINOGRAD_BT, WINOGRAD_G, WINOGRAD_AT))
+    v = np.einsum("ij,nchwjk,lk->nchwil", bt, d, bt)
+    u = np.einsum("ij,ocjk,lk->ocil", g, w.astype(x.dtype), g)
+    y = np.einsum("ij,nohwjk,lk->nohwil", at, np.einsum("ocij,nchwij->nohwij", u, v), at)
+    return y.transpose(0, 1, 2, 4, 3, 5).reshape(n, w.shape[0], 4 * th, 4 * tw)[:, :, :ho, :wo]
+
+
+def _winograd_takes(node, w) -> bool:
+    a = node.attrs
+    return (node.op == "Conv" and w.shape[2:] == (3, 3) and a["group"] == 1 and tuple(a["strides"]) == (1, 1)
+            and tuple(a["dilations"]) == (1, 1))
+
+
+def emulate(session: IncrementalSession, float64: bool = False, winograd: bool = False, weights: bool = False,
+            outputs: bool = False):
     """Round the convs of the session's (NumPy) increment step as a source of SOURCES says."""
     conv = session.executor._conv
 
@@ -48,6 +80,8 @@ def emulate(session: IncrementalSession, float64: bool = False, weights: bool = 
         if float64:
             x, w = x.astype(np.float64), w.astype(np.float64)
         ys, masks, work = conv(node, [x, _fp16(w) if weights else w, *rest], in_mask)
+        if winograd and _winograd_takes(node, w):
+            ys = [winograd_conv(x, w, node.attrs["pads"])]  # (zero wherever the masked conv's is)
         return [_fp16(y) for y in ys] if outputs else ys, masks, work
 
     session.executor._conv = rounded
