@@ -1176,6 +1176,25 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
 
 
+def test_triton_executor_follows_numpy_on_event_flow_firenet():
+    """The GPU executor's fast step against the NumPy executor on event_flow FireNet fed a 12 x 12 crop of
+    real DVS128 counts, t_p 0: within 5e-6 at every step, every output. Its flow is a Tanh of small values,
+    where a Tanh that cancels near 0 was 2e-5 from np.tanh's (the card's 1.9e-5 of the 25th session)."""
+    need_fixtures()
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    events = load_events("dvs128_lifetime/stripes.npz")
+    frames = [x[:, :, 48:60, 40:52].copy() for x, _ in sliding_windows(events, "count", steps=3)]
+    model = ev.load_model(FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx")
+    spec, gpu = (IncrementalSession(model, {"event_cnt": frames[0].shape}, threshold=0.0, refresh_every=1000,
+                                    executor=name, layer_stats=name == "numpy") for name in ("numpy", "triton"))
+    for x in frames:
+        want, got = spec.step({"event_cnt": x}), gpu.step({"event_cnt": x})
+        for name in want:
+            assert np.linalg.norm(got[name] - want[name]) <= 5e-6 * np.linalg.norm(want[name]), name
+    assert np.abs(want["flow"]).max() < 0.1  # (small values: where the Tanh's accuracy shows)
+
+
 @pytest.mark.parametrize("model", ["default", "feedforward", "firenet"])
 def test_every_conv_kernel_reads_an_increment_that_is_zero_outside_its_mask(model, monkeypatch):
     """The masks' contract that the layer kernels' window fetch relies on (they load every pixel of a

@@ -396,6 +396,21 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
         np.testing.assert_allclose(acc_t.cpu().numpy(), acc + inc if update else acc, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("op", ["Sigmoid", "Tanh"])
+def test_unary_kernels_are_accurate_relative_to_small_values(op):
+    """From a zero accumulator the increment is f(u) - f(0): the kernel's f to float32's relative accuracy
+    over u from 1e-8 to 30 in size, either sign. (2 / (1 + exp(-2u)) - 1 cancels near 0: 2.9e-4 relative
+    at 1e-4, what left event_flow FireNet's flow, a Tanh of small values, 2e-5 from the NumPy executor.)"""
+    sizes = np.concatenate([np.logspace(-8, 1.5, 23 * 9 * 3), np.zeros(23 * 9 * 3)])
+    rng = np.random.default_rng(7)
+    u = (rng.permutation(sizes) * rng.choice([-1, 1], sizes.size)).reshape(1, 6, 9, 23).astype(np.float32)
+    y = unary_increment(op, _t(u), _t(np.zeros_like(u)), _t(np.ones(TILE.grid(u.shape), np.int32)), TILE)
+    exact = torch.from_numpy(u).double()
+    want = (torch.sigmoid(exact) - 0.5 if op == "Sigmoid" else torch.tanh(exact)).numpy()
+    bound = 4e-7 * (np.abs(want) if op == "Tanh" else np.abs(want) + 0.5)  # (Sigmoid's f(u) - f(0): ulps of 0.5)
+    assert np.all(np.abs(y.cpu().double().numpy() - want) <= bound)
+
+
 @pytest.mark.parametrize("op, gate, activity", [("Relu", "element", "random"), ("Relu", "tile", "one"),
                                                 ("LeakyRelu", "element", "all"), ("Sigmoid", "tile", "random"),
                                                 ("Tanh", "element", "none")])

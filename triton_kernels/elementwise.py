@@ -151,7 +151,26 @@ def _apply(x, OP: tl.constexpr, alpha):
     elif OP == 2:  # (an IEEE division: `/` is div.full, 2 ulp, and a recurrent state sums each step's error)
         return tl.math.div_rn(1.0, 1.0 + tl.exp(-x))
     else:
-        return tl.math.div_rn(2.0, 1.0 + tl.exp(-2.0 * x)) - 1.0
+        return _tanh(x)
+
+
+@triton.jit
+def _tanh(x):
+    """tanh to about 1.5e-7 relative in float32: 2 / (1 + exp(-2x)) - 1 cancels near 0 (2.9e-4 relative at
+    x = 1e-4: event_flow FireNet's flow, a Tanh of small values, was 2e-5 from the NumPy executor's np.tanh),
+    so |x| < 0.625 takes tanh's Taylor series to x^19 (1.1e-7 there)."""
+    x2 = x * x
+    p = -2.3912911424355248e-04 * x2 + 5.90027440945586e-04
+    p = p * x2 - 1.4558343870513183e-03
+    p = p * x2 + 3.592128036572481e-03
+    p = p * x2 - 8.863235529902197e-03
+    p = p * x2 + 2.1869488536155203e-02
+    p = p * x2 - 5.396825396825397e-02
+    p = p * x2 + 1.3333333333333333e-01
+    p = p * x2 - 3.333333333333333e-01
+    p = p * x2 + 1.0
+    far = 1.0 - tl.math.div_rn(2.0, 1.0 + tl.exp(2.0 * tl.abs(x)))  # tanh(|x|)
+    return tl.where(tl.abs(x) < 0.625, x * p, tl.where(x < 0, -far, far))
 
 
 @triton.jit
