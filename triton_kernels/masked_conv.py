@@ -150,8 +150,9 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
 def _split_dot(xv, wv):
     """xv (half precision) @ wv (float32) to about float32's accuracy on half-precision tensor cores: wv as a
     head in xv's dtype and its tail, scaled by 2^11 into the head's range (unscaled, a 0.01 weight's tail is an
-    fp16 subnormal), each product exact in the float32 sums. Rounding the weights to fp16 instead left 2.2e-3
-    relative L2 in event_flow FireNet's flow over 60 steps (tools/precision: the increments carry it)."""
+    fp16 subnormal), each product exact in the float32 sums. Rounding the weights to fp16 instead left 2.5e-3
+    relative L2 in event_flow FireNet's flow over 100 steps (the increments carry it:
+    results/precision_event_flow_firenet_stripes)."""
     head = wv.to(xv.dtype)
     tail = ((wv - head.to(tl.float32)) * TAIL_SCALE).to(xv.dtype)
     return tl.dot(xv, head) + tl.dot(xv, tail) * (1.0 / TAIL_SCALE)
@@ -426,7 +427,8 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
     channels-last storage (y↑ and the masks are NCHW either way); w (M, C, KH,
-    KW), or (C, M, KH, KW) when transposed, of x's dtype, in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
+    KW), or (C, M, KH, KW) when transposed, of x's dtype or float32 (with a float16 x each product splits it:
+    _split_dot), in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
     precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
     unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;

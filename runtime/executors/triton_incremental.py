@@ -67,9 +67,10 @@ DENSE_FROM = "measured"
 DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # precision of the masked convolutions: (storage of the conv input y↑, tl.dot's input precision). Weights
 # and sums are fp32 in every case (with fp16 storage each product is two fp16 ones, the weights' head and
-# tail: masked_conv._split_dot); fp16's rounding of y↑ stays in the sparsifier's residual. fp32 (the default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each
-# operand split into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative
-# to a float64 conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
+# tail: masked_conv._split_dot); fp16's rounding of y↑ stays in the sparsifier's residual. fp32 (the
+# default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each operand split
+# into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative to a float64
+# conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
 # tf32 is what torch lets cuDNN convolutions use by default.
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
@@ -689,7 +690,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _dense_conv(self, node, args):
         x, w = args[0], args[1]
         # in float32 whatever the storage: a half-precision conv's y↑ and weights are rounded where no residual
-        # carries it (tools/precision: 1.8e-3 and 2.2e-3 in event_flow FireNet's flow over 60 steps)
+        # carries it (2.1e-3 and 2.5e-3 in event_flow FireNet's flow over 100 steps: results/precision_*)
         with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
             y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
