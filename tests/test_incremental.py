@@ -922,6 +922,18 @@ def test_layer_device_times_name_every_node_and_leave_the_state():
     assert np.allclose(session.step(frames[2])["image"], expected, rtol=1e-5, atol=1e-6)
 
 
+def test_device_time_goes_to_the_range_its_kernels_ran_in():
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors.triton_incremental import device_time_by_range
+
+    ranges = [("b", 20.0, 35.0, 1.0), ("a", 0.0, 10.0, 1.0), ("c", 40.0, 41.0, 1.0)]  # (name, start, end, cpu us)
+    kernels = [(1.0, 4.0), (5.0, 9.5), (21.0, 22.0), (9.5, 10.5),  # the last ends past its range: its middle is in
+               (36.0, 38.0), (100.0, 101.0), (-5.0, -4.0)]  # between, after and before every range: no node's
+    assert device_time_by_range(ranges, kernels) == {"a": 3.0 + 4.5 + 1.0, "b": 1.0}
+    assert device_time_by_range([], kernels) == {}
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_every_op_increment_matches_dense(name, executor):
     """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""

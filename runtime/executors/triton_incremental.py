@@ -10,6 +10,7 @@ On a CPU it runs under Triton's interpreter (TRITON_INTERPRET=1), which is how C
 """
 from __future__ import annotations
 
+import bisect
 import contextlib
 import os
 import warnings
@@ -347,27 +348,30 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         """Per node, the time its kernels take on the device in a step, by the torch profiler (on a CPU,
         under the interpreter: its CPU time): what the captured graph replays, without the gaps between
         launches. A mean over `repeats` eager steps on `increments`; the state is restored afterwards."""
-        from torch.profiler import ProfilerActivity, profile, record_function
+        from torch.profiler import ProfilerActivity, profile
 
         increments = {name: self._tensor(v) for name, v in increments.items()}
         collect, self.collect_stats = self.collect_stats, False
         on_device = self.device.type == "cuda"
-        self._node_scope = lambda node: record_function(f"evconv::{node.name}")
+        self._node_scope = lambda node: _synchronized_range(f"evconv::{node.name}", self.device if on_device else None)
         try:
             with self._state_kept():
                 NumpyIncrementalExecutor.step(self, increments)  # compiles what a first step compiles
                 with profile(activities=[ProfilerActivity.CPU] + [ProfilerActivity.CUDA] * on_device) as prof:
                     for _ in range(repeats):
                         NumpyIncrementalExecutor.step(self, increments)
-                    if on_device:
-                        torch.cuda.synchronize(self.device)
         finally:
             del self._node_scope
             self.collect_stats = collect
-        times: dict[str, float] = {}
-        for e in prof.events():  # the host-side ranges: their kernels (the device-side copy of a range spans its gaps)
-            if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU:
-                times[e.name] = times.get(e.name, 0.0) + (e.device_time_total if on_device else e.cpu_time_total)
+        events = prof.events()
+        ranges = [(e.name, e.time_range.start, e.time_range.end, e.cpu_time_total) for e in events
+                  if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU]
+        kernels = [(e.time_range.start, e.time_range.end) for e in events
+                   if e.device_type == torch.autograd.DeviceType.CUDA]
+        times = device_time_by_range(ranges, kernels) if on_device else {}
+        if not on_device:
+            for name, _, _, cpu_us in ranges:
+                times[name] = times.get(name, 0.0) + cpu_us
         return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
 
     def warm_up(self) -> None:
@@ -1128,3 +1132,30 @@ def _graph_ms(run, repeats: int = 20) -> float:
     end.record()
     end.synchronize()
     return start.elapsed_time(end) / repeats
+
+
+@contextlib.contextmanager
+def _synchronized_range(name: str, device):
+    """A profiler range that ends after the device has run what it launched (`device` None: on the host)."""
+    from torch.profiler import record_function
+
+    with record_function(name):
+        yield
+        if device is not None:
+            torch.cuda.synchronize(device)
+
+
+def device_time_by_range(ranges, kernels) -> dict[str, float]:
+    """The device time (us) of the kernels (start, end) whose middle falls in each host range (name, start,
+    end, ...), ranges that end after the device has finished their work. By time, not by the profiler's
+    launch correlation, which misses Triton's launches (driver calls): on an H100 the Triton nodes read 0 by it
+    (results/bench_gpu/h100_6f5815d/profile.txt)."""
+    ranges = sorted(ranges, key=lambda r: r[1])
+    starts = [r[1] for r in ranges]
+    times: dict[str, float] = {}
+    for start, end in kernels:
+        i = bisect.bisect_right(starts, (start + end) / 2) - 1
+        if i >= 0 and (start + end) / 2 <= ranges[i][2]:
+            times[ranges[i][0]] = times.get(ranges[i][0], 0.0) + end - start
+    return times
+
