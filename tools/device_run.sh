@@ -14,7 +14,8 @@
 # Run through the device tool with carry [".devfix"]:
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
-# 2 min). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
+# 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
+# stream). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
 # returns at most 8 files; rewritten after each stage), the tables' tails are printed last.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
@@ -44,10 +45,12 @@ stage() {  # name seconds command...
   echo "== $name rc=$? $((SECONDS - t0)) s"
   tar -czf "$OUT/r.tgz" -C "$(dirname "$R")" r  # (what is done comes back if the call itself runs out)
 }
-stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE tests/test_kernels.py \
-  tests/test_incremental.py::test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact \
-  tests/test_incremental.py::test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step \
-  tests/test_torch_ref.py::test_a_captured_dense_run_follows_new_feeds_like_an_eager_one
+T=tests/test_incremental.py
+stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE ${EVCONV_DEVICE_TESTS:-tests/test_kernels.py \
+  $T::test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact \
+  $T::test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step \
+  $T::test_layer_device_times_name_every_node_and_leave_the_state \
+  tests/test_torch_ref.py::test_a_captured_dense_run_follows_new_feeds_like_an_eager_one}
 tail -4 "$R/tests.txt" 2>/dev/null
 stage regs 40 python - <<'PY'
 """Registers and spills of a 32 -> 32 3x3 layer's conv kernels in each precision, as this card's Triton builds them."""
@@ -83,7 +86,8 @@ PY
 stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$FX/events/dvs128_lifetime/flip.npz" --steps 40 \
   --networks fireflownet,yole,evflownet --weights "$W" --out "$R/zoo"
 stage profile "$PROF_S" $EV profile "$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx" \
-  --events "$FX/events/dvs128_lifetime/flip.npz" --encoding count --steps 60 --device cuda
+  --events "$FX/events/dvs128_lifetime/${PROFILE_RECORDING:-flip}.npz" --encoding count --steps 60 --device cuda \
+  ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD}
 stage demo "$DEMO_S" $EV demo
 for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md zoo.txt profile.txt demo.txt; do
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
