@@ -228,7 +228,8 @@ def test_fp16_runs_its_dense_convs_in_float32():
 @pytest.mark.parametrize("every", [1, 2])
 def test_dense_convs_equal_the_masked_ones(every):
     """Convs the GPU executor runs densely (all of them, or every other one between masked ones) give the
-    NumPy executor's outputs; their work counts as dense."""
+    NumPy executor's outputs; their work counts as dense. Where both of a ConvGRU's gates (one input) are
+    dense, they are one cuDNN conv of their stacked weights."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.004, seed=3)]
@@ -236,10 +237,14 @@ def test_dense_convs_equal_the_masked_ones(every):
     convs = [n.name for n in gpu.graph.nodes if n.op == "Conv"]
     dense = set(convs[every - 1::every])  # the first conv (the only sparse one here) stays masked in [2]
     gpu.executor.dense_convs = dense
+    calls, dense_conv = set(), gpu.executor._dense_conv
+    gpu.executor._dense_conv = lambda node, args: calls.add(node.name) or dense_conv(node, args)
     for f in frames:
         theirs, ours = spec.step(f), gpu.step(f)
         for name in theirs:
             assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
+    assert calls == (dense - {"gru_reset"} if every == 1 else dense)  # (every other: the reset gate masked)
+    assert gpu.executor.dense_together == ({"gru_reset": "gru_update"} if every == 1 else {})
     layers = {l.node: l for l in gpu.history[-1].layers}
     assert all(layers[c].executed_flops == layers[c].dense_flops for c in dense)
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
@@ -913,8 +918,12 @@ def test_layer_device_times_name_every_node_and_leave_the_state():
         before = dict(session.step(f))
     times = session.executor.layer_device_ms(session.executor.increments_from(frames[2]), repeats=1)
     assert list(times) == [n.name for n in session.graph.nodes] and all(t >= 0 for t in times.values())
-    # on a GPU a node that launches nothing takes 0 (a t_p 0 sparsifier before a dense conv, a bias Add)
-    assert all(times[n.name] > 0 for n in session.graph.nodes if n.op in ("Conv", "Relu", "Sigmoid", "Tanh"))
+    # on a GPU a node that launches nothing takes 0 (a t_p 0 sparsifier before a dense conv, a bias Add, a fused
+    # layer's nodes but its last, whose turn launches the layer's kernel)
+    fused, together = session.executor.fused_nodes, session.executor.dense_together
+    assert all(times[n.name] > 0 for n in session.graph.nodes
+               if n.op in ("Conv", "Relu", "Sigmoid", "Tanh") and n.name not in fused and n.name not in together)
+    assert all(times[session.executor.layers[conv]] > 0 for conv in session.executor.fused_layers)
     assert np.array_equal(dict(session.executor.outputs())["image"], before["image"])  # the state restored
     reference = IncrementalSession(_default("triton"), threshold=0.0)
     for f in frames:

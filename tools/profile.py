@@ -107,6 +107,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
     for layer in layers if device_ms else []:
         layer["device_ms_per_step"] = device_ms[layer["node"]]
         layer["dense_when_captured"] = layer["node"] in session.executor.dense_convs
+        layer["dense_with"] = session.executor.dense_together.get(layer["node"])  # (its time is that conv's)
         layer["fused_when_captured"] = layer["node"] in fused
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)

@@ -208,6 +208,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._pair_weights = {first: paired_weights(self._conv_weight(self._layers[first].conv),
                                                     self._conv_weight(second.conv), spec)
                               for first, second in self._pairs.items()}
+        # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
+        # conv of their weights stacked at the first's turn ({first: all of them}; its y↑ split by channels)
+        self._siblings = _dense_siblings(graph, convs)
+        self._stacked_weights = {first: torch.cat([self._constants[n.inputs[1]] for n in group])
+                                 for first, group in self._siblings.items()}
+        self._sibling_out: dict[str, torch.Tensor] = {}  # the others' y↑, from the first's turn to theirs
         # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the offsets of a
         # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
         self._product_sums = {g.add.name: g for g in _product_sums(graph, self._binary_kernel)}
@@ -366,8 +372,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         events = prof.events()
         ranges = [(e.name, e.time_range.start, e.time_range.end, e.cpu_time_total) for e in events
                   if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU]
-        kernels = [(e.time_range.start, e.time_range.end) for e in events
-                   if e.device_type == torch.autograd.DeviceType.CUDA]
+        kernels = [(e.time_range.start, e.time_range.end) for e in events  # (not a range's device-side copy)
+                   if e.device_type == torch.autograd.DeviceType.CUDA and not e.name.startswith("evconv::")]
         times = device_time_by_range(ranges, kernels) if on_device else {}
         if not on_device:
             for name, _, _, cpu_us in ranges:
@@ -687,15 +693,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _conv(self, node, args, in_mask):
         if self._conv_inputs is not None:  # a warm-up that times each conv both ways afterwards
             self._conv_inputs[node.name] = (node, [args[0].clone(), *args[1:]], in_mask.clone())
-        if node.name in self.dense_convs:
+        if node.name in self._sibling_out:
+            return [self._sibling_out.pop(node.name)], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
+        if node.name not in self.dense_convs:
+            return self._masked_conv(node, args, in_mask)
+        group = self._siblings.get(node.name, ())
+        if not group or group[1].name not in self.dense_together:
             return self._dense_conv(node, args)
-        return self._masked_conv(node, args, in_mask)
+        (y,), mask, _ = self._dense_conv(node, [args[0], self._stacked_weights[node.name]])
+        y, *parts = torch.split(y, [self.graph.values[n.outputs[0]].shape[1] for n in group], dim=1)
+        self._sibling_out.update((n.name, part) for n, part in zip(group[1:], parts))
+        return [y], mask, lambda: self.dense_flops[node.name]
 
     def _dense_conv(self, node, args):
         x, w = args[0], args[1]
         # in float32 whatever the storage: a half-precision conv's y↑ and weights are rounded where no residual
         # carries it (2.1e-3 and 2.5e-3 in event_flow FireNet's flow over 100 steps: results/precision_*)
-        with torch_ref.cudnn_tf32(self.precision == "tf32"):  # fp32 stays exact
+        with torch_ref.cudnn_flags(self.precision == "tf32"):  # fp32 stays exact
             y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
 
@@ -745,6 +759,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         unary where no sparsifier follows)}."""
         return {conv: layer.last.name for conv, layer in self._layers.items()
                 if layer.sparsifier is None or self._kernel_gate(layer.sparsifier) is not None}
+
+    @property
+    def dense_together(self) -> dict[str, str]:
+        """{conv: the conv at whose turn one cuDNN conv computes both} for dense convs on one input (its time is
+        the first's)."""
+        return {n.name: first for first, group in self._siblings.items()
+                if all(m.name in self.dense_convs for m in group) for n in group[1:]}
 
     @property
     def fused_layers(self) -> set[str]:
@@ -987,6 +1008,18 @@ def _layers(graph: Graph, kernel_convs, unary_kernels, binary_kernels, accumulat
             convs.add(chain[0].name)
             layers.append(Layer(None, chain[0], None, bias=chain[1]))
     return layers
+
+
+def _dense_siblings(graph: Graph, convs) -> dict[str, list[Node]]:
+    """{first conv: all in graph order} of 2-D convs (group 1) that read one value of batch 1 (their outputs'
+    channel slices stay contiguous) with the same attributes and weight shapes but for their output channels."""
+    groups: dict[tuple, list[Node]] = {}
+    for conv in convs:
+        x = conv.inputs[0]
+        if conv.op == "Conv" and conv.attrs["group"] == 1 and graph.values[x].shape[0] == 1:
+            key = (x, repr(sorted(conv.attrs.items())), graph.constants[conv.inputs[1]].shape[1:])
+            groups.setdefault(key, []).append(conv)
+    return {group[0].name: group for group in groups.values() if len(group) > 1}
 
 
 def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
