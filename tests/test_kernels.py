@@ -987,3 +987,31 @@ def test_bench_stack_ways_equal_the_dense_stack():
             limit = 1e-2 if way.endswith("fp16") else 1e-5
             assert float((got - want).norm()) <= limit * max(float(want.norm()), 1e-6), (way, activity)
         assert activity == "none" or float(want.norm()) > 0
+
+
+@pytest.mark.parametrize("active", [True, False])
+def test_bench_elementwise_launch_shapes_compute_the_same(active):
+    """tools/bench_gpu (i)'s kernels give the same outputs in every launch shape it times (tiles a strip,
+    warps) as in the default one, on odd sizes with fewer channels than a block."""
+    from evconv.tools import bench_gpu
+    from evconv.triton_kernels import _common
+
+    def outputs(launch):
+        torch.manual_seed(5)
+        kernels = bench_gpu._elementwise_kernels((1, 5, 9, 13), active, DEVICE)
+        with bench_gpu._elementwise_launched_as(launch):
+            _, _, meta = _common.grid_args(torch.zeros(1, 5, 9, 13), TILE)
+            assert launch is None or (meta["STRIP"], meta["num_warps"]) == launch
+            return {name: [t.clone() for t in _as_list(run())] for name, (run, _) in kernels.items()}
+
+    want = outputs(None)
+    assert not active or all(float(t.abs().sum()) > 0 for ts in want.values() for t in ts)
+    for launch in bench_gpu.ELEMENTWISE_LAUNCHES[1:]:
+        got = outputs(launch)
+        for name, tensors in want.items():
+            for a, b in zip(got[name], tensors):
+                assert torch.allclose(a.float(), b.float(), rtol=1e-6, atol=1e-7), (name, launch)
+
+
+def _as_list(result):
+    return list(result) if isinstance(result, tuple) else [result]

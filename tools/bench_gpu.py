@@ -22,7 +22,10 @@
 (g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
     cuDNN depthwise conv;
 (h) one fused layer kernel's anatomy at 128 x 128 and 346 x 260: its time with no input tile active, one, 6%
-    and all, in each launch variant, with and without its sparsifier, beside the masked conv alone and cuDNN.
+    and all, in each launch variant, with and without its sparsifier, beside the masked conv alone and cuDNN;
+(i) the elementwise kernels (a unary increment, the sparsifier, a ConvGRU's product sum, a Concat) on 32
+    channels at 128 x 128 and 260 x 346, all tiles active and none, in each launch shape (tiles a strip,
+    warps), as GB/s of the tensors they read and write, beside torch's add of two tensors.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -54,7 +57,8 @@ from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
 from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as
-from ..triton_kernels.elementwise import tile_mask
+from ..triton_kernels import _common
+from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.reference import tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
@@ -603,6 +607,72 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
     return rows
 
 
+# (tiles a strip, warps) of the elementwise kernels; None: elementwise_launch's choice
+ELEMENTWISE_LAUNCHES = [None, (1, 4), (2, 4), (4, 2), (4, 8), (8, 4), (8, 8), (16, 8)]
+
+
+def bench_elementwise() -> list[dict]:
+    """(i): each elementwise kernel as the executor launches it, fp32, with every tile active and none, in each
+    launch shape of ELEMENTWISE_LAUNCHES; gbps: the bytes of the tensors it reads and writes whole (masks
+    aside) by the all-active time; torch's add (three tensors) beside them as what this card's elementwise
+    kernels reach at the size."""
+    rows = []
+    for h, wd in ANATOMY_SIZES:
+        shape = (1, 32, h, wd)
+        nbytes = 4 * 32 * h * wd
+        for activity in ("all", "none"):
+            kernels = _elementwise_kernels(shape, activity == "all")
+            for name, (run, tensors) in kernels.items():
+                for launch in ELEMENTWISE_LAUNCHES:
+                    with _elementwise_launched_as(launch):
+                        ms = _ms(run, rep=50)
+                    strip, warps = launch or _common.elementwise_launch(TILE)
+                    rows.append(dict(size=f"{h}x{wd}", kernel=name, activity=activity, strip=strip, num_warps=warps,
+                                     default=launch is None, ms=ms, gbps=tensors * nbytes / ms / 1e6))
+                    print(rows[-1], flush=True)
+        a, b, c = (torch.randn(shape, device="cuda") for _ in range(3))
+        ms = _ms(lambda: torch.add(a, b, out=c), rep=50)
+        rows.append(dict(size=f"{h}x{wd}", kernel="torch add", activity="all", ms=ms, gbps=3 * nbytes / ms / 1e6))
+    return rows
+
+
+@contextlib.contextmanager
+def _elementwise_launched_as(launch):
+    kept = _common.elementwise_launch
+    if launch is not None:
+        _common.elementwise_launch = lambda tile: launch
+    try:
+        yield
+    finally:
+        _common.elementwise_launch = kept
+
+
+def _elementwise_kernels(shape, active: bool, device: str = "cuda") -> dict:
+    """{name: (a call launching the kernel on planned buffers, tensors it reads and writes whole)}."""
+    def inc():
+        return torch.randn(shape, device=device) if active else torch.zeros(shape, device=device)
+
+    grid = TILE.grid(shape)
+    x, acc, out = inc(), torch.randn(shape, device=device), torch.zeros(shape, device=device)
+    mask = torch_tile_mask(x, TILE)
+    residual, rolling, scale = torch.zeros(shape, device=device), torch.zeros(shape, device=device), torch.ones(1, device=device)
+    y, y_mask, scratch = torch.zeros(shape, device=device), torch.zeros(grid, dtype=torch.int32, device=device), sparsify_scratch(device)
+    skip = SkipState.zeros(grid, device)
+    z, h, n = (Factor(inc(), torch.rand(shape, device=device), mask) for _ in range(3))
+    factors = [Factor(z.inc, z.acc, z.mask, -1.0, True), Factor(h.inc, h.acc, h.mask, 1.0, True), z,
+               Factor(n.inc, n.acc, n.mask, 1.0, True)]  # (1 - z)·h + z·n, each accumulator updated
+    joined = torch.zeros((shape[0], 2 * shape[1], *shape[2:]), device=device)
+    joined_mask = torch.zeros(TILE.grid(joined.shape), dtype=torch.int32, device=device)
+    b = inc()
+    return {
+        "unary (Sigmoid)": (lambda: unary_increment("Sigmoid", x, acc, mask, TILE, update=True, out=out), 4),
+        "sparsify (element, t_p 0.1)": (lambda: sparsify(x, residual, rolling, scale, 0.1, 0.02, TILE, out=y, mask=y_mask,
+                                                         scratch=scratch, in_mask=mask, skip=skip), 5),
+        "product sum (ConvGRU)": (lambda: product_sum_increment(factors, TILE, out=out, out_mask=y_mask), 10),
+        "concat (32 + 32)": (lambda: concat([x, b], TILE, out=joined, mask=joined_mask), 4),
+    }
+
+
 def _kernels(fn) -> int:
     """GPU kernels (and memsets, copies) fn launches, counted by the torch profiler: what a graph of it replays."""
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
@@ -626,7 +696,7 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcdefgh", help="which benchmarks: a-h (default all)")
+    parser.add_argument("--parts", default="abcdefghi", help="which benchmarks: a-i (default all)")
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
@@ -685,6 +755,9 @@ PARTS = [
      "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier) by input activity",
      ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier"]
      + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
+    ("i", "elementwise", lambda fixtures, args: bench_elementwise(),
+     "## (i) the elementwise kernels (32 channels, fp32) by launch shape, all tiles active and none",
+     ["size", "kernel", "activity", "strip", "num_warps", "default", "ms", "gbps"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
      "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
