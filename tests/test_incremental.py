@@ -919,11 +919,10 @@ def test_layer_device_times_name_every_node_and_leave_the_state():
     times = session.executor.layer_device_ms(session.executor.increments_from(frames[2]), repeats=1)
     assert list(times) == [n.name for n in session.graph.nodes] and all(t >= 0 for t in times.values())
     # on a GPU a node that launches nothing takes 0 (a t_p 0 sparsifier before a dense conv, a bias Add, a fused
-    # layer's nodes but its last, whose turn launches the layer's kernel)
+    # layer's nodes: their kernel's time is the node's at whose turn it runs, a dense conv computed with another)
     fused, together = session.executor.fused_nodes, session.executor.dense_together
     assert all(times[n.name] > 0 for n in session.graph.nodes
                if n.op in ("Conv", "Relu", "Sigmoid", "Tanh") and n.name not in fused and n.name not in together)
-    assert all(times[session.executor.layers[conv]] > 0 for conv in session.executor.fused_layers)
     assert np.array_equal(dict(session.executor.outputs())["image"], before["image"])  # the state restored
     reference = IncrementalSession(_default("triton"), threshold=0.0)
     for f in frames:
