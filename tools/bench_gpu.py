@@ -608,7 +608,7 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
 
 
 # (tiles a strip, warps) of the elementwise kernels; None: elementwise_launch's choice
-ELEMENTWISE_LAUNCHES = [None, (1, 4), (2, 4), (4, 2), (4, 8), (8, 4), (8, 8), (16, 8)]
+ELEMENTWISE_LAUNCHES = [None, (1, 4), (2, 4), (4, 2), (4, 4), (8, 4), (8, 8), (16, 8)]
 
 
 def bench_elementwise() -> list[dict]:

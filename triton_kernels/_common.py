@@ -40,9 +40,12 @@ def check_tile(kernel: str, tile) -> None:
 # same-address atomics a program), the 20 increment kernels 163 us; a strip reads contiguous rows, one
 # atomic each (not yet measured on a card). A program holds at most ELEMENTWISE_BLOCK elements (the default
 # 4x4 tiles of 32 channels, 4 a strip): a larger tile takes a shorter strip, and one past that more warps (on
-# sm_90 a strip of four 16x8 x 8-channel tiles spilled 600-840 bytes a thread in the sparsifier)
+# sm_90 a strip of four 16x8 x 8-channel tiles spilled 600-840 bytes a thread in the sparsifier). Eight
+# warps to a block (four until 2026-12-22): on an H100 (bench (i)) the unary increment 10.0 -> 7.4 us at
+# 32 x 128 x 128, the others within 3% or faster (the ConvGRU product sum 10% at 260 x 346)
 ELEMENTWISE_STRIP = 4
 ELEMENTWISE_BLOCK = 2048
+ELEMENTWISE_WARPS = 8
 
 
 def elementwise_launch(tile) -> tuple[int, int]:
@@ -51,7 +54,7 @@ def elementwise_launch(tile) -> tuple[int, int]:
     strip = ELEMENTWISE_STRIP
     while strip > 1 and strip * per_tile > ELEMENTWISE_BLOCK:
         strip //= 2
-    return strip, min(16, max(4, 4 * strip * per_tile // ELEMENTWISE_BLOCK))
+    return strip, min(16, ELEMENTWISE_WARPS * max(1, strip * per_tile // ELEMENTWISE_BLOCK))
 
 
 def grid_args(x, tile):
