@@ -110,6 +110,10 @@ def variants():
             factors = [Factor(x, x.clone(), torch.ones(grid, dtype=torch.int32), sign, update) for sign in (1, -1, 1, 1)]
             yield f"product_sum update={update} total={update} {tile}", lambda: product_sum_increment(
                 factors, tile, total=x.clone() if update else None)
+            # a ConvGRU's z = Sigmoid(u) in 1 - z and z, n = Tanh(v): the unary ops in the kernel
+            z, n = ("Sigmoid", x.clone(), 0.0, update), ("Tanh", x.clone(), 0.0, update)
+            gru = [factors[0]._replace(unary=z), factors[1], factors[2]._replace(unary=z), factors[3]._replace(inc=x.clone(), unary=n)]
+            yield f"product_sum unary ops update={update} {tile}", lambda: product_sum_increment(gru, tile)
         for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))

@@ -250,6 +250,31 @@ def test_dense_convs_equal_the_masked_ones(every):
     assert every == 1 or any(layers[c].executed_flops < layers[c].dense_flops for c in set(convs) - dense)
 
 
+def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
+    """With a ConvGRU's convs dense, the fast step's product sum applies its gate's Sigmoid (z, in 1 - z and z)
+    and its candidate's Tanh (n) itself: no kernel of their own, and the NumPy executor's outputs and every
+    state over a stream; a step with layer stats runs them on their own, on the same accumulators."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 5, 0.05, seed=9)]
+    spec = IncrementalSession(_default("triton"), threshold=0.0)
+    gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", layer_stats=False)
+    gpu.executor.dense_from = None
+    gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
+    assert {u.name for u in gpu.executor._factor_unaries.values()} == {"gru_z", "gru_n"}
+    ops, unary_increment = [], triton_incremental.unary_increment
+    monkeypatch.setattr(triton_incremental, "unary_increment", lambda op, *a, **k: ops.append(op) or unary_increment(op, *a, **k))
+    for n, f in enumerate(frames):
+        gpu.executor.collect_stats = n == 3  # (one step with layer stats between fast ones)
+        ops.clear()
+        theirs, ours = spec.step(f), gpu.step(f)
+        assert ("Tanh" in ops) == (n == 3), n  # (the first step is a refresh: no kernel at all)
+        for name in theirs:
+            assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), (name, n)
+
+
 def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monkeypatch):
     """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; the
     ways of running it (dense, masked and, for a conv heading a layer, the one conv_gate kernel against the

@@ -907,6 +907,42 @@ def test_paired_conv_unary_equals_the_two_layers_apart():
                    paired=(out2, mask2, acc2))
 
 
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+def test_product_sum_applies_its_factors_unary_ops(activity):
+    """A ConvGRU's (1 - z)·h + z·n with z = Sigmoid(u) and n = Tanh(v) given as u↑ and v↑ (Factor.unary):
+    y↑, its mask and every accumulator (u's and v's too, z's read once for both of its factors) as
+    unary_increment for each op, then product_sum_increment on their increments, give them; twice in turn
+    on the same accumulators. More than two ops, or an op without a kernel, is refused by name."""
+    rng = np.random.default_rng(len(activity) + 17)
+    shape = (1, 6, 9, 23)
+    start = [(rng.standard_normal(shape) * 0.7).astype(np.float32) for _ in range(6)]  # u, v, 1 - z, h, z, n
+    fused, apart = ([_t(a.copy()) for a in start] for _ in range(2))
+    for turn in range(2):
+        u, v, h = ((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32) for _ in range(3))
+        v[:, :, :3] = 0  # the masks differ
+        u_t, v_t, h_t = _t(u), _t(v), _t(h)
+        u_mask, v_mask, h_mask = (_t(tiles.tile_mask(a, TILE)) for a in (u, v, h))
+        z_op, n_op = ("Sigmoid", fused[0], 0.0, True), ("Tanh", fused[1], 0.0, True)
+        y, mask = product_sum_increment([Factor(u_t, fused[2], u_mask, -1.0, True, z_op), Factor(h_t, fused[3], h_mask, 1.0, True),
+                                         Factor(u_t, fused[4], u_mask, 1.0, True, z_op),
+                                         Factor(v_t, fused[5], v_mask, 1.0, True, n_op)], TILE)
+        z = unary_increment("Sigmoid", u_t, apart[0], u_mask, TILE, update=True)
+        n = unary_increment("Tanh", v_t, apart[1], v_mask, TILE, update=True)
+        want, want_mask = product_sum_increment([Factor(z, apart[2], u_mask, -1.0, True), Factor(h_t, apart[3], h_mask, 1.0, True),
+                                                 Factor(z, apart[4], u_mask, 1.0, True), Factor(n, apart[5], v_mask, 1.0, True)], TILE)
+        torch.testing.assert_close(y, want, rtol=1e-6, atol=1e-7)
+        assert torch.equal(mask, want_mask)
+        for i, (a, b) in enumerate(zip(fused, apart)):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=f"accumulator {i}, turn {turn}")
+        assert activity == "none" or float(y.abs().sum()) > 0
+    ops = [("Sigmoid", _t(start[0]), 0.0, False), ("Tanh", _t(start[1]), 0.0, False), ("Relu", _t(start[2]), 0.0, False)]
+    three = [Factor(_t(start[k]), _t(start[3]), u_mask, 1.0, False, op) for k, op in enumerate(ops)] + [Factor(h_t, fused[3], h_mask)]
+    with pytest.raises(KernelInputError, match="more than two unary ops"):
+        product_sum_increment(three, TILE)
+    with pytest.raises(KernelInputError, match="factor 0's Exp has no kernel"):
+        product_sum_increment([Factor(u_t, fused[2], u_mask, unary=("Exp", fused[0], 0.0, True))] + three[1:], TILE)
+
+
 def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
     """product=: a ConvGRU's new state (1 - z)·h + z·n in its candidate layer's kernel (conv -> Tanh is n):
     y↑, its mask, the state's sum and every accumulator (the Tanh input's, 1 - z's, h's, z's, n's) as

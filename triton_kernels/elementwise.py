@@ -229,18 +229,24 @@ def product_increment(a, a_acc, b, b_acc):
 
 
 @triton.jit
-def _factor(inc_ptr, acc_ptr, sign, offsets, on):
-    return sign * tl.load(inc_ptr + offsets, mask=on, other=0.0), tl.load(acc_ptr + offsets, mask=on, other=0.0)
-
-
-@triton.jit
 def product_sum_of(a_ptr, a_acc_ptr, a_sign, b_ptr, b_acc_ptr, b_sign, c_ptr, c_acc_ptr, c_sign, d, d_acc_ptr, offsets, on,
                    UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr):
     """y↑ of y = a·b + c·d where `on` (d↑ given, the other increments loaded with their signs), each
     accumulator updated if asked: every one is read before any is updated (a factor may appear twice)."""
-    a, a_acc = _factor(a_ptr, a_acc_ptr, a_sign, offsets, on)
-    b, b_acc = _factor(b_ptr, b_acc_ptr, b_sign, offsets, on)
-    c, c_acc = _factor(c_ptr, c_acc_ptr, c_sign, offsets, on)
+    a = a_sign * tl.load(a_ptr + offsets, mask=on, other=0.0)
+    b = b_sign * tl.load(b_ptr + offsets, mask=on, other=0.0)
+    c = c_sign * tl.load(c_ptr + offsets, mask=on, other=0.0)
+    return product_sum_values(a, a_acc_ptr, b, b_acc_ptr, c, c_acc_ptr, d, d_acc_ptr, offsets, on,
+                              UPDATE_A, UPDATE_B, UPDATE_C, UPDATE_D)
+
+
+@triton.jit
+def product_sum_values(a, a_acc_ptr, b, b_acc_ptr, c, c_acc_ptr, d, d_acc_ptr, offsets, on, UPDATE_A: tl.constexpr,
+                       UPDATE_B: tl.constexpr, UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr):
+    """product_sum_of on the four (signed) increments themselves."""
+    a_acc = tl.load(a_acc_ptr + offsets, mask=on, other=0.0)
+    b_acc = tl.load(b_acc_ptr + offsets, mask=on, other=0.0)
+    c_acc = tl.load(c_acc_ptr + offsets, mask=on, other=0.0)
     d_acc = tl.load(d_acc_ptr + offsets, mask=on, other=0.0)
     if UPDATE_A:
         tl.store(a_acc_ptr + offsets, a_acc + a, mask=on)
@@ -254,10 +260,36 @@ def product_sum_of(a_ptr, a_acc_ptr, a_sign, b_ptr, b_acc_ptr, b_sign, c_ptr, c_
 
 
 @triton.jit
+def _unary_slot(u_ptr, u_acc_ptr, alpha, offsets, on, OP: tl.constexpr, UPDATE: tl.constexpr):
+    """The increment f(u_acc + u↑) - f(u_acc) of a unary op whose output a factor is (u_acc updated if asked),
+    or zeros where there is none (OP -1)."""
+    if OP >= 0:
+        v = unary_increment_of(tl.load(u_ptr + offsets, mask=on, other=0.0), u_acc_ptr, offsets, on, alpha, OP, UPDATE)
+    else:
+        v = tl.zeros(offsets.shape, tl.float32)
+    return v
+
+
+@triton.jit
+def _slot(ptr, sign, offsets, on, u1, u2, FROM: tl.constexpr):
+    """A factor's signed increment: loaded (FROM 0) or the first or second unary op's (1, 2)."""
+    if FROM == 1:
+        v = u1
+    elif FROM == 2:
+        v = u2
+    else:
+        v = tl.load(ptr + offsets, mask=on, other=0.0)
+    return sign * v
+
+
+@triton.jit
 def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_ptr, c_ptr, c_acc_ptr, c_mask_ptr,
                         d_ptr, d_acc_ptr, d_mask_ptr, y_ptr, out_mask_ptr, total_ptr, a_sign, b_sign, c_sign, d_sign,
+                        u1_ptr, u1_acc_ptr, u1_alpha, u2_ptr, u2_acc_ptr, u2_alpha,
                         C, H, W, CB, TH, TW, TS, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
                         UPDATE_C: tl.constexpr, UPDATE_D: tl.constexpr, TOTAL: tl.constexpr,
+                        U1_OP: tl.constexpr, U1_UPDATE: tl.constexpr, U2_OP: tl.constexpr, U2_UPDATE: tl.constexpr,
+                        FROM_A: tl.constexpr, FROM_B: tl.constexpr, FROM_C: tl.constexpr, FROM_D: tl.constexpr,
                         TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                         BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
@@ -267,9 +299,13 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
             | tl.load(c_mask_ptr + at, mask=tw < TW, other=0) | tl.load(d_mask_ptr + at, mask=tw < TW, other=0))
     tl.store(out_mask_ptr + at, bits, mask=tw < TW)
     on = inside & (bits != 0)[None, None, :, None]
-    d = d_sign * tl.load(d_ptr + offsets, mask=on, other=0.0)
-    y = product_sum_of(a_ptr, a_acc_ptr, a_sign, b_ptr, b_acc_ptr, b_sign, c_ptr, c_acc_ptr, c_sign, d, d_acc_ptr,
-                       offsets, on, UPDATE_A, UPDATE_B, UPDATE_C, UPDATE_D)
+    u1 = _unary_slot(u1_ptr, u1_acc_ptr, u1_alpha, offsets, on, U1_OP, U1_UPDATE)
+    u2 = _unary_slot(u2_ptr, u2_acc_ptr, u2_alpha, offsets, on, U2_OP, U2_UPDATE)
+    y = product_sum_values(_slot(a_ptr, a_sign, offsets, on, u1, u2, FROM_A), a_acc_ptr,
+                           _slot(b_ptr, b_sign, offsets, on, u1, u2, FROM_B), b_acc_ptr,
+                           _slot(c_ptr, c_sign, offsets, on, u1, u2, FROM_C), c_acc_ptr,
+                           _slot(d_ptr, d_sign, offsets, on, u1, u2, FROM_D), d_acc_ptr,
+                           offsets, on, UPDATE_A, UPDATE_B, UPDATE_C, UPDATE_D)
     if TOTAL:  # y's graph output's sum (y↑ is zero off `on`)
         tl.store(total_ptr + offsets, tl.load(total_ptr + offsets, mask=on, other=0.0) + y, mask=on)
     tl.store(y_ptr + offsets, y, mask=inside)
@@ -417,12 +453,16 @@ def binary_increment(op: str, a: torch.Tensor, b: torch.Tensor, a_mask: torch.Te
 class Factor(NamedTuple):
     """One factor of product_sum_increment: `sign` times the increment `inc` (the factor 1 - z's is z's,
     negated), the factor's accumulator (its value before this step), the
-    increment's tile mask, and whether to add the (signed) increment into the accumulator."""
+    increment's tile mask, and whether to add the (signed) increment into the accumulator. `unary` =
+    (op, u_acc, alpha, update_u): the factor is the output of a unary op, `inc` that op's input increment u↑
+    and `mask` its mask; the kernel takes f(u_acc + u↑) - f(u_acc) as the factor's increment (and adds u↑
+    to u_acc if update_u), as unary_increment would, without a kernel of its own."""
     inc: torch.Tensor
     acc: torch.Tensor
     mask: torch.Tensor
     sign: float = 1.0
     update: bool = False
+    unary: tuple | None = None
 
 
 def update_flags(factors) -> list[bool]:
@@ -450,11 +490,40 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
                       shape=tile.grid(shape))
     check_tensors("product_sum_increment", total=total, shape=shape)
     flags = update_flags(factors)
+    slots, unaries = unary_slots(factors, shape)
     out = torch.empty_like(factors[0].inc) if out is None else out
     out_mask = torch.empty_like(factors[0].mask) if out_mask is None else out_mask
     grid, sizes, meta = grid_args(out, tile)
     _product_sum_kernel[grid](*(t for f in factors for t in (f.inc, f.acc, f.mask)), out, out_mask,
-                              out if total is None else total, *(float(f.sign) for f in factors), *sizes,
+                              out if total is None else total, *(float(f.sign) for f in factors),
+                              *(t for u in unaries for t in (u["inc"], u["acc"], u["alpha"])), *sizes,
                               UPDATE_A=flags[0], UPDATE_B=flags[1], UPDATE_C=flags[2], UPDATE_D=flags[3],
-                              TOTAL=total is not None, **meta)
+                              TOTAL=total is not None, U1_OP=unaries[0]["op"], U1_UPDATE=unaries[0]["update"],
+                              U2_OP=unaries[1]["op"], U2_UPDATE=unaries[1]["update"], FROM_A=slots[0],
+                              FROM_B=slots[1], FROM_C=slots[2], FROM_D=slots[3], **meta)
     return out, out_mask
+
+
+def unary_slots(factors, shape) -> tuple[list[int], list[dict]]:
+    """(each factor's slot: 0 its increment loaded, k the k-th unary op's; the two unary ops' launch
+    arguments): factors with one unary op on one input (z and 1 - z) share its slot, so its accumulator is
+    read once and updated once."""
+    slots, unaries = [], []
+    for i, f in enumerate(factors):
+        if f.unary is None:
+            slots.append(0)
+            continue
+        op, u_acc, alpha, update = f.unary
+        if op not in UNARY_CODES:
+            raise KernelInputError(f"product_sum_increment: factor {i}'s {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+        check_tensors("product_sum_increment", **{f"factor {i} unary acc": u_acc}, shape=shape)
+        key = (f.inc.data_ptr(), u_acc.data_ptr())
+        known = [k for k, u in enumerate(unaries) if u["key"] == key]
+        if not known and len(unaries) == 2:
+            raise KernelInputError("product_sum_increment: factors of more than two unary ops; the kernel takes two")
+        if not known:
+            unaries.append(dict(key=key, inc=f.inc, acc=u_acc, alpha=float(alpha), op=UNARY_CODES[op], update=bool(update)))
+        slots.append(1 + (known[0] if known else len(unaries) - 1))
+    while len(unaries) < 2:  # (a stand-in the kernel does not read)
+        unaries.append(dict(inc=factors[0].inc, acc=factors[0].acc, alpha=0.0, op=-1, update=False))
+    return slots, unaries

@@ -225,6 +225,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                 for layer in [_factor_layer(graph, group, self._layers.values())]
                                 if layer is not None and layer.conv.name not in paired}
         self._product_convs = {layer.conv.name for layer in self._product_layers.values()}
+        # a unary op whose output only a product sum's nodes read and whose input only it reads (a ConvGRU's
+        # gate z and candidate n after convs run dense): the sum's kernel applies it ({(Add, factor): unary})
+        self._factor_unaries = _product_unaries(graph, self._product_sums.values(), self._unary_kernel, self.last_use,
+                                                self.accumulated)
+        self._unary_product = {unary.name: add for (add, _), unary in self._factor_unaries.items()}
         self._deferred_inputs: dict[str, tuple] = {}  # each such layer's conv input (x↑, mask), kept from its turn
         self._factors: dict[str, list] = {}  # each product's factors' (increment, mask), kept from its turn to the Add's
         self._layer_out: dict[str, tuple] = {}  # each fused layer's (y↑, mask), from its kernel's node to its sparsifier's
@@ -465,11 +470,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return v if layer.sparsifier is None else self._layer_out.pop(layer.sparsifier.name)[0]
 
     def _layer_rest(self, layer, y, y_mask):
-        """The nodes after a layer's conv as the unfused step runs them, on its y↑."""
+        """The nodes after a layer's conv as the unfused step runs them, on its y↑ (its unary op in a kernel of
+        its own, not in a product sum's: the layer's result is what is timed and compared)."""
         incs, masks = self._layer_inputs(layer, y, y_mask)
-        for node in layer.nodes[1:] + layer.gate:
-            outs, out_masks, _ = self._node_increment(node, incs, masks)
-            incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
+        kept, self._unary_product = self._unary_product, {}
+        try:
+            for node in layer.nodes[1:] + layer.gate:
+                outs, out_masks, _ = self._node_increment(node, incs, masks)
+                incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
+        finally:
+            self._unary_product = kept
         return incs[layer.last.outputs[0]]
 
     # ---------------------------------------------------------------- device hooks of the step
@@ -541,6 +551,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 return self._conv_gate(layer, incs, masks, summed)
             x = self.graph.variable_inputs(node)[0]  # a stand-in: the conv's is its input (as is the bias's then),
             return [incs[x]], [masks[x]], lambda: 0   # the unary's after an Add the kernel's v↑
+        if node.name in self._unary_product and self._unary_in_product(node):
+            x = node.inputs[0]  # a stand-in: its product sum's kernel applies the op to x↑
+            return [incs[x]], [masks[x]], lambda: 0
         group = self._product_at.get(node.name)
         if group is not None and self.fuse_layers and not self.collect_stats:
             if node is group.add:
@@ -617,8 +630,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _product_sum(self, group):
         kept = [factor for product in group.products for factor in self._factors.pop(product.name)]
-        factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, sign, v in self._updates[product.name])
-                   for (inc, mask), (product, v, sign) in zip(kept, group.factors)]
+        factors = [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, sign, v in self._updates[product.name],
+                          self._factor_unary(group, v)) for (inc, mask), (product, v, sign) in zip(kept, group.factors)]
         name = group.add.outputs[0]
         total = self.state[("output_sum", name)] if name in self.output_names else None
         if total is not None:  # (a recurrent state: the kernel adds the step's increment to its sum)
@@ -637,6 +650,23 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                              layer.conv.attrs, self.spec, self._unary_args(layer.unary), layer.conv.op == "ConvTranspose",
                              self._dot_precision, out["out"], out["out_mask"], total=total, product=factors)
         return [y], [mask], lambda: 0
+
+    def _unary_in_product(self, unary) -> bool:
+        """Whether the product sum that reads unary node `unary`'s output applies the op now (it runs as its
+        own kernel, not a layer's, and the unary is not inside a fused layer)."""
+        if self.collect_stats or not self.fuse_layers:
+            return False
+        layer, product_layer = self._layer_at.get(unary.name), self._product_layers.get(self._unary_product[unary.name])
+        return ((layer is None or not self._layer_fused(layer))
+                and (product_layer is None or not self._in_product(product_layer)))
+
+    def _factor_unary(self, group, v) -> tuple | None:
+        """A product sum's factor v's Factor.unary: the op its kernel applies, if it does now."""
+        unary = self._factor_unaries.get((group.add.name, v))
+        if unary is None or not self._unary_in_product(unary):
+            return None
+        u = unary.inputs[0]
+        return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
 
     def _carried_out(self, name: str) -> dict:
         """Where a kernel writes value `name`'s increment and mask: a carried state's over its state input's."""
@@ -1094,6 +1124,30 @@ def _product_sums(graph: Graph, binary_kernels) -> list[ProductSum]:
                 factors.append((product, v, float(offset_sign(graph, node)) if node is not None else 1.0))
         groups.append(ProductSum(add, products, tuple(offsets), tuple(factors)))
     return groups
+
+
+def _product_unaries(graph: Graph, groups, unary_kernels, last_use, accumulated) -> dict[tuple[str, str], Node]:
+    """{(a product sum's Add, factor): the unary kernel node whose output the factor is, or whose output the
+    factor's offset (1 - z) reads} where only the group's nodes read that output, a product of the group
+    updates its accumulator (if it has one), and only the unary reads its input: at most two a group."""
+    producers, readers = graph.producers(), graph.consumers()
+    found = {}
+    for group in groups:
+        inside, products = {n.name for n in group.nodes}, {p.name for p in group.products}
+        offsets = {o.outputs[0]: graph.variable_inputs(o)[0] for o in group.offsets}
+        unaries = {}
+        for _, v, _ in group.factors:
+            z = offsets.get(v, v)
+            unary = producers.get(z)
+            if (unary is None or unary.name not in unary_kernels or z in graph.outputs
+                    or any(r.name not in inside for r in readers[z])
+                    or z in accumulated and graph.nodes[last_use[z]].name not in products
+                    or [r.name for r in readers[unary.inputs[0]]] != [unary.name]):
+                continue
+            if len(unaries) < 2 or unary.name in unaries:
+                unaries[unary.name] = unary
+                found[(group.add.name, v)] = unary
+    return found
 
 
 def _factor_layer(graph: Graph, group: ProductSum, layers) -> Layer | None:
