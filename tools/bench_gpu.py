@@ -413,20 +413,26 @@ def _convs_as(session: IncrementalSession, convs: str):
 FIRENETS = [("firenet/firenet_1000_dynamicHW.onnx", "voxel:5"), ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")]
 
 
-def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1, compiled: bool = False) -> list[dict]:
+def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1, compiled: bool = False,
+                  only: str | None = None) -> list[dict]:
     """(c) with batch 1; (d) with a batch of `batch` offsets (one window apart) of the stream; `compiled`
-    adds torch.compile to the dense baselines."""
+    adds torch.compile to the dense baselines; `only` (e.g. "event_flow/fp32/0/measured"): the models and
+    runs whose names contain its parts."""
     rows = []
     steps = 60 if quick else steps
     # the incremental step's dense convs choose their cuDNN algorithms as the dense baselines do (these set
     # it too, after the first model's sessions had captured their steps with cuDNN's heuristics, until 3141670)
     torch.backends.cudnn.benchmark = True
-    for model_name, encoding in FIRENETS:
+    model_part, *run_parts = (only or "").split("/")
+    for model_name, encoding in [m for m in FIRENETS if model_part in m[0]]:
         stream = EventStream(str(fixtures / "events/dvs128_lifetime/stripes.npz"), encoding, 50.0, 1.0, steps, batch)
         model = stream.model_for(load_model(fixtures / "models" / model_name))
         frames = [x.copy() for x in stream.frames()]
         specs = {}  # the NumPy executor's outputs at each threshold (batch 1: the issue's "equals" check)
-        runs = RUNS + DRIFT_RUNS if batch == 1 else RUNS
+        runs = [r for r in (RUNS + DRIFT_RUNS if batch == 1 else RUNS)
+                if all(part in ("", str(v), f"{v:g}" if isinstance(v, float) else v) for part, v in zip(run_parts, r))]
+        if not runs:
+            continue
         for precision, threshold, convs in runs:
             if batch == 1 and threshold not in specs:
                 spec = IncrementalSession(model, stream.shapes_for(model), threshold=threshold, refresh_every=100)
@@ -699,6 +705,8 @@ def main(argv=None):
     parser.add_argument("--parts", default="abcdefghi", help="which benchmarks: a-i (default all)")
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
+    parser.add_argument("--only", help="(c), (d): MODEL[/PRECISION[/THRESHOLD[/CONVS]]], the FireNets and runs whose "
+                        "names hold these parts (e.g. event_flow/fp32/0/measured)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
     args = parser.parse_args(argv)
@@ -729,14 +737,16 @@ PARTS = [
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
      + [f"{way}_{what}" for way in ("unfused", "fused", "fused_fp16") for what in ("ms", "speedup", "rel_err")]),
-    ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile),
+    ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile,
+                                                          args.only),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "convs", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
                       "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
-    ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile),
+    ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile,
+                                                        args.only),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
       "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
