@@ -15,7 +15,7 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
-# stream). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
+# stream; BENCH_ONLY: bench_gpu's --only). A stage whose seconds are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool
 # returns at most 8 files; rewritten after each stage), the tables' tails are printed last.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
@@ -81,8 +81,8 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
         kernel._init_handles()
         print(f"{str(dtype):14s} {precision:7s} {name:22s} registers {kernel.n_regs:4d} spills {kernel.n_spills:5d}", flush=True)
 PY
-[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu --quick --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1"
-[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu --quick --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2"
+[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu --quick --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY}
+[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu --quick --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY}
 stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$FX/events/dvs128_lifetime/flip.npz" --steps 40 \
   --networks fireflownet,yole,evflownet --weights "$W" --out "$R/zoo"
 stage profile "$PROF_S" $EV profile "$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx" \
