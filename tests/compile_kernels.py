@@ -101,6 +101,8 @@ def variants():
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         yield f"concat {tile}", lambda: concat([x, x[:, :5].clone()], tile)
         yield f"concat of a product {tile}", lambda: concat([x], tile, product=factors)
+        yield f"concat of a product with a unary op {tile}", lambda: concat(
+            [x], tile, product=(factors[0], factors[1]._replace(unary=("Sigmoid", factors[1].acc.clone(), 0.0, True))))
         rows, cols = (torch.arange(n, dtype=torch.int32) // 2 for n in x.shape[2:])
         small = Resized(x[:, :, ::2, ::2].contiguous(), rows, cols)
         yield f"concat of five, three resized {tile}", lambda: concat([small, x, small, x[:, :1].clone(), small], tile)

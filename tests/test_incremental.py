@@ -252,8 +252,9 @@ def test_dense_convs_equal_the_masked_ones(every):
 
 def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
     """With a ConvGRU's convs dense, the fast step's product sum applies its gate's Sigmoid (z, in 1 - z and z)
-    and its candidate's Tanh (n) itself: no kernel of their own, and the NumPy executor's outputs and every
-    state over a stream; a step with layer stats runs them on their own, on the same accumulators."""
+    and its candidate's Tanh (n) itself, and the concat kernel of its reset product h·r the reset gate's
+    Sigmoid: no kernel of their own, and the NumPy executor's outputs and every state over a stream; a step
+    with layer stats runs them on their own, on the same accumulators."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
@@ -264,13 +265,15 @@ def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
     gpu.executor.dense_from = None
     gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
     assert {u.name for u in gpu.executor._factor_unaries.values()} == {"gru_z", "gru_n"}
+    assert gpu.executor._unary_concat == {"gru_r": "gru_xrh"}
     ops, unary_increment = [], triton_incremental.unary_increment
     monkeypatch.setattr(triton_incremental, "unary_increment", lambda op, *a, **k: ops.append(op) or unary_increment(op, *a, **k))
     for n, f in enumerate(frames):
         gpu.executor.collect_stats = n == 3  # (one step with layer stats between fast ones)
         ops.clear()
         theirs, ours = spec.step(f), gpu.step(f)
-        assert ("Tanh" in ops) == (n == 3), n  # (the first step is a refresh: no kernel at all)
+        # (the first step is a refresh: no kernel at all; the image's Sigmoid has its own)
+        assert (ops.count("Tanh"), ops.count("Sigmoid")) == ((1, 3) if n == 3 else (0, 1 if n else 0)), n
         for name in theirs:
             assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), (name, n)
 

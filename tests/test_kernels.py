@@ -568,6 +568,35 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
         torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+@pytest.mark.parametrize("which", [0, 1])
+def test_concat_applies_its_products_unary_op(activity, which):
+    """A ConvGRU's Concat(x, h·r) with r = Sigmoid(u) given as u↑ (Factor.unary), as either factor: y↑, its
+    mask and the accumulators (u's too) as unary_increment, then concat of the product, give them; twice in
+    turn. The sparsifier's product and a conv's take no unary op, and say so."""
+    rng = np.random.default_rng(len(activity) + 29 + which)
+    shape, a_shape = (1, 6, 9, 23), (1, 3, 9, 23)
+    start = [(rng.standard_normal(shape) * 0.8).astype(np.float32) for _ in range(3)]  # u's, h's and r's accumulators
+    fused, apart = ([_t(v.copy()) for v in start] for _ in range(2))
+    for turn in range(2):
+        a, u, h = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in (a_shape, shape, shape))
+        h[:, :, :4] = 0  # the masks differ
+        u_t, h_t, u_mask, h_mask = _t(u), _t(h), _t(tiles.tile_mask(u, TILE)), _t(tiles.tile_mask(h, TILE))
+        hs = (Factor(h_t, fused[1], h_mask, 1.0, True), Factor(u_t, fused[2], u_mask, 1.0, True, ("Sigmoid", fused[0], 0.0, True)))
+        y, mask = concat([_t(a)], TILE, product=hs[::-1] if which else hs)
+        r = unary_increment("Sigmoid", u_t, apart[0], u_mask, TILE, update=True)
+        want_hs = (Factor(h_t, apart[1], h_mask, 1.0, True), Factor(r, apart[2], u_mask, 1.0, True))
+        want, want_mask = concat([_t(a)], TILE, product=want_hs[::-1] if which else want_hs)
+        for k, (g, w) in enumerate(zip((y, mask, *fused), (want, want_mask, *apart))):
+            torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7, msg=f"{k}, turn {turn}")
+        assert activity == "none" or float(y.abs().sum()) > 0
+    with pytest.raises(KernelInputError, match="sparsify: a fused product's factors take no unary op"):
+        sparsify(_t(a), torch.zeros(1, 9, 9, 23, device=DEVICE), torch.zeros(1, 9, 9, 23, device=DEVICE),
+                 torch.ones(1, device=DEVICE), 0.1, 0.02, TILE, concat_product=hs)
+    with pytest.raises(KernelInputError, match="concat: a factor's Exp has no kernel"):
+        concat([_t(a)], TILE, product=(hs[0], hs[1]._replace(unary=("Exp", fused[0], 0.0, True))))
+
+
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 def test_concat_reads_any_number_of_inputs_and_nearest_resizes_of_them_without_copies(activity):
     """Five inputs of 3, 5, 2, 1 and 3 channels at 9 x 23 (channel blocks of 4 that take up to three inputs

@@ -263,6 +263,8 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
     if product is not None:
         if unary is None or add is not None or paired is not None:
             raise KernelInputError("conv_unary: a product needs a unary op, and no Add nor paired layer")
+        if any(f.unary is not None for f in product):
+            raise KernelInputError("conv_unary: a product's factors take no unary op here (product_sum_increment's do)")
         for i, f in enumerate(product):
             check_tensors("conv_unary", **{f"factor {i} acc": f.acc}, **({f"factor {i} inc": f.inc} if i < 3 else {}),
                           shape=out_shape)

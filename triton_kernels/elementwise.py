@@ -54,14 +54,17 @@ def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, T
 
 @triton.jit
 def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr,
-                   q_mask_ptr, C, H, W, CB, TH, TW, TS, K: tl.constexpr, RESIZED: tl.constexpr, PRODUCT: tl.constexpr,
-                   UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                   q_mask_ptr, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, C, H, W, CB, TH, TW, TS, K: tl.constexpr,
+                   RESIZED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
+                   B_OP: tl.constexpr, B_UPDATE_U: tl.constexpr, Q_OP: tl.constexpr, Q_UPDATE_U: tl.constexpr,
+                   TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                    BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     if PRODUCT:  # the second of two inputs is the product b·q (a ConvGRU's reset h·r): by the product rule
         y = concat_product_load(parts[0], parts[1], b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
-                                n, cb, th, tw, starts[1], C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
+                                n, cb, th, tw, starts[1], C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
+                                b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, B_OP, B_UPDATE_U, Q_OP, Q_UPDATE_U)
     else:  # channels starts[j].. starts[j + 1] from input j; a block reads only the inputs it overlaps
         c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
         h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
@@ -102,10 +105,13 @@ def concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS: tl.
 @triton.jit
 def concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside, n, cb,
                         th, tw, CA, C, H, W, TH, TW, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr,
-                        UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr):
+                        UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha,
+                        B_OP: tl.constexpr, B_UPDATE_U: tl.constexpr, Q_OP: tl.constexpr, Q_UPDATE_U: tl.constexpr):
     """concat_load's block where the second input is a product b·q (N, C - CA, H, W): its increment by the
     product rule on the tiles either factor's mask marks (the binary Mul kernel's), each accumulator updated
-    there if asked (every accumulator read before either is updated)."""
+    there if asked (every accumulator read before either is updated). A factor with an op (B_OP, Q_OP not
+    -1: Factor.unary) is that unary op's output, its pointer the op's input increment u↑: its increment is
+    f(u_acc + u↑) - f(u_acc), u_acc updated if asked."""
     c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
     pixel = offsets - (n * C + c) * H * W  # h * W + w
     a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
@@ -117,6 +123,10 @@ def concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q
     at = (n * (C - CA) + c - CA) * H * W + pixel
     b, b_acc = tl.load(b_ptr + at, mask=on, other=0.0), tl.load(b_acc_ptr + at, mask=on, other=0.0)
     q, q_acc = tl.load(q_ptr + at, mask=on, other=0.0), tl.load(q_acc_ptr + at, mask=on, other=0.0)
+    if B_OP >= 0:
+        b = unary_increment_of(b, b_u_acc_ptr, at, on, b_alpha, B_OP, B_UPDATE_U)
+    if Q_OP >= 0:
+        q = unary_increment_of(q, q_u_acc_ptr, at, on, q_alpha, Q_OP, Q_UPDATE_U)
     product = product_increment(b, b_acc, q, q_acc)
     if UPDATE_B:
         tl.store(b_acc_ptr + at, b_acc + b, mask=on)
@@ -370,13 +380,29 @@ def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | No
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=out.device) if mask is None else mask
     b = read[1][0]
     factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (b, mask, b, b, mask)
+    ops = [product_op("concat", f, b) for f in (b_factor, q_factor)]
+    if product and b_factor.unary and q_factor.unary and b_factor.unary[1].data_ptr() == q_factor.unary[1].data_ptr():
+        raise KernelInputError("concat: both factors of a product apply one unary op; give its output once")
     xs, rows, cols, resized, seen = zip(*read)
     grid, sizes, meta = grid_args(out, tile)
     _concat_kernel[grid](xs, rows, cols, tuple(accumulate((s[1] for s in seen), initial=0)),
-                         tuple(x.shape[2] for x in xs), tuple(x.shape[3] for x in xs), out, mask, *factors, *sizes,
+                         tuple(x.shape[2] for x in xs), tuple(x.shape[3] for x in xs), out, mask, *factors,
+                         ops[0]["acc"], ops[0]["alpha"], ops[1]["acc"], ops[1]["alpha"], *sizes,
                          K=len(xs), RESIZED=resized, PRODUCT=product is not None, **product_updates(b_factor, q_factor),
+                         B_OP=ops[0]["op"], B_UPDATE_U=ops[0]["update"], Q_OP=ops[1]["op"], Q_UPDATE_U=ops[1]["update"],
                          **meta)
     return out, mask
+
+
+def product_op(kernel: str, factor: Factor | None, like: torch.Tensor) -> dict:
+    """A fused product's factor's unary op as a kernel takes it (op -1 and a stand-in accumulator: none)."""
+    if factor is None or factor.unary is None:
+        return dict(op=-1, acc=like, alpha=0.0, update=False)
+    op, u_acc, alpha, update = factor.unary
+    if op not in UNARY_CODES:
+        raise KernelInputError(f"{kernel}: a factor's {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+    check_tensors(kernel, **{"factor's unary acc": u_acc}, shape=factor.inc.shape)
+    return dict(op=UNARY_CODES[op], acc=u_acc, alpha=float(alpha), update=bool(update))
 
 
 def _part(kernel: str, name: str, part: torch.Tensor | Resized):

@@ -84,7 +84,8 @@ def _sparsify_kernel(
                                    UPDATE_ACC)
         elif PRODUCT:
             x = concat_product_load(x_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets,
-                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q)
+                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
+                                    b_acc_ptr, 0.0, q_acc_ptr, 0.0, -1, False, -1, False)  # (no unary op)
         elif CONCAT:
             x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
         elif not ADVANCE:  # (read above)
@@ -208,6 +209,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", advance=advance, shape=x.shape)
     b_factor, q_factor = concat_product or (None, None)
     if concat_product is not None:
+        if any(f.unary is not None for f in concat_product):
+            raise KernelInputError("sparsify: a fused product's factors take no unary op here (concat's kernel does)")
         concat = (check_product("sparsify", concat_product, tile), b_factor.mask)
     b, b_mask = concat or (x, None)
     if concat is not None:

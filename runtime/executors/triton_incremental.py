@@ -188,6 +188,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # the fast step: its factors' increments kept from the Mul's turn (in self._factors)
         self._concat_products = _concat_products(graph, self._before, self._binary_kernel, self.accumulated)
         self._concat_muls = {mul.name for mul in self._concat_products.values()}
+        # and where a factor of such a Mul is a unary op's output that only the Mul reads (a ConvGRU's reset gate
+        # r after its conv runs dense), the concat kernel applies the op too ({(Mul, factor): unary})
+        self._mul_unaries = _mul_unaries(graph, self._concat_products.values(), self._unary_kernel)
+        self._unary_concat = {unary.name: concat for concat, mul in self._concat_products.items()
+                              for (m, _), unary in self._mul_unaries.items() if m == mul.name}
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
         # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
         # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
@@ -473,13 +478,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         """The nodes after a layer's conv as the unfused step runs them, on its y↑ (its unary op in a kernel of
         its own, not in a product sum's: the layer's result is what is timed and compared)."""
         incs, masks = self._layer_inputs(layer, y, y_mask)
-        kept, self._unary_product = self._unary_product, {}
+        kept = self._unary_product, self._unary_concat
+        self._unary_product, self._unary_concat = {}, {}
         try:
             for node in layer.nodes[1:] + layer.gate:
                 outs, out_masks, _ = self._node_increment(node, incs, masks)
                 incs[node.outputs[0]], masks[node.outputs[0]] = outs[0], out_masks[0]
         finally:
-            self._unary_product = kept
+            self._unary_product, self._unary_concat = kept
         return incs[layer.last.outputs[0]]
 
     # ---------------------------------------------------------------- device hooks of the step
@@ -551,8 +557,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 return self._conv_gate(layer, incs, masks, summed)
             x = self.graph.variable_inputs(node)[0]  # a stand-in: the conv's is its input (as is the bias's then),
             return [incs[x]], [masks[x]], lambda: 0   # the unary's after an Add the kernel's v↑
-        if node.name in self._unary_product and self._unary_in_product(node):
-            x = node.inputs[0]  # a stand-in: its product sum's kernel applies the op to x↑
+        if (node.name in self._unary_product and self._unary_in_product(node)
+                or node.name in self._unary_concat and self._unary_in_concat(node)):
+            x = node.inputs[0]  # a stand-in: its product sum's (or Concat's) kernel applies the op to x↑
             return [incs[x]], [masks[x]], lambda: 0
         group = self._product_at.get(node.name)
         if group is not None and self.fuse_layers and not self.collect_stats:
@@ -615,7 +622,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def _product_factors(self, mul) -> list[Factor]:
         """The Factors of a Mul fused into its Concat's kernel, from the increments kept at its turn."""
-        return [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name])
+        return [Factor(inc.contiguous(), self.state[("accumulator", v)], mask, 1.0, v in self._updates[mul.name],
+                       self._op_of(self._mul_unaries.get((mul.name, v)), self._unary_in_concat))
                 for (inc, mask), v in zip(self._factors.pop(mul.name), mul.inputs)]
 
     def _binary_increment(self, node, incs, masks):
@@ -660,10 +668,21 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return ((layer is None or not self._layer_fused(layer))
                 and (product_layer is None or not self._in_product(product_layer)))
 
+    def _unary_in_concat(self, unary) -> bool:
+        """Whether the concat kernel applies unary node `unary` now, inside the product it computes (its
+        sparsifier is the identity, or reads the Concat unfused), the unary not inside a fused layer."""
+        if self.collect_stats:
+            return False
+        layer, sparsifier = self._layer_at.get(unary.name), self._sparsifier_after.get(self._unary_concat[unary.name])
+        return (layer is None or not self._layer_fused(layer)) and (sparsifier is None or self._fusion(sparsifier) is None)
+
     def _factor_unary(self, group, v) -> tuple | None:
         """A product sum's factor v's Factor.unary: the op its kernel applies, if it does now."""
-        unary = self._factor_unaries.get((group.add.name, v))
-        if unary is None or not self._unary_in_product(unary):
+        return self._op_of(self._factor_unaries.get((group.add.name, v)), self._unary_in_product)
+
+    def _op_of(self, unary, applied) -> tuple | None:
+        """Factor.unary of unary node `unary` where `applied(unary)` says a product's kernel applies it now."""
+        if unary is None or not applied(unary):
             return None
         u = unary.inputs[0]
         return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
@@ -1147,6 +1166,22 @@ def _product_unaries(graph: Graph, groups, unary_kernels, last_use, accumulated)
             if len(unaries) < 2 or unary.name in unaries:
                 unaries[unary.name] = unary
                 found[(group.add.name, v)] = unary
+    return found
+
+
+def _mul_unaries(graph: Graph, muls, unary_kernels) -> dict[tuple[str, str], Node]:
+    """{(Mul, factor): the unary kernel node whose output the factor is} where only the Mul reads that output
+    and only the unary reads its input: one factor a Mul at most."""
+    producers, readers = graph.producers(), graph.consumers()
+    found = {}
+    for mul in muls:
+        for v in mul.inputs:
+            unary = producers.get(v)
+            if (unary is not None and unary.name in unary_kernels and v not in graph.outputs
+                    and [r.name for r in readers[v]] == [mul.name] and mul.inputs[0] != mul.inputs[1]
+                    and [r.name for r in readers[unary.inputs[0]]] == [unary.name]):
+                found[(mul.name, v)] = unary
+                break
     return found
 
 
