@@ -177,7 +177,7 @@ def render_table(report: dict, title: str) -> Table:
     """The per-layer table; the layer that loses the most sparsity is marked."""
     gpu = "device_ms_per_step" in report["totals"]
     table = Table("layer", "op", "output", "active tiles", "p95", "of", "skipped", "dense MFLOPs", "executed MFLOPs",
-                  "ms/step", *["GPU us/step"] * gpu, "fallback", "state KiB", title=title)
+                  "ms/step", *["GPU us/step", "GPU way"] * gpu, "fallback", "state KiB", title=title)
     worst = report["totals"]["most_sparsity_lost"]
     for l in report["layers"]:
         marked = l["node"] == worst
@@ -195,14 +195,23 @@ def render_table(report: dict, title: str) -> Table:
 
 
 def _gpu_us(row: dict, shown: bool) -> list[str]:
-    """The GPU kernel time column, where the report has one."""
-    return [f"{1e3 * row['device_ms_per_step']:.1f}"] if shown else []
+    """The GPU columns, where the report has them: the kernel time and how the captured step ran the node."""
+    return [f"{1e3 * row['device_ms_per_step']:.1f}", _gpu_way(row)] if shown else []
+
+
+def _gpu_way(row: dict) -> str:
+    if row.get("dense_with"):
+        return f"cuDNN, in {row['dense_with']}'s"
+    if row.get("dense_when_captured"):
+        return "cuDNN"
+    return "fused kernel" if row.get("fused_when_captured") else ""
 
 
 def markdown_table(report: dict) -> str:
     gpu = "device_ms_per_step" in report["totals"]
     lines = ["| layer | op | output | active tiles (mean / p95 / total) | skipped FLOPs | dense MFLOPs | executed MFLOPs "
-             "| ms/step |" + " GPU us/step |" * gpu + " dense fallback | state KiB |", "| --- " * (10 + gpu) + "|"]
+             "| ms/step |" + " GPU us/step | GPU way |" * gpu + " dense fallback | state KiB |",
+             "| --- " * (10 + 2 * gpu) + "|"]
     for l in report["layers"]:
         mark = " (most sparsity lost)" if l["node"] == report["totals"]["most_sparsity_lost"] else ""
         lines.append(f"| {l['node']}{mark} | {l['op']} | {'x'.join(map(str, l['output_shape']))} "
