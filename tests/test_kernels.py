@@ -1071,6 +1071,9 @@ def test_bench_elementwise_launch_shapes_compute_the_same(active):
 
     want = outputs(None)
     assert not active or all(float(t.abs().sum()) > 0 for ts in want.values() for t in ts)
+    ids = torch.zeros(5, dtype=torch.int32, device=DEVICE)  # (the launch floor's probe)
+    bench_gpu._program_ids[(5,)](ids)
+    assert ids.tolist() == list(range(5))
     for launch in bench_gpu.ELEMENTWISE_LAUNCHES[1:]:
         got = outputs(launch)
         for name, tensors in want.items():

@@ -25,7 +25,8 @@
     and all, in each launch variant, with and without its sparsifier, beside the masked conv alone and cuDNN;
 (i) the elementwise kernels (a unary increment, the sparsifier, a ConvGRU's product sum, a Concat) on 32
     channels at 128 x 128 and 260 x 346, all tiles active and none, in each launch shape (tiles a strip,
-    warps), as GB/s of the tensors they read and write, beside torch's add of two tensors.
+    warps), as GB/s of the tensors they read and write, beside torch's add of two tensors; and a launch's
+    floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -47,6 +48,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import triton
+import triton.language as tl
 from triton.testing import do_bench_cudagraph
 
 from .. import tiles
@@ -639,7 +641,20 @@ def bench_elementwise() -> list[dict]:
         a, b, c = (torch.randn(shape, device="cuda") for _ in range(3))
         ms = _ms(lambda: torch.add(a, b, out=c), rep=50)
         rows.append(dict(size=f"{h}x{wd}", kernel="torch add", activity="all", ms=ms, gbps=3 * nbytes / ms / 1e6))
+    # a launch's floor in a graph: a Triton kernel whose programs store one int each (as many as the elementwise
+    # kernels' at 128 x 128), against one torch kernel that does as little
+    _, cb, th, tw = TILE.grid((1, 32, 128, 128))
+    programs = cb * th * triton.cdiv(tw, _common.ELEMENTWISE_STRIP)
+    ids = torch.zeros(programs, dtype=torch.int32, device="cuda")
+    rows.append(dict(size=f"{programs} programs", kernel="Triton floor", activity="none",
+                     ms=_ms(lambda: _program_ids[(programs,)](ids), rep=50)))
+    rows.append(dict(size="1 element", kernel="torch floor (zero_)", activity="none", ms=_ms(lambda: ids[:1].zero_(), rep=50)))
     return rows
+
+
+@triton.jit
+def _program_ids(ids_ptr):  # (bench (i)'s probe of a launch's fixed cost: no runtime kernel)
+    tl.store(ids_ptr + tl.program_id(0), tl.program_id(0))
 
 
 @contextlib.contextmanager
