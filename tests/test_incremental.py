@@ -1224,10 +1224,13 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
 
 
-def test_triton_executor_follows_numpy_on_event_flow_firenet():
+@pytest.mark.parametrize("convs", ["masked", "dense"])
+def test_triton_executor_follows_numpy_on_event_flow_firenet(convs):
     """The GPU executor's fast step against the NumPy executor on event_flow FireNet fed a 12 x 12 crop of
     real DVS128 counts, t_p 0: within 5e-6 at every step, every output. Its flow is a Tanh of small values,
-    where a Tanh that cancels near 0 was 2e-5 from np.tanh's (the card's 1.9e-5 of the 25th session)."""
+    where a Tanh that cancels near 0 was 2e-5 from np.tanh's (the card's 1.9e-5 of the 25th session). Its
+    convs masked (their layers fused), or dense as the card's full activity has them: the ConvGRUs' gates
+    then one cuDNN conv, their nonlinearities inside the product sums' and Concats' kernels."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -1236,6 +1239,10 @@ def test_triton_executor_follows_numpy_on_event_flow_firenet():
     model = ev.load_model(FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx")
     spec, gpu = (IncrementalSession(model, {"event_cnt": frames[0].shape}, threshold=0.0, refresh_every=1000,
                                     executor=name, layer_stats=name == "numpy") for name in ("numpy", "triton"))
+    if convs == "dense":
+        gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
+        assert len(gpu.executor.dense_together) == 2 and len(gpu.executor._unary_concat) == 2
+        assert len({u.name for u in gpu.executor._factor_unaries.values()}) == 4
     for x in frames:
         want, got = spec.step({"event_cnt": x}), gpu.step({"event_cnt": x})
         for name in want:
