@@ -100,6 +100,8 @@ def variants():
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
                                             torch.zeros(grid, dtype=torch.int32), tile, x.clone(), x.clone(), update))
         yield f"concat {tile}", lambda: concat([x, x[:, :5].clone()], tile)
+        yield f"concat with a unary op {tile}", lambda: concat([x, x[:, :5].clone()], tile,
+                                                               ops=[("Relu", x.clone(), 0.0, True), None])
         yield f"concat of a product {tile}", lambda: concat([x], tile, product=factors)
         yield f"concat of a product with a unary op {tile}", lambda: concat(
             [x], tile, product=(factors[0], factors[1]._replace(unary=("Sigmoid", factors[1].acc.clone(), 0.0, True))))

@@ -252,9 +252,9 @@ def test_dense_convs_equal_the_masked_ones(every):
 
 def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
     """With a ConvGRU's convs dense, the fast step's product sum applies its gate's Sigmoid (z, in 1 - z and z)
-    and its candidate's Tanh (n) itself, and the concat kernel of its reset product h·r the reset gate's
-    Sigmoid: no kernel of their own, and the NumPy executor's outputs and every state over a stream; a step
-    with layer stats runs them on their own, on the same accumulators."""
+    and its candidate's Tanh (n) itself, the concat kernel of its reset product h·r the reset gate's Sigmoid,
+    and the Concat of its input the head's ReLU: no kernel of their own, and the NumPy executor's outputs
+    and every state over a stream; a step with layer stats runs them on their own, on the same accumulators."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     from evconv.executors import triton_incremental
@@ -265,15 +265,16 @@ def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
     gpu.executor.dense_from = None
     gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
     assert {u.name for u in gpu.executor._factor_unaries.values()} == {"gru_z", "gru_n"}
-    assert gpu.executor._unary_concat == {"gru_r": "gru_xrh"}
+    assert gpu.executor._unary_concat == {"gru_r": "gru_xrh", "head_relu": "gru_xh"}
     ops, unary_increment = [], triton_incremental.unary_increment
     monkeypatch.setattr(triton_incremental, "unary_increment", lambda op, *a, **k: ops.append(op) or unary_increment(op, *a, **k))
     for n, f in enumerate(frames):
         gpu.executor.collect_stats = n == 3  # (one step with layer stats between fast ones)
         ops.clear()
         theirs, ours = spec.step(f), gpu.step(f)
-        # (the first step is a refresh: no kernel at all; the image's Sigmoid has its own)
-        assert (ops.count("Tanh"), ops.count("Sigmoid")) == ((1, 3) if n == 3 else (0, 1 if n else 0)), n
+        # (the first step is a refresh: no kernel at all; the image's Sigmoid has its own, the residual ReLUs theirs)
+        stats = (1, 3, 3) if n == 3 else (0, 1, 2) if n else (0, 0, 0)
+        assert (ops.count("Tanh"), ops.count("Sigmoid"), ops.count("Relu")) == stats, (n, ops)
         for name in theirs:
             assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), (name, n)
 
@@ -1230,7 +1231,8 @@ def test_triton_executor_follows_numpy_on_event_flow_firenet(convs):
     real DVS128 counts, t_p 0: within 5e-6 at every step, every output. Its flow is a Tanh of small values,
     where a Tanh that cancels near 0 was 2e-5 from np.tanh's (the card's 1.9e-5 of the 25th session). Its
     convs masked (their layers fused), or dense as the card's full activity has them: the ConvGRUs' gates
-    then one cuDNN conv, their nonlinearities inside the product sums' and Concats' kernels."""
+    then one cuDNN conv, their nonlinearities inside the product sums' and Concats' kernels, and the ReLUs
+    before them inside the first Concat that reads each (the second reads its channels)."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
@@ -1241,7 +1243,7 @@ def test_triton_executor_follows_numpy_on_event_flow_firenet(convs):
                                     executor=name, layer_stats=name == "numpy") for name in ("numpy", "triton"))
     if convs == "dense":
         gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
-        assert len(gpu.executor.dense_together) == 2 and len(gpu.executor._unary_concat) == 2
+        assert len(gpu.executor.dense_together) == 2 and len(gpu.executor._unary_concat) == 4  # (2 ReLUs, 2 resets)
         assert len({u.name for u in gpu.executor._factor_unaries.values()}) == 4
     for x in frames:
         want, got = spec.step({"event_cnt": x}), gpu.step({"event_cnt": x})

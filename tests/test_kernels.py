@@ -569,6 +569,34 @@ def test_concat_equals_torch_cat_and_its_tile_mask(activity):
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
+def test_concat_applies_its_parts_unary_ops(activity):
+    """A ConvGRU's Concat(x, h) with x = Relu(u) given as u↑ (`ops`), channels 3 + 6 (a block spans both):
+    y↑, its mask and u's accumulator as unary_increment then concat give them, twice in turn; a LeakyRelu
+    on the second part too. A resized part, a product, or a count that is not the parts' is refused."""
+    rng = np.random.default_rng(len(activity) + 41)
+    shapes = ((1, 3, 9, 23), (1, 6, 9, 23))
+    start = [(rng.standard_normal(s) * 0.8).astype(np.float32) for s in shapes]
+    fused, apart = ([_t(v.copy()) for v in start] for _ in range(2))
+    for turn in range(2):
+        u, v = ((rng.standard_normal(s) * _activity(activity, s, rng)).astype(np.float32) for s in shapes)
+        u_t, v_t = _t(u), _t(v)
+        mask_of = lambda a: _t(tiles.tile_mask(a.cpu().numpy(), TILE))  # noqa: E731
+        ops = [("Relu", fused[0], 0.0, True), ("LeakyRelu", fused[1], 0.2, turn == 0)]
+        y, mask = concat([u_t, v_t], TILE, ops=ops if turn else [ops[0], None])
+        x = unary_increment("Relu", u_t, apart[0], mask_of(u_t), TILE, update=True)
+        b = unary_increment("LeakyRelu", v_t, apart[1], mask_of(v_t), TILE, 0.2, update=turn == 0) if turn else v_t
+        want, want_mask = concat([x, b], TILE)
+        for k, (g, w) in enumerate(zip((y, mask, *fused), (want, want_mask, *apart))):
+            torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-7, msg=f"{k}, turn {turn}")
+        assert activity == "none" or float(y.abs().sum()) > 0
+    rows, cols = torch.arange(9, dtype=torch.int32, device=DEVICE), torch.arange(23, dtype=torch.int32, device=DEVICE)
+    with pytest.raises(KernelInputError, match="a resized part takes no unary op"):
+        concat([Resized(u_t, rows, cols), v_t], TILE, ops=[ops[0], None])
+    with pytest.raises(KernelInputError, match="concat: 1 unary ops for 2 parts"):
+        concat([u_t, v_t], TILE, ops=[ops[0]])
+
+
+@pytest.mark.parametrize("activity", ["none", "one", "random", "all"])
 @pytest.mark.parametrize("which", [0, 1])
 def test_concat_applies_its_products_unary_op(activity, which):
     """A ConvGRU's Concat(x, h·r) with r = Sigmoid(u) given as u↑ (Factor.unary), as either factor: y↑, its

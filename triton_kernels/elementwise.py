@@ -54,8 +54,9 @@ def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, T
 
 @triton.jit
 def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr,
-                   q_mask_ptr, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, C, H, W, CB, TH, TW, TS, K: tl.constexpr,
-                   RESIZED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
+                   q_mask_ptr, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, accs, alphas, C, H, W, CB, TH, TW, TS,
+                   K: tl.constexpr, RESIZED: tl.constexpr, OPS: tl.constexpr, UPDATES: tl.constexpr,
+                   PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
                    B_OP: tl.constexpr, B_UPDATE_U: tl.constexpr, Q_OP: tl.constexpr, Q_UPDATE_U: tl.constexpr,
                    TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                    BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
@@ -76,6 +77,9 @@ def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, 
                 on = inside & (c >= first) & (c < end)
                 part = part_load(parts[j], rows[j], cols[j], n, c - first, end - first, heights[j], widths[j], h, w,
                                  H, W, on, RESIZED[j])
+                if OPS[j] >= 0:  # the part is a unary op's input u↑ (not resized): the op's increment
+                    part = unary_increment_of(part, accs[j], ((n * (end - first) + c - first) * H + h) * W + w, on,
+                                              alphas[j], OPS[j], UPDATES[j])
                 y = tl.where(on, part, y)
     tl.store(y_ptr + offsets, y, mask=inside)
     tl.store(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, edge_bits(y != 0, TILE_H, TILE_W), mask=tw < TW)
@@ -357,12 +361,18 @@ class Resized(NamedTuple):
 
 
 def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-           product: tuple[Factor, Factor] | None = None):
+           product: tuple[Factor, Factor] | None = None, ops=None):
     """(torch.cat(parts, 1), its tile mask) of two or more NCHW float32 tensors, in one pass; each part may be
     a Resized (read through its nearest Resize: no copy of it is made). `product` = two Factors b, q as the
     second of two parts (their increments, accumulators, masks and updates; signs 1; `parts` the first
-    alone, not resized): the product b·q, its increment by the product rule (binary_increment's Mul)."""
+    alone, not resized): the product b·q, its increment by the product rule (binary_increment's Mul).
+    `ops`: a part's (op, acc, alpha, update) or None each: that part is the unary op's input increment u↑
+    (not resized) and the Concat takes the op's, f(acc + u↑) - f(acc), acc updated if asked."""
     check_tile("concat", tile)
+    ops = list(ops or [None] * len(parts))
+    if len(ops) != len(parts) or product is not None and any(ops):
+        raise KernelInputError(f"concat: {len(ops)} unary ops for {len(parts)} parts{' and a product' * bool(product)}; "
+                               "one (or None) a part, and none with a product")
     b_factor, q_factor = product or (None, None)
     parts = list(parts)
     if product is not None:
@@ -380,22 +390,29 @@ def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | No
     mask = torch.empty(tile.grid(shape), dtype=torch.int32, device=out.device) if mask is None else mask
     b = read[1][0]
     factors = (b_factor.acc, b_factor.mask, q_factor.inc, q_factor.acc, q_factor.mask) if product else (b, mask, b, b, mask)
-    ops = [product_op("concat", f, b) for f in (b_factor, q_factor)]
     if product and b_factor.unary and q_factor.unary and b_factor.unary[1].data_ptr() == q_factor.unary[1].data_ptr():
         raise KernelInputError("concat: both factors of a product apply one unary op; give its output once")
     xs, rows, cols, resized, seen = zip(*read)
+    part_ops = [unary_op_args("concat", None if op is None else Factor(x, x, mask, unary=op), x)
+                for op, x in zip(ops + [None] * (len(xs) - len(ops)), xs)]
+    if any(r and op is not None for r, op in zip(resized, ops)):
+        raise KernelInputError("concat: a resized part takes no unary op")
+    factor_ops = [unary_op_args("concat", f, b) for f in (b_factor, q_factor)]
     grid, sizes, meta = grid_args(out, tile)
     _concat_kernel[grid](xs, rows, cols, tuple(accumulate((s[1] for s in seen), initial=0)),
                          tuple(x.shape[2] for x in xs), tuple(x.shape[3] for x in xs), out, mask, *factors,
-                         ops[0]["acc"], ops[0]["alpha"], ops[1]["acc"], ops[1]["alpha"], *sizes,
-                         K=len(xs), RESIZED=resized, PRODUCT=product is not None, **product_updates(b_factor, q_factor),
-                         B_OP=ops[0]["op"], B_UPDATE_U=ops[0]["update"], Q_OP=ops[1]["op"], Q_UPDATE_U=ops[1]["update"],
-                         **meta)
+                         factor_ops[0]["acc"], factor_ops[0]["alpha"], factor_ops[1]["acc"], factor_ops[1]["alpha"],
+                         tuple(o["acc"] for o in part_ops), tuple(o["alpha"] for o in part_ops), *sizes,
+                         K=len(xs), RESIZED=resized, OPS=tuple(o["op"] for o in part_ops),
+                         UPDATES=tuple(o["update"] for o in part_ops), PRODUCT=product is not None,
+                         **product_updates(b_factor, q_factor), B_OP=factor_ops[0]["op"],
+                         B_UPDATE_U=factor_ops[0]["update"], Q_OP=factor_ops[1]["op"],
+                         Q_UPDATE_U=factor_ops[1]["update"], **meta)
     return out, mask
 
 
-def product_op(kernel: str, factor: Factor | None, like: torch.Tensor) -> dict:
-    """A fused product's factor's unary op as a kernel takes it (op -1 and a stand-in accumulator: none)."""
+def unary_op_args(kernel: str, factor: Factor | None, like: torch.Tensor) -> dict:
+    """A factor's (or a Concat part's) unary op as a kernel takes it (op -1 and a stand-in accumulator: none)."""
     if factor is None or factor.unary is None:
         return dict(op=-1, acc=like, alpha=0.0, update=False)
     op, u_acc, alpha, update = factor.unary

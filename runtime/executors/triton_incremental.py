@@ -193,6 +193,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._mul_unaries = _mul_unaries(graph, self._concat_products.values(), self._unary_kernel)
         self._unary_concat = {unary.name: concat for concat, mul in self._concat_products.items()
                               for (m, _), unary in self._mul_unaries.items() if m == mul.name}
+        # a unary op whose output only Concat kernels read, the first one plainly (event_flow FireNet's ReLUs
+        # before its ConvGRUs): that first Concat applies it, and the later ones read the channels it wrote
+        self._part_unaries = _part_unaries(graph, self._concat_kernel, self._concat_products, self._unary_kernel,
+                                           self._resized)
+        self._unary_concat |= {unary.name: concat for (concat, _), unary in self._part_unaries.items()}
         # a conv whose increment only a unary kernel reads (or only a residual Add that only the unary reads),
         # that unary and a sparsifier of its increment (if any) make a layer one conv_gate kernel can run
         # (where the capture measures it faster; on a CPU, always); it stores the unary's increment too where
@@ -609,8 +614,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             if mul is not None and not self.collect_stats:  # (the Mul's increment is a stand-in)
                 y, mask = concat([incs[node.inputs[0]].contiguous()], self.spec, product=self._product_factors(mul))
             else:
+                ops = [self._op_of(self._part_unaries.get((node.name, v)), self._unary_in_concat) for v in node.inputs]
                 y, mask = concat([Resized(incs[v].contiguous(), *self._resized[v][1:]) if v in self._resized
-                                  and not self.collect_stats else incs[v].contiguous() for v in node.inputs], self.spec)
+                                  and not self.collect_stats else incs[v].contiguous() for v in node.inputs], self.spec,
+                                 ops=ops)
+                at = 0
+                for v, op in zip(node.inputs, ops):  # later readers of an op's output read it here
+                    width = self.graph.values[v].shape[1]
+                    if op is not None:
+                        incs[v] = y[:, at:at + width]
+                    at += width
             return [y], [mask], lambda: self._executed_flops(node, mask)
         if node.name not in self._unary_kernel:
             return super()._node_increment(node, incs, masks)
@@ -1182,6 +1195,26 @@ def _mul_unaries(graph: Graph, muls, unary_kernels) -> dict[tuple[str, str], Nod
                     and [r.name for r in readers[unary.inputs[0]]] == [unary.name]):
                 found[(mul.name, v)] = unary
                 break
+    return found
+
+
+def _part_unaries(graph: Graph, concat_kernels, concat_products, unary_kernels, resized) -> dict[tuple[str, str], Node]:
+    """{(Concat, part): the unary kernel node whose output the part is} where only Concat kernels read that
+    output (batch 1: their channel slices stay contiguous), this one first, not through a Resize and with no
+    product of its own, and only the unary reads its input."""
+    producers, readers, index = graph.producers(), graph.consumers(), {n.name: i for i, n in enumerate(graph.nodes)}
+    found = {}
+    for name in concat_kernels:
+        concat = next(n for n in graph.nodes if n.name == name)
+        for v in concat.inputs:
+            unary, after = producers.get(v), readers.get(v, [])
+            if (unary is not None and unary.name in unary_kernels and v not in graph.outputs and v not in resized
+                    and graph.values[v].shape[0] == 1 and concat.inputs.count(v) == 1
+                    and all(r.name in concat_kernels for r in after)
+                    and min(after, key=lambda r: index[r.name]) is concat
+                    and name not in concat_products
+                    and [r.name for r in readers[unary.inputs[0]]] == [unary.name]):
+                found[(name, v)] = unary
     return found
 
 
