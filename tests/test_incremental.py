@@ -837,6 +837,12 @@ def test_count_launches_counts_the_fast_steps_kernels(capsys):
     convs = sum(n.op_type == "Conv" for n in build_default_model(height=8, width=8).graph.node)
     assert unfused["kernels"]["masked_conv"] == 2 * convs
     assert all(k in count_launches.LAUNCHERS or k.startswith("torch ") for w in ways.values() for k in w["kernels"])
+    # every conv dense (the card's way at full activity): the ConvGRU's gates one torch conv, their
+    # nonlinearities and the head's ReLU inside the product sum's and Concats' kernels
+    assert count_launches.main(["--size", "8", "--json", "--dense", "--threshold", "0"]) == 0
+    dense = json.loads(capsys.readouterr().out)
+    assert dense["fused"]["kernels"]["torch convolution"] == convs - 1
+    assert dense["fused"]["kernels"]["unary_increment"] == dense["unfused"]["kernels"]["unary_increment"] - 4
 
 
 def test_warm_up_compiles_without_moving_the_state():

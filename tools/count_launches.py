@@ -35,9 +35,11 @@ METADATA_OPS = {"view", "_unsafe_view", "reshape", "empty", "empty_like", "empty
                 "set_", "copy_"}  # (by name: index_select computes; copy_ and set_ are the interpreter's own transfers)
 
 
-def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0) -> Counter:
+def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = True, seed: int = 0,
+                  dense: bool = False) -> Counter:
     """{(node, kernel or torch op): launches} of one fast step after a first one, on the Triton executor: the
-    node whose turn it was ("(step)" between nodes)."""
+    node whose turn it was ("(step)" between nodes); `dense`: every conv dense (cuDNN, a torch conv here),
+    as the card's measured choice runs them at full activity."""
     import torch
     from torch.utils._python_dispatch import TorchDispatchMode
 
@@ -52,6 +54,8 @@ def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = Tr
     session = IncrementalSession(model, shapes, threshold=threshold, executor="triton", layer_stats=False)
     executor = session.executor
     executor.dense_from, executor.fuse_layers = None, fuse
+    if dense:
+        executor.dense_convs = {n.name for n in executor.graph.nodes if n.op in ("Conv", "ConvTranspose")}
     rng = np.random.default_rng(seed)
     graph = executor.graph
     increments = {name: torch.as_tensor((rng.standard_normal(shape) * (rng.random(shape) < 0.05)).astype(np.float32))
@@ -109,6 +113,7 @@ def main(argv=None):
     parser.add_argument("--size", type=int, default=16, help="height and width of symbolic input dims (16)")
     parser.add_argument("--threshold", type=float, default=0.1, help="t_p of every sparsifier (0.1)")
     parser.add_argument("--by-node", action="store_true", help="also the fused step's launches by node")
+    parser.add_argument("--dense", action="store_true", help="every conv dense (the card's way at full activity)")
     parser.add_argument("--json", action="store_true", help="the counts as JSON")
     args = parser.parse_args(argv)
     # the interpreter's false alarm on the edge-bit shifts (pyproject.toml says why)
@@ -119,7 +124,8 @@ def main(argv=None):
 
     model = load_model(args.model) if args.model else load_model(
         build_default_model(height=args.size, width=args.size), name="default")
-    by_node = {way: count_by_node(model, args.size, args.threshold, fuse=way == "fused") for way in ("fused", "unfused")}
+    by_node = {way: count_by_node(model, args.size, args.threshold, fuse=way == "fused", dense=args.dense)
+               for way in ("fused", "unfused")}
     ways = {way: Counter() for way in by_node}
     for way, counts in by_node.items():
         for (_, kernel), launches in counts.items():

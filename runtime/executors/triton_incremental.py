@@ -684,7 +684,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _unary_in_concat(self, unary) -> bool:
         """Whether the concat kernel applies unary node `unary` now, inside the product it computes (its
         sparsifier is the identity, or reads the Concat unfused), the unary not inside a fused layer."""
-        if self.collect_stats:
+        if self.collect_stats or not self.fuse_layers:
             return False
         layer, sparsifier = self._layer_at.get(unary.name), self._sparsifier_after.get(self._unary_concat[unary.name])
         return (layer is None or not self._layer_fused(layer)) and (sparsifier is None or self._fusion(sparsifier) is None)
