@@ -682,8 +682,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 and (product_layer is None or not self._in_product(product_layer)))
 
     def _unary_in_concat(self, unary) -> bool:
-        """Whether the concat kernel applies unary node `unary` now, inside the product it computes (its
-        sparsifier is the identity, or reads the Concat unfused), the unary not inside a fused layer."""
+        """Whether the concat kernel applies unary node `unary` now, in the product it computes or the part it
+        reads (the Concat's sparsifier is the identity, or reads it unfused), the unary not in a fused layer."""
         if self.collect_stats or not self.fuse_layers:
             return False
         layer, sparsifier = self._layer_at.get(unary.name), self._sparsifier_after.get(self._unary_concat[unary.name])
@@ -694,7 +694,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return self._op_of(self._factor_unaries.get((group.add.name, v)), self._unary_in_product)
 
     def _op_of(self, unary, applied) -> tuple | None:
-        """Factor.unary of unary node `unary` where `applied(unary)` says a product's kernel applies it now."""
+        """Factor.unary (or a Concat part's op) of unary node `unary` where `applied(unary)` says a reader's
+        kernel applies it now."""
         if unary is None or not applied(unary):
             return None
         u = unary.inputs[0]
