@@ -62,3 +62,23 @@ def test_a_captured_dense_run_follows_new_feeds_like_an_eager_one():
         assert sorted(captured) == sorted(eager)
         for name in eager:
             torch.testing.assert_close(captured[name], eager[name], rtol=1e-5, atol=1e-6)
+
+
+def test_cudnn_flags_benchmark_unless_deterministic_and_set_tf32():
+    """The executors' cuDNN convs take the fastest algorithm for their shapes (an H100 user's event_flow
+    FireNet step took 0.566 ms without it, 0.414 with), unless cudnn.deterministic asks for reproducible
+    ones; TF32 only where asked; the flags as they were afterwards."""
+    torch = pytest.importorskip("torch")
+    from evconv.executors.torch_ref import cudnn_flags
+
+    b = torch.backends.cudnn
+    kept = b.benchmark, b.deterministic, b.allow_tf32
+    try:
+        for deterministic in (False, True):
+            b.benchmark, b.deterministic, b.allow_tf32 = False, deterministic, True
+            for tf32 in (False, True):
+                with cudnn_flags(tf32):
+                    assert (b.benchmark, b.deterministic, b.allow_tf32) == (not deterministic, deterministic, tf32)
+                assert (b.benchmark, b.deterministic, b.allow_tf32) == (False, deterministic, True)
+    finally:
+        b.benchmark, b.deterministic, b.allow_tf32 = kept
