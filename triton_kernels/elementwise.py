@@ -393,11 +393,12 @@ def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | No
     if product and b_factor.unary and q_factor.unary and b_factor.unary[1].data_ptr() == q_factor.unary[1].data_ptr():
         raise KernelInputError("concat: both factors of a product apply one unary op; give its output once")
     xs, rows, cols, resized, seen = zip(*read)
-    part_ops = [unary_op_args("concat", None if op is None else Factor(x, x, mask, unary=op), x)
-                for op, x in zip(ops + [None] * (len(xs) - len(ops)), xs)]
+    part_ops = [unary_op_args("concat", op, x, f"part {k}")
+                for k, (op, x) in enumerate(zip(ops + [None] * (len(xs) - len(ops)), xs))]
     if any(r and op is not None for r, op in zip(resized, ops)):
         raise KernelInputError("concat: a resized part takes no unary op")
-    factor_ops = [unary_op_args("concat", f, b) for f in (b_factor, q_factor)]
+    factor_ops = [unary_op_args("concat", f.unary, f.inc) if f else unary_op_args("concat", None, b)
+                  for f in (b_factor, q_factor)]
     grid, sizes, meta = grid_args(out, tile)
     _concat_kernel[grid](xs, rows, cols, tuple(accumulate((s[1] for s in seen), initial=0)),
                          tuple(x.shape[2] for x in xs), tuple(x.shape[3] for x in xs), out, mask, *factors,
@@ -411,14 +412,15 @@ def concat(parts, tile, out: torch.Tensor | None = None, mask: torch.Tensor | No
     return out, mask
 
 
-def unary_op_args(kernel: str, factor: Factor | None, like: torch.Tensor) -> dict:
-    """A factor's (or a Concat part's) unary op as a kernel takes it (op -1 and a stand-in accumulator: none)."""
-    if factor is None or factor.unary is None:
-        return dict(op=-1, acc=like, alpha=0.0, update=False)
-    op, u_acc, alpha, update = factor.unary
+def unary_op_args(kernel: str, unary: tuple | None, inc: torch.Tensor, name: str = "a factor") -> dict:
+    """A factor's (or a Concat part's) unary op (Factor.unary) on its input increment `inc`, checked, as a
+    kernel takes it (op -1 and a stand-in accumulator: none)."""
+    if unary is None:
+        return dict(op=-1, acc=inc, alpha=0.0, update=False)
+    op, u_acc, alpha, update = unary
     if op not in UNARY_CODES:
-        raise KernelInputError(f"{kernel}: a factor's {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
-    check_tensors(kernel, **{"factor's unary acc": u_acc}, shape=factor.inc.shape)
+        raise KernelInputError(f"{kernel}: {name}'s {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
+    check_tensors(kernel, **{f"{name}'s unary acc": u_acc}, shape=inc.shape)
     return dict(op=UNARY_CODES[op], acc=u_acc, alpha=float(alpha), update=bool(update))
 
 
@@ -533,7 +535,7 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
                       shape=tile.grid(shape))
     check_tensors("product_sum_increment", total=total, shape=shape)
     flags = update_flags(factors)
-    slots, unaries = unary_slots(factors, shape)
+    slots, unaries = unary_slots(factors)
     out = torch.empty_like(factors[0].inc) if out is None else out
     out_mask = torch.empty_like(factors[0].mask) if out_mask is None else out_mask
     grid, sizes, meta = grid_args(out, tile)
@@ -547,7 +549,7 @@ def product_sum_increment(factors, tile, out: torch.Tensor | None = None, out_ma
     return out, out_mask
 
 
-def unary_slots(factors, shape) -> tuple[list[int], list[dict]]:
+def unary_slots(factors) -> tuple[list[int], list[dict]]:
     """(each factor's slot: 0 its increment loaded, k the k-th unary op's; the two unary ops' launch
     arguments): factors with one unary op on one input (z and 1 - z) share its slot, so its accumulator is
     read once and updated once."""
@@ -556,17 +558,14 @@ def unary_slots(factors, shape) -> tuple[list[int], list[dict]]:
         if f.unary is None:
             slots.append(0)
             continue
-        op, u_acc, alpha, update = f.unary
-        if op not in UNARY_CODES:
-            raise KernelInputError(f"product_sum_increment: factor {i}'s {op} has no kernel; kernels: {sorted(UNARY_CODES)}")
-        check_tensors("product_sum_increment", **{f"factor {i} unary acc": u_acc}, shape=shape)
-        key = (f.inc.data_ptr(), u_acc.data_ptr())
+        args = unary_op_args("product_sum_increment", f.unary, f.inc, f"factor {i}")
+        key = (f.inc.data_ptr(), args["acc"].data_ptr())
         known = [k for k, u in enumerate(unaries) if u["key"] == key]
         if not known and len(unaries) == 2:
             raise KernelInputError("product_sum_increment: factors of more than two unary ops; the kernel takes two")
         if not known:
-            unaries.append(dict(key=key, inc=f.inc, acc=u_acc, alpha=float(alpha), op=UNARY_CODES[op], update=bool(update)))
+            unaries.append(dict(key=key, inc=f.inc, **args))
         slots.append(1 + (known[0] if known else len(unaries) - 1))
     while len(unaries) < 2:  # (a stand-in the kernel does not read)
-        unaries.append(dict(inc=factors[0].inc, acc=factors[0].acc, alpha=0.0, op=-1, update=False))
+        unaries.append(dict(inc=factors[0].inc, **unary_op_args("product_sum_increment", None, factors[0].acc)))
     return slots, unaries

@@ -161,8 +161,8 @@ def _host_array(array: np.ndarray, device) -> torch.Tensor:
 def cudnn_flags(tf32: bool):
     """A context where cuDNN convolutions may (or may not) round fp32 to TF32 and take the fastest algorithm
     for their shapes (benchmark: a session's shapes never change, so each is timed once, on its first run;
-    on an H100 event_flow FireNet's captured step on stripes took 0.566 ms with cuDNN's heuristics, 0.446
-    benchmarked), unless cudnn.deterministic asks for reproducible ones."""
+    on an H100 `evconv profile`'s captured event_flow FireNet step on stripes took 0.566 ms with cuDNN's
+    heuristics, 0.414 benchmarked), unless cudnn.deterministic asks for reproducible ones."""
     b = torch.backends.cudnn
     return b.flags(enabled=b.enabled, benchmark=b.benchmark or not b.deterministic, deterministic=b.deterministic,
                    allow_tf32=tf32)

@@ -389,8 +389,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                   if e.name.startswith("evconv::") and e.device_type == torch.autograd.DeviceType.CPU]
         kernels = [(e.time_range.start, e.time_range.end) for e in events  # (not a range's device-side copy)
                    if e.device_type == torch.autograd.DeviceType.CUDA and not e.name.startswith("evconv::")]
-        times = device_time_by_range(ranges, kernels) if on_device else {}
-        if not on_device:
+        if on_device:
+            times = device_time_by_range(ranges, kernels)
+        else:
+            times = {}
             for name, _, _, cpu_us in ranges:
                 times[name] = times.get(name, 0.0) + cpu_us
         return {n.name: times.get(f"evconv::{n.name}", 0.0) / repeats / 1e3 for n in self.graph.nodes}
