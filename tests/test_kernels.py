@@ -256,6 +256,17 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
     if activity == "none":
         assert not out_mask.any() and not y.any()
+    # a list of the reached pixels (16 a program: blocks that span both images), y↑ channels last when random
+    pixels = ConvBuffers.allocate(shape, out_shape, TILE, 1, device=DEVICE, pixels=True,
+                                  channels_last=activity == "random")
+    y_px, mask_px, reach_px = masked_conv(_t(x), weights, _t(in_mask), out_shape, attrs, TILE, transposed,
+                                          buffers=pixels)
+    assert y_px.is_contiguous(memory_format=torch.channels_last) == (activity == "random" and min(out_hw) > 1)
+    torch.testing.assert_close(y_px, y_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(mask_px, mask_ref, rtol=0, atol=0)
+    torch.testing.assert_close(reach_px, reach_ref, rtol=0, atol=0)
+    reached = reference.reached_pixels(_t(in_mask), shape, out_shape, kernel, attrs, TILE, transposed)
+    assert torch.equal(pixels.written.reshape(reached.shape) != 0, reached)  # exactly the halo's pixels
 
 
 @settings(max_examples=10, deadline=None)
@@ -726,31 +737,34 @@ def test_product_sum_increment_equals_two_products_and_their_sum(activity):
         product_sum_increment(factors[:2] + [Factor(_t(n), _t(n_acc[:, :3]), _t(masks["n"]))] + factors[3:], TILE)
 
 
-@pytest.mark.parametrize("strip", [4] + [pytest.param(s, marks=pytest.mark.skipif(
+@pytest.mark.parametrize("strip, pixels", [(4, False), (2, True)] + [pytest.param(s, False, marks=pytest.mark.skipif(
     not os.environ.get("EVCONV_LONG"), reason="51 s and 38 s of the CI suite: EVCONV_LONG=1")) for s in (1, 2)])
-def test_persistent_output_clears_only_what_it_wrote_before(strip):
-    """With the same buffers, an unreached strip of tiles is not stored: the conv visits the strips reached now
-    or written last call (those are cleared), the rest keep their zeros, and every call equals the reference.
-    72 output tiles: the mask kernel runs several programs that append to one list."""
+def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
+    """With the same buffers, an unreached unit (a strip of tiles, or a pixel) is not stored: the conv visits
+    the units reached now or written last call (those are cleared), the rest keep their zeros, and every call
+    equals the reference. 72 output tiles: the mask kernel runs several programs that append to one list."""
     rng = np.random.default_rng(5)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
     in_shape, out_shape = (1, 5, 45, 21), (1, 7, 45, 21)  # 6 tile columns: a partial strip of 4
-    buffers = ConvBuffers.allocate(in_shape, out_shape, TILE, strip, device=DEVICE)
+    buffers = ConvBuffers.allocate(in_shape, out_shape, TILE, strip, device=DEVICE, pixels=pixels)
     before = torch.zeros_like(buffers.written, dtype=torch.bool)
     for activity in ("random", "one", "none", "corner", "all", "one"):
         x = _t((rng.standard_normal(in_shape) * _activity(activity, in_shape, rng)).astype(np.float32))
         mask = reference.tile_mask(x, TILE)
         copy = dataclasses.replace(buffers, written=buffers.written.clone(), count=buffers.count.clone(),
-                                   strips=buffers.strips.clone())
+                                   work=buffers.work.clone())
         conv_mask(mask, in_shape, out_shape, (3, 3), attrs, TILE, buffers=copy, listing=True)  # the conv's list
         y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers)
         assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
-        reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
-        reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)
+        if pixels:
+            reached = reference.reached_pixels(mask, in_shape, out_shape, (3, 3), attrs, TILE).reshape(-1)
+        else:
+            reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
+            reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)
         assert torch.equal(buffers.written != 0, reached) and torch.equal(copy.written, buffers.written)
-        listed = copy.strips[: int(copy.count[0])]
+        listed = copy.work[: int(copy.count[0])]
         assert sorted(listed.tolist()) == [2 * s + int(reached[s]) for s in torch.nonzero(reached | before).flatten()]
         assert not buffers.count.any()  # the conv's last program reset the list for the next call
         before = reached

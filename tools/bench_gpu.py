@@ -62,7 +62,7 @@ from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launc
 from ..triton_kernels import _common
 from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
-from ..triton_kernels.reference import tile_mask as torch_tile_mask
+from ..triton_kernels.reference import reached_pixels, tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
 from .streams import EventStream
@@ -82,11 +82,16 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
                  ("tf32x3", 2, "gemm-fw"), ("ieee", STRIP, "gemm-fw"), ("tf32", 2, "gemm-fw"), ("tf32", STRIP, "gemm-fw"),
                  ("fp16", STRIP, "gemm"), ("fp16", STRIP, "gemm-fw"), ("fp16", 2, "gemm-fw"), ("fp16", STRIP, "gemm-u"),
                  ("fp16", STRIP, "onnx"), ("tf32x3", STRIP, "gemm-cl"), ("fp16", STRIP, "gemm-cl"),
-                 ("fp16", STRIP, "gemm-f"), ("fp16w32", STRIP, "gemm-f")]
+                 ("fp16", STRIP, "gemm-f"), ("fp16w32", STRIP, "gemm-f"), ("fp16", STRIP, "gemm-clo"),
+                 ("fp16", 2, "gemm-clp"), ("fp16", STRIP, "gemm-clp"), ("fp16", 8, "gemm-clp"),
+                 ("tf32x3", STRIP, "gemm-clp")]
+# ("gemm-clo": "gemm-cl" with y↑ channels last too; "gemm-clp": that, computing a list of the pixels the
+# halo reaches, strip x 16 of them a program, instead of strips of tiles)
 # (fp16w32: fp16 x↑ and float32 weights, each product two fp16 ones, the weights' head and tail, as the
 # executor's fp16 runs them since 26th session; fp16: the weights rounded to fp16 as before)
 # (the kernel positions' loop of those layouts)
-POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat", "gemm-cl": "flat"}
+POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat", "gemm-cl": "flat", "gemm-clo": "flat",
+             "gemm-clp": "flat"}
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -97,7 +102,8 @@ DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, 
 def _variant(precision: str, strip: int, layout: str) -> str:
     """A conv variant's column prefix in (a)."""
     return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "gemm-fw": "_flat_window",
-                                      "gemm-cl": "_flat_nhwc", "onnx": "_onnx"}[layout]
+                                      "gemm-cl": "_flat_nhwc", "gemm-clo": "_flat_nhwc_out",
+                                      "gemm-clp": "_flat_nhwc_pixels", "onnx": "_onnx"}[layout]
 
 
 def _ms(fn, rep=200) -> float:
@@ -128,8 +134,8 @@ def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1, groups=1) -> tuple[f
     return results[name], name
 
 
-def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
-    """(a), or (g) with `depthwise`."""
+def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = None) -> list[dict]:
+    """(a), or (g) with `depthwise`; `only`: the variants whose names hold it."""
     rng = np.random.default_rng(0)
     rows = []
     shapes = (DEPTHWISE_SHAPES[:1] if quick else DEPTHWISE_SHAPES) if depthwise else QUICK_SHAPES if quick else SHAPES
@@ -145,12 +151,15 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1, groups=group)
             for precision, strip, layout in DEPTHWISE_VARIANTS if depthwise else CONV_VARIANTS:
+                if only and only not in _variant(precision, strip, layout):
+                    continue
                 storage = torch.float16 if precision.startswith("fp16") else torch.float32
                 xs, ws = x.to(storage), w if precision == "fp16w32" else w.to(storage)
-                if layout == "gemm-cl":
+                if layout.startswith("gemm-cl"):
                     xs = xs.contiguous(memory_format=torch.channels_last)
                 ws = gemm_weights(ws) if layout.startswith("gemm") else ws
-                buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda")  # persistent
+                buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda",  # persistent
+                                               pixels=layout == "gemm-clp", channels_last=layout in ("gemm-clo", "gemm-clp"))
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
                                           positions=POSITIONS.get(layout, "loop"),
@@ -161,6 +170,7 @@ def bench_masked_conv(quick: bool, depthwise: bool = False) -> list[dict]:
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
             row["computed_tiles"] = float((buffers.out_mask != 0).float().mean())
+            row["computed_pixels"] = float(reached_pixels(mask, x.shape, out_shape, (3, 3), attrs, TILE).float().mean())
             rows.append(row)
     return rows
 
@@ -721,7 +731,8 @@ def main(argv=None):
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--only", help="(c), (d): MODEL[/PRECISION[/THRESHOLD[/CONVS]]], the FireNets and runs whose "
-                        "names hold these parts (e.g. event_flow/fp32/0/measured)")
+                        "names hold these parts (e.g. event_flow/fp32/0/measured); (a): the conv variants whose "
+                        "names hold it (e.g. nhwc)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
     args = parser.parse_args(argv)
@@ -744,10 +755,12 @@ def main(argv=None):
 
 
 PARTS = [
-    ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick), "## (a) masked 3x3 conv vs the best cuDNN",
-     ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
+    ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick, only=args.only),
+     "## (a) masked 3x3 conv vs the best cuDNN",
+     ["shape", "active_fraction", "computed_tiles", "computed_pixels", "cudnn", "cudnn_ms"]
      + [f"{_variant(*v)}_{what}" for v in CONV_VARIANTS for what in ("ms", "speedup")]
-     + [f"{p}_s{STRIP}_flat_window_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]),
+     + [f"{p}_s{STRIP}_flat_window_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]
+     + [f"{p}_s{STRIP}_flat_nhwc_pixels_rel_err" for p in ("tf32x3", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]

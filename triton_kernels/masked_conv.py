@@ -6,12 +6,13 @@ runtime/executors/numpy_incremental.py):
   non-zero where its row and column bits are set; an output pixel is reached when its receptive field meets
   such a pixel (pixel-precise halo). It writes the output mask (edge bits of the reached pixels, the same for
   every output channel block), per (input channel block, output tile) whether the block reaches the tile,
-  and a device-side list of the strips of STRIP output tiles the conv must visit.
-- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip x output-channel block, on a fixed grid of
-  a few programs per SM that walk that list (so the grid fits a CUDA graph, and its idle cost follows the
-  activity, not the image size): a reached strip loops over the input channel blocks that reach it and,
-  for each kernel position, loads only the marked pixels (conditioned fetch); a strip listed only because
-  the previous call wrote it stores zeros.
+  and a device-side list of the units the conv must visit: strips of STRIP output tiles, or output pixels.
+- `_masked_conv_kernel`, an implicit GEMM (`tl.dot`) per strip (or block of listed pixels) x output-channel
+  block, on a fixed grid of a few programs per SM that walk that list (so the grid fits a CUDA graph, and its
+  idle cost follows the activity, not the image size): a reached unit loops over the input channel blocks
+  that reach it and, for each kernel position, loads only the marked pixels (conditioned fetch); a unit
+  listed only because the previous call wrote it stores zeros. Pixel lists compute only the pixels a halo
+  reaches: a 3x3 conv of one active 4x4 tile reaches 36 pixels, in 9 tiles (144 pixels) or 3 strips of 4.
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
 divides. A grouped (or depthwise) conv gives each output channel block the mask of the input blocks of its
 groups (`fed_by`), and its conv program, one output block, sums each output's group channels without
@@ -79,11 +80,12 @@ def _marked(mask_ptr, n, cb, CB, ITH, ITW, iy, ix, valid, TILE_H: tl.constexpr, 
 
 @triton.jit
 def _x_at(n, c, iy, ix, C, H, W, NHWC: tl.constexpr):
-    """The offsets of x's elements (n, c, iy, ix), pixels (iy, ix) along the first axis and channels c along
-    the second, in NCHW storage or, NHWC, channels last (a pixel's channels one contiguous run)."""
+    """The offsets of x's elements (n, c, iy, ix), pixels (iy, ix) of images n (one, or one a pixel) along the
+    first axis and channels c along the second, in NCHW storage or, NHWC, channels last (a pixel's channels
+    one contiguous run)."""
     if NHWC:
-        return ((n * H + iy[:, None]) * W + ix[:, None]) * C + c[None, :]
-    return ((n * C + c[None, :]) * H + iy[:, None]) * W + ix[:, None]
+        return ((n * H + iy) * W + ix)[:, None] * C + c[None, :]
+    return (n * C * H * W + iy * W + ix)[:, None] + c[None, :] * (H * W)  # (n: one, or one a pixel)
 
 
 @triton.jit
@@ -176,8 +178,8 @@ def grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, 
             for kx in tl.static_range(KW):
                 iy, ix, valid = _source(oy, ox, ky, kx, H, W, SH, SW, PT, PL, DH, DW, TRANSPOSED)
                 load_ok = (valid & inside)[:, None] & m_ok[None, :]
-                marked = _marked(in_mask_ptr, n, (c // CHANNELS)[None, :], CB, ITH, ITW, iy[:, None], ix[:, None],
-                                 load_ok, TILE_H, TILE_W)
+                marked = _marked(in_mask_ptr, (n + tl.zeros_like(iy))[:, None], (c // CHANNELS)[None, :], CB, ITH,
+                                 ITW, iy[:, None], ix[:, None], load_ok, TILE_H, TILE_W)
                 xv = tl.load(x_ptr + _x_at(n, c, iy, ix, C, H, W, NHWC), mask=marked != 0, other=0.0)
                 wv = tl.load(w_ptr + w_base + ci * WS_C + ky * WS_KH + kx * WS_KW, mask=m_ok, other=0.0)
                 acc += xv.to(tl.float32) * wv.to(tl.float32)[None, :]
@@ -210,7 +212,7 @@ def _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, in
 @triton.jit
 def _conv_mask_kernel(
     # pointers
-    in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, strips_ptr,
+    in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, work_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS, CG, MG,
     # geometry
@@ -218,6 +220,7 @@ def _conv_mask_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
+    PIXELS: tl.constexpr,
 ):
     # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
     t = tl.arange(0, BLOCK_S * STRIP)
@@ -231,78 +234,100 @@ def _conv_mask_kernel(
     ox = (tw * TILE_W)[:, None, None] + tl.arange(0, TILE_W)[None, None, :]
     inside = tile_ok[:, None, None] & (oy < HO) & (ox < WO)
     if GROUPED:  # each output block the pixels its own input blocks reach
-        any_bits = tl.zeros(tw.shape, tl.int32)
+        any_reached = tl.zeros(inside.shape, tl.int32)
         for ocb in range(OCB):
             lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
             reached = _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
                                     ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-            bits = tile_bits(reached, TILE_H, TILE_W)
-            tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
-            any_bits = any_bits | bits
+            tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, tile_bits(reached, TILE_H, TILE_W),
+                     mask=tile_ok)
+            any_reached = any_reached | reached
+        any_bits = tile_bits(any_reached, TILE_H, TILE_W)
     else:  # every input block feeds every output block: one mask for all
-        reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
-                                ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-        any_bits = tile_bits(reached, TILE_H, TILE_W)
+        any_reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
+                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+        any_bits = tile_bits(any_reached, TILE_H, TILE_W)
         for ocb in range(OCB):
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
-    if LIST:  # the conv's work list: strips reached now (compute) or written last call (store their zeros)
+    # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
+    if LIST and PIXELS:
+        unit = tl.reshape((n[:, None, None] * HO + oy) * WO + ox, (BLOCK_S * STRIP * TILE_H * TILE_W,))
+        unit_ok = tl.reshape(inside, (BLOCK_S * STRIP * TILE_H * TILE_W,))
+        unit_reached = tl.reshape((any_reached != 0).to(tl.int32), (BLOCK_S * STRIP * TILE_H * TILE_W,))
+        _list_units(written_ptr, count_ptr, work_ptr, unit, unit_ok, unit_reached)
+    elif LIST:
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
-        s_ok = s < STRIPS
         strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
-        listed = ((strip_reached | tl.load(written_ptr + s, mask=s_ok, other=0)) != 0) & s_ok
-        tl.store(written_ptr + s, strip_reached.to(tl.int8), mask=s_ok)
-        position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0)
-        tl.store(strips_ptr + position - 1, s * 2 + strip_reached, mask=listed)
+        _list_units(written_ptr, count_ptr, work_ptr, s, s < STRIPS, strip_reached)
+
+
+@triton.jit
+def _list_units(written_ptr, count_ptr, work_ptr, unit, unit_ok, unit_reached):
+    """Appends 2 x unit + (1 if reached) to the work list for each unit reached now or written last call, and
+    marks the reached ones written."""
+    listed = ((unit_reached | tl.load(written_ptr + unit, mask=unit_ok, other=0)) != 0) & unit_ok
+    tl.store(written_ptr + unit, unit_reached.to(tl.int8), mask=unit_ok)
+    position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0)
+    tl.store(work_ptr + position - 1, unit * 2 + unit_reached, mask=listed)
 
 
 @triton.jit
 def _masked_conv_kernel(
     # pointers
-    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, count_ptr, strips_ptr,
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, count_ptr, work_ptr,
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, M_STEP,
-    # geometry, weight strides
-    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
+    # geometry, weight strides, y's strides
+    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
     PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
-    FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr, PIXELS: tl.constexpr,
 ):
-    # persistent: a fixed grid (capturable in a CUDA graph) walks the list of strips the mask kernel wrote
+    # persistent: a fixed grid (capturable in a CUDA graph) walks the work list the mask kernel wrote, a strip
+    # of STRIP output tiles an item or, PIXELS, as many listed pixels (any tiles', any images')
     OTS = tl.cdiv(OTW, STRIP)
     p = tl.arange(0, TILE_H * TILE_W * STRIP)
     m = tl.program_id(1) * M_STEP + tl.arange(0, BLOCK_M)  # grouped: output channel block program_id(1)
     m_ok = (tl.arange(0, BLOCK_M) < M_STEP) & (m < M)
-    for i in range(tl.program_id(0), tl.load(count_ptr), tl.num_programs(0)):
-        entry = tl.load(strips_ptr + i)
-        strip = entry // 2
-        ts = strip % OTS
-        th = (strip // OTS) % OTH
-        n = strip // (OTS * OTH)
-        oy = th * TILE_H + p // (TILE_W * STRIP)
-        ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
-        tw = ox // TILE_W  # each pixel's output tile column
-        inside = (oy < HO) & (ox < WO)
-        tile_inside = tw < OTW
+    listed = tl.load(count_ptr)
+    for i in range(tl.program_id(0), tl.cdiv(listed, TILE_H * TILE_W * STRIP) if PIXELS else listed,
+                   tl.num_programs(0)):
+        if PIXELS:
+            e = i * TILE_H * TILE_W * STRIP + p
+            entry = tl.load(work_ptr + e, mask=e < listed, other=0)
+            pixel = entry // 2
+            n = pixel // (HO * WO)
+            oy = pixel // WO % HO
+            ox = pixel % WO
+            inside = e < listed
+        else:
+            entry = tl.load(work_ptr + i)
+            strip = entry // 2
+            n = strip // (OTS * OTH)
+            oy = (strip // OTS) % OTH * TILE_H + p // (TILE_W * STRIP)
+            ox = strip % OTS * TILE_W * STRIP + p % (TILE_W * STRIP)
+            inside = (oy < HO) & (ox < WO)
+        live = inside & ((entry + tl.zeros_like(p)) % 2 != 0)  # reached; else listed only to clear the last call's
+        tiles = (oy // TILE_H) * OTW + ox // TILE_W  # each pixel's output tile in its image
         acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
-        if entry % 2 != 0 and GROUPED:  # this block's tiles that its own input blocks reach
-            block_tiles = tl.load(out_mask_ptr + ((n * OCB + tl.program_id(1)) * OTH + th) * OTW + tw,
-                                  mask=tile_inside, other=0)
+        if GROUPED:  # this block's pixels that its own input blocks reach
+            block_tiles = tl.load(out_mask_ptr + (n * OCB + tl.program_id(1)) * OTH * OTW + tiles, mask=live, other=0)
             if tl.max(block_tiles, axis=0) != 0:
-                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, inside, m, m_ok, C, H, W, CB, ITH,
+                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, live, m, m_ok, C, H, W, CB, ITH,
                                       ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
                                       TILE_H, TILE_W, CHANNELS, TRANSPOSED, NHWC)
-        elif entry % 2 != 0:  # reached; else listed only to clear what the last call wrote
-            for cb in range(CB):  # an unreached tile of a reached strip loads nothing: exact zeros
-                tiles_reached = tl.load(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, mask=tile_inside, other=0)
+        else:
+            for cb in range(CB):  # an unreached pixel loads nothing: exact zeros
+                tiles_reached = tl.load(reach_ptr + (n * CB + cb) * OTH * OTW + tiles, mask=live, other=0)
                 if tl.max(tiles_reached, axis=0) != 0:
-                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok, C, H, W, M,
+                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, live, m, m_ok, C, H, W, M,
                                         CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
                                         TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
                                         POSITIONS, FETCH, STAGES, NHWC)
-        tl.store(y_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None], acc.to(y_ptr.dtype.element_ty),
-                 mask=inside[:, None] & m_ok[None, :])
+        tl.store(y_ptr + (n * YS_N + oy * YS_H + ox * YS_W)[:, None] + m[None, :] * YS_C,
+                 acc.to(y_ptr.dtype.element_ty), mask=inside[:, None] & m_ok[None, :])
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
@@ -367,28 +392,32 @@ def _groups(attrs, in_channels: int, out_channels: int, kernel: str) -> tuple[in
 
 @dataclass
 class ConvBuffers:
-    """What one masked conv writes, allocated once. `out` is persistent: a strip of tiles that is not reached
-    is not stored at all (it keeps its zeros), only the strips `written` by the previous call are cleared; the
-    mask kernel lists the strips to visit (reached now or written before: `count`, `strips`)."""
-    out: torch.Tensor
+    """What one masked conv writes, allocated once. `out` is persistent: a unit of work (a strip of tiles, or
+    with `pixels` an output pixel) that is not reached is not stored at all (it keeps its zeros), only the
+    units `written` by the previous call are cleared; the mask kernel lists the units to visit (reached now or
+    written before: `count`, `work`)."""
+    out: torch.Tensor  # NCHW or, allocated channels_last, NHWC storage
     out_mask: torch.Tensor  # int32 (N, OCB, OTH, OTW), the same for every output channel block
     reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
-    written: torch.Tensor  # int8 (strips,)
-    count: torch.Tensor  # int32 (2,): listed strips, conv programs done (zeros between calls)
-    strips: torch.Tensor  # int32 (strips,): 2 x strip + (1 if reached)
-    strip: int
+    written: torch.Tensor  # int8 (units,)
+    count: torch.Tensor  # int32 (2,): listed units, conv programs done (zeros between calls)
+    work: torch.Tensor  # int32 (units,): 2 x unit + (1 if reached)
+    strip: int  # output tiles a conv program computes: a strip of a tile row, or as many tiles' worth of pixels
+    pixels: bool  # units are output pixels (any tiles'), not strips
 
     @classmethod
-    def allocate(cls, in_shape, out_shape, tile, strip: int = STRIP, dtype=torch.float32, device="cpu"):
+    def allocate(cls, in_shape, out_shape, tile, strip: int = STRIP, dtype=torch.float32, device="cpu",
+                 pixels: bool = False, channels_last: bool = False):
         if strip < 1 or strip & (strip - 1):
             raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
         n, ocb, oth, otw = tile.grid(out_shape)
-        strips = n * oth * -(-otw // strip)
+        units = n * out_shape[2] * out_shape[3] if pixels else n * oth * -(-otw // strip)
         grid = dict(dtype=torch.int32, device=device)
-        return cls(torch.zeros(out_shape, dtype=dtype, device=device), torch.zeros((n, ocb, oth, otw), **grid),
-                   torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
-                   torch.zeros(strips, dtype=torch.int8, device=device), torch.zeros(2, **grid),
-                   torch.zeros(strips, **grid), strip)
+        out = torch.zeros(out_shape, dtype=dtype, device=device)
+        return cls(out.contiguous(memory_format=torch.channels_last) if channels_last else out,
+                   torch.zeros((n, ocb, oth, otw), **grid), torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
+                   torch.zeros(units, dtype=torch.int8, device=device), torch.zeros(2, **grid),
+                   torch.zeros(units, **grid), strip, pixels)
 
     def zero_(self) -> None:
         self.out.zero_()
@@ -399,7 +428,7 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
               buffers: ConvBuffers | None = None, listing: bool = False):
     """The output mask (N, OCB, OTH, OTW) and the reach (N, CB, OTH, OTW) of a conv whose input has mask
     `in_mask` (N, CB, ITH, ITW); `listing` (masked_conv's call, which consumes it) also writes the list of
-    strips the conv visits and updates `written`."""
+    units (strips or pixels: the buffers') the conv visits and updates `written`."""
     check_tile("conv_mask", tile)
     check_tensors("conv_mask", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(in_shape))
     b = ConvBuffers.allocate(in_shape, out_shape, tile, device=in_mask.device) if buffers is None else buffers
@@ -410,13 +439,14 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
                                f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
     g, cg, mg = _groups(attrs, in_shape[1], out_shape[1], "conv_mask")
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
-    _conv_mask_kernel[(triton.cdiv(b.strips.numel(), block_s),)](
-        in_mask, b.out_mask, b.reach, b.written, b.count, b.strips,
+    strips = n * oth * triton.cdiv(otw, b.strip)
+    _conv_mask_kernel[(triton.cdiv(strips, block_s),)](
+        in_mask, b.out_mask, b.reach, b.written, b.count, b.work,
         in_shape[1], in_shape[2], in_shape[3], out_shape[1], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
-        b.strips.numel(), cg, mg,
+        strips, cg, mg,
         *_geometry(attrs, "conv_mask"),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
-        TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing,
+        TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing, PIXELS=b.pixels,
     )
     return b.out_mask, b.reach
 
@@ -426,22 +456,22 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
                 fetch: str = "marked", stages: int = 3):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
-    channels-last storage (y↑ and the masks are NCHW either way); w (M, C, KH,
-    KW), or (C, M, KH, KW) when transposed, of x's dtype or float32 (with a float16 x each product splits it:
-    _split_dot), in any memory layout (gemm_weights' is the fast one); y↑ in x's dtype or float32 (the buffers' `out`);
-    precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32 storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
-    unreached strip costs no memory traffic; a fresh set each call when None. One program computes a strip of
-    `buffers.strip` output tiles of a tile row, and a fixed grid of programs walks the listed strips;
-    `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (on an H100 the flat
+    channels-last storage (the masks are NCHW either way); w (M, C, KH, KW), or (C, M, KH, KW) when
+    transposed, of x's dtype or float32 (with a float16 x each product splits it: _split_dot), in any memory
+    layout (gemm_weights' is the fast one); y↑ in x's dtype or float32, NCHW or channels last (the buffers'
+    `out`); precision "ieee" (exact fp32), "tf32x3" (fp32's accuracy on tensor cores) or "tf32" (fp32
+    storage only). The same `buffers` every call (ConvBuffers.allocate) keep the output persistent, so an
+    unreached unit costs no memory traffic; a fresh set each call when None. One program computes a strip of
+    `buffers.strip` output tiles of a tile row or, with `buffers.pixels`, as many tiles' worth of listed
+    pixels (only the pixels a halo reaches, not their tiles' others), and a fixed grid of programs walks the
+    list; `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (on an H100 the flat
     loop was the fastest fp32 form; the window fetch as fast in fp32 and up to 1.7x slower in fp16 at
     1280x720 and 5-20% active, where it loads the unmarked pixels of reached strips: results/bench_gpu/
     h100_0c4a067)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
-    nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
-    if not (x.is_contiguous() or nhwc):
-        raise KernelInputError("masked_conv: 'x' must be contiguous, in NCHW or channels-last storage")
+    nhwc = _channels_last("x", x)
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
     m = out_shape[1]
@@ -452,7 +482,9 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
     if b.out.dtype not in (x.dtype, torch.float32):
         raise KernelInputError(f"masked_conv: 'out' is {b.out.dtype}; it takes x's dtype ({x.dtype}) or float32")
-    check_tensors("masked_conv", dtype=b.out.dtype, shape=out_shape, out=b.out)
+    if tuple(b.out.shape) != tuple(out_shape):
+        raise KernelInputError(f"masked_conv: 'out' has shape {tuple(b.out.shape)}, expected {tuple(out_shape)}")
+    _channels_last("out", b.out)
     conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = b.out_mask.shape
@@ -462,16 +494,26 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     else:
         block_m = m_step = max(16, min(64, triton.next_power_of_2(m)))
         blocks = triton.cdiv(m, block_m)
-    _masked_conv_kernel[(min(b.strips.numel(), _programs(x.device)), blocks)](
-        x, w, b.out, in_mask, b.out_mask, b.reach, b.count, b.strips,
+    items = triton.cdiv(b.work.numel(), b.strip * tile.height * tile.width) if b.pixels else b.work.numel()
+    _masked_conv_kernel[(min(items, _programs(x.device)), blocks)](
+        x, w, b.out, in_mask, b.out_mask, b.reach, b.count, b.work,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, cg, mg, m_step,
-        *_geometry(attrs), *weight_strides(w, transposed, cg, mg),
+        *_geometry(attrs), *weight_strides(w, transposed, cg, mg), *b.out.stride(),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
-        STAGES=stages, NHWC=nhwc,
+        STAGES=stages, NHWC=nhwc, PIXELS=b.pixels,
     )
     return b.out, b.out_mask, b.reach
+
+
+def _channels_last(name: str, t: torch.Tensor) -> bool:
+    """Whether t is stored channels last (else NCHW); refuses any other storage by name."""
+    if t.is_contiguous():
+        return False
+    if not t.is_contiguous(memory_format=torch.channels_last):
+        raise KernelInputError(f"masked_conv: '{name}' must be contiguous, in NCHW or channels-last storage")
+    return True
 
 
 @functools.lru_cache

@@ -73,6 +73,12 @@ def _reached_pixels(marked: torch.Tensor, out_shape, kernel, attrs, transposed: 
     return (reached > 0).reshape(n, cb, out_shape[2], out_shape[3])
 
 
+def reached_pixels(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False) -> torch.Tensor:
+    """(N, HO, WO) bool: the output pixels whose receptive fields meet a pixel the input mask marks."""
+    marked = mask_pixels(in_mask, tile, in_shape[2], in_shape[3])
+    return _reached_pixels(marked, out_shape, kernel, attrs, transposed).any(dim=1)
+
+
 def conv_mask(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False):
     """(output mask, reach) as the Triton kernel writes them: each output channel takes the pixels the blocks
     of its group's input channels reach, each output block the union of its channels'."""
