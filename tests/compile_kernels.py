@@ -199,13 +199,13 @@ def launch_variants(tile):
         yield (f"masked_conv 3x3 {precision} {dtype} channels-last x",
                lambda: masked_conv(x.to(dtype).contiguous(memory_format=torch.channels_last), w.to(dtype),
                                    tiles_mask(x, tile), shape, attrs, tile, precision=precision))
-        for strip, groups in ((4, 1), (8, 1), (4, 32)):  # pixel lists, x and y↑ channels last
+        for strip, groups, warps in ((4, 1, 4), (16, 1, 8), (4, 32, 4)):  # pixel lists, x and y↑ channels last
             pixels = ConvBuffers.allocate(shape, shape, tile, strip, dtype, pixels=True, channels_last=True)
             weights = w.to(dtype) if groups == 1 else torch.randn(32, 1, 3, 3).to(dtype)
-            yield (f"masked_conv 3x3 {precision} {dtype} pixels strip={strip} group={groups}",
+            yield (f"masked_conv 3x3 {precision} {dtype} pixels strip={strip} group={groups} warps={warps}",
                    lambda: masked_conv(x.to(dtype).contiguous(memory_format=torch.channels_last), weights,
                                        tiles_mask(x, tile), shape, attrs | dict(group=groups), tile,
-                                       precision=precision, buffers=pixels))
+                                       precision=precision, buffers=pixels, fetch="window", warps=warps))
 
     def layer(launch, precision):
         with launched_as(launch):

@@ -379,6 +379,8 @@ def test_every_form_of_the_kernel_positions_loop_gives_the_conv(positions, fetch
         LaunchShape(fetch="all")
     with pytest.raises(KernelInputError, match="masked_conv: stages 0; a pipeline takes 1 or more"):
         masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, stages=0)
+    with pytest.raises(KernelInputError, match="masked_conv: 3 warps; a program takes 1, 2, 4, 8 or 16"):
+        masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, warps=3)
 
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])

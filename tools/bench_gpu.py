@@ -41,6 +41,7 @@ import os
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
 
@@ -71,27 +72,51 @@ from .tables import markdown_table
 TILE = tiles.TileSpec()
 BATCH = 8  # streams of (d)
 FRACTIONS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-# (precision or fp16 storage, tiles per program, weight layout: the executor's "gemm" or ONNX's "onnx"; "gemm-u",
-# "gemm-f": the executor's, with the kernel positions unrolled or in one flat loop with the channel steps;
-# "gemm-fw": flat, fetching the receptive fields' window, not only the marked pixels; "gemm-cl": flat, x stored
-# channels last, a pixel's channels one contiguous run, as cuDNN's fastest reads them)
 FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
-# (on an H100, 2026-12-22: TF32 at strips of 2 was 1.4-2.1x faster than at 4; the flat loop the fastest fp32
-# form at every point; "gemm-fw", the masked conv's default, against the forms before it)
+
+
+@dataclass(frozen=True)
+class ConvLayout:
+    """How a variant of (a) runs the masked conv: the weights in the executor's layout (gemm_weights) or
+    ONNX's, masked_conv's positions, fetch and warps, x↑ (and y↑) stored channels last, a pixel work list."""
+    suffix: str  # of the variant's columns
+    gemm: bool = True
+    positions: str = "loop"
+    fetch: str = "marked"
+    x_last: bool = False
+    y_last: bool = False
+    pixels: bool = False
+    warps: int = 4
+
+
+NHWC_PIXELS = dict(positions="flat", x_last=True, y_last=True, pixels=True)
+LAYOUTS = {
+    "gemm": ConvLayout(""), "gemm-u": ConvLayout("_unrolled", positions="unrolled"),
+    "gemm-f": ConvLayout("_flat", positions="flat"), "gemm-fw": ConvLayout("_flat_window", positions="flat",
+                                                                           fetch="window"),
+    "gemm-cl": ConvLayout("_flat_nhwc", positions="flat", x_last=True),  # (as cuDNN's fastest reads x)
+    "gemm-clo": ConvLayout("_flat_nhwc_out", positions="flat", x_last=True, y_last=True),
+    "gemm-fp": ConvLayout("_flat_pixels", positions="flat", pixels=True),  # (only the pixels the halo reaches)
+    "gemm-clp": ConvLayout("_flat_nhwc_pixels", **NHWC_PIXELS),
+    "gemm-clpw": ConvLayout("_flat_nhwc_pixels_window", fetch="window", **NHWC_PIXELS),
+    "gemm-clp8": ConvLayout("_flat_nhwc_pixels_8warps", warps=8, **NHWC_PIXELS),
+    "gemm-clpw8": ConvLayout("_flat_nhwc_pixels_window_8warps", fetch="window", warps=8, **NHWC_PIXELS),
+    "onnx": ConvLayout("_onnx", gemm=False),
+}
+# (precision or fp16 storage, tiles per program (or their pixels' worth), layout). On an H100, 2026-12-22:
+# TF32 at strips of 2 was 1.4-2.1x faster than at 4; the flat loop the fastest fp32 form at every point;
+# "gemm-fw", the masked conv's default, against the forms before it. fp16w32: fp16 x↑ and float32 weights,
+# each product two fp16 ones, the weights' head and tail, as the executor's fp16 runs them since the 26th
+# session; fp16: the weights rounded to fp16 as before
 CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x3", STRIP, "gemm-fw"),
                  ("tf32x3", 2, "gemm-fw"), ("ieee", STRIP, "gemm-fw"), ("tf32", 2, "gemm-fw"), ("tf32", STRIP, "gemm-fw"),
                  ("fp16", STRIP, "gemm"), ("fp16", STRIP, "gemm-fw"), ("fp16", 2, "gemm-fw"), ("fp16", STRIP, "gemm-u"),
                  ("fp16", STRIP, "onnx"), ("tf32x3", STRIP, "gemm-cl"), ("fp16", STRIP, "gemm-cl"),
                  ("fp16", STRIP, "gemm-f"), ("fp16w32", STRIP, "gemm-f"), ("fp16", STRIP, "gemm-clo"),
-                 ("fp16", 2, "gemm-clp"), ("fp16", STRIP, "gemm-clp"), ("fp16", 8, "gemm-clp"),
-                 ("tf32x3", STRIP, "gemm-clp")]
-# ("gemm-clo": "gemm-cl" with y↑ channels last too; "gemm-clp": that, computing a list of the pixels the
-# halo reaches, strip x 16 of them a program, instead of strips of tiles)
-# (fp16w32: fp16 x↑ and float32 weights, each product two fp16 ones, the weights' head and tail, as the
-# executor's fp16 runs them since 26th session; fp16: the weights rounded to fp16 as before)
-# (the kernel positions' loop of those layouts)
-POSITIONS = {"gemm-u": "unrolled", "gemm-f": "flat", "gemm-fw": "flat", "gemm-cl": "flat", "gemm-clo": "flat",
-             "gemm-clp": "flat"}
+                 ("fp16", 2, "gemm-clp"), ("fp16", STRIP, "gemm-clp"), ("fp16", 8, "gemm-clp"), ("fp16", 16, "gemm-clp"),
+                 ("fp16", 8, "gemm-clpw"), ("fp16", 16, "gemm-clpw"), ("fp16", 8, "gemm-clp8"), ("fp16", 16, "gemm-clp8"),
+                 ("fp16", 16, "gemm-clpw8"), ("tf32x3", STRIP, "gemm-clp"), ("tf32", 8, "gemm-clpw"),
+                 ("fp16", 8, "gemm-fp"), ("tf32x3", STRIP, "gemm-fp")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -101,9 +126,7 @@ DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, 
 
 def _variant(precision: str, strip: int, layout: str) -> str:
     """A conv variant's column prefix in (a)."""
-    return f"{precision}_s{strip}" + {"gemm": "", "gemm-u": "_unrolled", "gemm-f": "_flat", "gemm-fw": "_flat_window",
-                                      "gemm-cl": "_flat_nhwc", "gemm-clo": "_flat_nhwc_out",
-                                      "gemm-clp": "_flat_nhwc_pixels", "onnx": "_onnx"}[layout]
+    return f"{precision}_s{strip}{LAYOUTS[layout].suffix}"
 
 
 def _ms(fn, rep=200) -> float:
@@ -154,16 +177,15 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                 if only and only not in _variant(precision, strip, layout):
                     continue
                 storage = torch.float16 if precision.startswith("fp16") else torch.float32
-                xs, ws = x.to(storage), w if precision == "fp16w32" else w.to(storage)
-                if layout.startswith("gemm-cl"):
+                xs, ws, how = x.to(storage), w if precision == "fp16w32" else w.to(storage), LAYOUTS[layout]
+                if how.x_last:
                     xs = xs.contiguous(memory_format=torch.channels_last)
-                ws = gemm_weights(ws) if layout.startswith("gemm") else ws
+                ws = gemm_weights(ws) if how.gemm else ws
                 buffers = ConvBuffers.allocate(x.shape, out_shape, TILE, strip, storage, "cuda",  # persistent
-                                               pixels=layout == "gemm-clp", channels_last=layout in ("gemm-clo", "gemm-clp"))
+                                               pixels=how.pixels, channels_last=how.y_last)
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
-                                          positions=POSITIONS.get(layout, "loop"),
-                                          fetch="window" if layout == "gemm-fw" else "marked")
+                                          positions=how.positions, fetch=how.fetch, warps=how.warps)
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))

@@ -453,7 +453,7 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
-                fetch: str = "marked", stages: int = 3):
+                fetch: str = "marked", stages: int = 3, warps: int = 4):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
     channels-last storage (the masks are NCHW either way); w (M, C, KH, KW), or (C, M, KH, KW) when
@@ -464,13 +464,16 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     unreached unit costs no memory traffic; a fresh set each call when None. One program computes a strip of
     `buffers.strip` output tiles of a tile row or, with `buffers.pixels`, as many tiles' worth of listed
     pixels (only the pixels a halo reaches, not their tiles' others), and a fixed grid of programs walks the
-    list; `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH and STAGES (on an H100 the flat
+    list with `warps` warps a program; `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH
+    and STAGES (on an H100 the flat
     loop was the fastest fp32 form; the window fetch as fast in fp32 and up to 1.7x slower in fp16 at
     1280x720 and 5-20% active, where it loads the unmarked pixels of reached strips: results/bench_gpu/
     h100_0c4a067)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
+    if warps not in (1, 2, 4, 8, 16):
+        raise KernelInputError(f"masked_conv: {warps!r} warps; a program takes 1, 2, 4, 8 or 16")
     nhwc = _channels_last("x", x)
     check_weights("masked_conv", w, x)
     n, c, h, wd = x.shape
@@ -502,7 +505,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
-        STAGES=stages, NHWC=nhwc, PIXELS=b.pixels,
+        STAGES=stages, NHWC=nhwc, PIXELS=b.pixels, num_warps=warps,
     )
     return b.out, b.out_mask, b.reach
 
