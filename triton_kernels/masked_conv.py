@@ -195,65 +195,14 @@ def fed_by(ocb, M, CG, MG, CHANNELS: tl.constexpr):
 
 
 @triton.jit
-def _axis_reach(bits, tile, o, S, P, D, size, K: tl.constexpr, TILE: tl.constexpr):
-    """Along one axis, at output coordinates o (tiles x TILE): 1 where a kernel position k reads an input
-    coordinate i = o * S - P + k * D inside [0, size) that lies in input tile `tile` and has its bit set in
-    that tile's `bits` (row or column bits)."""
-    hit = tl.zeros_like(o)
-    for k in tl.static_range(K):
-        i = o * S - P + k * D
-        local = i - (tile * TILE)[:, None]
-        ok = (local >= 0) & (local < TILE) & (i < size)
-        hit = hit | tl.where(ok, (bits[:, None] >> tl.maximum(local, 0)) & 1, 0)
-    return hit
-
-
-@triton.jit
-def tiles_reach(in_mask_ptr, n, cb, th, tw, tile_ok, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
-                KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, SPAN_H: tl.constexpr,
-                SPAN_W: tl.constexpr):
-    """block_reach of a convolution (not transposed) for whole output tiles (th, tw), tiles x pixels, from
-    the mask words alone: an input tile's marked pixels are its row bits x its column bits, so the output
-    pixels it reaches are the rows its row bits reach x the columns its column bits reach; a tile's reached
-    pixels are the union of those over the SPAN_H x SPAN_W input tiles its receptive fields span (a load a
-    tile and input tile, where block_reach loads a word a pixel and kernel position: on an H100 the mask
-    kernel's per-pixel form was most of a 720x1280 conv's idle 13.5 us)."""
-    oy = th[:, None] * TILE_H + tl.arange(0, TILE_H)[None, :]
-    ox = tw[:, None] * TILE_W + tl.arange(0, TILE_W)[None, :]
-    first_y = tl.maximum(th * TILE_H * SH - PT, 0) // TILE_H  # the first input tile the fields reach
-    first_x = tl.maximum(tw * TILE_W * SW - PL, 0) // TILE_W
-    reached = tl.zeros((th.shape[0], TILE_H, TILE_W), tl.int32)
-    for dy in tl.static_range(SPAN_H):
-        for dx in tl.static_range(SPAN_W):
-            ity = first_y + dy
-            itx = first_x + dx
-            ok = tile_ok & (ity < ITH) & (itx < ITW)
-            bits = tl.load(in_mask_ptr + ((n * CB + cb) * ITH + ity) * ITW + itx, mask=ok, other=0)
-            rows = _axis_reach(bits, ity, oy, SH, PT, DH, H, KH, TILE_H)
-            cols = _axis_reach(bits >> COLUMN_SHIFT, itx, ox, SW, PL, DW, W, KW, TILE_W)
-            reached = reached | (rows[:, :, None] & cols[:, None, :])
-    return reached
-
-
-def reach_span(tile_size: int, kernel: int, stride: int, dilation: int) -> int:
-    """Input tiles, along one axis, that the receptive fields of one output tile's pixels can span."""
-    field = (tile_size - 1) * stride + (kernel - 1) * dilation + 1
-    return (tile_size - 1 + field - 1) // tile_size + 1
-
-
-@triton.jit
 def _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW, OTH, OTW,
                   SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
-                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr, SPAN_H: tl.constexpr, SPAN_W: tl.constexpr):
+                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
     """The output pixels that input blocks lo..hi reach; stores each block's reach of each tile."""
     reached = tl.zeros(inside.shape, tl.int32)
     for cb in range(lo, hi + 1):
-        if TRANSPOSED:
-            block = block_reach(in_mask_ptr, n[:, None, None], cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL,
-                                DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-        else:
-            block = tl.where(inside, tiles_reach(in_mask_ptr, n, cb, th, tw, tile_ok, H, W, CB, ITH, ITW, SH, SW, PT,
-                                                 PL, DH, DW, KH, KW, TILE_H, TILE_W, SPAN_H, SPAN_W), 0)
+        block = block_reach(in_mask_ptr, n[:, None, None], cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL,
+                            DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
         tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
                  mask=tile_ok)
         reached = reached | block
@@ -271,7 +220,7 @@ def _conv_mask_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
-    PIXELS: tl.constexpr, SPAN_H: tl.constexpr, SPAN_W: tl.constexpr,
+    PIXELS: tl.constexpr,
 ):
     # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
     t = tl.arange(0, BLOCK_S * STRIP)
@@ -289,16 +238,14 @@ def _conv_mask_kernel(
         for ocb in range(OCB):
             lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
             reached = _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
-                                    ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED, SPAN_H,
-                                    SPAN_W)
+                                    ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, tile_bits(reached, TILE_H, TILE_W),
                      mask=tile_ok)
             any_reached = any_reached | reached
         any_bits = tile_bits(any_reached, TILE_H, TILE_W)
     else:  # every input block feeds every output block: one mask for all
         any_reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
-                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED,
-                                    SPAN_H, SPAN_W)
+                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
         any_bits = tile_bits(any_reached, TILE_H, TILE_W)
         for ocb in range(OCB):
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
@@ -491,17 +438,15 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
         raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
                                f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
     g, cg, mg = _groups(attrs, in_shape[1], out_shape[1], "conv_mask")
-    geometry = sh, sw, _, _, dh, dw = _geometry(attrs, "conv_mask")
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
     strips = n * oth * triton.cdiv(otw, b.strip)
     _conv_mask_kernel[(triton.cdiv(strips, block_s),)](
         in_mask, b.out_mask, b.reach, b.written, b.count, b.work,
         in_shape[1], in_shape[2], in_shape[3], out_shape[1], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
         strips, cg, mg,
-        *geometry,
+        *_geometry(attrs, "conv_mask"),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing, PIXELS=b.pixels,
-        SPAN_H=reach_span(tile.height, kernel[0], sh, dh), SPAN_W=reach_span(tile.width, kernel[1], sw, dw),
     )
     return b.out_mask, b.reach
 
