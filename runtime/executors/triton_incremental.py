@@ -139,9 +139,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._updates = {n.name: {v for v in n.inputs if self.last_use[v] == i} for i, n in enumerate(graph.nodes)
                          if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
         self._fused_updates = set().union(*self._updates.values())
-        # each conv writes its increment into its own buffer, where tiles it did not reach stay zero
+        # each conv writes its increment into its own buffer, where pixels it did not reach stay zero; it
+        # computes a list of the pixels its halo reaches (on an H100, bench (a) at 5-20% active: 1.7-2.5x
+        # faster than strips of tiles in tf32x3, 1.3-1.6x slower at 100%, where the measured choice runs cuDNN)
         self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
-                                                           graph.values[n.outputs[0]].shape, spec, device=self.device)
+                                                           graph.values[n.outputs[0]].shape, spec, device=self.device,
+                                                           pixels=True)
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage (the weights stay float32)
         convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
