@@ -195,66 +195,14 @@ def fed_by(ocb, M, CG, MG, CHANNELS: tl.constexpr):
 
 
 @triton.jit
-def _moved(bits, s, SIZE: tl.constexpr):
-    """bits moved s places up (down where s < 0), kept to SIZE bits (no shift of 32 or more: LLVM's poison)."""
-    up = bits << tl.minimum(tl.maximum(s, 0), 31)
-    down = bits >> tl.minimum(tl.maximum(-s, 0), 31)
-    return tl.where((s < SIZE) & (s > -SIZE), tl.where(s >= 0, up, down), 0) & ((1 << SIZE) - 1)
-
-
-@triton.jit
-def tile_reach_bits(in_mask_ptr, n, cb, th, tw, tile_ok, CB, ITH, ITW, PT, PL, KH: tl.constexpr, KW: tl.constexpr,
-                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, DY: tl.constexpr, DX: tl.constexpr,
-                    SPAN_H: tl.constexpr, SPAN_W: tl.constexpr):
-    """A stride-1, undilated conv's block_reach for whole output tiles (th, tw), as each tile's bitmap of
-    reached pixels (bit py * TILE_W + px), from the mask words alone: an input tile's marked pixels are its
-    row bits x its column bits, and the output rows (columns) those reach are its row (column) bits moved by
-    the kernel's rows (columns), so each of the SPAN_H x SPAN_W input tiles from (th + DY, tw + DX) adds
-    its moved rows x its moved columns. A load a tile and input tile and ~50 integer operations on a tile's
-    16 pixels, where block_reach loads a word and tests bits a pixel and kernel position."""
-    reached = tl.zeros_like(th)
-    for i in tl.static_range(SPAN_H):
-        for j in tl.static_range(SPAN_W):
-            ity = th + DY + i
-            itx = tw + DX + j
-            ok = tile_ok & (ity >= 0) & (ity < ITH) & (itx >= 0) & (itx < ITW)
-            bits = tl.load(in_mask_ptr + ((n * CB + cb) * ITH + ity) * ITW + itx, mask=ok, other=0)
-            rows = tl.zeros_like(th)
-            for k in tl.static_range(KH):  # input row r reaches output row r + (DY + i) * TILE_H + PT - k
-                rows = rows | _moved(bits, (DY + i) * TILE_H + PT - k, TILE_H)
-            cols = tl.zeros_like(th)
-            for k in tl.static_range(KW):
-                cols = cols | _moved(bits >> COLUMN_SHIFT, (DX + j) * TILE_W + PL - k, TILE_W)
-            spread = tl.zeros_like(th)  # row bit r at bit r * TILE_W: times the columns, each row's pixels
-            for r in tl.static_range(TILE_H):
-                spread = spread | (((rows >> r) & 1) << (r * TILE_W))
-            reached = reached | spread * cols
-    return reached
-
-
-def reach_bits_span(tile_size: int, kernel: int, pad: int) -> tuple[int, int]:
-    """(first, count): the input tiles, relative to an output tile along one axis, whose pixels a stride-1,
-    undilated conv with this kernel size and leading pad reads."""
-    first = -((tile_size - 1 + pad) // tile_size)
-    return first, (tile_size + kernel - 2 - pad) // tile_size - first + 1
-
-
-@triton.jit
 def _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW, OTH, OTW,
                   SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
-                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr, REACH_BITS: tl.constexpr, DY: tl.constexpr,
-                  DX: tl.constexpr, SPAN_H: tl.constexpr, SPAN_W: tl.constexpr):
+                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
     """The output pixels that input blocks lo..hi reach; stores each block's reach of each tile."""
     reached = tl.zeros(inside.shape, tl.int32)
     for cb in range(lo, hi + 1):
-        if REACH_BITS:
-            bitmap = tile_reach_bits(in_mask_ptr, n, cb, th, tw, tile_ok, CB, ITH, ITW, PT, PL, KH, KW, TILE_H, TILE_W,
-                                     DY, DX, SPAN_H, SPAN_W)
-            pixel_bit = tl.arange(0, TILE_H)[None, :, None] * TILE_W + tl.arange(0, TILE_W)[None, None, :]
-            block = tl.where(inside, (bitmap[:, None, None] >> pixel_bit) & 1, 0)
-        else:
-            block = block_reach(in_mask_ptr, n[:, None, None], cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT,
-                                PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+        block = block_reach(in_mask_ptr, n[:, None, None], cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL,
+                            DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
         tl.store(reach_ptr + ((n * CB + cb) * OTH + th) * OTW + tw, tl.max(tl.max(block, axis=2), axis=1),
                  mask=tile_ok)
         reached = reached | block
@@ -272,8 +220,7 @@ def _conv_mask_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
-    PIXELS: tl.constexpr, REACH_BITS: tl.constexpr, DY: tl.constexpr, DX: tl.constexpr, SPAN_H: tl.constexpr,
-    SPAN_W: tl.constexpr,
+    PIXELS: tl.constexpr,
 ):
     # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
     t = tl.arange(0, BLOCK_S * STRIP)
@@ -291,16 +238,14 @@ def _conv_mask_kernel(
         for ocb in range(OCB):
             lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
             reached = _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH,
-                                    ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED,
-                                    REACH_BITS, DY, DX, SPAN_H, SPAN_W)
+                                    ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, tile_bits(reached, TILE_H, TILE_W),
                      mask=tile_ok)
             any_reached = any_reached | reached
         any_bits = tile_bits(any_reached, TILE_H, TILE_W)
     else:  # every input block feeds every output block: one mask for all
         any_reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
-                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED,
-                                    REACH_BITS, DY, DX, SPAN_H, SPAN_W)
+                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
         any_bits = tile_bits(any_reached, TILE_H, TILE_W)
         for ocb in range(OCB):
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
@@ -493,20 +438,15 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
         raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
                                f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
     g, cg, mg = _groups(attrs, in_shape[1], out_shape[1], "conv_mask")
-    sh, sw, pt, pl, dh, dw = geometry = _geometry(attrs, "conv_mask")
-    # a stride-1, undilated conv's reach from the mask words (tile_reach_bits), where a tile's pixels fit a word
-    bits = not transposed and (sh, sw, dh, dw) == (1, 1, 1, 1) and tile.height * tile.width <= 30
-    (dy, span_h), (dx, span_w) = reach_bits_span(tile.height, kernel[0], pt), reach_bits_span(tile.width, kernel[1], pl)
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
     strips = n * oth * triton.cdiv(otw, b.strip)
     _conv_mask_kernel[(triton.cdiv(strips, block_s),)](
         in_mask, b.out_mask, b.reach, b.written, b.count, b.work,
         in_shape[1], in_shape[2], in_shape[3], out_shape[1], out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw,
         strips, cg, mg,
-        *geometry,
+        *_geometry(attrs, "conv_mask"),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing, PIXELS=b.pixels,
-        REACH_BITS=bits, DY=dy, DX=dx, SPAN_H=span_h, SPAN_W=span_w,
     )
     return b.out_mask, b.reach
 
