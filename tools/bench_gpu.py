@@ -62,7 +62,7 @@ from ..session import error_stats, onnxruntime_session
 from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as
 from ..triton_kernels import _common
 from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
-from ..triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
+from ..triton_kernels.masked_conv import STRIP, ConvBuffers, conv_mask, gemm_weights, masked_conv
 from ..triton_kernels.reference import reached_pixels, tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
@@ -191,6 +191,13 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
+            if not depthwise:  # the mask kernel alone (its reach and output mask), and listing nothing
+                lists = ConvBuffers.allocate(x.shape, out_shape, TILE, 8, device="cuda", pixels=True)
+                row["mask_kernel_ms"] = _ms(lambda: conv_mask(mask, x.shape, out_shape, (3, 3), attrs, TILE,
+                                                              buffers=lists), rep=50)
+                if fraction == 0:  # (safe to repeat: nothing reached, nothing written, nothing listed)
+                    row["mask_kernel_listing_ms"] = _ms(lambda: conv_mask(mask, x.shape, out_shape, (3, 3), attrs,
+                                                                          TILE, buffers=lists, listing=True), rep=50)
             row["computed_tiles"] = float((buffers.out_mask != 0).float().mean())
             row["computed_pixels"] = float(reached_pixels(mask, x.shape, out_shape, (3, 3), attrs, TILE).float().mean())
             rows.append(row)
@@ -779,7 +786,8 @@ def main(argv=None):
 PARTS = [
     ("a", "masked_conv", lambda fixtures, args: bench_masked_conv(args.quick, only=args.only),
      "## (a) masked 3x3 conv vs the best cuDNN",
-     ["shape", "active_fraction", "computed_tiles", "computed_pixels", "cudnn", "cudnn_ms"]
+     ["shape", "active_fraction", "computed_tiles", "computed_pixels", "cudnn", "cudnn_ms", "mask_kernel_ms",
+      "mask_kernel_listing_ms"]
      + [f"{_variant(*v)}_{what}" for v in CONV_VARIANTS for what in ("ms", "speedup")]
      + [f"{p}_s{STRIP}_flat_window_rel_err" for p in ("ieee", "tf32x3", "tf32", "fp16")]
      + [f"{p}_s{STRIP}_flat_nhwc_pixels_rel_err" for p in ("tf32x3", "fp16")]),
