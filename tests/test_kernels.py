@@ -266,7 +266,7 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     torch.testing.assert_close(mask_px, mask_ref, rtol=0, atol=0)
     torch.testing.assert_close(reach_px, reach_ref, rtol=0, atol=0)
     reached = reference.reached_pixels(_t(in_mask), shape, out_shape, kernel, attrs, TILE, transposed)
-    assert torch.equal(pixels.written.reshape(reached.shape) != 0, reached)  # exactly the halo's pixels
+    assert torch.equal(pixels.written != 0, reference.pixel_units(reached, TILE, 1))  # exactly the halo's pixels
 
 
 @settings(max_examples=10, deadline=None)
@@ -739,7 +739,7 @@ def test_product_sum_increment_equals_two_products_and_their_sum(activity):
         product_sum_increment(factors[:2] + [Factor(_t(n), _t(n_acc[:, :3]), _t(masks["n"]))] + factors[3:], TILE)
 
 
-@pytest.mark.parametrize("strip, pixels", [(4, False), (2, True)] + [pytest.param(s, False, marks=pytest.mark.skipif(
+@pytest.mark.parametrize("strip, pixels", [(4, False), (4, True)] + [pytest.param(s, False, marks=pytest.mark.skipif(
     not os.environ.get("EVCONV_LONG"), reason="51 s and 38 s of the CI suite: EVCONV_LONG=1")) for s in (1, 2)])
 def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
     """With the same buffers, an unreached unit (a strip of tiles, or a pixel) is not stored: the conv visits
@@ -761,7 +761,8 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
         assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
         if pixels:
-            reached = reference.reached_pixels(mask, in_shape, out_shape, (3, 3), attrs, TILE).reshape(-1)
+            reached = reference.pixel_units(reference.reached_pixels(mask, in_shape, out_shape, (3, 3), attrs, TILE),
+                                            TILE, strip)
         else:
             reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
             reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)

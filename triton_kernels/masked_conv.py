@@ -250,8 +250,8 @@ def _conv_mask_kernel(
         for ocb in range(OCB):
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
     # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
-    if LIST and PIXELS:
-        unit = tl.reshape((n[:, None, None] * HO + oy) * WO + ox, (BLOCK_S * STRIP * TILE_H * TILE_W,))
+    if LIST and PIXELS:  # a pixel's unit: its tile's place in the strips' order, then its place in the tile
+        unit = tl.program_id(0) * BLOCK_S * STRIP * TILE_H * TILE_W + tl.arange(0, BLOCK_S * STRIP * TILE_H * TILE_W)
         unit_ok = tl.reshape(inside, (BLOCK_S * STRIP * TILE_H * TILE_W,))
         unit_reached = tl.reshape((any_reached != 0).to(tl.int32), (BLOCK_S * STRIP * TILE_H * TILE_W,))
         _list_units(written_ptr, count_ptr, work_ptr, unit, unit_ok, unit_reached)
@@ -297,10 +297,12 @@ def _masked_conv_kernel(
         if PIXELS:
             e = i * TILE_H * TILE_W * STRIP + p
             entry = tl.load(work_ptr + e, mask=e < listed, other=0)
-            pixel = entry // 2
-            n = pixel // (HO * WO)
-            oy = pixel // WO % HO
-            ox = pixel % WO
+            unit = entry // 2  # (the conv mask kernel's order: strips of tiles, a tile's pixels row by row)
+            tile = unit // (TILE_H * TILE_W)
+            strip = tile // STRIP
+            n = strip // (OTS * OTH)
+            oy = (strip // OTS) % OTH * TILE_H + unit // TILE_W % TILE_H
+            ox = (strip % OTS * STRIP + tile % STRIP) * TILE_W + unit % TILE_W
             inside = e < listed
         else:
             entry = tl.load(work_ptr + i)
@@ -399,7 +401,7 @@ class ConvBuffers:
     out: torch.Tensor  # NCHW or, allocated channels_last, NHWC storage
     out_mask: torch.Tensor  # int32 (N, OCB, OTH, OTW), the same for every output channel block
     reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
-    written: torch.Tensor  # int8 (units,)
+    written: torch.Tensor  # int8 (units,): strips, or the pixels of their tiles (tile by tile, row-major)
     count: torch.Tensor  # int32 (2,): listed units, conv programs done (zeros between calls)
     work: torch.Tensor  # int32 (units,): 2 x unit + (1 if reached)
     strip: int  # output tiles a conv program computes: a strip of a tile row, or as many tiles' worth of pixels
@@ -411,7 +413,7 @@ class ConvBuffers:
         if strip < 1 or strip & (strip - 1):
             raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
         n, ocb, oth, otw = tile.grid(out_shape)
-        units = n * out_shape[2] * out_shape[3] if pixels else n * oth * -(-otw // strip)
+        units = n * oth * -(-otw // strip) * (strip * tile.height * tile.width if pixels else 1)
         grid = dict(dtype=torch.int32, device=device)
         out = torch.zeros(out_shape, dtype=dtype, device=device)
         return cls(out.contiguous(memory_format=torch.channels_last) if channels_last else out,

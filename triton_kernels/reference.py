@@ -79,6 +79,16 @@ def reached_pixels(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed
     return _reached_pixels(marked, out_shape, kernel, attrs, transposed).any(dim=1)
 
 
+def pixel_units(pixels: torch.Tensor, tile, strip: int) -> torch.Tensor:
+    """(N, H, W) -> 1-D, in the order of a pixel work list's units: strips of `strip` tiles along each tile
+    row, each tile's pixels row by row (the image padded with zeros to whole strips)."""
+    n, h, w = pixels.shape
+    th, tw = -(-h // tile.height), -(-w // tile.width)
+    tw = -(-tw // strip) * strip
+    padded = F.pad(pixels, (0, tw * tile.width - w, 0, th * tile.height - h))
+    return padded.reshape(n, th, tile.height, tw, tile.width).permute(0, 1, 3, 2, 4).reshape(-1)
+
+
 def conv_mask(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False):
     """(output mask, reach) as the Triton kernel writes them: each output channel takes the pixels the blocks
     of its group's input channels reach, each output block the union of its channels'."""
