@@ -266,7 +266,7 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     torch.testing.assert_close(mask_px, mask_ref, rtol=0, atol=0)
     torch.testing.assert_close(reach_px, reach_ref, rtol=0, atol=0)
     reached = reference.reached_pixels(_t(in_mask), shape, out_shape, kernel, attrs, TILE, transposed)
-    assert torch.equal(pixels.written != 0, reference.pixel_units(reached, TILE, 1))  # exactly the halo's pixels
+    assert torch.equal(pixels.written, reference.tile_bitmaps(reached, TILE, 1))  # exactly the halo's pixels
 
 
 @settings(max_examples=10, deadline=None)
@@ -324,6 +324,28 @@ def test_masked_conv_reads_a_channels_last_input_as_the_nchw_one(group):
                                rtol=1e-5, atol=1e-5)
     with pytest.raises(KernelInputError, match="'x' must be contiguous, in NCHW or channels-last storage"):
         masked_conv(_t(x).transpose(2, 3), w, in_mask, out_shape, attrs, TILE)
+
+
+def test_pixel_lists_take_tiles_of_up_to_32_pixels():
+    """A 4x8 tile's pixels fill a 32-bit bitmap, its sign bit too: over calls with random, all and one tile
+    active, pixel lists equal the reference and `written` holds each tile's halo pixels; a tile of more
+    pixels is refused by name."""
+    tile = tiles.TileSpec(4, 8, 8)
+    rng = np.random.default_rng(3)
+    shape, out_shape = (1, 8, 9, 19), (1, 5, 9, 19)
+    w = gemm_weights(_t(rng.standard_normal((5, 8, 3, 3)).astype(np.float32)))
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    buffers = ConvBuffers.allocate(shape, out_shape, tile, 2, device=DEVICE, pixels=True)
+    for activity in ("random", "all", "one"):
+        x = _t((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32))
+        in_mask = reference.tile_mask(x, tile)
+        y = masked_conv(x, w, in_mask, out_shape, attrs, tile, buffers=buffers)[0]
+        torch.testing.assert_close(y, reference.masked_conv(x, w, in_mask, out_shape, attrs, tile)[0], rtol=1e-5,
+                                   atol=1e-5)
+        halo = reference.reached_pixels(in_mask, shape, out_shape, (3, 3), attrs, tile)
+        assert torch.equal(buffers.written, reference.tile_bitmaps(halo, tile, 2))
+    with pytest.raises(KernelInputError, match="pixel lists keep a tile's pixels in 32 bits; a 8x8 tile has 64"):
+        ConvBuffers.allocate(shape, out_shape, tiles.TileSpec(8, 8, 8), pixels=True)
 
 
 @pytest.mark.parametrize("precision", ["ieee", "tf32x3"])
@@ -750,7 +772,7 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
     w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
     in_shape, out_shape = (1, 5, 45, 21), (1, 7, 45, 21)  # 6 tile columns: a partial strip of 4
     buffers = ConvBuffers.allocate(in_shape, out_shape, TILE, strip, device=DEVICE, pixels=pixels)
-    before = torch.zeros_like(buffers.written, dtype=torch.bool)
+    before = torch.zeros_like(buffers.work, dtype=torch.bool)  # (a slot a unit)
     for activity in ("random", "one", "none", "corner", "all", "one"):
         x = _t((rng.standard_normal(in_shape) * _activity(activity, in_shape, rng)).astype(np.float32))
         mask = reference.tile_mask(x, TILE)
@@ -760,13 +782,15 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
         y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers)
         assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
-        if pixels:
-            reached = reference.pixel_units(reference.reached_pixels(mask, in_shape, out_shape, (3, 3), attrs, TILE),
-                                            TILE, strip)
+        if pixels:  # (`written`: a bitmap a tile)
+            halo = reference.reached_pixels(mask, in_shape, out_shape, (3, 3), attrs, TILE)
+            reached = reference.pixel_units(halo, TILE, strip)
+            assert torch.equal(buffers.written, reference.tile_bitmaps(halo, TILE, strip))
         else:
             reached = torch.nn.functional.pad(out_mask[0, 0] != 0, (0, -out_mask.shape[-1] % strip))
             reached = reached.reshape(reached.shape[0], -1, strip).any(-1).reshape(-1)
-        assert torch.equal(buffers.written != 0, reached) and torch.equal(copy.written, buffers.written)
+            assert torch.equal(buffers.written != 0, reached)
+        assert torch.equal(copy.written, buffers.written)
         listed = copy.work[: int(copy.count[0])]
         assert sorted(listed.tolist()) == [2 * s + int(reached[s]) for s in torch.nonzero(reached | before).flatten()]
         assert not buffers.count.any()  # the conv's last program reset the list for the next call

@@ -250,15 +250,47 @@ def _conv_mask_kernel(
         for ocb in range(OCB):
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
     # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
-    if LIST and PIXELS:  # a pixel's unit: its tile's place in the strips' order, then its place in the tile
-        unit = tl.program_id(0) * BLOCK_S * STRIP * TILE_H * TILE_W + tl.arange(0, BLOCK_S * STRIP * TILE_H * TILE_W)
-        unit_ok = tl.reshape(inside, (BLOCK_S * STRIP * TILE_H * TILE_W,))
-        unit_reached = tl.reshape((any_reached != 0).to(tl.int32), (BLOCK_S * STRIP * TILE_H * TILE_W,))
-        _list_units(written_ptr, count_ptr, work_ptr, unit, unit_ok, unit_reached)
+    if LIST and PIXELS:
+        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, inside, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP)
     elif LIST:
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
         strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
         _list_units(written_ptr, count_ptr, work_ptr, s, s < STRIPS, strip_reached)
+
+
+@triton.jit
+def _bit_count(bits):
+    """The set bits of each 32-bit value (SWAR: the counts of pairs, nibbles, bytes, then the bytes summed by
+    shifts; no multiply, whose signed overflow the compiler may take as impossible)."""
+    bits = bits - ((bits >> 1) & 0x55555555)
+    bits = (bits & 0x33333333) + ((bits >> 2) & 0x33333333)
+    bits = (bits + (bits >> 4)) & 0x0F0F0F0F
+    bits = bits + (bits >> 8)
+    return (bits + (bits >> 16)) & 0x3F
+
+
+@triton.jit
+def _list_pixels(written_ptr, count_ptr, work_ptr, reached, inside, tile_ok, TILE_H: tl.constexpr,
+                 TILE_W: tl.constexpr, TILES: tl.constexpr):
+    """The pixel form of _list_units for a program's TILES tiles (reached: tiles x pixels): a pixel's unit is
+    its tile's place in the strips' order then its place in the tile (bit py * TILE_W + px); `written` keeps
+    each tile's stored pixels as one bitmap, the list's room is a scan over tiles of their pixels' counts,
+    and a pixel's entry goes at its tile's room plus the listed pixels before it in the tile (on an H100 a
+    scan over a program's 1024 pixels was most of an idle 720x1280 conv)."""
+    bit = tl.arange(0, TILE_H)[None, :, None] * TILE_W + tl.arange(0, TILE_W)[None, None, :]
+    now = tl.sum(tl.sum(tl.where(inside & (reached != 0), 1 << bit, 0), axis=2), axis=1)
+    tile = tl.program_id(0) * TILES + tl.arange(0, TILES)
+    listed = now | tl.load(written_ptr + tile, mask=tile_ok, other=0)
+    tl.store(written_ptr + tile, now, mask=tile_ok)
+    counts = _bit_count(listed)
+    total = tl.sum(counts, axis=0)
+    if total != 0:
+        room = tl.atomic_add(count_ptr, total) + tl.cumsum(counts, axis=0) - counts
+        b = tl.arange(0, TILE_H * TILE_W)[None, :]
+        before = _bit_count(listed[:, None] & ((1 << b) - 1))
+        unit = tile[:, None] * (TILE_H * TILE_W) + b
+        tl.store(work_ptr + room[:, None] + before, unit * 2 + ((now[:, None] >> b) & 1),
+                 mask=((listed[:, None] >> b) & 1) != 0)
 
 
 @triton.jit
@@ -401,7 +433,7 @@ class ConvBuffers:
     out: torch.Tensor  # NCHW or, allocated channels_last, NHWC storage
     out_mask: torch.Tensor  # int32 (N, OCB, OTH, OTW), the same for every output channel block
     reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
-    written: torch.Tensor  # int8 (units,): strips, or the pixels of their tiles (tile by tile, row-major)
+    written: torch.Tensor  # int8 (strips,), or with pixels int32 (tiles,): each tile's stored pixels as bits
     count: torch.Tensor  # int32 (2,): listed units, conv programs done (zeros between calls)
     work: torch.Tensor  # int32 (units,): 2 x unit + (1 if reached)
     strip: int  # output tiles a conv program computes: a strip of a tile row, or as many tiles' worth of pixels
@@ -412,14 +444,21 @@ class ConvBuffers:
                  pixels: bool = False, channels_last: bool = False):
         if strip < 1 or strip & (strip - 1):
             raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
+        if pixels and tile.height * tile.width > 32:
+            raise KernelInputError(f"masked_conv: pixel lists keep a tile's pixels in 32 bits; a {tile.height}x"
+                                   f"{tile.width} tile has {tile.height * tile.width}")
         n, ocb, oth, otw = tile.grid(out_shape)
-        units = n * oth * -(-otw // strip) * (strip * tile.height * tile.width if pixels else 1)
+        strips = n * oth * -(-otw // strip)
         grid = dict(dtype=torch.int32, device=device)
         out = torch.zeros(out_shape, dtype=dtype, device=device)
+        if pixels:  # (the tiles of whole strips; a pixel's unit: tile x its pixels + its place in the tile)
+            written = torch.zeros(strips * strip, **grid)
+            work = torch.zeros(strips * strip * tile.height * tile.width, **grid)
+        else:
+            written, work = torch.zeros(strips, dtype=torch.int8, device=device), torch.zeros(strips, **grid)
         return cls(out.contiguous(memory_format=torch.channels_last) if channels_last else out,
                    torch.zeros((n, ocb, oth, otw), **grid), torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
-                   torch.zeros(units, dtype=torch.int8, device=device), torch.zeros(2, **grid),
-                   torch.zeros(units, **grid), strip, pixels)
+                   written, torch.zeros(2, **grid), work, strip, pixels)
 
     def zero_(self) -> None:
         self.out.zero_()

@@ -89,6 +89,12 @@ def pixel_units(pixels: torch.Tensor, tile, strip: int) -> torch.Tensor:
     return padded.reshape(n, th, tile.height, tw, tile.width).permute(0, 1, 3, 2, 4).reshape(-1)
 
 
+def tile_bitmaps(pixels: torch.Tensor, tile, strip: int) -> torch.Tensor:
+    """(N, H, W) bool -> int32 (tiles,): each tile's pixels as bits (row-major), in pixel_units' tile order."""
+    units = pixel_units(pixels, tile, strip).reshape(-1, tile.height * tile.width).to(torch.int64)
+    return (units << torch.arange(tile.height * tile.width, device=units.device)).sum(1).to(torch.int32)
+
+
 def conv_mask(in_mask, in_shape, out_shape, kernel, attrs, tile, transposed=False):
     """(output mask, reach) as the Triton kernel writes them: each output channel takes the pixels the blocks
     of its group's input channels reach, each output block the union of its channels'."""
