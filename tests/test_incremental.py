@@ -359,6 +359,27 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     assert budget.executor._chosen_ways(timer(times))[1] == tails and len(runs) == len(times)
 
 
+def test_the_triton_executors_masked_convs_list_pixels_where_a_tile_fits_the_lists_bits():
+    """With 4x4 tiles its masked convs take pixel lists, with 8x8 (64 pixels, more than PIXEL_LIST_BITS)
+    strips of tiles; either way every step equals the NumPy executor's and the masked conv ran."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    rng = np.random.default_rng(6)
+    weights = rng.standard_normal((4, 8, 3, 3)).astype(np.float32)
+    model = ev.load_model(one_node_model("Conv", [(1, 8, 12, 16), weights]))
+    for spec, pixels in ((tiles.TileSpec(4, 4, 4), True), (tiles.TileSpec(8, 8, 8), False)):
+        gpu = IncrementalSession(model, threshold=0.0, tile=spec, executor="triton")
+        numpy = IncrementalSession(model, threshold=0.0, tile=spec)
+        buffers = list(gpu.executor._conv_buffers.values())
+        assert buffers and all(b.pixels == pixels for b in buffers)
+        x = rng.standard_normal((1, 8, 12, 16)).astype(np.float32)
+        for _ in range(3):
+            np.testing.assert_allclose(np.asarray(gpu.step({"in0": x})["out0"]), numpy.step({"in0": x})["out0"],
+                                       rtol=1e-5, atol=1e-5)
+            x = x + (rng.standard_normal(x.shape) * (rng.random(x.shape) < 0.05)).astype(np.float32)
+        assert any(b.written.any() for b in buffers)
+
+
 def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_it():
     """A conv straight into a graph output (FireNet's image: no unary, Add nor sparsifier after it) is a layer
     whose kernel only adds its increment to the output's sum: timed fused, it runs so (the timing once ran

@@ -33,6 +33,7 @@ STORAGE = (torch.float32, torch.float16)  # bf16: Triton's interpreter mis-reads
 TAIL_SCALE = tl.constexpr(2048.0)  # _split_dot's: 2^11, fp16's mantissa
 STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/bench_gpu.py (a)
 TILES_PER_MASK_PROGRAM = 64  # the conv-mask kernel's block of output tiles
+PIXEL_LIST_BITS = 32  # a pixel list keeps each tile's pixels as the bits of an int32
 PROGRAMS_PER_SM = 4
 POSITION_LOOPS = ("loop", "unrolled", "flat")  # block_product's POSITIONS
 FETCHES = ("marked", "window")  # block_product's FETCH
@@ -444,9 +445,9 @@ class ConvBuffers:
                  pixels: bool = False, channels_last: bool = False):
         if strip < 1 or strip & (strip - 1):
             raise KernelInputError(f"masked_conv: strip {strip} is not a power of two")
-        if pixels and tile.height * tile.width > 32:
-            raise KernelInputError(f"masked_conv: pixel lists keep a tile's pixels in 32 bits; a {tile.height}x"
-                                   f"{tile.width} tile has {tile.height * tile.width}")
+        if pixels and tile.height * tile.width > PIXEL_LIST_BITS:
+            raise KernelInputError(f"masked_conv: pixel lists keep a tile's pixels in {PIXEL_LIST_BITS} bits; a "
+                                   f"{tile.height}x{tile.width} tile has {tile.height * tile.width}")
         n, ocb, oth, otw = tile.grid(out_shape)
         strips = n * oth * -(-otw // strip)
         grid = dict(dtype=torch.int32, device=device)

@@ -28,7 +28,7 @@ from ..rules import MaskRule
 from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
-from ..triton_kernels.masked_conv import ConvBuffers, gemm_weights, masked_conv
+from ..triton_kernels.masked_conv import PIXEL_LIST_BITS, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
 from .base import IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
@@ -140,11 +140,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                          if n.name in self._unary_kernel or (n.name in self._binary_kernel and n.op == "Mul")}
         self._fused_updates = set().union(*self._updates.values())
         # each conv writes its increment into its own buffer, where pixels it did not reach stay zero; it
-        # computes a list of the pixels its halo reaches (on an H100, bench (a) at 5-20% active: 1.7-2.5x
-        # faster than strips of tiles in tf32x3, 1.3-1.6x slower at 100%, where the measured choice runs cuDNN)
+        # computes a list of the pixels its halo reaches where a tile's pixels fit the list's bitmaps (on an
+        # H100, bench (a) at 5-20% active: 1.7-2.5x faster than strips of tiles in tf32x3, 1.3-1.6x slower at
+        # 100%, where the measured choice runs cuDNN)
+        pixels = spec.height * spec.width <= PIXEL_LIST_BITS
         self._conv_buffers = {n.name: ConvBuffers.allocate(graph.values[n.inputs[0]].shape,
                                                            graph.values[n.outputs[0]].shape, spec, device=self.device,
-                                                           pixels=True)
+                                                           pixels=pixels)
                               for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage (the weights stay float32)
         convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
