@@ -213,7 +213,7 @@ def _count_increments(path: Path, steps: int) -> list[torch.Tensor]:
 def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     """{way: a callable returning the stack's output increment} of the eight-conv stack (no nonlinearity) on
     the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
-    after the first), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
+    after the first; the masked convs on pixel lists, as the executor's), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
     executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ after
     the first layer stored as float16); the kernels' weights float32 in the executor's layout
     (gemm_weights). Every buffer is allocated here, once."""
@@ -229,7 +229,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     def unfused():
         ws = [gemm_weights(w) for w in weights]
         state = [layer_state() for _ in weights]
-        bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device)
+        bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device, pixels=True)
                 for i in range(len(weights))]
 
         def run():
@@ -249,7 +249,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
         scratch = [sparsify_scratch(device, n) for _ in weights[1:]]
         skip = [SkipState.zeros(grid, device) for _ in weights[1:]]
-        last = ConvBuffers.allocate(shape, shape, TILE, device=device)
+        last = ConvBuffers.allocate(shape, shape, TILE, device=device, pixels=True)
 
         def run():
             y, mask = x, tile_mask(x, TILE, out=in_mask)
@@ -640,10 +640,10 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
             row["rel_diff"] = max(diffs)
         rows.append(row)
         print(row, flush=True)
-    row = dict(size=size, variant="masked conv (2 kernels)", precision="fp32", fetch="marked", positions="flat",
-               stages=3)
+    row = dict(size=size, variant="masked conv (2 kernels, pixel lists)", precision="fp32", fetch="marked",
+               positions="flat", stages=3)
     for activity, x in inputs.items():
-        buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda")
+        buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda", pixels=True)
         mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
         row[f"{activity}_ms"] = _ms(lambda: masked_conv(x, ws, mask, shape, attrs, TILE, precision=FP32_DOT,
                                                         buffers=buffers), rep=50)
