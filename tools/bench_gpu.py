@@ -87,6 +87,7 @@ class ConvLayout:
     y_last: bool = False
     pixels: bool = False
     warps: int = 4
+    stages: int = 3
 
 
 NHWC_PIXELS = dict(positions="flat", x_last=True, y_last=True, pixels=True)
@@ -101,6 +102,8 @@ LAYOUTS = {
     "gemm-clpw": ConvLayout("_flat_nhwc_pixels_window", fetch="window", **NHWC_PIXELS),
     "gemm-clp8": ConvLayout("_flat_nhwc_pixels_8warps", warps=8, **NHWC_PIXELS),
     "gemm-clpw8": ConvLayout("_flat_nhwc_pixels_window_8warps", fetch="window", warps=8, **NHWC_PIXELS),
+    "gemm-clpw2": ConvLayout("_flat_nhwc_pixels_window_2stages", fetch="window", stages=2, **NHWC_PIXELS),
+    "gemm-clpw4": ConvLayout("_flat_nhwc_pixels_window_4stages", fetch="window", stages=4, **NHWC_PIXELS),
     "onnx": ConvLayout("_onnx", gemm=False),
 }
 # (precision or fp16 storage, tiles per program (or their pixels' worth), layout). On an H100, 2026-12-22:
@@ -116,7 +119,8 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
                  ("fp16", 2, "gemm-clp"), ("fp16", STRIP, "gemm-clp"), ("fp16", 8, "gemm-clp"), ("fp16", 16, "gemm-clp"),
                  ("fp16", 8, "gemm-clpw"), ("fp16", 16, "gemm-clpw"), ("fp16", 8, "gemm-clp8"), ("fp16", 16, "gemm-clp8"),
                  ("fp16", 16, "gemm-clpw8"), ("tf32x3", STRIP, "gemm-clp"), ("tf32", 8, "gemm-clpw"),
-                 ("fp16", 8, "gemm-fp"), ("tf32x3", STRIP, "gemm-fp")]
+                 ("fp16", 8, "gemm-fp"), ("tf32x3", STRIP, "gemm-fp"), ("fp16", 8, "gemm-clpw2"),
+                 ("fp16", 8, "gemm-clpw4")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -185,7 +189,8 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                                                pixels=how.pixels, channels_last=how.y_last)
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
-                                          positions=how.positions, fetch=how.fetch, warps=how.warps)
+                                          positions=how.positions, fetch=how.fetch, stages=how.stages,
+                                          warps=how.warps)
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
