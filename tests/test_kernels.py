@@ -256,6 +256,8 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     np.testing.assert_array_equal(out_mask.cpu().numpy(), mask_np)
     if activity == "none":
         assert not out_mask.any() and not y.any()
+    if activity in ("none", "corner"):
+        return  # (pixel lists take those in test_persistent_output_clears_only_what_it_wrote_before)
     # a list of the reached pixels (16 a program: blocks that span both images), y↑ channels last when random
     pixels = ConvBuffers.allocate(shape, out_shape, TILE, 1, device=DEVICE, pixels=True,
                                   channels_last=activity == "random")
