@@ -63,7 +63,7 @@ from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launc
 from ..triton_kernels import _common
 from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, conv_mask, gemm_weights, masked_conv
-from ..triton_kernels.reference import reached_pixels, tile_mask as torch_tile_mask
+from ..triton_kernels.reference import conv_mask as torch_conv_mask, reached_pixels, tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
 from .streams import EventStream
@@ -196,14 +196,16 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
                 row[f"{name}_ms"] = _ms(run, rep=50)
                 row[f"{name}_speedup"] = dense_ms / row[f"{name}_ms"]
-            if not depthwise:  # the mask kernel alone (its reach and output mask), and listing nothing
+            if not depthwise:  # the mask kernel alone: its reach and output mask, at 0% with its listing too
                 lists = ConvBuffers.allocate(x.shape, out_shape, TILE, 8, device="cuda", pixels=True)
                 row["mask_kernel_ms"] = _ms(lambda: conv_mask(mask, x.shape, out_shape, (3, 3), attrs, TILE,
                                                               buffers=lists), rep=50)
                 if fraction == 0:  # (safe to repeat: nothing reached, nothing written, nothing listed)
                     row["mask_kernel_listing_ms"] = _ms(lambda: conv_mask(mask, x.shape, out_shape, (3, 3), attrs,
                                                                           TILE, buffers=lists, listing=True), rep=50)
-            row["computed_tiles"] = float((buffers.out_mask != 0).float().mean())
+            # (from the reference: with --only a row may time no variant)
+            row["computed_tiles"] = float((torch_conv_mask(mask, x.shape, out_shape, (3, 3), attrs, TILE)[0] != 0)
+                                          .float().mean())
             row["computed_pixels"] = float(reached_pixels(mask, x.shape, out_shape, (3, 3), attrs, TILE).float().mean())
             rows.append(row)
     return rows

@@ -252,7 +252,7 @@ def _conv_mask_kernel(
             tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
     # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
     if LIST and PIXELS:
-        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, inside, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP)
+        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP)
     elif LIST:
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
         strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
@@ -271,15 +271,16 @@ def _bit_count(bits):
 
 
 @triton.jit
-def _list_pixels(written_ptr, count_ptr, work_ptr, reached, inside, tile_ok, TILE_H: tl.constexpr,
-                 TILE_W: tl.constexpr, TILES: tl.constexpr):
-    """The pixel form of _list_units for a program's TILES tiles (reached: tiles x pixels): a pixel's unit is
+def _list_pixels(written_ptr, count_ptr, work_ptr, reached, tile_ok, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+                 TILES: tl.constexpr):
+    """The pixel form of _list_units for a program's TILES tiles (reached: tiles x pixels, 0 outside the
+    output, as block_reach leaves it): a pixel's unit is
     its tile's place in the strips' order then its place in the tile (bit py * TILE_W + px); `written` keeps
     each tile's stored pixels as one bitmap, the list's room is a scan over tiles of their pixels' counts,
     and a pixel's entry goes at its tile's room plus the listed pixels before it in the tile (on an H100 a
     scan over a program's 1024 pixels was most of an idle 720x1280 conv)."""
     bit = tl.arange(0, TILE_H)[None, :, None] * TILE_W + tl.arange(0, TILE_W)[None, None, :]
-    now = tl.sum(tl.sum(tl.where(inside & (reached != 0), 1 << bit, 0), axis=2), axis=1)
+    now = tl.sum(tl.sum(tl.where(reached != 0, 1 << bit, 0), axis=2), axis=1)
     tile = tl.program_id(0) * TILES + tl.arange(0, TILES)
     listed = now | tl.load(written_ptr + tile, mask=tile_ok, other=0)
     tl.store(written_ptr + tile, now, mask=tile_ok)
@@ -507,10 +508,10 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     `buffers.strip` output tiles of a tile row or, with `buffers.pixels`, as many tiles' worth of listed
     pixels (only the pixels a halo reaches, not their tiles' others), and a fixed grid of programs walks the
     list with `warps` warps a program; `positions`, `fetch` and `stages` as block_product's POSITIONS, FETCH
-    and STAGES (on an H100 the flat
-    loop was the fastest fp32 form; the window fetch as fast in fp32 and up to 1.7x slower in fp16 at
-    1280x720 and 5-20% active, where it loads the unmarked pixels of reached strips: results/bench_gpu/
-    h100_0c4a067)."""
+    and STAGES (on an H100 the flat loop was the fastest fp32 form; with strips the window fetch was as
+    fast in fp32 and up to 1.7x slower in fp16 at 1280x720 and 5-20% active, where it loads the unmarked
+    pixels of reached strips: results/bench_gpu/h100_0c4a067; with pixel lists it was the faster fetch in
+    fp16: h100_e9bc150)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
