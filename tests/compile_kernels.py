@@ -206,6 +206,10 @@ def launch_variants(tile):
                    lambda: masked_conv(x.to(dtype).contiguous(memory_format=torch.channels_last), weights,
                                        tiles_mask(x, tile), shape, attrs | dict(group=groups), tile,
                                        precision=precision, buffers=pixels, fetch="window", warps=warps))
+        yield (f"masked_conv 3x3 {precision} {dtype} one kernel",  # (its pixels' buffers: the last loop's)
+               lambda: masked_conv(x.to(dtype).contiguous(memory_format=torch.channels_last), w.to(dtype),
+                                   tiles_mask(x, tile), shape, attrs, tile, precision=precision, buffers=pixels,
+                                   fetch="window", one_kernel=True))
 
     def layer(launch, precision):
         with launched_as(launch):
@@ -241,6 +245,7 @@ def compiled_layer_kernels(precision: str) -> dict:
     JITFunction.run = keep
     try:
         masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision)
+        masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision, one_kernel=True)
         with launched_as(GPU_LAUNCH):
             conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
                       torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision)
@@ -249,12 +254,16 @@ def compiled_layer_kernels(precision: str) -> dict:
     return compiled
 
 
+STRIP_KERNELS = ("_masked_conv_kernel", "_conv_gate_kernel")  # (a listed pixel's neighbour may be any pixel's:
+CONV_KERNELS = STRIP_KERNELS + ("_reach_conv_kernel",)          # only strips' loads can be read as contiguous)
+
+
 def coalescing_problems(compiled: dict) -> list[str]:
     """The conv kernels' `tl.dot` operand loads (or the asynchronous copies a pipelined loop makes of them)
     that do not run along x's pixels (the layout's fastest axis, order[0], is 0) or w's output channels
     (order[0] is 1 and a thread holds several of them: the compiler found them contiguous), in the TTGIR."""
     problems = []
-    for kernel in ("_masked_conv_kernel", "_conv_gate_kernel"):
+    for kernel in STRIP_KERNELS:
         ir = compiled[kernel].asm["ttgir"]
         layouts = dict(re.findall(r"^(#blocked\d*) = #ttg.blocked<\{(.*?)\}>", ir, re.M))
         for operand, axis in (("xv", 0), ("wv", 1)):
@@ -276,7 +285,7 @@ SPILL_BYTES = 128  # a thread's: a few registers' spill moves with the compiler'
 def spill_problems(compiled: dict) -> list[str]:
     """The conv kernels that ptxas (Triton's own, as it assembles them) reports spilling more than SPILL_BYTES."""
     problems = []
-    for kernel in ("_masked_conv_kernel", "_conv_gate_kernel"):
+    for kernel in CONV_KERNELS:
         with tempfile.NamedTemporaryFile("w", suffix=".ptx") as ptx:
             ptx.write(compiled[kernel].asm["ptx"])
             ptx.flush()

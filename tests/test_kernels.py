@@ -269,6 +269,12 @@ def test_masked_conv_equals_reference_and_numpy_spec(name, activity):
     torch.testing.assert_close(reach_px, reach_ref, rtol=0, atol=0)
     reached = reference.reached_pixels(_t(in_mask), shape, out_shape, kernel, attrs, TILE, transposed)
     assert torch.equal(pixels.written, reference.tile_bitmaps(reached, TILE, 1))  # exactly the halo's pixels
+    if activity == "random" and group == 1:  # the mask kernel and the conv as one
+        one = ConvBuffers.allocate(shape, out_shape, TILE, 1, device=DEVICE, pixels=True)
+        y_one, mask_one, reach_one = masked_conv(_t(x), weights, _t(in_mask), out_shape, attrs, TILE, transposed,
+                                                 buffers=one, one_kernel=True)
+        for got, want in ((y_one, y_ref), (mask_one, mask_ref), (reach_one, reach_ref), (one.written, pixels.written)):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 @settings(max_examples=10, deadline=None)
@@ -326,6 +332,37 @@ def test_masked_conv_reads_a_channels_last_input_as_the_nchw_one(group):
                                rtol=1e-5, atol=1e-5)
     with pytest.raises(KernelInputError, match="'x' must be contiguous, in NCHW or channels-last storage"):
         masked_conv(_t(x).transpose(2, 3), w, in_mask, out_shape, attrs, TILE)
+
+
+@pytest.mark.parametrize("activity", ["random", "all"])
+def test_one_kernel_conv_takes_output_blocks_in_turn_half_storage_and_channels_last(activity):
+    """The one-kernel masked conv with 70 outputs (two 64-channel product blocks a program, in turn), fp16 x↑
+    channels last and float32 weights (split products), y↑ fp16 channels last, over two calls on the same
+    buffers: each equals the two-kernel conv's y↑ and masks; with strip buffers or a grouped conv it is
+    refused by name."""
+    rng = np.random.default_rng(len(activity))
+    shape, out_shape = (1, 6, 13, 30), (1, 70, 13, 30)
+    attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+    w = gemm_weights(_t(rng.standard_normal((70, 6, 3, 3)).astype(np.float32)))
+    one, two = (ConvBuffers.allocate(shape, out_shape, TILE, 2, torch.float16, DEVICE, pixels=True,
+                                     channels_last=True) for _ in range(2))
+    for call in ("one", activity):
+        x = _t((rng.standard_normal(shape) * _activity(call, shape, rng)).astype(np.float16))
+        x = x.contiguous(memory_format=torch.channels_last)
+        in_mask = reference.tile_mask(x.float(), TILE)
+        got = masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=one, one_kernel=True)
+        want = masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=two)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        assert got[0].is_contiguous(memory_format=torch.channels_last) and torch.equal(one.written, two.written)
+        torch.testing.assert_close(got[0].float(), reference.masked_conv(x.float(), w, in_mask, out_shape, attrs,
+                                                                          TILE)[0], rtol=2e-3, atol=2e-3)
+    strips = ConvBuffers.allocate(shape, out_shape, TILE, 2, device=DEVICE)
+    with pytest.raises(KernelInputError, match="one kernel takes pixel-list buffers and a conv of group 1 "
+                                               r"\(got strip buffers, group 1\)"):
+        masked_conv(x.float(), w, in_mask, out_shape, attrs, TILE, buffers=strips, one_kernel=True)
+    with pytest.raises(KernelInputError, match=r"\(got pixel buffers, group 2\)"):
+        masked_conv(x.float(), w[:, :3], in_mask, out_shape, {**attrs, "group": 2}, TILE, one_kernel=True)
 
 
 def test_pixel_lists_take_tiles_of_up_to_32_pixels():
@@ -763,12 +800,15 @@ def test_product_sum_increment_equals_two_products_and_their_sum(activity):
         product_sum_increment(factors[:2] + [Factor(_t(n), _t(n_acc[:, :3]), _t(masks["n"]))] + factors[3:], TILE)
 
 
-@pytest.mark.parametrize("strip, pixels", [(4, False), (4, True)] + [pytest.param(s, False, marks=pytest.mark.skipif(
-    not os.environ.get("EVCONV_LONG"), reason="51 s and 38 s of the CI suite: EVCONV_LONG=1")) for s in (1, 2)])
-def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
+@pytest.mark.parametrize("strip, pixels, one_kernel", [(4, False, False), (4, True, False), (2, True, True)] + [
+    pytest.param(s, False, False, marks=pytest.mark.skipif(not os.environ.get("EVCONV_LONG"),
+                                                           reason="51 s and 38 s of the CI suite: EVCONV_LONG=1"))
+    for s in (1, 2)])
+def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels, one_kernel):
     """With the same buffers, an unreached unit (a strip of tiles, or a pixel) is not stored: the conv visits
     the units reached now or written last call (those are cleared), the rest keep their zeros, and every call
-    equals the reference. 72 output tiles: the mask kernel runs several programs that append to one list."""
+    equals the reference. 72 output tiles: the mask kernel runs several programs that append to one list (or,
+    `one_kernel`, each program lists and convolves its own block's pixels: the same `written`)."""
     rng = np.random.default_rng(5)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = _t(rng.standard_normal((7, 5, 3, 3)).astype(np.float32))
@@ -781,7 +821,7 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels):
         copy = dataclasses.replace(buffers, written=buffers.written.clone(), count=buffers.count.clone(),
                                    work=buffers.work.clone())
         conv_mask(mask, in_shape, out_shape, (3, 3), attrs, TILE, buffers=copy, listing=True)  # the conv's list
-        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers)
+        y, out_mask, _ = masked_conv(x, w, mask, out_shape, attrs, TILE, buffers=buffers, one_kernel=one_kernel)
         assert y.data_ptr() == buffers.out.data_ptr()
         torch.testing.assert_close(y, reference.masked_conv(x, w, mask, out_shape, attrs, TILE)[0], rtol=1e-5, atol=1e-5)
         if pixels:  # (`written`: a bitmap a tile)
@@ -1102,7 +1142,8 @@ def test_conv_gate_refuses_what_it_cannot_run():
 
 
 def test_bench_stack_ways_equal_the_dense_stack():
-    """tools/bench_gpu (b)'s conv stack (three layers here, eight there), unfused, fused (conv_gate) and fused
+    """tools/bench_gpu (b)'s conv stack (three layers here, eight there), unfused (two-kernel and one-kernel
+    masked convs), fused (conv_gate) and fused
     with float16 storage, equals the dense torch stack on increments with none, one, a corner, random and every tile active, one
     after another on the same buffers (what a graph replay does)."""
     import torch.nn.functional as F

@@ -78,7 +78,8 @@ FP32_DOT = PRECISIONS["fp32"][1]  # the executor's fp32 product, in (b)
 @dataclass(frozen=True)
 class ConvLayout:
     """How a variant of (a) runs the masked conv: the weights in the executor's layout (gemm_weights) or
-    ONNX's, masked_conv's positions, fetch and warps, x↑ (and y↑) stored channels last, a pixel work list."""
+    ONNX's, masked_conv's positions, fetch and warps, x↑ (and y↑) stored channels last, a pixel work list,
+    the mask kernel and the conv as one kernel."""
     suffix: str  # of the variant's columns
     gemm: bool = True
     positions: str = "loop"
@@ -88,6 +89,7 @@ class ConvLayout:
     pixels: bool = False
     warps: int = 4
     stages: int = 3
+    one_kernel: bool = False
 
 
 NHWC_PIXELS = dict(positions="flat", x_last=True, y_last=True, pixels=True)
@@ -104,6 +106,8 @@ LAYOUTS = {
     "gemm-clpw8": ConvLayout("_flat_nhwc_pixels_window_8warps", fetch="window", warps=8, **NHWC_PIXELS),
     "gemm-clpw2": ConvLayout("_flat_nhwc_pixels_window_2stages", fetch="window", stages=2, **NHWC_PIXELS),
     "gemm-clpw4": ConvLayout("_flat_nhwc_pixels_window_4stages", fetch="window", stages=4, **NHWC_PIXELS),
+    "gemm-clpw1": ConvLayout("_flat_nhwc_pixels_window_1kernel", fetch="window", one_kernel=True, **NHWC_PIXELS),
+    "gemm-fp1": ConvLayout("_flat_pixels_1kernel", positions="flat", pixels=True, one_kernel=True),
     "onnx": ConvLayout("_onnx", gemm=False),
 }
 # (precision or fp16 storage, tiles per program (or their pixels' worth), layout). On an H100, 2026-12-22:
@@ -120,7 +124,8 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
                  ("fp16", 8, "gemm-clpw"), ("fp16", 16, "gemm-clpw"), ("fp16", 8, "gemm-clp8"), ("fp16", 16, "gemm-clp8"),
                  ("fp16", 16, "gemm-clpw8"), ("tf32x3", STRIP, "gemm-clp"), ("tf32", 8, "gemm-clpw"),
                  ("fp16", 8, "gemm-fp"), ("tf32x3", STRIP, "gemm-fp"), ("fp16", 8, "gemm-clpw2"),
-                 ("fp16", 8, "gemm-clpw4")]
+                 ("fp16", 8, "gemm-clpw4"), ("fp16", 8, "gemm-clpw1"), ("fp16", 16, "gemm-clpw1"),
+                 ("tf32x3", STRIP, "gemm-fp1"), ("tf32x3", 8, "gemm-fp1")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
@@ -162,7 +167,7 @@ def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1, groups=1) -> tuple[f
 
 
 def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = None) -> list[dict]:
-    """(a), or (g) with `depthwise`; `only`: the variants whose names hold it."""
+    """(a), or (g) with `depthwise`; `only`: the variants whose names hold one of its comma-separated parts."""
     rng = np.random.default_rng(0)
     rows = []
     shapes = (DEPTHWISE_SHAPES[:1] if quick else DEPTHWISE_SHAPES) if depthwise else QUICK_SHAPES if quick else SHAPES
@@ -178,7 +183,7 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
             row = dict(shape=f"{c}->{m} {h}x{wd}", active_fraction=fraction, cudnn_ms=dense_ms, cudnn=dense_kind)
             ref = F.conv2d(x, w, padding=1, groups=group)
             for precision, strip, layout in DEPTHWISE_VARIANTS if depthwise else CONV_VARIANTS:
-                if only and only not in _variant(precision, strip, layout):
+                if only and not any(part in _variant(precision, strip, layout) for part in only.split(",")):
                     continue
                 storage = torch.float16 if precision.startswith("fp16") else torch.float32
                 xs, ws, how = x.to(storage), w if precision == "fp16w32" else w.to(storage), LAYOUTS[layout]
@@ -190,7 +195,7 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
                                           positions=how.positions, fetch=how.fetch, stages=how.stages,
-                                          warps=how.warps)
+                                          warps=how.warps, one_kernel=how.one_kernel)
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))
@@ -220,7 +225,8 @@ def _count_increments(path: Path, steps: int) -> list[torch.Tensor]:
 def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     """{way: a callable returning the stack's output increment} of the eight-conv stack (no nonlinearity) on
     the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
-    after the first; the masked convs on pixel lists, as the executor's), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
+    after the first; the masked convs on pixel lists, as the executor's; "unfused_one_kernel": each masked
+    conv as one kernel), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
     executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ after
     the first layer stored as float16); the kernels' weights float32 in the executor's layout
     (gemm_weights). Every buffer is allocated here, once."""
@@ -233,7 +239,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     def layer_state():
         return [torch.zeros(shape, device=device) for _ in range(2)] + [torch.zeros(n, device=device)]
 
-    def unfused():
+    def unfused(one_kernel):
         ws = [gemm_weights(w) for w in weights]
         state = [layer_state() for _ in weights]
         bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device, pixels=True)
@@ -244,7 +250,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             for i, w in enumerate(ws):
                 if i:
                     y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
-                y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, precision=FP32_DOT, buffers=bufs[i])
+                y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, precision=FP32_DOT, buffers=bufs[i],
+                                         one_kernel=one_kernel)
             return y
         return run
 
@@ -267,7 +274,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             return masked_conv(y, ws[-1], mask, shape, attrs, TILE, precision=dot, buffers=last)[0]
         return run
 
-    return {"unfused": unfused(), "fused": fused(torch.float32), "fused_fp16": fused(torch.float16)}
+    return {"unfused": unfused(False), "unfused_one_kernel": unfused(True), "fused": fused(torch.float32),
+            "fused_fp16": fused(torch.float16)}
 
 
 def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
@@ -768,7 +776,7 @@ def main(argv=None):
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--only", help="(c), (d): MODEL[/PRECISION[/THRESHOLD[/CONVS]]], the FireNets and runs whose "
                         "names hold these parts (e.g. event_flow/fp32/0/measured); (a): the conv variants whose "
-                        "names hold it (e.g. nhwc)")
+                        "names hold one of its comma-separated parts (e.g. nhwc,1kernel)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
     args = parser.parse_args(argv)
@@ -801,7 +809,8 @@ PARTS = [
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
-     + [f"{way}_{what}" for way in ("unfused", "fused", "fused_fp16") for what in ("ms", "speedup", "rel_err")]),
+     + [f"{way}_{what}" for way in ("unfused", "unfused_one_kernel", "fused", "fused_fp16")
+        for what in ("ms", "speedup", "rel_err")]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile,
                                                           args.only),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "

@@ -211,6 +211,23 @@ def _blocks_reach(in_mask_ptr, reach_ptr, lo, hi, n, th, tw, tile_ok, oy, ox, in
 
 
 @triton.jit
+def _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H: tl.constexpr, TILE_W: tl.constexpr, STRIP: tl.constexpr,
+                 BLOCK_S: tl.constexpr):
+    """A mask program's BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns): each
+    tile's n, th, tw and whether it exists, and its pixels (tiles x TILE_H x TILE_W) and whether they do."""
+    t = tl.arange(0, BLOCK_S * STRIP)
+    strip = tl.program_id(0) * BLOCK_S + t // STRIP
+    OTS = tl.cdiv(OTW, STRIP)
+    tw = (strip % OTS) * STRIP + t % STRIP
+    th = (strip // OTS) % OTH
+    n = strip // (OTS * OTH)
+    tile_ok = (strip < STRIPS) & (tw < OTW)
+    oy = (th * TILE_H)[:, None, None] + tl.arange(0, TILE_H)[None, :, None]
+    ox = (tw * TILE_W)[:, None, None] + tl.arange(0, TILE_W)[None, None, :]
+    return n, th, tw, tile_ok, oy, ox, tile_ok[:, None, None] & (oy < HO) & (ox < WO)
+
+
+@triton.jit
 def _conv_mask_kernel(
     # pointers
     in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, count_ptr, work_ptr,
@@ -223,17 +240,7 @@ def _conv_mask_kernel(
     TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
     PIXELS: tl.constexpr,
 ):
-    # BLOCK_S strips of STRIP output tiles (batch, tile row, strip of tile columns) per program, tiles x pixels
-    t = tl.arange(0, BLOCK_S * STRIP)
-    strip = tl.program_id(0) * BLOCK_S + t // STRIP
-    OTS = tl.cdiv(OTW, STRIP)
-    tw = (strip % OTS) * STRIP + t % STRIP
-    th = (strip // OTS) % OTH
-    n = strip // (OTS * OTH)
-    tile_ok = (strip < STRIPS) & (tw < OTW)
-    oy = (th * TILE_H)[:, None, None] + tl.arange(0, TILE_H)[None, :, None]
-    ox = (tw * TILE_W)[:, None, None] + tl.arange(0, TILE_W)[None, None, :]
-    inside = tile_ok[:, None, None] & (oy < HO) & (ox < WO)
+    n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
     if GROUPED:  # each output block the pixels its own input blocks reach
         any_reached = tl.zeros(inside.shape, tl.int32)
         for ocb in range(OCB):
@@ -244,19 +251,31 @@ def _conv_mask_kernel(
                      mask=tile_ok)
             any_reached = any_reached | reached
         any_bits = tile_bits(any_reached, TILE_H, TILE_W)
-    else:  # every input block feeds every output block: one mask for all
-        any_reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
-                                    ITH, ITW, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-        any_bits = tile_bits(any_reached, TILE_H, TILE_W)
-        for ocb in range(OCB):
-            tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, any_bits, mask=tile_ok)
+    else:
+        any_reached, any_bits = _reach_of_all(in_mask_ptr, out_mask_ptr, reach_ptr, n, th, tw, tile_ok, oy, ox, inside,
+                                              H, W, CB, ITH, ITW, OCB, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H,
+                                              TILE_W, TRANSPOSED)
     # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
     if LIST and PIXELS:
-        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP)
+        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, False)
     elif LIST:
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
         strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
         _list_units(written_ptr, count_ptr, work_ptr, s, s < STRIPS, strip_reached)
+
+
+@triton.jit
+def _reach_of_all(in_mask_ptr, out_mask_ptr, reach_ptr, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW, OCB,
+                  OTH, OTW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
+                  TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
+    """A group-1 conv's reached pixels and their edge bits: every input block feeds every output block, so one
+    output mask for all (stored for each), and each input block's reach of each tile."""
+    reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW,
+                            OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+    bits = tile_bits(reached, TILE_H, TILE_W)
+    for ocb in range(OCB):
+        tl.store(out_mask_ptr + ((n * OCB + ocb) * OTH + th) * OTW + tw, bits, mask=tile_ok)
+    return reached, bits
 
 
 @triton.jit
@@ -272,13 +291,14 @@ def _bit_count(bits):
 
 @triton.jit
 def _list_pixels(written_ptr, count_ptr, work_ptr, reached, tile_ok, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                 TILES: tl.constexpr):
+                 TILES: tl.constexpr, OWN: tl.constexpr):
     """The pixel form of _list_units for a program's TILES tiles (reached: tiles x pixels, 0 outside the
     output, as block_reach leaves it): a pixel's unit is
     its tile's place in the strips' order then its place in the tile (bit py * TILE_W + px); `written` keeps
     each tile's stored pixels as one bitmap, the list's room is a scan over tiles of their pixels' counts,
     and a pixel's entry goes at its tile's room plus the listed pixels before it in the tile (on an H100 a
-    scan over a program's 1024 pixels was most of an idle 720x1280 conv)."""
+    scan over a program's 1024 pixels was most of an idle 720x1280 conv). OWN: the program's list is its own,
+    from the slot of its first pixel (no count); returns the pixels it listed."""
     bit = tl.arange(0, TILE_H)[None, :, None] * TILE_W + tl.arange(0, TILE_W)[None, None, :]
     now = tl.sum(tl.sum(tl.where(reached != 0, 1 << bit, 0), axis=2), axis=1)
     tile = tl.program_id(0) * TILES + tl.arange(0, TILES)
@@ -287,12 +307,16 @@ def _list_pixels(written_ptr, count_ptr, work_ptr, reached, tile_ok, TILE_H: tl.
     counts = _bit_count(listed)
     total = tl.sum(counts, axis=0)
     if total != 0:
-        room = tl.atomic_add(count_ptr, total) + tl.cumsum(counts, axis=0) - counts
+        if OWN:
+            room = tl.program_id(0) * TILES * TILE_H * TILE_W + tl.cumsum(counts, axis=0) - counts
+        else:
+            room = tl.atomic_add(count_ptr, total) + tl.cumsum(counts, axis=0) - counts
         b = tl.arange(0, TILE_H * TILE_W)[None, :]
         before = _bit_count(listed[:, None] & ((1 << b) - 1))
         unit = tile[:, None] * (TILE_H * TILE_W) + b
         tl.store(work_ptr + room[:, None] + before, unit * 2 + ((now[:, None] >> b) & 1),
                  mask=((listed[:, None] >> b) & 1) != 0)
+    return total
 
 
 @triton.jit
@@ -303,6 +327,50 @@ def _list_units(written_ptr, count_ptr, work_ptr, unit, unit_ok, unit_reached):
     tl.store(written_ptr + unit, unit_reached.to(tl.int8), mask=unit_ok)
     position = tl.atomic_add(count_ptr, tl.sum(listed.to(tl.int32), axis=0)) + tl.cumsum(listed.to(tl.int32), axis=0)
     tl.store(work_ptr + position - 1, unit * 2 + unit_reached, mask=listed)
+
+
+@triton.jit
+def _listed_pixels(work_ptr, e, listed, OTH, OTS, TILE_H: tl.constexpr, TILE_W: tl.constexpr, STRIP: tl.constexpr):
+    """A pixel list's entries e (those before `listed` exist): each one's entry, image and output pixel (the
+    conv mask kernel's order: strips of tiles, a tile's pixels row by row), and whether it exists."""
+    entry = tl.load(work_ptr + e, mask=e < listed, other=0)
+    unit = entry // 2
+    tile = unit // (TILE_H * TILE_W)
+    strip = tile // STRIP
+    oy = (strip // OTS) % OTH * TILE_H + unit // TILE_W % TILE_H
+    ox = (strip % OTS * STRIP + tile % STRIP) * TILE_W + unit % TILE_W
+    return entry, strip // (OTS * OTH), oy, ox, e < listed
+
+
+@triton.jit
+def _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, n, oy, ox, inside, ocb, m, m_ok,
+               C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
+               YS_N, YS_C, YS_H, YS_W, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
+               TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr, K_STEP: tl.constexpr,
+               BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr, STRIP: tl.constexpr,
+               GROUPED: tl.constexpr, POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr,
+               NHWC: tl.constexpr):
+    """y↑ of one unit of work (a strip's pixels, or listed pixels (n, oy, ox) where `inside`), output channels
+    m (grouped: output channel block ocb's): the conv where its entry says reached, else zeros (a unit listed
+    only because the previous call wrote it)."""
+    live = inside & ((entry + tl.zeros_like(oy)) % 2 != 0)
+    tiles = (oy // TILE_H) * OTW + ox // TILE_W  # each pixel's output tile in its image
+    acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
+    if GROUPED:  # this block's pixels that its own input blocks reach
+        block_tiles = tl.load(out_mask_ptr + (n * OCB + ocb) * OTH * OTW + tiles, mask=live, other=0)
+        if tl.max(block_tiles, axis=0) != 0:
+            acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, live, m, m_ok, C, H, W, CB, ITH, ITW, CG,
+                                  MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW, TILE_H, TILE_W,
+                                  CHANNELS, TRANSPOSED, NHWC)
+    else:
+        for cb in range(CB):  # an unreached pixel loads nothing: exact zeros
+            tiles_reached = tl.load(reach_ptr + (n * CB + cb) * OTH * OTW + tiles, mask=live, other=0)
+            if tl.max(tiles_reached, axis=0) != 0:
+                acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, live, m, m_ok, C, H, W, M, CB, ITH,
+                                    ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW, TILE_H, TILE_W,
+                                    CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION, POSITIONS, FETCH, STAGES, NHWC)
+    tl.store(y_ptr + (n * YS_N + oy * YS_H + ox * YS_W)[:, None] + m[None, :] * YS_C, acc.to(y_ptr.dtype.element_ty),
+             mask=inside[:, None] & m_ok[None, :])
 
 
 @triton.jit
@@ -329,15 +397,8 @@ def _masked_conv_kernel(
     for i in range(tl.program_id(0), tl.cdiv(listed, TILE_H * TILE_W * STRIP) if PIXELS else listed,
                    tl.num_programs(0)):
         if PIXELS:
-            e = i * TILE_H * TILE_W * STRIP + p
-            entry = tl.load(work_ptr + e, mask=e < listed, other=0)
-            unit = entry // 2  # (the conv mask kernel's order: strips of tiles, a tile's pixels row by row)
-            tile = unit // (TILE_H * TILE_W)
-            strip = tile // STRIP
-            n = strip // (OTS * OTH)
-            oy = (strip // OTS) % OTH * TILE_H + unit // TILE_W % TILE_H
-            ox = (strip % OTS * STRIP + tile % STRIP) * TILE_W + unit % TILE_W
-            inside = e < listed
+            entry, n, oy, ox, inside = _listed_pixels(work_ptr, i * TILE_H * TILE_W * STRIP + p, listed, OTH, OTS,
+                                                      TILE_H, TILE_W, STRIP)
         else:
             entry = tl.load(work_ptr + i)
             strip = entry // 2
@@ -345,29 +406,48 @@ def _masked_conv_kernel(
             oy = (strip // OTS) % OTH * TILE_H + p // (TILE_W * STRIP)
             ox = strip % OTS * TILE_W * STRIP + p % (TILE_W * STRIP)
             inside = (oy < HO) & (ox < WO)
-        live = inside & ((entry + tl.zeros_like(p)) % 2 != 0)  # reached; else listed only to clear the last call's
-        tiles = (oy // TILE_H) * OTW + ox // TILE_W  # each pixel's output tile in its image
-        acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
-        if GROUPED:  # this block's pixels that its own input blocks reach
-            block_tiles = tl.load(out_mask_ptr + (n * OCB + tl.program_id(1)) * OTH * OTW + tiles, mask=live, other=0)
-            if tl.max(block_tiles, axis=0) != 0:
-                acc = grouped_product(acc, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, live, m, m_ok, C, H, W, CB, ITH,
-                                      ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
-                                      TILE_H, TILE_W, CHANNELS, TRANSPOSED, NHWC)
-        else:
-            for cb in range(CB):  # an unreached pixel loads nothing: exact zeros
-                tiles_reached = tl.load(reach_ptr + (n * CB + cb) * OTH * OTW + tiles, mask=live, other=0)
-                if tl.max(tiles_reached, axis=0) != 0:
-                    acc = block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, live, m, m_ok, C, H, W, M,
-                                        CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
-                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                        POSITIONS, FETCH, STAGES, NHWC)
-        tl.store(y_ptr + (n * YS_N + oy * YS_H + ox * YS_W)[:, None] + m[None, :] * YS_C,
-                 acc.to(y_ptr.dtype.element_ty), mask=inside[:, None] & m_ok[None, :])
+        _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, n, oy, ox, inside,
+                   tl.program_id(1), m, m_ok, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, SH, SW, PT, PL, DH, DW,
+                   WS_C, WS_G, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K,
+                   K_STEP, BLOCK_M, TRANSPOSED, PRECISION, STRIP, GROUPED, POSITIONS, FETCH, STAGES, NHWC)
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
         tl.store(count_ptr + 1, 0)
+
+
+@triton.jit
+def _reach_conv_kernel(
+    # pointers
+    x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, written_ptr, work_ptr,
+    # sizes
+    C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS,
+    # geometry, weight strides, y's strides
+    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W,
+    # meta
+    KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
+    BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
+    PRECISION: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, POSITIONS: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr,
+):
+    # the mask kernel's block of BLOCK_S strips, then the conv of the pixels it lists, by this program: its
+    # list is its own (the work slots of its pixels), read back after a barrier; no second launch, no count
+    n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
+    reached, _ = _reach_of_all(in_mask_ptr, out_mask_ptr, reach_ptr, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
+                               ITH, ITW, OCB, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+    listed = _list_pixels(written_ptr, work_ptr, work_ptr, reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, True)
+    tl.debug_barrier()  # (the list's stores seen by every thread of the program)
+    first = tl.program_id(0) * BLOCK_S * STRIP * TILE_H * TILE_W
+    p = tl.arange(0, TILE_H * TILE_W * STRIP)
+    for i in range(0, tl.cdiv(listed, TILE_H * TILE_W * STRIP)):
+        entry, image, py, px, exists = _listed_pixels(work_ptr + first, i * TILE_H * TILE_W * STRIP + p, listed, OTH,
+                                                      tl.cdiv(OTW, STRIP), TILE_H, TILE_W, STRIP)
+        for m0 in range(0, M, BLOCK_M):
+            m = m0 + tl.arange(0, BLOCK_M)
+            _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, image, py, px, exists, 0, m,
+                       m < M, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, C, M, SH, SW, PT, PL, DH, DW, WS_C, 0, WS_M,
+                       WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
+                       BLOCK_M, TRANSPOSED, PRECISION, STRIP, False, POSITIONS, FETCH, STAGES, NHWC)
 
 
 # The K of each tl.dot over a float32 channel block in these precisions: a whole 32-channel block spilled
@@ -467,6 +547,13 @@ class ConvBuffers:
         self.written.zero_()
 
 
+def _check_masks(kernel: str, b: ConvBuffers, in_mask, out_shape, tile) -> None:
+    if tuple(b.out_mask.shape) != tile.grid(out_shape) or b.reach.shape[1] != in_mask.shape[1]:
+        raise KernelInputError(f"{kernel}: buffers for output mask {tuple(b.out_mask.shape)} and reach "
+                               f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and "
+                               f"{in_mask.shape[1]} input blocks")
+
+
 def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, transposed=False,
               buffers: ConvBuffers | None = None, listing: bool = False):
     """The output mask (N, OCB, OTH, OTW) and the reach (N, CB, OTH, OTW) of a conv whose input has mask
@@ -475,11 +562,9 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
     check_tile("conv_mask", tile)
     check_tensors("conv_mask", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(in_shape))
     b = ConvBuffers.allocate(in_shape, out_shape, tile, device=in_mask.device) if buffers is None else buffers
+    _check_masks("conv_mask", b, in_mask, out_shape, tile)
     n, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = b.out_mask.shape
-    if tuple(b.out_mask.shape) != tile.grid(out_shape) or b.reach.shape[1] != cb:
-        raise KernelInputError(f"conv_mask: buffers for output mask {tuple(b.out_mask.shape)} and reach "
-                               f"{tuple(b.reach.shape)}, the conv needs {tile.grid(out_shape)} and {cb} input blocks")
     g, cg, mg = _groups(attrs, in_shape[1], out_shape[1], "conv_mask")
     block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
     strips = n * oth * triton.cdiv(otw, b.strip)
@@ -496,7 +581,7 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
-                fetch: str = "marked", stages: int = 3, warps: int = 4):
+                fetch: str = "marked", stages: int = 3, warps: int = 4, one_kernel: bool = False):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
     channels-last storage (the masks are NCHW either way); w (M, C, KH, KW), or (C, M, KH, KW) when
@@ -511,7 +596,9 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     and STAGES (on an H100 the flat loop was the fastest fp32 form; with strips the window fetch was as
     fast in fp32 and up to 1.7x slower in fp16 at 1280x720 and 5-20% active, where it loads the unmarked
     pixels of reached strips: results/bench_gpu/h100_0c4a067; with pixel lists it was the faster fetch in
-    fp16: h100_e9bc150)."""
+    fp16: h100_e9bc150). `one_kernel` (pixel lists, group 1): each program computes the reach of a block of
+    output tiles, lists its pixels in its own part of the list and convolves them, one launch where the
+    mask kernel and the conv take two (the conv's grid then follows the image's size, not the SMs')."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
@@ -525,12 +612,21 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     if tuple(w.shape[:2]) != ((c, mg) if transposed else (m, cg)):
         raise KernelInputError(f"masked_conv: weights {tuple(w.shape)} do not take {c} input channels to {m} "
                                f"outputs in {g} group{'s' if g > 1 else ''}")
-    b = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device) if buffers is None else buffers
+    if buffers is None:
+        buffers = ConvBuffers.allocate(x.shape, out_shape, tile, dtype=x.dtype, device=x.device, pixels=one_kernel)
+    b = buffers
+    if one_kernel and (not b.pixels or g > 1):
+        raise KernelInputError(f"masked_conv: one kernel takes pixel-list buffers and a conv of group 1 (got "
+                               f"{'pixel' if b.pixels else 'strip'} buffers, group {g})")
     if b.out.dtype not in (x.dtype, torch.float32):
         raise KernelInputError(f"masked_conv: 'out' is {b.out.dtype}; it takes x's dtype ({x.dtype}) or float32")
     if tuple(b.out.shape) != tuple(out_shape):
         raise KernelInputError(f"masked_conv: 'out' has shape {tuple(b.out.shape)}, expected {tuple(out_shape)}")
     _channels_last("out", b.out)
+    if one_kernel:
+        _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b, positions, fetch, stages, warps,
+                    nhwc)
+        return b.out, b.out_mask, b.reach
     conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = b.out_mask.shape
@@ -551,6 +647,31 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         STAGES=stages, NHWC=nhwc, PIXELS=b.pixels, num_warps=warps,
     )
     return b.out, b.out_mask, b.reach
+
+
+def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b, positions, fetch, stages, warps, nhwc):
+    """masked_conv's one-kernel form (checked there): a program a block of strips, as many as leave a grid of
+    at least _programs() programs (up to the mask kernel's TILES_PER_MASK_PROGRAM tiles)."""
+    check_tile("masked_conv", tile)
+    check_tensors("masked_conv", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
+    _check_masks("masked_conv", b, in_mask, out_shape, tile)
+    n, c, h, wd = x.shape
+    m = out_shape[1]
+    _, cb, ith, itw = in_mask.shape
+    _, ocb, oth, otw = b.out_mask.shape
+    strips = n * oth * triton.cdiv(otw, b.strip)
+    block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
+    while block_s > 1 and triton.cdiv(strips, block_s) < _programs(x.device):
+        block_s //= 2
+    _reach_conv_kernel[(triton.cdiv(strips, block_s),)](
+        x, w, b.out, in_mask, b.out_mask, b.reach, b.written, b.work,
+        c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, strips,
+        *_geometry(attrs), *(s for i, s in enumerate(weight_strides(w, transposed, c, m)) if i != 1), *b.out.stride(),
+        KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
+        **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=max(16, min(64, triton.next_power_of_2(m))),
+        TRANSPOSED=transposed, PRECISION=precision, STRIP=b.strip, BLOCK_S=block_s, POSITIONS=positions,
+        FETCH=fetch, STAGES=stages, NHWC=nhwc, num_warps=warps,
+    )
 
 
 def _channels_last(name: str, t: torch.Tensor) -> bool:
