@@ -27,7 +27,7 @@ from triton.backends.nvidia.compiler import get_ptxas
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
-from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, conv_gate, conv_unary, launched_as,
+from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, LayerLists, conv_gate, conv_unary, launched_as,
                                              paired_weights)
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
@@ -211,15 +211,17 @@ def launch_variants(tile):
                                    tiles_mask(x, tile), shape, attrs, tile, precision=precision, buffers=pixels,
                                    fetch="window", one_kernel=True))
 
-    def layer(launch, precision):
+    def layer(launch, precision, lists=None):
         with launched_as(launch):
             conv_gate(x, w, tiles_mask(x, tile), shape, attrs, tile, torch.zeros(shape), torch.zeros(shape),
                       torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(shape), 0.0, True), precision=precision,
-                      skip=SkipState.zeros(tile.grid(shape), "cpu"))
+                      skip=SkipState.zeros(tile.grid(shape), "cpu"), lists=lists)
             conv_unary(x, w, tiles_mask(x, tile), shape, attrs, tile, ("Tanh", torch.zeros(shape), 0.0, True),
-                       precision=precision, total=torch.zeros(shape))
+                       precision=precision, total=torch.zeros(shape), lists=lists)
     for precision in ("ieee", "tf32x3"):
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP}", lambda: layer(GPU_LAUNCH, precision)
+        yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP} pixel lists", lambda: layer(
+            GPU_LAUNCH, precision, LayerLists.allocate(shape, shape, tile))
     for positions, fetch, stages in (("loop", "marked", 3), ("unrolled", "marked", 3), ("flat", "marked", 3),
                                      ("flat", "window", 6)):
         yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch} stages {stages}", lambda: layer(
@@ -247,15 +249,19 @@ def compiled_layer_kernels(precision: str) -> dict:
         masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision)
         masked_conv(x, w, tiles_mask(x, tile), out_shape, attrs, tile, precision=precision, one_kernel=True)
         with launched_as(GPU_LAUNCH):
-            conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
-                      torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision)
+            for lists in (LayerLists.allocate(x.shape, out_shape, tile), None):  # (the layer kernel's last: strips)
+                conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
+                          torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision, lists=lists)
+                compiled.setdefault("_conv_gate_kernel on pixel lists", compiled["_conv_gate_kernel"])
     finally:
         JITFunction.run = run
     return compiled
 
 
-STRIP_KERNELS = ("_masked_conv_kernel", "_conv_gate_kernel")  # (a listed pixel's neighbour may be any pixel's:
-CONV_KERNELS = STRIP_KERNELS + ("_reach_conv_kernel",)          # only strips' loads can be read as contiguous)
+# the kernels whose loads are checked (a listed pixel's neighbour may be any pixel's: only strips' loads can be
+# read as contiguous), and those whose spills are
+STRIP_KERNELS = ("_masked_conv_kernel", "_conv_gate_kernel")
+CONV_KERNELS = STRIP_KERNELS + ("_reach_conv_kernel", "_conv_gate_kernel on pixel lists")
 
 
 def coalescing_problems(compiled: dict) -> list[str]:

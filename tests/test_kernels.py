@@ -906,15 +906,17 @@ def _layer_case(name: str, rng):
     return shape, attrs, w, (2, m, *out_hw), transposed
 
 
-@pytest.mark.parametrize("name, activity, op, gate, add, strip", [
+@pytest.mark.parametrize("name, activity, op, gate, add, strip, listed", [(*case, False) for case in [
     ("3x3", "random", "Relu", "element", False, 4), ("3x3", "none", "Relu", "element", True, 4),
     ("3x3", "all", "Sigmoid", "tile", False, 4), ("3x3", "one", None, "element", False, 4),
     ("5x5_stride2", "corner", "LeakyRelu", "element", False, 4), ("1x3_asym_pad", "random", "Tanh", "tile", True, 4),
     ("3x3_dilated", "random", None, "tile", False, 4), ("transposed_stride2", "random", "Relu", "element", False, 4),
     ("1x1", "all", "Relu", "element", False, 4), ("1x3_asym_pad", "random", "Relu", "tile", True, 1),
     ("5x5_stride2", "random", "Tanh", "element", False, 2), ("3x3_groups2", "random", "Relu", "element", False, 4),
-    ("3x3_depthwise_stride2", "one", "Sigmoid", "tile", False, 4)])
-def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip):
+    ("3x3_depthwise_stride2", "one", "Sigmoid", "tile", False, 4)]] + [
+    ("3x3", "random", "Relu", "element", True, 1, True), ("5x5_stride2", "all", "Tanh", "tile", False, 2, True),
+    ("transposed_stride2", "one", None, "element", False, 4, True)])
+def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip, listed):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
     and for the element gate the torch reference of the three. Run twice on the same state (the scale the
@@ -922,8 +924,9 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     with `skip` (the strips it reaches nowhere skipped, their rolling averages decayed lazily), the others
     without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's. `strip`: the
-    fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's)."""
-    from evconv.triton_kernels.conv_gate import LaunchShape, conv_gate, launched_as
+    fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's). `listed`: the
+    conv on pixel lists (LayerLists), blocks of 4 tiles (some across both images), products of 16 pixels."""
+    from evconv.triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
     state = [(rng.standard_normal(out_shape) * 2).astype(np.float32),  # accumulator, residual, rolling, scale
@@ -932,6 +935,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     skip = SkipState.zeros(TILE.grid(out_shape), DEVICE)
     out, out_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
                                                                         device=DEVICE)
+    lists = LayerLists.allocate(shape, out_shape, TILE, DEVICE) if listed else None
     for update in (False, True):  # the second call's k is the scale the first wrote
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
@@ -940,10 +944,10 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         unary = (op, fused[0], 0.1, update) if op else None
         keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                         device=DEVICE))
-        with launched_as(LaunchShape(strip=strip)):
+        with launched_as(LaunchShape(strip=strip, block_tiles=4, chunk=16)):
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
                             gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
-                            add=addend)
+                            add=addend, lists=lists)
         now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
         u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
         if add:
@@ -1009,12 +1013,14 @@ def test_conv_unary_equals_masked_conv_then_unary_increment(name, activities, op
         conv_unary(x_t, _t(w), in_mask, out_shape, attrs, TILE, None, transposed)
 
 
-def test_paired_conv_unary_equals_the_two_layers_apart():
+@pytest.mark.parametrize("listed", [False, True])
+def test_paired_conv_unary_equals_the_two_layers_apart(listed):
     """paired=: two layers on one x↑ (a ConvGRU's update and reset gates: conv -> Sigmoid each) in one launch,
     w holding both layers' weights: each layer's v↑, mask and updated accumulator as its own conv_unary
     call gives them, over calls in turn on the same buffers (random, none, one active); neither layer's
-    channels a multiple of the channel block (the first's padded by paired_weights)."""
-    from evconv.triton_kernels.conv_gate import conv_unary, paired_weights
+    channels a multiple of the channel block (the first's padded by paired_weights). `listed`: the paired
+    launch on pixel lists (u↑ of both layers' channels)."""
+    from evconv.triton_kernels.conv_gate import LayerLists, conv_unary, paired_weights
     rng = np.random.default_rng(12)
     shape, attrs = (1, 5, 9, 11), dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     widths = (TILE.channels + 2, 5)
@@ -1023,12 +1029,14 @@ def test_paired_conv_unary_equals_the_two_layers_apart():
     accs = [(rng.standard_normal(s) * 2).astype(np.float32) for s in shapes]
     paired, apart = ([[_t(a.copy()) for a in accs], [torch.full(s, 7.0, device=DEVICE) for s in shapes],
                       [_t(tiles.tile_mask(np.ones(s, np.float32), TILE)) for s in shapes]] for _ in range(2))
+    both = paired_weights(*map(_t, ws), TILE)
+    lists = LayerLists.allocate(shape, (1, both.shape[0], 9, 11), TILE, DEVICE) if listed else None
     for activity in ("random", "none", "one"):
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
         (acc, acc2), (out, out2), (mask, mask2) = paired
-        got = conv_unary(x_t, paired_weights(*map(_t, ws), TILE), in_mask, shapes[0], attrs, TILE,
-                         ("Sigmoid", acc, 0.0, True), out=out, mask=mask, paired=(out2, mask2, acc2))
+        got = conv_unary(x_t, both, in_mask, shapes[0], attrs, TILE, ("Sigmoid", acc, 0.0, True), out=out, mask=mask,
+                         paired=(out2, mask2, acc2), lists=lists)
         want = [conv_unary(x_t, _t(w), in_mask, s, attrs, TILE, ("Sigmoid", a, 0.0, True), out=o, mask=k)
                 for w, s, a, o, k in zip(ws, shapes, *apart)]
         assert got[0] is out
@@ -1083,12 +1091,14 @@ def test_product_sum_applies_its_factors_unary_ops(activity):
         product_sum_increment([Factor(u_t, fused[2], u_mask, unary=("Exp", fused[0], 0.0, True))] + three[1:], TILE)
 
 
-def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
+@pytest.mark.parametrize("listed", [False, True])
+def test_conv_unary_with_a_product_equals_the_layer_then_product_sum(listed):
     """product=: a ConvGRU's new state (1 - z)·h + z·n in its candidate layer's kernel (conv -> Tanh is n):
     y↑, its mask, the state's sum and every accumulator (the Tanh input's, 1 - z's, h's, z's, n's) as
     conv_unary then product_sum_increment give them, over calls in turn on the same buffers, where the conv
-    reaches tiles the other factors leave idle and the other way round (random, none, one, corner)."""
-    from evconv.triton_kernels.conv_gate import conv_unary
+    reaches tiles the other factors leave idle and the other way round (random, none, one, corner); `listed`:
+    the product's layer on pixel lists, the layer apart without."""
+    from evconv.triton_kernels.conv_gate import LayerLists, conv_unary
     rng = np.random.default_rng(13)
     shape, out_shape = (1, 5, 9, 11), (1, TILE.channels + 3, 9, 11)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
@@ -1098,6 +1108,7 @@ def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
     fused, apart = ([_t(a.copy()) for a in start] for _ in range(2))
     y, y_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32, device=DEVICE)
     v, v_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32, device=DEVICE)
+    lists = LayerLists.allocate(shape, out_shape, TILE, DEVICE) if listed else None
     for activity, moved in (("random", "one"), ("none", "corner"), ("one", "none"), ("corner", "random")):
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         z, h = ((rng.standard_normal(out_shape) * _activity(moved, out_shape, rng) * 0.1).astype(np.float32)
@@ -1109,7 +1120,7 @@ def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
             return [Factor(z_t, accs[1], z_mask, -1.0, True), Factor(h_t, accs[2], h_mask, 1.0, True),
                     Factor(z_t, accs[3], z_mask, 1.0, True), Factor(n, accs[4], n_mask, 1.0, True)]
         got = conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, ("Tanh", fused[0], 0.0, True), out=y, mask=y_mask,
-                         total=fused[5], product=factors(fused))
+                         total=fused[5], product=factors(fused), lists=lists)
         conv_unary(x_t, w, in_mask, out_shape, attrs, TILE, ("Tanh", apart[0], 0.0, True), out=v, mask=v_mask)
         want = product_sum_increment(factors(apart, v, v_mask), TILE, total=apart[5])
         assert got[0] is y
@@ -1124,7 +1135,7 @@ def test_conv_unary_with_a_product_equals_the_layer_then_product_sum():
 
 
 def test_conv_gate_refuses_what_it_cannot_run():
-    from evconv.triton_kernels.conv_gate import conv_gate
+    from evconv.triton_kernels.conv_gate import LayerLists, conv_gate
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     x, w = torch.ones(1, 3, 8, 8, device=DEVICE), torch.ones(5, 3, 3, 3, device=DEVICE)
     state = [torch.zeros(1, 5, 8, 8, device=DEVICE) for _ in range(2)] + [torch.ones(1, device=DEVICE)]
@@ -1139,13 +1150,25 @@ def test_conv_gate_refuses_what_it_cannot_run():
         conv_gate(x, w.half(), mask, (1, 5, 8, 8), attrs, TILE, *state, 0.1, 0.02)
     with pytest.raises(KernelInputError, match="'residual' has shape"):
         conv_gate(x, w, mask, (1, 5, 8, 8), attrs, TILE, torch.zeros(1, 5, 8, 7, device=DEVICE), *state[1:], 0.1, 0.02)
+    lists = LayerLists.allocate(x.shape, (1, 5, 8, 8), TILE, DEVICE)
+    with pytest.raises(KernelInputError, match=r"pixel lists for u \(1, 5, 8, 8\) .* the conv needs float32 "
+                                               r"\(1, 5, 7, 7\) and 1 input blocks"):
+        conv_gate(x, w, mask, (1, 5, 7, 7), {**attrs, "pads": (1, 1, 0, 0)}, TILE,
+                  *(torch.zeros(1, 5, 7, 7, device=DEVICE) for _ in range(2)), state[2], 0.1, 0.02, lists=lists)
+    depthwise = torch.ones(3, 1, 3, 3, device=DEVICE)
+    with pytest.raises(KernelInputError, match=r"pixel lists take a conv of group 1 \(got group 3\)"):
+        conv_gate(x, depthwise, mask, (1, 3, 8, 8), {**attrs, "group": 3}, TILE,
+                  *(torch.zeros(1, 3, 8, 8, device=DEVICE) for _ in range(2)), state[2], 0.1, 0.02,
+                  lists=LayerLists.allocate(x.shape, (1, 3, 8, 8), TILE, DEVICE))
+    with pytest.raises(KernelInputError, match="pixel lists keep a tile's pixels in 32 bits; a 8x8 tile has 64"):
+        LayerLists.allocate(x.shape, (1, 5, 8, 8), tiles.TileSpec(8, 8, 8))
 
 
 def test_bench_stack_ways_equal_the_dense_stack():
     """tools/bench_gpu (b)'s conv stack (three layers here, eight there), unfused (two-kernel and one-kernel
-    masked convs), fused (conv_gate) and fused
-    with float16 storage, equals the dense torch stack on increments with none, one, a corner, random and every tile active, one
-    after another on the same buffers (what a graph replay does)."""
+    masked convs), fused (conv_gate) and fused with float16 storage, equals the dense torch stack on
+    increments with none, one, a corner, random and every tile active, one after another on the same
+    buffers (what a graph replay does)."""
     import torch.nn.functional as F
 
     from evconv.tools.bench_gpu import stack_runs

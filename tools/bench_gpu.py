@@ -59,7 +59,7 @@ from ..executors.triton_incremental import PRECISIONS
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
-from ..triton_kernels.conv_gate import LaunchShape, conv_gate, conv_unary, launched_as
+from ..triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, conv_unary, launched_as
 from ..triton_kernels import _common
 from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
 from ..triton_kernels.masked_conv import STRIP, ConvBuffers, conv_mask, gemm_weights, masked_conv
@@ -227,8 +227,9 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     the increment buffer x, t_p 0: "unfused" (a sparsify kernel, then a masked conv's two kernels, each layer
     after the first; the masked convs on pixel lists, as the executor's; "unfused_one_kernel": each masked
     conv as one kernel), "fused" (each conv with the next layer's sparsifier as one conv_gate kernel, as the
-    executor's fast step runs a layer; the last conv masked alone) and "fused_fp16" (the same with y↑ after
-    the first layer stored as float16); the kernels' weights float32 in the executor's layout
+    executor's fast step runs a layer; the last conv masked alone), "fused_fp16" (the same with y↑ after
+    the first layer stored as float16) and "fused_lists", "fused_lists_fp16" (those with the layer kernels on
+    pixel lists, LayerLists, and the last conv as one kernel); the kernels' weights float32 in the executor's layout
     (gemm_weights). Every buffer is allocated here, once."""
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     n, c, h, wd = x.shape
@@ -255,7 +256,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             return y
         return run
 
-    def fused(storage):
+    def fused(storage, listed=False):
         ws = [gemm_weights(w) for w in weights]
         dot = FP32_DOT if storage == torch.float32 else "ieee"  # (the first layer's input stays fp32: x)
         state = [layer_state() for _ in weights[1:]]
@@ -263,6 +264,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
         masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
         scratch = [sparsify_scratch(device, n) for _ in weights[1:]]
         skip = [SkipState.zeros(grid, device) for _ in weights[1:]]
+        lists = [LayerLists.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device) if listed else None
+                 for i in range(len(weights) - 1)]
         last = ConvBuffers.allocate(shape, shape, TILE, device=device, pixels=True)
 
         def run():
@@ -270,12 +273,14 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             for i, w in enumerate(ws[:-1]):
                 y, mask = conv_gate(y, w, mask, shape, attrs, TILE, *state[i], 0.0, 0.02,
                                     precision=dot if i else FP32_DOT, out=outs[i], mask=masks[i], scratch=scratch[i],
-                                    skip=skip[i])
-            return masked_conv(y, ws[-1], mask, shape, attrs, TILE, precision=dot, buffers=last)[0]
+                                    skip=skip[i], lists=lists[i])
+            return masked_conv(y, ws[-1], mask, shape, attrs, TILE, precision=dot, buffers=last,
+                               one_kernel=listed)[0]
         return run
 
     return {"unfused": unfused(False), "unfused_one_kernel": unfused(True), "fused": fused(torch.float32),
-            "fused_fp16": fused(torch.float16)}
+            "fused_fp16": fused(torch.float16), "fused_lists": fused(torch.float32, True),
+            "fused_lists_fp16": fused(torch.float16, True)}
 
 
 def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
@@ -593,14 +598,23 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
 
 
 # (h): (label, launch shape, precision, with the sparsifier) of one 32 -> 32 3x3 layer kernel
-ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True), ("before", BEFORE, "fp32", True),
-                    ("marked", LaunchShape(fetch="marked"), "fp32", True),
-                    ("2 stages", LaunchShape(stages=2), "fp32", True),
-                    ("4 stages", LaunchShape(stages=4), "fp32", True),
-                    ("2 warps", LaunchShape(num_warps=2), "fp32", True), ("fp16", LaunchShape(), "fp16", True),
-                    ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True),
-                    ("fp16, fp16 weights", LaunchShape(), "fp16", True),
-                    ("no sparsifier", LaunchShape(), "fp32", False)]
+# (label, launch shape, precision, with the sparsifier, on pixel lists)
+ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", BEFORE, "fp32", True, False),
+                    ("marked", LaunchShape(fetch="marked"), "fp32", True, False),
+                    ("2 stages", LaunchShape(stages=2), "fp32", True, False),
+                    ("4 stages", LaunchShape(stages=4), "fp32", True, False),
+                    ("2 warps", LaunchShape(num_warps=2), "fp32", True, False),
+                    ("fp16", LaunchShape(), "fp16", True, False),
+                    ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True, False),
+                    ("fp16, fp16 weights", LaunchShape(), "fp16", True, False),
+                    ("no sparsifier", LaunchShape(), "fp32", False, False),
+                    ("pixel lists", LaunchShape(), "fp32", True, True),
+                    ("pixel lists, strips of 4", LaunchShape(strip=4), "fp32", True, True),
+                    ("pixel lists, blocks of 16", LaunchShape(block_tiles=16), "fp32", True, True),
+                    ("pixel lists, blocks of 4, chunks of 64", LaunchShape(block_tiles=4, chunk=64), "fp32", True, True),
+                    ("pixel lists, 8 warps", LaunchShape(num_warps=8), "fp32", True, True),
+                    ("pixel lists fp16", LaunchShape(), "fp16", True, True),
+                    ("pixel lists, no sparsifier", LaunchShape(), "fp32", False, True)]
 ANATOMY_ACTIVITY = {"none": 0.0, "one tile": None, "6%": 0.06, "all": 1.0}  # (None: the middle tile)
 ANATOMY_SIZES = [(128, 128), (260, 346)]  # DVS128's and DAVIS346's
 
@@ -625,11 +639,11 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
             x[..., h // 8 * 4:h // 8 * 4 + 4, wd // 8 * 4:wd // 8 * 4 + 4] = torch.randn(32, 4, 4, device="cuda")
         inputs[label] = x
     rows, firsts, size = [], {}, f"{h}x{wd}"
-    for label, launch, precision, gated in ANATOMY_VARIANTS:
+    for label, launch, precision, gated, listed in ANATOMY_VARIANTS:
         diffs = []
         storage, dot = PRECISIONS[precision]
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
-                   stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated)
+                   stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated, pixel_lists=listed)
         for activity, x in inputs.items():
             # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)
             ws = gemm_weights(w.half() if label.endswith("fp16 weights") else w)
@@ -638,14 +652,15 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
             out, out_mask = torch.zeros(shape, dtype=storage, device="cuda"), torch.zeros_like(mask)
             scale, scratch = torch.ones(1, device="cuda"), sparsify_scratch("cuda", 1)
             skip = SkipState.zeros(TILE.grid(shape), "cuda")
+            lists = LayerLists.allocate(shape, shape, TILE, "cuda") if listed else None
             with launched_as(launch):
                 if gated:
                     run = lambda: conv_gate(xs, ws, mask, shape, attrs, TILE, residual, rolling, scale, 0.1,  # noqa: E731
                                             0.02, ("Relu", acc, 0.0, True), precision=dot, out=out, mask=out_mask,
-                                            scratch=scratch, skip=skip)
+                                            scratch=scratch, skip=skip, lists=lists)
                 else:
                     run = lambda: conv_unary(xs, ws, mask, shape, attrs, TILE, ("Relu", acc, 0.0, True),  # noqa: E731
-                                             precision=dot, out=out, mask=out_mask)
+                                             precision=dot, out=out, mask=out_mask, lists=lists)
                 run()
                 if gated:  # y↑ of the first call, against the first variant's
                     first = firsts.setdefault(activity, out.float().clone())
@@ -655,14 +670,15 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
             row["rel_diff"] = max(diffs)
         rows.append(row)
         print(row, flush=True)
-    row = dict(size=size, variant="masked conv (2 kernels, pixel lists)", precision="fp32", fetch="marked",
-               positions="flat", stages=3)
-    for activity, x in inputs.items():
-        buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda", pixels=True)
-        mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
-        row[f"{activity}_ms"] = _ms(lambda: masked_conv(x, ws, mask, shape, attrs, TILE, precision=FP32_DOT,
-                                                        buffers=buffers), rep=50)
-    rows.append(row)
+    for one_kernel in (False, True):
+        row = dict(size=size, variant=f"masked conv ({'1 kernel' if one_kernel else '2 kernels'}, pixel lists)",
+                   precision="fp32", fetch="marked", positions="flat", stages=3)
+        for activity, x in inputs.items():
+            buffers = ConvBuffers.allocate(shape, shape, TILE, device="cuda", pixels=True)
+            mask, ws = torch_tile_mask(x, TILE), gemm_weights(w)
+            row[f"{activity}_ms"] = _ms(lambda: masked_conv(x, ws, mask, shape, attrs, TILE, precision=FP32_DOT,
+                                                            buffers=buffers, one_kernel=one_kernel), rep=50)
+        rows.append(row)
     dense_ms, dense_kind = best_cudnn(inputs["all"], w)
     rows.append(dict(size=size, variant=f"cuDNN conv ({dense_kind})",
                      **{f"{a}_ms": dense_ms for a in ANATOMY_ACTIVITY}))
@@ -809,7 +825,8 @@ PARTS = [
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
      ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
-     + [f"{way}_{what}" for way in ("unfused", "unfused_one_kernel", "fused", "fused_fp16")
+     + [f"{way}_{what}" for way in ("unfused", "unfused_one_kernel", "fused", "fused_fp16", "fused_lists",
+                                    "fused_lists_fp16")
         for what in ("ms", "speedup", "rel_err")]),
     ("c", "firenet", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, 1, args.compile,
                                                           args.only),
@@ -837,7 +854,7 @@ PARTS = [
       "error"]),
     ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(),
      "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier) by input activity",
-     ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier"]
+     ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier", "pixel_lists"]
      + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
     ("i", "elementwise", lambda fixtures, args: bench_elementwise(),
      "## (i) the elementwise kernels (32 channels, fp32) by launch shape, all tiles active and none",

@@ -30,9 +30,9 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (PROGRAMS_PER_SM, STORAGE, STRIP, _geometry, _groups, _programs, block_product, block_reach,
-                          check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
-                          weight_strides)
+from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit, _geometry, _groups,
+                          _list_pixels, _listed_pixels, _programs, block_product, block_reach, check_product,
+                          check_weights, dot_widths, fed_by, gemm_weights, grouped_product, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -55,9 +55,14 @@ class LaunchShape:
     positions: str = "flat"  # the kernel positions' loop (block_product's POSITIONS)
     fetch: str = "window"  # which input pixels the product loads (block_product's FETCH)
     stages: int = 3  # the product loop's pipeline depth (block_product's STAGES)
+    block_tiles: int = 8  # with pixel lists (LayerLists): output tiles a program's block (at least a strip)
+    chunk: int = 128  # with pixel lists: listed pixels a product takes
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
+        if self.chunk < 16 or self.chunk & (self.chunk - 1) or self.block_tiles < 1:
+            raise KernelInputError(f"LaunchShape: chunk {self.chunk} (a power of two, 16 or more) and block_tiles "
+                                   f"{self.block_tiles} (1 or more)")
 
     def strip_on(self, device: torch.device) -> int:
         return self.strip or (GPU_STRIP if device.type == "cuda" else STRIP)
@@ -85,6 +90,8 @@ def _conv_gate_kernel(
     # PRODUCT: a·b + c·v↑'s layer (factors' increments, accumulators, masks; v's accumulator), out_ptr its y↑
     pa_ptr, pa_acc_ptr, pa_mask_ptr, pb_ptr, pb_acc_ptr, pb_mask_ptr, pc_ptr, pc_acc_ptr, pc_mask_ptr, pd_acc_ptr,
     pa_sign, pb_sign, pc_sign,
+    # LISTED: the block's pixel list, each tile's reached pixels (bits), each input block's reach, u↑ (float32)
+    work_ptr, bits_ptr, reach_ptr, u_ptr,
     # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
     N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST, CG, MG,
     # geometry, weight strides
@@ -98,9 +105,11 @@ def _conv_gate_kernel(
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
-    FETCH: tl.constexpr, STAGES: tl.constexpr,
+    FETCH: tl.constexpr, STAGES: tl.constexpr, LISTED: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
 ):
-    # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns)
+    # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns);
+    # LISTED: strips i * BLOCK_S.. (a block), whose reached pixels it lists and convolves CHUNK at a time
+    # first, into u↑, then reads back (after a barrier: u↑ never leaves the L2) for each strip's epilogue
     ocb = tl.program_id(1)
     p = tl.arange(0, TILE_H * STRIP * TILE_W)  # a strip's pixels, row-major
     j = tl.arange(0, BLOCK_C)
@@ -113,37 +122,51 @@ def _conv_gate_kernel(
             out_block, out_channels, out_blocks = ocb - SPLIT, M - SPLIT * CHANNELS, OCB - SPLIT
         else:
             out_channels, out_blocks = FIRST, SPLIT
+    if LISTED:
+        first, last, stride = tl.program_id(0) * BLOCK_S, tl.minimum((tl.program_id(0) + 1) * BLOCK_S, N * OTH * OTS), 1
+        _conv_listed(x_ptr, w_ptr, in_mask_ptr, work_ptr, bits_ptr, reach_ptr, u_ptr, ocb, m, m_ok, C, H, W, M, HO,
+                     WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, N * OTH * OTS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
+                     TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, TRANSPOSED, PRECISION, STRIP, BLOCK_S, CHUNK,
+                     POSITIONS, FETCH, STAGES)
+    else:
+        first, last, stride = tl.program_id(0), N * OTH * OTS, tl.num_programs(0)
     # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
-    row = tl.program_id(0) // (OTH * OTS)
+    row = first // (OTH * OTS)
     row_sum = 0.0
     step = tl.load(step_ptr)
-    for s in range(tl.program_id(0), N * OTH * OTS, tl.num_programs(0)):
+    for s in range(first, last, stride):
         ts = s % OTS
         th = (s // OTS) % OTH
         n = s // (OTS * OTH)
         oy = th * TILE_H + p // (TILE_W * STRIP)
         ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
         pixel_inside = (oy < HO) & (ox < WO)
-        product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
-        reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
-        if GROUPED:  # the input blocks that feed this output block
-            lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
+        if LISTED:  # the strip's reached pixels (their tiles' bits) and their u↑
+            bits = tl.load(bits_ptr + s * STRIP + p % (TILE_W * STRIP) // TILE_W, mask=pixel_inside, other=0)
+            reached = (bits >> ((oy % TILE_H) * TILE_W + ox % TILE_W)) & 1
+            product = tl.load(u_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None],
+                              mask=(reached != 0)[:, None] & m_ok[None, :], other=0.0)
         else:
-            lo, hi = 0, CB - 1
-        for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
-            block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW,
-                                KH, KW, TILE_H, TILE_W, TRANSPOSED)
-            if tl.max(block, axis=0) != 0:
-                reached = reached | block
-                if not GROUPED:
-                    product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok,
-                                            C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
-                                            KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION,
-                                            POSITIONS, FETCH, STAGES, False)
-        if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
-            product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W,
-                                       CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
-                                       KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
+            product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
+            reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
+            if GROUPED:  # the input blocks that feed this output block
+                lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
+            else:
+                lo, hi = 0, CB - 1
+            for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
+                block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH,
+                                    DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+                if tl.max(block, axis=0) != 0:
+                    reached = reached | block
+                    if not GROUPED:
+                        product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m,
+                                                m_ok, C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M,
+                                                WS_KH, WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
+                                                TRANSPOSED, PRECISION, POSITIONS, FETCH, STAGES, False)
+            if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
+                product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H,
+                                          W, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH,
+                                          WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
         offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
                                            CHANNELS, STRIP)
         units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
@@ -207,11 +230,37 @@ def _conv_gate_kernel(
         finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
+@triton.jit
+def _conv_listed(x_ptr, w_ptr, in_mask_ptr, work_ptr, bits_ptr, reach_ptr, u_ptr, ocb, m, m_ok, C, H, W, M, HO, WO,
+                 CB, ITH, ITW, OCB, OTH, OTW, OTS, STRIPS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr,
+                 KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
+                 BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr,
+                 PRECISION: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
+                 POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr):
+    """A LISTED layer program's block: the pixels x↑'s mask reaches (each tile's as bits, `bits`), listed in
+    the program's own slots of `work` and convolved CHUNK at a time into u↑ (float32 (N, M, HO, WO)), with a
+    barrier after the list and after u↑ (every output block's program of a block writes the same list)."""
+    n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
+    reached = _blocks_reach(in_mask_ptr, reach_ptr, 0, CB - 1, n, th, tw, tile_ok, oy, ox, inside, H, W, CB, ITH, ITW,
+                            OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
+    listed = _list_pixels(bits_ptr, work_ptr, work_ptr, reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, True, False)
+    tl.debug_barrier()  # (the list's stores seen by every thread of the program)
+    slots = work_ptr + tl.program_id(0) * BLOCK_S * STRIP * TILE_H * TILE_W
+    c = tl.arange(0, CHUNK)
+    for i in range(0, tl.cdiv(listed, CHUNK)):
+        entry, image, py, px, exists = _listed_pixels(slots, i * CHUNK + c, listed, OTH, OTS, TILE_H, TILE_W, STRIP)
+        _conv_unit(x_ptr, w_ptr, u_ptr, in_mask_ptr, in_mask_ptr, reach_ptr, entry, image, py, px, exists, ocb, m,
+                   m_ok, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, C, M, SH, SW, PT, PL, DH, DW, WS_C, 0, WS_M, WS_KH,
+                   WS_KW, M * HO * WO, HO * WO, WO, 1, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C,
+                   TRANSPOSED, PRECISION, CHUNK, False, POSITIONS, FETCH, STAGES, False)
+    tl.debug_barrier()  # (u↑ seen by every thread)
+
+
 def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile,
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
               out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
-              skip=None, add=None):
+              skip=None, add=None, lists: LayerLists | None = None):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
@@ -223,7 +272,8 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     (a↑ float32 of `out_shape`, its mask): a residual Add's other increment, added to the conv's before f.
     x↑ is zero where `in_mask` leaves a pixel unmarked (every kernel's output is): the layer kernels' default
     fetch loads the whole receptive field of a reached strip (`LaunchShape(fetch="marked")` loads only the
-    marked pixels, for a mask that marks less than x↑ holds)."""
+    marked pixels, for a mask that marks less than x↑ holds). `lists` (LayerLists.allocate, group 1): the
+    conv on pixel lists, a block of LaunchShape.block_tiles tiles a program."""
     if gate not in GATES:
         raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     n = x.shape[0]
@@ -237,13 +287,13 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)
     return _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
                    rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, done, lazy),
-                   keep=keep, every_strip=skip is None, add=add)
+                   keep=keep, every_strip=skip is None, add=add, lists=lists)
 
 
 def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, unary,
                transposed: bool = False, precision: str = "ieee", out: torch.Tensor | None = None,
                mask: torch.Tensor | None = None, total: torch.Tensor | None = None, add=None, paired=None,
-               product: tuple[Factor, Factor, Factor, Factor] | None = None):
+               product: tuple[Factor, Factor, Factor, Factor] | None = None, lists: LayerLists | None = None):
     """A layer with no sparsifier after it (a graph output's: conv -> Tanh -> flow): (v↑, its mask), f's
     increment of conv(x↑, w) on the tiles the conv reaches, as masked_conv then unary_increment give them, in
     one pass; x↑, w, in_mask, `unary` as conv_gate's (None: v↑ is the conv's increment). The strips the conv
@@ -255,7 +305,8 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
     unary op (acc2 the second's accumulator, updated if the first's is); no total nor add. `product` = four
     Factors a, b, c, d: the layer's v↑ is d's increment (d.inc and d.mask are not read), and the result is
     y↑ = the increment of a·b + c·d and its mask (the OR of the factors'), as product_sum_increment gives it
-    after this layer's kernel (`total` then y's sum); v↑ is not stored."""
+    after this layer's kernel (`total` then y's sum); v↑ is not stored. `lists` as conv_gate's (paired: u↑
+    of both layers' outputs, w's)."""
     if unary is None and total is None and add is None:
         raise KernelInputError("conv_unary: no unary op, output sum nor Add given (a conv alone is masked_conv)")
     out = torch.zeros(out_shape, device=x.device) if out is None else out
@@ -279,11 +330,11 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
         check_tensors("conv_unary", out2=out2, acc2=acc2, shape=second)
         check_tensors("conv_unary", dtype=torch.int32, mask2=mask2, shape=tile.grid(second))
     return _launch("conv_unary", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
-                   add=add, total=total, paired=paired, product=product)
+                   add=add, total=total, paired=paired, product=product, lists=lists)
 
 
 def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask, rule=None,
-            keep=None, every_strip=False, add=None, total=None, paired=None, product=None):
+            keep=None, every_strip=False, add=None, total=None, paired=None, product=None, lists=None):
     """Checks what both launchers take and runs the kernel: with the sparsifier's `rule` = (residual,
     rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, done counter, SkipState), or
     none (out, mask are v↑'s); `paired` (checked by conv_unary): the second layer's (out2, mask2, acc2),
@@ -334,11 +385,20 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
     strip = LAUNCH.strip_on(x.device)
     ots = triton.cdiv(otw, strip)
-    _conv_gate_kernel[(min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm)), ocb)](
+    block_s, listed = max(1, LAUNCH.block_tiles // strip), lists is not None
+    if listed:
+        if group > 1:
+            raise KernelInputError(f"{kernel}: pixel lists take a conv of group 1 (got group {group})")
+        lists.check(kernel, x.shape, (n, m, *out_shape[2:]), tile, strip)
+        programs = triton.cdiv(n * oth * ots, block_s)
+    else:
+        programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
+        lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
+    _conv_gate_kernel[(programs, ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
-        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
+        lists.work, lists.bits, lists.reach, lists.u, n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1], cg, mg,
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
@@ -349,9 +409,46 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
-        POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, num_warps=LAUNCH.num_warps,
+        POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
+        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, num_warps=LAUNCH.num_warps,
     )
     return out, mask
+
+
+@dataclass
+class LayerLists:
+    """What a layer kernel on pixel lists keeps, allocated once (`lists=` of conv_gate and conv_unary): each
+    program's block of output tiles lists the pixels x↑'s mask reaches, convolves them a chunk at a time
+    into `u` and runs the epilogue on its strips from there (the strips' loop computes no product, and a
+    block's reached pixels fill the tensor cores' rows whatever tiles they lie in)."""
+    work: torch.Tensor  # int32 (slots,): the listed pixels, a program's from the slot of its block's first pixel
+    bits: torch.Tensor  # int32 (tiles,): each output tile's reached pixels as bits (PIXEL_LIST_BITS)
+    reach: torch.Tensor  # int32 (N, CB, OTH, OTW): 1 where input channel block cb reaches the output tile
+    u: torch.Tensor  # float32 (N, M, HO, WO), M the conv's outputs (a paired layer's both): the conv's u↑
+
+    @classmethod
+    def allocate(cls, in_shape, conv_shape, tile, device="cpu"):
+        """For a conv from `in_shape` to `conv_shape` (N, all its outputs, HO, WO), in strips up to 16 tiles."""
+        if tile.height * tile.width > PIXEL_LIST_BITS:
+            raise KernelInputError(f"LayerLists: pixel lists keep a tile's pixels in {PIXEL_LIST_BITS} bits; a "
+                                   f"{tile.height}x{tile.width} tile has {tile.height * tile.width}")
+        n, _, oth, otw = tile.grid(conv_shape)
+        tiles = n * oth * triton.cdiv(otw, LIST_STRIPS) * LIST_STRIPS
+        grid = dict(dtype=torch.int32, device=device)
+        return cls(torch.zeros(tiles * tile.height * tile.width, **grid), torch.zeros(tiles, **grid),
+                   torch.zeros((n, tile.grid(in_shape)[1], oth, otw), **grid),
+                   torch.zeros(conv_shape, dtype=torch.float32, device=device))
+
+    def check(self, kernel, in_shape, conv_shape, tile, strip):
+        n, _, oth, otw = tile.grid(conv_shape)
+        if (strip > LIST_STRIPS or tuple(self.u.shape) != tuple(conv_shape) or self.u.dtype != torch.float32
+                or tuple(self.reach.shape) != (n, tile.grid(in_shape)[1], oth, otw)):
+            raise KernelInputError(f"{kernel}: pixel lists for u {tuple(self.u.shape)} and reach {tuple(self.reach.shape)}"
+                                   f"; the conv needs float32 {tuple(conv_shape)} and {tile.grid(in_shape)[1]} input "
+                                   f"blocks, in strips up to {LIST_STRIPS} tiles (got {strip})")
+
+
+LIST_STRIPS = 16  # the longest strip LayerLists take
 
 
 def paired_weights(w: torch.Tensor, w2: torch.Tensor, tile) -> torch.Tensor:

@@ -257,7 +257,8 @@ def _conv_mask_kernel(
                                               TILE_W, TRANSPOSED)
     # the conv's work list: the units (strips, or pixels) reached now (compute) or written last call (store zeros)
     if LIST and PIXELS:
-        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, False)
+        _list_pixels(written_ptr, count_ptr, work_ptr, any_reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, False,
+                     True)
     elif LIST:
         s = tl.program_id(0) * BLOCK_S + tl.arange(0, BLOCK_S)
         strip_reached = tl.max(tl.reshape((any_bits != 0).to(tl.int32), (BLOCK_S, STRIP)), axis=1)
@@ -291,18 +292,19 @@ def _bit_count(bits):
 
 @triton.jit
 def _list_pixels(written_ptr, count_ptr, work_ptr, reached, tile_ok, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                 TILES: tl.constexpr, OWN: tl.constexpr):
+                 TILES: tl.constexpr, OWN: tl.constexpr, CLEAR: tl.constexpr):
     """The pixel form of _list_units for a program's TILES tiles (reached: tiles x pixels, 0 outside the
     output, as block_reach leaves it): a pixel's unit is
     its tile's place in the strips' order then its place in the tile (bit py * TILE_W + px); `written` keeps
     each tile's stored pixels as one bitmap, the list's room is a scan over tiles of their pixels' counts,
     and a pixel's entry goes at its tile's room plus the listed pixels before it in the tile (on an H100 a
     scan over a program's 1024 pixels was most of an idle 720x1280 conv). OWN: the program's list is its own,
-    from the slot of its first pixel (no count); returns the pixels it listed."""
+    from the slot of its first pixel (no count); CLEAR: the pixels written last call are listed too (to be
+    cleared; else `written` is only this call's reach); returns the pixels it listed."""
     bit = tl.arange(0, TILE_H)[None, :, None] * TILE_W + tl.arange(0, TILE_W)[None, None, :]
     now = tl.sum(tl.sum(tl.where(reached != 0, 1 << bit, 0), axis=2), axis=1)
     tile = tl.program_id(0) * TILES + tl.arange(0, TILES)
-    listed = now | tl.load(written_ptr + tile, mask=tile_ok, other=0)
+    listed = now | tl.load(written_ptr + tile, mask=tile_ok & CLEAR, other=0)
     tl.store(written_ptr + tile, now, mask=tile_ok)
     counts = _bit_count(listed)
     total = tl.sum(counts, axis=0)
@@ -347,15 +349,15 @@ def _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry,
                C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
                YS_N, YS_C, YS_H, YS_W, KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr,
                TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr, K_STEP: tl.constexpr,
-               BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr, STRIP: tl.constexpr,
+               BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr, PRECISION: tl.constexpr, UNIT: tl.constexpr,
                GROUPED: tl.constexpr, POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr,
                NHWC: tl.constexpr):
-    """y↑ of one unit of work (a strip's pixels, or listed pixels (n, oy, ox) where `inside`), output channels
-    m (grouped: output channel block ocb's): the conv where its entry says reached, else zeros (a unit listed
-    only because the previous call wrote it)."""
+    """y↑ of one unit of work of UNIT pixels (a strip's, or listed pixels (n, oy, ox) where `inside`), output
+    channels m (grouped: output channel block ocb's): the conv where its entry says reached, else zeros (a unit
+    listed only because the previous call wrote it)."""
     live = inside & ((entry + tl.zeros_like(oy)) % 2 != 0)
     tiles = (oy // TILE_H) * OTW + ox // TILE_W  # each pixel's output tile in its image
-    acc = tl.zeros((TILE_H * TILE_W * STRIP, BLOCK_M), tl.float32)
+    acc = tl.zeros((UNIT, BLOCK_M), tl.float32)
     if GROUPED:  # this block's pixels that its own input blocks reach
         block_tiles = tl.load(out_mask_ptr + (n * OCB + ocb) * OTH * OTW + tiles, mask=live, other=0)
         if tl.max(block_tiles, axis=0) != 0:
@@ -409,7 +411,8 @@ def _masked_conv_kernel(
         _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, n, oy, ox, inside,
                    tl.program_id(1), m, m_ok, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, CG, MG, SH, SW, PT, PL, DH, DW,
                    WS_C, WS_G, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K,
-                   K_STEP, BLOCK_M, TRANSPOSED, PRECISION, STRIP, GROUPED, POSITIONS, FETCH, STAGES, NHWC)
+                   K_STEP, BLOCK_M, TRANSPOSED, PRECISION, TILE_H * TILE_W * STRIP, GROUPED, POSITIONS, FETCH, STAGES,
+                   NHWC)
     # every program read the count before it counts itself done, so the last one may reset the list
     if tl.atomic_add(count_ptr + 1, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:  # count[1]: done
         tl.store(count_ptr, 0)
@@ -435,7 +438,8 @@ def _reach_conv_kernel(
     n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
     reached, _ = _reach_of_all(in_mask_ptr, out_mask_ptr, reach_ptr, n, th, tw, tile_ok, oy, ox, inside, H, W, CB,
                                ITH, ITW, OCB, OTH, OTW, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-    listed = _list_pixels(written_ptr, work_ptr, work_ptr, reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, True)
+    listed = _list_pixels(written_ptr, work_ptr, work_ptr, reached, tile_ok, TILE_H, TILE_W, BLOCK_S * STRIP, True,
+                          True)
     tl.debug_barrier()  # (the list's stores seen by every thread of the program)
     first = tl.program_id(0) * BLOCK_S * STRIP * TILE_H * TILE_W
     p = tl.arange(0, TILE_H * TILE_W * STRIP)
@@ -447,7 +451,7 @@ def _reach_conv_kernel(
             _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, image, py, px, exists, 0, m,
                        m < M, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, C, M, SH, SW, PT, PL, DH, DW, WS_C, 0, WS_M,
                        WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
-                       BLOCK_M, TRANSPOSED, PRECISION, STRIP, False, POSITIONS, FETCH, STAGES, NHWC)
+                       BLOCK_M, TRANSPOSED, PRECISION, TILE_H * TILE_W * STRIP, False, POSITIONS, FETCH, STAGES, NHWC)
 
 
 # The K of each tl.dot over a float32 channel block in these precisions: a whole 32-channel block spilled
