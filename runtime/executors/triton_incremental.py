@@ -25,7 +25,7 @@ from ..errors import EvconvError
 from ..ir import Graph, Node
 from . import numpy_ref, torch_ref
 from ..rules import MaskRule
-from ..triton_kernels.conv_gate import conv_gate, conv_unary, paired_weights
+from ..triton_kernels.conv_gate import LayerLists, conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import PIXEL_LIST_BITS, ConvBuffers, gemm_weights, masked_conv
@@ -223,6 +223,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._pair_weights = {first: paired_weights(self._conv_weight(self._layers[first].conv),
                                                     self._conv_weight(second.conv), spec)
                               for first, second in self._pairs.items()}
+        # a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time, where its tile's pixels
+        # fit the lists' bitmaps (group 1); a pair's kernel its own (u↑ of both layers)
+        listed = {name: graph.values[layer.conv.outputs[0]].shape for name, layer in self._layers.items()
+                  if pixels and layer.conv.attrs.get("group", 1) == 1}
+        self._layer_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape, shape,
+                                                       spec, self.device) for name, shape in listed.items()}
+        self._pair_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape,
+                                                      (shape[0], self._pair_weights[name].shape[0], *shape[2:]), spec,
+                                                      self.device)
+                            for name, shape in listed.items() if name in self._pair_weights}
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
         # conv of their weights stacked at the first's turn ({first: all of them}; its y↑ split by channels)
         self._siblings = _dense_siblings(graph, convs)
@@ -676,7 +686,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         out = self._product_out[group.add.name]
         y, mask = conv_unary(x.contiguous(), self._conv_weight(layer.conv), in_mask, self.graph.values[name].shape,
                              layer.conv.attrs, self.spec, self._unary_args(layer.unary), layer.conv.op == "ConvTranspose",
-                             self._dot_precision, out["out"], out["out_mask"], total=total, product=factors)
+                             self._dot_precision, out["out"], out["out_mask"], total=total, product=factors,
+                             lists=self._layer_lists.get(layer.conv.name))
         return [y], [mask], lambda: 0
 
     def _unary_in_product(self, unary) -> bool:
@@ -894,15 +905,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if node is None:
             if self._pair_fused(self._second_of.get(conv.name)):  # its kernel ran at the first layer's turn
                 return [kept[0]], [kept[1]], lambda: 0
-            paired = None
+            paired, lists = None, self._layer_lists.get(conv.name)
             if self._pair_fused(conv.name):
                 second = self._pairs[conv.name]
-                w = self._pair_weights[conv.name]
+                w, lists = self._pair_weights[conv.name], self._pair_lists.get(conv.name)
                 paired = (*self._kept[second.conv.name], self.state[("accumulator", second.unary.inputs[0])])
             result = layer.result.outputs[0]
             total = self.state[("output_sum", result)] if summed else None
             v, v_mask = conv_unary(x, w, in_mask, self.graph.values[result].shape, conv.attrs, self.spec,
-                                   fused, transposed, self._dot_precision, *kept, total=total, add=add, paired=paired)
+                                   fused, transposed, self._dot_precision, *kept, total=total, add=add, paired=paired,
+                                   lists=lists)
             return [v], [v_mask], lambda: 0
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
@@ -910,7 +922,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             x, w, in_mask, self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
             node.attrs["threshold"], ROLLING_WEIGHT, fused, transposed, self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
-            skip=self._skip(name), add=add)
+            skip=self._skip(name), add=add, lists=self._layer_lists.get(conv.name))
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
