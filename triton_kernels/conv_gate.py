@@ -17,7 +17,10 @@ the conv's product, the increment and the rule run on the strips it reaches or a
 (with `skip`, the rolling averages of the others decay lazily, sparsify.py; without, on every strip), the
 others only clear what the last call left set. No
 conv-mask kernel, no work list, u↑ never stored: one launch where the unfused layer takes three or four
-(conv mask, conv, [unary,] sparsify), and no full-tensor pass.
+(conv mask, conv, [unary,] sparsify), and no full-tensor pass. With pixel lists (`lists=`, LayerLists) a
+program takes a block of strips instead: it lists the block's reached pixels, convolves them a chunk at a
+time (the tensor cores' rows filled with reached pixels of any of the block's tiles, not a strip's 16
+whether reached or not) into u↑, and after a barrier runs each strip's epilogue on u↑ read back.
 """
 from __future__ import annotations
 

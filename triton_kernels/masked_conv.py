@@ -1,6 +1,6 @@
 """Masked tile convolution (and transposed convolution) of an increment, driven by its tile mask.
 
-Two kernels (the NumPy specification is `masked_conv` / `masked_conv_transpose` in
+Two kernels, or one (the NumPy specification is `masked_conv` / `masked_conv_transpose` in
 runtime/executors/numpy_incremental.py):
 - `_conv_mask_kernel`, a block of output tiles per program, reads only the input mask: a pixel may be
   non-zero where its row and column bits are set; an output pixel is reached when its receptive field meets
@@ -13,6 +13,9 @@ runtime/executors/numpy_incremental.py):
   that reach it and, for each kernel position, loads only the marked pixels (conditioned fetch); a unit
   listed only because the previous call wrote it stores zeros. Pixel lists compute only the pixels a halo
   reaches: a 3x3 conv of one active 4x4 tile reaches 36 pixels, in 9 tiles (144 pixels) or 3 strips of 4.
+- `_reach_conv_kernel`, both in one launch (pixel lists, group 1; `masked_conv(one_kernel=True)`): a program
+  computes its block's reach, lists the block's pixels in its own part of the work list, and after a
+  barrier convolves them, so no second launch, no shared count and no idle pass of a persistent grid.
 The transposed convolution gathers: output o takes input i = (o + pad - k * dilation) / stride where that
 divides. A grouped (or depthwise) conv gives each output channel block the mask of the input blocks of its
 groups (`fed_by`), and its conv program, one output block, sums each output's group channels without
