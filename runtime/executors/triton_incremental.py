@@ -225,8 +225,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                               for first, second in self._pairs.items()}
         # a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time, where its tile's pixels
         # fit the lists' bitmaps (group 1); a pair's kernel its own (u↑ of both layers)
-        listed = {name: graph.values[layer.conv.outputs[0]].shape for name, layer in self._layers.items()
-                  if pixels and layer.conv.attrs.get("group", 1) == 1}
+        listed = {name: shape for name, layer in self._layers.items()
+                  for shape in [graph.values[layer.conv.outputs[0]].shape]
+                  if pixels and len(shape) == 4 and layer.conv.attrs.get("group", 1) == 1}
         self._layer_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape, shape,
                                                        spec, self.device) for name, shape in listed.items()}
         self._pair_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape,
