@@ -33,9 +33,10 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
-from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit, _geometry, _groups,
-                          _list_pixels, _listed_pixels, _programs, block_product, block_reach, check_product,
-                          check_weights, dot_widths, fed_by, gemm_weights, grouped_product, weight_strides)
+from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
+                          _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
+                          check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
+                          weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -126,11 +127,12 @@ def _conv_gate_kernel(
         else:
             out_channels, out_blocks = FIRST, SPLIT
     if LISTED:
-        first, last, stride = tl.program_id(0) * BLOCK_S, tl.minimum((tl.program_id(0) + 1) * BLOCK_S, N * OTH * OTS), 1
+        first = tl.program_id(0) * BLOCK_S
+        last, stride = tl.minimum(first + BLOCK_S, N * OTH * OTS), 1
         _conv_listed(x_ptr, w_ptr, in_mask_ptr, work_ptr, bits_ptr, reach_ptr, u_ptr, ocb, m, m_ok, C, H, W, M, HO,
-                     WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, N * OTH * OTS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
-                     TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, TRANSPOSED, PRECISION, STRIP, BLOCK_S, CHUNK,
-                     POSITIONS, FETCH, STAGES)
+                     WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, N * OTH * OTS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH,
+                     WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, TRANSPOSED, PRECISION, STRIP,
+                     BLOCK_S, CHUNK, POSITIONS, FETCH, STAGES)
     else:
         first, last, stride = tl.program_id(0), N * OTH * OTS, tl.num_programs(0)
     # a program's strips come in batch-row order: one atomic per row it visits for the row's sum of squares
@@ -235,8 +237,8 @@ def _conv_gate_kernel(
 
 @triton.jit
 def _conv_listed(x_ptr, w_ptr, in_mask_ptr, work_ptr, bits_ptr, reach_ptr, u_ptr, ocb, m, m_ok, C, H, W, M, HO, WO,
-                 CB, ITH, ITW, OCB, OTH, OTW, OTS, STRIPS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH: tl.constexpr,
-                 KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
+                 CB, ITH, ITW, OCB, OTH, OTW, OTS, STRIPS, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW,
+                 KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
                  BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr,
                  PRECISION: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
                  POSITIONS: tl.constexpr, FETCH: tl.constexpr, STAGES: tl.constexpr):
@@ -401,7 +403,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
-        lists.work, lists.bits, lists.reach, lists.u, n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
+        lists.work, lists.bits, lists.reach, lists.u,
+        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
         out_shape[1], cg, mg,
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
@@ -446,8 +449,8 @@ class LayerLists:
         n, _, oth, otw = tile.grid(conv_shape)
         if (strip > LIST_STRIPS or tuple(self.u.shape) != tuple(conv_shape) or self.u.dtype != torch.float32
                 or tuple(self.reach.shape) != (n, tile.grid(in_shape)[1], oth, otw)):
-            raise KernelInputError(f"{kernel}: pixel lists for u {tuple(self.u.shape)} and reach {tuple(self.reach.shape)}"
-                                   f"; the conv needs float32 {tuple(conv_shape)} and {tile.grid(in_shape)[1]} input "
+            raise KernelInputError(f"{kernel}: pixel lists for u {tuple(self.u.shape)} and reach "
+                                   f"{tuple(self.reach.shape)}; the conv needs float32 {tuple(conv_shape)} and {tile.grid(in_shape)[1]} input "
                                    f"blocks, in strips up to {LIST_STRIPS} tiles (got {strip})")
 
 
