@@ -1213,11 +1213,11 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
         next(session.run_events(iter([(np.zeros((1, 5, 3, 3), np.float32),) * 2])))
 
 
-@pytest.mark.parametrize("gate,threshold,tol,precision,fast,fetch", [
-    ("element", 0.0, 1e-5, "fp32", False, "marked"), ("element", 0.1, 1e-3, "fp32", False, "marked"),
-    ("tile", 0.3, 1e-3, "fp32", True, "marked"), ("element", 0.0, 1e-5, "fp32", True, "window"),
-    ("element", 0.0, 1e-3, "fp16", False, "marked")])
-def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast, fetch):
+@pytest.mark.parametrize("gate,threshold,tol,precision,fast,fetch,lists", [
+    ("element", 0.0, 1e-5, "fp32", False, "marked", False), ("element", 0.1, 1e-3, "fp32", False, "marked", False),
+    ("tile", 0.3, 1e-3, "fp32", True, "marked", False), ("element", 0.0, 1e-5, "fp32", True, "window", False),
+    ("element", 0.0, 1e-3, "fp16", False, "marked", False), ("tile", 0.3, 1e-3, "fp32", True, "window", True)])
+def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast, fetch, lists, monkeypatch):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (float32 partial sums added in float64 on the device, one float64 mean in NumPy) that can move a
@@ -1225,11 +1225,14 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's update and reset
     gates one kernel together, its new state inside its candidate layer's kernel, which also writes the
     next step's state increment). `fetch` "window": the conv products load their receptive fields' window,
-    not only the marked pixels, which is exact where every increment is zero outside its mask."""
+    not only the marked pixels, which is exact where every increment is zero outside its mask. `lists`: the
+    layer kernels on pixel lists (LAYER_PIXEL_LISTS)."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
     from evconv.triton_kernels.conv_gate import LaunchShape, launched_as
+    monkeypatch.setattr(triton_incremental, "LAYER_PIXEL_LISTS", lists)
     events = load_events("dvs128_lifetime/stripes.npz")
     frames = [x[:, :, 50:58, 40:52].copy() for x, _ in sliding_windows(events, "voxel", bins=5, steps=3)]
     model = ev.load_model(FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx")
@@ -1238,7 +1241,7 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
                 for name, p in (("numpy", "fp32"), ("triton", precision))]
     if fast:
         executor = sessions[1].executor
-        assert len(executor.fused_layers) == 12
+        assert len(executor.fused_layers) == 12 and len(executor._layer_lists) == (12 if lists else 0)
         assert len(executor._product_sums) == len(executor._concat_products) == len(executor._pairs) == 2
         assert len(executor._product_layers) == len(executor._carried) == 2
     for x in frames:
@@ -1252,17 +1255,20 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
 
 
-@pytest.mark.parametrize("convs", ["masked", "dense"])
-def test_triton_executor_follows_numpy_on_event_flow_firenet(convs):
+@pytest.mark.parametrize("convs", ["masked", "masked on pixel lists", "dense"])
+def test_triton_executor_follows_numpy_on_event_flow_firenet(convs, monkeypatch):
     """The GPU executor's fast step against the NumPy executor on event_flow FireNet fed a 12 x 12 crop of
     real DVS128 counts, t_p 0: within 5e-6 at every step, every output. Its flow is a Tanh of small values,
     where a Tanh that cancels near 0 was 2e-5 from np.tanh's (the card's 1.9e-5 of the 25th session). Its
     convs masked (their layers fused), or dense as the card's full activity has them: the ConvGRUs' gates
     then one cuDNN conv, their nonlinearities inside the product sums' and Concats' kernels, and the ReLUs
-    before them inside the first Concat that reads each (the second reads its channels)."""
+    before them inside the first Concat that reads each (the second reads its channels). Its layer kernels
+    on pixel lists (LAYER_PIXEL_LISTS), a ConvGRU's paired gates' on their own."""
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
+    from evconv.executors import triton_incremental
+    monkeypatch.setattr(triton_incremental, "LAYER_PIXEL_LISTS", convs == "masked on pixel lists")
     events = load_events("dvs128_lifetime/stripes.npz")
     frames = [x[:, :, 48:60, 40:52].copy() for x, _ in sliding_windows(events, "count", steps=3)]
     model = ev.load_model(FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx")
@@ -1272,6 +1278,7 @@ def test_triton_executor_follows_numpy_on_event_flow_firenet(convs):
         gpu.executor.dense_convs = {n.name for n in gpu.graph.nodes if n.op == "Conv"}
         assert len(gpu.executor.dense_together) == 2 and len(gpu.executor._unary_concat) == 4  # (2 ReLUs, 2 resets)
         assert len({u.name for u in gpu.executor._factor_unaries.values()}) == 4
+    assert len(gpu.executor._pair_lists) == (2 if convs == "masked on pixel lists" else 0)
     for x in frames:
         want, got = spec.step({"event_cnt": x}), gpu.step({"event_cnt": x})
         for name in want:

@@ -86,6 +86,11 @@ def _gate_view(shape, batch_axis: int = 0) -> tuple[int, ...] | None:
     return (*shape, 1, 1) if len(shape) == 2 and batch_axis == 0 else None
 
 
+# The layer kernels on pixel lists (LayerLists): tested against the NumPy executor in the interpreter, not yet
+# run on a card (no GPU could be started in the 29th session): off until bench_gpu (b), (h) and (e) time them
+LAYER_PIXEL_LISTS = False
+
+
 class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     name = "triton"
     ops = torch_ref
@@ -223,11 +228,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._pair_weights = {first: paired_weights(self._conv_weight(self._layers[first].conv),
                                                     self._conv_weight(second.conv), spec)
                               for first, second in self._pairs.items()}
-        # a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time, where its tile's pixels
-        # fit the lists' bitmaps (group 1); a pair's kernel its own (u↑ of both layers)
+        # with LAYER_PIXEL_LISTS a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time,
+        # where its tile's pixels fit the lists' bitmaps (2-D, group 1); a pair's kernel its own (both layers' u↑)
         listed = {name: shape for name, layer in self._layers.items()
                   for shape in [graph.values[layer.conv.outputs[0]].shape]
-                  if pixels and len(shape) == 4 and layer.conv.attrs.get("group", 1) == 1}
+                  if LAYER_PIXEL_LISTS and pixels and len(shape) == 4 and layer.conv.attrs.get("group", 1) == 1}
         self._layer_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape, shape,
                                                        spec, self.device) for name, shape in listed.items()}
         self._pair_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape,
