@@ -18,7 +18,7 @@
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
     (--weights DIR: distilled weights), both FireNet fixtures on stripes;
 (f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
-    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES;
+    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES (some on pixel lists);
 (g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
     cuDNN depthwise conv;
 (h) one fused layer kernel's anatomy at 128 x 128 and 346 x 260: its time with no input tile active, one, 6%
@@ -55,6 +55,7 @@ from triton.testing import do_bench_cudagraph
 from .. import tiles
 from ..executors.numpy_incremental import NumpyIncrementalExecutor
 from ..executors.torch_ref import TorchDenseExecutor, to_device
+from ..executors import triton_incremental
 from ..executors.triton_incremental import PRECISIONS
 from ..importers import load_model
 from ..incremental import IncrementalSession
@@ -559,11 +560,26 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
 
 BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' form until 2026-12-22)
 # (f): (launch shape, precision) of the layer kernels timed; the first is the default
-LAUNCH_SHAPES = [(LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"),
-                 (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"),
-                 (LaunchShape(stages=2), "fp32"), (LaunchShape(stages=4), "fp32"), (LaunchShape(stages=6), "fp32"),
-                 (LaunchShape(positions="unrolled"), "fp32"), (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"),
-                 (LaunchShape(), "tf32"), (LaunchShape(), "fp16"), (LaunchShape(stages=4), "fp16")]
+# (launch shape, precision, the layer kernels on pixel lists: LAYER_PIXEL_LISTS)
+LAUNCH_SHAPES = [(shape, precision, False) for shape, precision in [
+    (LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"),
+    (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"),
+    (LaunchShape(stages=4), "fp32"), (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
+    (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
+    (LaunchShape(stages=4), "fp16")]] + [
+    (LaunchShape(), "fp32", True), (LaunchShape(strip=4), "fp32", True), (LaunchShape(block_tiles=16), "fp32", True),
+    (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True)]
+
+
+@contextlib.contextmanager
+def layer_pixel_lists(on: bool):
+    """The executor's layer kernels on pixel lists (or not) for the sessions made inside the block."""
+    before = triton_incremental.LAYER_PIXEL_LISTS
+    triton_incremental.LAYER_PIXEL_LISTS = on
+    try:
+        yield
+    finally:
+        triton_incremental.LAYER_PIXEL_LISTS = before
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
@@ -574,12 +590,13 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     label, model, stream = next(islice(_fusion_networks(fixtures, 20 if quick else 60, weights), 1, 2))
     frames = [x.copy() for x in stream.frames()]
     rows = []
-    for shape, precision in LAUNCH_SHAPES:
+    for shape, precision, lists in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
                    programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
-                   stages=shape.stages, precision=precision)
+                   stages=shape.stages, precision=precision, pixel_lists=lists, block_tiles=shape.block_tiles,
+                   chunk=shape.chunk)
         try:
-            with launched_as(shape):
+            with launched_as(shape), layer_pixel_lists(lists):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
                                              device="cuda", refresh_with="torch", precision=precision)
                 measured = _measure(session, frames)
@@ -849,8 +866,8 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "precision",
-      "captured_step_ms",
+     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "precision", "pixel_lists",
+      "block_tiles", "chunk", "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
       "error"]),
     ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(),
