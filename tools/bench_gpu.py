@@ -55,8 +55,7 @@ from triton.testing import do_bench_cudagraph
 from .. import tiles
 from ..executors.numpy_incremental import NumpyIncrementalExecutor
 from ..executors.torch_ref import TorchDenseExecutor, to_device
-from ..executors import triton_incremental
-from ..executors.triton_incremental import PRECISIONS
+from ..executors.triton_incremental import PRECISIONS, layer_pixel_lists
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats, onnxruntime_session
@@ -569,17 +568,6 @@ LAUNCH_SHAPES = [(shape, precision, False) for shape, precision in [
     (LaunchShape(stages=4), "fp16")]] + [
     (LaunchShape(), "fp32", True), (LaunchShape(strip=4), "fp32", True), (LaunchShape(block_tiles=16), "fp32", True),
     (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True)]
-
-
-@contextlib.contextmanager
-def layer_pixel_lists(on: bool):
-    """The executor's layer kernels on pixel lists (or not) for the sessions made inside the block."""
-    before = triton_incremental.LAYER_PIXEL_LISTS
-    triton_incremental.LAYER_PIXEL_LISTS = on
-    try:
-        yield
-    finally:
-        triton_incremental.LAYER_PIXEL_LISTS = before
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:

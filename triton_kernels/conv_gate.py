@@ -450,8 +450,9 @@ class LayerLists:
         if (strip > LIST_STRIPS or tuple(self.u.shape) != tuple(conv_shape) or self.u.dtype != torch.float32
                 or tuple(self.reach.shape) != (n, tile.grid(in_shape)[1], oth, otw)):
             raise KernelInputError(f"{kernel}: pixel lists for u {tuple(self.u.shape)} and reach "
-                                   f"{tuple(self.reach.shape)}; the conv needs float32 {tuple(conv_shape)} and {tile.grid(in_shape)[1]} input "
-                                   f"blocks, in strips up to {LIST_STRIPS} tiles (got {strip})")
+                                   f"{tuple(self.reach.shape)}; the conv needs float32 {tuple(conv_shape)} and "
+                                   f"{tile.grid(in_shape)[1]} input blocks, in strips up to {LIST_STRIPS} tiles "
+                                   f"(got {strip})")
 
 
 LIST_STRIPS = 16  # the longest strip LayerLists take

@@ -429,7 +429,7 @@ def _reach_conv_kernel(
     # sizes
     C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, STRIPS,
     # geometry, weight strides, y's strides
-    SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W,
+    SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W,
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
@@ -452,7 +452,7 @@ def _reach_conv_kernel(
         for m0 in range(0, M, BLOCK_M):
             m = m0 + tl.arange(0, BLOCK_M)
             _conv_unit(x_ptr, w_ptr, y_ptr, in_mask_ptr, out_mask_ptr, reach_ptr, entry, image, py, px, exists, 0, m,
-                       m < M, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, C, M, SH, SW, PT, PL, DH, DW, WS_C, 0, WS_M,
+                       m < M, C, H, W, M, CB, ITH, ITW, OCB, OTH, OTW, C, M, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M,
                        WS_KH, WS_KW, YS_N, YS_C, YS_H, YS_W, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
                        BLOCK_M, TRANSPOSED, PRECISION, TILE_H * TILE_W * STRIP, False, POSITIONS, FETCH, STAGES, NHWC)
 
@@ -673,7 +673,7 @@ def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b,
     _reach_conv_kernel[(triton.cdiv(strips, block_s),)](
         x, w, b.out, in_mask, b.out_mask, b.reach, b.written, b.work,
         c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, strips,
-        *_geometry(attrs), *(s for i, s in enumerate(weight_strides(w, transposed, c, m)) if i != 1), *b.out.stride(),
+        *_geometry(attrs), *weight_strides(w, transposed, c, m), *b.out.stride(),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=max(16, min(64, triton.next_power_of_2(m))),
         TRANSPOSED=transposed, PRECISION=precision, STRIP=b.strip, BLOCK_S=block_s, POSITIONS=positions,

@@ -87,8 +87,19 @@ def _gate_view(shape, batch_axis: int = 0) -> tuple[int, ...] | None:
 
 
 # The layer kernels on pixel lists (LayerLists): tested against the NumPy executor in the interpreter, not yet
-# run on a card (no GPU could be started in the 29th session): off until bench_gpu (b), (h) and (e) time them
+# run on a card (no GPU could be started in the 29th session): off until bench_gpu (b), (h) and (f) time them
 LAYER_PIXEL_LISTS = False
+
+
+@contextlib.contextmanager
+def layer_pixel_lists(on: bool):
+    """LAYER_PIXEL_LISTS as `on` for the executors made inside the block (a benchmark's sweep)."""
+    global LAYER_PIXEL_LISTS
+    before, LAYER_PIXEL_LISTS = LAYER_PIXEL_LISTS, on
+    try:
+        yield
+    finally:
+        LAYER_PIXEL_LISTS = before
 
 
 class TritonIncrementalExecutor(NumpyIncrementalExecutor):
