@@ -198,7 +198,8 @@ def test_profile_table_marks_the_layer_that_loses_most_sparsity():
 
 def test_profile_tables_say_how_the_gpu_ran_each_layer():
     """With a GPU's columns (a report of `--device cuda`), each layer's kernel time and way: cuDNN (alone,
-    or in another conv's), a fused kernel, or its own kernels."""
+    or in another conv's), a fused kernel (on strips or pixel lists), one masked conv kernel, or its own
+    kernels."""
     from rich.console import Console
 
     from evconv.tools.profile import markdown_table, render_table
@@ -208,7 +209,8 @@ def test_profile_tables_say_how_the_gpu_ran_each_layer():
                     total_tiles=4, skipped_fraction=0.0, dense_mflops=1.0, executed_mflops=1.0, ms_per_step=0.1,
                     dense_fallback=False, state_bytes=0, device_ms_per_step=0.0123, **gpu)
     layers = [layer("update", dense_when_captured=True), layer("reset", dense_when_captured=True, dense_with="update"),
-              layer("res", fused_when_captured=True), layer("pred")]
+              layer("res", fused_when_captured=True), layer("res2", fused_when_captured=True, pixel_lists_when_captured=True),
+              layer("head", one_kernel_when_captured=True), layer("pred")]
     report = dict(layers=layers, totals=dict(most_sparsity_lost="update", skipped_fraction=0.0, dense_mflops=4.0,
                                              executed_mflops=4.0, ms_per_step=0.4, state_bytes=0, device_ms_per_step=0.05))
     console = Console(width=300, record=True, file=io.StringIO())
@@ -217,6 +219,8 @@ def test_profile_tables_say_how_the_gpu_ran_each_layer():
     rows = {line.split("│")[1].strip().split(" ")[0]: line for line in text.splitlines() if line.startswith("│")}
     assert "GPU way" in text and "12.3" in rows["update"] and "cuDNN" in rows["update"]
     assert "cuDNN, in update's" in rows["reset"] and "fused kernel" in rows["res"] and "cuDNN" not in rows["pred"]
+    assert "fused kernel, pixel lists" in rows["res2"] and "lists" not in rows["res"]
+    assert "one masked kernel" in rows["head"] and "kernel" not in rows["pred"]
     md = markdown_table(report).splitlines()
     assert len({line.count("|") for line in md}) == 1  # every row as many cells as the header
     assert "| 12.3 | cuDNN, in update's |" in md[3] and "| GPU us/step | GPU way |" in md[0]

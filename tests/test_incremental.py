@@ -281,11 +281,11 @@ def test_a_product_sum_applies_the_unary_ops_of_its_dense_factors(monkeypatch):
 
 def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monkeypatch):
     """dense_from="measured" (the captured step's default): a warm-up step records each conv's input; the
-    ways of running it (dense, masked and, for a conv heading a layer, the one conv_gate kernel against the
-    faster way plus the nodes after it up to the sparsifier, a residual Add's other input as the warm-up had
-    it) give the same increment there, and the way the timer
-    finds fastest is kept; a timer that fails (a card refusing a capture) leaves the fraction rule, with a
-    warning."""
+    ways of running it (dense, masked in two kernels or one and, for a conv heading a layer, the one
+    conv_gate kernel on strips or pixel lists against the faster way plus the nodes after it up to the
+    sparsifier, a residual Add's other input as the warm-up had it) give the same increment there, and the
+    way the timer finds fastest is kept; a timer that fails (a card refusing a capture) leaves the fraction
+    rule, with a warning."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -302,6 +302,7 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     tails = {"head", "gru_update", "gru_reset", "gru_candidate", "pred"}
     layers = {"res1", "res2"} | tails
     assert executor.dense_from == "measured" and executor.fused_convs == layers
+    assert executor._one_kernel_able == set(convs) and executor._listable == layers and not executor._layer_lists
     saved = {key: buffer.clone() for key, buffer in executor.state.items()}
 
     def restore():
@@ -316,7 +317,8 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
         restore()
 
     def timer(times):
-        """Each conv is timed dense, masked (and a layer's then the rest of it, and fused): these times in turn."""
+        """Each conv is timed dense, masked, in one kernel (and a layer's then the rest of it, fused on strips
+        and on lists): these times in turn."""
         def time(run):
             restore()  # so that every way starts from one state and their increments compare
             result = run()
@@ -324,20 +326,28 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return times[len(runs) - 1]
         return time
 
-    # the first faster dense (1 + rest 1 against fused 2.5), the others masked 1 + rest 1 against fused
-    ways = {c: [1.0, 2.0, 1.0, 2.5] if i == 0 else [2.0, 1.0, 1.0] for i, c in enumerate(convs)}
-    for fused_ms, fused in ((2.5, set()), (1.5, layers - {convs[0]})):
+    # the first faster dense (1 + rest 1 against fused 2.5), res1 in one kernel (1 + 1), the others masked
+    # 1 + rest 1 against fused on strips and on lists
+    ways = {c: [1.0, 2.0, 3.0, 1.0, 2.5, 2.6] if c == convs[0] else [2.0, 1.5, 1.0, 1.0, 2.5, 2.5] if c == "res1"
+            else [2.0, 1.0, 1.5, 1.0] for c in convs}
+    others = layers - {convs[0], "res1"}
+    for strips_ms, lists_ms, fused, listed in ((2.5, 2.5, set(), set()), (1.5, 1.8, others, set()),
+                                               (1.8, 1.2, others, others)):
         warm_up()
-        runs = []
-        times = [t for i, c in enumerate(convs) for t in ways[c] + ([fused_ms] if i > 0 else [])]
+        runs, launched = [], launched_masked_convs(monkeypatch)
+        times = [t for c in convs for t in ways[c] + ([strips_ms, lists_ms] if c in others else [])]
         # the ways run (and their increments compare below) in the last round only: CI time
-        time = timer(times) if fused else lambda run, left=iter(times): next(left)
-        assert executor._chosen_ways(time) == ({convs[0]}, fused)
-    assert len(runs) == len(times)
-    pairs = [runs[i:i + 2] for i in range(0, len(runs), 2)]  # (dense, masked), ..., (rest, fused) of res1, ...
-    for first, second in pairs:
-        assert torch.allclose(first, second, rtol=1e-5, atol=1e-6)
-    assert any(second.abs().sum() > 0 for _, second in pairs)
+        time = timer(times) if listed else lambda run, left=iter(times): next(left)
+        assert executor._chosen_ways(time) == ({convs[0]}, fused, {"res1"}, listed)
+        assert not executor._layer_lists  # (the chosen lists are the capture's to keep)
+    assert len(runs) == len(times) == 6 * len(convs) and launched.count(True) == len(convs)
+    ways_of = [runs[i:i + 3] for i in range(0, len(runs), 3)]  # (dense, masked, one kernel), (rest, strips, lists)
+    for first, *others_ in ways_of:
+        for other in others_:
+            assert torch.allclose(first, other, rtol=1e-5, atol=1e-6)
+    assert any(way[1].abs().sum() > 0 for way in ways_of)
+    executor._list_layers(listed)  # (the capture's): the ConvGRU's paired gates' kernel on its own lists
+    assert set(executor._layer_lists) == listed and set(executor._pair_lists) == {"gru_update"}
 
     def refused(run):
         raise RuntimeError("operation not permitted when stream is capturing")
@@ -345,7 +355,7 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     warm_up()
     monkeypatch.setattr(triton_incremental, "DENSE_FRACTION", 0.9)  # (the first conv computes 2/3 of its tiles here)
     with pytest.warns(UserWarning, match="timing each conv both ways failed .*not permitted"):
-        assert executor._chosen_ways(refused) == (set(convs[1:]), {convs[0]})
+        assert executor._chosen_ways(refused) == (set(convs[1:]), {convs[0]}, set(), set())
 
     # a budget below every unit has no kernel gate: a layer ending in such a sparsifier is never timed fused
     # (nor fused); one with no sparsifier is
@@ -355,29 +365,49 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     budget.executor.fused_convs, budget.executor._conv_inputs = set(), {}  # (as the capture's warm-up)
     NumpyIncrementalExecutor.step(budget.executor, budget.executor.increments_from(frames[1]))
     runs = []
-    times = [t for c in convs for t in [1.0, 2.0] + ([1.0, 0.5] if c in tails else [])]
+    times = [t for c in convs for t in [1.0, 2.0, 2.0] + ([1.0, 0.5, 0.6] if c in tails else [])]
     assert budget.executor._chosen_ways(timer(times))[1] == tails and len(runs) == len(times)
 
 
-def test_the_triton_executors_masked_convs_list_pixels_where_a_tile_fits_the_lists_bits():
-    """With 4x4 tiles its masked convs take pixel lists, with 8x8 (64 pixels, more than PIXEL_LIST_BITS)
-    strips of tiles; either way every step equals the NumPy executor's and the masked conv ran."""
+def launched_masked_convs(monkeypatch) -> list[bool]:
+    """The Triton executor's masked_conv calls from now on, as the one_kernel each took."""
+    from evconv.executors import triton_incremental
+    from evconv.triton_kernels.masked_conv import masked_conv
+    launched = []
+
+    def recorded(*args, one_kernel, **kw):
+        launched.append(one_kernel)
+        return masked_conv(*args, one_kernel=one_kernel, **kw)
+    monkeypatch.setattr(triton_incremental, "masked_conv", recorded)
+    return launched
+
+
+def test_the_triton_executors_masked_convs_list_pixels_where_a_tile_fits_the_lists_bits(monkeypatch):
+    """With 4x4 tiles its masked convs take pixel lists (and may run as one kernel: one_kernel_convs), with
+    8x8 (64 pixels, more than PIXEL_LIST_BITS) strips of tiles (in two kernels); every way, every step
+    equals the NumPy executor's and the masked conv ran."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     rng = np.random.default_rng(6)
     weights = rng.standard_normal((4, 8, 3, 3)).astype(np.float32)
     model = ev.load_model(one_node_model("Conv", [(1, 8, 12, 16), weights]))
-    for spec, pixels in ((tiles.TileSpec(4, 4, 4), True), (tiles.TileSpec(8, 8, 8), False)):
+    launched = launched_masked_convs(monkeypatch)
+    for spec, pixels, one_kernel in ((tiles.TileSpec(4, 4, 4), True, False), (tiles.TileSpec(4, 4, 4), True, True),
+                                     (tiles.TileSpec(8, 8, 8), False, False)):
         gpu = IncrementalSession(model, threshold=0.0, tile=spec, executor="triton")
         numpy = IncrementalSession(model, threshold=0.0, tile=spec)
         buffers = list(gpu.executor._conv_buffers.values())
         assert buffers and all(b.pixels == pixels for b in buffers)
+        assert gpu.executor._one_kernel_able == (set(gpu.executor._conv_buffers) if pixels else set())
+        if one_kernel:
+            gpu.executor.one_kernel_convs = gpu.executor._one_kernel_able
         x = rng.standard_normal((1, 8, 12, 16)).astype(np.float32)
         for _ in range(3):
             np.testing.assert_allclose(np.asarray(gpu.step({"in0": x})["out0"]), numpy.step({"in0": x})["out0"],
                                        rtol=1e-5, atol=1e-5)
             x = x + (rng.standard_normal(x.shape) * (rng.random(x.shape) < 0.05)).astype(np.float32)
-        assert any(b.written.any() for b in buffers)
+        assert any(b.written.any() for b in buffers) and set(launched) == {one_kernel}
+        launched.clear()
 
 
 def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_it():
@@ -412,14 +442,15 @@ def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_i
         NumpyIncrementalExecutor.step(executor, executor.increments_from(frames[1]))
         runs = []
 
-        def time(run):  # dense, masked (and a layer's rest, and fused) of each conv, in turn
+        def time(run):  # dense, masked, one kernel (and a layer's rest, fused, on lists) of each conv, in turn
             with executor._state_kept():
                 result = run()
             runs.append(result if isinstance(result, torch.Tensor) else result[0][0].clone())
-            return [2.0, 1.0, 1.0, 0.5][(len(runs) - 1) % 4]
-        assert executor._chosen_ways(time) == (set(), {"conv1", "pred"})
-    masked, fused = runs[5], runs[7]  # pred's masked conv and its fused layer
+            return [2.0, 1.0, 1.5, 1.0, 0.5, 0.6][(len(runs) - 1) % 6]
+        assert executor._chosen_ways(time) == (set(), {"conv1", "pred"}, set(), set())
+    masked, fused, listed = runs[7], runs[10], runs[11]  # pred's masked conv and its fused layer, on lists
     assert torch.allclose(masked, fused, rtol=1e-5, atol=1e-6) and fused.abs().sum() > 0
+    assert torch.allclose(masked, listed, rtol=1e-5, atol=1e-6)
 
 
 def test_at_tp0_the_fast_step_skips_the_sparsifiers(monkeypatch):

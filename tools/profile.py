@@ -109,6 +109,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
         layer["dense_when_captured"] = layer["node"] in session.executor.dense_convs
         layer["dense_with"] = session.executor.dense_together.get(layer["node"])  # (its time is that conv's)
         layer["fused_when_captured"] = layer["node"] in fused
+        layer["one_kernel_when_captured"] = layer["node"] in session.executor.one_kernel_convs
+        layer["pixel_lists_when_captured"] = layer["node"] in session.executor.listed_layers
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
     executed = sum(l["executed_mflops"] for l in layers)
@@ -204,7 +206,9 @@ def _gpu_way(row: dict) -> str:
         return f"cuDNN, in {row['dense_with']}'s"
     if row.get("dense_when_captured"):
         return "cuDNN"
-    return "fused kernel" if row.get("fused_when_captured") else ""
+    if row.get("fused_when_captured"):
+        return "fused kernel, pixel lists" if row.get("pixel_lists_when_captured") else "fused kernel"
+    return "one masked kernel" if row.get("one_kernel_when_captured") else ""
 
 
 def markdown_table(report: dict) -> str:

@@ -77,6 +77,11 @@ PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32")
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
+def _on_pixel_lists(graph, conv) -> bool:
+    """Whether a conv's kernels can take pixel lists: 2-D, group 1 (and a tile's pixels in the lists' bits)."""
+    return len(graph.values[conv.outputs[0]].shape) == 4 and conv.attrs.get("group", 1) == 1
+
+
 def _gate_view(shape, batch_axis: int = 0) -> tuple[int, ...] | None:
     """The 4-D shape the sparsify kernel gates a value of `shape` as: its own, or a Gemm input's (N, F) as
     (N, F, 1, 1) (one scale per row, as the rule keeps; its tiles one pixel of a channel block); None where
@@ -86,13 +91,15 @@ def _gate_view(shape, batch_axis: int = 0) -> tuple[int, ...] | None:
     return (*shape, 1, 1) if len(shape) == 2 and batch_axis == 0 else None
 
 
-# The layer kernels on pixel lists (LayerLists): tested against the NumPy executor in the interpreter, not yet
-# run on a card (no GPU could be started in the 29th session): off until bench_gpu (b), (h) and (f) time them
-LAYER_PIXEL_LISTS = False
+# The layer kernels on pixel lists (LayerLists): None, the measured choice times each layer kernel both ways
+# (strips, lists) and keeps the faster (the fraction rule takes strips); True or False forces them. On an
+# H200 (bench (h), results/bench_gpu/h200_036631d) lists won with every tile active at 260x346 (0.155 ms
+# against 0.200) and lost at 128x128 with few (one tile 0.028 against 0.015): it depends on the layer.
+LAYER_PIXEL_LISTS: bool | None = None
 
 
 @contextlib.contextmanager
-def layer_pixel_lists(on: bool):
+def layer_pixel_lists(on: bool | None):
     """LAYER_PIXEL_LISTS as `on` for the executors made inside the block (a benchmark's sweep)."""
     global LAYER_PIXEL_LISTS
     before, LAYER_PIXEL_LISTS = LAYER_PIXEL_LISTS, on
@@ -241,15 +248,17 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                               for first, second in self._pairs.items()}
         # with LAYER_PIXEL_LISTS a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time,
         # where its tile's pixels fit the lists' bitmaps (2-D, group 1); a pair's kernel its own (both layers' u↑)
-        listed = {name: shape for name, layer in self._layers.items()
-                  for shape in [graph.values[layer.conv.outputs[0]].shape]
-                  if LAYER_PIXEL_LISTS and pixels and len(shape) == 4 and layer.conv.attrs.get("group", 1) == 1}
-        self._layer_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape, shape,
-                                                       spec, self.device) for name, shape in listed.items()}
-        self._pair_lists = {name: LayerLists.allocate(graph.values[self._layers[name].conv.inputs[0]].shape,
-                                                      (shape[0], self._pair_weights[name].shape[0], *shape[2:]), spec,
-                                                      self.device)
-                            for name, shape in listed.items() if name in self._pair_weights}
+        self._listable = {name for name, layer in self._layers.items()
+                          if LAYER_PIXEL_LISTS is not False and pixels and _on_pixel_lists(graph, layer.conv)}
+        self._layer_lists: dict[str, LayerLists] = {}
+        self._pair_lists: dict[str, LayerLists] = {}
+        self._list_layers(self._listable if LAYER_PIXEL_LISTS else ())
+        # a masked conv of group 1 on pixel lists may run as one kernel (its reach, then its conv): the measured
+        # choice times it (on an H200 it won idle and at 100% active, lost at 5-20% at 260x346 and 720x1280:
+        # bench (a), results/bench_gpu/h200_036631d); the fraction rule runs two
+        self._one_kernel_able = {n.name for n in convs if n.name in self._conv_buffers
+                                 and self._conv_buffers[n.name].pixels and _on_pixel_lists(graph, n)}
+        self.one_kernel_convs: set[str] = set()
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
         # conv of their weights stacked at the first's turn ({first: all of them}; its y↑ split by channels)
         self._siblings = _dense_siblings(graph, convs)
@@ -448,13 +457,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 buf.copy_(saved[key])
 
     def _capture(self, increments) -> None:
-        """Warm up (compiles the kernels), choose the dense convs from the warm-up's activity, and capture
+        """Warm up (compiles the kernels), choose each conv's way from the warm-up's activity, and capture
         one step; the state is restored, so capturing advances nothing."""
         # the graph reads the increments from increments_from's buffers
         self._static = {name: self._increments[name] if v is self._increments[name] else
                         self._increments[name].copy_(self._tensor(v)) for name, v in increments.items()}
         if self.dense_from is not None:  # every conv masked and unfused in the warm-up: each measures its tiles
-            self.dense_convs, self.fused_convs = set(), set()
+            self.dense_convs, self.fused_convs, self.one_kernel_convs = set(), set(), set()
             self._conv_inputs = {} if self.dense_from == "measured" else None
         with self._state_kept():  # (its copies are queued before the side stream waits for them)
             side = torch.cuda.Stream()
@@ -462,21 +471,27 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             with torch.cuda.stream(side):
                 NumpyIncrementalExecutor.step(self, self._static)
                 if self.dense_from is not None:
-                    self.dense_convs, self.fused_convs = self._chosen_ways(_graph_ms)
+                    self.dense_convs, self.fused_convs, self.one_kernel_convs, listed = self._chosen_ways(_graph_ms)
+                    self._list_layers(listed)
                 NumpyIncrementalExecutor.step(self, self._static)
             torch.cuda.current_stream().wait_stream(side)
             self._graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self._graph):
                 NumpyIncrementalExecutor.step(self, self._static)
 
-    def _chosen_ways(self, time) -> tuple[set[str], set[str]]:
-        """After a warm-up step: (the convs to run dense, the convs to run fused with their layer).
-        "measured": each conv on the warm-up's input, timed both ways by `time` (a callable's ms); a conv
-        heading a layer also as the layer's one conv_gate kernel, against its faster way plus the unary and
-        sparsifier after it as the unfused step runs them; the fastest kept. Where timing fails (a card
-        that refuses a capture), the fraction rule at DENSE_FRACTION, with a warning. A fraction: dense the
-        convs whose computed output tiles in the warm-up reach it, fused the layers of the others."""
+    def _chosen_ways(self, time) -> tuple[set[str], set[str], set[str], set[str]]:
+        """After a warm-up step: (the convs to run dense, the convs to run fused with their layer, the masked
+        convs to run as one kernel, the fused layers to run on pixel lists).
+        "measured": each conv on the warm-up's input, timed by `time` (a callable's ms) dense, masked and,
+        where it can, masked in one kernel; a conv heading a layer also as the layer's one conv_gate kernel
+        (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
+        faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept.
+        Where timing fails (a card that refuses a capture), the fraction rule at DENSE_FRACTION, with a
+        warning. A fraction: dense the convs whose computed output tiles in the warm-up reach it, fused the
+        layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS forces."""
         fraction = self.dense_from
+        forced_lists = set(self._listable) if LAYER_PIXEL_LISTS else set()
+        self._list_layers(forced_lists)  # (a capture before may have chosen others)
         if fraction == "measured":
             inputs, self._conv_inputs = self._conv_inputs, None
             ways = {}
@@ -484,21 +499,44 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name, (node, args, in_mask) in inputs.items():
                     ways[name] = {"dense": time(lambda: self._dense_conv(node, args)),
                                   "masked": time(lambda: self._masked_conv(node, args, in_mask))}
+                    if name in self._one_kernel_able:
+                        ways[name]["one_kernel"] = time(lambda: self._masked_conv(node, args, in_mask, one_kernel=True))
                     if name in self.layers and self.fuse_layers:
                         layer = self._layers[name]
                         y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
                         rest = time(lambda: self._layer_rest(layer, y, y_mask))
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
                         ways[name]["fused"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
+                        if LAYER_PIXEL_LISTS is None and name in self._listable:
+                            self._list_layers({name})
+                            ways[name]["fused_lists"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
+                            self._list_layers(forced_lists)
                 best = {name: min(times, key=times.get) for name, times in ways.items()}
-                return ({name for name, way in best.items() if way == "dense"},
-                        {name for name, way in best.items() if way == "fused"})
+                chosen = {way: {name for name, w in best.items() if w == way}
+                          for way in ("dense", "fused", "one_kernel", "fused_lists")}
+                return (chosen["dense"], chosen["fused"] | chosen["fused_lists"], chosen["one_kernel"],
+                        chosen["fused_lists"] | forced_lists)
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
                               "of their output tiles computed")
                 fraction = DENSE_FRACTION
+                self._list_layers(forced_lists)  # (a failure may leave a layer's own)
         dense = {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
-        return dense, set(self._layers) - dense if self.fuse_layers else set()
+        return dense, set(self._layers) - dense if self.fuse_layers else set(), set(), forced_lists
+
+    def _list_layers(self, names) -> None:
+        """The layers whose kernels run on pixel lists: these (of _listable), their lists kept or allocated,
+        the others' freed; a pair of layers' kernel on its own lists where its first layer's are."""
+        spec, values = self.spec, self.graph.values
+        lists, pairs = self._layer_lists, self._pair_lists
+        self._layer_lists, self._pair_lists = {}, {}
+        for name in names:
+            conv = self._layers[name].conv
+            in_shape, shape = values[conv.inputs[0]].shape, values[conv.outputs[0]].shape
+            self._layer_lists[name] = lists.get(name) or LayerLists.allocate(in_shape, shape, spec, self.device)
+            if name in self._pair_weights:
+                paired = (shape[0], self._pair_weights[name].shape[0], *shape[2:])
+                self._pair_lists[name] = pairs.get(name) or LayerLists.allocate(in_shape, paired, spec, self.device)
 
     def _layer_inputs(self, layer, x, in_mask):
         """The increments and masks a layer's nodes read, with x↑ its conv's output (or input: the kernel's)."""
@@ -811,14 +849,16 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
 
-    def _masked_conv(self, node, args, in_mask):
+    def _masked_conv(self, node, args, in_mask, one_kernel: bool | None = None):
+        """`one_kernel`: as the measured choice made it (one_kernel_convs) when None."""
         x, w = args[0], args[1]
         out_shape = self.graph.values[node.outputs[0]].shape
         transposed = node.op == "ConvTranspose"
         buffers = self._conv_buffers[node.name]
         w = self._kernel_weights.get(node.name, w)
+        one_kernel = node.name in self.one_kernel_convs if one_kernel is None else one_kernel
         y, out_mask, reach = masked_conv(x, w, in_mask, out_shape, node.attrs, self.spec, transposed,
-                                         self._dot_precision, buffers)
+                                         self._dot_precision, buffers, one_kernel=one_kernel)
         return [y], [out_mask], lambda: self._conv_flops(node, x.shape, w.shape, in_mask, reach, out_shape)
 
     def _conv_flops(self, node, x_shape, w_shape, in_mask, reach, out_shape) -> int:
@@ -869,6 +909,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def fused_layers(self) -> set[str]:
         """The convs whose layers a step without layer stats runs as one conv_gate kernel."""
         return set(self.layers) & (self.fused_convs - self.dense_convs) if self.fuse_layers else set()
+
+    @property
+    def listed_layers(self) -> set[str]:
+        """The fused layers whose kernels run on pixel lists (LayerLists)."""
+        return self.fused_layers & set(self._layer_lists)
 
     @property
     def fused_nodes(self) -> set[str]:
