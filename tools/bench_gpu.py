@@ -569,7 +569,8 @@ LAUNCH_SHAPES = [(shape, precision, False) for shape, precision in [
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
     (LaunchShape(stages=4), "fp16")]] + [
     (LaunchShape(), "fp32", True), (LaunchShape(strip=4), "fp32", True), (LaunchShape(block_tiles=16), "fp32", True),
-    (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True)]
+    (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True),
+    (LaunchShape(), "fp32", None)]  # (None: each layer on strips or lists, as the measured choice times them)
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
@@ -583,7 +584,8 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     for shape, precision, lists in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
                    programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
-                   stages=shape.stages, precision=precision, pixel_lists=lists, block_tiles=shape.block_tiles,
+                   stages=shape.stages, precision=precision, pixel_lists="chosen" if lists is None else lists,
+                   block_tiles=shape.block_tiles,
                    chunk=shape.chunk)
         try:
             with launched_as(shape), layer_pixel_lists(lists):
@@ -591,7 +593,8 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
                                              device="cuda", refresh_with="torch", precision=precision)
                 measured = _measure(session, frames)
             row.update({k: measured[k] for k in ("captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
-                                                 "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2")})
+                                                 "fused_layers", "listed_layers", "one_kernel_convs", "dense_convs",
+                                                 "skipped_fraction", "worst_rel_l2")})
         except Exception as exc:  # Triton's compile errors and CUDA's have their own types
             row["error"] = f"{type(exc).__name__}: {str(exc)[:160]}"
         rows.append(row)
@@ -840,7 +843,7 @@ PARTS = [
                                                           args.only),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "convs", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
-                      "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
+                      "listed_layers", "one_kernel_convs", "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
@@ -858,8 +861,8 @@ PARTS = [
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
      ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "precision", "pixel_lists",
       "block_tiles", "chunk", "captured_step_ms",
-      "kernel_ms_per_step", "kernels_per_step", "fused_layers", "dense_convs", "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense",
-      "error"]),
+      "kernel_ms_per_step", "kernels_per_step", "fused_layers", "listed_layers", "one_kernel_convs", "dense_convs",
+      "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense", "error"]),
     ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(),
      "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier) by input activity",
      ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier", "pixel_lists"]
