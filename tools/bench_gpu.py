@@ -458,7 +458,9 @@ def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
 RUNS = [("fp32", 0.0, "measured"), ("fp32", 0.1, "measured"), ("tf32", 0.0, "measured"), ("fp16", 0.0, "measured")]
 # (batch 1 only) where the error against the NumPy executor comes from: every conv masked (no cuDNN), or the
 # dense convs by cuDNN's deterministic algorithms (cudnn.benchmark picks the fastest, Winograd or FFT among them)
-DRIFT_RUNS = [("fp32", 0.0, "masked"), ("fp32", 0.0, "deterministic")]
+DRIFT_RUNS = [("fp32", 0.0, "masked"), ("fp32", 0.0, "deterministic"), ("fp32", 0.0, "measured_two_forms")]
+# ("measured_two_forms": the measured choice without the one-kernel masked conv and the pixel-list layers, as
+# before the 30th session: what they change)
 
 
 @contextlib.contextmanager
@@ -467,6 +469,8 @@ def _convs_as(session: IncrementalSession, convs: str):
     kept = torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic
     if convs == "masked":
         session.executor.dense_from = None
+    elif convs == "measured_two_forms":
+        session.executor.measure_forms = False
     elif convs == "deterministic":
         torch.backends.cudnn.benchmark, torch.backends.cudnn.deterministic = False, True
     try:
@@ -560,17 +564,18 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
 
 
 BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' form until 2026-12-22)
-# (f): (launch shape, precision) of the layer kernels timed; the first is the default
-# (launch shape, precision, the layer kernels on pixel lists: LAYER_PIXEL_LISTS)
-LAUNCH_SHAPES = [(shape, precision, False) for shape, precision in [
-    (LaunchShape(), "fp32"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"),
-    (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"),
+# (f): the layer kernels timed, the first as the default before the 30th session, the second as now
+# (launch shape, precision, the layer kernels on pixel lists: LAYER_PIXEL_LISTS; None: the measured choice
+# times each layer on strips and lists, each masked conv in two kernels and one, and keeps the fastest;
+# otherwise it times the masked convs in two kernels only)
+LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] + [
+    (shape, precision, False) for shape, precision in [
+    (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"),
     (LaunchShape(stages=4), "fp32"), (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
     (LaunchShape(stages=4), "fp16")]] + [
     (LaunchShape(), "fp32", True), (LaunchShape(strip=4), "fp32", True), (LaunchShape(block_tiles=16), "fp32", True),
-    (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True),
-    (LaunchShape(), "fp32", None)]  # (None: each layer on strips or lists, as the measured choice times them)
+    (LaunchShape(block_tiles=4, chunk=64), "fp32", True), (LaunchShape(), "fp16", True)]
 
 
 def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None) -> list[dict]:
@@ -591,6 +596,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
             with launched_as(shape), layer_pixel_lists(lists):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
                                              device="cuda", refresh_with="torch", precision=precision)
+                session.executor.measure_forms = lists is None
                 measured = _measure(session, frames)
             row.update({k: measured[k] for k in ("captured_step_ms", "kernel_ms_per_step", "kernels_per_step",
                                                  "fused_layers", "listed_layers", "one_kernel_convs", "dense_convs",

@@ -259,6 +259,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._one_kernel_able = {n.name for n in convs if n.name in self._conv_buffers
                                  and self._conv_buffers[n.name].pixels and _on_pixel_lists(graph, n)}
         self.one_kernel_convs: set[str] = set()
+        self.measure_forms = True  # False: the measured choice times masked convs in two kernels, layers on strips
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
         # conv of their weights stacked at the first's turn ({first: all of them}; its y↑ split by channels)
         self._siblings = _dense_siblings(graph, convs)
@@ -499,7 +500,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 for name, (node, args, in_mask) in inputs.items():
                     ways[name] = {"dense": time(lambda: self._dense_conv(node, args)),
                                   "masked": time(lambda: self._masked_conv(node, args, in_mask))}
-                    if name in self._one_kernel_able:
+                    if self.measure_forms and name in self._one_kernel_able:
                         ways[name]["one_kernel"] = time(lambda: self._masked_conv(node, args, in_mask, one_kernel=True))
                     if name in self.layers and self.fuse_layers:
                         layer = self._layers[name]
@@ -507,7 +508,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                         rest = time(lambda: self._layer_rest(layer, y, y_mask))
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
                         ways[name]["fused"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
-                        if LAYER_PIXEL_LISTS is None and name in self._listable:
+                        if self.measure_forms and LAYER_PIXEL_LISTS is None and name in self._listable:
                             self._list_layers({name})
                             ways[name]["fused_lists"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                             self._list_layers(forced_lists)
