@@ -265,5 +265,5 @@ class IncrementalSession:
     # ---------------------------------------------------------------- reports
     def memory_report(self) -> dict:
         return dict(total_bytes=self.plan.total_bytes, temporary_bytes=self.plan.temporaries.total_bytes,
-                    by_node=self.plan.bytes_by_node(),
+                    executor_bytes=self.executor.own_bytes(), by_node=self.plan.bytes_by_node(),
                     buffers=[dict(kind=b.kind, value=b.value, node=b.node, bytes=b.nbytes) for b in self.plan.buffers])

@@ -143,6 +143,35 @@ def test_planner_allocates_once_and_reports_bytes():
     assert {"accumulator", "residual", "rolling_input", "scale", "output_sum", "previous_input"} <= kinds
 
 
+def test_the_memory_report_counts_the_executors_own_buffers(monkeypatch):
+    """executor_bytes: nothing of the NumPy executor's (its state is the plan's); the Triton executor's
+    weights and kernel buffers, each storage once and none of the plan's, more with its layer kernels on
+    pixel lists by as much as their lists hold."""
+    numpy = IncrementalSession(_default(), threshold=0.1)
+    assert numpy.memory_report()["executor_bytes"] == 0
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+
+    from evconv.executors import triton_incremental
+
+    def own(lists):
+        monkeypatch.setattr(triton_incremental, "LAYER_PIXEL_LISTS", lists)
+        return IncrementalSession(_default("triton"), threshold=0.1, executor="triton").executor
+
+    strips, listed = own(False), own(True)
+    buffers = [t for b in strips._conv_buffers.values() for t in (b.out, b.out_mask, b.reach, b.written, b.work)]
+    weights = sum(t.nbytes for t in strips._kernel_weights.values())
+    assert strips.own_bytes() >= sum(t.nbytes for t in buffers) + weights > 0
+    lists = [t for ls in (*listed._layer_lists.values(), *listed._pair_lists.values())
+             for t in (ls.work, ls.bits, ls.reach, ls.u)]
+    assert lists and listed.own_bytes() - strips.own_bytes() == sum(t.nbytes for t in lists)
+    before = strips.own_bytes()
+    strips.state[("accumulator", "planned")] = torch.zeros(10**5)
+    strips.seen_twice = [t[:1] for t in buffers if t.dim()]
+    assert strips.own_bytes() == before  # (the plan's state is not the executor's; a storage counts once)
+
+
 @pytest.mark.parametrize("build", [lambda: _default(), lambda: ev.load_model(one_node_model(
     "Conv", [(1, 3, 9, 9), np.ones((4, 3, 3, 3), np.float32)]))], ids=["default_model", "one_conv"])
 def test_step_temporaries_share_slots_only_with_disjoint_lifetimes(build):

@@ -121,7 +121,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   ms_per_step_median=1e3 * float(np.median([r["seconds"] for r in rows])),  # refreshes included
                   ms_per_step_p99=1e3 * float(np.percentile([r["seconds"] for r in rows], 99)),
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
-                  most_sparsity_lost=worst["node"])
+                  executor_bytes=session.executor.own_bytes(), most_sparsity_lost=worst["node"])
     if captured is not None:
         totals["captured_ms_per_step"] = captured
     if device_ms:
@@ -241,7 +241,8 @@ def summary_line(report: dict) -> str:
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
             f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e} (primary outputs {e['worst_primary_rel_l2']:.2e}, "
             f"mean {e['mean_primary_rel_l2']:.2e}{_task_text(e['task'])}); planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
-            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB")
+            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB, the executor's own buffers "
+            f"{t['executor_bytes'] / 2**20:.1f} MiB")
 
 
 def _task_text(task: dict) -> str:

@@ -65,6 +65,11 @@ class IncrementalExecutor(abc.ABC):
         self.probed: dict[str, np.ndarray] = {}
         self.input_activity: dict[str, float] = {}
 
+    def own_bytes(self) -> int:
+        """Memory the executor holds besides the plan's state and step temporaries (the Triton executor's
+        weights and kernel buffers: masks, work lists, persistent outputs); 0 where it holds none."""
+        return 0
+
     # ---------------------------------------------------------------- what each executor implements
     @abc.abstractmethod
     def reset(self) -> None:

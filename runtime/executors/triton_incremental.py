@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import dataclasses
 import os
 import warnings
 from collections.abc import Mapping
@@ -30,7 +31,7 @@ from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Res
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import PIXEL_LIST_BITS, ConvBuffers, gemm_weights, masked_conv
 from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
-from .base import IncrementalExecutor, LayerStats
+from .base import DenseExecutor, IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
                                 row_scale, rows_first)
 from .torch_ref import to_device, torch_dtype
@@ -910,6 +911,36 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def fused_layers(self) -> set[str]:
         """The convs whose layers a step without layer stats runs as one conv_gate kernel."""
         return set(self.layers) & (self.fused_convs - self.dense_convs) if self.fuse_layers else set()
+
+    def own_bytes(self) -> int:
+        """The device tensors its attributes hold (weights, kernel buffers: its step's increments live in
+        these, not in the plan's temporaries), each storage once, less the plan's state."""
+        planned = {t.untyped_storage().data_ptr() for t in self.state.values()}
+        storages, seen = {}, set()
+
+        def walk(value):
+            if id(value) in seen:
+                return
+            seen.add(id(value))
+            if isinstance(value, torch.Tensor):
+                storage = value.untyped_storage()
+                if storage.data_ptr() not in planned:
+                    storages[storage.data_ptr()] = storage.nbytes()
+            elif isinstance(value, Mapping):
+                for item in value.values():
+                    walk(item)
+            elif isinstance(value, (list, tuple, set, frozenset)):
+                for item in value:
+                    walk(item)
+            elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+                for field in dataclasses.fields(value):
+                    walk(getattr(value, field.name))
+            elif isinstance(value, IncrementalExecutor | DenseExecutor):  # (the torch executor of refreshes)
+                walk(vars(value))
+
+        seen.add(id(self))
+        walk(vars(self))
+        return sum(storages.values())
 
     @property
     def listed_layers(self) -> set[str]:
