@@ -497,7 +497,8 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
         frames = [x.copy() for x in stream.frames()]
         specs = {}  # the NumPy executor's outputs at each threshold (batch 1: the "equals" check)
         runs = [r for r in (RUNS + DRIFT_RUNS if batch == 1 else RUNS)
-                if all(part in ("", str(v), f"{v:g}" if isinstance(v, float) else v) for part, v in zip(run_parts, r))]
+                if all(not part or (part in (str(v), f"{v:g}") if isinstance(v, float) else part in v)
+                       for part, v in zip(run_parts, r))]
         if not runs:
             continue
         for precision, threshold, convs in runs:
