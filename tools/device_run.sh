@@ -15,9 +15,9 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
-# stream; BENCH_ONLY: bench_gpu's --only). A stage whose seconds are 0 is skipped; what each wrote comes
-# back as $OUT/r.tgz (the device tool returns at most 8 files; rewritten after each stage), the tables'
-# tails are printed last.
+# stream; BENCH_ONLY: bench_gpu's --only; REGS_S: the registers stage's seconds, 40). A stage whose seconds
+# are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
+# rewritten after each stage), the tables' tails are printed last.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
@@ -53,7 +53,7 @@ stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE ${EVCONV_DEV
   $T::test_layer_device_times_name_every_node_and_leave_the_state \
   tests/test_torch_ref.py::test_a_captured_dense_run_follows_new_feeds_like_an_eager_one}
 tail -4 "$R/tests.txt" 2>/dev/null
-stage regs 40 python - <<'PY'
+stage regs "${REGS_S:-40}" python - <<'PY'
 """Registers and spills of a 32 -> 32 3x3 layer's conv kernels in each precision, as this card's Triton builds them."""
 import torch
 from triton.runtime.jit import JITFunction
