@@ -166,6 +166,7 @@ def test_profile_json_and_plots_on_a_recording(tmp_path):
     assert 0 < totals["executed_mflops"] <= totals["dense_mflops"] * 1.01
     assert totals["most_sparsity_lost"] in {l["node"] for l in report["layers"]}
     assert totals["onnxruntime_ms_per_step"] > 0 and totals["state_bytes"] > 0 and totals["temporary_bytes"] > 0
+    assert totals["executor_bytes"] == 0  # (the NumPy executor's state is the plan's)
     assert 0 <= report["error"]["worst_rel_l2"] < 0.5
     names = sorted(p.rsplit("/", 1)[1] for p in report["plots"])
     assert names == ["error.png", "heatmaps.png", "skipped_per_layer.png"]

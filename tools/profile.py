@@ -241,8 +241,8 @@ def summary_line(report: dict) -> str:
             f"{t['onnxruntime_ms_per_step']:.1f} ms/step onnxruntime dense; error vs onnxruntime: worst relative L2 "
             f"{e['worst_rel_l2']:.2e}, mean {e['mean_rel_l2']:.2e} (primary outputs {e['worst_primary_rel_l2']:.2e}, "
             f"mean {e['mean_primary_rel_l2']:.2e}{_task_text(e['task'])}); planned memory: state {t['state_bytes'] / 2**20:.1f} MiB, "
-            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB, the executor's own buffers "
-            f"{t['executor_bytes'] / 2**20:.1f} MiB")
+            f"step temporaries {t['temporary_bytes'] / 2**20:.1f} MiB"
+            + (f", the executor's own buffers {t['executor_bytes'] / 2**20:.1f} MiB" if t.get("executor_bytes") else ""))
 
 
 def _task_text(task: dict) -> str:
