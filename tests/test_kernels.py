@@ -338,23 +338,28 @@ def test_masked_conv_reads_a_channels_last_input_as_the_nchw_one(group):
 def test_one_kernel_conv_takes_output_blocks_in_turn_half_storage_and_channels_last(activity):
     """The one-kernel masked conv with 70 outputs (two 64-channel product blocks a program, in turn), fp16 x↑
     channels last and float32 weights (split products), y↑ fp16 channels last, over two calls on the same
-    buffers: each equals the two-kernel conv's y↑ and masks; with strip buffers or a grouped conv it is
-    refused by name."""
+    buffers: each equals the two-kernel conv's y↑ and masks, in blocks of 64 tiles a program (as many as
+    leave the interpreter's 3 programs) or of 2 (a strip); with strip buffers, a grouped conv or blocks of
+    3 tiles it is refused by name."""
     rng = np.random.default_rng(len(activity))
     shape, out_shape = (1, 6, 13, 30), (1, 70, 13, 30)
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     w = gemm_weights(_t(rng.standard_normal((70, 6, 3, 3)).astype(np.float32)))
-    one, two = (ConvBuffers.allocate(shape, out_shape, TILE, 2, torch.float16, DEVICE, pixels=True,
-                                     channels_last=True) for _ in range(2))
+    one, two, strip_a_program = (ConvBuffers.allocate(shape, out_shape, TILE, 2, torch.float16, DEVICE, pixels=True,
+                                                      channels_last=True) for _ in range(3))
     for call in ("one", activity):
         x = _t((rng.standard_normal(shape) * _activity(call, shape, rng)).astype(np.float16))
         x = x.contiguous(memory_format=torch.channels_last)
         in_mask = reference.tile_mask(x.float(), TILE)
         got = masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=one, one_kernel=True)
         want = masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=two)
-        for a, b in zip(got, want):
+        small = masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=strip_a_program, one_kernel=True,
+                            block_tiles=2)
+        for a, b, c in zip(got, want, small):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
+            torch.testing.assert_close(c, b, rtol=0, atol=0)
         assert got[0].is_contiguous(memory_format=torch.channels_last) and torch.equal(one.written, two.written)
+        assert torch.equal(strip_a_program.written, two.written)
         torch.testing.assert_close(got[0].float(), reference.masked_conv(x.float(), w, in_mask, out_shape, attrs,
                                                                           TILE)[0], rtol=2e-3, atol=2e-3)
     strips = ConvBuffers.allocate(shape, out_shape, TILE, 2, device=DEVICE)
@@ -363,6 +368,8 @@ def test_one_kernel_conv_takes_output_blocks_in_turn_half_storage_and_channels_l
         masked_conv(x.float(), w, in_mask, out_shape, attrs, TILE, buffers=strips, one_kernel=True)
     with pytest.raises(KernelInputError, match=r"\(got pixel buffers, group 2\)"):
         masked_conv(x.float(), w[:, :3], in_mask, out_shape, {**attrs, "group": 2}, TILE, one_kernel=True)
+    with pytest.raises(KernelInputError, match="block_tiles 3 is not a power of two"):
+        masked_conv(x, w, in_mask, out_shape, attrs, TILE, buffers=one, one_kernel=True, block_tiles=3)
 
 
 def test_pixel_lists_take_tiles_of_up_to_32_pixels():

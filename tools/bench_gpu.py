@@ -62,7 +62,8 @@ from ..session import error_stats, onnxruntime_session
 from ..triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, conv_unary, launched_as
 from ..triton_kernels import _common
 from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, tile_mask, unary_increment
-from ..triton_kernels.masked_conv import STRIP, ConvBuffers, conv_mask, gemm_weights, masked_conv
+from ..triton_kernels.masked_conv import (STRIP, TILES_PER_MASK_PROGRAM, ConvBuffers, conv_mask, gemm_weights,
+                                          masked_conv)
 from ..triton_kernels.reference import conv_mask as torch_conv_mask, reached_pixels, tile_mask as torch_tile_mask
 from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
 from . import run_tool
@@ -90,6 +91,7 @@ class ConvLayout:
     warps: int = 4
     stages: int = 3
     one_kernel: bool = False
+    block_tiles: int = TILES_PER_MASK_PROGRAM  # (one kernel: the output tiles a program takes)
 
 
 NHWC_PIXELS = dict(positions="flat", x_last=True, y_last=True, pixels=True)
@@ -107,6 +109,10 @@ LAYOUTS = {
     "gemm-clpw2": ConvLayout("_flat_nhwc_pixels_window_2stages", fetch="window", stages=2, **NHWC_PIXELS),
     "gemm-clpw4": ConvLayout("_flat_nhwc_pixels_window_4stages", fetch="window", stages=4, **NHWC_PIXELS),
     "gemm-clpw1": ConvLayout("_flat_nhwc_pixels_window_1kernel", fetch="window", one_kernel=True, **NHWC_PIXELS),
+    "gemm-clpw1b16": ConvLayout("_flat_nhwc_pixels_window_1kernel_b16", fetch="window", one_kernel=True,
+                                block_tiles=16, **NHWC_PIXELS),
+    "gemm-clpw1b8": ConvLayout("_flat_nhwc_pixels_window_1kernel_b8", fetch="window", one_kernel=True, block_tiles=8,
+                               **NHWC_PIXELS),
     "gemm-fp1": ConvLayout("_flat_pixels_1kernel", positions="flat", pixels=True, one_kernel=True),
     "onnx": ConvLayout("_onnx", gemm=False),
 }
@@ -125,6 +131,8 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
                  ("fp16", 16, "gemm-clpw8"), ("tf32x3", STRIP, "gemm-clp"), ("tf32", 8, "gemm-clpw"),
                  ("fp16", 8, "gemm-fp"), ("tf32x3", STRIP, "gemm-fp"), ("fp16", 8, "gemm-clpw2"),
                  ("fp16", 8, "gemm-clpw4"), ("fp16", 8, "gemm-clpw1"), ("fp16", 16, "gemm-clpw1"),
+                 ("fp16", 4, "gemm-clpw1"), ("fp16", 8, "gemm-clpw1b16"), ("fp16", 8, "gemm-clpw1b8"),
+                 ("fp16", 4, "gemm-clpw1b8"),
                  ("tf32x3", STRIP, "gemm-fp1"), ("tf32x3", 8, "gemm-fp1")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
@@ -195,7 +203,7 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
                 run = lambda: masked_conv(xs, ws, mask, out_shape, attrs, TILE,  # noqa: E731
                                           precision="ieee" if storage == torch.float16 else precision, buffers=buffers,
                                           positions=how.positions, fetch=how.fetch, stages=how.stages,
-                                          warps=how.warps, one_kernel=how.one_kernel)
+                                          warps=how.warps, one_kernel=how.one_kernel, block_tiles=how.block_tiles)
                 run()
                 name = _variant(precision, strip, layout)
                 row[f"{name}_rel_err"] = float((buffers.out.float() - ref).norm() / ref.norm().clamp_min(1e-30))

@@ -588,7 +588,8 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
 
 def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, transposed=False,
                 precision: str = "ieee", buffers: ConvBuffers | None = None, positions: str = "flat",
-                fetch: str = "marked", stages: int = 3, warps: int = 4, one_kernel: bool = False):
+                fetch: str = "marked", stages: int = 3, warps: int = 4, one_kernel: bool = False,
+                block_tiles: int = TILES_PER_MASK_PROGRAM):
     """y↑ = conv(x↑, w) (no bias) on the tiles the mask reaches, zeros elsewhere; returns (y↑, out mask, reach).
     x (N, C, H, W) float32 or float16 (the storage: y↑ takes it, the sums are fp32), contiguous in NCHW or
     channels-last storage (the masks are NCHW either way); w (M, C, KH, KW), or (C, M, KH, KW) when
@@ -605,7 +606,10 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     pixels of reached strips: results/bench_gpu/h100_0c4a067; with pixel lists it was the faster fetch in
     fp16: h100_e9bc150). `one_kernel` (pixel lists, group 1): each program computes the reach of a block of
     output tiles, lists its pixels in its own part of the list and convolves them, one launch where the
-    mask kernel and the conv take two (the conv's grid then follows the image's size, not the SMs')."""
+    mask kernel and the conv take two (the conv's grid then follows the image's size, not the SMs'): a
+    block of `block_tiles` output tiles a program (whole strips), fewer where the grid would have less than
+    a few programs an SM; smaller blocks spread uneven activity over more programs (on an H200 at 5-20%
+    active the 64-tile blocks left the work unbalanced: results/bench_gpu/h200_036631d)."""
     if x.dtype not in STORAGE:
         raise KernelInputError(f"masked_conv: 'x' is {x.dtype}; storage dtypes: {', '.join(map(str, STORAGE))}")
     check_product("masked_conv", positions, fetch, stages)
@@ -625,6 +629,8 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     if one_kernel and (not b.pixels or g > 1):
         raise KernelInputError(f"masked_conv: one kernel takes pixel-list buffers and a conv of group 1 (got "
                                f"{'pixel' if b.pixels else 'strip'} buffers, group {g})")
+    if not isinstance(block_tiles, int) or block_tiles < 1 or block_tiles & (block_tiles - 1):
+        raise KernelInputError(f"masked_conv: block_tiles {block_tiles!r} is not a power of two")
     if b.out.dtype not in (x.dtype, torch.float32):
         raise KernelInputError(f"masked_conv: 'out' is {b.out.dtype}; it takes x's dtype ({x.dtype}) or float32")
     if tuple(b.out.shape) != tuple(out_shape):
@@ -632,7 +638,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     _channels_last("out", b.out)
     if one_kernel:
         _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b, positions, fetch, stages, warps,
-                    nhwc)
+                    nhwc, block_tiles)
         return b.out, b.out_mask, b.reach
     conv_mask(in_mask, x.shape, out_shape, w.shape[2:], attrs, tile, transposed, b, listing=True)
     _, cb, ith, itw = in_mask.shape
@@ -656,9 +662,10 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
     return b.out, b.out_mask, b.reach
 
 
-def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b, positions, fetch, stages, warps, nhwc):
+def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b, positions, fetch, stages, warps, nhwc,
+                block_tiles):
     """masked_conv's one-kernel form (checked there): a program a block of strips, as many as leave a grid of
-    at least _programs() programs (up to the mask kernel's TILES_PER_MASK_PROGRAM tiles)."""
+    at least _programs() programs (up to `block_tiles` tiles' worth)."""
     check_tile("masked_conv", tile)
     check_tensors("masked_conv", dtype=torch.int32, in_mask=in_mask, shape=tile.grid(x.shape))
     _check_masks("masked_conv", b, in_mask, out_shape, tile)
@@ -667,7 +674,7 @@ def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b,
     _, cb, ith, itw = in_mask.shape
     _, ocb, oth, otw = b.out_mask.shape
     strips = n * oth * triton.cdiv(otw, b.strip)
-    block_s = max(1, TILES_PER_MASK_PROGRAM // b.strip)
+    block_s = max(1, block_tiles // b.strip)
     while block_s > 1 and triton.cdiv(strips, block_s) < _programs(x.device):
         block_s //= 2
     _reach_conv_kernel[(triton.cdiv(strips, block_s),)](
