@@ -377,6 +377,12 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     assert any(way[1].abs().sum() > 0 for way in ways_of)
     executor._list_layers(listed)  # (the capture's): the ConvGRU's paired gates' kernel on its own lists
     assert set(executor._layer_lists) == listed and set(executor._pair_lists) == {"gru_update"}
+    executor.measure_forms = False  # (as before the 30th session: dense, masked in two kernels, rest, fused)
+    warm_up()
+    left = iter([t for _ in convs for t in (1.0, 2.0, 1.0, 0.5)])
+    assert executor._chosen_ways(lambda run: next(left)) == (set(), layers, set(), set())
+    assert next(left, None) is None and not executor._layer_lists
+    executor.measure_forms = True
 
     def refused(run):
         raise RuntimeError("operation not permitted when stream is capturing")
