@@ -355,9 +355,9 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return times[len(runs) - 1]
         return time
 
-    # the first faster dense (1 + rest 1 against fused 2.5), res1 in one kernel (1 + 1), the others masked
-    # 1 + rest 1 against fused on strips and on lists
-    ways = {c: [1.0, 2.0, 3.0, 1.0, 2.5, 2.6] if c == convs[0] else [2.0, 1.5, 1.0, 1.0, 2.5, 2.5] if c == "res1"
+    # the first dense (1 + rest 1 against masked 2 + 1 and fused 2.5: its one kernel's 0.5 + 1 does not
+    # overturn it), res1 in one kernel (1 + 1), the others masked 1 + rest 1 against fused on strips and lists
+    ways = {c: [1.0, 2.0, 0.5, 1.0, 2.5, 2.6] if c == convs[0] else [2.0, 1.5, 1.0, 1.0, 2.5, 2.5] if c == "res1"
             else [2.0, 1.0, 1.5, 1.0] for c in convs}
     others = layers - {convs[0], "res1"}
     for strips_ms, lists_ms, fused, listed in ((2.5, 2.5, set(), set()), (1.5, 1.8, others, set()),

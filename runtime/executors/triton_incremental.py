@@ -78,6 +78,17 @@ PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32")
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
+def _fastest_way(times: dict[str, float]) -> str:
+    """The way to run a conv from its measured times: dense where dense beats the masked conv in two kernels
+    and the layer on strips, else the fastest of the other ways. A dense conv's time alone overstates what
+    it costs in the step, where its nonlinearities run inside their readers' kernels and a ConvGRU's two
+    gates as one cuDNN conv: against the one-kernel conv alone, on an H200, FireNet's step chose 10 of them
+    over cuDNN and took 29 launches (0.2495 ms; 23 and 0.224 with the dense ones on an H100:
+    results/bench_gpu/NOTES.md, 30th session)."""
+    first = min((way for way in ("dense", "masked", "fused") if way in times), key=times.get)
+    return first if first == "dense" else min((way for way in times if way != "dense"), key=times.get)
+
+
 def _on_pixel_lists(graph, conv) -> bool:
     """Whether a conv's kernels can take pixel lists: 2-D, group 1 (and a tile's pixels in the lists' bits)."""
     return len(graph.values[conv.outputs[0]].shape) == 4 and conv.attrs.get("group", 1) == 1
@@ -487,8 +498,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         "measured": each conv on the warm-up's input, timed by `time` (a callable's ms) dense, masked and,
         where it can, masked in one kernel; a conv heading a layer also as the layer's one conv_gate kernel
         (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
-        faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept.
-        Where timing fails (a card that refuses a capture), the fraction rule at DENSE_FRACTION, with a
+        faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept
+        (_fastest_way). Where timing fails (a card that refuses a capture), the fraction rule at DENSE_FRACTION, with a
         warning. A fraction: dense the convs whose computed output tiles in the warm-up reach it, fused the
         layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS forces."""
         fraction = self.dense_from
@@ -513,7 +524,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                             self._list_layers({name})
                             ways[name]["fused_lists"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                             self._list_layers(forced_lists)
-                best = {name: min(times, key=times.get) for name, times in ways.items()}
+                best = {name: _fastest_way(times) for name, times in ways.items()}
                 chosen = {way: {name for name, w in best.items() if w == way}
                           for way in ("dense", "fused", "one_kernel", "fused_lists")}
                 return (chosen["dense"], chosen["fused"] | chosen["fused_lists"], chosen["one_kernel"],
