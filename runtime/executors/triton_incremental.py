@@ -499,9 +499,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         where it can, masked in one kernel; a conv heading a layer also as the layer's one conv_gate kernel
         (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
         faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept
-        (_fastest_way). Where timing fails (a card that refuses a capture), the fraction rule at DENSE_FRACTION, with a
-        warning. A fraction: dense the convs whose computed output tiles in the warm-up reach it, fused the
-        layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS forces."""
+        (_fastest_way). Where timing fails (a card that refuses a capture), the fraction rule at
+        DENSE_FRACTION, with a warning. A fraction: dense the convs whose computed output tiles in the
+        warm-up reach it, fused the layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS
+        forces."""
         fraction = self.dense_from
         forced_lists = set(self._listable) if LAYER_PIXEL_LISTS else set()
         self._list_layers(forced_lists)  # (a capture before may have chosen others)
@@ -925,7 +926,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     def own_bytes(self) -> int:
         """The device tensors its attributes hold (weights, kernel buffers: its step's increments live in
-        these, not in the plan's temporaries), each storage once, less the plan's state."""
+        these, not in the plan's temporaries), each storage once, less the plan's state. Not the captured
+        step's own pool (what its dense convs allocate inside the graph: torch.cuda.memory_allocated has it)."""
         planned = {t.untyped_storage().data_ptr() for t in self.state.values()}
         storages, seen = {}, set()
 
