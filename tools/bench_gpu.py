@@ -2,8 +2,9 @@
 
     python -m evconv.tools.bench_gpu [--quick] [--out DIR] [--fixtures DIR]
 
-(a) masked conv (conv mask + masked conv kernels, one CUDA graph) vs the best cuDNN run (fp32, TF32, fp16
-    channels-last; cudnn.benchmark) at active-tile fractions 0-100%, on the issue's shapes;
+(a) masked conv (conv mask + masked conv kernels, or the one-kernel form, one CUDA graph) vs the best cuDNN
+    run (fp32, TF32, fp16 channels-last; cudnn.benchmark) at active-tile fractions 0-100%, on the issue's
+    shapes;
 (b) eight 32-channel 3x3 layers on real 1 ms count increments (unfused: sparsify + masked conv each; fused:
     each conv with the next sparsifier in one conv_gate kernel, fp32 and fp16 storage) vs the same eight
     cuDNN convs (the best of fp32, TF32, fp16 channels-last), each side one CUDA graph;
@@ -11,14 +12,16 @@
     and p99 over a stream with a refresh every 100 steps) vs dense torch eager and CUDA graph (fp32, fp16;
     with --compile also torch.compile),
     with the error against onnxruntime and against the NumPy executor, and the skipped fraction; at t_p 0
-    also with every conv masked and with cuDNN's deterministic algorithms (where the error comes from);
+    also with every conv masked, with cuDNN's deterministic algorithms (where the error comes from) and
+    with the capture's choice as before the one-kernel conv and the pixel-list layers (measured_two_forms);
 (d) the same for a batch of 8 streams (offsets of the recording) in one step vs the dense batch of 8;
 (e) the layer fusion (a conv, its nonlinearity and the next sparsifier, if any, as one conv_gate kernel,
     where the capture measures it faster): each network's captured step with it and without it, vs the best dense
     run: the bundled feed-forward model on its synthetic scene, the zoo's FireFlowNet on DVS128 flip
     (--weights DIR: distilled weights), both FireNet fixtures on stripes;
 (f) the layer kernels' launch shape (LaunchShape: tiles a program's strip, warps, programs per SM): the zoo
-    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES (some on pixel lists);
+    FireFlowNet's captured step on DVS128 flip in each shape and precision of LAUNCH_SHAPES (some on pixel
+    lists; the second row with the capture choosing among every form);
 (g) a depthwise 3x3 masked conv (the grouped branch: no tl.dot, ONNX's weight layout) as (a), vs the best
     cuDNN depthwise conv;
 (h) one fused layer kernel's anatomy at 128 x 128 and 346 x 260: its time with no input tile active, one, 6%
