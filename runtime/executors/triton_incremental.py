@@ -258,8 +258,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._pair_weights = {first: paired_weights(self._conv_weight(self._layers[first].conv),
                                                     self._conv_weight(second.conv), spec)
                               for first, second in self._pairs.items()}
-        # with LAYER_PIXEL_LISTS a layer kernel convolves only the pixels x↑'s mask reaches, a block's at a time,
-        # where its tile's pixels fit the lists' bitmaps (2-D, group 1); a pair's kernel its own (both layers' u↑)
+        # on pixel lists (LAYER_PIXEL_LISTS, or as the measured choice finds faster) a layer kernel convolves only
+        # the pixels x↑'s mask reaches, a block's at a time, where its tile's pixels fit the lists' bitmaps
+        # (2-D, group 1); a pair's kernel its own lists (both layers' u↑)
         self._listable = {name for name, layer in self._layers.items()
                           if LAYER_PIXEL_LISTS is not False and pixels and _on_pixel_lists(graph, layer.conv)}
         self._layer_lists: dict[str, LayerLists] = {}
