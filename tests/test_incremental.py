@@ -313,8 +313,10 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     ways of running it (dense, masked in two kernels or one and, for a conv heading a layer, the one
     conv_gate kernel on strips or pixel lists against the faster way plus the nodes after it up to the
     sparsifier, a residual Add's other input as the warm-up had it) give the same increment there, and the
-    way the timer finds fastest is kept; a timer that fails (a card refusing a capture) leaves the fraction
-    rule, with a warning."""
+    way the timer finds fastest is kept; where that takes a newer form (one kernel, lists) that the older
+    ways' fastest would not, the whole step is timed with each choice (each applied while it runs) and the
+    faster kept; a timer that fails (a card refusing a capture) leaves the fraction rule, with a
+    warning."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -355,28 +357,51 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return times[len(runs) - 1]
         return time
 
-    # the first dense (1 + rest 1 against masked 2 + 1 and fused 2.5: its one kernel's 0.5 + 1 does not
-    # overturn it), res1 in one kernel (1 + 1), the others masked 1 + rest 1 against fused on strips and lists
+    # the first dense (1 + rest 1) against masked 2 + 1 and fused 2.5, but 0.5 + 1 in one kernel; res1 in
+    # one kernel (1 + 1) against masked 1.5 + 1; the others masked 1 + rest 1 against fused on strips and lists
     ways = {c: [1.0, 2.0, 0.5, 1.0, 2.5, 2.6] if c == convs[0] else [2.0, 1.5, 1.0, 1.0, 2.5, 2.5] if c == "res1"
             else [2.0, 1.0, 1.5, 1.0] for c in convs}
-    others = layers - {convs[0], "res1"}
-    for strips_ms, lists_ms, fused, listed in ((2.5, 2.5, set(), set()), (1.5, 1.8, others, set()),
-                                               (1.8, 1.2, others, others)):
+    others, newer = layers - {convs[0], "res1"}, {convs[0], "res1"}
+    increments = executor.increments_from(frames[1])
+    stepped = []  # the ways each whole step timed ran with
+
+    def step():
+        stepped.append((set(executor.dense_convs), set(executor.one_kernel_convs), set(executor._layer_lists)))
+        NumpyIncrementalExecutor.step(executor, increments)
+        return torch.zeros(1)
+
+    def replayed(times):
+        """These times in turn, the whole step run (not the ways: CI time)."""
+        left = iter(times)
+
+        def time(run):
+            if run is step:
+                run()
+            return next(left)
+        return time
+
+    # the whole step with the newer forms (first) against without: 2 against 1 ms (the older ways kept), 1
+    # against 2 and 1 against 3 (the newer)
+    for strips_ms, lists_ms, step_ms, chosen in (
+            (2.5, 2.5, [2.0, 1.0], ({convs[0]}, set(), set(), set())),
+            (1.5, 1.8, [1.0, 2.0], (set(), others, newer, set())),
+            (1.8, 1.2, [1.0, 3.0], (set(), others, newer, others))):
         warm_up()
-        runs, launched = [], launched_masked_convs(monkeypatch)
-        times = [t for c in convs for t in ways[c] + ([strips_ms, lists_ms] if c in others else [])]
+        runs, launched, stepped = [], launched_masked_convs(monkeypatch), []
+        times = [t for c in convs for t in ways[c] + ([strips_ms, lists_ms] if c in others else [])] + step_ms
         # the ways run (and their increments compare below) in the last round only: CI time
-        time = timer(times) if listed else lambda run, left=iter(times): next(left)
-        assert executor._chosen_ways(time) == ({convs[0]}, fused, {"res1"}, listed)
-        assert not executor._layer_lists  # (the chosen lists are the capture's to keep)
-    assert len(runs) == len(times) == 6 * len(convs) and launched.count(True) == len(convs)
+        assert executor._chosen_ways(timer(times) if chosen[3] else replayed(times), step) == chosen
+        assert not executor._layer_lists and not executor.one_kernel_convs  # (the capture applies the choice)
+        assert stepped == [(set(), newer, chosen[3]), ({convs[0]}, set(), set())]
+    assert len(runs) == len(times) == 6 * len(convs) + 2 and launched.count(True) == len(convs) + len(newer)
+    runs = runs[:-2]  # (the whole steps')
     ways_of = [runs[i:i + 3] for i in range(0, len(runs), 3)]  # (dense, masked, one kernel), (rest, strips, lists)
     for first, *others_ in ways_of:
         for other in others_:
             assert torch.allclose(first, other, rtol=1e-5, atol=1e-6)
     assert any(way[1].abs().sum() > 0 for way in ways_of)
-    executor._list_layers(listed)  # (the capture's): the ConvGRU's paired gates' kernel on its own lists
-    assert set(executor._layer_lists) == listed and set(executor._pair_lists) == {"gru_update"}
+    executor._list_layers(others)  # (the capture's): the ConvGRU's paired gates' kernel on its own lists
+    assert set(executor._layer_lists) == others and set(executor._pair_lists) == {"gru_update"}
     executor.measure_forms = False  # (as before the 30th session: dense, masked in two kernels, rest, fused)
     warm_up()
     left = iter([t for _ in convs for t in (1.0, 2.0, 1.0, 0.5)])

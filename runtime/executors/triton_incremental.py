@@ -78,15 +78,10 @@ PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32")
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
-def _fastest_way(times: dict[str, float]) -> str:
-    """The way to run a conv from its measured times: dense where dense beats the masked conv in two kernels
-    and the layer on strips, else the fastest of the other ways. A dense conv's time alone overstates what
-    it costs in the step, where its nonlinearities run inside their readers' kernels and a ConvGRU's two
-    gates as one cuDNN conv: against the one-kernel conv alone, on an H200, FireNet's step chose 10 of them
-    over cuDNN and took 29 launches (0.2495 ms; 23 and 0.224 with the dense ones on an H100:
-    results/bench_gpu/NOTES.md, 30th session)."""
-    first = min((way for way in ("dense", "masked", "fused") if way in times), key=times.get)
-    return first if first == "dense" else min((way for way in times if way != "dense"), key=times.get)
+# the ways the measured choice times a conv: cuDNN, the masked conv in two kernels or one, the layer kernel on
+# strips or pixel lists; OLD_WAYS, those before the 30th session (the ways measure_forms False times)
+WAYS = ("dense", "masked", "one_kernel", "fused", "fused_lists")
+OLD_WAYS = ("dense", "masked", "fused")
 
 
 def _on_pixel_lists(graph, conv) -> bool:
@@ -485,7 +480,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             with torch.cuda.stream(side):
                 NumpyIncrementalExecutor.step(self, self._static)
                 if self.dense_from is not None:
-                    self.dense_convs, self.fused_convs, self.one_kernel_convs, listed = self._chosen_ways(_graph_ms)
+                    self.dense_convs, self.fused_convs, self.one_kernel_convs, listed = self._chosen_ways(
+                        _graph_ms, lambda: NumpyIncrementalExecutor.step(self, self._static))
                     self._list_layers(listed)
                 NumpyIncrementalExecutor.step(self, self._static)
             torch.cuda.current_stream().wait_stream(side)
@@ -493,14 +489,19 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             with torch.cuda.graph(self._graph):
                 NumpyIncrementalExecutor.step(self, self._static)
 
-    def _chosen_ways(self, time) -> tuple[set[str], set[str], set[str], set[str]]:
+    def _chosen_ways(self, time, step=None) -> tuple[set[str], set[str], set[str], set[str]]:
         """After a warm-up step: (the convs to run dense, the convs to run fused with their layer, the masked
         convs to run as one kernel, the fused layers to run on pixel lists).
         "measured": each conv on the warm-up's input, timed by `time` (a callable's ms) dense, masked and,
         where it can, masked in one kernel; a conv heading a layer also as the layer's one conv_gate kernel
         (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
-        faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept
-        (_fastest_way). Where timing fails (a card that refuses a capture), the fraction rule at
+        faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept.
+        Where that takes a newer form (one kernel, lists) somewhere OLD_WAYS' fastest would not, `step` (the
+        whole step, a callable) is timed both ways and the faster kept: timed alone, a dense conv is charged
+        nodes the step folds into other kernels (its nonlinearities into their readers', a ConvGRU's two
+        gates into one cuDNN conv; on an H200 FireNet's capture swapped 10 cuDNN convs for one-kernel
+        masked ones, 29 launches and 0.2495 ms a step where the 28th session's H100 had 23 and 0.224:
+        results/bench_gpu/NOTES.md). Where timing fails (a card that refuses a capture), the fraction rule at
         DENSE_FRACTION, with a warning. A fraction: dense the convs whose computed output tiles in the
         warm-up reach it, fused the layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS
         forces."""
@@ -526,11 +527,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                             self._list_layers({name})
                             ways[name]["fused_lists"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                             self._list_layers(forced_lists)
-                best = {name: _fastest_way(times) for name, times in ways.items()}
-                chosen = {way: {name for name, w in best.items() if w == way}
-                          for way in ("dense", "fused", "one_kernel", "fused_lists")}
-                return (chosen["dense"], chosen["fused"] | chosen["fused_lists"], chosen["one_kernel"],
-                        chosen["fused_lists"] | forced_lists)
+                best = {name: min(times, key=times.get) for name, times in ways.items()}
+                before = {name: min((way for way in OLD_WAYS if way in times), key=times.get)
+                          for name, times in ways.items()}
+                if best != before and step is not None:
+                    best = min((best, before), key=lambda choice: self._step_ms(choice, forced_lists, step, time))
+                return self._ways_sets(best, forced_lists)
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
                               "of their output tiles computed")
@@ -538,6 +540,26 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 self._list_layers(forced_lists)  # (a failure may leave a layer's own)
         dense = {name for name, b in self._conv_buffers.items() if self._fraction(b.out_mask) >= fraction}
         return dense, set(self._layers) - dense if self.fuse_layers else set(), set(), forced_lists
+
+    @staticmethod
+    def _ways_sets(best: dict[str, str], forced_lists: set[str]) -> tuple[set[str], set[str], set[str], set[str]]:
+        """{conv: its way} as _chosen_ways returns it: (dense, fused, one kernel, on pixel lists)."""
+        chosen = {way: {name for name, w in best.items() if w == way} for way in WAYS}
+        return (chosen["dense"], chosen["fused"] | chosen["fused_lists"], chosen["one_kernel"],
+                chosen["fused_lists"] | forced_lists)
+
+    def _step_ms(self, best: dict[str, str], forced_lists: set[str], step, time) -> float:
+        """The whole step timed by `time` with each conv run as `best` says, from the state as it is (kept);
+        the ways before restored."""
+        kept = self.dense_convs, self.fused_convs, self.one_kernel_convs
+        self.dense_convs, self.fused_convs, self.one_kernel_convs, listed = self._ways_sets(best, forced_lists)
+        self._list_layers(listed)
+        try:
+            with self._state_kept():
+                return time(step)
+        finally:
+            self.dense_convs, self.fused_convs, self.one_kernel_convs = kept
+            self._list_layers(forced_lists)
 
     def _list_layers(self, names) -> None:
         """The layers whose kernels run on pixel lists: these (of _listable), their lists kept or allocated,
