@@ -393,6 +393,9 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
         assert executor._chosen_ways(timer(times) if chosen[3] else replayed(times), step) == chosen
         assert not executor._layer_lists and not executor.one_kernel_convs  # (the capture applies the choice)
         assert stepped == [(set(), newer, chosen[3]), ({convs[0]}, set(), set())]
+        assert executor.choice_step_ms == {"newer_forms": step_ms[0], "older_ways": step_ms[1]}
+        assert executor.way_ms[convs[0]] == {"dense": 2.0, "masked": 3.0, "one_kernel": 1.5, "fused": 2.5,
+                                             "fused_lists": 2.6}
     assert len(runs) == len(times) == 6 * len(convs) + 2 and launched.count(True) == len(convs) + len(newer)
     runs = runs[:-2]  # (the whole steps')
     ways_of = [runs[i:i + 3] for i in range(0, len(runs), 3)]  # (dense, masked, one kernel), (rest, strips, lists)
@@ -406,7 +409,8 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     warm_up()
     left = iter([t for _ in convs for t in (1.0, 2.0, 1.0, 0.5)])
     assert executor._chosen_ways(lambda run: next(left)) == (set(), layers, set(), set())
-    assert next(left, None) is None and not executor._layer_lists
+    assert next(left, None) is None and not executor._layer_lists and not executor.choice_step_ms
+    assert executor.way_ms["res1"] == {"dense": 2.0, "masked": 3.0, "fused": 0.5}
     executor.measure_forms = True
 
     def refused(run):

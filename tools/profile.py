@@ -111,6 +111,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
         layer["fused_when_captured"] = layer["node"] in fused
         layer["one_kernel_when_captured"] = layer["node"] in session.executor.one_kernel_convs
         layer["pixel_lists_when_captured"] = layer["node"] in session.executor.listed_layers
+        if layer["node"] in session.executor.way_ms:  # (a conv, as the measured choice timed it)
+            layer["ways_ms_when_captured"] = session.executor.way_ms[layer["node"]]
     incremental = [r for r in rows if not r["refreshed"]] or rows
     dense = sum(l["dense_mflops"] for l in layers)
     executed = sum(l["executed_mflops"] for l in layers)
@@ -124,6 +126,8 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   executor_bytes=session.executor.own_bytes(), most_sparsity_lost=worst["node"])
     if captured is not None:
         totals["captured_ms_per_step"] = captured
+        if session.executor.choice_step_ms:  # (the whole step with and without the newer kernel forms)
+            totals["choice_step_ms"] = session.executor.choice_step_ms
     if device_ms:
         totals["device_ms_per_step"] = sum(device_ms.values())
     return dict(executor=session.executor.name, steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),

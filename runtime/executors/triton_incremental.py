@@ -268,6 +268,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                  and self._conv_buffers[n.name].pixels and _on_pixel_lists(graph, n)}
         self.one_kernel_convs: set[str] = set()
         self.measure_forms = True  # False: the measured choice times masked convs in two kernels, layers on strips
+        # what the measured choice timed: {conv: {way: ms}} (a layer's masked and dense ways with its rest), and
+        # the whole step's ms with and without the newer forms where it timed both ({"newer_forms", "older_ways"})
+        self.way_ms: dict[str, dict[str, float]] = {}
+        self.choice_step_ms: dict[str, float] = {}
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
         # conv of their weights stacked at the first's turn ({first: all of them}; its y↑ split by channels)
         self._siblings = _dense_siblings(graph, convs)
@@ -530,8 +534,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                 best = {name: min(times, key=times.get) for name, times in ways.items()}
                 before = {name: min((way for way in OLD_WAYS if way in times), key=times.get)
                           for name, times in ways.items()}
+                self.way_ms, self.choice_step_ms = ways, {}
                 if best != before and step is not None:
-                    best = min((best, before), key=lambda choice: self._step_ms(choice, forced_lists, step, time))
+                    self.choice_step_ms = {"newer_forms": self._step_ms(best, forced_lists, step, time),
+                                           "older_ways": self._step_ms(before, forced_lists, step, time)}
+                    best = best if self.choice_step_ms["newer_forms"] <= self.choice_step_ms["older_ways"] else before
                 return self._ways_sets(best, forced_lists)
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
