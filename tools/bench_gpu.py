@@ -583,8 +583,9 @@ BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' fo
 # otherwise it times the masked convs in two kernels only)
 LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] + [
     (shape, precision, False) for shape, precision in [
-    (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"), (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"),
-    (LaunchShape(stages=4), "fp32"), (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
+    (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
+    (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"), (LaunchShape(stages=4), "fp32"),
+    (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
     (LaunchShape(stages=4), "fp16")]] + [
     (LaunchShape(), "fp32", True), (LaunchShape(strip=4), "fp32", True), (LaunchShape(block_tiles=16), "fp32", True),
@@ -862,7 +863,8 @@ PARTS = [
                                                           args.only),
      "## (c) FireNet fixtures end to end (DVS128 stripes, 50 ms window, 1 ms step, "
      "refresh 100)", ["model", "encoding", "precision", "threshold", "convs", "kernels_per_step", "dense_kernels", "skipped_fraction", "worst_rel_l2", "worst_rel_l2_vs_numpy", "captured_step_ms", "kernel_ms_per_step", "dense_convs", "fused_layers",
-                      "listed_layers", "one_kernel_convs", "session_step_median_ms", "session_step_p99_ms", "refresh10_overlapped_median_ms",
+                      "listed_layers", "one_kernel_convs", "session_step_median_ms", "session_step_p99_ms",
+                      "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
                       "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
