@@ -15,7 +15,10 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
-# stream; BENCH_ONLY: bench_gpu's --only; REGS_S: the registers stage's seconds, 40). A stage whose seconds
+# stream; BENCH_ONLY: bench_gpu's --only; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
+# DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
+# ZOO_FIXTURES=1 (the FireNets too); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
+# GRAN_MASKS, GRAN_STEPS). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
 # rewritten after each stage), the tables' tails are printed last.
 set -u
@@ -84,13 +87,28 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
 PY
 [ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu --quick --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY}
 [ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu --quick --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY}
-stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$FX/events/dvs128_lifetime/flip.npz" --steps 40 \
-  --networks fireflownet,yole,evflownet --weights "$W" --out "$R/zoo"
+TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
+if [ "${DISTILL_S:-0}" -gt 0 ]; then  # the other flow students distilled on the card, beside the carried ones
+  D=/tmp/distilled; rm -rf $D; mkdir -p $D; cp "$W"/*.pt $D/  # (not under $R: the weights are too large to return)
+  stage distill "$DISTILL_S" python -m evconv.tools.distill "$TEACHER" --events "$DVS"/{building,garfield,stripes}.npz \
+    --check "$DVS/flip.npz" --every 10 --epochs "${DISTILL_EPOCHS:-8}" --networks "${DISTILL_NETWORKS:-evflownet,delayed_unet}" \
+    --device cuda --out $D
+  cp $D/distill.json "$R/distill.json"; W=$D
+fi
+stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$DVS/${ZOO_RECORDING:-flip}.npz" \
+  --steps "${ZOO_STEPS:-40}" --networks "${ZOO_NETWORKS:-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} \
+  --weights "$W" --out "$R/zoo"
+if [ "${GRAN_S:-0}" -gt 0 ]; then  # each skip granularity's captured step, the zoo FireFlowNet (carried weights)
+  python -m evconv.tools.zoo fireflownet --height 128 --width 128 --weights "$DIR/distilled" --out /tmp/gz > /dev/null
+  stage granularity "$GRAN_S" python -m evconv.tools.granularity /tmp/gz/fireflownet.onnx \
+    --events "$DVS"/{flip,building}.npz --encoding count --steps "${GRAN_STEPS:-40}" --device cuda \
+    --masks "${GRAN_MASKS:-4x4,8x8,pixel,4x4-all,16x16}" --out "$R/granularity"
+fi
 stage profile "$PROF_S" $EV profile "$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx" \
   --events "$FX/events/dvs128_lifetime/${PROFILE_RECORDING:-flip}.npz" --encoding count --steps 60 --device cuda \
   ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD}
 stage demo "$DEMO_S" $EV demo
-for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md zoo.txt profile.txt demo.txt; do
+for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt granularity.txt profile.txt demo.txt; do
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
 done
 [ -f "$R/tests.txt" ] && grep -E "passed|failed|error" "$R/tests.txt" | tail -3
