@@ -263,8 +263,13 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
                 raise UnsupportedOpError(node.name, node.op_type, node.domain, model.opset, supported_ops())
     checked = proto
     if any(not out.type.tensor_type.HasField("shape") for out in proto.graph.output):
-        # onnx's checker wants shapes on graph outputs (onnxruntime does not): check with inferred ones
+        # onnx's checker wants shapes on graph outputs (onnxruntime does not): check with inferred ones, and
+        # where onnx infers none (a function op's, e.g. GroupNormalization) an empty one, in the checked copy
+        # only: binding infers (or runs) every shape itself
         checked = onnx.shape_inference.infer_shapes(proto)
+        for out in checked.graph.output:
+            if out.type.HasField("tensor_type") and not out.type.tensor_type.HasField("shape"):
+                out.type.tensor_type.shape.SetInParent()
     try:
         onnx.checker.check_model(checked)
     except onnx.checker.ValidationError as exc:

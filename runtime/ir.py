@@ -36,10 +36,11 @@ for _group, _ops in {
     # Flatten, Squeeze and Unsqueeze import as Reshape
     OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather DepthToSpace",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
-    "Softsign Exp Abs Sqrt Pow Cast",
+    "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu",
     OpGroup.PRODUCT: "Mul Div Gemm MatMul",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
-    OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization Max Min",
+    OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization Max Min "
+    "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp",
     OpGroup.SPARSIFY: "Sparsify",
 }.items():
     for _op in _ops.split():

@@ -24,7 +24,7 @@ from evconv.session import logits_model
 from evconv.tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
 
 from .helpers import FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model
-from .test_ops import CASES, case_model
+from .test_ops import CASES, CHAINS, op_model
 
 SMALL = dict(height=20, width=28)
 LONG = bool(os.environ.get("EVCONV_LONG"))  # the long stream cases
@@ -1093,10 +1093,10 @@ def test_device_time_goes_to_the_range_its_kernels_ran_in():
     assert device_time_by_range([], kernels) == {}
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", sorted(CASES) + sorted(CHAINS))
 def test_every_op_increment_matches_dense(name, executor):
     """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""
-    model = ev.load_model(case_model(name))
+    model = ev.load_model(op_model(name))
     session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
     shapes = {s.name: s.shape for s in model.inputs}
     rows = validate(session, random_walk(shapes, 3 if interpreted(executor) else 6, 0.2, seed=3))

@@ -73,6 +73,18 @@ CASES = {
     "exp": ("Exp", [X], {}),
     "abs": ("Abs", [X], {}),
     "pow_const": ("Pow", [X, np.float32(2.0)], {}),
+    "erf": ("Erf", [X], {}),
+    "gelu": ("Gelu", [X], {}, 20),
+    "gelu_tanh": ("Gelu", [X], dict(approximate="tanh"), 20),
+    "mish": ("Mish", [X], {}, 18),
+    "celu": ("Celu", [X], dict(alpha=0.8), 12),
+    "thresholded_relu": ("ThresholdedRelu", [X], dict(alpha=0.3), 10),
+    "floor": ("Floor", [X], {}),
+    "ceil": ("Ceil", [X], {}),
+    "round": ("Round", [X], {}),
+    "sign": ("Sign", [X], {}),
+    "sin": ("Sin", [X], {}),
+    "cos": ("Cos", [X], {}),
     # pooling
     "maxpool": ("MaxPool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1])),
     "maxpool_ceil": ("MaxPool", [X], dict(kernel_shape=[2, 2], strides=[2, 2], ceil_mode=1)),
@@ -97,6 +109,17 @@ CASES = {
     "log_softmax_opset9": ("LogSoftmax", [X], {}, 9),
     "reduce_mean": ("ReduceMean", [X], dict(axes=[2, 3]), 13),
     "reduce_sum": ("ReduceSum", [X, i64(1)], dict(keepdims=0)),
+    "reduce_max": ("ReduceMax", [X], dict(axes=[1])),
+    "reduce_min_opset18": ("ReduceMin", [X, i64(-1, 1)], dict(keepdims=0), 18),
+    "reduce_prod": ("ReduceProd", [X], dict(axes=[2, 3])),
+    "reduce_l1": ("ReduceL1", [X], dict(axes=[1])),
+    "reduce_l2_all": ("ReduceL2", [X], {}),
+    "reduce_sum_square_opset18": ("ReduceSumSquare", [X, i64(2)], {}, 18),
+    "reduce_log_sum_exp": ("ReduceLogSumExp", [X], dict(axes=[1], keepdims=0)),
+    "layernorm": ("LayerNormalization", [X, w(11), w(11)], {}, 17),
+    "layernorm_axis1_no_bias": ("LayerNormalization", [X, w(3, 9, 11)], dict(axis=1, epsilon=1e-3), 17),
+    "groupnorm": ("GroupNormalization", [(2, 6, 5, 7), w(6), w(6)], dict(num_groups=3), 21),
+    "groupnorm_eps": ("GroupNormalization", [(1, 4, 3, 5), w(4), w(4)], dict(num_groups=2, epsilon=1e-3), 21),
     # layout
     "concat": ("Concat", [X, (2, 5, 9, 11)], dict(axis=1)),
     "concat_neg_axis": ("Concat", [X, (2, 3, 9, 2)], dict(axis=-1)),
@@ -249,7 +272,20 @@ def sqrt_of_abs():
                   [("x", [2, 3, 4, 5])], ["out"])
 
 
-CHAINS = {"cast_round_trip": cast_round_trip, "sqrt_of_abs": sqrt_of_abs}  # ops that need another op before them
+def of_positive(op, **attrs):
+    """op on Softplus(x) > 0, where it is defined (Log, Reciprocal, ReduceLogSum)."""
+    return lambda: _chain([helper.make_node("Softplus", ["x"], ["a"]), helper.make_node(op, ["a"], ["out"], **attrs)],
+                          [("x", [2, 3, 4, 5])], ["out"])
+
+
+CHAINS = {"cast_round_trip": cast_round_trip, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
+          "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
+          }  # ops that need another op before them
+
+
+def op_model(name):
+    """A one-node case's model, or a chain's."""
+    return CHAINS[name]() if name in CHAINS else case_model(name)
 
 
 def case_model(name):
@@ -260,13 +296,16 @@ def case_model(name):
                           opset=opset, n_outputs=n_outputs)
 
 
-def test_cast_round_trip():
+@pytest.mark.parametrize("name", sorted(CHAINS))
+def test_chain_matches_onnxruntime(name):
     feeds = {"x": (np.random.default_rng(3).standard_normal((2, 3, 4, 5)) * 5).astype(np.float32)}
-    assert_matches_ort(cast_round_trip(), feeds)
+    assert_matches_ort(CHAINS[name](), feeds, tol=1e-6)
 
 
-def test_sqrt_of_abs():
-    assert_matches_ort(sqrt_of_abs(), tol=1e-6)
+def test_round_takes_halves_to_even():
+    halves = np.array([[-2.5, -1.5, -0.5, 0.5, 1.5, 2.5, 0.49999997, -3.5000002]], np.float32)
+    report = assert_matches_ort(one_node_model("Round", [halves.shape]), {"in0": halves}, tol=0)
+    assert report["worst_rel_l2"] == 0
 
 
 def test_symbolic_dims_bind_per_feed_shape():

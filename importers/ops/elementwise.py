@@ -34,7 +34,8 @@ def binary(node, ctx):
     return ctx.ir(node, node.op_type)
 
 
-@handler("Sum", "Max", "Min", "Neg", "Relu", "Sigmoid", "Tanh", "Softsign", "Softplus", "HardSwish", "Exp", "Abs", "Sqrt")
+@handler("Sum", "Max", "Min", "Neg", "Relu", "Sigmoid", "Tanh", "Softsign", "Softplus", "HardSwish", "Exp", "Abs", "Sqrt",
+         "Erf", "Mish", "Log", "Reciprocal", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos")
 def plain(node, ctx):
     return ctx.ir(node, node.op_type)
 
@@ -42,6 +43,8 @@ def plain(node, ctx):
 UNARY_DEFAULTS = {
     "LeakyRelu": {"alpha": 0.01},
     "Elu": {"alpha": 1.0},
+    "Celu": {"alpha": 1.0},
+    "ThresholdedRelu": {"alpha": 1.0},
     "Selu": {"alpha": 1.67326319217681884765625, "gamma": 1.05070102214813232421875},
     "HardSigmoid": {"alpha": 0.2, "beta": 0.5},
 }
@@ -52,6 +55,14 @@ def with_attributes(node, ctx):
     given = ctx.attrs(node)
     attrs = {k: float(given.get(k, v)) for k, v in UNARY_DEFAULTS[node.op_type].items()}
     return ctx.ir(node, node.op_type, attrs=attrs)
+
+
+@handler("Gelu")
+def gelu(node, ctx):
+    approximate = ctx.attrs(node).get("approximate", "none")
+    if approximate not in ("none", "tanh"):
+        ctx.fail(node, f"approximate '{approximate}'; supported: none, tanh")
+    return ctx.ir(node, "Gelu", attrs=dict(approximate=approximate))
 
 
 @handler("PRelu")

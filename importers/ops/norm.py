@@ -1,4 +1,5 @@
-"""Normalisations and reductions: BatchNormalization, InstanceNormalization, LRN, Softmax, Reduce*."""
+"""Normalisations and reductions: BatchNormalization, Instance-, Layer- and GroupNormalization, LRN, Softmax,
+Reduce*."""
 from __future__ import annotations
 
 import numpy as np
@@ -28,6 +29,39 @@ def instance_normalization(node, ctx):
     ctx.need_const(node, 1, "scale")
     ctx.need_const(node, 2, "bias")
     return ctx.ir(node, "InstanceNormalization", attrs=dict(epsilon=ctx.attrs(node).get("epsilon", 1e-5)))
+
+
+@handler("LayerNormalization")
+def layer_normalization(node, ctx):
+    """Y only: the Mean and InvStdDev outputs are training's (a torch export leaves them out)."""
+    if any(node.output[1:]):
+        ctx.fail(node, "its Mean and InvStdDev outputs are not supported (Y only)")
+    rank = len(ctx.shape(node.input[0]))
+    axis = axis_of(ctx.attrs(node).get("axis", -1), rank)
+    scale = ctx.need_const(node, 1, "scale")
+    inputs = list(node.input[:3])
+    if ctx.optional_const(node, 2, "bias") is None:
+        inputs[2:] = [f"{node.output[0]}__ln_bias"]
+        return [{inputs[2]: np.zeros_like(scale)}, _layer_norm(node, ctx, inputs, axis)]
+    return _layer_norm(node, ctx, inputs, axis)
+
+
+def _layer_norm(node, ctx, inputs, axis):
+    return ctx.ir(node, "LayerNormalization", inputs, dict(axis=axis, epsilon=ctx.attrs(node).get("epsilon", 1e-5)),
+                  outputs=node.output[:1])
+
+
+@handler("GroupNormalization", since=21)
+def group_normalization(node, ctx):
+    """Opset 21's, scale and bias one a channel (onnx's checker refuses opset 18's, one a group)."""
+    groups = ctx.attrs(node)["num_groups"]
+    channels = ctx.shape(node.input[0])[1]
+    if channels % groups:
+        ctx.fail(node, f"{channels} channels do not split into {groups} groups")
+    for i, what in ((1, "scale"), (2, "bias")):
+        if ctx.need_const(node, i, what).size != channels:
+            ctx.fail(node, f"its {what} has {ctx.const(node.input[i]).size} values; expected {channels}, one a channel")
+    return ctx.ir(node, "GroupNormalization", attrs=dict(num_groups=groups, epsilon=ctx.attrs(node).get("epsilon", 1e-5)))
 
 
 @handler("LRN")
@@ -62,16 +96,16 @@ def _reduce(node, ctx, axes):
     return ctx.ir(node, node.op_type, [node.input[0]], attrs)
 
 
-@handler("ReduceSum", "ReduceMean")
+REDUCTIONS = ("ReduceMean", "ReduceMax", "ReduceMin", "ReduceProd", "ReduceL1", "ReduceL2", "ReduceSumSquare",
+              "ReduceLogSum", "ReduceLogSumExp")  # axes an input from opset 18 (ReduceSum's from 13)
+
+
+@handler("ReduceSum", *REDUCTIONS)
 def reduce_attr_axes(node, ctx):
     return _reduce(node, ctx, ctx.attrs(node).get("axes"))
 
 
 @handler("ReduceSum", since=13)
-def reduce_sum_input_axes(node, ctx):
-    return _reduce(node, ctx, ctx.optional_const(node, 1, "axes"))
-
-
-@handler("ReduceMean", since=18)
-def reduce_mean_input_axes(node, ctx):
+@handler(*REDUCTIONS, since=18)
+def reduce_input_axes(node, ctx):
     return _reduce(node, ctx, ctx.optional_const(node, 1, "axes"))

@@ -264,6 +264,24 @@ def reduce_mean(node, x):
     return np.mean(x, axis=node.attrs["axes"], keepdims=bool(node.attrs["keepdims"])).astype(x.dtype)
 
 
+REDUCE = {
+    "ReduceMax": np.max, "ReduceMin": np.min, "ReduceProd": np.prod,
+    "ReduceL1": lambda x, axis, keepdims: np.sum(np.abs(x), axis=axis, keepdims=keepdims),
+    "ReduceL2": lambda x, axis, keepdims: np.sqrt(np.sum(np.square(x), axis=axis, keepdims=keepdims)),
+    "ReduceSumSquare": lambda x, axis, keepdims: np.sum(np.square(x), axis=axis, keepdims=keepdims),
+    "ReduceLogSum": lambda x, axis, keepdims: np.log(np.sum(x, axis=axis, keepdims=keepdims)),
+    "ReduceLogSumExp": lambda x, axis, keepdims: np.logaddexp.reduce(x, axis=axis, keepdims=keepdims),
+}
+
+
+def reduce(node, x):
+    return REDUCE[node.op](x, axis=node.attrs["axes"], keepdims=bool(node.attrs["keepdims"])).astype(x.dtype)
+
+
+for _name in REDUCE:
+    op(_name)(reduce)
+
+
 @op("Pad")
 def pad(node, x):
     a = node.attrs
@@ -398,6 +416,15 @@ def _sigmoid(x):
     return (0.5 * (1.0 + np.tanh(0.5 * x))).astype(x.dtype, copy=False)
 
 
+_erf = np.frompyfunc(math.erf, 1, 1)  # (numpy has no erf; the reference takes the exact one)
+
+
+def _gelu(x, approximate):
+    if approximate == "tanh":
+        return 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x.astype(np.float64) ** 3)))
+    return 0.5 * x * (1 + _erf(x.astype(np.float64) / np.sqrt(2)).astype(np.float64))
+
+
 UNARY = {
     "Relu": lambda x, a: np.maximum(x, 0),
     "LeakyRelu": lambda x, a: np.where(x >= 0, x, x * np.float32(a["alpha"])),
@@ -415,6 +442,19 @@ UNARY = {
     "Abs": lambda x, a: np.abs(x),
     "Sqrt": lambda x, a: np.sqrt(x),
     "Cast": lambda x, a: x.astype(a["to"]),
+    "Erf": lambda x, a: _erf(x.astype(np.float64)).astype(np.float64),
+    "Gelu": lambda x, a: _gelu(x, a["approximate"]),
+    "Mish": lambda x, a: x * np.tanh(np.logaddexp(x, np.float32(0))),
+    "Log": lambda x, a: np.log(x),
+    "Reciprocal": lambda x, a: np.reciprocal(x),
+    "Floor": lambda x, a: np.floor(x),
+    "Ceil": lambda x, a: np.ceil(x),
+    "Round": lambda x, a: np.round(x),  # (half to even, as onnx's)
+    "Sign": lambda x, a: np.sign(x),
+    "Sin": lambda x, a: np.sin(x),
+    "Cos": lambda x, a: np.cos(x),
+    "Celu": lambda x, a: np.maximum(x, 0) + np.minimum(0, np.float32(a["alpha"]) * np.expm1(x / np.float32(a["alpha"]))),
+    "ThresholdedRelu": lambda x, a: np.where(x > np.float32(a["alpha"]), x, 0),
 }
 
 
@@ -482,6 +522,29 @@ def instance_normalization(node, x, scale, bias):
     shape = (1, -1) + (1,) * (x.ndim - 2)
     y = (x - mean) / np.sqrt(var + np.float32(node.attrs["epsilon"])) * scale.reshape(shape) + bias.reshape(shape)
     return y.astype(x.dtype, copy=False)
+
+
+def _normalized(x, axes, epsilon):
+    x64 = x.astype(np.float64)
+    mean = x64.mean(axis=axes, keepdims=True)
+    return (x64 - mean) / np.sqrt(x64.var(axis=axes, keepdims=True) + epsilon)
+
+
+@op("LayerNormalization")
+def layer_normalization(node, x, scale, bias):
+    """Over the axes from `axis` on; scale and bias broadcast against those axes."""
+    axes = tuple(range(node.attrs["axis"], x.ndim))
+    return (_normalized(x, axes, node.attrs["epsilon"]) * scale + bias).astype(x.dtype)
+
+
+@op("GroupNormalization")
+def group_normalization(node, x, scale, bias):
+    """Each group's channels and pixels normalised together; scale and bias per channel (the importer's)."""
+    n, c = x.shape[:2]
+    grouped = x.reshape(n, node.attrs["num_groups"], -1)
+    y = _normalized(grouped, (2,), node.attrs["epsilon"]).reshape(x.shape)
+    shape = (1, c) + (1,) * (x.ndim - 2)
+    return (y * scale.reshape(shape) + bias.reshape(shape)).astype(x.dtype)
 
 
 class NumpyDenseExecutor(DenseExecutor):

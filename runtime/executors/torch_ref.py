@@ -146,6 +146,33 @@ def reduce_mean(node, x):
     return torch.mean(x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
 
 
+REDUCE = {
+    "ReduceMax": lambda x, dim, keepdim: torch.amax(x, dim=dim, keepdim=keepdim),
+    "ReduceMin": lambda x, dim, keepdim: torch.amin(x, dim=dim, keepdim=keepdim),
+    "ReduceProd": lambda x, dim, keepdim: _prod(x, dim, keepdim),
+    "ReduceL1": lambda x, dim, keepdim: torch.sum(torch.abs(x), dim=dim, keepdim=keepdim),
+    "ReduceL2": lambda x, dim, keepdim: torch.sqrt(torch.sum(torch.square(x), dim=dim, keepdim=keepdim)),
+    "ReduceSumSquare": lambda x, dim, keepdim: torch.sum(torch.square(x), dim=dim, keepdim=keepdim),
+    "ReduceLogSum": lambda x, dim, keepdim: torch.log(torch.sum(x, dim=dim, keepdim=keepdim)),
+    "ReduceLogSumExp": lambda x, dim, keepdim: torch.logsumexp(x, dim=dim, keepdim=keepdim),
+}
+
+
+def _prod(x, dims, keepdim):
+    """torch.prod takes one dim at a time."""
+    for dim in sorted(dims, reverse=True):
+        x = torch.prod(x, dim=dim, keepdim=keepdim)
+    return x
+
+
+def reduce(node, x):
+    return REDUCE[node.op](x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
+
+
+for _name in REDUCE:
+    op(_name)(reduce)
+
+
 @functools.lru_cache(maxsize=1024)
 def _on_device(data: bytes, dtype: str, shape: tuple, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.frombuffer(data, dtype).reshape(shape).copy()).to(device)
@@ -303,6 +330,19 @@ UNARY = {
     "Abs": lambda x, a: torch.abs(x),
     "Sqrt": lambda x, a: torch.sqrt(x),
     "Cast": lambda x, a: x.to(torch_dtype(a["to"])),
+    "Erf": lambda x, a: torch.erf(x),
+    "Gelu": lambda x, a: F.gelu(x, approximate=a["approximate"]),
+    "Mish": lambda x, a: F.mish(x),
+    "Log": lambda x, a: torch.log(x),
+    "Reciprocal": lambda x, a: torch.reciprocal(x),
+    "Floor": lambda x, a: torch.floor(x),
+    "Ceil": lambda x, a: torch.ceil(x),
+    "Round": lambda x, a: torch.round(x),  # (half to even, as onnx's)
+    "Sign": lambda x, a: torch.sign(x),
+    "Sin": lambda x, a: torch.sin(x),
+    "Cos": lambda x, a: torch.cos(x),
+    "Celu": lambda x, a: F.celu(x, a["alpha"]),
+    "ThresholdedRelu": lambda x, a: torch.where(x > a["alpha"], x, torch.zeros((), dtype=x.dtype, device=x.device)),
 }
 
 
@@ -371,6 +411,19 @@ def instance_normalization(node, x, scale, bias):
     var = x.var(dim=axes, keepdim=True, unbiased=False)
     shape = (1, -1) + (1,) * (x.ndim - 2)
     return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale.reshape(shape) + bias.reshape(shape)
+
+
+@op("LayerNormalization")
+def layer_normalization(node, x, scale, bias):
+    axes = tuple(range(node.attrs["axis"], x.ndim))
+    mean = x.mean(dim=axes, keepdim=True)
+    var = x.var(dim=axes, keepdim=True, unbiased=False)
+    return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale + bias
+
+
+@op("GroupNormalization")
+def group_normalization(node, x, scale, bias):
+    return F.group_norm(x, node.attrs["num_groups"], scale, bias, node.attrs["epsilon"])
 
 
 # ---------------------------------------------------------------- executor
