@@ -26,6 +26,10 @@ class UnsupportedOpError(EvconvError):
         super().__init__(msg)
 
 
+class IncrementalOpError(EvconvError):
+    """A node the dense executors run but the increment rules cannot (a boolean computed from the stream)."""
+
+
 class GraphError(EvconvError):
     """The graph is malformed: an undefined value, a value defined twice, a cycle."""
 

@@ -40,7 +40,8 @@ for _group, _ops in {
     OpGroup.PRODUCT: "Mul Div Gemm MatMul",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization Max Min "
-    "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp",
+    "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp "
+    "Equal Less Greater LessOrEqual GreaterOrEqual Not And Or Xor Where Range ArgMax ArgMin",
     OpGroup.SPARSIFY: "Sparsify",
 }.items():
     for _op in _ops.split():

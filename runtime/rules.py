@@ -17,6 +17,9 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+import numpy as np
+
+from .errors import IncrementalOpError
 from .ir import Graph, Node, OpGroup
 
 
@@ -76,6 +79,10 @@ def _kind(graph: Graph, node: Node) -> Kind:
 
 
 def rule_for(graph: Graph, node: Node) -> Rule:
+    for name in node.outputs:
+        if graph.values[name].dtype == np.bool_:
+            raise IncrementalOpError(f"node '{node.name}' ({node.op}) computes the boolean '{name}' from the stream: "
+                                     "increments are numbers, so only the dense executors run it")
     kind = _kind(graph, node)
     four_d = len(graph.values[node.outputs[0]].shape) == 4
     same_shape = four_d and all(graph.values[v].shape == graph.values[node.outputs[0]].shape

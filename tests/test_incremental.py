@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 import evconv as ev
 from evconv import tiles
+from evconv.errors import IncrementalOpError
 from evconv.events import sliding_windows
 from evconv.executors import numpy_ref
 from evconv.executors.numpy_incremental import ROLLING_WEIGHT, masked_conv
@@ -24,7 +25,7 @@ from evconv.session import logits_model
 from evconv.tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
 
 from .helpers import FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model
-from .test_ops import CASES, CHAINS, op_model
+from .test_ops import BOOLEAN, CASES, CHAINS, op_model
 
 SMALL = dict(height=20, width=28)
 LONG = bool(os.environ.get("EVCONV_LONG"))  # the long stream cases
@@ -1101,6 +1102,12 @@ def test_every_op_increment_matches_dense(name, executor):
     shapes = {s.name: s.shape for s in model.inputs}
     rows = validate(session, random_walk(shapes, 3 if interpreted(executor) else 6, 0.2, seed=3))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
+@pytest.mark.parametrize("name", sorted(BOOLEAN))
+def test_a_boolean_from_the_stream_is_refused_naming_its_node(name):
+    with pytest.raises(IncrementalOpError, match=r"node '\w+' \((Greater|LessOrEqual)\) computes the boolean"):
+        IncrementalSession(ev.load_model(BOOLEAN[name]()), threshold=0.0)
 
 
 def test_shared_readers_update_each_accumulator_once(executor):

@@ -179,11 +179,11 @@ def test_op_matches_onnxruntime(name):
     assert_matches_ort(case_model(name), tol=1e-5)
 
 
-def _chain(nodes, inputs, outputs, inits=(), opset=13, output_shapes=None):
+def _chain(nodes, inputs, outputs, inits=(), opset=13, output_shapes=None, output_type=onnx.TensorProto.FLOAT):
     shapes = output_shapes or [None] * len(outputs)
     graph = helper.make_graph(nodes, "chain", [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, s)
                                                 for n, s in inputs],
-                              [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, s) for n, s in zip(outputs, shapes)],
+                              [helper.make_tensor_value_info(n, output_type, s) for n, s in zip(outputs, shapes)],
                               [numpy_helper.from_array(v, k) for k, v in inits])
     return with_output_shapes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], ir_version=8))
 
@@ -278,9 +278,56 @@ def of_positive(op, **attrs):
                           [("x", [2, 3, 4, 5])], ["out"])
 
 
+def expand_by_where():
+    """torch's export of x.expand(2, -1, 4, -1): the target's -1s replaced by Equal and Where (folded)."""
+    nodes = [helper.make_node("ConstantOfShape", ["rank"], ["ones"], value=numpy_helper.from_array(i64(1))),
+             helper.make_node("Mul", ["ones", "minus_one"], ["minus_ones"]),
+             helper.make_node("Equal", ["target", "minus_ones"], ["kept"]),
+             helper.make_node("Where", ["kept", "ones", "target"], ["shape"]),
+             helper.make_node("Expand", ["x", "shape"], ["out"])]
+    inits = [("rank", i64(4)), ("minus_one", np.array(-1, np.int64)), ("target", i64(2, -1, 4, -1))]
+    return _chain(nodes, [("x", [1, 3, 1, 5])], ["out"], inits)
+
+
+def plus_range():
+    """x + arange(5), the Range folded."""
+    nodes = [helper.make_node("Range", ["start", "limit", "delta"], ["r"]), helper.make_node("Add", ["x", "r"], ["out"])]
+    inits = [("start", np.array(0.5, np.float32)), ("limit", np.array(5.5, np.float32)), ("delta", np.array(1, np.float32))]
+    return _chain(nodes, [("x", [2, 3, 5])], ["out"], inits)
+
+
+def arg_reduce(op, **attrs):
+    """op of Floor(2x): ties, where select_last_index tells first from last."""
+    nodes = [helper.make_node("Mul", ["x", "two"], ["x2"]), helper.make_node("Floor", ["x2"], ["f"]),
+             helper.make_node(op, ["f"], ["out"], **attrs)]
+    return lambda: _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("two", np.array(2, np.float32))],
+                          output_type=onnx.TensorProto.INT64)
+
+
 CHAINS = {"cast_round_trip": cast_round_trip, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
           "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
+          "expand_by_where": expand_by_where, "plus_range": plus_range,
+          "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
+                                                                           select_last_index=1),
           }  # ops that need another op before them
+
+
+def where_greater():
+    nodes = [helper.make_node("Greater", ["x", "c"], ["g"]), helper.make_node("Where", ["g", "x", "y"], ["out"])]
+    return _chain(nodes, [("x", [2, 3, 4, 5]), ("y", [2, 3, 4, 5])], ["out"], [("c", np.array(0.3, np.float32))])
+
+
+def logic():
+    """Not((-0.5 <= x <= 0.5) xor (x < y or x == y))."""
+    nodes = [helper.make_node("LessOrEqual", ["x", "half"], ["a"]), helper.make_node("Neg", ["half"], ["minus_half"]),
+             helper.make_node("GreaterOrEqual", ["x", "minus_half"], ["b"]), helper.make_node("And", ["a", "b"], ["ab"]),
+             helper.make_node("Less", ["x", "y"], ["lt"]), helper.make_node("Equal", ["x", "y"], ["eq"]),
+             helper.make_node("Or", ["lt", "eq"], ["le"]), helper.make_node("Xor", ["ab", "le"], ["xor"]),
+             helper.make_node("Not", ["xor"], ["n"]), helper.make_node("Cast", ["n"], ["out"], to=onnx.TensorProto.FLOAT)]
+    return _chain(nodes, [("x", [2, 3, 4, 5]), ("y", [2, 3, 4, 5])], ["out"], [("half", np.array(0.5, np.float32))])
+
+
+BOOLEAN = {"where_greater": where_greater, "logic": logic}  # booleans from the data: dense only
 
 
 def op_model(name):
@@ -296,10 +343,25 @@ def case_model(name):
                           opset=opset, n_outputs=n_outputs)
 
 
-@pytest.mark.parametrize("name", sorted(CHAINS))
+@pytest.mark.parametrize("name", sorted(CHAINS) + sorted(BOOLEAN))
 def test_chain_matches_onnxruntime(name):
-    feeds = {"x": (np.random.default_rng(3).standard_normal((2, 3, 4, 5)) * 5).astype(np.float32)}
-    assert_matches_ort(CHAINS[name](), feeds, tol=1e-6)
+    model = {**CHAINS, **BOOLEAN}[name]()
+    assert_matches_ort(model, chain_feeds(model), tol=1e-6)
+
+
+def chain_feeds(model):
+    """Random feeds of a chain's inputs, 5x a normal's spread, with some x == y pairs."""
+    rng = np.random.default_rng(3)
+    feeds = {i.name: (rng.standard_normal([d.dim_value for d in i.type.tensor_type.shape.dim]) * 5).astype(np.float32)
+             for i in model.graph.input}
+    if "y" in feeds:
+        feeds["y"][0] = feeds["x"][0]
+    return feeds
+
+
+def test_shape_arithmetic_folds():
+    assert [n.op for n in ev.load_model(expand_by_where()).bind().nodes] == ["Expand"]
+    assert [n.op for n in ev.load_model(plus_range()).bind().nodes] == ["Add"]
 
 
 def test_round_takes_halves_to_even():

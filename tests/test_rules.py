@@ -4,16 +4,20 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 import evconv as ev
+from evconv.errors import IncrementalOpError
 from evconv.executors import numpy_ref
 from evconv.importers.registry import HANDLERS
 from evconv.ir import OP_GROUPS, OpGroup
 from evconv.rules import GROUP_KINDS, Kind, rule_for
 
-from .test_ops import CASES, CHAINS, case_model
+from .test_ops import BOOLEAN, CASES, CHAINS, case_model
 
 FOLDED_ONLY = {"Constant", "Shape", "ConstantOfShape"}  # always constant: folded away (test_shape_chain_folds_into_reshape)
 INSERTED_BY_PASSES = {"Sparsify"}
+FOLDED_IN_CHAINS = {"Range"}  # (test_shape_arithmetic_folds)
 
 
 def _imported(model):
@@ -21,15 +25,20 @@ def _imported(model):
 
 
 def test_every_handler_has_a_case_and_every_ir_op_is_emitted_interpreted_and_ruled():
-    graphs = [_imported(case_model(name)) for name in CASES] + [_imported(build()) for build in CHAINS.values()]
-    onnx_ops = {CASES[name][0] for name in CASES} | {n.op_type for build in CHAINS.values() for n in build().graph.node}
+    chains = [*CHAINS.values(), *BOOLEAN.values()]
+    graphs = [_imported(case_model(name)) for name in CASES] + [_imported(build()) for build in chains]
+    onnx_ops = {CASES[name][0] for name in CASES} | {n.op_type for build in chains for n in build().graph.node}
     assert set(HANDLERS) == onnx_ops | FOLDED_ONLY
     emitted = {node.op for graph in graphs for node in graph.nodes}
-    assert emitted | INSERTED_BY_PASSES == set(OP_GROUPS) == set(numpy_ref.OPS)
+    assert emitted | INSERTED_BY_PASSES | FOLDED_IN_CHAINS == set(OP_GROUPS) == set(numpy_ref.OPS)
     assert set(GROUP_KINDS) == set(OpGroup)
     for graph in graphs:
         for node in graph.nodes:
-            rule_for(graph, node)  # every emitted node has a rule
+            if graph.values[node.outputs[0]].dtype == bool:
+                with pytest.raises(IncrementalOpError, match=f"node '{node.name}' \\({node.op}\\) computes the boolean"):
+                    rule_for(graph, node)
+            else:
+                rule_for(graph, node)  # every other emitted node has a rule
 
 
 def test_rule_kinds_follow_which_inputs_are_constant():

@@ -9,7 +9,7 @@ import evconv.importers
 from evconv.executors import dense_executor, numpy_ref
 
 from .helpers import FIXTURES, need_fixtures
-from .test_ops import CASES, CHAINS, case_model
+from .test_ops import BOOLEAN, CASES, CHAINS, case_model, chain_feeds
 
 torch = pytest.importorskip("torch")
 
@@ -30,9 +30,10 @@ def test_every_op_equals_the_numpy_specification(name):
     _assert_same(case_model(name))
 
 
-@pytest.mark.parametrize("name", sorted(CHAINS))
+@pytest.mark.parametrize("name", sorted(CHAINS) + sorted(BOOLEAN))
 def test_chains_equal_the_numpy_specification(name):
-    _assert_same(CHAINS[name](), {"x": (np.random.default_rng(0).standard_normal((2, 3, 4, 5)) * 5).astype(np.float32)})
+    model = {**CHAINS, **BOOLEAN}[name]()
+    _assert_same(model, chain_feeds(model))
 
 
 def test_firenet_fixture_equals_the_numpy_specification():

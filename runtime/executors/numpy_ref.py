@@ -524,6 +524,44 @@ def instance_normalization(node, x, scale, bias):
     return y.astype(x.dtype, copy=False)
 
 
+# ---------------------------------------------------------------- logic and indices
+COMPARE = {"Equal": np.equal, "Less": np.less, "Greater": np.greater, "LessOrEqual": np.less_equal,
+           "GreaterOrEqual": np.greater_equal, "And": np.logical_and, "Or": np.logical_or, "Xor": np.logical_xor}
+
+
+def compare(node, a, b):
+    return COMPARE[node.op](a, b)
+
+
+for _name in COMPARE:
+    op(_name)(compare)
+
+
+@op("Not")
+def not_(node, x):
+    return np.logical_not(x)
+
+
+@op("Where")
+def where(node, condition, x, y):
+    return np.where(condition, x, y)
+
+
+@op("Range")
+def range_(node, start, limit, delta):
+    return np.arange(start, limit, delta, dtype=np.result_type(start, limit, delta))
+
+
+@op("ArgMax", "ArgMin")
+def arg_reduce(node, x):
+    a, pick = node.attrs, np.argmax if node.op == "ArgMax" else np.argmin
+    if a["last"]:  # the last of equal values: the first of the reversed axis
+        index = x.shape[a["axis"]] - 1 - pick(np.flip(x, axis=a["axis"]), axis=a["axis"])
+    else:
+        index = pick(x, axis=a["axis"])
+    return np.expand_dims(index, a["axis"]).astype(np.int64) if a["keepdims"] else index.astype(np.int64)
+
+
 def _normalized(x, axes, epsilon):
     x64 = x.astype(np.float64)
     mean = x64.mean(axis=axes, keepdims=True)

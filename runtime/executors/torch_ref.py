@@ -413,6 +413,44 @@ def instance_normalization(node, x, scale, bias):
     return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale.reshape(shape) + bias.reshape(shape)
 
 
+# ---------------------------------------------------------------- logic and indices
+COMPARE = {"Equal": torch.eq, "Less": torch.lt, "Greater": torch.gt, "LessOrEqual": torch.le, "GreaterOrEqual": torch.ge,
+           "And": torch.logical_and, "Or": torch.logical_or, "Xor": torch.logical_xor}
+
+
+def compare(node, a, b):
+    return COMPARE[node.op](a, b)
+
+
+for _name in COMPARE:
+    op(_name)(compare)
+
+
+@op("Not")
+def not_(node, x):
+    return torch.logical_not(x)
+
+
+@op("Where")
+def where(node, condition, x, y):
+    return torch.where(condition, x, y)
+
+
+@op("Range")
+def range_(node, start, limit, delta):
+    return torch.arange(start.item(), limit.item(), delta.item(), dtype=start.dtype, device=start.device)
+
+
+@op("ArgMax", "ArgMin")
+def arg_reduce(node, x):
+    a, pick = node.attrs, torch.argmax if node.op == "ArgMax" else torch.argmin
+    if a["last"]:
+        index = x.shape[a["axis"]] - 1 - pick(torch.flip(x, dims=(a["axis"],)), dim=a["axis"], keepdim=bool(a["keepdims"]))
+    else:
+        index = pick(x, dim=a["axis"], keepdim=bool(a["keepdims"]))
+    return index
+
+
 @op("LayerNormalization")
 def layer_normalization(node, x, scale, bias):
     axes = tuple(range(node.attrs["axis"], x.ndim))

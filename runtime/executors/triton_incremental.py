@@ -637,6 +637,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _tile_mask(self, x):
         if x.ndim != 4:
             return (x != 0).any().reshape(1).to(torch.int32) if self.collect_stats else self._flag_set
+        if not x.is_floating_point():  # (an index's increment, ArgMax's: the kernel reads floats)
+            x = (x != 0).to(torch.float32)
         return tile_mask(x.contiguous(), self.spec)
 
     def _data_mask(self, name: str, x):
