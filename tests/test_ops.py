@@ -4,9 +4,12 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import pytest
+import torch
 from onnx import helper, numpy_helper
 
 import evconv as ev
+from evconv.incremental import IncrementalSession
+from evconv.validation import random_walk, validate
 
 from .helpers import assert_matches_ort, one_node_model, with_output_shapes
 
@@ -376,3 +379,39 @@ def test_symbolic_dims_bind_per_feed_shape():
     for shape in [(1, 3, 5, 7), (2, 3, 1, 1)]:
         x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
         np.testing.assert_array_equal(sess.run(None, {"in0": x})[0], np.maximum(x, 0))
+
+
+class _ModernBlock(torch.nn.Module):
+    """What a current CNN exports beyond a ReLU stack: Mish, a depthwise 7x7 and a channels-last LayerNorm
+    (ConvNeXt), GELU, GroupNorm, a channel max expanded back (CBAM)."""
+
+    def __init__(self):
+        super().__init__()
+        nn = torch.nn
+        self.stem, self.head = nn.Conv2d(2, 16, 3, padding=1), nn.Conv2d(16, 2, 3, padding=1)
+        self.depthwise = nn.Conv2d(16, 16, 7, padding=3, groups=16)
+        self.expand, self.project = nn.Conv2d(16, 32, 1), nn.Conv2d(32, 16, 1)
+        self.norm = nn.GroupNorm(4, 16)
+
+    def forward(self, x):
+        F = torch.nn.functional
+        x = F.mish(self.stem(x))
+        y = F.layer_norm(self.depthwise(x).permute(0, 2, 3, 1), (16,)).permute(0, 3, 1, 2)
+        x = self.norm(x + self.project(F.gelu(self.expand(y))))
+        return self.head(x * torch.sigmoid(x.amax(dim=1, keepdim=True)).expand_as(x))
+
+
+@pytest.mark.parametrize("opset", [13, 20])
+def test_a_torch_export_of_a_modern_block_matches_densely_and_incrementally(opset, tmp_path):
+    """Erf (opset 13's GELU) or Gelu, LayerNormalization (17 on) or its Pow/Sqrt form, ReduceMax, Expand."""
+    torch.manual_seed(0)
+    path = tmp_path / "block.onnx"
+    with torch.no_grad():
+        torch.onnx.export(_ModernBlock().eval(), torch.randn(1, 2, 12, 20), str(path), opset_version=opset,
+                          dynamo=False, input_names=["x"], output_names=["y"], dynamic_axes={"x": {2: "H", 3: "W"}})
+    shapes = {"x": (1, 2, 13, 21)}
+    assert_matches_ort(str(path), shapes=shapes, tol=1e-5)
+    model = ev.load_model(str(path))
+    session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
+    rows = validate(session, random_walk(shapes, 4, 0.2, seed=1))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
