@@ -115,7 +115,7 @@ def pad(node, ctx):
     return _pad(node, ctx, ctx.need_const(node, 1, "pads"), 0.0 if value is None else value.item(), axes)
 
 
-RESIZE_MODES = ("nearest", "linear")
+RESIZE_MODES = ("nearest", "linear", "cubic")
 COORDINATE_MODES = (
     "half_pixel", "pytorch_half_pixel", "align_corners", "asymmetric", "half_pixel_symmetric",
 )
@@ -131,8 +131,10 @@ def _resize(node, ctx, mode, scales, coordinate_mode, nearest_mode):
     in_shape, out_shape = ctx.shape(node.input[0]), ctx.shape(node.output[0])
     if scales is None or len(scales) == 0:
         scales = [o / i for o, i in zip(out_shape, in_shape)]
+    a = ctx.attrs(node)
     attrs = dict(mode=mode, coordinate_transformation_mode=coordinate_mode, nearest_mode=nearest_mode,
-                 sizes=tuple(out_shape), scales=tuple(float(s) for s in scales))
+                 sizes=tuple(out_shape), scales=tuple(float(s) for s in scales),
+                 cubic_coeff_a=float(a.get("cubic_coeff_a", -0.75)), exclude_outside=int(a.get("exclude_outside", 0)))
     return ctx.ir(node, "Resize", [node.input[0]], attrs)
 
 

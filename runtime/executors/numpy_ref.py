@@ -328,8 +328,40 @@ def nearest_sources(attrs: dict, shape) -> dict[int, np.ndarray]:
     axes it resizes."""
     return {axis: np.clip(_nearest_index(resize_source_coords(attrs["coordinate_transformation_mode"], out_len, in_len,
                                                               scale), attrs["nearest_mode"]), 0, in_len - 1).astype(np.int64)
-            for axis, (in_len, out_len, scale) in enumerate(zip(shape, attrs["sizes"], attrs["scales"]))
-            if in_len != out_len or scale != 1.0}
+            for axis, in_len, out_len, scale in resized_axes(attrs, shape)}
+
+
+def _cubic_weights(ratio, a):
+    """The four taps' weights (Keys' kernel, coefficient a) at distances 1 + ratio, ratio, 1 - ratio, 2 - ratio."""
+    near = lambda d: ((a + 2) * d - (a + 3)) * d * d + 1  # noqa: E731  (|d| <= 1)
+    far = lambda d: ((a * d - 5 * a) * d + 8 * a) * d - 4 * a  # noqa: E731  (1 < |d| < 2)
+    return np.stack([far(1 + ratio), near(ratio), near(1 - ratio), far(2 - ratio)])
+
+
+def interpolation_taps(attrs: dict, in_len: int, out_len: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(source indices, weights), each (taps, out_len), of a linear or cubic Resize along one axis: each output
+    is the weighted sum of its taps. Linear clamps the coordinate into the input; cubic takes the four taps
+    around it (the left one where it lies on a pixel), clamped to the edge, or with exclude_outside those
+    outside get no weight and the rest are renormalised (onnx's reference; onnxruntime agrees)."""
+    coords = resize_source_coords(attrs["coordinate_transformation_mode"], out_len, in_len, scale).astype(np.float64)
+    if attrs["mode"] == "linear":
+        coords = np.clip(coords, 0, in_len - 1)
+        lo = np.floor(coords).astype(np.int64)
+        ratio = coords - lo
+        return np.stack([lo, np.minimum(lo + 1, in_len - 1)]), np.stack([1 - ratio, ratio]).astype(np.float32)
+    base = np.ceil(coords).astype(np.int64) - 1
+    taps = base + np.arange(-1, 3)[:, None]
+    weights = _cubic_weights(coords - base, attrs["cubic_coeff_a"])
+    if attrs["exclude_outside"]:
+        weights = np.where((taps >= 0) & (taps < in_len), weights, 0)
+        weights /= weights.sum(axis=0)
+    return np.clip(taps, 0, in_len - 1), weights.astype(np.float32)
+
+
+def resized_axes(attrs: dict, shape):
+    """(axis, in_len, out_len, scale) of each axis a Resize changes."""
+    return [(axis, n, m, s) for axis, (n, m, s) in enumerate(zip(shape, attrs["sizes"], attrs["scales"]))
+            if n != m or s != 1.0]
 
 
 @op("Resize")
@@ -340,14 +372,10 @@ def resize(node, x):
         for axis, index in nearest_sources(a, x.shape).items():
             y = np.take(y, index, axis=axis)
         return y
-    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
-        if in_len == out_len and scale == 1.0:
-            continue
-        coords = np.clip(resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale), 0, in_len - 1)
-        lo = np.floor(coords).astype(np.int64)
-        hi = np.minimum(lo + 1, in_len - 1)
-        w = (coords - lo).astype(np.float32).reshape((-1,) + (1,) * (x.ndim - axis - 1))
-        y = np.take(y, lo, axis=axis) * (1 - w) + np.take(y, hi, axis=axis) * w
+    for axis, in_len, out_len, scale in resized_axes(a, x.shape):
+        taps, weights = interpolation_taps(a, in_len, out_len, scale)
+        along = (-1,) + (1,) * (x.ndim - axis - 1)
+        y = sum(np.take(y, t, axis=axis) * w.reshape(along) for t, w in zip(taps, weights))
     return y.astype(x.dtype, copy=False)
 
 

@@ -247,15 +247,10 @@ def resize(node, x):
     if a["mode"] == "nearest":
         return _gather(x, numpy_ref.nearest_sources(a, x.shape))
     y = x
-    for axis, (in_len, out_len, scale) in enumerate(zip(x.shape, a["sizes"], a["scales"])):
-        if in_len == out_len and scale == 1.0:
-            continue
-        source = np.clip(numpy_ref.resize_source_coords(a["coordinate_transformation_mode"], out_len, in_len, scale),
-                         0, in_len - 1)
-        lo = np.floor(source).astype(np.int64)
-        hi = np.minimum(lo + 1, in_len - 1)
-        w = _host_array((source - lo).astype(np.float32), x.device).reshape((-1,) + (1,) * (x.ndim - axis - 1))
-        y = _take(y, axis, lo) * (1 - w) + _take(y, axis, hi) * w
+    for axis, in_len, out_len, scale in numpy_ref.resized_axes(a, x.shape):
+        taps, weights = numpy_ref.interpolation_taps(a, in_len, out_len, scale)
+        along = (-1,) + (1,) * (x.ndim - axis - 1)
+        y = sum(_take(y, axis, t) * _host_array(w, x.device).reshape(along) for t, w in zip(taps, weights))
     return y
 
 
