@@ -150,6 +150,7 @@ CASES = {
     "gather_negative_indices": ("Gather", [X, np.array([[-1, 0]], np.int64)], dict(axis=-1)),
     "depth_to_space_dcr": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2)),
     "depth_to_space_crd": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2, mode="CRD")),
+    "space_to_depth": ("SpaceToDepth", [(2, 3, 6, 9)], dict(blocksize=3)),
     "identity": ("Identity", [X], {}),
     "dropout": ("Dropout", [X], {}),
     # resampling: every mode torch exports, scales and sizes

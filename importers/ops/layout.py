@@ -193,3 +193,8 @@ def tile(node, ctx):
 def depth_to_space(node, ctx):
     a = ctx.attrs(node)
     return ctx.ir(node, "DepthToSpace", attrs=dict(blocksize=a["blocksize"], mode=a.get("mode", "DCR")))
+
+
+@handler("SpaceToDepth")
+def space_to_depth(node, ctx):
+    return ctx.ir(node, "SpaceToDepth", attrs=dict(blocksize=ctx.attrs(node)["blocksize"]))

@@ -439,6 +439,13 @@ def depth_to_space(node, x):
     return np.ascontiguousarray(y.reshape(n, c // (b * b), h * b, w * b))
 
 
+@op("SpaceToDepth")
+def space_to_depth(node, x):
+    b, (n, c, h, w) = node.attrs["blocksize"], x.shape
+    y = x.reshape(n, c, h // b, b, w // b, b).transpose(0, 3, 5, 1, 2, 4)
+    return np.ascontiguousarray(y.reshape(n, c * b * b, h // b, w // b))
+
+
 # ---------------------------------------------------------------- unary
 def _sigmoid(x):
     return (0.5 * (1.0 + np.tanh(0.5 * x))).astype(x.dtype, copy=False)

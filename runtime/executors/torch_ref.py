@@ -308,6 +308,12 @@ def depth_to_space(node, x):
     return y.reshape(n, c // (b * b), h * b, w * b)
 
 
+@op("SpaceToDepth")
+def space_to_depth(node, x):
+    b, (n, c, h, w) = node.attrs["blocksize"], x.shape
+    return x.reshape(n, c, h // b, b, w // b, b).permute(0, 3, 5, 1, 2, 4).reshape(n, c * b * b, h // b, w // b)
+
+
 # ---------------------------------------------------------------- unary
 UNARY = {
     "Relu": lambda x, a: torch.relu(x),
