@@ -381,24 +381,25 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return next(left)
         return time
 
-    # the whole step with the newer forms (first) against without: 2 against 1 ms (the older ways kept), 1
-    # against 2 and 1 against 3 (the newer)
+    # the whole step with the newer forms (first), without, and every conv dense: 2, 1, 4 ms (the older ways
+    # kept), 1, 2, 4 and 1, 3, 4 (the newer), 2, 3, 1.5 (all dense)
     for strips_ms, lists_ms, step_ms, chosen in (
-            (2.5, 2.5, [2.0, 1.0], ({convs[0]}, set(), set(), set())),
-            (1.5, 1.8, [1.0, 2.0], (set(), others, newer, set())),
-            (1.8, 1.2, [1.0, 3.0], (set(), others, newer, others))):
+            (2.5, 2.5, [2.0, 1.0, 4.0], ({convs[0]}, set(), set(), set())),
+            (1.5, 1.8, [1.0, 2.0, 4.0], (set(), others, newer, set())),
+            (1.5, 1.8, [2.0, 3.0, 1.5], (set(convs), set(), set(), set())),
+            (1.8, 1.2, [1.0, 3.0, 4.0], (set(), others, newer, others))):
         warm_up()
         runs, launched, stepped = [], launched_masked_convs(monkeypatch), []
         times = [t for c in convs for t in ways[c] + ([strips_ms, lists_ms] if c in others else [])] + step_ms
         # the ways run (and their increments compare below) in the last round only: CI time
         assert executor._chosen_ways(timer(times) if chosen[3] else replayed(times), step) == chosen
         assert not executor._layer_lists and not executor.one_kernel_convs  # (the capture applies the choice)
-        assert stepped == [(set(), newer, chosen[3]), ({convs[0]}, set(), set())]
-        assert executor.choice_step_ms == {"newer_forms": step_ms[0], "older_ways": step_ms[1]}
+        assert stepped == [(set(), newer, chosen[3]), ({convs[0]}, set(), set()), (set(convs), set(), set())]
+        assert executor.choice_step_ms == dict(zip(("newer_forms", "older_ways", "all_dense"), step_ms))
         assert executor.way_ms[convs[0]] == {"dense": 2.0, "masked": 3.0, "one_kernel": 1.5, "fused": 2.5,
                                              "fused_lists": 2.6}
-    assert len(runs) == len(times) == 6 * len(convs) + 2 and launched.count(True) == len(convs) + len(newer)
-    runs = runs[:-2]  # (the whole steps')
+    assert len(runs) == len(times) == 6 * len(convs) + 3 and launched.count(True) == len(convs) + len(newer)
+    runs = runs[:-3]  # (the whole steps')
     ways_of = [runs[i:i + 3] for i in range(0, len(runs), 3)]  # (dense, masked, one kernel), (rest, strips, lists)
     for first, *others_ in ways_of:
         for other in others_:

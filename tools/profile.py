@@ -126,7 +126,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   executor_bytes=session.executor.own_bytes(), most_sparsity_lost=worst["node"])
     if captured is not None:
         totals["captured_ms_per_step"] = captured
-        if session.executor.choice_step_ms:  # (the whole step with and without the newer kernel forms)
+        if session.executor.choice_step_ms:  # (the whole step with each candidate choice of the capture)
             totals["choice_step_ms"] = session.executor.choice_step_ms
     if device_ms:
         totals["device_ms_per_step"] = sum(device_ms.values())

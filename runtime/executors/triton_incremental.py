@@ -269,7 +269,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.one_kernel_convs: set[str] = set()
         self.measure_forms = True  # False: the measured choice times masked convs in two kernels, layers on strips
         # what the measured choice timed: {conv: {way: ms}} (a layer's masked and dense ways with its rest), and
-        # the whole step's ms with and without the newer forms where it timed both ({"newer_forms", "older_ways"})
+        # the whole step's ms with each different candidate ({"newer_forms", "older_ways", "all_dense"})
         self.way_ms: dict[str, dict[str, float]] = {}
         self.choice_step_ms: dict[str, float] = {}
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
@@ -500,12 +500,12 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         where it can, masked in one kernel; a conv heading a layer also as the layer's one conv_gate kernel
         (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
         faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept.
-        Where that takes a newer form (one kernel, lists) somewhere OLD_WAYS' fastest would not, `step` (the
-        whole step, a callable) is timed both ways and the faster kept: timed alone, a dense conv is charged
-        nodes the step folds into other kernels (its nonlinearities into their readers', a ConvGRU's two
-        gates into one cuDNN conv; on an H200 FireNet's capture swapped 10 cuDNN convs for one-kernel
-        masked ones, 29 launches and 0.2495 ms a step where the 28th session's H100 had 23 and 0.224:
-        results/bench_gpu/NOTES.md). Where timing fails (a card that refuses a capture), the fraction rule at
+        With `step` (the whole step, a callable), that choice, the fastest of OLD_WAYS where it differs and
+        every conv dense are each timed as the whole step and the fastest kept: timed alone, a dense conv is
+        charged nodes the step folds into other kernels (its nonlinearities into their readers', a
+        ConvGRU's two gates into one cuDNN conv; on an H200 FireNet's capture swapped 10 cuDNN convs for
+        one-kernel masked ones, 29 launches and 0.2495 ms a step where the 28th session's H100 had 23 and
+        0.224: results/bench_gpu/NOTES.md). Where timing fails (a card that refuses a capture), the fraction rule at
         DENSE_FRACTION, with a warning. A fraction: dense the convs whose computed output tiles in the
         warm-up reach it, fused the layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS
         forces."""
@@ -531,14 +531,19 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                             self._list_layers({name})
                             ways[name]["fused_lists"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                             self._list_layers(forced_lists)
-                best = {name: min(times, key=times.get) for name, times in ways.items()}
-                before = {name: min((way for way in OLD_WAYS if way in times), key=times.get)
-                          for name, times in ways.items()}
-                self.way_ms, self.choice_step_ms = ways, {}
-                if best != before and step is not None:
-                    self.choice_step_ms = {"newer_forms": self._step_ms(best, forced_lists, step, time),
-                                           "older_ways": self._step_ms(before, forced_lists, step, time)}
-                    best = best if self.choice_step_ms["newer_forms"] <= self.choice_step_ms["older_ways"] else before
+                candidates = {"newer_forms": {name: min(times, key=times.get) for name, times in ways.items()},
+                              "older_ways": {name: min((way for way in OLD_WAYS if way in times), key=times.get)
+                                             for name, times in ways.items()},
+                              "all_dense": dict.fromkeys(ways, "dense")}
+                distinct = {}  # (the first label of each different choice)
+                for label, choice in candidates.items():
+                    if choice not in distinct.values():
+                        distinct[label] = choice
+                self.way_ms, self.choice_step_ms, best = ways, {}, candidates["newer_forms"]
+                if len(distinct) > 1 and step is not None:
+                    self.choice_step_ms = {label: self._step_ms(choice, forced_lists, step, time)
+                                           for label, choice in distinct.items()}
+                    best = distinct[min(self.choice_step_ms, key=self.choice_step_ms.get)]  # (a tie: the first)
                 return self._ways_sets(best, forced_lists)
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
