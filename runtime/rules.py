@@ -71,8 +71,8 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE
     if node.op == "Pow" and not constant(node.inputs[1]):
         return Kind.DENSE
-    if node.op == "Gather" and constant(node.inputs[0]):
-        return Kind.DENSE  # variable indices into constant data
+    if node.op in ("Gather", "GatherElements", "ScatterND") and not constant(node.inputs[1]):
+        return Kind.DENSE  # indices from the data: which elements move changes with it
     if node.group is OpGroup.PRODUCT and len(graph.variable_inputs(node)) > 1:
         return Kind.PRODUCT
     return GROUP_KINDS[node.group]

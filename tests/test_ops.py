@@ -148,6 +148,12 @@ CASES = {
     "tile": ("Tile", [X, i64(1, 2, 1, 3)], {}),
     "gather_const_indices": ("Gather", [X, i64(2, 0, 2)], dict(axis=1)),
     "gather_negative_indices": ("Gather", [X, np.array([[-1, 0]], np.int64)], dict(axis=-1)),
+    "gather_elements": ("GatherElements", [X, R.integers(-3, 3, (2, 3, 9, 11)).astype(np.int64)], dict(axis=1)),
+    "gather_elements_last_axis": ("GatherElements", [X, R.integers(0, 11, (2, 3, 9, 4)).astype(np.int64)],
+                                  dict(axis=-1)),
+    "scatter_nd_slices": ("ScatterND", [X, np.array([[1, 2], [0, 0]], np.int64), (2, 9, 11)], {}),
+    "scatter_nd_add_repeated": ("ScatterND", [X, np.array([[[0, 1, 2, 3]], [[0, 1, 2, 3]]], np.int64), (2, 1)],
+                                dict(reduction="add"), 16),
     "depth_to_space_dcr": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2)),
     "depth_to_space_crd": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2, mode="CRD")),
     "space_to_depth": ("SpaceToDepth", [(2, 3, 6, 9)], dict(blocksize=3)),
@@ -315,7 +321,14 @@ def arg_reduce(op, **attrs):
                           output_type=onnx.TensorProto.INT64)
 
 
-CHAINS = {"cast_round_trip": cast_round_trip, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
+def gather_at_argmax():
+    """Each pixel's largest channel, gathered with indices from the data (the rule recomputes it densely)."""
+    nodes = [helper.make_node("ArgMax", ["x"], ["i"], axis=1), helper.make_node("GatherElements", ["x", "i"], ["g"], axis=1),
+             helper.make_node("Gather", ["x", "i"], ["out"], axis=1)]
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["g", "out"])
+
+
+CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argmax, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
           "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
           "expand_by_where": expand_by_where, "plus_range": plus_range,
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,

@@ -183,6 +183,23 @@ def gather(node, ctx):
     return ctx.ir(node, "Gather", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank)))
 
 
+@handler("GatherElements")
+def gather_elements(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    return ctx.ir(node, "GatherElements", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank)))
+
+
+SCATTER_REDUCTIONS = ("none", "add")
+
+
+@handler("ScatterND", since=11)
+def scatter_nd(node, ctx):
+    reduction = ctx.attrs(node).get("reduction", "none")
+    if reduction not in SCATTER_REDUCTIONS:
+        ctx.fail(node, f"reduction '{reduction}'; supported: {', '.join(SCATTER_REDUCTIONS)}")
+    return ctx.ir(node, "ScatterND", attrs=dict(reduction=reduction))
+
+
 @handler("Tile", since=6)
 def tile(node, ctx):
     repeats = ctx.need_const(node, 1, "repeats")

@@ -429,6 +429,25 @@ def gather(node, data, indices):
     return np.take(data, indices, axis=axis)
 
 
+@op("GatherElements")
+def gather_elements(node, data, indices):
+    axis = node.attrs["axis"]
+    return np.take_along_axis(data, np.where(indices < 0, indices + data.shape[axis], indices), axis=axis)
+
+
+@op("ScatterND")
+def scatter_nd(node, data, indices, updates):
+    """data with the slices at indices (..., k) replaced by (or, reduction add, added to) updates."""
+    k, y = indices.shape[-1], data.copy()
+    where = tuple(np.moveaxis(indices.reshape(-1, k), -1, 0))
+    slices = updates.reshape((-1,) + data.shape[k:])
+    if node.attrs["reduction"] == "add":
+        np.add.at(y, where, slices)
+    else:
+        y[where] = slices
+    return y
+
+
 @op("DepthToSpace")
 def depth_to_space(node, x):
     b, (n, c, h, w) = node.attrs["blocksize"], x.shape

@@ -308,6 +308,20 @@ def depth_to_space(node, x):
     return y.reshape(n, c // (b * b), h * b, w * b)
 
 
+@op("GatherElements")
+def gather_elements(node, data, indices):
+    axis = node.attrs["axis"]
+    return torch.gather(data, axis, torch.where(indices < 0, indices + data.shape[axis], indices).to(torch.int64))
+
+
+@op("ScatterND")
+def scatter_nd(node, data, indices, updates):
+    k = indices.shape[-1]
+    where = tuple(indices.reshape(-1, k).to(torch.int64).unbind(-1))
+    slices = updates.reshape((-1,) + tuple(data.shape[k:]))
+    return data.clone().index_put_(where, slices, accumulate=node.attrs["reduction"] == "add")
+
+
 @op("SpaceToDepth")
 def space_to_depth(node, x):
     b, (n, c, h, w) = node.attrs["blocksize"], x.shape
