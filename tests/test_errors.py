@@ -26,8 +26,10 @@ def test_unsupported_op_names_node_op_opset_and_supported_list():
 
 
 def test_unsupported_attribute_value_names_the_node():
-    model = one_node_model("Resize", [(1, 1, 4, 4), None, np.array([1, 1, 2, 2], np.float32)], dict(mode="cubic"))
-    with pytest.raises(errors.UnsupportedOpError, match="the_resize.*mode 'cubic'.*nearest, linear"):
+    model = one_node_model("Resize", [(1, 1, 4, 4), None, np.array([1, 1, 2, 2], np.float32)],
+                           dict(mode="linear", coordinate_transformation_mode="tf_half_pixel_for_nearest"))
+    with pytest.raises(errors.UnsupportedOpError,
+                       match="the_resize.*coordinate_transformation_mode 'tf_half_pixel_for_nearest'.*half_pixel, "):
         ev.InferenceSession(model)
 
 
