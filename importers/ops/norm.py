@@ -38,17 +38,12 @@ def layer_normalization(node, ctx):
         ctx.fail(node, "its Mean and InvStdDev outputs are not supported (Y only)")
     rank = len(ctx.shape(node.input[0]))
     axis = axis_of(ctx.attrs(node).get("axis", -1), rank)
-    scale = ctx.need_const(node, 1, "scale")
-    inputs = list(node.input[:3])
+    scale, inputs, zero_bias = ctx.need_const(node, 1, "scale"), list(node.input[:3]), {}
     if ctx.optional_const(node, 2, "bias") is None:
         inputs[2:] = [f"{node.output[0]}__ln_bias"]
-        return [{inputs[2]: np.zeros_like(scale)}, _layer_norm(node, ctx, inputs, axis)]
-    return _layer_norm(node, ctx, inputs, axis)
-
-
-def _layer_norm(node, ctx, inputs, axis):
-    return ctx.ir(node, "LayerNormalization", inputs, dict(axis=axis, epsilon=ctx.attrs(node).get("epsilon", 1e-5)),
-                  outputs=node.output[:1])
+        zero_bias[inputs[2]] = np.zeros_like(scale)
+    attrs = dict(axis=axis, epsilon=ctx.attrs(node).get("epsilon", 1e-5))
+    return [zero_bias, ctx.ir(node, "LayerNormalization", inputs, attrs, outputs=node.output[:1])]
 
 
 @handler("GroupNormalization", since=21)
