@@ -33,6 +33,12 @@ def test_unsupported_attribute_value_names_the_node():
         ev.InferenceSession(model)
 
 
+def test_a_range_of_the_streams_values_names_its_input():
+    model = one_node_model("Range", [np.array(0, np.float32), (), np.array(1, np.float32)])
+    with pytest.raises(errors.UnsupportedOpError, match="the_range.*input 1 .*limit.* must be a constant"):
+        ev.InferenceSession(model)
+
+
 def test_not_onnx(tmp_path):
     path = tmp_path / "notes.onnx"
     path.write_text("this is not a model\n" * 20)

@@ -390,8 +390,7 @@ def test_shape_arithmetic_folds():
 
 def test_round_takes_halves_to_even():
     halves = np.array([[-2.5, -1.5, -0.5, 0.5, 1.5, 2.5, 0.49999997, -3.5000002]], np.float32)
-    report = assert_matches_ort(one_node_model("Round", [halves.shape]), {"in0": halves}, tol=0)
-    assert report["worst_rel_l2"] == 0
+    assert_matches_ort(one_node_model("Round", [halves.shape]), {"in0": halves}, tol=0)
 
 
 def test_symbolic_dims_bind_per_feed_shape():

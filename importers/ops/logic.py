@@ -6,9 +6,17 @@ from ..registry import handler
 from .common import axis_of
 
 
-@handler("Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "Not", "And", "Or", "Xor", "Where", "Range")
+@handler("Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "Not", "And", "Or", "Xor", "Where")
 def plain(node, ctx):
     return ctx.ir(node, node.op_type)
+
+
+@handler("Range")
+def range_(node, ctx):
+    """Folded at binding: its length from the stream's values would give the graph a data-dependent shape."""
+    for i, what in enumerate(("start", "limit", "delta")):
+        ctx.need_const(node, i, what)
+    return ctx.ir(node, "Range")
 
 
 @handler("ArgMax", "ArgMin")

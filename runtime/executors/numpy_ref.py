@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -579,21 +580,19 @@ def instance_normalization(node, x, scale, bias):
 
 
 # ---------------------------------------------------------------- logic and indices
-COMPARE = {"Equal": np.equal, "Less": np.less, "Greater": np.greater, "LessOrEqual": np.less_equal,
-           "GreaterOrEqual": np.greater_equal, "And": np.logical_and, "Or": np.logical_or, "Xor": np.logical_xor}
+# (operators: they work on torch tensors as they are, so the torch executor shares them)
+COMPARE = {"Equal": operator.eq, "Less": operator.lt, "Greater": operator.gt, "LessOrEqual": operator.le,
+           "GreaterOrEqual": operator.ge, "And": operator.and_, "Or": operator.or_, "Xor": operator.xor}
 
 
+@op(*COMPARE)
 def compare(node, a, b):
     return COMPARE[node.op](a, b)
 
 
-for _name in COMPARE:
-    op(_name)(compare)
-
-
 @op("Not")
 def not_(node, x):
-    return np.logical_not(x)
+    return ~x  # (ONNX's Not takes booleans)
 
 
 @op("Where")
@@ -603,6 +602,7 @@ def where(node, condition, x, y):
 
 @op("Range")
 def range_(node, start, limit, delta):
+    """Only ever folded (the importer takes constant inputs: others would give a data-dependent shape)."""
     return np.arange(start, limit, delta, dtype=np.result_type(start, limit, delta))
 
 

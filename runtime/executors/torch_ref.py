@@ -19,7 +19,8 @@ from . import numpy_ref
 from .base import DenseExecutor
 
 # ops written with operators only work on tensors as they are: shared with the specification
-OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg", "Identity", "Sparsify", "Reshape")}
+OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg", "Identity", "Sparsify", "Reshape",
+                                               *numpy_ref.COMPARE, "Not")}
 # what the incremental rules need beyond the ops
 zeros_like, bitwise_or, negative = torch.zeros_like, torch.bitwise_or, torch.negative
 
@@ -428,32 +429,10 @@ def instance_normalization(node, x, scale, bias):
     return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale.reshape(shape) + bias.reshape(shape)
 
 
-# ---------------------------------------------------------------- logic and indices
-COMPARE = {"Equal": torch.eq, "Less": torch.lt, "Greater": torch.gt, "LessOrEqual": torch.le, "GreaterOrEqual": torch.ge,
-           "And": torch.logical_and, "Or": torch.logical_or, "Xor": torch.logical_xor}
-
-
-def compare(node, a, b):
-    return COMPARE[node.op](a, b)
-
-
-for _name in COMPARE:
-    op(_name)(compare)
-
-
-@op("Not")
-def not_(node, x):
-    return torch.logical_not(x)
-
-
+# ---------------------------------------------------------------- logic and indices (comparisons: shared)
 @op("Where")
 def where(node, condition, x, y):
     return torch.where(condition, x, y)
-
-
-@op("Range")
-def range_(node, start, limit, delta):
-    return torch.arange(start.item(), limit.item(), delta.item(), dtype=start.dtype, device=start.device)
 
 
 @op("ArgMax", "ArgMin")
