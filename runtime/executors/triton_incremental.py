@@ -505,10 +505,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         charged nodes the step folds into other kernels (its nonlinearities into their readers', a
         ConvGRU's two gates into one cuDNN conv; on an H200 FireNet's capture swapped 10 cuDNN convs for
         one-kernel masked ones, 29 launches and 0.2495 ms a step where the 28th session's H100 had 23 and
-        0.224: results/bench_gpu/NOTES.md). Where timing fails (a card that refuses a capture), the fraction rule at
-        DENSE_FRACTION, with a warning. A fraction: dense the convs whose computed output tiles in the
-        warm-up reach it, fused the layers of the others, in two kernels and on the lists LAYER_PIXEL_LISTS
-        forces."""
+        0.224: results/bench_gpu/NOTES.md). Where timing fails (a card that refuses a capture), the fraction
+        rule at DENSE_FRACTION, with a warning. A fraction: dense the convs whose computed output tiles in
+        the warm-up reach it, fused the layers of the others, in two kernels and on the lists
+        LAYER_PIXEL_LISTS forces."""
         fraction = self.dense_from
         forced_lists = set(self._listable) if LAYER_PIXEL_LISTS else set()
         self._list_layers(forced_lists)  # (a capture before may have chosen others)
