@@ -257,6 +257,9 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
     model = OnnxModel(proto, name)
     if model.opset > MAX_OPSET:
         raise ModelLoadError(f"{name}: opset {model.opset} is newer than the newest supported ({MAX_OPSET})")
+    if model.opset > onnx.defs.onnx_opset_version():
+        raise ModelLoadError(f"{name}: opset {model.opset} is newer than the installed onnx {onnx.__version__} knows "
+                             f"({onnx.defs.onnx_opset_version()}): upgrade onnx")
     if strict:
         for node in proto.graph.node:
             if lookup(node.op_type, node.domain, model.opset) is None:

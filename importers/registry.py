@@ -9,7 +9,7 @@ from __future__ import annotations
 import onnx
 
 HANDLERS: dict[str, dict[int, object]] = {}
-MAX_OPSET = 21
+MAX_OPSET = 28  # (every handled op's schema read up to here: since 22 only new types, but SpaceToDepth's mode)
 
 
 def handler(*op_types: str, since: int = 1):

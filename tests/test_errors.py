@@ -156,9 +156,25 @@ def test_shared_symbolic_dims_bind_across_inputs():
         model.input_shapes({"a": (1, 3, 5, 7)})
 
 
-def test_opset_newer_than_supported():
-    with pytest.raises(errors.ModelLoadError, match="opset 22 is newer than the newest supported \\(21\\)"):
-        ev.load_model(one_node_model("Relu", [(2, 2)], opset=22))
+def test_opset_newer_than_supported_or_than_the_installed_onnx_knows(monkeypatch):
+    model = one_node_model("Relu", [(2, 2)], opset=22)
+    assert ev.load_model(model).opset == 22
+    model.opset_import[0].version = 29
+    with pytest.raises(errors.ModelLoadError, match="opset 29 is newer than the newest supported \\(28\\)"):
+        ev.load_model(model)
+    model.opset_import[0].version = 22
+    monkeypatch.setattr(onnx.defs, "onnx_opset_version", lambda: 21)
+    with pytest.raises(errors.ModelLoadError, match="opset 22 is newer than the installed onnx .* knows \\(21\\)"):
+        ev.load_model(model)
+
+
+@pytest.mark.parametrize("to", [onnx.TensorProto.BFLOAT16, onnx.TensorProto.FLOAT8E4M3FN, onnx.TensorProto.STRING])
+def test_a_cast_to_a_type_numpy_and_torch_lack_is_refused_by_name(to):
+    with pytest.raises(errors.UnsupportedOpError, match=f"the_cast.*casts to {onnx.TensorProto.DataType.Name(to)}"):
+        ev.InferenceSession(helper.make_model(helper.make_graph(
+            [helper.make_node("Cast", ["x"], ["y"], name="the_cast", to=to)], "g",
+            [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 2])],
+            [helper.make_tensor_value_info("y", to, [2, 2])]), opset_imports=[helper.make_opsetid("", 21)]))
 
 
 def test_all_errors_share_the_base_class():

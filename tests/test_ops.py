@@ -8,6 +8,7 @@ import torch
 from onnx import helper, numpy_helper
 
 import evconv as ev
+from evconv.importers.registry import MAX_OPSET
 from evconv.incremental import IncrementalSession
 from evconv.validation import random_walk, validate
 
@@ -119,6 +120,11 @@ CASES = {
     "reduce_l2_all": ("ReduceL2", [X], {}),
     "reduce_sum_square_opset18": ("ReduceSumSquare", [X, i64(2)], {}, 18),
     "reduce_log_sum_exp": ("ReduceLogSumExp", [X], dict(axes=[1], keepdims=0)),
+    "reduce_log_sum_exp_opset18": ("ReduceLogSumExp", [X, i64(-1)], {}, 18),
+    "reduce_prod_opset18": ("ReduceProd", [X, i64(1, 3)], dict(keepdims=0), 18),
+    "reduce_mean_opset18": ("ReduceMean", [X, i64(2, 3)], {}, 18),
+    "reduce_max_opset18": ("ReduceMax", [X, i64(1)], {}, 18),
+    "reduce_l1_opset18": ("ReduceL1", [X, i64(0, 2)], dict(keepdims=0), 18),
     "layernorm": ("LayerNormalization", [X, w(11), w(11)], {}, 17),
     "layernorm_axis1_no_bias": ("LayerNormalization", [X, w(3, 9, 11)], dict(axis=1, epsilon=1e-3), 17),
     "groupnorm": ("GroupNormalization", [(2, 6, 5, 7), w(6), w(6)], dict(num_groups=3), 21),
@@ -157,6 +163,7 @@ CASES = {
     "depth_to_space_dcr": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2)),
     "depth_to_space_crd": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2, mode="CRD")),
     "space_to_depth": ("SpaceToDepth", [(2, 3, 6, 9)], dict(blocksize=3)),
+    "space_to_depth_crd": ("SpaceToDepth", [(2, 3, 6, 9)], dict(blocksize=3, mode="CRD"), 28),
     "identity": ("Identity", [X], {}),
     "dropout": ("Dropout", [X], {}),
     # resampling: every mode torch exports, scales and sizes
@@ -359,12 +366,36 @@ def op_model(name):
     return CHAINS[name]() if name in CHAINS else case_model(name)
 
 
-def case_model(name):
+def case_model(name, opset=None):
+    """A one-node case's model, at its own opset or at `opset`."""
     op, inputs, attrs, *rest = CASES[name]
-    opset = rest[0] if rest else 13
+    opset = opset or (rest[0] if rest else 13)
     n_outputs = rest[1] if len(rest) > 1 else 1
     return one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs,
                           opset=opset, n_outputs=n_outputs)
+
+
+def _valid_at_newest_opset(name) -> bool:
+    try:
+        onnx.checker.check_model(case_model(name, MAX_OPSET), full_check=True)
+    except (onnx.checker.ValidationError, onnx.shape_inference.InferenceError):
+        return False  # (an attribute later opsets moved to an input, a removed op, a function op's output shape)
+    return True
+
+
+NEWEST_OPSET_CASES = [name for name in sorted(CASES) if _valid_at_newest_opset(name)]
+
+
+@pytest.mark.parametrize("name", NEWEST_OPSET_CASES)
+def test_op_matches_onnxruntime_at_the_newest_supported_opset(name):
+    assert_matches_ort(case_model(name, MAX_OPSET), tol=1e-5)
+
+
+def test_every_op_of_the_cases_is_run_at_the_newest_opset_unless_removed_there():
+    removed = {op for op, *_ in CASES.values() if onnx.defs.get_schema(op, MAX_OPSET).deprecated}
+    assert removed == {"Upsample"}
+    untested = {op for op, *_ in CASES.values()} - removed - {CASES[name][0] for name in NEWEST_OPSET_CASES}
+    assert untested == {"GroupNormalization"}  # (a function op: onnx's full check infers no output shape)
 
 
 @pytest.mark.parametrize("name", sorted(CHAINS) + sorted(BOOLEAN))

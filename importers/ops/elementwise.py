@@ -98,5 +98,12 @@ def clip(node, ctx):
 
 @handler("Cast")
 def cast(node, ctx):
-    to = onnx.helper.tensor_dtype_to_np_dtype(ctx.attrs(node)["to"])
-    return ctx.ir(node, "Cast", attrs=dict(to=np.dtype(to)))
+    to = ctx.attrs(node)["to"]
+    return ctx.ir(node, "Cast", attrs=dict(to=_cast_target(node, ctx, to)))
+
+
+def _cast_target(node, ctx, to: int) -> np.dtype:
+    dtype = np.dtype(onnx.helper.tensor_dtype_to_np_dtype(to))
+    if dtype.kind not in "fiub":  # (bfloat16, float8 and int4 are ml_dtypes' types, which torch does not take)
+        ctx.fail(node, f"casts to {onnx.TensorProto.DataType.Name(to)}; supported: float16/32/64, (u)int8-64, bool")
+    return dtype

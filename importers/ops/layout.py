@@ -206,12 +206,7 @@ def tile(node, ctx):
     return ctx.ir(node, "Tile", [node.input[0]], dict(repeats=tuple(int(r) for r in repeats)))
 
 
-@handler("DepthToSpace")
-def depth_to_space(node, ctx):
+@handler("DepthToSpace", "SpaceToDepth")  # (SpaceToDepth has a mode from opset 28)
+def depth_space(node, ctx):
     a = ctx.attrs(node)
-    return ctx.ir(node, "DepthToSpace", attrs=dict(blocksize=a["blocksize"], mode=a.get("mode", "DCR")))
-
-
-@handler("SpaceToDepth")
-def space_to_depth(node, ctx):
-    return ctx.ir(node, "SpaceToDepth", attrs=dict(blocksize=ctx.attrs(node)["blocksize"]))
+    return ctx.ir(node, node.op_type, attrs=dict(blocksize=a["blocksize"], mode=a.get("mode", "DCR")))

@@ -459,10 +459,13 @@ def depth_to_space(node, x):
     return np.ascontiguousarray(y.reshape(n, c // (b * b), h * b, w * b))
 
 
+SPACE_TO_DEPTH_ORDER = {"DCR": (0, 3, 5, 1, 2, 4), "CRD": (0, 1, 3, 5, 2, 4)}  # depth = (row, column, channel) or (channel, row, column)
+
+
 @op("SpaceToDepth")
 def space_to_depth(node, x):
     b, (n, c, h, w) = node.attrs["blocksize"], x.shape
-    y = x.reshape(n, c, h // b, b, w // b, b).transpose(0, 3, 5, 1, 2, 4)
+    y = x.reshape(n, c, h // b, b, w // b, b).transpose(SPACE_TO_DEPTH_ORDER[node.attrs["mode"]])
     return np.ascontiguousarray(y.reshape(n, c * b * b, h // b, w // b))
 
 

@@ -326,7 +326,8 @@ def scatter_nd(node, data, indices, updates):
 @op("SpaceToDepth")
 def space_to_depth(node, x):
     b, (n, c, h, w) = node.attrs["blocksize"], x.shape
-    return x.reshape(n, c, h // b, b, w // b, b).permute(0, 3, 5, 1, 2, 4).reshape(n, c * b * b, h // b, w // b)
+    order = numpy_ref.SPACE_TO_DEPTH_ORDER[node.attrs["mode"]]
+    return x.reshape(n, c, h // b, b, w // b, b).permute(order).reshape(n, c * b * b, h // b, w // b)
 
 
 # ---------------------------------------------------------------- unary
