@@ -37,10 +37,11 @@ for _group, _ops in {
     OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather GatherElements ScatterND "
     "DepthToSpace SpaceToDepth",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
-    "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu",
+    "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu "
+    "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Shrink Swish",
     OpGroup.PRODUCT: "Mul Div Gemm MatMul",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
-    OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization Max Min "
+    OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization RMSNormalization Max Min "
     "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp "
     "Equal Less Greater LessOrEqual GreaterOrEqual Not And Or Xor Where Range ArgMax ArgMin",
     OpGroup.SPARSIFY: "Sparsify",

@@ -54,6 +54,8 @@ CASES = {
     "mul": ("Mul", [X, X], {}),
     "div_const": ("Div", [X, np.float32(1.5) + np.abs(w(11))], {}),
     "sum3": ("Sum", [X, X, (1, 1, 1, 11)], {}),
+    "mean3": ("Mean", [X, X, (1, 1, 1, 11)], {}),
+    "mean1": ("Mean", [X], {}),
     "max": ("Max", [X, X], {}),
     "min": ("Min", [X, (11,)], {}),
     "neg": ("Neg", [X], {}),
@@ -89,6 +91,15 @@ CASES = {
     "sign": ("Sign", [X], {}),
     "sin": ("Sin", [X], {}),
     "cos": ("Cos", [X], {}),
+    "tan": ("Tan", [X], {}),
+    "atan": ("Atan", [X], {}),
+    "sinh": ("Sinh", [X], {}),
+    "cosh": ("Cosh", [X], {}),
+    "asinh": ("Asinh", [X], {}),
+    "shrink": ("Shrink", [X], dict(lambd=0.3, bias=0.1)),
+    "shrink_defaults": ("Shrink", [X], {}),
+    "swish": ("Swish", [X], dict(alpha=0.7), 24),
+    "swish_default": ("Swish", [X], {}, 24),
     # pooling
     "maxpool": ("MaxPool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1])),
     "maxpool_ceil": ("MaxPool", [X], dict(kernel_shape=[2, 2], strides=[2, 2], ceil_mode=1)),
@@ -127,6 +138,8 @@ CASES = {
     "reduce_l1_opset18": ("ReduceL1", [X, i64(0, 2)], dict(keepdims=0), 18),
     "layernorm": ("LayerNormalization", [X, w(11), w(11)], {}, 17),
     "layernorm_axis1_no_bias": ("LayerNormalization", [X, w(3, 9, 11)], dict(axis=1, epsilon=1e-3), 17),
+    "rmsnorm": ("RMSNormalization", [X, w(11)], {}, 23),
+    "rmsnorm_axis1": ("RMSNormalization", [X, w(3, 1, 1)], dict(axis=1, epsilon=1e-3), 23),
     "groupnorm": ("GroupNormalization", [(2, 6, 5, 7), w(6), w(6)], dict(num_groups=3), 21),
     "groupnorm_eps": ("GroupNormalization", [(1, 4, 3, 5), w(4), w(4)], dict(num_groups=2, epsilon=1e-3), 21),
     # layout
@@ -298,8 +311,27 @@ def sqrt_of_abs():
 
 def of_positive(op, **attrs):
     """op on Softplus(x) > 0, where it is defined (Log, Reciprocal, ReduceLogSum)."""
-    return lambda: _chain([helper.make_node("Softplus", ["x"], ["a"]), helper.make_node(op, ["a"], ["out"], **attrs)],
-                          [("x", [2, 3, 4, 5])], ["out"])
+    return on_domain("Softplus", op, **attrs)
+
+
+def on_domain(first, op, offset=0.0, **attrs):
+    """op on first(x) + offset, inside op's domain (Softsign: -1 < . < 1 for Asin, Acos, Atanh)."""
+    nodes = [helper.make_node(first, ["x"], ["a"]), helper.make_node("Add", ["a", "offset"], ["b"]),
+             helper.make_node(op, ["b"], ["out"], **attrs)]
+    return lambda: _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("offset", np.array(offset, np.float32))])
+
+
+def times_size():
+    """x times its element count (Size, folded), cast like x (CastLike)."""
+    nodes = [helper.make_node("Size", ["x"], ["n"]), helper.make_node("CastLike", ["n", "x"], ["f"]),
+             helper.make_node("Mul", ["x", "f"], ["out"])]
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], opset=21)
+
+
+def cast_like_round_trip():
+    """x to float64 like a constant, and back like x (float16 would hold the increments to its own precision)."""
+    nodes = [helper.make_node("CastLike", ["x", "double"], ["h"]), helper.make_node("CastLike", ["h", "x"], ["out"])]
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("double", np.zeros(1, np.float64))], opset=19)
 
 
 def expand_by_where():
@@ -337,7 +369,10 @@ def gather_at_argmax():
 
 CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argmax, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
           "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
-          "expand_by_where": expand_by_where, "plus_range": plus_range,
+          "expand_by_where": expand_by_where, "plus_range": plus_range, "asin": on_domain("Softsign", "Asin"),
+          "acos": on_domain("Softsign", "Acos"), "atanh": on_domain("Softsign", "Atanh"),
+          "acosh": on_domain("Softplus", "Acosh", offset=1.0), "times_size": times_size,
+          "cast_like_round_trip": cast_like_round_trip,
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
                                                                            select_last_index=1),
           }  # ops that need another op before them
@@ -383,7 +418,9 @@ def _valid_at_newest_opset(name) -> bool:
     return True
 
 
-NEWEST_OPSET_CASES = [name for name in sorted(CASES) if _valid_at_newest_opset(name)]
+ORT_LACKS_AT_NEWEST_OPSET = {"Swish"}  # (onnxruntime's Swish kernel is registered for opset 24 only: run there)
+NEWEST_OPSET_CASES = [name for name in sorted(CASES)
+                      if CASES[name][0] not in ORT_LACKS_AT_NEWEST_OPSET and _valid_at_newest_opset(name)]
 
 
 @pytest.mark.parametrize("name", NEWEST_OPSET_CASES)
@@ -395,7 +432,8 @@ def test_every_op_of_the_cases_is_run_at_the_newest_opset_unless_removed_there()
     removed = {op for op, *_ in CASES.values() if onnx.defs.get_schema(op, MAX_OPSET).deprecated}
     assert removed == {"Upsample"}
     untested = {op for op, *_ in CASES.values()} - removed - {CASES[name][0] for name in NEWEST_OPSET_CASES}
-    assert untested == {"GroupNormalization"}  # (a function op: onnx's full check infers no output shape)
+    # (GroupNormalization, a function op: onnx's full check infers no output shape)
+    assert untested == {"GroupNormalization"} | ORT_LACKS_AT_NEWEST_OPSET
 
 
 @pytest.mark.parametrize("name", sorted(CHAINS) + sorted(BOOLEAN))

@@ -37,6 +37,11 @@ def shape(node, ctx):
     return {node.output[0]: np.array(dims, np.int64)}
 
 
+@handler("Size")
+def size(node, ctx):
+    return {node.output[0]: np.array(np.prod(ctx.shape(node.input[0]), dtype=np.int64))}
+
+
 @handler("Identity")
 def identity(node, ctx):
     return Alias(node.input[0])

@@ -35,7 +35,8 @@ def binary(node, ctx):
 
 
 @handler("Sum", "Max", "Min", "Neg", "Relu", "Sigmoid", "Tanh", "Softsign", "Softplus", "HardSwish", "Exp", "Abs", "Sqrt",
-         "Erf", "Mish", "Log", "Reciprocal", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos")
+         "Erf", "Mish", "Log", "Reciprocal", "Floor", "Ceil", "Round", "Sign", "Sin", "Cos", "Tan", "Asin", "Acos",
+         "Atan", "Sinh", "Cosh", "Asinh", "Acosh", "Atanh")
 def plain(node, ctx):
     return ctx.ir(node, node.op_type)
 
@@ -47,6 +48,8 @@ UNARY_DEFAULTS = {
     "ThresholdedRelu": {"alpha": 1.0},
     "Selu": {"alpha": 1.67326319217681884765625, "gamma": 1.05070102214813232421875},
     "HardSigmoid": {"alpha": 0.2, "beta": 0.5},
+    "Shrink": {"lambd": 0.5, "bias": 0.0},
+    "Swish": {"alpha": 1.0},
 }
 
 
@@ -55,6 +58,15 @@ def with_attributes(node, ctx):
     given = ctx.attrs(node)
     attrs = {k: float(given.get(k, v)) for k, v in UNARY_DEFAULTS[node.op_type].items()}
     return ctx.ir(node, node.op_type, attrs=attrs)
+
+
+@handler("Mean", since=6)
+def mean(node, ctx):
+    """The Sum of its inputs times 1/n: a linear op the rules already know."""
+    total, factor = f"{node.output[0]}__sum", f"{node.output[0]}__one_over_n"
+    ctx.types[total] = ctx.types.get(node.output[0], (None, np.dtype(np.float32)))
+    return [{factor: np.array(1 / len(node.input), np.float32)},
+            ctx.ir(node, "Sum", outputs=[total]), ctx.ir(node, "Mul", [total, factor])]
 
 
 @handler("Gelu")
@@ -100,6 +112,12 @@ def clip(node, ctx):
 def cast(node, ctx):
     to = ctx.attrs(node)["to"]
     return ctx.ir(node, "Cast", attrs=dict(to=_cast_target(node, ctx, to)))
+
+
+@handler("CastLike", since=15)
+def cast_like(node, ctx):
+    to = onnx.helper.np_dtype_to_tensor_dtype(ctx.dtype(node.input[1]))
+    return ctx.ir(node, "Cast", [node.input[0]], dict(to=_cast_target(node, ctx, to)))
 
 
 def _cast_target(node, ctx, to: int) -> np.dtype:

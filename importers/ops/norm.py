@@ -46,6 +46,14 @@ def layer_normalization(node, ctx):
     return [zero_bias, ctx.ir(node, "LayerNormalization", inputs, attrs, outputs=node.output[:1])]
 
 
+@handler("RMSNormalization", since=23)
+def rms_normalization(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    ctx.need_const(node, 1, "scale")
+    attrs = dict(axis=axis_of(ctx.attrs(node).get("axis", -1), rank), epsilon=ctx.attrs(node).get("epsilon", 1e-5))
+    return ctx.ir(node, "RMSNormalization", attrs=attrs)
+
+
 @handler("GroupNormalization", since=21)
 def group_normalization(node, ctx):
     """Opset 21's, scale and bias one a channel (onnx's checker refuses opset 18's, one a group)."""

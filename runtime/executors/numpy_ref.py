@@ -513,6 +513,18 @@ UNARY = {
     "Cos": lambda x, a: np.cos(x),
     "Celu": lambda x, a: np.maximum(x, 0) + np.minimum(0, np.float32(a["alpha"]) * np.expm1(x / np.float32(a["alpha"]))),
     "ThresholdedRelu": lambda x, a: np.where(x > np.float32(a["alpha"]), x, 0),
+    "Tan": lambda x, a: np.tan(x),
+    "Asin": lambda x, a: np.arcsin(x),
+    "Acos": lambda x, a: np.arccos(x),
+    "Atan": lambda x, a: np.arctan(x),
+    "Sinh": lambda x, a: np.sinh(x),
+    "Cosh": lambda x, a: np.cosh(x),
+    "Asinh": lambda x, a: np.arcsinh(x),
+    "Acosh": lambda x, a: np.arccosh(x),
+    "Atanh": lambda x, a: np.arctanh(x),
+    "Shrink": lambda x, a: np.where(x < -a["lambd"], x + np.float32(a["bias"]),
+                                    np.where(x > a["lambd"], x - np.float32(a["bias"]), 0)),
+    "Swish": lambda x, a: x * _sigmoid(np.float32(a["alpha"]) * x),
 }
 
 
@@ -630,6 +642,14 @@ def layer_normalization(node, x, scale, bias):
     """Over the axes from `axis` on; scale and bias broadcast against those axes."""
     axes = tuple(range(node.attrs["axis"], x.ndim))
     return (_normalized(x, axes, node.attrs["epsilon"]) * scale + bias).astype(x.dtype)
+
+
+@op("RMSNormalization")
+def rms_normalization(node, x, scale):
+    """Over the axes from `axis` on, by the root mean square (no mean taken out); scale broadcast there."""
+    axes = tuple(range(node.attrs["axis"], x.ndim))
+    mean_square = np.mean(np.square(x, dtype=np.float64), axis=axes, keepdims=True)
+    return (x / np.sqrt(mean_square + node.attrs["epsilon"]) * scale).astype(x.dtype)
 
 
 @op("GroupNormalization")

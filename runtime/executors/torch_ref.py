@@ -360,6 +360,17 @@ UNARY = {
     "Cos": lambda x, a: torch.cos(x),
     "Celu": lambda x, a: F.celu(x, a["alpha"]),
     "ThresholdedRelu": lambda x, a: torch.where(x > a["alpha"], x, torch.zeros((), dtype=x.dtype, device=x.device)),
+    "Tan": lambda x, a: torch.tan(x),
+    "Asin": lambda x, a: torch.asin(x),
+    "Acos": lambda x, a: torch.acos(x),
+    "Atan": lambda x, a: torch.atan(x),
+    "Sinh": lambda x, a: torch.sinh(x),
+    "Cosh": lambda x, a: torch.cosh(x),
+    "Asinh": lambda x, a: torch.asinh(x),
+    "Acosh": lambda x, a: torch.acosh(x),
+    "Atanh": lambda x, a: torch.atanh(x),
+    "Shrink": lambda x, a: torch.where(x < -a["lambd"], x + a["bias"], torch.where(x > a["lambd"], x - a["bias"], 0 * x)),
+    "Swish": lambda x, a: x * torch.sigmoid(a["alpha"] * x),
 }
 
 
@@ -452,6 +463,12 @@ def layer_normalization(node, x, scale, bias):
     mean = x.mean(dim=axes, keepdim=True)
     var = x.var(dim=axes, keepdim=True, unbiased=False)
     return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale + bias
+
+
+@op("RMSNormalization")
+def rms_normalization(node, x, scale):
+    axes = tuple(range(node.attrs["axis"], x.ndim))
+    return x * torch.rsqrt(x.square().mean(dim=axes, keepdim=True) + node.attrs["epsilon"]) * scale
 
 
 @op("GroupNormalization")
