@@ -93,6 +93,9 @@ def onnxruntime_session(model):
     model = _as_model(model)
     options = ort.SessionOptions()
     options.log_severity_level = 3
+    # a QDQ model as its spec computes it: with its fusions on, onnxruntime's int8 kernels compute in integers
+    # (a test conv with full-range int8 weights came out 20% apart), which no float executor follows
+    options.add_session_config_entry("session.disable_quant_qdq", "1")
     try:
         return ort.InferenceSession(model.proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types

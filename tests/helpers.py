@@ -46,7 +46,7 @@ def need_fixtures():
         pytest.skip(f"fixtures not found at {FIXTURES}")
 
 
-def one_node_model(op, inputs, attrs=None, opset=13, n_outputs=1, domain=""):
+def one_node_model(op, inputs, attrs=None, opset=13, n_outputs=1, domain="", output_type=onnx.TensorProto.FLOAT):
     """A model of one node. `inputs`: a shape tuple (a graph input), an ndarray (an initializer), or None (omitted)."""
     names, graph_inputs, inits = [], [], []
     for i, spec in enumerate(inputs):
@@ -62,7 +62,7 @@ def one_node_model(op, inputs, attrs=None, opset=13, n_outputs=1, domain=""):
     outs = [f"out{i}" for i in range(n_outputs)]
     node = helper.make_node(op, names, outs, name=f"the_{op.lower()}", domain=domain, **(attrs or {}))
     graph = helper.make_graph([node], "one", graph_inputs,
-                              [helper.make_tensor_value_info(o, onnx.TensorProto.FLOAT, None) for o in outs], inits)
+                              [helper.make_tensor_value_info(o, output_type, None) for o in outs], inits)
     return with_output_shapes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], ir_version=8))
 
 

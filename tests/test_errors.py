@@ -171,10 +171,7 @@ def test_opset_newer_than_supported_or_than_the_installed_onnx_knows(monkeypatch
 @pytest.mark.parametrize("to", [onnx.TensorProto.BFLOAT16, onnx.TensorProto.FLOAT8E4M3FN, onnx.TensorProto.STRING])
 def test_a_cast_to_a_type_numpy_and_torch_lack_is_refused_by_name(to):
     with pytest.raises(errors.UnsupportedOpError, match=f"the_cast.*casts to {onnx.TensorProto.DataType.Name(to)}"):
-        ev.InferenceSession(helper.make_model(helper.make_graph(
-            [helper.make_node("Cast", ["x"], ["y"], name="the_cast", to=to)], "g",
-            [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 2])],
-            [helper.make_tensor_value_info("y", to, [2, 2])]), opset_imports=[helper.make_opsetid("", 21)]))
+        ev.InferenceSession(one_node_model("Cast", [(2, 2)], dict(to=to), opset=21, output_type=to))
 
 
 def test_all_errors_share_the_base_class():
@@ -239,3 +236,17 @@ def test_the_tools_report_bad_input_in_one_line(tmp_path, capsys):
                                        "e.g. voxel:5 or count\n")
     with pytest.raises(errors.StreamError):
         main(argv)
+
+
+@pytest.mark.parametrize("scale, zero_point, attrs, match", [
+    (np.float32(0.1), np.array(0, dtype=onnx.helper.tensor_dtype_to_np_dtype(onnx.TensorProto.FLOAT8E4M3FN)), {},
+     "the_quantizelinear.*quantizes to float8_e4m3fn; supported: int8"),
+    (np.array([0.1, 0.2], np.float32), np.zeros(2, np.int8), {}, r"scale has shape \(2,\); expected \(3,\), one per index of axis 1"),
+    (np.float16(0.1), np.int8(0), {}, "its scale is float16; supported: float32"),
+    (np.array([0.1, 0.2, 0.3], np.float32), np.zeros(3, np.int8), dict(axis=4), "axis 4 is out of range for its input of shape"),
+])
+def test_a_quantization_evconv_cannot_follow_is_refused_naming_the_node(scale, zero_point, attrs, match):
+    model = one_node_model("QuantizeLinear", [(2, 3, 4, 5), np.asarray(scale), np.asarray(zero_point)], attrs, opset=19,
+                           output_type=onnx.helper.np_dtype_to_tensor_dtype(np.asarray(zero_point).dtype))
+    with pytest.raises(errors.UnsupportedOpError, match=match):
+        ev.InferenceSession(model)

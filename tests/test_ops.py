@@ -334,6 +334,33 @@ def cast_like_round_trip():
     return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("double", np.zeros(1, np.float64))], opset=19)
 
 
+def qdq(zero_point, scale=np.float32(0.04), opset=13, **attrs):
+    """x through QuantizeLinear and DequantizeLinear (a QDQ model's fake quantisation), zero point given or not."""
+    zero = ["zero"] if zero_point is not None else []
+    nodes = [helper.make_node("QuantizeLinear", ["x", "scale", *zero], ["q"], **attrs),
+             helper.make_node("DequantizeLinear", ["q", "scale", *zero], ["out"], **attrs)]
+    inits = [("scale", np.asarray(scale))] + ([("zero", np.asarray(zero_point))] if zero else [])
+    return lambda: _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], inits, opset=opset)
+
+
+def qdq_conv():
+    """A QDQ conv as onnxruntime's quantize_static writes it: int8 weights per output channel, an int32 bias, the
+    activations through uint8 before and after the conv and its ReLU."""
+    w_scale = (np.abs(w(4)) + 0.01).astype(np.float32)
+    nodes = [helper.make_node("QuantizeLinear", ["x", "x_scale", "x_zero"], ["xq"]),
+             helper.make_node("DequantizeLinear", ["xq", "x_scale", "x_zero"], ["xd"]),
+             helper.make_node("DequantizeLinear", ["wq", "w_scale", "w_zero"], ["wd"], axis=0),
+             helper.make_node("DequantizeLinear", ["bq", "b_scale"], ["bd"], axis=0),
+             helper.make_node("Conv", ["xd", "wd", "bd"], ["c"], pads=[1, 1, 1, 1]),
+             helper.make_node("Relu", ["c"], ["r"]),
+             helper.make_node("QuantizeLinear", ["r", "y_scale", "y_zero"], ["yq"]),
+             helper.make_node("DequantizeLinear", ["yq", "y_scale", "y_zero"], ["out"])]
+    inits = [("x_scale", np.float32(0.08)), ("x_zero", np.uint8(128)), ("wq", R.integers(-127, 128, (4, 3, 3, 3)).astype(np.int8)),
+             ("w_scale", w_scale / 100), ("w_zero", np.zeros(4, np.int8)), ("bq", R.integers(-300, 300, 4).astype(np.int32)),
+             ("b_scale", w_scale / 100 * np.float32(0.08)), ("y_scale", np.float32(0.03)), ("y_zero", np.uint8(0))]
+    return _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], [(k, np.asarray(v)) for k, v in inits])
+
+
 def expand_by_where():
     """torch's export of x.expand(2, -1, 4, -1): the target's -1s replaced by Equal and Where (folded)."""
     nodes = [helper.make_node("ConstantOfShape", ["rank"], ["ones"], value=numpy_helper.from_array(i64(1))),
@@ -372,7 +399,12 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "expand_by_where": expand_by_where, "plus_range": plus_range, "asin": on_domain("Softsign", "Asin"),
           "acos": on_domain("Softsign", "Acos"), "atanh": on_domain("Softsign", "Atanh"),
           "acosh": on_domain("Softplus", "Acosh", offset=1.0), "times_size": times_size,
-          "cast_like_round_trip": cast_like_round_trip,
+          "cast_like_round_trip": cast_like_round_trip, "qdq_int8": qdq(np.int8(3)), "qdq_uint8_default": qdq(None),
+          "qdq_int16_opset21": qdq(np.int16(-7), opset=21),
+          "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
+          "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
+                                     (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
+          "qdq_conv": qdq_conv,
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
                                                                            select_last_index=1),
           }  # ops that need another op before them
@@ -502,5 +534,33 @@ def test_a_torch_export_of_a_modern_block_matches_densely_and_incrementally(opse
     assert_matches_ort(str(path), shapes=shapes, tol=1e-5)
     model = ev.load_model(str(path))
     session = IncrementalSession(model, shapes, threshold=0.0, refresh_every=1000)
+    rows = validate(session, random_walk(shapes, 4, 0.2, seed=1))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
+@pytest.mark.parametrize("executor", ["numpy", "triton"])
+def test_a_model_quantized_by_onnxruntime_matches_densely_and_incrementally(executor, tmp_path):
+    """The modern block through onnxruntime's quantize_static (QDQ: uint8 activations, int8 weights per channel)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Calibration(CalibrationDataReader):
+        def __init__(self):
+            rng = np.random.default_rng(0)
+            self.feeds = iter([{"x": rng.standard_normal((1, 2, 12, 20)).astype(np.float32)} for _ in range(4)])
+
+        def get_next(self):
+            return next(self.feeds, None)
+
+    torch.manual_seed(0)
+    with torch.no_grad():
+        torch.onnx.export(_ModernBlock().eval(), torch.randn(1, 2, 12, 20), str(tmp_path / "block.onnx"),
+                          opset_version=13, dynamo=False, input_names=["x"], output_names=["y"])
+    quantize_static(str(tmp_path / "block.onnx"), str(tmp_path / "qdq.onnx"), Calibration(), quant_format=QuantFormat.QDQ,
+                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+    assert {"QuantizeLinear", "DequantizeLinear"} <= {n.op_type for n in onnx.load(tmp_path / "qdq.onnx").graph.node}
+    assert_matches_ort(str(tmp_path / "qdq.onnx"), tol=1e-6)
+    shapes = {"x": (1, 2, 12, 20)}
+    session = IncrementalSession(ev.load_model(str(tmp_path / "qdq.onnx")), shapes, threshold=0.0, refresh_every=1000,
+                                 executor=executor)
     rows = validate(session, random_walk(shapes, 4, 0.2, seed=1))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows

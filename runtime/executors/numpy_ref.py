@@ -536,6 +536,18 @@ for _name in UNARY:
     op(_name)(unary)
 
 
+@op("QuantizeLinear")
+def quantize_linear(node, x, scale, zero_point):
+    """Rounded half to even, saturated to the zero point's type (scale and zero point broadcast by the importer)."""
+    limits = np.iinfo(zero_point.dtype)
+    return np.clip(np.rint(x / scale) + zero_point, limits.min, limits.max).astype(zero_point.dtype)
+
+
+@op("DequantizeLinear")
+def dequantize_linear(node, x, scale, zero_point):
+    return ((x.astype(np.int64) - zero_point).astype(np.float32) * scale).astype(np.float32)
+
+
 @op("PRelu")
 def prelu(node, x, slope):
     return np.where(x >= 0, x, x * slope).astype(x.dtype, copy=False)

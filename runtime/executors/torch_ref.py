@@ -382,6 +382,17 @@ for _name in UNARY:
     op(_name)(unary)
 
 
+@op("QuantizeLinear")
+def quantize_linear(node, x, scale, zero_point):
+    limits = torch.iinfo(zero_point.dtype)
+    return torch.clamp(torch.round(x / scale) + zero_point, limits.min, limits.max).to(zero_point.dtype)
+
+
+@op("DequantizeLinear")
+def dequantize_linear(node, x, scale, zero_point):
+    return (x.to(torch.int64) - zero_point).to(torch.float32) * scale
+
+
 @op("PRelu")
 def prelu(node, x, slope):
     return torch.where(x >= 0, x, x * slope)
