@@ -1,5 +1,5 @@
 """Graph passes over the IR: constant folding (the importer folds as it converts, since later handlers
-read the folded values), BatchNorm folding, sparsifier insertion."""
+read the folded values), BatchNorm folding, SiLU fusion, sparsifier insertion."""
 from __future__ import annotations
 
 import numpy as np
@@ -50,6 +50,25 @@ def fold_batchnorm(graph: Graph) -> None:
     for name in [k for k in graph.constants if k not in used]:
         del graph.constants[name]
         graph.values.pop(name, None)
+
+
+def fuse_swish(graph: Graph) -> None:
+    """x * Sigmoid(x) (torch's SiLU export before opset 24) as one Swish: one unary increment where the
+    product rule needs both factors' accumulators, and one op the GPU layer kernels fuse after a conv."""
+    producers, consumers = graph.producers(), graph.consumers()
+    removed = set()
+    for node in graph.nodes:
+        if node.op != "Mul":
+            continue
+        for gate, x in (node.inputs, node.inputs[::-1]):
+            sigmoid = producers.get(gate)
+            if (sigmoid is not None and sigmoid.op == "Sigmoid" and sigmoid.inputs[0] == x and gate != x
+                    and len(consumers[gate]) == 1 and gate not in graph.outputs):
+                node.op, node.inputs, node.attrs = "Swish", [x], dict(alpha=1.0)
+                removed.add(sigmoid.name)
+                del graph.values[gate]
+                break
+    graph.nodes = [n for n in graph.nodes if n.name not in removed]
 
 
 def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None,

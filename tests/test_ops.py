@@ -321,6 +321,14 @@ def on_domain(first, op, offset=0.0, **attrs):
     return lambda: _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("offset", np.array(offset, np.float32))])
 
 
+def silu(shared=False):
+    """torch's SiLU export, x * Sigmoid(x) (fused into Swish), or one whose gate is also read by an Add (kept)."""
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]), helper.make_node("Sigmoid", ["c"], ["s"]),
+             helper.make_node("Mul", ["s", "c"], ["m"])]
+    nodes += [helper.make_node("Add", ["m", "s"], ["out"])] if shared else [helper.make_node("Identity", ["m"], ["out"])]
+    return lambda: _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], [("w", w(4, 3, 3, 3))])
+
+
 def times_size():
     """x times its element count (Size, folded), cast like x (CastLike)."""
     nodes = [helper.make_node("Size", ["x"], ["n"]), helper.make_node("CastLike", ["n", "x"], ["f"]),
@@ -404,7 +412,7 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv,
+          "qdq_conv": qdq_conv, "silu": silu(), "silu_gate_shared": silu(shared=True),
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
                                                                            select_last_index=1),
           }  # ops that need another op before them
@@ -487,6 +495,11 @@ def chain_feeds(model):
 def test_shape_arithmetic_folds():
     assert [n.op for n in ev.load_model(expand_by_where()).bind().nodes] == ["Expand"]
     assert [n.op for n in ev.load_model(plus_range()).bind().nodes] == ["Add"]
+
+
+def test_x_times_its_sigmoid_imports_as_one_swish_unless_the_gate_is_read_elsewhere():
+    assert [n.op for n in ev.load_model(silu()()).bind().nodes] == ["Conv", "Swish"]
+    assert [n.op for n in ev.load_model(silu(shared=True)()).bind().nodes] == ["Conv", "Sigmoid", "Mul", "Add"]
 
 
 def test_round_takes_halves_to_even():

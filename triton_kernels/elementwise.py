@@ -21,7 +21,7 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, grid_args, tile_index, tile_offsets
 
-UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3}
+UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3, "Swish": 4, "HardSwish": 5}
 BINARY_CODES = {"Add": 0, "Sub": 1, "Mul": 2}
 
 
@@ -164,8 +164,12 @@ def _apply(x, OP: tl.constexpr, alpha):
         return tl.where(x >= 0, x, x * alpha)
     elif OP == 2:  # (an IEEE division: `/` is div.full, 2 ulp, and a recurrent state sums each step's error)
         return tl.math.div_rn(1.0, 1.0 + tl.exp(-x))
-    else:
+    elif OP == 3:
         return _tanh(x)
+    elif OP == 4:  # x * Sigmoid(alpha x), SiLU at alpha 1
+        return x * tl.math.div_rn(1.0, 1.0 + tl.exp(-alpha * x))
+    else:  # HardSwish
+        return x * tl.minimum(tl.maximum(tl.math.div_rn(x, 6.0) + 0.5, 0.0), 1.0)
 
 
 @triton.jit
