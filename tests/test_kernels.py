@@ -360,7 +360,8 @@ def test_one_kernel_conv_takes_output_blocks_in_turn_half_storage_and_channels_l
             torch.testing.assert_close(c, b, rtol=0, atol=0)
         assert got[0].is_contiguous(memory_format=torch.channels_last) and torch.equal(one.written, two.written)
         assert torch.equal(strip_a_program.written, two.written)
-        if call == "one":  # (a program lists into its block's slots: 4 strips' there, 1 strip's here)
+        if call == "one" and DEVICE == "cpu":  # (a program lists into its block's slots: 4 strips' there,
+            # 1 strip's here; a card's grid of SMs leaves both at a strip a program)
             assert not torch.equal(strip_a_program.work, one.work)
         torch.testing.assert_close(got[0].float(), reference.masked_conv(x.float(), w, in_mask, out_shape, attrs,
                                                                           TILE)[0], rtol=2e-3, atol=2e-3)
