@@ -32,7 +32,7 @@ class OpGroup(enum.Enum):
 OP_GROUPS: dict[str, OpGroup] = {}
 for _group, _ops in {
     OpGroup.LINEAR: "Conv ConvTranspose Add Sub Sum Neg AveragePool GlobalAveragePool "
-    "Resize Pad BatchNormalization ReduceSum ReduceMean",
+    "Resize GridSample Pad BatchNormalization ReduceSum ReduceMean",
     # Flatten, Squeeze and Unsqueeze import as Reshape
     OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather GatherElements ScatterND "
     "DepthToSpace SpaceToDepth",

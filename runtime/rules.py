@@ -10,7 +10,8 @@ model and the profiler read to know how a node's increment is made.
 - tile_local: elementwise work, done on active output tiles only;
 - sparsified: the default policy puts a sparsifier before its activation input.
 The kind depends on which inputs are constant: Mul by a constant is linear, Mul of two variables a
-product, Div by a variable, Pow with a variable exponent and Gather of variable indices dense.
+product, Div by a variable, Pow with a variable exponent, Gather of variable indices and GridSample on a
+variable grid dense.
 """
 from __future__ import annotations
 
@@ -71,8 +72,8 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE
     if node.op == "Pow" and not constant(node.inputs[1]):
         return Kind.DENSE
-    if node.op in ("Gather", "GatherElements", "ScatterND") and not constant(node.inputs[1]):
-        return Kind.DENSE  # indices from the data: which elements move changes with it
+    if node.op in ("Gather", "GatherElements", "ScatterND", "GridSample") and not constant(node.inputs[1]):
+        return Kind.DENSE  # indices (or a grid) from the data: which elements move changes with it
     if node.group is OpGroup.PRODUCT and len(graph.variable_inputs(node)) > 1:
         return Kind.PRODUCT
     return GROUP_KINDS[node.group]

@@ -250,3 +250,15 @@ def test_a_quantization_evconv_cannot_follow_is_refused_naming_the_node(scale, z
                            output_type=onnx.helper.np_dtype_to_tensor_dtype(np.asarray(zero_point).dtype))
     with pytest.raises(errors.UnsupportedOpError, match=match):
         ev.InferenceSession(model)
+
+
+@pytest.mark.parametrize("shapes, attrs, opset, match", [
+    ([(1, 2, 3, 4, 5), (1, 2, 3, 4, 3)], {}, 20, r"input of rank 5 and grid of shape \(1, 2, 3, 4, 3\); supported: "
+                                                 r"spatial inputs \(N, C, H, W\)"),
+    ([(1, 2, 3, 4), (1, 2, 3, 2)], dict(mode="bilinear"), 20, "mode 'bilinear'; supported: linear, nearest, cubic"),
+    ([(1, 2, 3, 4), (1, 2, 3, 2)], dict(mode="cubic"), 16, "mode 'cubic'; supported: bilinear, nearest, bicubic"),
+    ([(1, 2, 3, 4), (1, 2, 3, 2)], dict(padding_mode="wrap"), 20, "padding_mode 'wrap'; supported: zeros, border"),
+])
+def test_a_grid_sample_evconv_cannot_run_is_refused_naming_the_node(shapes, attrs, opset, match):
+    with pytest.raises(errors.UnsupportedOpError, match=f"the_gridsample.*{match}"):
+        ev.InferenceSession(one_node_model("GridSample", shapes, attrs, opset=opset))

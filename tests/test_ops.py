@@ -206,6 +206,14 @@ CASES = {
     "resize_cubic_asymmetric_down": ("Resize", [X, None, np.array([1, 1, 0.5, 3], np.float32)],
                                      dict(mode="cubic", coordinate_transformation_mode="asymmetric")),
     "resize_opset10": ("Resize", [X, np.array([1, 1, 2, 2], np.float32)], dict(mode="nearest"), 10),
+    "grid_sample": ("GridSample", [X, (2, 4, 6, 2)], {}, 16),
+    "grid_sample_nearest_border_align": ("GridSample", [X, (2, 4, 6, 2)],
+                                         dict(mode="nearest", padding_mode="border", align_corners=1), 16),
+    "grid_sample_bicubic_reflection": ("GridSample", [X, (2, 5, 3, 2)], dict(mode="bicubic", padding_mode="reflection"),
+                                       16),
+    "grid_sample_cubic_zeros_align": ("GridSample", [X, (2, 4, 6, 2)], dict(mode="cubic", align_corners=1), 20),
+    "grid_sample_constant_grid": ("GridSample", [X, w(2, 4, 6, 2, scale=1.5)],
+                                  dict(mode="linear", padding_mode="reflection", align_corners=1), 20),
     "upsample_nearest_opset9": ("Upsample", [X, np.array([1, 1, 2, 3], np.float32)], dict(mode="nearest"), 9),
     "upsample_linear_opset9": ("Upsample", [X, np.array([1, 1, 2, 2], np.float32)], dict(mode="linear"), 9),
 }
@@ -402,6 +410,20 @@ def gather_at_argmax():
     return _chain(nodes, [("x", [2, 3, 4, 5])], ["g", "out"])
 
 
+def warp_by_flow():
+    """A flow network's warp: a conv's two-channel flow, as (N, H, W, 2) offsets on the identity grid, samples
+    the features (GridSample on a grid from the stream: dense; small weights, as the conv's float32 rounding
+    moves samples along the image's gradients)."""
+    h, wd = 6, 7
+    ys, xs = np.meshgrid(np.linspace(-1, 1, h), np.linspace(-1, 1, wd), indexing="ij")
+    nodes = [helper.make_node("Conv", ["x", "w"], ["flow"], pads=[1, 1, 1, 1]),
+             helper.make_node("Transpose", ["flow"], ["offsets"], perm=[0, 2, 3, 1]),
+             helper.make_node("Add", ["offsets", "identity"], ["grid"]),
+             helper.make_node("GridSample", ["x", "grid"], ["out"], align_corners=1)]
+    identity = np.stack([xs, ys], axis=-1)[None].astype(np.float32)
+    return _chain(nodes, [("x", [1, 3, h, wd])], ["out"], [("w", w(2, 3, 3, 3, scale=0.05)), ("identity", identity)], opset=20)
+
+
 CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argmax, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
           "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
           "expand_by_where": expand_by_where, "plus_range": plus_range, "asin": on_domain("Softsign", "Asin"),
@@ -412,7 +434,7 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "silu": silu(), "silu_gate_shared": silu(shared=True),
+          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "silu": silu(), "silu_gate_shared": silu(shared=True),
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
                                                                            select_last_index=1),
           }  # ops that need another op before them
@@ -459,8 +481,9 @@ def _valid_at_newest_opset(name) -> bool:
 
 
 ORT_LACKS_AT_NEWEST_OPSET = {"Swish"}  # (onnxruntime's Swish kernel is registered for opset 24 only: run there)
-NEWEST_OPSET_CASES = [name for name in sorted(CASES)
-                      if CASES[name][0] not in ORT_LACKS_AT_NEWEST_OPSET and _valid_at_newest_opset(name)]
+RENAMED_SINCE = {"grid_sample_bicubic_reflection"}  # (opset 20 renamed bicubic cubic; the checker lets it pass)
+NEWEST_OPSET_CASES = [name for name in sorted(CASES) if CASES[name][0] not in ORT_LACKS_AT_NEWEST_OPSET
+                      and name not in RENAMED_SINCE and _valid_at_newest_opset(name)]
 
 
 @pytest.mark.parametrize("name", NEWEST_OPSET_CASES)

@@ -50,6 +50,7 @@ def test_rule_kinds_follow_which_inputs_are_constant():
     assert kind("matmul_const_right") is Kind.LINEAR and kind("div_const") is Kind.LINEAR
     assert kind("relu") is Kind.ACCUMULATOR and kind("maxpool") is Kind.ACCUMULATOR
     assert kind("softmax") is Kind.DENSE and kind("gather_const_indices") is Kind.LINEAR
+    assert kind("grid_sample_constant_grid") is Kind.LINEAR and kind("grid_sample") is Kind.DENSE
 
 
 def _fresh_python(code: str) -> str:

@@ -189,6 +189,35 @@ def gather_elements(node, ctx):
     return ctx.ir(node, "GatherElements", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank)))
 
 
+GRID_SAMPLE_PADDINGS = ("zeros", "border", "reflection")
+
+
+@handler("GridSample", since=16)
+def grid_sample_opset16(node, ctx):
+    """Opset 16's mode names: bilinear and bicubic (opset 20 renamed them)."""
+    return _grid_sample(node, ctx, {"bilinear": "linear", "nearest": "nearest", "bicubic": "cubic"})
+
+
+@handler("GridSample", since=20)
+def grid_sample(node, ctx):
+    return _grid_sample(node, ctx, {"linear": "linear", "nearest": "nearest", "cubic": "cubic"})
+
+
+def _grid_sample(node, ctx, modes: dict):
+    """Spatial inputs (N, C, H, W) and grids (N, H_out, W_out, 2); a constant grid makes it linear in x."""
+    a = ctx.attrs(node)
+    mode, padding = a.get("mode", next(iter(modes))), a.get("padding_mode", "zeros")
+    if mode not in modes:
+        ctx.fail(node, f"mode '{mode}'; supported: {', '.join(modes)}")
+    if padding not in GRID_SAMPLE_PADDINGS:
+        ctx.fail(node, f"padding_mode '{padding}'; supported: {', '.join(GRID_SAMPLE_PADDINGS)}")
+    rank, grid = len(ctx.shape(node.input[0])), ctx.shape(node.input[1])
+    if rank != 4 or len(grid) != 4 or grid[-1] != 2:
+        ctx.fail(node, f"input of rank {rank} and grid of shape {grid}; supported: spatial inputs (N, C, H, W) "
+                       "with grids (N, H_out, W_out, 2)")
+    attrs = dict(mode=modes[mode], padding_mode=padding, align_corners=a.get("align_corners", 0))
+    return ctx.ir(node, "GridSample", attrs=attrs)
+
 SCATTER_REDUCTIONS = ("none", "add")
 
 

@@ -380,6 +380,59 @@ def resize(node, x):
     return y.astype(x.dtype, copy=False)
 
 
+def grid_source(coord, size: int, align_corners: bool):
+    """GridSample's source pixel coordinate of a normalised one (-1 and 1: the edge pixels' centres with
+    align_corners, else the image's edges)."""
+    if align_corners:
+        return (coord + 1) / 2 * (size - 1)
+    return ((coord + 1) * size - 1) / 2
+
+
+def _reflected(index, size: int, align_corners: bool):
+    """Integer taps reflected into the image: about the edge pixels' centres with align_corners, else about
+    the image's edges."""
+    if size == 1:
+        return np.zeros_like(index)
+    period = 2 * (size - 1) if align_corners else 2 * size
+    index = np.mod(index, period)
+    return np.where(index < size, index, period - index - (0 if align_corners else 1))
+
+
+def _grid_taps(x, iy, ix, padding: str, align_corners: bool):
+    """x[n, :, iy, ix] for integer taps (N, H_out, W_out) of each image n, padded as GridSample's padding_mode
+    says: zeros outside, the nearest border pixel, or reflected."""
+    n, c, h, w = x.shape
+    inside = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w)
+    if padding == "reflection":
+        iy, ix = _reflected(iy, h, align_corners), _reflected(ix, w, align_corners)
+    iy, ix = np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)
+    picked = x[np.arange(n)[:, None, None], :, iy, ix]  # (N, H_out, W_out, C)
+    if padding == "zeros":
+        picked = np.where(inside[..., None], picked, 0)
+    return picked.transpose(0, 3, 1, 2)
+
+
+@op("GridSample")
+def grid_sample(node, x, grid):
+    """Each output pixel sampled from x at its grid position (x then y, normalised to [-1, 1]): the nearest
+    pixel (halves to even), bilinear or bicubic (Keys' kernel, a = -0.75) over taps padded one by one."""
+    a = node.attrs
+    align, padding = bool(a["align_corners"]), a["padding_mode"]
+    gx = grid_source(grid[..., 0], x.shape[3], align)  # (in the grid's precision, as onnxruntime and torch)
+    gy = grid_source(grid[..., 1], x.shape[2], align)
+    if a["mode"] == "nearest":
+        return _grid_taps(x, np.rint(gy).astype(np.int64), np.rint(gx).astype(np.int64), padding, align)
+    y0, x0 = np.floor(gy), np.floor(gx)
+    if a["mode"] == "linear":
+        offsets, wy, wx = (0, 1), [1 - (gy - y0), gy - y0], [1 - (gx - x0), gx - x0]
+    else:
+        offsets, wy, wx = (-1, 0, 1, 2), _cubic_weights(gy - y0, -0.75), _cubic_weights(gx - x0, -0.75)
+    y0, x0 = y0.astype(np.int64), x0.astype(np.int64)
+    out = sum(_grid_taps(x, y0 + dy, x0 + dx, padding, align) * (wy[i] * wx[j])[:, None]
+              for i, dy in enumerate(offsets) for j, dx in enumerate(offsets))
+    return out.astype(x.dtype)
+
+
 # ---------------------------------------------------------------- layout
 @op("Identity", "Sparsify")
 def identity(node, x):

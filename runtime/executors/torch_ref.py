@@ -255,6 +255,13 @@ def resize(node, x):
     return y
 
 
+@op("GridSample")
+def grid_sample(node, x, grid):
+    a = node.attrs
+    return F.grid_sample(x, grid.to(x.dtype), mode={"linear": "bilinear", "cubic": "bicubic"}.get(a["mode"], a["mode"]),
+                         padding_mode=a["padding_mode"], align_corners=bool(a["align_corners"]))
+
+
 # ---------------------------------------------------------------- layout
 @op("Transpose")
 def transpose(node, x):
