@@ -62,6 +62,7 @@ GROUP_KINDS = {OpGroup.LINEAR: Kind.LINEAR, OpGroup.LAYOUT: Kind.LINEAR, OpGroup
 OFFSET_INPUTS = {"Conv": (2,), "ConvTranspose": (2,), "Gemm": (2,), "BatchNormalization": (2,)}
 CONV_OPS = ("Conv", "ConvTranspose")
 OR_OPS = ("Add", "Sub", "Sum", "Neg")  # linear ops whose output tile is active where any input's is
+ELEMENTWISE_PRODUCTS = ("Mul", "Div")  # (MatMul's output row reads its input's whole row: a mask from the data)
 TILE_LOCAL_OPS = OR_OPS + ("Mul", "BatchNormalization")  # linear and elementwise
 SPARSIFIED_OPS = ("Conv", "ConvTranspose", "Gemm")
 
@@ -90,7 +91,7 @@ def rule_for(graph: Graph, node: Node) -> Rule:
                                 for v in graph.variable_inputs(node))
     if node.op in CONV_OPS and four_d:
         mask = MaskRule.CONV
-    elif same_shape and (node.op in OR_OPS or node.group in (OpGroup.UNARY, OpGroup.PRODUCT)):
+    elif same_shape and (node.op in OR_OPS + ELEMENTWISE_PRODUCTS or node.group is OpGroup.UNARY):
         mask = MaskRule.OR
     else:
         mask = MaskRule.DATA

@@ -1538,3 +1538,29 @@ def test_layers_reading_one_value_share_its_sparsifier_unless_their_thresholds_d
         ours, theirs = shared.step({"voxel": f["voxel"]}), split.step({"voxel": f["voxel"]})
         for name in theirs:
             assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
+
+
+@pytest.mark.parametrize("right", ["constant", "variable"])
+def test_a_matmuls_tile_mask_covers_the_rows_one_pixel_moves(right, executor):
+    """x @ m (4-D, square trailing axes: as shaped as x) then a conv, one pixel of x moving a step: the
+    product's increment fills the pixel's whole row, so its tile mask is taken from the data, not from x's
+    tiles (which left the row's other tiles out of the conv on the Triton executor)."""
+    from onnx import helper, numpy_helper
+    rng = np.random.default_rng(4)
+    nodes = [helper.make_node("Relu", ["x"], ["r"]), helper.make_node("MatMul", ["x", "m" if right == "constant" else "r"],
+                                                                      ["y"]),
+             helper.make_node("Conv", ["y", "w"], ["out"], pads=[1, 1, 1, 1])]
+    inits = [numpy_helper.from_array(rng.standard_normal((8, 8)).astype(np.float32), "m"),
+             numpy_helper.from_array(rng.standard_normal((3, 2, 3, 3)).astype(np.float32), "w")]
+    graph = helper.make_graph(nodes, "rows", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 2, 8, 8])],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [1, 3, 8, 8])], inits)
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    x = rng.standard_normal((1, 2, 8, 8)).astype(np.float32)
+
+    def steps():
+        for step in range(4):
+            x[0, 0, 1, 1] += step
+            yield {"x": x.copy()}
+
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
+    assert max(r["rel_l2"] for r in validate(session, steps())) <= 1e-5
