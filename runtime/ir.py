@@ -32,18 +32,19 @@ class OpGroup(enum.Enum):
 OP_GROUPS: dict[str, OpGroup] = {}
 for _group, _ops in {
     OpGroup.LINEAR: "Conv ConvTranspose Add Sub Sum Neg AveragePool GlobalAveragePool "
-    "Resize GridSample Pad BatchNormalization ReduceSum ReduceMean",
+    "Resize GridSample Pad BatchNormalization ReduceSum ReduceMean CumSum",
     # Flatten, Squeeze and Unsqueeze import as Reshape
     OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather GatherElements ScatterND "
-    "DepthToSpace SpaceToDepth",
+    "ScatterElements DepthToSpace SpaceToDepth Trilu",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
     "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu "
     "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Shrink Swish QuantizeLinear DequantizeLinear",
-    OpGroup.PRODUCT: "Mul Div Gemm MatMul",
+    OpGroup.PRODUCT: "Mul Div Gemm MatMul Einsum",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization RMSNormalization Max Min "
     "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp "
-    "Equal Less Greater LessOrEqual GreaterOrEqual Not And Or Xor Where Range ArgMax ArgMin",
+    "Equal Less Greater LessOrEqual GreaterOrEqual Not And Or Xor Where Range ArgMax ArgMin TopK Hardmax IsNaN IsInf Mod "
+    "LpNormalization MeanVarianceNormalization",
     OpGroup.SPARSIFY: "Sparsify",
 }.items():
     for _op in _ops.split():

@@ -10,8 +10,8 @@ model and the profiler read to know how a node's increment is made.
 - tile_local: elementwise work, done on active output tiles only;
 - sparsified: the default policy puts a sparsifier before its activation input.
 The kind depends on which inputs are constant: Mul by a constant is linear, Mul of two variables a
-product, Div by a variable, Pow with a variable exponent, Gather of variable indices and GridSample on a
-variable grid dense.
+product, Div by a variable, Pow with a variable exponent, Gather of variable indices, GridSample on a
+variable grid, a scatter that multiplies or compares and Einsum of three variables dense.
 """
 from __future__ import annotations
 
@@ -73,8 +73,13 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE
     if node.op == "Pow" and not constant(node.inputs[1]):
         return Kind.DENSE
-    if node.op in ("Gather", "GatherElements", "ScatterND", "GridSample") and not constant(node.inputs[1]):
+    if node.op in ("Gather", "GatherElements", "ScatterND", "ScatterElements", "GridSample") and not constant(
+            node.inputs[1]):
         return Kind.DENSE  # indices (or a grid) from the data: which elements move changes with it
+    if node.attrs.get("reduction") in ("mul", "max", "min"):
+        return Kind.DENSE  # a scatter whose updates multiply or compare
+    if node.op == "Einsum" and len(graph.variable_inputs(node)) > 2:
+        return Kind.DENSE  # (the product rule is bilinear)
     if node.group is OpGroup.PRODUCT and len(graph.variable_inputs(node)) > 1:
         return Kind.PRODUCT
     return GROUP_KINDS[node.group]

@@ -83,12 +83,12 @@ def test_compare_dynamic_fixture_with_shapes_and_npz(tmp_path):
 
 def test_inspect_lists_unsupported_ops(tmp_path):
     path = tmp_path / "einsum.onnx"
-    path.write_bytes(one_node_model("Einsum", [(2, 3), (3, 4)], dict(equation="ij,jk->ik")).SerializeToString())
+    path.write_bytes(one_node_model("Det", [(2, 3, 3)]).SerializeToString())
     out = evconv("inspect", str(path), "--json")
     assert out.returncode == 1
-    assert json.loads(out.stdout)["unsupported"] == [dict(node="the_einsum", op="Einsum", domain="ai.onnx", opset=13)]
+    assert json.loads(out.stdout)["unsupported"] == [dict(node="the_det", op="Det", domain="ai.onnx", opset=13)]
     out = evconv("compare", str(path))
-    assert out.returncode == 2 and "Einsum" in out.stderr and "supported ops" in out.stderr
+    assert out.returncode == 2 and "Det" in out.stderr and "supported ops" in out.stderr
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path):

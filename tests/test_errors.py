@@ -18,11 +18,11 @@ def _one_line(exc):
 
 
 def test_unsupported_op_names_node_op_opset_and_supported_list():
-    model = one_node_model("Einsum", [(2, 3), (3, 4)], dict(equation="ij,jk->ik"), opset=13)
+    model = one_node_model("Det", [(2, 3, 3)], opset=13)
     with pytest.raises(errors.UnsupportedOpError) as info:
         ev.load_model(model)
     msg = _one_line(info.value)
-    assert "'the_einsum'" in msg and "Einsum" in msg and "opset 13" in msg and "Conv" in msg and "Relu" in msg
+    assert "'the_det'" in msg and "Det" in msg and "opset 13" in msg and "Conv" in msg and "Relu" in msg
 
 
 def test_unsupported_attribute_value_names_the_node():
@@ -262,3 +262,15 @@ def test_a_quantization_evconv_cannot_follow_is_refused_naming_the_node(scale, z
 def test_a_grid_sample_evconv_cannot_run_is_refused_naming_the_node(shapes, attrs, opset, match):
     with pytest.raises(errors.UnsupportedOpError, match=f"the_gridsample.*{match}"):
         ev.InferenceSession(one_node_model("GridSample", shapes, attrs, opset=opset))
+
+
+@pytest.mark.parametrize("op, inputs, attrs, match", [
+    ("Mod", [(2, 5), np.float32(2)], {}, "fmod=0 on floating-point inputs"),
+    ("LpNormalization", [(2, 5)], dict(p=3), "p 3; supported: 1, 2"),
+    ("ScatterElements", [(2, 5), np.zeros((2, 5), np.int64), (2, 5)], dict(reduction="mean"),
+     "reduction 'mean'; supported: none, add, mul, max, min"),
+])
+def test_an_attribute_evconv_cannot_follow_is_refused_naming_the_node(op, inputs, attrs, match):
+    model = one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs, opset=18)
+    with pytest.raises(errors.UnsupportedOpError, match=f"the_{op.lower()}.*{match}"):
+        ev.InferenceSession(model)

@@ -1107,7 +1107,7 @@ def test_every_op_increment_matches_dense(name, executor):
 
 @pytest.mark.parametrize("name", sorted(BOOLEAN))
 def test_a_boolean_from_the_stream_is_refused_naming_its_node(name):
-    with pytest.raises(IncrementalOpError, match=r"node '\w+' \((Greater|LessOrEqual)\) computes the boolean"):
+    with pytest.raises(IncrementalOpError, match=r"node '\w+' \((Greater|LessOrEqual|IsNaN)\) computes the boolean"):
         IncrementalSession(ev.load_model(BOOLEAN[name]()), threshold=0.0)
 
 

@@ -100,6 +100,20 @@ CASES = {
     "shrink_defaults": ("Shrink", [X], {}),
     "swish": ("Swish", [X], dict(alpha=0.7), 24),
     "swish_default": ("Swish", [X], {}, 24),
+    "hardmax": ("Hardmax", [X], dict(axis=1), 13),
+    "hardmax_trailing_opset11": ("Hardmax", [X], dict(axis=2), 11),
+    "lp_normalization": ("LpNormalization", [X], {}),
+    "lp_normalization_l1_axis1": ("LpNormalization", [X], dict(axis=1, p=1)),
+    "mean_variance_normalization": ("MeanVarianceNormalization", [X], dict(axes=[0, 2, 3]), 13),  # (the default:
+    # onnx's function body fails shape inference without the attribute)
+    "mean_variance_normalization_axes": ("MeanVarianceNormalization", [X], dict(axes=[1, -1]), 13),
+    "mod_fmod": ("Mod", [X, np.float32(0.7)], dict(fmod=1), 13),
+    "cumsum": ("CumSum", [X, np.array(2, np.int64)], {}, 14),
+    "cumsum_exclusive_reverse": ("CumSum", [X, np.array([-1], np.int32)], dict(exclusive=1, reverse=1), 11),
+    "einsum_batched_product": ("Einsum", [(2, 3, 4), (2, 4, 5)], dict(equation="bij,bjk->bik"), 12),
+    "einsum_channel_mix": ("Einsum", [X, w(3, 5)], dict(equation="nchw, cd -> ndhw"), 12),
+    "einsum_ellipsis_diagonal": ("Einsum", [(2, 3, 5, 5)], dict(equation="...ii->...i"), 12),
+    "einsum_implicit_three": ("Einsum", [(2, 3), (3, 4), (4, 2)], dict(equation="ij,jk,kl"), 12),
     # pooling
     "maxpool": ("MaxPool", [X], dict(kernel_shape=[3, 3], strides=[2, 2], pads=[1, 1, 1, 1])),
     "maxpool_ceil": ("MaxPool", [X], dict(kernel_shape=[2, 2], strides=[2, 2], ceil_mode=1)),
@@ -173,6 +187,17 @@ CASES = {
     "scatter_nd_slices": ("ScatterND", [X, np.array([[1, 2], [0, 0]], np.int64), (2, 9, 11)], {}),
     "scatter_nd_add_repeated": ("ScatterND", [X, np.array([[[0, 1, 2, 3]], [[0, 1, 2, 3]]], np.int64), (2, 1)],
                                 dict(reduction="add"), 16),
+    "scatter_nd_mul_opset16": ("ScatterND", [X, np.array([[[0, 1, 2, 3]], [[0, 1, 2, 3]]], np.int64), (2, 1)],
+                               dict(reduction="mul"), 16),
+    "scatter_nd_max_opset18": ("ScatterND", [X, np.array([[1, 2], [0, 0], [1, 2]], np.int64), (3, 9, 11)],
+                               dict(reduction="max"), 18),
+    "scatter_elements": ("ScatterElements", [X, np.argsort(R.random((2, 3, 9, 11)), axis=-1)[..., :4].astype(np.int64), (2, 3, 9, 4)], dict(axis=-1)),
+    "scatter_elements_add_negative": ("ScatterElements", [X, R.integers(-3, 3, (2, 5, 9, 11)).astype(np.int64)[:, :3],
+                                                          (2, 3, 9, 11)], dict(axis=1, reduction="add"), 16),
+    "scatter_elements_min_opset18": ("ScatterElements", [X, R.integers(0, 9, (1, 3, 4, 11)).astype(np.int64),
+                                                         (1, 3, 4, 11)], dict(axis=2, reduction="min"), 18),
+    "trilu_upper": ("Trilu", [X], {}, 14),
+    "trilu_lower_below": ("Trilu", [X, np.array(-2, np.int64)], dict(upper=0), 14),
     "depth_to_space_dcr": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2)),
     "depth_to_space_crd": ("DepthToSpace", [(1, 8, 3, 5)], dict(blocksize=2, mode="CRD")),
     "space_to_depth": ("SpaceToDepth", [(2, 3, 6, 9)], dict(blocksize=3)),
@@ -424,6 +449,21 @@ def warp_by_flow():
     return _chain(nodes, [("x", [1, 3, h, wd])], ["out"], [("w", w(2, 3, 3, 3, scale=0.05)), ("identity", identity)], opset=20)
 
 
+def top_k(k_input=True, opset=11, **attrs):
+    """TopK's values and (as floats) indices: K an input from opset 10, an attribute before."""
+    inputs, inits = (["x", "k"], [("k", i64(4))]) if k_input else (["x"], [])
+    nodes = [helper.make_node("TopK", inputs, ["values", "index"], **attrs),
+             helper.make_node("Cast", ["index"], ["where"], to=onnx.TensorProto.FLOAT)]
+    return lambda: _chain(nodes, [("x", [2, 3, 9, 11])], ["values", "where"], inits, opset=opset)
+
+
+def mod_of_integers():
+    """Python's % (Mod, fmod 0) on the stream's values cast to integers (the divisor's sign)."""
+    nodes = [helper.make_node("Mul", ["x", "ten"], ["big"]), helper.make_node("Cast", ["big"], ["i"], to=onnx.TensorProto.INT32),
+             helper.make_node("Mod", ["i", "three"], ["m"]), helper.make_node("Cast", ["m"], ["out"], to=onnx.TensorProto.FLOAT)]
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], [("ten", np.array(10, np.float32)), ("three", np.array(-3, np.int32))])
+
+
 CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argmax, "sqrt_of_abs": sqrt_of_abs, "log": of_positive("Log"),
           "reciprocal": of_positive("Reciprocal"), "reduce_log_sum": of_positive("ReduceLogSum", axes=[1, 3]),
           "expand_by_where": expand_by_where, "plus_range": plus_range, "asin": on_domain("Softsign", "Asin"),
@@ -434,7 +474,9 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "silu": silu(), "silu_gate_shared": silu(shared=True),
+          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "top_k": top_k(axis=-1),
+          "top_k_smallest_axis2": top_k(axis=2, largest=0), "top_k_opset9": top_k(False, 9, axis=2, k=3),
+          "mod_of_integers": mod_of_integers, "silu": silu(), "silu_gate_shared": silu(shared=True),
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,
                                                                            select_last_index=1),
           }  # ops that need another op before them
@@ -455,7 +497,19 @@ def logic():
     return _chain(nodes, [("x", [2, 3, 4, 5]), ("y", [2, 3, 4, 5])], ["out"], [("half", np.array(0.5, np.float32))])
 
 
-BOOLEAN = {"where_greater": where_greater, "logic": logic}  # booleans from the data: dense only
+def non_finite_to_zero():
+    """Log(x) (NaN below 0) and 1 / Relu(x) (+inf at 0 and below) with their non-finite values zeroed (IsNaN, and
+    IsInf of the positive infinities only, then Where), as torch's nan_to_num exports."""
+    nodes = [helper.make_node("Log", ["x"], ["log"]), helper.make_node("IsNaN", ["log"], ["nan"]),
+             helper.make_node("Where", ["nan", "zero", "log"], ["a"]), helper.make_node("Relu", ["x"], ["r"]),
+             helper.make_node("Div", ["one", "r"], ["inv"]), helper.make_node("IsInf", ["inv"], ["inf"], detect_negative=0),
+             helper.make_node("Where", ["inf", "zero", "inv"], ["b"]), helper.make_node("Add", ["a", "b"], ["out"])]
+    inits = [("zero", np.array(0, np.float32)), ("one", np.array(1, np.float32))]
+    return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], inits)
+
+
+BOOLEAN = {"where_greater": where_greater, "logic": logic,
+           "non_finite_to_zero": non_finite_to_zero}  # booleans from the data: dense only
 
 
 def op_model(name):

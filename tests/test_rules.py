@@ -51,6 +51,10 @@ def test_rule_kinds_follow_which_inputs_are_constant():
     assert kind("relu") is Kind.ACCUMULATOR and kind("maxpool") is Kind.ACCUMULATOR
     assert kind("softmax") is Kind.DENSE and kind("gather_const_indices") is Kind.LINEAR
     assert kind("grid_sample_constant_grid") is Kind.LINEAR and kind("grid_sample") is Kind.DENSE
+    assert kind("einsum_channel_mix") is Kind.LINEAR and kind("einsum_batched_product") is Kind.PRODUCT
+    assert kind("einsum_implicit_three") is Kind.DENSE and kind("cumsum") is Kind.LINEAR
+    assert kind("scatter_elements_add_negative") is Kind.LINEAR and kind("scatter_nd_mul_opset16") is Kind.DENSE
+    assert kind("scatter_elements_min_opset18") is Kind.DENSE
 
 
 def _fresh_python(code: str) -> str:

@@ -62,3 +62,9 @@ def gemm(node, ctx):
 @handler("MatMul")
 def matmul(node, ctx):
     return ctx.ir(node, "MatMul")
+
+
+@handler("Einsum", since=12)
+def einsum(node, ctx):
+    """numpy's and torch's equation syntax (ellipsis, implicit output); of two variables a product."""
+    return ctx.ir(node, "Einsum", attrs=dict(equation=ctx.attrs(node)["equation"].replace(" ", "")))

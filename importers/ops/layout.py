@@ -218,15 +218,33 @@ def _grid_sample(node, ctx, modes: dict):
     attrs = dict(mode=modes[mode], padding_mode=padding, align_corners=a.get("align_corners", 0))
     return ctx.ir(node, "GridSample", attrs=attrs)
 
-SCATTER_REDUCTIONS = ("none", "add")
+SCATTER_REDUCTIONS = ("none", "add", "mul", "max", "min")  # (the last three: dense, nonlinear in the updates)
 
 
 @handler("ScatterND", since=11)
 def scatter_nd(node, ctx):
+    return ctx.ir(node, "ScatterND", attrs=dict(reduction=_scatter_reduction(node, ctx)))
+
+
+@handler("ScatterElements", since=11)
+def scatter_elements(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    return ctx.ir(node, "ScatterElements", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank),
+                                                      reduction=_scatter_reduction(node, ctx)))
+
+
+def _scatter_reduction(node, ctx) -> str:
     reduction = ctx.attrs(node).get("reduction", "none")
     if reduction not in SCATTER_REDUCTIONS:
         ctx.fail(node, f"reduction '{reduction}'; supported: {', '.join(SCATTER_REDUCTIONS)}")
-    return ctx.ir(node, "ScatterND", attrs=dict(reduction=reduction))
+    return reduction
+
+
+@handler("Trilu", since=14)
+def trilu(node, ctx):
+    k = ctx.optional_const(node, 1, "k")
+    return ctx.ir(node, "Trilu", [node.input[0]], dict(upper=ctx.attrs(node).get("upper", 1),
+                                                       k=0 if k is None else int(k.reshape(-1)[0])))
 
 
 @handler("Tile", since=6)

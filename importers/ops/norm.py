@@ -74,7 +74,7 @@ def lrn(node, ctx):
     return ctx.ir(node, "LRN", attrs=attrs)
 
 
-@handler("Softmax", "LogSoftmax")
+@handler("Softmax", "LogSoftmax", "Hardmax")
 def softmax_2d(node, ctx):
     """Before opset 13 the input is coerced to 2-D at `axis`: normalise over all trailing axes."""
     rank = len(ctx.shape(node.input[0]))
@@ -82,7 +82,7 @@ def softmax_2d(node, ctx):
     return ctx.ir(node, node.op_type, attrs=dict(axes=tuple(range(axis, rank))))
 
 
-@handler("Softmax", "LogSoftmax", since=13)
+@handler("Softmax", "LogSoftmax", "Hardmax", since=13)
 def softmax(node, ctx):
     rank = len(ctx.shape(node.input[0]))
     return ctx.ir(node, node.op_type, attrs=dict(axes=(axis_of(ctx.attrs(node).get("axis", -1), rank),)))
@@ -112,3 +112,28 @@ def reduce_attr_axes(node, ctx):
 @handler(*REDUCTIONS, since=18)
 def reduce_input_axes(node, ctx):
     return _reduce(node, ctx, ctx.optional_const(node, 1, "axes"))
+
+
+@handler("CumSum", since=11)
+def cum_sum(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    axis = axis_of(int(ctx.need_const(node, 1, "axis").reshape(-1)[0]), rank)
+    a = ctx.attrs(node)
+    return ctx.ir(node, "CumSum", [node.input[0]], dict(axis=axis, exclusive=a.get("exclusive", 0),
+                                                        reverse=a.get("reverse", 0)))
+
+
+@handler("LpNormalization")
+def lp_normalization(node, ctx):
+    a = ctx.attrs(node)
+    if a.get("p", 2) not in (1, 2):
+        ctx.fail(node, f"p {a['p']}; supported: 1, 2")
+    axis = axis_of(a.get("axis", -1), len(ctx.shape(node.input[0])))
+    return ctx.ir(node, "LpNormalization", attrs=dict(axis=axis, p=a.get("p", 2)))
+
+
+@handler("MeanVarianceNormalization", since=9)
+def mean_variance_normalization(node, ctx):
+    rank = len(ctx.shape(node.input[0]))
+    axes = ctx.attrs(node).get("axes", [0, 2, 3])
+    return ctx.ir(node, "MeanVarianceNormalization", attrs=dict(axes=tuple(sorted(axis_of(x, rank) for x in axes))))

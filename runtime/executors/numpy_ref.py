@@ -182,6 +182,10 @@ def gemm(node, a_, b, c=None):
 def matmul(node, a, b):
     return np.matmul(a, b)
 
+@op("Einsum")
+def einsum(node, *xs):
+    return np.einsum(node.attrs["equation"], *xs)
+
 
 @op("Add")
 def add(node, a, b):
@@ -258,6 +262,17 @@ def batch_normalization(node, x, scale, shift):
 @op("ReduceSum")
 def reduce_sum(node, x):
     return np.sum(x, axis=node.attrs["axes"], keepdims=bool(node.attrs["keepdims"])).astype(x.dtype)
+
+@op("CumSum")
+def cum_sum(node, x):
+    """Running sums along axis, from its end with reverse; exclusive leaves each element out of its own."""
+    a, axis = node.attrs, node.attrs["axis"]
+    y = np.flip(x, axis) if a["reverse"] else x
+    y = np.cumsum(y, axis=axis, dtype=x.dtype)
+    if a["exclusive"]:
+        y = np.concatenate([np.zeros_like(np.take(y, [0], axis=axis)), np.take(y, range(x.shape[axis] - 1), axis=axis)],
+                           axis=axis)
+    return np.flip(y, axis) if a["reverse"] else y
 
 
 @op("ReduceMean")
@@ -489,16 +504,29 @@ def gather_elements(node, data, indices):
     return np.take_along_axis(data, np.where(indices < 0, indices + data.shape[axis], indices), axis=axis)
 
 
+def _put(y, where, values):
+    y[where] = values
+
+
+SCATTER_UFUNCS = {"none": _put, "add": np.add.at, "mul": np.multiply.at, "max": np.maximum.at, "min": np.minimum.at}
+
+
 @op("ScatterND")
 def scatter_nd(node, data, indices, updates):
-    """data with the slices at indices (..., k) replaced by (or, reduction add, added to) updates."""
+    """data with the slices at indices (..., k) replaced by, or reduced with, updates."""
     k, y = indices.shape[-1], data.copy()
     where = tuple(np.moveaxis(indices.reshape(-1, k), -1, 0))
-    slices = updates.reshape((-1,) + data.shape[k:])
-    if node.attrs["reduction"] == "add":
-        np.add.at(y, where, slices)
-    else:
-        y[where] = slices
+    SCATTER_UFUNCS[node.attrs["reduction"]](y, where, updates.reshape((-1,) + data.shape[k:]))
+    return y
+
+@op("ScatterElements")
+def scatter_elements(node, data, indices, updates):
+    """data with the elements at indices along axis (negative: from the end) replaced by, or reduced with,
+    updates (repeated indices: reduced in turn)."""
+    axis, y = node.attrs["axis"], data.copy()
+    where = list(np.indices(indices.shape, sparse=True))
+    where[axis] = np.where(indices < 0, indices + data.shape[axis], indices)
+    SCATTER_UFUNCS[node.attrs["reduction"]](y, tuple(where), updates)
     return y
 
 
@@ -510,6 +538,11 @@ def depth_to_space(node, x):
     else:
         y = x.reshape(n, c // (b * b), b, b, h, w).transpose(0, 1, 4, 2, 5, 3)
     return np.ascontiguousarray(y.reshape(n, c // (b * b), h * b, w * b))
+
+@op("Trilu")
+def trilu(node, x):
+    """The upper (or lower) triangle of the last two axes from diagonal k; the rest zero."""
+    return (np.triu if node.attrs["upper"] else np.tril)(x, node.attrs["k"])
 
 
 SPACE_TO_DEPTH_ORDER = {"DCR": (0, 3, 5, 1, 2, 4), "CRD": (0, 1, 3, 5, 2, 4)}  # depth = (row, column, channel) or (channel, row, column)
@@ -639,6 +672,29 @@ def log_softmax(node, x):
     shifted = x - x.max(axis=axes, keepdims=True)
     return (shifted - np.log(np.exp(shifted).sum(axis=axes, keepdims=True))).astype(x.dtype, copy=False)
 
+@op("Hardmax")
+def hardmax(node, x):
+    """1 at the first maximum over the axes (trailing ones before opset 13), 0 elsewhere."""
+    axes, keep = node.attrs["axes"], x.ndim - len(node.attrs["axes"])
+    moved = np.moveaxis(x, axes, range(keep, x.ndim))
+    flat = moved.reshape(moved.shape[:keep] + (-1,))
+    hot = (np.arange(flat.shape[-1]) == flat.argmax(axis=-1)[..., None]).astype(x.dtype)
+    return np.moveaxis(hot.reshape(moved.shape), range(keep, x.ndim), axes)
+
+
+@op("LpNormalization")
+def lp_normalization(node, x):
+    order, axis = node.attrs["p"], node.attrs["axis"]
+    return (x / np.linalg.norm(x.astype(np.float64), ord=order, axis=axis, keepdims=True)).astype(x.dtype)
+
+
+@op("MeanVarianceNormalization")
+def mean_variance_normalization(node, x):
+    """(x - mean) / (std + 1e-9) over the axes, as the spec's function body computes it."""
+    x64, axes = x.astype(np.float64), node.attrs["axes"]
+    centred = x64 - x64.mean(axis=axes, keepdims=True)
+    return (centred / (np.sqrt(np.mean(np.square(centred), axis=axes, keepdims=True)) + 1e-9)).astype(x.dtype)
+
 
 @op("LRN")
 def lrn(node, x):
@@ -674,6 +730,21 @@ def compare(node, a, b):
 def not_(node, x):
     return ~x  # (ONNX's Not takes booleans)
 
+@op("IsNaN")
+def is_nan(node, x):
+    return np.isnan(x)
+
+
+@op("IsInf")
+def is_inf(node, x):
+    return (np.isposinf(x) & bool(node.attrs["positive"])) | (np.isneginf(x) & bool(node.attrs["negative"]))
+
+
+@op("Mod")
+def mod(node, a, b):
+    """fmod 1: C's fmod (the dividend's sign); 0: the divisor's sign, as Python's %."""
+    return (np.fmod if node.attrs["fmod"] else np.mod)(a, b)
+
 
 @op("Where")
 def where(node, condition, x, y):
@@ -694,6 +765,14 @@ def arg_reduce(node, x):
     else:
         index = pick(x, axis=a["axis"])
     return np.expand_dims(index, a["axis"]).astype(np.int64) if a["keepdims"] else index.astype(np.int64)
+
+@op("TopK")
+def top_k(node, x):
+    """The k largest (or smallest) along axis, sorted, and their indices; equal values: the lower index first."""
+    a = node.attrs
+    order = np.argsort(-x.astype(np.float64) if a["largest"] else x, axis=a["axis"], kind="stable")
+    index = np.take(order, range(a["k"]), axis=a["axis"])
+    return np.take_along_axis(x, index, axis=a["axis"]), index.astype(np.int64)
 
 
 def _normalized(x, axes, epsilon):

@@ -88,6 +88,10 @@ def _scaled(factor: float, x: torch.Tensor) -> torch.Tensor:
 def matmul(node, a, b):
     return torch.matmul(a, b)
 
+@op("Einsum")
+def einsum(node, *xs):
+    return torch.einsum(node.attrs["equation"], *xs)
+
 
 @op("Div")
 def div(node, a, b):
@@ -140,6 +144,15 @@ def batch_normalization(node, x, scale, shift):
 @op("ReduceSum")
 def reduce_sum(node, x):
     return torch.sum(x, dim=tuple(node.attrs["axes"]), keepdim=bool(node.attrs["keepdims"]))
+
+@op("CumSum")
+def cum_sum(node, x):
+    a, axis = node.attrs, node.attrs["axis"]
+    y = torch.flip(x, (axis,)) if a["reverse"] else x
+    y = torch.cumsum(y, dim=axis)
+    if a["exclusive"]:
+        y = torch.cat([torch.zeros_like(y.narrow(axis, 0, 1)), y.narrow(axis, 0, x.shape[axis] - 1)], dim=axis)
+    return torch.flip(y, (axis,)) if a["reverse"] else y
 
 
 @op("ReduceMean")
@@ -315,6 +328,10 @@ def depth_to_space(node, x):
         y = x.reshape(n, c // (b * b), b, b, h, w).permute(0, 1, 4, 2, 5, 3)
     return y.reshape(n, c // (b * b), h * b, w * b)
 
+@op("Trilu")
+def trilu(node, x):
+    return (torch.triu if node.attrs["upper"] else torch.tril)(x, node.attrs["k"])
+
 
 @op("GatherElements")
 def gather_elements(node, data, indices):
@@ -322,12 +339,32 @@ def gather_elements(node, data, indices):
     return torch.gather(data, axis, torch.where(indices < 0, indices + data.shape[axis], indices).to(torch.int64))
 
 
+SCATTER_REDUCE = {"add": "sum", "mul": "prod", "max": "amax", "min": "amin"}  # (torch's names; index_reduce lacks sum)
+
+
 @op("ScatterND")
 def scatter_nd(node, data, indices, updates):
-    k = indices.shape[-1]
-    where = tuple(indices.reshape(-1, k).to(torch.int64).unbind(-1))
+    """The slices' rows of data, flattened over the k indexed axes, replaced or reduced along that one axis."""
+    k, reduction = indices.shape[-1], node.attrs["reduction"]
+    rows = data.reshape((-1,) + tuple(data.shape[k:]))
+    flat = torch.zeros(indices.shape[:-1], dtype=torch.int64, device=data.device)
+    for axis in range(k):  # (row-major positions of the indexed axes; negative indices from the end)
+        index = indices[..., axis].to(torch.int64)
+        flat = flat * data.shape[axis] + torch.where(index < 0, index + data.shape[axis], index)
     slices = updates.reshape((-1,) + tuple(data.shape[k:]))
-    return data.clone().index_put_(where, slices, accumulate=node.attrs["reduction"] == "add")
+    if reduction in ("none", "add"):
+        return rows.index_put((flat.reshape(-1),), slices, accumulate=reduction == "add").reshape(data.shape)
+    return rows.index_reduce(0, flat.reshape(-1), slices, SCATTER_REDUCE[reduction]).reshape(data.shape)
+
+
+@op("ScatterElements")
+def scatter_elements(node, data, indices, updates):
+    axis, reduction = node.attrs["axis"], node.attrs["reduction"]
+    index = indices.to(torch.int64)
+    index = torch.where(index < 0, index + data.shape[axis], index)
+    if reduction == "none":
+        return data.scatter(axis, index, updates)
+    return data.scatter_reduce(axis, index, updates, SCATTER_REDUCE[reduction])
 
 
 @op("SpaceToDepth")
@@ -440,6 +477,26 @@ def log_softmax(node, x):
     shifted = x - torch.amax(x, dim=axes, keepdim=True)
     return shifted - torch.log(torch.exp(shifted).sum(dim=axes, keepdim=True))
 
+@op("Hardmax")
+def hardmax(node, x):
+    axes, keep = node.attrs["axes"], x.ndim - len(node.attrs["axes"])
+    moved = torch.movedim(x, axes, tuple(range(keep, x.ndim)))
+    flat = moved.reshape(moved.shape[:keep] + (-1,))
+    hot = F.one_hot(flat.argmax(dim=-1), flat.shape[-1]).to(x.dtype)
+    return torch.movedim(hot.reshape(moved.shape), tuple(range(keep, x.ndim)), axes)
+
+
+@op("LpNormalization")
+def lp_normalization(node, x):
+    return x / torch.linalg.vector_norm(x, ord=node.attrs["p"], dim=node.attrs["axis"], keepdim=True)
+
+
+@op("MeanVarianceNormalization")
+def mean_variance_normalization(node, x):
+    axes = node.attrs["axes"]
+    centred = x - x.mean(dim=axes, keepdim=True)
+    return centred / (torch.sqrt(torch.mean(centred * centred, dim=axes, keepdim=True)) + 1e-9)
+
 
 @op("LRN")
 def lrn(node, x):
@@ -464,6 +521,20 @@ def instance_normalization(node, x, scale, bias):
 def where(node, condition, x, y):
     return torch.where(condition, x, y)
 
+@op("IsNaN")
+def is_nan(node, x):
+    return torch.isnan(x)
+
+
+@op("IsInf")
+def is_inf(node, x):
+    return (torch.isposinf(x) & bool(node.attrs["positive"])) | (torch.isneginf(x) & bool(node.attrs["negative"]))
+
+
+@op("Mod")
+def mod(node, a, b):
+    return (torch.fmod if node.attrs["fmod"] else torch.remainder)(a, b)
+
 
 @op("ArgMax", "ArgMin")
 def arg_reduce(node, x):
@@ -473,6 +544,12 @@ def arg_reduce(node, x):
     else:
         index = pick(x, dim=a["axis"], keepdim=bool(a["keepdims"]))
     return index
+
+@op("TopK")
+def top_k(node, x):
+    a = node.attrs
+    values, index = torch.sort(x, dim=a["axis"], descending=bool(a["largest"]), stable=True)
+    return values.narrow(a["axis"], 0, a["k"]), index.narrow(a["axis"], 0, a["k"])
 
 
 @op("LayerNormalization")
