@@ -473,7 +473,8 @@ def test_unary_increment_kernel_equals_the_rule(op, activity):
     acc = (rng.standard_normal(shape) * 2).astype(np.float32)
     f = {"Relu": lambda v: np.maximum(v, 0), "LeakyRelu": lambda v: np.where(v >= 0, v, 0.1 * v),
          "Sigmoid": lambda v: 1 / (1 + np.exp(-v)), "Tanh": np.tanh, "Swish": lambda v: v / (1 + np.exp(-0.1 * v)),
-         "HardSwish": lambda v: v * np.clip(v / 6 + 0.5, 0, 1)}[op]
+         "HardSwish": lambda v: v * np.clip(v / 6 + 0.5, 0, 1), "Clip": lambda v: np.clip(v, 0, 0.1),
+         "Elu": lambda v: np.where(v > 0, v, 0.1 * np.expm1(np.minimum(v, 0)))}[op]
     for update in (False, True):
         acc_t = _t(acc)
         y = unary_increment(op, _t(inc), acc_t, _t(tiles.tile_mask(inc, TILE)), TILE, alpha=0.1, update=update)

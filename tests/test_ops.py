@@ -71,6 +71,7 @@ CASES = {
     "clip_min_only": ("Clip", [X, np.float32(-0.1)], {}),
     "clip_attrs_opset9": ("Clip", [X], dict(min=-0.3, max=0.4), 9),
     "elu": ("Elu", [X], dict(alpha=0.7)),
+    "relu6": ("Clip", [X, np.float32(0), np.float32(6)], {}),
     "selu": ("Selu", [X], {}),
     "hard_sigmoid": ("HardSigmoid", [X], dict(alpha=0.3, beta=0.4)),
     "hard_swish": ("HardSwish", [X], {}, 14),
@@ -435,6 +436,15 @@ def gather_at_argmax():
     return _chain(nodes, [("x", [2, 3, 4, 5])], ["g", "out"])
 
 
+def conv_then(op, bounds=(), **attrs):
+    """A conv and a unary op after it (the Triton executor's fused layer where the op has a kernel)."""
+    names = [f"bound{i}" for i in range(len(bounds))]
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+             helper.make_node(op, ["c", *names], ["out"], **attrs)]
+    inits = [("w", w(4, 3, 3, 3, scale=3.0))] + [(n, np.array(b, np.float32)) for n, b in zip(names, bounds)]
+    return lambda: _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], inits)
+
+
 def warp_by_flow():
     """A flow network's warp: a conv's two-channel flow, as (N, H, W, 2) offsets on the identity grid, samples
     the features (GridSample on a grid from the stream: dense; small weights, as the conv's float32 rounding
@@ -474,7 +484,8 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "top_k": top_k(axis=-1),
+          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "conv_relu6": conv_then("Clip", (0.0, 6.0)),
+          "conv_clip_from_zero_open": conv_then("Clip", (0.0,)), "conv_elu": conv_then("Elu", alpha=0.5), "top_k": top_k(axis=-1),
           "top_k_smallest_axis2": top_k(axis=2, largest=0), "top_k_opset9": top_k(False, 9, axis=2, k=3),
           "mod_of_integers": mod_of_integers, "silu": silu(), "silu_gate_shared": silu(shared=True),
           "argmax": arg_reduce("ArgMax", axis=1), "argmin_last": arg_reduce("ArgMin", axis=-1, keepdims=0,

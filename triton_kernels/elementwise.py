@@ -21,7 +21,8 @@ import triton.language as tl
 
 from ._common import KernelInputError, check_tensors, check_tile, edge_bits, grid_args, tile_index, tile_offsets
 
-UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3, "Swish": 4, "HardSwish": 5}
+UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3, "Swish": 4, "HardSwish": 5, "Clip": 6, "Elu": 7}
+# (Clip: from 0 to alpha, ReLU6's and Clip(0, max)'s; the executor gives a kernel no other Clip)
 BINARY_CODES = {"Add": 0, "Sub": 1, "Mul": 2}
 
 
@@ -168,8 +169,12 @@ def _apply(x, OP: tl.constexpr, alpha):
         return _tanh(x)
     elif OP == 4:  # x * Sigmoid(alpha x), SiLU at alpha 1
         return x * tl.math.div_rn(1.0, 1.0 + tl.exp(-alpha * x))
-    else:  # HardSwish
+    elif OP == 5:  # HardSwish
         return x * tl.minimum(tl.maximum(tl.math.div_rn(x, 6.0) + 0.5, 0.0), 1.0)
+    elif OP == 6:  # Clip from 0 to alpha
+        return tl.minimum(tl.maximum(x, 0.0), alpha)
+    else:  # Elu (exp(x) - 1: 6e-8 from expm1 near 0, in absolute terms, where x's increments are summed)
+        return tl.where(x > 0, x, alpha * (tl.exp(tl.minimum(x, 0.0)) - 1.0))
 
 
 @triton.jit

@@ -135,7 +135,8 @@ def masked_conv(x, w, in_mask, out_shape, attrs, tile, transposed=False):
 def unary_increment(op, x, acc, alpha=0.0, update=False):
     """f(acc + x↑) - f(acc) (zero where x↑ is: an inactive tile's), acc += x↑ if asked."""
     f = {"Relu": torch.relu, "LeakyRelu": lambda v: F.leaky_relu(v, alpha), "Sigmoid": torch.sigmoid,
-         "Tanh": torch.tanh, "Swish": lambda v: v * torch.sigmoid(alpha * v), "HardSwish": F.hardswish}[op]
+         "Tanh": torch.tanh, "Swish": lambda v: v * torch.sigmoid(alpha * v), "HardSwish": F.hardswish,
+         "Clip": lambda v: torch.clamp(v, 0, alpha), "Elu": lambda v: F.elu(v, alpha)}[op]
     y = f(acc + x) - f(acc)
     if update:
         acc.add_(x)

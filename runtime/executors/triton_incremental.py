@@ -154,7 +154,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # unary nonlinearities with a kernel: increment and accumulator update in one pass when the node is
         # its input's last reader
         self._unary_kernel = {n.name for n in graph.nodes if n.op in UNARY_CODES and self.rules[n.name].mask is MaskRule.OR
-                              and len(graph.values[n.inputs[0]].shape) == 4}
+                              and len(graph.values[n.inputs[0]].shape) == 4 and (n.op != "Clip" or n.attrs["min"] == 0)}
         # Add, Sub, Mul of two variables of one shape: increment and mask (and Mul's updates) in one pass
         self._binary_kernel = {n.name for n in graph.nodes if n.op in BINARY_CODES and self.rules[n.name].mask is MaskRule.OR
                                and len(n.inputs) == 2 and len(graph.variable_inputs(n)) == 2}
@@ -753,7 +753,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         x = node.inputs[0]
         mask = masks[x]
         y = unary_increment(node.op, incs[x], self.state[("accumulator", x)], mask, self.spec,
-                            node.attrs.get("alpha", 0.0), update=x in self._updates[node.name])
+                            kernel_alpha(node), update=x in self._updates[node.name])
         return [y], [mask], lambda: self._executed_flops(node, mask)
 
     def _product_factors(self, mul) -> list[Factor]:
@@ -823,7 +823,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         if unary is None or not applied(unary):
             return None
         u = unary.inputs[0]
-        return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
+        return unary.op, self.state[("accumulator", u)], kernel_alpha(unary), u in self._updates[unary.name]
 
     def _carried_out(self, name: str) -> dict:
         """Where a kernel writes value `name`'s increment and mask: a carried state's over its state input's."""
@@ -1073,7 +1073,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def _unary_args(self, unary) -> tuple:
         """A fused unary op as the kernels take it: (op, its input's accumulator, alpha, whether to update it)."""
         u = unary.inputs[0]
-        return unary.op, self.state[("accumulator", u)], unary.attrs.get("alpha", 0.0), u in self._updates[unary.name]
+        return unary.op, self.state[("accumulator", u)], kernel_alpha(unary), u in self._updates[unary.name]
 
     def _conv_weight(self, conv):
         return self._kernel_weights[conv.name]
@@ -1248,6 +1248,11 @@ def _dense_siblings(graph: Graph, convs) -> dict[str, list[Node]]:
     return {group[0].name: group for group in groups.values() if len(group) > 1}
 
 
+def kernel_alpha(unary) -> float:
+    """A unary node's one parameter as the kernels take it: Clip's max (their Clip is from 0), else its alpha."""
+    return unary.attrs["max"] if unary.op == "Clip" else unary.attrs.get("alpha", 0.0)
+
+
 def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
     """{first conv: second layer} for pairs of layers with no sparsifier, Add nor graph output, whose convs
     (not transposed, group 1) read one value with the same attributes and weight shapes but for their output
@@ -1258,7 +1263,7 @@ def _paired_layers(graph: Graph, layers, updates) -> dict[str, Layer]:
     def key(layer):
         conv, unary = layer.conv, layer.unary
         return (conv.inputs[0], repr(sorted(conv.attrs.items())), graph.constants[conv.inputs[1]].shape[1:],
-                unary.op, unary.attrs.get("alpha", 0.0), unary.inputs[0] in updates[unary.name])
+                unary.op, kernel_alpha(unary), unary.inputs[0] in updates[unary.name])
 
     candidates = sorted((layer for layer in layers if layer.sparsifier is None and layer.unary is not None
                          and layer.add is None and layer.conv.op == "Conv" and layer.conv.attrs["group"] == 1
