@@ -69,7 +69,8 @@ class IncrementalSession:
     ConvTranspose, Gemm), "none" or a list of layer names; refresh_every: dense refresh period;
     tile: TileSpec; state_map: {state input: state output}, found by name and shape when omitted;
     refresh_with: "onnxruntime" (intermediates exposed as extra outputs) or a dense executor's name
-    ("numpy"; "torch", on the incremental executor's device); None: torch on a GPU executor, else onnxruntime;
+    ("numpy"; "torch", on the incremental executor's device); None: torch on a GPU executor, else onnxruntime,
+    or NumPy's where a value the refresh needs exists only in evconv's IR (a lowered op's, QLinearConv's);
     executor: an incremental executor's name (runtime.executors), else the default on `device`;
     device: "cpu" or "cuda"; None: the named executor's own choice (Triton: the GPU when there is one),
     else "cpu";
@@ -113,7 +114,9 @@ class IncrementalSession:
             self.graph, self.plan, tile, self.state_map, device=device, precision=precision)
         self.executor.collect_stats = layer_stats
         where = str(getattr(self.executor, "device", "cpu"))
-        self.refresh_with = refresh_with = refresh_with or ("torch" if where.startswith("cuda") else "onnxruntime")
+        ir_only = self._ir_only(self._onnx_names(self.executor.needed_dense_values()).values())
+        self.refresh_with = refresh_with = refresh_with or ("torch" if where.startswith("cuda") else
+                                                            "numpy" if ir_only else "onnxruntime")
         # a dense executor other than NumPy's refreshes on the incremental executor's device
         self._dense_executor = None if refresh_with == "onnxruntime" else dense_executor(
             refresh_with, "cpu" if refresh_with == "numpy" else where)
@@ -232,11 +235,21 @@ class IncrementalSession:
             return self._dense_executor.run_captured(self.graph, feeds, keep=needed, background=background)
         if self._dense_executor is not None:
             return self._dense_executor.run(self.graph, feeds, keep=needed)
-        # a sparsifier's output is its input when dense: ask onnxruntime for the input
-        source = {n.outputs[0]: n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
-        wanted = sorted({source.get(name, name) for name in needed})
+        names = self._onnx_names(needed)
+        wanted = sorted(set(names.values()))
         values = dict(zip(wanted, self._onnxruntime_with(wanted).run(wanted, feeds)))
-        return {name: values[source.get(name, name)] for name in needed}
+        return {name: values[names[name]] for name in needed}
+
+    def _onnx_names(self, needed) -> dict[str, str]:
+        """{IR value: the value onnxruntime computes for it}: a sparsifier's output is its input when dense."""
+        source = {n.outputs[0]: n.inputs[0] for n in self.graph.nodes if n.op == "Sparsify"}
+        return {name: source.get(name, name) for name in needed}
+
+    def _ir_only(self, names) -> list[str]:
+        """Of the values onnxruntime would be asked for, those the ONNX model lacks (a lowered op's)."""
+        graph = self.model.proto.graph
+        known = {v for n in graph.node for v in n.output} | {i.name for i in graph.input}
+        return sorted(set(names) - known)
 
     def _onnxruntime_with(self, wanted):
         """onnxruntime with the wanted intermediates exposed as extra graph outputs (built once)."""
@@ -244,8 +257,7 @@ class IncrementalSession:
             proto = onnx.ModelProto()
             proto.CopyFrom(self.model.proto)
             present = {o.name for o in proto.graph.output}
-            known = {v for n in proto.graph.node for v in n.output} | {i.name for i in proto.graph.input}
-            missing = sorted(set(wanted) - known)
+            missing = self._ir_only(wanted)
             if missing:
                 raise GraphError(f"values {missing[:5]} exist only in evconv's IR; use refresh_with='numpy'")
             for name in sorted(set(wanted) - present):

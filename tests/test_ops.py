@@ -445,6 +445,31 @@ def conv_then(op, bounds=(), **attrs):
     return lambda: _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], inits)
 
 
+def operator_quantized(op):
+    """x quantized (uint8, or int8 for MatMulInteger), one operator-form op, its output back to float: QLinearConv
+    (int8 weights per channel, int32 bias), QLinearMatMul (b per column), ConvInteger, MatMulInteger."""
+    matmul = "MatMul" in op
+    shape, w_shape = ([2, 3, 5, 7], (7, 4)) if matmul else ([1, 3, 9, 11], (4, 3, 3, 3))
+    x_type = np.int8 if op == "MatMulInteger" else np.uint8
+    weights = R.integers(-100, 100, w_shape).astype(np.uint8 if op == "ConvInteger" else np.int8)
+    inits = [("x_scale", np.array(0.02, np.float32)), ("x_zero", np.array(5 if x_type == np.int8 else 128, x_type)),
+             ("w", weights), ("w_scale", (np.abs(w(4)) * 0.05 + 0.01).astype(np.float32)),
+             ("w_zero", R.integers(-3, 3, 4).astype(np.int8)), ("y_scale", np.array(0.05, np.float32)),
+             ("y_zero", np.array(100, np.uint8)), ("bias", R.integers(-500, 500, 4).astype(np.int32)),
+             ("w_zero_scalar", np.array(7, np.uint8))]
+    conv = dict(pads=[1, 1, 1, 1]) if not matmul else {}
+    last = {"QLinearConv": helper.make_node("QLinearConv", ["q", "x_scale", "x_zero", "w", "w_scale", "w_zero", "y_scale",
+                                                            "y_zero", "bias"], ["y"], **conv),
+            "QLinearMatMul": helper.make_node("QLinearMatMul", ["q", "x_scale", "x_zero", "w", "w_scale", "w_zero",
+                                                                "y_scale", "y_zero"], ["y"]),
+            "ConvInteger": helper.make_node("ConvInteger", ["q", "w", "x_zero", "w_zero_scalar"], ["y"], **conv),
+            "MatMulInteger": helper.make_node("MatMulInteger", ["q", "w", "x_zero", "w_zero"], ["y"])}[op]
+    back = (helper.make_node("DequantizeLinear", ["y", "y_scale", "y_zero"], ["out"]) if op.startswith("QLinear") else
+            helper.make_node("Cast", ["y"], ["out"], to=onnx.TensorProto.FLOAT))
+    nodes = [helper.make_node("QuantizeLinear", ["x", "x_scale", "x_zero"], ["q"]), last, back]
+    return lambda: _chain(nodes, [("x", shape)], ["out"], inits)
+
+
 def warp_by_flow():
     """A flow network's warp: a conv's two-channel flow, as (N, H, W, 2) offsets on the identity grid, samples
     the features (GridSample on a grid from the stream: dense; small weights, as the conv's float32 rounding
@@ -484,7 +509,9 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "warp_by_flow": warp_by_flow, "conv_relu6": conv_then("Clip", (0.0, 6.0)),
+          "qdq_conv": qdq_conv, "qlinear_conv": operator_quantized("QLinearConv"),
+          "qlinear_matmul": operator_quantized("QLinearMatMul"), "conv_integer": operator_quantized("ConvInteger"),
+          "matmul_integer": operator_quantized("MatMulInteger"), "warp_by_flow": warp_by_flow, "conv_relu6": conv_then("Clip", (0.0, 6.0)),
           "conv_clip_from_zero_open": conv_then("Clip", (0.0,)), "conv_elu": conv_then("Elu", alpha=0.5), "top_k": top_k(axis=-1),
           "top_k_smallest_axis2": top_k(axis=2, largest=0), "top_k_opset9": top_k(False, 9, axis=2, k=3),
           "mod_of_integers": mod_of_integers, "silu": silu(), "silu_gate_shared": silu(shared=True),
@@ -639,9 +666,12 @@ def test_a_torch_export_of_a_modern_block_matches_densely_and_incrementally(opse
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 
-@pytest.mark.parametrize("executor", ["numpy", "triton"])
-def test_a_model_quantized_by_onnxruntime_matches_densely_and_incrementally(executor, tmp_path):
-    """The modern block through onnxruntime's quantize_static (QDQ: uint8 activations, int8 weights per channel)."""
+@pytest.mark.parametrize("executor, form", [("numpy", "QDQ"), ("triton", "QDQ"), ("numpy", "QOperator"),
+                                            ("triton", "QOperator")])
+def test_a_model_quantized_by_onnxruntime_matches_densely_and_incrementally(executor, form, tmp_path):
+    """The modern block through onnxruntime's quantize_static (uint8 activations, int8 weights per channel): QDQ,
+    or the operator form (QLinearConv; its convs only, as the other ops' are com.microsoft's), whose lowered
+    values onnxruntime lacks, so the refresh runs on the NumPy executor."""
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     class Calibration(CalibrationDataReader):
@@ -656,12 +686,15 @@ def test_a_model_quantized_by_onnxruntime_matches_densely_and_incrementally(exec
     with torch.no_grad():
         torch.onnx.export(_ModernBlock().eval(), torch.randn(1, 2, 12, 20), str(tmp_path / "block.onnx"),
                           opset_version=13, dynamo=False, input_names=["x"], output_names=["y"])
-    quantize_static(str(tmp_path / "block.onnx"), str(tmp_path / "qdq.onnx"), Calibration(), quant_format=QuantFormat.QDQ,
-                    per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
-    assert {"QuantizeLinear", "DequantizeLinear"} <= {n.op_type for n in onnx.load(tmp_path / "qdq.onnx").graph.node}
-    assert_matches_ort(str(tmp_path / "qdq.onnx"), tol=1e-6)
+    quantize_static(str(tmp_path / "block.onnx"), str(tmp_path / "q.onnx"), Calibration(), per_channel=True,
+                    quant_format=getattr(QuantFormat, form), activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8, op_types_to_quantize=["Conv", "MatMul"] if form == "QOperator" else None)
+    ops = {n.op_type for n in onnx.load(tmp_path / "q.onnx").graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} | ({"QLinearConv"} if form == "QOperator" else set()) <= ops
+    assert_matches_ort(str(tmp_path / "q.onnx"), tol=1e-6)
     shapes = {"x": (1, 2, 12, 20)}
-    session = IncrementalSession(ev.load_model(str(tmp_path / "qdq.onnx")), shapes, threshold=0.0, refresh_every=1000,
+    session = IncrementalSession(ev.load_model(str(tmp_path / "q.onnx")), shapes, threshold=0.0, refresh_every=1000,
                                  executor=executor)
+    assert session.refresh_with == ("numpy" if form == "QOperator" else "onnxruntime")
     rows = validate(session, random_walk(shapes, 4, 0.2, seed=1))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
