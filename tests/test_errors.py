@@ -274,3 +274,16 @@ def test_an_attribute_evconv_cannot_follow_is_refused_naming_the_node(op, inputs
     model = one_node_model(op, [np.asarray(i) if isinstance(i, np.floating) else i for i in inputs], attrs, opset=18)
     with pytest.raises(errors.UnsupportedOpError, match=f"the_{op.lower()}.*{match}"):
         ev.InferenceSession(model)
+
+
+@pytest.mark.parametrize("attrs, lens, match", [
+    (dict(layout=1), None, "layout 1 \\(batch first\\): onnxruntime, the reference, has no kernel for it"),
+    (dict(activations=["Affine", "Tanh"]), None, r"activations \['Affine'\] with their alpha and beta; supported: Sigmoid"),
+    ({}, np.array([3, 2], np.int32), r"sequence_lens \[3, 2\]; supported: every sequence its full length 3"),
+])
+def test_a_recurrent_op_evconv_cannot_follow_is_refused_naming_the_node(attrs, lens, match):
+    weights = [np.zeros((1, 6, 4), np.float32), np.zeros((1, 6, 2), np.float32), None]
+    model = one_node_model("GRU", [(3, 2, 4)] + weights + ([lens] if lens is not None else []), dict(hidden_size=2, **attrs),
+                           opset=14, n_outputs=2)
+    with pytest.raises(errors.UnsupportedOpError, match=f"the_gru.*{match}"):
+        ev.InferenceSession(model)

@@ -470,6 +470,21 @@ def operator_quantized(op):
     return lambda: _chain(nodes, [("x", shape)], ["out"], inits)
 
 
+def recurrent(op, dirs=1, full_lengths=False, only_state=False, **attrs):
+    """An RNN, GRU or LSTM over 4 steps of a batch of 2, its initial states graph inputs (LSTM: and
+    peepholes); Y and the last states out (only the last hidden state with only_state)."""
+    gates, hidden, seq, batch = {"RNN": 1, "GRU": 3, "LSTM": 4}[op], 5, 4, 2
+    inits = [("w", w(dirs, gates * hidden, 3, scale=0.6)), ("r", w(dirs, gates * hidden, hidden, scale=0.6)),
+             ("b", w(dirs, 2 * gates * hidden)), ("lens", np.full(batch, seq, np.int32)), ("p", w(dirs, 3 * hidden))]
+    states = ["h0", "c0"] if op == "LSTM" else ["h0"]
+    inputs = ["x", "w", "r", "b", "lens" if full_lengths else ""] + states + (["p"] if op == "LSTM" else [])
+    outputs = (["", "y_h"] if only_state else ["y", "y_h"]) + (["y_c"] if op == "LSTM" and not only_state else [])
+    direction = dict(direction="bidirectional") if dirs == 2 else {}
+    nodes = [helper.make_node(op, inputs, outputs, hidden_size=hidden, **direction, **attrs)]
+    return lambda: _chain(nodes, [("x", [seq, batch, 3])] + [(s, [dirs, batch, hidden]) for s in states],
+                          [o for o in outputs if o], inits)
+
+
 def warp_by_flow():
     """A flow network's warp: a conv's two-channel flow, as (N, H, W, 2) offsets on the identity grid, samples
     the features (GridSample on a grid from the stream: dense; small weights, as the conv's float32 rounding
@@ -481,7 +496,8 @@ def warp_by_flow():
              helper.make_node("Add", ["offsets", "identity"], ["grid"]),
              helper.make_node("GridSample", ["x", "grid"], ["out"], align_corners=1)]
     identity = np.stack([xs, ys], axis=-1)[None].astype(np.float32)
-    return _chain(nodes, [("x", [1, 3, h, wd])], ["out"], [("w", w(2, 3, 3, 3, scale=0.05)), ("identity", identity)], opset=20)
+    flow_weights = (np.random.default_rng(11).standard_normal((2, 3, 3, 3)) * 0.02).astype(np.float32)
+    return _chain(nodes, [("x", [1, 3, h, wd])], ["out"], [("w", flow_weights), ("identity", identity)], opset=20)
 
 
 def top_k(k_input=True, opset=11, **attrs):
@@ -509,7 +525,13 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "qlinear_conv": operator_quantized("QLinearConv"),
+          "qdq_conv": qdq_conv, "rnn": recurrent("RNN"),
+          "rnn_bidirectional_relu": recurrent("RNN", 2, activations=["Relu", "Tanh"]), "gru": recurrent("GRU"),
+          "gru_linear_before_reset_reverse": recurrent("GRU", linear_before_reset=1, direction="reverse"),
+          "gru_bidirectional": recurrent("GRU", 2), "lstm": recurrent("LSTM"),
+          "lstm_bidirectional_clipped_full_lengths": recurrent("LSTM", 2, full_lengths=True, clip=0.8),
+          "lstm_input_forget": recurrent("LSTM", input_forget=1),
+          "lstm_only_last_hidden": recurrent("LSTM", only_state=True), "qlinear_conv": operator_quantized("QLinearConv"),
           "qlinear_matmul": operator_quantized("QLinearMatMul"), "conv_integer": operator_quantized("ConvInteger"),
           "matmul_integer": operator_quantized("MatMulInteger"), "warp_by_flow": warp_by_flow, "conv_relu6": conv_then("Clip", (0.0, 6.0)),
           "conv_clip_from_zero_open": conv_then("Clip", (0.0,)), "conv_elu": conv_then("Elu", alpha=0.5), "top_k": top_k(axis=-1),

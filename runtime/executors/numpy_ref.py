@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 import operator
+from typing import Callable, NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -804,6 +805,87 @@ def group_normalization(node, x, scale, bias):
     y = _normalized(grouped, (2,), node.attrs["epsilon"]).reshape(x.shape)
     shape = (1, c) + (1,) * (x.ndim - 2)
     return (y * scale.reshape(shape) + bias.reshape(shape)).astype(x.dtype)
+
+
+# ---------------------------------------------------------------- recurrent (array operators: torch shares them)
+def _rnn_cell(pre, h, c, r, rb, peephole, act, clip):
+    return act[0](clip(pre + h @ r.T + rb)), c
+
+
+def _gru_cell(pre, h, c, r, rb, peephole, act, clip, linear_before_reset=False):
+    hidden = h.shape[-1]
+    zr = pre[:, :2 * hidden] + h @ r[:2 * hidden].T + rb[:2 * hidden]
+    z, reset = act[0](clip(zr[:, :hidden])), act[0](clip(zr[:, hidden:]))
+    if linear_before_reset:
+        candidate = pre[:, 2 * hidden:] + reset * (h @ r[2 * hidden:].T + rb[2 * hidden:])
+    else:
+        candidate = pre[:, 2 * hidden:] + (reset * h) @ r[2 * hidden:].T + rb[2 * hidden:]
+    candidate = act[1](clip(candidate))
+    return (1 - z) * candidate + z * h, c
+
+
+def _lstm_cell(pre, h, c, r, rb, peephole, act, clip, input_forget=False):
+    hidden = h.shape[-1]
+    gates = pre + h @ r.T + rb  # input, output, forget, cell
+    i, o, f, g = (gates[:, k * hidden:(k + 1) * hidden] for k in range(4))
+    if peephole is not None:  # (input, output, forget)
+        i, f = i + peephole[:hidden] * c, f + peephole[2 * hidden:] * c
+    i = act[0](clip(i))
+    f = 1 - i if input_forget else act[0](clip(f))
+    c = f * c + i * act[1](clip(g))
+    if peephole is not None:
+        o = o + peephole[hidden:2 * hidden] * c
+    return act[0](clip(o)) * act[2](c), c
+
+
+RECURRENT_CELLS = {"RNN": (1, _rnn_cell), "GRU": (3, _gru_cell), "LSTM": (4, _lstm_cell)}  # (gates, cell)
+
+
+class ArrayBackend(NamedTuple):
+    """What the recurrence takes from an array library beyond its operators."""
+
+    activations: dict
+    zeros: Callable  # (shape, like) -> zeros of like's type
+    stack: Callable  # (arrays, axis)
+
+
+NUMPY = ArrayBackend({"Sigmoid": lambda v: 1 / (1 + np.exp(-v)), "Tanh": np.tanh, "Relu": lambda v: np.maximum(v, 0)},
+                     lambda shape, like: np.zeros(shape, like.dtype), np.stack)
+
+
+def recurrence(node, backend: ArrayBackend, x, w, r, b=None, lens=None, h0=None, c0=None, peephole=None):
+    """Y, Y_h (and LSTM's Y_c) of an RNN, GRU or LSTM over the sequence axis, in each direction (the reverse
+    one from the end), with array operators and the backend's few functions, so torch's tensors run it too
+    (`lens`: the importer's check left only full-length sequences)."""
+    a = node.attrs
+    gates, cell = RECURRENT_CELLS[node.op]
+    dirs, hidden, (seq, batch) = w.shape[0], r.shape[-1], x.shape[:2]
+    h0 = backend.zeros((dirs, batch, hidden), x) if h0 is None else h0
+    c0 = backend.zeros((dirs, batch, hidden), x) if c0 is None else c0
+    b = backend.zeros((dirs, 2 * gates * hidden), x) if b is None else b
+    clip = (lambda v: v.clip(-a["clip"], a["clip"])) if a["clip"] else (lambda v: v)
+    per_direction = len(a["activations"]) // dirs
+    extra = {"GRU": dict(linear_before_reset=a["linear_before_reset"]), "LSTM": dict(input_forget=a["input_forget"])}
+    ys, last_h, last_c = [], [], []
+    for d in range(dirs):
+        act = [backend.activations[name] for name in a["activations"][d * per_direction:(d + 1) * per_direction]]
+        h, c, steps = h0[d], c0[d], [None] * seq
+        for t in (range(seq - 1, -1, -1) if a["direction"] == "reverse" or d == 1 else range(seq)):
+            pre = x[t] @ w[d].T + b[d, :gates * hidden]
+            h, c = cell(pre, h, c, r[d], b[d, gates * hidden:], None if peephole is None else peephole[d], act, clip,
+                        **extra.get(node.op, {}))
+            steps[t] = h
+        ys.append(steps)
+        last_h.append(h)
+        last_c.append(c)
+    y = backend.stack([backend.stack(steps, 0) for steps in ys], 1)  # (seq, dirs, batch, hidden)
+    y_h, y_c = backend.stack(last_h, 0), backend.stack(last_c, 0)
+    return (y, y_h, y_c) if node.op == "LSTM" else (y, y_h)
+
+
+@op("RNN", "GRU", "LSTM")
+def recurrent(node, *inputs):
+    return recurrence(node, NUMPY, *inputs)
 
 
 class NumpyDenseExecutor(DenseExecutor):

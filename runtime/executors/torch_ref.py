@@ -516,6 +516,14 @@ def instance_normalization(node, x, scale, bias):
     return (x - mean) / torch.sqrt(var + node.attrs["epsilon"]) * scale.reshape(shape) + bias.reshape(shape)
 
 
+TORCH = numpy_ref.ArrayBackend({"Sigmoid": torch.sigmoid, "Tanh": torch.tanh, "Relu": torch.relu},
+                               lambda shape, like: like.new_zeros(shape), torch.stack)
+
+
+@op("RNN", "GRU", "LSTM")
+def recurrent(node, *inputs):
+    return numpy_ref.recurrence(node, TORCH, *inputs)
+
 # ---------------------------------------------------------------- logic and indices (comparisons: shared)
 @op("Where")
 def where(node, condition, x, y):
