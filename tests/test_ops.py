@@ -688,6 +688,46 @@ def test_a_torch_export_of_a_modern_block_matches_densely_and_incrementally(opse
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 
+class _MobileBlock(torch.nn.Module):
+    """MobileNetV2/V3 and EfficientNet parts: an inverted residual with ReLU6, a depthwise conv with HardSwish,
+    squeeze-and-excitation (global pool, ReLU, HardSigmoid, the channel gate multiplied in) and SiLU, then a
+    GRU over the pooled features of a 3-step clip (a recurrent head)."""
+
+    def __init__(self):
+        super().__init__()
+        nn = torch.nn
+        self.expand, self.depthwise = nn.Conv2d(2, 12, 1), nn.Conv2d(12, 12, 3, padding=1, groups=12)
+        self.squeeze, self.excite = nn.Conv2d(12, 4, 1), nn.Conv2d(4, 12, 1)
+        self.project, self.head = nn.Conv2d(12, 2, 1), nn.GRU(2, 3)
+
+    def forward(self, x):
+        F = torch.nn.functional
+        y = F.hardswish(self.depthwise(F.relu6(self.expand(x))))
+        gate = F.hardsigmoid(self.excite(F.relu(self.squeeze(F.adaptive_avg_pool2d(y, 1)))))
+        y = x + self.project(F.silu(y * gate))
+        features = y.mean(dim=(2, 3)).reshape(3, 1, 2)  # (the batch of 3 as a clip's steps)
+        return y, self.head(features)[0]
+
+
+@pytest.mark.parametrize("opset", [13, 17])
+@pytest.mark.parametrize("executor", ["numpy", "triton"])
+def test_a_torch_export_of_a_mobile_block_matches_densely_and_incrementally(opset, executor, tmp_path):
+    """Clip(0, 6) and HardSwish (opset 14 on; before, its Add/Clip/Div/Mul form), HardSigmoid, a Mul of a
+    (N, C, H, W) map by a (N, C, 1, 1) gate, SiLU fused into Swish, and an ONNX GRU."""
+    torch.manual_seed(0)
+    path = tmp_path / "mobile.onnx"
+    with torch.no_grad():
+        torch.onnx.export(_MobileBlock().eval(), torch.randn(3, 2, 12, 20) * 3, str(path), opset_version=opset,
+                          dynamo=False, input_names=["x"], output_names=["y", "h"])
+    ops = {n.op_type for n in onnx.load(path).graph.node}
+    assert {"Clip", "HardSigmoid", "GRU"} <= ops and ("HardSwish" in ops) == (opset >= 14)
+    assert_matches_ort(str(path), tol=1e-5)
+    shapes = {"x": (3, 2, 12, 20)}
+    session = IncrementalSession(ev.load_model(str(path)), shapes, threshold=0.0, refresh_every=1000, executor=executor)
+    rows = validate(session, random_walk(shapes, 3, 0.2, seed=2))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
 @pytest.mark.parametrize("executor, form", [("numpy", "QDQ"), ("triton", "QDQ"), ("numpy", "QOperator"),
                                             ("triton", "QOperator")])
 def test_a_model_quantized_by_onnxruntime_matches_densely_and_incrementally(executor, form, tmp_path):
