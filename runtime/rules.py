@@ -11,7 +11,8 @@ model and the profiler read to know how a node's increment is made.
 - sparsified: the default policy puts a sparsifier before its activation input.
 The kind depends on which inputs are constant: Mul by a constant is linear, Mul of two variables a
 product, Div by a variable, Pow with a variable exponent, Gather of variable indices, GridSample on a
-variable grid, a scatter that multiplies or compares and Einsum of three variables dense.
+variable grid, MaxUnpool of variable indices, MaxPool with its Indices, a scatter that multiplies or compares
+and Einsum of three variables dense.
 """
 from __future__ import annotations
 
@@ -73,9 +74,11 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE
     if node.op == "Pow" and not constant(node.inputs[1]):
         return Kind.DENSE
-    if node.op in ("Gather", "GatherElements", "ScatterND", "ScatterElements", "GridSample") and not constant(
-            node.inputs[1]):
+    if node.op in ("Gather", "GatherElements", "ScatterND", "ScatterElements", "GridSample", "MaxUnpool") and not \
+            constant(node.inputs[1]):
         return Kind.DENSE  # indices (or a grid) from the data: which elements move changes with it
+    if node.op == "MaxPool" and len(node.outputs) == 2:
+        return Kind.DENSE  # (its Indices: where each maximum is, from the data)
     if node.attrs.get("reduction") in ("mul", "max", "min"):
         return Kind.DENSE  # a scatter whose updates multiply or compare
     if node.op == "Einsum" and len(graph.variable_inputs(node)) > 2:

@@ -287,3 +287,13 @@ def test_a_recurrent_op_evconv_cannot_follow_is_refused_naming_the_node(attrs, l
                            opset=14, n_outputs=2)
     with pytest.raises(errors.UnsupportedOpError, match=f"the_gru.*{match}"):
         ev.InferenceSession(model)
+
+
+def test_column_major_max_pool_indices_are_refused_naming_the_node():
+    node = helper.make_node("MaxPool", ["x"], ["y", "where"], name="the_maxpool", kernel_shape=[2, 2], storage_order=1)
+    graph = helper.make_graph([node], "pool", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 2, 4, 4])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None),
+                               helper.make_tensor_value_info("where", onnx.TensorProto.INT64, None)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 12)], ir_version=8)
+    with pytest.raises(errors.UnsupportedOpError, match="the_maxpool.*storage_order 1 \\(column-major Indices\\)"):
+        ev.InferenceSession(model)

@@ -485,6 +485,24 @@ def recurrent(op, dirs=1, full_lengths=False, only_state=False, **attrs):
                           [o for o in outputs if o], inits)
 
 
+def pool_and_unpool(output_shape=False, **pool):
+    """SegNet's and ENet's decoder step: MaxPool's values (through a Relu) put back at its Indices by MaxUnpool
+    (of output_shape x's odd one, else the even size the kernel implies); the Indices (as floats) an output too."""
+    shape = [2, 3, 9, 11] if output_shape else [2, 3, 8, 10]
+    kernel = dict(kernel_shape=[2, 2], strides=[2, 2])
+    nodes = [helper.make_node("MaxPool", ["x"], ["y", "where"], **kernel, **pool), helper.make_node("Relu", ["y"], ["r"]),
+             helper.make_node("MaxUnpool", ["r", "where"] + (["shape"] if output_shape else []), ["up"], **kernel),
+             helper.make_node("Cast", ["where"], ["index"], to=onnx.TensorProto.FLOAT)]
+    return lambda: _chain(nodes, [("x", shape)], ["up", "index"], [("shape", i64(*shape))], opset=12)
+
+
+def pooled_indices(**pool):
+    """MaxPool's Indices alone, as floats, under pads, dilations and ceil_mode."""
+    nodes = [helper.make_node("MaxPool", ["x"], ["y", "where"], **pool),
+             helper.make_node("Cast", ["where"], ["index"], to=onnx.TensorProto.FLOAT)]
+    return lambda: _chain(nodes, [("x", [2, 3, 9, 11])], ["y", "index"], opset=12)
+
+
 def warp_by_flow():
     """A flow network's warp: a conv's two-channel flow, as (N, H, W, 2) offsets on the identity grid, samples
     the features (GridSample on a grid from the stream: dense; small weights, as the conv's float32 rounding
@@ -525,7 +543,10 @@ CHAINS = {"cast_round_trip": cast_round_trip, "gather_at_argmax": gather_at_argm
           "qdq_per_channel": qdq(np.array([0, 5, -5], np.int8), np.array([0.05, 0.02, 0.1], np.float32), axis=1),
           "qdq_blocked_opset21": qdq(R.integers(-4, 4, (2, 3, 4, 3)).astype(np.int8),
                                      (np.abs(w(2, 3, 4, 3)) + 0.01).astype(np.float32), opset=21, axis=-1, block_size=2),
-          "qdq_conv": qdq_conv, "rnn": recurrent("RNN"),
+          "qdq_conv": qdq_conv, "pool_and_unpool": pool_and_unpool(),
+          "pool_and_unpool_to_input_shape": pool_and_unpool(output_shape=True),
+          "pooled_indices_padded_dilated_ceil": pooled_indices(kernel_shape=[3, 2], strides=[2, 3], pads=[1, 0, 1, 1],
+                                                               dilations=[1, 2], ceil_mode=1), "rnn": recurrent("RNN"),
           "rnn_bidirectional_relu": recurrent("RNN", 2, activations=["Relu", "Tanh"]), "gru": recurrent("GRU"),
           "gru_linear_before_reset_reverse": recurrent("GRU", linear_before_reset=1, direction="reverse"),
           "gru_bidirectional": recurrent("GRU", 2), "lstm": recurrent("LSTM"),

@@ -17,10 +17,20 @@ def _window_attrs(node, ctx):
 
 @handler("MaxPool")
 def max_pool(node, ctx):
-    if len(node.output) > 1 and node.output[1]:
-        ctx.fail(node, "the Indices output of MaxPool is not supported")
-    _, attrs = _window_attrs(node, ctx)
-    return ctx.ir(node, "MaxPool", attrs=attrs, outputs=node.output[:1])
+    """With the Indices output (SegNet's and ENet's, for MaxUnpool): each maximum's flat index in x, row-major."""
+    a, attrs = _window_attrs(node, ctx)
+    if a.get("storage_order", 0):
+        ctx.fail(node, "storage_order 1 (column-major Indices); supported: 0")
+    outputs = node.output[:2] if len(node.output) > 1 and node.output[1] else node.output[:1]
+    return ctx.ir(node, "MaxPool", attrs=attrs, outputs=outputs)
+
+
+@handler("MaxUnpool", since=9)
+def max_unpool(node, ctx):
+    """x's values at their Indices in zeros of the output's shape (onnx's inference: from output_shape, else
+    from the kernel, strides and pads)."""
+    ctx.optional_const(node, 2, "output_shape")
+    return ctx.ir(node, "MaxUnpool", node.input[:2], dict(shape=tuple(ctx.shape(node.output[0]))))
 
 
 @handler("AveragePool")

@@ -648,10 +648,25 @@ def pow_(node, x, exponent):
 # ---------------------------------------------------------------- pooling
 @op("MaxPool")
 def max_pool(node, x):
+    """Each window's maximum; with two outputs also its flat index in x (the first of equal maxima)."""
     a = node.attrs
-    xp = _pad_spatial(x, _pool_pads(x, node), -np.inf)
-    win = _windows(xp, a["kernel_shape"], a["strides"], a["dilations"])
-    return win.max(axis=tuple(range(-len(a["kernel_shape"]), 0))).astype(x.dtype, copy=False)
+    pads, nd = _pool_pads(x, node), len(a["kernel_shape"])
+    win = _windows(_pad_spatial(x, pads, -np.inf), a["kernel_shape"], a["strides"], a["dilations"])
+    y = win.max(axis=tuple(range(-nd, 0))).astype(x.dtype, copy=False)
+    if len(node.outputs) == 1:
+        return y
+    flat = win.reshape(win.shape[:-nd] + (-1,))
+    where = _windows(_pad_spatial(np.arange(x.size).reshape(x.shape), pads, -1), a["kernel_shape"], a["strides"],
+                     a["dilations"])
+    picked = np.take_along_axis(where.reshape(flat.shape), flat.argmax(axis=-1)[..., None], axis=-1)[..., 0]
+    return y, picked.astype(np.int64)
+
+
+@op("MaxUnpool")
+def max_unpool(node, x, indices):
+    y = np.zeros(int(np.prod(node.attrs["shape"])), x.dtype)
+    y[indices.reshape(-1)] = x.reshape(-1)
+    return y.reshape(node.attrs["shape"])
 
 
 @op("GlobalMaxPool")

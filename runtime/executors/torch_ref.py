@@ -454,8 +454,21 @@ _MAX_POOL = {1: F.max_pool1d, 2: F.max_pool2d, 3: F.max_pool3d}
 @op("MaxPool")
 def max_pool(node, x):
     a = node.attrs
-    padded = _spatial_pad(x, numpy_ref._pool_pads(x, node), -math.inf)
-    return _MAX_POOL[x.ndim - 2](padded, a["kernel_shape"], a["strides"], 0, a["dilations"])
+    pads = numpy_ref._pool_pads(x, node)
+    padded = _spatial_pad(x, pads, -math.inf)
+    if len(node.outputs) == 1:
+        return _MAX_POOL[x.ndim - 2](padded, a["kernel_shape"], a["strides"], 0, a["dilations"])
+    y, plane_index = _MAX_POOL[x.ndim - 2](padded, a["kernel_shape"], a["strides"], 0, a["dilations"], return_indices=True)
+    # torch indexes each padded plane: look the flat indices in x up there
+    where = _spatial_pad(torch.arange(x.numel(), device=x.device).reshape(x.shape), pads, -1).flatten(2)
+    return y, where.gather(2, plane_index.flatten(2)).reshape(plane_index.shape)
+
+
+@op("MaxUnpool")
+def max_unpool(node, x, indices):
+    y = x.new_zeros(math.prod(node.attrs["shape"]))
+    y[indices.reshape(-1)] = x.reshape(-1)
+    return y.reshape(node.attrs["shape"])
 
 
 @op("GlobalMaxPool")
