@@ -297,3 +297,10 @@ def test_column_major_max_pool_indices_are_refused_naming_the_node():
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 12)], ir_version=8)
     with pytest.raises(errors.UnsupportedOpError, match="the_maxpool.*storage_order 1 \\(column-major Indices\\)"):
         ev.InferenceSession(model)
+
+
+def test_a_deform_conv_other_than_2d_is_refused_naming_the_node():
+    model = one_node_model("DeformConv", [(1, 4, 7), np.zeros((6, 4, 3), np.float32), (1, 6, 7)], dict(pads=[1, 1]),
+                           opset=19)
+    with pytest.raises(errors.UnsupportedOpError, match=r"the_deformconv.*weights of shape \(6, 4, 3\); supported: 2-D"):
+        ev.InferenceSession(model)

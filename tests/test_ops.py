@@ -48,6 +48,11 @@ CASES = {
     "gemm_two_variables": ("Gemm", [(3, 4), (4, 5)], {}),
     "matmul_const_right": ("MatMul", [(2, 3, 7), w(7, 5)], {}),
     "matmul_const_left": ("MatMul", [w(5, 3), (2, 3, 7)], {}),
+    "deform_conv": ("DeformConv", [(1, 4, 7, 9), w(6, 4, 3, 3), (1, 18, 7, 9)], dict(pads=[1, 1, 1, 1]), 19),
+    "deform_conv_groups_mask_bias_strided": ("DeformConv", [(2, 4, 7, 9), w(6, 2, 3, 2), (2, 24, 3, 4), w(6),
+                                                            (2, 12, 3, 4)],
+                                             dict(group=2, offset_group=2, strides=[2, 2], dilations=[1, 2],
+                                                  pads=[1, 0, 0, 1]), 19),
     # arithmetic with broadcasting and constants
     "add_broadcast": ("Add", [X, (1, 3, 1, 1)], {}),
     "sub_const": ("Sub", [w(1, 3, 1, 1), X], {}),

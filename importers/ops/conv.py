@@ -1,4 +1,4 @@
-"""Conv, ConvTranspose, Gemm, MatMul.
+"""Conv, ConvTranspose, DeformConv, Gemm, MatMul, Einsum.
 
 Conv weights must be constant; Gemm and MatMul may multiply two variables
 (the incremental engine treats that as a product of variables).
@@ -62,6 +62,17 @@ def gemm(node, ctx):
 @handler("MatMul")
 def matmul(node, ctx):
     return ctx.ir(node, "MatMul")
+
+
+@handler("DeformConv", since=19)
+def deform_conv(node, ctx):
+    """2-D: each tap's offsets (and mask) per output pixel from the inputs; it runs densely."""
+    a, w = ctx.attrs(node), ctx.shape(node.input[1])
+    if len(w) != 4:
+        ctx.fail(node, f"weights of shape {w}; supported: 2-D convolutions (M, C/group, kH, kW)")
+    attrs = dict(strides=tuple(a.get("strides", [1, 1])), dilations=tuple(a.get("dilations", [1, 1])),
+                 pads=tuple(a.get("pads", [0, 0, 0, 0])), group=a.get("group", 1), offset_group=a.get("offset_group", 1))
+    return ctx.ir(node, "DeformConv", attrs=attrs)
 
 
 @handler("Einsum", since=12)

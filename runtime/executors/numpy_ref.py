@@ -857,15 +857,20 @@ RECURRENT_CELLS = {"RNN": (1, _rnn_cell), "GRU": (3, _gru_cell), "LSTM": (4, _ls
 
 
 class ArrayBackend(NamedTuple):
-    """What the recurrence takes from an array library beyond its operators."""
+    """What the recurrence and DeformConv take from an array library beyond its operators."""
 
     activations: dict
     zeros: Callable  # (shape, like) -> zeros of like's type
     stack: Callable  # (arrays, axis)
+    floor: Callable
+    as_index: Callable  # -> int64
+    einsum: Callable
+    asarray: Callable  # (numpy array, like) -> of like's kind, type and device
 
 
 NUMPY = ArrayBackend({"Sigmoid": lambda v: 1 / (1 + np.exp(-v)), "Tanh": np.tanh, "Relu": lambda v: np.maximum(v, 0)},
-                     lambda shape, like: np.zeros(shape, like.dtype), np.stack)
+                     lambda shape, like: np.zeros(shape, like.dtype), np.stack, np.floor,
+                     lambda v: v.astype(np.int64), np.einsum, lambda a, like: a.astype(like.dtype))
 
 
 def recurrence(node, backend: ArrayBackend, x, w, r, b=None, lens=None, h0=None, c0=None, peephole=None):
@@ -901,6 +906,40 @@ def recurrence(node, backend: ArrayBackend, x, w, r, b=None, lens=None, h0=None,
 @op("RNN", "GRU", "LSTM")
 def recurrent(node, *inputs):
     return recurrence(node, NUMPY, *inputs)
+
+
+def deform_conv(node, backend: ArrayBackend, x, w, offset, bias=None, mask=None):
+    """A conv whose every tap samples x bilinearly (zero outside) at its place moved by the offsets (dy, dx per
+    tap and offset group, each output pixel its own), scaled by the mask, as torchvision's deform_conv2d."""
+    a = node.attrs
+    (n, c, h, wd), (m, per_group, kh, kw), (oh, ow) = x.shape, w.shape, offset.shape[2:]
+    groups, offset_groups, taps = a["group"], a["offset_group"], kh * kw
+    (sy, sx), (dy, dx), (py, px) = a["strides"], a["dilations"], a["pads"][:2]
+    moved = offset.reshape(n, offset_groups, taps, 2, oh, ow)
+    rows = (np.arange(oh) * sy - py)[None, :, None] + np.repeat(np.arange(kh) * dy, kw)[:, None, None]
+    cols = (np.arange(ow) * sx - px)[None, None, :] + np.tile(np.arange(kw) * dx, kh)[:, None, None]
+    y_at, x_at = backend.asarray(rows, x) + moved[:, :, :, 0], backend.asarray(cols, x) + moved[:, :, :, 1]
+    y0, x0 = backend.floor(y_at), backend.floor(x_at)
+    channels_last = backend.einsum("ngchw->nghwc", x.reshape(n, offset_groups, c // offset_groups, h, wd))
+    which = (backend.as_index(backend.asarray(np.arange(n).reshape(-1, 1, 1, 1, 1), x)),
+             backend.as_index(backend.asarray(np.arange(offset_groups).reshape(1, -1, 1, 1, 1), x)))
+    sampled = 0
+    for corner_y, corner_x in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        yi, xi = y0 + corner_y, x0 + corner_x
+        weight = (1 - abs(y_at - yi)) * (1 - abs(x_at - xi)) * ((yi >= 0) & (yi < h) & (xi >= 0) & (xi < wd))
+        values = channels_last[which + (backend.as_index(yi.clip(0, h - 1)), backend.as_index(xi.clip(0, wd - 1)))]
+        sampled = sampled + values * weight[..., None]  # (n, offset groups, taps, oh, ow, channels)
+    if mask is not None:
+        sampled = sampled * mask.reshape(n, offset_groups, taps, oh, ow)[..., None]
+    columns = backend.einsum("nakhwc->nackhw", sampled).reshape(n, groups, c // groups, taps, oh, ow)
+    y = backend.einsum("ngckhw,gmck->ngmhw", columns, w.reshape(groups, m // groups, per_group, taps))
+    y = y.reshape(n, m, oh, ow)
+    return y if bias is None else y + bias.reshape(1, -1, 1, 1)
+
+
+@op("DeformConv")
+def deform_conv_op(node, *inputs):
+    return deform_conv(node, NUMPY, *inputs).astype(inputs[0].dtype)
 
 
 class NumpyDenseExecutor(DenseExecutor):

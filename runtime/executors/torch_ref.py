@@ -530,12 +530,18 @@ def instance_normalization(node, x, scale, bias):
 
 
 TORCH = numpy_ref.ArrayBackend({"Sigmoid": torch.sigmoid, "Tanh": torch.tanh, "Relu": torch.relu},
-                               lambda shape, like: like.new_zeros(shape), torch.stack)
+                               lambda shape, like: like.new_zeros(shape), torch.stack, torch.floor, lambda v: v.long(),
+                               torch.einsum, lambda a, like: torch.as_tensor(a, dtype=like.dtype, device=like.device))
 
 
 @op("RNN", "GRU", "LSTM")
 def recurrent(node, *inputs):
     return numpy_ref.recurrence(node, TORCH, *inputs)
+
+
+@op("DeformConv")
+def deform_conv(node, *inputs):
+    return numpy_ref.deform_conv(node, TORCH, *inputs)
 
 # ---------------------------------------------------------------- logic and indices (comparisons: shared)
 @op("Where")
