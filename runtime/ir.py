@@ -44,7 +44,7 @@ for _group, _ops in {
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization RMSNormalization Max Min "
     "ReduceMax ReduceMin ReduceProd ReduceL1 ReduceL2 ReduceSumSquare ReduceLogSum ReduceLogSumExp "
     "Equal Less Greater LessOrEqual GreaterOrEqual Not And Or Xor Where Range ArgMax ArgMin TopK Hardmax IsNaN IsInf Mod "
-    "LpNormalization MeanVarianceNormalization RNN GRU LSTM DeformConv",
+    "LpNormalization MeanVarianceNormalization RNN GRU LSTM DeformConv Attention",
     OpGroup.SPARSIFY: "Sparsify",
 }.items():
     for _op in _ops.split():

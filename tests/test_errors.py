@@ -304,3 +304,13 @@ def test_a_deform_conv_other_than_2d_is_refused_naming_the_node():
                            opset=19)
     with pytest.raises(errors.UnsupportedOpError, match=r"the_deformconv.*weights of shape \(6, 4, 3\); supported: 2-D"):
         ev.InferenceSession(model)
+
+
+@pytest.mark.parametrize("inputs, attrs, n_outputs, match", [
+    ([(1, 2, 3, 4)] * 3 + [None, (1, 2, 2, 4), (1, 2, 2, 4)], {}, 3, "past_key, past_value, nonpad_kv_seqlen, present_key"),
+    ([(1, 2, 3, 4)] * 3, dict(softmax_precision=10), 1, "softmax_precision 10; supported: 1 \\(FLOAT\\)"),
+    ([(1, 2, 3, 4)] * 3 + [np.zeros((3, 2), np.float32)], {}, 1, r"an attn_mask of shape \(3, 2\) shorter than the keys"),
+])
+def test_an_attention_evconv_cannot_run_is_refused_naming_the_node(inputs, attrs, n_outputs, match):
+    with pytest.raises(errors.UnsupportedOpError, match=f"the_attention.*{match}"):
+        ev.InferenceSession(one_node_model("Attention", inputs, attrs, opset=23, n_outputs=n_outputs))

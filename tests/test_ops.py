@@ -26,6 +26,7 @@ def i64(*values):
 
 
 X = (2, 3, 9, 11)  # odd spatial sizes, 3 channels
+BLIND_ROW_MASK = (R.random((1, 1, 5, 6)) > 0.3) & (np.arange(5) != 2)[:, None]  # (query 2 attends no key)
 CASES = {
     # Conv: pads, strides, dilations, groups, depthwise, auto_pad, 1x1 spatial, channels 31/33, no bias
     "conv_3x3": ("Conv", [X, w(31, 3, 3, 3), w(31)], dict(pads=[1, 1, 1, 1])),
@@ -53,6 +54,15 @@ CASES = {
                                                             (2, 12, 3, 4)],
                                              dict(group=2, offset_group=2, strides=[2, 2], dilations=[1, 2],
                                                   pads=[1, 0, 0, 1]), 19),
+    "attention": ("Attention", [(2, 3, 5, 4), (2, 3, 6, 4), (2, 3, 6, 7)], {}, 23),
+    "attention_3d_grouped_causal": ("Attention", [(2, 5, 12), (2, 5, 6), (2, 5, 8)],
+                                    dict(q_num_heads=4, kv_num_heads=2, is_causal=1), 23),
+    "attention_additive_mask_scale_softcap": ("Attention", [(2, 3, 5, 4), (2, 3, 6, 4), (2, 3, 6, 4), (5, 6)],
+                                              dict(scale=0.3, softcap=2.0), 23),
+    "attention_boolean_mask_a_row_blind": ("Attention", [(1, 2, 5, 4), (1, 2, 6, 4), (1, 2, 6, 4), BLIND_ROW_MASK], {},
+                                           23),
+    "attention_windows_opset25": ("Attention", [(1, 2, 6, 4), (1, 2, 6, 4), (1, 2, 6, 4)],
+                                  dict(left_window_size=1, right_window_size=2), 25),
     # arithmetic with broadcasting and constants
     "add_broadcast": ("Add", [X, (1, 3, 1, 1)], {}),
     "sub_const": ("Sub", [w(1, 3, 1, 1), X], {}),
@@ -751,6 +761,45 @@ def test_a_torch_export_of_a_mobile_block_matches_densely_and_incrementally(opse
     shapes = {"x": (3, 2, 12, 20)}
     session = IncrementalSession(ev.load_model(str(path)), shapes, threshold=0.0, refresh_every=1000, executor=executor)
     rows = validate(session, random_walk(shapes, 3, 0.2, seed=2))
+    assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
+
+
+class _AttentionBlock(torch.nn.Module):
+    """A hybrid CNN-transformer stage (RVT's kind): conv features, LayerNorm, multi-head self-attention over the
+    pixels by scaled_dot_product_attention, a transposed conv and a bilinear resize."""
+
+    def __init__(self):
+        super().__init__()
+        nn = torch.nn
+        self.conv, self.qkv, self.norm = nn.Conv2d(2, 8, 3, padding=1), nn.Linear(8, 24), nn.LayerNorm(8)
+        self.up = nn.ConvTranspose2d(8, 4, 2, stride=2)
+
+    def forward(self, x):
+        F = torch.nn.functional
+        y = F.relu(self.conv(x))
+        n, c, h, w = y.shape
+        q, k, v = self.qkv(self.norm(y.flatten(2).transpose(1, 2))).reshape(n, h * w, 3, 2, 4).permute(2, 0, 3, 1, 4)
+        y = y + F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(n, h * w, c).transpose(1, 2).reshape(
+            n, c, h, w)
+        return F.interpolate(self.up(y), scale_factor=0.5, mode="bilinear", align_corners=False)
+
+
+@pytest.mark.parametrize("block, opset", [(_MobileBlock, 18), (_AttentionBlock, 18), (_AttentionBlock, 23)])
+def test_torchs_default_exporter_writes_what_evconv_runs(block, opset, tmp_path):
+    """torch.onnx.export's torch.export-based exporter (the default since torch 2.9), dynamic spatial sizes:
+    from opset 23 scaled_dot_product_attention becomes one Attention op. Densely against onnxruntime and
+    incrementally on the NumPy executor, at a size other than the exported one."""
+    torch.manual_seed(0)
+    path, shape = tmp_path / "dynamo.onnx", (3, 2, 6, 8)
+    size = {2: torch.export.Dim("H", min=2, max=64), 3: torch.export.Dim("W", min=2, max=64)}
+    with torch.no_grad():
+        torch.onnx.export(block().eval(), (torch.randn(*shape),), str(path), dynamo=True, opset_version=opset,
+                          input_names=["x"], dynamic_shapes={"x": size} if block is _AttentionBlock else None)
+    assert ("Attention" in {n.op_type for n in onnx.load(path).graph.node}) == (opset >= 23)
+    shapes = {"x": (3, 2, 8, 10) if block is _AttentionBlock else shape}
+    assert_matches_ort(str(path), shapes=shapes, tol=1e-5)
+    session = IncrementalSession(ev.load_model(str(path)), shapes, threshold=0.0, refresh_every=1000)
+    rows = validate(session, random_walk(shapes, 3, 0.2, seed=4))
     assert max(r["rel_l2"] for r in rows) <= 1e-5, rows
 
 

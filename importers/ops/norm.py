@@ -137,3 +137,26 @@ def mean_variance_normalization(node, ctx):
     rank = len(ctx.shape(node.input[0]))
     axes = ctx.attrs(node).get("axes", [0, 2, 3])
     return ctx.ir(node, "MeanVarianceNormalization", attrs=dict(axes=tuple(sorted(axis_of(x, rank) for x in axes))))
+
+
+@handler("Attention", since=23)
+def attention(node, ctx):
+    """Scaled dot-product attention (torch's exporter writes it for scaled_dot_product_attention from opset 23):
+    Q, K, V in 4-D (batch, heads, sequence, head size) or 3-D with q_num_heads and kv_num_heads, grouped
+    query heads, a boolean or additive attn_mask, is_causal, scale, softcap and opset 25's windows; without
+    the KV cache's inputs and outputs (a decoder's)."""
+    a = ctx.attrs(node)
+    inputs, outputs = list(node.input) + [""] * 7, list(node.output) + [""] * 4
+    if any(inputs[4:7]) or any(outputs[1:4]):
+        ctx.fail(node, "past_key, past_value, nonpad_kv_seqlen, present_key, present_value and qk_matmul_output "
+                       "(a decoder's KV cache) are not supported; Q, K, V, attn_mask and Y only")
+    if a.get("softmax_precision", 1) != 1:
+        ctx.fail(node, f"softmax_precision {a['softmax_precision']}; supported: 1 (FLOAT)")
+    rank = len(ctx.shape(node.input[0]))  # (onnx's inference refuses 3-D inputs without the head counts)
+    mask = ctx.shape(inputs[3]) if inputs[3] else None
+    if mask is not None and mask[-1] != ctx.shape(node.input[1])[-2 if rank == 4 else 1]:
+        ctx.fail(node, f"an attn_mask of shape {mask} shorter than the keys (padded with -inf by the spec)")
+    attrs = dict(is_causal=a.get("is_causal", 0), scale=a.get("scale", 0.0), softcap=a.get("softcap", 0.0),
+                 q_heads=a.get("q_num_heads", 0), kv_heads=a.get("kv_num_heads", 0),
+                 left=a.get("left_window_size", -1), right=a.get("right_window_size", -1))
+    return ctx.ir(node, "Attention", inputs[:4], attrs, outputs[:1])

@@ -675,6 +675,50 @@ def global_max_pool(node, x):
 
 
 # ---------------------------------------------------------------- dense
+def attention_allowed(attrs: dict, queries: int, keys: int) -> np.ndarray:
+    """(queries, keys): which keys each query attends for is_causal and the windows (no cache: offset 0)."""
+    i, j = np.arange(queries)[:, None], np.arange(keys)[None, :]
+    allowed = np.ones((queries, keys), bool)
+    if attrs["is_causal"]:
+        allowed &= j <= i
+    if attrs["left"] >= 0:
+        allowed &= j >= i - attrs["left"]
+    if attrs["right"] >= 0:
+        allowed &= j <= i + attrs["right"]
+    return allowed
+
+
+def attention_heads(attrs: dict, q, k, v, repeat=lambda x, n: np.repeat(x, n, 1)):
+    """3-D Q, K, V split into heads (batch, heads, sequence, head size); K's and V's heads repeated for the
+    query heads they serve (grouped-query attention; `repeat(x, n)` along axis 1, the array library's)."""
+    if q.ndim == 3:
+        q, k, v = (x.reshape(x.shape[0], x.shape[1], heads, -1).swapaxes(1, 2)
+                   for x, heads in ((q, attrs["q_heads"]), (k, attrs["kv_heads"]), (v, attrs["kv_heads"])))
+    group = q.shape[1] // k.shape[1]
+    return q, repeat(k, group), repeat(v, group)
+
+
+@op("Attention")
+def attention(node, q, k, v, mask=None):
+    """softmax(Q K^T scale, soft-capped, plus an additive mask, over the allowed keys) V; a query that may
+    attend no key gets zeros."""
+    a, three_d, batch = node.attrs, q.ndim == 3, q.shape[0]
+    q, k, v = attention_heads(a, q, k, v)
+    scores = (q @ k.swapaxes(-1, -2)) * np.float32(a["scale"] or 1 / math.sqrt(q.shape[-1]))
+    if a["softcap"]:
+        scores = np.float32(a["softcap"]) * np.tanh(scores / np.float32(a["softcap"]))
+    allowed = attention_allowed(a, q.shape[-2], k.shape[-2])
+    if mask is not None:
+        allowed = allowed & mask if mask.dtype == np.bool_ else allowed
+        scores = scores if mask.dtype == np.bool_ else scores + mask
+    scores = np.where(allowed, scores, -np.inf)
+    peak = scores.max(axis=-1, keepdims=True)
+    e = np.where(allowed, np.exp(scores - np.where(np.isfinite(peak), peak, 0)), 0)
+    total = e.sum(axis=-1, keepdims=True)
+    y = (np.divide(e, total, out=np.zeros_like(e), where=total > 0) @ v).astype(q.dtype)
+    return y.swapaxes(1, 2).reshape(batch, y.shape[2], -1) if three_d else y
+
+
 @op("Softmax")
 def softmax(node, x):
     axes = node.attrs["axes"]

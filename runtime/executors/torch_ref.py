@@ -477,6 +477,22 @@ def global_max_pool(node, x):
 
 
 # ---------------------------------------------------------------- dense
+@op("Attention")
+def attention(node, q, k, v, mask=None):
+    a, three_d, batch = node.attrs, q.ndim == 3, q.shape[0]
+    q, k, v = numpy_ref.attention_heads(a, q, k, v, lambda x, n: x.repeat_interleave(n, 1))
+    scores = (q @ k.transpose(-1, -2)) * (a["scale"] or 1 / math.sqrt(q.shape[-1]))
+    if a["softcap"]:
+        scores = a["softcap"] * torch.tanh(scores / a["softcap"])
+    allowed = torch.as_tensor(numpy_ref.attention_allowed(a, q.shape[-2], k.shape[-2]), device=q.device)
+    if mask is not None:
+        allowed = allowed & mask if mask.dtype == torch.bool else allowed
+        scores = scores if mask.dtype == torch.bool else scores + mask
+    probs = torch.softmax(scores.masked_fill(~allowed, -math.inf), dim=-1)
+    y = torch.where(allowed.any(dim=-1, keepdim=True), probs, 0.0) @ v  # (a query with no key: zeros, not NaN)
+    return y.transpose(1, 2).reshape(batch, y.shape[2], -1) if three_d else y
+
+
 @op("Softmax")
 def softmax(node, x):
     axes = tuple(node.attrs["axes"])
