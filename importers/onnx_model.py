@@ -20,7 +20,7 @@ from onnx import numpy_helper
 
 from ..errors import ModelLoadError, ShapeError, SymbolicDimsError, UndefinedValueError, UnsupportedOpError
 from ..ir import Graph, Node, Value, toposort
-from ..passes import fold_batchnorm, fold_constant, fuse_swish, probe_shapes
+from ..passes import fold_batchnorm, fold_constant, fuse_boolean_regions, fuse_swish, probe_shapes
 
 from . import ops  # noqa: F401  (registers the handlers)
 from .context import Alias, ImportContext
@@ -208,6 +208,7 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
     ir = Graph(nodes, values, constants, list(shapes), outputs, model.opset, graph.name or "graph")
     fold_batchnorm(ir)
     fuse_swish(ir)
+    fuse_boolean_regions(ir)
     ir.verify()
     return ir
 

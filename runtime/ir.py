@@ -38,7 +38,7 @@ for _group, _ops in {
     "ScatterElements DepthToSpace SpaceToDepth Trilu MaxUnpool",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
     "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu "
-    "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Shrink Swish QuantizeLinear DequantizeLinear",
+    "Tan Asin Acos Atan Sinh Cosh Asinh Acosh Atanh Shrink Swish QuantizeLinear DequantizeLinear Elementwise",
     OpGroup.PRODUCT: "Mul Div Gemm MatMul Einsum",
     OpGroup.POOLING: "MaxPool GlobalMaxPool",
     OpGroup.DENSE: "Softmax LogSoftmax LRN InstanceNormalization LayerNormalization GroupNormalization RMSNormalization Max Min "

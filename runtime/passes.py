@@ -1,12 +1,13 @@
 """Graph passes over the IR: constant folding (the importer folds as it converts, since later handlers
-read the folded values), BatchNorm folding, SiLU fusion, sparsifier insertion."""
+read the folded values), BatchNorm folding, SiLU fusion, boolean regions as one elementwise node,
+sparsifier insertion."""
 from __future__ import annotations
 
 import numpy as np
 
-from .errors import GraphError
+from .errors import GraphCycleError, GraphError
 from .executors.numpy_ref import run_node
-from .ir import Graph, Node, Value
+from .ir import OP_GROUPS, Graph, Node, OpGroup, Value, toposort
 from .rules import rule_for
 
 
@@ -69,6 +70,84 @@ def fuse_swish(graph: Graph) -> None:
                 del graph.values[gate]
                 break
     graph.nodes = [n for n in graph.nodes if n.name not in removed]
+
+
+# ops computed element by element (with broadcasting): a region of them is one elementwise function
+ELEMENTWISE = {op for op, group in OP_GROUPS.items() if group is OpGroup.UNARY} | {
+    "Add", "Sub", "Mul", "Div", "Neg", "Sum", "Max", "Min", "Mod", "Where", "Equal", "Less", "Greater", "LessOrEqual",
+    "GreaterOrEqual", "Not", "And", "Or", "Xor", "IsNaN", "IsInf"}
+
+
+def fuse_boolean_regions(graph: Graph) -> None:
+    """Each region of elementwise ops joined by booleans computed from the stream (torch.where, the torch
+    exporter's Softplus `Where(x > 20, x, Softplus(x))`) as one Elementwise node whose booleans stay inside:
+    increments are numbers, so a boolean cannot be one, but the region's function of its numeric inputs can
+    (a unary increment where it reads one variable). An elementwise producer read only by the region joins
+    it where that leaves the region fewer variable inputs. A region whose boolean leaves it, or whose
+    fusion would make a cycle, is left as it is (the incremental session refuses it, naming the node)."""
+    producers, consumers = graph.producers(), graph.consumers()
+    boolean = {v for v, value in graph.values.items() if value.dtype == np.bool_ and v not in graph.constants}
+    taken, fused = set(), []
+    for seed in graph.nodes:
+        if seed.name in taken or seed.op not in ELEMENTWISE or not boolean & set(seed.outputs):
+            continue
+        region, frontier = {seed.name: seed}, [seed]
+        while frontier:  # along the boolean edges, both ways
+            node = frontier.pop()
+            for v in boolean & set(node.inputs + node.outputs):
+                for other in [producers.get(v)] + consumers.get(v, []):
+                    if other is not None and other.name not in region and other.op in ELEMENTWISE:
+                        region[other.name] = other
+                        frontier.append(other)
+        for producer in _absorbed(graph, region, producers, consumers):
+            region[producer.name] = producer
+        inputs, outputs = _region_edges(graph, region, consumers)
+        if boolean & set(outputs):
+            continue
+        order = [n for n in graph.nodes if n.name in region]
+        fused.append((region, Node("Elementwise", order[-1].name, inputs, outputs, dict(nodes=tuple(order)))))
+        taken |= set(region)
+    for region, node in fused:
+        kept = [n for n in graph.nodes if n.name not in region] + [node]
+        try:
+            ordered = toposort(kept, set(graph.inputs) | set(graph.constants))
+        except GraphCycleError:
+            continue
+        internal = {v for n in region.values() for v in n.outputs} - set(node.outputs)
+        graph.nodes = ordered
+        for v in internal:
+            graph.values.pop(v, None)
+
+
+def _region_edges(graph: Graph, region: dict, consumers) -> tuple[list[str], list[str]]:
+    """(inputs from outside, in order of first use; outputs read outside or graph outputs) of a region."""
+    made = {v for n in region.values() for v in n.outputs}
+    inputs = list(dict.fromkeys(v for n in graph.nodes if n.name in region for v in n.inputs if v and v not in made))
+    outputs = [v for n in graph.nodes if n.name in region for v in n.outputs
+               if v in graph.outputs or any(c.name not in region for c in consumers.get(v, []))]
+    return inputs, outputs
+
+
+def _absorbed(graph: Graph, region: dict, producers, consumers) -> list[Node]:
+    """Elementwise producers of the region's inputs, read only by it, that leave it fewer variable inputs."""
+    region, joined = dict(region), []
+
+    def variables(nodes):
+        return {v for v in _region_edges(graph, nodes, consumers)[0] if v not in graph.constants}
+
+    changed = True
+    while changed:
+        changed = False
+        for v in sorted(variables(region)):
+            p = producers.get(v)
+            if (p is None or p.op not in ELEMENTWISE or len(p.outputs) != 1 or v in graph.outputs
+                    or any(c.name not in region for c in consumers[v])):
+                continue
+            if len(variables({**region, p.name: p})) < len(variables(region)):
+                region[p.name] = p
+                joined.append(p)
+                changed = True
+    return joined
 
 
 def insert_sparsifiers(graph: Graph, policy="default", threshold: float = 0.1, overrides: dict | None = None,

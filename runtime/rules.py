@@ -11,8 +11,8 @@ model and the profiler read to know how a node's increment is made.
 - sparsified: the default policy puts a sparsifier before its activation input.
 The kind depends on which inputs are constant: Mul by a constant is linear, Mul of two variables a
 product, Div by a variable, Pow with a variable exponent, Gather of variable indices, GridSample on a
-variable grid, MaxUnpool of variable indices, MaxPool with its Indices, a scatter that multiplies or compares
-and Einsum of three variables dense.
+variable grid, MaxUnpool of variable indices, MaxPool with its Indices, a scatter that multiplies or compares,
+Einsum of three variables and a fused boolean region of several variables dense.
 """
 from __future__ import annotations
 
@@ -83,6 +83,8 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE  # a scatter whose updates multiply or compare
     if node.op == "Einsum" and len(graph.variable_inputs(node)) > 2:
         return Kind.DENSE  # (the product rule is bilinear)
+    if node.op == "Elementwise" and len(set(graph.variable_inputs(node))) > 1:
+        return Kind.DENSE  # (a fused boolean region of several variables)
     if node.group is OpGroup.PRODUCT and len(graph.variable_inputs(node)) > 1:
         return Kind.PRODUCT
     return GROUP_KINDS[node.group]

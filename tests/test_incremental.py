@@ -18,6 +18,7 @@ from evconv.executors import numpy_ref
 from evconv.executors.numpy_incremental import ROLLING_WEIGHT, masked_conv
 from evconv.incremental import IncrementalSession, find_state_pairs
 from evconv.ir import Node
+from evconv.rules import Kind, rule_for
 from evconv.validation import random_walk, validate
 from evconv.tools.default_model import build_default_model
 
@@ -1107,8 +1108,20 @@ def test_every_op_increment_matches_dense(name, executor):
 
 @pytest.mark.parametrize("name", sorted(BOOLEAN))
 def test_a_boolean_from_the_stream_is_refused_naming_its_node(name):
-    with pytest.raises(IncrementalOpError, match=r"node '\w+' \((Greater|LessOrEqual|IsNaN)\) computes the boolean"):
+    with pytest.raises(IncrementalOpError, match=r"node '\w+' \(Greater\) computes the boolean 'g' from the stream"):
         IncrementalSession(ev.load_model(BOOLEAN[name]()), threshold=0.0)
+
+
+@pytest.mark.parametrize("name, fused", [("softplus_threshold", [("Elementwise", Kind.ACCUMULATOR)]),
+                                         ("where_greater", [("Elementwise", Kind.DENSE)]),
+                                         ("non_finite_to_zero", [("Elementwise", Kind.ACCUMULATOR)] * 2)])
+def test_a_boolean_region_is_one_elementwise_node_of_its_numeric_inputs(name, fused):
+    """Where(x > 20, x, Softplus(x)) reads one variable once Softplus joins it: a unary increment; Where(x > c,
+    x, y) reads two: dense; nan_to_num's two regions, each of one value."""
+    graph = ev.load_model(CHAINS[name]()).bind()
+    rules = {n.name: rule_for(graph, n) for n in graph.nodes}
+    assert [(n.op, rules[n.name].kind) for n in graph.nodes if n.op == "Elementwise"] == fused
+    assert not any(graph.values[v].dtype == bool for n in graph.nodes for v in n.outputs)
 
 
 def test_shared_readers_update_each_accumulator_once(executor):

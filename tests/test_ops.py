@@ -604,8 +604,28 @@ def non_finite_to_zero():
     return _chain(nodes, [("x", [2, 3, 4, 5])], ["out"], inits)
 
 
-BOOLEAN = {"where_greater": where_greater, "logic": logic,
-           "non_finite_to_zero": non_finite_to_zero}  # booleans from the data: dense only
+def softplus_threshold():
+    """torch's default exporter's Softplus: Where(x > 20, x, Softplus(x)), x a conv's (large enough to pass 20):
+    one Elementwise node of one variable, a unary increment."""
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]), helper.make_node("Softplus", ["c"], ["s"]),
+             helper.make_node("Greater", ["c", "threshold"], ["big"]), helper.make_node("Where", ["big", "c", "s"], ["out"])]
+    inits = [("w", w(4, 3, 3, 3, scale=10.0)), ("threshold", np.array(20, np.float32))]
+    return _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], inits)
+
+
+def boolean_out():
+    """x > 0.3 a graph output itself: a boolean the stream computes, which no increment can carry."""
+    nodes = [helper.make_node("Greater", ["x", "c"], ["g"]), helper.make_node("Where", ["g", "x", "c"], ["out"])]
+    graph = helper.make_graph(nodes, "out", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 3, 4, 5])],
+                              [helper.make_tensor_value_info("out", onnx.TensorProto.FLOAT, [2, 3, 4, 5]),
+                               helper.make_tensor_value_info("g", onnx.TensorProto.BOOL, [2, 3, 4, 5])],
+                              [numpy_helper.from_array(np.array(0.3, np.float32), "c")])
+    return with_output_shapes(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+
+
+CHAINS.update(where_greater=where_greater, logic=logic, non_finite_to_zero=non_finite_to_zero,
+              softplus_threshold=softplus_threshold)  # (booleans inside: one Elementwise node each region)
+BOOLEAN = {"boolean_out": boolean_out}  # a boolean leaving to the graph's outputs: dense only
 
 
 def op_model(name):

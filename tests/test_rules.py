@@ -30,6 +30,7 @@ def test_every_handler_has_a_case_and_every_ir_op_is_emitted_interpreted_and_rul
     onnx_ops = {CASES[name][0] for name in CASES} | {n.op_type for build in chains for n in build().graph.node}
     assert set(HANDLERS) == onnx_ops | FOLDED_ONLY
     emitted = {node.op for graph in graphs for node in graph.nodes}
+    emitted |= {sub.op for graph in graphs for node in graph.nodes if node.op == "Elementwise" for sub in node.attrs["nodes"]}
     assert emitted | INSERTED_BY_PASSES | FOLDED_IN_CHAINS == set(OP_GROUPS) == set(numpy_ref.OPS)
     assert set(GROUP_KINDS) == set(OpGroup)
     for graph in graphs:

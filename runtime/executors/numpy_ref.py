@@ -645,6 +645,20 @@ def pow_(node, x, exponent):
     return np.power(x, exponent).astype(x.dtype, copy=False)
 
 
+@op("Elementwise")
+def elementwise(node, *inputs):
+    """A fused region of elementwise ops (passes.fuse_boolean_regions), run node by node."""
+    return run_region(node, inputs, run_node)
+
+
+def run_region(node, inputs, runner) -> tuple:
+    """The outputs of an Elementwise node's sub-nodes run in turn by `runner` (an executor's run_node)."""
+    env = dict(zip(node.inputs, inputs))
+    for sub in node.attrs["nodes"]:
+        env.update(zip(sub.outputs, runner(sub, [env[n] if n else None for n in sub.inputs])))
+    return tuple(env[name] for name in node.outputs)
+
+
 # ---------------------------------------------------------------- pooling
 @op("MaxPool")
 def max_pool(node, x):

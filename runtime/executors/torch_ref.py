@@ -447,6 +447,11 @@ def pow_(node, x, exponent):
     return torch.pow(x, exponent).to(x.dtype)
 
 
+@op("Elementwise")
+def elementwise(node, *inputs):
+    return numpy_ref.run_region(node, inputs, run_node)
+
+
 # ---------------------------------------------------------------- pooling
 _MAX_POOL = {1: F.max_pool1d, 2: F.max_pool2d, 3: F.max_pool3d}
 
