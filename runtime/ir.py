@@ -34,7 +34,7 @@ for _group, _ops in {
     OpGroup.LINEAR: "Conv ConvTranspose Add Sub Sum Neg AveragePool GlobalAveragePool "
     "Resize GridSample Pad BatchNormalization ReduceSum ReduceMean CumSum",
     # Flatten, Squeeze and Unsqueeze import as Reshape
-    OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather GatherElements ScatterND "
+    OpGroup.LAYOUT: "Identity Reshape Transpose Concat Split Slice Expand Tile Gather GatherElements GatherND ScatterND "
     "ScatterElements DepthToSpace SpaceToDepth Trilu MaxUnpool",
     OpGroup.UNARY: "Relu LeakyRelu PRelu Sigmoid Tanh Clip Elu Selu HardSigmoid HardSwish Softplus "
     "Softsign Exp Abs Sqrt Pow Cast Erf Gelu Mish Log Reciprocal Floor Ceil Round Sign Sin Cos Celu ThresholdedRelu "

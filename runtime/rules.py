@@ -74,7 +74,7 @@ def _kind(graph: Graph, node: Node) -> Kind:
         return Kind.DENSE
     if node.op == "Pow" and not constant(node.inputs[1]):
         return Kind.DENSE
-    if node.op in ("Gather", "GatherElements", "ScatterND", "ScatterElements", "GridSample", "MaxUnpool") and not \
+    if node.op in ("Gather", "GatherElements", "GatherND", "ScatterND", "ScatterElements", "GridSample", "MaxUnpool") and not \
             constant(node.inputs[1]):
         return Kind.DENSE  # indices (or a grid) from the data: which elements move changes with it
     if node.op == "MaxPool" and len(node.outputs) == 2:

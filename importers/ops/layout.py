@@ -183,6 +183,12 @@ def gather(node, ctx):
     return ctx.ir(node, "Gather", attrs=dict(axis=axis_of(ctx.attrs(node).get("axis", 0), rank)))
 
 
+@handler("GatherND", since=11)
+def gather_nd(node, ctx):
+    """Slices of data at index tuples (the last axis of indices), after batch_dims shared axes (from opset 12)."""
+    return ctx.ir(node, "GatherND", attrs=dict(batch_dims=ctx.attrs(node).get("batch_dims", 0)))
+
+
 @handler("GatherElements")
 def gather_elements(node, ctx):
     rank = len(ctx.shape(node.input[0]))
