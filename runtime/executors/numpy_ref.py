@@ -501,11 +501,10 @@ def gather(node, data, indices):
 
 @op("GatherND")
 def gather_nd(node, data, indices):
-    """data[index tuple] for each tuple on indices' last axis (negative: from the end), within each of the
-    batch_dims leading axes data and indices share."""
+    """data[index tuple] for each tuple on indices' last axis (negative: from the end, as numpy indexes),
+    within each of the batch_dims leading axes data and indices share."""
     b, k = node.attrs["batch_dims"], indices.shape[-1]
-    sizes = np.array(data.shape[b:b + k])
-    tuples = np.where(indices < 0, indices + sizes, indices).reshape(int(np.prod(data.shape[:b])), -1, k)
+    tuples = indices.reshape(int(np.prod(data.shape[:b])), -1, k)
     rows = data.reshape((-1,) + data.shape[b:])
     picked = rows[(np.arange(len(rows))[:, None],) + tuple(tuples[..., j] for j in range(k))]
     return picked.reshape(indices.shape[:-1] + data.shape[b + k:])

@@ -336,8 +336,7 @@ def trilu(node, x):
 @op("GatherND")
 def gather_nd(node, data, indices):
     b, k = node.attrs["batch_dims"], indices.shape[-1]
-    sizes = torch.tensor(data.shape[b:b + k], device=data.device)
-    tuples = torch.where(indices < 0, indices + sizes, indices).reshape(math.prod(data.shape[:b]), -1, k).long()
+    tuples = indices.reshape(math.prod(data.shape[:b]), -1, k).long()
     rows = data.reshape((-1,) + tuple(data.shape[b:]))
     picked = rows[(torch.arange(len(rows), device=data.device)[:, None],) + tuple(tuples[..., j] for j in range(k))]
     return picked.reshape(tuple(indices.shape[:-1]) + tuple(data.shape[b + k:]))
