@@ -537,7 +537,7 @@ def scatter_elements(node, data, indices, updates):
     updates (repeated indices: reduced in turn)."""
     axis, y = node.attrs["axis"], data.copy()
     where = list(np.indices(indices.shape, sparse=True))
-    where[axis] = np.where(indices < 0, indices + data.shape[axis], indices)
+    where[axis] = indices  # (negative ones from the end, as numpy indexes)
     SCATTER_UFUNCS[node.attrs["reduction"]](y, tuple(where), updates)
     return y
 
