@@ -403,3 +403,16 @@ def test_a_short_or_unsized_recording_gets_a_note():
     steps = json.loads(out.stdout)["steps"]
     assert "does not say its sensor size: sized 240x180 from its largest coordinates" in out.stderr
     assert f"ends after {steps} step(s) of 20 ms windows moving 50 ms; --steps asked for 100000" in out.stderr
+
+
+def test_export_sweep_runs_torch_exports_and_names_who_refused(tmp_path):
+    """The first-contact sweep on two patterns: a torch.where region and a GRU head run exactly; an unknown
+    pattern is a one-line usage error."""
+    from evconv.tools.export_sweep import main as sweep
+    sweep(["--only", "where,gru_head", "--opsets", "18", "--out", str(tmp_path)])
+    report = json.loads((tmp_path / "export_sweep.json").read_text())
+    assert [(r["pattern"], r["status"]) for r in report["rows"]] == [("where", "runs"), ("gru_head", "runs")]
+    assert "Where" in report["rows"][0]["ops"] and report["rows"][1]["incremental_rel_l2"] <= 1e-5
+    with pytest.raises(SystemExit), redirect_stderr(io.StringIO()) as err:
+        sweep(["--only", "nonesuch", "--out", str(tmp_path)])
+    assert "no pattern nonesuch; patterns: groupnorm" in err.getvalue()

@@ -314,3 +314,10 @@ def test_a_deform_conv_other_than_2d_is_refused_naming_the_node():
 def test_an_attention_evconv_cannot_run_is_refused_naming_the_node(inputs, attrs, n_outputs, match):
     with pytest.raises(errors.UnsupportedOpError, match=f"the_attention.*{match}"):
         ev.InferenceSession(one_node_model("Attention", inputs, attrs, opset=23, n_outputs=n_outputs))
+
+
+def test_an_antialiased_align_corners_resize_is_refused_naming_the_node():
+    model = one_node_model("Resize", [(1, 1, 8, 8), None, np.array([1, 1, 0.5, 0.5], np.float32)],
+                           dict(mode="linear", antialias=1, coordinate_transformation_mode="align_corners"), opset=18)
+    with pytest.raises(errors.UnsupportedOpError, match="the_resize.*antialias=1 with align_corners"):
+        ev.InferenceSession(model)

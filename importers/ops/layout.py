@@ -134,7 +134,8 @@ def _resize(node, ctx, mode, scales, coordinate_mode, nearest_mode):
     a = ctx.attrs(node)
     attrs = dict(mode=mode, coordinate_transformation_mode=coordinate_mode, nearest_mode=nearest_mode,
                  sizes=tuple(out_shape), scales=tuple(float(s) for s in scales),
-                 cubic_coeff_a=float(a.get("cubic_coeff_a", -0.75)), exclude_outside=int(a.get("exclude_outside", 0)))
+                 cubic_coeff_a=float(a.get("cubic_coeff_a", -0.75)), exclude_outside=int(a.get("exclude_outside", 0)),
+                 antialias=int(a.get("antialias", 0)) and mode != "nearest")
     return ctx.ir(node, "Resize", [node.input[0]], attrs)
 
 
@@ -159,8 +160,9 @@ def resize_10(node, ctx):
 @handler("Resize", since=11)
 def resize(node, ctx):
     a = ctx.attrs(node)
-    if a.get("antialias", 0):
-        ctx.fail(node, "antialias=1 is not supported")
+    if a.get("antialias", 0) and a.get("coordinate_transformation_mode") == "align_corners":
+        ctx.fail(node, "antialias=1 with align_corners (onnxruntime and onnx's reference disagree); supported with "
+                       "the other coordinate_transformation_modes")
     if a.get("keep_aspect_ratio_policy", "stretch") != "stretch":
         ctx.fail(node, "keep_aspect_ratio_policy other than 'stretch' is not supported")
     scales = ctx.optional_const(node, 2, "scales")

@@ -348,30 +348,40 @@ def nearest_sources(attrs: dict, shape) -> dict[int, np.ndarray]:
             for axis, in_len, out_len, scale in resized_axes(attrs, shape)}
 
 
+def _keys(distance, a):
+    """Keys' cubic kernel (coefficient a) at these distances: zero from 2 on."""
+    d = np.abs(distance)
+    near = ((a + 2) * d - (a + 3)) * d * d + 1
+    far = ((a * d - 5 * a) * d + 8 * a) * d - 4 * a
+    return np.where(d <= 1, near, np.where(d < 2, far, 0.0))
+
+
 def _cubic_weights(ratio, a):
-    """The four taps' weights (Keys' kernel, coefficient a) at distances 1 + ratio, ratio, 1 - ratio, 2 - ratio."""
-    near = lambda d: ((a + 2) * d - (a + 3)) * d * d + 1  # noqa: E731  (|d| <= 1)
-    far = lambda d: ((a * d - 5 * a) * d + 8 * a) * d - 4 * a  # noqa: E731  (1 < |d| < 2)
-    return np.stack([far(1 + ratio), near(ratio), near(1 - ratio), far(2 - ratio)])
+    """The four taps' weights at distances 1 + ratio, ratio, 1 - ratio, 2 - ratio (taps -1..2 from ratio's)."""
+    return _keys(np.arange(-1, 3).reshape((4,) + (1,) * np.ndim(ratio)) - ratio, a)
 
 
 def interpolation_taps(attrs: dict, in_len: int, out_len: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """(source indices, weights), each (taps, out_len), of a linear or cubic Resize along one axis: each output
-    is the weighted sum of its taps. Linear clamps the coordinate into the input; cubic takes the four taps
-    around it (the left one where it lies on a pixel), clamped to the edge, or with exclude_outside those
-    outside get no weight and the rest are renormalised (onnx's reference; onnxruntime agrees)."""
+    is the weighted sum of its taps, the ones within the kernel's reach of the coordinate (the left one where
+    it lies on a pixel), clamped to the edge; with exclude_outside those outside get no weight and the rest
+    are renormalised; with antialias a downscale's kernel is widened by 1 / scale and its weights
+    renormalised (onnx's reference; onnxruntime agrees, but for align_corners)."""
     coords = resize_source_coords(attrs["coordinate_transformation_mode"], out_len, in_len, scale).astype(np.float64)
-    if attrs["mode"] == "linear":
-        coords = np.clip(coords, 0, in_len - 1)
-        lo = np.floor(coords).astype(np.int64)
-        ratio = coords - lo
-        return np.stack([lo, np.minimum(lo + 1, in_len - 1)]), np.stack([1 - ratio, ratio]).astype(np.float32)
     base = np.ceil(coords).astype(np.int64) - 1
-    taps = base + np.arange(-1, 3)[:, None]
-    weights = _cubic_weights(coords - base, attrs["cubic_coeff_a"])
+    stretch = min(scale, 1.0) if attrs["antialias"] else 1.0
+    first = int(np.floor(-(1 if attrs["mode"] == "linear" else 2) / stretch)) + 1
+    offsets = np.arange(first, 2 - first)[:, None]
+    distance = stretch * (offsets - (coords - base))
+    if attrs["mode"] == "linear":
+        weights = np.clip(1 - np.abs(distance), 0, None)
+    else:
+        weights = _keys(distance, attrs["cubic_coeff_a"])
+    taps = base + offsets
     if attrs["exclude_outside"]:
         weights = np.where((taps >= 0) & (taps < in_len), weights, 0)
-        weights /= weights.sum(axis=0)
+    if attrs["antialias"] or attrs["exclude_outside"]:
+        weights = weights / weights.sum(axis=0)
     return np.clip(taps, 0, in_len - 1), weights.astype(np.float32)
 
 
