@@ -85,6 +85,8 @@ CASES = {
     "clip_inputs": ("Clip", [X, np.float32(-0.5), np.float32(0.7)], {}),
     "clip_min_only": ("Clip", [X, np.float32(-0.1)], {}),
     "clip_attrs_opset9": ("Clip", [X], dict(min=-0.3, max=0.4), 9),
+    "clip_by_variables": ("Clip", [X, (), ()], {}),  # (scalar bounds from the stream: Max, Min)
+    "clip_max_by_a_variable": ("Clip", [X, None, ()], {}),
     "elu": ("Elu", [X], dict(alpha=0.7)),
     "relu6": ("Clip", [X, np.float32(0), np.float32(6)], {}),
     "selu": ("Selu", [X], {}),

@@ -1,13 +1,15 @@
-"""First contact with torch's default exporter: each common layer pattern after a conv, exported by
+"""First contact with torch's exporters: each common layer pattern after a conv, exported by
 torch.onnx.export's torch.export-based exporter (dynamo=True, the default since torch 2.9; it needs
-onnxscript), then run by evconv densely against onnxruntime and incrementally (t_p = 0, the NumPy
-executor, random-walk steps) against the dense output.
+onnxscript) or its older TorchScript one (dynamo=False: most models exported before), then run by evconv
+densely against onnxruntime and incrementally (t_p = 0, the NumPy executor, random-walk steps) against the
+dense output.
 
-    python -m evconv.tools.export_sweep [--opsets 18,23] [--only NAME,...] --out DIR
+    python -m evconv.tools.export_sweep [--exporters dynamo,torchscript] [--opsets 18,23] [--only NAME,...]
+        --out DIR
 
-Writes DIR/export_sweep.md and DIR/export_sweep.json and prints the table: per pattern and opset the ops
-the exporter wrote, whether it ran (or who refused: torch's exporter, or evconv naming the node) and both
-errors. A pattern torch cannot export is torch's gap, not evconv's; one evconv refuses is work to do.
+Writes DIR/export_sweep.md and DIR/export_sweep.json and prints the table: per pattern, exporter and opset
+the ops the exporter wrote, whether it ran (or who refused: torch's exporter, or evconv naming the node)
+and both errors. A pattern torch cannot export is torch's gap, not evconv's; one evconv refuses is work to do.
 """
 from __future__ import annotations
 
@@ -105,15 +107,16 @@ def _block(torch, f):
     return Block().eval()
 
 
-def run_pattern(torch, name: str, f, opset: int, folder: Path) -> dict:
-    """One pattern at one opset: the exporter's ops, and evconv's dense and incremental errors or its refusal."""
+def run_pattern(torch, name: str, f, exporter: str, opset: int, folder: Path) -> dict:
+    """One pattern by one exporter at one opset: the ops written, and evconv's dense and incremental errors or
+    its refusal."""
     torch.manual_seed(0)
-    path = folder / f"{name}_{opset}.onnx"
-    row = dict(pattern=name, opset=opset)
+    path = folder / f"{name}_{exporter}_{opset}.onnx"
+    row = dict(pattern=name, exporter=exporter, opset=opset)
     try:
         with torch.no_grad():
-            torch.onnx.export(_block(torch, f), (torch.randn(*SHAPE),), str(path), dynamo=True, opset_version=opset,
-                              input_names=["x"], verbose=False)
+            torch.onnx.export(_block(torch, f), (torch.randn(*SHAPE),), str(path), dynamo=exporter == "dynamo",
+                              opset_version=opset, input_names=["x"], verbose=False)
     except Exception as exc:  # (torch's exporter raises its own types)
         return dict(row, status="torch cannot export", detail=f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}")
     import onnx
@@ -132,6 +135,8 @@ def run_pattern(torch, name: str, f, opset: int, folder: Path) -> dict:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m evconv.tools.export_sweep", description=__doc__.splitlines()[0])
+    parser.add_argument("--exporters", default="dynamo", help="dynamo (the default exporter), torchscript (the "
+                        "older one) or both, comma-separated (default dynamo)")
     parser.add_argument("--opsets", default="18,23", help="the exporter's opsets, comma-separated (default 18,23)")
     parser.add_argument("--only", help="patterns to run, comma-separated (default all)")
     parser.add_argument("--out", required=True)
@@ -145,17 +150,20 @@ def main(argv=None):
     names = args.only.split(",") if args.only else list(table)
     if not set(names) <= set(table):
         parser.error(f"no pattern {', '.join(sorted(set(names) - set(table)))}; patterns: {', '.join(table)}")
-    opsets = [int(o) for o in args.opsets.split(",")]
+    exporters, opsets = args.exporters.split(","), [int(o) for o in args.opsets.split(",")]
+    if not set(exporters) <= {"dynamo", "torchscript"}:
+        parser.error(f"--exporters {args.exporters}: dynamo, torchscript or both")
     with tempfile.TemporaryDirectory() as folder:
-        rows = [run_pattern(torch, name, table[name], opset, Path(folder)) for name in names for opset in opsets]
+        rows = [run_pattern(torch, name, table[name], exporter, opset, Path(folder))
+                for name in names for exporter in exporters for opset in opsets]
     counts = collections.Counter(r["status"] for r in rows)
-    title = (f"torch {torch.__version__}'s default exporter, {len(names)} patterns at opsets {args.opsets}: "
+    title = (f"torch {torch.__version__}'s exporters ({args.exporters}), {len(names)} patterns at opsets {args.opsets}: "
              + ", ".join(f"{n} {status}" for status, n in counts.items()))
-    cells = [[r["pattern"], r["opset"], r["status"], ", ".join(r.get("ops", [])),
+    cells = [[r["pattern"], r["exporter"], r["opset"], r["status"], ", ".join(r.get("ops", [])),
               f"{r['dense_rel_l2']:.1e}" if "dense_rel_l2" in r else "",
               f"{r['incremental_rel_l2']:.1e}" if "incremental_rel_l2" in r else "", r["detail"]] for r in rows]
     write_report(args.out, "export_sweep", title, markdown_table(
-        ["pattern", "opset", "status", "ops written", "dense rel. L2", "incremental rel. L2", "detail"], cells), rows)
+        ["pattern", "exporter", "opset", "status", "ops written", "dense rel. L2", "incremental rel. L2", "detail"], cells), rows)
 
 
 if __name__ == "__main__":

@@ -102,6 +102,14 @@ def clip_attrs(node, ctx):
 
 @handler("Clip", since=11)
 def clip(node, ctx):
+    """Constant bounds: one unary Clip; a bound from the stream (torch.clamp(x, min=x.mean())): Max then Min."""
+    x, lo, hi = (list(node.input) + ["", ""])[:3]
+    if any(bound and ctx.const(bound) is None for bound in (lo, hi)):
+        if not (lo and hi):
+            return ctx.ir(node, "Max" if lo else "Min", [x, lo or hi], outputs=node.output[:1])
+        at_least = ctx.ir(node, "Max", [x, lo], outputs=[f"{node.output[0]}__at_least"])
+        at_least.name = f"{node.name}__max"
+        return [at_least, ctx.ir(node, "Min", [at_least.outputs[0], hi], outputs=node.output[:1])]
     lo = ctx.optional_const(node, 1, "min")
     hi = ctx.optional_const(node, 2, "max")
     attrs = dict(min=-np.inf if lo is None else lo.item(), max=np.inf if hi is None else hi.item())
