@@ -321,3 +321,20 @@ def test_an_antialiased_align_corners_resize_is_refused_naming_the_node():
                            dict(mode="linear", antialias=1, coordinate_transformation_mode="align_corners"), opset=18)
     with pytest.raises(errors.UnsupportedOpError, match="the_resize.*antialias=1 with align_corners"):
         ev.InferenceSession(model)
+
+
+def test_a_float16_model_is_refused_by_the_triton_executor_naming_a_value(monkeypatch):
+    """A float16 export runs on the NumPy executor (its increments at float16's precision); the Triton kernels
+    take float32, and say so before any kernel sees a float16 tensor."""
+    from evconv.incremental import IncrementalSession
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    weights = np.full((4, 2, 3, 3), 0.1, np.float16)
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])], "half",
+                              [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT16, [1, 2, 8, 8])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT16, [1, 4, 8, 8])],
+                              [onnx.numpy_helper.from_array(weights, "w")])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    assert IncrementalSession(model, threshold=0.0, executor="numpy").step({"x": np.ones((1, 2, 8, 8), np.float16)})
+    with pytest.raises(errors.EvconvError, match="the Triton executor runs float32 models.*'(x|w|y)' is float16: run "
+                                                 "this model on the NumPy executor"):
+        IncrementalSession(model, threshold=0.0, executor="triton", device="cpu")

@@ -125,6 +125,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def __init__(self, graph: Graph, plan, spec: tiles.TileSpec, state_map: dict[str, str], device: str | None = None,
                  precision: str | None = None):
         IncrementalExecutor.__init__(self, graph, plan, spec, state_map)
+        wider = [v for v in graph.values.values() if np.issubdtype(v.dtype, np.floating) and v.dtype != np.float32]
+        if wider:
+            raise EvconvError(f"the Triton executor runs float32 models (its kernels' precision option sets what they "
+                              f"compute in); '{wider[0].name}' is {wider[0].dtype}: run this model on the NumPy "
+                              f"executor (executor='numpy', at {wider[0].dtype}'s precision), or convert it to float32")
         if (precision or "fp32") not in PRECISIONS:
             raise EvconvError(f"precision '{precision}': the Triton executor's are {', '.join(PRECISIONS)}")
         self.precision = precision or "fp32"
