@@ -335,6 +335,6 @@ def test_a_float16_model_is_refused_by_the_triton_executor_naming_a_value(monkey
                               [onnx.numpy_helper.from_array(weights, "w")])
     model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
     assert IncrementalSession(model, threshold=0.0, executor="numpy").step({"x": np.ones((1, 2, 8, 8), np.float16)})
-    with pytest.raises(errors.EvconvError, match="the Triton executor runs float32 models.*'(x|w|y)' is float16: run "
-                                                 "this model on the NumPy executor"):
+    with pytest.raises(errors.EvconvError, match="the Triton executor runs float32 inputs and convs.*'x' is float16: "
+                                                 "run this model on the NumPy executor"):
         IncrementalSession(model, threshold=0.0, executor="triton", device="cpu")

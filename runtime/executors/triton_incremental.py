@@ -125,11 +125,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
     def __init__(self, graph: Graph, plan, spec: tiles.TileSpec, state_map: dict[str, str], device: str | None = None,
                  precision: str | None = None):
         IncrementalExecutor.__init__(self, graph, plan, spec, state_map)
-        wider = [v for v in graph.values.values() if np.issubdtype(v.dtype, np.floating) and v.dtype != np.float32]
-        if wider:
-            raise EvconvError(f"the Triton executor runs float32 models (its kernels' precision option sets what they "
-                              f"compute in); '{wider[0].name}' is {wider[0].dtype}: run this model on the NumPy "
-                              f"executor (executor='numpy', at {wider[0].dtype}'s precision), or convert it to float32")
+        kernels_read = graph.inputs + [v for n in graph.nodes if n.op in ("Conv", "ConvTranspose") for v in n.inputs[:2]]
+        other = [graph.values[v] for v in kernels_read if graph.values[v].dtype in (np.float16, np.float64)]
+        if other:  # (the input increments and the convs run in kernels; other ops' values may be any type)
+            raise EvconvError(f"the Triton executor runs float32 inputs and convs (its kernels' precision option sets "
+                              f"what they compute in); '{other[0].name}' is {other[0].dtype}: run this model on the "
+                              f"NumPy executor (executor='numpy', at {other[0].dtype}'s precision), or convert it to "
+                              "float32")
         if (precision or "fp32") not in PRECISIONS:
             raise EvconvError(f"precision '{precision}': the Triton executor's are {', '.join(PRECISIONS)}")
         self.precision = precision or "fp32"
