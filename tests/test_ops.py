@@ -630,6 +630,15 @@ def softplus_threshold():
     return _chain(nodes, [("x", [1, 3, 9, 11])], ["out"], inits)
 
 
+def where_broadcast():
+    """Where(x > 0, x, C) with x one channel and C four: the region's output wider than its one variable input
+    (a unary increment whose tile mask comes from the data), then a conv."""
+    nodes = [helper.make_node("Greater", ["x", "zero"], ["g"]), helper.make_node("Where", ["g", "x", "c"], ["w"]),
+             helper.make_node("Conv", ["w", "k"], ["out"], pads=[1, 1, 1, 1])]
+    inits = [("zero", np.array(0, np.float32)), ("c", w(1, 4, 5, 6)), ("k", w(2, 4, 3, 3))]
+    return _chain(nodes, [("x", [1, 1, 5, 6])], ["out"], inits)
+
+
 def boolean_out():
     """x > 0.3 a graph output itself: a boolean the stream computes, which no increment can carry."""
     nodes = [helper.make_node("Greater", ["x", "c"], ["g"]), helper.make_node("Where", ["g", "x", "c"], ["out"])]
@@ -641,7 +650,7 @@ def boolean_out():
 
 
 CHAINS.update(where_greater=where_greater, logic=logic, non_finite_to_zero=non_finite_to_zero,
-              softplus_threshold=softplus_threshold)  # (booleans inside: one Elementwise node each region)
+              softplus_threshold=softplus_threshold, where_broadcast=where_broadcast)  # (booleans inside: one Elementwise node each region)
 BOOLEAN = {"boolean_out": boolean_out}  # a boolean leaving to the graph's outputs: dense only
 
 
