@@ -60,6 +60,7 @@ class OnnxModel:
                        for i in proto.graph.input if i.name not in initializers]
         self.outputs = [o.name for o in proto.graph.output]
         self.batch_defaults: dict[str, str] = {}  # input -> its symbolic batch dim, bound to 1 by default
+        self.float16_inputs: set[str] = set()  # a float16 model's inputs (load_model widens it): float16 feeds too
         self.batch: int | None = None  # set by rebatched: every output must keep it
 
     def unsupported(self) -> list[dict]:
@@ -110,7 +111,7 @@ class OnnxModel:
             dims[0].Clear()
             dims[0].dim_value = batch
         model = OnnxModel(proto, f"{self.source} (batch {batch})")
-        model.batch = batch
+        model.batch, model.float16_inputs = batch, self.float16_inputs
         return model
 
     def bind(self, shapes: dict | None = None) -> Graph:
@@ -256,7 +257,9 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
         name = name or ("<bytes>" if isinstance(source, bytes) else str(source))
         proto = _read(source, name)
     _check_structure(proto, name)
-    model = OnnxModel(proto, name)
+    widened = _float32_of(proto)
+    model = OnnxModel(widened or proto, name)
+    model.float16_inputs = {i.name for i in proto.graph.input if widened and _elem_dtype(i.type) == np.float16}
     if model.opset > MAX_OPSET:
         raise ModelLoadError(f"{name}: opset {model.opset} is newer than the newest supported ({MAX_OPSET})")
     if model.opset > onnx.defs.onnx_opset_version():
@@ -280,6 +283,39 @@ def load_model(source, strict: bool = True, name: str | None = None) -> OnnxMode
     except onnx.checker.ValidationError as exc:
         raise ModelLoadError(f"{name}: onnx's checker rejects the model: {_first_line(exc)}") from None
     return model
+
+
+def _float32_of(proto: onnx.ModelProto) -> onnx.ModelProto | None:
+    """A float16 model (or one with float16 parts) as float32: its float16 initializers, constants and
+    declared values widened and its casts to float16 made casts to float32, so that evconv's increments stay
+    exact and its kernels (float32) run it; onnxruntime's reference runs the same widened model. None where
+    nothing is float16."""
+    half, single = onnx.TensorProto.FLOAT16, onnx.TensorProto.FLOAT
+    graph = proto.graph
+    declared = [v.type.tensor_type for v in list(graph.input) + list(graph.output) + list(graph.value_info)
+                if v.type.HasField("tensor_type")]
+    tensors = [(node, attr) for node in graph.node for attr in node.attribute
+               if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half]
+    casts = [attr for node in graph.node for attr in node.attribute
+             if attr.name in ("to", "dtype") and attr.type == onnx.AttributeProto.INT and attr.i == half]
+    if not (any(t.elem_type == half for t in declared) or any(i.data_type == half for i in graph.initializer)
+            or tensors or casts):
+        return None
+    widened = copy.deepcopy(proto)
+    graph = widened.graph
+    for value in list(graph.input) + list(graph.output) + list(graph.value_info):
+        if value.type.HasField("tensor_type") and value.type.tensor_type.elem_type == half:
+            value.type.tensor_type.elem_type = single
+    for i, init in enumerate(graph.initializer):
+        if init.data_type == half:
+            graph.initializer[i].CopyFrom(numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float32), init.name))
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half:
+                attr.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(attr.t).astype(np.float32), attr.t.name))
+            elif attr.name in ("to", "dtype") and attr.type == onnx.AttributeProto.INT and attr.i == half:
+                attr.i = single
+    return widened
 
 
 def _read(source, name) -> onnx.ModelProto:

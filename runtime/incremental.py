@@ -147,7 +147,7 @@ class IncrementalSession:
     # ---------------------------------------------------------------- stepping
     def step(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Next input values (not the state inputs) -> full outputs (running sums)."""
-        feeds = self._check(feeds)
+        feeds = self.checked(feeds)
         return self._next(lambda: feeds, lambda: self.executor.increments_from(feeds))  # differences of checked feeds
 
     def step_increment(self, increments: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -267,7 +267,8 @@ class IncrementalSession:
             self._dense_session = onnxruntime_session(load_model(proto, strict=False, name=self.model.source))
         return self._dense_session
 
-    def _check(self, feeds):
+    def checked(self, feeds: dict) -> dict:
+        """The step's feeds checked against the inputs (a float16 model's float16 feeds widened to float32)."""
         unknown, missing = set(feeds) - set(self.inputs), set(self.inputs) - set(feeds)
         if unknown or missing:
             raise FeedNameError(f"step() takes the inputs {self.inputs} (state inputs {sorted(self.state_map)} come "

@@ -55,6 +55,8 @@ class InferenceSession:
         checked = {}
         for name, value in feeds.items():
             value, spec = np.asarray(value), expected[name]
+            if value.dtype == np.float16 and name in self.model.float16_inputs:
+                value = value.astype(np.float32)  # (the model was float16: evconv runs it widened)
             if value.dtype != spec.dtype:
                 raise FeedDtypeError(f"input '{name}' expects dtype {spec.dtype}, got {value.dtype}")
             if value.ndim != len(spec.shape) or any(isinstance(d, int) and d != s for d, s in zip(spec.shape, value.shape)):
@@ -116,6 +118,7 @@ def compare_with_onnxruntime(model, feeds: dict, session: InferenceSession | Non
     also gets `logits` (its input, compared the same way, and counted in worst_rel_l2): saturated
     probabilities can agree exactly while the logits differ."""
     session = session or InferenceSession(model)
+    feeds = session.check_feeds(feeds)  # (a float16 model's float16 feeds, widened as evconv runs it)
     ours = dict(zip(session.get_outputs(), session.run(None, feeds)))
     theirs = dict(zip(session.get_outputs(), onnxruntime_session(session.model).run(None, feeds)))
     report = dict(outputs={name: error_stats(ours[name], theirs[name]) for name in ours})

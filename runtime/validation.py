@@ -53,6 +53,7 @@ def validation_rows(session: IncrementalSession, frames: Iterable[dict]) -> Iter
     names = [o.name for o in reference.get_outputs()]
     state = {s: np.zeros(session.graph.values[s].shape, np.float32) for s in session.state_map}
     for frame in frames:
+        frame = session.checked(frame)  # (a float16 model's float16 frames, widened as evconv runs it)
         start = time.perf_counter()
         ours = session.step(frame)
         middle = time.perf_counter()

@@ -242,7 +242,7 @@ def test_the_tools_report_bad_input_in_one_line(tmp_path, capsys):
     (np.float32(0.1), np.array(0, dtype=onnx.helper.tensor_dtype_to_np_dtype(onnx.TensorProto.FLOAT8E4M3FN)), {},
      "the_quantizelinear.*quantizes to float8_e4m3fn; supported: int8"),
     (np.array([0.1, 0.2], np.float32), np.zeros(2, np.int8), {}, r"scale has shape \(2,\); expected \(3,\), one per index of axis 1"),
-    (np.float16(0.1), np.int8(0), {}, "its scale is float16; supported: float32"),
+    (np.float64(0.1), np.int8(0), {}, "its scale is float64; supported: float32"),
     (np.array([0.1, 0.2, 0.3], np.float32), np.zeros(3, np.int8), dict(axis=4), "axis 4 is out of range for its input of shape"),
 ])
 def test_a_quantization_evconv_cannot_follow_is_refused_naming_the_node(scale, zero_point, attrs, match):
@@ -323,18 +323,19 @@ def test_an_antialiased_align_corners_resize_is_refused_naming_the_node():
         ev.InferenceSession(model)
 
 
-def test_a_float16_model_is_refused_by_the_triton_executor_naming_a_value(monkeypatch):
-    """A float16 export runs on the NumPy executor (its increments at float16's precision); the Triton kernels
-    take float32, and say so before any kernel sees a float16 tensor."""
+def test_a_float64_model_is_refused_by_the_triton_executor_naming_a_value(monkeypatch):
+    """A float64 model runs on the NumPy executor; the Triton kernels take float32, and say so before any
+    kernel sees a float64 tensor."""
     from evconv.incremental import IncrementalSession
     monkeypatch.setenv("TRITON_INTERPRET", "1")
-    weights = np.full((4, 2, 3, 3), 0.1, np.float16)
-    graph = helper.make_graph([helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])], "half",
-                              [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT16, [1, 2, 8, 8])],
-                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT16, [1, 4, 8, 8])],
+    weights = np.full((4, 2, 3, 3), 0.1, np.float64)
+    graph = helper.make_graph([helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1])], "double",
+                              [helper.make_tensor_value_info("x", onnx.TensorProto.DOUBLE, [1, 2, 8, 8])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.DOUBLE, [1, 4, 8, 8])],
                               [onnx.numpy_helper.from_array(weights, "w")])
     model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
-    assert IncrementalSession(model, threshold=0.0, executor="numpy").step({"x": np.ones((1, 2, 8, 8), np.float16)})
-    with pytest.raises(errors.EvconvError, match="the Triton executor runs float32 inputs and convs.*'x' is float16: "
+    session = IncrementalSession(model, threshold=0.0, executor="numpy", refresh_with="numpy")  # (no float64 conv in ORT)
+    assert session.step({"x": np.ones((1, 2, 8, 8))})
+    with pytest.raises(errors.EvconvError, match="the Triton executor runs float32 inputs and convs.*'x' is float64: "
                                                  "run this model on the NumPy executor"):
         IncrementalSession(model, threshold=0.0, executor="triton", device="cpu")

@@ -1124,6 +1124,27 @@ def test_a_boolean_region_is_one_elementwise_node_of_its_numeric_inputs(name, fu
     assert not any(graph.values[v].dtype == bool for n in graph.nodes for v in n.outputs)
 
 
+def test_a_float16_model_runs_widened_to_float32_exactly(executor):
+    """A float16 export (weights, a Constant, a Cast to float16 inside): load_model widens it, float16 feeds are
+    taken, the outputs are float32, and at t_p 0 the steps equal onnxruntime's run of the widened model."""
+    from onnx import helper, numpy_helper
+    half = onnx.TensorProto.FLOAT16
+    weights = (np.random.default_rng(0).standard_normal((4, 2, 3, 3)) * 0.3).astype(np.float16)
+    nodes = [helper.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]), helper.make_node("Relu", ["c"], ["r"]),
+             helper.make_node("Cast", ["r"], ["h"], to=half),
+             helper.make_node("Constant", [], ["k"], value=numpy_helper.from_array(np.array(0.5, np.float16))),
+             helper.make_node("Mul", ["h", "k"], ["y"])]
+    graph = helper.make_graph(nodes, "half", [helper.make_tensor_value_info("x", half, [1, 2, 8, 8])],
+                              [helper.make_tensor_value_info("y", half, [1, 4, 8, 8])], [numpy_helper.from_array(weights, "w")])
+    model = ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], ir_version=8))
+    assert model.float16_inputs == {"x"} and model.inputs[0].dtype == np.float32
+    steps = [{"x": feed["x"].astype(np.float16)} for feed in random_walk({"x": (1, 2, 8, 8)}, 4, 0.2, seed=6)]
+    assert ev.compare_with_onnxruntime(model, steps[0])["worst_rel_l2"] <= 1e-6
+    session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
+    assert max(r["rel_l2"] for r in validate(session, iter(steps))) <= 1e-5
+    assert session.step(steps[0])["y"].dtype == np.float32
+
+
 def test_shared_readers_update_each_accumulator_once(executor):
     """x read by two nonlinearities and by x * x, x * y and x - y: each accumulator is updated once, by its
     last reader (the fused kernels of the Triton executor update in their own pass)."""
