@@ -20,7 +20,7 @@ from onnx import numpy_helper
 
 from ..errors import ModelLoadError, ShapeError, SymbolicDimsError, UndefinedValueError, UnsupportedOpError
 from ..ir import Graph, Node, Value, toposort
-from ..passes import fold_batchnorm, fold_constant, fuse_boolean_regions, fuse_swish, probe_shapes
+from ..passes import fold_batchnorm, fold_constant, fuse_boolean_regions, fuse_quantize_pairs, fuse_swish, probe_shapes
 
 from . import ops  # noqa: F401  (registers the handlers)
 from .context import Alias, ImportContext
@@ -210,6 +210,7 @@ def _convert(model: OnnxModel, graph, types, constants, shapes) -> Graph:
     fold_batchnorm(ir)
     fuse_swish(ir)
     fuse_boolean_regions(ir)
+    fuse_quantize_pairs(ir)
     ir.verify()
     return ir
 

@@ -119,6 +119,24 @@ def fuse_boolean_regions(graph: Graph) -> None:
             graph.values.pop(v, None)
 
 
+def fuse_quantize_pairs(graph: Graph) -> None:
+    """Each QuantizeLinear -> DequantizeLinear pair on the stream (a QDQ model's every activation) whose
+    integers only the DequantizeLinear reads, as one Elementwise node: one unary increment and one
+    accumulator (of the float input) where the pair kept two, the integer one among them."""
+    producers, consumers = graph.producers(), graph.consumers()
+    fused = {}
+    for node in graph.nodes:
+        quantize = producers.get(node.inputs[0]) if node.op == "DequantizeLinear" else None
+        if (quantize is None or quantize.op != "QuantizeLinear" or len(consumers[quantize.outputs[0]]) != 1
+                or quantize.outputs[0] in graph.outputs):
+            continue
+        inputs = list(dict.fromkeys(quantize.inputs + [v for v in node.inputs[1:] if v]))
+        fused[node.name] = Node("Elementwise", node.name, inputs, list(node.outputs), dict(nodes=(quantize, node)))
+        fused[quantize.name] = None
+        del graph.values[quantize.outputs[0]]
+    graph.nodes = [fused.get(n.name, n) for n in graph.nodes if fused.get(n.name, n) is not None]
+
+
 def _region_edges(graph: Graph, region: dict, consumers) -> tuple[list[str], list[str]]:
     """(inputs from outside, in order of first use; outputs read outside or graph outputs) of a region."""
     made = {v for n in region.values() for v in n.outputs}

@@ -1124,6 +1124,16 @@ def test_a_boolean_region_is_one_elementwise_node_of_its_numeric_inputs(name, fu
     assert not any(graph.values[v].dtype == bool for n in graph.nodes for v in n.outputs)
 
 
+def test_a_quantize_dequantize_pair_on_the_stream_is_one_unary_node():
+    """A QDQ conv's pairs: each pair's integers stay inside one Elementwise node (one accumulator, of the float
+    input), and no integer value is left on the stream."""
+    graph = ev.load_model(CHAINS["qdq_conv"]()).bind()
+    pairs = [n for n in graph.nodes if n.op == "Elementwise"]
+    assert pairs and all([sub.op for sub in n.attrs["nodes"]] == ["QuantizeLinear", "DequantizeLinear"] for n in pairs)
+    assert all(rule_for(graph, n).kind is Kind.ACCUMULATOR for n in pairs)
+    assert not any(np.issubdtype(graph.values[v].dtype, np.integer) for n in graph.nodes for v in n.outputs)
+
+
 def test_a_float16_model_runs_widened_to_float32_exactly(executor):
     """A float16 export (weights, a Constant, a Cast to float16 inside): load_model widens it, float16 feeds are
     taken, the outputs are float32, and at t_p 0 the steps equal onnxruntime's run of the widened model."""
