@@ -26,7 +26,9 @@ def inspect_report(model, shapes=None) -> dict:
     report["outputs"] = [_value_json(graph, n) for n in graph.outputs]
     report["nodes"] = [dict(name=n.name, op=n.op, group=n.group.value, inputs=n.inputs, outputs=n.outputs,
                             output_shapes=[list(graph.values[o].shape) for o in n.outputs],
-                            params=node_params(graph, n), flops=node_flops(graph, n)) for n in graph.nodes]
+                            params=node_params(graph, n), flops=node_flops(graph, n),
+                            **({"fused": [sub.op for sub in n.attrs["nodes"]]} if n.op == "Elementwise" else {}))
+                       for n in graph.nodes]
     report["totals"] = dict(nodes=len(graph.nodes), params=sum(n["params"] for n in report["nodes"]),
                             flops=sum(n["flops"] for n in report["nodes"]))
     return report

@@ -416,3 +416,17 @@ def test_export_sweep_runs_torch_exports_and_names_who_refused(tmp_path):
     with pytest.raises(SystemExit), redirect_stderr(io.StringIO()) as err:
         sweep(["--only", "nonesuch", "--out", str(tmp_path)])
     assert "no pattern nonesuch; patterns: groupnorm" in err.getvalue()
+
+
+def test_inspect_names_the_ops_a_fused_region_holds(tmp_path):
+    """torch's Softplus form, Where(x > 20, x, Softplus(x)), is one Elementwise node: `fused` lists its ops
+    in --json (an added field), and the table shows them."""
+    import onnx
+    from .test_ops import CHAINS
+    path = tmp_path / "softplus.onnx"
+    onnx.save(CHAINS["softplus_threshold"](), path)
+    report = json.loads(evconv("inspect", path, "--json").stdout)
+    region = next(n for n in report["nodes"] if n["op"] == "Elementwise")
+    assert region["fused"] == ["Softplus", "Greater", "Where"] and region["group"] == "unary"
+    assert all("fused" not in n for n in report["nodes"] if n["op"] != "Elementwise")
+    assert "Elementwise (Softplus, Greater, Where)" in evconv("inspect", path).stdout

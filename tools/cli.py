@@ -71,7 +71,8 @@ def cmd_inspect(args, console) -> int:
     mflops = lambda flops: "" if flops is None else f"{flops / 1e6:.2f}"  # noqa: E731  (None: symbolic shapes)
     table = Table("node", "op", "group", "output shape", "params", "MFLOPs", title="layers")
     for n in report["nodes"]:
-        table.add_row(n["name"], n["op"], n["group"] or "", " ".join(str(s) for s in n["output_shapes"]),
+        op = f"{n['op']} ({', '.join(n['fused'])})" if "fused" in n else n["op"]
+        table.add_row(n["name"], op, n["group"] or "", " ".join(str(s) for s in n["output_shapes"]),
                       f"{n['params']:,}", mflops(n["flops"]))
     totals = report["totals"]
     table.add_row("total", "", "", "", f"{totals['params']:,}", mflops(totals["flops"]), style="bold")

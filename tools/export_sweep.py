@@ -1,11 +1,11 @@
 """First contact with torch's exporters: each common layer pattern after a conv, exported by
 torch.onnx.export's torch.export-based exporter (dynamo=True, the default since torch 2.9; it needs
 onnxscript) or its older TorchScript one (dynamo=False: most models exported before), then run by evconv
-densely against onnxruntime and incrementally (t_p = 0, the NumPy executor, random-walk steps) against the
-dense output.
+densely against onnxruntime and incrementally (t_p = 0, the NumPy executor or the Triton one, random-walk
+steps) against the dense output.
 
     python -m evconv.tools.export_sweep [--exporters dynamo,torchscript] [--opsets 18,23] [--only NAME,...]
-        --out DIR
+        [--executor numpy|triton] --out DIR
 
 Writes DIR/export_sweep.md and DIR/export_sweep.json and prints the table: per pattern, exporter and opset
 the ops the exporter wrote, whether it ran (or who refused: torch's exporter, or evconv naming the node)
@@ -107,7 +107,7 @@ def _block(torch, f):
     return Block().eval()
 
 
-def run_pattern(torch, name: str, f, exporter: str, opset: int, folder: Path) -> dict:
+def run_pattern(torch, name: str, f, exporter: str, opset: int, folder: Path, executor: str = "numpy") -> dict:
     """One pattern by one exporter at one opset: the ops written, and evconv's dense and incremental errors or
     its refusal."""
     torch.manual_seed(0)
@@ -125,7 +125,7 @@ def run_pattern(torch, name: str, f, exporter: str, opset: int, folder: Path) ->
         model = load_model(str(path))
         feeds = {"x": np.random.default_rng(0).standard_normal(SHAPE).astype(np.float32)}
         row["dense_rel_l2"] = compare_with_onnxruntime(model, feeds)["worst_rel_l2"]
-        session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor="numpy")
+        session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
         row["incremental_rel_l2"] = max(r["rel_l2"] for r in validate(session, random_walk({"x": SHAPE}, 3, 0.2, seed=1)))
     except EvconvError as exc:
         return dict(row, status="evconv refuses", detail=str(exc).splitlines()[0][:200])
@@ -139,6 +139,8 @@ def main(argv=None):
                         "older one) or both, comma-separated (default dynamo)")
     parser.add_argument("--opsets", default="18,23", help="the exporter's opsets, comma-separated (default 18,23)")
     parser.add_argument("--only", help="patterns to run, comma-separated (default all)")
+    parser.add_argument("--executor", default="numpy", choices=("numpy", "triton"),
+                        help="the incremental executor (triton: on a GPU, or in Triton's interpreter)")
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     try:
@@ -154,10 +156,11 @@ def main(argv=None):
     if not set(exporters) <= {"dynamo", "torchscript"}:
         parser.error(f"--exporters {args.exporters}: dynamo, torchscript or both")
     with tempfile.TemporaryDirectory() as folder:
-        rows = [run_pattern(torch, name, table[name], exporter, opset, Path(folder))
+        rows = [run_pattern(torch, name, table[name], exporter, opset, Path(folder), args.executor)
                 for name in names for exporter in exporters for opset in opsets]
     counts = collections.Counter(r["status"] for r in rows)
-    title = (f"torch {torch.__version__}'s exporters ({args.exporters}), {len(names)} patterns at opsets {args.opsets}: "
+    title = (f"torch {torch.__version__}'s exporters ({args.exporters}), {len(names)} patterns at opsets {args.opsets}, "
+             f"incrementally on the {args.executor} executor: "
              + ", ".join(f"{n} {status}" for status, n in counts.items()))
     cells = [[r["pattern"], r["exporter"], r["opset"], r["status"], ", ".join(r.get("ops", [])),
               f"{r['dense_rel_l2']:.1e}" if "dense_rel_l2" in r else "",
