@@ -6,7 +6,8 @@
 # Prepared here, in an ignored folder (default .devfix/; the fixtures' licences keep them out of the repo):
 #   cp -r ../shared/fixtures .devfix/fixtures
 #   pip download --no-deps --only-binary=:all: -d .devfix/wheels pytest pluggy iniconfig packaging \
-#       hypothesis==6.155.2 sortedcontainers attrs rich markdown-it-py mdurl pygments   # pure-Python wheels
+#       hypothesis==6.155.2 sortedcontainers attrs rich markdown-it-py mdurl pygments \
+#       onnxscript onnx-ir   # pure-Python wheels (the last two: torch's default exporter, for export_sweep)
 #   python -m evconv.tools.distill .devfix/fixtures/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx \
 #       --events .devfix/fixtures/events/dvs128_lifetime/{building,garfield,stripes}.npz \
 #       --check .devfix/fixtures/events/dvs128_lifetime/flip.npz --every 10 --epochs 4 --networks fireflownet \
