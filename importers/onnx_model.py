@@ -291,31 +291,27 @@ def _float32_of(proto: onnx.ModelProto) -> onnx.ModelProto | None:
     declared values widened and its casts to float16 made casts to float32, so that evconv's increments stay
     exact and its kernels (float32) run it; onnxruntime's reference runs the same widened model. None where
     nothing is float16."""
-    half, single = onnx.TensorProto.FLOAT16, onnx.TensorProto.FLOAT
-    graph = proto.graph
-    declared = [v.type.tensor_type for v in list(graph.input) + list(graph.output) + list(graph.value_info)
-                if v.type.HasField("tensor_type")]
-    tensors = [(node, attr) for node in graph.node for attr in node.attribute
-               if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half]
-    casts = [attr for node in graph.node for attr in node.attribute
-             if attr.name in ("to", "dtype") and attr.type == onnx.AttributeProto.INT and attr.i == half]
-    if not (any(t.elem_type == half for t in declared) or any(i.data_type == half for i in graph.initializer)
-            or tensors or casts):
+    half = onnx.TensorProto.FLOAT16
+
+    def parts(graph):  # (declared types, initializers, tensor attributes, cast attributes) that are float16
+        declared = [v.type.tensor_type for v in list(graph.input) + list(graph.output) + list(graph.value_info)
+                    if v.type.HasField("tensor_type") and v.type.tensor_type.elem_type == half]
+        attrs = [attr for node in graph.node for attr in node.attribute]
+        return (declared, [init for init in graph.initializer if init.data_type == half],
+                [attr.t for attr in attrs if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half],
+                [attr for attr in attrs if attr.name in ("to", "dtype") and attr.type == onnx.AttributeProto.INT
+                 and attr.i == half])
+
+    if not any(parts(proto.graph)):
         return None
     widened = copy.deepcopy(proto)
-    graph = widened.graph
-    for value in list(graph.input) + list(graph.output) + list(graph.value_info):
-        if value.type.HasField("tensor_type") and value.type.tensor_type.elem_type == half:
-            value.type.tensor_type.elem_type = single
-    for i, init in enumerate(graph.initializer):
-        if init.data_type == half:
-            graph.initializer[i].CopyFrom(numpy_helper.from_array(numpy_helper.to_array(init).astype(np.float32), init.name))
-    for node in graph.node:
-        for attr in node.attribute:
-            if attr.type == onnx.AttributeProto.TENSOR and attr.t.data_type == half:
-                attr.t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(attr.t).astype(np.float32), attr.t.name))
-            elif attr.name in ("to", "dtype") and attr.type == onnx.AttributeProto.INT and attr.i == half:
-                attr.i = single
+    declared, initializers, tensors, casts = parts(widened.graph)
+    for tensor_type in declared:
+        tensor_type.elem_type = onnx.TensorProto.FLOAT
+    for tensor in initializers + tensors:
+        tensor.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(tensor).astype(np.float32), tensor.name))
+    for attr in casts:
+        attr.i = onnx.TensorProto.FLOAT
     return widened
 
 

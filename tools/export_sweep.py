@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import onnx
 
 from ..errors import EvconvError
 from ..importers import load_model
@@ -119,7 +120,6 @@ def run_pattern(torch, name: str, f, exporter: str, opset: int, folder: Path, ex
                               opset_version=opset, input_names=["x"], verbose=False)
     except Exception as exc:  # (torch's exporter raises its own types)
         return dict(row, status="torch cannot export", detail=f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}")
-    import onnx
     row["ops"] = sorted(collections.Counter(n.op_type for n in onnx.load(path).graph.node))
     try:
         model = load_model(str(path))

@@ -226,6 +226,7 @@ def _grid_sample(node, ctx, modes: dict):
     attrs = dict(mode=modes[mode], padding_mode=padding, align_corners=a.get("align_corners", 0))
     return ctx.ir(node, "GridSample", attrs=attrs)
 
+
 SCATTER_REDUCTIONS = ("none", "add", "mul", "max", "min")  # (the last three: dense, nonlinear in the updates)
 
 

@@ -1,5 +1,6 @@
-"""Comparisons, logic, Where, Range, Mod, IsNaN/IsInf, ArgMax/ArgMin and TopK: shape arithmetic (torch's expand and view exports
-compute targets with Equal and Where; they fold to constants at binding) and index heads."""
+"""Comparisons, logic, Where, Range, Mod, IsNaN/IsInf, ArgMax/ArgMin and TopK: shape arithmetic (torch's
+expand and view exports compute targets with Equal and Where; they fold to constants at binding) and index
+heads."""
 from __future__ import annotations
 
 import numpy as np

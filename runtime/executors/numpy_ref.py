@@ -567,7 +567,8 @@ def trilu(node, x):
     return (np.triu if node.attrs["upper"] else np.tril)(x, node.attrs["k"])
 
 
-SPACE_TO_DEPTH_ORDER = {"DCR": (0, 3, 5, 1, 2, 4), "CRD": (0, 1, 3, 5, 2, 4)}  # depth = (row, column, channel) or (channel, row, column)
+# the depth axis as (row, column, channel) or (channel, row, column)
+SPACE_TO_DEPTH_ORDER = {"DCR": (0, 3, 5, 1, 2, 4), "CRD": (0, 1, 3, 5, 2, 4)}
 
 
 @op("SpaceToDepth")
@@ -825,14 +826,15 @@ def compare(node, a, b):
 def not_(node, x):
     return ~x  # (ONNX's Not takes booleans)
 
+
 @op("IsNaN")
 def is_nan(node, x):
-    return np.isnan(x)
+    return x != x  # (NaN alone is unequal to itself)
 
 
 @op("IsInf")
 def is_inf(node, x):
-    return (np.isposinf(x) & bool(node.attrs["positive"])) | (np.isneginf(x) & bool(node.attrs["negative"]))
+    return ((x == math.inf) & bool(node.attrs["positive"])) | ((x == -math.inf) & bool(node.attrs["negative"]))
 
 
 @op("Mod")
@@ -947,7 +949,7 @@ class ArrayBackend(NamedTuple):
     asarray: Callable  # (numpy array, like) -> of like's kind, type and device
 
 
-NUMPY = ArrayBackend({"Sigmoid": lambda v: 1 / (1 + np.exp(-v)), "Tanh": np.tanh, "Relu": lambda v: np.maximum(v, 0)},
+NUMPY = ArrayBackend({"Sigmoid": _sigmoid, "Tanh": np.tanh, "Relu": lambda v: np.maximum(v, 0)},
                      lambda shape, like: np.zeros(shape, like.dtype), np.stack, np.floor,
                      lambda v: v.astype(np.int64), np.einsum, lambda a, like: a.astype(like.dtype))
 

@@ -20,7 +20,7 @@ from .base import DenseExecutor
 
 # ops written with operators only work on tensors as they are: shared with the specification
 OPS = {name: numpy_ref.OPS[name] for name in ("Add", "Sub", "Mul", "Sum", "Neg", "Identity", "Sparsify", "Reshape",
-                                               *numpy_ref.COMPARE, "Not")}
+                                               *numpy_ref.COMPARE, "Not", "IsNaN", "IsInf")}
 # what the incremental rules need beyond the ops
 zeros_like, bitwise_or, negative = torch.zeros_like, torch.bitwise_or, torch.negative
 
@@ -577,15 +577,6 @@ def deform_conv(node, *inputs):
 @op("Where")
 def where(node, condition, x, y):
     return torch.where(condition, x, y)
-
-@op("IsNaN")
-def is_nan(node, x):
-    return torch.isnan(x)
-
-
-@op("IsInf")
-def is_inf(node, x):
-    return (torch.isposinf(x) & bool(node.attrs["positive"])) | (torch.isneginf(x) & bool(node.attrs["negative"]))
 
 
 @op("Mod")

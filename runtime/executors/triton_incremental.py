@@ -39,9 +39,8 @@ from .torch_ref import to_device, torch_dtype
 
 def _as_tensor(value) -> torch.Tensor:
     """A tensor as it is, a NumPy array as a tensor on its memory (copy_ then moves it in one transfer; a 0-d
-    array stays 0-d, which ascontiguousarray alone would make 1-d)."""
-    return value if isinstance(value, torch.Tensor) else torch.from_numpy(
-        np.ascontiguousarray(value).reshape(np.shape(value)))
+    array stays 0-d, which ascontiguousarray would make 1-d)."""
+    return value if isinstance(value, torch.Tensor) else torch.from_numpy(np.require(value, requirements="C"))
 
 
 class DeviceOutputs(Mapping):
