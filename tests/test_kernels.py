@@ -1201,6 +1201,20 @@ def test_bench_stack_ways_equal_the_dense_stack():
         assert activity == "none" or float(want.norm()) > 0
 
 
+def test_bench_stack_reached_tiles_grow_by_one_pixel_a_layer():
+    """(b)'s per-layer reach: one nonzero value at a tile's corner pixel is one of 16 tiles to the first layer,
+    four to the second (its 3x3 reach crosses two tile edges) and on until the fifth's 9x9 reach crosses two
+    more (nine tiles), and every
+    tile of an all-active input to every layer; no input, no tile."""
+    from evconv.tools.bench_gpu import reached_tile_fractions
+
+    x = torch.zeros(1, 2, 16, 16)
+    assert reached_tile_fractions(x, 2) == [0.0, 0.0]
+    x[0, 1, 4, 4] = -0.5
+    assert reached_tile_fractions(x, 5) == [1 / 16, 4 / 16, 4 / 16, 4 / 16, 9 / 16]
+    assert reached_tile_fractions(torch.ones(1, 1, 9, 13), 2) == [1.0, 1.0]
+
+
 @pytest.mark.parametrize("active", [True, False])
 def test_bench_elementwise_launch_shapes_compute_the_same(active):
     """tools/bench_gpu (i)'s kernels give the same outputs in every launch shape it times (tiles a strip,

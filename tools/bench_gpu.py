@@ -310,13 +310,32 @@ def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     return {"fp32": run(lambda t: t, False), "tf32": run(lambda t: t, True), "fp16": run(half, False)}
 
 
+STACK_STREAMS = ("dvs128_lifetime/stripes.npz", "dvs128_lifetime/flip.npz", "dvs128_lifetime/building.npz",
+                 "ecd_slider_depth/events_chunk.npz", "dvxplorer_aedat4/sample_aedat4_events.npz",
+                 "prophesee_gen4_evt3/evt3_sample.raw")
+
+
+def reached_tile_fractions(x: torch.Tensor, layers: int) -> list[float]:
+    """The fraction of 4x4 tiles each layer of a stack of `layers` 3x3 convs reads, from x's nonzero pixels:
+    a layer's input reaches one pixel further each way than the layer before's (at t_p 0 nothing is rounded
+    away, so this is the work a skipping kernel cannot avoid)."""
+    reached = (x != 0).any(1, keepdim=True).float()
+    fractions = []
+    for _ in range(layers):
+        fractions.append(float(F.max_pool2d(reached, (TILE.height, TILE.width), ceil_mode=True).mean()))
+        reached = F.max_pool2d(reached, 3, 1, 1)
+    return fractions
+
+
 def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
-    """Eight 32-channel 3x3 convs: 2->32, then 7 x 32->32, on real count increments; each way one CUDA graph
-    against the best of the dense stack's precisions."""
+    """Eight 32-channel 3x3 convs: 2->32, then 7 x 32->32, on real count increments (the busiest DVS128 stream
+    and a quiet one; without --quick every fixture recording); each way one CUDA graph against the best of the
+    dense stack's precisions."""
     rows = []
     torch.backends.cudnn.benchmark = True
-    for name in ("dvs128_lifetime/stripes.npz", "ecd_slider_depth/events_chunk.npz")[: 1 if quick else 2]:
-        increments = _count_increments(fixtures / "events" / name, 20)
+    for name in STACK_STREAMS[: 2 if quick else None]:
+        # (a recording's last windows may hold no new event: those are not increments to time)
+        increments = [inc for inc in _count_increments(fixtures / "events" / name, 20) if inc.any()]
         _, c, h, wd = increments[0].shape
         weights = [(torch.randn(32, c if i == 0 else 32, 3, 3, device="cuda") * 0.2).contiguous() for i in range(8)]
         x_static = increments[-1].clone()
@@ -333,6 +352,8 @@ def bench_stack(fixtures: Path, quick: bool) -> list[dict]:
             for way, run in ways.items():
                 times[way].append(_ms(run))
         row["input_active_tiles"] = float(np.mean(fractions))
+        row["layer_reached_tiles"] = float(np.mean([np.mean(reached_tile_fractions(inc, len(weights)))
+                                                    for inc in increments[-5:]]))
         want = dense["fp32"]()
         for way, run in ways.items():
             row[f"{way}_ms"] = float(np.median(times[way]))
@@ -855,7 +876,7 @@ PARTS = [
      + [f"{p}_s{STRIP}_flat_nhwc_pixels_rel_err" for p in ("tf32x3", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
-     ["stream", "shape", "input_active_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
+     ["stream", "shape", "input_active_tiles", "layer_reached_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
      + [f"{way}_{what}" for way in ("unfused", "unfused_one_kernel", "fused", "fused_fp16", "fused_lists",
                                     "fused_lists_fp16")
         for what in ("ms", "speedup", "rel_err")]),

@@ -16,7 +16,7 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
-# stream; BENCH_ONLY: bench_gpu's --only; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
+# stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
 # GRAN_MASKS, GRAN_STEPS). A stage whose seconds
@@ -86,8 +86,8 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
         kernel._init_handles()
         print(f"{str(dtype):14s} {precision:7s} {name:22s} registers {kernel.n_regs:4d} spills {kernel.n_spills:5d}", flush=True)
 PY
-[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu --quick --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY}
-[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu --quick --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY}
+[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY}
+[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY}
 TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
 if [ "${DISTILL_S:-0}" -gt 0 ]; then  # the other flow students distilled on the card, beside the carried ones
   D=/tmp/distilled; rm -rf $D; mkdir -p $D; cp "$W"/*.pt $D/  # (not under $R: the weights are too large to return)
