@@ -95,7 +95,7 @@ def _feeds(args, model, shapes):
 
 def _stream(args) -> EventStream:
     args.stream = EventStream(args.events, args.encoding, args.window, args.step, args.steps,  # main() prints its notes
-                              getattr(args, "batch", 1), getattr(args, "batch_offset", None))
+                              getattr(args, "batch", 1), getattr(args, "batch_offset", None), getattr(args, "fit", False))
     return args.stream
 
 
@@ -435,6 +435,9 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
                    help="voxel[:B] (B time bins), voxel_aligned[:B] (its bins on an absolute time grid: "
                         "sparse increments), count, timestamp or frame (default voxel:5)")
+    p.add_argument("--fit", action="store_true",
+                   help="a model of another fixed height and width: centre the windows on its size, cropped where "
+                        "the sensor is larger, zero-padded where it is smaller (default: refuse, naming both sizes)")
     p.add_argument("--window", type=float, default=50.0, metavar="MS", help="window length in ms (default 50)")
     p.add_argument("--step", type=float, default=1.0, metavar="MS", help="window step in ms (default 1)")
     p.add_argument("--steps", type=_positive, default=steps_default, metavar="N",

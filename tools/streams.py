@@ -31,7 +31,9 @@ class EventStream:
     """Encoded sliding windows of an event recording (or of the bundled synthetic scene). A file whose
     sensor size is known is read in chunks as the windows advance, so a recording longer than memory
     streams; a text file (no size in it) is read whole and sized by its coordinates. A batch of B stacks B
-    streams of the recording, stream b starting b x offset_ms later (default: one window), as batch rows."""
+    streams of the recording, stream b starting b x offset_ms later (default: one window), as batch rows.
+    With `fit`, a model of another fixed height and width gets the windows centred on its canvas: cropped
+    where the sensor is larger, zero-padded where it is smaller (shapes_for sets the canvas)."""
     source: str
     encoding: str = "voxel:5"
     window_ms: float = 50.0
@@ -39,6 +41,7 @@ class EventStream:
     steps: int | None = None
     batch: int = 1
     offset_ms: float | None = None
+    fit: bool = False
 
     def __post_init__(self):
         self.name, self.bins = parse_encoding(self.encoding)
@@ -50,6 +53,7 @@ class EventStream:
         self._whole: Events | None = None
         self._sized_from_coordinates = False
         self.steps_done = 0  # windows the last pass over the recording gave
+        self.canvas: tuple[int, int] | None = None  # (height, width) the windows are fitted to
         if self.source == SYNTHETIC:
             self._whole = synthetic_events()
         else:
@@ -73,9 +77,17 @@ class EventStream:
         streams = [islice(self._windows(None if self.steps is None else self.steps + b * self.offset_steps),
                           b * self.offset_steps, None) for b in range(self.batch)]
         self.steps_done = 0
+        fitted = None
         for windows in zip(*streams):
             self.steps_done += 1
-            yield windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows))
+            pair = windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows))
+            if self.canvas is None:
+                yield pair
+                continue
+            fitted = fitted or tuple(np.zeros(a.shape[:2] + self.canvas, a.dtype) for a in pair)
+            for source, out in zip(pair, fitted):  # (the padding stays zero: every step writes the same region)
+                out[(...,) + self._canvas_slices[1]] = source[(...,) + self._canvas_slices[0]]
+            yield fitted
 
     def _windows(self, steps: int | None) -> StreamWindows:
         chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
@@ -103,7 +115,8 @@ class EventStream:
     def frame_shape(self) -> tuple:
         nothing = Events(np.zeros(0, np.int64), *(np.zeros(0, dt) for dt in (np.uint16, np.uint16, np.uint8)),
                          self.width, self.height)
-        return (self.batch,) + encode(self.name, nothing, 0, self.window_us, self.bins).shape[1:]
+        shape = (self.batch,) + encode(self.name, nothing, 0, self.window_us, self.bins).shape[1:]
+        return shape[:2] + self.canvas if self.canvas else shape
 
     def window_end_us(self, step: int) -> int:
         return self.start_us + self.window_us + step * self.step_us
@@ -120,8 +133,30 @@ class EventStream:
             fits = "count (2 channels: the polarities)" if channels == 2 else f"voxel:{channels}"
             raise StreamError(f"input '{spec.name}' takes {channels} channels; --encoding {self.encoding} gives "
                               f"{shape[1]}: try --encoding {fits}")
+        size = tuple(spec.shape[2:]) if len(spec.shape) == 4 else ()
+        if len(size) == 2 and all(isinstance(d, int) for d in size) and size != shape[2:] and self.canvas is None:
+            if not self.fit:
+                raise StreamError(f"input '{spec.name}' takes {size[0]}x{size[1]} (height x width); {self.source} is "
+                                  f"{shape[2]}x{shape[3]}: pass --fit to centre its windows on {size[0]}x{size[1]} "
+                                  "(cropped where larger, zero-padded where smaller), or export the model with a "
+                                  "dynamic height and width")
+            self.canvas, self._canvas_slices = size, _centred(shape[2:], size)
+            shape = shape[:2] + size
         return {spec.name: shape}
 
     def json(self) -> dict:
+        fitted = dict(fitted_from=[self.height, self.width], fitted_to=list(self.canvas)) if self.canvas else {}
         return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms,
-                    batch=self.batch, batch_offset_ms=self.offset_ms)
+                    batch=self.batch, batch_offset_ms=self.offset_ms, **fitted)
+
+
+def _centred(size: tuple[int, int], canvas: tuple[int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
+    """(source, destination) slices of a frame of `size` centred on a canvas: each dimension cropped where
+    the frame is larger, placed in the middle where it is smaller."""
+    source, destination = [], []
+    for have, want in zip(size, canvas):
+        start = abs(have - want) // 2
+        inner = slice(start, start + min(have, want))
+        source.append(inner if have > want else slice(0, have))
+        destination.append(slice(0, want) if have > want else inner)
+    return tuple(source), tuple(destination)
