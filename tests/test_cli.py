@@ -430,3 +430,26 @@ def test_inspect_names_the_ops_a_fused_region_holds(tmp_path):
     assert region["fused"] == ["Softplus", "Greater", "Where"] and region["group"] == "unary"
     assert all("fused" not in n for n in report["nodes"] if n["op"] != "Elementwise")
     assert "Elementwise (Softplus, Greater, Where)" in evconv("inspect", path).stdout
+
+
+def test_a_model_of_another_fixed_size_takes_the_stream_with_fit(tmp_path):
+    """A fixed 1x2x80x150 conv on the 96x128 synthetic scene: refused in one line naming both sizes and
+    --fit; with --fit, exact at t_p 0 against onnxruntime, and --json records the fit (profile's too)."""
+    import onnx
+
+    from .helpers import one_node_model
+
+    path = tmp_path / "fixed.onnx"
+    weight = np.random.default_rng(3).standard_normal((4, 2, 3, 3)).astype(np.float32)
+    onnx.save(one_node_model("Conv", [(1, 2, 80, 150), weight], {"pads": [1, 1, 1, 1]}), path)
+    common = ("--events", "synthetic", "--encoding", "count", "--steps", "3", "--threshold", "0")
+    out = evconv("compare", path, *common)
+    assert out.returncode != 0 and len(out.stderr.strip().splitlines()) == 1
+    assert "takes 80x150 (height x width); synthetic is 96x128: pass --fit" in out.stderr
+    out = evconv("compare", path, *common, "--fit", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["fitted_from"] == [96, 128] and report["fitted_to"] == [80, 150]
+    assert report["worst_rel_l2"] <= 1e-5
+    profile = json.loads(evconv("profile", path, *common, "--fit", "--json").stdout)
+    assert profile["fitted_to"] == [80, 150] and profile["events"] == "synthetic"

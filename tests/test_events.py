@@ -284,3 +284,39 @@ def test_a_batch_stacks_streams_starting_one_offset_apart():
     assert steps < 10_000 and "the last of the batch's 2 streams starts 20 ms in" in long.notes[0]
     with pytest.raises(StreamError, match="--batch 0"):
         EventStream("synthetic", batch=0)
+
+
+def test_a_fitted_stream_centres_each_window_cropped_or_padded(tmp_path):
+    """--fit: the 96x128 synthetic scene for a model of 80x150 is cropped 8 rows top and bottom and padded 11
+    columns left (and right): every window and increment equals the plain stream's so placed, the padding
+    zero; without fit the refusal names both sizes and the option; a model of the sensor's size is fed as is."""
+    import onnx
+
+    from evconv.importers import load_model
+    from evconv.tools.streams import EventStream
+
+    from .helpers import one_node_model
+
+    def model_of(height, width):
+        path = tmp_path / f"relu_{height}x{width}.onnx"
+        onnx.save(one_node_model("Relu", [(1, 2, height, width)]), path)
+        return load_model(str(path))
+
+    with pytest.raises(StreamError, match=r"input 'in0' takes 80x150 \(height x width\); synthetic is 96x128: "
+                                          "pass --fit"):
+        EventStream("synthetic", "count", 50.0, 1.0, 4).shapes_for(model_of(80, 150))
+    fitted = EventStream("synthetic", "count", 50.0, 1.0, 6, fit=True)
+    assert fitted.shapes_for(model_of(80, 150)) == {"in0": (1, 2, 80, 150)}
+    assert fitted.frame_shape() == (1, 2, 80, 150) and fitted.fitted() == dict(fitted_from=[96, 128],
+                                                                               fitted_to=[80, 150])
+    plain = EventStream("synthetic", "count", 50.0, 1.0, 6)
+    moved = 0
+    for (x, inc), (fx, finc) in zip(plain.windows(), fitted.windows()):
+        for got, full in ((fx, x), (finc, inc)):
+            want = np.zeros((1, 2, 80, 150), full.dtype)
+            want[..., 11:139] = full[..., 8:88, :]
+            np.testing.assert_array_equal(got, want)
+        moved += int(np.abs(finc).sum() > 0)
+    assert fitted.steps_done == 6 and moved >= 4 and np.abs(fx).sum() > 0
+    same = EventStream("synthetic", "count", 50.0, 1.0, 2, fit=True)
+    assert same.shapes_for(model_of(96, 128)) == {"in0": (1, 2, 96, 128)} and same.fitted() == {}

@@ -131,6 +131,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
 
 def _incremental_report(args, model, shapes) -> dict:
     """Incremental vs dense over an event stream, or over a random walk of every input (with progress)."""
+    fitted = {}
     if args.events is None:
         walk_shapes = model.input_shapes(shapes or None)
         session = _session(args, model, walk_shapes)
@@ -141,11 +142,12 @@ def _incremental_report(args, model, shapes) -> dict:
         model = stream.model_for(model)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
+        fitted = stream.fitted()
     progress, advance = _progress(args.steps)
     with progress:
         report = stream_report(session, frames, on_step=advance)
     return dict(**report, threshold=args.threshold, refresh=args.refresh, events=args.events,
-                gate=args.gate, tile_budget=args.tile_budget, state_threshold=args.state_threshold)
+                gate=args.gate, tile_budget=args.tile_budget, state_threshold=args.state_threshold, **fitted)
 
 
 def _supported(model):

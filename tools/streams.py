@@ -144,10 +144,13 @@ class EventStream:
             shape = shape[:2] + size
         return {spec.name: shape}
 
+    def fitted(self) -> dict:
+        """The reports' record of a fit: the sensor's height and width and the model's ({} if none)."""
+        return dict(fitted_from=[self.height, self.width], fitted_to=list(self.canvas)) if self.canvas else {}
+
     def json(self) -> dict:
-        fitted = dict(fitted_from=[self.height, self.width], fitted_to=list(self.canvas)) if self.canvas else {}
         return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms,
-                    batch=self.batch, batch_offset_ms=self.offset_ms, **fitted)
+                    batch=self.batch, batch_offset_ms=self.offset_ms, **self.fitted())
 
 
 def _centred(size: tuple[int, int], canvas: tuple[int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
