@@ -26,6 +26,13 @@ def _stem(name: str) -> str:
     return "_".join(t for t in re.split(r"[_\W]+", name.lower()) if t and t not in _STATE_WORDS)
 
 
+def stream_input(inputs: list[str], outputs: list[str]) -> str:
+    """The input an event stream feeds: the first whose name stem no output repeats (find_state_pairs' rule
+    on names alone, before any shape is bound: prev_state_1, h0 are states wherever the graph lists them)."""
+    stems = {_stem(o) for o in outputs} - {""}
+    return next((name for name in inputs if _stem(name) not in stems), inputs[0])
+
+
 def find_state_pairs(graph) -> dict[str, str]:
     """Recurrent state: graph input -> graph output with the same shape and the same name stem
     (prev_state_1 -> new_state_1, h0 -> h0_out)."""

@@ -453,3 +453,24 @@ def test_a_model_of_another_fixed_size_takes_the_stream_with_fit(tmp_path):
     assert report["worst_rel_l2"] <= 1e-5
     profile = json.loads(evconv("profile", path, *common, "--fit", "--json").stdout)
     assert profile["fitted_to"] == [80, 150] and profile["events"] == "synthetic"
+
+
+def test_a_model_listing_its_state_first_is_fed_the_stream_at_its_event_input(tmp_path):
+    """The bundled recurrent model with its state input listed before the voxel grid: compare and profile
+    feed the stream to the voxel input (not the state, whose 8 channels the hint named before), exactly at t_p 0."""
+    import onnx
+
+    from evconv.tools.default_model import build_default_model
+
+    model = build_default_model()  # (the synthetic scene's 96x128)
+    inputs = list(model.graph.input)
+    del model.graph.input[:]
+    model.graph.input.extend(inputs[1:] + inputs[:1])
+    assert [i.name for i in model.graph.input][-1] == "voxel"
+    path = tmp_path / "state_first.onnx"
+    onnx.save(model, path)
+    common = ("--events", "synthetic", "--steps", "3", "--threshold", "0", "--json")
+    report = json.loads(evconv("compare", path, *common).stdout)
+    assert report["worst_rel_l2"] <= 1e-5
+    out = evconv("profile", path, *common)
+    assert out.returncode == 0, out.stderr

@@ -16,7 +16,7 @@ from evconv.errors import IncrementalOpError
 from evconv.events import sliding_windows
 from evconv.executors import numpy_ref
 from evconv.executors.numpy_incremental import ROLLING_WEIGHT, masked_conv
-from evconv.incremental import IncrementalSession, find_state_pairs
+from evconv.incremental import IncrementalSession, find_state_pairs, stream_input
 from evconv.ir import Node
 from evconv.rules import Kind, rule_for
 from evconv.validation import random_walk, validate
@@ -120,6 +120,14 @@ def test_state_pairs_found_by_name_and_shape():
     need_fixtures()
     fire = ev.load_model(FIXTURES / "models/firenet/firenet_1000.onnx").bind()
     assert find_state_pairs(fire) == {"prev_state_1": "new_state_1", "prev_state_2": "new_state_2"}
+
+
+def test_the_stream_input_is_the_first_that_is_not_a_state():
+    """An exporter may list a recurrent state before the event tensor: the stream still feeds the tensor."""
+    assert stream_input(["h0", "h1", "voxel"], ["image", "h0_out", "h1_out"]) == "voxel"
+    assert stream_input(["prev_state_1", "input", "prev_state_2"], ["new_state_1", "output", "new_state_2"]) == "input"
+    assert stream_input(["event_cnt", "h_G1"], ["flow", "h_G1_out"]) == "event_cnt"
+    assert stream_input(["state"], ["state_out"]) == "state"  # (nothing else to feed: the first)
 
 
 def test_refresh_by_numpy_and_onnxruntime_agree():

@@ -339,8 +339,8 @@ def cmd_calibrate(args, console) -> int:
     the result checked on --check (another recording), if given."""
     _out_folder(args.out)
     model, stream, _ = _stream_session(args)
-    shapes = {**stream.shapes_for(model), **_parse_shapes(args.shape)}
-    first = model.inputs[0].name
+    fed = stream.shapes_for(model)
+    shapes, first = {**fed, **_parse_shapes(args.shape)}, next(iter(fed))
 
     def make_session(threshold, thresholds):
         return _session(args, model, shapes, threshold=threshold, thresholds=thresholds)

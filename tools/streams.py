@@ -9,6 +9,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import StreamError
+from ..incremental import stream_input
 from ..events import (EventFileError, Events, StreamWindows, encode, iter_events, read_events,
                             synthetic_events)
 
@@ -126,8 +127,10 @@ class EventStream:
         return model.rebatched(self.batch) if self.batch > 1 else model
 
     def shapes_for(self, model) -> dict:
-        """The stream feeds the model's first input; its frame shape binds the symbolic dims of every input."""
-        spec, shape = model.inputs[0], self.frame_shape()
+        """The stream feeds the model's first input that is not a recurrent state; its frame shape binds the
+        symbolic dims of every input."""
+        fed = stream_input([i.name for i in model.inputs], model.outputs)
+        spec, shape = next(i for i in model.inputs if i.name == fed), self.frame_shape()
         channels = spec.shape[1] if len(spec.shape) == 4 else None
         if isinstance(channels, int) and channels != shape[1]:
             fits = "count (2 channels: the polarities)" if channels == 2 else f"voxel:{channels}"
