@@ -474,3 +474,28 @@ def test_a_model_listing_its_state_first_is_fed_the_stream_at_its_event_input(tm
     assert report["worst_rel_l2"] <= 1e-5
     out = evconv("profile", path, *common)
     assert out.returncode == 0, out.stderr
+
+
+def test_a_channels_last_model_takes_the_stream_transposed(tmp_path):
+    """A tf2onnx-style model: an (N, H, W, C) count input transposed to NCHW before its conv. compare feeds it
+    channels last (exact at t_p 0, still skipping), and its JSON says so; the channel hint no longer reads
+    the height as channels."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.random.default_rng(4).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Transpose", ["x"], ["t"], perm=[0, 3, 1, 2]),
+         helper.make_node("Conv", ["t", "w"], ["y"], pads=[1, 1, 1, 1])], "nhwc",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 96, 128, 2])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
+    path = tmp_path / "nhwc.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    out = evconv("compare", path, "--events", "synthetic", "--encoding", "count", "--steps", "4", "--threshold", "0",
+                 "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["channels_last"] is True and report["worst_rel_l2"] <= 1e-5
+    assert np.mean(report["skipped_fraction"][1:]) > 0.3  # (the first step is dense)
+    out = evconv("compare", path, "--events", "synthetic", "--encoding", "voxel:5", "--steps", "2")
+    assert "input 'x' takes 2 channels; --encoding voxel:5 gives 5: try --encoding count" in out.stderr

@@ -307,7 +307,7 @@ def test_a_fitted_stream_centres_each_window_cropped_or_padded(tmp_path):
         EventStream("synthetic", "count", 50.0, 1.0, 4).shapes_for(model_of(80, 150))
     fitted = EventStream("synthetic", "count", 50.0, 1.0, 6, fit=True)
     assert fitted.shapes_for(model_of(80, 150)) == {"in0": (1, 2, 80, 150)}
-    assert fitted.frame_shape() == (1, 2, 80, 150) and fitted.fitted() == dict(fitted_from=[96, 128],
+    assert fitted.frame_shape() == (1, 2, 80, 150) and fitted.placement() == dict(fitted_from=[96, 128],
                                                                                fitted_to=[80, 150])
     plain = EventStream("synthetic", "count", 50.0, 1.0, 6)
     moved = 0
@@ -319,4 +319,31 @@ def test_a_fitted_stream_centres_each_window_cropped_or_padded(tmp_path):
         moved += int(np.abs(finc).sum() > 0)
     assert fitted.steps_done == 6 and moved >= 4 and np.abs(fx).sum() > 0
     same = EventStream("synthetic", "count", 50.0, 1.0, 2, fit=True)
-    assert same.shapes_for(model_of(96, 128)) == {"in0": (1, 2, 96, 128)} and same.fitted() == {}
+    assert same.shapes_for(model_of(96, 128)) == {"in0": (1, 2, 96, 128)} and same.placement() == {}
+
+
+def test_a_channels_last_input_takes_each_window_transposed_and_fitted(tmp_path):
+    """An (N, H, W, C) input (tf2onnx's layout) of 80x150 on the 96x128 synthetic scene with fit: each window
+    and increment is the plain stream's centred on 80x150 and transposed to channels last; an NCHW model of
+    the sensor's size keeps channels first."""
+    import onnx
+
+    from evconv.importers import load_model
+    from evconv.tools.streams import EventStream
+
+    from .helpers import one_node_model
+
+    path = tmp_path / "nhwc.onnx"
+    onnx.save(one_node_model("Relu", [(1, 80, 150, 2)]), path)
+    stream = EventStream("synthetic", "count", 50.0, 1.0, 4, fit=True)
+    assert stream.shapes_for(load_model(str(path))) == {"in0": (1, 80, 150, 2)}
+    assert stream.placement() == dict(fitted_from=[96, 128], fitted_to=[80, 150], channels_last=True)
+    plain = EventStream("synthetic", "count", 50.0, 1.0, 4)
+    for (x, inc), (cx, cinc) in zip(plain.windows(), stream.windows()):
+        for got, full in ((cx, x), (cinc, inc)):
+            want = np.zeros((1, 2, 80, 150), full.dtype)
+            want[..., 11:139] = full[..., 8:88, :]
+            np.testing.assert_array_equal(got, want.transpose(0, 2, 3, 1))
+    assert stream.steps_done == 4 and np.abs(cx).sum() > 0
+    onnx.save(one_node_model("Relu", [(1, 2, 96, 128)]), path)
+    assert stream.shapes_for(load_model(str(path))) == {"in0": (1, 2, 96, 128)} and stream.placement() == {}

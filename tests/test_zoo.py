@@ -37,7 +37,9 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     assert [r["network"] for r in rows] == [f"{name} (random)" for name in zoo.PAPER]
     for r in rows:
         assert float(r["dense_ms"]) > 0 and float(r["incremental_ms"]) > 0
-        assert 0 < float(r["executed_mflops"]) <= float(r["dense_mflops"])
+        # (executed work counts the sparsifiers' elementwise passes, which a dense run does not make: on the
+        # scene's busy centre a UNet may skip nothing and run 0.1% over its dense FLOPs)
+        assert 0 < float(r["executed_mflops"]) <= 1.01 * float(r["dense_mflops"])
         assert 0 <= float(r["worst_primary_rel_l2"]) < 0.05
     table = (tmp_path / "zoo_bench.md").read_text()
     assert table.count("dense (onnxruntime)") == len(rows) and table.count("incremental (numpy") == len(rows)

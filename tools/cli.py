@@ -131,7 +131,7 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
 
 def _incremental_report(args, model, shapes) -> dict:
     """Incremental vs dense over an event stream, or over a random walk of every input (with progress)."""
-    fitted = {}
+    placement = {}
     if args.events is None:
         walk_shapes = model.input_shapes(shapes or None)
         session = _session(args, model, walk_shapes)
@@ -142,12 +142,12 @@ def _incremental_report(args, model, shapes) -> dict:
         model = stream.model_for(model)
         session = _session(args, model, {**stream.shapes_for(model), **shapes})
         frames = ({session.inputs[0]: x} for x in stream.frames())
-        fitted = stream.fitted()
+        placement = stream.placement()
     progress, advance = _progress(args.steps)
     with progress:
         report = stream_report(session, frames, on_step=advance)
     return dict(**report, threshold=args.threshold, refresh=args.refresh, events=args.events,
-                gate=args.gate, tile_budget=args.tile_budget, state_threshold=args.state_threshold, **fitted)
+                gate=args.gate, tile_budget=args.tile_budget, state_threshold=args.state_threshold, **placement)
 
 
 def _supported(model):

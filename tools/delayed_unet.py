@@ -77,7 +77,8 @@ def main(argv=None) -> int:
     parser.add_argument("--events", default="synthetic", help="an event file (default: the bundled synthetic scene)")
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threshold", type=float, default=0.1)
-    parser.add_argument("--size", help="HxW crop (default: the stream's sensor size)")
+    parser.add_argument("--size", help="HxW: the networks' input size, the windows centred on it (default: the "
+                        "stream's sensor size)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); else random")
     parser.add_argument("--encoding", choices=("voxel:5", "count"), default="voxel:5",
                         help="the UNets' input: 5-bin voxel grids (default) or 2-channel event counts")
@@ -91,8 +92,7 @@ def main(argv=None) -> int:
         for network in networks:
             path = zoo.export(network, Path(models) / f"{network}.onnx", height, width,
                               zoo.weights_in(args.weights, network))
-            report, described = run_report(path, args.events, args.encoding, args.steps, args.threshold, "cpu",
-                                           (height, width))
+            report, described = run_report(path, args.events, args.encoding, args.steps, args.threshold, "cpu")
             layers[network], totals[network] = conv_layers(report), report["totals"]
             print(f"{network}: {report['totals']['skipped_fraction']:.1%} of the FLOPs skipped, primary error "
                   f"{report['error']['worst_primary_rel_l2']:.1e}", flush=True)

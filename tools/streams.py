@@ -15,6 +15,7 @@ from ..events import (EventFileError, Events, StreamWindows, encode, iter_events
 
 SYNTHETIC = "synthetic"
 CHUNK_EVENTS = 1_000_000  # events read at a time from a file
+WHOLE = ((slice(None),) * 2,) * 2  # (source, destination) slices of a window placed as it is
 
 
 def parse_encoding(text: str) -> tuple[str, int | None]:
@@ -55,6 +56,8 @@ class EventStream:
         self._sized_from_coordinates = False
         self.steps_done = 0  # windows the last pass over the recording gave
         self.canvas: tuple[int, int] | None = None  # (height, width) the windows are fitted to
+        self.channels_last = False  # the model takes (N, H, W, C) windows
+        self._canvas_slices, self._placed_buffers = WHOLE, None
         if self.source == SYNTHETIC:
             self._whole = synthetic_events()
         else:
@@ -78,17 +81,21 @@ class EventStream:
         streams = [islice(self._windows(None if self.steps is None else self.steps + b * self.offset_steps),
                           b * self.offset_steps, None) for b in range(self.batch)]
         self.steps_done = 0
-        fitted = None
         for windows in zip(*streams):
             self.steps_done += 1
-            pair = windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows))
-            if self.canvas is None:
-                yield pair
-                continue
-            fitted = fitted or tuple(np.zeros(a.shape[:2] + self.canvas, a.dtype) for a in pair)
-            for source, out in zip(pair, fitted):  # (the padding stays zero: every step writes the same region)
-                out[(...,) + self._canvas_slices[1]] = source[(...,) + self._canvas_slices[0]]
-            yield fitted
+            yield self._placed(windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows)))
+
+    def _placed(self, pair: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """A window pair as the model takes it: centred on its canvas (fit), its channels last (an NHWC input)."""
+        if self.canvas is None and not self.channels_last:
+            return pair
+        if self._placed_buffers is None:
+            self._placed_buffers = tuple(np.zeros(self.frame_shape(), a.dtype) for a in pair)
+        source, destination = self._canvas_slices
+        for window, out in zip(pair, self._placed_buffers):  # (a padding stays zero: each step fills the same region)
+            nchw = out.transpose(0, 3, 1, 2) if self.channels_last else out
+            nchw[(...,) + destination] = window[(...,) + source]
+        return self._placed_buffers
 
     def _windows(self, steps: int | None) -> StreamWindows:
         chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
@@ -114,10 +121,15 @@ class EventStream:
         return (x for x, _ in self.windows())
 
     def frame_shape(self) -> tuple:
+        """The shape of the windows as the model takes them (shapes_for: fitted, channels last)."""
+        n, c, h, w = self._encoded_shape()
+        h, w = self.canvas or (h, w)
+        return (n, h, w, c) if self.channels_last else (n, c, h, w)
+
+    def _encoded_shape(self) -> tuple:
         nothing = Events(np.zeros(0, np.int64), *(np.zeros(0, dt) for dt in (np.uint16, np.uint16, np.uint8)),
                          self.width, self.height)
-        shape = (self.batch,) + encode(self.name, nothing, 0, self.window_us, self.bins).shape[1:]
-        return shape[:2] + self.canvas if self.canvas else shape
+        return (self.batch,) + encode(self.name, nothing, 0, self.window_us, self.bins).shape[1:]
 
     def window_end_us(self, step: int) -> int:
         return self.start_us + self.window_us + step * self.step_us
@@ -130,30 +142,36 @@ class EventStream:
         """The stream feeds the model's first input that is not a recurrent state; its frame shape binds the
         symbolic dims of every input."""
         fed = stream_input([i.name for i in model.inputs], model.outputs)
-        spec, shape = next(i for i in model.inputs if i.name == fed), self.frame_shape()
-        channels = spec.shape[1] if len(spec.shape) == 4 else None
+        spec, shape = next(i for i in model.inputs if i.name == fed), self._encoded_shape()
+        dims = tuple(spec.shape) if len(spec.shape) == 4 else (None,) * 4
+        # an (N, H, W, C) input (tf2onnx's layout): its second dim is not the encoding's channels, and its last is
+        # or its middle two are the sensor's height and width
+        self.channels_last = (isinstance(dims[1], int) and dims[1] != shape[1]
+                              and (dims[3] == shape[1] or tuple(dims[1:3]) == shape[2:]))
+        channels, size = (dims[3], dims[1:3]) if self.channels_last else (dims[1], dims[2:])
         if isinstance(channels, int) and channels != shape[1]:
             fits = "count (2 channels: the polarities)" if channels == 2 else f"voxel:{channels}"
             raise StreamError(f"input '{spec.name}' takes {channels} channels; --encoding {self.encoding} gives "
                               f"{shape[1]}: try --encoding {fits}")
-        size = tuple(spec.shape[2:]) if len(spec.shape) == 4 else ()
-        if len(size) == 2 and all(isinstance(d, int) for d in size) and size != shape[2:] and self.canvas is None:
+        self.canvas, self._canvas_slices, self._placed_buffers = None, WHOLE, None
+        if all(isinstance(d, int) for d in size) and size != shape[2:]:
             if not self.fit:
                 raise StreamError(f"input '{spec.name}' takes {size[0]}x{size[1]} (height x width); {self.source} is "
                                   f"{shape[2]}x{shape[3]}: pass --fit to centre its windows on {size[0]}x{size[1]} "
                                   "(cropped where larger, zero-padded where smaller), or export the model with a "
                                   "dynamic height and width")
             self.canvas, self._canvas_slices = size, _centred(shape[2:], size)
-            shape = shape[:2] + size
-        return {spec.name: shape}
+        return {spec.name: self.frame_shape()}
 
-    def fitted(self) -> dict:
-        """The reports' record of a fit: the sensor's height and width and the model's ({} if none)."""
-        return dict(fitted_from=[self.height, self.width], fitted_to=list(self.canvas)) if self.canvas else {}
+    def placement(self) -> dict:
+        """The reports' record of how the windows were placed for the model: a fit (the sensor's height and
+        width, the model's) and channels last, where either was needed ({} if neither)."""
+        fitted = dict(fitted_from=[self.height, self.width], fitted_to=list(self.canvas)) if self.canvas else {}
+        return {**fitted, **({"channels_last": True} if self.channels_last else {})}
 
     def json(self) -> dict:
         return dict(events=self.source, encoding=self.encoding, window_ms=self.window_ms, step_ms=self.step_ms,
-                    batch=self.batch, batch_offset_ms=self.offset_ms, **self.fitted())
+                    batch=self.batch, batch_offset_ms=self.offset_ms, **self.placement())
 
 
 def _centred(size: tuple[int, int], canvas: tuple[int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:

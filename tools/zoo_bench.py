@@ -50,21 +50,20 @@ def _encoding(name: str, voxel: str) -> str:
 
 
 def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-               crop, batch: int = 1) -> tuple[dict, str]:
-    """The profile report of `steps` incremental steps of the model at `path` (cropped to `crop`, if given)
-    on a batch of `batch` streams, and the input's description ("voxel:5 5x128x128", "count 8x2x128x128")."""
-    stream = EventStream(events, encoding, 50.0, 1.0, steps, batch)
+               batch: int = 1) -> tuple[dict, str]:
+    """The profile report of `steps` incremental steps of the model at `path` (the stream's windows centred on
+    its size, where it was exported at another) on a batch of `batch` streams, and the input's description
+    ("voxel:5 5x128x128", "count 8x2x128x128")."""
+    stream = EventStream(events, encoding, 50.0, 1.0, steps, batch, fit=True)
     model = stream.model_for(load_model(path))
     shapes = stream.shapes_for(model)
-    if crop:
-        shapes = {name: shape[:2] + tuple(crop) for name, shape in shapes.items()}
     session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None)
     name = session.inputs[0]
     last = {}
 
     def frames():
         for x in stream.frames():
-            last[name] = x[..., : shapes[name][2], : shapes[name][3]]
+            last[name] = x
             yield dict(last)
 
     report = profile_stream(session, frames())
@@ -76,8 +75,8 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
 
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-              crop, batch: int = 1) -> dict:
-    report, described = run_report(path, events, encoding, steps, threshold, device, crop, batch)
+              batch: int = 1) -> dict:
+    report, described = run_report(path, events, encoding, steps, threshold, device, batch)
     totals, error = report["totals"], report["error"]
     return dict(network=label, executor=report["executor"], input=described, batch=batch,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
@@ -189,7 +188,7 @@ def main(argv=None) -> int:
                   f"{args.threshold}, refresh 100; CPU {platform.processor() or platform.machine()}, {card}; "
                   f"{datetime.date.today()}")
         for label, path, encoding in cases:
-            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, crop, args.batch))
+            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, args.batch))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
             text = write(rows, Path(args.out), header)  # after every network: a run cut short keeps its rows
