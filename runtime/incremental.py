@@ -107,7 +107,12 @@ class IncrementalSession:
         self.state_map = dict(find_state_pairs(self.graph) if state_map is None else state_map)
         for s_in, s_out in self.state_map.items():
             if s_in not in self.graph.inputs or s_out not in self.graph.outputs:
-                raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input and a graph output")
+                raise GraphError(f"state map {s_in} -> {s_out}: needs a graph input (one of {self.graph.inputs}) and a "
+                                 f"graph output (one of {self.graph.outputs})")
+            shapes = [list(self.graph.values[name].shape) for name in (s_in, s_out)]
+            if shapes[0] != shapes[1]:
+                raise GraphError(f"state map {s_in} -> {s_out}: the output fed back must have the input's shape "
+                                 f"{shapes[0]}, not {shapes[1]}")
         if state_threshold is not None:
             self.sparsifiers += insert_state_sparsifiers(self.graph, self.state_map, state_threshold, gate, budget)
         self.inputs = [n for n in self.graph.inputs if n not in self.state_map]

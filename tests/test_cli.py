@@ -499,3 +499,35 @@ def test_a_channels_last_model_takes_the_stream_transposed(tmp_path):
     assert np.mean(report["skipped_fraction"][1:]) > 0.3  # (the first step is dense)
     out = evconv("compare", path, "--events", "synthetic", "--encoding", "voxel:5", "--steps", "2")
     assert "input 'x' takes 2 channels; --encoding voxel:5 gives 5: try --encoding count" in out.stderr
+
+
+def test_a_state_its_names_do_not_pair_is_declared_with_state(tmp_path):
+    """The bundled recurrent model as torch names an export without names (state input 'onnx::Concat_1',
+    output '42'): the stream run names the unpaired input and the output of its shape; --state pairs them and
+    the run is exact at t_p 0; a pair of the wrong shape or an unknown output is refused by name."""
+    import onnx
+
+    from evconv.tools.default_model import build_default_model
+
+    model, renamed = build_default_model(), {"state": "onnx::Concat_1", "state_out": "42"}
+    for node in model.graph.node:
+        node.input[:] = [renamed.get(i, i) for i in node.input]
+        node.output[:] = [renamed.get(o, o) for o in node.output]
+    for value in list(model.graph.input) + list(model.graph.output) + list(model.graph.value_info):
+        value.name = renamed.get(value.name, value.name)
+    path = tmp_path / "unnamed.onnx"
+    onnx.save(model, path)
+    common = ("--events", "synthetic", "--steps", "3", "--threshold", "0")
+    out = evconv("profile", path, *common)
+    assert out.returncode != 0 and len(out.stderr.strip().splitlines()) == 1
+    assert ("the stream feeds input 'voxel'; the model's other input(s) ['onnx::Concat_1'] are not recurrent "
+            "states" in out.stderr and "--state INPUT=OUTPUT" in out.stderr
+            and "outputs shaped as 'onnx::Concat_1': ['42']" in out.stderr)
+    out = evconv("compare", path, *common, "--state", "onnx::Concat_1=42", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["worst_rel_l2"] <= 1e-5
+    out = evconv("compare", path, *common, "--state", "onnx::Concat_1=image")
+    assert "the output fed back must have the input's shape [1, 16, 96, 128], not [1, 1, 96, 128]" in out.stderr
+    out = evconv("compare", path, *common, "--state", "onnx::Concat_1=43")
+    assert "a graph output (one of ['image', '42'])" in out.stderr
+    assert "is not INPUT=OUTPUT" in evconv("compare", path, *common, "--state", "onnx::Concat_1").stderr

@@ -17,7 +17,7 @@ import evconv as ev
 from ..calibration import calibrate, conv_skipped_fraction, load_calibration
 from ..executors import resolve_device
 from ..errors import EvconvError, FeedError, GraphError, ShapeError, SymbolicDimsError
-from ..incremental import IncrementalSession
+from ..incremental import IncrementalSession, find_state_pairs
 from ..inspection import inspect_report
 from ..validation import random_walk, stream_report
 
@@ -112,10 +112,25 @@ def _layer_thresholds(items: list[str] | None) -> dict[str, float]:
     return thresholds
 
 
+def _declared_states(args) -> dict[str, str]:
+    pairs = {}
+    for item in getattr(args, "state", None) or []:
+        name, sep, output = item.partition("=")
+        if not (sep and name and output):
+            raise GraphError(f"--state '{item}' is not INPUT=OUTPUT; e.g. --state h0=h0_out")
+        pairs[name] = output
+    return pairs
+
+
 def _session(args, model, shapes, **overrides) -> IncrementalSession:
     """On a GPU: the Triton executor, refreshed by the torch dense executor (checked against onnxruntime by
-    compare and profile). A calibration file sets the gate and the thresholds."""
+    compare and profile). A calibration file sets the gate and the thresholds; --state adds state pairs to
+    those the names give."""
     args.device = resolve_device(getattr(args, "device", "cpu"))
+    declared = _declared_states(args)
+    if declared:
+        overrides = dict(state_map={**find_state_pairs(model.bind(model.input_shapes(shapes))), **declared},
+                         **overrides)
     thresholds = _layer_thresholds(args.layer_threshold)
     if getattr(args, "calibration", None):
         calibration = load_calibration(args.calibration)
@@ -140,7 +155,7 @@ def _incremental_report(args, model, shapes) -> dict:
     else:
         stream = _stream(args)
         model = stream.model_for(model)
-        session = _session(args, model, {**stream.shapes_for(model), **shapes})
+        session = _fed_by_stream(_session(args, model, {**stream.shapes_for(model, _declared_states(args)), **shapes}))
         frames = ({session.inputs[0]: x} for x in stream.frames())
         placement = stream.placement()
     progress, advance = _progress(args.steps)
@@ -197,8 +212,22 @@ def _progress(total: int | None):
 def _stream_session(args):
     stream = _stream(args)
     model = stream.model_for(_supported(_load(args)))
-    session = _session(args, model, {**stream.shapes_for(model), **_parse_shapes(args.shape)})
-    return model, stream, session
+    session = _session(args, model, {**stream.shapes_for(model, _declared_states(args)), **_parse_shapes(args.shape)})
+    return model, stream, _fed_by_stream(session)
+
+
+def _fed_by_stream(session: IncrementalSession) -> IncrementalSession:
+    """The stream feeds one input; any other must be a recurrent state (else: which, and how to say so)."""
+    fed, *others = session.inputs
+    if others:
+        shape = {name: session.graph.values[name].shape for name in others}
+        alike = {name: [o for o in session.graph.outputs if session.graph.values[o].shape == shape[name]]
+                 for name in others}
+        raise GraphError(f"the stream feeds input '{fed}'; the model's other input(s) {others} are not recurrent "
+                         "states by their names (no output shares the name's stem and shape): declare each with "
+                         "--state INPUT=OUTPUT, the output fed back to it ("
+                         + "; ".join(f"outputs shaped as '{n}': {alike[n] or 'none'}" for n in others) + ")")
+    return session
 
 
 def _profile_report(args) -> dict:
@@ -339,7 +368,7 @@ def cmd_calibrate(args, console) -> int:
     the result checked on --check (another recording), if given."""
     _out_folder(args.out)
     model, stream, _ = _stream_session(args)
-    fed = stream.shapes_for(model)
+    fed = stream.shapes_for(model, _declared_states(args))
     shapes, first = {**fed, **_parse_shapes(args.shape)}, next(iter(fed))
 
     def make_session(threshold, thresholds):
@@ -353,7 +382,9 @@ def cmd_calibrate(args, console) -> int:
         result = calibrate(make_session, frames, args.budget, on_candidate=advance)
     report = dict(model=model.source, **stream.json(), gate=args.gate, refresh=args.refresh, **result)
     if args.check:
-        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms)
+        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms,
+                            args.fit)
+        check.shapes_for(model, _declared_states(args))  # (fitted, laid out as the model takes it)
         session = make_session(result["threshold"], result["thresholds"])
         checked = stream_report(session, ({first: x} for x in check.frames()))
         report["check"] = dict(events=args.check, skipped=conv_skipped_fraction(session),
@@ -437,6 +468,9 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
                    help="voxel[:B] (B time bins), voxel_aligned[:B] (its bins on an absolute time grid: "
                         "sparse increments), count, timestamp or frame (default voxel:5)")
+    p.add_argument("--state", action="append", metavar="INPUT=OUTPUT",
+                   help="a recurrent state whose names do not pair it: the graph output fed back as that graph "
+                        "input each step (repeatable; default: found by name stem and shape, as h0 -> h0_out)")
     p.add_argument("--fit", action="store_true",
                    help="a model of another fixed height and width: centre the windows on its size, cropped where "
                         "the sensor is larger, zero-padded where it is smaller (default: refuse, naming both sizes)")

@@ -138,10 +138,10 @@ class EventStream:
         """The model taking this stream's batch (OnnxModel.rebatched), itself for a batch of 1."""
         return model.rebatched(self.batch) if self.batch > 1 else model
 
-    def shapes_for(self, model) -> dict:
-        """The stream feeds the model's first input that is not a recurrent state; its frame shape binds the
-        symbolic dims of every input."""
-        fed = stream_input([i.name for i in model.inputs], model.outputs)
+    def shapes_for(self, model, states=()) -> dict:
+        """The stream feeds the model's first input that is not a recurrent state (by name, or among `states`);
+        its frame shape binds the symbolic dims of every input."""
+        fed = stream_input([i.name for i in model.inputs if i.name not in states], model.outputs)
         spec, shape = next(i for i in model.inputs if i.name == fed), self._encoded_shape()
         dims = tuple(spec.shape) if len(spec.shape) == 4 else (None,) * 4
         # an (N, H, W, C) input (tf2onnx's layout): its second dim is not the encoding's channels, and its last is
