@@ -110,6 +110,28 @@ def test_symbolic_dims_error_gets_a_copy_pasteable_shape_hint(tmp_path):
     assert evconv("compare", str(path), "--shape", "in0=1x3x128x128").returncode == 0  # the hint, pasted, works
 
 
+def test_a_state_of_its_own_symbolic_dims_is_given_by_shape_not_by_events(tmp_path):
+    """A recurrent model whose state input names its dims apart from the event input's: with --events the
+    hint offers --shape alone (the recording sizes only the event input's dims), and the shape given runs."""
+    import onnx
+
+    from evconv.tools.default_model import build_default_model
+
+    model = build_default_model()
+    del model.graph.value_info[:]
+    for value, names in zip(list(model.graph.input) + list(model.graph.output),
+                            [("H", "W"), ("sh", "sw"), ("H", "W"), ("sh", "sw")]):
+        dims = value.type.tensor_type.shape.dim
+        dims[2].dim_param, dims[3].dim_param = names
+    path = tmp_path / "state_dims.onnx"
+    onnx.save(model, path)
+    common = ("--events", "synthetic", "--steps", "2")
+    out = evconv("compare", path, *common)
+    assert "input 'state' has symbolic dims [1, 16, sh, sw]" in out.stderr and "--events FILE" not in out.stderr
+    assert "e.g. --shape state=1x16x128x128" in out.stderr
+    assert evconv("compare", path, *common, "--shape", "state=1x16x96x128").returncode == 0  # (the scene's size)
+
+
 def test_compare_incremental_on_synthetic_events_json():
     out = evconv("compare", "--events", "synthetic", "--steps", "4", "--threshold", "0", "--refresh", "100", "--json")
     assert out.returncode == 0, out.stderr

@@ -584,16 +584,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _shape_hint(name: str, shape) -> str:
-    """A --shape that can be pasted: the model's static dims, 128 for each symbolic one."""
+def _shape_hint(name: str, shape, events: bool = False) -> str:
+    """A --shape that can be pasted: the model's static dims, 128 for each symbolic one; without a recording,
+    --events too (it sizes the dims the event input names)."""
     example = "x".join(str(d) if isinstance(d, int) and d > 0 else "128" for d in shape)
-    return f", e.g. --shape {name}={example} (or --events FILE, which sizes it from the recording)"
+    return f", e.g. --shape {name}={example}" + ("" if events else " (or --events FILE, which sizes it from the recording)")
 
 
-def _hint(exc: EvconvError) -> str:
+def _hint(exc: EvconvError, args) -> str:
     """What to type, for errors whose fix is a CLI option."""
     if isinstance(exc, SymbolicDimsError):
-        return _shape_hint(exc.name, exc.shape)
+        return _shape_hint(exc.name, exc.shape, getattr(args, "events", None) is not None)
     return ""
 
 
@@ -609,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = COMMANDS[args.command](args, console)
     except EvconvError as exc:
-        print(f"evconv: error: {exc}{_hint(exc)}", file=sys.stderr)
+        print(f"evconv: error: {exc}{_hint(exc, args)}", file=sys.stderr)
         return 2
     notes = [f"input '{name}' has a symbolic batch dim {dim}, bound to 1 (--shape sets it)"
              for name, dim in getattr(getattr(args, "loaded_model", None), "batch_defaults", {}).items()]
