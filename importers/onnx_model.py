@@ -105,9 +105,9 @@ class OnnxModel:
             dims = value.type.tensor_type.shape.dim
             if value.name not in {i.name for i in self.inputs} or len(dims) < 2:
                 continue
-            if dims[0].HasField("dim_value") and dims[0].dim_value != 1:
-                raise ShapeError(f"input '{value.name}' fixes its batch to {dims[0].dim_value}; only a batch of 1 "
-                                 f"or a symbolic one can become {batch}")
+            if dims[0].HasField("dim_value") and dims[0].dim_value not in (1, batch):
+                raise ShapeError(f"input '{value.name}' fixes its batch to {dims[0].dim_value}; only a batch of 1, "
+                                 f"of {batch} or a symbolic one can become {batch}")
             dims[0].Clear()
             dims[0].dim_value = batch
         model = OnnxModel(proto, f"{self.source} (batch {batch})")

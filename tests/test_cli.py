@@ -553,3 +553,17 @@ def test_a_state_its_names_do_not_pair_is_declared_with_state(tmp_path):
     out = evconv("compare", path, *common, "--state", "onnx::Concat_1=43")
     assert "a graph output (one of ['image', '42'])" in out.stderr
     assert "is not INPUT=OUTPUT" in evconv("compare", path, *common, "--state", "onnx::Concat_1").stderr
+
+
+def test_a_model_of_a_fixed_batch_asks_for_that_many_streams(tmp_path):
+    """A conv exported with a batch of 4: one stream is refused naming --batch 4, and --batch 4 runs (the
+    model already takes 4), exactly at t_p 0."""
+    weight = np.random.default_rng(5).standard_normal((4, 2, 3, 3)).astype(np.float32)
+    path = tmp_path / "batch4.onnx"
+    path.write_bytes(one_node_model("Conv", [(4, 2, 96, 128), weight], {"pads": [1, 1, 1, 1]}).SerializeToString())
+    common = ("--events", "synthetic", "--encoding", "count", "--steps", "3", "--threshold", "0")
+    out = evconv("compare", path, *common)
+    assert "input 'in0' takes a batch of 4; the stream gives 1: pass --batch 4" in out.stderr
+    out = evconv("compare", path, *common, "--batch", "4", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["worst_rel_l2"] <= 1e-5

@@ -125,6 +125,7 @@ def test_bound_shape_contradicting_a_static_dim():
 def test_rebatching_refuses_a_fixed_batch_and_a_graph_that_fixes_it_inside():
     with pytest.raises(errors.ShapeError, match="input 'in0' fixes its batch to 3"):
         ev.load_model(one_node_model("Relu", [(3, 4, 5, 5)])).rebatched(2)
+    assert ev.load_model(one_node_model("Relu", [(3, 4, 5, 5)])).rebatched(3).inputs[0].shape == (3, 4, 5, 5)
     with pytest.raises(errors.ShapeError, match="batch 0: a number of streams"):
         ev.load_model(one_node_model("Relu", [(1, 4, 5, 5)])).rebatched(0)
     flattened = one_node_model("Reshape", [(1, 4, 5, 5), np.array([1, -1], np.int64)])  # mixes the rows

@@ -153,6 +153,9 @@ class EventStream:
             fits = "count (2 channels: the polarities)" if channels == 2 else f"voxel:{channels}"
             raise StreamError(f"input '{spec.name}' takes {channels} channels; --encoding {self.encoding} gives "
                               f"{shape[1]}: try --encoding {fits}")
+        if isinstance(dims[0], int) and dims[0] != self.batch:
+            raise StreamError(f"input '{spec.name}' takes a batch of {dims[0]}; the stream gives {self.batch}: pass "
+                              f"--batch {dims[0]} ({dims[0]} streams of the recording, one a batch row)")
         self.canvas, self._canvas_slices, self._placed_buffers = None, WHOLE, None
         if all(isinstance(d, int) for d in size) and size != shape[2:]:
             if not self.fit:
