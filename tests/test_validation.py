@@ -21,6 +21,10 @@ def test_flow_error_is_the_mean_endpoint_error():
     ours[:, 1] = 0.5  # 0.5 px off vertically everywhere
     measures = task_error(ours, reference)
     assert np.isclose(measures["epe_px"], 0.5) and np.isclose(measures["relative_epe"], 0.25)
+    last = task_error(np.moveaxis(ours, 1, 3), np.moveaxis(reference, 1, 3))  # channels last, as tf2onnx's
+    assert last == measures
+    rows = np.concatenate([reference, reference + np.float32([[[[0.0]], [[1.0]]]])])  # a batch: row 2 off by 1 px
+    assert np.isclose(task_error(rows, np.concatenate([reference] * 2))["epe_px"], 0.5)
 
 
 def test_image_error_is_psnr_over_the_references_range():
