@@ -567,3 +567,24 @@ def test_a_model_of_a_fixed_batch_asks_for_that_many_streams(tmp_path):
     out = evconv("compare", path, *common, "--batch", "4", "--json")
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["worst_rel_l2"] <= 1e-5
+
+
+def test_a_model_of_integer_counts_takes_the_count_stream(tmp_path):
+    """An int32 count input cast to float before its conv (an export that keeps the sensor's counts whole):
+    compare feeds the count windows as int32, exactly at t_p 0 and skipping."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.random.default_rng(6).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Cast", ["x"], ["xf"], to=TensorProto.FLOAT),
+         helper.make_node("Conv", ["xf", "w"], ["y"], pads=[1, 1, 1, 1])], "counts",
+        [helper.make_tensor_value_info("x", TensorProto.INT32, [1, 2, 96, 128])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
+    path = tmp_path / "counts.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    out = evconv("compare", path, "--events", "synthetic", "--encoding", "count", "--steps", "4", "--threshold", "0",
+                 "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["worst_rel_l2"] <= 1e-5 and np.mean(report["skipped_fraction"][1:]) > 0.3

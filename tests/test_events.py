@@ -347,3 +347,42 @@ def test_a_channels_last_input_takes_each_window_transposed_and_fitted(tmp_path)
     assert stream.steps_done == 4 and np.abs(cx).sum() > 0
     onnx.save(one_node_model("Relu", [(1, 2, 96, 128)]), path)
     assert stream.shapes_for(load_model(str(path))) == {"in0": (1, 2, 96, 128)} and stream.placement() == {}
+
+
+def test_an_integer_input_takes_whole_counts_and_refuses_what_its_type_cannot_hold(tmp_path):
+    """An input of uint8 counts: the count windows go in as uint8 (their increments stay float32), a voxel
+    grid's fractions are refused, and a window holding a count past 255 is refused naming it."""
+    import onnx
+
+    from evconv.importers import load_model
+    from evconv.tools.streams import EventStream
+
+    from .helpers import one_node_model
+
+    def uint8_model(channels):
+        path = tmp_path / f"counts_{channels}.onnx"
+        model = one_node_model("Cast", [(1, channels, 96, 128)], {"to": onnx.TensorProto.FLOAT})
+        model.graph.input[0].type.tensor_type.elem_type = onnx.TensorProto.UINT8
+        onnx.save(model, path)
+        return load_model(str(path))
+
+    with pytest.raises(StreamError, match="input 'in0' takes uint8 values; --encoding voxel:5 gives fractions: "
+                                          "try --encoding count"):
+        EventStream("synthetic", "voxel:5", 50.0, 1.0, 2).shapes_for(uint8_model(5))
+    counts = uint8_model(2)
+    stream, plain = (EventStream("synthetic", "count", 50.0, 1.0, 3) for _ in range(2))
+    stream.shapes_for(counts)
+    for (x, inc), (px, pinc) in zip(stream.windows(), plain.windows()):
+        assert x.dtype == np.uint8 and inc.dtype == np.float32
+        np.testing.assert_array_equal(x, px)
+        np.testing.assert_array_equal(inc, pinc)
+    assert px.max() > 0
+    n = 300  # events at one pixel within a millisecond: a count of 300
+    busy = tmp_path / "busy.npz"
+    np.savez(busy, t=np.arange(n, dtype=np.int64), x=np.zeros(n, np.uint16), y=np.zeros(n, np.uint16),
+             p=np.ones(n, np.uint8), width=128, height=96)
+    stream = EventStream(str(busy), "count", 1.0, 1.0, 1)
+    stream.shapes_for(counts)
+    with pytest.raises(StreamError, match="window 0 holds counts of 0 to 300, outside the input's uint8 "
+                                          r"\(0 to 255\): a shorter --window"):
+        list(stream.windows())

@@ -57,6 +57,7 @@ class EventStream:
         self.steps_done = 0  # windows the last pass over the recording gave
         self.canvas: tuple[int, int] | None = None  # (height, width) the windows are fitted to
         self.channels_last = False  # the model takes (N, H, W, C) windows
+        self.integers: np.dtype | None = None  # the integer type of an input of counts
         self._canvas_slices, self._placed_buffers = WHOLE, None
         if self.source == SYNTHETIC:
             self._whole = synthetic_events()
@@ -86,11 +87,18 @@ class EventStream:
             yield self._placed(windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows)))
 
     def _placed(self, pair: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """A window pair as the model takes it: centred on its canvas (fit), its channels last (an NHWC input)."""
-        if self.canvas is None and not self.channels_last:
+        """A window pair as the model takes it: centred on its canvas (fit), its channels last (an NHWC input),
+        the window in the input's integer type (whole counts; the increment stays float32)."""
+        if self.canvas is None and not self.channels_last and self.integers is None:
             return pair
+        if self.integers is not None:
+            info, window = np.iinfo(self.integers), pair[0]
+            if window.min() < info.min or window.max() > info.max:
+                raise StreamError(f"window {self.steps_done - 1} holds counts of {window.min():g} to {window.max():g}, "
+                                  f"outside the input's {self.integers} ({info.min} to {info.max}): a shorter --window")
         if self._placed_buffers is None:
-            self._placed_buffers = tuple(np.zeros(self.frame_shape(), a.dtype) for a in pair)
+            self._placed_buffers = (np.zeros(self.frame_shape(), self.integers or pair[0].dtype),
+                                    np.zeros(self.frame_shape(), pair[1].dtype))
         source, destination = self._canvas_slices
         for window, out in zip(pair, self._placed_buffers):  # (a padding stays zero: each step fills the same region)
             nchw = out.transpose(0, 3, 1, 2) if self.channels_last else out
@@ -156,6 +164,10 @@ class EventStream:
         if isinstance(dims[0], int) and dims[0] != self.batch:
             raise StreamError(f"input '{spec.name}' takes a batch of {dims[0]}; the stream gives {self.batch}: pass "
                               f"--batch {dims[0]} ({dims[0]} streams of the recording, one a batch row)")
+        self.integers = spec.dtype if np.issubdtype(spec.dtype, np.integer) else None
+        if self.integers is not None and self.name != "count":
+            raise StreamError(f"input '{spec.name}' takes {spec.dtype} values; --encoding {self.encoding} gives "
+                              "fractions: try --encoding count (whole event counts)")
         self.canvas, self._canvas_slices, self._placed_buffers = None, WHOLE, None
         if all(isinstance(d, int) for d in size) and size != shape[2:]:
             if not self.fit:
