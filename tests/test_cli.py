@@ -588,3 +588,33 @@ def test_a_model_of_integer_counts_takes_the_count_stream(tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     assert report["worst_rel_l2"] <= 1e-5 and np.mean(report["skipped_fraction"][1:]) > 0.3
+
+
+def test_run_feeds_a_uint8_count_input_its_wrapped_increments_exactly(tmp_path):
+    """evconv run (which feeds the stream's own increments) on a uint8 count input cast to float before a
+    conv: every step equals onnxruntime on that step's window at t_p 0, though the counts fall as well as
+    rise (uint8 increments wrap, and the engine's uint8 accumulators undo it)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from evconv.session import onnxruntime_session
+    from evconv.importers import load_model
+    from evconv.tools.streams import EventStream
+
+    weight = numpy_helper.from_array(np.random.default_rng(7).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Cast", ["x"], ["xf"], to=TensorProto.FLOAT),
+         helper.make_node("Conv", ["xf", "w"], ["y"], pads=[1, 1, 1, 1])], "counts",
+        [helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 2, 96, 128])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
+    path = tmp_path / "uint8.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    out = evconv("run", path, "--events", "synthetic", "--encoding", "count", "--steps", "5", "--threshold", "0",
+                 "--out", tmp_path / "out.npz")
+    assert out.returncode == 0, out.stderr
+    ys = np.load(tmp_path / "out.npz")["y"]
+    reference = onnxruntime_session(load_model(str(path)))
+    stream = EventStream("synthetic", "count", 50.0, 1.0, 5)
+    for y, x in zip(ys, stream.frames()):
+        want = reference.run(None, {"x": x.astype(np.uint8)})[0]
+        assert np.linalg.norm(y - want) <= 1e-5 * np.linalg.norm(want)

@@ -350,8 +350,9 @@ def test_a_channels_last_input_takes_each_window_transposed_and_fitted(tmp_path)
 
 
 def test_an_integer_input_takes_whole_counts_and_refuses_what_its_type_cannot_hold(tmp_path):
-    """An input of uint8 counts: the count windows go in as uint8 (their increments stay float32), a voxel
-    grid's fractions are refused, and a window holding a count past 255 is refused naming it."""
+    """An input of uint8 counts: the count windows and their increments go in as uint8 (an increment as the
+    type's own difference, wrapped), a voxel grid's fractions are refused, and a window holding a count
+    past 255 is refused naming it."""
     import onnx
 
     from evconv.importers import load_model
@@ -372,11 +373,13 @@ def test_an_integer_input_takes_whole_counts_and_refuses_what_its_type_cannot_ho
     counts = uint8_model(2)
     stream, plain = (EventStream("synthetic", "count", 50.0, 1.0, 3) for _ in range(2))
     stream.shapes_for(counts)
+    previous = np.zeros((1, 2, 96, 128), np.uint8)
     for (x, inc), (px, pinc) in zip(stream.windows(), plain.windows()):
-        assert x.dtype == np.uint8 and inc.dtype == np.float32
+        assert x.dtype == inc.dtype == np.uint8
         np.testing.assert_array_equal(x, px)
-        np.testing.assert_array_equal(inc, pinc)
-    assert px.max() > 0
+        np.testing.assert_array_equal(inc, x - previous)  # (uint8 differences wrap)
+        previous = x.copy()
+    assert px.max() > 0 and (pinc < 0).any()
     n = 300  # events at one pixel within a millisecond: a count of 300
     busy = tmp_path / "busy.npz"
     np.savez(busy, t=np.arange(n, dtype=np.int64), x=np.zeros(n, np.uint16), y=np.zeros(n, np.uint16),

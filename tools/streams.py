@@ -88,7 +88,8 @@ class EventStream:
 
     def _placed(self, pair: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """A window pair as the model takes it: centred on its canvas (fit), its channels last (an NHWC input),
-        the window in the input's integer type (whole counts; the increment stays float32)."""
+        in the input's integer type (whole counts; the increment wraps as the type's own differences do, which
+        the engine's integer accumulators undo)."""
         if self.canvas is None and not self.channels_last and self.integers is None:
             return pair
         if self.integers is not None:
@@ -96,9 +97,9 @@ class EventStream:
             if window.min() < info.min or window.max() > info.max:
                 raise StreamError(f"window {self.steps_done - 1} holds counts of {window.min():g} to {window.max():g}, "
                                   f"outside the input's {self.integers} ({info.min} to {info.max}): a shorter --window")
+            pair = tuple(a.astype(np.int64) for a in pair)  # (int64 to the type wraps; a float would not)
         if self._placed_buffers is None:
-            self._placed_buffers = (np.zeros(self.frame_shape(), self.integers or pair[0].dtype),
-                                    np.zeros(self.frame_shape(), pair[1].dtype))
+            self._placed_buffers = tuple(np.zeros(self.frame_shape(), self.integers or a.dtype) for a in pair)
         source, destination = self._canvas_slices
         for window, out in zip(pair, self._placed_buffers):  # (a padding stays zero: each step fills the same region)
             nchw = out.transpose(0, 3, 1, 2) if self.channels_last else out
