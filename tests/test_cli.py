@@ -597,8 +597,8 @@ def test_run_feeds_a_uint8_count_input_its_wrapped_increments_exactly(tmp_path):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    from evconv.session import onnxruntime_session
     from evconv.importers import load_model
+    from evconv.session import onnxruntime_session
     from evconv.tools.streams import EventStream
 
     weight = numpy_helper.from_array(np.random.default_rng(7).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
