@@ -618,3 +618,25 @@ def test_run_feeds_a_uint8_count_input_its_wrapped_increments_exactly(tmp_path):
     for y, x in zip(ys, stream.frames()):
         want = reference.run(None, {"x": x.astype(np.uint8)})[0]
         assert np.linalg.norm(y - want) <= 1e-5 * np.linalg.norm(want)
+
+
+def test_run_writes_a_channels_last_image_output_as_pictures(tmp_path):
+    """An image output laid out channels last (1 x H x W x 1, a Transpose after the last conv): evconv run
+    --images writes one H x W picture of it per step."""
+    import matplotlib.pyplot as plt
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.random.default_rng(8).standard_normal((1, 2, 3, 3)).astype(np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]),
+         helper.make_node("Transpose", ["y"], ["image"], perm=[0, 2, 3, 1])], "nhwc_out",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 96, 128])],
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 96, 128, 1])], [weight])
+    path = tmp_path / "nhwc_out.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    out = evconv("run", path, "--events", "synthetic", "--encoding", "count", "--steps", "3", "--out",
+                 tmp_path / "out.npz", "--images", tmp_path / "frames", "--json")
+    assert out.returncode == 0, out.stderr
+    pictures = json.loads(out.stdout)["images"]
+    assert len(pictures) == 3 and plt.imread(pictures[0]).shape[:2] == (96, 128)

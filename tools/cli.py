@@ -333,7 +333,8 @@ def cmd_run(args, console) -> int:
     names = [n for n in session.graph.outputs if args.states or n not in states]
     shown = [n for n in names if n not in states and image_like(session.graph.values[n].shape)]
     if args.images and not shown:
-        raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W): {session.graph.outputs}")
+        raise EvconvError(f"--images: no output is an image (1 x 1-3 x H x W, or 1 x H x W x 1-3): "
+                          f"{session.graph.outputs}")
     collected: dict[str, list] = {name: [] for name in names}
     progress, advance = _progress(args.steps)
     with progress:
