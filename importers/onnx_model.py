@@ -326,6 +326,9 @@ def _read(source, name) -> onnx.ModelProto:
             raise ModelLoadError(f"{name}: no such file")
     try:
         proto = onnx.load_model_from_string(source) if isinstance(source, bytes) else onnx.load(str(source))
+    except onnx.checker.ValidationError as exc:  # (where an initializer's external data file is not)
+        raise ModelLoadError(f"{name}: its weights are stored outside it and cannot be read: {_first_line(exc)}; "
+                             "keep the data file(s) beside the .onnx file, as exported") from None
     except (DecodeError, RuntimeError, ValueError, OSError) as exc:
         raise ModelLoadError(f"{name}: not a readable ONNX model (truncated or another format): {_first_line(exc)}") from None
     if not proto.HasField("graph") or not proto.graph.node:

@@ -59,6 +59,32 @@ def _relu(tmp):
     return _write(tmp / "relu.onnx", one_node_model("Relu", [(1, 3, 4, 4)]).SerializeToString())
 
 
+def _fixed(tmp, shape, dtype=TensorProto.FLOAT):
+    """A Relu model of a fixed input shape and type (the synthetic scene is 1 x C x 96 x 128)."""
+    model = one_node_model("Relu", [shape])
+    model.graph.input[0].type.tensor_type.elem_type = dtype
+    return _write(tmp / "fixed.onnx", model.SerializeToString())
+
+
+def _external_data_lost(tmp):
+    import onnx
+
+    model = onnx.load(_conv(tmp))
+    onnx.save_model(model, str(tmp / "external.onnx"), save_as_external_data=True, location="external.data",
+                    size_threshold=0)
+    (tmp / "external.data").unlink()
+    return str(tmp / "external.onnx")
+
+
+def _unnamed_state(tmp):
+    """A state input whose name no output repeats (torch's names of an export without names)."""
+    x, h = (helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 2, 96, 128]) for n in ("x", "onnx::Add_1"))
+    graph = helper.make_graph([helper.make_node("Add", ["x", "onnx::Add_1"], ["7"])], "g", [x, h],
+                              [helper.make_tensor_value_info("7", TensorProto.FLOAT, [1, 2, 96, 128])])
+    return _write(tmp / "unnamed.onnx", helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+                  .SerializeToString())
+
+
 def _calibration(tmp):
     (tmp / "cal.json").write_text("{}")
     return str(tmp / "cal.json")
@@ -76,6 +102,7 @@ CORPUS = {
     "empty model": (lambda t: ["inspect", _write(t / "empty.onnx", b"")], "not an ONNX model, or truncated"),
     "garbage model": (lambda t: ["inspect", _write(t / "junk.onnx", b"\x00\xffjunk" * 40)], "not a readable ONNX model"),
     "truncated model": (lambda t: ["inspect", _cut(t, "models/firenet/firenet_1000.onnx", 5000)], "not a readable ONNX model"),
+    "external data lost": (lambda t: ["inspect", _external_data_lost(t)], "keep the data file(s) beside the .onnx"),
     "unsupported op": (lambda t: ["compare", _custom_op(t)], "node 'fancy'"),
     "weights as an input": (lambda t: ["compare", _conv(t, weights_as_input=True), "--shape", "x=1x2x8x8"],
                             "must be a constant"),
@@ -113,6 +140,15 @@ CORPUS = {
                        "cannot read as .h5 events"),
     "encoding for another model": (lambda t: ["profile", "--encoding", "count", *STREAM], "try --encoding voxel:5"),
     "channels of the model": (lambda t: ["profile", _conv(t), *STREAM], "try --encoding count"),
+    "channels of a channels-last model": (lambda t: ["profile", _fixed(t, (1, 96, 128, 2)), *STREAM],
+                                          "takes 2 channels; --encoding voxel:5 gives 5: try --encoding count"),
+    "size of the model": (lambda t: ["profile", _fixed(t, (1, 5, 64, 64)), *STREAM], "pass --fit"),
+    "batch of the model": (lambda t: ["profile", _fixed(t, (3, 5, 96, 128)), *STREAM], "pass --batch 3"),
+    "fractions for integer counts": (lambda t: ["profile", _fixed(t, (1, 5, 96, 128), TensorProto.INT32), *STREAM],
+                                     "takes int32 values; --encoding voxel:5 gives fractions"),
+    "state of no name pair": (lambda t: ["profile", _unnamed_state(t), "--encoding", "count", *STREAM],
+                              "declare each with --state INPUT=OUTPUT"),
+    "state syntax": (lambda t: ["profile", *STREAM, "--state", "h0"], "is not INPUT=OUTPUT"),
     # options
     "negative threshold": (lambda t: ["profile", "--threshold", "-1"], "--threshold"),
     "NaN threshold": (lambda t: ["compare", "--steps", "2", "--threshold", "nan"], "--threshold"),
