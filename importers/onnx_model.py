@@ -18,7 +18,8 @@ import onnx
 from google.protobuf.message import DecodeError
 from onnx import numpy_helper
 
-from ..errors import ModelLoadError, ShapeError, SymbolicDimsError, UndefinedValueError, UnsupportedOpError
+from ..errors import (ModelLoadError, ShapeError, ShapeInferenceError, SymbolicDimsError, UndefinedValueError,
+                      UnsupportedOpError)
 from ..ir import Graph, Node, Value, toposort
 from ..passes import fold_batchnorm, fold_constant, fuse_boolean_regions, fuse_quantize_pairs, fuse_swish, probe_shapes
 
@@ -127,7 +128,7 @@ class OnnxModel:
         try:
             inferred = onnx.shape_inference.infer_shapes(proto, strict_mode=True, data_prop=True)
         except (onnx.shape_inference.InferenceError, onnx.checker.ValidationError) as exc:
-            raise ShapeError(f"onnx shape inference failed with inputs {shapes}: {_first_line(exc)}") from None
+            raise ShapeInferenceError(f"onnx shape inference failed with inputs {shapes}: {_first_line(exc)}") from None
         types = {vi.name: (_dims(vi.type), _elem_dtype(vi.type)) for vi in
                  list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)
                  if vi.type.HasField("tensor_type")}

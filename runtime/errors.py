@@ -46,6 +46,10 @@ class ShapeError(EvconvError):
     """A shape is unknown after binding, or dims are left symbolic."""
 
 
+class ShapeInferenceError(ShapeError):
+    """onnx's shape inference refuses the model at the input shapes given (two branches that disagree)."""
+
+
 class SymbolicDimsError(ShapeError):
     """An input's shape has symbolic dims and no concrete shape was given for it."""
 

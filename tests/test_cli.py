@@ -640,3 +640,38 @@ def test_run_writes_a_channels_last_image_output_as_pictures(tmp_path):
     assert out.returncode == 0, out.stderr
     pictures = json.loads(out.stdout)["images"]
     assert len(pictures) == 3 and plt.imread(pictures[0]).shape[:2] == (96, 128)
+
+
+def test_a_downsampling_network_on_an_odd_sensor_is_fitted_to_a_shape_it_takes(tmp_path):
+    """A UNet step of dynamic size (a stride-2 conv, a stride-2 ConvTranspose, a Concat with its input) on a
+    75x95 recording: shape inference's refusal names the node and says what to give; --shape of a size it
+    takes alone names --fit; with --fit the windows are centred on it and the run is exact at t_p 0."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(9)
+    weights = [numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), n)
+               for n, s in (("down", (4, 2, 3, 3)), ("up", (4, 4, 2, 2)), ("out", (2, 6, 1, 1)))]
+    graph = helper.make_graph(
+        [helper.make_node("Conv", ["x", "down"], ["d"], strides=[2, 2], pads=[1, 1, 1, 1]),
+         helper.make_node("Relu", ["d"], ["dr"]),
+         helper.make_node("ConvTranspose", ["dr", "up"], ["u"], strides=[2, 2]),
+         helper.make_node("Concat", ["x", "u"], ["c"], name="skip", axis=1),
+         helper.make_node("Conv", ["c", "out"], ["y"])], "unet",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, "h", "w"])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], weights)
+    path = tmp_path / "unet.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    n = 20_000
+    events = tmp_path / "odd.npz"
+    np.savez(events, t=np.arange(0, 10 * n, 10, dtype=np.int64), x=(np.arange(n) * 7 % 95).astype(np.uint16),
+             y=(np.arange(n) * 3 % 75).astype(np.uint16), p=(np.arange(n) % 2).astype(np.uint8), width=95, height=75)
+    common = ("--events", events, "--encoding", "count", "--steps", "3", "--threshold", "0")
+    out = evconv("compare", path, *common)
+    assert "node name: skip" in out.stderr and "--shape INPUT=NxCxHxW of such a size with --fit" in out.stderr
+    out = evconv("compare", path, *common, "--shape", "x=1x2x80x96")
+    assert "takes 80x96 (height x width, as --shape gives it); " in out.stderr and "pass --fit" in out.stderr
+    out = evconv("compare", path, *common, "--shape", "x=1x2x80x96", "--fit", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["fitted_from"] == [75, 95] and report["fitted_to"] == [80, 96] and report["worst_rel_l2"] <= 1e-5

@@ -16,7 +16,7 @@ import evconv as ev
 
 from ..calibration import calibrate, conv_skipped_fraction, load_calibration
 from ..executors import resolve_device
-from ..errors import EvconvError, FeedError, GraphError, ShapeError, SymbolicDimsError
+from ..errors import EvconvError, FeedError, GraphError, ShapeError, ShapeInferenceError, SymbolicDimsError
 from ..incremental import IncrementalSession, find_state_pairs
 from ..inspection import inspect_report
 from ..validation import random_walk, stream_report
@@ -155,7 +155,8 @@ def _incremental_report(args, model, shapes) -> dict:
     else:
         stream = _stream(args)
         model = stream.model_for(model)
-        session = _fed_by_stream(_session(args, model, {**stream.shapes_for(model, _declared_states(args)), **shapes}))
+        session = _fed_by_stream(_session(args, model, {**stream.shapes_for(model, _declared_states(args), shapes),
+                                                         **shapes}))
         frames = ({session.inputs[0]: x} for x in stream.frames())
         placement = stream.placement()
     progress, advance = _progress(args.steps)
@@ -212,7 +213,8 @@ def _progress(total: int | None):
 def _stream_session(args):
     stream = _stream(args)
     model = stream.model_for(_supported(_load(args)))
-    session = _session(args, model, {**stream.shapes_for(model, _declared_states(args)), **_parse_shapes(args.shape)})
+    given = _parse_shapes(args.shape)
+    session = _session(args, model, {**stream.shapes_for(model, _declared_states(args), given), **given})
     return model, stream, _fed_by_stream(session)
 
 
@@ -369,8 +371,9 @@ def cmd_calibrate(args, console) -> int:
     the result checked on --check (another recording), if given."""
     _out_folder(args.out)
     model, stream, _ = _stream_session(args)
-    fed = stream.shapes_for(model, _declared_states(args))
-    shapes, first = {**fed, **_parse_shapes(args.shape)}, next(iter(fed))
+    given = _parse_shapes(args.shape)
+    fed = stream.shapes_for(model, _declared_states(args), given)
+    shapes, first = {**fed, **given}, next(iter(fed))
 
     def make_session(threshold, thresholds):
         return _session(args, model, shapes, threshold=threshold, thresholds=thresholds)
@@ -385,7 +388,7 @@ def cmd_calibrate(args, console) -> int:
     if args.check:
         check = EventStream(args.check, args.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms,
                             args.fit)
-        check.shapes_for(model, _declared_states(args))  # (fitted, laid out as the model takes it)
+        check.shapes_for(model, _declared_states(args), shapes)  # (fitted, laid out as the model takes it)
         session = make_session(result["threshold"], result["thresholds"])
         checked = stream_report(session, ({first: x} for x in check.frames()))
         report["check"] = dict(events=args.check, skipped=conv_skipped_fraction(session),
@@ -596,6 +599,9 @@ def _hint(exc: EvconvError, args) -> str:
     """What to type, for errors whose fix is a CLI option."""
     if isinstance(exc, SymbolicDimsError):
         return _shape_hint(exc.name, exc.shape, getattr(args, "events", None) is not None)
+    if isinstance(exc, ShapeInferenceError) and getattr(args, "events", None) is not None:
+        return ("; a network that halves its input k times wants a height and width divisible by 2^k: --shape "
+                "INPUT=NxCxHxW of such a size with --fit centres the recording's windows on it")
     return ""
 
 

@@ -147,12 +147,14 @@ class EventStream:
         """The model taking this stream's batch (OnnxModel.rebatched), itself for a batch of 1."""
         return model.rebatched(self.batch) if self.batch > 1 else model
 
-    def shapes_for(self, model, states=()) -> dict:
+    def shapes_for(self, model, states=(), given=None) -> dict:
         """The stream feeds the model's first input that is not a recurrent state (by name, or among `states`);
-        its frame shape binds the symbolic dims of every input."""
+        its frame shape binds the symbolic dims of every input. `given`: shapes the user set (--shape); the
+        stream's input's is the size to fit to."""
         fed = stream_input([i.name for i in model.inputs if i.name not in states], model.outputs)
         spec, shape = next(i for i in model.inputs if i.name == fed), self._encoded_shape()
-        dims = tuple(spec.shape) if len(spec.shape) == 4 else (None,) * 4
+        dims = tuple((given or {}).get(spec.name, spec.shape))
+        dims = dims if len(dims) == 4 else (None,) * 4
         # an (N, H, W, C) input (tf2onnx's layout): its second dim is not the encoding's channels, and its last is
         # or its middle two are the sensor's height and width
         self.channels_last = (isinstance(dims[1], int) and dims[1] != shape[1]
@@ -172,10 +174,12 @@ class EventStream:
         self.canvas, self._canvas_slices, self._placed_buffers = None, WHOLE, None
         if all(isinstance(d, int) for d in size) and size != shape[2:]:
             if not self.fit:
-                raise StreamError(f"input '{spec.name}' takes {size[0]}x{size[1]} (height x width); {self.source} is "
-                                  f"{shape[2]}x{shape[3]}: pass --fit to centre its windows on {size[0]}x{size[1]} "
-                                  "(cropped where larger, zero-padded where smaller), or export the model with a "
-                                  "dynamic height and width")
+                asked = spec.name in (given or {})
+                raise StreamError(f"input '{spec.name}' takes {size[0]}x{size[1]} (height x width"
+                                  f"{', as --shape gives it' if asked else ''}); {self.source} is {shape[2]}x{shape[3]}: "
+                                  f"pass --fit to centre its windows on {size[0]}x{size[1]} (cropped where larger, "
+                                  "zero-padded where smaller)"
+                                  + ("" if asked else ", or export the model with a dynamic height and width"))
             self.canvas, self._canvas_slices = size, _centred(shape[2:], size)
         return {spec.name: self.frame_shape()}
 
