@@ -498,21 +498,28 @@ def test_a_model_listing_its_state_first_is_fed_the_stream_at_its_event_input(tm
     assert out.returncode == 0, out.stderr
 
 
+def _conv_after(tmp_path, first, elem_type, shape, seed):
+    """A model of one node on the input 'x' (`first`, writing 'x2'), then a 2 -> 4 3x3 conv writing 'y'."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.random.default_rng(seed).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
+    graph = helper.make_graph([first, helper.make_node("Conv", ["x2", "w"], ["y"], pads=[1, 1, 1, 1])], "conv_after",
+                              [helper.make_tensor_value_info("x", elem_type, list(shape))],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
+    path = tmp_path / f"{first.op_type.lower()}_conv.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    return path
+
+
 def test_a_channels_last_model_takes_the_stream_transposed(tmp_path):
     """A tf2onnx-style model: an (N, H, W, C) count input transposed to NCHW before its conv. compare feeds it
     channels last (exact at t_p 0, still skipping), and its JSON says so; the channel hint no longer reads
     the height as channels."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
-    weight = numpy_helper.from_array(np.random.default_rng(4).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
-    graph = helper.make_graph(
-        [helper.make_node("Transpose", ["x"], ["t"], perm=[0, 3, 1, 2]),
-         helper.make_node("Conv", ["t", "w"], ["y"], pads=[1, 1, 1, 1])], "nhwc",
-        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 96, 128, 2])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
-    path = tmp_path / "nhwc.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    path = _conv_after(tmp_path, helper.make_node("Transpose", ["x"], ["x2"], perm=[0, 3, 1, 2]), TensorProto.FLOAT,
+                       (1, 96, 128, 2), 4)
     out = evconv("compare", path, "--events", "synthetic", "--encoding", "count", "--steps", "4", "--threshold", "0",
                  "--json")
     assert out.returncode == 0, out.stderr
@@ -572,17 +579,10 @@ def test_a_model_of_a_fixed_batch_asks_for_that_many_streams(tmp_path):
 def test_a_model_of_integer_counts_takes_the_count_stream(tmp_path):
     """An int32 count input cast to float before its conv (an export that keeps the sensor's counts whole):
     compare feeds the count windows as int32, exactly at t_p 0 and skipping."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
-    weight = numpy_helper.from_array(np.random.default_rng(6).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
-    graph = helper.make_graph(
-        [helper.make_node("Cast", ["x"], ["xf"], to=TensorProto.FLOAT),
-         helper.make_node("Conv", ["xf", "w"], ["y"], pads=[1, 1, 1, 1])], "counts",
-        [helper.make_tensor_value_info("x", TensorProto.INT32, [1, 2, 96, 128])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
-    path = tmp_path / "counts.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    path = _conv_after(tmp_path, helper.make_node("Cast", ["x"], ["x2"], to=TensorProto.FLOAT), TensorProto.INT32,
+                       (1, 2, 96, 128), 6)
     out = evconv("compare", path, "--events", "synthetic", "--encoding", "count", "--steps", "4", "--threshold", "0",
                  "--json")
     assert out.returncode == 0, out.stderr
@@ -594,21 +594,14 @@ def test_run_feeds_a_uint8_count_input_its_wrapped_increments_exactly(tmp_path):
     """evconv run (which feeds the stream's own increments) on a uint8 count input cast to float before a
     conv: every step equals onnxruntime on that step's window at t_p 0, though the counts fall as well as
     rise (uint8 increments wrap, and the engine's uint8 accumulators undo it)."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
     from evconv.importers import load_model
     from evconv.session import onnxruntime_session
     from evconv.tools.streams import EventStream
 
-    weight = numpy_helper.from_array(np.random.default_rng(7).standard_normal((4, 2, 3, 3)).astype(np.float32), "w")
-    graph = helper.make_graph(
-        [helper.make_node("Cast", ["x"], ["xf"], to=TensorProto.FLOAT),
-         helper.make_node("Conv", ["xf", "w"], ["y"], pads=[1, 1, 1, 1])], "counts",
-        [helper.make_tensor_value_info("x", TensorProto.UINT8, [1, 2, 96, 128])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 96, 128])], [weight])
-    path = tmp_path / "uint8.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), path)
+    path = _conv_after(tmp_path, helper.make_node("Cast", ["x"], ["x2"], to=TensorProto.FLOAT), TensorProto.UINT8,
+                       (1, 2, 96, 128), 7)
     out = evconv("run", path, "--events", "synthetic", "--encoding", "count", "--steps", "5", "--threshold", "0",
                  "--out", tmp_path / "out.npz")
     assert out.returncode == 0, out.stderr
