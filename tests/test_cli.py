@@ -472,6 +472,8 @@ def test_a_model_of_another_fixed_size_takes_the_stream_with_fit(tmp_path):
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     assert report["fitted_from"] == [96, 128] and report["fitted_to"] == [80, 150]
+    assert ("note: synthetic's 96x128 windows are centred on the model's 80x150 (--fit): height cropped 96 -> 80 "
+            "and width zero-padded 128 -> 150") in out.stderr
     assert report["worst_rel_l2"] <= 1e-5
     profile = json.loads(evconv("profile", path, *common, "--fit", "--json").stdout)
     assert profile["fitted_to"] == [80, 150] and profile["events"] == "synthetic"

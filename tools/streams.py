@@ -113,8 +113,13 @@ class EventStream:
     @property
     def notes(self) -> list[str]:
         """What a user should know about the stream (the CLI prints them): a size guessed from the events,
-        a recording that ended before `steps`."""
+        windows fitted to the model's size, a recording that ended before `steps`."""
         notes = []
+        if self.canvas:
+            (h, w), (ch, cw) = (self.height, self.width), self.canvas
+            how = " and ".join(f"{what} {'cropped' if have > want else 'zero-padded'} {have} -> {want}"
+                               for what, have, want in (("height", h, ch), ("width", w, cw)) if have != want)
+            notes.append(f"{self.source}'s {h}x{w} windows are centred on the model's {ch}x{cw} (--fit): {how}")
         if self._sized_from_coordinates:
             notes.append(f"{self.source} does not say its sensor size: sized {self.width}x{self.height} from its "
                          "largest coordinates")
