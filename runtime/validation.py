@@ -21,12 +21,17 @@ def random_walk(shapes: dict[str, tuple], steps: int, density: float = 0.02, see
             v[where] += rng.standard_normal(np.count_nonzero(where)).astype(np.float32) * 0.5
 
 
+def channels_last(shape: tuple) -> bool:
+    """An (N, H, W, C) map of 1-3 channels: its last dim is 1-3 and its second is not."""
+    return len(shape) == 4 and shape[3] in (1, 2, 3) and shape[1] not in (1, 2, 3)
+
+
 def task_error(ours: np.ndarray, reference: np.ndarray) -> dict:
     """What the error means for the task, where the output's shape says what it is: a 2-channel map is
     optical flow (mean endpoint error in pixels, and relative to the mean flow magnitude); a 1- or
     3-channel map is an image (PSNR in dB over the reference's value range). Channels first or last (an
     (N, H, W, C) map of 1-3 channels and at least 4 rows), over every batch row. Else {}."""
-    if ours.ndim == 4 and ours.shape[1] not in (1, 2, 3) and ours.shape[3] in (1, 2, 3) and ours.shape[1] >= 4:
+    if channels_last(ours.shape):
         ours, reference = np.moveaxis(ours, 3, 1), np.moveaxis(reference, 3, 1)
     if ours.ndim != 4 or ours.shape[1] not in (1, 2, 3) or min(ours.shape[2:]) < 4:
         return {}

@@ -5,15 +5,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..validation import channels_last
+
 
 def image_like(shape: tuple) -> bool:
     """One image of 1 to 3 channels and a real picture size: N x C x H x W, or channels last (N x H x W x C)."""
-    return len(shape) == 4 and shape[0] == 1 and (min(shape[2:]) >= 8 and shape[1] in (1, 2, 3)
-                                                  or _channels_last(shape))
-
-
-def _channels_last(shape: tuple) -> bool:
-    return shape[3] in (1, 2, 3) and shape[1] not in (1, 2, 3) and min(shape[1:3]) >= 8
+    if len(shape) != 4 or shape[0] != 1:
+        return False
+    return min(shape[1:3]) >= 8 if channels_last(shape) else shape[1] in (1, 2, 3) and min(shape[2:]) >= 8
 
 
 def flow_to_rgb(flow: np.ndarray, max_magnitude: float) -> np.ndarray:
@@ -38,7 +37,7 @@ def write_frames(name: str, frames: np.ndarray, directory: Path) -> list[str]:
     """frames: (steps, 1, C, H, W) of one output, or (steps, 1, H, W, C) -> DIRECTORY/NAME_00000.png per step."""
     import matplotlib.pyplot as plt
 
-    frames = np.moveaxis(frames[:, 0], -1, 1) if _channels_last(frames.shape[1:]) else frames[:, 0]
+    frames = np.moveaxis(frames[:, 0], -1, 1) if channels_last(frames.shape[1:]) else frames[:, 0]
     if frames.shape[1] == 2:
         lo, hi = 0.0, float(np.percentile(np.hypot(frames[:, 0], frames[:, 1]), 99))
     else:

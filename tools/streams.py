@@ -9,9 +9,9 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import StreamError
-from ..incremental import stream_input
 from ..events import (EventFileError, Events, StreamWindows, encode, iter_events, read_events,
                             synthetic_events)
+from ..incremental import stream_input
 
 SYNTHETIC = "synthetic"
 CHUNK_EVENTS = 1_000_000  # events read at a time from a file
@@ -81,7 +81,7 @@ class EventStream:
         the streams' windows stacked."""
         streams = [islice(self._windows(None if self.steps is None else self.steps + b * self.offset_steps),
                           b * self.offset_steps, None) for b in range(self.batch)]
-        self.steps_done = 0
+        self.steps_done, self._placed_buffers = 0, None  # (a pass starts from no window before)
         for windows in zip(*streams):
             self.steps_done += 1
             yield self._placed(windows[0] if self.batch == 1 else tuple(np.concatenate(parts) for parts in zip(*windows)))
@@ -97,14 +97,18 @@ class EventStream:
             if window.min() < info.min or window.max() > info.max:
                 raise StreamError(f"window {self.steps_done - 1} holds counts of {window.min():g} to {window.max():g}, "
                                   f"outside the input's {self.integers} ({info.min} to {info.max}): a shorter --window")
-            pair = tuple(a.astype(np.int64) for a in pair)  # (int64 to the type wraps; a float would not)
-        if self._placed_buffers is None:
-            self._placed_buffers = tuple(np.zeros(self.frame_shape(), self.integers or a.dtype) for a in pair)
+        if self._placed_buffers is None:  # x, x↑ and, for integers, the x before (x↑ is their difference)
+            types = tuple(a.dtype for a in pair) if self.integers is None else (self.integers,) * 3
+            self._placed_buffers = tuple(np.zeros(self.frame_shape(), t) for t in types)
+        x, increment, *before = self._placed_buffers
         source, destination = self._canvas_slices
-        for window, out in zip(pair, self._placed_buffers):  # (a padding stays zero: each step fills the same region)
-            nchw = out.transpose(0, 3, 1, 2) if self.channels_last else out
+        for window, out in zip(pair[:1] if before else pair, (x, increment)):
+            nchw = out.transpose(0, 3, 1, 2) if self.channels_last else out  # (a padding stays zero: the same region)
             nchw[(...,) + destination] = window[(...,) + source]
-        return self._placed_buffers
+        if before:  # the count's own difference in its type, wrapping as the engine's integer accumulators do
+            np.subtract(x, before[0], out=increment)
+            before[0][...] = x
+        return x, increment
 
     def _windows(self, steps: int | None) -> StreamWindows:
         chunks = [self._whole] if self._whole is not None else iter_events(self.source, CHUNK_EVENTS)
