@@ -20,7 +20,7 @@ from onnx import numpy_helper
 
 from ..errors import (ModelLoadError, ShapeError, ShapeInferenceError, SymbolicDimsError, UndefinedValueError,
                       UnsupportedOpError)
-from ..ir import Graph, Node, Value, toposort
+from ..ir import Graph, Node, Value, named_state_pairs, toposort
 from ..passes import fold_batchnorm, fold_constant, fuse_boolean_regions, fuse_quantize_pairs, fuse_swish, probe_shapes
 
 from . import ops  # noqa: F401  (registers the handlers)
@@ -61,6 +61,7 @@ class OnnxModel:
                        for i in proto.graph.input if i.name not in initializers]
         self.outputs = [o.name for o in proto.graph.output]
         self.batch_defaults: dict[str, str] = {}  # input -> its symbolic batch dim, bound to 1 by default
+        self.state_sizes: dict[str, tuple] = {}  # state input -> (the output whose inferred shape it took, the shape)
         self.float16_inputs: set[str] = set()  # a float16 model's inputs (load_model widens it): float16 feeds too
         self.batch: int | None = None  # set by rebatched: every output must keep it
 
@@ -69,10 +70,13 @@ class OnnxModel:
         return [dict(node=n.name, op=n.op_type, domain=n.domain or "ai.onnx", opset=self.opset)
                 for n in self.proto.graph.node if lookup(n.op_type, n.domain, self.opset) is None]
 
-    def input_shapes(self, given: dict | None = None) -> dict[str, tuple[int, ...]]:
+    def input_shapes(self, given: dict | None = None, states: dict | None = None) -> dict[str, tuple[int, ...]]:
         """Concrete shape per input: the model's where static, else `given`. A symbolic dim given for one
         input binds the same symbol in every other input (voxel 1x5xHxW binds the state's H and W); a
-        symbolic leading dim not given is the batch, bound to 1 (recorded in `batch_defaults`)."""
+        symbolic leading dim not given is the batch, bound to 1 (recorded in `batch_defaults`). A recurrent
+        state input whose dims stay symbolic (named apart from the event input's, or at a lower resolution)
+        takes the shape onnx's shape inference gives the output fed back to it (`states`: {input: output}
+        beside the pairs the names show; recorded in `state_sizes`)."""
         given = dict(given or {})
         unknown = set(given) - {i.name for i in self.inputs}
         if unknown:
@@ -90,10 +94,42 @@ class OnnxModel:
                 shape = (1,) + shape[1:]
             if len(shape) != len(spec.shape) or any(isinstance(s, int) and s != g for s, g in zip(spec.shape, shape)):
                 raise ShapeError(f"input '{spec.name}' expects shape {_fmt(spec.shape)}, got {_fmt(shape)}")
-            if not all(isinstance(d, int) and d > 0 for d in shape):
-                raise SymbolicDimsError(spec.name, spec.shape)
             shapes[spec.name] = shape
+        symbolic = [spec for spec in self.inputs if not all(isinstance(d, int) and d > 0 for d in shapes[spec.name])]
+        if symbolic:
+            shapes.update(self._state_shapes(shapes, symbolic, states or {}))
         return shapes
+
+    def _state_shapes(self, shapes: dict, symbolic: list[InputSpec], states: dict) -> dict:
+        """The shapes of the symbolic inputs that are recurrent states, from their outputs' inferred shapes
+        with the other inputs bound; any other symbolic input (or one whose output stays symbolic too) is
+        refused by name."""
+        named = named_state_pairs([i.name for i in self.inputs], self.outputs)
+        fed_from = {spec.name: states.get(spec.name) or (named[spec.name] + [None])[0] for spec in symbolic}
+        unpaired = next((spec for spec in symbolic if fed_from[spec.name] is None), None)
+        if unpaired:
+            raise SymbolicDimsError(unpaired.name, unpaired.shape)
+        proto = copy.deepcopy(self.proto)
+        for value in proto.graph.input:
+            if value.name in shapes and value.name not in fed_from:
+                _set_dims(value, shapes[value.name])
+        del proto.graph.value_info[:]
+        for out in proto.graph.output:
+            out.type.tensor_type.ClearField("shape")
+        try:
+            inferred = onnx.shape_inference.infer_shapes(proto, data_prop=True).graph.output
+        except (onnx.shape_inference.InferenceError, onnx.checker.ValidationError):
+            inferred = []
+        outputs = {o.name: _dims(o.type) for o in inferred}
+        sized = {}
+        for spec in symbolic:
+            shape = outputs.get(fed_from[spec.name]) or ()
+            if (len(shape) != len(spec.shape) or not all(isinstance(d, int) and d > 0 for d in shape)
+                    or any(isinstance(s, int) and s != d for s, d in zip(spec.shape, shape))):
+                raise SymbolicDimsError(spec.name, spec.shape)
+            sized[spec.name] = shape
+            self.state_sizes[spec.name] = fed_from[spec.name], shape
+        return sized
 
     def rebatched(self, batch: int) -> "OnnxModel":
         """The same model taking `batch` streams at once (one per batch row): the leading dim of every input

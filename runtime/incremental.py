@@ -1,7 +1,6 @@
 """IncrementalSession: a model run step by step on increments, refreshed densely every N steps."""
 from __future__ import annotations
 
-import re
 import warnings
 from collections import deque
 from dataclasses import dataclass, field
@@ -12,6 +11,7 @@ import onnx
 from .importers import OnnxModel, load_model
 
 from .errors import FeedNameError, FeedShapeError, GraphError
+from .ir import named_state_pairs
 from .executors import dense_executor, incremental_executor_class
 from .executors.base import IncrementalExecutor, LayerStats
 from .passes import insert_sparsifiers, insert_state_sparsifiers
@@ -19,28 +19,19 @@ from .planner import plan
 from .session import InferenceSession, check_finite, onnxruntime_session
 from .tiles import TileSpec
 
-_STATE_WORDS = {"prev", "previous", "new", "next", "in", "out", "input", "output", "old"}
-
-
-def _stem(name: str) -> str:
-    return "_".join(t for t in re.split(r"[_\W]+", name.lower()) if t and t not in _STATE_WORDS)
-
-
 def stream_input(inputs: list[str], outputs: list[str]) -> str:
     """The input an event stream feeds: the first whose name stem no output repeats (find_state_pairs' rule
     on names alone, before any shape is bound: prev_state_1, h0 are states wherever the graph lists them)."""
-    stems = {_stem(o) for o in outputs} - {""}
-    return next((name for name in inputs if _stem(name) not in stems), inputs[0])
+    named = named_state_pairs(inputs, outputs)
+    return next((name for name in inputs if not named[name]), inputs[0])
 
 
 def find_state_pairs(graph) -> dict[str, str]:
     """Recurrent state: graph input -> graph output with the same shape and the same name stem
     (prev_state_1 -> new_state_1, h0 -> h0_out)."""
     pairs = {}
-    for inp in graph.inputs:
-        stem = _stem(inp)
-        matches = [o for o in graph.outputs if stem and _stem(o) == stem
-                   and graph.values[o].shape == graph.values[inp].shape]
+    for inp, named in named_state_pairs(graph.inputs, graph.outputs).items():
+        matches = [o for o in named if graph.values[o].shape == graph.values[inp].shape]
         if len(matches) == 1:
             pairs[inp] = matches[0]
     return pairs
@@ -102,7 +93,8 @@ class IncrementalSession:
                  history: int | None = 1000, state_threshold: float | None = None, layer_stats: bool = True,
                  precision: str | None = None, overlap_refresh: bool | None = None):
         self.model: OnnxModel = model if isinstance(model, OnnxModel) else load_model(model)
-        self.graph = self.model.bind(self.model.input_shapes(input_shapes))
+        input_shapes = self.model.input_shapes(input_shapes, state_map)
+        self.graph = self.model.bind(input_shapes)
         self.sparsifiers = insert_sparsifiers(self.graph, sparsify, threshold, thresholds, gate, budget)
         self.state_map = dict(find_state_pairs(self.graph) if state_map is None else state_map)
         for s_in, s_out in self.state_map.items():
@@ -138,7 +130,7 @@ class IncrementalSession:
         self.overlap_refresh = (self._refresh_on_device and self._dense_executor.device.type == "cuda"
                                 if overlap_refresh is None else overlap_refresh)
         self._dense_session = None
-        self._checker = InferenceSession(self.model, self.model.input_shapes(input_shapes))
+        self._checker = InferenceSession(self.model, input_shapes)
         self.reset()
 
     def reset(self) -> None:

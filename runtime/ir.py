@@ -8,6 +8,7 @@ inputs are only tensors that flow (activations) or weights (constants).
 from __future__ import annotations
 
 import enum
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,3 +152,17 @@ def toposort(nodes: list[Node], available: set[str]) -> list[Node]:
             raise GraphCycleError(f"the graph has a cycle through nodes {names}")
         pending = rest
     return ordered
+
+
+_STATE_WORDS = {"prev", "previous", "new", "next", "in", "out", "input", "output", "old"}
+
+
+def name_stem(name: str) -> str:
+    """A value's name without the words a recurrent state's input and output differ by (prev_state_1 and
+    new_state_1: state_1)."""
+    return "_".join(t for t in re.split(r"[_\W]+", name.lower()) if t and t not in _STATE_WORDS)
+
+
+def named_state_pairs(inputs: list[str], outputs: list[str]) -> dict[str, list[str]]:
+    """Each input -> the outputs whose name stem is its own: the recurrent states the names alone show."""
+    return {name: [o for o in outputs if name_stem(name) and name_stem(o) == name_stem(name)] for name in inputs}

@@ -110,9 +110,16 @@ def test_symbolic_dims_error_gets_a_copy_pasteable_shape_hint(tmp_path):
     assert evconv("compare", str(path), "--shape", "in0=1x3x128x128").returncode == 0  # the hint, pasted, works
 
 
-def test_a_state_of_its_own_symbolic_dims_is_given_by_shape_not_by_events(tmp_path):
-    """A recurrent model whose state input names its dims apart from the event input's: with --events the
-    hint offers --shape alone (the recording sizes only the event input's dims), and the shape given runs."""
+def test_symbolic_batch_dim_is_hinted_as_one(tmp_path):
+    path = tmp_path / "relu.onnx"
+    path.write_bytes(one_node_model("Relu", [("N", 3, "H", "W")]).SerializeToString())
+    out = evconv("compare", str(path))
+    assert "e.g. --shape in0=1x3x128x128" in out.stderr, out.stderr
+
+
+def _state_dims_model(path, state_dims=("sh", "sw")):
+    """The default recurrent model with its event input's height and width named H, W and its state's (input
+    and output) `state_dims`."""
     import onnx
 
     from evconv.tools.default_model import build_default_model
@@ -120,16 +127,48 @@ def test_a_state_of_its_own_symbolic_dims_is_given_by_shape_not_by_events(tmp_pa
     model = build_default_model()
     del model.graph.value_info[:]
     for value, names in zip(list(model.graph.input) + list(model.graph.output),
-                            [("H", "W"), ("sh", "sw"), ("H", "W"), ("sh", "sw")]):
+                            [("H", "W"), state_dims, ("H", "W"), state_dims]):
         dims = value.type.tensor_type.shape.dim
         dims[2].dim_param, dims[3].dim_param = names
-    path = tmp_path / "state_dims.onnx"
     onnx.save(model, path)
+    return path
+
+
+def test_a_state_of_its_own_symbolic_dims_is_sized_from_the_output_fed_back_to_it(tmp_path):
+    """A recurrent model whose state input names its dims apart from the event input's: the recording sizes
+    the event input, onnx's shape inference the output fed back to the state, and that sizes the state (a
+    note says so); the run equals one with the state's shape given."""
+    path = _state_dims_model(tmp_path / "state_dims.onnx")
+    common = ("--events", "synthetic", "--steps", "2", "--json")
+    out = evconv("compare", path, *common)
+    assert out.returncode == 0, out.stderr
+    assert "state input 'state' has symbolic dims: sized 1x16x96x128 as the output 'state_out'" in out.stderr
+    given = evconv("compare", path, *common, "--shape", "state=1x16x96x128")  # (the scene's size)
+    assert given.returncode == 0 and "state input" not in given.stderr
+    run, given_run = (json.loads(o.stdout) for o in (out, given))
+    assert [run[k] for k in ("outputs", "rel_l2", "skipped_fraction")] == \
+        [given_run[k] for k in ("outputs", "rel_l2", "skipped_fraction")]
+
+
+def test_a_state_its_output_cannot_size_is_given_by_shape_not_by_events(tmp_path):
+    """A state whose output is made from the state alone stays symbolic after inference: the hint offers
+    --shape alone (the recording sizes only the event input's dims), and the shape given runs."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    weight = numpy_helper.from_array(np.ones((3, 5, 3, 3), np.float32), "w")
+    graph = helper.make_graph(
+        [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]), helper.make_node("Relu", ["h"], ["h_out"])],
+        "own_state", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 5, "H", "W"]),
+                      helper.make_tensor_value_info("h", TensorProto.FLOAT, [1, 4, "sh", "sw"])],
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("y", "h_out")], [weight])
+    path = tmp_path / "own_state.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
     common = ("--events", "synthetic", "--steps", "2")
     out = evconv("compare", path, *common)
-    assert "input 'state' has symbolic dims [1, 16, sh, sw]" in out.stderr and "--events FILE" not in out.stderr
-    assert "e.g. --shape state=1x16x128x128" in out.stderr
-    assert evconv("compare", path, *common, "--shape", "state=1x16x96x128").returncode == 0  # (the scene's size)
+    assert "input 'h' has symbolic dims [1, 4, sh, sw]" in out.stderr and "--events FILE" not in out.stderr
+    assert "e.g. --shape h=1x4x128x128" in out.stderr
+    assert evconv("compare", path, *common, "--shape", "h=1x4x5x7").returncode == 0
 
 
 def test_compare_incremental_on_synthetic_events_json():

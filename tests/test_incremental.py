@@ -129,6 +129,43 @@ def test_the_stream_input_is_the_first_that_is_not_a_state():
     assert stream_input(["event_cnt", "h_G1"], ["flow", "h_G1_out"]) == "event_cnt"
     assert stream_input(["state"], ["state_out"]) == "state"  # (nothing else to feed: the first)
 
+def _half_resolution_state_model(state_output: str = "h_out"):
+    """x (N, 2, H, W) -> a stride-2 conv, concatenated with a state h (N, 4, sh, sw) at half the resolution,
+    -> a conv -> tanh: the new state (`state_output`) -> a 1x1 conv: flow. Nothing but the Concat ties sh, sw
+    to H, W."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(3)
+    weights = [numpy_helper.from_array(rng.standard_normal(shape).astype(np.float32) * 0.3, name)
+               for name, shape in (("w1", (4, 2, 3, 3)), ("w2", (4, 8, 3, 3)), ("w3", (2, 4, 1, 1)))]
+    nodes = [helper.make_node("Conv", ["x", "w1"], ["a"], pads=[1, 1, 1, 1], strides=[2, 2]),
+             helper.make_node("Concat", ["a", "h"], ["c"], axis=1),
+             helper.make_node("Conv", ["c", "w2"], ["g"], pads=[1, 1, 1, 1]),
+             helper.make_node("Tanh", ["g"], [state_output]), helper.make_node("Conv", [state_output, "w3"], ["flow"])]
+    graph = helper.make_graph(nodes, "half_state", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 2, "H", "W"]),
+                                                    helper.make_tensor_value_info("h", TensorProto.FLOAT, ["N", 4, "sh", "sw"])],
+                              [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in (state_output, "flow")],
+                              weights)
+    return ev.load_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]))
+
+
+@pytest.mark.parametrize("state_output", ["h_out", "feedback"])
+def test_a_symbolic_state_is_sized_from_the_output_fed_back_to_it(state_output):
+    """The event input's shape given, a state of its own symbolic dims (at half the resolution) takes its
+    output's inferred shape: the pair the names show, or one declared in state_map (an export without
+    names); the session runs it exactly. Undeclared and unnamed, the state is refused by name."""
+    model = _half_resolution_state_model(state_output)
+    declared = {"h": state_output} if state_output == "feedback" else None
+    session = IncrementalSession(model, {"x": (1, 2, 10, 14)}, threshold=0.0, state_map=declared)
+    assert session.graph.values["h"].shape == (1, 4, 5, 7) and session.state_map == {"h": state_output}
+    assert model.state_sizes == {"h": (state_output, (1, 4, 5, 7))}
+    frames = [{"x": f["x"]} for f in random_walk({"x": (1, 2, 10, 14)}, 4, seed=5)]
+    assert max(r["rel_l2"] for r in validate(session, frames)) <= 1e-5
+    if declared:
+        with pytest.raises(ev.errors.SymbolicDimsError, match=r"input 'h' has symbolic dims \[N, 4, sh, sw\]"):
+            IncrementalSession(_half_resolution_state_model(state_output), {"x": (1, 2, 10, 14)})
+
+
 
 def test_refresh_by_numpy_and_onnxruntime_agree():
     feeds = {"voxel": np.random.default_rng(1).standard_normal((1, 5, 20, 28)).astype(np.float32), "state": None}

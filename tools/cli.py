@@ -129,8 +129,8 @@ def _session(args, model, shapes, **overrides) -> IncrementalSession:
     args.device = resolve_device(getattr(args, "device", "cpu"))
     declared = _declared_states(args)
     if declared:
-        overrides = dict(state_map={**find_state_pairs(model.bind(model.input_shapes(shapes))), **declared},
-                         **overrides)
+        shapes = model.input_shapes(shapes, declared)
+        overrides = dict(state_map={**find_state_pairs(model.bind(shapes)), **declared}, **overrides)
     thresholds = _layer_thresholds(args.layer_threshold)
     if getattr(args, "calibration", None):
         calibration = load_calibration(args.calibration)
@@ -589,9 +589,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _shape_hint(name: str, shape, events: bool = False) -> str:
-    """A --shape that can be pasted: the model's static dims, 128 for each symbolic one; without a recording,
-    --events too (it sizes the dims the event input names)."""
-    example = "x".join(str(d) if isinstance(d, int) and d > 0 else "128" for d in shape)
+    """A --shape that can be pasted: the model's static dims, 1 for a symbolic batch (the leading dim of a
+    rank 3 or more input), 128 for each other symbolic one; without a recording, --events too (it sizes the
+    dims the event input names)."""
+    example = "x".join(str(d) if isinstance(d, int) and d > 0 else "1" if i == 0 and len(shape) > 2 else "128"
+                       for i, d in enumerate(shape))
     return f", e.g. --shape {name}={example}" + ("" if events else " (or --events FILE, which sizes it from the recording)")
 
 
@@ -619,8 +621,11 @@ def main(argv: list[str] | None = None) -> int:
     except EvconvError as exc:
         print(f"evconv: error: {exc}{_hint(exc, args)}", file=sys.stderr)
         return 2
+    model = getattr(args, "loaded_model", None)
     notes = [f"input '{name}' has a symbolic batch dim {dim}, bound to 1 (--shape sets it)"
-             for name, dim in getattr(getattr(args, "loaded_model", None), "batch_defaults", {}).items()]
+             for name, dim in getattr(model, "batch_defaults", {}).items()]
+    notes += [f"state input '{name}' has symbolic dims: sized {'x'.join(map(str, shape))} as the output '{output}' "
+              "fed back to it (--shape sets it)" for name, (output, shape) in getattr(model, "state_sizes", {}).items()]
     for note in notes + getattr(getattr(args, "stream", None), "notes", []):
         print(f"evconv: note: {note}", file=sys.stderr)
     return code
