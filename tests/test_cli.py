@@ -150,25 +150,29 @@ def test_a_state_of_its_own_symbolic_dims_is_sized_from_the_output_fed_back_to_i
         [given_run[k] for k in ("outputs", "rel_l2", "skipped_fraction")]
 
 
-def test_a_state_its_output_cannot_size_is_given_by_shape_not_by_events(tmp_path):
+@pytest.mark.parametrize("state_output", ["h_out", "relu_1"])
+def test_a_state_its_output_cannot_size_is_given_by_shape_not_by_events(tmp_path, state_output):
     """A state whose output is made from the state alone stays symbolic after inference: the hint offers
-    --shape alone (the recording sizes only the event input's dims), and the shape given runs."""
+    --shape (the recording sizes only the event input's dims), and --state where no output's name pairs
+    with the input; the shape given runs."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     weight = numpy_helper.from_array(np.ones((3, 5, 3, 3), np.float32), "w")
     graph = helper.make_graph(
-        [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]), helper.make_node("Relu", ["h"], ["h_out"])],
+        [helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]), helper.make_node("Relu", ["h"], [state_output])],
         "own_state", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 5, "H", "W"]),
                       helper.make_tensor_value_info("h", TensorProto.FLOAT, [1, 4, "sh", "sw"])],
-        [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("y", "h_out")], [weight])
+        [helper.make_tensor_value_info(name, TensorProto.FLOAT, None) for name in ("y", state_output)], [weight])
     path = tmp_path / "own_state.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
     common = ("--events", "synthetic", "--steps", "2")
     out = evconv("compare", path, *common)
     assert "input 'h' has symbolic dims [1, 4, sh, sw]" in out.stderr and "--events FILE" not in out.stderr
     assert "e.g. --shape h=1x4x128x128" in out.stderr
-    assert evconv("compare", path, *common, "--shape", "h=1x4x5x7").returncode == 0
+    assert ("--state h=OUTPUT" in out.stderr) == (state_output != "h_out"), out.stderr
+    pair = ("--state", f"h={state_output}") if state_output != "h_out" else ()
+    assert evconv("compare", path, *common, "--shape", "h=1x4x5x7", *pair).returncode == 0
 
 
 def test_compare_incremental_on_synthetic_events_json():

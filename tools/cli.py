@@ -18,6 +18,7 @@ from ..calibration import calibrate, conv_skipped_fraction, load_calibration
 from ..executors import resolve_device
 from ..errors import EvconvError, FeedError, GraphError, ShapeError, ShapeInferenceError, SymbolicDimsError
 from ..incremental import IncrementalSession, find_state_pairs
+from ..ir import named_state_pairs
 from ..inspection import inspect_report
 from ..validation import random_walk, stream_report
 
@@ -588,19 +589,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _shape_hint(name: str, shape, events: bool = False) -> str:
+def _shape_hint(name: str, shape, events: bool = False, model=None) -> str:
     """A --shape that can be pasted: the model's static dims, 1 for a symbolic batch (the leading dim of a
     rank 3 or more input), 128 for each other symbolic one; without a recording, --events too (it sizes the
-    dims the event input names)."""
+    dims the event input names); with one, for an input no output's name pairs with, --state (a recurrent
+    state takes its output's shape)."""
     example = "x".join(str(d) if isinstance(d, int) and d > 0 else "1" if i == 0 and len(shape) > 2 else "128"
                        for i, d in enumerate(shape))
-    return f", e.g. --shape {name}={example}" + ("" if events else " (or --events FILE, which sizes it from the recording)")
+    if not events:
+        return f", e.g. --shape {name}={example} (or --events FILE, which sizes it from the recording)"
+    unpaired = model is not None and not named_state_pairs([name], model.outputs)[name]
+    return f", e.g. --shape {name}={example}" + (f" (or, if it is a recurrent state, --state {name}=OUTPUT: the "
+                                                  "output fed back to it sizes it)" if unpaired else "")
 
 
 def _hint(exc: EvconvError, args) -> str:
     """What to type, for errors whose fix is a CLI option."""
     if isinstance(exc, SymbolicDimsError):
-        return _shape_hint(exc.name, exc.shape, getattr(args, "events", None) is not None)
+        return _shape_hint(exc.name, exc.shape, getattr(args, "events", None) is not None,
+                           getattr(args, "loaded_model", None))
     if isinstance(exc, ShapeInferenceError) and getattr(args, "events", None) is not None:
         return ("; a network that halves its input k times wants a height and width divisible by 2^k: --shape "
                 "INPUT=NxCxHxW of such a size with --fit centres the recording's windows on it")
