@@ -30,6 +30,29 @@ def test_every_op_equals_the_numpy_specification(name):
     _assert_same(case_model(name))
 
 
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_every_op_stays_half_in_a_half_precision_run(name):
+    """The fp16 dense baseline (half constants, half feeds): every floating output is float16 (a weight
+    made on the host in float32 promoted a linear Resize's output, and the conv after it refused the mix)
+    and within fp16's rounding of the NumPy specification on the same, fp16-rounded, feeds."""
+    from evconv.executors.torch_ref import TorchDenseExecutor
+
+    model = case_model(name)
+    model = model if isinstance(model, ev.importers.OnnxModel) else ev.load_model(model)
+    feeds = ev.random_feeds(model)
+    graph = model.bind({k: v.shape for k, v in feeds.items()})
+    rounded = {k: v.astype(np.float16) if v.dtype == np.float32 else v for k, v in feeds.items()}
+    ours = TorchDenseExecutor("cpu", half=True).run_tensors(graph, {k: torch.from_numpy(v) for k, v in rounded.items()})
+    spec = numpy_ref.run(graph, {k: v.astype(np.float32) if v.dtype == np.float16 else v for k, v in rounded.items()})
+    for output in graph.outputs:
+        value = ours[output]
+        if value.is_floating_point():
+            assert value.dtype == torch.float16, output
+            value = value.float()
+        scale = max(1.0, float(np.abs(spec[output]).max(initial=0)))
+        np.testing.assert_allclose(value.numpy(), spec[output], rtol=0, atol=2e-2 * scale, err_msg=output)
+
+
 @pytest.mark.parametrize("name", sorted(CHAINS) + sorted(BOOLEAN))
 def test_chains_equal_the_numpy_specification(name):
     model = {**CHAINS, **BOOLEAN}[name]()

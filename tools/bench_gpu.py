@@ -459,8 +459,7 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     eager = _ms(lambda: dense.run_tensors(graph, feeds))
     g, _ = _dense_graph(dense, graph, feeds)
     graphed = _replay_ms(g)
-    half = TorchDenseExecutor("cuda")
-    half._constants[id(graph)] = {k: v.half() if v.is_floating_point() else v for k, v in dense.constants(graph).items()}
+    half = TorchDenseExecutor("cuda", half=True)
     gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
     result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
                   dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh))

@@ -188,15 +188,16 @@ for _name in REDUCE:
 
 
 @functools.lru_cache(maxsize=1024)
-def _on_device(data: bytes, dtype: str, shape: tuple, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(np.frombuffer(data, dtype).reshape(shape).copy()).to(device)
+def _on_device(data: bytes, dtype: str, shape: tuple, device: torch.device, to: torch.dtype | None) -> torch.Tensor:
+    return torch.from_numpy(np.frombuffer(data, dtype).reshape(shape).copy()).to(device, to)
 
 
-def _host_array(array: np.ndarray, device) -> torch.Tensor:
-    """An index or weight array an op computes on the host, on the device once: a step captured as a CUDA
-    graph (after a warm-up that made these) then copies nothing from the host, which a capture forbids."""
+def _host_array(array: np.ndarray, device, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """An index or weight array an op computes on the host, on the device once (in `dtype`: weights in the
+    type of the values they weigh, so a half-precision run stays half): a step captured as a CUDA graph
+    (after a warm-up that made these) then copies nothing from the host, which a capture forbids."""
     array = np.ascontiguousarray(array)
-    return _on_device(array.tobytes(), array.dtype.str, array.shape, torch.device(device))
+    return _on_device(array.tobytes(), array.dtype.str, array.shape, torch.device(device), dtype)
 
 
 def cudnn_flags(tf32: bool):
@@ -264,7 +265,7 @@ def resize(node, x):
     for axis, in_len, out_len, scale in numpy_ref.resized_axes(a, x.shape):
         taps, weights = numpy_ref.interpolation_taps(a, in_len, out_len, scale)
         along = (-1,) + (1,) * (x.ndim - axis - 1)
-        y = sum(_take(y, axis, t) * _host_array(w, x.device).reshape(along) for t, w in zip(taps, weights))
+        y = sum(_take(y, axis, t) * _host_array(w, x.device, x.dtype if x.is_floating_point() else None).reshape(along) for t, w in zip(taps, weights))
     return y
 
 
@@ -625,19 +626,22 @@ def to_device(array: np.ndarray, device) -> torch.Tensor:
 
 
 class TorchDenseExecutor(DenseExecutor):
-    """The graph on torch tensors (cuDNN on a GPU); constants move to the device once per graph."""
+    """The graph on torch tensors (cuDNN on a GPU); constants move to the device once per graph (`half`: their
+    floating ones in float16, for a half-precision run of half feeds: the fp16 dense baseline)."""
 
     name = "torch"
 
-    def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu"):
-        self.device = torch.device(device)
+    def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu", half: bool = False):
+        self.device, self.half = torch.device(device), half
         self._constants: dict[int, dict[str, torch.Tensor]] = {}
         self._captured: dict[tuple, tuple] = {}  # (graph id, kept values) -> (CUDA graph, its feeds, its results)
         self._side = None  # the CUDA stream of background replays
 
     def constants(self, graph: Graph) -> dict[str, torch.Tensor]:
         if id(graph) not in self._constants:
-            self._constants[id(graph)] = {k: to_device(v, self.device) for k, v in graph.constants.items()}
+            on_device = {k: to_device(v, self.device) for k, v in graph.constants.items()}
+            self._constants[id(graph)] = {k: v.half() if self.half and v.is_floating_point() else v
+                                          for k, v in on_device.items()}
         return self._constants[id(graph)]
 
     def run_tensors(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset()) -> dict[str, torch.Tensor]:
