@@ -19,7 +19,8 @@
 # stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
-# GRAN_MASKS, GRAN_STEPS; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor). A stage whose seconds
+# GRAN_MASKS, GRAN_STEPS; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
+# network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
 # rewritten after each stage), the tables' tails are printed last.
 set -u
@@ -106,9 +107,13 @@ if [ "${GRAN_S:-0}" -gt 0 ]; then  # each skip granularity's captured step, the 
     --masks "${GRAN_MASKS:-4x4,8x8,pixel,4x4-all,16x16}" --out "$R/granularity"
 fi
 stage export_sweep "${EXPORT_S:-0}" python -m evconv.tools.export_sweep --executor triton --out "$R/export_sweep"
-stage profile "$PROF_S" $EV profile "$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx" \
-  --events "$FX/events/dvs128_lifetime/${PROFILE_RECORDING:-flip}.npz" --encoding count --steps 60 --device cuda \
-  ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD}
+PM=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx PE=count
+if [ -n "${PROFILE_ZOO:-}" ] && [ "$PROF_S" -gt 0 ]; then  # a zoo network's layers on the card instead (its encoding: PROFILE_ENCODING)
+  python -m evconv.tools.zoo "$PROFILE_ZOO" --height 128 --width 128 --weights "$W" --out /tmp/pz > /dev/null
+  PM=/tmp/pz/$PROFILE_ZOO.onnx PE=${PROFILE_ENCODING:-voxel:5}
+fi
+stage profile "$PROF_S" $EV profile "$PM" --events "$FX/events/dvs128_lifetime/${PROFILE_RECORDING:-flip}.npz" \
+  --encoding "$PE" --steps 60 --device cuda ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD}
 stage demo "$DEMO_S" $EV demo
 for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt granularity.txt export_sweep.txt profile.txt \
     demo.txt; do
