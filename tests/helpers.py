@@ -71,8 +71,20 @@ def with_output_shapes(model):
     return onnx.shape_inference.infer_shapes(model)
 
 
+def skip_unless_onnxruntime_loads(proto: onnx.ModelProto) -> None:
+    """Skip a case the installed onnxruntime cannot load (an opset or an attribute newer than it: a GPU
+    machine's older onnxruntime), naming its version: there is no reference to compare with there."""
+    import onnxruntime
+
+    try:
+        onnxruntime.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # (onnxruntime raises its own types)
+        pytest.skip(f"onnxruntime {onnxruntime.__version__} cannot load the case: {str(exc).splitlines()[0][:200]}")
+
+
 def assert_matches_ort(model, feeds=None, tol=1e-4, shapes=None):
     loaded = ev.load_model(model)
+    skip_unless_onnxruntime_loads(loaded.proto)
     feeds = ev.random_feeds(loaded, shapes) if feeds is None else feeds
     report = ev.compare_with_onnxruntime(loaded, feeds)
     assert report["worst_rel_l2"] <= tol, report

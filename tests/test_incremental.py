@@ -25,7 +25,8 @@ from evconv.tools.default_model import build_default_model
 from evconv.session import logits_model
 from evconv.tools.conformance_stream import light_models, randomize_constant_of_shape_weights, stream_model
 
-from .helpers import FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model
+from .helpers import (FIXTURES, INCREMENTAL_EXECUTORS, interpreted, load_events, need_fixtures, one_node_model,
+                      skip_unless_onnxruntime_loads)
 from .test_ops import BOOLEAN, CASES, CHAINS, op_model
 
 SMALL = dict(height=20, width=28)
@@ -1145,6 +1146,7 @@ def test_device_time_goes_to_the_range_its_kernels_ran_in():
 def test_every_op_increment_matches_dense(name, executor):
     """t_p = 0: each op's increment rule, over random-walk steps, equals onnxruntime's dense output."""
     model = ev.load_model(op_model(name))
+    skip_unless_onnxruntime_loads(model.proto)
     session = IncrementalSession(model, threshold=0.0, refresh_every=1000, executor=executor)
     shapes = {s.name: s.shape for s in model.inputs}
     rows = validate(session, random_walk(shapes, 3 if interpreted(executor) else 6, 0.2, seed=3))

@@ -3,7 +3,7 @@ real event stream, dense against incremental (issue [model zoo] item 2).
 
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
         [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--batch B] [--voxel voxel|voxel_aligned]
-        [--out DIR]
+        [--precision fp32|tf32|fp16] [--out DIR]
 
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
 captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
@@ -50,14 +50,15 @@ def _encoding(name: str, voxel: str) -> str:
 
 
 def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-               batch: int = 1) -> tuple[dict, str]:
+               batch: int = 1, precision: str = "fp32") -> tuple[dict, str]:
     """The profile report of `steps` incremental steps of the model at `path` (the stream's windows centred on
-    its size, where it was exported at another) on a batch of `batch` streams, and the input's description
-    ("voxel:5 5x128x128", "count 8x2x128x128")."""
+    its size, where it was exported at another) on a batch of `batch` streams, its convolutions in `precision`
+    on a GPU, and the input's description ("voxel:5 5x128x128", "count 8x2x128x128")."""
     stream = EventStream(events, encoding, 50.0, 1.0, steps, batch, fit=True)
     model = stream.model_for(load_model(path))
     shapes = stream.shapes_for(model)
-    session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None)
+    session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None,
+                                 precision=precision if device == "cuda" else None)
     name = session.inputs[0]
     last = {}
 
@@ -75,17 +76,19 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
 
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-              batch: int = 1) -> dict:
-    report, described = run_report(path, events, encoding, steps, threshold, device, batch)
+              batch: int = 1, precision: str = "fp32") -> dict:
+    """One network's row; on a GPU with each dense torch run's time beside the best (dense_eager_fp32_ms, ...)."""
+    report, described = run_report(path, events, encoding, steps, threshold, device, batch, precision)
     totals, error = report["totals"], report["error"]
+    dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms")}
     return dict(network=label, executor=report["executor"], input=described, batch=batch,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
                 captured_ms=totals.get("captured_ms_per_step"),
-                best_dense_gpu_ms=min(v for k, v in totals["dense_gpu"].items() if k.endswith("_ms"))
-                if "dense_gpu" in totals else None, dense_mflops=totals["dense_mflops"],
+                best_dense_gpu_ms=min(dense_gpu.values()) if dense_gpu else None, dense_mflops=totals["dense_mflops"],
                 executed_mflops=totals["executed_mflops"], skipped=totals["skipped_fraction"],
-                worst_primary_rel_l2=error["worst_primary_rel_l2"])
+                worst_primary_rel_l2=error["worst_primary_rel_l2"],
+                **(dict(precision=precision, **dense_gpu) if device == "cuda" else {}))
 
 
 def write(rows: list[dict], out: Path, header: str) -> str:
@@ -98,7 +101,9 @@ def write(rows: list[dict], out: Path, header: str) -> str:
                           f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",
                       f"{r['dense_mflops']:.1f}", 1, 0])
-        cells.append(["", "", f"incremental ({r['executor']}, {r['steps']} steps)", f"{r['incremental_ms']:.2f}{fast}",
+        precision = f", {r['precision']}" if "precision" in r else ""
+        cells.append(["", "", f"incremental ({r['executor']}{precision}, {r['steps']} steps)",
+                      f"{r['incremental_ms']:.2f}{fast}",
                       f"{r['incremental_median_ms']:.2f} / {r['incremental_p99_ms']:.2f}", f"{r['executed_mflops']:.1f}",
                       f"{1 - r['skipped']:.3f}", f"{r['worst_primary_rel_l2']:.2e}"])
     lines = [f"# {header}", ""] + markdown_table(["network", "input", "run", "latency (ms/step)", "median / p99 (ms)",
@@ -168,6 +173,8 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=1, help="streams a step, as batch rows (default 1)")
     parser.add_argument("--voxel", default="voxel", choices=("voxel", "voxel_aligned"),
                         help="the voxel encoding of the voxel-input networks (default voxel)")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "tf32", "fp16"),
+                        help="the incremental convolutions' precision on a GPU (default fp32: exact)")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
@@ -188,7 +195,8 @@ def main(argv=None) -> int:
                   f"{args.threshold}, refresh 100; CPU {platform.processor() or platform.machine()}, {card}; "
                   f"{datetime.date.today()}")
         for label, path, encoding in cases:
-            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, args.batch))
+            rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, args.batch,
+                                  args.precision))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
             text = write(rows, Path(args.out), header)  # after every network: a run cut short keeps its rows
