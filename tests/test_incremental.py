@@ -281,10 +281,12 @@ def test_without_layer_stats_steps_stay_exact_and_outputs_are_each_steps_own(exe
     assert not np.allclose(outputs[1]["image"], outputs[3]["image"])  # the frames differ
 
 
-def test_fp16_runs_its_dense_convs_in_float32():
-    """With fp16 storage a conv run densely takes its half-precision input in float32 with the float32
-    weights (a half-precision cuDNN conv's rounded weights and output would add up in the accumulators, where
-    no residual carries them) and the kernels keep float32 weights (their products split them)."""
+def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
+    """With fp16 storage a conv run densely takes its half-precision input (exact in TF32) with the weights'
+    TF32 head and tail (a half-precision cuDNN conv's rounded weights and output would add up in the
+    accumulators, where no residual carries them, and TF32 alone rounds the weights): within float32's
+    rounding of the float64 conv; a float32 input takes the float32 weights as they are; the kernels keep
+    float32 weights (their products split them)."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -295,31 +297,61 @@ def test_fp16_runs_its_dense_convs_in_float32():
     node = [n for n in session.graph.nodes if n.op == "Conv"][1]
     w = executor._constants[node.inputs[1]]
     x = torch.randn(session.graph.values[node.inputs[0]].shape, generator=torch.Generator().manual_seed(0)).half()
-    (y,), _, _ = executor._dense_conv(node, [x, w])
     a = node.attrs
-    want = F.conv2d(x.float(), w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"], groups=a["group"])
-    assert y.dtype == torch.float32 and torch.equal(y, want)
+    conv = lambda x, w: F.conv2d(x, w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"],  # noqa: E731
+                                 groups=a["group"])
+    exact = conv(x.double(), w.double())
+    (y,), _, _ = executor._dense_conv(node, [x, w])
+    plain = (conv(x.float(), w).double() - exact).abs().max()
+    assert y.dtype == torch.float32 and (y.double() - exact).abs().max() <= 2 * plain + 1e-7
+    (y,), _, _ = executor._dense_conv(node, [x.float(), w])
+    assert torch.equal(y, conv(x.float(), w))
     assert all(k.dtype == torch.float32 for k in executor._kernel_weights.values())
 
 
-@pytest.mark.parametrize("every", [1, 2])
-def test_dense_convs_equal_the_masked_ones(every):
+@pytest.mark.parametrize("group", [1, 2, 8])
+def test_tf32_halves_are_tf32_and_sum_to_the_weights_group_by_group(group):
+    """Heads and tails with TF32's 13 low mantissa bits zero (TF32 rounds neither), adding up to w within
+    2^-22 of it; a conv with them, its halves summed, is the conv with w in every group."""
+    torch = pytest.importorskip("torch")
+    import torch.nn.functional as F
+
+    from evconv.executors.triton_incremental import summed_halves, tf32_halves
+
+    gen = torch.Generator().manual_seed(group)
+    w = torch.randn(8, 8 // group, 3, 3, generator=gen) * torch.logspace(-3, 2, 8).reshape(8, 1, 1, 1)
+    halves = tf32_halves(w, group)
+    assert halves.shape == (16, 8 // group, 3, 3) and not (halves.view(torch.int32) & 0x1FFF).any()
+    per_group = halves.reshape(group, 2, 8 // group, *w.shape[1:])
+    total = (per_group[:, 0].double() + per_group[:, 1].double()).reshape(w.shape)
+    assert ((total - w.double()).abs() <= 2.0 ** -22 * w.double().abs()).all()
+    x = torch.randn(2, 8, 9, 7, generator=gen, dtype=torch.float64)
+    y = summed_halves(F.conv2d(x, halves.double(), padding=1, groups=group), group)
+    want = F.conv2d(x, w.double(), padding=1, groups=group)
+    torch.testing.assert_close(y, want, rtol=0, atol=1e-6 * float(want.abs().max()))
+
+
+@pytest.mark.parametrize("every, precision", [(1, "fp32"), (2, "fp32"), (1, "fp16")])
+def test_dense_convs_equal_the_masked_ones(every, precision):
     """Convs the GPU executor runs densely (all of them, or every other one between masked ones) give the
-    NumPy executor's outputs; their work counts as dense. Where both of a ConvGRU's gates (one input) are
-    dense, they are one cuDNN conv of their stacked weights."""
+    NumPy executor's outputs (with fp16 storage within its rounding, the dense convs from the weights' TF32
+    halves); their work counts as dense. Where both of a ConvGRU's gates (one input) are dense, they are one
+    cuDNN conv of their stacked weights."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 4, 0.004, seed=3)]
-    spec, gpu = (IncrementalSession(_default("triton"), threshold=0.0, executor=name) for name in ("numpy", "triton"))
+    spec = IncrementalSession(_default("triton"), threshold=0.0)
+    gpu = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", precision=precision)
+    tolerance = dict(rtol=1e-5, atol=1e-6) if precision == "fp32" else dict(rtol=2e-3, atol=2e-3)
     convs = [n.name for n in gpu.graph.nodes if n.op == "Conv"]
     dense = set(convs[every - 1::every])  # the first conv (the only sparse one here) stays masked in [2]
     gpu.executor.dense_convs = dense
     calls, dense_conv = set(), gpu.executor._dense_conv
-    gpu.executor._dense_conv = lambda node, args: calls.add(node.name) or dense_conv(node, args)
+    gpu.executor._dense_conv = lambda node, args, **kw: calls.add(node.name) or dense_conv(node, args, **kw)
     for f in frames:
         theirs, ours = spec.step(f), gpu.step(f)
         for name in theirs:
-            assert np.allclose(ours[name], theirs[name], rtol=1e-5, atol=1e-6), name
+            assert np.allclose(ours[name], theirs[name], **tolerance), name
     assert calls == (dense - {"gru_reset"} if every == 1 else dense)  # (every other: the reset gate masked)
     assert gpu.executor.dense_together == ({"gru_reset": "gru_update"} if every == 1 else {})
     layers = {l.node: l for l in gpu.history[-1].layers}

@@ -76,6 +76,37 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
 # tf32 is what torch lets cuDNN convolutions use by default.
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
+# With fp16 storage a dense conv's x↑ is exact in TF32 (the same 10-bit mantissa, a wider exponent), so cuDNN
+# at TF32 computes it exactly from weights split into a TF32 head and tail (tf32_halves): two products in one
+# conv of twice the outputs, where IEEE fp32 convs took 165 us for a 512-channel layer at 8x8 on an H200
+# (results/bench_gpu/h200_bcf853a/profile.txt). The head alone (plain TF32) left 1.1e-3 / 2.5e-3 of error in
+# event_flow FireNet's flow over 100 steps on flip / stripes (CPU emulation, results/bench_gpu/NOTES.md).
+TF32_TAIL_BITS = 13  # float32's mantissa bits that TF32 drops
+
+
+def _to_tf32(w: torch.Tensor) -> torch.Tensor:
+    """w rounded to the nearest TF32 value (its 13 low mantissa bits zero), as float32."""
+    bits = w.contiguous().view(torch.int32)
+    half, low = 1 << (TF32_TAIL_BITS - 1), (1 << TF32_TAIL_BITS) - 1
+    return ((bits + half) & ~low).view(torch.float32)
+
+
+def tf32_halves(w: torch.Tensor, group: int) -> torch.Tensor:
+    """A conv's float32 weights (M, C/g, ...) as TF32 heads and tails, each group's heads then tails
+    ((2M, C/g, ...): a conv with them gives each group's outputs twice, summed_halves adds them); the tail
+    w - head rounded to TF32 again, so head + tail is w to 2^-22 of it and TF32 rounds neither."""
+    head = _to_tf32(w)
+    tail = _to_tf32(w - head)
+    per_group = lambda t: t.reshape(group, -1, *w.shape[1:])  # noqa: E731
+    return torch.cat([per_group(head), per_group(tail)], dim=1).reshape(2 * w.shape[0], *w.shape[1:])
+
+
+def summed_halves(y: torch.Tensor, group: int) -> torch.Tensor:
+    """The output of a conv with tf32_halves' weights -> each output channel's head and tail products added."""
+    n, doubled, *spatial = y.shape
+    return y.reshape(n, group, 2, doubled // (2 * group), *spatial).sum(dim=2).reshape(n, doubled // 2, *spatial)
+
+
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
 
 
@@ -285,6 +316,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._siblings = _dense_siblings(graph, convs)
         self._stacked_weights = {first: torch.cat([self._constants[n.inputs[1]] for n in group])
                                  for first, group in self._siblings.items()}
+        # with fp16 storage, each dense Conv's weights (its own, and its siblings' stacked) as TF32 halves
+        self._tf32_weights = {} if storage != torch.float16 else {
+            **{(n.name, False): tf32_halves(self._constants[n.inputs[1]], n.attrs["group"])
+               for n in convs if n.op == "Conv"},
+            **{(first, True): tf32_halves(w, 1) for first, w in self._stacked_weights.items()}}
         self._sibling_out: dict[str, torch.Tensor] = {}  # the others' y↑, from the first's turn to theirs
         # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the offsets of a
         # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
@@ -895,17 +931,24 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         group = self._siblings.get(node.name, ())
         if not group or group[1].name not in self.dense_together:
             return self._dense_conv(node, args)
-        (y,), mask, _ = self._dense_conv(node, [args[0], self._stacked_weights[node.name]])
+        (y,), mask, _ = self._dense_conv(node, [args[0], self._stacked_weights[node.name]], stacked=True)
         y, *parts = torch.split(y, [self.graph.values[n.outputs[0]].shape[1] for n in group], dim=1)
         self._sibling_out.update((n.name, part) for n, part in zip(group[1:], parts))
         return [y], mask, lambda: self.dense_flops[node.name]
 
-    def _dense_conv(self, node, args):
+    def _dense_conv(self, node, args, stacked: bool = False):
+        """cuDNN on the whole increment (`stacked`: the siblings' stacked weights), in float32 whatever the
+        storage: a half-precision conv's y↑ and weights are rounded where no residual carries it (2.1e-3 and
+        2.5e-3 in event_flow FireNet's flow over 100 steps: results/precision_*); an fp16 x↑ at TF32 with the
+        weights' TF32 halves (exact), a float32 one in IEEE fp32 (exact) or, for the tf32 precision, TF32."""
         x, w = args[0], args[1]
-        # in float32 whatever the storage: a half-precision conv's y↑ and weights are rounded where no residual
-        # carries it (2.1e-3 and 2.5e-3 in event_flow FireNet's flow over 100 steps: results/precision_*)
-        with torch_ref.cudnn_flags(self.precision == "tf32"):  # fp32 stays exact
-            y = torch_ref.run_node(node, [x.float(), w])[0]
+        halves = self._tf32_weights.get((node.name, stacked)) if x.dtype == torch.float16 else None
+        if halves is not None:
+            with torch_ref.cudnn_flags(True):
+                y = summed_halves(torch_ref.run_node(node, [x.float(), halves])[0], 1 if stacked else node.attrs["group"])
+        else:
+            with torch_ref.cudnn_flags(self.precision == "tf32"):  # fp32 stays exact
+                y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
 
     def _masked_conv(self, node, args, in_mask, one_kernel: bool | None = None):
