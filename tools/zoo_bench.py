@@ -97,7 +97,10 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     for r in rows:
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
         if r["best_dense_gpu_ms"] is not None:
-            cells.append([r["network"], r["input"], "dense (torch on the GPU, best of eager / graph fp32 / fp16)",
+            runs = {k[len("dense_"):-len("_ms")].replace("_", " "): v for k, v in r.items()
+                    if k.startswith("dense_") and k.endswith("_ms") and k != "dense_ms"}  # (rows before d864ccc: none)
+            best = f": {min(runs, key=runs.get)}" if runs else ""
+            cells.append([r["network"], r["input"], f"dense (torch on the GPU, best of eager / graph fp32 / fp16{best})",
                           f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",
                       f"{r['dense_mflops']:.1f}", 1, 0])
