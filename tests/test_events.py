@@ -389,3 +389,29 @@ def test_an_integer_input_takes_whole_counts_and_refuses_what_its_type_cannot_ho
     with pytest.raises(StreamError, match="window 0 holds counts of 0 to 300, outside the input's uint8 "
                                           r"\(0 to 255\): a shorter --window"):
         list(stream.windows())
+
+
+@pytest.mark.parametrize("shape, encoding, channels_last", [
+    ((1, 2, 96, 128), "count", False), ((1, 5, "H", "W"), "voxel:5", False), ((1, 3, 96, 128), "voxel:3", False),
+    ((1, 96, 128, 2), "count", True), ((1, 80, 150, 2), "count", True), ((1, "C", "H", "W"), "voxel:5", False)])
+def test_the_auto_encoding_follows_the_channels_the_model_takes(tmp_path, shape, encoding, channels_last):
+    """Encoding "auto" (the CLI's default): count for a 2-channel input (channels first or last), voxel:C for
+    C channels, voxel:5 where they are not fixed; the stream then encodes so (its windows the model's
+    channels) and a note names the choice."""
+    import onnx
+
+    from evconv.importers import load_model
+    from evconv.tools.streams import EventStream
+
+    from .helpers import one_node_model
+
+    path = tmp_path / "m.onnx"
+    onnx.save(one_node_model("Relu", [shape]), path)
+    stream = EventStream("synthetic", "auto", 50.0, 1.0, 2, fit=True)
+    (fed,) = stream.shapes_for(load_model(str(path))).values()
+    assert stream.encoding == encoding and stream.json()["encoding"] == encoding
+    assert stream.channels_last == channels_last
+    x, _ = next(stream.windows())
+    assert x.shape == fed and x.shape[3 if channels_last else 1] == (2 if encoding == "count" else int(encoding[6:]))
+    assert stream.notes[0].startswith(f"--encoding {encoding} chosen for input 'in0'")
+    assert ("not fixed" in stream.notes[0]) == (shape[1] == "C")

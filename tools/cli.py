@@ -26,7 +26,7 @@ from .default_model import HEIGHT, WIDTH, build_default_model, build_feedforward
 from .images import image_like, write_frames
 from .profile import (Probes, default_probe_layers, default_probe_steps, profile_stream, render_table, summary_line,
                       write_report)
-from .streams import SYNTHETIC, EventStream
+from .streams import AUTO, SYNTHETIC, EventStream
 
 DEFAULT_MODEL, FEEDFORWARD_MODEL = "default", "default-feedforward"
 BUNDLED = {DEFAULT_MODEL: (build_default_model, "the bundled FireNet-like model"),  # name: (builder, what it is)
@@ -293,7 +293,7 @@ def cmd_demo(args, console) -> int:
     # thresholds and probed layers name the first model's layers
     feedforward_args = argparse.Namespace(**{**vars(args), "model": FEEDFORWARD_MODEL, "layers": None,
                                              "calibration": None, "layer_threshold": None,
-                                             "encoding": _aligned_encoding(args.encoding),
+                                             "encoding": _aligned_encoding(recurrent["encoding"]),
                                              "plots": args.plots and str(Path(args.plots) / "feedforward")})
     if not args.json:
         _print_profile(recurrent, args.plots, console)
@@ -387,7 +387,7 @@ def cmd_calibrate(args, console) -> int:
         result = calibrate(make_session, frames, args.budget, on_candidate=advance)
     report = dict(model=model.source, **stream.json(), gate=args.gate, refresh=args.refresh, **result)
     if args.check:
-        check = EventStream(args.check, args.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms,
+        check = EventStream(args.check, stream.encoding, args.window, args.step, args.steps, stream.batch, stream.offset_ms,
                             args.fit)
         check.shapes_for(model, _declared_states(args), shapes)  # (fitted, laid out as the model takes it)
         session = make_session(result["threshold"], result["thresholds"])
@@ -470,9 +470,10 @@ def _stream_options(p, steps_default, events_default=SYNTHETIC):
     p.add_argument("--events", default=events_default, metavar="FILE|synthetic",
                    help="an event file (.txt .npz .npy .h5 .aedat4 .raw) or 'synthetic' (the bundled scene)"
                         + (f"; default {events_default}" if events_default else ""))
-    p.add_argument("--encoding", default="voxel:5", metavar="NAME[:BINS]",
+    p.add_argument("--encoding", default=AUTO, metavar="NAME[:BINS]",
                    help="voxel[:B] (B time bins), voxel_aligned[:B] (its bins on an absolute time grid: "
-                        "sparse increments), count, timestamp or frame (default voxel:5)")
+                        "sparse increments), count, timestamp or frame; default auto: count for a 2-channel "
+                        "input (the polarities), voxel:C for C channels, voxel:5 where they are not fixed")
     p.add_argument("--state", action="append", metavar="INPUT=OUTPUT",
                    help="a recurrent state whose names do not pair it: the graph output fed back as that graph "
                         "input each step (repeatable; default: found by name stem and shape, as h0 -> h0_out)")

@@ -14,6 +14,7 @@ from ..events import (EventFileError, Events, StreamWindows, encode, iter_events
 from ..incremental import stream_input
 
 SYNTHETIC = "synthetic"
+AUTO = "auto"  # the encoding chosen by the model's channels (shapes_for): count for 2, voxel:C for C
 CHUNK_EVENTS = 1_000_000  # events read at a time from a file
 WHOLE = ((slice(None),) * 2,) * 2  # (source, destination) slices of a window placed as it is
 
@@ -35,7 +36,9 @@ class EventStream:
     streams; a text file (no size in it) is read whole and sized by its coordinates. A batch of B stacks B
     streams of the recording, stream b starting b x offset_ms later (default: one window), as batch rows.
     With `fit`, a model of another fixed height and width gets the windows centred on its canvas: cropped
-    where the sensor is larger, zero-padded where it is smaller (shapes_for sets the canvas)."""
+    where the sensor is larger, zero-padded where it is smaller (shapes_for sets the canvas). Encoding "auto":
+    chosen by shapes_for from the channels the model's input takes (count for 2, the polarities; voxel:C for
+    another C up to 16), with a note."""
     source: str
     encoding: str = "voxel:5"
     window_ms: float = 50.0
@@ -46,7 +49,8 @@ class EventStream:
     fit: bool = False
 
     def __post_init__(self):
-        self.name, self.bins = parse_encoding(self.encoding)
+        self.auto_encoding, self.chosen_encoding = self.encoding == AUTO, None
+        self.name, self.bins = parse_encoding("voxel:5" if self.auto_encoding else self.encoding)
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
         if self.batch < 1:
             raise StreamError(f"--batch {self.batch}: a number of streams, >= 1")
@@ -118,7 +122,7 @@ class EventStream:
     def notes(self) -> list[str]:
         """What a user should know about the stream (the CLI prints them): a size guessed from the events,
         windows fitted to the model's size, a recording that ended before `steps`."""
-        notes = []
+        notes = [self.chosen_encoding] if self.chosen_encoding else []
         if self.canvas:
             (h, w), (ch, cw) = (self.height, self.width), self.canvas
             how = " and ".join(f"{what} {'cropped' if have > want else 'zero-padded'} {have} -> {want}"
@@ -161,9 +165,12 @@ class EventStream:
         its frame shape binds the symbolic dims of every input. `given`: shapes the user set (--shape); the
         stream's input's is the size to fit to."""
         fed = stream_input([i.name for i in model.inputs if i.name not in states], model.outputs)
-        spec, shape = next(i for i in model.inputs if i.name == fed), self._encoded_shape()
+        spec = next(i for i in model.inputs if i.name == fed)
         dims = tuple((given or {}).get(spec.name, spec.shape))
         dims = dims if len(dims) == 4 else (None,) * 4
+        if self.auto_encoding:
+            self._choose_encoding(spec.name, dims)
+        shape = self._encoded_shape()
         # an (N, H, W, C) input (tf2onnx's layout): its second dim is not the encoding's channels, and its last is
         # or its middle two are the sensor's height and width
         self.channels_last = (isinstance(dims[1], int) and dims[1] != shape[1]
@@ -191,6 +198,18 @@ class EventStream:
                                   + ("" if asked else ", or export the model with a dynamic height and width"))
             self.canvas, self._canvas_slices = size, _centred(shape[2:], size)
         return {spec.name: self.frame_shape()}
+
+    def _choose_encoding(self, name: str, dims: tuple) -> None:
+        """The encoding of `auto`: by the channels of an (N, C, H, W) input, or of an (N, H, W, C) one (its C
+        the only small dim), count for 2 (the polarities), voxel:C for C up to 16; else voxel:5."""
+        small = lambda d: isinstance(d, int) and 1 <= d <= 16  # noqa: E731  (a channel count, not a size)
+        channels = dims[1] if small(dims[1]) else dims[3] if small(dims[3]) else None
+        self.encoding = "voxel:5" if channels is None else "count" if channels == 2 else f"voxel:{channels}"
+        self.name, self.bins = parse_encoding(self.encoding)
+        self.auto_encoding = False
+        self.chosen_encoding = (f"--encoding {self.encoding} chosen for input '{name}'"
+                                + (f" ({channels} channels{': the polarities' if channels == 2 else ''})"
+                                   if channels else " (its channels are not fixed)") + "; --encoding sets another")
 
     def placement(self) -> dict:
         """The reports' record of how the windows were placed for the model: a fit (the sensor's height and
