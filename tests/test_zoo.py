@@ -50,13 +50,15 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
 def test_a_gpu_row_names_its_precision_and_the_fastest_dense_run(tmp_path):
     """A row measured on a GPU (here made up): the table names the incremental step's precision and which
     dense torch run was the best, and its ratio to the captured step is beside the paper's."""
-    from evconv.tools.zoo_bench import write
+    from evconv.tools.zoo_bench import _run_name, write
+
+    assert _run_name("dense_graph_fp16_ms") == "graph fp16"  # (how bench_one names a row's fastest dense run)
 
     row = dict(network="fireflownet (distilled)", executor="triton", input="count 2x128x128", batch=1, steps=20,
                dense_ms=15.9, incremental_ms=23.9, incremental_median_ms=25.8, incremental_p99_ms=112.9,
                captured_ms=0.132, best_dense_gpu_ms=0.144, dense_mflops=1837.7, executed_mflops=109.4, skipped=0.94,
-               worst_primary_rel_l2=2.6e-4, precision="fp16", dense_eager_fp32_ms=0.197, dense_graph_fp32_ms=0.2,
-               dense_graph_fp16_ms=0.144)
+               worst_primary_rel_l2=2.6e-4, precision="fp16", best_dense_gpu_run="graph fp16",
+               dense_eager_fp32_ms=0.197, dense_graph_fp32_ms=0.2, dense_graph_fp16_ms=0.144)
     table = write([row], tmp_path, "a card")
     assert "best of eager / graph fp32 / fp16: graph fp16) | 0.144 |" in table
     assert "incremental (triton, fp16, 20 steps) | 23.90 (captured 0.132)" in table

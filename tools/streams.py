@@ -15,6 +15,7 @@ from ..incremental import stream_input
 
 SYNTHETIC = "synthetic"
 AUTO = "auto"  # the encoding chosen by the model's channels (shapes_for): count for 2, voxel:C for C
+FALLBACK_ENCODING = "voxel:5"  # auto's, where the channels are not fixed (and its shape before shapes_for)
 CHUNK_EVENTS = 1_000_000  # events read at a time from a file
 WHOLE = ((slice(None),) * 2,) * 2  # (source, destination) slices of a window placed as it is
 
@@ -49,8 +50,8 @@ class EventStream:
     fit: bool = False
 
     def __post_init__(self):
-        self.auto_encoding, self.chosen_encoding = self.encoding == AUTO, None
-        self.name, self.bins = parse_encoding("voxel:5" if self.auto_encoding else self.encoding)
+        self.chosen_encoding = None  # the note of an auto encoding, once shapes_for chose it
+        self.name, self.bins = parse_encoding(FALLBACK_ENCODING if self.encoding == AUTO else self.encoding)
         self.window_us, self.step_us = int(self.window_ms * 1000), int(self.step_ms * 1000)
         if self.batch < 1:
             raise StreamError(f"--batch {self.batch}: a number of streams, >= 1")
@@ -168,7 +169,7 @@ class EventStream:
         spec = next(i for i in model.inputs if i.name == fed)
         dims = tuple((given or {}).get(spec.name, spec.shape))
         dims = dims if len(dims) == 4 else (None,) * 4
-        if self.auto_encoding:
+        if self.encoding == AUTO:
             self._choose_encoding(spec.name, dims)
         shape = self._encoded_shape()
         # an (N, H, W, C) input (tf2onnx's layout): its second dim is not the encoding's channels, and its last is
@@ -204,9 +205,8 @@ class EventStream:
         the only small dim), count for 2 (the polarities), voxel:C for C up to 16; else voxel:5."""
         small = lambda d: isinstance(d, int) and 1 <= d <= 16  # noqa: E731  (a channel count, not a size)
         channels = dims[1] if small(dims[1]) else dims[3] if small(dims[3]) else None
-        self.encoding = "voxel:5" if channels is None else "count" if channels == 2 else f"voxel:{channels}"
+        self.encoding = FALLBACK_ENCODING if channels is None else "count" if channels == 2 else f"voxel:{channels}"
         self.name, self.bins = parse_encoding(self.encoding)
-        self.auto_encoding = False
         self.chosen_encoding = (f"--encoding {self.encoding} chosen for input '{name}'"
                                 + (f" ({channels} channels{': the polarities' if channels == 2 else ''})"
                                    if channels else " (its channels are not fixed)") + "; --encoding sets another")

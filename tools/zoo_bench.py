@@ -77,7 +77,8 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
               batch: int = 1, precision: str = "fp32") -> dict:
-    """One network's row; on a GPU with each dense torch run's time beside the best (dense_eager_fp32_ms, ...)."""
+    """One network's row; on a GPU with each dense torch run's time (dense_eager_fp32_ms, ...), the fastest of
+    them named (best_dense_gpu_run: "graph fp16")."""
     report, described = run_report(path, events, encoding, steps, threshold, device, batch, precision)
     totals, error = report["totals"], report["error"]
     dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms")}
@@ -88,7 +89,13 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
                 best_dense_gpu_ms=min(dense_gpu.values()) if dense_gpu else None, dense_mflops=totals["dense_mflops"],
                 executed_mflops=totals["executed_mflops"], skipped=totals["skipped_fraction"],
                 worst_primary_rel_l2=error["worst_primary_rel_l2"],
-                **(dict(precision=precision, **dense_gpu) if device == "cuda" else {}))
+                **(dict(precision=precision, best_dense_gpu_run=_run_name(min(dense_gpu, key=dense_gpu.get)),
+                        **dense_gpu) if device == "cuda" else {}))
+
+
+def _run_name(key: str) -> str:
+    """dense_graph_fp16_ms -> "graph fp16"."""
+    return key.removeprefix("dense_").removesuffix("_ms").replace("_", " ")
 
 
 def write(rows: list[dict], out: Path, header: str) -> str:
@@ -97,9 +104,7 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     for r in rows:
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
         if r["best_dense_gpu_ms"] is not None:
-            runs = {k[len("dense_"):-len("_ms")].replace("_", " "): v for k, v in r.items()
-                    if k.startswith("dense_") and k.endswith("_ms") and k != "dense_ms"}  # (rows before d864ccc: none)
-            best = f": {min(runs, key=runs.get)}" if runs else ""
+            best = f": {r['best_dense_gpu_run']}" if "best_dense_gpu_run" in r else ""
             cells.append([r["network"], r["input"], f"dense (torch on the GPU, best of eager / graph fp32 / fp16{best})",
                           f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",

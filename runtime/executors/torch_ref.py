@@ -265,7 +265,8 @@ def resize(node, x):
     for axis, in_len, out_len, scale in numpy_ref.resized_axes(a, x.shape):
         taps, weights = numpy_ref.interpolation_taps(a, in_len, out_len, scale)
         along = (-1,) + (1,) * (x.ndim - axis - 1)
-        y = sum(_take(y, axis, t) * _host_array(w, x.device, x.dtype if x.is_floating_point() else None).reshape(along) for t, w in zip(taps, weights))
+        weight_type = x.dtype if x.is_floating_point() else None  # (a half run stays half)
+        y = sum(_take(y, axis, t) * _host_array(w, x.device, weight_type).reshape(along) for t, w in zip(taps, weights))
     return y
 
 
