@@ -292,14 +292,20 @@ def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
     import torch
     import torch.nn.functional as F
 
+    from evconv.executors import torch_ref
+
     session = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", precision="fp16")
     executor = session.executor
     node = [n for n in session.graph.nodes if n.op == "Conv"][1]
     w = executor._constants[node.inputs[1]]
-    x = torch.randn(session.graph.values[node.inputs[0]].shape, generator=torch.Generator().manual_seed(0)).half()
+    shape = session.graph.values[node.inputs[0]].shape
+    x = torch.randn(shape, generator=torch.Generator().manual_seed(0)).half().to(w.device)
     a = node.attrs
-    conv = lambda x, w: F.conv2d(x, w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"],  # noqa: E731
-                                 groups=a["group"])
+
+    def conv(x, w):  # IEEE on a card too (cuDNN's default there is TF32)
+        with torch_ref.cudnn_flags(False):
+            return F.conv2d(x, w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"], groups=a["group"])
+
     exact = conv(x.double(), w.double())
     (y,), _, _ = executor._dense_conv(node, [x, w])
     plain = (conv(x.float(), w).double() - exact).abs().max()
