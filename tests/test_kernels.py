@@ -1242,5 +1242,28 @@ def test_bench_elementwise_launch_shapes_compute_the_same(active):
                 assert torch.allclose(a.float(), b.float(), rtol=1e-6, atol=1e-7), (name, launch)
 
 
+@pytest.mark.parametrize("probe", ["flat", "tiles+mask+atomics"])
+def test_bench_sparsify_probes_move_the_sparsifiers_bytes(probe):
+    """tools/bench_gpu (j)'s probes: out = x + r, r = x - r, rolling += 0.02 (x - rolling) on every value (odd
+    sizes, channels beside a block), for a masked probe only in the strip of tiles its mask marks."""
+    from evconv.tools import bench_gpu
+    from evconv.triton_kernels import _common
+
+    shape = (1, 5, 9, 13)
+    x, r, q = (torch.randn(shape, device=DEVICE) for _ in range(3))
+    out, mask = torch.zeros(shape, device=DEVICE), torch.zeros(TILE.grid(shape), dtype=torch.int32, device=DEVICE)
+    mask[0, 0, 1, 2] = 1
+    r0, q0 = r.clone(), q.clone()
+    bench_gpu.sparsify_probe(probe, x, r, q, out, mask)
+    ran = torch.ones(shape, dtype=torch.bool)
+    if "mask" in probe:  # tile (1, 2)'s strip: its rows, the strip's columns
+        strip, _ = _common.elementwise_launch(TILE)
+        ran = torch.zeros(shape, dtype=torch.bool)
+        ran[..., 4:8, (2 // strip) * strip * 4:(2 // strip + 1) * strip * 4] = True
+        assert not ran.all()
+    assert torch.allclose(out, torch.where(ran, x + r0, 0.0)) and torch.allclose(r, torch.where(ran, x - r0, r0))
+    assert torch.allclose(q, torch.where(ran, q0 + 0.02 * (x - q0), q0))
+
+
 def _as_list(result):
     return list(result) if isinstance(result, tuple) else [result]

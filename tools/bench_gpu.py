@@ -29,7 +29,9 @@
 (i) the elementwise kernels (a unary increment, the sparsifier, a ConvGRU's product sum, a Concat) on 32
     channels at 128 x 128 and 260 x 346, all tiles active and none, in each launch shape (tiles a strip,
     warps), as GB/s of the tensors they read and write, beside torch's add of two tensors; and a launch's
-    floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element.
+    floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element;
+(j) the sparsifier (every tile active) against probes of its memory traffic in its launch: flat or tiled
+    offsets, its mask word read first, its two atomics a program.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -773,6 +775,78 @@ def bench_elementwise() -> list[dict]:
     return rows
 
 
+SPARSIFY_PROBES = ("flat", "tiles", "tiles+mask", "tiles+atomics", "tiles+mask+atomics")
+ANATOMY_SHAPES = [(1, 32, 128, 128), (1, 64, 128, 128), (1, 32, 260, 352), (1, 32, 260, 346)]
+
+
+def bench_sparsify_anatomy() -> list[dict]:
+    """(j): where the sparsifier's time goes, every tile active: probes that move the sparsifier's six tensor
+    passes (x↑, residual and rolling read; y↑, residual, rolling written) in its launch (one program per
+    strip of tiles), the offsets flat or in tiles, with its mask word read first (the data loads wait on it)
+    and its two atomics a program (the row's sum of squares; the done count whose last finisher writes the
+    scale), against the sparsifier itself and torch's add; gbps: the six passes' bytes by the time."""
+    rows = []
+    for shape in ANATOMY_SHAPES:
+        x, residual, rolling = (torch.randn(shape, device="cuda") for _ in range(3))
+        out, mask = torch.zeros(shape, device="cuda"), torch.ones(TILE.grid(shape), dtype=torch.int32, device="cuda")
+        nbytes, scratch = 6 * 4 * x.numel(), sparsify_scratch("cuda")
+        size = "x".join(map(str, shape[1:]))
+        for probe in SPARSIFY_PROBES:
+            ms = _ms(lambda: sparsify_probe(probe, x, residual, rolling, out, mask, scratch), rep=50)
+            rows.append(dict(size=size, kernel=f"probe {probe}", ms=ms, gbps=nbytes / ms / 1e6))
+        scale, y_mask, skip = torch.ones(1, device="cuda"), torch.zeros_like(mask), SkipState.zeros(mask.shape, "cuda")
+        for name, y, skipping in (("sparsify", out, None), ("sparsify, fp16 y", out.half(), None),
+                                  ("sparsify, skip state", out, skip)):
+            ms = _ms(lambda: sparsify(x, residual, rolling, scale, 0.1, 0.02, TILE, out=y, mask=y_mask,
+                                      scratch=scratch, in_mask=mask, skip=skipping), rep=50)
+            rows.append(dict(size=size, kernel=name, ms=ms, gbps=nbytes / ms / 1e6))
+        ms = _ms(lambda: torch.add(x, residual, out=out), rep=50)
+        rows.append(dict(size=size, kernel="torch add (3 passes)", ms=ms, gbps=3 * 4 * x.numel() / ms / 1e6))
+        for row in rows[-len(SPARSIFY_PROBES) - 4:]:
+            print(row, flush=True)
+    return rows
+
+
+def sparsify_probe(probe: str, x, residual, rolling, out, mask, scratch=None):
+    """One of SPARSIFY_PROBES on float32 (N, C, H, W) tensors: out = x + residual, residual = x - residual,
+    rolling += 0.02 (x - rolling); `mask` (int32, the tile grid): a strip runs where its words are non-zero
+    (with "mask" in the probe's name); `scratch`: sparsify_scratch's, left as zeros."""
+    grid, sizes, meta = _common.grid_args(x, TILE)
+    sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
+    _sparsify_probe[grid](x, residual, rolling, out, mask, sumsq, done, x.numel(), *sizes, **meta, FLAT=probe == "flat",
+                          MASKED="mask" in probe, ATOMICS="atomics" in probe)
+
+
+@triton.jit
+def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, NUMEL, C, H, W, CB, TH, TW, TS,
+                    TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
+                    STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, ATOMICS: tl.constexpr):
+    # (bench (j)'s probe: the sparsifier's memory traffic without its rule)
+    pid = tl.program_id(0)
+    n, cb, th, ts = _common.tile_index(pid, CB, TH, TS)
+    offsets, inside, tw = _common.tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
+    if FLAT:  # as many values a program, contiguous
+        offsets = pid * (BLOCK_C * TILE_H * STRIP * TILE_W) + tl.arange(0, BLOCK_C * TILE_H * STRIP * TILE_W)
+        inside = offsets < NUMEL
+    busy = 1
+    if MASKED:
+        units = ((n * CB + cb) * TH + th) * TW + tw
+        busy = tl.max((tl.load(mask_ptr + units, mask=tw < TW, other=0) != 0).to(tl.int32), axis=0)
+    if busy > 0:
+        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+        residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
+        rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
+        tl.store(out_ptr + offsets, x + residual, mask=inside)
+        tl.store(residual_ptr + offsets, x - residual, mask=inside)
+        tl.store(rolling_ptr + offsets, rolling + 0.02 * (x - rolling), mask=inside)
+        if ATOMICS:
+            tl.atomic_add(sumsq_ptr + n, tl.sum(x * x).to(tl.float64))
+    if ATOMICS:
+        if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
+            tl.store(sumsq_ptr + n, 0.0)
+            tl.store(done_ptr, 0)
+
+
 @triton.jit
 def _program_ids(ids_ptr):  # (bench (i)'s probe of a launch's fixed cost: no runtime kernel)
     tl.store(ids_ptr + tl.program_id(0), tl.program_id(0))
@@ -838,7 +912,7 @@ def main(argv=None):
                         "720x1280; 0, 5, 20, 100%% active), one stream in (b), 60 steps in (c)")
     parser.add_argument("--out", default="bench-gpu", help="folder for bench_gpu.md and bench_gpu.json")
     parser.add_argument("--fixtures", default=str(Path(__file__).resolve().parents[2] / "shared" / "fixtures"))
-    parser.add_argument("--parts", default="abcdefghi", help="which benchmarks: a-i (default all)")
+    parser.add_argument("--parts", default="abcdefghij", help="which benchmarks: a-j (default all)")
     parser.add_argument("--weights", help="(e), (f): a folder of distilled zoo weights (tools/distill.py --out)")
     parser.add_argument("--firenet-steps", type=int, default=300, help="stream steps of (c) (default 300)")
     parser.add_argument("--only", help="(c), (d): MODEL[/PRECISION[/THRESHOLD[/CONVS]]], the FireNets and runs whose "
@@ -911,6 +985,9 @@ PARTS = [
     ("i", "elementwise", lambda fixtures, args: bench_elementwise(),
      "## (i) the elementwise kernels (32 channels, fp32) by launch shape, all tiles active and none",
      ["size", "kernel", "activity", "strip", "num_warps", "default", "ms", "gbps"]),
+    ("j", "sparsify_anatomy", lambda fixtures, args: bench_sparsify_anatomy(),
+     "## (j) the sparsifier's time against probes of its memory traffic (fp32, every tile active)",
+     ["size", "kernel", "ms", "gbps"]),
     ("g", "depthwise", lambda fixtures, args: bench_masked_conv(args.quick, depthwise=True),
      "## (g) masked depthwise 3x3 conv vs the best cuDNN depthwise conv",
      ["shape", "active_fraction", "computed_tiles", "cudnn", "cudnn_ms"]
