@@ -1265,5 +1265,19 @@ def test_bench_sparsify_probes_move_the_sparsifiers_bytes(probe):
     assert torch.allclose(q, torch.where(ran, q0 + 0.02 * (x - q0), q0))
 
 
+def test_bench_block_probes_cover_every_value():
+    """tools/bench_gpu (j)'s block probes apply the probe's update to every value, each once, in every block
+    shape (odd sizes: partial blocks on every axis)."""
+    from evconv.tools import bench_gpu
+
+    shape = (2, 5, 9, 13)
+    for block in bench_gpu.PROBE_BLOCKS:
+        x, r, q = (torch.randn(shape, device=DEVICE) for _ in range(3))
+        out, r0, q0 = torch.zeros(shape, device=DEVICE), r.clone(), q.clone()
+        bench_gpu.block_probe(block, x, r, q, out)
+        assert torch.allclose(out, x + r0) and torch.allclose(r, x - r0), block
+        assert torch.allclose(q, q0 + 0.02 * (x - q0)), block
+
+
 def _as_list(result):
     return list(result) if isinstance(result, tuple) else [result]

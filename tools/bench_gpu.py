@@ -31,7 +31,7 @@
     warps), as GB/s of the tensors they read and write, beside torch's add of two tensors; and a launch's
     floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element;
 (j) the sparsifier (every tile active) against probes of its memory traffic in its launch: flat or tiled
-    offsets, its mask word read first, its two atomics a program.
+    offsets, its mask word read first, its two atomics a program; and that traffic in other block shapes.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -800,9 +800,12 @@ def bench_sparsify_anatomy() -> list[dict]:
             ms = _ms(lambda: sparsify(x, residual, rolling, scale, 0.1, 0.02, TILE, out=y, mask=y_mask,
                                       scratch=scratch, in_mask=mask, skip=skipping), rep=50)
             rows.append(dict(size=size, kernel=name, ms=ms, gbps=nbytes / ms / 1e6))
+        for block in PROBE_BLOCKS:
+            ms = _ms(lambda: block_probe(block, x, residual, rolling, out), rep=50)
+            rows.append(dict(size=size, kernel=f"probe block {block}", ms=ms, gbps=nbytes / ms / 1e6))
         ms = _ms(lambda: torch.add(x, residual, out=out), rep=50)
         rows.append(dict(size=size, kernel="torch add (3 passes)", ms=ms, gbps=3 * 4 * x.numel() / ms / 1e6))
-        for row in rows[-len(SPARSIFY_PROBES) - 4:]:
+        for row in rows[-len(SPARSIFY_PROBES) - len(PROBE_BLOCKS) - 4:]:
             print(row, flush=True)
     return rows
 
@@ -815,6 +818,42 @@ def sparsify_probe(probe: str, x, residual, rolling, out, mask, scratch=None):
     sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
     _sparsify_probe[grid](x, residual, rolling, out, mask, sumsq, done, x.numel(), *sizes, **meta, FLAT=probe == "flat",
                           MASKED="mask" in probe, ATOMICS="atomics" in probe)
+
+
+# (channels, rows, columns) a program, its columns as one run or as runs of a tile's 4 (the tiles' 4-D blocks)
+PROBE_BLOCKS = ("32x4x16/4", "32x4x16", "16x4x32", "8x4x64", "4x4x128", "8x4x64/4")
+
+
+def block_probe(block: str, x, residual, rolling, out):
+    """The probe's traffic (no mask, no atomics) in blocks of PROBE_BLOCKS over float32 (N, C, H, W)."""
+    (ch, rows, cols), split = map(int, block.split("/")[0].split("x")), "/" in block
+    n, c, h, w = x.shape
+    grid = (n * triton.cdiv(c, ch) * triton.cdiv(h, rows) * triton.cdiv(w, cols),)
+    _block_probe[grid](x, residual, rolling, out, c, h, w, CH=ch, ROWS=rows, COLS=cols, SPLIT=split, num_warps=8)
+
+
+@triton.jit
+def _block_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, C, H, W, CH: tl.constexpr, ROWS: tl.constexpr,
+                 COLS: tl.constexpr, SPLIT: tl.constexpr):
+    # (bench (j)'s probe of the block shape: program -> (batch, channel block, row block, column block))
+    pid = tl.program_id(0)
+    cols_n, rows_n, ch_n = tl.cdiv(W, COLS), tl.cdiv(H, ROWS), tl.cdiv(C, CH)
+    cw, rh, cc, n = pid % cols_n, (pid // cols_n) % rows_n, (pid // (cols_n * rows_n)) % ch_n, pid // (cols_n * rows_n * ch_n)
+    if SPLIT:
+        c = cc * CH + tl.arange(0, CH)[:, None, None, None]
+        h = rh * ROWS + tl.arange(0, ROWS)[None, :, None, None]
+        w = cw * COLS + (tl.arange(0, COLS // 4) * 4)[None, None, :, None] + tl.arange(0, 4)[None, None, None, :]
+    else:
+        c = cc * CH + tl.arange(0, CH)[:, None, None]
+        h = rh * ROWS + tl.arange(0, ROWS)[None, :, None]
+        w = cw * COLS + tl.arange(0, COLS)[None, None, :]
+    offsets, inside = ((n * C + c) * H + h) * W + w, (c < C) & (h < H) & (w < W)
+    x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
+    residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
+    rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
+    tl.store(out_ptr + offsets, x + residual, mask=inside)
+    tl.store(residual_ptr + offsets, x - residual, mask=inside)
+    tl.store(rolling_ptr + offsets, rolling + 0.02 * (x - rolling), mask=inside)
 
 
 @triton.jit
