@@ -65,10 +65,12 @@ CONVS = {  # the shapes of tests/test_kernels.py: (C, M, kernel, strides, pads, 
 }
 
 
-def variants():
-    """(name, thunk) for every kernel variant."""
-    x = torch.randn(1, 6, 9, 11)
-    for tile in (tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)):
+def variants(shape=(1, 6, 9, 11), tile_specs=(tiles.TileSpec(), tiles.TileSpec(4, 4, 4), tiles.TileSpec(16, 8, 8)),
+             convs: bool = True):
+    """(name, thunk) for every kernel variant (the elementwise kernels on an input of `shape` in each of
+    `tile_specs`, then the convs')."""
+    x = torch.randn(shape)
+    for tile in tile_specs:
         grid = tile.grid(x.shape)
         if tile == tiles.TileSpec(4, 4, 4):  # (the tile bits of a small channel block)
             yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
@@ -80,7 +82,7 @@ def variants():
             yield f"sparsify {gate} lazy={lazy} after Relu {tile}", lambda: sparsify(
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
                 before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
-        b, both = x[:, :5].clone(), torch.zeros(1, 11, 9, 11)
+        b, both = x[:, :5].clone(), torch.zeros(shape[0], shape[1] + 5, *shape[2:])
         for gate in GATES:  # (the executor's fused Concat: lazy)
             yield f"sparsify {gate} lazy=True after Concat {tile}", lambda: sparsify(
                 x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=SkipState.zeros(
@@ -121,6 +123,8 @@ def variants():
         for op, update in itertools.product(sorted(UNARY_CODES), (False, True)):
             yield (f"unary {op} update={update} {tile}",
                    lambda: unary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32), tile, 0.1, update))
+    if not convs:
+        return
     tile = tiles.TileSpec()
     fp32 = [(("ieee", torch.float32), strip) for strip in (1, 4, 8)] + [
         ((precision, torch.float32), STRIP) for precision in ("tf32x3", "tf32")]
@@ -288,6 +292,45 @@ SPILL_BYTES = 128  # a thread's: a few registers' spill moves with the compiler'
                   # for the registers spilled 250-350 bytes
 
 
+def elementwise_vector_problems() -> list[str]:
+    """The elementwise kernels (a row a multiple of 16 floats wide, 4 x 4 tiles of 32 channels) must read and
+    write their values as 16-byte vectors along a strip's rows: a mask Triton cannot see constant over a
+    tile's 4 columns (a per-tile value broadcast by a reshape) made a kernel's every access 4 bytes, and a
+    4-D block gave a warp's lanes 32 channels each. Checked in the PTX: more vector accesses than 4-byte
+    ones (mask words, scalars) and, in the TTGIR, the 3-D blocks' loads ordered along the row first."""
+    compiled, run = [], JITFunction.run
+
+    def keep(self, *args, grid, warmup, **kw):
+        compiled.append(run(self, *args, grid=grid, warmup=warmup, **kw))
+        return compiled[-1]
+    JITFunction.run = keep
+    problems = []
+    try:
+        for name, thunk in variants((1, 32, 8, 128), (tiles.TileSpec(),), convs=False):
+            if "resized" in name or "advancing" in name:
+                continue  # (a resized part is read through its row and column indices, a gather; an input's
+                #            previous value is read and written where the input moved, a mask per value)
+            compiled.clear()
+            thunk()
+            for kernel in compiled:
+                problems += _vector_problems(name, kernel.asm["ptx"], kernel.asm["ttgir"])
+    finally:
+        JITFunction.run = run
+    return problems
+
+
+def _vector_problems(name: str, ptx: str, ir: str) -> list[str]:
+    vectors = len(re.findall(r"(?:ld|st)\.global(?:\.\w+)*\.v[24]\.b32", ptx))
+    words = len(re.findall(r"(?:ld|st)\.global(?:\.\w+)*\.b32 ", ptx)) - vectors
+    layouts = dict(re.findall(r"^(#blocked\d*) = #ttg.blocked<\{(.*?)\}>", ir, re.M))
+    orders = {re.search(r"order = \[(\d+)", layouts[used]).group(1)
+              for used in re.findall(r"tt.load .*?: tensor<\d+x\d+x\d+x!tt.ptr<f32>, (#blocked\d*)>", ir)}
+    if vectors > words and orders == {"2"}:
+        return []
+    return [f"{name}: {vectors} vector and {words} 4-byte accesses, its 3-D loads' first axes {sorted(orders)} "
+            "(2: along the row)"]
+
+
 def spill_problems(compiled: dict) -> list[str]:
     """The conv kernels that ptxas (Triton's own, as it assembles them) reports spilling more than SPILL_BYTES."""
     problems = []
@@ -320,8 +363,9 @@ def main(workers: int = 2) -> int:
     for precision in ("ieee", "tf32x3"):  # exact FMAs, and the executor's fp32
         compiled = compiled_layer_kernels(precision)
         problems += [f"{precision}: {problem}" for problem in coalescing_problems(compiled) + spill_problems(compiled)]
+    problems += elementwise_vector_problems()
     print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels, "
-          f"and spill at most {SPILL_BYTES} bytes a thread")
+          f"and spill at most {SPILL_BYTES} bytes a thread; the elementwise kernels move 16-byte vectors along rows")
     return 1 if failed or problems else 0
 
 

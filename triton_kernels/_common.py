@@ -77,21 +77,39 @@ def tile_index(pid, CB, TH, TS):
 @triton.jit
 def tile_offsets(n, cb, th, ts, C, H, W, TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
                  CHANNELS: tl.constexpr, STRIP: tl.constexpr):
-    """Offsets (BLOCK_C, TILE_H, STRIP, TILE_W) of one channel block of the STRIP tiles ts * STRIP.. of a tile
-    row of an NCHW tensor (a strip's rows are contiguous in memory), which are inside, and the tiles' columns."""
-    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
-    h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
+    """Offsets (BLOCK_C, TILE_H, STRIP * TILE_W) of one channel block of the STRIP tiles ts * STRIP.. of a
+    tile row of an NCHW tensor, which are inside, and the tiles' columns (STRIP,). A strip's row is one run
+    along the last axis, so the compiler reads it along the row: as (BLOCK_C, TILE_H, STRIP, TILE_W), Triton
+    3.6 gave a warp's 32 lanes 32 channels, 16 bytes each (on an H200 bench (j)'s probe of the sparsifier's
+    traffic moved 1.7 TB/s so, 4.8 as rows, at 64 x 128 x 128); `as_tiles` gives the tiles' axes to reduce."""
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
+    h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None]
     tw = ts * STRIP + tl.arange(0, STRIP)
-    w = (tw * TILE_W)[None, None, :, None] + tl.arange(0, TILE_W)[None, None, None, :]
-    inside = (tl.arange(0, BLOCK_C)[:, None, None, None] < CHANNELS) & (c < C) & (h < H) & (w < W)
+    w = ts * (STRIP * TILE_W) + tl.arange(0, STRIP * TILE_W)[None, None, :]
+    inside = (tl.arange(0, BLOCK_C)[:, None, None] < CHANNELS) & (c < C) & (h < H) & (w < W)
     return ((n * C + c) * H + h) * W + w, inside, tw
 
 
 @triton.jit
+def as_tiles(block, TILE_W: tl.constexpr):
+    """A (B, TILE_H, STRIP * TILE_W) block as (B, TILE_H, STRIP, TILE_W): the tiles of its strip on axis 2."""
+    return tl.reshape(block, (block.shape[0], block.shape[1], block.shape[2] // TILE_W, TILE_W))
+
+
+@triton.jit
+def by_column(per_tile, TILE_W: tl.constexpr):
+    """(STRIP,) a value a tile of the strip -> (1, 1, STRIP * TILE_W): each column's tile's, to broadcast
+    over a block."""
+    strip: tl.constexpr = per_tile.shape[0]
+    columns = tl.reshape(tl.broadcast_to(per_tile[:, None], (strip, TILE_W)), (strip * TILE_W,))
+    return tl.max_constancy(columns, TILE_W)[None, None, :]  # (the reshape hides it; vector loads need it)
+
+
+@triton.jit
 def edge_bits(nonzero, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
-    """(BLOCK_C, TILE_H, STRIP, TILE_W) bool -> (STRIP,) int32: each tile's rows with a non-zero in bits 0..,
-    its columns in bits 16.."""
-    return tile_bits(tl.permute(tl.max(nonzero.to(tl.int32), axis=0), (1, 0, 2)), TILE_H, TILE_W)
+    """(BLOCK_C, TILE_H, STRIP * TILE_W) bool -> (STRIP,) int32: each tile's rows with a non-zero in bits
+    0.., its columns in bits 16.."""
+    return tile_bits(tl.permute(tl.max(as_tiles(nonzero.to(tl.int32), TILE_W), axis=0), (1, 0, 2)), TILE_H, TILE_W)
 
 
 @triton.jit

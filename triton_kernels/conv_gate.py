@@ -31,7 +31,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, check_tile, edge_bits, tile_offsets
+from ._common import KernelInputError, by_column, check_tensors, check_tile, edge_bits, tile_offsets
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
                           _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
@@ -192,12 +192,12 @@ def _conv_gate_kernel(
                      | tl.load(pc_mask_ptr + units, mask=tw < OTW, other=0))
             busy += tl.max((moved != 0).to(tl.int32), axis=0)
         if busy > 0:
-            # to the sparsifier's layout: (channels, tile row pixel, tile of the strip, tile column pixel)
-            u = tl.permute(tl.reshape(product, (TILE_H, STRIP, TILE_W, BLOCK_C)), (3, 0, 1, 2))
-            on = tl.reshape(reached, (TILE_H, STRIP, TILE_W))[None, :, :, :] != 0
+            # to the sparsifier's layout: (channels, tile row pixel, column of the strip)
+            u = tl.permute(tl.reshape(product, (TILE_H, STRIP * TILE_W, BLOCK_C)), (2, 0, 1))
+            on = tl.reshape(reached, (TILE_H, STRIP * TILE_W))[None, :, :] != 0
             v_mask = edge_bits(inside & on, TILE_H, TILE_W)
             if ADD:  # the Add's increment and mask (the OR), as the binary kernel would give them
-                marked = (added != 0)[None, None, :, None]
+                marked = by_column(added != 0, TILE_W)
                 u += tl.load(add_ptr + offsets, mask=inside & marked, other=0.0)
                 on = on | marked
                 v_mask = v_mask | added
@@ -214,7 +214,7 @@ def _conv_gate_kernel(
                                           rolling_weight, TILE_H, TILE_W, TILE_GATE)
             elif PRODUCT:  # v↑ is the factor d of y = a·b + c·d (product_sum_increment's rule), y↑ what it gives
                 v_mask = v_mask | moved
-                on = inside & (v_mask != 0)[None, None, :, None]
+                on = inside & by_column(v_mask != 0, TILE_W)
                 v = product_sum_of(pa_ptr, pa_acc_ptr, pa_sign, pb_ptr, pb_acc_ptr, pb_sign, pc_ptr, pc_acc_ptr, pc_sign,
                                    v, pd_acc_ptr, offsets, on, UPDATE_PA, UPDATE_PB, UPDATE_PC, UPDATE_PD)
                 tl.store(out_ptr + offsets, v, mask=inside)

@@ -19,7 +19,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, check_tile, edge_bits, grid_args, tile_index, tile_offsets
+from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, grid_args, tile_index,
+                      tile_offsets)
 
 UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3, "Swish": 4, "HardSwish": 5, "Clip": 6, "Elu": 7}
 # (Clip: from 0 to alpha, ReLU6's and Clip(0, max)'s; the executor gives a kernel no other Clip)
@@ -65,13 +66,13 @@ def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, 
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     if PRODUCT:  # the second of two inputs is the product b·q (a ConvGRU's reset h·r): by the product rule
         y = concat_product_load(parts[0], parts[1], b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
-                                n, cb, th, tw, starts[1], C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
+                                n, cb, th, tw, starts[1], C, H, W, TH, TW, TILE_W, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
                                 b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, B_OP, B_UPDATE_U, Q_OP, Q_UPDATE_U)
     else:  # channels starts[j].. starts[j + 1] from input j; a block reads only the inputs it overlaps
-        c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
-        h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None, None]
-        w = (tw * TILE_W)[None, None, :, None] + tl.arange(0, TILE_W)[None, None, None, :]
-        y = tl.zeros((BLOCK_C, TILE_H, STRIP, TILE_W), dtype=tl.float32)
+        c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
+        h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None]
+        w = ts * (STRIP * TILE_W) + tl.arange(0, STRIP * TILE_W)[None, None, :]
+        y = tl.zeros((BLOCK_C, TILE_H, STRIP * TILE_W), dtype=tl.float32)
         for j in tl.static_range(K):
             first, end = starts[j], starts[j + 1]
             if (first < cb * CHANNELS + CHANNELS) & (end > cb * CHANNELS):
@@ -100,7 +101,7 @@ def part_load(ptr, rows_ptr, cols_ptr, n, c, CP, HP, WP, h, w, H, W, on, RESIZE:
 def concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr):
     """The block at `offsets` (tile_offsets' of the (N, C, H, W) Concat) read from its inputs: channels
     below CA from a (N, CA, H, W), the rest from b (N, C - CA, H, W)."""
-    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
     pixel = offsets - (n * C + c) * H * W  # h * W + w
     a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
     b = tl.load(b_ptr + (n * (C - CA) + c - CA) * H * W + pixel, mask=inside & (c >= CA), other=0.0)
@@ -109,7 +110,7 @@ def concat_load(a_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS: tl.
 
 @triton.jit
 def concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside, n, cb,
-                        th, tw, CA, C, H, W, TH, TW, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr,
+                        th, tw, CA, C, H, W, TH, TW, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_C: tl.constexpr,
                         UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha,
                         B_OP: tl.constexpr, B_UPDATE_U: tl.constexpr, Q_OP: tl.constexpr, Q_UPDATE_U: tl.constexpr):
     """concat_load's block where the second input is a product b·q (N, C - CA, H, W): its increment by the
@@ -117,12 +118,12 @@ def concat_product_load(a_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q
     there if asked (every accumulator read before either is updated). A factor with an op (B_OP, Q_OP not
     -1: Factor.unary) is that unary op's output, its pointer the op's input increment u↑: its increment is
     f(u_acc + u↑) - f(u_acc), u_acc updated if asked."""
-    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None, None]
+    c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
     pixel = offsets - (n * C + c) * H * W  # h * W + w
     a = tl.load(a_ptr + (n * CA + c) * H * W + pixel, mask=inside & (c < CA), other=0.0)
     # each channel's mask word of its tile in b's and q's masks (whose blocks start at channel CA)
-    words = ((n * tl.cdiv(C - CA, CHANNELS) + (c - CA) // CHANNELS) * TH + th) * TW + tw[None, None, :, None]
-    in_b = (c >= CA) & (c < C) & (tw < TW)[None, None, :, None]
+    words = ((n * tl.cdiv(C - CA, CHANNELS) + (c - CA) // CHANNELS) * TH + th) * TW + by_column(tw, TILE_W)
+    in_b = (c >= CA) & (c < C) & by_column(tw < TW, TILE_W)
     marked = tl.load(b_mask_ptr + words, mask=in_b, other=0) | tl.load(q_mask_ptr + words, mask=in_b, other=0)
     on = inside & (marked != 0)
     at = (n * (C - CA) + c - CA) * H * W + pixel
@@ -203,7 +204,7 @@ def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB,
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     active = tl.load(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
-    on = inside & active[None, None, :, None]  # an inactive tile loads nothing and stores zeros
+    on = inside & by_column(active, TILE_W)  # an inactive tile loads nothing and stores zeros
     y = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, OP, UPDATE)
     tl.store(y_ptr + offsets, y, mask=inside)
 
@@ -227,7 +228,7 @@ def _binary_increment_kernel(a_ptr, b_ptr, a_acc_ptr, b_acc_ptr, y_ptr, a_mask_p
     at = ((n * CB + cb) * TH + th) * TW + tw
     bits = tl.load(a_mask_ptr + at, mask=tw < TW, other=0) | tl.load(b_mask_ptr + at, mask=tw < TW, other=0)
     tl.store(out_mask_ptr + at, bits, mask=tw < TW)
-    on = inside & (bits != 0)[None, None, :, None]
+    on = inside & by_column(bits != 0, TILE_W)
     a = tl.load(a_ptr + offsets, mask=on, other=0.0)
     b = tl.load(b_ptr + offsets, mask=on, other=0.0)
     if OP == 0:
@@ -321,7 +322,7 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
     bits = (tl.load(a_mask_ptr + at, mask=tw < TW, other=0) | tl.load(b_mask_ptr + at, mask=tw < TW, other=0)
             | tl.load(c_mask_ptr + at, mask=tw < TW, other=0) | tl.load(d_mask_ptr + at, mask=tw < TW, other=0))
     tl.store(out_mask_ptr + at, bits, mask=tw < TW)
-    on = inside & (bits != 0)[None, None, :, None]
+    on = inside & by_column(bits != 0, TILE_W)
     u1 = _unary_slot(u1_ptr, u1_acc_ptr, u1_alpha, offsets, on, U1_OP, U1_UPDATE)
     u2 = _unary_slot(u2_ptr, u2_acc_ptr, u2_alpha, offsets, on, U2_OP, U2_UPDATE)
     y = product_sum_values(_slot(a_ptr, a_sign, offsets, on, u1, u2, FROM_A), a_acc_ptr,

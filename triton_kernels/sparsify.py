@@ -36,7 +36,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
+from ._common import KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
 from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
                           concat_shape, product_updates, unary_increment_of)
 
@@ -66,7 +66,7 @@ def _sparsify_kernel(
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         moved = inside & (x != 0)
         tl.store(previous_ptr + offsets, tl.load(previous_ptr + offsets, mask=moved, other=0.0) + x, mask=moved)
-        marked = tl.max(tl.max(tl.max(moved.to(tl.int32), axis=3), axis=1), axis=0) != 0
+        marked = tl.max(tl.max(tl.max(as_tiles(moved.to(tl.int32), TILE_W), axis=3), axis=1), axis=0) != 0
     elif CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
         marked = concat_marked(in_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
         if PRODUCT:  # (the second input is b·q: where either factor moves)
@@ -79,12 +79,12 @@ def _sparsify_kernel(
         busy += held_passes(held_ptr, units, tw < TW, threshold * tl.load(scale_ptr + n))
     if busy > 0:
         if UNARY >= 0:  # x_ptr holds u↑, the fused unary's input increment, applied where u↑'s tile is active
-            on = inside & marked[None, None, :, None]
+            on = inside & by_column(marked, TILE_W)
             x = unary_increment_of(tl.load(x_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, UNARY,
                                    UPDATE_ACC)
         elif PRODUCT:
             x = concat_product_load(x_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets,
-                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
+                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, TILE_W, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
                                     b_acc_ptr, 0.0, q_acc_ptr, 0.0, -1, False, -1, False)  # (no unary op)
         elif CONCAT:
             x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
@@ -102,7 +102,7 @@ def _sparsify_kernel(
 def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, step, held_ptr,
                    out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
                    TILE_GATE: tl.constexpr):
-    """The rule on x↑, a (BLOCK_C, TILE_H, STRIP, TILE_W) block of batch row n at `offsets`: y↑, residual,
+    """The rule on x↑, a (BLOCK_C, TILE_H, STRIP * TILE_W) block of batch row n at `offsets`: y↑, residual,
     rolling (brought up to date from its units' stamps, then stamped), the strip's mask words (`units`) and,
     for the tile gate, the RMS of each unit's new residual stored; returns the block's change of row n's sum
     of rolling squares beyond its decay."""
@@ -110,11 +110,11 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     age = step - tl.load(stamp_ptr + units, mask=units_ok, other=0)  # steps since the unit's rolling was current
     decay = 1.0 - rolling_weight
     kept = tl.where(age == 0, 1.0, tl.exp2(tl.log2(decay) * age.to(tl.float32)))  # (1 - w)^age; w = 1 too
-    before = tl.load(rolling_ptr + offsets, mask=inside, other=0.0) * kept[None, None, :, None]
+    before = tl.load(rolling_ptr + offsets, mask=inside, other=0.0) * by_column(kept, TILE_W)
     k = threshold * tl.load(scale_ptr + n)
     carried = residual + x
     if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
-        emitted = tl.where((unit_rms(carried, inside) > k.to(tl.float64))[None, None, :, None], carried, 0.0)
+        emitted = tl.where(by_column(unit_rms(carried, inside, TILE_W) > k.to(tl.float64), TILE_W), carried, 0.0)
     else:  # each changed value rounded to a multiple of k; an unchanged one holds its residual
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
@@ -125,21 +125,21 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     residual = carried - emitted
     tl.store(residual_ptr + offsets, residual, mask=inside)
     if TILE_GATE:  # what an idle step's gate would see: the same fp64 sums of the same values
-        tl.store(held_ptr + units, unit_rms(residual, inside), mask=units_ok)
+        tl.store(held_ptr + units, unit_rms(residual, inside, TILE_W), mask=units_ok)
     tl.store(rolling_ptr + offsets, before + rolling_weight * (x - before), mask=inside)
     tl.store(stamp_ptr + units, step + 1, mask=units_ok)
     tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
     # rolling² - (decay · before)² = w x↑ (2 decay · before + w x↑): no cancellation where x↑ is small
     change = rolling_weight * x * (2.0 * decay * before + rolling_weight * x)
-    return tl.sum(tl.sum(tl.sum(tl.sum(change, axis=3), axis=2), axis=1), axis=0)
+    return tl.sum(tl.sum(tl.sum(change, axis=2), axis=1), axis=0)
 
 
 @triton.jit
-def unit_rms(values, inside):
-    """(BLOCK_C, TILE_H, STRIP, TILE_W) -> (STRIP,) float64: each (channel block, tile) unit's RMS over its
+def unit_rms(values, inside, TILE_W: tl.constexpr):
+    """(BLOCK_C, TILE_H, STRIP * TILE_W) -> (STRIP,) float64: each (channel block, tile) unit's RMS over its
     in-bounds values."""
-    squares = values.to(tl.float64) * values.to(tl.float64)
-    count = tl.sum(tl.sum(tl.sum(inside.to(tl.float64), axis=3), axis=1), axis=0)
+    squares = as_tiles(values.to(tl.float64) * values.to(tl.float64), TILE_W)
+    count = tl.sum(tl.sum(tl.sum(as_tiles(inside.to(tl.float64), TILE_W), axis=3), axis=1), axis=0)
     return tl.sqrt(tl.sum(tl.sum(tl.sum(squares, axis=3), axis=1), axis=0) / tl.maximum(count, 1.0))
 
 
