@@ -848,12 +848,19 @@ def _block_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, C, H, W, CH: tl.cons
         h = rh * ROWS + tl.arange(0, ROWS)[None, :, None]
         w = cw * COLS + tl.arange(0, COLS)[None, None, :]
     offsets, inside = ((n * C + c) * H + h) * W + w, (c < C) & (h < H) & (w < W)
+    _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside)
+
+
+@triton.jit
+def _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside):
+    """The probes' six passes at `offsets`: out = x + residual, residual = x - residual, rolling moved; x."""
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
     rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
     tl.store(out_ptr + offsets, x + residual, mask=inside)
     tl.store(residual_ptr + offsets, x - residual, mask=inside)
     tl.store(rolling_ptr + offsets, rolling + 0.02 * (x - rolling), mask=inside)
+    return x
 
 
 @triton.jit
@@ -872,12 +879,7 @@ def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_p
         units = ((n * CB + cb) * TH + th) * TW + tw
         busy = tl.max((tl.load(mask_ptr + units, mask=tw < TW, other=0) != 0).to(tl.int32), axis=0)
     if busy > 0:
-        x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
-        residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
-        rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
-        tl.store(out_ptr + offsets, x + residual, mask=inside)
-        tl.store(residual_ptr + offsets, x - residual, mask=inside)
-        tl.store(rolling_ptr + offsets, rolling + 0.02 * (x - rolling), mask=inside)
+        x = _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside)
         if ATOMICS:
             tl.atomic_add(sumsq_ptr + n, tl.sum(x * x).to(tl.float64))
     if ATOMICS:
