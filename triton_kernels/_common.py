@@ -109,7 +109,20 @@ def by_column(per_tile, TILE_W: tl.constexpr):
 def edge_bits(nonzero, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
     """(BLOCK_C, TILE_H, STRIP * TILE_W) bool -> (STRIP,) int32: each tile's rows with a non-zero in bits
     0.., its columns in bits 16.."""
-    return tile_bits(tl.permute(tl.max(as_tiles(nonzero.to(tl.int32), TILE_W), axis=0), (1, 0, 2)), TILE_H, TILE_W)
+    # each value's row and column bit, ORed over the block's channels and rows then each tile's columns:
+    # two reductions (a max over channels, then over rows and columns and sums of shifted bits took five)
+    block_c: tl.constexpr = nonzero.shape[0]
+    columns: tl.constexpr = nonzero.shape[2]
+    on = nonzero.to(tl.int32)
+    column = tl.arange(0, columns)[None, None, :] % TILE_W
+    bits = (on << tl.arange(0, TILE_H)[None, :, None]) | (on << (COLUMN_SHIFT + column))
+    per_column = tl.reduce(tl.reshape(bits, (block_c * TILE_H, columns)), 0, _or)
+    return tl.reduce(tl.reshape(per_column, (columns // TILE_W, TILE_W)), 1, _or)
+
+
+@triton.jit
+def _or(a, b):
+    return a | b
 
 
 @triton.jit

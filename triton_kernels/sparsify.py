@@ -36,7 +36,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, tile_index, tile_offsets
+from ._common import (KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, tile_index,
+                      tile_offsets)
 from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
                           concat_shape, product_updates, unary_increment_of)
 
@@ -84,8 +85,8 @@ def _sparsify_kernel(
                                    UPDATE_ACC)
         elif PRODUCT:
             x = concat_product_load(x_ptr, b_ptr, b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets,
-                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, TILE_W, CHANNELS, BLOCK_C, UPDATE_B, UPDATE_Q,
-                                    b_acc_ptr, 0.0, q_acc_ptr, 0.0, -1, False, -1, False)  # (no unary op)
+                                    inside, n, cb, th, tw, CA, C, H, W, TH, TW, TILE_W, CHANNELS, BLOCK_C, UPDATE_B,
+                                    UPDATE_Q, b_acc_ptr, 0.0, q_acc_ptr, 0.0, -1, False, -1, False)  # (no unary op)
         elif CONCAT:
             x = concat_load(x_ptr, b_ptr, offsets, inside, n, cb, CA, C, H, W, CHANNELS, BLOCK_C)
         elif not ADVANCE:  # (read above)
