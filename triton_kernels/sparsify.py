@@ -132,7 +132,7 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     tl.store(mask_ptr + units, edge_bits(emitted != 0, TILE_H, TILE_W), mask=units_ok)
     # rolling² - (decay · before)² = w x↑ (2 decay · before + w x↑): no cancellation where x↑ is small
     change = rolling_weight * x * (2.0 * decay * before + rolling_weight * x)
-    return tl.sum(tl.sum(tl.sum(change, axis=2), axis=1), axis=0)
+    return tl.sum(change)
 
 
 @triton.jit
