@@ -782,9 +782,11 @@ ANATOMY_SHAPES = [(1, 32, 128, 128), (1, 64, 128, 128), (1, 32, 260, 352), (1, 3
 def bench_sparsify_anatomy() -> list[dict]:
     """(j): where the sparsifier's time goes, every tile active: probes that move the sparsifier's six tensor
     passes (x↑, residual and rolling read; y↑, residual, rolling written) in its launch (one program per
-    strip of tiles), the offsets flat or in tiles, with its mask word read first (the data loads wait on it)
-    and its two atomics a program (the row's sum of squares; the done count whose last finisher writes the
-    scale), against the sparsifier itself and torch's add; gbps: the six passes' bytes by the time."""
+    strip of tiles), the offsets flat or in tiles (tile_offsets' blocks), with its mask word read first (the
+    data loads wait on it) and its two atomics a program (the row's sum of squares; the done count whose last
+    finisher writes the scale), against the sparsifier itself and torch's add; and the six passes alone in
+    the blocks of PROBE_BLOCKS ("32x4x16/4": the 4-D tile blocks the kernels had until the 35th session); gbps:
+    the six passes' bytes by the time."""
     rows = []
     for shape in ANATOMY_SHAPES:
         x, residual, rolling = (torch.randn(shape, device="cuda") for _ in range(3))
