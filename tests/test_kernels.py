@@ -24,6 +24,9 @@ torch = pytest.importorskip("torch")
 if not triton_available():
     pytest.skip("triton is not installed", allow_module_level=True)
 
+import triton  # noqa: E402
+import triton.language as tl  # noqa: E402
+
 from evconv.triton_kernels import reference  # noqa: E402
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,  # noqa: E402,E501
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
@@ -454,14 +457,38 @@ def test_every_form_of_the_kernel_positions_loop_gives_the_conv(positions, fetch
         masked_conv(_t(x), w, in_mask, out_shape, attrs, TILE, warps=3)
 
 
+@pytest.mark.parametrize("tile", [TILE, tiles.TileSpec(16, 8, 8)], ids=str)
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
-def test_tile_mask_kernel_equals_reference_and_numpy(activity):
+def test_tile_mask_kernel_equals_reference_and_numpy(activity, tile):
     rng = np.random.default_rng(len(activity))
-    shape = (2, 6, 9, 23)
+    shape = (2, 6, 9, 23) if tile == TILE else (1, 10, 21, 37)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
-    mask = tile_mask(_t(x), TILE)
-    torch.testing.assert_close(mask, reference.tile_mask(_t(x), TILE), rtol=0, atol=0)
-    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(x, TILE))
+    mask = tile_mask(_t(x), tile)
+    torch.testing.assert_close(mask, reference.tile_mask(_t(x), tile), rtol=0, atol=0)
+    np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(x, tile))
+
+
+@pytest.mark.parametrize("axis", [0, 1, None])
+def test_or_reductions_in_the_interpreter_are_numpys(axis):
+    """An OR-reduction (the edge bits'), which the interpreter runs in numpy where tests patch it (and
+    element by element where they cannot), gives numpy's bitwise OR on random bits."""
+    words = torch.randint(0, 2 ** 30, (8, 16), dtype=torch.int32, device=DEVICE)
+    words[:, 3] = 0
+    out = torch.zeros(16 if axis == 0 else 8 if axis == 1 else 1, dtype=torch.int32, device=DEVICE)
+    _or_reduce[(1,)](words, out, AXIS=-1 if axis is None else axis)
+    want = np.bitwise_or.reduce(words.cpu().numpy(), axis=axis)
+    np.testing.assert_array_equal(out.cpu().numpy(), np.atleast_1d(want))
+
+
+@triton.jit
+def _or_reduce(words_ptr, out_ptr, AXIS: tl.constexpr):
+    words = tl.load(words_ptr + tl.arange(0, 8)[:, None] * 16 + tl.arange(0, 16)[None, :])
+    if AXIS == 0:
+        tl.store(out_ptr + tl.arange(0, 16), tl.reduce_or(words, 0))
+    elif AXIS == 1:
+        tl.store(out_ptr + tl.arange(0, 8), tl.reduce_or(words, 1))
+    else:
+        tl.store(out_ptr, tl.reduce_or(words, None))
 
 
 @pytest.mark.parametrize("op", sorted(UNARY_CODES))

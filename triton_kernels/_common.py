@@ -116,13 +116,8 @@ def edge_bits(nonzero, TILE_H: tl.constexpr, TILE_W: tl.constexpr):
     on = nonzero.to(tl.int32)
     column = tl.arange(0, columns)[None, None, :] % TILE_W
     bits = (on << tl.arange(0, TILE_H)[None, :, None]) | (on << (COLUMN_SHIFT + column))
-    per_column = tl.reduce(tl.reshape(bits, (block_c * TILE_H, columns)), 0, _or)
-    return tl.reduce(tl.reshape(per_column, (columns // TILE_W, TILE_W)), 1, _or)
-
-
-@triton.jit
-def _or(a, b):
-    return a | b
+    per_column = tl.reduce_or(tl.reshape(bits, (block_c * TILE_H, columns)), 0)
+    return tl.reduce_or(tl.reshape(per_column, (columns // TILE_W, TILE_W)), 1)
 
 
 @triton.jit

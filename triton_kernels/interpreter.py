@@ -16,7 +16,7 @@ def _interpreter_module():
         from triton.runtime import interpreter
     except ImportError:
         return None
-    names = ("interpreter_builder", "_patch_lang", "_LangPatchScope")
+    names = ("interpreter_builder", "_patch_lang", "_LangPatchScope", "ReduceOps")
     if not all(hasattr(interpreter, name) for name in names) or \
             not dataclasses.is_dataclass(interpreter.interpreter_builder.options) or \
             not hasattr(interpreter.interpreter_builder.options, "sanitize_overflow"):
@@ -53,13 +53,35 @@ def _patch_language_once_per_launch(interpreter) -> None:
     interpreter._patch_lang = patch_lang_once
 
 
+def _or_reductions_in_numpy(interpreter) -> None:
+    """The interpreter runs a reduction whose combine it does not know (tl.reduce_or's among them) element by
+    element in Python (the edge bits' OR-reductions made the Triton executor's tests 2.7x longer): an OR's
+    as numpy's bitwise_or.reduce."""
+    import numpy as np
+    import triton.language as tl
+
+    apply_impl = interpreter.ReduceOps.apply_impl
+
+    def apply_or_in_numpy(self, input):
+        if self.combine_fn is not tl.standard._or_combine:
+            return apply_impl(self, input)
+        data = input[0].handle.data
+        return self.to_tensor(np.bitwise_or.reduce(data, axis=self.axis, keepdims=self.keep_dims), input[0].dtype)
+
+    interpreter.ReduceOps.apply_impl = apply_or_in_numpy
+
+
 def speed_up() -> bool:
     """Patch the interpreter once, if kernels run in it and it has what the patches need: whether it is."""
     interpreter = _interpreter_module()
     if interpreter is None:
         return False
+    import triton.language as tl
+
     if not getattr(interpreter, "_evconv_sped_up", False):
         _patch_language_once_per_launch(interpreter)
+        if hasattr(tl.standard, "_or_combine"):
+            _or_reductions_in_numpy(interpreter)
         # The interpreter checks every integer add, sub and mul for int32 overflow (40% of a kernel test's
         # time); compiled kernels do not, and no tensor run there comes near 2^31 elements.
         interpreter.interpreter_builder.options = dataclasses.replace(interpreter.interpreter_builder.options,
