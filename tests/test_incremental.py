@@ -304,7 +304,8 @@ def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
 
     def conv(x, w):  # IEEE on a card too (cuDNN's default there is TF32)
         with torch_ref.cudnn_flags(False):
-            return F.conv2d(x, w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"], groups=a["group"])
+            return F.conv2d(x, w, stride=a["strides"], padding=a["pads"][:2], dilation=a["dilations"],
+                            groups=a["group"])
 
     exact = conv(x.double(), w.double())
     (y,), _, _ = executor._dense_conv(node, [x, w])

@@ -840,7 +840,8 @@ def _block_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, C, H, W, CH: tl.cons
     # (bench (j)'s probe of the block shape: program -> (batch, channel block, row block, column block))
     pid = tl.program_id(0)
     cols_n, rows_n, ch_n = tl.cdiv(W, COLS), tl.cdiv(H, ROWS), tl.cdiv(C, CH)
-    cw, rh, cc, n = pid % cols_n, (pid // cols_n) % rows_n, (pid // (cols_n * rows_n)) % ch_n, pid // (cols_n * rows_n * ch_n)
+    cw, rh = pid % cols_n, (pid // cols_n) % rows_n
+    cc, n = (pid // (cols_n * rows_n)) % ch_n, pid // (cols_n * rows_n * ch_n)
     if SPLIT:
         c = cc * CH + tl.arange(0, CH)[:, None, None, None]
         h = rh * ROWS + tl.arange(0, ROWS)[None, :, None, None]
@@ -866,7 +867,8 @@ def _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside):
 
 
 @triton.jit
-def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, NUMEL, C, H, W, CB, TH, TW, TS,
+def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, NUMEL, C, H, W, CB, TH,
+                    TW, TS,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
                     STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, ATOMICS: tl.constexpr):
     # (bench (j)'s probe: the sparsifier's memory traffic without its rule)

@@ -67,7 +67,8 @@ def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, 
     if PRODUCT:  # the second of two inputs is the product b·q (a ConvGRU's reset h·r): by the product rule
         y = concat_product_load(parts[0], parts[1], b_acc_ptr, b_mask_ptr, q_ptr, q_acc_ptr, q_mask_ptr, offsets, inside,
                                 n, cb, th, tw, starts[1], C, H, W, TH, TW, TILE_W, CHANNELS, BLOCK_C, UPDATE_B,
-                                UPDATE_Q, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, B_OP, B_UPDATE_U, Q_OP, Q_UPDATE_U)
+                                UPDATE_Q, b_u_acc_ptr, b_alpha, q_u_acc_ptr, q_alpha, B_OP, B_UPDATE_U, Q_OP,
+                                Q_UPDATE_U)
     else:  # channels starts[j].. starts[j + 1] from input j; a block reads only the inputs it overlaps
         c = cb * CHANNELS + tl.arange(0, BLOCK_C)[:, None, None]
         h = th * TILE_H + tl.arange(0, TILE_H)[None, :, None]
