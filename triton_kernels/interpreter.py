@@ -60,6 +60,8 @@ def _or_reductions_in_numpy(interpreter) -> None:
     import numpy as np
     import triton.language as tl
 
+    if not hasattr(tl.standard, "_or_combine"):
+        return
     apply_impl = interpreter.ReduceOps.apply_impl
 
     def apply_or_in_numpy(self, input):
@@ -76,12 +78,9 @@ def speed_up() -> bool:
     interpreter = _interpreter_module()
     if interpreter is None:
         return False
-    import triton.language as tl
-
     if not getattr(interpreter, "_evconv_sped_up", False):
         _patch_language_once_per_launch(interpreter)
-        if hasattr(tl.standard, "_or_combine"):
-            _or_reductions_in_numpy(interpreter)
+        _or_reductions_in_numpy(interpreter)
         # The interpreter checks every integer add, sub and mul for int32 overflow (40% of a kernel test's
         # time); compiled kernels do not, and no tensor run there comes near 2^31 elements.
         interpreter.interpreter_builder.options = dataclasses.replace(interpreter.interpreter_builder.options,

@@ -67,7 +67,7 @@ def _sparsify_kernel(
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         moved = inside & (x != 0)
         tl.store(previous_ptr + offsets, tl.load(previous_ptr + offsets, mask=moved, other=0.0) + x, mask=moved)
-        marked = tl.max(tl.max(tl.max(as_tiles(moved.to(tl.int32), TILE_W), axis=3), axis=1), axis=0) != 0
+        marked = edge_bits(moved, TILE_H, TILE_W) != 0
     elif CONCAT:  # x↑ is the channel Concat of x_ptr's (CA channels) and b_ptr's increments
         marked = concat_marked(in_mask_ptr, b_mask_ptr, n, cb, th, tw, CA, C, TH, TW, CHANNELS)
         if PRODUCT:  # (the second input is b·q: where either factor moves)
