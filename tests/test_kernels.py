@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -602,13 +603,14 @@ def test_sparsify_fused_with_the_concat_before_equals_the_two_kernels(gate, prod
                                                                Factor(_t(q), accs[1][:, :5].contiguous(), q_mask)))
 
 
-def test_sparsify_advancing_an_input_equals_input_increment_then_sparsify():
+@pytest.mark.parametrize("shape", [(2, 5, 9, 23), (1, 3, 8, 32)])
+def test_sparsify_advancing_an_input_equals_input_increment_then_sparsify(shape):
     """advance=: over a stream of steps (none, one, corner, random, all, none active), the sparsifier that finds
     where a graph input's increment moved and advances its previous value itself equals input_increment then
-    sparsify on its mask (y↑, mask, residual, rolling as the rule keeps it, scale, the previous input)."""
+    sparsify on its mask (y↑, mask, residual, rolling as the rule keeps it, scale, the previous input). Odd
+    sizes, and whole strips of whole tiles (where a strip runs only because a tile of it moved)."""
     rng = np.random.default_rng(8)
-    shape = (2, 5, 9, 23)
-    rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0])
+    rolling, scale = _rolling(shape, rng, rows=[0.5, 2.0][:shape[0]])
     previous = rng.standard_normal(shape).astype(np.float32)
     fused, unfused = ([_t(a.copy()) for a in (np.zeros(shape, np.float32), rolling, scale, previous)] for _ in range(2))
     planned = [(SkipState.zeros(TILE.grid(shape), DEVICE), torch.zeros(shape, device=DEVICE),
@@ -625,8 +627,9 @@ def test_sparsify_advancing_an_input_equals_input_increment_then_sparsify():
     assert not torch.equal(fused[3], _t(previous)) and int(skip.step) == 6
     with pytest.raises(KernelInputError, match="has no in_mask"):
         sparsify(inc, *fused[:3], 0.3, 0.2, TILE, in_mask=in_mask, advance=fused[3])
-    with pytest.raises(KernelInputError, match=r"'advance' has shape \(2, 5, 9, 22\), expected \(2, 5, 9, 23\)"):
-        sparsify(inc, *fused[:3], 0.3, 0.2, TILE, advance=fused[3][..., :22].contiguous())
+    narrow = fused[3][..., 1:].contiguous()
+    with pytest.raises(KernelInputError, match=re.escape(f"'advance' has shape {tuple(narrow.shape)}, expected {shape}")):
+        sparsify(inc, *fused[:3], 0.3, 0.2, TILE, advance=narrow)
 
 
 @pytest.mark.parametrize("op", sorted(BINARY_CODES))
@@ -1282,10 +1285,10 @@ def test_bench_sparsify_probes_move_the_sparsifiers_bytes(probe):
     mask[0, 0, 1, 2] = 1
     r0, q0 = r.clone(), q.clone()
     bench_gpu.sparsify_probe(probe, x, r, q, out, mask)
-    ran = torch.ones(shape, dtype=torch.bool)
+    ran = torch.ones(shape, dtype=torch.bool, device=DEVICE)
     if "mask" in probe:  # tile (1, 2)'s strip: its rows, the strip's columns
         strip, _ = _common.elementwise_launch(TILE)
-        ran = torch.zeros(shape, dtype=torch.bool)
+        ran = torch.zeros(shape, dtype=torch.bool, device=DEVICE)
         ran[..., 4:8, (2 // strip) * strip * 4:(2 // strip + 1) * strip * 4] = True
         assert not ran.all()
     assert torch.allclose(out, torch.where(ran, x + r0, 0.0)) and torch.allclose(r, torch.where(ran, x - r0, r0))
