@@ -319,22 +319,26 @@ def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
 @pytest.mark.parametrize("group", [1, 2, 8])
 def test_tf32_halves_are_tf32_and_sum_to_the_weights_group_by_group(group):
     """Heads and tails with TF32's 13 low mantissa bits zero (TF32 rounds neither), adding up to w within
-    2^-22 of it; a conv with them, its halves summed, is the conv with w in every group."""
+    2^-22 of it; a conv with them of each group's input channels twice is the conv with w in every group
+    (weights of magnitudes 1e-3 to 1e2, so that a head or tail from another output channel would show)."""
     torch = pytest.importorskip("torch")
     import torch.nn.functional as F
 
-    from evconv.executors.triton_incremental import summed_halves, tf32_halves
+    from evconv.executors.triton_incremental import tf32_halves, twice_per_group
 
     gen = torch.Generator().manual_seed(group)
     w = torch.randn(8, 8 // group, 3, 3, generator=gen) * torch.logspace(-3, 2, 8).reshape(8, 1, 1, 1)
-    halves = tf32_halves(w, group)
-    assert halves.shape == (16, 8 // group, 3, 3) and not (halves.view(torch.int32) & 0x1FFF).any()
-    per_group = halves.reshape(group, 2, 8 // group, *w.shape[1:])
-    total = (per_group[:, 0].double() + per_group[:, 1].double()).reshape(w.shape)
-    assert ((total - w.double()).abs() <= 2.0 ** -22 * w.double().abs()).all()
-    x = torch.randn(2, 8, 9, 7, generator=gen, dtype=torch.float64)
-    y = summed_halves(F.conv2d(x, halves.double(), padding=1, groups=group), group)
-    want = F.conv2d(x, w.double(), padding=1, groups=group)
+    halves = tf32_halves(w)
+    assert halves.shape == (8, 2 * (8 // group), 3, 3) and not (halves.view(torch.int32) & 0x1FFF).any()
+    head, tail = halves.double().split(8 // group, dim=1)
+    assert ((head + tail - w.double()).abs() <= 2.0 ** -22 * w.double().abs()).all()
+    assert (head != 0).all() and (tail != 0).any()  # (the tail carries what TF32 drops)
+    x = torch.randn(2, 8, 9, 7, generator=gen).half()
+    doubled = twice_per_group(x, group)
+    assert doubled.dtype == torch.float32 and doubled.shape == (2, 16, 9, 7)
+    assert torch.equal(doubled.reshape(2, group, 2, 8 // group, 9, 7)[:, :, 1], x.float().reshape(2, group, 8 // group, 9, 7))
+    y = F.conv2d(doubled.double(), halves.double(), padding=1, groups=group)
+    want = F.conv2d(x.double(), w.double(), padding=1, groups=group)
     torch.testing.assert_close(y, want, rtol=0, atol=1e-6 * float(want.abs().max()))
 
 

@@ -77,8 +77,10 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # tf32 is what torch lets cuDNN convolutions use by default.
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 # With fp16 storage a dense conv's x↑ is exact in TF32 (the same 10-bit mantissa, a wider exponent), so cuDNN
-# at TF32 computes it exactly from weights split into a TF32 head and tail (tf32_halves): two products in one
-# conv of twice the outputs, where IEEE fp32 convs took 165 us for a 512-channel layer at 8x8 on an H200
+# at TF32 computes it exactly from weights split into a TF32 head and tail (tf32_halves): each group's input
+# channels twice (twice_per_group, which also makes the float32 copy cuDNN needs), the head on the first, the
+# tail on the second, summed in cuDNN's accumulators: one conv (a conv of twice the outputs, then their sum,
+# was a third kernel), where IEEE fp32 convs took 165 us for a 512-channel layer at 8x8 on an H200
 # (results/bench_gpu/h200_bcf853a/profile.txt). The head alone (plain TF32) left 1.1e-3 / 2.5e-3 of error in
 # event_flow FireNet's flow over 100 steps on flip / stripes (CPU emulation, results/bench_gpu/NOTES.md).
 TF32_TAIL_BITS = 13  # float32's mantissa bits that TF32 drops
@@ -91,20 +93,20 @@ def _to_tf32(w: torch.Tensor) -> torch.Tensor:
     return ((bits + half) & ~low).view(torch.float32)
 
 
-def tf32_halves(w: torch.Tensor, group: int) -> torch.Tensor:
-    """A conv's float32 weights (M, C/g, ...) as TF32 heads and tails, each group's heads then tails
-    ((2M, C/g, ...): a conv with them gives each group's outputs twice, summed_halves adds them); the tail
-    w - head rounded to TF32 again, so head + tail is w to 2^-22 of it and TF32 rounds neither."""
+def tf32_halves(w: torch.Tensor) -> torch.Tensor:
+    """A conv's float32 weights (M, C/g, ...) as TF32 heads then tails along the input channels ((M, 2C/g,
+    ...): a conv of twice_per_group's input with them is the conv with w); the tail w - head rounded to TF32
+    again, so head + tail is w to 2^-22 of it and TF32 rounds neither."""
     head = _to_tf32(w)
-    tail = _to_tf32(w - head)
-    per_group = lambda t: t.reshape(group, -1, *w.shape[1:])  # noqa: E731
-    return torch.cat([per_group(head), per_group(tail)], dim=1).reshape(2 * w.shape[0], *w.shape[1:])
+    return torch.cat([head, _to_tf32(w - head)], dim=1)
 
 
-def summed_halves(y: torch.Tensor, group: int) -> torch.Tensor:
-    """The output of a conv with tf32_halves' weights -> each output channel's head and tail products added."""
-    n, doubled, *spatial = y.shape
-    return y.reshape(n, group, 2, doubled // (2 * group), *spatial).sum(dim=2).reshape(n, doubled // 2, *spatial)
+def twice_per_group(x: torch.Tensor, group: int) -> torch.Tensor:
+    """(N, C, ...) -> float32 (N, 2C, ...): each group's C/g channels, then the same again (one copy)."""
+    n, c, *spatial = x.shape
+    per_group = x.reshape(n, group, 1, c // group, *spatial)
+    out = torch.empty((n, group, 2, c // group, *spatial), dtype=torch.float32, device=x.device)
+    return out.copy_(per_group.expand(out.shape)).reshape(n, 2 * c, *spatial)
 
 
 SKIP_KINDS = ("rolling_stamp", "rolling_step", "residual_rms")  # state kinds of a kernel sparsifier's SkipState
@@ -318,9 +320,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                                  for first, group in self._siblings.items()}
         # with fp16 storage, each dense Conv's weights (its own, and its siblings' stacked) as TF32 halves
         self._tf32_weights = {} if storage != torch.float16 else {
-            **{(n.name, False): tf32_halves(self._constants[n.inputs[1]], n.attrs["group"])
-               for n in convs if n.op == "Conv"},
-            **{(first, True): tf32_halves(w, 1) for first, w in self._stacked_weights.items()}}
+            **{(n.name, False): tf32_halves(self._constants[n.inputs[1]]) for n in convs if n.op == "Conv"},
+            **{(first, True): tf32_halves(w) for first, w in self._stacked_weights.items()}}
         self._sibling_out: dict[str, torch.Tensor] = {}  # the others' y↑, from the first's turn to theirs
         # an Add of two products that only it reads (a ConvGRU's or ConvLSTM's new state), with the offsets of a
         # variable (1 - z) only a product reads: one product_sum kernel, at the Add, in a step with no layer stats
@@ -945,7 +946,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         halves = self._tf32_weights.get((node.name, stacked)) if x.dtype == torch.float16 else None
         if halves is not None:
             with torch_ref.cudnn_flags(True):
-                y = summed_halves(torch_ref.run_node(node, [x.float(), halves])[0], 1 if stacked else node.attrs["group"])
+                y = torch_ref.run_node(node, [twice_per_group(x, 1 if stacked else node.attrs["group"]), halves])[0]
         else:
             with torch_ref.cudnn_flags(self.precision == "tf32"):  # fp32 stays exact
                 y = torch_ref.run_node(node, [x.float(), w])[0]
