@@ -32,7 +32,7 @@ from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, LayerLists,
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
 from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
-from evconv.triton_kernels.sparsify import GATES, SkipState, sparsify
+from evconv.triton_kernels.sparsify import GATES, SkipState, finish_scales, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
 GPU_LAUNCH = LaunchShape(strip=GPU_STRIP)  # (the tensors here are CPU tensors: launched as on a GPU)
@@ -78,25 +78,30 @@ def variants(shape=(1, 6, 9, 11), tile_specs=(tiles.TileSpec(), tiles.TileSpec(4
         for gate, lazy in itertools.product(GATES, (False, True)):
             skip = SkipState.zeros(grid, "cpu") if lazy else None
             yield f"sparsify {gate} lazy={lazy} {tile}", lambda: sparsify(
-                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=skip)
+                x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=skip,
+                finish=False)
             yield f"sparsify {gate} lazy={lazy} after Relu {tile}", lambda: sparsify(
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
-                before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip)
+                before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip,
+                finish=False)
         b, both = x[:, :5].clone(), torch.zeros(shape[0], shape[1] + 5, *shape[2:])
         for gate in GATES:  # (the executor's fused Concat: lazy)
             yield f"sparsify {gate} lazy=True after Concat {tile}", lambda: sparsify(
                 x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, gate=gate, skip=SkipState.zeros(
                     tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32),
-                concat=(b, torch.ones(tile.grid(b.shape), dtype=torch.int32)))
+                concat=(b, torch.ones(tile.grid(b.shape), dtype=torch.int32)), finish=False)
         factors = [Factor(b, b.clone(), torch.ones(tile.grid(b.shape), dtype=torch.int32), 1.0, update)
                    for update in (True, False)]
         yield f"sparsify element lazy=True advancing an input {tile}", lambda: sparsify(
             x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile,
-            skip=SkipState.zeros(grid, "cpu"), advance=x.clone())
+            skip=SkipState.zeros(grid, "cpu"), advance=x.clone(), finish=False)
         yield f"sparsify element lazy=True after Concat of a product {tile}", lambda: sparsify(
             x, both.clone(), both.clone(), torch.ones(1), 0.1, 0.02, tile, skip=SkipState.zeros(
-                tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32), concat_product=factors)
+                tile.grid(both.shape), "cpu"), in_mask=torch.ones(grid, dtype=torch.int32), concat_product=factors,
+            finish=False)
         yield f"tile_mask {tile}", lambda: tile_mask(x, tile)
+        yield f"finish_scales {tile}", lambda: finish_scales(torch.zeros(3, 2, dtype=torch.float64), torch.ones(3, 2),
+                                                             torch.zeros(3, dtype=torch.int32), 0.5, 0.02)
         for op, update in itertools.product(sorted(BINARY_CODES), (False, True)):
             yield (f"binary {op} update={update} {tile}",
                    lambda: binary_increment(op, x, x.clone(), torch.ones(grid, dtype=torch.int32),
@@ -164,7 +169,7 @@ def variants(shape=(1, 6, 9, 11), tile_specs=(tiles.TileSpec(), tiles.TileSpec(4
                    f"lazy={lazy}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
-                                     keep=kept, skip=skip, add=added))
+                                     keep=kept, skip=skip, add=added, finish=False))
         tails = ((False, None, "Tanh"), (True, None, "Tanh"), (True, add, "Tanh"), (True, None, None)) if every else (
             (True, None, "Tanh"),)
         for summed, added, op in tails if precision != "tf32" else ():
@@ -219,7 +224,7 @@ def launch_variants(tile):
         with launched_as(launch):
             conv_gate(x, w, tiles_mask(x, tile), shape, attrs, tile, torch.zeros(shape), torch.zeros(shape),
                       torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(shape), 0.0, True), precision=precision,
-                      skip=SkipState.zeros(tile.grid(shape), "cpu"), lists=lists)
+                      skip=SkipState.zeros(tile.grid(shape), "cpu"), lists=lists, finish=False)
             conv_unary(x, w, tiles_mask(x, tile), shape, attrs, tile, ("Tanh", torch.zeros(shape), 0.0, True),
                        precision=precision, total=torch.zeros(shape), lists=lists)
     for precision in ("ieee", "tf32x3"):
@@ -255,7 +260,8 @@ def compiled_layer_kernels(precision: str) -> dict:
         with launched_as(GPU_LAUNCH):
             for lists in (LayerLists.allocate(x.shape, out_shape, tile), None):  # (the layer kernel's last: strips)
                 conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
-                          torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision, lists=lists)
+                          torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision, lists=lists,
+                          finish=False)
                 compiled.setdefault("_conv_gate_kernel on pixel lists", compiled["_conv_gate_kernel"])
     finally:
         JITFunction.run = run
@@ -307,9 +313,10 @@ def elementwise_vector_problems() -> list[str]:
     problems = []
     try:
         for name, thunk in variants((1, 32, 8, 128), (tiles.TileSpec(),), convs=False):
-            if "resized" in name or "advancing" in name:
+            if "resized" in name or "advancing" in name or "finish_scales" in name:
                 continue  # (a resized part is read through its row and column indices, a gather; an input's
-                #            previous value is read and written where the input moved, a mask per value)
+                #            previous value is read and written where the input moved, a mask per value; the
+                #            scales' finish reads a few scalars)
             compiled.clear()
             thunk()
             for kernel in compiled:

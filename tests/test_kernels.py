@@ -107,7 +107,7 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     scratch = sparsify_scratch(DEVICE)
     out = torch.empty(shape, dtype=storage, device=DEVICE)
     y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, out=out, scratch=scratch)
-    assert not any(t.any() for t in scratch)  # the last program wrote the scale and zeroed the scratch
+    assert not scratch.any()  # finish_scales wrote the scale and zeroed the scratch
     ref_state = [_t(a.copy()) for a in (residual, rolling, scale)]
     y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE, storage)
     assert y.dtype == y_ref.dtype == storage
@@ -1012,6 +1012,49 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         assert int(skip.step) == 2 and int(skip.stamps.min()) < 2  # units keep an older stamp than the last call's
 
 
+def test_gates_finished_together_equal_gates_finished_alone():
+    """Gating kernels launched with finish=False into one ScalePack (two sparsifiers of different sizes, a
+    layer kernel), then one finish_scales for all, equal the same kernels each finishing its own scale (the
+    default) over two steps (the second's k is the scale the first finished): y↑, mask, residual, rolling,
+    scale and step. Before the finish the scales and steps are untouched and the sums hold the steps' part."""
+    from evconv.triton_kernels.conv_gate import conv_gate
+    from evconv.triton_kernels.sparsify import ScalePack
+    rng = np.random.default_rng(21)
+    layer_shape, attrs, w, conv_shape, _ = _layer_case("3x3", rng)
+    shapes = [(2, 5, 9, 23), (2, 3, 6, 7), conv_shape]
+    states = [[(rng.standard_normal(shape) * 0.05).astype(np.float32), *_rolling(shape, rng, rows=[0.4, 0.9])]
+              for shape in shapes]
+    alone, together = ([[_t(a.copy()) for a in state] for state in states] for _ in range(2))
+    skips = [[SkipState.zeros(TILE.grid(shape), DEVICE) for shape in shapes] for _ in range(2)]
+    pack = ScalePack.of([state[2] for state in together], [skip.step for skip in skips[1]],
+                        [int(np.prod(shape[1:])) for shape in shapes])
+    for g, state in enumerate(together):
+        state[2] = pack.scales[g]
+        skips[1][g] = SkipState(skips[1][g].stamps, pack.steps[g:g + 1], skips[1][g].held)
+
+    acc = _t(rng.standard_normal(conv_shape).astype(np.float32))
+    for step, activity in enumerate(("random", "one")):
+        x = [_t((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)) for shape in shapes[:2]]
+        layer_x = _t((rng.standard_normal(layer_shape) * _activity(activity, layer_shape, rng)).astype(np.float32))
+        want = [sparsify(x[i], *alone[i], 0.3, 0.02, TILE, skip=skips[0][i]) for i in range(2)]
+        want.append(conv_gate(layer_x, _t(w), _t(tiles.tile_mask(layer_x.cpu().numpy(), TILE)), conv_shape, attrs,
+                              TILE, *alone[2], 0.3, 0.02, ("Relu", acc, 0.0, False), gate="element", skip=skips[0][2]))
+        scales_before, steps_before = pack.scales.clone(), pack.steps.clone()
+        got = [sparsify(x[i], *together[i], 0.3, 0.02, TILE, skip=skips[1][i], scratch=pack.sums[i], finish=False)
+               for i in range(2)]
+        got.append(conv_gate(layer_x, _t(w), _t(tiles.tile_mask(layer_x.cpu().numpy(), TILE)), conv_shape, attrs,
+                             TILE, *together[2], 0.3, 0.02, ("Relu", acc, 0.0, False), gate="element",
+                             skip=skips[1][2], scratch=pack.sums[2], finish=False))
+        assert torch.equal(pack.scales, scales_before) and torch.equal(pack.steps, steps_before)
+        assert (pack.sums != 0).any(dim=1).all()  # (each gate summed a part)
+        pack.finish(0.02)
+        assert not pack.sums.any() and (pack.steps == step + 1).all()
+        for g in range(3):
+            for a, b in zip(got[g] + tuple(together[g][:2]) + (together[g][2], skips[1][g].step),
+                            want[g] + tuple(alone[g][:2]) + (alone[g][2], skips[0][g].step)):
+                torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("name, activities, op, add", [
     ("3x3", ("random", "none", "one"), "Tanh", False), ("5x5_stride2", ("all", "corner"), "Relu", False),
     ("transposed_stride2", ("one", "random"), "Sigmoid", True), ("3x3", ("random", "none"), None, False),
@@ -1272,7 +1315,7 @@ def test_bench_elementwise_launch_shapes_compute_the_same(active):
                 assert torch.allclose(a.float(), b.float(), rtol=1e-6, atol=1e-7), (name, launch)
 
 
-@pytest.mark.parametrize("probe", ["flat", "tiles+mask+atomics"])
+@pytest.mark.parametrize("probe", ["flat", "tiles+mask+sum"])
 def test_bench_sparsify_probes_move_the_sparsifiers_bytes(probe):
     """tools/bench_gpu (j)'s probes: out = x + r, r = x - r, rolling += 0.02 (x - rolling) on every value (odd
     sizes, channels beside a block), for a masked probe only in the strip of tiles its mask marks."""

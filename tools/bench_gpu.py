@@ -31,7 +31,7 @@
     warps), as GB/s of the tensors they read and write, beside torch's add of two tensors; and a launch's
     floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element;
 (j) the sparsifier (every tile active) against probes of its memory traffic in its launch: flat or tiled
-    offsets, its mask word read first, its two atomics a program; and that traffic in other block shapes.
+    offsets, its mask word read first, its atomic a program (the row's sum); and that traffic in other block shapes.
 Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
@@ -70,7 +70,7 @@ from ..triton_kernels.elementwise import Factor, concat, product_sum_increment, 
 from ..triton_kernels.masked_conv import (STRIP, TILES_PER_MASK_PROGRAM, ConvBuffers, conv_mask, gemm_weights,
                                           masked_conv)
 from ..triton_kernels.reference import conv_mask as torch_conv_mask, reached_pixels, tile_mask as torch_tile_mask
-from ..triton_kernels.sparsify import SkipState, sparsify, sparsify_scratch
+from ..triton_kernels.sparsify import ScalePack, SkipState, sparsify, sparsify_scratch
 from . import run_tool
 from .streams import EventStream
 from .tables import markdown_table
@@ -243,19 +243,25 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     executor's fast step runs a layer; the last conv masked alone), "fused_fp16" (the same with y↑ after
     the first layer stored as float16) and "fused_lists", "fused_lists_fp16" (those with the layer kernels on
     pixel lists, LayerLists, and the last conv as one kernel); the kernels' weights float32 in the executor's layout
-    (gemm_weights). Every buffer is allocated here, once."""
+    (gemm_weights); the gates' scales packed and finished once a step (ScalePack), as the executor's. Every
+    buffer is allocated here, once."""
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     n, c, h, wd = x.shape
     shape, device = (n, weights[0].shape[0], h, wd), x.device
     grid = TILE.grid(shape)
     in_mask = torch.zeros(TILE.grid(x.shape), dtype=torch.int32, device=device)  # x's, made by the kernel
 
-    def layer_state():
-        return [torch.zeros(shape, device=device) for _ in range(2)] + [torch.zeros(n, device=device)]
+    def gates(count):  # each gate's (residual, rolling, scale) and skip state; their scales packed, as the executor's
+        residual_rolling = [[torch.zeros(shape, device=device) for _ in range(2)] for _ in range(count)]
+        skip = [SkipState.zeros(grid, device) for _ in range(count)]
+        pack = ScalePack.of([torch.zeros(n, device=device) for _ in range(count)], [s.step for s in skip],
+                            [shape[1] * h * wd] * count)
+        return ([(*rr, pack.scales[g]) for g, rr in enumerate(residual_rolling)],
+                [SkipState(s.stamps, pack.steps[g:g + 1], s.held) for g, s in enumerate(skip)], pack)
 
     def unfused(one_kernel):
         ws = [gemm_weights(w) for w in weights]
-        state = [layer_state() for _ in weights]
+        state, skip, pack = gates(len(weights) - 1)
         bufs = [ConvBuffers.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device=device, pixels=True)
                 for i in range(len(weights))]
 
@@ -263,20 +269,19 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             y, mask = x, tile_mask(x, TILE, out=in_mask)
             for i, w in enumerate(ws):
                 if i:
-                    y, mask = sparsify(y, *state[i], 0.0, 0.02, TILE)
+                    y, mask = sparsify(y, *state[i - 1], 0.0, 0.02, TILE, scratch=pack.sums[i - 1], finish=False)
                 y, mask, _ = masked_conv(y, w, mask, shape, attrs, TILE, precision=FP32_DOT, buffers=bufs[i],
                                          one_kernel=one_kernel)
+            pack.finish(0.02)
             return y
         return run
 
     def fused(storage, listed=False):
         ws = [gemm_weights(w) for w in weights]
         dot = FP32_DOT if storage == torch.float32 else "ieee"  # (the first layer's input stays fp32: x)
-        state = [layer_state() for _ in weights[1:]]
+        state, skip, pack = gates(len(weights) - 1)
         outs = [torch.zeros(shape, dtype=storage, device=device) for _ in weights[1:]]
         masks = [torch.zeros(grid, dtype=torch.int32, device=device) for _ in weights[1:]]
-        scratch = [sparsify_scratch(device, n) for _ in weights[1:]]
-        skip = [SkipState.zeros(grid, device) for _ in weights[1:]]
         lists = [LayerLists.allocate((n, c if i == 0 else shape[1], h, wd), shape, TILE, device) if listed else None
                  for i in range(len(weights) - 1)]
         last = ConvBuffers.allocate(shape, shape, TILE, device=device, pixels=True)
@@ -285,8 +290,9 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
             y, mask = x, tile_mask(x, TILE, out=in_mask)
             for i, w in enumerate(ws[:-1]):
                 y, mask = conv_gate(y, w, mask, shape, attrs, TILE, *state[i], 0.0, 0.02,
-                                    precision=dot if i else FP32_DOT, out=outs[i], mask=masks[i], scratch=scratch[i],
-                                    skip=skip[i], lists=lists[i])
+                                    precision=dot if i else FP32_DOT, out=outs[i], mask=masks[i], scratch=pack.sums[i],
+                                    skip=skip[i], lists=lists[i], finish=False)
+            pack.finish(0.02)
             return masked_conv(y, ws[-1], mask, shape, attrs, TILE, precision=dot, buffers=last,
                                one_kernel=listed)[0]
         return run
@@ -710,7 +716,7 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
                 if gated:
                     run = lambda: conv_gate(xs, ws, mask, shape, attrs, TILE, residual, rolling, scale, 0.1,  # noqa: E731
                                             0.02, ("Relu", acc, 0.0, True), precision=dot, out=out, mask=out_mask,
-                                            scratch=scratch, skip=skip, lists=lists)
+                                            scratch=scratch, skip=skip, lists=lists, finish=False)
                 else:
                     run = lambda: conv_unary(xs, ws, mask, shape, attrs, TILE, ("Relu", acc, 0.0, True),  # noqa: E731
                                              precision=dot, out=out, mask=out_mask, lists=lists)
@@ -775,7 +781,7 @@ def bench_elementwise() -> list[dict]:
     return rows
 
 
-SPARSIFY_PROBES = ("flat", "tiles", "tiles+mask", "tiles+atomics", "tiles+mask+atomics")
+SPARSIFY_PROBES = ("flat", "tiles", "tiles+mask", "tiles+sum", "tiles+mask+sum")
 ANATOMY_SHAPES = [(1, 32, 128, 128), (1, 64, 128, 128), (1, 32, 260, 352), (1, 32, 260, 346)]
 
 
@@ -783,8 +789,8 @@ def bench_sparsify_anatomy() -> list[dict]:
     """(j): where the sparsifier's time goes, every tile active: probes that move the sparsifier's six tensor
     passes (x↑, residual and rolling read; y↑, residual, rolling written) in its launch (one program per
     strip of tiles), the offsets flat or in tiles (tile_offsets' blocks), with its mask word read first (the
-    data loads wait on it) and its two atomics a program (the row's sum of squares; the done count whose last
-    finisher writes the scale), against the sparsifier itself and torch's add; and the six passes alone in
+    data loads wait on it) and its atomic a program (the row's sum of squares), against the sparsifier itself
+    (its kernel, as the executor launches it: the scales finished once a step for all gates) and torch's add; and the six passes alone in
     the blocks of PROBE_BLOCKS ("32x4x16/4": the 4-D tile blocks the kernels had until the 35th session); gbps:
     the six passes' bytes by the time."""
     rows = []
@@ -800,7 +806,7 @@ def bench_sparsify_anatomy() -> list[dict]:
         for name, y, skipping in (("sparsify", out, None), ("sparsify, fp16 y", out.half(), None),
                                   ("sparsify, skip state", out, skip)):
             ms = _ms(lambda: sparsify(x, residual, rolling, scale, 0.1, 0.02, TILE, out=y, mask=y_mask,
-                                      scratch=scratch, in_mask=mask, skip=skipping), rep=50)
+                                      scratch=scratch, in_mask=mask, skip=skipping, finish=False), rep=50)
             rows.append(dict(size=size, kernel=name, ms=ms, gbps=nbytes / ms / 1e6))
         for block in PROBE_BLOCKS:
             ms = _ms(lambda: block_probe(block, x, residual, rolling, out), rep=50)
@@ -815,11 +821,11 @@ def bench_sparsify_anatomy() -> list[dict]:
 def sparsify_probe(probe: str, x, residual, rolling, out, mask, scratch=None):
     """One of SPARSIFY_PROBES on float32 (N, C, H, W) tensors: out = x + residual, residual = x - residual,
     rolling += 0.02 (x - rolling); `mask` (int32, the tile grid): a strip runs where its words are non-zero
-    (with "mask" in the probe's name); `scratch`: sparsify_scratch's, left as zeros."""
+    (with "mask" in the probe's name); `scratch`: sparsify_scratch's, which the atomics add to."""
     grid, sizes, meta = _common.grid_args(x, TILE)
-    sumsq, done = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
-    _sparsify_probe[grid](x, residual, rolling, out, mask, sumsq, done, x.numel(), *sizes, **meta, FLAT=probe == "flat",
-                          MASKED="mask" in probe, ATOMICS="atomics" in probe)
+    sumsq = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
+    _sparsify_probe[grid](x, residual, rolling, out, mask, sumsq, x.numel(), *sizes, **meta, FLAT=probe == "flat",
+                          MASKED="mask" in probe, ATOMICS="sum" in probe)
 
 
 # (channels, rows, columns) a program, its columns as one run or as runs of a tile's 4 (the tiles' 4-D blocks)
@@ -867,8 +873,7 @@ def _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside):
 
 
 @triton.jit
-def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, NUMEL, C, H, W, CB, TH,
-                    TW, TS,
+def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, NUMEL, C, H, W, CB, TH, TW, TS,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
                     STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, ATOMICS: tl.constexpr):
     # (bench (j)'s probe: the sparsifier's memory traffic without its rule)
@@ -886,10 +891,6 @@ def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_p
         x = _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside)
         if ATOMICS:
             tl.atomic_add(sumsq_ptr + n, tl.sum(x * x).to(tl.float64))
-    if ATOMICS:
-        if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) - 1:
-            tl.store(sumsq_ptr + n, 0.0)
-            tl.store(done_ptr, 0)
 
 
 @triton.jit
@@ -928,7 +929,7 @@ def _elementwise_kernels(shape, active: bool, device: str = "cuda") -> dict:
     return {
         "unary (Sigmoid)": (lambda: unary_increment("Sigmoid", x, acc, mask, TILE, update=True, out=out), 4),
         "sparsify (element, t_p 0.1)": (lambda: sparsify(x, residual, rolling, scale, 0.1, 0.02, TILE, out=y, mask=y_mask,
-                                                         scratch=scratch, in_mask=mask, skip=skip), 5),
+                                                         scratch=scratch, in_mask=mask, skip=skip, finish=False), 5),
         "product sum (ConvGRU)": (lambda: product_sum_increment(factors, TILE, out=out, out_mask=y_mask), 10),
         "concat (32 + 32)": (lambda: concat([x, b], TILE, out=joined, mask=joined_mask), 4),
     }

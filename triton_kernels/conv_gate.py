@@ -90,14 +90,14 @@ def launched_as(shape: LaunchShape):
 def _conv_gate_kernel(
     # pointers
     x_ptr, w_ptr, in_mask_ptr, acc_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr,
-    sumsq_ptr, done_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr, out2_ptr, mask2_ptr, acc2_ptr,
+    sumsq_ptr, scale_ptr, v_ptr, v_mask_ptr, add_ptr, add_mask_ptr, total_ptr, out2_ptr, mask2_ptr, acc2_ptr,
     # PRODUCT: a·b + c·v↑'s layer (factors' increments, accumulators, masks; v's accumulator), out_ptr its y↑
     pa_ptr, pa_acc_ptr, pa_mask_ptr, pb_ptr, pb_acc_ptr, pb_mask_ptr, pc_ptr, pc_acc_ptr, pc_mask_ptr, pd_acc_ptr,
     pa_sign, pb_sign, pc_sign,
     # LISTED: the block's pixel list, each tile's reached pixels (bits), each input block's reach, u↑ (float32)
     work_ptr, bits_ptr, reach_ptr, u_ptr,
     # sizes (PAIRED: w's first SPLIT channel blocks make out_ptr's FIRST channels, the rest out2_ptr's)
-    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, ROW_NUMEL, SPLIT, FIRST, CG, MG,
+    N, C, H, W, M, HO, WO, CB, ITH, ITW, OCB, OTH, OTW, OTS, SPLIT, FIRST, CG, MG,
     # geometry, weight strides
     SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW,
     # rule
@@ -229,10 +229,8 @@ def _conv_gate_kernel(
             clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW)
             if STORE_V:
                 clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
-    if GATE:
-        if row_sum != 0.0:
-            tl.atomic_add(sumsq_ptr + row, row_sum)
-        finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
+    if GATE and row_sum != 0.0:
+        tl.atomic_add(sumsq_ptr + row, row_sum)
 
 
 @triton.jit
@@ -265,7 +263,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
               out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
-              skip=None, add=None, lists: LayerLists | None = None):
+              skip=None, add=None, lists: LayerLists | None = None, finish: bool = True):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
@@ -278,7 +276,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     x↑ is zero where `in_mask` leaves a pixel unmarked (every kernel's output is): the layer kernels' default
     fetch loads the whole receptive field of a reached strip (`LaunchShape(fetch="marked")` loads only the
     marked pixels, for a mask that marks less than x↑ holds). `lists` (LayerLists.allocate, group 1): the
-    conv on pixel lists, a block of LaunchShape.block_tiles tiles a program."""
+    conv on pixel lists, a block of LaunchShape.block_tiles tiles a program. `finish` as sparsify's."""
     if gate not in GATES:
         raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     n = x.shape[0]
@@ -287,12 +285,15 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     out = torch.zeros(out_shape, device=x.device) if out is None else out
     if out.dtype not in (torch.float32, torch.float16):
         raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
-    sumsq, done = sparsify_scratch(x.device, n) if scratch is None else scratch
+    sumsq = sparsify_scratch(x.device, n) if scratch is None else scratch
     check_tensors("conv_gate", dtype=torch.float64, sumsq=sumsq, shape=(n,))
     lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)
-    return _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
-                   rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, done, lazy),
-                   keep=keep, every_strip=skip is None, add=add, lists=lists)
+    result = _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
+                     rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, lazy),
+                     keep=keep, every_strip=skip is None, add=add, lists=lists)
+    if finish:
+        finish_scales(sumsq[None], scale[None], lazy.step, out[0].numel(), rolling_weight)
+    return result
 
 
 def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape, attrs, tile, unary,
@@ -341,7 +342,7 @@ def conv_unary(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shap
 def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask, rule=None,
             keep=None, every_strip=False, add=None, total=None, paired=None, product=None, lists=None):
     """Checks what both launchers take and runs the kernel: with the sparsifier's `rule` = (residual,
-    rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, done counter, SkipState), or
+    rolling, scale, threshold, rolling weight, gate, sum-of-squares scratch, SkipState), or
     none (out, mask are v↑'s); `paired` (checked by conv_unary): the second layer's (out2, mask2, acc2),
     w's output channels after out_shape[1]."""
     if x.dtype not in STORAGE:
@@ -372,8 +373,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     check_tensors(kernel, dtype=torch.int32, mask=mask, shape=grid_shape)
     gated = rule is not None
     if not gated:  # stand-ins the kernel does not read (none allocated: a captured step would launch a fill)
-        rule = (out, out, out, 0.0, 0.0, "element", out, mask, SkipState(mask, mask, out))
-    residual, rolling, scale, threshold, rolling_weight, gate, sumsq, done, lazy = rule
+        rule = (out, out, out, 0.0, 0.0, "element", out, SkipState(mask, mask, out))
+    residual, rolling, scale, threshold, rolling_weight, gate, sumsq, lazy = rule
     addend, add_mask = add or (out, mask)
     if add is not None:
         check_tensors(kernel, addend=addend, shape=out_shape)
@@ -400,11 +401,11 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
     _conv_gate_kernel[(programs, ocb)](
-        x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale, v,
+        x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
         *(t for f in (fa, fb, fc) for t in (f.inc, f.acc, f.mask)), fd.acc, *(float(f.sign) for f in (fa, fb, fc)),
         lists.work, lists.bits, lists.reach, lists.u,
-        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, float(out[0].numel()), split,
+        n, c, h, wd, m, out_shape[2], out_shape[3], cb, ith, itw, ocb, oth, otw, ots, split,
         out_shape[1], cg, mg,
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),

@@ -8,9 +8,11 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     residual = carried - y↑
     rolling += w · (x↑ - rolling);  scale[n] = RMS of row n's rolling, from its change: the scale is
               sqrt((1 - w)² scale² + Σ (rolling² - ((1 - w) rolling_before)²) / numel of a row), since a
-              value x↑ leaves at 0 only decays; written by the last program to finish (the next step's k of
-              row n: batched streams are rounded as each would be alone), which also zeroes the scratch: the
-              step is one launch
+              value x↑ leaves at 0 only decays (the next step's k of row n: batched streams are rounded as
+              each would be alone); the programs add up the sums, finish_scales' launch after the kernel
+              writes the scales (one launch for all of a step's gates, where an executor packs them: a
+              last program to finish, found by a counter every program adds to, cost each gating kernel a
+              returning atomic and a serial tail)
     mask    = the edge bits of y↑ per (channel block, tile)
     (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
 Work that follows the activity (`skip=`, the executor's fast step): a strip of tiles that x↑'s mask marks
@@ -47,10 +49,10 @@ GATES = ("element", "tile")  # the budget gate ranks every unit of the tensor: t
 @triton.jit
 def _sparsify_kernel(
     # pointers
-    x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, done_ptr, scale_ptr,
+    x_ptr, residual_ptr, rolling_ptr, stamp_ptr, step_ptr, held_ptr, out_ptr, mask_ptr, sumsq_ptr, scale_ptr,
     acc_ptr, in_mask_ptr, b_ptr, b_mask_ptr, b_acc_ptr, q_ptr, q_acc_ptr, q_mask_ptr, previous_ptr,
     # sizes
-    N, C, H, W, CB, TH, TW, TS, ROW_NUMEL, CA,
+    N, C, H, W, CB, TH, TW, TS, CA,
     # rule
     threshold, rolling_weight, alpha,
     # meta
@@ -96,7 +98,6 @@ def _sparsify_kernel(
                                                     threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE))
     else:
         clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW)
-    finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight)
 
 
 @triton.jit
@@ -161,21 +162,39 @@ def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok):
 
 
 @triton.jit
-def finish_scales(sumsq_ptr, done_ptr, scale_ptr, step_ptr, step, N, ROW_NUMEL, rolling_weight):
-    """The last program to finish writes each row's next scale and the next step, and zeroes the scratch.
-    Every program read its scales and the step before it counts itself done (atomics order), so the last
-    may replace them. The programs' float32 partial sums add up in float64 (in whatever order the atomics
-    come, the same float32 scale: float32 sums came out a last bit apart run to run on an H100, which moved
-    rounding decisions), and the mean is taken in float64, as the NumPy rule takes it."""
-    if tl.atomic_add(done_ptr, 1) == tl.num_programs(0) * tl.num_programs(1) - 1:
-        decay = 1.0 - rolling_weight
-        for row in range(N):
-            scale = tl.load(scale_ptr + row).to(tl.float64)
-            mean = decay * decay * scale * scale + tl.atomic_add(sumsq_ptr + row, 0.0) / ROW_NUMEL
-            tl.store(scale_ptr + row, tl.sqrt(tl.maximum(mean, 0.0)).to(tl.float32))
-            tl.store(sumsq_ptr + row, 0.0)
-        tl.store(done_ptr, 0)
-        tl.store(step_ptr, step + 1)
+def _finish_scales_kernel(sumsq_ptr, scale_ptr, step_ptr, numel_ptr, N, ROW_NUMEL, rolling_weight,
+                          PER_GATE: tl.constexpr):
+    """Gate g's (program g's) row scales from its rows' sums, which it zeroes, and its step advanced. The
+    programs' float32 partial sums add up in float64 (in whatever order the atomics come, the same float32
+    scale: float32 sums came out a last bit apart run to run on an H100, which moved rounding decisions), and
+    the mean is taken in float64, as the NumPy rule takes it."""
+    g = tl.program_id(0)
+    decay = 1.0 - rolling_weight
+    if PER_GATE:  # (values in a row: each packed gate's own)
+        row_numel = tl.load(numel_ptr + g)
+    else:
+        row_numel = ROW_NUMEL
+    for row in range(N):
+        scale = tl.load(scale_ptr + g * N + row).to(tl.float64)
+        mean = decay * decay * scale * scale + tl.load(sumsq_ptr + g * N + row) / row_numel
+        tl.store(scale_ptr + g * N + row, tl.sqrt(tl.maximum(mean, 0.0)).to(tl.float32))
+        tl.store(sumsq_ptr + g * N + row, 0.0)
+    tl.store(step_ptr + g, tl.load(step_ptr + g) + 1)
+
+
+def finish_scales(sumsq: torch.Tensor, scale: torch.Tensor, step: torch.Tensor, row_numel, rolling_weight: float):
+    """After gating kernels launched with finish=False (sparsify, conv_gate), one launch for G of them: gate
+    g's row scales (scale (G, N) float32) from its rows' sums (sumsq (G, N) float64, zeroed), and its step
+    count (step (G,) int32) advanced. row_numel: values in a row, one for all or (G,) float64 per gate."""
+    per_gate = isinstance(row_numel, torch.Tensor)
+    check_tensors("finish_scales", scale=scale)
+    gates, rows = scale.shape
+    check_tensors("finish_scales", dtype=torch.float64, sumsq=sumsq, shape=(gates, rows))
+    check_tensors("finish_scales", dtype=torch.int32, step=step, shape=(gates,))
+    if per_gate:
+        check_tensors("finish_scales", dtype=torch.float64, row_numel=row_numel, shape=(gates,))
+    _finish_scales_kernel[(gates,)](sumsq, scale, step, row_numel if per_gate else sumsq, rows,
+                                    0.0 if per_gate else float(row_numel), float(rolling_weight), PER_GATE=per_gate)
 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
@@ -183,12 +202,13 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
              scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
              in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
              concat: tuple[torch.Tensor, torch.Tensor] | None = None,
-             concat_product: tuple[Factor, Factor] | None = None, advance: torch.Tensor | None = None):
+             concat_product: tuple[Factor, Factor] | None = None, advance: torch.Tensor | None = None,
+             finish: bool = True):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
     (emit a whole (channel block, tile) unit whose carried RMS passes k, else hold it). `out`, `mask` and
-    `scratch` (`sparsify_scratch`: zeros, which the kernel leaves as zeros) may be planned buffers; `out`
+    `scratch` (`sparsify_scratch`: zeros, which finish_scales leaves as zeros) may be planned buffers; `out`
     may be float16 (y↑ as stored, its rounding kept in the residual). `in_mask`: x↑'s tile mask (None: every
     tile may be non-zero). `skip` (`SkipState.zeros` at first): rolling is then stored lazily
     (`current_rolling` reads it) and strips in_mask leaves idle are skipped, with `out` and `mask` the
@@ -199,7 +219,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     `concat_product` = two Factors b, q (their increments, accumulators, masks and updates; signs 1) instead
     of `concat`: the Concat's second input is the product b·q, its increment by the product rule. `advance`:
     x↑ is a graph input's increment, with no in_mask, and `advance` that input's previous value, which x↑ is
-    added to (where it is non-zero) in the same pass."""
+    added to (where it is non-zero) in the same pass. `finish` False: the scale and skip's step are left to a
+    later finish_scales (with the sums in `scratch`), which an executor launches once for all its gates."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     if sum(part is not None for part in (before, concat, concat_product, advance)) > 1:
@@ -226,7 +247,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
         raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
-    sumsq, done = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
+    sumsq = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
     check_tensors("sparsify", dtype=torch.float64, sumsq=sumsq, shape=shape[:1])
     if in_mask is None and advance is None:
         in_mask = torch.ones(tile.grid(x.shape), dtype=torch.int32, device=x.device)
@@ -241,14 +262,15 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     in_mask = mask if in_mask is None else in_mask  # (advance: a stand-in the kernel does not read)
     product = (b_factor.acc, q_factor.inc, q_factor.acc, q_factor.mask) if concat_product else (b, b, b, in_mask)
     grid, sizes, meta = grid_args(residual, tile)
-    _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, done, scale,
+    _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale,
                            acc, in_mask, b, in_mask if b_mask is None else b_mask, *product,
-                           x if advance is None else advance, shape[0], *sizes,
-                           float(residual[0].numel()), x.shape[1], float(threshold), float(rolling_weight),
-                           float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
+                           x if advance is None else advance, shape[0], *sizes, x.shape[1], float(threshold),
+                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
                            UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
                            PRODUCT=concat_product is not None, **product_updates(b_factor, q_factor),
                            ADVANCE=advance is not None)
+    if finish:
+        finish_scales(sumsq[None], scale[None], lazy.step, residual[0].numel(), rolling_weight)
     return out, mask
 
 
@@ -278,6 +300,29 @@ class SkipState:
         return skip
 
 
+@dataclass(frozen=True)
+class ScalePack:
+    """G gates' scales (G, N) float32, their sums of squares (G, N) float64 (the gates' scratch) and step
+    counts (G,) int32 as rows of shared buffers, and each gate's values a row (G,) float64: the gates run
+    with finish=False, and `finish` ends a step of all of them in one launch."""
+    scales: torch.Tensor
+    sums: torch.Tensor
+    steps: torch.Tensor
+    per_row: torch.Tensor
+
+    @staticmethod
+    def of(scales: list[torch.Tensor], steps: list[torch.Tensor], per_row: list[int]) -> ScalePack:
+        """Packed copies of these gates' scales ((N,) each) and steps ((1,) each): gate g then takes the
+        views scales[g], steps[g:g + 1] and sums[g] (its scratch) in their place."""
+        device = scales[0].device
+        return ScalePack(torch.stack(scales), torch.zeros((len(scales), scales[0].numel()), dtype=torch.float64,
+                                                          device=device),
+                         torch.cat(steps), torch.tensor(per_row, dtype=torch.float64, device=device))
+
+    def finish(self, rolling_weight: float) -> None:
+        finish_scales(self.sums, self.scales, self.steps, self.per_row, rolling_weight)
+
+
 def current_rolling(rolling: torch.Tensor, skip: SkipState, rolling_weight: float, tile):
     """The rolling average as the rule keeps it (each unit's stored value decayed by (1 - w)^age)."""
     age = (skip.step - skip.stamps).double()
@@ -287,6 +332,6 @@ def current_rolling(rolling: torch.Tensor, skip: SkipState, rolling_weight: floa
     return (rolling.double() * expanded[:, :c, :h, :w]).float()
 
 
-def sparsify_scratch(device, rows: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    """The kernel's sums of squares (float64, one per batch row) and count of finished programs (int32)."""
-    return torch.zeros(rows, dtype=torch.float64, device=device), torch.zeros(1, dtype=torch.int32, device=device)
+def sparsify_scratch(device, rows: int = 1) -> torch.Tensor:
+    """A gating kernel's sums of squares (float64, one per batch row), zeros; finish_scales zeroes them again."""
+    return torch.zeros(rows, dtype=torch.float64, device=device)

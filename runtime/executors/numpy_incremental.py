@@ -261,6 +261,7 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         for index, node in enumerate(self.graph.nodes):
             with self._node_scope(node):
                 stats += self._advance_node(index, node, incs, masks)
+        self._step_end()
         return self._resolved(stats)
 
     def _input_increments(self, increments, states) -> dict:
@@ -366,6 +367,9 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
 
     def _resolved(self, stats: list) -> list[LayerStats]:
         return stats
+
+    def _step_end(self) -> None:
+        """What a device executor completes once a step, after every node (nothing here: each rule is whole)."""
 
     def _node_scope(self, node: Node):
         """Around each node's work in a step (a device executor's profiler names it there)."""

@@ -30,7 +30,7 @@ from ..triton_kernels.conv_gate import LayerLists, conv_gate, conv_unary, paired
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
 from ..triton_kernels.masked_conv import PIXEL_LIST_BITS, ConvBuffers, gemm_weights, masked_conv
-from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, SkipState, sparsify, sparsify_scratch
+from ..triton_kernels.sparsify import GATES as SPARSIFY_KERNEL_GATES, ScalePack, SkipState, sparsify
 from .base import DenseExecutor, IncrementalExecutor, LayerStats
 from .numpy_incremental import (ROLLING_WEIGHT, STREAM_STATISTICS, NumpyIncrementalExecutor, _conv_work, offset_sign,
                                 row_scale, rows_first)
@@ -175,15 +175,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self._constants = {k: to_device(v, self.device) for k, v in graph.constants.items()}
         self.state = {(b.kind, b.value): torch.zeros(b.shape, dtype=torch_dtype(b.dtype), device=self.device)
                       for b in plan.buffers}
-        self._scratch = {n.outputs[0]: sparsify_scratch(self.device, self.state[("scale", n.outputs[0])].numel())
-                         for n in graph.nodes if n.op == "Sparsify"}
         # the kernels' sparsifiers skip idle strips: rolling averages kept lazily (a step stamp per tile, a step
         # count) and, for the tile gate, the RMS of each tile's held residual
-        for n in graph.nodes:
-            if n.op == "Sparsify" and self._kernel_gate(n) is not None:
-                skip = SkipState.zeros(spec.grid(self._gate_view(n)), self.device)
-                for kind, buffer in zip(SKIP_KINDS, (skip.stamps, skip.step, skip.held)):
-                    self.state[(kind, n.outputs[0])] = buffer
+        gated = [n for n in graph.nodes if n.op == "Sparsify" and self._kernel_gate(n) is not None]
+        for n in gated:
+            skip = SkipState.zeros(spec.grid(self._gate_view(n)), self.device)
+            for kind, buffer in zip(SKIP_KINDS, (skip.stamps, skip.step, skip.held)):
+                self.state[(kind, n.outputs[0])] = buffer
+        self._scratch, self._finishing = self._packed_scales([n.outputs[0] for n in gated])
         self._tile_counts = {  # in-bounds elements per (channel block, tile): the tile gates' RMS divisor
             n.name: to_device(np.einsum("b,ij->bij", tiles.block_channels(spec, shape[1]),
                                         tiles.tile_pixels(spec, *shape[2:])).astype(np.float64), self.device)
@@ -390,7 +389,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
 
     # ---------------------------------------------------------------- the interface
     def reset(self) -> None:
-        for buffer in list(self.state.values()) + list(self._conv_buffers.values()):
+        for buffer in list(self.state.values()) + list(self._conv_buffers.values()) + [p.sums for p in self._finishing]:
             buffer.zero_()
 
     def load_dense(self, dense: dict, feeds: dict) -> list[str]:
@@ -513,6 +512,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         finally:
             for key, buf in self.state.items():
                 buf.copy_(saved[key])
+            for pack in self._finishing:  # (a gate timed alone leaves its sums to a finish that never came)
+                pack.sums.zero_()
 
     def _capture(self, increments) -> None:
         """Warm up (compiles the kernels), choose each conv's way from the warm-up's activity, and capture
@@ -1118,7 +1119,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             x, w, in_mask, self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
             node.attrs["threshold"], ROLLING_WEIGHT, fused, transposed, self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
-            skip=self._skip(name), add=add, lists=self._layer_lists.get(conv.name))
+            skip=self._skip(name), add=add, lists=self._layer_lists.get(conv.name), finish=False)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
@@ -1151,15 +1152,39 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             view = self._gate_view(node)
             sparsify(x.contiguous().view(view), residual.view(view), rolling.view(view), scale, node.attrs["threshold"],
                      ROLLING_WEIGHT, self.spec, out=self._sparse_out[name].view(view), mask=self._sparse_mask[name],
-                     scratch=self._scratch[name], gate=gate, in_mask=self._every_unit[name], skip=self._skip(name))
+                     scratch=self._scratch[name], gate=gate, in_mask=self._every_unit[name], skip=self._skip(name),
+                     finish=False)
             return [self._sparse_out[name]], [self._tile_mask(self._sparse_out[name])], lambda: x.numel()
         if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
-                               skip=self._skip(name), concat=concat, concat_product=concat_product, advance=advance)
+                               skip=self._skip(name), concat=concat, concat_product=concat_product, advance=advance,
+                               finish=False)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
+
+    def _packed_scales(self, gated: list[str]) -> tuple[dict[str, torch.Tensor], list[ScalePack]]:
+        """The kernel gates' scales, step counts and sums of squares as rows of ScalePacks (one a row count),
+        so that one finish_scales launch a step ends them all: ({gate: its sums}, the packs). The state's
+        scale and rolling_step buffers become views of the packs' rows."""
+        by_rows: dict[int, list[str]] = {}
+        for name in gated:
+            by_rows.setdefault(self.state[("scale", name)].numel(), []).append(name)
+        scratch, packs = {}, []
+        for names in by_rows.values():
+            pack = ScalePack.of([self.state[("scale", name)] for name in names],
+                                [self.state[("rolling_step", name)] for name in names],
+                                [self.state[("residual", name)][0].numel() for name in names])
+            for g, name in enumerate(names):
+                self.state[("scale", name)], self.state[("rolling_step", name)] = pack.scales[g], pack.steps[g:g + 1]
+                scratch[name] = pack.sums[g]
+            packs.append(pack)
+        return scratch, packs
+
+    def _step_end(self) -> None:
+        for pack in self._finishing:  # (the gates ran with finish=False)
+            pack.finish(ROLLING_WEIGHT)
 
     def _skip(self, name: str) -> SkipState:
         return SkipState(*(self.state[(kind, name)] for kind in SKIP_KINDS))
