@@ -106,3 +106,29 @@ def test_cudnn_flags_benchmark_unless_deterministic_and_set_tf32():
                 assert (b.benchmark, b.deterministic, b.allow_tf32) == (False, deterministic, True)
     finally:
         b.benchmark, b.deterministic, b.allow_tf32 = kept
+
+
+@pytest.mark.parametrize("dims", [1, 2, 3])
+@pytest.mark.parametrize("stride, dilation, group", [(1, 1, 1), (1, 2, 2), (2, 1, 1), (2, 2, 2)])
+def test_the_specifications_conv_equals_torchs_in_every_form(dims, stride, dilation, group):
+    """numpy_ref's Conv (at stride 1 flat shifted runs of the padded input, computed on its rows and
+    cropped; else strided slices) against torch's convNd in float64: 1-, 2- and 3-D, odd sizes, padding
+    that differs at the two ends of every axis (torch pads both alike: the input is padded first)."""
+    import torch.nn.functional as F
+
+    from evconv.ir import Node
+
+    rng = np.random.default_rng(dims * 10 + stride + dilation + group)
+    size, kernel = (9, 7, 5)[:dims], (3, 2, 3)[:dims]
+    pads = [1, 0, 2][:dims] + [2, 1, 0][:dims]
+    x = rng.standard_normal((2, 4, *size)).astype(np.float32)
+    w, b = rng.standard_normal((6, 4 // group, *kernel)).astype(np.float32), rng.standard_normal(6).astype(np.float32)
+    node = Node("Conv", "conv", ["x", "w", "b"], ["y"], dict(group=group, strides=(stride,) * dims,
+                                                             dilations=(dilation,) * dims, pads=pads, kernel_shape=kernel))
+    order = [p for i in reversed(range(dims)) for p in (pads[i], pads[dims + i])]
+    padded = F.pad(torch.from_numpy(x).double(), order)
+    conv = (F.conv1d, F.conv2d, F.conv3d)[dims - 1]
+    want = conv(padded, torch.from_numpy(w).double(), torch.from_numpy(b).double(), stride, 0, dilation, group).numpy()
+    got = numpy_ref.conv(node, x, w, b)
+    assert got.shape == want.shape and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
