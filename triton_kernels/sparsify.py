@@ -9,10 +9,10 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
     rolling += w · (x↑ - rolling);  scale[n] = RMS of row n's rolling, from its change: the scale is
               sqrt((1 - w)² scale² + Σ (rolling² - ((1 - w) rolling_before)²) / numel of a row), since a
               value x↑ leaves at 0 only decays (the next step's k of row n: batched streams are rounded as
-              each would be alone); the programs add up the sums, finish_scales' launch after the kernel
-              writes the scales (one launch for all of a step's gates, where an executor packs them: a
-              last program to finish, found by a counter every program adds to, cost each gating kernel a
-              returning atomic and a serial tail)
+              each would be alone); the programs only add up the sums: finish_scales, launched after the
+              kernel (or once a step for all of an executor's gates, packed in a ScalePack), writes the
+              scales (a last program found by a counter every program added to cost each gating kernel a
+              returning atomic and a serial tail: 9.1 -> 7.6 us at 32x128x128 without them, on an H200)
     mask    = the edge bits of y↑ per (channel block, tile)
     (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
 Work that follows the activity (`skip=`, the executor's fast step): a strip of tiles that x↑'s mask marks
@@ -199,7 +199,7 @@ def finish_scales(sumsq: torch.Tensor, scale: torch.Tensor, step: torch.Tensor, 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
              rolling_weight: float, tile, out: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-             scratch: tuple[torch.Tensor, torch.Tensor] | None = None, gate: str = "element", before=None,
+             scratch: torch.Tensor | None = None, gate: str = "element", before=None,
              in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
              concat: tuple[torch.Tensor, torch.Tensor] | None = None,
              concat_product: tuple[Factor, Factor] | None = None, advance: torch.Tensor | None = None,
@@ -265,8 +265,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     _sparsify_kernel[grid](x, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale,
                            acc, in_mask, b, in_mask if b_mask is None else b_mask, *product,
                            x if advance is None else advance, shape[0], *sizes, x.shape[1], float(threshold),
-                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1),
-                           UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
+                           float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile",
+                           UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
                            PRODUCT=concat_product is not None, **product_updates(b_factor, q_factor),
                            ADVANCE=advance is not None)
     if finish:
