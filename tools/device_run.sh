@@ -22,7 +22,8 @@
 # GRAN_MASKS, GRAN_STEPS; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
 # network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
-# rewritten after each stage), the tables' tails are printed last.
+# rewritten after each stage), the tables' tails are printed last. COMMIT is a label, passed as a literal; versions.txt's
+# "tree" (a hash of the Python sources run) matches the same line run at that commit here.
 set -u
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
@@ -33,7 +34,9 @@ export TRITON_CACHE_DIR=/tmp/tcache EVCONV_COMMIT=$C  # (the checkout sent may c
   python -c 'import sys, torch, triton, onnx, onnxruntime, numpy; print(sys.version.split()[0], "torch",
 torch.__version__, "cuda", torch.version.cuda, "triton", triton.__version__, "onnx", onnx.__version__, "ort",
 onnxruntime.__version__, "numpy", numpy.__version__)'
-  echo "commit $C"; date -u; } > "$R/versions.txt" 2>&1
+  echo "commit $C"  # (as passed: the carried .git may be older than the tree, so git here cannot tell)
+  echo "tree $(find runtime triton_kernels tools -name '*.py' | LC_ALL=C sort | xargs cat | sha1sum | cut -c1-12)"
+  date -u; } > "$R/versions.txt" 2>&1
 cat "$R/versions.txt"
 python -m pip install -q --no-index --no-deps "$DIR"/wheels/*.whl > "$R/pip.txt" 2>&1 || { echo "pip failed"; tail -3 "$R/pip.txt"; }
 # evconv without installing it: the package layout of pyproject.toml as links
