@@ -1033,18 +1033,19 @@ def test_gates_finished_together_equal_gates_finished_alone():
         skips[1][g] = SkipState(skips[1][g].stamps, pack.steps[g:g + 1], skips[1][g].held)
 
     acc = _t(rng.standard_normal(conv_shape).astype(np.float32))
+
+    def step_of(state, skip, x, layer_x, sums=None):  # the three kernels, finishing alone where no sums
+        packed = [dict(scratch=sums[g], finish=False) if sums is not None else {} for g in range(3)]
+        return [*(sparsify(x[g], *state[g], 0.3, 0.02, TILE, skip=skip[g], **packed[g]) for g in range(2)),
+                conv_gate(layer_x, _t(w), _t(tiles.tile_mask(layer_x.cpu().numpy(), TILE)), conv_shape, attrs, TILE,
+                          *state[2], 0.3, 0.02, ("Relu", acc, 0.0, False), gate="element", skip=skip[2], **packed[2])]
+
     for step, activity in enumerate(("random", "one")):
         x = [_t((rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)) for shape in shapes[:2]]
         layer_x = _t((rng.standard_normal(layer_shape) * _activity(activity, layer_shape, rng)).astype(np.float32))
-        want = [sparsify(x[i], *alone[i], 0.3, 0.02, TILE, skip=skips[0][i]) for i in range(2)]
-        want.append(conv_gate(layer_x, _t(w), _t(tiles.tile_mask(layer_x.cpu().numpy(), TILE)), conv_shape, attrs,
-                              TILE, *alone[2], 0.3, 0.02, ("Relu", acc, 0.0, False), gate="element", skip=skips[0][2]))
+        want = step_of(alone, skips[0], x, layer_x)
         scales_before, steps_before = pack.scales.clone(), pack.steps.clone()
-        got = [sparsify(x[i], *together[i], 0.3, 0.02, TILE, skip=skips[1][i], scratch=pack.sums[i], finish=False)
-               for i in range(2)]
-        got.append(conv_gate(layer_x, _t(w), _t(tiles.tile_mask(layer_x.cpu().numpy(), TILE)), conv_shape, attrs,
-                             TILE, *together[2], 0.3, 0.02, ("Relu", acc, 0.0, False), gate="element",
-                             skip=skips[1][2], scratch=pack.sums[2], finish=False))
+        got = step_of(together, skips[1], x, layer_x, pack.sums)
         assert torch.equal(pack.scales, scales_before) and torch.equal(pack.steps, steps_before)
         assert (pack.sums != 0).any(dim=1).all()  # (each gate summed a part)
         pack.finish(0.02)
