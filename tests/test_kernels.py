@@ -1026,8 +1026,7 @@ def test_gates_finished_together_equal_gates_finished_alone():
               for shape in shapes]
     alone, together = ([[_t(a.copy()) for a in state] for state in states] for _ in range(2))
     skips = [[SkipState.zeros(TILE.grid(shape), DEVICE) for shape in shapes] for _ in range(2)]
-    pack = ScalePack.of([state[2] for state in together], [skip.step for skip in skips[1]],
-                        [int(np.prod(shape[1:])) for shape in shapes])
+    pack = ScalePack.of([state[2] for state in together], [int(np.prod(shape[1:])) for shape in shapes])
     for g, state in enumerate(together):
         state[2] = pack.scales[g]
         skips[1][g] = SkipState(skips[1][g].stamps, pack.steps[g:g + 1], skips[1][g].held)

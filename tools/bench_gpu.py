@@ -254,8 +254,7 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
     def gates(count):  # each gate's (residual, rolling, scale) and skip state; their scales packed, as the executor's
         residual_rolling = [[torch.zeros(shape, device=device) for _ in range(2)] for _ in range(count)]
         skip = [SkipState.zeros(grid, device) for _ in range(count)]
-        pack = ScalePack.of([torch.zeros(n, device=device) for _ in range(count)], [s.step for s in skip],
-                            [shape[1] * h * wd] * count)
+        pack = ScalePack.of([torch.zeros(n, device=device) for _ in range(count)], [shape[1] * h * wd] * count)
         return ([(*rr, pack.scales[g]) for g, rr in enumerate(residual_rolling)],
                 [SkipState(s.stamps, pack.steps[g:g + 1], s.held) for g, s in enumerate(skip)], pack)
 
@@ -790,9 +789,9 @@ def bench_sparsify_anatomy() -> list[dict]:
     passes (x↑, residual and rolling read; y↑, residual, rolling written) in its launch (one program per
     strip of tiles), the offsets flat or in tiles (tile_offsets' blocks), with its mask word read first (the
     data loads wait on it) and its atomic a program (the row's sum of squares), against the sparsifier itself
-    (its kernel, as the executor launches it: the scales finished once a step for all gates) and torch's add; and the six passes alone in
-    the blocks of PROBE_BLOCKS ("32x4x16/4": the 4-D tile blocks the kernels had until the 35th session); gbps:
-    the six passes' bytes by the time."""
+    (its kernel, as the executor launches it: the scales finished once a step for all gates) and torch's add;
+    and the six passes alone in the blocks of PROBE_BLOCKS ("32x4x16/4": the 4-D tile blocks the kernels had
+    until the 35th session); gbps: the six passes' bytes by the time."""
     rows = []
     for shape in ANATOMY_SHAPES:
         x, residual, rolling = (torch.randn(shape, device="cuda") for _ in range(3))
@@ -825,7 +824,7 @@ def sparsify_probe(probe: str, x, residual, rolling, out, mask, scratch=None):
     grid, sizes, meta = _common.grid_args(x, TILE)
     sumsq = sparsify_scratch(x.device, x.shape[0]) if scratch is None else scratch
     _sparsify_probe[grid](x, residual, rolling, out, mask, sumsq, x.numel(), *sizes, **meta, FLAT=probe == "flat",
-                          MASKED="mask" in probe, ATOMICS="sum" in probe)
+                          MASKED="mask" in probe, SUM="sum" in probe)
 
 
 # (channels, rows, columns) a program, its columns as one run or as runs of a tile's 4 (the tiles' 4-D blocks)
@@ -875,7 +874,7 @@ def _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside):
 @triton.jit
 def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, NUMEL, C, H, W, CB, TH, TW, TS,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
-                    STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, ATOMICS: tl.constexpr):
+                    STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, SUM: tl.constexpr):
     # (bench (j)'s probe: the sparsifier's memory traffic without its rule)
     pid = tl.program_id(0)
     n, cb, th, ts = _common.tile_index(pid, CB, TH, TS)
@@ -889,7 +888,7 @@ def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_p
         busy = tl.max((tl.load(mask_ptr + units, mask=tw < TW, other=0) != 0).to(tl.int32), axis=0)
     if busy > 0:
         x = _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside)
-        if ATOMICS:
+        if SUM:
             tl.atomic_add(sumsq_ptr + n, tl.sum(x * x).to(tl.float64))
 
 

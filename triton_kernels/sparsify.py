@@ -266,9 +266,9 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
                            acc, in_mask, b, in_mask if b_mask is None else b_mask, *product,
                            x if advance is None else advance, shape[0], *sizes, x.shape[1], float(threshold),
                            float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile",
-                           UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None), CONCAT=concat is not None,
-                           PRODUCT=concat_product is not None, **product_updates(b_factor, q_factor),
-                           ADVANCE=advance is not None)
+                           UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None),
+                           CONCAT=concat is not None, PRODUCT=concat_product is not None,
+                           **product_updates(b_factor, q_factor), ADVANCE=advance is not None)
     if finish:
         finish_scales(sumsq[None], scale[None], lazy.step, residual[0].numel(), rolling_weight)
     return out, mask
@@ -311,13 +311,14 @@ class ScalePack:
     per_row: torch.Tensor
 
     @staticmethod
-    def of(scales: list[torch.Tensor], steps: list[torch.Tensor], per_row: list[int]) -> ScalePack:
-        """Packed copies of these gates' scales ((N,) each) and steps ((1,) each): gate g then takes the
-        views scales[g], steps[g:g + 1] and sums[g] (its scratch) in their place."""
-        device = scales[0].device
-        return ScalePack(torch.stack(scales), torch.zeros((len(scales), scales[0].numel()), dtype=torch.float64,
-                                                          device=device),
-                         torch.cat(steps), torch.tensor(per_row, dtype=torch.float64, device=device))
+    def of(scales: list[torch.Tensor], per_row: list[int]) -> ScalePack:
+        """Packed copies of these gates' scales ((N,) each), their steps at 0 and sums zeroed: gate g then takes
+        the views scales[g], steps[g:g + 1] (its skip state's step) and sums[g] (its scratch)."""
+        device, gates = scales[0].device, len(scales)
+        return ScalePack(torch.stack(scales),
+                         torch.zeros((gates, scales[0].numel()), dtype=torch.float64, device=device),
+                         torch.zeros(gates, dtype=torch.int32, device=device),
+                         torch.tensor(per_row, dtype=torch.float64, device=device))
 
     def finish(self, rolling_weight: float) -> None:
         finish_scales(self.sums, self.scales, self.steps, self.per_row, rolling_weight)

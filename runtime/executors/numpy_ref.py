@@ -118,8 +118,8 @@ def conv(node, x, w, b=None):
     """A sum over the kernel positions of (outputs x channels) @ (channels x output pixels), per group (an
     im2col matrix is 9x the input for a 3x3 kernel, and gathering it cost most of a step). At stride 1 a
     position's pixels are one flat run of the padded input, shifted (a view: no copy), and the outputs are
-    computed on the padded input's rows, then cropped (2x faster at 260x346, 15-30% at 128x128 on this
-    project's CPU); at other strides each position copies a strided slice. Sums in the inputs' precision
+    computed on the padded input's rows, then cropped (28% faster at 260x346, 23-33% at 128x128 on
+    this project's CPU); at other strides each position copies a strided slice. Sums in the inputs' precision
     (float64 inputs: one rounding to float32, the result's type, at the end)."""
     a = node.attrs
     g, strides, dilations = a["group"], a["strides"], a["dilations"]

@@ -1174,7 +1174,6 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         scratch, packs = {}, []
         for names in by_rows.values():
             pack = ScalePack.of([self.state[("scale", name)] for name in names],
-                                [self.state[("rolling_step", name)] for name in names],
                                 [self.state[("residual", name)][0].numel() for name in names])
             for g, name in enumerate(names):
                 self.state[("scale", name)], self.state[("rolling_step", name)] = pack.scales[g], pack.steps[g:g + 1]
