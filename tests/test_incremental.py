@@ -1375,6 +1375,63 @@ def test_sparsifier_scale_is_rms_of_rolling_input_average():
         np.testing.assert_allclose(float(executor.state[("scale", name)][0]), np.sqrt(np.mean(average ** 2)), rtol=1e-5)
 
 
+@pytest.mark.parametrize("case", ["conv_element", "conv_tile", "gemm_transposed"])
+def test_the_rules_in_cache_slices_equal_their_whole_tensor_form(case, monkeypatch):
+    """The NumPy sparsifier and unary rules run over slices of a few values (ragged, across batch rows, the
+    batch on axis 1 for a transposed Gemm's A): bit for bit the whole-tensor rule, every step, with rows whose
+    k is 0 (the first step) and rows of different scales."""
+    from evconv.executors import numpy_incremental
+    from evconv.executors.numpy_incremental import row_scale
+
+    monkeypatch.setattr(numpy_incremental, "CHUNK", 5)
+    rng = np.random.default_rng(3)
+    op, shape, args, attrs = {"conv_element": ("Conv", (3, 5, 6, 7), [np.ones((2, 5, 3, 3), np.float32)], {}),
+                              "conv_tile": ("Conv", (3, 5, 6, 7), [np.ones((2, 5, 3, 3), np.float32)], {}),
+                              "gemm_transposed": ("Gemm", (11, 3), [np.ones((11, 4), np.float32)], dict(transA=1))}[case]
+    gate = "tile" if case == "conv_tile" else "element"
+    threshold = 40.0 if gate == "tile" else 0.7  # (the first steps' scale is small: a tile's RMS passes it)
+    session = IncrementalSession(ev.load_model(one_node_model(op, [shape, *args], attrs)), threshold=threshold,
+                                 gate=gate)
+    executor, name = session.executor, session.sparsifiers[0]
+    node = next(n for n in executor.graph.nodes if n.op == "Sparsify")
+    axis = node.attrs.get("batch_axis", 0)
+    assert axis == (1 if op == "Gemm" else 0)
+    residual, rolling, scale = (executor.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
+    held, emitted = [], []
+    for step in range(4):
+        x = (rng.standard_normal(shape) * row_scale(np.float32([0.1, 1.0, 10.0]), np.zeros(shape), axis)).astype(np.float32)
+        x[rng.random(shape) < 0.4] = 0
+        residual += (rng.standard_normal(shape) * scale.max()).astype(np.float32)  # (any state: some pass k/2)
+        k = np.float32(threshold) * row_scale(scale, x, axis)
+        carried = residual + x
+        if gate == "element":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rounded = np.where(k > 0, k * np.floor(np.float32(0.5) + carried / k), carried)
+            want = np.where(x != 0, rounded, np.float32(0))
+        else:
+            units = executor._gate_tiles(carried, k, gate, 1.0)
+            want = np.where(tiles.expand(units, executor.spec, shape), carried, np.float32(0))
+        want_rolling = rolling + np.float32(ROLLING_WEIGHT) * (x - rolling)
+        (y,), _, _ = executor._sparsify(node, x)
+        np.testing.assert_array_equal(y, want)
+        np.testing.assert_array_equal(residual, carried - want)
+        np.testing.assert_array_equal(rolling, want_rolling)
+        assert (k == 0).all() == (step == 0)
+        held, emitted = held + [np.abs(residual).max() > 0], emitted + [np.abs(y).max() > 0]
+    assert any(held[1:]) and any(emitted[1:])  # (the later steps both round or hold and emit)
+    for unary in ("Relu", "Tanh", "Sigmoid"):  # an accumulating rule: f(acc + x↑) - f(acc)
+        model = ev.load_model(one_node_model(unary, [(2, 3, 5, 7)]))
+        session = IncrementalSession(model, threshold=0.0, sparsify="none")
+        executor, relu = session.executor, session.executor.graph.nodes[0]
+        acc = rng.standard_normal((2, 3, 5, 7)).astype(np.float32)
+        inc = (rng.standard_normal((2, 3, 5, 7)) * (rng.random((2, 3, 5, 7)) < 0.5)).astype(np.float32)
+        executor.state[("accumulator", "in0")][...] = acc
+        (y,) = numpy_incremental.accumulator_increment(executor.graph, relu, executor.rules[relu.name],
+                                                       {"in0": inc}, {}, executor.state)
+        whole = numpy_ref.run_node(relu, [acc + inc])[0] - numpy_ref.run_node(relu, [acc])[0]
+        np.testing.assert_array_equal(y, whole)
+
+
 conv_cases = st.fixed_dictionaries(dict(
     seed=st.integers(0, 2**31 - 1), c=st.sampled_from([1, 3, 33]), h=st.integers(1, 13), w=st.integers(1, 13),
     k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2]), dil=st.sampled_from([1, 2]),

@@ -50,6 +50,7 @@ ROLLING_WEIGHT = 0.02
 # passes k, else holds it; "budget" does the same for at most a `budget` fraction of the units per step, the
 # largest first. t_p = 0 is exact for all three (with budget 1).
 SPARSIFY_GATES = ("element", "tile", "budget")
+CHUNK = 1 << 16  # values of an elementwise rule's slice: its few arrays' slices fit a 2 MiB L2 cache
 # Each batch row (the sparsifier's `batch_axis`, 0 but for a Gemm's transposed A) has its own scale and budget:
 # streams batched together are rounded as each would be alone.
 
@@ -118,9 +119,40 @@ def accumulator_increment(graph: Graph, node: Node, rule, incs: dict, constants:
                 first[i] = second[i] = None
         return [f + s for f, s in zip(ops.run_node(node, first), ops.run_node(node, second))]
     (x,) = variables
+    if ops is numpy_ref and node.op in numpy_ref.UNARY and node.op != "Cast" and acc[x].ndim:
+        y = np.empty_like(acc[x])  # elementwise, in slices that stay in the cache (as the sparsifier's rule)
+        for _, (before, inc, out) in _row_chunks(0, acc[x], incs[x], y):
+            out[...] = ops.run_node(node, [before + inc])[0] - ops.run_node(node, [before])[0]
+        return [y]
     new = [constants.get(n, acc[x] + incs[x] if n == x else None) if n else None for n in node.inputs]
     old = [constants.get(n, acc[x] if n == x else None) if n else None for n in node.inputs]
     return [y1 - y0 for y1, y0 in zip(ops.run_node(node, new), ops.run_node(node, old))]
+
+
+def _row_chunks(axis: int, *arrays):
+    """(batch row, views of these same-shape arrays) in slices of about CHUNK values of one row, so that the
+    rule's passes over a slice run in the cache (a whole 32 x 128 x 128 tensor a pass streamed from memory:
+    the element rule took 13 ms a call where these slices take 3.7, this 2-core CPU)."""
+    rows = [np.moveaxis(a, axis, 0) for a in arrays]
+    rows = [r[:, None] if r.ndim == 1 else r for r in rows]  # (a value a row)
+    per_index = int(np.prod(rows[0].shape[2:], dtype=np.int64))
+    step = max(1, CHUNK // per_index)
+    for row in range(rows[0].shape[0]):
+        for i in range(0, rows[0].shape[1], step):
+            yield row, tuple(r[row, i:i + step] for r in rows)
+
+
+def _round_changed(x, carried, k, out) -> None:
+    """The element gate: out = each changed value's carried residual rounded to a multiple of k (the carried
+    value itself where k is 0), 0 where x↑ is 0 (that value holds its residual)."""
+    if k > 0:
+        np.divide(carried, k, out=out)
+        out += np.float32(0.5)
+        np.floor(out, out=out)
+        out *= k
+    else:
+        out[...] = carried
+    np.copyto(out, np.float32(0), where=x == 0)
 
 
 def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int) -> np.ndarray:
@@ -404,18 +436,20 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         name = node.outputs[0]
         residual, rolling, scale = (self.state[(kind, name)] for kind in ("residual", "rolling_input", "scale"))
         axis = node.attrs.get("batch_axis", 0)
-        k = np.float32(node.attrs["threshold"]) * row_scale(scale, x, axis)
-        carried = residual + x
+        k = np.float32(node.attrs["threshold"]) * scale  # one a batch row
         gate = node.attrs.get("gate", "element")
-        if gate == "element" or x.ndim != 4:
-            with np.errstate(divide="ignore", invalid="ignore"):  # rows with k = 0 take carried itself
-                rounded = np.where(k > 0, k * np.floor(np.float32(0.5) + carried / k), carried)
-            emitted = np.where(x != 0, rounded, np.float32(0))
-        else:
-            emitted = np.where(tiles.expand(self._gate_tiles(carried, k, gate, node.attrs.get("budget", 1.0)),
-                                            self.spec, x.shape), carried, np.float32(0))
-        np.subtract(carried, emitted, out=residual)
-        rolling += np.float32(ROLLING_WEIGHT) * (x - rolling)
+        by_element = gate == "element" or x.ndim != 4
+        emitted = np.empty_like(residual)
+        for row, (xs, carried, rolled, out) in _row_chunks(axis, x, residual, rolling, emitted):
+            carried += xs  # the residual becomes the carried value, and then what is held of it
+            if by_element:
+                _round_changed(xs, carried, k[row], out)
+                carried -= out
+            rolled += np.float32(ROLLING_WEIGHT) * (xs - rolled)
+        if not by_element:
+            units = self._gate_tiles(residual, row_scale(k, x, axis), gate, node.attrs.get("budget", 1.0))
+            emitted = np.where(tiles.expand(units, self.spec, x.shape), residual, np.float32(0))
+            residual -= emitted
         scale[...] = np.sqrt(np.mean(np.square(rows_first(rolling, axis), dtype=np.float64), axis=1))
         # fused: the mask is written in the same pass
         return [emitted], [tiles.tile_mask(emitted, self.spec)], lambda: x.size
