@@ -98,6 +98,10 @@ def onnxruntime_session(model):
     # a QDQ model as its spec computes it: with its fusions on, onnxruntime's int8 kernels compute in integers
     # (a test conv with full-range int8 weights came out 20% apart), which no float executor follows
     options.add_session_config_entry("session.disable_quant_qdq", "1")
+    # evconv holds several sessions (the dense reference, the refresh check) and runs NumPy between their
+    # calls: their pools' threads spinning after each run took the cores from both (evconv profile on 2 cores:
+    # the NumPy step 86-93 -> 56-60 ms, onnxruntime's own dense run 13.5-14.4 -> 7.2-7.3; alone 5.2 -> 5.5)
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(model.proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types
