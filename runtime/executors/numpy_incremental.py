@@ -50,7 +50,7 @@ ROLLING_WEIGHT = 0.02
 # passes k, else holds it; "budget" does the same for at most a `budget` fraction of the units per step, the
 # largest first. t_p = 0 is exact for all three (with budget 1).
 SPARSIFY_GATES = ("element", "tile", "budget")
-CHUNK = 1 << 16  # values of an elementwise rule's slice: its few arrays' slices fit a 2 MiB L2 cache
+CHUNK = 1 << 16  # values of an elementwise rule's slice: its few arrays' slices (256 KiB each) stay in the cache
 # Each batch row (the sparsifier's `batch_axis`, 0 but for a Gemm's transposed A) has its own scale and budget:
 # streams batched together are rounded as each would be alone.
 
