@@ -132,7 +132,7 @@ def accumulator_increment(graph: Graph, node: Node, rule, incs: dict, constants:
 def _row_chunks(axis: int, *arrays):
     """(batch row, views of these same-shape arrays) in slices of about CHUNK values of one row, so that the
     rule's passes over a slice run in the cache (a whole 32 x 128 x 128 tensor a pass streamed from memory:
-    the element rule took 13 ms a call where these slices take 3.7, this 2-core CPU)."""
+    a sparsifier call took 7.0-7.9 ms where these slices take 2.0-2.2, this 2-core CPU, cold caches)."""
     rows = [np.moveaxis(a, axis, 0) for a in arrays]
     rows = [r[:, None] if r.ndim == 1 else r for r in rows]  # (a value a row)
     per_index = int(np.prod(rows[0].shape[2:], dtype=np.int64))
@@ -439,18 +439,19 @@ class NumpyIncrementalExecutor(IncrementalExecutor):
         k = np.float32(node.attrs["threshold"]) * scale  # one a batch row
         gate = node.attrs.get("gate", "element")
         by_element = gate == "element" or x.ndim != 4
-        emitted = np.empty_like(residual)
+        emitted, squares = np.empty_like(residual), np.zeros(len(scale))
         for row, (xs, carried, rolled, out) in _row_chunks(axis, x, residual, rolling, emitted):
             carried += xs  # the residual becomes the carried value, and then what is held of it
             if by_element:
                 _round_changed(xs, carried, k[row], out)
                 carried -= out
             rolled += np.float32(ROLLING_WEIGHT) * (xs - rolled)
+            squares[row] += np.sum(np.square(rolled, dtype=np.float64))
         if not by_element:
             units = self._gate_tiles(residual, row_scale(k, x, axis), gate, node.attrs.get("budget", 1.0))
             emitted = np.where(tiles.expand(units, self.spec, x.shape), residual, np.float32(0))
             residual -= emitted
-        scale[...] = np.sqrt(np.mean(np.square(rows_first(rolling, axis), dtype=np.float64), axis=1))
+        scale[...] = np.sqrt(squares / (rolling.size // len(scale)))
         # fused: the mask is written in the same pass
         return [emitted], [tiles.tile_mask(emitted, self.spec)], lambda: x.size
 
