@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 EDGE_BITS = 16  # rows in bits 0-15, columns in bits 16-31: tiles up to 16 x 16
 COLUMN_SHIFT = EDGE_BITS
@@ -127,8 +126,12 @@ def reach(pixels: np.ndarray, kernel, strides, pads, dilations, out_hw) -> np.nd
     extent = [d * (k - 1) + 1 for k, d in zip(kernel, dilations)]
     need = [(o - 1) * s + e for o, s, e in zip(out_hw, strides, extent)]
     padded = np.pad(padded, ((0, 0), (0, max(need[0] - padded.shape[1], 0)), (0, max(need[1] - padded.shape[2], 0))))
-    win = sliding_window_view(padded, extent, axis=(1, 2))[:, :: strides[0], :: strides[1], :: dilations[0], :: dilations[1]]
-    return win[:, : out_hw[0], : out_hw[1]].any(axis=(-2, -1)).reshape(lead + tuple(out_hw))
+    out = np.zeros((flat.shape[0],) + tuple(out_hw), bool)
+    for ky in range(kernel[0]):  # one shifted, strided slice a kernel position (an OR over a window view: 11x slower)
+        for kx in range(kernel[1]):
+            y, x = ky * dilations[0], kx * dilations[1]
+            out |= padded[:, y:y + (out_hw[0] - 1) * strides[0] + 1:strides[0], x:x + (out_hw[1] - 1) * strides[1] + 1:strides[1]]
+    return out.reshape(lead + tuple(out_hw))
 
 
 def transposed_reach(pixels: np.ndarray, kernel, strides, pads, dilations, out_hw) -> np.ndarray:

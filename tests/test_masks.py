@@ -108,3 +108,29 @@ def test_propagated_masks_equal_the_datas_mask_where_the_rule_is_exact(op, extra
         np.testing.assert_array_equal(propagated, data)
     else:
         assert (propagated >= data).all() and data.sum() < propagated.sum()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_reach_is_every_output_whose_window_holds_an_active_pixel(seed):
+    """tiles.reach against its definition, output pixel by output pixel, over kernels, strides, dilations
+    and uneven pads (a pixel one position off, or a window one wider, fails)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        (h, w), kernel = rng.integers(1, 14, 2), tuple(int(k) for k in rng.integers(1, 6, 2))
+        strides, dilations = tuple(int(s) for s in rng.integers(1, 3, 2)), tuple(int(d) for d in rng.integers(1, 3, 2))
+        pads = tuple(int(p) for p in rng.integers(0, 3, 4))  # (top, left, bottom, right)
+        out_hw = tuple((size + pads[i] + pads[i + 2] - dilations[i] * (kernel[i] - 1) - 1) // strides[i] + 1
+                       for i, size in enumerate((h, w)))
+        if min(out_hw) < 1:
+            continue
+        pixels = rng.random((2, 3, h, w)) < rng.choice([0.02, 0.2])
+        want = np.zeros((2, 3) + out_hw, bool)
+        for oy in range(out_hw[0]):
+            for ox in range(out_hw[1]):
+                for ky in range(kernel[0]):
+                    for kx in range(kernel[1]):
+                        iy = oy * strides[0] - pads[0] + ky * dilations[0]
+                        ix = ox * strides[1] - pads[1] + kx * dilations[1]
+                        if 0 <= iy < h and 0 <= ix < w:
+                            want[:, :, oy, ox] |= pixels[:, :, iy, ix]
+        np.testing.assert_array_equal(tiles.reach(pixels, kernel, strides, pads, dilations, out_hw), want)
