@@ -1459,6 +1459,27 @@ def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
     assert 0 <= flops <= dense_flops and (flops == 0) == (not out_mask.any())
 
 
+@pytest.mark.parametrize("groups,kernel,strides,dilations", [
+    (1, (3, 3), (1, 1), (1, 1)), (2, (1, 3), (2, 1), (1, 2)), (4, (3, 1), (1, 2), (2, 1)), (12, (3, 3), (2, 2), (1, 1)),
+    (3, (5, 3), (1, 1), (1, 1))])
+def test_masked_conv_gathers_tiles_right_in_every_form(groups, kernel, strides, dilations):
+    """The masked conv's tile gather (the path under 30% of the output tiles) against the dense conv, with
+    groups, depthwise, uneven kernels, strides and dilations, odd sizes and a batch of 2; uncomputed
+    tiles hold zeros."""
+    rng = np.random.default_rng(groups)
+    x = np.zeros((2, 12, 37, 29), np.float32)
+    for n, y0, x0 in zip(rng.integers(0, 2, 4), rng.integers(0, 37, 4), rng.integers(0, 29, 4)):
+        x[n, :, y0:y0 + 3, x0:x0 + 2] = rng.standard_normal(x[n, :, y0:y0 + 3, x0:x0 + 2].shape)  # 4 small patches
+    pads = tuple(d * (k - 1) // 2 for k, d in zip(kernel, dilations)) * 2
+    node = Node("Conv", "c", [], [], dict(strides=strides, pads=pads, dilations=dilations, group=groups))
+    w = rng.standard_normal((24, 12 // groups) + kernel).astype(np.float32)
+    dense = numpy_ref.conv(node, x, w)
+    spec = tiles.TileSpec(4, 4, 8)
+    y, out_mask, _ = masked_conv(node, x, w, dense.shape, spec, tiles.tile_mask(x, spec))
+    assert 0 < np.any(out_mask != 0, axis=1).mean() < 0.3  # (the gather, not the dense conv)
+    np.testing.assert_allclose(y, dense, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("model,encoding,bins", [
     ("event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count", None),
     ("firenet/firenet_1000_dynamicHW.onnx", "voxel", 5)])

@@ -23,6 +23,7 @@ import functools
 import time
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from .. import tiles
 from ..errors import EvconvError
@@ -160,6 +161,26 @@ def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int
     return np.repeat(np.repeat(active, spec.height, axis=-2), spec.width, axis=-1)[..., :height, :width]
 
 
+def _tile_columns(x: np.ndarray, kernel, attrs, spec: tiles.TileSpec, at, grid, groups: int) -> np.ndarray:
+    """The im2col rows of every pixel of the output tiles at (batch, tile row, tile column) indices `at`:
+    (tiles x tile pixels row-major, groups, kernel positions x the group's channels). Each tile's input patch
+    is gathered whole, channels last, and each kernel position's pixels copied out as runs of channels (a
+    pixel at a time from the NCHW input, the same rows took 2.5x as long: 1.8 against 0.7 ms for 84 tiles of
+    32 channels, the product included)."""
+    (sh, sw), (dh, dw) = attrs["strides"], attrs["dilations"]
+    patch = ((spec.height - 1) * sh + dh * (kernel[0] - 1) + 1, (spec.width - 1) * sw + dw * (kernel[1] - 1) + 1)
+    (top, left, bottom, right), (h, w) = attrs["pads"], x.shape[2:]
+    short = [max(0, (tiles_ - 1) * size * stride + extent - have) for tiles_, size, stride, extent, have in
+             zip(grid, (spec.height, spec.width), (sh, sw), patch, (top + h + bottom, left + w + right))]
+    padded = _pad_spatial(x, (top, left, bottom + short[0], right + short[1]))  # (+ the last tiles' pixels past the output)
+    patches = sliding_window_view(padded, patch, axis=(2, 3))[:, :, :: spec.height * sh, :: spec.width * sw]
+    last = np.ascontiguousarray(patches[at[0], :, at[1], at[2]].transpose(0, 2, 3, 1))  # (tiles, patch, channels)
+    positions = np.stack([last[:, ky * dh:ky * dh + (spec.height - 1) * sh + 1:sh, kx * dw:kx * dw + (spec.width - 1) * sw + 1:sw]
+                          for ky in range(kernel[0]) for kx in range(kernel[1])], axis=3)
+    rows = positions.reshape(len(at[0]) * spec.height * spec.width, kernel[0] * kernel[1], groups, -1)
+    return rows.transpose(0, 2, 1, 3).reshape(len(rows), groups, -1)
+
+
 def _marked_only(x: np.ndarray, marked: np.ndarray, spec: tiles.TileSpec) -> np.ndarray:
     """x where its channel block's mask marks the pixel, else 0: a kernel loads nothing else."""
     return np.where(marked[:, np.arange(x.shape[1]) // spec.channels], x, np.float32(0))  # each channel's block
@@ -201,15 +222,19 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
                      (ho, wo))  # (N, CB, Ho, Wo): the block has a marked pixel in the window
     out_mask = _conv_output_mask(rf, spec, out_shape, g, c)
     out_tiles = np.any(out_mask != 0, axis=1)
-    n_i, h_i, w_i = np.nonzero(_tile_area(out_tiles, spec, ho, wo))
-    y = np.zeros(out_shape, np.float32)
+    at = np.nonzero(out_tiles)
     if out_tiles.mean() >= 0.3:  # the dense conv, faster here than the gather: an unreached window sums to 0
         y = numpy_ref.conv(node, x, w)
-    elif len(n_i):
-        win = _windows(_pad_spatial(x, a["pads"]), (kh, kw), a["strides"], a["dilations"])
-        cols = win[n_i, :, h_i, w_i].reshape(len(n_i), g, cg * kh * kw).transpose(1, 0, 2)
-        wmat = w.reshape(g, m // g, cg * kh * kw).transpose(0, 2, 1)
-        y[n_i, :, h_i, w_i] = np.matmul(cols, wmat).transpose(1, 0, 2).reshape(len(n_i), m)
+    else:
+        _, th, tw = out_tiles.shape
+        y = np.zeros((n, m, th * spec.height, tw * spec.width), np.float32)
+        if len(at[0]):
+            cols = _tile_columns(x, (kh, kw), a, spec, at, (th, tw), g)
+            wmat = w.reshape(g, m // g, cg, kh * kw).transpose(0, 3, 2, 1).reshape(g, kh * kw * cg, m // g)
+            products = np.matmul(cols.transpose(1, 0, 2), wmat).transpose(1, 0, 2).reshape(-1, spec.height, spec.width, m)
+            y.reshape(n, m, th, spec.height, tw, spec.width)[at[0], :, at[1], :, at[2], :] = products.transpose(0, 3, 1, 2)
+        if y.shape[2:] != (ho, wo):
+            y = np.ascontiguousarray(y[:, :, :ho, :wo])
     rf_tiles = tiles.pixels_mask(rf.reshape((-1, ho, wo)), spec).reshape(rf.shape[:2] + out_tiles.shape[1:]) != 0
     flops = _conv_work(out_tiles[:, None] & rf_tiles, spec, (ho, wo), c, (m // g) * kh * kw)
     return y, out_mask, flops
