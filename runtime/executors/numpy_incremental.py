@@ -164,9 +164,10 @@ def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int
 def _tile_columns(x: np.ndarray, kernel, attrs, spec: tiles.TileSpec, at, grid, groups: int) -> np.ndarray:
     """The im2col rows of every pixel of the output tiles at (batch, tile row, tile column) indices `at`:
     (tiles x tile pixels row-major, groups, kernel positions x the group's channels). Each tile's input patch
-    is gathered whole, channels last, and each kernel position's pixels copied out as runs of channels (a
-    pixel at a time from the NCHW input, the same rows took 2.5x as long: 1.8 against 0.7 ms for 84 tiles of
-    32 channels, the product included)."""
+    is gathered whole, channels last, and each kernel position's pixels copied out as runs of channels: 0.7 ms
+    for 84 tiles of 32 channels with the product, against 1.8 with the patches channels first and 2.1 for the
+    gather alone of the pixel-at-a-time form before (156 tiles' pixels; the executor's masked convs on
+    FireFlowNet took 15-25% less time in all)."""
     (sh, sw), (dh, dw) = attrs["strides"], attrs["dilations"]
     patch = ((spec.height - 1) * sh + dh * (kernel[0] - 1) + 1, (spec.width - 1) * sw + dw * (kernel[1] - 1) + 1)
     (top, left, bottom, right), (h, w) = attrs["pads"], x.shape[2:]
@@ -222,11 +223,10 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
                      (ho, wo))  # (N, CB, Ho, Wo): the block has a marked pixel in the window
     out_mask = _conv_output_mask(rf, spec, out_shape, g, c)
     out_tiles = np.any(out_mask != 0, axis=1)
-    at = np.nonzero(out_tiles)
     if out_tiles.mean() >= 0.3:  # the dense conv, faster here than the gather: an unreached window sums to 0
         y = numpy_ref.conv(node, x, w)
     else:
-        _, th, tw = out_tiles.shape
+        at, (_, th, tw) = np.nonzero(out_tiles), out_tiles.shape
         y = np.zeros((n, m, th * spec.height, tw * spec.width), np.float32)
         if len(at[0]):
             cols = _tile_columns(x, (kh, kw), a, spec, at, (th, tw), g)
