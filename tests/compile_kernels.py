@@ -5,7 +5,8 @@ not constexpr, integer ops it cannot lower), so CI compiles them too. Run withou
     python tests/compile_kernels.py      # prints one line per failing variant; exit 1 if any failed
 
 A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
-launchers' own checks and argument binding run unchanged on CPU tensors. It also reads the compiled
+launchers' own checks and argument binding run unchanged on CPU tensors, launched as on a Hopper card
+(programmatic dependent launch, the kernels' gdc wait). It also reads the compiled
 layout of the conv kernels' operand loads: a warp must read x along the pixels and w along the output
 channels (the other way, each lane reads its own cache line: several times slower, and no test sees it);
 and ptxas's report of those kernels: a 32-channel layer must not spill hundreds of bytes of registers to
@@ -27,6 +28,7 @@ from triton.backends.nvidia.compiler import get_ptxas
 from triton.runtime.jit import JITFunction
 
 from evconv import tiles
+from evconv.triton_kernels import _common
 from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, LayerLists, conv_gate, conv_unary, launched_as,
                                              paired_weights)
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
@@ -51,6 +53,7 @@ class _CompileOnlyDriver:
 
 def _compile_only():
     triton.runtime.driver.set_active(_CompileOnlyDriver())
+    _common._has_dependent_launch = lambda device: True
     run = JITFunction.run
     JITFunction.run = lambda self, *args, grid, warmup, **kw: run(self, *args, grid=grid, warmup=True, **kw)
 
@@ -376,20 +379,43 @@ def main(workers: int = 2) -> int:
     return 1 if failed or problems else 0
 
 
+def dependent_launch_problem(name: str, kernel) -> str | None:
+    """A kernel launched dependent (launch_pdl) may start while the one before it runs: its PTX must wait
+    (griddepcontrol.wait) before its first access to global memory."""
+    ptx = kernel.asm["ptx"]
+    first_access = re.search(r"\b(?:ld|st|atom|red)\.global", ptx)
+    wait = ptx.find("griddepcontrol.wait")
+    if not kernel.metadata.launch_pdl:
+        return f"{name}: launched without programmatic dependent launch"
+    if wait < 0 or (first_access is not None and first_access.start() < wait):
+        return f"{name}: its first global access comes before griddepcontrol.wait"
+    return None
+
+
 def _compile_share(worker: int, workers: int) -> int:
     """Compiles this worker's share of the variants; the count that failed (each reported)."""
-    failed = 0
+    failed, compiled, run = 0, [], JITFunction.run
+
+    def keep(self, *args, grid, warmup, **kw):
+        compiled.append(run(self, *args, grid=grid, warmup=warmup, **kw))
+        return compiled[-1]
+    JITFunction.run = keep
     for i, (name, thunk) in enumerate(variants()):
         if i % workers != worker:
             continue
+        compiled.clear()
         try:
             thunk()
+            problem = next(filter(None, (dependent_launch_problem(name, kernel) for kernel in compiled)), None)
+            if problem is not None:
+                raise AssertionError(problem)
         except Exception as error:  # report every variant, not just the first
             failed += 1
             print(f"FAILED {name}: {type(error).__name__}: {error}".splitlines()[0][:300], flush=True)
             cause = error.__cause__ or error.__context__
             if cause is not None:
                 print(f"    caused by {type(cause).__name__}: {str(cause)[:600]}", flush=True)
+    JITFunction.run = run
     return min(failed, 255)
 
 

@@ -881,6 +881,24 @@ def test_persistent_output_clears_only_what_it_wrote_before(strip, pixels, one_k
         before = reached
 
 
+def test_kernels_launch_dependent_on_hopper_cards_unless_turned_off(monkeypatch):
+    """Programmatic dependent launch where the card has it (sm_90 and later; tests/compile_kernels.py checks
+    every kernel waits for the one before it first), never on a CPU tensor; dependent_launches(False)
+    turns it off inside its block (bench_gpu's A/B), and only there."""
+    from evconv.triton_kernels import _common
+    off, on = dict(PDL=False, launch_pdl=False), dict(PDL=True, launch_pdl=True)
+    assert _common.launch_options(torch.device("cpu")) == off
+    if torch.cuda.is_available() and _common.DEPENDENT_LAUNCH:  # a card's own answer
+        assert _common.launch_options("cuda")["PDL"] == (torch.cuda.get_device_capability()[0] >= 9)
+    monkeypatch.setattr(_common, "_has_dependent_launch", lambda device: device.type == "cuda")
+    monkeypatch.setattr(_common, "DEPENDENT_LAUNCH", True)
+    assert _common.launch_options("cuda") == on and _common.launch_options(torch.device("cpu")) == off
+    with _common.dependent_launches(False):
+        assert _common.launch_options("cuda") == off
+    assert _common.launch_options("cuda") == on
+    assert _common.grid_args(torch.zeros(1, 3, 4, 4), tiles.TileSpec())[2]["launch_pdl"] is False
+
+
 CARD_TRITON = Path(__file__).parents[1] / ".ci" / "triton-card"  # .ci/run installs the GPU machines' Triton here
 
 

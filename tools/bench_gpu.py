@@ -32,7 +32,8 @@
     floor: a Triton kernel of as many programs storing one int each, against torch's zero_ of one element;
 (j) the sparsifier (every tile active) against probes of its memory traffic in its launch: flat or tiled
     offsets, its mask word read first, its atomic a program (the row's sum); and that traffic in other block shapes.
-Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
+Each part's kernels launch with programmatic dependent launch on a Hopper card unless --dependent-launch
+off (both: each part twice, its rows marked). Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
 incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
 """
@@ -963,12 +964,18 @@ def main(argv=None):
     parser.add_argument("--only", help="(c), (d): MODEL[/PRECISION[/THRESHOLD[/CONVS]]], the FireNets and runs whose "
                         "names hold these parts (e.g. event_flow/fp32/0/measured); (a): the conv variants whose "
                         "names hold one of its comma-separated parts (e.g. nhwc,1kernel)")
+    parser.add_argument("--dependent-launch", choices=("on", "off", "both"), help="launch the kernels with "
+                        "programmatic dependent launch (on), without (off) or each part both ways, its rows "
+                        "marked (default: as EVCONV_DEPENDENT_LAUNCH, on)")
     parser.add_argument("--compile", action="store_true", help="add torch.compile (fp16) to the dense baselines of "
                         "(c) and (d) (compiling takes minutes)")
     args = parser.parse_args(argv)
     fixtures = Path(args.fixtures)
+    launch_settings = {"on": [True], "off": [False], "both": [False, True], None: [_common.DEPENDENT_LAUNCH]}[
+        args.dependent_launch]
     header = dict(card=torch.cuda.get_device_name(), torch=torch.__version__, triton=triton.__version__,
-                  date=datetime.date.today().isoformat(), commit=_commit())
+                  date=datetime.date.today().isoformat(), commit=_commit(), dependent_launch=args.dependent_launch
+                  or ("on" if _common.DEPENDENT_LAUNCH else "off"))
     results = dict(header=header)
     text = [f"# GPU benchmark: {header['card']}, torch {header['torch']}, triton {header['triton']}, "
             f"commit {header['commit']}, {header['date']}"]
@@ -977,8 +984,11 @@ def main(argv=None):
     for part, key, run, title, columns in PARTS:
         if part not in args.parts:
             continue
-        results[key] = run(fixtures, args)
-        text += ["", title, "", _table(results[key], columns)]
+        results[key] = []
+        for on in launch_settings:
+            with _common.dependent_launches(on):
+                results[key] += [dict(row, dependent_launch=on) for row in run(fixtures, args)]
+        text += ["", title, "", _table(results[key], ["dependent_launch"] * (len(launch_settings) > 1) + columns)]
         print("\n".join(text[-4:]), flush=True)  # each table as soon as it is measured
         (out / "bench_gpu.json").write_text(json.dumps(results, indent=1))
         (out / "bench_gpu.md").write_text("\n".join(text) + "\n")

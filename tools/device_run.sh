@@ -18,7 +18,7 @@
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
 # stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
-# ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
+# ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
 # GRAN_MASKS, GRAN_STEPS; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
 # network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
@@ -90,8 +90,8 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
         kernel._init_handles()
         print(f"{str(dtype):14s} {precision:7s} {name:22s} registers {kernel.n_regs:4d} spills {kernel.n_spills:5d}", flush=True)
 PY
-[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY}
-[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY}
+[ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
+[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
 if [ "${DISTILL_S:-0}" -gt 0 ]; then  # the other flow students distilled on the card, beside the carried ones
   D=/tmp/distilled; rm -rf $D; mkdir -p $D; cp "$W"/*.pt $D/  # (not under $R: the weights are too large to return)
@@ -103,6 +103,10 @@ fi
 stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$DVS/${ZOO_RECORDING:-flip}.npz" \
   --steps "${ZOO_STEPS:-40}" --networks "${ZOO_NETWORKS:-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} \
   --weights "$W" --out "$R/zoo" ${ZOO_PRECISION:+--precision $ZOO_PRECISION}
+[ -n "${ZOO_AB:-}" ] && EVCONV_DEPENDENT_LAUNCH=0 stage zoo_independent "$ZOO_S" python -m evconv.tools.zoo_bench \
+  --device cuda --events "$DVS/${ZOO_RECORDING:-flip}.npz" --steps "${ZOO_STEPS:-40}" \
+  --networks "${ZOO_NETWORKS:-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} --weights "$W" \
+  --out "$R/zoo_independent" ${ZOO_PRECISION:+--precision $ZOO_PRECISION}
 if [ "${GRAN_S:-0}" -gt 0 ]; then  # each skip granularity's captured step, the zoo FireFlowNet (carried weights)
   python -m evconv.tools.zoo fireflownet --height 128 --width 128 --weights "$DIR/distilled" --out /tmp/gz > /dev/null
   stage granularity "$GRAN_S" python -m evconv.tools.granularity /tmp/gz/fireflownet.onnx \
@@ -119,7 +123,7 @@ stage profile "$PROF_S" $EV profile "$PM" --events "$FX/events/dvs128_lifetime/$
   --encoding "$PE" --steps 60 --device cuda ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD} \
   ${PROFILE_PRECISION:+--precision $PROFILE_PRECISION}
 stage demo "$DEMO_S" $EV demo
-for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt granularity.txt export_sweep.txt profile.txt \
+for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
     demo.txt; do
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
 done

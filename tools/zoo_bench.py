@@ -197,7 +197,10 @@ def main(argv=None) -> int:
         if args.fixtures and not args.quick:
             cases += [(label, Path(args.fixtures) / path, enc.replace("voxel", args.voxel))
                       for label, (path, enc) in FIXTURE_MODELS.items()]
-        card = torch.cuda.get_device_name() if device == "cuda" else "no GPU"
+        card = "no GPU"
+        if device == "cuda":
+            from ..triton_kernels import _common
+            card = f"{torch.cuda.get_device_name()} (dependent launch {'on' if _common.DEPENDENT_LAUNCH else 'off'})"
         streams = f", a batch of {args.batch} streams" if args.batch > 1 else ""
         header = (f"Zoo benchmark: {Path(events).name}{streams}, {steps} steps of 1 ms (50 ms window), t_p "
                   f"{args.threshold}, refresh 100; CPU {platform.processor() or platform.machine()}, {card}; "

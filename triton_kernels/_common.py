@@ -1,6 +1,10 @@
-"""What the kernels share: launcher checks, a tile's offsets, a tile's edge bits (runtime/tiles.py format:
-bit r for an active row, bit 16 + c for an active column)."""
+"""What the kernels share: launcher checks, how they launch, a tile's offsets, a tile's edge bits
+(runtime/tiles.py format: bit r for an active row, bit 16 + c for an active column)."""
 from __future__ import annotations
+
+import contextlib
+import functools
+import os
 
 import torch
 import triton
@@ -35,6 +39,45 @@ def check_tile(kernel: str, tile) -> None:
             raise KernelInputError(f"{kernel}: tile {what} {size} is not a power of two (Triton's block shapes)")
 
 
+# Programmatic dependent launch (Hopper and later): a kernel launched so is scheduled while the one before it
+# in the stream still runs, so a step of short kernels (a sparse step's are a few microseconds each, about
+# as long as a launch) overlaps each launch with the kernel before. Every kernel waits for the one before
+# it to finish (its memory visible) first thing, then lets the next launch: the order of the stream's work
+# is unchanged. EVCONV_DEPENDENT_LAUNCH=0 launches as before (bench_gpu compares the two).
+DEPENDENT_LAUNCH = os.environ.get("EVCONV_DEPENDENT_LAUNCH", "1") != "0"
+
+
+@contextlib.contextmanager
+def dependent_launches(on: bool):
+    """Kernels launched inside the block with programmatic dependent launch on or off (a benchmark's A/B)."""
+    global DEPENDENT_LAUNCH
+    before, DEPENDENT_LAUNCH = DEPENDENT_LAUNCH, on
+    try:
+        yield
+    finally:
+        DEPENDENT_LAUNCH = before
+
+
+@functools.lru_cache(maxsize=None)
+def _has_dependent_launch(device: torch.device) -> bool:
+    return device.type == "cuda" and torch.cuda.get_device_capability(device)[0] >= 9
+
+
+def launch_options(device: torch.device) -> dict:
+    """A kernel's launch keywords for `device`: launch_pdl and the kernel's PDL (its wait_for_previous)."""
+    on = DEPENDENT_LAUNCH and _has_dependent_launch(torch.device(device))
+    return dict(PDL=on, launch_pdl=on)
+
+
+@triton.jit
+def wait_for_previous(PDL: tl.constexpr):
+    """A kernel's first step: with PDL (launched dependent), wait until the kernel before it in the stream
+    has finished and its writes are visible, then let the kernel after it launch (it waits in turn)."""
+    if PDL:
+        tl.extra.cuda.gdc_wait()
+        tl.extra.cuda.gdc_launch_dependents()
+
+
 # tiles a program of the elementwise kernels covers along a tile row: at one tile a program, the 12
 # sparsifiers of an event_flow FireNet step took 248 us of its 737 us of kernels on an H100 (20 us each, two
 # same-address atomics a program), the 20 increment kernels 163 us; a strip reads contiguous rows, one
@@ -65,7 +108,7 @@ def grid_args(x, tile):
     strips = triton.cdiv(tw, strip)
     return (n * cb * th * strips,), (c, h, w, cb, th, tw, strips), dict(
         TILE_H=tile.height, TILE_W=tile.width, BLOCK_C=triton.next_power_of_2(tile.channels), CHANNELS=tile.channels,
-        STRIP=strip, num_warps=warps)
+        STRIP=strip, num_warps=warps, **launch_options(x.device))
 
 
 @triton.jit

@@ -31,7 +31,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import KernelInputError, by_column, check_tensors, check_tile, edge_bits, tile_offsets
+from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, tile_offsets,
+                      wait_for_previous)
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
                           _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
@@ -110,7 +111,9 @@ def _conv_gate_kernel(
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
     FETCH: tl.constexpr, STAGES: tl.constexpr, LISTED: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
+    PDL: tl.constexpr,
 ):
+    wait_for_previous(PDL)
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns);
     # LISTED: strips i * BLOCK_S.. (a block), whose reached pixels it lists and convolves CHUNK at a time
     # first, into u↑, then reads back (after a barrier: u↑ never leaves the L2) for each strip's epilogue
@@ -418,6 +421,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
         BLOCK_S=block_s, CHUNK=LAUNCH.chunk, num_warps=LAUNCH.num_warps,
+        **launch_options(x.device),
     )
     return out, mask
 

@@ -20,7 +20,7 @@ import triton
 import triton.language as tl
 
 from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, grid_args, tile_index,
-                      tile_offsets)
+                      tile_offsets, wait_for_previous)
 
 UNARY_CODES = {"Relu": 0, "LeakyRelu": 1, "Sigmoid": 2, "Tanh": 3, "Swish": 4, "HardSwish": 5, "Clip": 6, "Elu": 7}
 # (Clip: from 0 to alpha, ReLU6's and Clip(0, max)'s; the executor gives a kernel no other Clip)
@@ -30,7 +30,8 @@ BINARY_CODES = {"Add": 0, "Sub": 1, "Mul": 2}
 @triton.jit
 def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW, TS,
                       TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
-                      STRIP: tl.constexpr):
+                      STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
@@ -40,7 +41,8 @@ def _tile_mask_kernel(x_ptr, mask_ptr, C, H, W, CB, TH, TW, TS,
 @triton.jit
 def _input_increment_kernel(x_ptr, previous_ptr, y_ptr, mask_ptr, C, H, W, CB, TH, TW, TS, DIFFERENCE: tl.constexpr,
                             TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
-                            STRIP: tl.constexpr):
+                            STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
@@ -61,7 +63,8 @@ def _concat_kernel(parts, rows, cols, starts, heights, widths, y_ptr, mask_ptr, 
                    PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
                    B_OP: tl.constexpr, B_UPDATE_U: tl.constexpr, Q_OP: tl.constexpr, Q_UPDATE_U: tl.constexpr,
                    TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                   BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+                   BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     if PRODUCT:  # the second of two inputs is the product b·q (a ConvGRU's reset h·r): by the product rule
@@ -202,7 +205,8 @@ def _tanh(x):
 @triton.jit
 def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB, TH, TW, TS,
                             OP: tl.constexpr, UPDATE: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                            BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+                            BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     active = tl.load(mask_ptr + ((n * CB + cb) * TH + th) * TW + tw, mask=tw < TW, other=0) != 0
@@ -224,7 +228,8 @@ def unary_increment_of(u, acc_ptr, offsets, on, alpha, OP: tl.constexpr, UPDATE:
 def _binary_increment_kernel(a_ptr, b_ptr, a_acc_ptr, b_acc_ptr, y_ptr, a_mask_ptr, b_mask_ptr, out_mask_ptr,
                              C, H, W, CB, TH, TW, TS, OP: tl.constexpr, UPDATE_A: tl.constexpr, UPDATE_B: tl.constexpr,
                              TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr,
-                             CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+                             CHANNELS: tl.constexpr, STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     at = ((n * CB + cb) * TH + th) * TW + tw
@@ -317,7 +322,8 @@ def _product_sum_kernel(a_ptr, a_acc_ptr, a_mask_ptr, b_ptr, b_acc_ptr, b_mask_p
                         U1_OP: tl.constexpr, U1_UPDATE: tl.constexpr, U2_OP: tl.constexpr, U2_UPDATE: tl.constexpr,
                         FROM_A: tl.constexpr, FROM_B: tl.constexpr, FROM_C: tl.constexpr, FROM_D: tl.constexpr,
                         TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                        BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr):
+                        BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr, PDL: tl.constexpr):
+    wait_for_previous(PDL)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     at = ((n * CB + cb) * TH + th) * TW + tw

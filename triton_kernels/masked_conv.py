@@ -30,7 +30,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, tile_bits
+from ._common import (COLUMN_SHIFT, KernelInputError, check_tensors, check_tile, launch_options, tile_bits,
+                      wait_for_previous)
 
 STORAGE = (torch.float32, torch.float16)  # bf16: Triton's interpreter mis-reads it, so CI could not check it
 TAIL_SCALE = tl.constexpr(2048.0)  # _split_dot's: 2^11, fp16's mantissa
@@ -242,7 +243,9 @@ def _conv_mask_kernel(
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     TRANSPOSED: tl.constexpr, GROUPED: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, LIST: tl.constexpr,
     PIXELS: tl.constexpr,
+    PDL: tl.constexpr,
 ):
+    wait_for_previous(PDL)
     n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
     if GROUPED:  # each output block the pixels its own input blocks reach
         any_reached = tl.zeros(inside.shape, tl.int32)
@@ -391,7 +394,9 @@ def _masked_conv_kernel(
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
     PRECISION: tl.constexpr, STRIP: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
     FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr, PIXELS: tl.constexpr,
+    PDL: tl.constexpr,
 ):
+    wait_for_previous(PDL)
     # persistent: a fixed grid (capturable in a CUDA graph) walks the work list the mask kernel wrote, a strip
     # of STRIP output tiles an item or, PIXELS, as many listed pixels (any tiles', any images')
     OTS = tl.cdiv(OTW, STRIP)
@@ -435,7 +440,9 @@ def _reach_conv_kernel(
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_M: tl.constexpr, TRANSPOSED: tl.constexpr,
     PRECISION: tl.constexpr, STRIP: tl.constexpr, BLOCK_S: tl.constexpr, POSITIONS: tl.constexpr,
     FETCH: tl.constexpr, STAGES: tl.constexpr, NHWC: tl.constexpr,
+    PDL: tl.constexpr,
 ):
+    wait_for_previous(PDL)
     # the mask kernel's block of BLOCK_S strips, then the conv of the pixels it lists, by this program: its
     # list is its own (the work slots of its pixels), read back after a barrier; no second launch, no count
     n, th, tw, tile_ok, oy, ox, inside = _block_tiles(HO, WO, OTH, OTW, STRIPS, TILE_H, TILE_W, STRIP, BLOCK_S)
@@ -582,6 +589,7 @@ def conv_mask(in_mask: torch.Tensor, in_shape, out_shape, kernel, attrs, tile, t
         *_geometry(attrs, "conv_mask"),
         KH=kernel[0], KW=kernel[1], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         TRANSPOSED=transposed, GROUPED=g > 1, STRIP=b.strip, BLOCK_S=block_s, LIST=listing, PIXELS=b.pixels,
+        **launch_options(in_mask.device),
     )
     return b.out_mask, b.reach
 
@@ -658,6 +666,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
         STAGES=stages, NHWC=nhwc, PIXELS=b.pixels, num_warps=warps,
+        **launch_options(x.device),
     )
     return b.out, b.out_mask, b.reach
 
@@ -685,6 +694,7 @@ def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=max(16, min(64, triton.next_power_of_2(m))),
         TRANSPOSED=transposed, PRECISION=precision, STRIP=b.strip, BLOCK_S=block_s, POSITIONS=positions,
         FETCH=fetch, STAGES=stages, NHWC=nhwc, num_warps=warps,
+        **launch_options(x.device),
     )
 
 

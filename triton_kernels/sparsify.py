@@ -38,8 +38,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import (KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, tile_index,
-                      tile_offsets)
+from ._common import (KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, launch_options,
+                      tile_index, tile_offsets, wait_for_previous)
 from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
                           concat_shape, product_updates, unary_increment_of)
 
@@ -60,7 +60,9 @@ def _sparsify_kernel(
     TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
     CONCAT: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
     ADVANCE: tl.constexpr,
+    PDL: tl.constexpr,
 ):
+    wait_for_previous(PDL)
     # one program per (batch, channel block, tile row, strip of STRIP tiles)
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
@@ -163,11 +165,12 @@ def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok):
 
 @triton.jit
 def _finish_scales_kernel(sumsq_ptr, scale_ptr, step_ptr, numel_ptr, N, ROW_NUMEL, rolling_weight,
-                          PER_GATE: tl.constexpr):
+                          PER_GATE: tl.constexpr, PDL: tl.constexpr):
     """Gate g's (program g's) row scales from its rows' sums, which it zeroes, and its step advanced. The
     programs' float32 partial sums add up in float64 (in whatever order the atomics come, the same float32
     scale: float32 sums came out a last bit apart run to run on an H100, which moved rounding decisions), and
     the mean is taken in float64, as the NumPy rule takes it."""
+    wait_for_previous(PDL)
     g = tl.program_id(0)
     decay = 1.0 - rolling_weight
     if PER_GATE:  # (values in a row: each packed gate's own)
@@ -194,7 +197,8 @@ def finish_scales(sumsq: torch.Tensor, scale: torch.Tensor, step: torch.Tensor, 
     if per_gate:
         check_tensors("finish_scales", dtype=torch.float64, row_numel=row_numel, shape=(gates,))
     _finish_scales_kernel[(gates,)](sumsq, scale, step, row_numel if per_gate else sumsq, rows,
-                                    0.0 if per_gate else float(row_numel), float(rolling_weight), PER_GATE=per_gate)
+                                    0.0 if per_gate else float(row_numel), float(rolling_weight), PER_GATE=per_gate,
+                                    **launch_options(sumsq.device))
 
 
 def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float,
