@@ -149,6 +149,20 @@ def _conv_gate_kernel(
         oy = th * TILE_H + p // (TILE_W * STRIP)
         ox = ts * TILE_W * STRIP + p % (TILE_W * STRIP)
         pixel_inside = (oy < HO) & (ox < WO)
+        offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
+                                           CHANNELS, STRIP)
+        units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
+        # the strip's mask words first, beside the reach: an idle strip's loads in one round trip, not in turn
+        last_mask = tl.load(mask_ptr + units, mask=tw < OTW, other=0)
+        if STORE_V:
+            last_v_mask = tl.load(v_mask_ptr + units, mask=tw < OTW, other=0)
+        if ADD:
+            added = tl.load(add_mask_ptr + units, mask=tw < OTW, other=0)
+        if GATE and TILE_GATE:
+            held = held_passes(held_ptr, units, tw < OTW, threshold * tl.load(scale_ptr + n))
+        if PRODUCT:  # y↑ is also non-zero where another factor moves
+            moved = (tl.load(pa_mask_ptr + units, mask=tw < OTW, other=0) | tl.load(pb_mask_ptr + units, mask=tw < OTW, other=0)
+                     | tl.load(pc_mask_ptr + units, mask=tw < OTW, other=0))
         if LISTED:  # the strip's reached pixels (their tiles' bits) and their u↑
             bits = tl.load(bits_ptr + s * STRIP + p % (TILE_W * STRIP) // TILE_W, mask=pixel_inside, other=0)
             reached = (bits >> ((oy % TILE_H) * TILE_W + ox % TILE_W)) & 1
@@ -175,24 +189,17 @@ def _conv_gate_kernel(
                 product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H,
                                           W, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH,
                                           WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
-        offsets, inside, tw = tile_offsets(n, out_block, th, ts, out_channels, HO, WO, TILE_H, TILE_W, BLOCK_C,
-                                           CHANNELS, STRIP)
-        units = ((n * out_blocks + out_block) * OTH + th) * OTW + tw
         if GATE and n != row:
             if row_sum != 0.0:  # (an idle program adds nothing: no same-address atomic)
                 tl.atomic_add(sumsq_ptr + row, row_sum)
             row = n
             row_sum = 0.0
+        busy = tl.max(reached, axis=0) + EVERY_STRIP
         if ADD:
-            added = tl.load(add_mask_ptr + units, mask=tw < OTW, other=0)
-            busy = tl.max(reached, axis=0) + tl.max((added != 0).to(tl.int32), axis=0) + EVERY_STRIP
-        else:
-            busy = tl.max(reached, axis=0) + EVERY_STRIP
+            busy += tl.max((added != 0).to(tl.int32), axis=0)
         if GATE and TILE_GATE:
-            busy += held_passes(held_ptr, units, tw < OTW, threshold * tl.load(scale_ptr + n))
-        if PRODUCT:  # y↑ is also non-zero where another factor moves
-            moved = (tl.load(pa_mask_ptr + units, mask=tw < OTW, other=0) | tl.load(pb_mask_ptr + units, mask=tw < OTW, other=0)
-                     | tl.load(pc_mask_ptr + units, mask=tw < OTW, other=0))
+            busy += held
+        if PRODUCT:
             busy += tl.max((moved != 0).to(tl.int32), axis=0)
         if busy > 0:
             # to the sparsifier's layout: (channels, tile row pixel, column of the strip)
@@ -229,9 +236,9 @@ def _conv_gate_kernel(
                 total = tl.load(total_ptr + offsets, mask=inside, other=0.0)
                 tl.store(total_ptr + offsets, total + v, mask=inside)
         else:  # reached nowhere (and nothing held to emit): v↑ = 0, and the rule leaves all but y↑ as it is
-            clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW)
+            clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < OTW, last_mask)
             if STORE_V:
-                clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW)
+                clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW, last_v_mask)
     if GATE and row_sum != 0.0:
         tl.atomic_add(sumsq_ptr + row, row_sum)
 

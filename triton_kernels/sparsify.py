@@ -67,6 +67,7 @@ def _sparsify_kernel(
     n, cb, th, ts = tile_index(tl.program_id(0), CB, TH, TS)
     offsets, inside, tw = tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
     units = ((n * CB + cb) * TH + th) * TW + tw
+    last_mask = tl.load(mask_ptr + units, mask=tw < TW, other=0)  # (with the input's mask: one round trip)
     if ADVANCE:  # x↑ is a graph input's, with no mask: read to find where it moved; its previous value advanced
         x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         moved = inside & (x != 0)
@@ -99,7 +100,7 @@ def _sparsify_kernel(
                                                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr,
                                                     threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE))
     else:
-        clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW)
+        clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW, last_mask)
 
 
 @triton.jit
@@ -155,10 +156,10 @@ def held_passes(held_ptr, units, units_ok, k):
 
 
 @triton.jit
-def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok):
-    """A strip the rule skips: its values zeroed if its old mask words mark any (else they are zeros), and
-    its mask words zeroed."""
-    if tl.max((tl.load(mask_ptr + units, mask=units_ok, other=0) != 0).to(tl.int32), axis=0) != 0:
+def clear_strip(ptr, offsets, inside, mask_ptr, units, units_ok, last_mask):
+    """A strip the rule skips: its values zeroed if its old mask words (`last_mask`, read from `units`) mark
+    any (else they are zeros), and its mask words zeroed."""
+    if tl.max((last_mask != 0).to(tl.int32), axis=0) != 0:
         tl.store(ptr + offsets, 0.0, mask=inside)
         tl.store(mask_ptr + units, 0, mask=units_ok)
 
