@@ -33,7 +33,8 @@ from evconv.triton_kernels.conv_gate import (GPU_STRIP, LaunchShape, LayerLists,
                                              paired_weights)
 from evconv.triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                               input_increment, product_sum_increment, tile_mask, unary_increment)
-from evconv.triton_kernels.masked_conv import STRIP, ConvBuffers, gemm_weights, masked_conv
+from evconv.triton_kernels.masked_conv import (PROGRAMS_PER_SM, STRIP, ConvBuffers, gemm_weights, masked_conv,
+                                               persistent_registers)
 from evconv.triton_kernels.sparsify import GATES, SkipState, finish_scales, sparsify
 
 TARGET = GPUTarget("cuda", 90, 32)
@@ -245,8 +246,8 @@ def tiles_mask(x, tile):
 
 
 def compiled_layer_kernels(precision: str) -> dict:
-    """The conv kernels of a 32 -> 32 channel 3x3 fp32 layer with tl.dot's `precision`, compiled for sm_90:
-    {kernel name: CompiledKernel}."""
+    """The conv kernels of a 32 -> 32 channel 3x3 fp32 layer with tl.dot's `precision`, compiled for sm_90
+    (the layer kernel as the executor launches a conv -> ReLU -> sparsifier layer): {kernel name: CompiledKernel}."""
     compiled = {}
     run = JITFunction.run
 
@@ -263,8 +264,9 @@ def compiled_layer_kernels(precision: str) -> dict:
         with launched_as(GPU_LAUNCH):
             for lists in (LayerLists.allocate(x.shape, out_shape, tile), None):  # (the layer kernel's last: strips)
                 conv_gate(x, w, tiles_mask(x, tile), out_shape, attrs, tile, torch.zeros(out_shape),
-                          torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, precision=precision, lists=lists,
-                          finish=False)
+                          torch.zeros(out_shape), torch.ones(1), 0.1, 0.02, ("Relu", torch.zeros(out_shape), 0.0, True),
+                          precision=precision, lists=lists, finish=False,
+                          skip=SkipState.zeros(tile.grid(out_shape), "cpu"))
                 compiled.setdefault("_conv_gate_kernel on pixel lists", compiled["_conv_gate_kernel"])
     finally:
         JITFunction.run = run
@@ -342,7 +344,9 @@ def _vector_problems(name: str, ptx: str, ir: str) -> list[str]:
 
 
 def spill_problems(compiled: dict) -> list[str]:
-    """The conv kernels that ptxas (Triton's own, as it assembles them) reports spilling more than SPILL_BYTES."""
+    """The conv kernels that ptxas (Triton's own, as it assembles them) reports spilling more than SPILL_BYTES,
+    and the persistent ones (strips) that take more registers than let PROGRAMS_PER_SM of them share an SM
+    (the launch's maxnreg must reach ptxas: else the grid runs in two waves)."""
     problems = []
     for kernel in CONV_KERNELS:
         with tempfile.NamedTemporaryFile("w", suffix=".ptx") as ptx:
@@ -354,6 +358,11 @@ def spill_problems(compiled: dict) -> list[str]:
         spilled = re.search(r"(\d+) bytes spill stores", report)
         if spilled is None or int(spilled.group(1)) > SPILL_BYTES:
             problems.append(f"{kernel}: ptxas reports {spilled.group(0) if spilled else report[-300:]}")
+        registers, cap = int(re.search(r"Used (\d+) registers", report).group(1)), persistent_registers(
+            PROGRAMS_PER_SM, compiled[kernel].metadata.num_warps)
+        if kernel in STRIP_KERNELS and registers > cap:
+            problems.append(f"{kernel}: {registers} registers a thread, where {PROGRAMS_PER_SM} programs an SM "
+                            f"fit in {cap}")
     return problems
 
 
@@ -375,7 +384,8 @@ def main(workers: int = 2) -> int:
         problems += [f"{precision}: {problem}" for problem in coalescing_problems(compiled) + spill_problems(compiled)]
     problems += elementwise_vector_problems()
     print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels, "
-          f"and spill at most {SPILL_BYTES} bytes a thread; the elementwise kernels move 16-byte vectors along rows")
+          f"and spill at most {SPILL_BYTES} bytes a thread (the persistent ones in "
+          f"{PROGRAMS_PER_SM} programs an SM); the elementwise kernels move 16-byte vectors along rows")
     return 1 if failed or problems else 0
 
 

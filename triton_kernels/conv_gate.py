@@ -37,7 +37,7 @@ from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of
 from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
                           _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
                           check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
-                          weight_strides)
+                          persistent_registers, weight_strides)
 from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
 
 
@@ -406,9 +406,10 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         if group > 1:
             raise KernelInputError(f"{kernel}: pixel lists take a conv of group 1 (got group {group})")
         lists.check(kernel, x.shape, (n, m, *out_shape[2:]), tile, strip)
-        programs = triton.cdiv(n * oth * ots, block_s)
+        programs, registers = triton.cdiv(n * oth * ots, block_s), None
     else:
         programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
+        registers = persistent_registers(LAUNCH.programs_per_sm, LAUNCH.num_warps)
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
     _conv_gate_kernel[(programs, ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale, v,
@@ -427,7 +428,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
-        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, num_warps=LAUNCH.num_warps,
+        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, num_warps=LAUNCH.num_warps, maxnreg=registers,
         **launch_options(x.device),
     )
     return out, mask

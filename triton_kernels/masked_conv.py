@@ -39,6 +39,7 @@ STRIP = 4  # output tiles per conv program, along a tile row: measured in tools/
 TILES_PER_MASK_PROGRAM = 64  # the conv-mask kernel's block of output tiles
 PIXEL_LIST_BITS = 32  # a pixel list keeps each tile's pixels as the bits of an int32
 PROGRAMS_PER_SM = 4
+REGISTERS_PER_SM = 65536  # an SM's register file, 32-bit registers (sm_70 to sm_90)
 POSITION_LOOPS = ("loop", "unrolled", "flat")  # block_product's POSITIONS
 FETCHES = ("marked", "window")  # block_product's FETCH
 
@@ -666,7 +667,7 @@ def masked_conv(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_sha
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=block_m, TRANSPOSED=transposed,
         PRECISION=precision, STRIP=b.strip, GROUPED=g > 1, POSITIONS=positions, FETCH=fetch,
         STAGES=stages, NHWC=nhwc, PIXELS=b.pixels, num_warps=warps,
-        **launch_options(x.device),
+        maxnreg=persistent_registers(PROGRAMS_PER_SM, warps), **launch_options(x.device),
     )
     return b.out, b.out_mask, b.reach
 
@@ -705,6 +706,14 @@ def _channels_last(name: str, t: torch.Tensor) -> bool:
     if not t.is_contiguous(memory_format=torch.channels_last):
         raise KernelInputError(f"masked_conv: '{name}' must be contiguous, in NCHW or channels-last storage")
     return True
+
+
+def persistent_registers(per_sm: int, num_warps: int) -> int:
+    """A persistent grid's cap on a thread's registers (the launch's maxnreg): all `per_sm` programs of an SM
+    must fit in its register file at once, else the grid runs in two waves (Triton 3.6 built the fp32 layer
+    kernel with 142 registers, 3 of its 4 programs an SM: idle, it took 6.3 us on an H200, where the forms
+    that fit took 4.3-4.7, bench (h)). ptxas gives a thread registers in steps of 8."""
+    return min(255, REGISTERS_PER_SM // (per_sm * num_warps * 32) // 8 * 8)
 
 
 @functools.lru_cache
