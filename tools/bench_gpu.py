@@ -875,8 +875,10 @@ def _probe_traffic(x_ptr, residual_ptr, rolling_ptr, out_ptr, offsets, inside):
 @triton.jit
 def _sparsify_probe(x_ptr, residual_ptr, rolling_ptr, out_ptr, mask_ptr, sumsq_ptr, NUMEL, C, H, W, CB, TH, TW, TS,
                     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr,
-                    STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, SUM: tl.constexpr):
-    # (bench (j)'s probe: the sparsifier's memory traffic without its rule)
+                    STRIP: tl.constexpr, FLAT: tl.constexpr, MASKED: tl.constexpr, SUM: tl.constexpr,
+                    PDL: tl.constexpr):
+    # (bench (j)'s probe: the sparsifier's memory traffic without its rule, launched as the sparsifier is)
+    _common.wait_for_previous(PDL)
     pid = tl.program_id(0)
     n, cb, th, ts = _common.tile_index(pid, CB, TH, TS)
     offsets, inside, tw = _common.tile_offsets(n, cb, th, ts, C, H, W, TILE_H, TILE_W, BLOCK_C, CHANNELS, STRIP)
