@@ -19,7 +19,7 @@
 # stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
-# GRAN_MASKS, GRAN_STEPS; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
+# GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel, one tile active and none; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
 # network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
 # rewritten after each stage), the tables' tails are printed last. COMMIT is a label, passed as a literal; versions.txt's
@@ -90,6 +90,32 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
         kernel._init_handles()
         print(f"{str(dtype):14s} {precision:7s} {name:22s} registers {kernel.n_regs:4d} spills {kernel.n_spills:5d}", flush=True)
 PY
+stage ncu "${NCU_S:-0}" ncu --clock-control none --cache-control none --kernel-name _conv_gate_kernel --launch-skip 6 \
+  --launch-count 2 --section LaunchStats --section Occupancy --section WarpStateStats --section SchedulerStats \
+  --section MemoryWorkloadAnalysis --section SourceCounters --import-source yes python - <<'PY'
+"""The fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128x128, fp32, as bench (h) runs it) under
+Nsight Compute: launches alternate one active tile (the middle one) and none; the 7th and 8th are profiled."""
+import torch
+from evconv import tiles
+from evconv.triton_kernels.conv_gate import conv_gate
+from evconv.triton_kernels.masked_conv import gemm_weights
+from evconv.triton_kernels.reference import tile_mask
+from evconv.triton_kernels.sparsify import SkipState, sparsify_scratch
+tile, shape, cuda = tiles.TileSpec(), (1, 32, 128, 128), dict(device="cuda")
+attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
+one = torch.zeros(shape, **cuda)
+one[..., 64:68, 64:68] = torch.randn(32, 4, 4, **cuda)
+w = gemm_weights(torch.randn(32, 32, 3, 3, **cuda) * 0.1)
+acc, residual, rolling = (torch.zeros(shape, **cuda) for _ in range(3))
+out, skip, scratch = torch.zeros(shape, **cuda), SkipState.zeros(tile.grid(shape), "cuda"), sparsify_scratch("cuda", 1)
+mask, scale = torch.zeros(tile.grid(shape), dtype=torch.int32, **cuda), torch.ones(1, **cuda)
+for i in range(10):
+    x = one if i % 2 == 0 else torch.zeros_like(one)
+    conv_gate(x, w, tile_mask(x, tile), shape, attrs, tile, residual, rolling, scale, 0.1, 0.02, ("Relu", acc, 0.0, True),
+              precision="tf32x3", out=out, mask=mask, scratch=scratch, skip=skip, finish=False)
+torch.cuda.synchronize()
+print("ran", i + 1, "layer kernels")
+PY
 [ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 [ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
@@ -123,7 +149,7 @@ stage profile "$PROF_S" $EV profile "$PM" --events "$FX/events/dvs128_lifetime/$
   --encoding "$PE" --steps 60 --device cuda ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD} \
   ${PROFILE_PRECISION:+--precision $PROFILE_PRECISION}
 stage demo "$DEMO_S" $EV demo
-for f in regs.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
+for f in regs.txt ncu.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
     demo.txt; do
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
 done
