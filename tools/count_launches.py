@@ -47,6 +47,7 @@ def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = Tr
     from ..executors.numpy_incremental import NumpyIncrementalExecutor
     from ..incremental import IncrementalSession
     from ..triton_kernels import interpreter
+    from ..triton_kernels._common import set_within
 
     interpreter.speed_up()  # (what the tests run with)
 
@@ -90,21 +91,11 @@ def count_by_node(model, size: int = 16, threshold: float = 0.1, fuse: bool = Tr
                     return _real(*args, **kwargs)
                 finally:
                     launching.pop()
-            stack.enter_context(_patched(triton_incremental, name, counted))
-        stack.enter_context(_patched(executor, "_node_increment", at_node))
+            stack.enter_context(set_within(triton_incremental, name, counted))
+        stack.enter_context(set_within(executor, "_node_increment", at_node))
         with TorchOps():
             NumpyIncrementalExecutor.step(executor, increments)
     return counts
-
-
-@contextlib.contextmanager
-def _patched(module, name, value):
-    real = getattr(module, name)
-    setattr(module, name, value)
-    try:
-        yield
-    finally:
-        setattr(module, name, real)
 
 
 def main(argv=None):

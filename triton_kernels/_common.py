@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import sys
 
 import torch
 import triton
@@ -48,14 +49,20 @@ DEPENDENT_LAUNCH = os.environ.get("EVCONV_DEPENDENT_LAUNCH", "1") != "0"
 
 
 @contextlib.contextmanager
-def dependent_launches(on: bool):
-    """Kernels launched inside the block with programmatic dependent launch on or off (a benchmark's A/B)."""
-    global DEPENDENT_LAUNCH
-    before, DEPENDENT_LAUNCH = DEPENDENT_LAUNCH, on
+def set_within(module, name: str, value):
+    """`module.name` is `value` inside the block and what it was after it (a benchmark's sweep of a launch
+    default)."""
+    before = getattr(module, name)
+    setattr(module, name, value)
     try:
         yield
     finally:
-        DEPENDENT_LAUNCH = before
+        setattr(module, name, before)
+
+
+def dependent_launches(on: bool):
+    """Kernels launched inside the block with programmatic dependent launch on or off (a benchmark's A/B)."""
+    return set_within(sys.modules[__name__], "DEPENDENT_LAUNCH", on)
 
 
 @functools.lru_cache(maxsize=None)

@@ -24,15 +24,15 @@ whether reached or not) into u↑, and after a barrier runs each strip's epilogu
 """
 from __future__ import annotations
 
-import contextlib
+import sys
 from dataclasses import dataclass
 
 import torch
 import triton
 import triton.language as tl
 
-from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, tile_offsets,
-                      wait_for_previous)
+from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, set_within,
+                      tile_offsets, wait_for_previous)
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
 from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
                           _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
@@ -76,15 +76,9 @@ class LaunchShape:
 LAUNCH = LaunchShape()
 
 
-@contextlib.contextmanager
 def launched_as(shape: LaunchShape):
     """The layer kernels launched in `shape` inside the block (a benchmark's sweep), the default after it."""
-    global LAUNCH
-    before, LAUNCH = LAUNCH, shape
-    try:
-        yield
-    finally:
-        LAUNCH = before
+    return set_within(sys.modules[__name__], "LAUNCH", shape)
 
 
 @triton.jit
