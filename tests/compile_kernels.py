@@ -235,6 +235,8 @@ def launch_variants(tile):
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP}", lambda: layer(GPU_LAUNCH, precision)
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP} pixel lists", lambda: layer(
             GPU_LAUNCH, precision, LayerLists.allocate(shape, shape, tile))
+        yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP} prefetch", lambda: layer(
+            LaunchShape(strip=GPU_STRIP, prefetch=True), precision)
     for positions, fetch, stages in (("loop", "marked", 3), ("unrolled", "marked", 3), ("flat", "marked", 3),
                                      ("flat", "window", 6)):
         yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch} stages {stages}", lambda: layer(

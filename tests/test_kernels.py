@@ -966,7 +966,7 @@ def _layer_case(name: str, rng):
     return shape, attrs, w, (2, m, *out_hw), transposed
 
 
-@pytest.mark.parametrize("name, activity, op, gate, add, strip, listed", [(*case, False) for case in [
+@pytest.mark.parametrize("name, activity, op, gate, add, strip, form", [(*case, "strips") for case in [
     ("3x3", "random", "Relu", "element", False, 4), ("3x3", "none", "Relu", "element", True, 4),
     ("3x3", "all", "Sigmoid", "tile", False, 4), ("3x3", "one", None, "element", False, 4),
     ("5x5_stride2", "corner", "LeakyRelu", "element", False, 4), ("1x3_asym_pad", "random", "Tanh", "tile", True, 4),
@@ -974,9 +974,12 @@ def _layer_case(name: str, rng):
     ("1x1", "all", "Relu", "element", False, 4), ("1x3_asym_pad", "random", "Relu", "tile", True, 1),
     ("5x5_stride2", "random", "Tanh", "element", False, 2), ("3x3_groups2", "random", "Relu", "element", False, 4),
     ("3x3_depthwise_stride2", "one", "Sigmoid", "tile", False, 4)]] + [
-    ("3x3", "random", "Relu", "element", True, 1, True), ("5x5_stride2", "all", "Tanh", "tile", False, 2, True),
-    ("transposed_stride2", "one", None, "element", False, 4, True)])
-def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip, listed):
+    ("3x3", "random", "Relu", "element", True, 1, "lists"), ("5x5_stride2", "all", "Tanh", "tile", False, 2, "lists"),
+    ("transposed_stride2", "one", None, "element", False, 4, "lists"),
+    ("3x3", "random", "Relu", "element", True, 1, "prefetch"), ("3x3_groups2", "one", "Sigmoid", "tile", False, 2,
+                                                                "prefetch"),
+    ("transposed_stride2", "random", None, "element", False, 4, "prefetch")])
+def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip, form):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
     and for the element gate the torch reference of the three. Run twice on the same state (the scale the
@@ -984,8 +987,9 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     with `skip` (the strips it reaches nowhere skipped, their rolling averages decayed lazily), the others
     without. `add`: a residual Add of another
     increment (random tiles) between the conv and the unary, against binary_increment's. `strip`: the
-    fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's). `listed`: the
-    conv on pixel lists (LayerLists), blocks of 4 tiles (some across both images), products of 16 pixels."""
+    fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's). `form`: "lists",
+    the conv on pixel lists (LayerLists), blocks of 4 tiles (some across both images), products of 16 pixels;
+    "prefetch", a busy strip's epilogue reads before its product (LaunchShape.prefetch)."""
     from evconv.triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
@@ -995,7 +999,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     skip = SkipState.zeros(TILE.grid(out_shape), DEVICE)
     out, out_mask = torch.zeros(out_shape, device=DEVICE), torch.zeros(TILE.grid(out_shape), dtype=torch.int32,
                                                                         device=DEVICE)
-    lists = LayerLists.allocate(shape, out_shape, TILE, DEVICE) if listed else None
+    lists = LayerLists.allocate(shape, out_shape, TILE, DEVICE) if form == "lists" else None
     for update in (False, True):  # the second call's k is the scale the first wrote
         x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
         x_t, in_mask = _t(x), _t(tiles.tile_mask(x, TILE))
@@ -1004,7 +1008,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         unary = (op, fused[0], 0.1, update) if op else None
         keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                         device=DEVICE))
-        with launched_as(LaunchShape(strip=strip, block_tiles=4, chunk=16)):
+        with launched_as(LaunchShape(strip=strip, block_tiles=4, chunk=16, prefetch=form == "prefetch")):
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
                             gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
                             add=addend, lists=lists)

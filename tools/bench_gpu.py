@@ -611,7 +611,7 @@ BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' fo
 # otherwise it times the masked convs in two kernels only)
 LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] + [
     (shape, precision, False) for shape, precision in [
-    (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
+    (LaunchShape(prefetch=True), "fp32"), (LaunchShape(prefetch=True), "fp16"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
     (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"), (LaunchShape(stages=4), "fp32"),
     (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
@@ -631,7 +631,8 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     for shape, precision, lists in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
                    programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
-                   stages=shape.stages, precision=precision, pixel_lists="chosen" if lists is None else lists,
+                   stages=shape.stages, prefetch=shape.prefetch, precision=precision,
+                   pixel_lists="chosen" if lists is None else lists,
                    block_tiles=shape.block_tiles,
                    chunk=shape.chunk)
         try:
@@ -662,6 +663,8 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", 
                     ("2 stages", LaunchShape(stages=2), "fp32", True, False),
                     ("4 stages", LaunchShape(stages=4), "fp32", True, False),
                     ("2 warps", LaunchShape(num_warps=2), "fp32", True, False),
+                    ("prefetch", LaunchShape(prefetch=True), "fp32", True, False),
+                    ("prefetch, 2 warps", LaunchShape(prefetch=True, num_warps=2), "fp32", True, False),
                     ("fp16", LaunchShape(), "fp16", True, False),
                     ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True, False),
                     ("fp16, fp16 weights", LaunchShape(), "fp16", True, False),
@@ -702,7 +705,8 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
         diffs = []
         storage, dot = PRECISIONS[precision]
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
-                   stages=launch.stages, num_warps=launch.num_warps, sparsifier=gated, pixel_lists=listed)
+                   stages=launch.stages, num_warps=launch.num_warps, prefetch=launch.prefetch, sparsifier=gated,
+                   pixel_lists=listed)
         for activity, x in inputs.items():
             # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)
             ws = gemm_weights(w.half() if label.endswith("fp16 weights") else w)
@@ -1031,13 +1035,15 @@ PARTS = [
       "fusion_speedup", "speedup_vs_best_dense", "fused_worst_rel_l2", "unfused_worst_rel_l2"]),
     ("f", "launch_shapes", lambda fixtures, args: bench_launch_shapes(fixtures, args.quick, args.weights),
      "## (f) the layer kernels' launch shape and precision (zoo FireFlowNet, DVS128 flip, t_p 0.1)",
-     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "precision", "pixel_lists",
+     ["network", "strip", "num_warps", "programs_per_sm", "positions", "fetch", "stages", "prefetch", "precision",
+      "pixel_lists",
       "block_tiles", "chunk", "captured_step_ms",
       "kernel_ms_per_step", "kernels_per_step", "fused_layers", "listed_layers", "one_kernel_convs", "dense_convs",
       "skipped_fraction", "worst_rel_l2", "best_dense_ms", "speedup_vs_best_dense", "error"]),
     ("h", "layer_anatomy", lambda fixtures, args: bench_layer_anatomy(),
      "## (h) one fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier) by input activity",
-     ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "sparsifier", "pixel_lists"]
+     ["size", "variant", "precision", "fetch", "positions", "stages", "num_warps", "prefetch", "sparsifier",
+      "pixel_lists"]
      + [f"{a}_ms" for a in ANATOMY_ACTIVITY] + ["rel_diff"]),
     ("i", "elementwise", lambda fixtures, args: bench_elementwise(),
      "## (i) the elementwise kernels (32 channels, fp32) by launch shape, all tiles active and none",

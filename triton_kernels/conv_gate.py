@@ -33,12 +33,13 @@ import triton.language as tl
 
 from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, set_within,
                       tile_offsets, wait_for_previous)
-from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, update_flags
+from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, unary_increment_with, update_flags
 from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
                           _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
                           check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
                           persistent_registers, weight_strides)
-from .sparsify import GATES, SkipState, clear_strip, finish_scales, gate_and_store, held_passes, sparsify_scratch
+from .sparsify import (GATES, SkipState, clear_strip, finish_scales, gate_and_store, gate_state, gate_with, held_passes,
+                       sparsify_scratch)
 
 
 # The layer kernels' strip on a GPU: bench_gpu (f) on an H100 (the zoo FireFlowNet's step on DVS128 flip,
@@ -53,7 +54,10 @@ class LaunchShape:
     kernel tests take strips 1, 2 and 4), warps a program, programs per SM of the persistent grid, and the
     conv product's form: its positions' loop, fetch and pipeline stages (flat, window, 3: the fastest on
     an H100 at a 32-channel layer of 128 x 128, results/bench_gpu/h100_10bdcc8, h100_0c4a067; the masked
-    conv fetches the marked pixels). tools/bench_gpu.py (f) and (h) time others."""
+    conv fetches the marked pixels). `prefetch`: a busy strip reads its accumulator and gate state (residual,
+    rolling, stamps) before its product rather than after, so their latency hides under the product's (with
+    the 4-warp register cap Triton 3.6's ptxas spills 112-200 bytes a thread so; not yet timed on a card).
+    tools/bench_gpu.py (f) and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
@@ -62,6 +66,7 @@ class LaunchShape:
     stages: int = 3  # the product loop's pipeline depth (block_product's STAGES)
     block_tiles: int = 8  # with pixel lists (LayerLists): output tiles a program's block (at least a strip)
     chunk: int = 128  # with pixel lists: listed pixels a product takes
+    prefetch: bool = False  # a busy strip reads the epilogue's accumulator and gate state before its product
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
@@ -105,7 +110,7 @@ def _conv_gate_kernel(
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
     FETCH: tl.constexpr, STAGES: tl.constexpr, LISTED: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
-    PDL: tl.constexpr,
+    PREFETCH: tl.constexpr, PDL: tl.constexpr,
 ):
     wait_for_previous(PDL)
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns);
@@ -162,27 +167,11 @@ def _conv_gate_kernel(
             reached = (bits >> ((oy % TILE_H) * TILE_W + ox % TILE_W)) & 1
             product = tl.load(u_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None],
                               mask=(reached != 0)[:, None] & m_ok[None, :], other=0.0)
-        else:
-            product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
-            reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
-            if GROUPED:  # the input blocks that feed this output block
-                lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
-            else:
-                lo, hi = 0, CB - 1
-            for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
-                block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH,
-                                    DW, KH, KW, TILE_H, TILE_W, TRANSPOSED)
-                if tl.max(block, axis=0) != 0:
-                    reached = reached | block
-                    if not GROUPED:
-                        product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m,
-                                                m_ok, C, H, W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M,
-                                                WS_KH, WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
-                                                TRANSPOSED, PRECISION, POSITIONS, FETCH, STAGES, False)
-            if GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
-                product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H,
-                                          W, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH,
-                                          WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
+        else:  # (PREFETCH: the reach alone here, the product once the epilogue's reads are on their way)
+            reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C, H, W,
+                                           M, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH,
+                                           WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, STRIP,
+                                           TRANSPOSED, PRECISION, GROUPED, POSITIONS, FETCH, STAGES, not PREFETCH)
         if GATE and n != row:
             if row_sum != 0.0:  # (an idle program adds nothing: no same-address atomic)
                 tl.atomic_add(sumsq_ptr + row, row_sum)
@@ -196,6 +185,17 @@ def _conv_gate_kernel(
         if PRODUCT:
             busy += tl.max((moved != 0).to(tl.int32), axis=0)
         if busy > 0:
+            if PREFETCH and not LISTED:  # the epilogue's reads first, their latency under the product's
+                if UNARY >= 0:
+                    acc = tl.load(acc_ptr + offsets, mask=inside, other=0.0)
+                if GATE:
+                    residual, rolling, stamps, k = gate_state(n, offsets, inside, units, tw < OTW, residual_ptr,
+                                                              rolling_ptr, stamp_ptr, scale_ptr, threshold)
+                reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C,
+                                               H, W, M, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G,
+                                               WS_M, WS_KH, WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
+                                               BLOCK_C, STRIP, TRANSPOSED, PRECISION, GROUPED, POSITIONS, FETCH,
+                                               STAGES, True)
             # to the sparsifier's layout: (channels, tile row pixel, column of the strip)
             u = tl.permute(tl.reshape(product, (TILE_H, STRIP * TILE_W, BLOCK_C)), (2, 0, 1))
             on = tl.reshape(reached, (TILE_H, STRIP * TILE_W))[None, :, :] != 0
@@ -205,14 +205,20 @@ def _conv_gate_kernel(
                 u += tl.load(add_ptr + offsets, mask=inside & marked, other=0.0)
                 on = on | marked
                 v_mask = v_mask | added
-            if UNARY >= 0:
+            if UNARY >= 0 and PREFETCH and not LISTED:
+                v = unary_increment_with(u, acc, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
+            elif UNARY >= 0:
                 v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
             else:
                 v = tl.where(inside, u, 0.0)
             if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
                 tl.store(v_ptr + offsets, v, mask=inside)
                 tl.store(v_mask_ptr + units, v_mask, mask=tw < OTW)
-            if GATE:
+            if GATE and PREFETCH and not LISTED:
+                row_sum += gate_with(v, residual, rolling, stamps, k, offsets, inside, units, tw < OTW, residual_ptr,
+                                     rolling_ptr, stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H,
+                                     TILE_W, TILE_GATE)
+            elif GATE:
                 row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr,
                                           stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold,
                                           rolling_weight, TILE_H, TILE_W, TILE_GATE)
@@ -235,6 +241,38 @@ def _conv_gate_kernel(
                 clear_strip(v_ptr, offsets, inside, v_mask_ptr, units, tw < OTW, last_v_mask)
     if GATE and row_sum != 0.0:
         tl.atomic_add(sumsq_ptr + row, row_sum)
+
+
+@triton.jit
+def _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C, H, W, M, CB, ITH, ITW, CG, MG, SH,
+                SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
+                TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
+                K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, STRIP: tl.constexpr, TRANSPOSED: tl.constexpr,
+                PRECISION: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr, FETCH: tl.constexpr,
+                STAGES: tl.constexpr, COMPUTE: tl.constexpr):
+    """A strip's reached pixels (which of them x↑'s mask reaches) and, if COMPUTE, the conv's product there
+    (pixels, output channels); else zeros."""
+    product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
+    reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
+    if GROUPED:  # the input blocks that feed this output block
+        lo, hi = fed_by(ocb, M, CG, MG, CHANNELS)
+    else:
+        lo, hi = 0, CB - 1
+    for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
+        block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH,
+                            KW, TILE_H, TILE_W, TRANSPOSED)
+        if tl.max(block, axis=0) != 0:
+            reached = reached | block
+            if COMPUTE and not GROUPED:
+                product = block_product(product, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, pixel_inside, m, m_ok, C, H,
+                                        W, M, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, WS_C, WS_M, WS_KH, WS_KW, KH, KW,
+                                        TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, TRANSPOSED, PRECISION, POSITIONS,
+                                        FETCH, STAGES, False)
+    if COMPUTE and GROUPED and tl.max(reached, axis=0) != 0:  # each output's group channels (no tl.dot)
+        product = grouped_product(product, x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, C, H, W, CB,
+                                  ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW,
+                                  TILE_H, TILE_W, CHANNELS, TRANSPOSED, False)
+    return reached, product
 
 
 @triton.jit
@@ -422,7 +460,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
-        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, num_warps=LAUNCH.num_warps, maxnreg=registers,
+        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, PREFETCH=LAUNCH.prefetch and not listed, num_warps=LAUNCH.num_warps,
+        maxnreg=registers,
         **launch_options(x.device),
     )
     return out, mask

@@ -218,7 +218,13 @@ def _unary_increment_kernel(x_ptr, acc_ptr, y_ptr, mask_ptr, alpha, C, H, W, CB,
 @triton.jit
 def unary_increment_of(u, acc_ptr, offsets, on, alpha, OP: tl.constexpr, UPDATE: tl.constexpr):
     """f(acc + u↑) - f(acc) where `on`, else 0; acc += u↑ there if asked (also the fused kernels' rule)."""
-    acc = tl.load(acc_ptr + offsets, mask=on, other=0.0)
+    return unary_increment_with(u, tl.load(acc_ptr + offsets, mask=on, other=0.0), acc_ptr, offsets, on, alpha, OP,
+                                UPDATE)
+
+
+@triton.jit
+def unary_increment_with(u, acc, acc_ptr, offsets, on, alpha, OP: tl.constexpr, UPDATE: tl.constexpr):
+    """unary_increment_of with the accumulator read already (at least where `on`)."""
     if UPDATE:
         tl.store(acc_ptr + offsets, acc + u, mask=on)
     return tl.where(on, _apply(acc + u, OP, alpha) - _apply(acc, OP, alpha), 0.0)

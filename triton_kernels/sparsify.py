@@ -111,12 +111,31 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     rolling (brought up to date from its units' stamps, then stamped), the strip's mask words (`units`) and,
     for the tile gate, the RMS of each unit's new residual stored; returns the block's change of row n's sum
     of rolling squares beyond its decay."""
+    residual, rolling, stamps, k = gate_state(n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr,
+                                              stamp_ptr, scale_ptr, threshold)
+    return gate_with(x, residual, rolling, stamps, k, offsets, inside, units, units_ok, residual_ptr, rolling_ptr,
+                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+
+
+@triton.jit
+def gate_state(n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, scale_ptr, threshold):
+    """What the rule reads of a strip before it computes: its residual, rolling averages as stored, units'
+    stamps, and k (a fused layer may read them before its product, so that their latency hides under it)."""
     residual = tl.load(residual_ptr + offsets, mask=inside, other=0.0)
-    age = step - tl.load(stamp_ptr + units, mask=units_ok, other=0)  # steps since the unit's rolling was current
+    stamps = tl.load(stamp_ptr + units, mask=units_ok, other=0)
+    rolling = tl.load(rolling_ptr + offsets, mask=inside, other=0.0)
+    return residual, rolling, stamps, threshold * tl.load(scale_ptr + n)
+
+
+@triton.jit
+def gate_with(x, residual, rolling, stamps, k, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr,
+              step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
+              TILE_GATE: tl.constexpr):
+    """gate_and_store with the strip's gate_state read already."""
+    age = step - stamps  # steps since the unit's rolling was current
     decay = 1.0 - rolling_weight
     kept = tl.where(age == 0, 1.0, tl.exp2(tl.log2(decay) * age.to(tl.float32)))  # (1 - w)^age; w = 1 too
-    before = tl.load(rolling_ptr + offsets, mask=inside, other=0.0) * by_column(kept, TILE_W)
-    k = threshold * tl.load(scale_ptr + n)
+    before = rolling * by_column(kept, TILE_W)
     carried = residual + x
     if TILE_GATE:  # each unit's whole carried residual when its RMS (in fp64, as the spec) passes k, else held
         emitted = tl.where(by_column(unit_rms(carried, inside, TILE_W) > k.to(tl.float64), TILE_W), carried, 0.0)
