@@ -1465,7 +1465,8 @@ def test_masked_conv_equals_dense_conv_and_masks_are_sound(case):
 def test_masked_conv_gathers_tiles_right_in_every_form(groups, kernel, strides, dilations):
     """The masked conv's tile gather (the path under 30% of the output tiles) against the dense conv, with
     groups, depthwise, uneven kernels, strides and dilations, odd sizes and a batch of 2; uncomputed
-    tiles hold zeros."""
+    tiles hold zeros, and values where the mask marks no pixel (a kernel loads nothing there) count for
+    nothing."""
     rng = np.random.default_rng(groups)
     x = np.zeros((2, 12, 37, 29), np.float32)
     for n, y0, x0 in zip(rng.integers(0, 2, 4), rng.integers(0, 37, 4), rng.integers(0, 29, 4)):
@@ -1475,7 +1476,10 @@ def test_masked_conv_gathers_tiles_right_in_every_form(groups, kernel, strides, 
     w = rng.standard_normal((24, 12 // groups) + kernel).astype(np.float32)
     dense = numpy_ref.conv(node, x, w)
     spec = tiles.TileSpec(4, 4, 8)
-    y, out_mask, _ = masked_conv(node, x, w, dense.shape, spec, tiles.tile_mask(x, spec))
+    mask = tiles.tile_mask(x, spec)
+    marked = np.repeat(tiles.mask_pixels(mask, spec, 37, 29), spec.channels, axis=1)[:, :12]
+    stray = np.where(marked, x, rng.standard_normal(x.shape).astype(np.float32))  # (unmarked: not x↑'s)
+    y, out_mask, _ = masked_conv(node, stray, w, dense.shape, spec, mask)
     assert 0 < np.any(out_mask != 0, axis=1).mean() < 0.3  # (the gather, not the dense conv)
     np.testing.assert_allclose(y, dense, rtol=1e-5, atol=1e-5)
 

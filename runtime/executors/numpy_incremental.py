@@ -23,7 +23,6 @@ import functools
 import time
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from .. import tiles
 from ..errors import EvconvError
@@ -32,7 +31,6 @@ from ..planner import Plan
 from ..rules import Kind, MaskRule
 from . import numpy_ref
 from .base import IncrementalExecutor, LayerStats
-from .numpy_ref import _pad_spatial, _windows
 
 STREAM_STATISTICS = ("rolling_input", "scale")  # what a refresh keeps: they describe the stream, not a step
 
@@ -161,21 +159,25 @@ def _tile_area(active: np.ndarray, spec: tiles.TileSpec, height: int, width: int
     return np.repeat(np.repeat(active, spec.height, axis=-2), spec.width, axis=-1)[..., :height, :width]
 
 
-def _tile_columns(x: np.ndarray, kernel, attrs, spec: tiles.TileSpec, at, grid, groups: int) -> np.ndarray:
+def _tile_columns(x: np.ndarray, marked: np.ndarray, kernel, attrs, spec: tiles.TileSpec, at,
+                  groups: int) -> np.ndarray:
     """The im2col rows of every pixel of the output tiles at (batch, tile row, tile column) indices `at`:
-    (tiles x tile pixels row-major, groups, kernel positions x the group's channels). Each tile's input patch
-    is gathered whole, channels last, and each kernel position's pixels copied out as runs of channels: 0.7 ms
-    for 84 tiles of 32 channels with the product, against 1.8 with the patches channels first and 2.1 for the
-    gather alone of the pixel-at-a-time form before (156 tiles' pixels; the executor's masked convs on
-    FireFlowNet took 15-25% less time in all)."""
+    (tiles x tile pixels row-major, groups, kernel positions x the group's channels), of x where `marked`
+    ((N, CB, H, W), each channel block's marked pixels) marks it, else 0 (padding too). Each tile's input
+    patch is gathered whole, channels last, straight from x (no padded or masked copy of the whole tensor),
+    and each kernel position's pixels copied out as runs of channels: 0.7 ms for 84 tiles of 32 channels with
+    the product, against 1.8 with the patches channels first and 2.1 for the gather alone of the
+    pixel-at-a-time form before (156 tiles' pixels; the executor's masked convs on FireFlowNet took 15-25%
+    less time in all)."""
     (sh, sw), (dh, dw) = attrs["strides"], attrs["dilations"]
     patch = ((spec.height - 1) * sh + dh * (kernel[0] - 1) + 1, (spec.width - 1) * sw + dw * (kernel[1] - 1) + 1)
-    (top, left, bottom, right), (h, w) = attrs["pads"], x.shape[2:]
-    short = [max(0, (tiles_ - 1) * size * stride + extent - have) for tiles_, size, stride, extent, have in
-             zip(grid, (spec.height, spec.width), (sh, sw), patch, (top + h + bottom, left + w + right))]
-    padded = _pad_spatial(x, (top, left, bottom + short[0], right + short[1]))  # (+ the last tiles' pixels past the output)
-    patches = sliding_window_view(padded, patch, axis=(2, 3))[:, :, :: spec.height * sh, :: spec.width * sw]
-    last = np.ascontiguousarray(patches[at[0], :, at[1], at[2]].transpose(0, 2, 3, 1))  # (tiles, patch, channels)
+    (top, left, _, _), (h, w) = attrs["pads"], x.shape[2:]
+    rows = at[1][:, None] * (spec.height * sh) - top + np.arange(patch[0])  # (tiles, patch rows) in x, may lie outside
+    cols = at[2][:, None] * (spec.width * sw) - left + np.arange(patch[1])
+    image, r, c = at[0][:, None, None], np.clip(rows, 0, h - 1)[:, :, None], np.clip(cols, 0, w - 1)[:, None, :]
+    last = x[image, :, r, c]  # (tiles, patch rows, patch columns, channels)
+    kept = marked[image, :, r, c] & (((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :])[..., None]
+    last *= np.repeat(kept, spec.channels, axis=-1)[..., :x.shape[1]]  # (padding and unmarked pixels: 0)
     positions = np.stack([last[:, ky * dh:ky * dh + (spec.height - 1) * sh + 1:sh, kx * dw:kx * dw + (spec.width - 1) * sw + 1:sw]
                           for ky in range(kernel[0]) for kx in range(kernel[1])], axis=3)
     rows = positions.reshape(len(at[0]) * spec.height * spec.width, kernel[0] * kernel[1], groups, -1)
@@ -218,18 +220,17 @@ def masked_conv(node: Node, x: np.ndarray, w: np.ndarray, out_shape, spec: tiles
     m, cg, kh, kw = w.shape
     g, ho, wo = a["group"], out_shape[2], out_shape[3]
     marked = tiles.mask_pixels(in_mask, spec, h, wd)
-    x = _marked_only(x, marked, spec)
     rf = tiles.reach(marked, (kh, kw), a["strides"], a["pads"], a["dilations"],
                      (ho, wo))  # (N, CB, Ho, Wo): the block has a marked pixel in the window
     out_mask = _conv_output_mask(rf, spec, out_shape, g, c)
     out_tiles = np.any(out_mask != 0, axis=1)
     if out_tiles.mean() >= 0.3:  # the dense conv, faster here than the gather: an unreached window sums to 0
-        y = numpy_ref.conv(node, x, w)
+        y = numpy_ref.conv(node, _marked_only(x, marked, spec), w)
     else:
         at, (_, th, tw) = np.nonzero(out_tiles), out_tiles.shape
         y = np.zeros((n, m, th * spec.height, tw * spec.width), np.float32)
         if len(at[0]):
-            cols = _tile_columns(x, (kh, kw), a, spec, at, (th, tw), g)
+            cols = _tile_columns(x, marked, (kh, kw), a, spec, at, g)
             wmat = w.reshape(g, m // g, cg, kh * kw).transpose(0, 3, 2, 1).reshape(g, kh * kw * cg, m // g)
             products = np.matmul(cols.transpose(1, 0, 2), wmat).transpose(1, 0, 2).reshape(-1, spec.height, spec.width, m)
             y.reshape(n, m, th, spec.height, tw, spec.width)[at[0], :, at[1], :, at[2], :] = products.transpose(0, 3, 1, 2)
