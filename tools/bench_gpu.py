@@ -33,8 +33,9 @@
 (j) the sparsifier (every tile active) against probes of its memory traffic in its launch: flat or tiled
     offsets, its mask word read first, its atomic a program (the row's sum); and that traffic in other block shapes.
 Each part's kernels launch with programmatic dependent launch on a Hopper card unless --dependent-launch
-off (both: each part twice, its rows marked). Every time is the median of CUDA-graph replays timed by CUDA events (triton.testing.do_bench_cudagraph; the
-incremental FireNet step, itself a graph replay, by triton.testing.do_bench)
+off (both: each part twice, its rows marked). Every time is the median of CUDA-graph replays timed by CUDA
+events (triton.testing.do_bench_cudagraph; the incremental FireNet step, itself a graph replay, by
+triton.testing.do_bench)
 unless it says otherwise. Writes bench_gpu.md and bench_gpu.json into --out; prints the tables.
 """
 from __future__ import annotations
@@ -611,7 +612,8 @@ BEFORE = LaunchShape(positions="loop", fetch="marked")  # (the layer kernels' fo
 # otherwise it times the masked convs in two kernels only)
 LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] + [
     (shape, precision, False) for shape, precision in [
-    (LaunchShape(prefetch=True), "fp32"), (LaunchShape(prefetch=True), "fp16"), (LaunchShape(strip=2), "fp32"), (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
+    (LaunchShape(prefetch=True), "fp32"), (LaunchShape(prefetch=True), "fp16"), (LaunchShape(strip=2), "fp32"),
+    (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
     (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"), (LaunchShape(stages=4), "fp32"),
     (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),

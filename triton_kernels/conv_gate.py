@@ -185,7 +185,7 @@ def _conv_gate_kernel(
         if PRODUCT:
             busy += tl.max((moved != 0).to(tl.int32), axis=0)
         if busy > 0:
-            if PREFETCH and not LISTED:  # the epilogue's reads first, their latency under the product's
+            if PREFETCH:  # the epilogue's reads first, their latency under the product's (strips only)
                 if UNARY >= 0:
                     acc = tl.load(acc_ptr + offsets, mask=inside, other=0.0)
                 if GATE:
@@ -205,7 +205,7 @@ def _conv_gate_kernel(
                 u += tl.load(add_ptr + offsets, mask=inside & marked, other=0.0)
                 on = on | marked
                 v_mask = v_mask | added
-            if UNARY >= 0 and PREFETCH and not LISTED:
+            if UNARY >= 0 and PREFETCH:
                 v = unary_increment_with(u, acc, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
             elif UNARY >= 0:
                 v = unary_increment_of(u, acc_ptr, offsets, inside & on, alpha, UNARY, UPDATE_ACC)
@@ -214,7 +214,7 @@ def _conv_gate_kernel(
             if STORE_V:  # the unary's increment and mask, as its own kernel would give them to its other readers
                 tl.store(v_ptr + offsets, v, mask=inside)
                 tl.store(v_mask_ptr + units, v_mask, mask=tw < OTW)
-            if GATE and PREFETCH and not LISTED:
+            if GATE and PREFETCH:
                 row_sum += gate_with(v, residual, rolling, stamps, k, offsets, inside, units, tw < OTW, residual_ptr,
                                      rolling_ptr, stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H,
                                      TILE_W, TILE_GATE)

@@ -164,11 +164,10 @@ def _tile_columns(x: np.ndarray, marked: np.ndarray, kernel, attrs, spec: tiles.
     """The im2col rows of every pixel of the output tiles at (batch, tile row, tile column) indices `at`:
     (tiles x tile pixels row-major, groups, kernel positions x the group's channels), of x where `marked`
     ((N, CB, H, W), each channel block's marked pixels) marks it, else 0 (padding too). Each tile's input
-    patch is gathered whole, channels last, straight from x (no padded or masked copy of the whole tensor),
-    and each kernel position's pixels copied out as runs of channels: 0.7 ms for 84 tiles of 32 channels with
-    the product, against 1.8 with the patches channels first and 2.1 for the gather alone of the
-    pixel-at-a-time form before (156 tiles' pixels; the executor's masked convs on FireFlowNet took 15-25%
-    less time in all)."""
+    patch is gathered whole, channels last, and each kernel position's pixels copied out as runs of channels
+    (from a padded, masked copy of x: 0.7 ms for 84 tiles of 32 channels with the product, against 1.8 with
+    the patches channels first). Straight from x, with no such copies of the whole tensor (~1.6 ms a call at
+    32 x 128 x 128), FireFlowNet's step on flip took 55-64 -> 25-45 ms in `evconv run`."""
     (sh, sw), (dh, dw) = attrs["strides"], attrs["dilations"]
     patch = ((spec.height - 1) * sh + dh * (kernel[0] - 1) + 1, (spec.width - 1) * sw + dw * (kernel[1] - 1) + 1)
     (top, left, _, _), (h, w) = attrs["pads"], x.shape[2:]
@@ -176,7 +175,8 @@ def _tile_columns(x: np.ndarray, marked: np.ndarray, kernel, attrs, spec: tiles.
     cols = at[2][:, None] * (spec.width * sw) - left + np.arange(patch[1])
     image, r, c = at[0][:, None, None], np.clip(rows, 0, h - 1)[:, :, None], np.clip(cols, 0, w - 1)[:, None, :]
     last = x[image, :, r, c]  # (tiles, patch rows, patch columns, channels)
-    kept = marked[image, :, r, c] & (((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :])[..., None]
+    in_x = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+    kept = marked[image, :, r, c] & in_x[..., None]
     last *= np.repeat(kept, spec.channels, axis=-1)[..., :x.shape[1]]  # (padding and unmarked pixels: 0)
     positions = np.stack([last[:, ky * dh:ky * dh + (spec.height - 1) * sh + 1:sh, kx * dw:kx * dw + (spec.width - 1) * sw + 1:sw]
                           for ky in range(kernel[0]) for kx in range(kernel[1])], axis=3)
