@@ -19,7 +19,7 @@
 # stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
-# GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel, one tile active and none; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
+# GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel (one tile active, and one in every third tile row and column), its SASS lines by stall samples; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
 # network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
 # rewritten after each stage), the tables' tails are printed last. COMMIT is a label, passed as a literal; versions.txt's
@@ -90,11 +90,12 @@ for dtype, precision in ((torch.float32, "ieee"), (torch.float32, "tf32x3"), (to
         kernel._init_handles()
         print(f"{str(dtype):14s} {precision:7s} {name:22s} registers {kernel.n_regs:4d} spills {kernel.n_spills:5d}", flush=True)
 PY
-stage ncu "${NCU_S:-0}" ncu --clock-control none --cache-control none --kernel-name _conv_gate_kernel --launch-skip 6 \
-  --launch-count 2 --section LaunchStats --section Occupancy --section WarpStateStats --section SchedulerStats \
-  --section MemoryWorkloadAnalysis --section SourceCounters --import-source yes python - <<'PY'
-"""The fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128x128, fp32, as bench (h) runs it) under
-Nsight Compute: launches alternate one active tile (the middle one) and none; the 7th and 8th are profiled."""
+if [ "${NCU_S:-0}" -gt 0 ]; then  # Nsight Compute on the fused layer kernel, a launch of each activity pattern
+  cat > /tmp/ncu_layer.py <<'PY'
+"""The fused layer kernel (32 -> 32 3x3, ReLU, the next sparsifier; 128x128, fp32, as bench (h) runs it):
+launches alternate the pattern of argv[1] (one: the middle tile; spread: every third tile row and column, so
+each busy strip's reach is its own and most SMs hold one) and no activity; the 5th launch is profiled."""
+import sys
 import torch
 from evconv import tiles
 from evconv.triton_kernels.conv_gate import conv_gate
@@ -103,19 +104,52 @@ from evconv.triton_kernels.reference import tile_mask
 from evconv.triton_kernels.sparsify import SkipState, sparsify_scratch
 tile, shape, cuda = tiles.TileSpec(), (1, 32, 128, 128), dict(device="cuda")
 attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
-one = torch.zeros(shape, **cuda)
-one[..., 64:68, 64:68] = torch.randn(32, 4, 4, **cuda)
+active = torch.zeros(shape, **cuda)
+for y, x in [(64, 64)] if sys.argv[1] == "one" else [(y, x) for y in range(4, 128, 12) for x in range(4, 128, 12)]:
+    active[..., y:y + 4, x:x + 4] = torch.randn(32, 4, 4, **cuda)
 w = gemm_weights(torch.randn(32, 32, 3, 3, **cuda) * 0.1)
 acc, residual, rolling = (torch.zeros(shape, **cuda) for _ in range(3))
 out, skip, scratch = torch.zeros(shape, **cuda), SkipState.zeros(tile.grid(shape), "cuda"), sparsify_scratch("cuda", 1)
 mask, scale = torch.zeros(tile.grid(shape), dtype=torch.int32, **cuda), torch.ones(1, **cuda)
-for i in range(10):
-    x = one if i % 2 == 0 else torch.zeros_like(one)
+for i in range(8):
+    x = active if i % 2 == 0 else torch.zeros_like(active)
     conv_gate(x, w, tile_mask(x, tile), shape, attrs, tile, residual, rolling, scale, 0.1, 0.02, ("Relu", acc, 0.0, True),
               precision="tf32x3", out=out, mask=mask, scratch=scratch, skip=skip, finish=False)
 torch.cuda.synchronize()
-print("ran", i + 1, "layer kernels")
+print(sys.argv[1], int(tile_mask(active, tile).ne(0).sum()), "active mask words;", i + 1, "layer kernels")
 PY
+  cat > /tmp/ncu_sass.py <<'PY'
+"""The SASS lines with the most warp-stall samples (to 90% of them) and the samples by stall reason."""
+import csv, sys
+rows = [r for r in csv.DictReader(open(sys.argv[1])) if r.get("Address")]
+key = next(k for k in rows[0] if k.startswith("Warp Stall Sampling (All"))
+count = lambda r: float(r[key].replace(",", "") or 0)
+total, seen = sum(map(count, rows)) or 1, 0.0
+print(f"{len(rows)} SASS lines, {total:.0f} samples; the lines to 90% of them:")
+for r in sorted(rows, key=count, reverse=True):
+    if seen >= 0.9 * total:
+        break
+    seen += count(r)
+    print(f"{count(r) / total:6.1%} {r['Address']:>6s}  {r['Source'][:110]}")
+raw = list(csv.reader(open(sys.argv[2])))
+number = lambda v: float(v.replace(",", "")) if v.replace(",", "").replace(".", "", 1).isdigit() else 0.0
+stalls = [(number(v), n) for n, v in zip(raw[0], raw[-1]) if "pcsamp_warps_issue_stalled" in n and number(v) > 0]
+for value, name in sorted(stalls, reverse=True)[:16]:
+    print(f"{name:70s} {value:.0f}")
+PY
+  for pattern in one spread; do
+    stage ncu_$pattern "$NCU_S" ncu --clock-control none --cache-control none --kernel-name _conv_gate_kernel \
+      --launch-skip 4 --launch-count 1 --warp-sampling-interval 0 --section SpeedOfLight --section LaunchStats \
+      --section Occupancy --section WarpStateStats --section SchedulerStats --section SourceCounters \
+      --import-source yes -f -o /tmp/ncu_$pattern python /tmp/ncu_layer.py $pattern
+    ncu -i /tmp/ncu_$pattern.ncu-rep --print-details all >> "$R/ncu_$pattern.txt" 2>&1
+    ncu -i /tmp/ncu_$pattern.ncu-rep --page source --csv --print-source sass > /tmp/ncu_$pattern.csv 2>&1
+    ncu -i /tmp/ncu_$pattern.ncu-rep --page raw --csv > /tmp/ncu_${pattern}_raw.csv 2>&1
+    python /tmp/ncu_sass.py /tmp/ncu_$pattern.csv /tmp/ncu_${pattern}_raw.csv >> "$R/ncu_$pattern.txt" 2>&1 \
+      || head -c 1500 /tmp/ncu_$pattern.csv >> "$R/ncu_$pattern.txt"
+    gzip -c /tmp/ncu_$pattern.csv > "$R/ncu_${pattern}_sass.csv.gz"
+  done
+fi
 [ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 [ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
@@ -149,7 +183,7 @@ stage profile "$PROF_S" $EV profile "$PM" --events "$FX/events/dvs128_lifetime/$
   --encoding "$PE" --steps 60 --device cuda ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD} \
   ${PROFILE_PRECISION:+--precision $PROFILE_PRECISION}
 stage demo "$DEMO_S" $EV demo
-for f in regs.txt ncu.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
+for f in regs.txt ncu_one.txt ncu_spread.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
     demo.txt; do
   [ -f "$R/$f" ] && { echo "--- $f"; tail -c 2500 "$R/$f"; }
 done
