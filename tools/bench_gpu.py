@@ -667,6 +667,10 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", 
                     ("2 warps", LaunchShape(num_warps=2), "fp32", True, False),
                     ("prefetch", LaunchShape(prefetch=True), "fp32", True, False),
                     ("prefetch, 2 warps", LaunchShape(prefetch=True, num_warps=2), "fp32", True, False),
+                    ("1 stage", LaunchShape(stages=1), "fp32", True, False),
+                    ("unrolled", LaunchShape(positions="unrolled"), "fp32", True, False),
+                    ("K steps of 32", LaunchShape(k_step=32), "fp32", True, False),
+                    ("tf32 (one pass)", LaunchShape(), "tf32", True, False),
                     ("fp16", LaunchShape(), "fp16", True, False),
                     ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True, False),
                     ("fp16, fp16 weights", LaunchShape(), "fp16", True, False),
@@ -707,7 +711,7 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
         diffs = []
         storage, dot = PRECISIONS[precision]
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
-                   stages=launch.stages, num_warps=launch.num_warps, prefetch=launch.prefetch, sparsifier=gated,
+                   stages=launch.stages, num_warps=launch.num_warps, prefetch=launch.prefetch, k_step=launch.k_step, sparsifier=gated,
                    pixel_lists=listed)
         for activity, x in inputs.items():
             # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)

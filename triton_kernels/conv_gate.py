@@ -67,9 +67,12 @@ class LaunchShape:
     block_tiles: int = 8  # with pixel lists (LayerLists): output tiles a program's block (at least a strip)
     chunk: int = 128  # with pixel lists: listed pixels a product takes
     prefetch: bool = False  # a busy strip reads the epilogue's accumulator and gate state before its product
+    k_step: int | None = None  # the K of each float32 tl.dot (None: FP32_K_STEPS')
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
+        if self.k_step is not None and (self.k_step < 16 or self.k_step & (self.k_step - 1)):
+            raise KernelInputError(f"LaunchShape: k_step {self.k_step} (a power of two, 16 or more, or None)")
         if self.chunk < 16 or self.chunk & (self.chunk - 1) or self.block_tiles < 1:
             raise KernelInputError(f"LaunchShape: chunk {self.chunk} (a power of two, 16 or more) and block_tiles "
                                    f"{self.block_tiles} (1 or more)")
@@ -453,7 +456,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
-        **dot_widths(tile.channels, c, x.dtype, precision),
+        **dot_widths(tile.channels, c, x.dtype, precision, LAUNCH.k_step),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,

@@ -149,9 +149,29 @@ def block_product(acc, x_ptr, w_ptr, in_mask_ptr, n, cb, oy, ox, inside, m, m_ok
             wv = tl.load(w_ptr + w_off, mask=c_ok[:, None] & m_ok[None, :], other=0.0)
             if xv.dtype != tl.float32 and wv.dtype == tl.float32:
                 acc += _split_dot(xv, wv)
+            elif PRECISION == "tf32x3":
+                acc = _three_pass_dot(xv, wv, acc)
             else:
                 acc += tl.dot(xv, wv, input_precision=PRECISION)  # fp16 storage: fp32 sums
     return acc
+
+
+@triton.jit
+def _tf32_head(v):
+    """v rounded to TF32 (to nearest, its top 10 mantissa bits; the tail v - head is exact in float32)."""
+    return ((v.to(tl.uint32, bitcast=True) + 0x1000) & 0xFFFFE000).to(tl.float32, bitcast=True)
+
+
+@triton.jit
+def _three_pass_dot(xv, wv, acc):
+    """acc + xv @ wv (float32) in three TF32 products, heads and tails (the tails' product dropped: about
+    float32's accuracy), the small ones first. Triton's tf32x3 rounds its heads to nearest and guards
+    infinities (an infinite operand's tail is NaN here; the session refuses non-finite inputs), which took
+    ~60 of the product step's 177 instructions on sm_90 (Triton 3.6, a 32 -> 32 layer kernel)."""
+    xh, wh = _tf32_head(xv), _tf32_head(wv)
+    acc = tl.dot(xv - xh, wh, acc, input_precision="tf32")
+    acc = tl.dot(xh, wv - wh, acc, input_precision="tf32")
+    return tl.dot(xh, wh, acc, input_precision="tf32")
 
 
 @triton.jit
@@ -472,11 +492,12 @@ def _reach_conv_kernel(
 FP32_K_STEPS = {"ieee": 16, "tf32x3": 16}
 
 
-def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str) -> dict:
+def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str, k_step: int | None = None) -> dict:
     """BLOCK_K, a channel block's width in the product (padded to a power of two; tensor cores take K >= 16),
-    and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32."""
+    and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32 (k_step: that
+    float32 step instead)."""
     width = max(16, triton.next_power_of_2(min(channels, c)))
-    step = FP32_K_STEPS.get(precision, width) if dtype == torch.float32 else width
+    step = (k_step or FP32_K_STEPS.get(precision, width)) if dtype == torch.float32 else width
     return dict(BLOCK_K=width, K_STEP=min(width, step))
 
 
