@@ -405,13 +405,15 @@ def test_pixel_lists_take_tiles_of_up_to_32_pixels():
 @pytest.mark.parametrize("channels, activity", [(21, "random"), (40, "all"), (40, "one")])
 def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity, precision):
     """With 32-channel blocks (the executor's), a float32 conv sums each block in tl.dots of FP32_K_STEPS'
-    channels (the whole block spills on sm_90): 21 inputs (the last step part-filled), 40 (a full block in
-    steps, then a block of eight); both conv kernels against the torch reference. (The interpreter
-    computes every precision in fp32: on a GPU the same tolerance checks tf32x3.)"""
-    from evconv.triton_kernels.conv_gate import conv_unary
+    channels in the masked conv (the whole block spills on sm_90) and LAYER_K_STEPS' in the layer kernel (the
+    whole block in tf32x3), or a LaunchShape's k_step: 21 inputs (the last step part-filled), 40 (a full
+    block, then a block of eight); both conv kernels against the torch reference. (The interpreter computes
+    every precision in fp32: on a GPU the same tolerance checks tf32x3's three TF32 products.)"""
+    from evconv.triton_kernels.conv_gate import LAYER_K_STEPS, LaunchShape, conv_unary, launched_as
     from evconv.triton_kernels.masked_conv import FP32_K_STEPS, dot_widths
     tile = tiles.TileSpec()
     assert dot_widths(tile.channels, channels, torch.float32, precision)["K_STEP"] == FP32_K_STEPS[precision] < 32
+    assert LAYER_K_STEPS == FP32_K_STEPS | {"tf32x3": 32}
     rng = np.random.default_rng(channels)
     shape, out_shape = (1, channels, 6, 9), (1, 9, 6, 9)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
@@ -419,11 +421,15 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     in_mask = _t(tiles.tile_mask(x, tile))
     want = reference.masked_conv(_t(x), w, in_mask, out_shape, attrs, tile)[0]
-    y = masked_conv(_t(x), w, in_mask, out_shape, attrs, tile, precision=precision)[0]
-    fused = conv_unary(_t(x), w, in_mask, out_shape, attrs, tile, None, precision=precision,
-                       total=torch.zeros(out_shape, device=DEVICE))[0]
-    for got in (y, fused):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    got = [masked_conv(_t(x), w, in_mask, out_shape, attrs, tile, precision=precision)[0]]
+    for k_step in (None, 16, 32):
+        with launched_as(LaunchShape(k_step=k_step)):
+            got.append(conv_unary(_t(x), w, in_mask, out_shape, attrs, tile, None, precision=precision,
+                                  total=torch.zeros(out_shape, device=DEVICE))[0])
+    for y in got:
+        torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(KernelInputError, match="k_step 24"):
+        LaunchShape(k_step=24)
 
 
 @pytest.mark.parametrize("positions, fetch", [("loop", "marked"), ("unrolled", "marked"), ("flat", "marked"),

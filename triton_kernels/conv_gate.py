@@ -34,10 +34,10 @@ import triton.language as tl
 from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, set_within,
                       tile_offsets, wait_for_previous)
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, unary_increment_with, update_flags
-from .masked_conv import (PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles, _blocks_reach, _conv_unit,
-                          _geometry, _groups, _list_pixels, _listed_pixels, _programs, block_product, block_reach,
-                          check_product, check_weights, dot_widths, fed_by, gemm_weights, grouped_product,
-                          persistent_registers, weight_strides)
+from .masked_conv import (FP32_K_STEPS, PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles,
+                          _blocks_reach, _conv_unit, _geometry, _groups, _list_pixels, _listed_pixels, _programs,
+                          block_product, block_reach, check_product, check_weights, dot_widths, fed_by, gemm_weights,
+                          grouped_product, persistent_registers, weight_strides)
 from .sparsify import (GATES, SkipState, clear_strip, finish_scales, gate_and_store, gate_state, gate_with, held_passes,
                        sparsify_scratch)
 
@@ -67,7 +67,7 @@ class LaunchShape:
     block_tiles: int = 8  # with pixel lists (LayerLists): output tiles a program's block (at least a strip)
     chunk: int = 128  # with pixel lists: listed pixels a product takes
     prefetch: bool = False  # a busy strip reads the epilogue's accumulator and gate state before its product
-    k_step: int | None = None  # the K of each float32 tl.dot (None: FP32_K_STEPS')
+    k_step: int | None = None  # the K of each float32 tl.dot (None: LAYER_K_STEPS')
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
@@ -82,6 +82,10 @@ class LaunchShape:
 
 
 LAUNCH = LaunchShape()
+# The layer kernels' K steps in float32: a tf32x3 product over a whole 32-channel block (9 steps a 3x3 conv,
+# not 18) holds 123 registers, no spill (ptxas, sm_90, Triton 3.6), and took bench (h)'s one busy tile 11.7 ->
+# 10.8 us at 128x128 on an H100 (results/bench_gpu/h100_33cebce); the masked conv kernels spill at 32.
+LAYER_K_STEPS = FP32_K_STEPS | {"tf32x3": 32}
 
 
 def launched_as(shape: LaunchShape):
@@ -446,6 +450,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
         registers = persistent_registers(LAUNCH.programs_per_sm, LAUNCH.num_warps)
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
+    k_steps = {precision: LAUNCH.k_step} if LAUNCH.k_step else LAYER_K_STEPS
     _conv_gate_kernel[(programs, ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
@@ -456,7 +461,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         *_geometry(attrs, kernel), *weight_strides(w, transposed, cg, mg), threshold, rolling_weight,
         float(alpha),
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
-        **dot_widths(tile.channels, c, x.dtype, precision, LAUNCH.k_step),
+        **dot_widths(tile.channels, c, x.dtype, precision, k_steps),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
         STRIP=strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,

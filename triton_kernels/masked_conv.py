@@ -486,18 +486,17 @@ def _reach_conv_kernel(
 
 
 # The K of each tl.dot over a float32 channel block in these precisions: a whole 32-channel block spilled
-# registers on sm_90 (ptxas, a 32 -> 32 layer: exact FMAs 616 bytes a thread in the fused layer kernel,
-# tf32x3 112); 16 is the least K that Triton 3.6 (the lent GPUs') takes. TF32 takes its whole block: in
-# steps it spilled 150-600 bytes.
+# registers on sm_90 (ptxas, a 32 -> 32 layer: exact FMAs 616 bytes a thread in the fused layer kernel; tf32x3
+# 48 and 164 in the masked conv's two forms, none in the layer kernel: conv_gate's LAYER_K_STEPS); 16 is the
+# least K that Triton 3.6 (the lent GPUs') takes. TF32 takes its whole block: in steps it spilled 150-600 bytes.
 FP32_K_STEPS = {"ieee": 16, "tf32x3": 16}
 
 
-def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str, k_step: int | None = None) -> dict:
+def dot_widths(channels: int, c: int, dtype: torch.dtype, precision: str, steps: dict = FP32_K_STEPS) -> dict:
     """BLOCK_K, a channel block's width in the product (padded to a power of two; tensor cores take K >= 16),
-    and K_STEP, the K of each tl.dot over it: the whole block, or FP32_K_STEPS' in float32 (k_step: that
-    float32 step instead)."""
+    and K_STEP, the K of each tl.dot over it: the whole block, or steps' in float32."""
     width = max(16, triton.next_power_of_2(min(channels, c)))
-    step = (k_step or FP32_K_STEPS.get(precision, width)) if dtype == torch.float32 else width
+    step = steps.get(precision, width) if dtype == torch.float32 else width
     return dict(BLOCK_K=width, K_STEP=min(width, step))
 
 
@@ -716,7 +715,7 @@ def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=max(16, min(64, triton.next_power_of_2(m))),
         TRANSPOSED=transposed, PRECISION=precision, STRIP=b.strip, BLOCK_S=block_s, POSITIONS=positions,
         FETCH=fetch, STAGES=stages, NHWC=nhwc, num_warps=warps,
-        **launch_options(x.device),
+        maxnreg=persistent_registers(PROGRAMS_PER_SM, warps), **launch_options(x.device),
     )
 
 
