@@ -3,6 +3,8 @@ without one: the interpreter that runs the kernel tests accepts code the compile
 not constexpr, integer ops it cannot lower), so CI compiles them too. Run without TRITON_INTERPRET:
 
     python tests/compile_kernels.py      # prints one line per failing variant; exit 1 if any failed
+    python tests/compile_kernels.py --loops   # the conv kernels' product loops in SASS, nothing checked
+
 
 A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
 launchers' own checks and argument binding run unchanged on CPU tensors, launched as on a Hopper card
@@ -383,12 +385,58 @@ def main(workers: int = 2) -> int:
     problems = []
     for precision in ("ieee", "tf32x3"):  # exact FMAs, and the executor's fp32
         compiled = compiled_layer_kernels(precision)
-        problems += [f"{precision}: {problem}" for problem in coalescing_problems(compiled) + spill_problems(compiled)]
+        problems += [f"{precision}: {problem}" for problem in coalescing_problems(compiled) + spill_problems(compiled)
+                     + (loop_problems(compiled) if precision == "tf32x3" else [])]
     problems += elementwise_vector_problems()
     print("\n".join(problems) or "the conv kernels load x along the pixels and w along the output channels, "
           f"and spill at most {SPILL_BYTES} bytes a thread (the persistent ones in "
-          f"{PROGRAMS_PER_SM} programs an SM); the elementwise kernels move 16-byte vectors along rows")
+          f"{PROGRAMS_PER_SM} programs an SM), the layer kernel's tf32x3 product loop at most {LOOP_INSTRUCTIONS} "
+          "instructions a tensor-core one; the elementwise kernels move 16-byte vectors along rows")
     return 1 if failed or problems else 0
+
+
+TENSOR_CORE = re.compile(r"\bHG?MMA\b")
+
+
+def product_loops(kernel) -> list[tuple[int, int]]:
+    """(SASS instructions, tensor-core instructions) of each loop of a compiled kernel that holds tensor-core
+    instructions and no such loop inside it (the products' loops: a busy strip runs their instructions in
+    turn, so their count bounds its time as much as its loads' latency: 177 a step of a 32 -> 32 layer with
+    Triton's tf32x3, results/bench_gpu/h100_a3f8f5c)."""
+    with tempfile.NamedTemporaryFile(suffix=".cubin") as cubin:
+        cubin.write(kernel.asm["cubin"])
+        cubin.flush()
+        sass = subprocess.run([os.path.join(os.path.dirname(get_ptxas(TARGET.arch).path), "nvdisasm"), "-c",
+                               cubin.name], capture_output=True, text=True, check=True).stdout
+    code, labels = [], {}
+    for line in sass.splitlines():  # a label names the instruction after it
+        label = re.match(r"\s*\.(L_x_\d+):", line)
+        if label:
+            labels[label.group(1)] = len(code)
+        elif re.search(r"/\*[0-9a-f]{4,}\*/\s+[^;]*;", line):
+            code.append(line)
+    loops = []
+    for end, line in enumerate(code):
+        target = re.search(r"BRA[^`]*`\(\.(L_x_\d+)\)", line)
+        start = labels.get(target.group(1), end + 1) if target else end + 1
+        if start <= end and any(TENSOR_CORE.search(op) for op in code[start:end + 1]):
+            loops.append((start, end))
+    innermost = [(a, b) for a, b in loops if not any(a <= c and d <= b and (c, d) != (a, b) for c, d in loops)]
+    return [(b - a + 1, sum(bool(TENSOR_CORE.search(op)) for op in code[a:b + 1])) for a, b in innermost]
+
+
+LOOP_INSTRUCTIONS = 20  # a tensor-core instruction's share of the layer kernel's tf32x3 product loop: Triton's
+                        # tf32x3 in steps of K 16 took 177 for 6 (Triton 3.6), the three-pass dot over K 32 207 for 12
+
+
+def loop_problems(compiled: dict) -> list[str]:
+    """The fused layer kernel's tf32x3 product loop must spend at most LOOP_INSTRUCTIONS SASS instructions a
+    tensor-core one (a busy strip's time is mostly those instructions in turn)."""
+    loops = product_loops(compiled["_conv_gate_kernel"])
+    if len(loops) != 1 or loops[0][0] > LOOP_INSTRUCTIONS * loops[0][1]:
+        return [f"_conv_gate_kernel: product loops (SASS instructions, tensor-core ones) {loops}, where one loop of "
+                f"at most {LOOP_INSTRUCTIONS} instructions a tensor-core one is wanted"]
+    return []
 
 
 def dependent_launch_problem(name: str, kernel) -> str | None:
@@ -431,5 +479,14 @@ def _compile_share(worker: int, workers: int) -> int:
     return min(failed, 255)
 
 
+def print_product_loops() -> None:
+    _compile_only()
+    for precision in ("tf32x3", "tf32"):  # (the exact "ieee" products are FMAs: no tensor cores)
+        for name, kernel in compiled_layer_kernels(precision).items():
+            if name in CONV_KERNELS:
+                print(f"{precision:7s} {name:34s} product loops (SASS instructions, tensor-core ones): "
+                      f"{product_loops(kernel)}")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(print_product_loops() if sys.argv[1:] == ["--loops"] else main())

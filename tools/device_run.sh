@@ -119,22 +119,28 @@ torch.cuda.synchronize()
 print(sys.argv[1], int(tile_mask(active, tile).ne(0).sum()), "active mask words;", i + 1, "layer kernels")
 PY
   cat > /tmp/ncu_sass.py <<'PY'
-"""The SASS lines with the most warp-stall samples (to 90% of them) and the samples by stall reason."""
-import csv, sys
-rows = [r for r in csv.DictReader(open(sys.argv[1])) if r.get("Address")]
-key = next(k for k in rows[0] if k.startswith("Warp Stall Sampling (All"))
-count = lambda r: float(r[key].replace(",", "") or 0)
-total, seen = sum(map(count, rows)) or 1, 0.0
-print(f"{len(rows)} SASS lines, {total:.0f} samples; the lines to 90% of them:")
-for r in sorted(rows, key=count, reverse=True):
-    if seen >= 0.9 * total:
-        break
-    seen += count(r)
-    print(f"{count(r) / total:6.1%} {r['Address']:>6s}  {r['Source'][:110]}")
+"""Warp-stall samples by how often a SASS line ran (an idle strip's lines run in every warp, a busy strip's
+in few), each group's top lines with their two main stall reasons, and the samples by reason."""
+import collections, csv, sys
+lines = open(sys.argv[1]).read().splitlines()  # (a "Kernel Name" line comes before the header)
+rows = list(csv.DictReader(lines[next(i for i, l in enumerate(lines) if l.startswith('"Address"')):]))
+number = lambda v: float((v or "0").replace(",", "") or 0)
+samples, ran = (lambda r: number(r["Warp Stall Sampling (All Samples)"])), (lambda r: int(number(r["Instructions Executed"])))
+reasons = [k for k in rows[0] if k.startswith("stall_") and "Not Issued" not in k]
+total, groups = sum(map(samples, rows)) or 1, collections.defaultdict(list)
+for r in rows:
+    groups[ran(r)].append(r)
+print(f"{len(rows)} SASS lines, {total:.0f} samples; by times run: lines, share of the samples, top reasons")
+for times, group in sorted(groups.items()):
+    share = sum(map(samples, group)) / total
+    by = collections.Counter({k[6:]: sum(number(r[k]) for r in group) for k in reasons})
+    print(f"  ran {times:7d}: {len(group):5d} lines {share:6.1%}  " + " ".join(f"{k} {v / total:.1%}" for k, v in by.most_common(3) if v))
+    for r in sorted(group, key=samples, reverse=True)[:6] if share > 0.02 else []:
+        top = sorted(((number(r[k]), k[6:]) for k in reasons), reverse=True)[:2]
+        print(f"      {samples(r) / total:5.1%} {r['Source'][:72]:72s} " + ", ".join(f"{k} {v:.0f}" for v, k in top if v))
 raw = list(csv.reader(open(sys.argv[2])))
-number = lambda v: float(v.replace(",", "")) if v.replace(",", "").replace(".", "", 1).isdigit() else 0.0
 stalls = [(number(v), n) for n, v in zip(raw[0], raw[-1]) if "pcsamp_warps_issue_stalled" in n and number(v) > 0]
-for value, name in sorted(stalls, reverse=True)[:16]:
+for value, name in sorted(stalls, reverse=True)[:12]:
     print(f"{name:70s} {value:.0f}")
 PY
   for pattern in one spread; do
