@@ -717,7 +717,7 @@ def _reach_conv(x, w, in_mask, out_shape, attrs, tile, transposed, precision, b,
         **dot_widths(tile.channels, c, x.dtype, precision), BLOCK_M=max(16, min(64, triton.next_power_of_2(m))),
         TRANSPOSED=transposed, PRECISION=precision, STRIP=b.strip, BLOCK_S=block_s, POSITIONS=positions,
         FETCH=fetch, STAGES=stages, NHWC=nhwc, num_warps=warps,
-        maxnreg=persistent_registers(PROGRAMS_PER_SM, warps), **launch_options(x.device),
+        **launch_options(x.device),
     )
 
 
