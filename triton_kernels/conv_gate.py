@@ -56,9 +56,9 @@ class LaunchShape:
     an H100 at a 32-channel layer of 128 x 128, results/bench_gpu/h100_10bdcc8, h100_0c4a067; the masked
     conv fetches the marked pixels). `prefetch`: a busy strip reads its accumulator and gate state (residual,
     rolling, stamps) before its product rather than after, so their latency hides under the product's (with
-    the 4-warp register cap Triton 3.6's ptxas spills 112-200 bytes a thread so, and on an H100 one busy tile took
-    14.0 us against 12.4 without: results/bench_gpu/h100_a3f8f5c/h_19c5957).
-    tools/bench_gpu.py (f) and (h) time others."""
+    the 4-warp register cap Triton 3.6's ptxas spills 112-200 bytes a thread so, and on an H100 one busy
+    tile took 14.0 us against 12.4 without: results/bench_gpu/h100_a3f8f5c/h_19c5957). `k_step`: the K of
+    each float32 tl.dot (LAYER_K_STEPS'). tools/bench_gpu.py (f) and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
