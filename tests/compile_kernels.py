@@ -239,6 +239,8 @@ def launch_variants(tile):
             GPU_LAUNCH, precision, LayerLists.allocate(shape, shape, tile))
         yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP} prefetch", lambda: layer(
             LaunchShape(strip=GPU_STRIP, prefetch=True), precision)
+        yield f"conv_gate, conv_unary 3x3 {precision} strip={GPU_STRIP} 8 programs an SM, 4 at once", lambda: layer(
+            LaunchShape(strip=GPU_STRIP, programs_per_sm=8, at_once=4), precision)
     for positions, fetch, stages in (("loop", "marked", 3), ("unrolled", "marked", 3), ("flat", "marked", 3),
                                      ("flat", "window", 6)):
         yield f"conv_gate, conv_unary 3x3 tf32x3 positions {positions} fetch {fetch} stages {stages}", lambda: layer(

@@ -428,8 +428,17 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
                                   total=torch.zeros(out_shape, device=DEVICE))[0])
     for y in got:
         torch.testing.assert_close(y, want, rtol=1e-5, atol=1e-5)
-    with pytest.raises(KernelInputError, match="k_step 24"):
-        LaunchShape(k_step=24)
+
+
+@pytest.mark.parametrize("fields, message", [(dict(k_step=24), "k_step 24 .a power of two, 16 or more"),
+                                             (dict(at_once=5), "at_once 5 .1 to programs_per_sm 4"),
+                                             (dict(at_once=0), "at_once 0"), (dict(chunk=48), "chunk 48"),
+                                             (dict(block_tiles=0), "block_tiles 0"), (dict(stages=0), "stages 0")])
+def test_a_launch_shape_that_cannot_launch_is_refused_by_name(fields, message):
+    from evconv.triton_kernels.conv_gate import LaunchShape
+    with pytest.raises(KernelInputError, match=message):
+        LaunchShape(**fields)
+    assert LaunchShape(programs_per_sm=8, at_once=4).at_once == 4
 
 
 @pytest.mark.parametrize("positions, fetch", [("loop", "marked"), ("unrolled", "marked"), ("flat", "marked"),

@@ -615,7 +615,8 @@ LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] 
     (LaunchShape(prefetch=True), "fp32"), (LaunchShape(prefetch=True), "fp16"), (LaunchShape(strip=2), "fp32"),
     (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
     (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(num_warps=2, programs_per_sm=6), "fp32"),
-    (LaunchShape(num_warps=2, programs_per_sm=8), "fp32"), (LaunchShape(stages=2), "fp32"),
+    (LaunchShape(num_warps=2, programs_per_sm=8), "fp32"), (LaunchShape(programs_per_sm=8, at_once=4), "fp32"),
+    (LaunchShape(stages=2), "fp32"),
     (LaunchShape(stages=4), "fp32"),
     (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
     (LaunchShape(fetch="marked"), "fp32"), (BEFORE, "fp32"), (LaunchShape(), "tf32"), (LaunchShape(), "fp16"),
@@ -634,8 +635,8 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
     rows = []
     for shape, precision, lists in LAUNCH_SHAPES:
         row = dict(network=label, strip=shape.strip_on(torch.device("cuda")), num_warps=shape.num_warps,
-                   programs_per_sm=shape.programs_per_sm, positions=shape.positions, fetch=shape.fetch,
-                   stages=shape.stages, prefetch=shape.prefetch, precision=precision,
+                   programs_per_sm=shape.programs_per_sm, at_once=shape.at_once, positions=shape.positions,
+                   fetch=shape.fetch, stages=shape.stages, prefetch=shape.prefetch, precision=precision,
                    pixel_lists="chosen" if lists is None else lists,
                    block_tiles=shape.block_tiles,
                    chunk=shape.chunk)
@@ -672,6 +673,7 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", 
                     # (more programs than strips: a program meets two busy strips in turn less often)
                     ("2 warps, 6 programs an SM", LaunchShape(num_warps=2, programs_per_sm=6), "fp32", True, False),
                     ("2 warps, 8 programs an SM", LaunchShape(num_warps=2, programs_per_sm=8), "fp32", True, False),
+                    ("8 programs an SM, 4 at once", LaunchShape(programs_per_sm=8, at_once=4), "fp32", True, False),
                     ("1 stage", LaunchShape(stages=1), "fp32", True, False),
                     ("unrolled", LaunchShape(positions="unrolled"), "fp32", True, False),
                     ("K steps of 16", LaunchShape(k_step=16), "fp32", True, False),
@@ -717,7 +719,8 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
         storage, dot = PRECISIONS[precision]
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
                    stages=launch.stages, num_warps=launch.num_warps, programs_per_sm=launch.programs_per_sm,
-                   prefetch=launch.prefetch, k_step=launch.k_step, sparsifier=gated, pixel_lists=listed)
+                   at_once=launch.at_once, prefetch=launch.prefetch, k_step=launch.k_step, sparsifier=gated,
+                   pixel_lists=listed)
         for activity, x in inputs.items():
             # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)
             ws = gemm_weights(w.half() if label.endswith("fp16 weights") else w)

@@ -58,10 +58,13 @@ class LaunchShape:
     rolling, stamps) before its product rather than after, so their latency hides under the product's (with
     the 4-warp register cap Triton 3.6's ptxas spills 112-200 bytes a thread so, and on an H100 one busy
     tile took 14.0 us against 12.4 without: results/bench_gpu/h100_a3f8f5c/h_19c5957). `k_step`: the K of
-    each float32 tl.dot (LAYER_K_STEPS'). tools/bench_gpu.py (f) and (h) time others."""
+    each float32 tl.dot (LAYER_K_STEPS'). `at_once` below programs_per_sm: a grid larger than the SMs
+    hold, run in waves (a busy strip waits for idle programs to end, not for its program's other busy
+    strip). tools/bench_gpu.py (f) and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
+    at_once: int | None = None  # programs an SM the register cap lets run at once (None: programs_per_sm)
     positions: str = "flat"  # the kernel positions' loop (block_product's POSITIONS)
     fetch: str = "window"  # which input pixels the product loads (block_product's FETCH)
     stages: int = 3  # the product loop's pipeline depth (block_product's STAGES)
@@ -72,6 +75,9 @@ class LaunchShape:
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
+        if self.at_once is not None and not 1 <= self.at_once <= self.programs_per_sm:
+            raise KernelInputError(f"LaunchShape: at_once {self.at_once} (1 to programs_per_sm "
+                                   f"{self.programs_per_sm}, or None)")
         if self.k_step is not None and (self.k_step < 16 or self.k_step & (self.k_step - 1)):
             raise KernelInputError(f"LaunchShape: k_step {self.k_step} (a power of two, 16 or more, or None)")
         if self.chunk < 16 or self.chunk & (self.chunk - 1) or self.block_tiles < 1:
@@ -449,7 +455,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         programs, registers = triton.cdiv(n * oth * ots, block_s), None
     else:
         programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
-        registers = persistent_registers(LAUNCH.programs_per_sm, LAUNCH.num_warps)
+        registers = persistent_registers(LAUNCH.at_once or LAUNCH.programs_per_sm, LAUNCH.num_warps)
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
     k_steps = {precision: LAUNCH.k_step} if LAUNCH.k_step else LAYER_K_STEPS
     _conv_gate_kernel[(programs, ocb)](
