@@ -91,7 +91,8 @@ class LaunchShape:
 LAUNCH = LaunchShape()
 # The layer kernels' K steps in float32: a tf32x3 product over a whole 32-channel block (9 steps a 3x3 conv,
 # not 18) holds 123 registers, no spill (ptxas, sm_90, Triton 3.6), and took bench (h)'s one busy tile 11.7 ->
-# 10.8 us at 128x128 on an H100 (results/bench_gpu/h100_33cebce); the masked conv kernels spill at 32.
+# 10.8 us at 128x128 on an H100 (results/bench_gpu/h100_a3f8f5c/ab_33cebce); the masked conv kernels spill
+# at 32.
 LAYER_K_STEPS = FP32_K_STEPS | {"tf32x3": 32}
 
 

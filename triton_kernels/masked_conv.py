@@ -165,9 +165,9 @@ def _tf32_head(v):
 @triton.jit
 def _three_pass_dot(xv, wv, acc):
     """acc + xv @ wv (float32) in three TF32 products of heads and tails (the tails' product dropped: about
-    float32's accuracy): the small ones first, the heads' onto them, then one float32 add to acc (summed
-    into acc inside the tensor cores, whose sums truncate, the tails' products lost bits: 3.7e-5 off in a
-    40-channel 3x3 conv on an H100, against 1e-5). Triton's tf32x3 does the same but also guards
+    float32's accuracy): the small ones first, the heads' onto them, then one float32 add to acc (chained
+    into acc, the tensor cores' truncating sums dropped the small products' low bits against the running
+    sum: 3.7e-5 off in a 40-channel 3x3 conv on an H100, against 1e-5). Triton's tf32x3 does the same but guards
     infinities (an infinite operand's tail is NaN here; the session refuses non-finite inputs), which took
     ~60 of the product step's 177 instructions on sm_90 (Triton 3.6, a 32 -> 32 layer kernel)."""
     xh, wh = _tf32_head(xv), _tf32_head(wv)
