@@ -7,7 +7,8 @@
 #   cp -r ../shared/fixtures .devfix/fixtures
 #   pip download --no-deps --only-binary=:all: -d .devfix/wheels pytest pluggy iniconfig packaging \
 #       hypothesis==6.155.2 sortedcontainers attrs rich markdown-it-py mdurl pygments \
-#       onnxscript onnx-ir   # pure-Python wheels (the last two: torch's default exporter, for export_sweep)
+#       onnxscript onnx-ir pytest-xdist execnet   # pure-Python wheels (onnxscript, onnx-ir: torch's default
+#       exporter, for export_sweep; pytest-xdist, execnet: the tests stage's workers)
 #   python -m evconv.tools.distill .devfix/fixtures/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx \
 #       --events .devfix/fixtures/events/dvs128_lifetime/{building,garfield,stripes}.npz \
 #       --check .devfix/fixtures/events/dvs128_lifetime/flip.npz --every 10 --epochs 4 --networks fireflownet \
@@ -55,7 +56,8 @@ stage() {  # name seconds command...
   tar -czf "$OUT/r.tgz" -C "$(dirname "$R")" r  # (what is done comes back if the call itself runs out)
 }
 T=tests/test_incremental.py
-stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE ${EVCONV_DEVICE_TESTS:-tests/test_kernels.py \
+# (the tests' kernel compiles take most of the stage on a fresh machine: TESTS_WORKERS processes, 8, share them)
+stage tests "$TESTS_S" python -m pytest -q -p no:cacheprovider -rfE -n "${TESTS_WORKERS:-8}" ${EVCONV_DEVICE_TESTS:-tests/test_kernels.py \
   $T::test_a_torch_refresh_on_the_triton_executors_device_stays_there_and_is_exact \
   $T::test_an_overlapped_refresh_loads_its_steps_dense_pass_before_the_next_step \
   $T::test_layer_device_times_name_every_node_and_leave_the_state \
