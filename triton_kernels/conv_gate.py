@@ -37,7 +37,7 @@ from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of
 from .masked_conv import (FP32_K_STEPS, PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles,
                           _blocks_reach, _conv_unit, _geometry, _groups, _list_pixels, _listed_pixels, _programs,
                           block_product, block_reach, check_product, check_weights, dot_widths, fed_by, gemm_weights,
-                          grouped_product, persistent_registers, weight_strides)
+                          grouped_product, near_tiles, persistent_registers, tiles_near, weight_strides)
 from .sparsify import (GATES, SkipState, clear_strip, finish_scales, gate_and_store, gate_state, gate_with, held_passes,
                        sparsify_scratch)
 
@@ -125,7 +125,7 @@ def _conv_gate_kernel(
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
     FETCH: tl.constexpr, STAGES: tl.constexpr, LISTED: tl.constexpr, BLOCK_S: tl.constexpr, CHUNK: tl.constexpr,
-    PREFETCH: tl.constexpr, PDL: tl.constexpr,
+    PREFETCH: tl.constexpr, NEAR_H: tl.constexpr, NEAR_W: tl.constexpr, PDL: tl.constexpr,
 ):
     wait_for_previous(PDL)
     # program (i, output channel block): strips i, i + programs, ... of (batch, tile row, STRIP tile columns);
@@ -183,10 +183,11 @@ def _conv_gate_kernel(
             product = tl.load(u_ptr + ((n * M + m[None, :]) * HO + oy[:, None]) * WO + ox[:, None],
                               mask=(reached != 0)[:, None] & m_ok[None, :], other=0.0)
         else:  # (PREFETCH: the reach alone here, the product once the epilogue's reads are on their way)
-            reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C, H, W,
-                                           M, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH,
-                                           WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, STRIP,
-                                           TRANSPOSED, PRECISION, GROUPED, POSITIONS, FETCH, STAGES, not PREFETCH)
+            reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, th * TILE_H, ts * TILE_W * STRIP,
+                                           pixel_inside, m, m_ok, ocb, C, H, W, M, CB, ITH, ITW, CG, MG, SH, SW, PT,
+                                           PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH, KW, TILE_H, TILE_W,
+                                           CHANNELS, BLOCK_K, K_STEP, BLOCK_C, STRIP, TRANSPOSED, PRECISION, GROUPED,
+                                           POSITIONS, FETCH, STAGES, not PREFETCH, NEAR_H, NEAR_W)
         if GATE and n != row:
             if row_sum != 0.0:  # (an idle program adds nothing: no same-address atomic)
                 tl.atomic_add(sumsq_ptr + row, row_sum)
@@ -206,11 +207,12 @@ def _conv_gate_kernel(
                 if GATE:
                     residual, rolling, stamps, k = gate_state(n, offsets, inside, units, tw < OTW, residual_ptr,
                                                               rolling_ptr, stamp_ptr, scale_ptr, threshold)
-                reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C,
-                                               H, W, M, CB, ITH, ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G,
-                                               WS_M, WS_KH, WS_KW, KH, KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP,
-                                               BLOCK_C, STRIP, TRANSPOSED, PRECISION, GROUPED, POSITIONS, FETCH,
-                                               STAGES, True)
+                reached, product = _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, th * TILE_H,
+                                               ts * TILE_W * STRIP, pixel_inside, m, m_ok, ocb, C, H, W, M, CB, ITH,
+                                               ITW, CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH,
+                                               KW, TILE_H, TILE_W, CHANNELS, BLOCK_K, K_STEP, BLOCK_C, STRIP,
+                                               TRANSPOSED, PRECISION, GROUPED, POSITIONS, FETCH, STAGES, True, NEAR_H,
+                                               NEAR_W)
             # to the sparsifier's layout: (channels, tile row pixel, column of the strip)
             u = tl.permute(tl.reshape(product, (TILE_H, STRIP * TILE_W, BLOCK_C)), (2, 0, 1))
             on = tl.reshape(reached, (TILE_H, STRIP * TILE_W))[None, :, :] != 0
@@ -259,14 +261,15 @@ def _conv_gate_kernel(
 
 
 @triton.jit
-def _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb, C, H, W, M, CB, ITH, ITW, CG, MG, SH,
-                SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
+def _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, oy0, ox0, pixel_inside, m, m_ok, ocb, C, H, W, M, CB, ITH, ITW,
+                CG, MG, SH, SW, PT, PL, DH, DW, WS_C, WS_G, WS_M, WS_KH, WS_KW, KH: tl.constexpr, KW: tl.constexpr,
                 TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr, BLOCK_K: tl.constexpr,
                 K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, STRIP: tl.constexpr, TRANSPOSED: tl.constexpr,
                 PRECISION: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr, FETCH: tl.constexpr,
-                STAGES: tl.constexpr, COMPUTE: tl.constexpr):
+                STAGES: tl.constexpr, COMPUTE: tl.constexpr, NEAR_H: tl.constexpr, NEAR_W: tl.constexpr):
     """A strip's reached pixels (which of them x↑'s mask reaches) and, if COMPUTE, the conv's product there
-    (pixels, output channels); else zeros."""
+    (pixels, output channels); else zeros. (oy0, ox0): the strip's first output pixel; NEAR_H > 0: each
+    input block's pixel-precise reach only where tiles_near finds a marked tile."""
     product = tl.zeros((TILE_H * STRIP * TILE_W, BLOCK_C), tl.float32)
     reached = tl.zeros((TILE_H * STRIP * TILE_W,), tl.int32)
     if GROUPED:  # the input blocks that feed this output block
@@ -274,8 +277,14 @@ def _strip_conv(x_ptr, w_ptr, in_mask_ptr, n, oy, ox, pixel_inside, m, m_ok, ocb
     else:
         lo, hi = 0, CB - 1
     for cb in range(lo, hi + 1):  # a block that reaches no pixel of the strip loads nothing
-        block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH,
-                            KW, TILE_H, TILE_W, TRANSPOSED)
+        near = 1
+        if NEAR_H > 0:
+            near = tiles_near(in_mask_ptr, n, cb, CB, ITH, ITW, oy0, ox0, H, W, SH, SW, PT, PL, DH, DW, KH, KW, TILE_H,
+                              TILE_W, TILE_H, STRIP * TILE_W, NEAR_H, NEAR_W)
+        block = tl.zeros_like(reached)
+        if near != 0:
+            block = block_reach(in_mask_ptr, n, cb, oy, ox, pixel_inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW,
+                                KH, KW, TILE_H, TILE_W, TRANSPOSED)
         if tl.max(block, axis=0) != 0:
             reached = reached | block
             if COMPUTE and not GROUPED:
@@ -476,7 +485,9 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
-        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, PREFETCH=LAUNCH.prefetch and not listed, num_warps=LAUNCH.num_warps,
+        BLOCK_S=block_s, CHUNK=LAUNCH.chunk, PREFETCH=LAUNCH.prefetch and not listed,
+        **dict(zip(("NEAR_H", "NEAR_W"), near_tiles(tile, strip, w.shape[2:], attrs["strides"], attrs["dilations"],
+                                                    transposed))), num_warps=LAUNCH.num_warps,
         maxnreg=registers,
         **launch_options(x.device),
     )

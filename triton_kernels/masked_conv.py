@@ -95,6 +95,33 @@ def _x_at(n, c, iy, ix, C, H, W, NHWC: tl.constexpr):
 
 
 @triton.jit
+def tiles_near(mask_ptr, n, cb, CB, ITH, ITW, oy0, ox0, H, W, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
+               KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, ROWS: tl.constexpr,
+               COLUMNS: tl.constexpr, NEAR_H: tl.constexpr, NEAR_W: tl.constexpr):
+    """1 if input block cb's mask marks anything in the tiles under the receptive fields of output rows
+    oy0..oy0 + ROWS - 1 and columns ox0..ox0 + COLUMNS - 1 of a (not transposed) conv, else 0: a cheap
+    superset of block_reach, whose pixel-precise test then runs only near marked tiles. NEAR_H x NEAR_W
+    words at most (near_tiles)."""
+    top = tl.maximum(oy0 * SH - PT, 0) // TILE_H
+    left = tl.maximum(ox0 * SW - PL, 0) // TILE_W
+    bottom = tl.minimum((oy0 + ROWS - 1) * SH - PT + (KH - 1) * DH, H - 1) // TILE_H
+    right = tl.minimum((ox0 + COLUMNS - 1) * SW - PL + (KW - 1) * DW, W - 1) // TILE_W
+    r = top + tl.arange(0, NEAR_H)[:, None]
+    c = left + tl.arange(0, NEAR_W)[None, :]
+    words = tl.load(mask_ptr + ((n * CB + cb) * ITH + r) * ITW + c, mask=(r <= bottom) & (c <= right), other=0)
+    return tl.max(tl.max((words != 0).to(tl.int32), axis=1), axis=0)
+
+
+def near_tiles(tile, strip: int, kernel: tuple[int, int], strides, dilations, transposed: bool) -> tuple[int, int]:
+    """tiles_near's block of input tile words (powers of two covering the tiles that a strip's receptive
+    fields can span), or (0, 0): no coarse test (a transposed conv, or a block over 64 words)."""
+    rows = ((tile.height - 1) * strides[0] + (kernel[0] - 1) * dilations[0] + tile.height - 1) // tile.height + 1
+    cols = ((strip * tile.width - 1) * strides[1] + (kernel[1] - 1) * dilations[1] + tile.width - 1) // tile.width + 1
+    near = triton.next_power_of_2(rows), triton.next_power_of_2(cols)
+    return (0, 0) if transposed or near[0] * near[1] > 64 else near
+
+
+@triton.jit
 def block_reach(in_mask_ptr, n, cb, oy, ox, inside, H, W, CB, ITH, ITW, SH, SW, PT, PL, DH, DW, KH: tl.constexpr,
                 KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, TRANSPOSED: tl.constexpr):
     """1 at each output pixel (oy, ox) whose receptive field meets a pixel that input block cb's mask marks.
