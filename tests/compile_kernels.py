@@ -5,7 +5,6 @@ not constexpr, integer ops it cannot lower), so CI compiles them too. Run withou
     python tests/compile_kernels.py      # prints one line per failing variant; exit 1 if any failed
     python tests/compile_kernels.py --loops   # the conv kernels' product loops in SASS, nothing checked
 
-
 A stand-in driver reports an sm_90 target and every launch is a warm-up (compiled, not run), so the
 launchers' own checks and argument binding run unchanged on CPU tensors, launched as on a Hopper card
 (programmatic dependent launch, the kernels' gdc wait). It also reads the compiled

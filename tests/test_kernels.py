@@ -413,7 +413,8 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
     from evconv.triton_kernels.masked_conv import FP32_K_STEPS, dot_widths
     tile = tiles.TileSpec()
     assert dot_widths(tile.channels, channels, torch.float32, precision)["K_STEP"] == FP32_K_STEPS[precision] < 32
-    assert LAYER_K_STEPS == FP32_K_STEPS | {"tf32x3": 32}
+    layer_step = dot_widths(tile.channels, channels, torch.float32, precision, LAYER_K_STEPS)["K_STEP"]
+    assert layer_step == (32 if precision == "tf32x3" else FP32_K_STEPS[precision])
     rng = np.random.default_rng(channels)
     shape, out_shape = (1, channels, 6, 9), (1, 9, 6, 9)
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)

@@ -516,8 +516,9 @@ def _reach_conv_kernel(
 
 # The K of each tl.dot over a float32 channel block in these precisions: a whole 32-channel block spilled
 # registers on sm_90 (ptxas, a 32 -> 32 layer: exact FMAs 616 bytes a thread in the fused layer kernel; tf32x3
-# 48 and 164 in the masked conv's two forms, none in the layer kernel: conv_gate's LAYER_K_STEPS); 16 is the
-# least K that Triton 3.6 (the lent GPUs') takes. TF32 takes its whole block: in steps it spilled 150-600 bytes.
+# 108 in the masked conv kernel under its cap, and the one-kernel form took 231 registers, none spilled in
+# the layer kernel: conv_gate's LAYER_K_STEPS); 16 is the least K that Triton 3.6 (the lent GPUs') takes.
+# TF32 takes its whole block: in steps it spilled 150-600 bytes.
 FP32_K_STEPS = {"ieee": 16, "tf32x3": 16}
 
 
