@@ -31,6 +31,27 @@ def test_every_op_equals_the_numpy_specification(name):
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
+def test_every_op_runs_channels_last_as_laid_out(name):
+    """The channels-last dense baseline (4-D constants and feeds channels last, as a camera's frames may come):
+    every op on such tensors equals the NumPy specification (a view that needs contiguous memory would raise)."""
+    from evconv.executors.torch_ref import TorchDenseExecutor
+    model = case_model(name)
+    model = model if isinstance(model, ev.importers.OnnxModel) else ev.load_model(model)
+    feeds = ev.random_feeds(model)
+    graph = model.bind({k: v.shape for k, v in feeds.items()})
+    laid = {k: torch.from_numpy(v).contiguous(memory_format=torch.channels_last) if v.ndim == 4
+            else torch.from_numpy(v) for k, v in feeds.items()}
+    executor = TorchDenseExecutor("cpu", channels_last=True)
+    ours = executor.run_tensors(graph, laid)
+    assert all(v.is_contiguous(memory_format=torch.channels_last) for v in executor.constants(graph).values()
+               if v.dim() == 4)
+    spec = numpy_ref.run(graph, feeds)
+    for output in graph.outputs:
+        np.testing.assert_allclose(ours[output].numpy(), spec[output], rtol=1e-5,
+                                   atol=1e-5 * max(1.0, np.abs(spec[output]).max(initial=0)), err_msg=output)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
 def test_every_op_stays_half_in_a_half_precision_run(name):
     """The fp16 dense baseline (half constants, half feeds): every floating output is float16 (a weight
     made on the host in float32 promoted a linear Resize's output, and the conv after it refused the mix)

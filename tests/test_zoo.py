@@ -56,13 +56,15 @@ def test_a_gpu_row_names_its_precision_and_the_fastest_dense_run(tmp_path):
 
     row = dict(network="fireflownet (distilled)", executor="triton", input="count 2x128x128", batch=1, steps=20,
                dense_ms=15.9, incremental_ms=23.9, incremental_median_ms=25.8, incremental_p99_ms=112.9,
-               captured_ms=0.132, best_dense_gpu_ms=0.144, dense_mflops=1837.7, executed_mflops=109.4, skipped=0.94,
-               worst_primary_rel_l2=2.6e-4, precision="fp16", best_dense_gpu_run="graph fp16",
-               dense_eager_fp32_ms=0.197, dense_graph_fp32_ms=0.2, dense_graph_fp16_ms=0.144)
+               captured_ms=0.132, best_dense_gpu_ms=0.066, dense_mflops=1837.7, executed_mflops=109.4, skipped=0.94,
+               worst_primary_rel_l2=2.6e-4, precision="fp16", best_dense_gpu_run="graph fp16 channels last",
+               dense_eager_fp32_ms=0.197, dense_graph_fp32_ms=0.2, dense_graph_fp16_ms=0.144,
+               dense_graph_fp16_channels_last_ms=0.066, dense_compiled_fp16_ms=None)  # (inductor failed)
     table = write([row], tmp_path, "a card")
-    assert "best of eager / graph fp32 / fp16: graph fp16) | 0.144 |" in table
+    assert ("best of eager fp32 / graph fp32 / graph fp16 / graph fp16 channels last: graph fp16 channels last) "
+            "| 0.066 |") in table
     assert "incremental (triton, fp16, 20 steps) | 23.90 (captured 0.132)" in table
-    assert "| 1.09x |" in table
+    assert "| 0.50x |" in table
 
 
 def test_zoo_benchmark_runs_a_batch_of_streams_in_one_step(tmp_path):

@@ -458,8 +458,9 @@ def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]
 
 
 def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bool = False) -> dict:
-    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32 and fp16, and with
-    `compiled` torch.compile fp16 (inductor's fusions and its own CUDA graphs)."""
+    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32, fp16 and fp16 channels
+    last (cuDNN's NHWC convs: NCHW half convs transpose their tensors around NHWC kernels), and with `compiled`
+    torch.compile fp16 channels last (inductor's fusions and its own CUDA graphs)."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
@@ -470,10 +471,15 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     graphed = _replay_ms(g)
     half = TorchDenseExecutor("cuda", half=True)
     gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
+    laid = TorchDenseExecutor("cuda", half=True, channels_last=True)
+    laid_feeds = {k: v.half().contiguous(memory_format=torch.channels_last) if v.dim() == 4 else v.half()
+                  for k, v in feeds.items()}
+    gl, _ = _dense_graph(laid, graph, laid_feeds)
     result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
-                  dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh))
+                  dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh),
+                  dense_graph_fp16_channels_last_ms=_replay_ms(gl))
     if compiled:
-        result["dense_compiled_fp16_ms"] = _compiled_ms(half, graph, {k: v.half() for k, v in feeds.items()})
+        result["dense_compiled_fp16_ms"] = _compiled_ms(laid, graph, laid_feeds)
     return result
 
 
@@ -1036,12 +1042,14 @@ PARTS = [
                       "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
-                      "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
+                      "dense_graph_fp16_ms", "dense_graph_fp16_channels_last_ms", "dense_compiled_fp16_ms",
+                      "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile,
                                                         args.only),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
-      "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
+      "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_graph_fp16_channels_last_ms",
+      "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
     ("e", "fusion", lambda fixtures, args: bench_fusion(fixtures, args.quick, args.weights),
      "## (e) layers fused (conv + nonlinearity [+ next sparsifier] in one kernel) vs unfused vs dense (fp32)",
      ["network", "threshold", "skipped_fraction", "layers", "fused_layers", "fused_kernels_per_step",

@@ -3,10 +3,11 @@ real event stream, dense against incremental (issue [model zoo] item 2).
 
     python -m evconv.tools.zoo_bench [--quick] [--events FILE] [--steps N] [--threshold T] [--fixtures DIR]
         [--device auto|cpu|cuda] [--networks A,B] [--weights DIR] [--batch B] [--voxel voxel|voxel_aligned]
-        [--precision fp32|tf32|fp16] [--out DIR]
+        [--precision fp32|tf32|fp16] [--compile] [--out DIR]
 
-Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run and the
-captured incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
+Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run, of eager
+fp32 and CUDA graphs fp32, fp16 and fp16 channels last, with --compile also torch.compile, and the captured
+incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
 executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
 recurrence. --batch B runs B streams of the recording (each one window later than the one before) as the
 batch rows of one step, dense and incremental alike (latencies are per step of the batch). --voxel
@@ -25,6 +26,7 @@ import csv
 import datetime
 import json
 import platform
+import re
 import tempfile
 from pathlib import Path
 
@@ -50,10 +52,11 @@ def _encoding(name: str, voxel: str) -> str:
 
 
 def run_report(path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-               batch: int = 1, precision: str = "fp32") -> tuple[dict, str]:
+               batch: int = 1, precision: str = "fp32", compiled: bool = False) -> tuple[dict, str]:
     """The profile report of `steps` incremental steps of the model at `path` (the stream's windows centred on
     its size, where it was exported at another) on a batch of `batch` streams, its convolutions in `precision`
-    on a GPU, and the input's description ("voxel:5 5x128x128", "count 8x2x128x128")."""
+    on a GPU (`compiled`: torch.compile among the dense runs), and the input's description ("voxel:5 5x128x128",
+    "count 8x2x128x128")."""
     stream = EventStream(events, encoding, 50.0, 1.0, steps, batch, fit=True)
     model = stream.model_for(load_model(path))
     shapes = stream.shapes_for(model)
@@ -71,17 +74,17 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
     if device == "cuda":  # the dense GPU baselines of bench_gpu (c) on the last frame
         from .bench_gpu import dense_baselines
 
-        report["totals"]["dense_gpu"] = dense_baselines(session, last[name].copy())
+        report["totals"]["dense_gpu"] = dense_baselines(session, last[name].copy(), compiled)
     return report, f"{encoding} {'x'.join(map(str, shapes[name][0 if batch > 1 else 1:]))}"
 
 
 def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, threshold: float, device: str,
-              batch: int = 1, precision: str = "fp32") -> dict:
+              batch: int = 1, precision: str = "fp32", compiled: bool = False) -> dict:
     """One network's row; on a GPU with each dense torch run's time (dense_eager_fp32_ms, ...), the fastest of
     them named (best_dense_gpu_run: "graph fp16")."""
-    report, described = run_report(path, events, encoding, steps, threshold, device, batch, precision)
+    report, described = run_report(path, events, encoding, steps, threshold, device, batch, precision, compiled)
     totals, error = report["totals"], report["error"]
-    dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms")}
+    dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms") and v is not None}
     return dict(network=label, executor=report["executor"], input=described, batch=batch,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
@@ -91,6 +94,9 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
                 worst_primary_rel_l2=error["worst_primary_rel_l2"],
                 **(dict(precision=precision, best_dense_gpu_run=_run_name(min(dense_gpu, key=dense_gpu.get)),
                         **dense_gpu) if device == "cuda" else {}))
+
+
+DENSE_RUN = re.compile(r"dense_(eager|graph|compiled)_\w+_ms")  # a row's dense torch runs (not onnxruntime's)
 
 
 def _run_name(key: str) -> str:
@@ -104,8 +110,9 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     for r in rows:
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
         if r["best_dense_gpu_ms"] is not None:
+            runs = " / ".join(_run_name(k) for k in r if DENSE_RUN.fullmatch(k) and r[k] is not None)
             best = f": {r['best_dense_gpu_run']}" if "best_dense_gpu_run" in r else ""
-            cells.append([r["network"], r["input"], f"dense (torch on the GPU, best of eager / graph fp32 / fp16{best})",
+            cells.append([r["network"], r["input"], f"dense (torch on the GPU, best of {runs}{best})",
                           f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
         cells.append([r["network"], r["input"], "dense (onnxruntime)", f"{r['dense_ms']:.2f}", "",
                       f"{r['dense_mflops']:.1f}", 1, 0])
@@ -183,6 +190,8 @@ def main(argv=None) -> int:
                         help="the voxel encoding of the voxel-input networks (default voxel)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "tf32", "fp16"),
                         help="the incremental convolutions' precision on a GPU (default fp32: exact)")
+    parser.add_argument("--compile", action="store_true",
+                        help="add torch.compile (fp16, channels last) to the dense GPU runs (minutes of compiling)")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
@@ -207,7 +216,7 @@ def main(argv=None) -> int:
                   f"{datetime.date.today()}")
         for label, path, encoding in cases:
             rows.append(bench_one(label, path, events, encoding, steps, args.threshold, device, args.batch,
-                                  args.precision))
+                                  args.precision, args.compile))
             print(f"{label}: {rows[-1]['incremental_ms']:.1f} ms/step vs {rows[-1]['dense_ms']:.1f} dense, "
                   f"{rows[-1]['skipped']:.1%} skipped, error {rows[-1]['worst_primary_rel_l2']:.1e}", flush=True)
             text = write(rows, Path(args.out), header)  # after every network: a run cut short keeps its rows

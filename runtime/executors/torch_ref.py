@@ -628,12 +628,14 @@ def to_device(array: np.ndarray, device) -> torch.Tensor:
 
 class TorchDenseExecutor(DenseExecutor):
     """The graph on torch tensors (cuDNN on a GPU); constants move to the device once per graph (`half`: their
-    floating ones in float16, for a half-precision run of half feeds: the fp16 dense baseline)."""
+    floating ones in float16, for a half-precision run of half feeds: the fp16 dense baseline; `channels_last`:
+    their 4-D ones channels last, so that cuDNN runs its NHWC convs and torch's ops keep that layout)."""
 
     name = "torch"
 
-    def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu", half: bool = False):
-        self.device, self.half = torch.device(device), half
+    def __init__(self, device: str = "cuda" if torch.cuda.is_available() else "cpu", half: bool = False,
+                 channels_last: bool = False):
+        self.device, self.half, self.channels_last = torch.device(device), half, channels_last
         self._constants: dict[int, dict[str, torch.Tensor]] = {}
         self._captured: dict[tuple, tuple] = {}  # (graph id, kept values) -> (CUDA graph, its feeds, its results)
         self._side = None  # the CUDA stream of background replays
@@ -641,9 +643,15 @@ class TorchDenseExecutor(DenseExecutor):
     def constants(self, graph: Graph) -> dict[str, torch.Tensor]:
         if id(graph) not in self._constants:
             on_device = {k: to_device(v, self.device) for k, v in graph.constants.items()}
-            self._constants[id(graph)] = {k: v.half() if self.half and v.is_floating_point() else v
-                                          for k, v in on_device.items()}
+            self._constants[id(graph)] = {k: self._laid_out(v) for k, v in on_device.items()}
         return self._constants[id(graph)]
+
+    def _laid_out(self, value: torch.Tensor) -> torch.Tensor:
+        if self.half and value.is_floating_point():
+            value = value.half()
+        if self.channels_last and value.dim() == 4:
+            value = value.contiguous(memory_format=torch.channels_last)
+        return value
 
     def run_tensors(self, graph: Graph, feeds: dict[str, torch.Tensor], keep=frozenset()) -> dict[str, torch.Tensor]:
         """Device tensors in, device tensors out (temporaries dropped after their last use)."""
