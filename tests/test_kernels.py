@@ -434,7 +434,8 @@ def test_an_fp32_product_takes_a_wide_channel_block_in_steps(channels, activity,
 @pytest.mark.parametrize("fields, message", [(dict(k_step=24), "k_step 24 .a power of two, 16 or more"),
                                              (dict(at_once=5), "at_once 5 .1 to programs_per_sm 4"),
                                              (dict(at_once=0), "at_once 0"), (dict(chunk=48), "chunk 48"),
-                                             (dict(block_tiles=0), "block_tiles 0"), (dict(stages=0), "stages 0")])
+                                             (dict(block_tiles=0), "block_tiles 0"), (dict(stages=0), "stages 0"),
+                                             (dict(near_from=-1), "near_from -1 .0 or more")])
 def test_a_launch_shape_that_cannot_launch_is_refused_by_name(fields, message):
     from evconv.triton_kernels.conv_gate import LaunchShape
     with pytest.raises(KernelInputError, match=message):
@@ -994,7 +995,8 @@ def _layer_case(name: str, rng):
     ("transposed_stride2", "one", None, "element", False, 4, "lists"),
     ("3x3", "random", "Relu", "element", True, 1, "prefetch"), ("3x3_groups2", "one", "Sigmoid", "tile", False, 2,
                                                                 "prefetch"),
-    ("transposed_stride2", "random", None, "element", False, 4, "prefetch")])
+    ("transposed_stride2", "random", None, "element", False, 4, "prefetch"),
+    ("3x3", "random", "Relu", "element", True, 4, "coarse"), ("3x3_dilated", "one", None, "tile", False, 4, "coarse")])
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip, form):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
@@ -1005,7 +1007,9 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     increment (random tiles) between the conv and the unary, against binary_increment's. `strip`: the
     fused kernel's strip of output tiles (LaunchShape: 4 the interpreter's default, 1 a GPU's). `form`: "lists",
     the conv on pixel lists (LayerLists), blocks of 4 tiles (some across both images), products of 16 pixels;
-    "prefetch", a busy strip's epilogue reads before its product (LaunchShape.prefetch)."""
+    "prefetch", a busy strip's epilogue reads before its product (LaunchShape.prefetch); "coarse", every strip
+    tests tiles_near first (near_from 0: by default the interpreter's 3 programs test it from 12 strips on,
+    here at strips of 1 and 2 tiles, not 4)."""
     from evconv.triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
@@ -1024,7 +1028,8 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
         unary = (op, fused[0], 0.1, update) if op else None
         keep = (torch.full(out_shape, 7.0, device=DEVICE), torch.full(TILE.grid(out_shape), 7, dtype=torch.int32,
                                                                         device=DEVICE))
-        with launched_as(LaunchShape(strip=strip, block_tiles=4, chunk=16, prefetch=form == "prefetch")):
+        with launched_as(LaunchShape(strip=strip, block_tiles=4, chunk=16, prefetch=form == "prefetch",
+                                     near_from=0 if form == "coarse" else LaunchShape.near_from)):
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
                             gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
                             add=addend, lists=lists)

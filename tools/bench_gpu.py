@@ -622,6 +622,7 @@ LAUNCH_SHAPES = [(LaunchShape(), "fp32", False), (LaunchShape(), "fp32", None)] 
     (LaunchShape(num_warps=2), "fp32"), (LaunchShape(num_warps=8), "fp32"),
     (LaunchShape(programs_per_sm=8), "fp32"), (LaunchShape(num_warps=2, programs_per_sm=6), "fp32"),
     (LaunchShape(num_warps=2, programs_per_sm=8), "fp32"), (LaunchShape(programs_per_sm=8, at_once=4), "fp32"),
+    (LaunchShape(near_from=0), "fp32"),
     (LaunchShape(stages=2), "fp32"),
     (LaunchShape(stages=4), "fp32"),
     (LaunchShape(stages=6), "fp32"), (LaunchShape(positions="unrolled"), "fp32"),
@@ -645,7 +646,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
                    fetch=shape.fetch, stages=shape.stages, prefetch=shape.prefetch, precision=precision,
                    pixel_lists="chosen" if lists is None else lists,
                    block_tiles=shape.block_tiles,
-                   chunk=shape.chunk)
+                   chunk=shape.chunk, near_from=shape.near_from)
         try:
             with launched_as(shape), layer_pixel_lists(lists):
                 session = IncrementalSession(model, stream.shapes_for(model), threshold=0.1, refresh_every=100,
@@ -683,6 +684,9 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", 
                     ("1 stage", LaunchShape(stages=1), "fp32", True, False),
                     ("unrolled", LaunchShape(positions="unrolled"), "fp32", True, False),
                     ("K steps of 16", LaunchShape(k_step=16), "fp32", True, False),
+                    # (the coarse reach: by default from 4 strips a program, 260x346 on an H100 but not 128x128)
+                    ("coarse reach always", LaunchShape(near_from=0), "fp32", True, False),
+                    ("no coarse reach", LaunchShape(near_from=1 << 30), "fp32", True, False),
                     ("tf32 (one pass)", LaunchShape(), "tf32", True, False),
                     ("fp16", LaunchShape(), "fp16", True, False),
                     ("fp16 marked", LaunchShape(fetch="marked"), "fp16", True, False),
@@ -725,7 +729,8 @@ def _layer_anatomy(h: int, wd: int) -> list[dict]:
         storage, dot = PRECISIONS[precision]
         row = dict(size=size, variant=label, precision=precision, fetch=launch.fetch, positions=launch.positions,
                    stages=launch.stages, num_warps=launch.num_warps, programs_per_sm=launch.programs_per_sm,
-                   at_once=launch.at_once, prefetch=launch.prefetch, k_step=launch.k_step, sparsifier=gated,
+                   at_once=launch.at_once, prefetch=launch.prefetch, k_step=launch.k_step,
+                   near_from=launch.near_from, sparsifier=gated,
                    pixel_lists=listed)
         for activity, x in inputs.items():
             # the weights float32 as the executor keeps them, or rounded to fp16 (before the 26th session)

@@ -60,7 +60,11 @@ class LaunchShape:
     tile took 14.0 us against 12.4 without: results/bench_gpu/h100_a3f8f5c/h_19c5957). `k_step`: the K of
     each float32 tl.dot (LAYER_K_STEPS'). `at_once` below programs_per_sm: a grid larger than the SMs
     hold, run in waves (a busy strip waits for idle programs to end, not for its program's other busy
-    strip). tools/bench_gpu.py (f) and (h) time others."""
+    strip). `near_from`: the strips a program walks from which each first tests the input tiles under its
+    receptive fields (tiles_near; 0: always): on an H200 the test took one busy tile at 260x346 (11 strips a
+    program) 25.1 -> 18.5 us and cost 1-2% busier, and at 128x128 (2 a program) it cost 2-4% and the zoo
+    FireFlowNet's step 0.111 -> 0.115 ms (results/bench_gpu/h200_6d7d934). tools/bench_gpu.py (f) and (h)
+    time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
@@ -72,6 +76,7 @@ class LaunchShape:
     chunk: int = 128  # with pixel lists: listed pixels a product takes
     prefetch: bool = False  # a busy strip reads the epilogue's accumulator and gate state before its product
     k_step: int | None = None  # the K of each float32 tl.dot (None: LAYER_K_STEPS')
+    near_from: int = 4  # strips a program from which a strip tests tiles_near before its pixel-precise reach
 
     def __post_init__(self):
         check_product("LaunchShape", self.positions, self.fetch, self.stages)
@@ -80,6 +85,8 @@ class LaunchShape:
                                    f"{self.programs_per_sm}, or None)")
         if self.k_step is not None and (self.k_step < 16 or self.k_step & (self.k_step - 1)):
             raise KernelInputError(f"LaunchShape: k_step {self.k_step} (a power of two, 16 or more, or None)")
+        if self.near_from < 0:
+            raise KernelInputError(f"LaunchShape: near_from {self.near_from} (0 or more)")
         if self.chunk < 16 or self.chunk & (self.chunk - 1) or self.block_tiles < 1:
             raise KernelInputError(f"LaunchShape: chunk {self.chunk} (a power of two, 16 or more) and block_tiles "
                                    f"{self.block_tiles} (1 or more)")
@@ -468,6 +475,9 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         registers = persistent_registers(LAUNCH.at_once or LAUNCH.programs_per_sm, LAUNCH.num_warps)
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
     k_steps = {precision: LAUNCH.k_step} if LAUNCH.k_step else LAYER_K_STEPS
+    near = (0, 0)  # (no coarse test: each program walks few strips)
+    if n * oth * ots >= LAUNCH.near_from * programs:
+        near = near_tiles(tile, strip, w.shape[2:], attrs["strides"], attrs["dilations"], transposed)
     _conv_gate_kernel[(programs, ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale, v,
         v_mask, addend, add_mask, out if total is None else total, out2, mask2, acc2,
@@ -486,8 +496,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
         BLOCK_S=block_s, CHUNK=LAUNCH.chunk, PREFETCH=LAUNCH.prefetch and not listed,
-        **dict(zip(("NEAR_H", "NEAR_W"), near_tiles(tile, strip, w.shape[2:], attrs["strides"], attrs["dilations"],
-                                                    transposed))), num_warps=LAUNCH.num_warps,
+        **dict(zip(("NEAR_H", "NEAR_W"), near)), num_warps=LAUNCH.num_warps,
         maxnreg=registers,
         **launch_options(x.device),
     )
