@@ -153,3 +153,22 @@ def test_the_specifications_conv_equals_torchs_in_every_form(dims, stride, dilat
     got = numpy_ref.conv(node, x, w, b)
     assert got.shape == want.shape and got.dtype == np.float32
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_the_traced_dense_graph_follows_new_feeds():
+    """bench_gpu's torch.compile baseline compiles the dense graph traced once into aten ops (traced_dense):
+    on feeds other than those it was traced on it equals the executor, channels last (the graph holds the
+    ops, not the feeds' values), and a recurrent model's state inputs are inputs of the trace too."""
+    from evconv.executors.torch_ref import TorchDenseExecutor
+    from evconv.tools.bench_gpu import traced_dense
+    need_fixtures()
+    model = ev.load_model(FIXTURES / "models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx")
+    feeds = ev.random_feeds(model, {"event_cnt": (1, 2, 24, 40)})
+    graph = model.bind({k: v.shape for k, v in feeds.items()})
+    executor = TorchDenseExecutor("cpu", channels_last=True)
+    laid = {k: torch.from_numpy(v).contiguous(memory_format=torch.channels_last) for k, v in feeds.items()}
+    traced = traced_dense(executor, graph, laid)
+    fresh = {k: torch.randn_like(v) for k, v in laid.items()}
+    want = executor.run_tensors(graph, fresh)
+    for name, value in zip(graph.outputs, traced(*fresh.values())):
+        torch.testing.assert_close(value, want[name], rtol=1e-5, atol=1e-5)

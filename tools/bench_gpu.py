@@ -483,14 +483,31 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     return result
 
 
+def traced_dense(executor: TorchDenseExecutor, graph, feeds: dict[str, torch.Tensor]) -> torch.fx.GraphModule:
+    """The dense graph's ops as one torch.fx graph of aten ops (make_fx: the executor's Python walk over the
+    IR traced once), taking and returning flat lists in the order of `feeds` and graph.outputs. Compiled
+    straight from run_tensors, dynamo traced that walk itself and the first card run took 1.7-4.1 ms a call,
+    slower than eager (h100_9340938)."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    names = list(feeds)
+    with torch.no_grad():
+        return make_fx(lambda *values: [executor.run_tensors(graph, dict(zip(names, values)))[o]
+                                        for o in graph.outputs])(*feeds.values())
+
+
 def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
-    """torch.compile of the dense graph ("reduce-overhead": inductor's kernels in CUDA graphs); None, with
-    the reason printed, where inductor fails on it."""
+    """torch.compile of the traced dense graph ("reduce-overhead": inductor's kernels in CUDA graphs), its
+    outputs checked against the executor's; None, with the reason printed, where inductor fails on it."""
     try:
-        run = torch.compile(lambda f: executor.run_tensors(graph, f), mode="reduce-overhead", dynamic=False)
+        run = torch.compile(traced_dense(executor, graph, feeds), mode="reduce-overhead", dynamic=False)
+        values = list(feeds.values())
         for _ in range(3):
-            run(feeds)
-        return float(triton.testing.do_bench(lambda: run(feeds), rep=200, return_mode="median"))
+            got = run(*values)
+        want = executor.run_tensors(graph, feeds)
+        for name, value in zip(graph.outputs, got):
+            torch.testing.assert_close(value.float(), want[name].float(), rtol=2e-2, atol=2e-2)
+        return float(triton.testing.do_bench(lambda: run(*values), rep=200, return_mode="median"))
     except Exception as exc:  # inductor raises its own types
         print(f"torch.compile failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
         return None
