@@ -166,15 +166,14 @@ def _sparse_increment(c, h, w, fraction, rng) -> torch.Tensor:
 
 
 def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1, groups=1) -> tuple[float, str]:
-    """The fastest of cuDNN fp32, TF32 and fp16 channels-last on this conv."""
+    """The fastest of cuDNN fp32, TF32 and fp16, NCHW and channels last ("-cl"), on this conv."""
     torch.backends.cudnn.benchmark = True
     results = {}
-    for name in ("fp32", "tf32", "fp16-cl"):
-        torch.backends.cudnn.allow_tf32 = name == "tf32"
-        if name == "fp16-cl":
-            xx, ww = x.half().to(memory_format=torch.channels_last), w.half().to(memory_format=torch.channels_last)
-        else:
-            xx, ww = x, w
+    for name in ("fp32", "tf32", "fp32-cl", "tf32-cl", "fp16-cl"):
+        torch.backends.cudnn.allow_tf32 = name.startswith("tf32")
+        xx, ww = (x.half(), w.half()) if name.startswith("fp16") else (x, w)
+        if name.endswith("-cl"):
+            xx, ww = xx.to(memory_format=torch.channels_last), ww.to(memory_format=torch.channels_last)
         results[name] = _ms(lambda: F.conv2d(xx, ww, padding=padding, groups=groups))
     torch.backends.cudnn.allow_tf32 = False
     name = min(results, key=results.get)
@@ -304,7 +303,8 @@ def stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
 
 
 def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
-    """{precision: a callable} of the same eight convs by cuDNN: fp32, TF32 and fp16 channels-last."""
+    """{precision: a callable} of the same eight convs by cuDNN: fp32, TF32 (NCHW and channels last) and fp16
+    channels last."""
     def run(cast, tf32):
         ws = [cast(w) for w in weights]
 
@@ -315,8 +315,10 @@ def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
                 y = F.conv2d(y, w, padding=1)
             return y
         return dense
+    laid = lambda t: t.to(memory_format=torch.channels_last)  # noqa: E731
     half = lambda t: t.half().to(memory_format=torch.channels_last)  # noqa: E731
-    return {"fp32": run(lambda t: t, False), "tf32": run(lambda t: t, True), "fp16": run(half, False)}
+    return {"fp32": run(lambda t: t, False), "tf32": run(lambda t: t, True), "fp32_cl": run(laid, False),
+            "tf32_cl": run(laid, True), "fp16": run(half, False)}
 
 
 STACK_STREAMS = ("dvs128_lifetime/stripes.npz", "dvs128_lifetime/flip.npz", "dvs128_lifetime/building.npz",
@@ -458,9 +460,10 @@ def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]
 
 
 def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bool = False) -> dict:
-    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32, fp16 and fp16 channels
-    last (cuDNN's NHWC convs: NCHW half convs transpose their tensors around NHWC kernels), and with `compiled`
-    torch.compile fp16 channels last (inductor's fusions and its own CUDA graphs)."""
+    """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32, fp16 and both channels
+    last (cuDNN's NHWC convs: NCHW half convs transpose their tensors around NHWC kernels; fp32 with TF32 off,
+    as the refresh runs), and with `compiled` torch.compile fp16 channels last (inductor's fusions and its own
+    CUDA graphs)."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
@@ -472,15 +475,20 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     half = TorchDenseExecutor("cuda", half=True)
     gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
     laid = TorchDenseExecutor("cuda", half=True, channels_last=True)
-    laid_feeds = {k: v.half().contiguous(memory_format=torch.channels_last) if v.dim() == 4 else v.half()
-                  for k, v in feeds.items()}
+    laid_feeds = {k: _channels_last(v.half()) for k, v in feeds.items()}
     gl, _ = _dense_graph(laid, graph, laid_feeds)
+    gf, _ = _dense_graph(TorchDenseExecutor("cuda", channels_last=True), graph,
+                         {k: _channels_last(v) for k, v in feeds.items()})
     result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
                   dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh),
-                  dense_graph_fp16_channels_last_ms=_replay_ms(gl))
+                  dense_graph_fp16_channels_last_ms=_replay_ms(gl), dense_graph_fp32_channels_last_ms=_replay_ms(gf))
     if compiled:
         result["dense_compiled_fp16_ms"] = _compiled_ms(laid, graph, laid_feeds)
     return result
+
+
+def _channels_last(t: torch.Tensor) -> torch.Tensor:
+    return t.contiguous(memory_format=torch.channels_last) if t.dim() == 4 else t
 
 
 def traced_dense(executor: TorchDenseExecutor, graph, feeds: dict[str, torch.Tensor]) -> torch.fx.GraphModule:
@@ -1052,7 +1060,8 @@ PARTS = [
      + [f"{p}_s{STRIP}_flat_nhwc_pixels_rel_err" for p in ("tf32x3", "fp16")]),
     ("b", "stack", lambda fixtures, args: bench_stack(fixtures, args.quick),
      "## (b) eight 32-channel 3x3 layers on real 1 ms increments",
-     ["stream", "shape", "input_active_tiles", "layer_reached_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms", "cudnn_fp16_ms"]
+     ["stream", "shape", "input_active_tiles", "layer_reached_tiles", "cudnn_fp32_ms", "cudnn_tf32_ms",
+      "cudnn_fp32_cl_ms", "cudnn_tf32_cl_ms", "cudnn_fp16_ms"]
      + [f"{way}_{what}" for way in ("unfused", "unfused_one_kernel", "fused", "fused_fp16", "fused_lists",
                                     "fused_lists_fp16")
         for what in ("ms", "speedup", "rel_err")]),
@@ -1064,13 +1073,15 @@ PARTS = [
                       "refresh10_overlapped_median_ms",
                       "refresh10_overlapped_p99_ms", "refresh10_in_turn_median_ms", "refresh10_in_turn_p99_ms",
                       "dense_eager_fp32_ms", "dense_graph_fp32_ms",
-                      "dense_graph_fp16_ms", "dense_graph_fp16_channels_last_ms", "dense_compiled_fp16_ms",
+                      "dense_graph_fp16_ms", "dense_graph_fp16_channels_last_ms", "dense_graph_fp32_channels_last_ms",
+                      "dense_compiled_fp16_ms",
                       "speedup_vs_best_dense"]),
     ("d", "batch", lambda fixtures, args: bench_firenet(fixtures, args.quick, args.firenet_steps, BATCH, args.compile,
                                                         args.only),
      f"## (d) a batch of {BATCH} streams (offsets 50 ms apart of DVS128 stripes) in one step vs the dense batch",
      ["model", "encoding", "batch", "precision", "threshold", "skipped_fraction", "worst_rel_l2", "captured_step_ms",
       "captured_ms_per_stream", "dense_graph_fp32_ms", "dense_graph_fp16_ms", "dense_graph_fp16_channels_last_ms",
+      "dense_graph_fp32_channels_last_ms",
       "dense_compiled_fp16_ms", "speedup_vs_best_dense"]),
     ("e", "fusion", lambda fixtures, args: bench_fusion(fixtures, args.quick, args.weights),
      "## (e) layers fused (conv + nonlinearity [+ next sparsifier] in one kernel) vs unfused vs dense (fp32)",
