@@ -360,6 +360,30 @@ def test_demo_json_adds_the_feedforward_model_on_the_aligned_encoding():
     assert tuned.returncode == 0, tuned.stderr  # a layer of the recurrent model: the second run ignores it
 
 
+def test_a_gpu_report_weighs_the_captured_step_against_the_best_dense_gpu_run():
+    """On a GPU (totals made up here) the summary and the demo's table put the best dense torch run on the GPU
+    beside the captured step: onnxruntime's dense time is the CPU's, not what a GPU user would run."""
+    from rich.console import Console
+
+    from evconv.tools.cli import _demo_table
+    from evconv.tools.profile import _captured
+
+    totals = dict(captured_ms_per_step=0.120, best_dense_gpu_ms=0.090, best_dense_gpu_run="graph fp16 channels last",
+                  skipped_fraction=0.94, ms_per_step=14.1, onnxruntime_ms_per_step=5.6)
+    assert _captured(totals) == (" with per-layer stats; 0.120 ms as one captured CUDA graph, against 0.090 ms for "
+                                 "the best dense torch run on the GPU (graph fp16 channels last: 0.75x)")
+    assert _captured({"captured_ms_per_step": 0.12}) == " with per-layer stats; 0.120 ms as one captured CUDA graph"
+    report = dict(model="m", encoding="count", executor="triton", totals=totals, error=dict(worst_primary_rel_l2=2e-4))
+    console = Console(width=250, record=True)
+    console.print(_demo_table(report))
+    text = console.export_text()
+    assert "best dense GPU ms/step" in text and "0.090 (graph fp16 channels last)" in text
+    assert "0.120 (captured graph)" in text
+    console = Console(width=250, record=True)
+    console.print(_demo_table({**report, "totals": {k: v for k, v in totals.items() if "dense_gpu" not in k}}))
+    assert "best dense GPU" not in console.export_text()  # (a CPU run: no such column)
+
+
 def test_demo_runs_on_a_given_recording():
     """--events FILE: the bundled model is built at the recording's sensor size (DVS128: 128 x 128)."""
     need_fixtures()

@@ -50,9 +50,10 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
 def test_a_gpu_row_names_its_precision_and_the_fastest_dense_run(tmp_path):
     """A row measured on a GPU (here made up): the table names the incremental step's precision and which
     dense torch run was the best, and its ratio to the captured step is beside the paper's."""
-    from evconv.tools.zoo_bench import _run_name, write
+    from evconv.tools.profile import run_name
+    from evconv.tools.zoo_bench import write
 
-    assert _run_name("dense_graph_fp16_ms") == "graph fp16"  # (how bench_one names a row's fastest dense run)
+    assert run_name("dense_graph_fp16_ms") == "graph fp16"  # (how a report names its fastest dense run)
 
     row = dict(network="fireflownet (distilled)", executor="triton", input="count 2x128x128", batch=1, steps=20,
                dense_ms=15.9, incremental_ms=23.9, incremental_median_ms=25.8, incremental_p99_ms=112.9,

@@ -309,15 +309,19 @@ def cmd_demo(args, console) -> int:
 
 
 def _demo_table(*reports: dict) -> Table:
+    gpu = any("best_dense_gpu_ms" in r["totals"] for r in reports)
     table = Table("bundled model", "encoding", "skipped FLOPs", "primary rel L2 (worst)", "evconv ms/step",
-                  "onnxruntime ms/step", title="what each bundled model skipped (a recurrent state that moves "
-                  "everywhere keeps the convs after it dense)")
+                  "onnxruntime ms/step (CPU)", *["best dense GPU ms/step"] * gpu,
+                  title="what each bundled model skipped (a recurrent state that moves everywhere keeps the convs "
+                  "after it dense)")
     for r in reports:
         t = r["totals"]
         captured = t.get("captured_ms_per_step")  # on a GPU: the step without stats, as a CUDA graph replays it
         speed = f"{t['ms_per_step']:.1f} ({r['executor']})" if captured is None else f"{captured:.3f} (captured graph)"
+        dense = [f"{t['best_dense_gpu_ms']:.3f} ({t['best_dense_gpu_run']})" if "best_dense_gpu_ms" in t else ""]
         table.add_row(r["model"], r["encoding"], f"{t['skipped_fraction']:.1%}",
-                      f"{r['error']['worst_primary_rel_l2']:.2e}", speed, f"{t['onnxruntime_ms_per_step']:.1f}")
+                      f"{r['error']['worst_primary_rel_l2']:.2e}", speed, f"{t['onnxruntime_ms_per_step']:.1f}",
+                      *dense * gpu)
     return table
 
 

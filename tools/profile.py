@@ -76,8 +76,12 @@ def layer_rows(session: IncrementalSession) -> list[dict]:
     return rows
 
 
-def profile_stream(session: IncrementalSession, frames, probes: Probes | None = None, on_step=None) -> dict:
-    """Run frames through the session and onnxruntime; return the report (layers, totals, error, per step)."""
+def profile_stream(session: IncrementalSession, frames, probes: Probes | None = None, on_step=None,
+                   compiled: bool = False) -> dict:
+    """Run frames through the session and onnxruntime; return the report (layers, totals, error, per step). On
+    a GPU also the captured step and the dense torch runs on the last frame (bench_gpu.dense_baselines; with
+    `compiled` torch.compile too), the fastest named: what the incremental step is to be weighed against
+    there, since onnxruntime runs on the CPU."""
     first_input = session.inputs[0]
     previous = {}
 
@@ -125,7 +129,13 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
                   executor_bytes=session.executor.own_bytes(), most_sparsity_lost=worst["node"])
     if captured is not None:
+        from .bench_gpu import dense_baselines
+
         totals["captured_ms_per_step"] = captured
+        totals["dense_gpu"] = dense_baselines(session, previous["last"], compiled)
+        runs = {k: v for k, v in totals["dense_gpu"].items() if k.endswith("_ms") and v is not None}
+        best = min(runs, key=runs.get)
+        totals.update(best_dense_gpu_ms=runs[best], best_dense_gpu_run=run_name(best))
         if session.executor.choice_step_ms:  # (the whole step with each candidate choice of the capture)
             totals["choice_step_ms"] = session.executor.choice_step_ms
     if device_ms:
@@ -260,7 +270,17 @@ def _task_text(task: dict) -> str:
 
 def _captured(totals: dict) -> str:
     ms = totals.get("captured_ms_per_step")
-    return "" if ms is None else f" with per-layer stats; {ms:.3f} ms as one captured CUDA graph"
+    if ms is None:
+        return ""
+    dense = totals.get("best_dense_gpu_ms")
+    against = "" if dense is None else (f", against {dense:.3f} ms for the best dense torch run on the GPU "
+                                        f"({totals['best_dense_gpu_run']}: {dense / ms:.2f}x)")
+    return f" with per-layer stats; {ms:.3f} ms as one captured CUDA graph{against}"
+
+
+def run_name(key: str) -> str:
+    """dense_graph_fp16_ms -> "graph fp16"."""
+    return key.removeprefix("dense_").removesuffix("_ms").replace("_", " ")
 
 
 def write_report(report: dict, probes: Probes | None, directory: str | Path) -> None:

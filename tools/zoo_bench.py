@@ -37,7 +37,7 @@ from ..incremental import IncrementalSession
 from ..executors import resolve_device
 from . import run_tool
 from . import zoo
-from .profile import profile_stream
+from .profile import profile_stream, run_name
 from .streams import EventStream
 from .tables import markdown_table
 
@@ -63,18 +63,7 @@ def run_report(path: Path, events: str, encoding: str, steps: int, threshold: fl
     session = IncrementalSession(model, shapes, threshold=threshold, refresh_every=100, device=device, history=None,
                                  precision=precision if device == "cuda" else None)
     name = session.inputs[0]
-    last = {}
-
-    def frames():
-        for x in stream.frames():
-            last[name] = x
-            yield dict(last)
-
-    report = profile_stream(session, frames())
-    if device == "cuda":  # the dense GPU baselines of bench_gpu (c) on the last frame
-        from .bench_gpu import dense_baselines
-
-        report["totals"]["dense_gpu"] = dense_baselines(session, last[name].copy(), compiled)
+    report = profile_stream(session, ({name: x} for x in stream.frames()), compiled=compiled)
     return report, f"{encoding} {'x'.join(map(str, shapes[name][0 if batch > 1 else 1:]))}"
 
 
@@ -84,24 +73,19 @@ def bench_one(label: str, path: Path, events: str, encoding: str, steps: int, th
     them named (best_dense_gpu_run: "graph fp16")."""
     report, described = run_report(path, events, encoding, steps, threshold, device, batch, precision, compiled)
     totals, error = report["totals"], report["error"]
-    dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms") and v is not None}
+    dense_gpu = {k: v for k, v in totals.get("dense_gpu", {}).items() if k.endswith("_ms")}
     return dict(network=label, executor=report["executor"], input=described, batch=batch,
                 steps=report["steps"], dense_ms=totals["onnxruntime_ms_per_step"], incremental_ms=totals["ms_per_step"],
                 incremental_median_ms=totals["ms_per_step_median"], incremental_p99_ms=totals["ms_per_step_p99"],
                 captured_ms=totals.get("captured_ms_per_step"),
-                best_dense_gpu_ms=min(dense_gpu.values()) if dense_gpu else None, dense_mflops=totals["dense_mflops"],
+                best_dense_gpu_ms=totals.get("best_dense_gpu_ms"), dense_mflops=totals["dense_mflops"],
                 executed_mflops=totals["executed_mflops"], skipped=totals["skipped_fraction"],
                 worst_primary_rel_l2=error["worst_primary_rel_l2"],
-                **(dict(precision=precision, best_dense_gpu_run=_run_name(min(dense_gpu, key=dense_gpu.get)),
+                **(dict(precision=precision, best_dense_gpu_run=totals.get("best_dense_gpu_run"),
                         **dense_gpu) if device == "cuda" else {}))
 
 
 DENSE_RUN = re.compile(r"dense_(eager|graph|compiled)_\w+_ms")  # a row's dense torch runs (not onnxruntime's)
-
-
-def _run_name(key: str) -> str:
-    """dense_graph_fp16_ms -> "graph fp16"."""
-    return key.removeprefix("dense_").removesuffix("_ms").replace("_", " ")
 
 
 def write(rows: list[dict], out: Path, header: str) -> str:
@@ -110,7 +94,7 @@ def write(rows: list[dict], out: Path, header: str) -> str:
     for r in rows:
         fast = f" (captured {r['captured_ms']:.3f})" if r["captured_ms"] is not None else ""
         if r["best_dense_gpu_ms"] is not None:
-            runs = " / ".join(_run_name(k) for k in r if DENSE_RUN.fullmatch(k) and r[k] is not None)
+            runs = " / ".join(run_name(k) for k in r if DENSE_RUN.fullmatch(k) and r[k] is not None)
             best = f": {r['best_dense_gpu_run']}" if "best_dense_gpu_run" in r else ""
             cells.append([r["network"], r["input"], f"dense (torch on the GPU, best of {runs}{best})",
                           f"{r['best_dense_gpu_ms']:.3f}", "", f"{r['dense_mflops']:.1f}", 1, 0])
