@@ -54,6 +54,10 @@ def test_a_gpu_row_names_its_precision_and_the_fastest_dense_run(tmp_path):
     from evconv.tools.zoo_bench import write
 
     assert run_name("dense_graph_fp16_ms") == "graph fp16"  # (how a report names its fastest dense run)
+    from evconv.tools.bench_gpu import best_dense
+    assert best_dense(dict(dense_kernels=40, dense_eager_fp32_ms=0.2, dense_graph_fp16_ms=0.14,
+                           dense_graph_fp16_channels_last_ms=0.09, dense_graph_fp32_channels_last_ms=None)) == \
+        ("dense_graph_fp16_channels_last_ms", 0.09)  # (a run that could not be captured is None)
 
     row = dict(network="fireflownet (distilled)", executor="triton", input="count 2x128x128", batch=1, steps=20,
                dense_ms=15.9, incremental_ms=23.9, incremental_median_ms=25.8, incremental_p99_ms=112.9,

@@ -463,28 +463,41 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32, fp16 and both channels
     last (cuDNN's NHWC convs: NCHW half convs transpose their tensors around NHWC kernels; fp32 with TF32 off,
     as the refresh runs), and with `compiled` torch.compile fp16 channels last (inductor's fusions and its own
-    CUDA graphs)."""
+    CUDA graphs); a run that cannot be captured is None."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
     dense = TorchDenseExecutor("cuda")
     torch.backends.cudnn.benchmark = True
-    eager = _ms(lambda: dense.run_tensors(graph, feeds))
-    g, _ = _dense_graph(dense, graph, feeds)
-    graphed = _replay_ms(g)
-    half = TorchDenseExecutor("cuda", half=True)
-    gh, _ = _dense_graph(half, graph, {k: v.half() for k, v in feeds.items()})
-    laid = TorchDenseExecutor("cuda", half=True, channels_last=True)
-    laid_feeds = {k: _channels_last(v.half()) for k, v in feeds.items()}
-    gl, _ = _dense_graph(laid, graph, laid_feeds)
-    gf, _ = _dense_graph(TorchDenseExecutor("cuda", channels_last=True), graph,
-                         {k: _channels_last(v) for k, v in feeds.items()})
-    result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)), dense_eager_fp32_ms=eager,
-                  dense_graph_fp32_ms=graphed, dense_graph_fp16_ms=_replay_ms(gh),
-                  dense_graph_fp16_channels_last_ms=_replay_ms(gl), dense_graph_fp32_channels_last_ms=_replay_ms(gf))
+    result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)),
+                  dense_eager_fp32_ms=_ms(lambda: dense.run_tensors(graph, feeds)))
+    half = lambda v: v.half()  # noqa: E731
+    laid = lambda v: _channels_last(v.half())  # noqa: E731
+    for name, executor, cast in [("fp32", dense, lambda v: v), ("fp16", TorchDenseExecutor("cuda", half=True), half),
+                                 ("fp16_channels_last", TorchDenseExecutor("cuda", half=True, channels_last=True), laid),
+                                 ("fp32_channels_last", TorchDenseExecutor("cuda", channels_last=True), _channels_last)]:
+        result[f"dense_graph_{name}_ms"] = _graph_ms(executor, graph, {k: cast(v) for k, v in feeds.items()})
     if compiled:
-        result["dense_compiled_fp16_ms"] = _compiled_ms(laid, graph, laid_feeds)
+        result["dense_compiled_fp16_ms"] = _compiled_ms(TorchDenseExecutor("cuda", half=True, channels_last=True),
+                                                        graph, {k: laid(v) for k, v in feeds.items()})
     return result
+
+
+def best_dense(dense: dict) -> tuple[str, float]:
+    """The fastest of dense_baselines' runs: (its key, its ms)."""
+    runs = {k: v for k, v in dense.items() if k.endswith("_ms") and v is not None}
+    best = min(runs, key=runs.get)
+    return best, runs[best]
+
+
+def _graph_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
+    """The dense graph captured as one CUDA graph and replayed; None, with the reason printed, where torch cannot
+    capture it (an op that waits for the host)."""
+    try:
+        return _replay_ms(_dense_graph(executor, graph, feeds)[0])
+    except RuntimeError as exc:  # torch's CUDA errors derive from it
+        print(f"dense CUDA graph capture failed: {str(exc)[:200]}", flush=True)
+        return None
 
 
 def _channels_last(t: torch.Tensor) -> torch.Tensor:
@@ -586,7 +599,7 @@ def bench_firenet(fixtures: Path, quick: bool, steps: int = 300, batch: int = 1,
         dense = dense_baselines(session, frames[-1], compiled)
         for row in rows[-len(runs):]:
             row.update(dense)
-            best = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)
+            best = best_dense(dense)[1]
             row["speedup_vs_best_dense"] = best / row["captured_step_ms"]
             row["captured_ms_per_stream"] = row["captured_step_ms"] / batch
     return rows
@@ -628,7 +641,7 @@ def bench_fusion(fixtures: Path, quick: bool, weights: str | None = None) -> lis
                 row.update(skipped_fraction=measured["skipped_fraction"], layers=len(session.executor.layers),
                            **({"fused_layers": measured["fused_layers"]} if way == "fused" else {}))
             dense = dense_baselines(session, frames[-1])
-            row["best_dense_ms"] = min(v for k, v in dense.items() if k.endswith("_ms") and v is not None)
+            row["best_dense_ms"] = best_dense(dense)[1]
             row["fusion_speedup"] = row["unfused_captured_step_ms"] / row["fused_captured_step_ms"]
             row["speedup_vs_best_dense"] = row["best_dense_ms"] / row["fused_captured_step_ms"]
             rows.append(row)
@@ -687,7 +700,7 @@ def bench_launch_shapes(fixtures: Path, quick: bool, weights: str | None = None)
         print(row, flush=True)
     timed = [row for row in rows if "captured_step_ms" in row]
     if timed:
-        best = min(v for k, v in dense_baselines(session, frames[-1]).items() if k.endswith("_ms") and v is not None)
+        best = best_dense(dense_baselines(session, frames[-1]))[1]
         for row in timed:
             row.update(best_dense_ms=best, speedup_vs_best_dense=best / row["captured_step_ms"])
     return rows

@@ -129,13 +129,12 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
                   state_bytes=session.plan.total_bytes, temporary_bytes=session.plan.temporaries.total_bytes,
                   executor_bytes=session.executor.own_bytes(), most_sparsity_lost=worst["node"])
     if captured is not None:
-        from .bench_gpu import dense_baselines
+        from .bench_gpu import best_dense, dense_baselines
 
         totals["captured_ms_per_step"] = captured
         totals["dense_gpu"] = dense_baselines(session, previous["last"], compiled)
-        runs = {k: v for k, v in totals["dense_gpu"].items() if k.endswith("_ms") and v is not None}
-        best = min(runs, key=runs.get)
-        totals.update(best_dense_gpu_ms=runs[best], best_dense_gpu_run=run_name(best))
+        best, ms = best_dense(totals["dense_gpu"])
+        totals.update(best_dense_gpu_ms=ms, best_dense_gpu_run=run_name(best))
         if session.executor.choice_step_ms:  # (the whole step with each candidate choice of the capture)
             totals["choice_step_ms"] = session.executor.choice_step_ms
     if device_ms:

@@ -64,13 +64,13 @@ def run_point(model, events: str, encoding: str, gate: str, threshold: float, st
     if device == "cuda":  # the GPU latency of this point: its captured step on the stream's last increments
         import torch
 
-        from .bench_gpu import captured_step_ms, dense_baselines
+        from .bench_gpu import best_dense, captured_step_ms, dense_baselines
 
         frames = list(last)
         dense = dense_baselines(session, frames[-1])
         point.update(captured_step_ms=captured_step_ms(session, [torch.from_numpy(b - a).cuda()
                                                                  for a, b in zip(frames, frames[1:])]),
-                     best_dense_gpu_ms=min(v for k, v in dense.items() if k.endswith("_ms")))
+                     best_dense_gpu_ms=best_dense(dense)[1])
     return point
 
 
