@@ -6,7 +6,7 @@ real event stream, dense against incremental (issue [model zoo] item 2).
         [--precision fp32|tf32|fp16] [--compile] [--out DIR]
 
 Per network: dense step latency (onnxruntime on the CPU; on a GPU also torch's best dense run, of eager
-fp32 and CUDA graphs fp32, fp16 and fp16 channels last, with --compile also torch.compile, and the captured
+fp32 and CUDA graphs fp32, fp16 and both channels last, with --compile also torch.compile, and the captured
 incremental step), the incremental step (mean, median and p99 with its refreshes), dense and
 executed MFLOPs, skipped work, and the primary output's worst relative L2 against onnxruntime's own
 recurrence. --batch B runs B streams of the recording (each one window later than the one before) as the

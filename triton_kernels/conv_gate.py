@@ -62,7 +62,7 @@ class LaunchShape:
     hold, run in waves (a busy strip waits for idle programs to end, not for its program's other busy
     strip). `near_from`: the strips a program walks from which each first tests the input tiles under its
     receptive fields (tiles_near; 0: always): on an H200 the test took one busy tile at 260x346 (11 strips a
-    program) 25.1 -> 18.5 us and cost 1-2% busier, and at 128x128 (2 a program) it cost 2-4% and the zoo
+    program) 25.1 -> 18.5 us and cost 1-2% with many busy, and at 128x128 (2 a program) it cost 2-4% and the zoo
     FireFlowNet's step 0.111 -> 0.115 ms (results/bench_gpu/h200_6d7d934). tools/bench_gpu.py (f) and (h)
     time others."""
     strip: int | None = None
