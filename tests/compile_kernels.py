@@ -250,9 +250,10 @@ def tiles_mask(x, tile):
     return torch.as_tensor(tiles.tile_mask(x.float().numpy(), tile))
 
 
-def compiled_layer_kernels(precision: str) -> dict:
-    """The conv kernels of a 32 -> 32 channel 3x3 fp32 layer with tl.dot's `precision`, compiled for sm_90
-    (the layer kernel as the executor launches a conv -> ReLU -> sparsifier layer): {kernel name: CompiledKernel}."""
+def compiled_layer_kernels(precision: str, dtype: torch.dtype = torch.float32) -> dict:
+    """The conv kernels of a 32 -> 32 channel 3x3 layer with tl.dot's `precision`, x↑ in `dtype` (float16: the
+    product splits the float32 weights), compiled for sm_90 (the layer kernel as the executor launches a conv
+    -> ReLU -> sparsifier layer): {kernel name: CompiledKernel}."""
     compiled = {}
     run = JITFunction.run
 
@@ -260,7 +261,7 @@ def compiled_layer_kernels(precision: str) -> dict:
         compiled[self.fn.__name__] = run(self, *args, grid=grid, warmup=warmup, **kw)
         return compiled[self.fn.__name__]
     tile, out_shape = tiles.TileSpec(), (1, 32, 16, 40)
-    x, w = torch.randn(1, 32, 16, 40), gemm_weights(torch.randn(32, 32, 3, 3))
+    x, w = torch.randn(1, 32, 16, 40).to(dtype), gemm_weights(torch.randn(32, 32, 3, 3))
     attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=1)
     JITFunction.run = keep
     try:
@@ -482,10 +483,12 @@ def _compile_share(worker: int, workers: int) -> int:
 
 def print_product_loops() -> None:
     _compile_only()
-    for precision in ("tf32x3", "tf32"):  # (the exact "ieee" products are FMAs: no tensor cores)
-        for name, kernel in compiled_layer_kernels(precision).items():
+    # (the exact "ieee" products of float32 are FMAs, no tensor cores; float16 x↑'s split product is "ieee")
+    for label, precision, dtype in [("tf32x3", "tf32x3", torch.float32), ("tf32", "tf32", torch.float32),
+                                    ("fp16", "ieee", torch.float16)]:
+        for name, kernel in compiled_layer_kernels(precision, dtype).items():
             if name in CONV_KERNELS:
-                print(f"{precision:7s} {name:34s} product loops (SASS instructions, tensor-core ones): "
+                print(f"{label:7s} {name:34s} product loops (SASS instructions, tensor-core ones): "
                       f"{product_loops(kernel)}")
 
 
