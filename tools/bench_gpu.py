@@ -471,11 +471,11 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     torch.backends.cudnn.benchmark = True
     result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)),
                   dense_eager_fp32_ms=_ms(lambda: dense.run_tensors(graph, feeds)))
-    half = lambda v: v.half()  # noqa: E731
     laid = lambda v: _channels_last(v.half())  # noqa: E731
-    for name, executor, cast in [("fp32", dense, lambda v: v), ("fp16", TorchDenseExecutor("cuda", half=True), half),
-                                 ("fp16_channels_last", TorchDenseExecutor("cuda", half=True, channels_last=True), laid),
-                                 ("fp32_channels_last", TorchDenseExecutor("cuda", channels_last=True), _channels_last)]:
+    for name, executor, cast in [
+            ("fp32", dense, lambda v: v), ("fp16", TorchDenseExecutor("cuda", half=True), lambda v: v.half()),
+            ("fp16_channels_last", TorchDenseExecutor("cuda", half=True, channels_last=True), laid),
+            ("fp32_channels_last", TorchDenseExecutor("cuda", channels_last=True), _channels_last)]:
         result[f"dense_graph_{name}_ms"] = _graph_ms(executor, graph, {k: cast(v) for k, v in feeds.items()})
     if compiled:
         result["dense_compiled_fp16_ms"] = _compiled_ms(TorchDenseExecutor("cuda", half=True, channels_last=True),
@@ -722,7 +722,8 @@ ANATOMY_VARIANTS = [("default", LaunchShape(), "fp32", True, False), ("before", 
                     ("1 stage", LaunchShape(stages=1), "fp32", True, False),
                     ("unrolled", LaunchShape(positions="unrolled"), "fp32", True, False),
                     ("K steps of 16", LaunchShape(k_step=16), "fp32", True, False),
-                    # (the coarse reach: by default from 4 strips a program, 260x346 on an H100 but not 128x128)
+                    # (the coarse reach: by default from 4 strips a program, so on a 132-SM card at 260x346, not
+                    # at 128x128)
                     ("coarse reach always", LaunchShape(near_from=0), "fp32", True, False),
                     ("no coarse reach", LaunchShape(near_from=1 << 30), "fp32", True, False),
                     ("tf32 (one pass)", LaunchShape(), "tf32", True, False),

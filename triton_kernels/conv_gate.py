@@ -62,9 +62,9 @@ class LaunchShape:
     hold, run in waves (a busy strip waits for idle programs to end, not for its program's other busy
     strip). `near_from`: the strips a program walks from which each first tests the input tiles under its
     receptive fields (tiles_near; 0: always): on an H200 the test took one busy tile at 260x346 (11 strips a
-    program) 25.1 -> 18.5 us and cost 1-2% with many busy, and at 128x128 (2 a program) it cost 2-4% and the zoo
-    FireFlowNet's step 0.111 -> 0.115 ms (results/bench_gpu/h200_6d7d934). tools/bench_gpu.py (f) and (h)
-    time others."""
+    program) 25.1 -> 18.5 us and cost 1-2% with many busy, and at 128x128 (2 a program) it cost 2-4% and
+    the zoo FireFlowNet's step 0.111 -> 0.115 ms (results/bench_gpu/h200_6d7d934). tools/bench_gpu.py (f)
+    and (h) time others."""
     strip: int | None = None
     num_warps: int = 4
     programs_per_sm: int = PROGRAMS_PER_SM
@@ -464,19 +464,19 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     split, ocb = ocb, ocb + (mask2.shape[1] if paired else 0)
     strip = LAUNCH.strip_on(x.device)
     ots = triton.cdiv(otw, strip)
-    block_s, listed = max(1, LAUNCH.block_tiles // strip), lists is not None
+    block_s, listed, strips = max(1, LAUNCH.block_tiles // strip), lists is not None, n * oth * ots
     if listed:
         if group > 1:
             raise KernelInputError(f"{kernel}: pixel lists take a conv of group 1 (got group {group})")
         lists.check(kernel, x.shape, (n, m, *out_shape[2:]), tile, strip)
-        programs, registers = triton.cdiv(n * oth * ots, block_s), None
+        programs, registers = triton.cdiv(strips, block_s), None
     else:
-        programs = min(n * oth * ots, _programs(x.device, LAUNCH.programs_per_sm))
+        programs = min(strips, _programs(x.device, LAUNCH.programs_per_sm))
         registers = persistent_registers(LAUNCH.at_once or LAUNCH.programs_per_sm, LAUNCH.num_warps)
         lists = LayerLists(mask, mask, mask, out)  # (stand-ins the kernel does not read)
     k_steps = {precision: LAUNCH.k_step} if LAUNCH.k_step else LAYER_K_STEPS
     near = (0, 0)  # (no coarse test: each program walks few strips)
-    if n * oth * ots >= LAUNCH.near_from * programs:
+    if strips >= LAUNCH.near_from * programs:
         near = near_tiles(tile, strip, w.shape[2:], attrs["strides"], attrs["dilations"], transposed)
     _conv_gate_kernel[(programs, ocb)](
         x, w, in_mask, acc, residual, rolling, lazy.stamps, lazy.step, lazy.held, out, mask, sumsq, scale, v,
