@@ -462,8 +462,8 @@ def captured_step_ms(session: IncrementalSession, increments: list[torch.Tensor]
 def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bool = False) -> dict:
     """Dense torch runs of the session's graph on one frame: eager fp32, CUDA graph fp32, fp16 and both channels
     last (cuDNN's NHWC convs: NCHW half convs transpose their tensors around NHWC kernels; fp32 with TF32 off,
-    as the refresh runs), and with `compiled` torch.compile fp16 channels last (inductor's fusions and its own
-    CUDA graphs); a run that cannot be captured is None."""
+    as the refresh runs), and with `compiled` torch.compile fp16 channels last (inductor's fusions, in a CUDA
+    graph); a run that cannot be captured is None."""
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
@@ -518,17 +518,23 @@ def traced_dense(executor: TorchDenseExecutor, graph, feeds: dict[str, torch.Ten
 
 
 def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
-    """torch.compile of the traced dense graph ("reduce-overhead": inductor's kernels in CUDA graphs), its
-    outputs checked against the executor's; None, with the reason printed, where inductor fails on it."""
+    """torch.compile of the traced dense graph (inductor's fused kernels), captured in one CUDA graph and
+    replayed as the other dense runs are, its outputs checked against the executor's; None, with the reason
+    printed, where inductor or the capture fails on it. ("reduce-overhead", inductor's own CUDA graphs, took
+    1.22 ms a call where the fp16 channels-last graph took 0.255: results/bench_gpu/h200_dc0825f.)"""
     try:
-        run = torch.compile(traced_dense(executor, graph, feeds), mode="reduce-overhead", dynamic=False)
-        values = list(feeds.values())
+        run = torch.compile(traced_dense(executor, graph, feeds), dynamic=False)
+        values = [v.clone() for v in feeds.values()]
         for _ in range(3):
+            run(*values)
+        captured = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(captured):
             got = run(*values)
+        captured.replay()
         want = executor.run_tensors(graph, feeds)
         for name, value in zip(graph.outputs, got):
             torch.testing.assert_close(value.float(), want[name].float(), rtol=2e-2, atol=2e-2)
-        return float(triton.testing.do_bench(lambda: run(*values), rep=200, return_mode="median"))
+        return _replay_ms(captured)
     except Exception as exc:  # inductor raises its own types
         print(f"torch.compile failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
         return None
