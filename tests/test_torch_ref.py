@@ -158,7 +158,9 @@ def test_the_specifications_conv_equals_torchs_in_every_form(dims, stride, dilat
 def test_the_traced_dense_graph_follows_new_feeds():
     """bench_gpu's torch.compile baseline compiles the dense graph traced once into aten ops (traced_dense):
     on feeds other than those it was traced on it equals the executor, channels last (the graph holds the
-    ops, not the feeds' values), and a recurrent model's state inputs are inputs of the trace too."""
+    ops, not the feeds' values), and a recurrent model's state inputs are inputs of the trace too. The
+    constants enter it on the device and laid out: no call copies them (a CPU -> GPU copy each call was what
+    kept the compiled run out of a CUDA graph)."""
     from evconv.executors.torch_ref import TorchDenseExecutor
     from evconv.tools.bench_gpu import traced_dense
     need_fixtures()
@@ -168,6 +170,8 @@ def test_the_traced_dense_graph_follows_new_feeds():
     executor = TorchDenseExecutor("cpu", channels_last=True)
     laid = {k: torch.from_numpy(v).contiguous(memory_format=torch.channels_last) for k, v in feeds.items()}
     traced = traced_dense(executor, graph, laid)
+    copies = [n for n in traced.graph.nodes if "copy" in str(n.target)]
+    assert not copies, copies
     fresh = {k: torch.randn_like(v) for k, v in laid.items()}
     want = executor.run_tensors(graph, fresh)
     for name, value in zip(graph.outputs, traced(*fresh.values())):

@@ -512,6 +512,7 @@ def traced_dense(executor: TorchDenseExecutor, graph, feeds: dict[str, torch.Ten
     from torch.fx.experimental.proxy_tensor import make_fx
 
     names = list(feeds)
+    executor.constants(graph)  # (on the device and laid out before the trace: else every call converts them)
     with torch.no_grad():
         return make_fx(lambda *values: [executor.run_tensors(graph, dict(zip(names, values)))[o]
                                         for o in graph.outputs])(*feeds.values())
@@ -520,8 +521,9 @@ def traced_dense(executor: TorchDenseExecutor, graph, feeds: dict[str, torch.Ten
 def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
     """torch.compile of the traced dense graph (inductor's fused kernels), captured in one CUDA graph and
     replayed as the other dense runs are, its outputs checked against the executor's; None, with the reason
-    printed, where inductor or the capture fails on it. ("reduce-overhead", inductor's own CUDA graphs, took
-    1.22 ms a call where the fp16 channels-last graph took 0.255: results/bench_gpu/h200_dc0825f.)"""
+    printed, where inductor or the capture fails on it. (With "reduce-overhead", inductor's own CUDA graphs,
+    a trace that still converted its constants each call took 1.22 ms where the fp16 channels-last graph
+    took 0.255: results/bench_gpu/h200_dc0825f.)"""
     try:
         run = torch.compile(traced_dense(executor, graph, feeds), dynamic=False)
         values = [v.clone() for v in feeds.values()]
