@@ -61,7 +61,7 @@ from triton.testing import do_bench_cudagraph
 
 from .. import tiles
 from ..executors.numpy_incremental import NumpyIncrementalExecutor
-from ..executors.torch_ref import TorchDenseExecutor, to_device
+from ..executors.torch_ref import TorchDenseExecutor, cudnn_flags, to_device
 from ..executors.triton_incremental import PRECISIONS, layer_pixel_lists
 from ..importers import load_model
 from ..incremental import IncrementalSession
@@ -467,8 +467,7 @@ def dense_baselines(session: IncrementalSession, frame: np.ndarray, compiled: bo
     graph = session.graph
     feeds = {session.inputs[0]: to_device(frame, "cuda")}
     feeds.update({s: torch.zeros(graph.values[s].shape, device="cuda") for s in session.state_map})
-    dense = TorchDenseExecutor("cuda")
-    torch.backends.cudnn.benchmark = True
+    dense = TorchDenseExecutor("cuda")  # (its convs benchmark cuDNN's algorithms: cudnn_flags)
     result = dict(dense_kernels=_kernels(lambda: dense.run_tensors(graph, feeds)),
                   dense_eager_fp32_ms=_ms(lambda: dense.run_tensors(graph, feeds)))
     laid = lambda v: _channels_last(v.half())  # noqa: E731
@@ -527,11 +526,12 @@ def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
     try:
         run = torch.compile(traced_dense(executor, graph, feeds), dynamic=False)
         values = [v.clone() for v in feeds.values()]
-        for _ in range(3):
-            run(*values)
         captured = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(captured):
-            got = run(*values)
+        with cudnn_flags(False):  # (inductor calls cuDNN's convs outside the executor: benchmarked as its)
+            for _ in range(3):
+                run(*values)
+            with torch.cuda.graph(captured):
+                got = run(*values)
         captured.replay()
         want = executor.run_tensors(graph, feeds)
         for name, value in zip(graph.outputs, got):
