@@ -262,6 +262,15 @@ def test_profile_table_marks_the_layer_that_loses_most_sparsity():
     assert "◀ most sparsity lost" in out.stdout and "total" in out.stdout and "onnxruntime" in out.stdout
 
 
+def test_compile_dense_asks_for_a_gpu():
+    """--compile-dense (torch.compile among profile's dense GPU runs) on the CPU: a one-line error saying what
+    it needs, before any step runs; demo takes it too."""
+    for command in ("profile", "demo"):
+        out = evconv(command, "--compile-dense", "--steps", 2, "--device", "cpu")
+        assert out.returncode == 2 and "--compile-dense" in out.stderr and "--device cuda" in out.stderr, out.stderr
+        assert out.stderr.count("\n") == 1 and not out.stdout
+
+
 def test_profile_tables_say_how_the_gpu_ran_each_layer():
     """With a GPU's columns (a report of `--device cuda`), each layer's kernel time and way: cuDNN (alone,
     or in another conv's), a fused kernel (on strips or pixel lists), one masked conv kernel, or its own

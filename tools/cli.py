@@ -240,10 +240,12 @@ def _profile_report(args) -> dict:
     unknown = set(layers) - {n.name for n in session.graph.nodes}
     if unknown:
         raise GraphError(f"--layers: no layer named {sorted(unknown)} in the model; `evconv inspect` lists them")
+    _check_compile_dense(args)
     probes = Probes(layers, default_probe_steps(args.steps, args.refresh)) if args.plots else None
     progress, advance = _progress(args.steps)
     with progress:
-        report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance)
+        report = profile_stream(session, ({session.inputs[0]: x} for x in stream.frames()), probes, advance,
+                                compiled=args.compile_dense)
     report = dict(model=model.source, **stream.json(), threshold=args.threshold, refresh=args.refresh,
                   device=args.device, precision=session.executor.precision, gate=args.gate,
                   tile_budget=args.tile_budget,
@@ -251,6 +253,11 @@ def _profile_report(args) -> dict:
     if args.plots:
         write_report(report, probes, args.plots)
     return report
+
+
+def _check_compile_dense(args) -> None:
+    if args.compile_dense and args.device != "cuda":  # (args.device resolved)
+        raise EvconvError("--compile-dense times a dense run on the GPU: it needs --device cuda (or auto, with a GPU)")
 
 
 def _print_profile(report: dict, plots: str | None, console) -> None:
@@ -280,6 +287,7 @@ def cmd_demo(args, console) -> int:
     state moves everywhere little is skipped; a feed-forward network skips what its input leaves unchanged."""
     args.model, args.shape = DEFAULT_MODEL, None
     args.device = resolve_device(args.device)
+    _check_compile_dense(args)
     executor = "the Triton executor on the GPU" if args.device == "cuda" else "the NumPy executor on the CPU"
     scene = "the bundled synthetic event scene" if args.events == SYNTHETIC else args.events
     if args.events != SYNTHETIC:
@@ -535,6 +543,10 @@ def _profile_options(p):
     p.add_argument("--plots", metavar="DIR", help="write heatmaps.png, skipped_per_layer.png, error.png and the report "
                         "(profile.json, profile.md) into DIR")
     p.add_argument("--layers", metavar="A,B,..", help="layers shown in the heatmaps (default: 4 evenly spaced convs)")
+    p.add_argument("--compile-dense", action="store_true",
+                   help="on a GPU, also time torch.compile of the dense graph among the dense runs (inductor, fp16 "
+                        "channels last; compiling takes a minute): on the zoo FireFlowNet it was the fastest, 1.5x the "
+                        "channels-last CUDA graph")
 
 
 def build_parser() -> argparse.ArgumentParser:
