@@ -21,7 +21,7 @@
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_COMPILE=1 (torch.compile among the dense runs), ZOO_BATCH (1: streams a step), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
 # GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel (one tile active, and one in every third tile row and column), its SASS lines by stall samples; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
-# network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32)). A stage whose seconds
+# network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32), PROFILE_COMPILE=1 (--compile-dense)). A stage whose seconds
 # are 0 is skipped; what each wrote comes back as $OUT/r.tgz (the device tool returns at most 8 files;
 # rewritten after each stage), the tables' tails are printed last. COMMIT is a label, passed as a literal; versions.txt's
 # "tree" (a hash of the Python sources run) matches the same line run at that commit here.
@@ -189,7 +189,7 @@ if [ -n "${PROFILE_ZOO:-}" ] && [ "$PROF_S" -gt 0 ]; then  # a zoo network's lay
 fi
 stage profile "$PROF_S" $EV profile "$PM" --events "$FX/events/dvs128_lifetime/${PROFILE_RECORDING:-flip}.npz" \
   --encoding "$PE" --steps 60 --device cuda ${PROFILE_THRESHOLD:+--threshold $PROFILE_THRESHOLD} \
-  ${PROFILE_PRECISION:+--precision $PROFILE_PRECISION}
+  ${PROFILE_PRECISION:+--precision $PROFILE_PRECISION} ${PROFILE_COMPILE:+--compile-dense}
 stage demo "$DEMO_S" $EV demo
 for f in regs.txt ncu_one.txt ncu_spread.txt bench1/bench_gpu.md bench2/bench_gpu.md distill.txt zoo.txt zoo_independent.txt granularity.txt export_sweep.txt profile.txt \
     demo.txt; do
