@@ -2,6 +2,9 @@
 densely, and run incrementally at t_p = 0 equal to dense (small inputs; the paper's sizes are the default)."""
 from __future__ import annotations
 
+import io
+from contextlib import redirect_stderr
+
 import numpy as np
 import pytest
 
@@ -45,6 +48,21 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     assert table.count("dense (onnxruntime)") == len(rows) and table.count("incremental (numpy") == len(rows)
     assert "| fireflownet (random) | FireFlowNet | 0.130 | 1.16x |" in table  # beside the paper's own ratios
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
+
+
+def test_zoo_benchmark_names_what_it_cannot_run(tmp_path):
+    """--networks names zoo networks, or none with --fixtures (the FireNets alone): an unknown name, or nothing
+    at all to run, is a one-line error that lists the zoo's networks, not a traceback."""
+    from evconv.tools import run_tool
+    from evconv.tools.zoo_bench import main
+
+    for networks, extra, said in [("firefly", [], "no zoo network ['firefly']"), ("", [], "none, and no --fixtures"),
+                                  ("", ["--quick", "--fixtures", str(tmp_path)], "none, and no --fixtures")]:
+        err = io.StringIO()
+        with redirect_stderr(err):
+            assert run_tool(lambda: main(["--networks", networks, *extra, "--out", str(tmp_path)])) == 2
+        assert said in err.getvalue() and "fireflownet, evflownet" in err.getvalue(), err.getvalue()
+        assert err.getvalue().count("\n") == 1
 
 
 def test_a_gpu_row_names_its_precision_and_the_fastest_dense_run(tmp_path):

@@ -18,7 +18,7 @@
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
 # stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
-# DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS, ZOO_RECORDING (flip), ZOO_STEPS (40),
+# DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS (set empty: the fixtures alone), ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_COMPILE=1 (torch.compile among the dense runs), ZOO_BATCH (1: streams a step), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
 # GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel (one tile active, and one in every third tile row and column), its SASS lines by stall samples; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
 # network at 128x128 profiled instead of event_flow FireNet, PROFILE_ENCODING (voxel:5), PROFILE_PRECISION (fp32), PROFILE_COMPILE=1 (--compile-dense)). A stage whose seconds
@@ -169,11 +169,11 @@ if [ "${DISTILL_S:-0}" -gt 0 ]; then  # the other flow students distilled on the
   cp $D/distill.json "$R/distill.json"; W=$D
 fi
 stage zoo "$ZOO_S" python -m evconv.tools.zoo_bench --device cuda --events "$DVS/${ZOO_RECORDING:-flip}.npz" \
-  --steps "${ZOO_STEPS:-40}" --networks "${ZOO_NETWORKS:-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} \
+  --steps "${ZOO_STEPS:-40}" --networks "${ZOO_NETWORKS-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} \
   --weights "$W" --out "$R/zoo" ${ZOO_PRECISION:+--precision $ZOO_PRECISION} ${ZOO_COMPILE:+--compile} ${ZOO_BATCH:+--batch $ZOO_BATCH}
 [ -n "${ZOO_AB:-}" ] && EVCONV_DEPENDENT_LAUNCH=0 stage zoo_independent "$ZOO_S" python -m evconv.tools.zoo_bench \
   --device cuda --events "$DVS/${ZOO_RECORDING:-flip}.npz" --steps "${ZOO_STEPS:-40}" \
-  --networks "${ZOO_NETWORKS:-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} --weights "$W" \
+  --networks "${ZOO_NETWORKS-fireflownet,yole,evflownet}" ${ZOO_FIXTURES:+--fixtures "$FX"} --weights "$W" \
   --out "$R/zoo_independent" ${ZOO_PRECISION:+--precision $ZOO_PRECISION} ${ZOO_BATCH:+--batch $ZOO_BATCH}
 if [ "${GRAN_S:-0}" -gt 0 ]; then  # each skip granularity's captured step, the zoo FireFlowNet (carried weights)
   python -m evconv.tools.zoo fireflownet --height 128 --width 128 --weights "$DIR/distilled" --out /tmp/gz > /dev/null

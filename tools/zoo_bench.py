@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from ..errors import EvconvError
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..executors import resolve_device
@@ -167,7 +168,8 @@ def main(argv=None) -> int:
     parser.add_argument("--threshold", type=float, default=0.1)
     parser.add_argument("--fixtures", help="../shared/fixtures: adds both FireNet fixtures to the table")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    parser.add_argument("--networks", default=",".join(zoo.PAPER), help="zoo networks (default: the paper's five)")
+    parser.add_argument("--networks", default=",".join(zoo.PAPER),
+                        help="zoo networks (default: the paper's five; empty: none, the --fixtures alone)")
     parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
     parser.add_argument("--batch", type=int, default=1, help="streams a step, as batch rows (default 1)")
     parser.add_argument("--voxel", default="voxel", choices=("voxel", "voxel_aligned"),
@@ -178,6 +180,11 @@ def main(argv=None) -> int:
                         help="add torch.compile (fp16, channels last) to the dense GPU runs (minutes of compiling)")
     parser.add_argument("--out", default="evconv-out/zoo_bench")
     args = parser.parse_args(argv)
+    names = [name for name in args.networks.split(",") if name]
+    unknown = [name for name in names if name not in zoo.NETWORKS]
+    if unknown or not (names or args.fixtures and not args.quick):
+        raise EvconvError(f"--networks {args.networks!r}: " + (f"no zoo network {unknown}" if unknown else "none, and no "
+                          "--fixtures (or --quick, which takes none)") + f"; the zoo's: {', '.join(zoo.NETWORKS)}")
     device = resolve_device(args.device)
     events, steps, crop = ("synthetic", 4, QUICK_SIZE) if args.quick else (args.events, args.steps, None)
     sensor = EventStream(events, "count", 50.0, 1.0, 1)
@@ -186,7 +193,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as models:  # exported at the stream's size (evflownet: 53 MB)
         cases = [(f"{name} ({'distilled' if zoo.weights_in(args.weights, name) else 'random'})",
                   zoo.export(name, Path(models) / f"{name}.onnx", height, width, zoo.weights_in(args.weights, name)),
-                  _encoding(name, args.voxel)) for name in args.networks.split(",")]
+                  _encoding(name, args.voxel)) for name in names]
         if args.fixtures and not args.quick:
             cases += [(label, Path(args.fixtures) / path, enc.replace("voxel", args.voxel))
                       for label, (path, enc) in FIXTURE_MODELS.items()]
