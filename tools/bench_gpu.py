@@ -527,7 +527,7 @@ def _compiled_ms(executor: TorchDenseExecutor, graph, feeds) -> float | None:
         run = torch.compile(traced_dense(executor, graph, feeds), dynamic=False)
         values = [v.clone() for v in feeds.values()]
         captured = torch.cuda.CUDAGraph()
-        with cudnn_flags(False):  # (inductor calls cuDNN's convs outside the executor: benchmarked as its)
+        with cudnn_flags(False):  # (inductor calls cuDNN outside the executor: benchmarked as the executor's)
             for _ in range(3):
                 run(*values)
             with torch.cuda.graph(captured):
