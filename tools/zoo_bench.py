@@ -182,9 +182,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     names = [name for name in args.networks.split(",") if name]
     unknown = [name for name in names if name not in zoo.NETWORKS]
-    if unknown or not (names or args.fixtures and not args.quick):
-        raise EvconvError(f"--networks {args.networks!r}: " + (f"no zoo network {unknown}" if unknown else "none, and no "
-                          "--fixtures (or --quick, which takes none)") + f"; the zoo's: {', '.join(zoo.NETWORKS)}")
+    known = f"the zoo's: {', '.join(zoo.NETWORKS)}"
+    if unknown:
+        raise EvconvError(f"--networks {args.networks!r}: no zoo network {unknown}; {known}")
+    if not names and not (args.fixtures and not args.quick):
+        raise EvconvError(f"--networks {args.networks!r}: none, and no --fixtures (or --quick, which takes none); "
+                          f"{known}")
     device = resolve_device(args.device)
     events, steps, crop = ("synthetic", 4, QUICK_SIZE) if args.quick else (args.events, args.steps, None)
     sensor = EventStream(events, "count", 50.0, 1.0, 1)

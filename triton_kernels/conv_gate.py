@@ -496,7 +496,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,
         POSITIONS=LAUNCH.positions, FETCH=LAUNCH.fetch, STAGES=LAUNCH.stages, LISTED=listed,
         BLOCK_S=block_s, CHUNK=LAUNCH.chunk, PREFETCH=LAUNCH.prefetch and not listed,
-        **dict(zip(("NEAR_H", "NEAR_W"), near)), num_warps=LAUNCH.num_warps,
+        NEAR_H=near[0], NEAR_W=near[1], num_warps=LAUNCH.num_warps,
         maxnreg=registers,
         **launch_options(x.device),
     )
