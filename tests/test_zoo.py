@@ -154,3 +154,47 @@ def test_distill_writes_weights_the_zoo_exports_and_says_how_they_were_made(tmp_
     distilled = ev.load_model(tmp_path / "d" / "fireflownet.onnx")
     random = ev.load_model(export("fireflownet", tmp_path / "r.onnx", 32, 48))
     assert not np.array_equal(distilled.proto.graph.initializer[0].raw_data, random.proto.graph.initializer[0].raw_data)
+
+
+def test_distill_teaches_e2depth_an_image_through_time(tmp_path):
+    """An image teacher (the FireNet fixture) teaches E2Depth over runs of consecutive samples; its check
+    runs the student along the whole recording and gives a PSNR; a flow student is refused by name."""
+    import json
+
+    from evconv.tools import distill
+    from .helpers import FIXTURES, need_fixtures
+
+    need_fixtures()
+    teacher = FIXTURES / "models/firenet/firenet_1000_dynamicHW.onnx"
+    assert distill.main([str(teacher), "--events", "synthetic", "--check", "synthetic", "--steps", "12", "--every",
+                         "2", "--sequence", "3", "--epochs", "2", "--device", "cpu", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "distill.json").read_text())
+    low, high = record["image_range"]
+    assert record["teacher_output"] == "image" and "flow_scale" not in record and low < high
+    trained = record["networks"]["e2depth"]
+    assert trained["sequence"] == 3 and len(trained["losses"]) == 2 and np.isfinite(trained["check"]["psnr_db"])
+    assert trained["losses"][-1] < trained["losses"][0]
+    student = NETWORKS["e2depth"]()
+    student.load_state_dict(torch.load(tmp_path / "e2depth.pt", weights_only=True))
+    with redirect_stderr(io.StringIO()) as err, pytest.raises(SystemExit):
+        distill.main([str(teacher), "--events", "synthetic", "--check", "synthetic", "--networks", "fireflownet",
+                      "--out", str(tmp_path)])
+    assert "a teacher of image teaches e2depth" in err.getvalue()
+
+
+def test_distill_runs_a_recurrent_student_from_zero_states_over_each_run_of_one_recording():
+    from evconv.tools import distill
+
+    recording = np.array([0, 0, 0, 0, 0, 1, 1, 1])
+    values = np.arange(8)[:, None] * np.ones((1, 3))
+    runs = distill.sequences(values, recording, 2)
+    assert runs.shape == (3, 2, 3) and runs[:, :, 0].tolist() == [[0, 1], [2, 3], [5, 6]]  # none crosses recordings
+    net = NETWORKS["e2depth"]().eval()
+    x = torch.randn(2, 3, 5, 16, 16)
+    with torch.no_grad():
+        together = distill.through_time(net, x)
+        first, *state = net(x[:1, 0], *[torch.zeros(1, *s[1:]) for s in net.state_shapes(16, 16) for _ in "hc"])
+        second = net(x[:1, 1], *state)[0]
+    assert together.shape == (2, 3, 1, 16, 16)
+    assert torch.allclose(together[0, 0], first[0]) and torch.allclose(together[0, 1], second[0])
+    assert not torch.allclose(together[0, 1], net(x[:1, 1], *[torch.zeros_like(s) for s in state])[0])  # state carried

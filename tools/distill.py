@@ -1,17 +1,21 @@
-"""Realistic weights for the zoo's flow networks (issue [model zoo] item 1): distil a trained teacher, the
-event_flow FireNet fixture, into FireFlowNet, EV-FlowNet and the Delayed UNet on real recordings.
+"""Realistic weights for the zoo (issue [model zoo] item 1): distil a trained teacher into the zoo's networks
+on real recordings. The event_flow FireNet fixture's flow teaches FireFlowNet, EV-FlowNet and the Delayed
+UNet; the FireNet fixture's reconstructed image teaches E2Depth, trained through time.
 
     python -m evconv.tools.distill TEACHER.onnx --events FILE [FILE...] --check FILE [--networks A,B]
-        [--every 5] [--epochs 3] [--out DIR]
+        [--every 5] [--epochs 3] [--sequence 16] [--out DIR]
 
-The teacher runs with onnxruntime along each recording (counts, 50 ms window, 1 ms step, its own
+The teacher runs with onnxruntime along each recording (its own encoding, 50 ms window, 1 ms step, its own
 recurrence); every --every-th step gives one sample: the student's encoding of the same window (counts or
-voxel:5, tools/zoo.py) and the teacher's flow divided by `flow_scale` (the 99th percentile of |flow| over
-the samples, so the students' tanh outputs can reach it). Each student trains with Adam on the MSE, on the
-CPU or the GPU, from its random He weights (tools/zoo.py build). --check (another recording) gives the
-endpoint error of the student against the teacher there, in teacher pixels and relative to the teacher's
-mean flow magnitude. Writes DIR/NAME.pt (a state dict: `zoo.export(..., weights=)` and zoo_bench
---weights read it) and DIR/distill.json (how the weights were made, and the check).
+voxel:5, tools/zoo.py) and the teacher's primary output. A flow (2 channels) is divided by `flow_scale` (the
+99th percentile of |flow| over the samples, so the students' tanh outputs can reach it); an image (1
+channel) is mapped from `image_range` (its 1st to 99th percentile) onto [0, 1], E2Depth's sigmoid range.
+Each student trains with Adam on the MSE, on the CPU or the GPU, from its random He weights (tools/zoo.py
+build); a recurrent one (E2Depth's ConvLSTM states) over runs of --sequence consecutive samples of a
+recording, from zero states. --check (another recording) scores the student against the teacher there, a
+recurrent student run along the whole recording: a flow's endpoint error in teacher pixels and relative to
+the teacher's mean flow magnitude, an image's PSNR. Writes DIR/NAME.pt (a state dict: `zoo.export(...,
+weights=)` and zoo_bench --weights read it) and DIR/distill.json (how the weights were made, and the check).
 """
 from __future__ import annotations
 
@@ -24,46 +28,91 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import StreamError
+from ..errors import ShapeError, StreamError
 from ..importers import load_model
 from ..incremental import find_state_pairs
 from ..session import onnxruntime_session
+from ..validation import task_error
 from . import run_tool
 from . import zoo
-from .streams import EventStream
+from .streams import AUTO, EventStream
 
-FLOW_NETWORKS = ("fireflownet", "evflownet", "delayed_unet")
+STUDENTS = {"flow": ("fireflownet", "evflownet", "delayed_unet"), "image": ("e2depth",)}  # by the teacher's output
+ENCODINGS = ("count", "voxel:5")  # the students'
 MULTIPLE = 16  # the UNets halve the size four times
+
+
+def teacher_output(teacher, stream: EventStream):
+    """The teacher bound to the stream's size, its state pairs, its event input, its primary output and what
+    that is: "flow" (2 channels) or "image" (1)."""
+    graph = teacher.bind(teacher.input_shapes(stream.shapes_for(teacher)))
+    pairs = find_state_pairs(graph)
+    fed = next(i for i in graph.inputs if i not in pairs)
+    primary = next(o for o in graph.outputs if o not in pairs.values())
+    shape = graph.values[primary].shape
+    kinds = {2: "flow", 1: "image"}
+    if len(shape) != 4 or shape[1] not in kinds:
+        raise ShapeError(f"the teacher's output '{primary}' is {'x'.join(map(str, shape))}: distil from a 2-channel "
+                         f"flow (N x 2 x H x W) or a 1-channel image (N x 1 x H x W)")
+    return graph, pairs, fed, primary, kinds[shape[1]]
 
 
 def samples(teacher, events: str, every: int, steps: int | None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Per every-th step: each student encoding of the window (crop to a multiple of 16), and the
-    teacher's flow on the same window."""
-    streams = {encoding: EventStream(events, encoding, 50.0, 1.0, steps) for encoding in ("count", "voxel:5")}
-    graph = teacher.bind(teacher.input_shapes(streams["count"].shapes_for(teacher)))
-    pairs = find_state_pairs(graph)
-    flow = next(o for o in graph.outputs if o not in pairs.values())
+    teacher's primary output on the same window."""
+    taught = EventStream(events, AUTO, 50.0, 1.0, steps)
+    graph, pairs, fed, primary, _ = teacher_output(teacher, taught)
+    streams = [EventStream(events, encoding, 50.0, 1.0, steps) for encoding in ENCODINGS]
     reference = onnxruntime_session(teacher)
     state = {s: np.zeros(graph.values[s].shape, np.float32) for s in pairs}
-    inputs: dict[str, list] = {name: [] for name in streams}
+    inputs: dict[str, list] = {encoding: [] for encoding in ENCODINGS}
     targets = []
-    for n, (count, voxel) in enumerate(zip(streams["count"].frames(), streams["voxel:5"].frames())):
-        outputs = dict(zip(graph.outputs, reference.run(graph.outputs, {graph.inputs[0]: count, **state})))
+    for n, (x, *encoded) in enumerate(zip(taught.frames(), *(s.frames() for s in streams))):
+        outputs = dict(zip(graph.outputs, reference.run(graph.outputs, {fed: x, **state})))
         state = {s: outputs[o] for s, o in pairs.items()}
         if n % every == 0:
-            h, w = (count.shape[2] // MULTIPLE) * MULTIPLE, (count.shape[3] // MULTIPLE) * MULTIPLE
-            inputs["count"].append(count[0, :, :h, :w].copy())
-            inputs["voxel:5"].append(voxel[0, :, :h, :w].copy())
-            targets.append(outputs[flow][0, :, :h, :w])
+            h, w = (x.shape[2] // MULTIPLE) * MULTIPLE, (x.shape[3] // MULTIPLE) * MULTIPLE
+            for encoding, frame in zip(ENCODINGS, encoded):
+                inputs[encoding].append(frame[0, :, :h, :w].copy())
+            targets.append(outputs[primary][0, :, :h, :w])
     return {name: np.stack(x) for name, x in inputs.items()}, np.stack(targets)
 
 
 def gather(teacher, recordings: list[str], every: int, steps: int | None):
+    """Every recording's samples, one after another, and the recording each came from (its index)."""
     parts = [samples(teacher, events, every, steps) for events in recordings]
     sizes = {p[1].shape[2:] for p in parts}
     if len(sizes) > 1:
         raise StreamError(f"the recordings have different sizes {sorted(sizes)}: distil on one sensor's recordings")
-    return {name: np.concatenate([p[0][name] for p in parts]) for name in parts[0][0]}, np.concatenate([p[1] for p in parts])
+    recording = np.concatenate([np.full(len(p[1]), i) for i, p in enumerate(parts)])
+    return ({name: np.concatenate([p[0][name] for p in parts]) for name in ENCODINGS},
+            np.concatenate([p[1] for p in parts]), recording)
+
+
+def sequences(values: np.ndarray, recording: np.ndarray, length: int) -> np.ndarray:
+    """Runs of `length` consecutive samples of one recording, (runs, length, ...); a recording's last
+    samples that make no whole run are left out."""
+    runs = []
+    for r in np.unique(recording):
+        part = values[recording == r]
+        whole = len(part) // length * length
+        runs.append(part[:whole].reshape(-1, length, *part.shape[1:]))
+    return np.concatenate(runs)
+
+
+def through_time(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A recurrent student over (B, L, C, H, W) runs from zero states: its primary outputs, (B, L, ...)."""
+    state = [torch.zeros(len(x), *shape[1:], device=x.device)
+             for shape in net.state_shapes(*x.shape[3:]) for _ in ("h", "c")]
+    outputs = []
+    for t in range(x.shape[1]):
+        out, *state = net(x[:, t], *state)
+        outputs.append(out)
+    return torch.stack(outputs, 1)
+
+
+def forward(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return through_time(net, x) if isinstance(net, zoo.E2Depth) else net(x)
 
 
 def endpoint_error(student_flow: np.ndarray, teacher_flow: np.ndarray) -> dict:
@@ -74,6 +123,7 @@ def endpoint_error(student_flow: np.ndarray, teacher_flow: np.ndarray) -> dict:
 
 def train(name: str, inputs: np.ndarray, targets: np.ndarray, epochs: int, device: str, batch: int = 8,
           lr: float = 1e-3) -> tuple[torch.nn.Module, list[float]]:
+    """`inputs` and `targets`: samples (N, C, H, W), or runs of them (N, L, C, H, W) for a recurrent net."""
     net = zoo.build(name).to(device).train()
     optimiser = torch.optim.Adam(net.parameters(), lr=lr)
     x_all, y_all = torch.from_numpy(inputs), torch.from_numpy(targets)
@@ -84,7 +134,7 @@ def train(name: str, inputs: np.ndarray, targets: np.ndarray, epochs: int, devic
         for start in range(0, len(order), batch):
             index = order[start:start + batch]
             x, y = x_all[index].to(device), y_all[index].to(device)
-            loss = torch.nn.functional.mse_loss(net(x), y)
+            loss = torch.nn.functional.mse_loss(forward(net, x), y)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -95,64 +145,99 @@ def train(name: str, inputs: np.ndarray, targets: np.ndarray, epochs: int, devic
 
 
 def predict(net: torch.nn.Module, inputs: np.ndarray) -> np.ndarray:
+    """The student's outputs on consecutive samples; a recurrent one runs along all of them, as a stream."""
     with torch.no_grad():
+        if isinstance(net, zoo.E2Depth):
+            return through_time(net, torch.from_numpy(inputs)[None])[0].numpy()
         return np.concatenate([net(torch.from_numpy(inputs[i:i + 8])).numpy() for i in range(0, len(inputs), 8)])
 
 
-def cached_samples(args, out: Path):
+def cached_samples(args, teacher, out: Path):
     """The training and check samples; kept in DIR/samples-KEY.npz (the teacher's run over every step is
     most of a short distillation's time), KEY naming the teacher, the recordings and the sampling."""
-    key = hashlib.sha1(json.dumps([Path(args.teacher).name, args.events, args.check, args.every, args.steps])
+    key = hashlib.sha1(json.dumps([Path(args.teacher).name, args.events, args.check, args.every, args.steps, 2])
                        .encode()).hexdigest()[:12]
     path = out / f"samples-{key}.npz"
     if path.is_file():
         with np.load(path) as z:
-            return ({e: z[f"train_{e}"] for e in ("count", "voxel:5")}, z["train_targets"],
-                    {e: z[f"check_{e}"] for e in ("count", "voxel:5")}, z["check_targets"])
-    teacher = load_model(args.teacher)
-    inputs, targets = gather(teacher, args.events, args.every, args.steps)
-    check_inputs, check_targets = gather(teacher, [args.check], args.every, args.steps)
-    np.savez(path, train_targets=targets, check_targets=check_targets, **{f"train_{e}": x for e, x in inputs.items()},
-             **{f"check_{e}": x for e, x in check_inputs.items()})
-    return inputs, targets, check_inputs, check_targets
+            return ({e: z[f"train_{e}"] for e in ENCODINGS}, z["train_targets"], z["train_recording"],
+                    {e: z[f"check_{e}"] for e in ENCODINGS}, z["check_targets"])
+    inputs, targets, recording = gather(teacher, args.events, args.every, args.steps)
+    check_inputs, check_targets, _ = gather(teacher, [args.check], args.every, args.steps)
+    np.savez(path, train_targets=targets, train_recording=recording, check_targets=check_targets,
+             **{f"train_{e}": x for e, x in inputs.items()}, **{f"check_{e}": x for e, x in check_inputs.items()})
+    return inputs, targets, recording, check_inputs, check_targets
+
+
+def scaling(kind: str, targets: np.ndarray) -> tuple[dict, callable]:
+    """The record of how the teacher's outputs become the students' targets, and that map."""
+    if kind == "flow":
+        scale = float(np.percentile(np.abs(targets), 99)) or 1.0
+        return dict(flow_scale=scale), lambda t: t / scale
+    low, high = (float(v) for v in np.percentile(targets, [1, 99]))
+    span = high - low or 1.0
+    return dict(image_range=[low, high]), lambda t: np.clip((t - low) / span, 0.0, 1.0).astype(np.float32)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evconv.tools.distill", description=__doc__.splitlines()[0])
-    parser.add_argument("teacher", help="the event_flow FireNet fixture (counts in, flow out)")
+    parser.add_argument("teacher", help="a trained model of flow (the event_flow FireNet fixture) or of an image "
+                        "(the FireNet fixture)")
     parser.add_argument("--events", nargs="+", required=True, help="training recordings (one sensor size)")
-    parser.add_argument("--check", required=True, help="another recording of that sensor: the endpoint error there")
-    parser.add_argument("--networks", default=",".join(FLOW_NETWORKS))
+    parser.add_argument("--check", required=True, help="another recording of that sensor: the student's error there")
+    parser.add_argument("--networks", help="students (default: every zoo network of the teacher's output: flow "
+                        f"{', '.join(STUDENTS['flow'])}; image {', '.join(STUDENTS['image'])})")
     parser.add_argument("--every", type=int, default=5, help="one sample every N steps of 1 ms (default 5)")
     parser.add_argument("--steps", type=int, help="steps per recording (default: all)")
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--sequence", type=int, default=16, help="a recurrent student's runs: consecutive samples "
+                        "(default 16)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate (default 1e-3)")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="evconv-out/distilled")
     args = parser.parse_args(argv)
+    teacher = load_model(args.teacher)
+    kind = teacher_output(teacher, EventStream(args.check, AUTO, 50.0, 1.0, 1))[4]
+    networks = args.networks.split(",") if args.networks else list(STUDENTS[kind])
+    wrong = [n for n in networks if n not in STUDENTS[kind]]
+    if wrong:
+        parser.error(f"--networks {','.join(wrong)}: a teacher of {kind} teaches {', '.join(STUDENTS[kind])}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    inputs, targets, check_inputs, check_targets = cached_samples(args, out)
-    flow_scale = float(np.percentile(np.abs(targets), 99)) or 1.0
-    record = dict(teacher=Path(args.teacher).name, events=[Path(e).name for e in args.events],
+    inputs, targets, recording, check_inputs, check_targets = cached_samples(args, teacher, out)
+    scaled, to_target = scaling(kind, targets)
+    record = dict(teacher=Path(args.teacher).name, teacher_output=kind, events=[Path(e).name for e in args.events],
                   check=Path(args.check).name, every=args.every, samples=len(targets), size=list(targets.shape[2:]),
-                  flow_scale=flow_scale, networks={})
+                  **scaled, networks={})
     previous = out / "distill.json"
     if previous.is_file():  # networks distilled earlier into DIR from the same samples stay listed
         earlier = json.loads(previous.read_text())
         if {k: earlier.get(k) for k in record if k != "networks"} == {k: v for k, v in record.items() if k != "networks"}:
             record["networks"] = earlier["networks"]
-    for name in args.networks.split(","):
+    taught = to_target(targets)
+    for name in networks:
         encoding = "count" if "count" in zoo.NETWORKS[name].inputs else "voxel:5"
-        net, losses = train(name, inputs[encoding], targets / flow_scale, args.epochs, args.device, lr=args.lr)
+        x, y = inputs[encoding], taught
+        recurrent = issubclass(zoo.NETWORKS[name], zoo.E2Depth)
+        if recurrent:
+            x, y = sequences(x, recording, args.sequence), sequences(y, recording, args.sequence)
+        net, losses = train(name, x, y, args.epochs, args.device, lr=args.lr)
         torch.save(net.state_dict(), out / f"{name}.pt")
-        check = endpoint_error(flow_scale * predict(net, check_inputs[encoding]), check_targets)
-        zero = float(np.mean((targets / flow_scale) ** 2))  # the loss of predicting no flow
+        student = predict(net, check_inputs[encoding])
+        if kind == "flow":
+            check = endpoint_error(scaled["flow_scale"] * student, check_targets)
+            trivial = dict(zero_flow_loss=float(np.mean(taught ** 2)))  # the loss of predicting no flow
+        else:
+            low, high = scaled["image_range"]
+            check = task_error(low + (high - low) * student, check_targets)
+            trivial = dict(mean_image_loss=float(np.var(taught)))  # the loss of predicting the mean image
         record["networks"][name] = dict(encoding=encoding, epochs=args.epochs, lr=args.lr, device=args.device,
-                                        date=datetime.date.today().isoformat(), losses=losses, zero_flow_loss=zero,
-                                        check=check)
-        print(f"{name}: on {record['check']} endpoint error {check['epe_px']:.3f} px against a mean teacher flow "
-              f"of {check['mean_flow_px']:.3f} px ({check['relative_epe']:.0%})", flush=True)
+                                        date=datetime.date.today().isoformat(), losses=losses, **trivial, check=check,
+                                        **({"sequence": args.sequence} if recurrent else {}))
+        print(f"{name}: on {record['check']} " + (
+            f"endpoint error {check['epe_px']:.3f} px against a mean teacher flow of {check['mean_flow_px']:.3f} px "
+            f"({check['relative_epe']:.0%})" if kind == "flow" else f"PSNR {check['psnr_db']:.1f} dB against the "
+            "teacher's image"), flush=True)
         (out / "distill.json").write_text(json.dumps(record, indent=1))
     return 0
 
