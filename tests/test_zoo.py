@@ -198,3 +198,28 @@ def test_distill_runs_a_recurrent_student_from_zero_states_over_each_run_of_one_
     assert together.shape == (2, 3, 1, 16, 16)
     assert torch.allclose(together[0, 0], first[0]) and torch.allclose(together[0, 1], second[0])
     assert not torch.allclose(together[0, 1], net(x[:1, 1], *[torch.zeros_like(s) for s in state])[0])  # state carried
+
+
+def test_distill_teaches_yole_which_recording_a_window_comes_from(tmp_path):
+    """Teacher `recordings`: each window is labelled with its recording's index; the first three quarters of
+    each recording train (cross-entropy), the last quarter is the check (accuracy); --check is refused."""
+    import json
+
+    from evconv.tools import distill
+
+    inputs, labels, _, check_inputs, check_labels = distill.labelled(["synthetic", "synthetic"], 2, 12)
+    assert labels.tolist() == [0, 0, 0, 0, 1, 1, 1, 1] and check_labels.tolist() == [0, 0, 1, 1]
+    assert np.array_equal(inputs["count"][4], inputs["count"][0]) and np.array_equal(check_inputs["voxel:5"][2],
+                                                                                     check_inputs["voxel:5"][0])
+    assert np.array_equal(check_inputs["count"][0], next(  # the check is the recording's later windows
+        w["count"] for n, w in enumerate(distill.student_windows("synthetic", 12)) if n == 8))
+    assert distill.main(["recordings", "--events", "synthetic", "synthetic", "--steps", "12", "--every", "2",
+                         "--epochs", "2", "--device", "cpu", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "distill.json").read_text())
+    assert record["teacher_output"] == "class" and record["samples"] == 8 and record["size"] == [96, 128]
+    trained = record["networks"]["yole"]
+    assert trained["encoding"] == "count" and len(trained["losses"]) == 2
+    assert 0 <= trained["check"]["accuracy"] <= 1 and trained["check"]["majority"] == 0.5
+    with redirect_stderr(io.StringIO()) as err, pytest.raises(SystemExit):
+        distill.main(["recordings", "--events", "synthetic", "--check", "synthetic", "--out", str(tmp_path)])
+    assert "checks on the last quarter of each --events recording" in err.getvalue()

@@ -15,7 +15,8 @@
 #       --device cpu --out .devfix/distilled   # then move its samples-*.npz cache out (the carry takes 64 MiB)
 #   python -m evconv.tools.distill .devfix/fixtures/models/firenet/firenet_1000_dynamicHW.onnx --events (the same three) \
 #       --check (flip) --every 1 --sequence 16 --epochs 6 --lr 1e-4 --device cpu --out DIR   # E2Depth's weights (about 30
-#       min here): copy DIR/e2depth.pt into .devfix/distilled (its distill.json is FireFlowNet's)
+#       min here): copy DIR/e2depth.pt into .devfix/distilled (its distill.json is FireFlowNet's); likewise YOLE's, from
+#       `python -m evconv.tools.distill recordings --events (the three, and flip) --every 5 --epochs 10 --out DIR`
 # Run through the device tool with carry [".devfix"]:
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
