@@ -223,3 +223,9 @@ def test_distill_teaches_yole_which_recording_a_window_comes_from(tmp_path):
     with redirect_stderr(io.StringIO()) as err, pytest.raises(SystemExit):
         distill.main(["recordings", "--events", "synthetic", "--check", "synthetic", "--out", str(tmp_path)])
     assert "checks on the last quarter of each --events recording" in err.getvalue()
+    from evconv.errors import StreamError
+    from .helpers import FIXTURES, need_fixtures
+
+    need_fixtures()
+    with pytest.raises(StreamError, match=r"different sizes \[\(96, 128\), \(128, 128\)\]"):
+        distill.labelled(["synthetic", str(FIXTURES / "events/dvs128_lifetime/flip.npz")], 1, 4)

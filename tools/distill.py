@@ -94,6 +94,11 @@ def samples(teacher, events: str, every: int, steps: int | None) -> tuple[dict[s
     return stacked(inputs), np.stack(targets)
 
 
+def one_sensor(sizes: set) -> None:
+    if len(sizes) > 1:
+        raise StreamError(f"the recordings have different sizes {sorted(sizes)}: train on one sensor's recordings")
+
+
 def labelled(recordings: list[str], every: int, steps: int | None):
     """Teacher `recordings`: every every-th window of each recording, labelled with the recording's index;
     the first three quarters of each recording's samples train, the last quarter checks."""
@@ -104,9 +109,7 @@ def labelled(recordings: list[str], every: int, steps: int | None):
         for (inputs, labels), part in ((train, rows[:cut]), (check, rows[cut:])):
             inputs += part
             labels += [label] * len(part)
-    sizes = {row["count"].shape[1:] for row in train[0] + check[0]}
-    if len(sizes) > 1:
-        raise StreamError(f"the recordings have different sizes {sorted(sizes)}: train on one sensor's recordings")
+    one_sensor({row["count"].shape[1:] for row in train[0] + check[0]})
     (inputs, labels), (check_inputs, check_labels) = train, check
     return stacked(inputs), np.array(labels), np.array(labels), stacked(check_inputs), np.array(check_labels)
 
@@ -114,9 +117,7 @@ def labelled(recordings: list[str], every: int, steps: int | None):
 def gather(teacher, recordings: list[str], every: int, steps: int | None):
     """Every recording's samples, one after another, and the recording each came from (its index)."""
     parts = [samples(teacher, events, every, steps) for events in recordings]
-    sizes = {p[1].shape[2:] for p in parts}
-    if len(sizes) > 1:
-        raise StreamError(f"the recordings have different sizes {sorted(sizes)}: distil on one sensor's recordings")
+    one_sensor({p[1].shape[2:] for p in parts})
     recording = np.concatenate([np.full(len(p[1]), i) for i, p in enumerate(parts)])
     return ({name: np.concatenate([p[0][name] for p in parts]) for name in ENCODINGS},
             np.concatenate([p[1] for p in parts]), recording)
