@@ -14,7 +14,7 @@
 #       --check .devfix/fixtures/events/dvs128_lifetime/flip.npz --every 10 --epochs 4 --networks fireflownet \
 #       --device cpu --out .devfix/distilled   # then move its samples-*.npz cache out (the carry takes 64 MiB)
 #   python -m evconv.tools.distill .devfix/fixtures/models/firenet/firenet_1000_dynamicHW.onnx --events (the same three) \
-#       --check (flip) --every 1 --sequence 16 --epochs 6 --lr 1e-4 --device cpu --out DIR   # E2Depth's weights (about 30
+#       --check (flip) --every 1 --sequence 16 --epochs 6 --lr 1e-4 --device cpu --out DIR   # E2Depth's weights (about 15
 #       min here): copy DIR/e2depth.pt into .devfix/distilled (its distill.json is FireFlowNet's); likewise YOLE's, from
 #       `python -m evconv.tools.distill recordings --events (the three, and flip) --every 5 --epochs 10 --out DIR`
 # Run through the device tool with carry [".devfix"]:
