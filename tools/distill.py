@@ -44,6 +44,7 @@ STUDENTS = {"flow": ("fireflownet", "evflownet", "delayed_unet"), "image": ("e2d
 RECORDINGS = "recordings"  # the teacher that labels each window with its recording
 ENCODINGS = ("count", "voxel:5")  # the students'
 MULTIPLE = 16  # the UNets halve the size four times
+CACHE_LAYOUT = 2  # the cached samples' arrays (2: with each sample's recording); a new layout, a new key
 
 
 def teacher_output(teacher, stream: EventStream):
@@ -191,7 +192,8 @@ def predict(net: torch.nn.Module, inputs: np.ndarray) -> np.ndarray:
 def cached_samples(args, teacher, out: Path):
     """The training and check samples; kept in DIR/samples-KEY.npz (the teacher's run over every step is
     most of a short distillation's time), KEY naming the teacher, the recordings and the sampling."""
-    key = hashlib.sha1(json.dumps([Path(args.teacher).name, args.events, args.check, args.every, args.steps, 2])
+    key = hashlib.sha1(json.dumps([Path(args.teacher).name, args.events, args.check, args.every, args.steps,
+                                   CACHE_LAYOUT])
                        .encode()).hexdigest()[:12]
     path = out / f"samples-{key}.npz"
     if path.is_file():
