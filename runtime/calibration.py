@@ -1,10 +1,12 @@
 """Per-layer sparsifier thresholds chosen against an error budget on a calibration stream ([sparsity]
 item 3).
 
-Greedy and measured, not modelled: first the largest common t_p of a ladder whose run keeps the worst
-relative L2 of the primary outputs (not the recurrent states) within the budget; then, sparsifier by
-sparsifier (the convs with the most dense FLOPs first), each threshold is raised up the ladder while the
-budget still holds. Every candidate is one run of the calibration frames against onnxruntime, so the cost
+Greedy and measured, not modelled: first the common t_p of a ladder that skips the most while the worst
+relative L2 of the primary outputs (not the recurrent states) stays within the budget (the ladder climbs
+until a run breaks it); then, sparsifier by sparsifier (the convs with the most dense FLOPs first), each
+threshold is raised up the ladder while the budget still holds, and kept where it skips more. A higher
+threshold need not skip more (a held residual can land later in a tile that was empty), so an equal skip
+keeps the lower threshold and its smaller error; t_p = 0 is always a candidate. Every candidate is one run of the calibration frames against onnxruntime, so the cost
 is (ladder steps x sparsifiers) runs at most; the result is a JSON-able dict that sessions apply with
 `calibration=`.
 """
@@ -61,7 +63,8 @@ def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[
         result = trial(t, {})
         if result["error"] > budget:
             break
-        best = dict(threshold=t, thresholds={}, **result)
+        if result["skipped"] > best["skipped"]:
+            best = dict(threshold=t, thresholds={}, **result)
     probe = make_session(threshold=best["threshold"], thresholds={})
     sparsified = set(probe.sparsifiers)  # (each names its output value)
     layers = sorted((n for n in probe.graph.nodes if n.op in SPARSIFIED_OPS and n.inputs[0] in sparsified),
@@ -72,7 +75,7 @@ def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[
             result = trial(best["threshold"], thresholds)
             if result["error"] > budget:
                 break
-            if result["skipped"] >= best["skipped"]:
+            if result["skipped"] > best["skipped"]:
                 best = dict(threshold=best["threshold"], thresholds=thresholds, **result)
     return dict(best, budget=budget, candidates=candidates)
 

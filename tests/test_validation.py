@@ -61,6 +61,33 @@ def test_calibration_meets_its_budget_and_skips_at_least_the_common_threshold():
     assert all(c["error"] > 0.02 or c["skipped"] <= result["skipped"] for c in result["candidates"])
 
 
+def test_calibration_keeps_the_threshold_that_skips_most_not_the_largest(monkeypatch):
+    """A higher t_p need not skip more (the zoo FireFlowNet on building: t_p 0 skipped 86.5%, t_p 1 86.4% at
+    4.5e-3): the common threshold and each layer's are kept only where they skip more, so an equal or lower
+    skip keeps the lower threshold and its smaller error. Scripted runs on a real session's layers."""
+    from evconv import calibration
+
+    model = ev.load_model(build_default_model(height=12, width=16))
+
+    def make_session(threshold, thresholds):
+        return IncrementalSession(model, threshold=threshold, thresholds=thresholds, gate="tile")
+
+    layers = [n.name for n in make_session(0.0, {}).graph.nodes if n.op == "Conv"]
+    # raising `helped` to 3 skips more, raising `flat` changes nothing, everything else skips less as t_p grows
+    helped, flat = layers[-1], layers[0]
+
+    def scripted(make_session, frames, threshold, thresholds):
+        skipped = 0.5 - 0.01 * threshold - 0.001 * sum(v for k, v in thresholds.items() if k not in (helped, flat))
+        return dict(skipped=skipped + (0.1 if thresholds.get(helped) == 3.0 else 0.0),
+                    error=0.001 * (threshold + sum(thresholds.values())))
+
+    monkeypatch.setattr(calibration, "evaluate", scripted)
+    result = calibration.calibrate(make_session, lambda: [], budget=0.02, ladder=(0.0, 0.1, 1.0, 3.0, 10.0, 30.0))
+    assert result["threshold"] == 0.0 and result["thresholds"] == {helped: 3.0}
+    assert result["skipped"] == pytest.approx(0.6) and result["error"] == pytest.approx(0.003)
+    assert [c["threshold"] for c in result["candidates"][:5]] == [0.0, 0.1, 1.0, 3.0, 10.0]  # 30 breaks the budget
+
+
 def test_soak_loops_the_recording_and_samples_memory_and_error(tmp_path):
     """The CI-sized soak (the 10,000-step one is in results/soak_firenet/): 30 steps of the bundled model
     on the synthetic scene with 20 ms steps, which ends after 13, so the loop restarts it twice."""
