@@ -489,6 +489,10 @@ def test_progress_in_a_log_is_a_line_every_few_seconds(capsys):
             log.advance()
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 4 and lines[1].startswith("evconv: 2/4 steps, ") and "s left" in lines[1]
+    progress, advance = _progress(None, "candidate runs")  # calibrate counts its runs, of no known number
+    progress.every = 0.0
+    advance({"skipped": 0.1})
+    assert capsys.readouterr().err.startswith("evconv: 1 candidate runs, ")
 
 
 def test_a_short_or_unsized_recording_gets_a_note():

@@ -177,8 +177,8 @@ def _supported(model):
 class _LogProgress:
     """Progress where stderr is not a terminal (a log, CI): one line every `every` seconds."""
 
-    def __init__(self, total: int | None, every: float = 5.0):
-        self.total, self.every, self.done = total, every, 0
+    def __init__(self, total: int | None, every: float = 5.0, unit: str = "steps"):
+        self.total, self.every, self.done, self.unit = total, every, 0, unit
         self.start = self.last = time.monotonic()
 
     def __enter__(self):
@@ -195,19 +195,19 @@ class _LogProgress:
         self.last, rate = now, self.done / (now - self.start)
         of = f"/{self.total}" if self.total else ""
         left = f", about {(self.total - self.done) / rate:.0f} s left" if self.total else ""
-        print(f"evconv: {self.done}{of} steps, {rate:.1f}/s{left}", file=sys.stderr, flush=True)
+        print(f"evconv: {self.done}{of} {self.unit}, {rate:.1f}/s{left}", file=sys.stderr, flush=True)
 
 
-def _progress(total: int | None):
+def _progress(total: int | None, unit: str = "steps"):
     """Progress on stderr (stdout stays clean for --json): a bar on a terminal, else a line every few
-    seconds; returns (context manager, advance() to call per step)."""
+    seconds; returns (context manager, advance() to call per step, or per whatever `unit` counts)."""
     console = Console(stderr=True)
     if not console.is_terminal:
-        log = _LogProgress(total)
+        log = _LogProgress(total, unit=unit)
         return log, log.advance
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                         console=console, transient=True)
-    task = progress.add_task("steps", total=total)
+    task = progress.add_task(unit, total=total)
     return progress, lambda *_: progress.advance(task)
 
 
@@ -394,7 +394,7 @@ def cmd_calibrate(args, console) -> int:
     def frames():
         return ({first: x} for x in stream.frames())
 
-    progress, advance = _progress(None)  # the greedy search stops when the budget is reached
+    progress, advance = _progress(None, "candidate runs")  # the greedy search stops when the budget is reached
     with progress:
         result = calibrate(make_session, frames, args.budget, on_candidate=advance)
     report = dict(model=model.source, **stream.json(), gate=args.gate, refresh=args.refresh, **result)
