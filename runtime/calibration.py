@@ -4,9 +4,10 @@ item 3).
 Greedy and measured, not modelled: first the common t_p of a ladder that skips the most while the worst
 relative L2 of the primary outputs (not the recurrent states) stays within the budget (the ladder climbs
 until a run breaks it); then, sparsifier by sparsifier (the convs with the most dense FLOPs first), each
-threshold is raised up the ladder while the budget still holds, and kept where it skips more. A higher
-threshold need not skip more (a held residual can land later in a tile that was empty), so an equal skip
-keeps the lower threshold and its smaller error; t_p = 0 is always a candidate. Every candidate is one run of the calibration frames against onnxruntime, so the cost
+threshold is raised up the ladder while the budget still holds, and kept where it skips more, by at least
+MIN_GAIN of the conv FLOPs. A higher threshold need not skip more (a held residual can land later in a tile
+that was empty), so a smaller gain keeps the lower threshold and its smaller error; t_p = 0 is always a
+candidate. Every candidate is one run of the calibration frames against onnxruntime, so the cost
 is (ladder steps x sparsifiers) runs at most; the result is a JSON-able dict that sessions apply with
 `calibration=`.
 """
@@ -22,6 +23,7 @@ from .rules import SPARSIFIED_OPS
 from .validation import primary_summary, validate
 
 LADDER = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+MIN_GAIN = 0.001  # a tenth of a point of the conv FLOPs: less is not worth a threshold's error
 
 
 def conv_skipped_fraction(session: IncrementalSession) -> float:
@@ -44,7 +46,7 @@ def evaluate(make_session: Callable[..., IncrementalSession], frames: Callable[[
 
 
 def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[[], Iterable[dict]], budget: float,
-              ladder=LADDER, on_candidate=None) -> dict:
+              ladder=LADDER, on_candidate=None, min_gain: float = MIN_GAIN) -> dict:
     """make_session(threshold=, thresholds=) builds a session; frames() yields the calibration feeds afresh.
     Returns {threshold, thresholds: {layer: t_p}, budget, skipped, error, candidates}."""
     if budget <= 0:
@@ -63,7 +65,7 @@ def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[
         result = trial(t, {})
         if result["error"] > budget:
             break
-        if result["skipped"] > best["skipped"]:
+        if result["skipped"] >= best["skipped"] + min_gain:
             best = dict(threshold=t, thresholds={}, **result)
     probe = make_session(threshold=best["threshold"], thresholds={})
     sparsified = set(probe.sparsifiers)  # (each names its output value)
@@ -75,7 +77,7 @@ def calibrate(make_session: Callable[..., IncrementalSession], frames: Callable[
             result = trial(best["threshold"], thresholds)
             if result["error"] > budget:
                 break
-            if result["skipped"] > best["skipped"]:
+            if result["skipped"] >= best["skipped"] + min_gain:
                 best = dict(threshold=best["threshold"], thresholds=thresholds, **result)
     return dict(best, budget=budget, candidates=candidates)
 

@@ -63,8 +63,8 @@ def test_calibration_meets_its_budget_and_skips_at_least_the_common_threshold():
 
 def test_calibration_keeps_the_threshold_that_skips_most_not_the_largest(monkeypatch):
     """A higher t_p need not skip more (the zoo FireFlowNet on building: t_p 0 skipped 86.5%, t_p 1 86.4% at
-    4.5e-3): the common threshold and each layer's are kept only where they skip more, so an equal or lower
-    skip keeps the lower threshold and its smaller error. Scripted runs on a real session's layers."""
+    4.5e-3): the common threshold and each layer's are kept only where they skip more by MIN_GAIN, so a
+    smaller gain keeps the lower threshold and its smaller error. Scripted runs on a real session's layers."""
     from evconv import calibration
 
     model = ev.load_model(build_default_model(height=12, width=16))
@@ -73,12 +73,14 @@ def test_calibration_keeps_the_threshold_that_skips_most_not_the_largest(monkeyp
         return IncrementalSession(model, threshold=threshold, thresholds=thresholds, gate="tile")
 
     layers = [n.name for n in make_session(0.0, {}).graph.nodes if n.op == "Conv"]
-    # raising `helped` to 3 skips more, raising `flat` changes nothing, everything else skips less as t_p grows
-    helped, flat = layers[-1], layers[0]
+    # raising `helped` to 3 skips more, raising `flat` changes nothing, `hair` gains less than MIN_GAIN, and
+    # everything else skips less as t_p grows
+    helped, flat, hair = layers[-1], layers[0], layers[1]
 
     def scripted(make_session, frames, threshold, thresholds):
-        skipped = 0.5 - 0.01 * threshold - 0.001 * sum(v for k, v in thresholds.items() if k not in (helped, flat))
-        return dict(skipped=skipped + (0.1 if thresholds.get(helped) == 3.0 else 0.0),
+        others = sum(v for k, v in thresholds.items() if k not in (helped, flat, hair))
+        skipped = 0.5 - 0.01 * threshold - 0.001 * others + (0.1 if thresholds.get(helped) == 3.0 else 0.0)
+        return dict(skipped=skipped + (calibration.MIN_GAIN / 2 if hair in thresholds else 0.0),
                     error=0.001 * (threshold + sum(thresholds.values())))
 
     monkeypatch.setattr(calibration, "evaluate", scripted)
