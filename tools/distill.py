@@ -150,12 +150,6 @@ def forward(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
     return through_time(net, x) if isinstance(net, zoo.E2Depth) else net(x)
 
 
-def endpoint_error(student_flow: np.ndarray, teacher_flow: np.ndarray) -> dict:
-    epe = float(np.mean(np.linalg.norm(student_flow - teacher_flow, axis=1)))
-    magnitude = float(np.mean(np.linalg.norm(teacher_flow, axis=1)))
-    return dict(epe_px=epe, mean_flow_px=magnitude, relative_epe=epe / magnitude if magnitude else float("nan"))
-
-
 def train(name: str, inputs: np.ndarray, targets: np.ndarray, epochs: int, device: str, batch: int = 8,
           lr: float = 1e-3) -> tuple[torch.nn.Module, list[float]]:
     """`inputs` and `targets`: samples (N, C, H, W), or runs of them (N, L, C, H, W) for a recurrent net;
@@ -223,7 +217,8 @@ def scored(kind: str, scaled: dict, student: np.ndarray, truth: np.ndarray, taug
     """The check of a student's outputs against the truth, the training loss of a trivial student (where one
     says something), and the line to print."""
     if kind == "flow":
-        check = endpoint_error(scaled["flow_scale"] * student, truth)
+        check = dict(task_error(scaled["flow_scale"] * student, truth),  # the endpoint error, and the scale:
+                     mean_flow_px=float(np.mean(np.linalg.norm(truth, axis=1))))
         return check, dict(zero_flow_loss=float(np.mean(taught ** 2))), (  # the loss of predicting no flow
             f"endpoint error {check['epe_px']:.3f} px against a mean teacher flow of {check['mean_flow_px']:.3f} px "
             f"({check['relative_epe']:.0%})")
