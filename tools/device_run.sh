@@ -21,7 +21,7 @@
 #   bash tools/device_run.sh COMMIT TESTS_S PARTS1 P1_S PARTS2 P2_S ZOO_S [PROFILE_S] [DEMO_S]
 # e.g. `... 130 ah 200 c 200 0 0 0` (about 9 min on a fresh machine: its first compiles take most of the tests'
 # 2 min; EVCONV_DEVICE_TESTS: other tests; PROFILE_RECORDING (flip), PROFILE_THRESHOLD: the profile's
-# stream; BENCH_ONLY: bench_gpu's --only; BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
+# stream; BENCH_ONLY: bench_gpu's --only (BENCH2_ONLY: the second parts', BENCH_ONLY unless set); BENCH_QUICK= (empty): bench_gpu without --quick; REGS_S: the registers stage's seconds, 40; DISTILL_S (0: none) distils
 # DISTILL_NETWORKS on the card first, for the zoo stage; ZOO_NETWORKS (set empty: the fixtures alone), ZOO_RECORDING (flip), ZOO_STEPS (40),
 # ZOO_FIXTURES=1 (the FireNets too), ZOO_PRECISION (fp32), ZOO_COMPILE=1 (torch.compile among the dense runs), ZOO_BATCH (1: streams a step), ZOO_AB=1 (the zoo again without dependent launch); GRAN_S (0: none): the zoo FireFlowNet's skip granularity on the card,
 # GRAN_MASKS, GRAN_STEPS; NCU_S (0: none): Nsight Compute on the fused layer kernel (one tile active, and one in every third tile row and column), its SASS lines by stall samples; EXPORT_S (0: none): export_sweep's patterns on the card's Triton executor; PROFILE_ZOO: a zoo
@@ -30,6 +30,7 @@
 # rewritten after each stage), the tables' tails are printed last. COMMIT is a label, passed as a literal; versions.txt's
 # "tree" (a hash of the Python sources run) matches the same line run at that commit here.
 set -u
+BENCH2_ONLY=${BENCH2_ONLY-${BENCH_ONLY:-}}
 C=$1 TESTS_S=$2 P1=$3 P1_S=$4 P2=$5 P2_S=$6 ZOO_S=$7 PROF_S=${8:-0} DEMO_S=${9:-0}
 DIR=${EVCONV_DEVICE_DIR:-$PWD/.devfix}
 R=/tmp/devrun/r; rm -rf "$R"; mkdir -p "$R"
@@ -163,7 +164,7 @@ PY
   done
 fi
 [ "$P1" = 0 ] || stage bench1 "$P1_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P1" --fixtures "$FX" --weights "$W" --out "$R/bench1" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
-[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH_ONLY:+--only $BENCH_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
+[ "$P2" = 0 ] || stage bench2 "$P2_S" python -m evconv.tools.bench_gpu ${BENCH_QUICK---quick} --parts "$P2" --fixtures "$FX" --weights "$W" --out "$R/bench2" ${BENCH2_ONLY:+--only $BENCH2_ONLY} ${BENCH_DEPENDENT:+--dependent-launch $BENCH_DEPENDENT}
 TEACHER=$FX/models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx DVS=$FX/events/dvs128_lifetime
 if [ "${DISTILL_S:-0}" -gt 0 ]; then  # the other flow students distilled on the card, beside the carried ones
   D=/tmp/distilled; rm -rf $D; mkdir -p $D; cp "$W"/*.pt $D/  # (not under $R: the weights are too large to return)
