@@ -89,6 +89,9 @@ def variants(shape=(1, 6, 9, 11), tile_specs=(tiles.TileSpec(), tiles.TileSpec(4
                 x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile, gate=gate,
                 before=("Relu", x.clone(), 0.0, True), in_mask=torch.ones(grid, dtype=torch.int32), skip=skip,
                 finish=False)
+        yield f"sparsify element lazy=True rounded to TF32 {tile}", lambda: sparsify(
+            x, torch.zeros_like(x), torch.zeros_like(x), torch.ones(1), 0.1, 0.02, tile,
+            skip=SkipState.zeros(grid, "cpu"), finish=False, tf32=True)
         b, both = x[:, :5].clone(), torch.zeros(shape[0], shape[1] + 5, *shape[2:])
         for gate in GATES:  # (the executor's fused Concat: lazy)
             yield f"sparsify {gate} lazy=True after Concat {tile}", lambda: sparsify(
@@ -174,7 +177,7 @@ def variants(shape=(1, 6, 9, 11), tile_specs=(tiles.TileSpec(), tiles.TileSpec(4
                    f"lazy={lazy}",
                    lambda: conv_gate(xc, w, tiles_mask(xc, tile), out_shape, attrs, tile, *state[1:], 0.1, 0.02,
                                      unary, transposed, precision, gate, out=torch.zeros(out_shape, dtype=dtype),
-                                     keep=kept, skip=skip, add=added, finish=False))
+                                     keep=kept, skip=skip, add=added, finish=False, tf32=precision == "tf32"))
         tails = ((False, None, "Tanh"), (True, None, "Tanh"), (True, add, "Tanh"), (True, None, None)) if every else (
             (True, None, "Tanh"),)
         for summed, added, op in tails if precision != "tf32" else ():

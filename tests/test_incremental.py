@@ -1535,12 +1535,14 @@ def test_run_events_feeds_event_increments_like_stepping_on_frames(executor):
 @pytest.mark.parametrize("gate,threshold,tol,precision,fast,fetch,lists", [
     ("element", 0.0, 1e-5, "fp32", False, "marked", False), ("element", 0.1, 1e-3, "fp32", False, "marked", False),
     ("tile", 0.3, 1e-3, "fp32", True, "marked", False), ("element", 0.0, 1e-5, "fp32", True, "window", False),
-    ("element", 0.0, 1e-3, "fp16", False, "marked", False), ("tile", 0.3, 1e-3, "fp32", True, "window", True)])
+    ("element", 0.0, 1e-3, "fp16", False, "marked", False), ("tile", 0.3, 1e-3, "fp32", True, "window", True),
+    ("element", 0.0, 1e-3, "tf32", True, "window", False)])
 def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precision, fast, fetch, lists, monkeypatch):
     """The GPU executor, step by step, against the NumPy executor on FireNet (dynamic H, W) fed an 8 x 12
     crop of real DVS128 voxel windows: equal at t_p = 0; at t_p > 0 within float differences of the scale
     (float32 partial sums added in float64 on the device, one float64 mean in NumPy) that can move a
-    rounding decision; with fp16 convolutions within 1e-3. `fast`: the step without layer stats (the captured one: its layers,
+    rounding decision; with fp16 or tf32 convolutions within 1e-3 (tf32 here: the sparsifiers' rounding of
+    y↑ to TF32, which the interpreter's products keep as they are). `fast`: the step without layer stats (the captured one: its layers,
     Concats inside their sparsifiers and input increments each one kernel, each ConvGRU's update and reset
     gates one kernel together, its new state inside its candidate layer's kernel, which also writes the
     next step's state increment). `fetch` "window": the conv products load their receptive fields' window,
@@ -1549,6 +1551,8 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
     need_fixtures()
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
+    import torch
+
     from evconv.executors import triton_incremental
     from evconv.triton_kernels.conv_gate import LaunchShape, launched_as
     monkeypatch.setattr(triton_incremental, "LAYER_PIXEL_LISTS", lists)
@@ -1571,7 +1575,10 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
         if precision == "fp32" and not fast:  # (fp16 may flush a tiny value to zero)
             assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
                 [l.active_tiles for l in sessions[0].history[-1].layers]
-    assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 did store in half precision
+    assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 or TF32 did round
+    if precision == "tf32":  # every sparsifier's y↑ TF32 values (float32's 13 low mantissa bits clear)
+        emitted = sessions[1].executor._sparse_out.values()
+        assert all(not (y.view(torch.int32) & 0x1FFF).any() for y in emitted) and any(y.any() for y in emitted)
 
 
 @pytest.mark.parametrize("convs", ["masked", "masked on pixel lists", "dense"])

@@ -94,10 +94,12 @@ def test_sparsify_tile_gate_emits_whole_units_or_holds_them(activity, threshold)
 
 @pytest.mark.parametrize("activity", ["none", "one", "corner", "random", "all"])
 @pytest.mark.parametrize("threshold", [0.0, 0.3])
-@pytest.mark.parametrize("storage", ["float32", "float16"])
+@pytest.mark.parametrize("storage", ["float32", "float16", "tf32"])
 def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
-    """float16 storage of y↑ (a half-precision conv's input): its rounding stays in the residual."""
-    storage = getattr(torch, storage)
+    """float16 storage of y↑ (a half-precision conv's input), or float32 rounded to TF32 (a TF32 conv's): its
+    rounding stays in the residual."""
+    tf32 = storage == "tf32"
+    storage = "tf32" if tf32 else getattr(torch, storage)
     rng = np.random.default_rng(len(activity))
     shape = (1, 6, 9, 23)  # two strips of tiles a row, the second partial
     x = (rng.standard_normal(shape) * _activity(activity, shape, rng)).astype(np.float32)
@@ -105,20 +107,24 @@ def test_sparsify_equals_reference_and_numpy_rule(activity, threshold, storage):
     rolling, scale = _rolling(shape, rng)
     state = [_t(a.copy()) for a in (residual, rolling, scale)]
     scratch = sparsify_scratch(DEVICE)
-    out = torch.empty(shape, dtype=storage, device=DEVICE)
-    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, out=out, scratch=scratch)
+    out = torch.empty(shape, dtype=torch.float32 if tf32 else storage, device=DEVICE)
+    y, mask = sparsify(_t(x), *state, threshold, 0.02, TILE, out=out, scratch=scratch, tf32=tf32)
     assert not scratch.any()  # finish_scales wrote the scale and zeroed the scratch
     ref_state = [_t(a.copy()) for a in (residual, rolling, scale)]
     y_ref, mask_ref = reference.sparsify(_t(x), *ref_state, threshold, 0.02, TILE, storage)
-    assert y.dtype == y_ref.dtype == storage
+    assert y.dtype == y_ref.dtype == out.dtype
     torch.testing.assert_close(y, y_ref, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(mask, mask_ref, rtol=0, atol=0)
     for got, want in zip(state, ref_state):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(mask.cpu().numpy(), tiles.tile_mask(y.float().cpu().numpy(), TILE))
     np.testing.assert_allclose((y.float() + state[0]).cpu().numpy(), residual + x, rtol=1e-6, atol=1e-6)  # nothing lost
-    if storage == torch.float16 and activity == "all":
-        assert state[0].abs().max() > 0  # the rounding to float16 is what the residual holds
+    if storage != torch.float32 and activity == "all":
+        assert state[0].abs().max() > 0  # the rounding to float16 or TF32 is what the residual holds
+    if tf32:  # TF32 values: float32's 13 low mantissa bits clear
+        assert not (y.cpu().view(torch.int32) & ((1 << 13) - 1)).any()
+    with pytest.raises(KernelInputError, match="float32 rounded to TF32"):
+        sparsify(_t(x), *state, threshold, 0.02, TILE, out=out.half(), tf32=True)
 
 
 
@@ -983,6 +989,19 @@ def _layer_case(name: str, rng):
     return shape, attrs, w, (2, m, *out_hw), transposed
 
 
+def _assert_layer_close(got, want, tf32: bool):
+    """(y↑, mask, accumulator, residual, ...) of a layer kernel as close as fp32 sums allow; with `tf32` a
+    last-bit difference of two convs may round y↑ to the next TF32 value, which the residual makes up: y↑
+    within a TF32 step, and y↑ + residual in place of the two."""
+    pairs = list(zip(got, want))
+    if tf32:
+        torch.testing.assert_close(got[0], want[0], rtol=2 ** -10, atol=1e-5)
+        pairs[0] = (got[0] + got[3], want[0] + want[3])
+        del pairs[3]
+    for a, b in pairs:
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("name, activity, op, gate, add, strip, form", [(*case, "strips") for case in [
     ("3x3", "random", "Relu", "element", False, 4), ("3x3", "none", "Relu", "element", True, 4),
     ("3x3", "all", "Sigmoid", "tile", False, 4), ("3x3", "one", None, "element", False, 4),
@@ -996,7 +1015,8 @@ def _layer_case(name: str, rng):
     ("3x3", "random", "Relu", "element", True, 1, "prefetch"), ("3x3_groups2", "one", "Sigmoid", "tile", False, 2,
                                                                 "prefetch"),
     ("transposed_stride2", "random", None, "element", False, 4, "prefetch"),
-    ("3x3", "random", "Relu", "element", True, 4, "coarse"), ("3x3_dilated", "one", None, "tile", False, 4, "coarse")])
+    ("3x3", "random", "Relu", "element", True, 4, "coarse"), ("3x3_dilated", "one", None, "tile", False, 4, "coarse"),
+    ("3x3", "random", "Relu", "element", False, 4, "tf32"), ("3x3", "all", None, "tile", False, 1, "tf32")])
 def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, gate, add, strip, form):
     """The fused layer (conv -> unary increment -> sparsifier in one kernel) equals masked_conv, then
     unary_increment, then sparsify: y↑, mask, residual, rolling, scale and the conv output's accumulator;
@@ -1009,7 +1029,7 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
     the conv on pixel lists (LayerLists), blocks of 4 tiles (some across both images), products of 16 pixels;
     "prefetch", a busy strip's epilogue reads before its product (LaunchShape.prefetch); "coarse", every strip
     tests tiles_near first (near_from 0: by default the interpreter's 3 programs test it from 12 strips on,
-    here at strips of 1 and 2 tiles, not 4)."""
+    here at strips of 1 and 2 tiles, not 4); "tf32", y↑ rounded to TF32 (its rounding in the residual)."""
     from evconv.triton_kernels.conv_gate import LaunchShape, LayerLists, conv_gate, launched_as
     rng = np.random.default_rng(len(name) + len(activity) + len(op or "") + len(gate))
     shape, attrs, w, out_shape, transposed = _layer_case(name, rng)
@@ -1032,25 +1052,25 @@ def test_conv_gate_equals_conv_unary_sparsify_in_sequence(name, activity, op, ga
                                      near_from=0 if form == "coarse" else LaunchShape.near_from)):
             got = conv_gate(x_t, _t(w), in_mask, out_shape, attrs, TILE, *fused[1:], 0.3, 0.02, unary, transposed,
                             gate=gate, out=out, mask=out_mask, keep=keep if update else None, skip=skip,
-                            add=addend, lists=lists)
+                            add=addend, lists=lists, tf32=form == "tf32")
         now = [*fused[:2], current_rolling(fused[2], skip, 0.02, TILE), fused[3]]
         u, u_mask, _ = masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)
         if add:
             u, u_mask = binary_increment("Add", u, addend[0], u_mask, addend[1], TILE)
         v = unary_increment(op, u, apart[0], u_mask, TILE, alpha=0.1, update=update) if op else u
-        want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate)
+        want = sparsify(v.contiguous(), *apart[1:], 0.3, 0.02, TILE, gate=gate, tf32=form == "tf32")
         kept = (keep, (v, u_mask)) if update else ((), ())  # v↑ and its mask as unary_increment gives them
-        for a, b in zip(got + tuple(now) + kept[0], want + tuple(apart) + kept[1]):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        _assert_layer_close(got + tuple(now) + kept[0], want + tuple(apart) + kept[1], form == "tf32")
         if gate == "element":
             u_ref = reference.masked_conv(x_t, _t(w), in_mask, out_shape, attrs, TILE, transposed)[0]
             u_ref = u_ref + addend[0] if add else u_ref
             v_ref = reference.unary_increment(op, u_ref, ref[0], 0.1, update) if op else u_ref
-            expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE)
-            for a, b in zip(got + tuple(now), expected + tuple(ref)):
-                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+            expected = reference.sparsify(v_ref, *ref[1:], 0.3, 0.02, TILE, "tf32" if form == "tf32" else torch.float32)
+            _assert_layer_close(got + tuple(now), expected + tuple(ref), form == "tf32")
     if activity == "none" and op is None:
         assert not got[1].any()
+    if form == "tf32":  # TF32 values (float32's 13 low mantissa bits clear), a rounding the residual holds
+        assert not (got[0].cpu().view(torch.int32) & ((1 << 13) - 1)).any() and got[0].any()
     if gate == "element" and activity in ("none", "one", "corner"):  # a strip reached nowhere was skipped: its
         assert int(skip.step) == 2 and int(skip.stamps.min()) < 2  # units keep an older stamp than the last call's
 

@@ -242,7 +242,7 @@ def test_winograd_conv_is_the_conv(shape, pads):
 
 def test_precision_emulates_each_rounding_source_and_keeps_refreshes_exact(tmp_path):
     """tools/precision (what reduced precision costs the incremental outputs): float64 convs stay near the
-    NumPy executor's float32 (the fp32 floor), fp16 weights or conv outputs leave fp16-sized errors that the
+    NumPy executor's float32 (the fp32 floor), fp16 or TF32 roundings leave fp16-sized errors that the
     integration of increments carries until a refresh, which is exact on a feed-forward model (error 0 at
     every refresh step; a recurrent model's refresh keeps its state's error)."""
     import onnx
@@ -257,7 +257,8 @@ def test_precision_emulates_each_rounding_source_and_keeps_refreshes_exact(tmp_p
     rows = {r["source"]: r for r in json.loads((tmp_path / "p" / "precision.json").read_text())["rows"]}
     assert list(rows) == list(SOURCES) and all(r["steps"] == 9 for r in rows.values())
     assert 0 < rows["float64 convs"]["worst_rel_l2"] < rows["Winograd convs"]["worst_rel_l2"] < 1e-4
-    for source in ("fp16 weights", "fp16 conv outputs", "fp16 weights and outputs"):
+    for source in ("fp16 weights", "fp16 conv outputs", "fp16 weights and outputs", "TF32 convs", "TF32 weights",
+                   "TF32, y↑ rounded in the sparsifier"):
         per_step = rows[source]["per_step"]
         assert 1e-5 < rows[source]["worst_rel_l2"] < 1e-2 and rows[source]["worst_rel_l2"] == max(per_step), source
         assert [per_step[i] for i in (0, 4, 8)] == [0, 0, 0] and min(per_step[1:4]) > 0, source

@@ -550,8 +550,10 @@ def _replay_ms(graph: torch.cuda.CUDAGraph) -> float:
 # (c), (d): (conv precision, t_p): exact, the default t_p, TF32 (what cuDNN's fp32 baseline uses), fp16
 RUNS = [("fp32", 0.0, "measured"), ("fp32", 0.1, "measured"), ("tf32", 0.0, "measured"), ("fp16", 0.0, "measured")]
 # (batch 1 only) where the error against the NumPy executor comes from: every conv masked (no cuDNN), or the
-# dense convs by cuDNN's deterministic algorithms (cudnn.benchmark picks the fastest, Winograd or FFT among them)
-DRIFT_RUNS = [("fp32", 0.0, "masked"), ("fp32", 0.0, "deterministic"), ("fp32", 0.0, "measured_two_forms")]
+# dense convs by cuDNN's deterministic algorithms (cudnn.benchmark picks the fastest, Winograd or FFT among them),
+# in fp32 and TF32
+DRIFT_RUNS = [("fp32", 0.0, "masked"), ("fp32", 0.0, "deterministic"), ("fp32", 0.0, "measured_two_forms"),
+              ("tf32", 0.0, "deterministic")]
 # ("measured_two_forms": the measured choice without the one-kernel masked conv and the pixel-list layers, as
 # before the 30th session: what they change)
 

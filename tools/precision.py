@@ -15,7 +15,13 @@ sources, each applied to every conv of the increment step (refreshes stay exact,
   fp16 weights       the weights rounded to fp16, as the fp16 executor's kernels and cuDNN convs take them;
   fp16 conv outputs  each conv's y↑ rounded to fp16, as a dense fp16 cuDNN conv returns it (the masked
                      kernels sum and write float32; a sparsifier's residual carries fp16 storage of its y↑);
-  fp16 weights and outputs.
+  fp16 weights and outputs;
+  TF32 convs         each conv's x↑ and weights rounded to TF32 (10 mantissa bits), as the tf32 precision's
+                     cuDNN convs and tl.dot take them: x↑'s rounding is new each step and adds up;
+  TF32 weights       the weights alone rounded: the same rounding every step, as a dense TF32 run's;
+  TF32, y↑ rounded in the sparsifier
+                     TF32 convs, with each sparsifier's y↑ rounded to TF32 and the rounding kept in its
+                     residual (as fp16 storage keeps it): the convs then round the weights alone.
 Writes DIR/precision.md and .json: per source, the worst relative L2 over the steps (every output, states
 too, and each output), the last step's and each step's.
 """
@@ -25,20 +31,29 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ..importers import load_model
 from ..incremental import IncrementalSession
 from ..session import error_stats
+from ..triton_kernels._common import to_tf32
 from . import run_tool, write_report
 from .streams import EventStream
 from .tables import markdown_table
 
 SOURCES = {"float64 convs": dict(float64=True), "Winograd convs": dict(winograd=True), "fp16 weights": dict(weights=True),
-           "fp16 conv outputs": dict(outputs=True), "fp16 weights and outputs": dict(weights=True, outputs=True)}
+           "fp16 conv outputs": dict(outputs=True), "fp16 weights and outputs": dict(weights=True, outputs=True),
+           "TF32 convs": dict(tf32_inputs=True, tf32_weights=True), "TF32 weights": dict(tf32_weights=True),
+           "TF32, y↑ rounded in the sparsifier": dict(tf32_weights=True, tf32_sparsifier=True)}
 
 
 def _fp16(a: np.ndarray) -> np.ndarray:
     return a.astype(np.float16).astype(np.float32)
+
+
+def tf32(a: np.ndarray) -> np.ndarray:
+    """float32 values rounded to the nearest TF32 one, as the tf32 precision rounds them."""
+    return to_tf32(torch.tensor(a, dtype=torch.float32)).numpy()
 
 
 # Winograd F(4x4, 3x3) (Lavin and Gray 2016): a 4x4 output tile is A^T [(G g G^T) * (B^T d B)] A of its 6x6
@@ -71,20 +86,31 @@ def _winograd_takes(node, w) -> bool:
 
 
 def emulate(session: IncrementalSession, float64: bool = False, winograd: bool = False, weights: bool = False,
-            outputs: bool = False):
-    """Round the convs of the session's (NumPy) increment step as a source of SOURCES says."""
-    conv = session.executor._conv
+            outputs: bool = False, tf32_inputs: bool = False, tf32_weights: bool = False,
+            tf32_sparsifier: bool = False):
+    """Round the convs (and sparsifiers) of the session's (NumPy) increment step as a source of SOURCES says."""
+    executor = session.executor
+    conv, sparsify = executor._conv, executor._sparsify
 
     def rounded(node, args, in_mask):
         x, w, *rest = args
         if float64:
             x, w = x.astype(np.float64), w.astype(np.float64)
-        ys, masks, work = conv(node, [x, _fp16(w) if weights else w, *rest], in_mask)
+        w = _fp16(w) if weights else tf32(w) if tf32_weights else w
+        ys, masks, work = conv(node, [tf32(x) if tf32_inputs else x, w, *rest], in_mask)
         if winograd and _winograd_takes(node, w):
             ys = [winograd_conv(x, w, node.attrs["pads"])]  # (zero wherever the masked conv's is)
         return [_fp16(y) for y in ys] if outputs else ys, masks, work
 
-    session.executor._conv = rounded
+    def rounded_in_the_sparsifier(node, x):
+        (emitted,), masks, work = sparsify(node, x)
+        stored = tf32(emitted)  # (never 0 where emitted is not: the mask stands)
+        executor.state[("residual", node.outputs[0])] += emitted - stored
+        return [stored], masks, work
+
+    executor._conv = rounded
+    if tf32_sparsifier:
+        executor._sparsify = rounded_in_the_sparsifier
 
 
 def precision_errors(model, events: str, encoding: str, steps: int, threshold: float, refresh: int) -> list[dict]:

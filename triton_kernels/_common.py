@@ -14,6 +14,22 @@ import triton.language as tl
 COLUMN_SHIFT = tl.constexpr(16)  # a plain global is refused by the compiler (not by the interpreter)
 
 
+TF32_TAIL_BITS = 13  # float32's mantissa bits that TF32 drops
+
+
+def to_tf32(x: torch.Tensor) -> torch.Tensor:
+    """float32 values rounded to the nearest TF32 one (ties away from zero: the 13 low mantissa bits
+    cleared), as float32."""
+    bits = x.contiguous().view(torch.int32)
+    return ((bits + (1 << (TF32_TAIL_BITS - 1))) & ~((1 << TF32_TAIL_BITS) - 1)).view(torch.float32)
+
+
+@triton.jit
+def tf32_rounded(x):
+    """to_tf32 in a kernel (a constexpr global is refused, hence the literals: 2^12, ~(2^13 - 1))."""
+    return ((x.to(tl.int32, bitcast=True) + 4096) & -8192).to(tl.float32, bitcast=True)
+
+
 class KernelInputError(ValueError):
     """A launcher was given tensors it cannot run on: says which, and what it expected."""
 

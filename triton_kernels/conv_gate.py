@@ -127,7 +127,7 @@ def _conv_gate_kernel(
     # meta
     KH: tl.constexpr, KW: tl.constexpr, TILE_H: tl.constexpr, TILE_W: tl.constexpr, CHANNELS: tl.constexpr,
     BLOCK_K: tl.constexpr, K_STEP: tl.constexpr, BLOCK_C: tl.constexpr, TRANSPOSED: tl.constexpr,
-    PRECISION: tl.constexpr, STRIP: tl.constexpr, TILE_GATE: tl.constexpr, UNARY: tl.constexpr,
+    PRECISION: tl.constexpr, STRIP: tl.constexpr, TILE_GATE: tl.constexpr, TF32: tl.constexpr, UNARY: tl.constexpr,
     UPDATE_ACC: tl.constexpr, STORE_V: tl.constexpr, EVERY_STRIP: tl.constexpr, ADD: tl.constexpr, GATE: tl.constexpr, TOTAL: tl.constexpr,
     PAIRED: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_PA: tl.constexpr, UPDATE_PB: tl.constexpr,
     UPDATE_PC: tl.constexpr, UPDATE_PD: tl.constexpr, GROUPED: tl.constexpr, POSITIONS: tl.constexpr,
@@ -241,11 +241,11 @@ def _conv_gate_kernel(
             if GATE and PREFETCH:
                 row_sum += gate_with(v, residual, rolling, stamps, k, offsets, inside, units, tw < OTW, residual_ptr,
                                      rolling_ptr, stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H,
-                                     TILE_W, TILE_GATE)
+                                     TILE_W, TILE_GATE, TF32)
             elif GATE:
                 row_sum += gate_and_store(v, n, offsets, inside, units, tw < OTW, residual_ptr, rolling_ptr,
                                           stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr, threshold,
-                                          rolling_weight, TILE_H, TILE_W, TILE_GATE)
+                                          rolling_weight, TILE_H, TILE_W, TILE_GATE, TF32)
             elif PRODUCT:  # v↑ is the factor d of y = a·b + c·d (product_sum_increment's rule), y↑ what it gives
                 v_mask = v_mask | moved
                 on = inside & by_column(v_mask != 0, TILE_W)
@@ -336,7 +336,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
               residual: torch.Tensor, rolling: torch.Tensor, scale: torch.Tensor, threshold: float, rolling_weight: float,
               unary=None, transposed: bool = False, precision: str = "ieee", gate: str = "element",
               out: torch.Tensor | None = None, mask: torch.Tensor | None = None, scratch=None, keep=None,
-              skip=None, add=None, lists: LayerLists | None = None, finish: bool = True):
+              skip=None, add=None, lists: LayerLists | None = None, finish: bool = True, tf32: bool = False):
     """The sparsifier's (y↑, mask) of f's increment of conv(x↑, w) (no bias), in one pass; residual, rolling
     and scale (the sparsifier's, of `out_shape`) change in place as sparsify's do. x↑ and w as masked_conv
     takes them (x's storage dtype, w (M, C, KH, KW) or (C, M, KH, KW) transposed, `in_mask` x↑'s tile mask);
@@ -349,20 +349,21 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     x↑ is zero where `in_mask` leaves a pixel unmarked (every kernel's output is): the layer kernels' default
     fetch loads the whole receptive field of a reached strip (`LaunchShape(fetch="marked")` loads only the
     marked pixels, for a mask that marks less than x↑ holds). `lists` (LayerLists.allocate, group 1): the
-    conv on pixel lists, a block of LaunchShape.block_tiles tiles a program. `finish` as sparsify's."""
+    conv on pixel lists, a block of LaunchShape.block_tiles tiles a program. `finish` and `tf32` as sparsify's."""
     if gate not in GATES:
         raise KernelInputError(f"conv_gate: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     n = x.shape[0]
     check_tensors("conv_gate", residual=residual, rolling=rolling, shape=out_shape)
     check_tensors("conv_gate", scale=scale, shape=(n,))
     out = torch.zeros(out_shape, device=x.device) if out is None else out
-    if out.dtype not in (torch.float32, torch.float16):
-        raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
+    if out.dtype not in (torch.float32, torch.float16) or (tf32 and out.dtype != torch.float32):
+        raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16 (float32 "
+                               f"rounded to TF32)")
     sumsq = sparsify_scratch(x.device, n) if scratch is None else scratch
     check_tensors("conv_gate", dtype=torch.float64, sumsq=sumsq, shape=(n,))
     lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)
     result = _launch("conv_gate", x, w, in_mask, out_shape, attrs, tile, unary, transposed, precision, out, mask,
-                     rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, lazy),
+                     rule=(residual, rolling, scale, float(threshold), float(rolling_weight), gate, sumsq, lazy, tf32),
                      keep=keep, every_strip=skip is None, add=add, lists=lists)
     if finish:
         finish_scales(sumsq[None], scale[None], lazy.step, out[0].numel(), rolling_weight)
@@ -446,8 +447,8 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
     check_tensors(kernel, dtype=torch.int32, mask=mask, shape=grid_shape)
     gated = rule is not None
     if not gated:  # stand-ins the kernel does not read (none allocated: a captured step would launch a fill)
-        rule = (out, out, out, 0.0, 0.0, "element", out, SkipState(mask, mask, out))
-    residual, rolling, scale, threshold, rolling_weight, gate, sumsq, lazy = rule
+        rule = (out, out, out, 0.0, 0.0, "element", out, SkipState(mask, mask, out), False)
+    residual, rolling, scale, threshold, rolling_weight, gate, sumsq, lazy, tf32 = rule
     addend, add_mask = add or (out, mask)
     if add is not None:
         check_tensors(kernel, addend=addend, shape=out_shape)
@@ -490,7 +491,7 @@ def _launch(kernel, x, w, in_mask, out_shape, attrs, tile, unary, transposed, pr
         KH=w.shape[2], KW=w.shape[3], TILE_H=tile.height, TILE_W=tile.width, CHANNELS=tile.channels,
         **dot_widths(tile.channels, c, x.dtype, precision, k_steps),
         BLOCK_C=max(16, triton.next_power_of_2(tile.channels)), TRANSPOSED=transposed, PRECISION=precision,
-        STRIP=strip, TILE_GATE=gate == "tile", UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
+        STRIP=strip, TILE_GATE=gate == "tile", TF32=bool(tf32), UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update),
         STORE_V=keep is not None, EVERY_STRIP=int(every_strip), ADD=add is not None, GATE=gated,
         TOTAL=total is not None, PAIRED=paired is not None, PRODUCT=product is not None, UPDATE_PA=flags[0],
         UPDATE_PB=flags[1], UPDATE_PC=flags[2], UPDATE_PD=flags[3], GROUPED=group > 1,

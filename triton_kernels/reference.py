@@ -8,6 +8,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ._common import to_tf32
+
 COLUMN_SHIFT = 16
 
 
@@ -44,11 +46,13 @@ def mask_pixels(mask: torch.Tensor, tile, height: int, width: int) -> torch.Tens
 
 
 def sparsify(x, residual, rolling, scale, threshold, rolling_weight, tile, storage=torch.float32):
-    """The Triton kernel's contract: returns (y↑ in `storage`, mask); residual, rolling and scale change in place."""
+    """The Triton kernel's contract: returns (y↑ in `storage`, a dtype or "tf32": float32 rounded to TF32,
+    the kernel's tf32=True, and mask); residual, rolling and scale change in place."""
     k = threshold * scale.reshape(-1, 1, 1, 1)  # one scale per batch row
     carried = residual + x
     rounded = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
-    emitted = torch.where(x != 0, rounded, 0.0).to(storage)  # an unchanged value holds its residual
+    emitted = torch.where(x != 0, rounded, 0.0)  # an unchanged value holds its residual
+    emitted = to_tf32(emitted) if storage == "tf32" else emitted.to(storage)
     residual.copy_(carried - emitted.float())
     rolling.add_(rolling_weight * (x - rolling))
     scale.copy_(torch.sqrt(torch.mean(rolling.double().reshape(len(x), -1) ** 2, dim=1)).float())

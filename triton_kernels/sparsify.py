@@ -14,7 +14,8 @@ runtime/executors/numpy_incremental.py: `_sparsify`).
               scales (a last program found by a counter every program added to cost each gating kernel a
               returning atomic and a serial tail: 9.1 -> 7.6 us at 32x128x128 without them, on an H200)
     mask    = the edge bits of y↑ per (channel block, tile)
-    (y↑ stored as float16 for a half-precision conv: the rounding to float16 stays in the residual)
+    (y↑ stored as float16 for a half-precision conv, or rounded to TF32 for a TF32 one (`tf32`): the
+    rounding stays in the residual, so the conv's own rounding of its input does not add up step by step)
 Work that follows the activity (`skip=`, the executor's fast step): a strip of tiles that x↑'s mask marks
 nowhere is not read. x↑ = 0 there, so nothing of it changes but y↑ (zeroed, and only where its old mask
 says it was set: `out` and `mask` are the last call's) and its rolling averages, whose decay waits in a
@@ -39,7 +40,7 @@ import triton
 import triton.language as tl
 
 from ._common import (KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, launch_options,
-                      tile_index, tile_offsets, wait_for_previous)
+                      tf32_rounded, tile_index, tile_offsets, wait_for_previous)
 from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
                           concat_shape, product_updates, unary_increment_of)
 
@@ -59,7 +60,7 @@ def _sparsify_kernel(
     TILE_H: tl.constexpr, TILE_W: tl.constexpr, BLOCK_C: tl.constexpr, CHANNELS: tl.constexpr, STRIP: tl.constexpr,
     TILE_GATE: tl.constexpr, UNARY: tl.constexpr, UPDATE_ACC: tl.constexpr, EVERY_STRIP: tl.constexpr,
     CONCAT: tl.constexpr, PRODUCT: tl.constexpr, UPDATE_B: tl.constexpr, UPDATE_Q: tl.constexpr,
-    ADVANCE: tl.constexpr,
+    ADVANCE: tl.constexpr, TF32: tl.constexpr,
     PDL: tl.constexpr,
 ):
     wait_for_previous(PDL)
@@ -98,7 +99,7 @@ def _sparsify_kernel(
             x = tl.load(x_ptr + offsets, mask=inside, other=0.0)
         tl.atomic_add(sumsq_ptr + n, gate_and_store(x, n, offsets, inside, units, tw < TW, residual_ptr, rolling_ptr,
                                                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, scale_ptr,
-                                                    threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE))
+                                                    threshold, rolling_weight, TILE_H, TILE_W, TILE_GATE, TF32))
     else:
         clear_strip(out_ptr, offsets, inside, mask_ptr, units, tw < TW, last_mask)
 
@@ -106,7 +107,7 @@ def _sparsify_kernel(
 @triton.jit
 def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr, step, held_ptr,
                    out_ptr, mask_ptr, scale_ptr, threshold, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-                   TILE_GATE: tl.constexpr):
+                   TILE_GATE: tl.constexpr, TF32: tl.constexpr):
     """The rule on x↑, a (BLOCK_C, TILE_H, STRIP * TILE_W) block of batch row n at `offsets`: y↑, residual,
     rolling (brought up to date from its units' stamps, then stamped), the strip's mask words (`units`) and,
     for the tile gate, the RMS of each unit's new residual stored; returns the block's change of row n's sum
@@ -114,7 +115,7 @@ def gate_and_store(x, n, offsets, inside, units, units_ok, residual_ptr, rolling
     residual, rolling, stamps, k = gate_state(n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr,
                                               stamp_ptr, scale_ptr, threshold)
     return gate_with(x, residual, rolling, stamps, k, offsets, inside, units, units_ok, residual_ptr, rolling_ptr,
-                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H, TILE_W, TILE_GATE)
+                     stamp_ptr, step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H, TILE_W, TILE_GATE, TF32)
 
 
 @triton.jit
@@ -130,7 +131,7 @@ def gate_state(n, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, s
 @triton.jit
 def gate_with(x, residual, rolling, stamps, k, offsets, inside, units, units_ok, residual_ptr, rolling_ptr, stamp_ptr,
               step, held_ptr, out_ptr, mask_ptr, rolling_weight, TILE_H: tl.constexpr, TILE_W: tl.constexpr,
-              TILE_GATE: tl.constexpr):
+              TILE_GATE: tl.constexpr, TF32: tl.constexpr):
     """gate_and_store with the strip's gate_state read already."""
     age = step - stamps  # steps since the unit's rolling was current
     decay = 1.0 - rolling_weight
@@ -143,7 +144,9 @@ def gate_with(x, residual, rolling, stamps, k, offsets, inside, units, units_ok,
         safe_k = tl.where(k > 0, k, 1.0)
         emitted = tl.where(k > 0, k * tl.floor(0.5 + tl.math.div_rn(carried, safe_k)), carried)
         emitted = tl.where(x != 0, emitted, 0.0)
-    stored = emitted.to(out_ptr.dtype.element_ty)  # fp16 storage: its rounding goes into the residual
+    if TF32:
+        emitted = tf32_rounded(emitted)
+    stored = emitted.to(out_ptr.dtype.element_ty)  # fp16 storage or TF32: its rounding goes into the residual
     emitted = stored.to(tl.float32)
     tl.store(out_ptr + offsets, stored, mask=inside)
     residual = carried - emitted
@@ -227,7 +230,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
              in_mask: torch.Tensor | None = None, skip: SkipState | None = None,
              concat: tuple[torch.Tensor, torch.Tensor] | None = None,
              concat_product: tuple[Factor, Factor] | None = None, advance: torch.Tensor | None = None,
-             finish: bool = True):
+             finish: bool = True, tf32: bool = False):
     """Gate x↑ (N, C, H, W float32) with the carried residual; residual, rolling and scale ((N,), one per
     batch row, read before it is updated) change in place. Returns (y↑, mask int32 (N, CB, TH, TW)). gate:
     "element" (round each changed value to a multiple of k; an unchanged one holds its residual) or "tile"
@@ -244,7 +247,8 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     of `concat`: the Concat's second input is the product b·q, its increment by the product rule. `advance`:
     x↑ is a graph input's increment, with no in_mask, and `advance` that input's previous value, which x↑ is
     added to (where it is non-zero) in the same pass. `finish` False: the scale and skip's step are left to a
-    later finish_scales (with the sums in `scratch`), which an executor launches once for all its gates."""
+    later finish_scales (with the sums in `scratch`), which an executor launches once for all its gates.
+    `tf32`: y↑ rounded to TF32 (float32 `out`), its rounding kept in the residual (a TF32 conv's input)."""
     if gate not in GATES:
         raise KernelInputError(f"sparsify: gate '{gate}'; the kernel's gates: {', '.join(GATES)}")
     if sum(part is not None for part in (before, concat, concat_product, advance)) > 1:
@@ -267,8 +271,9 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", scale=scale, shape=shape[:1])
     grid_shape = tile.grid(shape)
     out = torch.zeros(shape, device=x.device) if out is None else out
-    if out.dtype not in (torch.float32, torch.float16):
-        raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16")
+    if out.dtype not in (torch.float32, torch.float16) or (tf32 and out.dtype != torch.float32):
+        raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16 (float32 "
+                               f"rounded to TF32)")
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
@@ -292,7 +297,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
                            float(rolling_weight), float(alpha), **meta, TILE_GATE=gate == "tile",
                            UNARY=UNARY_CODES.get(op, -1), UPDATE_ACC=bool(update), EVERY_STRIP=int(skip is None),
                            CONCAT=concat is not None, PRODUCT=concat_product is not None,
-                           **product_updates(b_factor, q_factor), ADVANCE=advance is not None)
+                           **product_updates(b_factor, q_factor), ADVANCE=advance is not None, TF32=bool(tf32))
     if finish:
         finish_scales(sumsq[None], scale[None], lazy.step, residual[0].numel(), rolling_weight)
     return out, mask

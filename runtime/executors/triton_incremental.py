@@ -26,6 +26,7 @@ from ..errors import EvconvError
 from ..ir import Graph, Node
 from . import numpy_ref, torch_ref
 from ..rules import MaskRule
+from ..triton_kernels._common import to_tf32
 from ..triton_kernels.conv_gate import LayerLists, conv_gate, conv_unary, paired_weights
 from ..triton_kernels.elementwise import (BINARY_CODES, UNARY_CODES, Factor, Resized, binary_increment, concat,
                                           input_increment, product_sum_increment, tile_mask, unary_increment)
@@ -74,7 +75,10 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each operand split
 # into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative to a float64
 # conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
-# tf32 is what torch lets cuDNN convolutions use by default.
+# tf32 is what torch lets cuDNN convolutions use by default; its sparsifiers round y↑ to TF32 and keep the
+# rounding in their residuals (as fp16 storage does), so the convs round only the weights, the same each step
+# (a dense TF32 run's rounding): with x↑ rounded by the convs, event_flow FireNet's flow on stripes was 9.8e-3
+# from the NumPy executor's after 60 steps at t_p 0 (H200, results/bench_gpu/h200_f8b7089/c).
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 # With fp16 storage a dense conv's x↑ is exact in TF32 (the same 10-bit mantissa, a wider exponent), so cuDNN
 # at TF32 computes it exactly from weights split into a TF32 head and tail (tf32_halves): each group's input
@@ -83,22 +87,12 @@ PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32")
 # was a third kernel), where IEEE fp32 convs took 165 us for a 512-channel layer at 8x8 on an H200
 # (results/bench_gpu/h200_bcf853a/profile.txt). The head alone (plain TF32) left 1.1e-3 / 2.5e-3 of error in
 # event_flow FireNet's flow over 100 steps on flip / stripes (CPU emulation, results/bench_gpu/NOTES.md).
-TF32_TAIL_BITS = 13  # float32's mantissa bits that TF32 drops
-
-
-def _to_tf32(w: torch.Tensor) -> torch.Tensor:
-    """w rounded to the nearest TF32 value (its 13 low mantissa bits zero), as float32."""
-    bits = w.contiguous().view(torch.int32)
-    half, low = 1 << (TF32_TAIL_BITS - 1), (1 << TF32_TAIL_BITS) - 1
-    return ((bits + half) & ~low).view(torch.float32)
-
-
 def tf32_halves(w: torch.Tensor) -> torch.Tensor:
     """A conv's float32 weights (M, C/g, ...) as TF32 heads then tails along the input channels ((M, 2C/g,
     ...): a conv of twice_per_group's input with them is the conv with w); the tail w - head rounded to TF32
     again, so head + tail is w to 2^-22 of it and TF32 rounds neither."""
-    head = _to_tf32(w)
-    return torch.cat([head, _to_tf32(w - head)], dim=1)
+    head = to_tf32(w)
+    return torch.cat([head, to_tf32(w - head)], dim=1)
 
 
 def twice_per_group(x: torch.Tensor, group: int) -> torch.Tensor:
@@ -168,6 +162,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             raise EvconvError(f"precision '{precision}': the Triton executor's are {', '.join(PRECISIONS)}")
         self.precision = precision or "fp32"
         storage, self._dot_precision = PRECISIONS[self.precision]
+        self._tf32_inputs = self.precision == "tf32"  # (the sparsifiers round y↑ to TF32)
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if self.device.type == "cpu" and os.environ.get("TRITON_INTERPRET") != "1":
             raise EvconvError("the Triton executor needs a CUDA GPU; on a CPU it runs only under Triton's "
@@ -1119,7 +1114,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             x, w, in_mask, self.graph.values[name].shape, conv.attrs, self.spec, residual, rolling, scale,
             node.attrs["threshold"], ROLLING_WEIGHT, fused, transposed, self._dot_precision, self._kernel_gate(node),
             out=self._sparse_out[name], mask=self._sparse_mask[name], scratch=self._scratch[name], keep=kept,
-            skip=self._skip(name), add=add, lists=self._layer_lists.get(conv.name), finish=False)
+            skip=self._skip(name), add=add, lists=self._layer_lists.get(conv.name), finish=False,
+            tf32=self._tf32_inputs)
         v, v_mask = kept or (x, in_mask)
         return [v], [v_mask], lambda: 0
 
@@ -1153,14 +1149,14 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
             sparsify(x.contiguous().view(view), residual.view(view), rolling.view(view), scale, node.attrs["threshold"],
                      ROLLING_WEIGHT, self.spec, out=self._sparse_out[name].view(view), mask=self._sparse_mask[name],
                      scratch=self._scratch[name], gate=gate, in_mask=self._every_unit[name], skip=self._skip(name),
-                     finish=False)
+                     finish=False, tf32=self._tf32_inputs)
             return [self._sparse_out[name]], [self._tile_mask(self._sparse_out[name])], lambda: x.numel()
         if gate is not None:
             y, mask = sparsify(x.contiguous(), residual, rolling, scale, node.attrs["threshold"], ROLLING_WEIGHT,
                                self.spec, out=self._sparse_out[name], mask=self._sparse_mask[name],
                                scratch=self._scratch[name], gate=gate, before=before, in_mask=in_mask,
                                skip=self._skip(name), concat=concat, concat_product=concat_product, advance=advance,
-                               finish=False)
+                               finish=False, tf32=self._tf32_inputs)
             return [y], [mask], lambda: x.numel()
         return self._sparsify_torch(node, x, residual, rolling, scale)
 
@@ -1199,6 +1195,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         else:
             rounded = torch.where(k > 0, k * torch.floor(0.5 + carried / torch.where(k > 0, k, 1.0)), carried)
             emitted = torch.where(x != 0, rounded, 0.0)
+        if self._tf32_inputs:
+            emitted = to_tf32(emitted)
         residual.copy_(carried - emitted)
         rolling.add_(ROLLING_WEIGHT * (x - rolling))
         scale.copy_(torch.sqrt(torch.mean(rows_first(rolling, axis).double() ** 2, dim=1)).float())
