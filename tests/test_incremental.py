@@ -1576,9 +1576,9 @@ def test_triton_executor_follows_numpy_on_firenet(gate, threshold, tol, precisio
             assert [l.active_tiles for l in sessions[1].history[-1].layers] == \
                 [l.active_tiles for l in sessions[0].history[-1].layers]
     assert np.linalg.norm(gpu[name] - spec[name]) > 0 or precision == "fp32"  # fp16 or TF32 did round
-    if precision == "tf32":  # every sparsifier's y↑ TF32 values (float32's 13 low mantissa bits clear)
-        emitted = sessions[1].executor._sparse_out.values()
-        assert all(not (y.view(torch.int32) & 0x1FFF).any() for y in emitted) and any(y.any() for y in emitted)
+    if precision == "tf32":  # every sparsifier's y↑ and the convs' weights TF32 values (13 low mantissa bits clear)
+        emitted, weights = sessions[1].executor._sparse_out.values(), sessions[1].executor._kernel_weights.values()
+        assert all(not (t.view(torch.int32) & 0x1FFF).any() for t in [*emitted, *weights]) and any(y.any() for y in emitted)
 
 
 @pytest.mark.parametrize("convs", ["masked", "masked on pixel lists", "dense"])

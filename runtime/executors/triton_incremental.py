@@ -75,10 +75,12 @@ DENSE_FRACTION = 0.5  # the rule where the timing cannot run
 # default) keeps fp32's accuracy on tensor cores: three TF32 products a dot (tf32x3: each operand split
 # into a TF32 head and tail, head·head + head·tail + tail·head): on an H100 1.4-1.5e-7 relative to a float64
 # conv, where fp32 FMAs ("ieee") give 3.3-4.0e-7 at the same speed (results/bench_gpu/h100_d9c8ec6).
-# tf32 is what torch lets cuDNN convolutions use by default; its sparsifiers round y↑ to TF32 and keep the
-# rounding in their residuals (as fp16 storage does), so the convs round only the weights, the same each step
-# (a dense TF32 run's rounding): with x↑ rounded by the convs, event_flow FireNet's flow on stripes was 9.8e-3
-# from the NumPy executor's after 60 steps at t_p 0 (H200, results/bench_gpu/h200_f8b7089/c).
+# tf32 is what torch lets cuDNN convolutions use by default; its sparsifiers round y↑ to the nearest TF32 value
+# and keep the rounding in their residuals (as fp16 storage does), and its weights are rounded so once, so the
+# products round nothing more: with x↑ and the weights rounded by the convs, event_flow FireNet's flow on stripes
+# was 9.8e-3 from the NumPy executor's after 60 steps at t_p 0 (H200, results/bench_gpu/h200_f8b7089/c), with
+# y↑ rounded 6.3e-3 (h200_6424e8b/c); rounding both to nearest emulated on the NumPy executor, 2.6e-3
+# (results/precision_event_flow_firenet_stripes).
 PRECISIONS = {"fp32": (torch.float32, "tf32x3"), "tf32": (torch.float32, "tf32"), "fp16": (torch.float16, "ieee")}
 # With fp16 storage a dense conv's x↑ is exact in TF32 (the same 10-bit mantissa, a wider exponent), so cuDNN
 # at TF32 computes it exactly from weights split into a TF32 head and tail (tf32_halves): each group's input
@@ -216,6 +218,9 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         # the sparsifiers read only by masked conv kernels store y↑ in the conv storage (the weights stay float32)
         convs = [n for n in graph.nodes if n.op in ("Conv", "ConvTranspose") and n.inputs[1] in graph.constants]
         kernel_convs = {n.name for n in convs}
+        if self._tf32_inputs:  # the weights rounded to the nearest TF32 value once, as y↑ is: a tensor core's
+            # own conversion may truncate (Triton's tl.dot "tf32" does), a rounding biased the same way each step
+            self._constants.update({n.inputs[1]: to_tf32(self._constants[n.inputs[1]]) for n in convs})
         readers = graph.consumers()
         sparsified = [n.outputs[0] for n in graph.nodes if n.op == "Sparsify" and self._gate_view(n) is not None]
         self._sparse_readers = {v: {r.name for r in readers[v]} for v in sparsified if v in readers}
