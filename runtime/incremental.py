@@ -79,7 +79,9 @@ class IncrementalSession:
     False keeps no per-layer stats (history's steps have no layers, so no skipped work either), and on a GPU
     each step then replays one captured CUDA graph with nothing read back: the fast path; precision: of the
     convolutions: "fp32" (the default: exact), or on the Triton executor "tf32" (as torch lets cuDNN
-    convolutions run by default) or "fp16" (half-precision increments and weights, fp32 sums);
+    convolutions run by default; increments and weights rounded to the nearest TF32 value, the increments'
+    rounding carried in the sparsifiers' residuals) or "fp16" (half-precision increments, fp32 weights and
+    sums);
     overlap_refresh: a due refresh (after the first step) runs its dense pass beside an incremental step of
     the same inputs, and the dense values are loaded before the next step's increment (on a GPU the dense
     graph replays on a second CUDA stream: a refresh step costs about an incremental one, not a dense pass

@@ -533,9 +533,11 @@ def _device_option(p):
                         "(the Triton executor; its refresh runs the torch dense executor)")
     p.add_argument("--precision", choices=("fp32", "tf32", "fp16"),
                    help="of the convolutions on cuda: fp32 (default; fp32's accuracy, as three TF32 products on "
-                        "tensor cores), tf32 (as torch's cuDNN by default; its rounding is carried nowhere, so on a recurrent model it adds up: 3e-3 to 8e-3 on the "
-                        "FireNets at t_p 0) or fp16 (half-precision increments and weights, fp32 sums; the "
-                        "increments' rounding stays in the sparsifiers' residuals); the CPU computes in fp32")
+                        "tensor cores), tf32 (as torch's cuDNN by default: increments and weights rounded to "
+                        "TF32, the increments' rounding kept in the sparsifiers' residuals; 2.6e-3 on event_flow "
+                        "FireNet at t_p 0 on an H200, faster where cuDNN's convs dominate) or fp16 (half-precision "
+                        "increments, fp32 weights and sums; the increments' rounding stays in the sparsifiers' "
+                        "residuals); the CPU computes in fp32")
 
 
 def _profile_options(p):
