@@ -316,6 +316,42 @@ def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
     assert all(k.dtype == torch.float32 for k in executor._kernel_weights.values())
 
 
+@pytest.mark.parametrize("precision", ["fp32", "tf32", "fp16"])
+def test_dense_convs_take_cudnns_algorithms_as_the_measured_choice_chose(precision, monkeypatch):
+    """cudnn_benchmarked (the measured choice's): True, cuDNN benchmarks its algorithms (unless the user asked
+    for deterministic ones); False, the deterministic ones its heuristics pick; TF32 only for tf32, and for the
+    weights' exact TF32 halves of fp16."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+
+    from evconv.executors import torch_ref
+
+    session = IncrementalSession(_default("triton"), threshold=0.0, executor="triton", precision=precision)
+    executor, flags = session.executor, []
+    cudnn_flags = torch_ref.cudnn_flags
+
+    def recorded(tf32, benchmarked=True):
+        cudnn = torch.backends.cudnn
+        with cudnn_flags(tf32, benchmarked):
+            flags.append((cudnn.allow_tf32, cudnn.benchmark, cudnn.deterministic))
+        return cudnn_flags(tf32, benchmarked)
+
+    monkeypatch.setattr(torch_ref, "cudnn_flags", recorded)
+    node = [n for n in session.graph.nodes if n.op == "Conv"][1]
+    w = executor._constants[node.inputs[1]]
+    x = torch.randn(session.graph.values[node.inputs[0]].shape, generator=torch.Generator().manual_seed(1)).to(w.device)
+    x = x.half() if precision == "fp16" else x
+    for benchmarked in (True, False):
+        executor.cudnn_benchmarked = benchmarked
+        executor._dense_conv(node, [x, w])
+    tf32 = precision != "fp32"
+    assert flags == [(tf32, True, False), (tf32, False, True)]
+    with torch.backends.cudnn.flags(enabled=True, benchmark=False, deterministic=True):  # (the user's)
+        with cudnn_flags(False):
+            assert not torch.backends.cudnn.benchmark and torch.backends.cudnn.deterministic
+
+
 @pytest.mark.parametrize("group", [1, 2, 8])
 def test_tf32_halves_are_tf32_and_sum_to_the_weights_group_by_group(group):
     """Heads and tails with TF32's 13 low mantissa bits zero (TF32 rounds neither), adding up to w within
@@ -457,7 +493,8 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
     stepped = []  # the ways each whole step timed ran with
 
     def step():
-        stepped.append((set(executor.dense_convs), set(executor.one_kernel_convs), set(executor._layer_lists)))
+        stepped.append((set(executor.dense_convs), set(executor.one_kernel_convs), set(executor._layer_lists),
+                        executor.cudnn_benchmarked))
         NumpyIncrementalExecutor.step(executor, increments)
         return torch.zeros(1)
 
@@ -471,25 +508,30 @@ def test_the_measured_choice_runs_each_conv_every_way_on_its_warm_up_input(monke
             return next(left)
         return time
 
-    # the whole step with the newer forms (first), without, and every conv dense: 2, 1, 4 ms (the older ways
-    # kept), 1, 2, 4 and 1, 3, 4 (the newer), 2, 3, 1.5 (all dense)
-    for strips_ms, lists_ms, step_ms, chosen in (
-            (2.5, 2.5, [2.0, 1.0, 4.0], ({convs[0]}, set(), set(), set())),
-            (1.5, 1.8, [1.0, 2.0, 4.0], (set(), others, newer, set())),
-            (1.5, 1.8, [2.0, 3.0, 1.5], (set(convs), set(), set(), set())),
-            (1.8, 1.2, [1.0, 3.0, 4.0], (set(), others, newer, others))):
+    # the whole step with the newer forms (first), without, every conv dense, and so with cuDNN's heuristics'
+    # algorithms: 2, 1, 4, 5 ms (the older ways kept), 1, 2, 4, 4 and 1, 3, 4, 5 (the newer), 2, 3, 1.5, 2
+    # (all dense, benchmarked), 2, 3, 1.5, 1 (all dense, heuristics')
+    for strips_ms, lists_ms, step_ms, chosen, benchmarked in (
+            (2.5, 2.5, [2.0, 1.0, 4.0, 5.0], ({convs[0]}, set(), set(), set()), True),
+            (1.5, 1.8, [1.0, 2.0, 4.0, 4.0], (set(), others, newer, set()), True),
+            (1.5, 1.8, [2.0, 3.0, 1.5, 2.0], (set(convs), set(), set(), set()), True),
+            (1.5, 1.8, [2.0, 3.0, 1.5, 1.0], (set(convs), set(), set(), set()), False),
+            (1.8, 1.2, [1.0, 3.0, 4.0, 5.0], (set(), others, newer, others), True)):
         warm_up()
         runs, launched, stepped = [], launched_masked_convs(monkeypatch), []
         times = [t for c in convs for t in ways[c] + ([strips_ms, lists_ms] if c in others else [])] + step_ms
         # the ways run (and their increments compare below) in the last round only: CI time
         assert executor._chosen_ways(timer(times) if chosen[3] else replayed(times), step) == chosen
         assert not executor._layer_lists and not executor.one_kernel_convs  # (the capture applies the choice)
-        assert stepped == [(set(), newer, chosen[3]), ({convs[0]}, set(), set()), (set(convs), set(), set())]
-        assert executor.choice_step_ms == dict(zip(("newer_forms", "older_ways", "all_dense"), step_ms))
+        assert executor.cudnn_benchmarked == benchmarked
+        assert stepped == [(set(), newer, chosen[3], True), ({convs[0]}, set(), set(), True),
+                           (set(convs), set(), set(), True), (set(convs), set(), set(), False)]
+        assert executor.choice_step_ms == dict(zip(("newer_forms", "older_ways", "all_dense", "all_dense_heuristic"),
+                                                   step_ms))
         assert executor.way_ms[convs[0]] == {"dense": 2.0, "masked": 3.0, "one_kernel": 1.5, "fused": 2.5,
                                              "fused_lists": 2.6}
-    assert len(runs) == len(times) == 6 * len(convs) + 3 and launched.count(True) == len(convs) + len(newer)
-    runs = runs[:-3]  # (the whole steps')
+    assert len(runs) == len(times) == 6 * len(convs) + 4 and launched.count(True) == len(convs) + len(newer)
+    runs = runs[:-4]  # (the whole steps')
     ways_of = [runs[i:i + 3] for i in range(0, len(runs), 3)]  # (dense, masked, one kernel), (rest, strips, lists)
     for first, *others_ in ways_of:
         for other in others_:

@@ -428,6 +428,7 @@ def _measure(session: IncrementalSession, frames: list[np.ndarray], spec: list[d
                 one_kernel_convs=len(session.executor.one_kernel_convs),
                 listed_layers=len(session.executor.listed_layers),
                 **{f"choice_step_{way}_ms": ms for way, ms in session.executor.choice_step_ms.items()},
+                cudnn_benchmarked=session.executor.cudnn_benchmarked,
                 session_step_median_ms=float(np.median(step_ms[2:])),  # step 1 captures the graph
                 session_step_p99_ms=float(np.percentile(step_ms[2:], 99)),
                 **{f"refresh10_{way}_{what}_ms": float(v) for way, pair in refreshing.items()

@@ -137,6 +137,7 @@ def profile_stream(session: IncrementalSession, frames, probes: Probes | None = 
         totals.update(best_dense_gpu_ms=ms, best_dense_gpu_run=run_name(best))
         if session.executor.choice_step_ms:  # (the whole step with each candidate choice of the capture)
             totals["choice_step_ms"] = session.executor.choice_step_ms
+            totals["cudnn_benchmarked"] = session.executor.cudnn_benchmarked  # (False: its heuristics' algorithms)
     if device_ms:
         totals["device_ms_per_step"] = sum(device_ms.values())
     return dict(executor=session.executor.name, steps=len(rows), incremental_steps=sum(not r["refreshed"] for r in rows),

@@ -200,14 +200,15 @@ def _host_array(array: np.ndarray, device, dtype: torch.dtype | None = None) -> 
     return _on_device(array.tobytes(), array.dtype.str, array.shape, torch.device(device), dtype)
 
 
-def cudnn_flags(tf32: bool):
+def cudnn_flags(tf32: bool, benchmarked: bool = True):
     """A context where cuDNN convolutions may (or may not) round fp32 to TF32 and take the fastest algorithm
     for their shapes (benchmark: a session's shapes never change, so each is timed once, on its first run;
     on an H100 `evconv profile`'s captured event_flow FireNet step on stripes took 0.566 ms with cuDNN's
-    heuristics, 0.414 benchmarked), unless cudnn.deterministic asks for reproducible ones."""
+    heuristics, 0.414 benchmarked), unless cudnn.deterministic asks for reproducible ones or `benchmarked`
+    is False: then the deterministic algorithms cuDNN's heuristics pick."""
     b = torch.backends.cudnn
-    return b.flags(enabled=b.enabled, benchmark=b.benchmark or not b.deterministic, deterministic=b.deterministic,
-                   allow_tf32=tf32)
+    return b.flags(enabled=b.enabled, benchmark=benchmarked and (b.benchmark or not b.deterministic),
+                   deterministic=b.deterministic or not benchmarked, allow_tf32=tf32)
 
 
 def _take(x, axis: int, indices: np.ndarray):

@@ -309,7 +309,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.one_kernel_convs: set[str] = set()
         self.measure_forms = True  # False: the measured choice times masked convs in two kernels, layers on strips
         # what the measured choice timed: {conv: {way: ms}} (a layer's masked and dense ways with its rest), and
-        # the whole step's ms with each different candidate ({"newer_forms", "older_ways", "all_dense"})
+        # the whole step's ms with each different candidate ({"newer_forms", "older_ways", "all_dense",
+        # "all_dense_heuristic"})
         self.way_ms: dict[str, dict[str, float]] = {}
         self.choice_step_ms: dict[str, float] = {}
         # convs on one input with one geometry (a ConvGRU's update and reset gates), when all run dense: one cuDNN
@@ -351,6 +352,11 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         self.dense_from: float | str | None = DENSE_FROM
         self._conv_inputs: dict | None = None  # (node, args, input mask) of each conv, kept by a timed warm-up
         self.dense_convs: set[str] = set()
+        # False: the dense convs take the deterministic algorithms cuDNN's heuristics pick, not the benchmarked
+        # fastest (the measured choice times both with every conv dense: on an H200 event_flow FireNet's tf32
+        # step at 100% active took 0.244 ms so against 0.271-0.274 benchmarked, its fp32 step 0.457 against
+        # 0.332: results/bench_gpu/h200_6424e8b, h200_7d85291)
+        self.cudnn_benchmarked = True
         self._all_active = {n.name: to_device(tiles.tile_mask(np.ones(graph.values[n.outputs[0]].shape, np.float32), spec),
                                               self.device) for n in graph.nodes if self.rules[n.name].mask is MaskRule.CONV}
         self._increments = {name: torch.empty(graph.values[name].shape, dtype=torch_dtype(graph.values[name].dtype),
@@ -547,7 +553,8 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         (on strips, and on pixel lists where it can and LAYER_PIXEL_LISTS leaves the choice), against its
         faster way plus the unary and sparsifier after it as the unfused step runs them; the fastest kept.
         With `step` (the whole step, a callable), that choice, the fastest of OLD_WAYS where it differs and
-        every conv dense are each timed as the whole step and the fastest kept: timed alone, a dense conv is
+        every conv dense (with cuDNN's benchmarked algorithms, and with its heuristics': cudnn_benchmarked,
+        which this sets) are each timed as the whole step and the fastest kept: timed alone, a dense conv is
         charged nodes the step folds into other kernels (its nonlinearities into their readers', a
         ConvGRU's two gates into one cuDNN conv; on an H200 FireNet's capture swapped 10 cuDNN convs for
         one-kernel masked ones, 29 launches and 0.2495 ms a step where the 28th session's H100 had 23 and
@@ -556,6 +563,7 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         the warm-up reach it, fused the layers of the others, in two kernels and on the lists
         LAYER_PIXEL_LISTS forces."""
         fraction = self.dense_from
+        self.cudnn_benchmarked = True
         forced_lists = set(self._listable) if LAYER_PIXEL_LISTS else set()
         self._list_layers(forced_lists)  # (a capture before may have chosen others)
         if fraction == "measured":
@@ -586,10 +594,13 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                     if choice not in distinct.values():
                         distinct[label] = choice
                 self.way_ms, self.choice_step_ms, best = ways, {}, candidates["newer_forms"]
-                if len(distinct) > 1 and step is not None:
-                    self.choice_step_ms = {label: self._step_ms(choice, forced_lists, step, time)
+                if step is not None and ways:
+                    distinct["all_dense_heuristic"] = candidates["all_dense"]  # (with heuristics' algorithms)
+                    self.choice_step_ms = {label: self._step_ms(choice, forced_lists, step, time,
+                                                                benchmarked=label != "all_dense_heuristic")
                                            for label, choice in distinct.items()}
-                    best = distinct[min(self.choice_step_ms, key=self.choice_step_ms.get)]  # (a tie: the first)
+                    label = min(self.choice_step_ms, key=self.choice_step_ms.get)  # (a tie: the first)
+                    best, self.cudnn_benchmarked = distinct[label], label != "all_dense_heuristic"
                 return self._ways_sets(best, forced_lists)
             except RuntimeError as exc:
                 warnings.warn(f"timing each conv both ways failed ({exc}); convs run dense from {DENSE_FRACTION:.0%} "
@@ -606,18 +617,20 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         return (chosen["dense"], chosen["fused"] | chosen["fused_lists"], chosen["one_kernel"],
                 chosen["fused_lists"] | forced_lists)
 
-    def _step_ms(self, best: dict[str, str], forced_lists: set[str], step, time) -> float:
-        """The whole step timed by `time` with each conv run as `best` says, from the state as it is (kept);
-        the ways before restored."""
+    def _step_ms(self, best: dict[str, str], forced_lists: set[str], step, time, benchmarked: bool = True) -> float:
+        """The whole step timed by `time` with each conv run as `best` says (cuDNN's algorithms `benchmarked`
+        or its heuristics'), from the state as it is (kept); the ways before restored."""
         kept = self.dense_convs, self.fused_convs, self.one_kernel_convs
         self.dense_convs, self.fused_convs, self.one_kernel_convs, listed = self._ways_sets(best, forced_lists)
         self._list_layers(listed)
+        self.cudnn_benchmarked = benchmarked
         try:
             with self._state_kept():
                 return time(step)
         finally:
             self.dense_convs, self.fused_convs, self.one_kernel_convs = kept
             self._list_layers(forced_lists)
+            self.cudnn_benchmarked = True
 
     def _list_layers(self, names) -> None:
         """The layers whose kernels run on pixel lists: these (of _listable), their lists kept or allocated,
@@ -946,10 +959,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
         x, w = args[0], args[1]
         halves = self._tf32_weights.get((node.name, stacked)) if x.dtype == torch.float16 else None
         if halves is not None:
-            with torch_ref.cudnn_flags(True):
+            with torch_ref.cudnn_flags(True, self.cudnn_benchmarked):
                 y = torch_ref.run_node(node, [twice_per_group(x, 1 if stacked else node.attrs["group"]), halves])[0]
         else:
-            with torch_ref.cudnn_flags(self.precision == "tf32"):  # fp32 stays exact
+            with torch_ref.cudnn_flags(self.precision == "tf32", self.cudnn_benchmarked):  # fp32 stays exact
                 y = torch_ref.run_node(node, [x.float(), w])[0]
         return [y], [self._all_active[node.name]], lambda: self.dense_flops[node.name]
 
