@@ -316,6 +316,34 @@ def test_fp16_runs_its_dense_convs_exactly_from_tf32_halves_of_the_weights():
     assert all(k.dtype == torch.float32 for k in executor._kernel_weights.values())
 
 
+def test_tf32_budget_gate_rounds_its_torch_rule_to_tf32_and_follows_numpy():
+    """The budget gate (the executor's torch rule) in a tf32 session emits TF32 values and holds their
+    rounding: its outputs within TF32's rounding of the NumPy executor's over a few steps (a budget of 99%:
+    at 50% TF32's rounding reorders near-equal units, and which are held, by 3-8% of the outputs here)."""
+    if "triton" not in INCREMENTAL_EXECUTORS:
+        pytest.skip("triton is not installed")
+    import torch
+
+    frames = [{"voxel": f["voxel"]} for f in random_walk({"voxel": _voxel("triton")}, 3, 0.004, seed=5)]
+    sessions = [IncrementalSession(_default("triton"), threshold=0.1, gate="budget", budget=0.99, executor=name,
+                                   precision=precision) for name, precision in (("numpy", None), ("triton", "tf32"))]
+    executor, emitted = sessions[1].executor, []
+    assert all(executor._kernel_gate(n) is None for n in executor.graph.nodes if n.op == "Sparsify")
+    rule = executor._sparsify_torch
+
+    def recorded(*args):
+        result = rule(*args)
+        emitted.append(result[0][0])
+        return result
+
+    executor._sparsify_torch = recorded
+    for f in frames:
+        spec, got = (s.step(f) for s in sessions)
+        for name in spec:
+            assert np.linalg.norm(got[name] - spec[name]) <= 1e-3 * np.linalg.norm(spec[name]), name
+    assert all(not (y.view(torch.int32) & 0x1FFF).any() for y in emitted) and any(y.any() for y in emitted)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "tf32", "fp16"])
 def test_dense_convs_take_cudnns_algorithms_as_the_measured_choice_chose(precision, monkeypatch):
     """cudnn_benchmarked (the measured choice's): True, cuDNN benchmarks its algorithms (unless the user asked
