@@ -382,6 +382,8 @@ def test_a_gpu_report_weighs_the_captured_step_against_the_best_dense_gpu_run():
     assert _captured(totals) == (" with per-layer stats; 0.120 ms as one captured CUDA graph, against 0.090 ms for "
                                  "the best dense torch run on the GPU (graph fp16 channels last: 0.75x)")
     assert _captured({"captured_ms_per_step": 0.12}) == " with per-layer stats; 0.120 ms as one captured CUDA graph"
+    assert _captured({"captured_ms_per_step": 0.12, "cudnn_benchmarked": False}) == (
+        " with per-layer stats; 0.120 ms as one captured CUDA graph, its dense convs on cuDNN's heuristics' algorithms")
     report = dict(model="m", encoding="count", executor="triton", totals=totals, error=dict(worst_primary_rel_l2=2e-4))
     console = Console(width=250, record=True)
     console.print(_demo_table(report))

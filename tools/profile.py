@@ -275,7 +275,8 @@ def _captured(totals: dict) -> str:
     dense = totals.get("best_dense_gpu_ms")
     against = "" if dense is None else (f", against {dense:.3f} ms for the best dense torch run on the GPU "
                                         f"({totals['best_dense_gpu_run']}: {dense / ms:.2f}x)")
-    return f" with per-layer stats; {ms:.3f} ms as one captured CUDA graph{against}"
+    algorithms = "" if totals.get("cudnn_benchmarked", True) else ", its dense convs on cuDNN's heuristics' algorithms"
+    return f" with per-layer stats; {ms:.3f} ms as one captured CUDA graph{algorithms}{against}"
 
 
 def run_name(key: str) -> str:
