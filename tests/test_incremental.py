@@ -640,7 +640,7 @@ def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_i
     """A conv straight into a graph output (FireNet's image: no unary, Add nor sparsifier after it) is a layer
     whose kernel only adds its increment to the output's sum: timed fused, it runs so (the timing once ran
     it without the sum, which the kernel refuses: the capture failed on a card), and gives the increment
-    the masked conv does."""
+    the masked conv does; it has no rest to time (a capture of nothing: torch warned of an empty graph)."""
     if "triton" not in INCREMENTAL_EXECUTORS:
         pytest.skip("triton is not installed")
     import torch
@@ -668,13 +668,16 @@ def test_the_measured_choice_times_a_conv_into_a_graph_output_as_the_step_runs_i
         NumpyIncrementalExecutor.step(executor, executor.increments_from(frames[1]))
         runs = []
 
-        def time(run):  # dense, masked, one kernel (and a layer's rest, fused, on lists) of each conv, in turn
+        # dense, masked, one kernel, a layer's rest (conv1's: pred has none), fused, on lists, in turn
+        times = [2.0, 1.0, 1.5, 1.0, 0.5, 0.6] + [2.0, 1.0, 1.5, 0.5, 0.6]
+
+        def time(run):
             with executor._state_kept():
                 result = run()
             runs.append(result if isinstance(result, torch.Tensor) else result[0][0].clone())
-            return [2.0, 1.0, 1.5, 1.0, 0.5, 0.6][(len(runs) - 1) % 6]
-        assert executor._chosen_ways(time) == (set(), {"conv1", "pred"}, set(), set())
-    masked, fused, listed = runs[7], runs[10], runs[11]  # pred's masked conv and its fused layer, on lists
+            return times[len(runs) - 1]
+        assert executor._chosen_ways(time) == (set(), {"conv1", "pred"}, set(), set()) and len(runs) == len(times)
+    masked, fused, listed = runs[7], runs[9], runs[10]  # pred's masked conv and its fused layer, on lists
     assert torch.allclose(masked, fused, rtol=1e-5, atol=1e-6) and fused.abs().sum() > 0
     assert torch.allclose(masked, listed, rtol=1e-5, atol=1e-6)
 

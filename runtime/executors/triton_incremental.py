@@ -578,7 +578,10 @@ class TritonIncrementalExecutor(NumpyIncrementalExecutor):
                     if name in self.layers and self.fuse_layers:
                         layer = self._layers[name]
                         y, y_mask = (r[0] for r in self._masked_conv(node, args, in_mask)[:2])
-                        rest = time(lambda: self._layer_rest(layer, y, y_mask))
+                        # (nothing after the conv, as FireNet's image: no rest to time; a capture of nothing
+                        # is an empty CUDA graph, which torch warns of)
+                        after = layer.nodes[1:] + layer.gate
+                        rest = time(lambda: self._layer_rest(layer, y, y_mask)) if after else 0.0
                         ways[name] = {way: ms + rest for way, ms in ways[name].items()}
                         ways[name]["fused"] = time(lambda: self._fused_layer(layer, args[0], in_mask))
                         if self.measure_forms and LAYER_PIXEL_LISTS is None and name in self._listable:
