@@ -15,19 +15,27 @@ COLUMN_SHIFT = tl.constexpr(16)  # a plain global is refused by the compiler (no
 
 
 TF32_TAIL_BITS = 13  # float32's mantissa bits that TF32 drops
+# (added to a float32's bits, then kept: rounded to the nearest TF32 value, ties away from zero)
+TF32_HALF, TF32_KEEP = tl.constexpr(1 << (TF32_TAIL_BITS - 1)), tl.constexpr(~((1 << TF32_TAIL_BITS) - 1))
 
 
 def to_tf32(x: torch.Tensor) -> torch.Tensor:
     """float32 values rounded to the nearest TF32 one (ties away from zero: the 13 low mantissa bits
     cleared), as float32."""
-    bits = x.contiguous().view(torch.int32)
-    return ((bits + (1 << (TF32_TAIL_BITS - 1))) & ~((1 << TF32_TAIL_BITS) - 1)).view(torch.float32)
+    return ((x.contiguous().view(torch.int32) + TF32_HALF.value) & TF32_KEEP.value).view(torch.float32)
 
 
 @triton.jit
 def tf32_rounded(x):
-    """to_tf32 in a kernel (a constexpr global is refused, hence the literals: 2^12, ~(2^13 - 1))."""
-    return ((x.to(tl.int32, bitcast=True) + 4096) & -8192).to(tl.float32, bitcast=True)
+    """to_tf32 in a kernel."""
+    return ((x.to(tl.int32, bitcast=True) + TF32_HALF) & TF32_KEEP).to(tl.float32, bitcast=True)
+
+
+def check_storage(kernel: str, out: torch.Tensor, tf32: bool) -> None:
+    """A gating kernel's y↑ buffer: float32 or float16, float32 where it rounds y↑ to TF32."""
+    if out.dtype not in (torch.float32, torch.float16) or (tf32 and out.dtype != torch.float32):
+        raise KernelInputError(f"{kernel}: 'out' is {out.dtype}; y↑ is stored as float32 or float16 (float32 "
+                               f"rounded to TF32)")
 
 
 class KernelInputError(ValueError):

@@ -31,8 +31,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import (KernelInputError, by_column, check_tensors, check_tile, edge_bits, launch_options, set_within,
-                      tile_offsets, wait_for_previous)
+from ._common import (KernelInputError, by_column, check_storage, check_tensors, check_tile, edge_bits, launch_options,
+                      set_within, tile_offsets, wait_for_previous)
 from .elementwise import UNARY_CODES, Factor, product_sum_of, unary_increment_of, unary_increment_with, update_flags
 from .masked_conv import (FP32_K_STEPS, PIXEL_LIST_BITS, PROGRAMS_PER_SM, STORAGE, STRIP, _block_tiles,
                           _blocks_reach, _conv_unit, _geometry, _groups, _list_pixels, _listed_pixels, _programs,
@@ -356,9 +356,7 @@ def conv_gate(x: torch.Tensor, w: torch.Tensor, in_mask: torch.Tensor, out_shape
     check_tensors("conv_gate", residual=residual, rolling=rolling, shape=out_shape)
     check_tensors("conv_gate", scale=scale, shape=(n,))
     out = torch.zeros(out_shape, device=x.device) if out is None else out
-    if out.dtype not in (torch.float32, torch.float16) or (tf32 and out.dtype != torch.float32):
-        raise KernelInputError(f"conv_gate: 'out' is {out.dtype}; y↑ is stored as float32 or float16 (float32 "
-                               f"rounded to TF32)")
+    check_storage("conv_gate", out, tf32)
     sumsq = sparsify_scratch(x.device, n) if scratch is None else scratch
     check_tensors("conv_gate", dtype=torch.float64, sumsq=sumsq, shape=(n,))
     lazy = SkipState.checked("conv_gate", skip, tile.grid(out_shape), x.device)

@@ -39,8 +39,8 @@ import torch
 import triton
 import triton.language as tl
 
-from ._common import (KernelInputError, as_tiles, by_column, check_tensors, edge_bits, grid_args, launch_options,
-                      tf32_rounded, tile_index, tile_offsets, wait_for_previous)
+from ._common import (KernelInputError, as_tiles, by_column, check_storage, check_tensors, edge_bits, grid_args,
+                      launch_options, tf32_rounded, tile_index, tile_offsets, wait_for_previous)
 from .elementwise import (UNARY_CODES, Factor, check_product, concat_load, concat_marked, concat_product_load,
                           concat_shape, product_updates, unary_increment_of)
 
@@ -271,9 +271,7 @@ def sparsify(x: torch.Tensor, residual: torch.Tensor, rolling: torch.Tensor, sca
     check_tensors("sparsify", scale=scale, shape=shape[:1])
     grid_shape = tile.grid(shape)
     out = torch.zeros(shape, device=x.device) if out is None else out
-    if out.dtype not in (torch.float32, torch.float16) or (tf32 and out.dtype != torch.float32):
-        raise KernelInputError(f"sparsify: 'out' is {out.dtype}; y↑ is stored as float32 or float16 (float32 "
-                               f"rounded to TF32)")
+    check_storage("sparsify", out, tf32)
     check_tensors("sparsify", dtype=out.dtype, out=out, shape=shape)
     mask = torch.zeros(grid_shape, dtype=torch.int32, device=x.device) if mask is None else mask
     sumsq = sparsify_scratch(x.device, shape[0]) if scratch is None else scratch
