@@ -1351,6 +1351,30 @@ def test_bench_stack_reached_tiles_grow_by_one_pixel_a_layer():
     assert reached_tile_fractions(torch.ones(1, 1, 9, 13), 2) == [1.0, 1.0]
 
 
+def test_bench_event_tiles_are_the_real_increment_nearest_the_fraction_centred():
+    """(a)'s real activity: of a recording's 1 ms count increments, the one whose 4x4 tiles on the canvas
+    come nearest the fraction asked, the frame centred (DVS128 128x128 on 130x136: 1 row and 4 columns of
+    margin above and left), its tiles those holding a changed pixel."""
+    from itertools import islice
+
+    from evconv.tools.bench_gpu import event_tiles
+    from evconv.tools.streams import EventStream
+    from .helpers import FIXTURES
+
+    path, steps = FIXTURES / "events/dvs128_lifetime/flip.npz", 30
+    tiled = []
+    for _, increment in islice(EventStream(str(path), "count", 50.0, 1.0, steps + 1).windows(), 1, None):
+        canvas = np.zeros((132, 136), bool)
+        canvas[1:129, 4:132] = (increment[0] != 0).any(0)
+        tiled.append(canvas.reshape(33, 4, 34, 4).any((1, 3))[None, None])
+    fractions = np.array([t.mean() for t in tiled])
+    for fraction in (0.0, np.median(fractions), 1.0):
+        on, step = event_tiles(path, 50.0, steps, 130, 136, fraction)
+        assert step == 1 + np.argmin(abs(fractions - fraction))
+        np.testing.assert_array_equal(on.numpy(), tiled[step - 1])
+    assert fractions.min() < np.median(fractions) < fractions.max() < 1  # (steps apart: the choice is tested)
+
+
 @pytest.mark.parametrize("active", [True, False])
 def test_bench_elementwise_launch_shapes_compute_the_same(active):
     """tools/bench_gpu (i)'s kernels give the same outputs in every launch shape it times (tiles a strip,

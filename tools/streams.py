@@ -197,7 +197,7 @@ class EventStream:
                                   f"pass --fit to centre its windows on {size[0]}x{size[1]} (cropped where larger, "
                                   "zero-padded where smaller)"
                                   + ("" if asked else ", or export the model with a dynamic height and width"))
-            self.canvas, self._canvas_slices = size, _centred(shape[2:], size)
+            self.canvas, self._canvas_slices = size, centred(shape[2:], size)
         return {spec.name: self.frame_shape()}
 
     def _choose_encoding(self, name: str, dims: tuple) -> None:
@@ -222,7 +222,7 @@ class EventStream:
                     batch=self.batch, batch_offset_ms=self.offset_ms, **self.placement())
 
 
-def _centred(size: tuple[int, int], canvas: tuple[int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
+def centred(size: tuple[int, int], canvas: tuple[int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
     """(source, destination) slices of a frame of `size` centred on a canvas: each dimension cropped where
     the frame is larger, placed in the middle where it is smaller."""
     source, destination = [], []
