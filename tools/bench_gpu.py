@@ -149,7 +149,7 @@ QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  #
 # sensor on 346x260; the Gen4 sample spans 54 ms, hence its shorter window)
 EVENT_FRACTION = 0.05
 EVENT_SHAPES = {(260, 346): ("dvxplorer_aedat4/sample_aedat4_events.npz", 50.0, 300),
-                (720, 1280): ("prophesee_gen4_evt3/evt3_sample.raw", 10.0, 40)}
+                (720, 1280): ("prophesee_gen4_evt3/evt3_sample.npy", 10.0, 40)}  # (.raw needs expelliarmus)
 DEPTHWISE_SHAPES = [(32, 32, 260, 346), (128, 128, 130, 173)]
 DEPTHWISE_VARIANTS = [("ieee", STRIP, "onnx"), ("ieee", 1, "onnx"), ("ieee", 8, "onnx"), ("fp16", STRIP, "onnx")]
 
