@@ -1351,27 +1351,28 @@ def test_bench_stack_reached_tiles_grow_by_one_pixel_a_layer():
     assert reached_tile_fractions(torch.ones(1, 1, 9, 13), 2) == [1.0, 1.0]
 
 
-def test_bench_event_tiles_are_the_real_increment_nearest_the_fraction_centred():
-    """(a)'s real activity: of a recording's 1 ms count increments, the one whose 4x4 tiles on the canvas
-    come nearest the fraction asked, the frame centred (DVS128 128x128 on 130x136: 1 row and 4 columns of
-    margin above and left), its tiles those holding a changed pixel."""
+def test_bench_event_pixels_are_the_real_increment_nearest_the_fraction_centred():
+    """(a)'s real activity: of a recording's 1 ms count increments, the changed pixels of the one whose 4x4
+    tiles on the canvas come nearest the fraction asked active (a tile holding a changed pixel), the frame
+    centred (DVS128 128x128 on 130x136: 1 row and 4 columns of margin above and left)."""
     from itertools import islice
 
-    from evconv.tools.bench_gpu import event_tiles
+    from evconv.tools.bench_gpu import event_pixels
     from evconv.tools.streams import EventStream
     from .helpers import FIXTURES
 
     path, steps = FIXTURES / "events/dvs128_lifetime/flip.npz", 30
-    tiled = []
+    changed, fractions = [], []
     for _, increment in islice(EventStream(str(path), "count", 50.0, 1.0, steps + 1).windows(), 1, None):
         canvas = np.zeros((132, 136), bool)
         canvas[1:129, 4:132] = (increment[0] != 0).any(0)
-        tiled.append(canvas.reshape(33, 4, 34, 4).any((1, 3))[None, None])
-    fractions = np.array([t.mean() for t in tiled])
+        changed.append(canvas[None, None, :130])
+        fractions.append(canvas.reshape(33, 4, 34, 4).any((1, 3)).mean())
+    fractions = np.array(fractions)
     for fraction in (0.0, np.median(fractions), 1.0):
-        on, step = event_tiles(path, 50.0, steps, 130, 136, fraction)
+        pixels, step = event_pixels(path, 50.0, steps, 130, 136, fraction)
         assert step == 1 + np.argmin(abs(fractions - fraction))
-        np.testing.assert_array_equal(on.numpy(), tiled[step - 1])
+        np.testing.assert_array_equal(pixels.numpy(), changed[step - 1])
     assert fractions.min() < np.median(fractions) < fractions.max() < 1  # (steps apart: the choice is tested)
 
 

@@ -4,8 +4,9 @@
 
 (a) masked conv (conv mask + masked conv kernels, or the one-kernel form, one CUDA graph) vs the best cuDNN
     run (fp32, TF32, fp16 channels-last; cudnn.benchmark) at active-tile fractions 0-100% of random tiles, on
-    the issue's shapes, and at 260x346 and 720x1280 on the tiles of a real 1 ms count increment about 5%
-    active (EVENT_SHAPES: events cluster, so their halo reaches fewer tiles);
+    the issue's shapes, and at 260x346 and 720x1280 on the changed pixels of a real 1 ms count increment
+    about 5% of whose tiles are active (EVENT_SHAPES: events cluster and rarely fill a tile, so the
+    pixel-precise halo reaches fewer tiles);
 (b) eight 32-channel 3x3 layers on real 1 ms count increments (unfused: sparsify + masked conv each; fused:
     each conv with the next sparsifier in one conv_gate kernel, fp32 and fp16 storage) vs the same eight
     cuDNN convs (the best of fp32, TF32, fp16 channels-last), each side one CUDA graph;
@@ -144,8 +145,8 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
                  ("tf32x3", STRIP, "gemm-fp1"), ("tf32x3", 8, "gemm-fp1")]
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
-# (a)'s rows of real activity: the 1 ms count increment of a fixture recording nearest EVENT_FRACTION of its
-# tiles active, centred on the shape: {(height, width): (recording, window ms, steps searched)} (a 320x240
+# (a)'s rows of real activity: the changed pixels of the 1 ms count increment of a fixture recording nearest
+# EVENT_FRACTION of its tiles active, centred on the shape: {(height, width): (recording, window ms, steps searched)} (a 320x240
 # sensor on 346x260; the Gen4 sample spans 54 ms, hence its shorter window)
 EVENT_FRACTION = 0.05
 EVENT_SHAPES = {(260, 346): ("dvxplorer_aedat4/sample_aedat4_events.npz", 50.0, 300),
@@ -164,39 +165,43 @@ def _ms(fn, rep=200) -> float:
     return float(do_bench_cudagraph(fn, rep=rep, return_mode="median"))
 
 
-def _sparse_increment(c, h, w, fraction, rng, on: torch.Tensor | None = None) -> torch.Tensor:
-    """Random values in the 4x4 tiles `on` marks ((1, 1, tiles high, wide); default a random `fraction` of
-    them), every channel, zero elsewhere."""
-    th, tw = -(-h // 4), -(-w // 4)
-    on = torch.from_numpy(rng.random((1, 1, th, tw)) < fraction) if on is None else on
-    area = on.repeat_interleave(4, 2).repeat_interleave(4, 3)[..., :h, :w]
+def _sparse_increment(c, h, w, fraction, rng, area: torch.Tensor | None = None) -> torch.Tensor:
+    """Random values at the pixels `area` marks ((1, 1, h, w); default a random `fraction` of the 4x4 tiles,
+    whole), every channel, zero elsewhere."""
+    if area is None:
+        on = torch.from_numpy(rng.random((1, 1, -(-h // 4), -(-w // 4))) < fraction)
+        area = on.repeat_interleave(4, 2).repeat_interleave(4, 3)[..., :h, :w]
     return (torch.randn(1, c, h, w) * area).float().cuda().contiguous()
 
 
-def event_tiles(path: Path, window_ms: float, steps: int, h: int, w: int, fraction: float) -> tuple[torch.Tensor, int]:
-    """(the active 4x4 tiles (1, 1, tiles high, wide), the step) of the recording's 1 ms count increment
-    (windows of `window_ms`) whose tiles, the frame centred on an h x w canvas, come nearest `fraction` active
-    among its first `steps`."""
+def event_pixels(path: Path, window_ms: float, steps: int, h: int, w: int, fraction: float) -> tuple[torch.Tensor, int]:
+    """(the changed pixels (1, 1, h, w), the step) of the recording's 1 ms count increment (windows of
+    `window_ms`) whose 4x4 tiles, the frame centred on an h x w canvas, come nearest `fraction` active among
+    its first `steps`."""
     stream, best = EventStream(str(path), "count", window_ms, 1.0, steps + 1), None
     for step, (_, increment) in islice(enumerate(stream.windows()), 1, None):
         source, destination = centred(increment.shape[2:], (h, w))
-        changed = torch.zeros(1, 1, h, w)
-        changed[(0, 0) + destination] = torch.from_numpy((increment != 0).any(1)[(0,) + source]).float()
-        on = F.max_pool2d(changed, (TILE.height, TILE.width), ceil_mode=True) > 0
-        if best is None or abs(on.float().mean() - fraction) < abs(best[0].float().mean() - fraction):
-            best = on, step
+        changed = torch.zeros(1, 1, h, w, dtype=torch.bool)
+        changed[(0, 0) + destination] = torch.from_numpy((increment != 0).any(1)[(0,) + source])
+        active = _tiles_active(changed)
+        if best is None or abs(active - fraction) < abs(_tiles_active(best[0]) - fraction):
+            best = changed, step
     return best
 
 
+def _tiles_active(pixels: torch.Tensor) -> float:
+    return float(F.max_pool2d(pixels.float(), (TILE.height, TILE.width), ceil_mode=True).mean())
+
+
 def _activity(h: int, w: int, fractions, rng, fixtures: Path | None):
-    """(a)'s rows' input activity: (pattern, active fraction, active tiles or None for random ones) for each
-    fraction, then, for a shape of EVENT_SHAPES with fixtures, a real increment's at EVENT_FRACTION."""
+    """(a)'s rows' input activity: (pattern, active tile fraction, the pixels or None for random tiles) for
+    each fraction, then, for a shape of EVENT_SHAPES with fixtures, a real increment's near EVENT_FRACTION."""
     for fraction in fractions:
         yield "random", fraction, None
     if fixtures is not None and (h, w) in EVENT_SHAPES:
         recording, window_ms, steps = EVENT_SHAPES[h, w]
-        on, step = event_tiles(fixtures / "events" / recording, window_ms, steps, h, w, EVENT_FRACTION)
-        yield f"{Path(recording).stem} step {step}", float(on.float().mean()), on
+        pixels, step = event_pixels(fixtures / "events" / recording, window_ms, steps, h, w, EVENT_FRACTION)
+        yield f"{Path(recording).stem} step {step}", _tiles_active(pixels), pixels
 
 
 def best_cudnn(x: torch.Tensor, w: torch.Tensor, padding=1, groups=1) -> tuple[float, str]:
@@ -226,8 +231,8 @@ def bench_masked_conv(quick: bool, depthwise: bool = False, only: str | None = N
         attrs = dict(strides=(1, 1), pads=(1, 1, 1, 1), dilations=(1, 1), group=group)
         w = (torch.randn(m, c // group, 3, 3, device="cuda") * 0.1).contiguous()
         dense_ms, dense_kind = best_cudnn(torch.randn(1, c, h, wd, device="cuda"), w, groups=group)
-        for pattern, fraction, on in _activity(h, wd, QUICK_FRACTIONS if quick else FRACTIONS, rng, fixtures):
-            x = _sparse_increment(c, h, wd, fraction, rng, on)
+        for pattern, fraction, pixels in _activity(h, wd, QUICK_FRACTIONS if quick else FRACTIONS, rng, fixtures):
+            x = _sparse_increment(c, h, wd, fraction, rng, pixels)
             mask = torch_tile_mask(x, TILE)
             out_shape = (1, m, h, wd)
             row = dict(shape=f"{c}->{m} {h}x{wd}", pattern=pattern, active_fraction=fraction, cudnn_ms=dense_ms,
