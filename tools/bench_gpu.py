@@ -365,7 +365,7 @@ def dense_stack_runs(x: torch.Tensor, weights: list[torch.Tensor]) -> dict:
 
 STACK_STREAMS = ("dvs128_lifetime/stripes.npz", "dvs128_lifetime/flip.npz", "dvs128_lifetime/building.npz",
                  "ecd_slider_depth/events_chunk.npz", "dvxplorer_aedat4/sample_aedat4_events.npz",
-                 "prophesee_gen4_evt3/evt3_sample.raw")
+                 "prophesee_gen4_evt3/evt3_sample.npy")  # (its .raw needs expelliarmus)
 
 
 def reached_tile_fractions(x: torch.Tensor, layers: int) -> list[float]:
