@@ -1359,8 +1359,9 @@ def test_bench_event_pixels_are_the_real_increment_nearest_the_fraction_centred(
 
     from evconv.tools.bench_gpu import event_pixels
     from evconv.tools.streams import EventStream
-    from .helpers import FIXTURES
+    from .helpers import FIXTURES, need_fixtures
 
+    need_fixtures()
     path, steps = FIXTURES / "events/dvs128_lifetime/flip.npz", 30
     changed, fractions = [], []
     for _, increment in islice(EventStream(str(path), "count", 50.0, 1.0, steps + 1).windows(), 1, None):
