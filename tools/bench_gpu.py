@@ -146,8 +146,8 @@ CONV_VARIANTS = [("tf32x3", STRIP, "gemm"), ("tf32x3", STRIP, "gemm-f"), ("tf32x
 SHAPES = [(2, 32, 260, 346), (32, 32, 260, 346), (64, 128, 130, 173), (256, 256, 33, 44), (32, 32, 720, 1280)]
 QUICK_SHAPES, QUICK_FRACTIONS = [SHAPES[1], SHAPES[4]], (0.0, 0.05, 0.2, 1.0)  # the issue's target points
 # (a)'s rows of real activity: the changed pixels of the 1 ms count increment of a fixture recording nearest
-# EVENT_FRACTION of its tiles active, centred on the shape: {(height, width): (recording, window ms, steps searched)} (a 320x240
-# sensor on 346x260; the Gen4 sample spans 54 ms, hence its shorter window)
+# EVENT_FRACTION of its tiles active, centred on the shape: {(height, width): (recording, window ms, steps
+# searched)} (a 320x240 sensor on 346x260; the Gen4 sample spans 54 ms, hence its shorter window)
 EVENT_FRACTION = 0.05
 EVENT_SHAPES = {(260, 346): ("dvxplorer_aedat4/sample_aedat4_events.npz", 50.0, 300),
                 (720, 1280): ("prophesee_gen4_evt3/evt3_sample.npy", 10.0, 40)}  # (.raw needs expelliarmus)
