@@ -50,6 +50,18 @@ def test_zoo_benchmark_quick_writes_the_paper_table(tmp_path):
     assert (tmp_path / "zoo_bench.png").stat().st_size > 10_000
 
 
+def test_zoo_benchmark_says_how_each_networks_weights_were_made(tmp_path):
+    """A row's label: random without a NAME.pt in --weights, trained for the classifier (tools/distill.py
+    teaches YOLE the recordings' labels), distilled for the others."""
+    from evconv.tools.zoo_bench import weights_label
+
+    for name in ("yole", "fireflownet"):
+        (tmp_path / f"{name}.pt").write_bytes(b"")
+    assert [weights_label(str(tmp_path), n) for n in ("yole", "fireflownet", "e2depth")] == ["trained", "distilled",
+                                                                                             "random"]
+    assert weights_label(None, "yole") == "random"
+
+
 def test_zoo_benchmark_names_what_it_cannot_run(tmp_path):
     """--networks names zoo networks, or none with --fixtures (the FireNets alone): an unknown name, or nothing
     at all to run, is a one-line error that lists the zoo's networks, not a traceback."""

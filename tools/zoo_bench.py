@@ -13,7 +13,7 @@ recurrence. --batch B runs B streams of the recording (each one window later tha
 batch rows of one step, dense and incremental alike (latencies are per step of the batch). --voxel
 voxel_aligned feeds the voxel-input networks a grid whose bins lie on an absolute time grid (sparse
 increments; the default `voxel` slides its bins with the window). The zoo networks are exported at the
-stream's size with their random He weights (tools/zoo.py), or the distilled ones of --weights
+stream's size with their random He weights (tools/zoo.py), or the distilled (YOLE: trained) ones of --weights
 (tools/distill.py); each row says which. --quick (CI) runs 4 steps of the bundled synthetic scene on
 32 x 48 crops.
 Writes zoo_bench.md (the paper's layout: a dense and an incremental row per network), zoo_bench.csv and
@@ -38,6 +38,7 @@ from ..incremental import IncrementalSession
 from ..executors import resolve_device
 from . import run_tool
 from . import zoo
+from .distill import STUDENTS
 from .profile import profile_stream, run_name
 from .streams import EventStream
 from .tables import markdown_table
@@ -45,6 +46,14 @@ from .tables import markdown_table
 FIXTURE_MODELS = {"firenet (fixture)": ("models/firenet/firenet_1000_dynamicHW.onnx", "voxel:5"),
                   "event_flow firenet (fixture)": ("models/event_flow_firenet/firenet_flow_cnt2_128x128.onnx", "count")}
 QUICK_SIZE = (32, 48)
+
+
+def weights_label(folder: str | None, name: str) -> str:
+    """How a zoo network's weights were made: random, or from --weights, where tools/distill.py trains the
+    classifier on labels (the recordings) and distils the others from a teacher."""
+    if not zoo.weights_in(folder, name):
+        return "random"
+    return "trained" if name in STUDENTS["class"] else "distilled"
 
 
 def _encoding(name: str, voxel: str) -> str:
@@ -170,7 +179,8 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--networks", default=",".join(zoo.PAPER),
                         help="zoo networks (default: the paper's five; empty: none, the --fixtures alone)")
-    parser.add_argument("--weights", help="folder of distilled weights, NAME.pt (tools/distill.py); others random")
+    parser.add_argument("--weights", help="folder of weights, NAME.pt (tools/distill.py: distilled, YOLE trained); "
+                        "others random")
     parser.add_argument("--batch", type=int, default=1, help="streams a step, as batch rows (default 1)")
     parser.add_argument("--voxel", default="voxel", choices=("voxel", "voxel_aligned"),
                         help="the voxel encoding of the voxel-input networks (default voxel)")
@@ -194,7 +204,7 @@ def main(argv=None) -> int:
     height, width = crop or (sensor.height, sensor.width)
     rows = []
     with tempfile.TemporaryDirectory() as models:  # exported at the stream's size (evflownet: 53 MB)
-        cases = [(f"{name} ({'distilled' if zoo.weights_in(args.weights, name) else 'random'})",
+        cases = [(f"{name} ({weights_label(args.weights, name)})",
                   zoo.export(name, Path(models) / f"{name}.onnx", height, width, zoo.weights_in(args.weights, name)),
                   _encoding(name, args.voxel)) for name in names]
         if args.fixtures and not args.quick:
