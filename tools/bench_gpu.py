@@ -178,18 +178,19 @@ def event_pixels(path: Path, window_ms: float, steps: int, h: int, w: int, fract
     """(the changed pixels (1, 1, h, w), the step) of the recording's 1 ms count increment (windows of
     `window_ms`) whose 4x4 tiles, the frame centred on an h x w canvas, come nearest `fraction` active among
     its first `steps`."""
-    stream, best = EventStream(str(path), "count", window_ms, 1.0, steps + 1), None
+    stream, best, nearest = EventStream(str(path), "count", window_ms, 1.0, steps + 1), None, None
     for step, (_, increment) in islice(enumerate(stream.windows()), 1, None):
         source, destination = centred(increment.shape[2:], (h, w))
         changed = torch.zeros(1, 1, h, w, dtype=torch.bool)
         changed[(0, 0) + destination] = torch.from_numpy((increment != 0).any(1)[(0,) + source])
-        active = _tiles_active(changed)
-        if best is None or abs(active - fraction) < abs(_tiles_active(best[0]) - fraction):
-            best = changed, step
+        off = abs(_tiles_active(changed) - fraction)
+        if best is None or off < nearest:
+            best, nearest = (changed, step), off
     return best
 
 
 def _tiles_active(pixels: torch.Tensor) -> float:
+    """The fraction of 4x4 tiles holding a marked pixel of `pixels` (N, 1, H, W)."""
     return float(F.max_pool2d(pixels.float(), (TILE.height, TILE.width), ceil_mode=True).mean())
 
 
@@ -375,7 +376,7 @@ def reached_tile_fractions(x: torch.Tensor, layers: int) -> list[float]:
     reached = (x != 0).any(1, keepdim=True).float()
     fractions = []
     for _ in range(layers):
-        fractions.append(float(F.max_pool2d(reached, (TILE.height, TILE.width), ceil_mode=True).mean()))
+        fractions.append(_tiles_active(reached))
         reached = F.max_pool2d(reached, 3, 1, 1)
     return fractions
 
